@@ -1,0 +1,30 @@
+"""The maths of fgloc: one measurement model per module, each a pure residual with its Jacobians,
+plus the builder that turns one measurement into a GTSAM factor (native wherever GTSAM has one).
+
+No I/O and no configuration here: callers pass keys, times, values and noise models.
+"""
+
+from factors.altitude import altitude_factor, altitude_residual
+from factors.cv_range import RangeEnd, cv_range_factor, cv_range_residual
+from factors.fix import fix_factor, fix_residual
+from factors.motion_prior import (
+    motion_prior_covariance,
+    motion_prior_factor,
+    motion_prior_residual,
+)
+from factors.noise import RobustKernel, robust_noise
+
+__all__ = [
+    "RangeEnd",
+    "RobustKernel",
+    "altitude_factor",
+    "altitude_residual",
+    "cv_range_factor",
+    "cv_range_residual",
+    "fix_factor",
+    "fix_residual",
+    "motion_prior_covariance",
+    "motion_prior_factor",
+    "motion_prior_residual",
+    "robust_noise",
+]

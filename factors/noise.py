@@ -1,0 +1,35 @@
+"""Noise models: Gaussian sigmas wrapped in a robust M-estimator for NLOS bias and outliers."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import gtsam
+import numpy as np
+
+
+class RobustKernel(StrEnum):
+    """The M-estimators fgloc offers for range-like measurements."""
+
+    NONE = "none"
+    HUBER = "huber"
+    CAUCHY = "cauchy"
+    TUKEY = "tukey"
+    DCS = "dcs"
+
+
+def robust_noise(
+    sigmas: float | np.ndarray, kernel: RobustKernel, k: float, dim: int = 1
+) -> gtsam.noiseModel.Base:
+    """A diagonal Gaussian of `sigmas` (one per row), robustified by `kernel` at `k` sigmas."""
+    sig = np.broadcast_to(np.asarray(sigmas, dtype=float), (dim,)).copy()
+    base = gtsam.noiseModel.Diagonal.Sigmas(sig)
+    if kernel == RobustKernel.NONE:
+        return base
+    estimator = {
+        RobustKernel.HUBER: gtsam.noiseModel.mEstimator.Huber.Create,
+        RobustKernel.CAUCHY: gtsam.noiseModel.mEstimator.Cauchy.Create,
+        RobustKernel.TUKEY: gtsam.noiseModel.mEstimator.Tukey.Create,
+        RobustKernel.DCS: gtsam.noiseModel.mEstimator.DCS.Create,
+    }[kernel](k)
+    return gtsam.noiseModel.Robust.Create(estimator, base)

@@ -1,0 +1,268 @@
+"""The `fgloc` command line: a thin typer front end over library functions.
+
+Heavy imports (GTSAM, Rerun) happen inside the commands so that `--help` is instant; typed
+errors become one line and an exit code in one place (`main`).
+"""
+
+from __future__ import annotations
+
+import sys
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fgloc.errors import FglocError
+from fgloc.measurements import Truth
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0])
+simulate_app = typer.Typer(no_args_is_help=True, help="Write a simulated log and its truth.")
+bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables.")
+app.add_typer(simulate_app, name="simulate")
+app.add_typer(bench_app, name="bench")
+
+
+class RerunMode(StrEnum):
+    none = "none"
+    spawn = "spawn"
+    save = "save"
+    connect = "connect"
+    serve = "serve"
+
+
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
+StrictOpt = Annotated[bool, typer.Option("--strict", help="the first bad line is an error")]
+RerunOpt = Annotated[RerunMode, typer.Option("--rerun", help="show the run in Rerun")]
+RerunFileOpt = Annotated[
+    Path | None, typer.Option("--rerun-file", help="recording for --rerun save")
+]
+RerunUrlOpt = Annotated[str, typer.Option("--rerun-url", help="viewer for --rerun connect")]
+TruthOpt = Annotated[Path | None, typer.Option("--truth", help="truth file to show in the viewer")]
+
+
+def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path):  # type: ignore[no-untyped-def]
+    from fgloc.viz.base import NullVisualiser
+
+    if mode == RerunMode.none:
+        return NullVisualiser()
+    from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
+
+    if mode == RerunMode.save and path is None:
+        path = out / "recording.rrd"
+    return RerunVisualiser(RerunTarget(mode.value, str(path) if path else None, url))
+
+
+def _truth(path: Path | None) -> list[Truth]:
+    if path is None:
+        return []
+    from fgloc.logformat import read_log
+
+    records, _ = read_log(path)
+    return [r for r in records if isinstance(r, Truth)]
+
+
+def _report_run(summary, out: Path) -> None:  # type: ignore[no-untyped-def]
+    import numpy as np
+
+    typer.echo(summary.report.summary())
+    lat = np.asarray(summary.latencies_s) * 1e3
+    if len(lat):
+        typer.echo(
+            f"{summary.rounds} rounds in {summary.wall_s:.1f} s; update p50 "
+            f"{np.percentile(lat, 50):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms"
+        )
+    else:
+        typer.echo(f"{summary.rounds} rounds in {summary.wall_s:.1f} s")
+    for st in summary.status:
+        if st.state not in ("tracking", "anchor"):
+            typer.echo(f"  {st.node_id}: {st.state}: {st.reason}")
+    typer.echo(f"{len(summary.estimates)} estimates -> {out / 'estimates.jsonl'}, {out / 'tum'}")
+
+
+@simulate_app.command("trackio")
+def simulate_trackio_cmd(
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    seed: int = 1,
+    duration: Annotated[float, typer.Option(help="seconds")] = 120.0,
+    uav_path: Annotated[str, typer.Option(help="wavy or straight")] = "wavy",
+    uav_speed: Annotated[float, typer.Option(help="m/s")] = 5.0,
+    walk_speed: Annotated[float, typer.Option(help="m/s")] = 1.3,
+    hop1_static: int = 3,
+    hop1_walking: int = 3,
+    hop2_static: int = 2,
+    hop2_walking: int = 1,
+) -> None:
+    """The TrackIO testbed: DIR/log.jsonl, DIR/truth.jsonl, DIR/scenario.json."""
+    from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+
+    sc = TrackioScenario(
+        seed=seed,
+        duration_s=duration,
+        uav_path=uav_path,
+        uav_speed_mps=uav_speed,
+        walk_speed_mps=walk_speed,
+        n_hop1_static=hop1_static,
+        n_hop1_walking=hop1_walking,
+        n_hop2_static=hop2_static,
+        n_hop2_walking=hop2_walking,
+    )
+    sim = simulate_trackio(sc)
+    log_path, truth_path = write_simulation(sim, out)
+    typer.echo(f"{len(sim.records)} records -> {log_path}; truth -> {truth_path}")
+
+
+@app.command()
+def track(
+    log: Annotated[str, typer.Argument(help="log file (.jsonl, .jsonl.gz) or serial://DEV?baud=N")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    config: ConfigOpt = None,
+    strict: StrictOpt = False,
+    rerun: RerunOpt = RerunMode.none,
+    rerun_file: RerunFileOpt = None,
+    rerun_url: RerunUrlOpt = "rerun+http://127.0.0.1:9876/proxy",
+    truth: TruthOpt = None,
+) -> None:
+    """Online, causal tracking: DIR/estimates.jsonl as produced, DIR/tum/<id>.tum."""
+    from fgloc.config import load_config
+    from fgloc.pipeline import read_records, run_online
+
+    cfg = load_config(config)
+    records, report = read_records(log, strict=strict)
+    viz = _visualiser(rerun, rerun_file, rerun_url, out)
+    summary = run_online(records, cfg, report, out, viz, _truth(truth))
+    _report_run(summary, out)
+
+
+@app.command()
+def smooth(
+    log: Annotated[Path, typer.Argument(help="log file (.jsonl or .jsonl.gz)")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    config: ConfigOpt = None,
+    strict: StrictOpt = False,
+    rerun: RerunOpt = RerunMode.none,
+    rerun_file: RerunFileOpt = None,
+    rerun_url: RerunUrlOpt = "rerun+http://127.0.0.1:9876/proxy",
+    truth: TruthOpt = None,
+    progress: Annotated[bool, typer.Option(help="progress bar")] = True,
+) -> None:
+    """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum."""
+    from fgloc.config import load_config
+    from fgloc.pipeline import read_records, run_batch
+
+    cfg = load_config(config)
+    records, report = read_records(str(log), strict=strict)
+    viz = _visualiser(rerun, rerun_file, rerun_url, out)
+    summary = run_batch(records, cfg, report, out, viz, _truth(truth), progress=progress)
+    _report_run(summary, out)
+
+
+@app.command("eval")
+def eval_cmd(
+    estimates: Annotated[Path, typer.Argument(help="estimates.jsonl")],
+    truth: Annotated[Path, typer.Argument(help="truth.jsonl")],
+) -> None:
+    """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node."""
+    from fgloc.eval import evaluate, format_table
+    from fgloc.logformat import read_log
+    from fgloc.measurements import Estimate, Truth
+
+    est_records, est_report = read_log(estimates)
+    truth_records, _ = read_log(truth)
+    ests = [r for r in est_records if isinstance(r, Estimate)]
+    truths = [r for r in truth_records if isinstance(r, Truth)]
+    span = (min(r.t for r in truths), max(r.t for r in truths)) if truths else None
+    if est_report.bad:
+        typer.echo(est_report.summary())
+    typer.echo(format_table(evaluate(ests, truths, span)))
+
+
+@bench_app.command("trackio")
+def bench_trackio(
+    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    duration: Annotated[float, typer.Option(help="seconds per seed")] = 120.0,
+    scale: Annotated[str, typer.Option(help="node counts, comma separated")] = "9,50,100,200,500",
+    scale_duration: Annotated[float, typer.Option(help="seconds per node count")] = 20.0,
+    batch_hours: Annotated[float, typer.Option(help="long batch run (0 skips)")] = 2.0,
+    config: ConfigOpt = None,
+) -> None:
+    """Naive multilateration, TrackIO's solver, fgloc online and batch, side by side."""
+    from fgloc.bench import (
+        accuracy_bench,
+        format_accuracy,
+        format_scale_header,
+        format_scale_row,
+        long_batch_bench,
+        scale_bench,
+    )
+    from fgloc.config import load_config
+
+    cfg = load_config(config)
+    first, _, last = seeds.partition("-")
+    seed_list = list(range(int(first), int(last or first) + 1))
+    typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
+    stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo)
+    typer.echo(format_accuracy(stats))
+    if scale:
+        counts = [int(n) for n in scale.split(",")]
+        typer.echo(format_scale_header(cfg.online.round_period_s))
+        scale_bench(counts, scale_duration, cfg, log=lambda row: typer.echo(format_scale_row(row)))
+    if batch_hours > 0:
+        sim_s, batch_s, n = long_batch_bench(batch_hours, cfg)
+        typer.echo(
+            f"batch smoothing of {batch_hours:g} h of the nine-node testbed ({n} records): "
+            f"{batch_s:.1f} s (simulating it took {sim_s:.1f} s)"
+        )
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("fgloc-demo"),
+    seed: int = 1,
+    duration: Annotated[float, typer.Option(help="seconds")] = 120.0,
+    rerun: RerunOpt = RerunMode.save,
+) -> None:
+    """The main job on the built-in default: simulate the TrackIO testbed, track it online,
+    print the accuracy table and write a Rerun recording (DIR/recording.rrd)."""
+    from fgloc.config import load_config
+    from fgloc.eval import evaluate, format_table
+    from fgloc.logformat import ReadReport
+    from fgloc.pipeline import run_online
+    from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+
+    sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration))
+    log_path, _ = write_simulation(sim, out)
+    viz = _visualiser(rerun, out / "recording.rrd", "rerun+http://127.0.0.1:9876/proxy", out)
+    report = ReadReport(str(log_path), lines=len(sim.records), records=len(sim.records))
+    summary = run_online(sim.records, load_config(), report, out, viz, sim.truth)
+    _report_run(summary, out)
+    span = (sim.scenario.t0_s, sim.scenario.t0_s + duration)
+    typer.echo(format_table(evaluate(summary.estimates, sim.truth, span)))
+    if rerun == RerunMode.save:
+        typer.echo(
+            f"Rerun recording -> {out / 'recording.rrd'} (open with: rerun {out / 'recording.rrd'})"
+        )
+
+
+def main() -> None:
+    """Entry point: typed errors become one line on stderr and the error's exit code."""
+    try:
+        app(standalone_mode=False)
+    except FglocError as err:
+        typer.echo(f"fgloc: error: {err}", err=True)
+        sys.exit(err.exit_code)
+    except typer.Abort:
+        sys.exit(130)
+    except typer.Exit as done:
+        sys.exit(done.exit_code)
+    except typer.TyperException as err:  # usage errors: typer prints them itself
+        show = getattr(err, "show", None)
+        if callable(show):
+            show()
+        else:
+            typer.echo(f"fgloc: error: {err}", err=True)
+        sys.exit(int(getattr(err, "exit_code", 2)))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,44 @@
+"""Typed errors of fgloc.
+
+Library code raises these; the CLI maps them to one line and an exit code.
+"""
+
+from __future__ import annotations
+
+
+class FglocError(Exception):
+    """Base class of every error fgloc raises on purpose."""
+
+    exit_code = 1
+
+
+class RecordError(FglocError):
+    """One log record is malformed: the reason says which field and why."""
+
+
+class LogFormatError(FglocError):
+    """A log file breaks the format (strict mode, or unreadable): names the file and line."""
+
+    exit_code = 2
+
+    def __init__(self, path: str, line_no: int, reason: str) -> None:
+        super().__init__(f"{path}:{line_no}: {reason}")
+        self.path = path
+        self.line_no = line_no
+        self.reason = reason
+
+
+class NoAnchorsError(FglocError):
+    """The log has nothing to fix the frame: no anchor and no absolute fix at all."""
+
+    exit_code = 3
+
+
+class ConfigError(FglocError):
+    """A configuration file or option is invalid."""
+
+    exit_code = 2
+
+
+class VisualiserError(FglocError):
+    """The viewer could not be started or reached."""

@@ -1,0 +1,158 @@
+"""The two solvers behind the shared graph: a fixed-lag iSAM2 smoother (online, bounded
+memory) and a whole-history iSAM2 (offline). Both take a GraphDelta per update."""
+
+from __future__ import annotations
+
+from typing import SupportsFloat, SupportsIndex, SupportsInt
+
+import gtsam
+import numpy as np
+
+from fgloc.estimator.graph import GraphDelta
+from fgloc.keys import ANCHOR_CHAR, BIAS_CHAR, POSITION_CHAR, VELOCITY_CHAR
+
+NEVER = 1e9
+Stamps = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
+
+
+def _thresholds(position_m: float) -> gtsam.ISAM2ThresholdMap:
+    """Relinearise positions past `position_m` and velocities past twice that (per second);
+    anchors and fix biases enter linearly (or nearly) and are never relinearised, so that
+    one of them moving does not drag every factor it touches into a relinearisation."""
+    thresholds = gtsam.ISAM2ThresholdMap()
+    for char, value in (
+        (POSITION_CHAR, position_m),
+        (VELOCITY_CHAR, 2.0 * position_m),
+        (ANCHOR_CHAR, NEVER),
+        (BIAS_CHAR, NEVER),
+    ):
+        thresholds.insert((char, np.full(3, value)))
+    return thresholds
+
+
+def _isam_params(
+    relinearize_threshold: float, relinearize_skip: int, factorization: str = "CHOLESKY"
+) -> gtsam.ISAM2Params:
+    params = gtsam.ISAM2Params()
+    params.setRelinearizeThreshold(_thresholds(relinearize_threshold))
+    params.relinearizeSkip = relinearize_skip
+    params.findUnusedFactorSlots = True
+    params.setFactorization(factorization)
+    return params
+
+
+class FixedLagBackend:
+    """iSAM2 over a sliding window: keys stamped older than `lag_s` are marginalised.
+
+    Marginalising makes iSAM2 re-eliminate the whole window, so it is done in batches:
+    stamps are rounded down to `every_s`, and old keys leave together once per `every_s`.
+    """
+
+    def __init__(
+        self, lag_s: float, every_s: float, relinearize_threshold: float, relinearize_skip: int
+    ) -> None:
+        self.lag_s = lag_s
+        self.every_s = every_s
+        self._settings = (relinearize_threshold, relinearize_skip)
+        self.smoother = self._new_smoother("CHOLESKY")
+        self.recoveries = 0
+
+    def _new_smoother(self, factorization: str) -> gtsam.IncrementalFixedLagSmoother:
+        return gtsam.IncrementalFixedLagSmoother(
+            self.lag_s, _isam_params(*self._settings, factorization)
+        )
+
+    def update(self, delta: GraphDelta) -> None:
+        """Add one round. Cholesky is fast; when it meets a numerically indeterminate system
+        (a barely observed node beside stiff motion priors) the window is rebuilt once with
+        QR, which works on the square-root information, and QR is kept from then on."""
+        step = self.every_s
+        stamps: Stamps = {k: float(np.floor(v / step) * step) for k, v in delta.stamps.items()}
+        try:
+            self.smoother.update(delta.factors, delta.values, stamps)
+        except RuntimeError:
+            self._rebuild(delta, stamps)
+
+    def _rebuild(self, delta: GraphDelta, stamps: Stamps) -> None:
+        old = self.smoother
+        factors = gtsam.NonlinearFactorGraph()
+        for i in range(old.getFactors().size()):
+            if old.getFactors().exists(i):
+                factors.add(old.getFactors().at(i))
+        factors.push_back(delta.factors)
+        theta = gtsam.Values(old.calculateEstimate())
+        theta.insert(delta.values)
+        all_stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
+        all_stamps.update(stamps)
+        self.smoother = self._new_smoother("QR")
+        self.smoother.update(factors, theta, all_stamps)
+        self.recoveries += 1
+
+    def cutoff(self, now: float) -> float:
+        """Keyframes older than this may have been marginalised: the smoother drops keys whose
+        rounded stamp is older than its newest stamp minus the lag."""
+        step = self.every_s
+        oldest_kept = float(np.floor(now / step) * step) - self.lag_s
+        return float(np.ceil(oldest_kept / step) * step)
+
+    def points(self, keys: list[int]) -> dict[int, np.ndarray]:
+        if not keys:
+            return {}
+        values = self.smoother.calculateEstimate(keys)
+        return {k: values.atPoint3(k) for k in keys}
+
+    def covariance(self, key: int) -> np.ndarray:
+        return np.asarray(self.smoother.marginalCovariance(key))
+
+    def covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
+        """Marginal covariances of several keys in one pass over the Bayes tree."""
+        if not keys:
+            return {}
+        joint = self.smoother.getISAM2().jointMarginalCovariance(keys)
+        return {k: np.asarray(joint.at(k, k)) for k in keys}
+
+
+class FullBackend:
+    """iSAM2 over the whole history: the offline smoother's solver (Cholesky, rebuilt once
+    with QR if it meets an indeterminate system, as the fixed-lag one)."""
+
+    def __init__(self, relinearize_threshold: float, relinearize_skip: int) -> None:
+        self._settings = (relinearize_threshold, relinearize_skip)
+        self.isam = gtsam.ISAM2(_isam_params(*self._settings, "CHOLESKY"))
+        self.recoveries = 0
+
+    def update(self, delta: GraphDelta) -> None:
+        try:
+            self.isam.update(delta.factors, delta.values)
+        except RuntimeError:
+            self._rebuild(delta)
+
+    def _rebuild(self, delta: GraphDelta) -> None:
+        old = self.isam
+        factors = gtsam.NonlinearFactorGraph()
+        unsafe = old.getFactorsUnsafe()
+        for i in range(unsafe.size()):
+            if unsafe.exists(i):
+                factors.add(unsafe.at(i))
+        factors.push_back(delta.factors)
+        theta = gtsam.Values(old.calculateEstimate())
+        theta.insert(delta.values)
+        self.isam = gtsam.ISAM2(_isam_params(*self._settings, "QR"))
+        self.isam.update(factors, theta)
+        self.recoveries += 1
+
+    def settle(self, iterations: int) -> None:
+        """Relinearise-and-solve passes with no new data, relinearisation forced."""
+        for _ in range(iterations):
+            self.isam.update(
+                gtsam.NonlinearFactorGraph(), gtsam.Values(), [], None, None, None, True
+            )
+
+    def points(self, keys: list[int]) -> dict[int, np.ndarray]:
+        return {k: self.isam.calculateEstimatePoint3(k) for k in keys}
+
+    def all_values(self) -> gtsam.Values:
+        return self.isam.calculateBestEstimate()
+
+    def covariance(self, key: int) -> np.ndarray:
+        return np.asarray(self.isam.marginalCovariance(key))

@@ -1,0 +1,138 @@
+"""The offline smoother: every measurement of a log in one graph, solved by whole-history
+iSAM2, then estimates of every node at every keyframe from all the data (past and future).
+
+It shares the frontend and graph builder with the online tracker; the difference is the
+solver (no marginalisation, settled at the end) and that nothing is reported until the end.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fgloc.config import EstimatorConfig
+from fgloc.estimator.backend import FullBackend
+from fgloc.estimator.frontend import Frontend, NodeStatus
+from fgloc.estimator.graph import Chain, GraphBuilder
+from fgloc.estimator.rounds import iter_rounds
+from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
+
+ProgressFn = Callable[[int], object]
+
+
+@dataclass
+class BatchResult:
+    estimates: list[Estimate]
+    status: list[NodeStatus]
+    counts: dict[str, int]
+    solve_s: float = 0.0
+    rounds: int = 0
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+class BatchSmoother:
+    """Smooths a whole log; one main method, `smooth`."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self.config = config
+        self.builder = GraphBuilder(config)
+        self.frontend = Frontend(config, self.builder, self._sigma_of)
+        self.backend = FullBackend(
+            config.batch.relinearize_threshold, config.batch.relinearize_skip
+        )
+        self._sigma_cache: dict[str, float] = {}
+        self._solved: dict[str, int] = {}
+
+    def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
+        """All records, in any order: sorted by time, added round by round, then solved."""
+        start = time.perf_counter()
+        ordered = sorted(records, key=lambda r: (record_time(r) is not None, record_time(r) or 0))
+        period = self.config.online.round_period_s
+        now, last_solve = -np.inf, -np.inf
+        n_rounds = 0
+        for round_records in iter_rounds(ordered, period):
+            times = [t for r in round_records if (t := record_time(r)) is not None]
+            now = max([now, *times])
+            for record in round_records:
+                self.frontend.ingest(record)
+            entered = self.frontend.initialize_pending(now)
+            self.builder.flush_deferred(now)
+            self.frontend.retire_lost(now)
+            if entered or now - last_solve >= self.config.batch.update_every_s:
+                self._solve(now)
+                last_solve = now
+            n_rounds += 1
+            if progress is not None:
+                progress(len(round_records))
+        self.builder.flush_deferred(now, force_all=True)
+        self._solve(now)
+        self.backend.settle(self.config.batch.final_iterations)
+        estimates = self._estimates()
+        return BatchResult(
+            estimates,
+            self.frontend.report(),
+            dict(self.frontend.counts),
+            solve_s=time.perf_counter() - start,
+            rounds=n_rounds,
+        )
+
+    def _solve(self, now: float) -> None:
+        delta = self.builder.take(now)
+        if delta.factors.size() or delta.values.size():
+            self.backend.update(delta)
+        keys = [k for c in self.builder.chains.values() for k in (c.newest.key_p, c.newest.key_v)]
+        self.builder.apply_estimates(self.backend.points(keys))
+        self._solved = {n: c.newest.key_p for n, c in self.builder.chains.items()}
+        self._sigma_cache.clear()
+
+    def _sigma_of(self, node_id: str) -> float:
+        """Position sigma of a node's newest keyframe, computed only when an aperture asks."""
+        if node_id not in self._sigma_cache:
+            key = self._solved.get(node_id)
+            sigma = 0.0
+            if key is not None:
+                cov = self.backend.covariance(key)
+                sigma = float(np.sqrt(cov[0, 0] + cov[1, 1]))
+            self._sigma_cache[node_id] = sigma
+        return self._sigma_cache[node_id]
+
+    def _estimates(self) -> list[Estimate]:
+        values = self.backend.all_values()
+        chains: list[Chain] = [*self.builder.retired, *self.builder.chains.values()]
+        out = []
+        for chain in chains:
+            covs = self._chain_covariances(chain)
+            for i, kf in enumerate(chain.keyframes):
+                p, v = values.atPoint3(kf.key_p), values.atPoint3(kf.key_v)
+                cov = covs[i] if covs else None
+                out.append(
+                    Estimate(
+                        t=float(kf.t),
+                        id=chain.node_id,
+                        xyz=vec3(p),
+                        cov=mat3(cov) if cov is not None else None,
+                        vel=vec3(v),
+                    )
+                )
+        out.sort(key=lambda e: (e.t, e.id))
+        return out
+
+    def _chain_covariances(self, chain: Chain) -> list[np.ndarray]:
+        """Marginals at keyframes `covariance_every_s` apart; every keyframe takes the
+        nearest one (marginals cost milliseconds each; a two-hour log has 10^6 keyframes)."""
+        if not self.config.batch.covariance or not chain.keyframes:
+            return []
+        step = self.config.batch.covariance_every_s
+        picked: list[tuple[float, np.ndarray]] = []
+        for kf in chain.keyframes:
+            if not picked or kf.t - picked[-1][0] >= step:
+                picked.append((kf.t, self.backend.covariance(kf.key_p)))
+        times = np.array([t for t, _ in picked])
+        out = []
+        for kf in chain.keyframes:
+            j = int(np.argmin(np.abs(times - kf.t)))
+            out.append(picked[j][1])
+        return out

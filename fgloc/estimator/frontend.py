@@ -1,0 +1,361 @@
+"""From records to graph additions, shared by the online tracker and the batch smoother.
+
+A node enters the graph when it can be localised: from its first absolute fix, or from a
+synthetic aperture of ranges to nodes already known (the location-velocity solver). Until
+then its ranges are buffered and its status says why it is waiting. Ranges between known
+nodes go straight into the graph; their innovation against the prediction drives TrackIO's
+turn detection (§3.1.2), which here raises the node's motion noise for a while instead of
+cutting the aperture.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fgloc.config import EstimatorConfig
+from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
+from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
+from fgloc.measurements import Altitude, Anchor, Fix, Range, Record
+
+MAX_INDOOR_SPEED_MPS = 3.5
+PREDICTION_SIGMA_M = 0.3  # typical uncertainty of a predicted range, for robust weights
+
+
+@dataclass
+class NodeStatus:
+    """Where a node stands: `pending` (not localisable yet, with the reason), `tracking`,
+    `lost` (no measurement for a while), or `anchor`."""
+
+    node_id: str
+    state: str
+    reason: str = ""
+    first_t: float | None = None
+    last_t: float | None = None
+    measurements: int = 0
+    ambiguous: bool = False
+
+
+@dataclass
+class PendingNode:
+    node_id: str
+    first_t: float
+    # (t, other node, other end position when heard, sigma for the aperture, the record)
+    ranges: deque[tuple[float, str, np.ndarray, float, Range]] = field(default_factory=deque)
+    altitudes: deque[tuple[float, float, float | None]] = field(default_factory=deque)
+    last_attempt_t: float = -np.inf
+    solved: bool = False  # the last attempt ran the solver (it costs time)
+
+
+class Frontend:
+    """Dispatches records to the graph builder and keeps every node's status."""
+
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        builder: GraphBuilder,
+        uncertainty: Callable[[str], float] | None = None,
+    ) -> None:
+        """`uncertainty(node)` gives a tracked node's current position sigma (m), so that an
+        aperture weighs ranges to well-known nodes more than ranges to uncertain ones."""
+        self.config = config
+        self.builder = builder
+        self.uncertainty = uncertainty or (lambda node_id: 0.0)
+        self.status: dict[str, NodeStatus] = {}
+        self.pending: dict[str, PendingNode] = {}
+        self.fixed_nodes: set[str] = set()
+        self.counts: Counter[str] = Counter()
+        self.innovation: dict[str, tuple[float, float]] = {}  # (mean, mean square change)
+        self.last_measured: dict[str, float] = {}
+        self.tracking_since: dict[str, float] = {}
+
+    # -- records -----------------------------------------------------------------------------
+
+    def ingest(self, record: Record) -> None:
+        if isinstance(record, Range):
+            self._range(record)
+        elif isinstance(record, Fix):
+            self._fix(record)
+        elif isinstance(record, Altitude):
+            self._altitude(record)
+        elif isinstance(record, Anchor):
+            self._anchor(record)
+        else:
+            self.counts[f"unused: {type(record).__name__.lower()} records"] += 1
+
+    def _anchor(self, rec: Anchor) -> None:
+        self.builder.add_anchor(rec.id, np.asarray(rec.xyz, float), rec.sigma)
+        self.pending.pop(rec.id, None)
+        self.status[rec.id] = NodeStatus(rec.id, "anchor")
+
+    def _touch(self, node_id: str, t: float) -> NodeStatus:
+        st = self.status.get(node_id)
+        if st is None:
+            st = self.status[node_id] = NodeStatus(node_id, "pending", "no measurement yet", t)
+        st.last_t = t if st.last_t is None else max(st.last_t, t)
+        st.measurements += 1
+        if st.state == "lost":
+            st.state, st.reason = "pending", "re-acquiring after loss"
+        if st.state == "pending" and node_id not in self.pending:
+            self.pending[node_id] = PendingNode(node_id, t)
+        return st
+
+    def _fix(self, rec: Fix) -> None:
+        self._touch(rec.id, rec.t)
+        self.fixed_nodes.add(rec.id)
+        sigma = np.broadcast_to(np.asarray(rec.sigma, float), (3,))
+        z = np.asarray(rec.xyz, float)
+        if rec.id in self.builder.chains:
+            self._count(self.builder.add_fix(rec.t, rec.id, z, sigma), "fix")
+            self.last_measured[rec.id] = rec.t
+            return
+        cov = np.diag(sigma**2)
+        vel_sigma = self.config.init.vel_sigma_mps
+        self.builder.start_chain(
+            rec.id, rec.t, z, np.zeros(3), cov, vel_sigma, self._motion(rec.id)
+        )
+        self._now_tracking(rec.id, rec.t, "entered from its absolute fix")
+        self.counts["used: fix"] += 1
+
+    def _altitude(self, rec: Altitude) -> None:
+        self._touch(rec.id, rec.t)
+        sigma = rec.sigma or self.config.altitude.sigma_m
+        if rec.id in self.builder.chains:
+            self._count(self.builder.add_altitude(rec.t, rec.id, rec.z, sigma), "altitude")
+            return
+        self.pending[rec.id].altitudes.append((rec.t, rec.z, rec.sigma))
+        self.counts["buffered: altitude"] += 1
+
+    def _range(self, rec: Range) -> None:
+        for node_id in (rec.a, rec.b):
+            if node_id not in self.builder.anchors:
+                self._touch(node_id, rec.t)
+        cfg = self.config.range
+        sigma = float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
+        known_a, known_b = self.builder.has(rec.a), self.builder.has(rec.b)
+        if known_a and known_b:
+            self._range_in_graph(rec, sigma)
+        elif (known_a or known_b) and self._settled(rec.a if known_a else rec.b, rec.t):
+            known, other = (rec.a, rec.b) if known_a else (rec.b, rec.a)
+            c = self.builder.predict(known, rec.t)
+            sigma_ap = float(np.hypot(sigma, self.uncertainty(known)))
+            self.pending[other].ranges.append((rec.t, known, c, sigma_ap, rec))
+            self.counts["buffered: range"] += 1
+        elif known_a or known_b:
+            self.counts["unused: range to a node that only just entered"] += 1
+        else:
+            self.counts["unused: range between two nodes not yet localised"] += 1
+
+    def _range_in_graph(self, rec: Range, sigma: float) -> None:
+        predicted = float(
+            np.linalg.norm(self.builder.predict(rec.a, rec.t) - self.builder.predict(rec.b, rec.t))
+        )
+        innovation = rec.range - predicted
+        if abs(innovation) > self.config.range.gate_m:
+            self.counts["dropped: range beyond the innovation gate"] += 1
+            return
+        for node_id in (rec.a, rec.b):
+            if node_id in self.builder.chains:
+                self._maneuver(node_id, rec.t, innovation)
+        weight = _huber_weight(innovation, np.hypot(sigma, PREDICTION_SIGMA_M), self.config)
+        self._count(self.builder.add_range(rec.t, rec.a, rec.b, rec.range, sigma, weight), "range")
+        for node_id in (rec.a, rec.b):
+            self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
+
+    def _settled(self, node_id: str, t: float) -> bool:
+        """An anchor, or a node tracked long enough to serve as the other end of an aperture."""
+        if node_id in self.builder.anchors:
+            return True
+        return t - self.tracking_since.get(node_id, t) >= self.config.init.settle_s
+
+    def _count(self, result: AddResult, kind: str) -> None:
+        if result == AddResult.TOO_OLD:
+            self.counts[f"dropped: {kind} older than the window"] += 1
+        elif result == AddResult.DEFERRED:
+            self.counts[f"deferred: {kind} (waits for the next keyframe)"] += 1
+        else:
+            self.counts[f"used: {kind}"] += 1
+
+    # -- turn detection ----------------------------------------------------------------------
+
+    def _maneuver(self, node_id: str, t: float, innovation_m: float) -> None:
+        """Turn detection: the innovation's departure from its slowly varying mean (the link's
+        NLOS bias), smoothed; above the threshold the node's motion noise is raised."""
+        if node_id in self.fixed_nodes:
+            return
+        cfg = self.config.motion
+        mean, change = self.innovation.get(node_id, (innovation_m, 0.0))
+        d = min(abs(innovation_m - mean), 5.0)
+        change = cfg.turn_alpha * d * d + (1 - cfg.turn_alpha) * change
+        mean = cfg.bias_alpha * innovation_m + (1 - cfg.bias_alpha) * mean
+        self.innovation[node_id] = (mean, change)
+        if change > cfg.turn_threshold_m**2:
+            chain = self.builder.chains[node_id]
+            if t > chain.turn_until:
+                self.counts["turns detected (innovation)"] += 1
+            chain.turn_until = t + cfg.turn_hold_s
+
+    # -- node lifecycle ----------------------------------------------------------------------
+
+    def _motion(self, node_id: str) -> MotionModel:
+        m = self.config.motion
+        if node_id in m.overrides:
+            return MotionModel.constant(*m.overrides[node_id])
+        if node_id in self.fixed_nodes:
+            return MotionModel.constant(m.q_fixed_xy, m.q_fixed_z)
+        return MotionModel(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
+
+    def _now_tracking(self, node_id: str, t: float, reason: str, ambiguous: bool = False) -> None:
+        self.pending.pop(node_id, None)
+        st = self.status[node_id]
+        st.state, st.reason, st.ambiguous = "tracking", reason, ambiguous
+        self.last_measured[node_id] = t
+        self.tracking_since[node_id] = t
+
+    def initialize_pending(self, now: float, budget: int | None = None) -> list[str]:
+        """Try to bring pending nodes into the graph, the longest-waiting first and at most
+        `budget` solves per call (bounded time per round); returns the IDs that entered."""
+        entered = []
+        queue = sorted(self.pending.values(), key=lambda n: n.last_attempt_t)
+        attempts = 0
+        for node in queue:
+            if budget is not None and attempts >= budget:
+                break
+            before = node.last_attempt_t
+            if self._try_enter(node, now):
+                entered.append(node.node_id)
+            attempts += int(node.last_attempt_t != before and node.solved)
+        return entered
+
+    def _try_enter(self, node: PendingNode, now: float) -> bool:
+        cfg = self.config.init
+        while node.ranges and node.ranges[0][0] < now - cfg.aperture_s:
+            node.ranges.popleft()
+        while node.altitudes and node.altitudes[0][0] < now - 4 * cfg.aperture_s:
+            node.altitudes.popleft()
+        if now - node.last_attempt_t < cfg.retry_s:
+            return False
+        node.last_attempt_t = now
+        node.solved = False
+        st = self.status[node.node_id]
+        ap = self._aperture(node)
+        if len(ap) < cfg.min_ranges or ap.span_s < cfg.min_span_s:
+            st.reason = (
+                f"not localisable yet: {len(ap)} ranges over {ap.span_s:.1f} s to localised "
+                f"nodes (needs {cfg.min_ranges} over {cfg.min_span_s:.1f} s)"
+            )
+            return False
+        if ap.spread_m < cfg.min_spread_m:
+            st.reason = (
+                f"not localisable yet: the other ends spread over {ap.spread_m:.1f} m only "
+                f"(needs {cfg.min_spread_m:.1f} m)"
+            )
+            return False
+        node.solved = True
+        sol = self._solve(node, ap)
+        if sol is None:
+            st.reason = "not localisable yet: no solution fits the ranges"
+            return False
+        return self._accept(node, sol, now)
+
+    def _solve(self, node: PendingNode, ap: Aperture) -> LvSolution | None:
+        """Model selection at entry: the node is taken as moving only if a constant-velocity
+        fit explains the aperture clearly better than a static one."""
+        z_fixed = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        t_mid = float(0.5 * (ap.t_s.min() + ap.t_s.max()))
+        still = solve_lv(ap, t_mid, z_fixed=z_fixed, static=True)
+        if node.node_id in self.fixed_nodes:
+            return still
+        moving = solve_lv(
+            ap,
+            t_mid,
+            z_fixed=z_fixed,
+            guess_p=still.world_p if still is not None else None,
+            vel_sigma_mps=self.config.init.vel_sigma_mps / 2,
+            max_speed_mps=MAX_INDOOR_SPEED_MPS,
+            multi_start=still is None,
+        )
+        if still is None or (
+            moving is not None and still.cost - moving.cost > self.config.init.moving_delta_cost
+        ):
+            return moving
+        return still
+
+    def _accept(self, node: PendingNode, sol: LvSolution, now: float) -> bool:
+        cfg = self.config.init
+        st = self.status[node.node_id]
+        if sol.rms_sigmas > cfg.max_rms_sigmas:
+            st.reason = f"not localisable yet: ranges disagree (rms {sol.rms_sigmas:.1f} sigma)"
+            return False
+        if sol.sigma_p_m > cfg.max_sigma_m:
+            st.reason = f"not localisable yet: geometry too weak (sigma {sol.sigma_p_m:.1f} m)"
+            return False
+        waited = now - node.first_t
+        if sol.ambiguous and waited < cfg.max_wait_s:
+            assert sol.runner_up_p is not None
+            mirror = ", ".join(f"{c:.1f}" for c in sol.runner_up_p)
+            st.reason = f"not localisable yet: ambiguous, a mirror solution fits at ({mirror})"
+            return False
+        self._enter(node, sol)
+        reason = "entered from a synthetic aperture"
+        if sol.ambiguous:
+            reason += " (ambiguous: a mirror solution fits as well)"
+        self._now_tracking(node.node_id, now, reason, sol.ambiguous)
+        self.counts["nodes entered from an aperture"] += 1
+        return True
+
+    def _enter(self, node: PendingNode, sol: LvSolution) -> None:
+        """Open the chain at the aperture's first range with a weak prior from the solution,
+        then replay the buffered ranges and heights into the graph as ordinary factors."""
+        cfg = self.config.init
+        t0 = node.ranges[0][0]
+        p0 = sol.world_p + (t0 - sol.t_ref) * sol.world_v
+        sigma_p = max(cfg.prior_inflation * sol.sigma_p_m, cfg.min_prior_sigma_m)
+        cov_p = np.diag([sigma_p**2, sigma_p**2, self.config.altitude.sigma_m**2])
+        if sol.cov[2, 2] > 0.0:
+            cov_p[2, 2] = max(cov_p[2, 2], cfg.prior_inflation**2 * sol.cov[2, 2])
+        self.builder.start_chain(
+            node.node_id, t0, p0, sol.world_v, cov_p, cfg.vel_sigma_mps, self._motion(node.node_id)
+        )
+        self.pending.pop(node.node_id, None)
+        replay: list[Record] = [rec for *_, rec in node.ranges]
+        replay += [Altitude(t, node.node_id, z, sig) for t, z, sig in node.altitudes if t >= t0]
+        for record in sorted(replay, key=lambda r: r.t):  # type: ignore[union-attr]
+            self.ingest(record)
+
+    def retire_lost(self, now: float) -> list[str]:
+        """Drop the chains of nodes not measured for `lost_s`; they re-enter when heard again."""
+        gone = []
+        for node_id in list(self.builder.chains):
+            last = self.last_measured.get(node_id, now)
+            if now - last > self.config.online.lost_s:
+                self.builder.drop_chain(node_id)
+                st = self.status[node_id]
+                st.state, st.reason = "lost", f"no measurement since t={last:.2f}"
+                gone.append(node_id)
+        return gone
+
+    def _aperture(self, node: PendingNode) -> Aperture:
+        """The node's buffered ranges, with the other ends where the graph now puts them."""
+        if not node.ranges:
+            empty = np.zeros(0)
+            return Aperture(empty, np.zeros((0, 3)), empty, empty)
+        rows = [
+            (t, self.builder.predict(other, t) if self.builder.has(other) else c, rec.range, s)
+            for t, other, c, s, rec in node.ranges
+        ]
+        t, c, r, s = zip(*rows, strict=True)
+        sigma = np.hypot(np.array(s), self.config.init.other_sigma_m)
+        return Aperture(np.array(t), np.array(c), np.array(r), sigma)
+
+    def report(self) -> list[NodeStatus]:
+        return sorted(self.status.values(), key=lambda s: (s.state != "tracking", s.node_id))
+
+
+def _huber_weight(innovation_m: float, sigma_m: float, config: EstimatorConfig) -> float:
+    """The Huber weight of a range from its innovation, for factors that cannot hold a kernel."""
+    k = config.range.kernel_k * sigma_m
+    return 1.0 if abs(innovation_m) <= k else k / abs(innovation_m)

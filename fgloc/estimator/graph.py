@@ -1,0 +1,486 @@
+"""Builds the factor graph from measurements, for both the online tracker and the batch smoother.
+
+Every node that is not an anchor is a chain of keyframes, each a position and a velocity at
+one time, joined by constant-velocity motion priors (white-noise acceleration). A measurement
+opens a keyframe at exactly its own time, so its factor is native, unless the node's newest
+keyframe is closer than `min_keyframe_dt_s` (very close keyframes make the system stiff).
+Such a measurement, and one arriving late between two keyframes, enters the graph through
+GTSAM's native GP interpolation between the two keyframes around it; one that falls after the
+newest keyframe waits until the next keyframe exists. Under constant velocity the
+interpolation is exactly TrackIO's eq. (3).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+
+import gtsam
+import numpy as np
+
+from factors import RangeEnd, altitude_factor, cv_range_factor, motion_prior_factor, robust_noise
+from fgloc.config import EstimatorConfig
+from fgloc.keys import KeyAllocator
+
+SAME_TIME_S = 1e-6
+MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time
+
+
+@dataclass
+class Keyframe:
+    t: float
+    key_p: int
+    key_v: int
+    p: np.ndarray
+    v: np.ndarray
+    q_in: np.ndarray | None = None  # motion noise of the interval ending here
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """How a node's motion noise is chosen per interval (see MotionConfig)."""
+
+    q_static_xy: float
+    q_move_xy: float
+    speed_ref_mps: float
+    q_turn_xy: float
+    q_z: float
+
+    @classmethod
+    def constant(cls, q_xy: float, q_z: float) -> MotionModel:
+        return cls(q_xy, q_xy, 1.0, q_xy, q_z)
+
+    def q(self, speed_mps: float, turning: bool) -> np.ndarray:
+        if turning:
+            q_xy = self.q_turn_xy
+        else:
+            w = min(1.0, speed_mps / self.speed_ref_mps)
+            q_xy = self.q_static_xy + w * (self.q_move_xy - self.q_static_xy)
+        return np.array([q_xy, q_xy, self.q_z])
+
+
+@dataclass
+class Chain:
+    """The live keyframes of one node, oldest first, and its motion model."""
+
+    node_id: str
+    motion: MotionModel
+    keyframes: list[Keyframe] = field(default_factory=list)
+    turn_until: float = -np.inf
+
+    @property
+    def newest(self) -> Keyframe:
+        return self.keyframes[-1]
+
+    def index_at_or_before(self, t: float) -> int:
+        times = [kf.t for kf in self.keyframes]
+        return bisect.bisect_right(times, t + SAME_TIME_S) - 1
+
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """Position and velocity at `t`, extrapolated from the nearest keyframe before it."""
+        kf = self.keyframes[max(self.index_at_or_before(t), 0)]
+        return kf.p + (t - kf.t) * kf.v, kf.v
+
+
+class Where(Enum):
+    POINT = "point"  # a keyframe at the measurement's time
+    BETWEEN = "between"  # between two live keyframes: interpolate
+    LATER = "later"  # just after the newest keyframe: wait for the next
+    TOO_OLD = "too old"  # before every live keyframe
+
+
+@dataclass(frozen=True)
+class Located:
+    """Where one end of a measurement attaches to the graph."""
+
+    where: Where
+    key_p: int | None = None  # the keyframe (POINT) or the one before (BETWEEN)
+    key_v: int | None = None
+    before: Keyframe | None = None
+    after: Keyframe | None = None
+    t: float = 0.0
+
+
+class AddResult(Enum):
+    ADDED = "added"
+    DEFERRED = "deferred"
+    TOO_OLD = "too old"
+
+
+@dataclass
+class AddedRange:
+    """A range that went into the graph, kept to compute its residual after the solve."""
+
+    t: float
+    a: str
+    b: str
+    range_m: float
+    sigma_m: float
+    end_a: RangeEnd
+    end_b: RangeEnd
+
+
+@dataclass
+class BiasChain:
+    """The wandering error of one node's fixes: one state per step, as a random walk."""
+
+    node_id: str
+    steps: list[tuple[float, int]] = field(default_factory=list)  # (start time, key)
+
+
+@dataclass
+class GraphDelta:
+    """What the builder added since the last `take()`: for one solver update."""
+
+    factors: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
+    values: gtsam.Values = field(default_factory=gtsam.Values)
+    stamps: dict[int, float] = field(default_factory=dict)
+    ranges: list[AddedRange] = field(default_factory=list)
+    new_keyframes: dict[str, list[Keyframe]] = field(default_factory=dict)
+
+
+@dataclass
+class Deferred:
+    """A measurement waiting for its node's next keyframe; `add(t)` retries it at time t."""
+
+    t: float
+    nodes: tuple[str, ...]
+    add: Callable[[float], AddResult]
+
+
+class GraphBuilder:
+    """Turns measurements into factors and initial values, and keeps each node's keyframes."""
+
+    def __init__(self, config: EstimatorConfig, keys: KeyAllocator | None = None) -> None:
+        self.config = config
+        self.keys = keys or KeyAllocator()
+        self.anchors: dict[str, tuple[int, np.ndarray]] = {}
+        self.chains: dict[str, Chain] = {}
+        self.retired: list[Chain] = []
+        self.biases: dict[str, BiasChain] = {}
+        self.deferred: list[Deferred] = []
+        self.delta = GraphDelta()
+        self._interp_counter = 0
+
+    # -- nodes -------------------------------------------------------------------------------
+
+    def add_anchor(self, node_id: str, world_p: np.ndarray, sigma_m: float | None) -> int:
+        """Add a surveyed anchor (once); returns its key."""
+        if node_id in self.anchors:
+            return self.anchors[node_id][0]
+        key = self.keys.anchor(node_id)
+        sigma = sigma_m if sigma_m else self.config.anchor.exact_sigma_m
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
+        self.delta.factors.add(gtsam.PriorFactorPoint3(key, world_p, noise))
+        self.delta.values.insert(key, world_p)
+        self.anchors[node_id] = (key, np.asarray(world_p, dtype=float))
+        return key
+
+    def start_chain(
+        self,
+        node_id: str,
+        t: float,
+        world_p: np.ndarray,
+        world_v: np.ndarray,
+        cov_p: np.ndarray,
+        sigma_v_mps: float,
+        motion: MotionModel,
+    ) -> Keyframe:
+        """Open a node's chain with its first keyframe and a Gaussian prior on it."""
+        chain = Chain(node_id, motion)
+        self.chains[node_id] = chain
+        kf = self._new_keyframe(chain, t, world_p, world_v)
+        self.delta.factors.add(
+            gtsam.PriorFactorPoint3(kf.key_p, world_p, gtsam.noiseModel.Gaussian.Covariance(cov_p))
+        )
+        self.delta.factors.add(
+            gtsam.PriorFactorPoint3(
+                kf.key_v, world_v, gtsam.noiseModel.Isotropic.Sigma(3, sigma_v_mps)
+            )
+        )
+        return kf
+
+    def drop_chain(self, node_id: str) -> None:
+        """Forget a node's chain (it left); its keys stay in the solver until marginalised."""
+        chain = self.chains.pop(node_id, None)
+        if chain is not None:
+            self.retired.append(chain)
+        self.deferred = [d for d in self.deferred if node_id not in d.nodes]
+
+    def has(self, node_id: str) -> bool:
+        return node_id in self.anchors or node_id in self.chains
+
+    def predict(self, node_id: str, t: float) -> np.ndarray:
+        if node_id in self.anchors:
+            return self.anchors[node_id][1]
+        return self.chains[node_id].predict(t)[0]
+
+    # -- measurements ------------------------------------------------------------------------
+
+    def add_range(
+        self, t: float, a: str, b: str, range_m: float, sigma_m: float, weight: float = 1.0
+    ) -> AddResult:
+        """Add one range between two known nodes. `weight` (0..1] is the robust weight the
+        caller gave it from its innovation, used where the factor cannot carry a kernel."""
+        end_a, end_b = self._locate(a, t), self._locate(b, t)
+        cfg = self.config.range
+
+        def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
+            noise: gtsam.noiseModel.Base
+            if interpolated:  # GTSAM 4.3 interpolation factors take no robust kernel
+                noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m / np.sqrt(weight))
+            else:
+                noise = robust_noise(sigma_m, cfg.kernel, cfg.kernel_k)
+            return cv_range_factor(RangeEnd(keys[0]), RangeEnd(keys[1]), range_m, noise)
+
+        result = self._attach((a, b), (end_a, end_b), inner, t)
+        if result == AddResult.DEFERRED:
+            self.deferred.append(
+                Deferred(t, (a, b), lambda t_: self.add_range(t_, a, b, range_m, sigma_m, weight))
+            )
+        elif result == AddResult.ADDED:
+            self.delta.ranges.append(
+                AddedRange(t, a, b, range_m, sigma_m, _range_end(end_a), _range_end(end_b))
+            )
+        return result
+
+    def add_fix(self, t: float, node_id: str, world_z: np.ndarray, sigma: np.ndarray) -> AddResult:
+        """An absolute fix: through the node's bias state when modelled (the fix then carries
+        only its white noise), else with its whole sigma."""
+        end = self._locate(node_id, t)
+        sigma = np.broadcast_to(sigma, (3,)).astype(float)
+        cfg = self.config.fix
+        key_b = self._bias_key(node_id, t, sigma) if cfg.bias else None
+
+        def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
+            if key_b is not None:
+                white = gtsam.noiseModel.Isotropic.Sigma(3, cfg.white_sigma_m)
+                # error (p - b) - z: the bias state b holds minus the fix's wandering error
+                return gtsam.BetweenFactorPoint3(key_b, keys[0], world_z, white)
+            return gtsam.PriorFactorPoint3(
+                keys[0], world_z, gtsam.noiseModel.Diagonal.Sigmas(sigma)
+            )
+
+        return self._attach_or_defer(
+            (node_id,), (end,), inner, t, lambda t_: self.add_fix(t_, node_id, world_z, sigma)
+        )
+
+    def add_altitude(self, t: float, node_id: str, z_m: float, sigma_m: float) -> AddResult:
+        end = self._locate(node_id, t)
+
+        def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
+            return altitude_factor(keys[0], None, 0.0, z_m, sigma_m)
+
+        return self._attach_or_defer(
+            (node_id,), (end,), inner, t, lambda t_: self.add_altitude(t_, node_id, z_m, sigma_m)
+        )
+
+    def flush_deferred(self, now: float, force_all: bool = False) -> dict[AddResult, int]:
+        """Retry waiting measurements; those waiting longer than `defer_max_s` (or all, at the
+        end of a log) get a keyframe of their own."""
+        waiting, self.deferred = self.deferred, []
+        counts = {r: 0 for r in AddResult}
+        for item in waiting:
+            result = item.add(item.t)
+            if result == AddResult.DEFERRED:
+                self.deferred.pop()  # `add` queued it again
+                if force_all or now - item.t > self.config.graph.defer_max_s:
+                    t_attach = max(self._force_keyframe(n, item.t) for n in item.nodes)
+                    result = item.add(t_attach)
+                    if result == AddResult.DEFERRED:  # still waiting on the other end
+                        self.deferred.pop()
+                        self.deferred.append(item)
+                        continue
+                else:
+                    self.deferred.append(item)
+                    continue
+            counts[result] += 1
+        return counts
+
+    # -- solver side -------------------------------------------------------------------------
+
+    def take(self, now: float) -> GraphDelta:
+        """Hand over what was added; every chain's newest keyframe and every anchor is stamped
+        `now` so a fixed-lag solver keeps them while older keyframes fall out of the window."""
+        delta, self.delta = self.delta, GraphDelta()
+        for key, _ in self.anchors.values():
+            delta.stamps[key] = now
+        for chain in self.chains.values():
+            kf = chain.newest
+            delta.stamps[kf.key_p] = delta.stamps[kf.key_v] = max(now, kf.t)
+        for bias in self.biases.values():
+            delta.stamps[bias.steps[-1][1]] = max(now, bias.steps[-1][0])
+        return delta
+
+    def apply_estimates(self, estimates: dict[int, np.ndarray]) -> None:
+        """Copy solved values into the keyframes that have them (for prediction and guesses)."""
+        for chain in self.chains.values():
+            for kf in chain.keyframes:
+                if kf.key_p in estimates:
+                    kf.p = estimates[kf.key_p]
+                if kf.key_v in estimates:
+                    kf.v = estimates[kf.key_v]
+
+    def prune(self, cutoff_t: float) -> list[int]:
+        """Drop keyframes older than `cutoff_t` (the solver marginalised them) but each
+        chain's newest; returns the keys dropped."""
+        dropped: list[int] = []
+        for chain in self.chains.values():
+            gone = [kf for kf in chain.keyframes[:-1] if kf.t < cutoff_t]
+            chain.keyframes = [kf for kf in chain.keyframes[:-1] if kf.t >= cutoff_t] + [
+                chain.newest
+            ]
+            dropped += [k for kf in gone for k in (kf.key_p, kf.key_v)]
+        for bias in self.biases.values():
+            dropped += [key for t, key in bias.steps[:-1] if t < cutoff_t]
+            bias.steps = [(t, k) for t, k in bias.steps[:-1] if t >= cutoff_t] + bias.steps[-1:]
+        self.retired.clear()
+        self.keys.forget(dropped)
+        return dropped
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _locate(self, node_id: str, t: float) -> Located:
+        if node_id in self.anchors:
+            key = self.anchors[node_id][0]
+            return Located(Where.POINT, key, None, t=t)
+        chain = self.chains[node_id]
+        newest = chain.newest
+        if t >= newest.t + self.config.graph.min_keyframe_dt_s:
+            p, v = chain.predict(t)
+            kf = self._new_keyframe(chain, t, p, v)
+            return Located(Where.POINT, kf.key_p, kf.key_v, t=t)
+        i = chain.index_at_or_before(t)
+        if i < 0:
+            return Located(Where.TOO_OLD, t=t)
+        kf = chain.keyframes[i]
+        if abs(t - kf.t) <= SAME_TIME_S:
+            return Located(Where.POINT, kf.key_p, kf.key_v, t=t)
+        if i == len(chain.keyframes) - 1:
+            return Located(Where.LATER, t=t)
+        return Located(Where.BETWEEN, kf.key_p, kf.key_v, kf, chain.keyframes[i + 1], t)
+
+    def _attach(
+        self,
+        nodes: tuple[str, ...],
+        ends: tuple[Located, ...],
+        inner: Callable[[list[int], bool], gtsam.NonlinearFactor],
+        t: float,
+    ) -> AddResult:
+        if any(e.where == Where.TOO_OLD for e in ends):
+            return AddResult.TOO_OLD
+        if any(e.where == Where.LATER for e in ends):
+            return AddResult.DEFERRED
+        keys, wraps = [], []
+        for end in ends:
+            if end.where == Where.POINT:
+                assert end.key_p is not None
+                keys.append(end.key_p)
+            else:
+                key_i, key_j = self._interp_keys()
+                keys.append(key_i)
+                wraps.append((end, key_i, key_j))
+        factor = inner(keys, bool(wraps))
+        for end, key_i, key_j in wraps:
+            factor = _interpolated(factor, end, key_i, key_j)
+        self.delta.factors.add(factor)
+        return AddResult.ADDED
+
+    def _attach_or_defer(
+        self,
+        nodes: tuple[str, ...],
+        ends: tuple[Located, ...],
+        inner: Callable[[list[int], bool], gtsam.NonlinearFactor],
+        t: float,
+        retry: Callable[[float], AddResult],
+    ) -> AddResult:
+        result = self._attach(nodes, ends, inner, t)
+        if result == AddResult.DEFERRED:
+            self.deferred.append(Deferred(t, nodes, retry))
+        return result
+
+    def _interp_keys(self) -> tuple[int, int]:
+        """Keys of an interpolated state: they name it inside one factor and are never solved."""
+        self._interp_counter += 1
+        n = self._interp_counter
+        return int(gtsam.symbol("i", n)), int(gtsam.symbol("j", n))
+
+    def _force_keyframe(self, node_id: str, t: float) -> float:
+        """Open a keyframe at `t` for a measurement that waited too long; returns the time
+        it will attach at (the newest keyframe's own time when `t` is very close to it)."""
+        chain = self.chains.get(node_id)
+        if chain is None:
+            return t
+        if t > chain.newest.t + MIN_FORCED_DT_S:
+            p, v = chain.predict(t)
+            self._new_keyframe(chain, t, p, v)
+            return t
+        return chain.newest.t
+
+    def _new_keyframe(
+        self, chain: Chain, t: float, world_p: np.ndarray, world_v: np.ndarray
+    ) -> Keyframe:
+        key_p, key_v = self.keys.keyframe(chain.node_id)
+        kf = Keyframe(t, key_p, key_v, np.asarray(world_p, float), np.asarray(world_v, float))
+        if chain.keyframes:
+            prev = chain.newest
+            kf.q_in = chain.motion.q(float(np.linalg.norm(prev.v[:2])), t <= chain.turn_until)
+            self.delta.factors.add(
+                motion_prior_factor(prev.key_p, prev.key_v, prev.t, key_p, key_v, t, kf.q_in)
+            )
+        chain.keyframes.append(kf)
+        self.delta.values.insert(key_p, kf.p)
+        self.delta.values.insert(key_v, kf.v)
+        self.delta.stamps[key_p] = self.delta.stamps[key_v] = t
+        self.delta.new_keyframes.setdefault(chain.node_id, []).append(kf)
+        return kf
+
+    def _bias_key(self, node_id: str, t: float, sigma: np.ndarray) -> int:
+        chain = self.biases.setdefault(node_id, BiasChain(node_id))
+        if chain.steps and t < chain.steps[-1][0] + self.config.fix.bias_step_s:
+            return chain.steps[-1][1]
+        key = self.keys.bias(node_id)
+        zero = np.zeros(3)
+        noise: gtsam.noiseModel.Base
+        if chain.steps:
+            t_prev, key_prev = chain.steps[-1]
+            step = self.config.fix.bias_walk_m_sqrt_s * np.sqrt(max(t - t_prev, 1e-3))
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, step)
+            self.delta.factors.add(gtsam.BetweenFactorPoint3(key_prev, key, zero, noise))
+        else:
+            noise = gtsam.noiseModel.Diagonal.Sigmas(sigma)
+            self.delta.factors.add(gtsam.PriorFactorPoint3(key, zero, noise))
+        chain.steps.append((t, key))
+        self.delta.values.insert(key, zero)
+        self.delta.stamps[key] = t
+        return key
+
+
+def _interpolated(
+    inner: gtsam.NonlinearFactor, end: Located, key_i: int, key_j: int
+) -> gtsam.NonlinearFactor:
+    """Wrap `inner` so that its state `key_i` is the GP interpolation at `end.t` between the
+    keyframes around it."""
+    before, after = end.before, end.after
+    assert before is not None and after is not None and after.q_in is not None
+    assert isinstance(inner, gtsam.NoiseModelFactor)
+    return gtsam.WnoaInterpFactorPoint3(
+        inner,
+        {
+            gtsam.StateData(before.key_p, before.key_v, before.t),
+            gtsam.StateData(after.key_p, after.key_v, after.t),
+        },
+        {gtsam.StateData(key_i, key_j, end.t)},
+        after.q_in,
+        True,
+    )
+
+
+def _range_end(end: Located) -> RangeEnd:
+    """The end of a range as seen after the solve: a keyframe and a time offset from it."""
+    if end.where == Where.BETWEEN:
+        assert end.before is not None
+        return RangeEnd(end.before.key_p, end.before.key_v, end.t - end.before.t)
+    return RangeEnd(end.key_p, end.key_v, 0.0)

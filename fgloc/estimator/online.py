@@ -1,0 +1,153 @@
+"""The online tracker: one `update()` per ranging round, causal, with bounded memory.
+
+Each update adds the round's measurements to a fixed-lag iSAM2 smoother and returns an
+estimate of every tracked node: at the time it was last measured in this round, or coasted
+to the round's time (marked `coasted`) when it was not measured but is still tracked.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from factors.motion_prior import motion_prior_covariance
+from fgloc.config import EstimatorConfig
+from fgloc.estimator.backend import FixedLagBackend
+from fgloc.estimator.frontend import Frontend, NodeStatus
+from fgloc.estimator.graph import AddedRange, GraphBuilder, Keyframe
+from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
+
+
+@dataclass
+class RangeResidual:
+    """One range of the round after the solve: measured minus estimated distance, in m."""
+
+    t: float
+    a: str
+    b: str
+    range_m: float
+    residual_m: float
+    sigma_m: float
+
+
+@dataclass
+class RoundResult:
+    t: float
+    estimates: list[Estimate]
+    residuals: list[RangeResidual] = field(default_factory=list)
+    latency_s: float = 0.0
+    entered: list[str] = field(default_factory=list)
+    lost: list[str] = field(default_factory=list)
+
+
+class OnlineTracker:
+    """Causal tracking of every node; one main method, `update`."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self.config = config
+        self.builder = GraphBuilder(config)
+        self.frontend = Frontend(config, self.builder, self._sigma_of)
+        self.sigma_m: dict[str, float] = {}
+        self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
+        cfg = config.online
+        self.backend = FixedLagBackend(
+            cfg.lag_s, cfg.marginalize_every_s, cfg.relinearize_threshold, cfg.relinearize_skip
+        )
+        self.now = -np.inf
+
+    def update(self, records: Sequence[Record]) -> RoundResult:
+        """Add one round of records (in arrival order) and return the round's estimates."""
+        start = time.perf_counter()
+        times = [t for r in records if (t := record_time(r)) is not None]
+        if times:
+            self.now = max(self.now, max(times))
+        for record in sorted(records, key=lambda r: record_time(r) or -np.inf):
+            self.frontend.ingest(record)
+        entered = self.frontend.initialize_pending(
+            self.now, budget=self.config.init.solves_per_round
+        )
+        self.builder.flush_deferred(self.now)
+        lost = self.frontend.retire_lost(self.now)
+        delta = self.builder.take(self.now)
+        if delta.factors.size() or delta.values.size():
+            self.backend.update(delta)
+        estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
+        self.builder.prune(self.backend.cutoff(self.now))
+        return RoundResult(
+            self.now, estimates, residuals, time.perf_counter() - start, entered, lost
+        )
+
+    def _sigma_of(self, node_id: str) -> float:
+        """The horizontal position sigma of a node at its last estimate (m)."""
+        return self.sigma_m.get(node_id, 0.0)
+
+    def status(self) -> list[NodeStatus]:
+        return self.frontend.report()
+
+    def _read_out(
+        self, new_keyframes: dict[str, list[Keyframe]], ranges: list[AddedRange]
+    ) -> tuple[list[Estimate], list[RangeResidual]]:
+        chains = self.builder.chains
+        keys = [k for c in chains.values() for k in (c.newest.key_p, c.newest.key_v)]
+        keys += [k for r in ranges for e in (r.end_a, r.end_b) for k in e.keys]
+        solved = self.backend.points(sorted(set(keys)))
+        self.builder.apply_estimates(solved)
+        reported = [
+            node_id
+            for node_id in chains
+            if node_id in new_keyframes
+            or self.now - self.frontend.last_measured.get(node_id, self.now)
+            <= self.config.online.coast_s
+        ]
+        if self.config.online.covariance:
+            self._refresh_covariances(reported)
+        estimates = [self._estimate(n, chains[n].newest, n not in new_keyframes) for n in reported]
+        return estimates, [self._residual(r, solved) for r in ranges]
+
+    def _refresh_covariances(self, nodes: list[str]) -> None:
+        """Marginals of the stalest few nodes' newest keyframes (bounded time per round)."""
+        chains = self.builder.chains
+        stale = sorted(nodes, key=lambda n: self._cov.get(n, (-np.inf, None))[0])
+        pick = stale[: self.config.online.covariances_per_round]
+        covs = self.backend.covariances([chains[n].newest.key_p for n in pick])
+        for n in pick:
+            kf = chains[n].newest
+            self._cov[n] = (kf.t, covs[kf.key_p])
+            self.sigma_m[n] = float(np.sqrt(covs[kf.key_p][0, 0] + covs[kf.key_p][1, 1]))
+
+    def _covariance_at(self, node_id: str, kf: Keyframe, t: float) -> np.ndarray | None:
+        """The node's last marginal, grown by the motion noise up to `t` when it is older."""
+        if node_id not in self._cov:
+            return None
+        t_cov, cov = self._cov[node_id]
+        if t <= t_cov:
+            return cov
+        q = self.builder.chains[node_id].motion.q(float(np.linalg.norm(kf.v[:2])), False)
+        return cov + motion_prior_covariance(q, t - t_cov)[:3, :3]
+
+    def _estimate(self, node_id: str, kf: Keyframe, coasted: bool) -> Estimate:
+        t, p = kf.t, kf.p
+        if coasted and self.now > kf.t:
+            t, p = self.now, kf.p + (self.now - kf.t) * kf.v
+        cov = self._covariance_at(node_id, kf, t) if self.config.online.covariance else None
+        return Estimate(
+            t=float(t),
+            id=node_id,
+            xyz=vec3(p),
+            cov=mat3(cov) if cov is not None else None,
+            vel=vec3(kf.v),
+            extra={"coasted": True} if coasted else {},
+        )
+
+    def _residual(self, r: AddedRange, solved: dict[int, np.ndarray]) -> RangeResidual:
+        def at(end_keys: list[int], dt: float) -> np.ndarray:
+            p = solved[end_keys[0]]
+            return p + dt * solved[end_keys[1]] if len(end_keys) > 1 and dt else p
+
+        p_a = at(r.end_a.keys, r.end_a.dt_s)
+        p_b = at(r.end_b.keys, r.end_b.dt_s)
+        estimated = float(np.linalg.norm(p_a - p_b))
+        return RangeResidual(r.t, r.a, r.b, r.range_m, r.range_m - estimated, r.sigma_m)

@@ -1,0 +1,1 @@
+"""Simulators that write measurement logs and their truth in the fgloc log format."""

@@ -1,0 +1,37 @@
+"""The visualiser interface the pipeline talks to, and the do-nothing default."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING, Protocol
+
+from fgloc.measurements import Truth
+
+if TYPE_CHECKING:
+    from fgloc.estimator.online import RoundResult
+
+Vec3 = tuple[float, float, float]
+
+
+class Visualiser(Protocol):
+    def setup(self, anchors: Mapping[str, Vec3], truth: Sequence[Truth]) -> None:
+        """Called once before the first round: static layout and (optional) ground truth."""
+
+    def update(self, result: RoundResult) -> None:
+        """Called after every round with what the estimator produced."""
+
+    def finish(self) -> None:
+        """Called once at the end (flush files, keep a server alive)."""
+
+
+class NullVisualiser:
+    """Shows nothing: the default when no viewer is asked for."""
+
+    def setup(self, anchors: Mapping[str, Vec3], truth: Sequence[Truth]) -> None:
+        return None
+
+    def update(self, result: RoundResult) -> None:
+        return None
+
+    def finish(self) -> None:
+        return None

@@ -1,0 +1,122 @@
+"""The command line end to end on a small simulated log, and its exit codes."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from fgloc.cli import app, main
+from fgloc.io.writers import read_tum_trajectory_file
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("sim")
+    result = runner.invoke(
+        app, ["simulate", "trackio", "--out", str(out), "--duration", "25", "--seed", "2"]
+    )
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def _run_main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
+    monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
+    with pytest.raises(SystemExit) as done:
+        main()
+        raise SystemExit(0)
+    return int(done.value.code or 0)
+
+
+def test_simulate_writes_log_truth_and_scenario(sim_dir: Path) -> None:
+    assert (sim_dir / "log.jsonl").stat().st_size > 0
+    assert (sim_dir / "truth.jsonl").stat().st_size > 0
+    assert json.loads((sim_dir / "scenario.json").read_text())["duration_s"] == 25
+
+
+def test_track_writes_estimates_tum_files_status_and_a_recording(
+    sim_dir: Path, tmp_path: Path
+) -> None:
+    out = tmp_path / "track"
+    result = runner.invoke(
+        app,
+        [
+            "track",
+            str(sim_dir / "log.jsonl"),
+            "--out",
+            str(out),
+            "--rerun",
+            "save",
+            "--truth",
+            str(sim_dir / "truth.jsonl"),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "update p50" in result.output
+    lines = (out / "estimates.jsonl").read_text().splitlines()
+    assert lines and json.loads(lines[0])["type"] == "estimate"
+    rows = read_tum_trajectory_file(out / "tum" / "uav.tum")
+    assert len(rows) > 50
+    status = json.loads((out / "status.json").read_text())
+    assert {n["id"] for n in status["nodes"]} >= {"uav", "s1", "w1"}
+    assert (out / "config.yaml").exists()
+    assert (out / "recording.rrd").stat().st_size > 0
+    evaluated = runner.invoke(
+        app, ["eval", str(out / "estimates.jsonl"), str(sim_dir / "truth.jsonl")]
+    )
+    assert evaluated.exit_code == 0 and "hop1-static" in evaluated.output
+
+
+def test_smooth_writes_estimates(sim_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "smooth"
+    result = runner.invoke(
+        app, ["smooth", str(sim_dir / "log.jsonl"), "--out", str(out), "--no-progress"]
+    )
+    assert result.exit_code == 0, result.output
+    assert (out / "estimates.jsonl").stat().st_size > 0
+
+
+def test_bad_lines_are_reported_and_strict_mode_exits_with_code_2(
+    sim_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    log = tmp_path / "bad.jsonl"
+    lines = (sim_dir / "log.jsonl").read_text().splitlines()[:400]
+    lines.insert(50, '{"type": "range", "t": 1.0, "a": "uav", "b": "s1", "range": -3}')
+    lines.insert(80, "garbage")
+    log.write_text("\n".join(lines) + "\n")
+    lenient = runner.invoke(app, ["track", str(log), "--out", str(tmp_path / "lenient")])
+    assert lenient.exit_code == 0
+    assert "2 bad lines skipped" in lenient.output and "line 51" in lenient.output
+    code = _run_main(
+        ["track", str(log), "--out", str(tmp_path / "strict"), "--strict"], monkeypatch
+    )
+    assert code == 2
+
+
+def test_a_log_without_anchors_exits_with_a_clear_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = tmp_path / "no_anchor.jsonl"
+    log.write_text(
+        "\n".join(
+            json.dumps({"type": "range", "t": 0.1 * i, "a": "x", "b": "y", "range": 3.0})
+            for i in range(100)
+        )
+        + "\n"
+    )
+    assert _run_main(["track", str(log), "--out", str(tmp_path / "o")], monkeypatch) == 3
+    assert "no anchor" in capsys.readouterr().err
+
+
+def test_a_missing_file_is_one_line_not_a_traceback(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = _run_main(["track", str(tmp_path / "nope.jsonl"), "--out", str(tmp_path)], monkeypatch)
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "no such file" in err and "Traceback" not in err

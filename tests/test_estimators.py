@@ -1,0 +1,122 @@
+"""The online tracker and the batch smoother on the simulated testbed and on bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fgloc.config import load_config
+from fgloc.errors import NoAnchorsError
+from fgloc.estimator.batch import BatchSmoother
+from fgloc.estimator.online import OnlineTracker
+from fgloc.estimator.rounds import iter_rounds
+from fgloc.eval import evaluate
+from fgloc.logformat import ReadReport
+from fgloc.measurements import Range
+from fgloc.pipeline import require_reference, run_online
+from tests.helpers import anchors_square, simulated_testbed, static_ranges
+
+DURATION_S = 40.0
+
+
+@pytest.fixture(scope="module")
+def online_run():  # type: ignore[no-untyped-def]
+    sim = simulated_testbed(seed=3, duration_s=DURATION_S)
+    tracker = OnlineTracker(load_config())
+    rounds = [tracker.update(r) for r in iter_rounds(sim.records, 1 / 6)]
+    return sim, tracker, rounds
+
+
+def test_online_tracks_every_node_within_tolerance(online_run) -> None:  # type: ignore[no-untyped-def]
+    sim, tracker, rounds = online_run
+    estimates = [e for r in rounds for e in r.estimates]
+    res = evaluate(estimates, sim.truth, (0.0, DURATION_S)).by_group()
+    assert res["uav"].h_median < 0.6
+    assert res["hop1-static"].h_median < 1.5
+    assert res["hop1-walking"].h_median < 1.5
+    assert res["hop2-static"].h_median < 2.5
+    assert all(s.state in ("tracking", "anchor") for s in tracker.status())
+
+
+def test_online_estimates_are_causal_and_carry_covariance(online_run) -> None:  # type: ignore[no-untyped-def]
+    _, _, rounds = online_run
+    for r in rounds:
+        for e in r.estimates:
+            assert e.t <= r.t + 1e-9
+    with_cov = [e for r in rounds for e in r.estimates if e.cov is not None]
+    assert len(with_cov) > 0.9 * sum(len(r.estimates) for r in rounds)
+    cov = np.array(with_cov[-1].cov)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_online_memory_is_bounded(online_run) -> None:  # type: ignore[no-untyped-def]
+    _, tracker, _ = online_run
+    lag = tracker.config.online.lag_s + 2 * tracker.config.online.marginalize_every_s
+    for chain in tracker.builder.chains.values():
+        assert chain.newest.t - chain.keyframes[0].t <= lag + 1.0
+    window = tracker.backend.smoother.getLinearizationPoint().size()
+    assert window < 2000
+
+
+def test_batch_is_better_than_online_on_the_same_log(online_run) -> None:  # type: ignore[no-untyped-def]
+    sim, _, rounds = online_run
+    online = evaluate([e for r in rounds for e in r.estimates], sim.truth, (0.0, DURATION_S))
+    batch = BatchSmoother(load_config()).smooth(sim.records)
+    smoothed = evaluate(batch.estimates, sim.truth, (0.0, DURATION_S))
+    pooled = lambda res: np.median(np.concatenate(list(res.errors_h.values())))  # noqa: E731
+    assert pooled(smoothed) < pooled(online)
+    assert all(e.cov is not None for e in batch.estimates)
+
+
+def test_a_range_to_a_node_never_seen_makes_a_new_node_and_reports_why() -> None:
+    anchors = anchors_square()
+    records = [*anchors, *static_ranges("n1", (8.0, 9.0, 1.5), anchors, np.arange(0, 6, 0.2))]
+    records.append(Range(6.0, "n1", "stranger", 5.0, 0.1))
+    tracker = OnlineTracker(load_config())
+    for rnd in iter_rounds(records, 1 / 6):
+        tracker.update(rnd)
+    status = {s.node_id: s for s in tracker.status()}
+    assert status["n1"].state == "tracking"
+    assert status["stranger"].state == "pending"
+    assert "not localisable" in status["stranger"].reason
+
+
+def test_a_node_with_too_few_measurements_is_reported_and_the_rest_go_on() -> None:
+    anchors = anchors_square()
+    records = [*anchors, *static_ranges("good", (8.0, 9.0, 1.5), anchors, np.arange(0, 6, 0.2))]
+    records += static_ranges("sparse", (12.0, 4.0, 1.5), anchors[:2], np.array([1.0, 3.0]))
+    records.sort(key=lambda r: getattr(r, "t", -1.0))
+    tracker = OnlineTracker(load_config())
+    estimates = [e for rnd in iter_rounds(records, 1 / 6) for e in tracker.update(rnd).estimates]
+    status = {s.node_id: s for s in tracker.status()}
+    assert status["sparse"].state == "pending" and "ranges" in status["sparse"].reason
+    good = [e for e in estimates if e.id == "good"]
+    assert good and np.linalg.norm(np.subtract(good[-1].xyz[:2], (8.0, 9.0))) < 0.3
+
+
+def test_records_out_of_order_within_the_window_are_used() -> None:
+    anchors = anchors_square()
+    records = [*anchors, *static_ranges("n", (8.0, 9.0, 1.5), anchors, np.arange(0, 8, 0.2))]
+    timed = [r for r in records if isinstance(r, Range)]
+    late = timed[::7]
+    shuffled = [*anchors, *[r for r in timed if r not in late]]
+    for rec in late:  # each arrives about half a second after its time
+        i = next(
+            (k for k, r in enumerate(shuffled) if getattr(r, "t", -1) > rec.t + 0.5),
+            len(shuffled),
+        )
+        shuffled.insert(i, rec)
+    tracker = OnlineTracker(load_config())
+    for rnd in iter_rounds(shuffled, 1 / 6):
+        tracker.update(rnd)
+    counts = tracker.frontend.counts
+    assert counts["used: range"] + counts["buffered: range"] >= 0.95 * len(timed)
+    assert not any("older than the window" in k for k in counts)
+
+
+def test_a_log_without_anchors_is_a_clear_error() -> None:
+    records = static_ranges("n", (1.0, 2.0, 0.0), anchors_square(), np.arange(0, 2, 0.5))
+    with pytest.raises(NoAnchorsError, match="anchor"):
+        require_reference(records)
+    with pytest.raises(NoAnchorsError):
+        run_online(records, load_config(), ReadReport())
