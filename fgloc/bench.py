@@ -20,7 +20,7 @@ from fgloc.eval import evaluate
 from fgloc.measurements import Estimate, Record, Truth
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
-METHODS = ("naive", "trackio", "fgloc-online", "fgloc-batch")
+METHODS = ("naive", "trackio", "fgloc-online", "fgloc-online-nocov", "fgloc-batch")
 CLASSES = {
     "static": ("hop1-static",),
     "walking": ("hop1-walking",),
@@ -55,7 +55,11 @@ def run_method(method: str, records: Sequence[Record], config: EstimatorConfig) 
         wall = time.perf_counter() - start
         return MethodRun(res.estimates, [wall / max(res.rounds, 1)], wall, res.rounds)
     step: Callable[[list[Record]], list[Estimate]]
-    if method == "fgloc-online":
+    if method.startswith("fgloc-online"):
+        if method.endswith("nocov"):  # the same tracker, estimates without covariances
+            config = config.model_copy(
+                update={"online": config.online.model_copy(update={"covariance": False})}
+            )
         tracker = OnlineTracker(config)
         step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
     else:

@@ -25,16 +25,16 @@ class MotionConfig(BaseModel):
     """
 
     q_static_xy: float = Field(1e-4, gt=0, description="indoor node standing still")
-    q_move_xy: float = Field(5e-3, gt=0, description="indoor node walking straight")
+    q_move_xy: float = Field(1e-2, gt=0, description="indoor node walking straight")
     speed_ref_mps: float = Field(0.8, gt=0)
     q_turn_xy: float = Field(2.0, gt=0, description="while a turn is detected")
     q_z: float = Field(1e-3, gt=0, description="indoor nodes, vertical")
-    q_fixed_xy: float = Field(2.0, gt=0, description="nodes with absolute fixes (the UAV)")
+    q_fixed_xy: float = Field(8.0, gt=0, description="nodes with absolute fixes (the UAV)")
     q_fixed_z: float = Field(0.5, gt=0, description="nodes with absolute fixes, vertical")
     overrides: dict[str, tuple[float, float]] = Field(
         default_factory=dict, description="per node id: constant (q_xy, q_z)"
     )
-    turn_threshold_m: float = Field(0.5, gt=0, description="RMS change of range innovation")
+    turn_threshold_m: float = Field(0.85, gt=0, description="RMS change of range innovation")
     turn_hold_s: float = Field(1.0, ge=0, description="how long q stays raised")
     turn_alpha: float = Field(0.3, gt=0, le=1, description="innovation smoothing weight")
     bias_alpha: float = Field(0.05, gt=0, le=1, description="smoothing of the link bias")

@@ -120,3 +120,32 @@ def test_a_log_without_anchors_is_a_clear_error() -> None:
         require_reference(records)
     with pytest.raises(NoAnchorsError):
         run_online(records, load_config(), ReadReport())
+
+
+def test_a_solver_failure_rebuilds_the_window_and_tracking_goes_on() -> None:
+    """GTSAM raising (an indeterminate system) costs one rebuild with QR, not the run."""
+    sim = simulated_testbed(seed=3, duration_s=DURATION_S)
+    tracker = OnlineTracker(load_config())
+    rounds = list(iter_rounds(sim.records, 1 / 6))
+    for rnd in rounds[:60]:
+        tracker.update(rnd)
+
+    class FailsOnce:
+        """The smoother, except that its next update stores the data and then raises."""
+
+        def __init__(self, inner: object) -> None:
+            self.inner = inner
+
+        def __getattr__(self, name: str) -> object:
+            return getattr(self.inner, name)
+
+        def update(self, *args: object) -> None:
+            tracker.backend.smoother = self.inner
+            self.inner.update(*args)  # type: ignore[attr-defined]
+            raise RuntimeError("Indeterminate linear system detected near variable v1")
+
+    tracker.backend.smoother = FailsOnce(tracker.backend.smoother)  # type: ignore[assignment]
+    estimates = [e for rnd in rounds[60:] for e in tracker.update(rnd).estimates]
+    assert tracker.backend.recoveries == 1
+    res = evaluate(estimates, sim.truth, (10.0, DURATION_S)).by_group()
+    assert res["uav"].h_median < 0.6 and res["hop1-static"].h_median < 1.5

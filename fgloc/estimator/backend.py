@@ -12,6 +12,7 @@ from fgloc.estimator.graph import GraphDelta
 from fgloc.keys import ANCHOR_CHAR, BIAS_CHAR, POSITION_CHAR, VELOCITY_CHAR
 
 NEVER = 1e9
+WILDFIRE_M = 0.01
 Stamps = dict[SupportsInt | SupportsIndex, SupportsFloat | SupportsIndex]
 
 
@@ -37,8 +38,23 @@ def _isam_params(
     params.setRelinearizeThreshold(_thresholds(relinearize_threshold))
     params.relinearizeSkip = relinearize_skip
     params.findUnusedFactorSlots = True
+    # check relinearisation only down the part of the tree the new data touched
+    params.enablePartialRelinearizationCheck = True
+    # back-substitute only where the solution moves by more than a centimetre
+    gauss_newton = gtsam.ISAM2GaussNewtonParams()
+    gauss_newton.setWildfireThreshold(WILDFIRE_M)
+    params.setOptimizationParams(gauss_newton)
     params.setFactorization(factorization)
     return params
+
+
+def _merged(estimate: gtsam.Values, new: gtsam.Values) -> gtsam.Values:
+    """The estimate plus the new values not in it yet."""
+    out = gtsam.Values(estimate)
+    for key in new.keys():  # noqa: SIM118 (gtsam.Values is not a mapping)
+        if not out.exists(key):
+            out.insert(key, new.atPoint3(key))
+    return out
 
 
 class FixedLagBackend:
@@ -68,20 +84,24 @@ class FixedLagBackend:
         QR, which works on the square-root information, and QR is kept from then on."""
         step = self.every_s
         stamps: Stamps = {k: float(np.floor(v / step) * step) for k, v in delta.stamps.items()}
+        before = self.smoother.getFactors().size()
         try:
             self.smoother.update(delta.factors, delta.values, stamps)
         except RuntimeError:
-            self._rebuild(delta, stamps)
+            self._rebuild(delta, stamps, before)
 
-    def _rebuild(self, delta: GraphDelta, stamps: Stamps) -> None:
+    def _rebuild(self, delta: GraphDelta, stamps: Stamps, factors_before: int) -> None:
+        """A new smoother over the window (the failed update may have stored its factors
+        and values already; neither is added twice)."""
         old = self.smoother
         factors = gtsam.NonlinearFactorGraph()
-        for i in range(old.getFactors().size()):
-            if old.getFactors().exists(i):
-                factors.add(old.getFactors().at(i))
-        factors.push_back(delta.factors)
-        theta = gtsam.Values(old.calculateEstimate())
-        theta.insert(delta.values)
+        stored = old.getFactors()
+        for i in range(stored.size()):
+            if stored.exists(i):
+                factors.add(stored.at(i))
+        if stored.size() == factors_before:
+            factors.push_back(delta.factors)
+        theta = _merged(old.calculateEstimate(), delta.values)
         all_stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         all_stamps.update(stamps)
         self.smoother = self._new_smoother("QR")
@@ -105,11 +125,10 @@ class FixedLagBackend:
         return np.asarray(self.smoother.marginalCovariance(key))
 
     def covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
-        """Marginal covariances of several keys in one pass over the Bayes tree."""
-        if not keys:
-            return {}
-        joint = self.smoother.getISAM2().jointMarginalCovariance(keys)
-        return {k: np.asarray(joint.at(k, k)) for k in keys}
+        """Marginal covariances of several keys (one at a time: a joint marginal over keys far
+        apart in the Bayes tree costs far more than the single ones)."""
+        isam = self.smoother.getISAM2()
+        return {k: np.asarray(isam.marginalCovariance(k)) for k in keys}
 
 
 class FullBackend:
@@ -135,8 +154,7 @@ class FullBackend:
             if unsafe.exists(i):
                 factors.add(unsafe.at(i))
         factors.push_back(delta.factors)
-        theta = gtsam.Values(old.calculateEstimate())
-        theta.insert(delta.values)
+        theta = _merged(old.calculateEstimate(), delta.values)
         self.isam = gtsam.ISAM2(_isam_params(*self._settings, "QR"))
         self.isam.update(factors, theta)
         self.recoveries += 1
@@ -149,7 +167,10 @@ class FullBackend:
             )
 
     def points(self, keys: list[int]) -> dict[int, np.ndarray]:
-        return {k: self.isam.calculateEstimatePoint3(k) for k in keys}
+        if not keys:
+            return {}
+        values = self.isam.calculateEstimate(sorted(set(keys)))
+        return {k: values.atPoint3(k) for k in keys}
 
     def all_values(self) -> gtsam.Values:
         return self.isam.calculateBestEstimate()

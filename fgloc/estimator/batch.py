@@ -131,8 +131,10 @@ class BatchSmoother:
             if not picked or kf.t - picked[-1][0] >= step:
                 picked.append((kf.t, self.backend.covariance(kf.key_p)))
         times = np.array([t for t, _ in picked])
-        out = []
-        for kf in chain.keyframes:
-            j = int(np.argmin(np.abs(times - kf.t)))
-            out.append(picked[j][1])
-        return out
+        kf_times = np.array(chain.times)
+        right = np.clip(np.searchsorted(times, kf_times), 0, len(times) - 1)
+        left = np.clip(right - 1, 0, len(times) - 1)
+        nearest = np.where(
+            np.abs(times[left] - kf_times) <= np.abs(times[right] - kf_times), left, right
+        )
+        return [picked[j][1] for j in nearest]

@@ -68,15 +68,23 @@ class Chain:
     node_id: str
     motion: MotionModel
     keyframes: list[Keyframe] = field(default_factory=list)
+    times: list[float] = field(default_factory=list)  # the keyframes' times, for bisection
     turn_until: float = -np.inf
 
     @property
     def newest(self) -> Keyframe:
         return self.keyframes[-1]
 
+    def append(self, kf: Keyframe) -> None:
+        self.keyframes.append(kf)
+        self.times.append(kf.t)
+
+    def keep(self, keyframes: list[Keyframe]) -> None:
+        self.keyframes = keyframes
+        self.times = [kf.t for kf in keyframes]
+
     def index_at_or_before(self, t: float) -> int:
-        times = [kf.t for kf in self.keyframes]
-        return bisect.bisect_right(times, t + SAME_TIME_S) - 1
+        return bisect.bisect_right(self.times, t + SAME_TIME_S) - 1
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         """Position and velocity at `t`, extrapolated from the nearest keyframe before it."""
@@ -161,6 +169,7 @@ class GraphBuilder:
         self.retired: list[Chain] = []
         self.biases: dict[str, BiasChain] = {}
         self.deferred: list[Deferred] = []
+        self._by_key: dict[int, Keyframe] = {}
         self.delta = GraphDelta()
         self._interp_counter = 0
 
@@ -316,12 +325,14 @@ class GraphBuilder:
 
     def apply_estimates(self, estimates: dict[int, np.ndarray]) -> None:
         """Copy solved values into the keyframes that have them (for prediction and guesses)."""
-        for chain in self.chains.values():
-            for kf in chain.keyframes:
-                if kf.key_p in estimates:
-                    kf.p = estimates[kf.key_p]
-                if kf.key_v in estimates:
-                    kf.v = estimates[kf.key_v]
+        for key, value in estimates.items():
+            kf = self._by_key.get(key)
+            if kf is None:
+                continue
+            if key == kf.key_p:
+                kf.p = value
+            else:
+                kf.v = value
 
     def prune(self, cutoff_t: float) -> list[int]:
         """Drop keyframes older than `cutoff_t` (the solver marginalised them) but each
@@ -329,14 +340,16 @@ class GraphBuilder:
         dropped: list[int] = []
         for chain in self.chains.values():
             gone = [kf for kf in chain.keyframes[:-1] if kf.t < cutoff_t]
-            chain.keyframes = [kf for kf in chain.keyframes[:-1] if kf.t >= cutoff_t] + [
-                chain.newest
-            ]
+            chain.keep([kf for kf in chain.keyframes[:-1] if kf.t >= cutoff_t] + [chain.newest])
             dropped += [k for kf in gone for k in (kf.key_p, kf.key_v)]
         for bias in self.biases.values():
             dropped += [key for t, key in bias.steps[:-1] if t < cutoff_t]
             bias.steps = [(t, k) for t, k in bias.steps[:-1] if t >= cutoff_t] + bias.steps[-1:]
+        for chain in self.retired:
+            dropped += [k for kf in chain.keyframes for k in (kf.key_p, kf.key_v)]
         self.retired.clear()
+        for key in dropped:
+            self._by_key.pop(key, None)
         self.keys.forget(dropped)
         return dropped
 
@@ -430,7 +443,8 @@ class GraphBuilder:
             self.delta.factors.add(
                 motion_prior_factor(prev.key_p, prev.key_v, prev.t, key_p, key_v, t, kf.q_in)
             )
-        chain.keyframes.append(kf)
+        chain.append(kf)
+        self._by_key[key_p] = self._by_key[key_v] = kf
         self.delta.values.insert(key_p, kf.p)
         self.delta.values.insert(key_v, kf.v)
         self.delta.stamps[key_p] = self.delta.stamps[key_v] = t
