@@ -109,7 +109,7 @@ def _accumulate(
 
 def format_accuracy(stats: dict[str, MethodStats]) -> str:
     head = (
-        f"{'method':<14}"
+        f"{'method':<20}"
         + "".join(f"{c + ' med':>12}{'p90':>7}" for c in CLASSES)
         + f"{'cover':>8}{'lat p50':>9}{'lat p99':>9}{'rounds/s':>10}"
     )
@@ -129,7 +129,7 @@ def format_accuracy(stats: dict[str, MethodStats]) -> str:
         p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
         rate = s.rounds / s.wall_s if s.wall_s else np.nan
         rows.append(
-            f"{method:<14}" + "".join(cells) + f"{100 * cover:>7.1f}%{p50:>9.1f}{p99:>9.1f}"
+            f"{method:<20}" + "".join(cells) + f"{100 * cover:>7.1f}%{p50:>9.1f}{p99:>9.1f}"
             f"{rate:>10.0f}"
         )
     return "\n".join(rows)

@@ -48,6 +48,23 @@ def _isam_params(
     return params
 
 
+def _recovered(
+    stored: gtsam.NonlinearFactorGraph,
+    factors_before: int,
+    estimate: gtsam.Values,
+    delta: GraphDelta,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    """What a failed update leaves to rebuild from: the stored factors (the failed update's
+    own among them if it got as far as storing them) and the estimate plus the new values."""
+    factors = gtsam.NonlinearFactorGraph()
+    for i in range(stored.size()):
+        if stored.exists(i):
+            factors.add(stored.at(i))
+    if stored.size() == factors_before:
+        factors.push_back(delta.factors)
+    return factors, _merged(estimate, delta.values)
+
+
 def _merged(estimate: gtsam.Values, new: gtsam.Values) -> gtsam.Values:
     """The estimate plus the new values not in it yet."""
     out = gtsam.Values(estimate)
@@ -94,14 +111,9 @@ class FixedLagBackend:
         """A new smoother over the window (the failed update may have stored its factors
         and values already; neither is added twice)."""
         old = self.smoother
-        factors = gtsam.NonlinearFactorGraph()
-        stored = old.getFactors()
-        for i in range(stored.size()):
-            if stored.exists(i):
-                factors.add(stored.at(i))
-        if stored.size() == factors_before:
-            factors.push_back(delta.factors)
-        theta = _merged(old.calculateEstimate(), delta.values)
+        factors, theta = _recovered(
+            old.getFactors(), factors_before, old.calculateEstimate(), delta
+        )
         all_stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         all_stamps.update(stamps)
         self.smoother = self._new_smoother("QR")
@@ -141,20 +153,17 @@ class FullBackend:
         self.recoveries = 0
 
     def update(self, delta: GraphDelta) -> None:
+        before = self.isam.getFactorsUnsafe().size()
         try:
             self.isam.update(delta.factors, delta.values)
         except RuntimeError:
-            self._rebuild(delta)
+            self._rebuild(delta, before)
 
-    def _rebuild(self, delta: GraphDelta) -> None:
+    def _rebuild(self, delta: GraphDelta, factors_before: int) -> None:
         old = self.isam
-        factors = gtsam.NonlinearFactorGraph()
-        unsafe = old.getFactorsUnsafe()
-        for i in range(unsafe.size()):
-            if unsafe.exists(i):
-                factors.add(unsafe.at(i))
-        factors.push_back(delta.factors)
-        theta = _merged(old.calculateEstimate(), delta.values)
+        factors, theta = _recovered(
+            old.getFactorsUnsafe(), factors_before, old.calculateEstimate(), delta
+        )
         self.isam = gtsam.ISAM2(_isam_params(*self._settings, "QR"))
         self.isam.update(factors, theta)
         self.recoveries += 1
