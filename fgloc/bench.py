@@ -154,7 +154,7 @@ def scale_bench(
 ) -> list[ScaleRow]:
     """Online update time against the number of responders (hop1 : hop2 as in the testbed).
 
-    Larger counts are skipped once one is slower than ten times real time."""
+    Larger counts are skipped once one is slower than twice real time at the median."""
     rows = []
     period = config.online.round_period_s
     for n in node_counts:
@@ -166,7 +166,7 @@ def scale_bench(
         rows.append(row)
         if log is not None:
             log(row)
-        if p50 > 10 * 1e3 * period:
+        if p50 > 2 * 1e3 * period:
             break
     return rows
 
