@@ -52,8 +52,3 @@ class KeyAllocator:
     def forget(self, keys: list[int]) -> None:
         for key in keys:
             self.owner.pop(key, None)
-
-
-def key_name(key: int) -> str:
-    """A readable name of a key, such as `p17`."""
-    return str(gtsam.DefaultKeyFormatter(key))

@@ -231,12 +231,6 @@ def record_time(record: Record) -> float | None:
     return getattr(record, "t", None)
 
 
-def record_nodes(record: Record) -> tuple[str, ...]:
-    """The node IDs a record involves, in field order."""
-    names = ("id", "a", "b", "tag")
-    return tuple(getattr(record, n) for n in names if hasattr(record, n))
-
-
 def vec3(v: Sequence[float] | np.ndarray) -> Vec3:
     """Three floats, from any 3-sequence (a numpy vector)."""
     return (float(v[0]), float(v[1]), float(v[2]))

@@ -133,9 +133,6 @@ class FixedLagBackend:
         values = self.smoother.calculateEstimate(keys)
         return {k: values.atPoint3(k) for k in keys}
 
-    def covariance(self, key: int) -> np.ndarray:
-        return np.asarray(self.smoother.marginalCovariance(key))
-
     def covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
         """Marginal covariances of several keys (one at a time: a joint marginal over keys far
         apart in the Bayes tree costs far more than the single ones)."""

@@ -46,10 +46,6 @@ class Aperture:
         dev = self.world_c - self.world_c.mean(axis=0)
         return float(np.sqrt((dev**2).sum(axis=1).mean()))
 
-    def since(self, t_s: float) -> Aperture:
-        keep = self.t_s >= t_s
-        return Aperture(self.t_s[keep], self.world_c[keep], self.range_m[keep], self.sigma_m[keep])
-
 
 @dataclass(frozen=True)
 class LvSolution:

@@ -6,7 +6,6 @@ closed loop or back and forth; the UAV sweeps its path back and forth with smoot
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,8 +110,3 @@ class SweepPath:
 
 
 Trajectory = Static | Polyline | SweepPath
-
-
-def path_length(vertices: Sequence[Point2], closed: bool) -> float:
-    pts = np.asarray(list(vertices) + ([vertices[0]] if closed else []), float)
-    return float(np.linalg.norm(np.diff(pts, axis=0), axis=1).sum())
