@@ -55,12 +55,15 @@ def _recovered(
     delta: GraphDelta,
 ) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """What a failed update leaves to rebuild from: the stored factors (the failed update's
-    own among them if it got as far as storing them) and the estimate plus the new values."""
+    own among them if it got as far as storing them) and the estimate plus the new values.
+
+    `factors_before` counts the non-empty factors before the update: iSAM2 reuses freed
+    slots, so the graph's size alone does not tell whether the new factors were stored."""
     factors = gtsam.NonlinearFactorGraph()
     for i in range(stored.size()):
         if stored.exists(i):
             factors.add(stored.at(i))
-    if stored.size() == factors_before:
+    if stored.nrFactors() == factors_before:
         factors.push_back(delta.factors)
     return factors, _merged(estimate, delta.values)
 
@@ -101,7 +104,7 @@ class FixedLagBackend:
         QR, which works on the square-root information, and QR is kept from then on."""
         step = self.every_s
         stamps: Stamps = {k: float(np.floor(v / step) * step) for k, v in delta.stamps.items()}
-        before = self.smoother.getFactors().size()
+        before = self.smoother.getFactors().nrFactors()
         try:
             self.smoother.update(delta.factors, delta.values, stamps)
         except RuntimeError:
@@ -150,7 +153,7 @@ class FullBackend:
         self.recoveries = 0
 
     def update(self, delta: GraphDelta) -> None:
-        before = self.isam.getFactorsUnsafe().size()
+        before = self.isam.getFactorsUnsafe().nrFactors()
         try:
             self.isam.update(delta.factors, delta.values)
         except RuntimeError:
