@@ -258,6 +258,39 @@ def bench_fuzz(
         raise typer.Exit(1)
 
 
+@bench_app.command("memory")
+def bench_memory(
+    short_min: Annotated[float, typer.Option(help="short log, minutes")] = 10.0,
+    long_min: Annotated[float, typer.Option(help="long log, minutes")] = 120.0,
+    seed: int = 7,
+    work_dir: Annotated[
+        Path | None, typer.Option("--work-dir", help="where the temporary logs go")
+    ] = None,
+) -> None:
+    """Peak RSS of `fgloc track` over a short and a long simulated log (goal: within 10 %)."""
+    from fgloc.bench_reliability import format_memory, memory_bench
+
+    result = memory_bench((60.0 * short_min, 60.0 * long_min), seed, work_dir, log=typer.echo)
+    typer.echo(format_memory(result))
+
+
+@bench_app.command("outliers")
+def bench_outliers(
+    seeds: Annotated[str, typer.Option(help="first-last")] = "1-3",
+    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    share: Annotated[float, typer.Option(help="share of ranges that are gross outliers")] = 0.05,
+    config: ConfigOpt = None,
+) -> None:
+    """Online and batch error with the profile's outliers and with a share of +3..20 m ones."""
+    from fgloc.bench_reliability import format_outliers, outlier_bench, seed_range
+    from fgloc.config import load_config
+
+    cfg = load_config(config)
+    result = outlier_bench(seed_range(seeds), duration, cfg, radio, share, log=typer.echo)
+    typer.echo(format_outliers(result))
+
+
 @import_app.command("plaza")
 def import_plaza_cmd(
     name: Annotated[str, typer.Argument(help="plaza1 or plaza2")],
