@@ -83,21 +83,15 @@ class AnchorConfig(BaseModel):
 class InitConfig(BaseModel):
     """When a node not yet in the graph may enter it (the first synthetic aperture)."""
 
-    min_ranges: int = Field(12, ge=3)
-    min_span_s: float = Field(2.5, ge=0)
-    min_spread_m: float = Field(1.5, ge=0, description="spread of the other ends' positions")
     aperture_s: float = Field(3.0, gt=0, description="how much history the solver uses")
     retry_s: float = Field(0.5, gt=0, description="how often a waiting node is tried again")
     solves_per_round: int = Field(1, ge=1, description="online: aperture solves per round")
     settle_s: float = Field(1.0, ge=0, description="a node serves others after tracking this long")
     other_sigma_m: float = Field(0.1, ge=0, description="added to range sigma: other end, NLOS")
-    max_rms_sigmas: float = Field(4.0, gt=0)
-    max_sigma_m: float = Field(1.5, gt=0, description="largest position sigma allowed to enter")
     moving_delta_cost: float = Field(
         6.0, gt=0, description="how much better a moving fit must be than a static one"
     )
     min_prior_sigma_m: float = Field(1.0, gt=0, description="the entry prior is never tighter")
-    max_wait_s: float = Field(8.0, gt=0, description="accept an ambiguous solution after this")
     prior_inflation: float = Field(1.5, ge=1, description="sigma multiplier of the entry prior")
     vel_sigma_mps: float = Field(1.5, gt=0, description="velocity prior of a node entering")
 

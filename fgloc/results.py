@@ -20,6 +20,8 @@ class NodeStatus:
     last_t: float | None = None
     measurements: int = 0
     ambiguous: bool = False
+    undetermined: list[float] | None = None  # world direction the data leave open (unit)
+    undetermined_sigma_m: float | None = None  # the position sigma along it
 
 
 @dataclass

@@ -24,7 +24,7 @@ from fgloc.estimator.geometry import anchor_geometry
 from fgloc.eval import evaluate
 from fgloc.io.outputs import tum_file_name
 from fgloc.logformat import ReadReport, read_log, write_log
-from fgloc.measurements import Altitude, Anchor, Fix, Record, record_time
+from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, record_time
 from fgloc.pipeline import run_online
 from fgloc.sim.trackio import write_simulation
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
@@ -155,6 +155,60 @@ def test_colinear_anchors_warn_at_start() -> None:
     line = [Anchor(f"a{i}", (5.0 * i, 0.0, 0.0)) for i in range(4)]
     _, warnings = _run(_node_log(line))
     assert any("lie on one line" in w for w in warnings)
+
+
+def _tag_outcome(records: list[Record]) -> tuple[list, object]:
+    summary = run_online(records, load_config(), ReadReport(), keep_estimates=True)
+    status = {s.node_id: s for s in summary.status}["tag"]
+    return [e for e in summary.estimates if e.id == "tag"], status
+
+
+def test_colinear_anchors_leave_the_node_pending_with_the_direction_it_cannot_resolve() -> None:
+    line = [Anchor(f"a{i}", (5.0 * i, 0.0, 0.0)) for i in range(4)]
+    estimates, status = _tag_outcome(_node_log(line))
+    assert estimates == []
+    assert status.state == "pending" and "undetermined" in status.reason
+    # the node may turn about the line (x): the open direction is across it
+    assert abs(status.undetermined[0]) < 0.1
+    assert status.undetermined_sigma_m > 10.0
+
+
+def test_coincident_anchors_leave_the_node_pending_and_say_why() -> None:
+    point = [Anchor(f"a{i}", (3.0, 4.0, 1.0)) for i in range(4)]
+    estimates, status = _tag_outcome(_node_log(point))
+    assert estimates == []
+    assert status.state == "pending" and status.undetermined is not None
+
+
+@pytest.mark.parametrize("distance_m", [5.0, 15.0, 30.0])
+def test_a_tag_ranging_a_2_m_cluster_of_anchors_enters_within_seconds(
+    distance_m: float,
+) -> None:
+    """Four anchors on a vehicle, 2 m apart; 10 Hz sequential ranging, no fix, no height."""
+    cluster = [
+        Anchor("v0", (0.0, 0.0, 1.0)),
+        Anchor("v1", (1.8, 0.2, 1.5)),
+        Anchor("v2", (0.3, 1.6, 0.9)),
+        Anchor("v3", (1.5, 1.4, 1.9)),
+    ]
+    world_tag = np.array([0.8 * distance_m, 0.6 * distance_m, 1.2])
+    rng = np.random.default_rng(5)
+    ranges: list[Record] = []
+    for i in range(100):
+        a = cluster[i % 4]
+        d = float(np.linalg.norm(world_tag - np.array(a.xyz)))
+        ranges.append(Range(100.0 + 0.1 * i, "tag", a.id, d + rng.normal(0.0, 0.1), 0.1))
+    estimates, status = _tag_outcome([*cluster, *ranges])
+    assert status.state == "tracking"
+    # measured: enters 0.4, 1.9 and 4.4 s after its first range (the 95 % region of its
+    # fit must be linear in the ranges; at 30 m from a 2 m cluster that takes seconds)
+    measured_s = {5.0: 0.4, 15.0: 1.9, 30.0: 4.4}[distance_m]
+    assert estimates[0].t - 100.0 < 1.5 * measured_s
+    last = estimates[-1]
+    err = np.asarray(last.xyz) - world_tag
+    # measured 0.09, 0.27, 0.18 m; each inside its own 3-sigma box
+    assert np.all(np.abs(err) < 3.0 * np.sqrt(np.diag(np.asarray(last.cov))))
+    assert np.linalg.norm(err[:2]) < 0.5
 
 
 # -- the command line: outputs, interruption, exit codes ------------------------------------

@@ -122,6 +122,8 @@ class BatchSmoother:
         for chain in chains:
             covs = self._chain_covariances(chain) if covariance else []
             for i, kf in enumerate(chain.keyframes):
+                if not values.exists(kf.key_p):  # built, not yet solved (an interrupted run)
+                    continue
                 p, v = values.atPoint3(kf.key_p), values.atPoint3(kf.key_v)
                 cov = covs[i] if covs else None
                 out.append(

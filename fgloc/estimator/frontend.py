@@ -24,6 +24,8 @@ from fgloc.measurements import Altitude, Anchor, Fix, Range, Record
 from fgloc.results import NodeStatus
 
 MAX_INDOOR_SPEED_MPS = 3.5
+MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
+VERTICAL_COS = 0.9  # a weakest direction within 26 degrees of vertical is a height
 PREDICTION_SIGMA_M = 0.3  # least uncertainty of a predicted position, for robust weights
 GATE_CHI2_1DOF = 23.9  # chi-square, 1 dof, p = 1e-6: a range this unlikely is not the node's
 
@@ -265,10 +267,11 @@ class Frontend:
             return MotionModel.constant(m.q_fixed_xy, m.q_fixed_z)
         return MotionModel(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
 
-    def _now_tracking(self, node_id: str, t: float, reason: str, ambiguous: bool = False) -> None:
+    def _now_tracking(self, node_id: str, t: float, reason: str) -> None:
         self.pending.pop(node_id, None)
         st = self.status[node_id]
-        st.state, st.reason, st.ambiguous = "tracking", reason, ambiguous
+        st.state, st.reason, st.ambiguous = "tracking", reason, False
+        st.undetermined, st.undetermined_sigma_m = None, None
         self.last_measured[node_id] = t
         self.tracking_since[node_id] = t
 
@@ -299,24 +302,15 @@ class Frontend:
         node.solved = False
         st = self.status[node.node_id]
         ap = self._aperture(node)
-        if len(ap) < cfg.min_ranges or ap.span_s < cfg.min_span_s:
-            st.reason = (
-                f"not localisable yet: {len(ap)} ranges over {ap.span_s:.1f} s to localised "
-                f"nodes (needs {cfg.min_ranges} over {cfg.min_span_s:.1f} s)"
-            )
-            return False
-        if ap.spread_m < cfg.min_spread_m:
-            st.reason = (
-                f"not localisable yet: the other ends spread over {ap.spread_m:.1f} m only "
-                f"(needs {cfg.min_spread_m:.1f} m)"
-            )
+        if len(ap) < MIN_APERTURE_RANGES:
+            st.reason = f"not localisable yet: {len(ap)} ranges to localised nodes"
             return False
         node.solved = True
         sol = self._solve(node, ap)
         if sol is None:
             st.reason = "not localisable yet: no solution fits the ranges"
             return False
-        return self._accept(node, sol, now)
+        return self._accept(node, sol, ap, now)
 
     def _solve(self, node: PendingNode, ap: Aperture) -> LvSolution | None:
         """Model selection at entry: the node is taken as moving only if a constant-velocity
@@ -341,26 +335,50 @@ class Frontend:
             return moving
         return still
 
-    def _accept(self, node: PendingNode, sol: LvSolution, now: float) -> bool:
-        cfg = self.config.init
+    def _accept(self, node: PendingNode, sol: LvSolution, ap: Aperture, now: float) -> bool:
+        """Entry is decided by the fit's information alone: its ranges agree (chi-square),
+        its covariance is small enough that the range model is linear across it, and no
+        second solution fits nearly as well. A height left open by anchors near one plane
+        does not hold back a determined horizontal position: the node enters with that
+        height's own large sigma, and its status names the open direction."""
         st = self.status[node.node_id]
-        if sol.rms_sigmas > cfg.max_rms_sigmas:
-            st.reason = f"not localisable yet: ranges disagree (rms {sol.rms_sigmas:.1f} sigma)"
+        doubt = sol.inconsistency()
+        if doubt is not None:
+            st.reason = f"not localisable yet: {doubt}"
             return False
-        if sol.sigma_p_m > cfg.max_sigma_m:
-            st.reason = f"not localisable yet: geometry too weak (sigma {sol.sigma_p_m:.1f} m)"
-            return False
-        waited = now - node.first_t
-        if sol.ambiguous and waited < cfg.max_wait_s:
+        direction, sigma_m = sol.weakest_direction()
+        bound_m = _linear_sigma_bound_m(sol, ap)
+        nearest_m = float(np.linalg.norm(ap.world_c - sol.world_p, axis=1).min())
+        open_height = (
+            abs(direction[2]) > VERTICAL_COS
+            and sol.sigma_p_m <= bound_m
+            and sigma_m <= nearest_m  # beyond that the ranges bound no height at all
+        )
+        st.undetermined, st.undetermined_sigma_m = None, None
+        if sigma_m > bound_m:
+            st.undetermined = [round(float(c), 3) for c in _canonical(direction)]
+            st.undetermined_sigma_m = round(sigma_m, 2)
+            if not open_height:
+                st.reason = (
+                    f"not localisable yet: direction {_fmt_vec(_canonical(direction), 2)} is "
+                    f"undetermined (sigma {sigma_m:.1f} m, needs {bound_m:.1f} m)"
+                )
+                return False
+        st.ambiguous = sol.ambiguous
+        if sol.ambiguous:
             assert sol.runner_up_p is not None
-            mirror = ", ".join(f"{c:.1f}" for c in sol.runner_up_p)
-            st.reason = f"not localisable yet: ambiguous, a mirror solution fits at ({mirror})"
+            st.reason = (
+                "not localisable yet: ambiguous, a mirror solution fits at "
+                f"{_fmt_vec(sol.runner_up_p, 1)}"
+            )
             return False
+        undetermined = (st.undetermined, st.undetermined_sigma_m)
         self._enter(node, sol)
         reason = "entered from a synthetic aperture"
-        if sol.ambiguous:
-            reason += " (ambiguous: a mirror solution fits as well)"
-        self._now_tracking(node.node_id, now, reason, sol.ambiguous)
+        if st.undetermined is not None:
+            reason += f" (height undetermined: sigma {sigma_m:.1f} m)"
+        self._now_tracking(node.node_id, now, reason)
+        st.undetermined, st.undetermined_sigma_m = undetermined
         self.counts["nodes entered from an aperture"] += 1
         return True
 
@@ -369,11 +387,10 @@ class Frontend:
         then replay the buffered ranges and heights into the graph as ordinary factors."""
         cfg = self.config.init
         t0 = node.ranges[0][0]
+        # a height from the node's own altitude records, or none (the fit's own z sigma)
+        z_sigma_m = self.config.altitude.sigma_m if node.altitudes else 0.0
         p0 = sol.world_p + (t0 - sol.t_ref) * sol.world_v
-        sigma_p = max(cfg.prior_inflation * sol.sigma_p_m, cfg.min_prior_sigma_m)
-        cov_p = np.diag([sigma_p**2, sigma_p**2, self.config.altitude.sigma_m**2])
-        if sol.cov[2, 2] > 0.0:
-            cov_p[2, 2] = max(cov_p[2, 2], cfg.prior_inflation**2 * sol.cov[2, 2])
+        cov_p = _entry_prior(sol, cfg.prior_inflation, cfg.min_prior_sigma_m, z_sigma_m)
         self.builder.start_chain(
             node.node_id, t0, p0, sol.world_v, cov_p, cfg.vel_sigma_mps, self._motion(node.node_id)
         )
@@ -422,6 +439,35 @@ class Frontend:
 
     def report(self) -> list[NodeStatus]:
         return sorted(self.status.values(), key=lambda s: (s.state != "tracking", s.node_id))
+
+
+def _entry_prior(
+    sol: LvSolution, inflation: float, floor_xy_m: float, floor_z_m: float
+) -> np.ndarray:
+    """Position prior of a node entering: the fit's own covariance inflated, never tighter
+    than `floor_xy_m` horizontally nor `floor_z_m` in height (the altitude it was fixed to)."""
+    cov = inflation**2 * sol.cov[:3, :3]
+    cov[0, 0] = max(cov[0, 0], floor_xy_m**2)
+    cov[1, 1] = max(cov[1, 1], floor_xy_m**2)
+    cov[2, 2] = max(cov[2, 2], floor_z_m**2)
+    return cov
+
+
+def _linear_sigma_bound_m(sol: LvSolution, ap: Aperture) -> float:
+    """The largest position sigma at which the fit's Gaussian is still a fair description:
+    across the 95 % region where the node likely is (2 sigma), the range model's curvature
+    error, (2 sigma)^2 / (2 d) at the nearest other end d, stays within one range sigma."""
+    d_m = np.linalg.norm(ap.world_c - sol.world_p, axis=1)
+    return float(np.sqrt(2.0 * max(float(d_m.min()), 0.0) * float(np.median(ap.sigma_m)))) / 2.0
+
+
+def _canonical(v: np.ndarray) -> np.ndarray:
+    """A direction's sign fixed: its largest component positive."""
+    return v if v[np.argmax(np.abs(v))] >= 0 else -v
+
+
+def _fmt_vec(v: np.ndarray, digits: int) -> str:
+    return "(" + ", ".join(f"{c:.{digits}f}" for c in v) + ")"
 
 
 def _huber_weight(innovation_m: float, sigma_m: float, config: EstimatorConfig) -> float:

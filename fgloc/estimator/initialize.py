@@ -13,13 +13,17 @@ straight flight line) are reported as ambiguity.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.stats import chi2
 
 AMBIGUITY_DELTA_COST = 8.0  # half a chi-square difference of 16: four sigmas
 DISTINCT_M = 3.0
+OUTLIER_SIGMAS = 4.0  # a range this far off the fit is an outlier (p = 6e-5 if Gaussian)
+MAX_OUTLIER_SHARE = 0.25  # more outliers than this and the fit itself is in doubt
+CONSISTENCY_P = 1e-3  # the inliers' chi-square test: reject a fit this unlikely
 
 
 @dataclass(frozen=True)
@@ -57,11 +61,35 @@ class LvSolution:
     rms_sigmas: float
     ambiguous: bool
     runner_up_p: np.ndarray | None
+    normalized_residuals: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    dim: int = 3  # unknowns solved for
 
     @property
     def sigma_p_m(self) -> float:
         """Horizontal position sigma."""
         return float(np.sqrt(self.cov[0, 0] + self.cov[1, 1]))
+
+    def weakest_direction(self) -> tuple[np.ndarray, float]:
+        """The world direction the ranges determine least (unit vector), with the position
+        sigma along it (m): the largest principal axis of the position covariance."""
+        eigval, eigvec = np.linalg.eigh(self.cov[:3, :3])
+        return eigvec[:, -1], float(np.sqrt(max(eigval[-1], 0.0)))
+
+    def inconsistency(self) -> str | None:
+        """Why the ranges do not fit one node, or None: too many outliers, or the inliers'
+        squared residuals failing a chi-square test at p = 1e-3 for their degrees of freedom."""
+        r = self.normalized_residuals
+        inlier = np.abs(r) <= OUTLIER_SIGMAS
+        n_out = int(np.sum(~inlier))
+        if n_out > MAX_OUTLIER_SHARE * len(r):
+            return f"{n_out} of {len(r)} ranges are more than {OUTLIER_SIGMAS:.0f} sigma off"
+        dof = int(np.sum(inlier)) - self.dim
+        if dof < 1:
+            return f"{int(np.sum(inlier))} consistent ranges for {self.dim} unknowns"
+        stat = float(np.sum(r[inlier] ** 2))
+        if stat > chi2.ppf(1.0 - CONSISTENCY_P, dof):
+            return f"ranges disagree (chi-square {stat:.0f} for {dof} dof)"
+        return None
 
 
 @dataclass(frozen=True)
@@ -190,7 +218,15 @@ def solve_lv(
         rms_sigmas=float(np.sqrt(np.mean(best.fun[: len(ap)] ** 2))),
         ambiguous=bool(ambiguous),
         runner_up_p=model.unpack(runner.x)[0] if runner is not None else None,
+        normalized_residuals=_range_residuals(model, best.x, ap),
+        dim=model.dim,
     )
+
+
+def _range_residuals(model: _Model, x: np.ndarray, ap: Aperture) -> np.ndarray:
+    """(measured - fitted distance) / sigma of every range: the plain, not squared, form."""
+    plain = _Model(model.t_ref, model.z_fixed, model.static, False, None)
+    return -plain.residuals(x, ap)
 
 
 GRID_STEP_M = 1.0

@@ -24,16 +24,7 @@ def status_document(
     return {
         "run": run,
         "warnings": list(warnings),
-        "nodes": [
-            {
-                "id": s.node_id,
-                "state": s.state,
-                "reason": s.reason,
-                "measurements": s.measurements,
-                "ambiguous": s.ambiguous,
-            }
-            for s in status
-        ],
+        "nodes": [_node_document(s) for s in status],
         "counts": dict(sorted(counts.items())),
         "read": {
             "source": report.source,
@@ -54,3 +45,16 @@ def read_tum_trajectory_file(path: Path) -> list[tuple[float, float, float, floa
             t, x, y, z, *_ = (float(v) for v in line.split())
             rows.append((t, x, y, z))
     return rows
+
+
+def _node_document(s: NodeStatus) -> dict[str, Any]:
+    doc: dict[str, Any] = {
+        "id": s.node_id,
+        "state": s.state,
+        "reason": s.reason,
+        "measurements": s.measurements,
+        "ambiguous": s.ambiguous,
+    }
+    if s.undetermined is not None:
+        doc["undetermined"] = {"world_direction": s.undetermined, "sigma_m": s.undetermined_sigma_m}
+    return doc
