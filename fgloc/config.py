@@ -112,7 +112,9 @@ class OnlineConfig(BaseModel):
         description="a silent node whose predicted position sigma passes this re-enters fresh "
         "(beyond it a linearisation point is no longer a guess worth keeping)",
     )
-    covariance: bool = True
+    covariance: bool = Field(
+        True, description="report covariances (the gates use a few marginals per round either way)"
+    )
     covariances_per_round: int = Field(
         2, ge=1, description="marginals recomputed per round (the stalest first); others propagated"
     )
@@ -125,7 +127,9 @@ class BatchConfig(BaseModel):
         0.0, ge=0, description="solver updates this far apart (0: every round, most accurate)"
     )
     final_iterations: int = Field(3, ge=0, description="relinearising passes after the last data")
-    covariance: bool = True
+    covariance: bool = Field(
+        True, description="report covariances (the gates use a few marginals per round either way)"
+    )
     covariance_every_s: float = Field(
         1.0, gt=0, description="marginals per node this far apart; estimates take the nearest"
     )

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -34,8 +34,9 @@ GATE_CHI2_1DOF = 23.9  # chi-square, 1 dof, p = 1e-6: a range this unlikely is n
 class PendingNode:
     node_id: str
     first_t: float
-    # (t, other node, other end position when heard, sigma for the aperture, the record)
-    ranges: deque[tuple[float, str, np.ndarray, float, Range]] = field(default_factory=deque)
+    # (t, other node, other end position when heard, sigma for the aperture, the other
+    # end's own position sigma, the record)
+    ranges: deque[tuple[float, str, np.ndarray, float, float, Range]] = field(default_factory=deque)
     altitudes: deque[tuple[float, float, float | None]] = field(default_factory=deque)
     last_attempt_t: float = -np.inf
     solved: bool = False  # the last attempt ran the solver (it costs time)
@@ -179,8 +180,9 @@ class Frontend:
         elif (known_a or known_b) and self._settled(rec.a if known_a else rec.b, rec.t):
             known, other = (rec.a, rec.b) if known_a else (rec.b, rec.a)
             c = self.builder.predict(known, rec.t)
-            sigma_ap = float(np.hypot(sigma, self.uncertainty(known)))
-            self.pending[other].ranges.append((rec.t, known, c, sigma_ap, rec))
+            sigma_known = self.uncertainty(known)
+            sigma_ap = float(np.hypot(sigma, sigma_known))
+            self.pending[other].ranges.append((rec.t, known, c, sigma_ap, sigma_known, rec))
             self.counts["buffered: range"] += 1
         elif known_a or known_b:
             self.counts["unused: range to a node that only just entered"] += 1
@@ -310,6 +312,7 @@ class Frontend:
         if sol is None:
             st.reason = "not localisable yet: no solution fits the ranges"
             return False
+        sol = _with_inherited_error(sol, node)
         return self._accept(node, sol, ap, now)
 
     def _solve(self, node: PendingNode, ap: Aperture) -> LvSolution | None:
@@ -431,7 +434,7 @@ class Frontend:
             return Aperture(empty, np.zeros((0, 3)), empty, empty)
         rows = [
             (t, self.builder.predict(other, t) if self.builder.has(other) else c, rec.range, s)
-            for t, other, c, s, rec in node.ranges
+            for t, other, c, s, _, rec in node.ranges
         ]
         t, c, r, s = zip(*rows, strict=True)
         sigma = np.hypot(np.array(s), self.config.init.other_sigma_m)
@@ -451,6 +454,21 @@ def _entry_prior(
     cov[1, 1] = max(cov[1, 1], floor_xy_m**2)
     cov[2, 2] = max(cov[2, 2], floor_z_m**2)
     return cov
+
+
+def _with_inherited_error(sol: LvSolution, node: PendingNode) -> LvSolution:
+    """The fit's covariance plus the error the node inherits from its other ends: an other
+    end's own position error is common to all its ranges, so more ranges do not average it
+    away (a UAV's GPS bias moves every node fitted from it). Independent other ends combine
+    as information, each counted once."""
+    sigma_by_end = {other: s for _, other, _, _, s, _ in node.ranges}
+    if not sigma_by_end or min(sigma_by_end.values()) <= 0.0:
+        return sol  # an exact end (an anchor) carries no common error
+    inherited_var = 1.0 / sum(1.0 / s**2 for s in sigma_by_end.values())
+    cov = sol.cov.copy()
+    axes = 2 if sol.cov[2, 2] == 0.0 else 3  # a height fixed from altitude stays fixed
+    cov[:axes, :axes] += inherited_var * np.eye(axes)
+    return replace(sol, cov=cov)
 
 
 def _linear_sigma_bound_m(sol: LvSolution, ap: Aperture) -> float:

@@ -230,7 +230,7 @@ def _range_residuals(model: _Model, x: np.ndarray, ap: Aperture) -> np.ndarray:
 
 
 GRID_STEP_M = 1.0
-GRID_CANDIDATES = 2
+GRID_CANDIDATES = 4  # basins started from: a second mode must be found to be reported
 
 
 def _grid_minima(ap: Aperture, z_fixed: float | None) -> list[np.ndarray]:

@@ -87,16 +87,20 @@ class OnlineTracker:
             or self.now - self.frontend.last_measured.get(node_id, self.now)
             <= self.config.online.coast_s
         ]
-        if self.config.online.covariance:
-            self._refresh_covariances(reported)
+        # the gates and entry need the nodes' sigmas even when covariances are not reported:
+        # without them an uncertain node would pass as exact (fewer marginals per round then)
+        self._refresh_covariances(
+            reported,
+            self.config.online.covariances_per_round if self.config.online.covariance else 1,
+        )
         estimates = [self._estimate(n, chains[n].newest, n not in new_keyframes) for n in reported]
         return estimates, [self._residual(r, solved) for r in ranges]
 
-    def _refresh_covariances(self, nodes: list[str]) -> None:
-        """Marginals of the stalest few nodes' newest keyframes (bounded time per round)."""
+    def _refresh_covariances(self, nodes: list[str], budget: int) -> None:
+        """Marginals of the `budget` stalest nodes' newest keyframes (bounded time per round)."""
         chains = self.builder.chains
         stale = sorted(nodes, key=lambda n: self._cov.get(n, (-np.inf, None))[0])
-        pick = stale[: self.config.online.covariances_per_round]
+        pick = stale[:budget]
         covs = self.backend.covariances([chains[n].newest.key_p for n in pick])
         for n in pick:
             kf = chains[n].newest
