@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -149,3 +151,33 @@ def test_a_solver_failure_rebuilds_the_window_and_tracking_goes_on() -> None:
     assert tracker.backend.recoveries == 1
     res = evaluate(estimates, sim.truth, (10.0, DURATION_S)).by_group()
     assert res["uav"].h_median < 0.6 and res["hop1-static"].h_median < 1.5
+
+
+def _shifted_by(records: list, shift_s: float) -> list:
+    """Every time in the records moved by `shift_s` (odometry's start time too)."""
+    out = []
+    for r in records:
+        if getattr(r, "t", None) is None:
+            out.append(r)
+            continue
+        change = {"t": r.t + shift_s}
+        if getattr(r, "t0", None) is not None:
+            change["t0"] = r.t0 + shift_s
+        out.append(replace(r, **change))
+    return out
+
+
+@pytest.mark.parametrize("shift_s", [1000.0, 1.7e9])
+def test_a_log_shifted_in_time_gives_the_same_estimates_shifted(shift_s: float) -> None:
+    """No decision may depend on the clock's origin (a Unix-time log, a logger's uptime)."""
+    sim = simulated_testbed(seed=1, duration_s=20.0)
+    base = _shifted_by(list(sim.records), 5.0)  # t = 0 itself is not special either
+    cfg = load_config()
+    a = run_online(base, cfg, ReadReport(), keep_estimates=True).estimates
+    b = run_online(_shifted_by(base, shift_s), cfg, ReadReport(), keep_estimates=True).estimates
+    assert len(a) == len(b) > 500
+    # a 1.7e9 s clock resolves 0.24 us: positions agree to what that moves a 5 m/s UAV
+    tol_m = 1e-6 if shift_s < 1e6 else 1e-3
+    for x, y in zip(a, b, strict=True):
+        assert x.id == y.id and abs(y.t - shift_s - x.t) < 1e-5
+        assert np.linalg.norm(np.subtract(x.xyz, y.xyz)) < tol_m

@@ -82,6 +82,8 @@ class FixedLagBackend:
 
     Marginalising makes iSAM2 re-eliminate the whole window, so it is done in batches:
     stamps are rounded down to `every_s`, and old keys leave together once per `every_s`.
+    The grid of that rounding starts at the first stamp, not at t = 0, so a log shifted by a
+    constant time is marginalised at the same points of its data.
     """
 
     def __init__(
@@ -92,6 +94,13 @@ class FixedLagBackend:
         self._settings = (relinearize_threshold, relinearize_skip)
         self.smoother = self._new_smoother("CHOLESKY")
         self.recoveries = 0
+        self.origin_s: float | None = None  # the first stamp: the rounding grid's zero
+
+    def _grid_floor(self, t: float) -> float:
+        """`t` rounded down to the marginalisation grid."""
+        if self.origin_s is None:
+            self.origin_s = t
+        return self.origin_s + float(np.floor((t - self.origin_s) / self.every_s)) * self.every_s
 
     def _new_smoother(self, factorization: str) -> gtsam.IncrementalFixedLagSmoother:
         return gtsam.IncrementalFixedLagSmoother(
@@ -102,8 +111,9 @@ class FixedLagBackend:
         """Add one round. Cholesky is fast; when it meets a numerically indeterminate system
         (a barely observed node beside stiff motion priors) the window is rebuilt once with
         QR, which works on the square-root information, and QR is kept from then on."""
-        step = self.every_s
-        stamps: Stamps = {k: float(np.floor(v / step) * step) for k, v in delta.stamps.items()}
+        if self.origin_s is None and delta.stamps:
+            self.origin_s = min(delta.stamps.values())
+        stamps: Stamps = {k: self._grid_floor(v) for k, v in delta.stamps.items()}
         before = self.smoother.getFactors().nrFactors()
         try:
             self.smoother.update(delta.factors, delta.values, stamps)
@@ -126,9 +136,9 @@ class FixedLagBackend:
     def cutoff(self, now: float) -> float:
         """Keyframes older than this may have been marginalised: the smoother drops keys whose
         rounded stamp is older than its newest stamp minus the lag."""
-        step = self.every_s
-        oldest_kept = float(np.floor(now / step) * step) - self.lag_s
-        return float(np.ceil(oldest_kept / step) * step)
+        oldest_kept = self._grid_floor(now) - self.lag_s
+        origin = self.origin_s if self.origin_s is not None else 0.0
+        return origin + float(np.ceil((oldest_kept - origin) / self.every_s)) * self.every_s
 
     def points(self, keys: list[int]) -> dict[int, np.ndarray]:
         if not keys:

@@ -20,6 +20,7 @@ from fgloc.estimator.graph import Chain, GraphBuilder
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
 from fgloc.results import NodeStatus
+from fgloc.timebase import elapsed_reaches
 
 ProgressFn = Callable[[int], object]
 
@@ -63,7 +64,7 @@ class BatchSmoother:
             entered = self.frontend.initialize_pending(now)
             self.builder.flush_deferred(now)
             self.frontend.retire_lost(now)
-            if entered or now - last_solve >= self.config.batch.update_every_s:
+            if entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now
             n_rounds += 1
@@ -106,7 +107,9 @@ class BatchSmoother:
         marginal costs milliseconds on the whole history, so one per node is reused for
         `covariance_every_s` of log time (as the reported covariances are)."""
         cached = self._sigma_at.get(node_id)
-        if cached is None or self._now - cached[0] >= self.config.batch.covariance_every_s:
+        if cached is None or elapsed_reaches(
+            cached[0], self._now, self.config.batch.covariance_every_s
+        ):
             key = self._solved.get(node_id)
             sigma = 0.0
             if key is not None:
@@ -146,7 +149,7 @@ class BatchSmoother:
         step = self.config.batch.covariance_every_s
         picked: list[tuple[float, np.ndarray]] = []
         for kf in chain.keyframes:
-            if not picked or kf.t - picked[-1][0] >= step:
+            if not picked or elapsed_reaches(picked[-1][0], kf.t, step):
                 picked.append((kf.t, self.backend.covariance(kf.key_p)))
         times = np.array([t for t, _ in picked])
         kf_times = np.array(chain.times)

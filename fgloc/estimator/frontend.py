@@ -22,6 +22,7 @@ from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record
 from fgloc.results import NodeStatus
+from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -230,7 +231,7 @@ class Frontend:
         """An anchor, or a node tracked long enough to serve as the other end of an aperture."""
         if node_id in self.builder.anchors:
             return True
-        return t - self.tracking_since.get(node_id, t) >= self.config.init.settle_s
+        return elapsed_reaches(self.tracking_since.get(node_id, t), t, self.config.init.settle_s)
 
     def _count(self, result: AddResult, kind: str) -> None:
         if result == AddResult.TOO_OLD:
@@ -294,11 +295,11 @@ class Frontend:
 
     def _try_enter(self, node: PendingNode, now: float) -> bool:
         cfg = self.config.init
-        while node.ranges and node.ranges[0][0] < now - cfg.aperture_s:
+        while node.ranges and elapsed_exceeds(node.ranges[0][0], now, cfg.aperture_s):
             node.ranges.popleft()
-        while node.altitudes and node.altitudes[0][0] < now - 4 * cfg.aperture_s:
+        while node.altitudes and elapsed_exceeds(node.altitudes[0][0], now, 4 * cfg.aperture_s):
             node.altitudes.popleft()
-        if now - node.last_attempt_t < cfg.retry_s:
+        if not elapsed_reaches(node.last_attempt_t, now, cfg.retry_s):
             return False
         node.last_attempt_t = now
         node.solved = False
@@ -415,7 +416,7 @@ class Frontend:
 
     def _cannot_bridge(self, node_id: str, now: float) -> bool:
         dt = now - self.last_measured.get(node_id, now)
-        if dt > self.config.online.lost_s:
+        if elapsed_exceeds(0.0, dt, self.config.online.lost_s):
             return True
         chain = self.builder.chains[node_id]
         q_xy = float(chain.motion.q(float(np.linalg.norm(chain.newest.v[:2])), False)[0])

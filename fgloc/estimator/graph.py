@@ -23,6 +23,7 @@ import numpy as np
 from factors import RangeEnd, altitude_factor, cv_range_factor, motion_prior_factor, robust_noise
 from fgloc.config import EstimatorConfig
 from fgloc.keys import KeyAllocator
+from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
 SAME_TIME_S = 1e-6
 MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time
@@ -301,7 +302,7 @@ class GraphBuilder:
             result = item.add(item.t)
             if result == AddResult.DEFERRED:
                 self.deferred.pop()  # `add` queued it again
-                if force_all or now - item.t > self.config.graph.defer_max_s:
+                if force_all or elapsed_exceeds(item.t, now, self.config.graph.defer_max_s):
                     t_attach = max(self._force_keyframe(n, item.t) for n in item.nodes)
                     result = item.add(t_attach)
                     if result == AddResult.DEFERRED:  # still waiting on the other end
@@ -370,7 +371,7 @@ class GraphBuilder:
             return Located(Where.TOO_OLD, t=t)
         chain = self.chains[node_id]
         newest = chain.newest
-        if t >= newest.t + self.config.graph.min_keyframe_dt_s:
+        if elapsed_reaches(newest.t, t, self.config.graph.min_keyframe_dt_s):
             p, v = chain.predict(t)
             kf = self._new_keyframe(chain, t, p, v)
             return Located(Where.POINT, kf.key_p, kf.key_v, t=t)
@@ -462,7 +463,7 @@ class GraphBuilder:
 
     def _bias_key(self, node_id: str, t: float, sigma: np.ndarray) -> int:
         chain = self.biases.setdefault(node_id, BiasChain(node_id))
-        if chain.steps and t < chain.steps[-1][0] + self.config.fix.bias_step_s:
+        if chain.steps and not elapsed_reaches(chain.steps[-1][0], t, self.config.fix.bias_step_s):
             return chain.steps[-1][1]
         key = self.keys.bias(node_id)
         zero = np.zeros(3)

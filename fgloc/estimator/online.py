@@ -19,6 +19,7 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddedRange, GraphBuilder, Keyframe
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
 from fgloc.results import NodeStatus, RangeResidual, RoundResult
+from fgloc.timebase import elapsed_exceeds
 
 
 class OnlineTracker:
@@ -47,7 +48,7 @@ class OnlineTracker:
         # nothing new attaches to them (a gap longer than the window marginalises them all).
         lost = self.frontend.retire_lost(self.now)
         self.builder.prune(self.backend.cutoff(self.now))
-        for record in sorted(records, key=lambda r: record_time(r) or -np.inf):
+        for record in sorted(records, key=_untimed_first):
             self.frontend.ingest(record)
         entered = self.frontend.initialize_pending(
             self.now, budget=self.config.init.solves_per_round
@@ -84,8 +85,11 @@ class OnlineTracker:
             node_id
             for node_id in chains
             if node_id in new_keyframes
-            or self.now - self.frontend.last_measured.get(node_id, self.now)
-            <= self.config.online.coast_s
+            or not elapsed_exceeds(
+                self.frontend.last_measured.get(node_id, self.now),
+                self.now,
+                self.config.online.coast_s,
+            )
         ]
         # the gates and entry need the nodes' sigmas even when covariances are not reported:
         # without them an uncertain node would pass as exact (fewer marginals per round then)
@@ -140,3 +144,9 @@ class OnlineTracker:
         p_b = at(r.end_b.keys, r.end_b.dt_s)
         estimated = float(np.linalg.norm(p_a - p_b))
         return RangeResidual(r.t, r.a, r.b, r.range_m, r.range_m - estimated, r.sigma_m)
+
+
+def _untimed_first(record: Record) -> float:
+    """Sort key of a round's records: untimed ones (anchors) first, then by time."""
+    t = record_time(record)
+    return -np.inf if t is None else t

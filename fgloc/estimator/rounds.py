@@ -6,34 +6,40 @@ import math
 from collections.abc import Iterable, Iterator
 
 from fgloc.measurements import Record, record_time
+from fgloc.timebase import TIME_EPS_S
 
 
 def iter_rounds(records: Iterable[Record], period_s: float) -> Iterator[list[Record]]:
     """Yield records in arrival order, cut into rounds of `period_s` of newest time.
 
+    Rounds lie on a grid that starts at the first timed record, each round's edges computed
+    from that origin (never accumulated, so a clock of 1.7e9 s cuts where a clock of 0 does).
     A round closes when a record at or past its end arrives; late records (older than the
     newest seen), untimed ones (anchors) and ones with a non-finite time join the round they
     arrive in. Rounds with no records are skipped in one step, however long the gap.
     """
+    if not period_s > 0.0:
+        raise ValueError(f"a round period must be positive, not {period_s}")
     current: list[Record] = []
-    bound: float | None = None
+    origin: float | None = None
+    index = 0.0
     for record in records:
         t = record_time(record)
         if t is not None and math.isfinite(t):
-            if bound is None:
-                bound = t + period_s
-            elif t >= bound:
+            if origin is None:
+                origin = t
+            q = (t - origin + TIME_EPS_S) / period_s
+            if math.isfinite(q):
+                k = float(math.floor(q))
+            elif q > 0.0:  # a forward jump floats cannot step over: a new grid from here
+                origin, k, index = t, 0.0, -1.0
+            else:  # far in the past: late, it joins this round
+                k = -math.inf
+            if k > index:
                 if current:
                     yield current
                     current = []
-                bound = _round_end(bound, t, period_s)
+                index = k
         current.append(record)
     if current:
         yield current
-
-
-def _round_end(bound: float, t: float, period_s: float) -> float:
-    """The end of the round on the grid of `bound` that `t` falls in; a new grid starting at `t`
-    where the gap is too large for floats to step over."""
-    end = bound + ((t - bound) // period_s + 1) * period_s
-    return end if math.isfinite(end) and end > t else t + period_s
