@@ -181,3 +181,12 @@ def test_a_log_shifted_in_time_gives_the_same_estimates_shifted(shift_s: float) 
     for x, y in zip(a, b, strict=True):
         assert x.id == y.id and abs(y.t - shift_s - x.t) < 1e-5
         assert np.linalg.norm(np.subtract(x.xyz, y.xyz)) < tol_m
+
+
+def test_interpolated_ranges_are_weighed_again_at_the_current_estimate(online_run) -> None:  # type: ignore[no-untyped-def]
+    _, tracker, _ = online_run
+    counts = tracker.frontend.counts
+    assert counts["re-weighed: interpolated range"] > 0
+    # only a minority moves by more than a factor of two: the rest keep their factor
+    ranges = counts["used: range"] + counts["deferred: range (waits for the next keyframe)"]
+    assert counts["re-weighed: interpolated range"] < 0.2 * ranges  # measured 2.8 %

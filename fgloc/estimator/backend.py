@@ -60,8 +60,9 @@ def _recovered(
     `factors_before` counts the non-empty factors before the update: iSAM2 reuses freed
     slots, so the graph's size alone does not tell whether the new factors were stored."""
     factors = gtsam.NonlinearFactorGraph()
+    replaced = set(delta.removals)  # a re-weighed factor's old version stays out
     for i in range(stored.size()):
-        if stored.exists(i):
+        if stored.exists(i) and i not in replaced:
             factors.add(stored.at(i))
     if stored.nrFactors() == factors_before:
         factors.push_back(delta.factors)
@@ -115,10 +116,25 @@ class FixedLagBackend:
             self.origin_s = min(delta.stamps.values())
         stamps: Stamps = {k: self._grid_floor(v) for k, v in delta.stamps.items()}
         before = self.smoother.getFactors().nrFactors()
+        graph = self.smoother.getFactors()
+        removals = [i for i in delta.removals if i >= 0 and graph.exists(i)]
         try:
-            self.smoother.update(delta.factors, delta.values, stamps)
+            self.smoother.update(delta.factors, delta.values, stamps, removals)
         except RuntimeError:
             self._rebuild(delta, stamps, before)
+            return
+        indices = list(self.smoother.getISAM2Result().getNewFactorsIndices())
+        for item in delta.reweighable:
+            item.index = int(indices[item.slot]) if item.slot < len(indices) else -1
+
+    def estimate(self) -> gtsam.Values:
+        """The current estimate of every state in the window."""
+        return self.smoother.calculateEstimate()
+
+    def holds(self, index: int) -> bool:
+        """The solver's graph still has the factor at `index` (not marginalised out)."""
+        graph = self.smoother.getFactors()
+        return 0 <= index < graph.size() and graph.exists(index)
 
     def _rebuild(self, delta: GraphDelta, stamps: Stamps, factors_before: int) -> None:
         """A new smoother over the window (the failed update may have stored its factors

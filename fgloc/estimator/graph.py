@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import bisect
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 
 import gtsam
@@ -132,6 +132,24 @@ class AddedRange:
 
 
 @dataclass
+class Reweighable:
+    """An interpolated range, whose factor cannot carry a robust kernel: its weight is kept
+    here and re-decided at the current estimate (`build(weight)` makes its factor anew).
+    `slot` is its place in the delta's factors; the solver fills in `index`, its place in the
+    solver's graph."""
+
+    t: float
+    range_m: float
+    sigma_m: float
+    weight: float
+    end_a: RangeEnd
+    end_b: RangeEnd
+    build: Callable[[float], gtsam.NonlinearFactor]
+    slot: int
+    index: int = -1
+
+
+@dataclass
 class BiasChain:
     """The wandering error of one node's fixes: one state per step, as a random walk."""
 
@@ -148,6 +166,8 @@ class GraphDelta:
     stamps: dict[int, float] = field(default_factory=dict)
     ranges: list[AddedRange] = field(default_factory=list)
     new_keyframes: dict[str, list[Keyframe]] = field(default_factory=dict)
+    reweighable: list[Reweighable] = field(default_factory=list)
+    removals: list[int] = field(default_factory=list)  # solver indices of replaced factors
 
 
 @dataclass
@@ -173,6 +193,9 @@ class GraphBuilder:
         self._by_key: dict[int, Keyframe] = {}
         self.delta = GraphDelta()
         self._interp_counter = 0
+        self._compose_last: Callable[
+            [Callable[[list[int], bool], gtsam.NonlinearFactor]], gtsam.NonlinearFactor
+        ] = lambda make: make([], False)
         # keyframes older than this are being marginalised by a windowed solver: nothing new
         # attaches to them (each chain's newest keyframe still links to the next one)
         self.window_start_t = -np.inf
@@ -239,28 +262,53 @@ class GraphBuilder:
         self, t: float, a: str, b: str, range_m: float, sigma_m: float, weight: float = 1.0
     ) -> AddResult:
         """Add one range between two known nodes. `weight` (0..1] is the robust weight the
-        caller gave it from its innovation, used where the factor cannot carry a kernel."""
+        caller gave it from its innovation, used where the factor cannot carry a kernel;
+        such a factor is listed in the delta's `reweighable`, to be weighed again later."""
         end_a, end_b = self._locate(a, t), self._locate(b, t)
         cfg = self.config.range
 
-        def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
-            noise: gtsam.noiseModel.Base
-            if interpolated:  # GTSAM 4.3 interpolation factors take no robust kernel
-                noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m / np.sqrt(weight))
-            else:
-                noise = robust_noise(sigma_m, cfg.kernel, cfg.kernel_k)
-            return cv_range_factor(RangeEnd(keys[0]), RangeEnd(keys[1]), range_m, noise)
+        def inner_weighted(w: float) -> Callable[[list[int], bool], gtsam.NonlinearFactor]:
+            def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
+                noise: gtsam.noiseModel.Base
+                if interpolated:  # GTSAM 4.3 interpolation factors take no robust kernel
+                    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m / np.sqrt(w))
+                else:
+                    noise = robust_noise(sigma_m, cfg.kernel, cfg.kernel_k)
+                return cv_range_factor(RangeEnd(keys[0]), RangeEnd(keys[1]), range_m, noise)
 
-        result = self._attach((a, b), (end_a, end_b), inner, t)
+            return inner
+
+        result = self._attach((a, b), (end_a, end_b), inner_weighted(weight), t)
         if result == AddResult.DEFERRED:
             self.deferred.append(
                 Deferred(t, (a, b), lambda t_: self.add_range(t_, a, b, range_m, sigma_m, weight))
             )
         elif result == AddResult.ADDED:
-            self.delta.ranges.append(
-                AddedRange(t, a, b, range_m, sigma_m, _range_end(end_a), _range_end(end_b))
-            )
+            ra, rb = _range_end(end_a), _range_end(end_b)
+            self.delta.ranges.append(AddedRange(t, a, b, range_m, sigma_m, ra, rb))
+            if Where.BETWEEN in (end_a.where, end_b.where):
+                compose = self._compose_last
+                self.delta.reweighable.append(
+                    Reweighable(
+                        t,
+                        range_m,
+                        sigma_m,
+                        weight,
+                        ra,
+                        rb,
+                        lambda w: compose(inner_weighted(w)),
+                        self.delta.factors.size() - 1,
+                    )
+                )
         return result
+
+    def reweigh(self, item: Reweighable, weight: float) -> None:
+        """Replace an interpolated range's factor by one with a new robust weight."""
+        self.delta.removals.append(item.index)
+        self.delta.factors.add(item.build(weight))
+        self.delta.reweighable.append(
+            replace(item, weight=weight, slot=self.delta.factors.size() - 1, index=-1)
+        )
 
     def add_fix(self, t: float, node_id: str, world_z: np.ndarray, sigma: np.ndarray) -> AddResult:
         """An absolute fix: through the node's bias state when modelled (the fix then carries
@@ -405,10 +453,17 @@ class GraphBuilder:
                 key_i, key_j = self._interp_keys()
                 keys.append(key_i)
                 wraps.append((end, key_i, key_j))
-        factor = inner(keys, bool(wraps))
-        for end, key_i, key_j in wraps:
-            factor = _interpolated(factor, end, key_i, key_j)
-        self.delta.factors.add(factor)
+
+        def compose(
+            make: Callable[[list[int], bool], gtsam.NonlinearFactor],
+        ) -> gtsam.NonlinearFactor:
+            factor = make(keys, bool(wraps))
+            for end, key_i, key_j in wraps:
+                factor = _interpolated(factor, end, key_i, key_j)
+            return factor
+
+        self.delta.factors.add(compose(inner))
+        self._compose_last = compose  # the same attachment, for a factor made anew
         return AddResult.ADDED
 
     def _attach_or_defer(

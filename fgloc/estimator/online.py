@@ -12,11 +12,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from factors import RangeEnd
 from factors.motion_prior import motion_prior_covariance
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import AddedRange, GraphBuilder, Keyframe
+from fgloc.estimator.graph import AddedRange, GraphBuilder, GraphDelta, Keyframe, Reweighable
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
 from fgloc.results import NodeStatus, RangeResidual, RoundResult
 from fgloc.timebase import elapsed_exceeds
@@ -31,6 +32,7 @@ class OnlineTracker:
         self.frontend = Frontend(config, self.builder, self._sigma_of)
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
+        self._weighted: list[Reweighable] = []  # interpolated ranges in the window
         cfg = config.online
         self.backend = FixedLagBackend(
             cfg.lag_s, cfg.marginalize_every_s, cfg.relinearize_threshold, cfg.relinearize_skip
@@ -56,12 +58,56 @@ class OnlineTracker:
         self.builder.flush_deferred(self.now)
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
-            self.backend.update(delta)
+            self._update(delta)
         estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
         self.builder.prune(self.backend.cutoff(self.now))
+        self._reweigh()
         return RoundResult(
             self.now, estimates, residuals, time.perf_counter() - start, entered, lost
         )
+
+    def _update(self, delta: GraphDelta) -> None:
+        recoveries = self.backend.recoveries
+        self.backend.update(delta)
+        if self.backend.recoveries != recoveries:  # a rebuilt window: every index is new
+            self._weighted = []
+        self._weighted += [r for r in delta.reweighable if r.index >= 0]
+
+    def _reweigh(self) -> None:
+        """Iteratively reweighted least squares over the window, for the interpolated ranges
+        (their factors cannot carry a kernel): each one's Huber weight is taken again from its
+        residual at the current estimate, and its factor replaced when the weight has moved
+        by more than a factor of two (a weight frozen on arrival would keep an outlier that
+        came before the node was well known, or shun a good range that came during a turn)."""
+        # a factor on keyframes about to be marginalised goes with them, and iSAM2 reuses its
+        # slot: only those clear of the window's edge are weighed again
+        edge = self.backend.cutoff(self.now) + self.config.online.marginalize_every_s
+        live = [
+            r
+            for r in self._weighted
+            if min(r.t - r.end_a.dt_s, r.t - r.end_b.dt_s) >= edge and self.backend.holds(r.index)
+        ]
+        self._weighted = live
+        if not live:
+            return
+        estimate = self.backend.estimate()
+        values = {
+            k: estimate.atPoint3(k)
+            for k in {k for r in live for e in (r.end_a, r.end_b) for k in e.keys}
+            if estimate.exists(k)
+        }
+        kept = []
+        for item in live:
+            if any(k not in values for e in (item.end_a, item.end_b) for k in e.keys):
+                continue
+            residual = item.range_m - _distance_at(item.end_a, item.end_b, values)
+            weight = _huber_weight_of(residual, item.sigma_m, self.config.range.kernel_k)
+            if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
+                self.builder.reweigh(item, weight)
+                self.frontend.counts["re-weighed: interpolated range"] += 1
+            else:
+                kept.append(item)
+        self._weighted = kept
 
     def _sigma_of(self, node_id: str) -> float:
         """The horizontal position sigma of a node at its last estimate (m)."""
@@ -150,3 +196,24 @@ def _untimed_first(record: Record) -> float:
     """Sort key of a round's records: untimed ones (anchors) first, then by time."""
     t = record_time(record)
     return -np.inf if t is None else t
+
+
+REWEIGH_RATIO = 2.0  # a weight this many times off its factor's is worth a new factor
+
+
+def _distance_at(end_a: RangeEnd, end_b: RangeEnd, values: dict[int, np.ndarray]) -> float:
+    return float(np.linalg.norm(_end_position(end_a, values) - _end_position(end_b, values)))
+
+
+def _end_position(end: RangeEnd, values: dict[int, np.ndarray]) -> np.ndarray:
+    """An end at its own time: its keyframe's position moved on by its velocity."""
+    if end.world_p_known is not None:
+        return np.asarray(end.world_p_known, float)
+    assert end.key_p is not None
+    p = values[end.key_p]
+    return p + end.dt_s * values[end.key_v] if end.key_v is not None else p
+
+
+def _huber_weight_of(residual_m: float, sigma_m: float, k: float) -> float:
+    bound = k * sigma_m
+    return 1.0 if abs(residual_m) <= bound else bound / abs(residual_m)
