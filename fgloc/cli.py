@@ -74,7 +74,7 @@ def _report_run(summary, out: Path) -> None:  # type: ignore[no-untyped-def]
     import numpy as np
 
     typer.echo(summary.report.summary())
-    lat = np.asarray(summary.latencies_s) * 1e3
+    lat = np.asarray(summary.latencies_s.values) * 1e3
     if len(lat):
         typer.echo(
             f"{summary.rounds} rounds in {summary.wall_s:.1f} s; update p50 "

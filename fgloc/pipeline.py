@@ -26,6 +26,7 @@ from fgloc.io.sources import open_source
 from fgloc.io.writers import status_document
 from fgloc.logformat import ReadReport, iter_records
 from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth, vec3
+from fgloc.memory import Reservoir, release_free_heap
 from fgloc.results import NodeStatus, RoundResult
 from fgloc.viz.base import NullVisualiser, Visualiser
 
@@ -42,7 +43,7 @@ class RunSummary:
     status: list[NodeStatus] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
-    latencies_s: list[float] = field(default_factory=list)
+    latencies_s: Reservoir = field(default_factory=Reservoir)  # a bounded sample
     wall_s: float = 0.0
     rounds: int = 0
     state: str = "running"
@@ -134,13 +135,14 @@ def run_online(
             if summary.rounds == 0:
                 viz.setup(_anchors(tracker), truth)
             summary.rounds += 1
-            summary.latencies_s.append(result.latency_s)
+            summary.latencies_s.add(result.latency_s)
             summary.add(result.estimates, keep_estimates)
             if outputs is not None:
                 outputs.write(result.estimates)
                 if outputs.due():
                     _snapshot(summary, tracker, start)
                     outputs.checkpoint(summary.document())
+                    release_free_heap()
             viz.update(result)
     except BaseException as err:
         error = err

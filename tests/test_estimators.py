@@ -125,7 +125,8 @@ def test_a_log_without_anchors_is_a_clear_error() -> None:
 
 
 def test_a_solver_failure_rebuilds_the_window_and_tracking_goes_on() -> None:
-    """GTSAM raising (an indeterminate system) costs one rebuild with QR, not the run."""
+    """GTSAM raising (an indeterminate system) costs one rebuild with QR, not the run; two
+    lags later the window is back on Cholesky (QR is slower and its heap churn stays)."""
     sim = simulated_testbed(seed=3, duration_s=DURATION_S)
     tracker = OnlineTracker(load_config())
     rounds = list(iter_rounds(sim.records, 1 / 6))
@@ -149,6 +150,7 @@ def test_a_solver_failure_rebuilds_the_window_and_tracking_goes_on() -> None:
     tracker.backend.smoother = FailsOnce(tracker.backend.smoother)  # type: ignore[assignment]
     estimates = [e for rnd in rounds[60:] for e in tracker.update(rnd).estimates]
     assert tracker.backend.recoveries == 1
+    assert tracker.backend.factorization == "CHOLESKY" and tracker.backend.rebuilds == 2
     res = evaluate(estimates, sim.truth, (10.0, DURATION_S)).by_group()
     assert res["uav"].h_median < 0.6 and res["hop1-static"].h_median < 1.5
 

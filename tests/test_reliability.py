@@ -330,3 +330,14 @@ def test_rerun_serve_uses_the_installed_rerun_a_free_port_and_stops_with_close()
     viz.close()
     assert server.poll() is not None
     viz.close()  # idempotent
+
+
+def test_a_reservoir_keeps_a_bounded_uniform_sample() -> None:
+    from fgloc.memory import Reservoir
+
+    sample = Reservoir(size=1000, seed=3)
+    for i in range(100_000):
+        sample.add(float(i))
+    assert len(sample) == 1000 and sample.count == 100_000
+    # uniform over the stream: the median of the sample near the stream's (within 5 %)
+    assert abs(float(np.median(list(sample))) - 50_000) < 5_000

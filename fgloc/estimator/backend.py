@@ -48,6 +48,10 @@ def _isam_params(
     return params
 
 
+def _newest(stamps: Stamps) -> float:
+    return max((float(v) for v in stamps.values()), default=-np.inf)
+
+
 def _recovered(
     stored: gtsam.NonlinearFactorGraph,
     factors_before: int,
@@ -96,6 +100,9 @@ class FixedLagBackend:
         self.smoother = self._new_smoother("CHOLESKY")
         self.recoveries = 0
         self.origin_s: float | None = None  # the first stamp: the rounding grid's zero
+        self._qr_until: float | None = None  # on QR after a failure, until this stamp
+        self.factorization = "CHOLESKY"
+        self.rebuilds = 0  # new smoothers for any reason (factor indices start afresh)
 
     def _grid_floor(self, t: float) -> float:
         """`t` rounded down to the marginalisation grid."""
@@ -111,7 +118,9 @@ class FixedLagBackend:
     def update(self, delta: GraphDelta) -> None:
         """Add one round. Cholesky is fast; when it meets a numerically indeterminate system
         (a barely observed node beside stiff motion priors) the window is rebuilt once with
-        QR, which works on the square-root information, and QR is kept from then on."""
+        QR, which works on the square-root information. Once the window that failed has
+        left (two lags later) the window is rebuilt with Cholesky again: QR is slower, and
+        glibc keeps the heap its updates churn (a 2 h run grew 1.5x on QR)."""
         if self.origin_s is None and delta.stamps:
             self.origin_s = min(delta.stamps.values())
         stamps: Stamps = {k: self._grid_floor(v) for k, v in delta.stamps.items()}
@@ -122,10 +131,33 @@ class FixedLagBackend:
             self.smoother.update(delta.factors, delta.values, stamps, removals)
         except RuntimeError:
             self._rebuild(delta, stamps, before)
+            self._qr_until = _newest(stamps) + 2.0 * self.lag_s
             return
         indices = list(self.smoother.getISAM2Result().getNewFactorsIndices())
         for item in delta.reweighable:
             item.index = int(indices[item.slot]) if item.slot < len(indices) else -1
+        if self._qr_until is not None and _newest(stamps) >= self._qr_until:
+            self._back_to_cholesky()
+
+    def _back_to_cholesky(self) -> None:
+        """The window rebuilt with Cholesky; if that fails too, QR stays for two more lags."""
+        old = self.smoother
+        factors = gtsam.NonlinearFactorGraph()
+        stored = old.getFactors()
+        for i in range(stored.size()):
+            if stored.exists(i):
+                factors.add(stored.at(i))
+        stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
+        fresh = self._new_smoother("CHOLESKY")
+        try:
+            fresh.update(factors, old.calculateEstimate(), stamps)
+        except RuntimeError:
+            self._qr_until = _newest(stamps) + 2.0 * self.lag_s
+            return
+        self.smoother = fresh
+        self.factorization = "CHOLESKY"
+        self._qr_until = None
+        self.rebuilds += 1  # every factor index is new
 
     def estimate(self) -> gtsam.Values:
         """The current estimate of every state in the window."""
@@ -146,8 +178,10 @@ class FixedLagBackend:
         all_stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         all_stamps.update(stamps)
         self.smoother = self._new_smoother("QR")
+        self.factorization = "QR"
         self.smoother.update(factors, theta, all_stamps)
         self.recoveries += 1
+        self.rebuilds += 1
 
     def cutoff(self, now: float) -> float:
         """Keyframes older than this may have been marginalised: the smoother drops keys whose

@@ -67,9 +67,9 @@ class OnlineTracker:
         )
 
     def _update(self, delta: GraphDelta) -> None:
-        recoveries = self.backend.recoveries
+        rebuilds = self.backend.rebuilds
         self.backend.update(delta)
-        if self.backend.recoveries != recoveries:  # a rebuilt window: every index is new
+        if self.backend.rebuilds != rebuilds:  # a rebuilt window: every index is new
             self._weighted = []
         self._weighted += [r for r in delta.reweighable if r.index >= 0]
 
