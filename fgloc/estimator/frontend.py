@@ -210,7 +210,10 @@ class Frontend:
             if node_id in self.builder.chains:
                 self._maneuver(node_id, rec.t, turn_evidence)
         weight = _huber_weight(innovation, sigma_innovation, self.config)
-        self._count(self.builder.add_range(rec.t, rec.a, rec.b, rec.range, sigma, weight), "range")
+        added = self.builder.add_range(
+            rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma_innovation
+        )
+        self._count(added, "range")
         for node_id in (rec.a, rec.b):
             self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
 

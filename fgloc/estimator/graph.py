@@ -140,7 +140,7 @@ class Reweighable:
 
     t: float
     range_m: float
-    sigma_m: float
+    kernel_sigma_m: float  # the width the Huber kernel is taken at (the innovation's sigma)
     weight: float
     end_a: RangeEnd
     end_b: RangeEnd
@@ -259,7 +259,14 @@ class GraphBuilder:
     # -- measurements ------------------------------------------------------------------------
 
     def add_range(
-        self, t: float, a: str, b: str, range_m: float, sigma_m: float, weight: float = 1.0
+        self,
+        t: float,
+        a: str,
+        b: str,
+        range_m: float,
+        sigma_m: float,
+        weight: float = 1.0,
+        kernel_sigma_m: float | None = None,
     ) -> AddResult:
         """Add one range between two known nodes. `weight` (0..1] is the robust weight the
         caller gave it from its innovation, used where the factor cannot carry a kernel;
@@ -281,7 +288,11 @@ class GraphBuilder:
         result = self._attach((a, b), (end_a, end_b), inner_weighted(weight), t)
         if result == AddResult.DEFERRED:
             self.deferred.append(
-                Deferred(t, (a, b), lambda t_: self.add_range(t_, a, b, range_m, sigma_m, weight))
+                Deferred(
+                    t,
+                    (a, b),
+                    lambda t_: self.add_range(t_, a, b, range_m, sigma_m, weight, kernel_sigma_m),
+                )
             )
         elif result == AddResult.ADDED:
             ra, rb = _range_end(end_a), _range_end(end_b)
@@ -292,7 +303,7 @@ class GraphBuilder:
                     Reweighable(
                         t,
                         range_m,
-                        sigma_m,
+                        kernel_sigma_m if kernel_sigma_m is not None else sigma_m,
                         weight,
                         ra,
                         rb,

@@ -76,7 +76,9 @@ class OnlineTracker:
     def _reweigh(self) -> None:
         """Iteratively reweighted least squares over the window, for the interpolated ranges
         (their factors cannot carry a kernel): each one's Huber weight is taken again from its
-        residual at the current estimate, and its factor replaced when the weight has moved
+        residual at the current estimate, on the kernel width it arrived with (the sigma of
+        its innovation: a width on the bare range sigma shunned good ranges and cost 20 %
+        of accuracy on a seed), and its factor replaced when the weight has moved
         by more than a factor of two (a weight frozen on arrival would keep an outlier that
         came before the node was well known, or shun a good range that came during a turn)."""
         # a factor on keyframes about to be marginalised goes with them, and iSAM2 reuses its
@@ -101,7 +103,7 @@ class OnlineTracker:
             if any(k not in values for e in (item.end_a, item.end_b) for k in e.keys):
                 continue
             residual = item.range_m - _distance_at(item.end_a, item.end_b, values)
-            weight = _huber_weight_of(residual, item.sigma_m, self.config.range.kernel_k)
+            weight = _huber_weight_of(residual, item.kernel_sigma_m, self.config.range.kernel_k)
             if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
                 self.builder.reweigh(item, weight)
                 self.frontend.counts["re-weighed: interpolated range"] += 1
