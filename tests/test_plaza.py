@@ -166,3 +166,63 @@ def test_committed_log_agrees_with_its_truth(name: str) -> None:
             travelled, end = travelled + math.hypot(*r.delta), r.t
     truth_end = [np.interp(end, T[:, 0], T[:, k]) for k in (1, 2)]
     assert math.hypot(x - truth_end[0], y - truth_end[1]) < 12.0
+
+
+# --- smoothing the real data: odometry as a pose graph, range scale and bias estimated -------
+
+
+def test_plaza2_smooths_to_its_truth_with_the_range_scale_estimated() -> None:
+    from fgloc.config import load_config
+    from fgloc.estimator.batch import BatchSmoother
+    from fgloc.eval import evaluate
+
+    log, _ = read_log(DATASETS / "plaza2" / "log.jsonl.gz", strict=True)
+    truth, _ = read_log(DATASETS / "plaza2" / "truth.jsonl.gz", strict=True)
+    smoother = BatchSmoother(load_config())
+    result = smoother.smooth(log)
+    stats = evaluate(result.estimates, truth, None).by_group()["vehicle"]  # type: ignore[arg-type]
+    # measured 0.24 m RMSE at full coverage (plain LM with odometry, scale not estimated: 3.0)
+    assert stats.h_rmse < 0.36
+    assert stats.coverage > 0.99
+    assert result.counts["range calibration refits"] >= 1
+    assert {s.node_id: s.state for s in result.status}["vehicle"] == "tracking"
+
+
+def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
+    """A vehicle driving a loop among four beacons, its ranges 5 % long plus 0.3 m."""
+    from fgloc.config import load_config
+    from fgloc.estimator.posegraph import smooth_odometry_node
+
+    rng = np.random.default_rng(11)
+    beacons = {
+        f"b{i}": np.array(p, float)
+        for i, p in enumerate([(0, 0, 0), (40, 0, 0), (40, 30, 0), (0, 30, 0)])
+    }
+    dt, speed, n = 0.2, 2.0, 900  # 3 minutes: a 60 m circle, driven about twice
+    yaw_rate = speed / 10.0
+    poses = [(20.0, 5.0, 0.0)]
+    odometry: list[Odometry] = []
+    for k in range(n):
+        x, y, th = poses[-1]
+        poses.append(
+            (x + speed * dt * math.cos(th), y + speed * dt * math.sin(th), th + yaw_rate * dt)
+        )
+        odometry.append(
+            Odometry(
+                k * dt, (k + 1) * dt, "car", (speed * dt, 0.0, 0.0), yaw_rate * dt, 0.01, 0.002
+            )
+        )
+    ranges: list[Range] = []
+    for k in range(0, n + 1, 5):
+        name = f"b{(k // 5) % 4}"
+        d = float(np.hypot(poses[k][0] - beacons[name][0], poses[k][1] - beacons[name][1]))
+        ranges.append(Range(k * dt, "car", name, 1.05 * d + 0.3 + rng.normal(0.0, 0.1)))
+    result = smooth_odometry_node("car", odometry, ranges, beacons, load_config())
+    cal = result.calibration["b0"]
+    assert cal.applied and cal.scale_sigma < 0.01
+    assert abs(cal.scale - 1.05) < 3 * cal.scale_sigma + 1e-3
+    errors = [
+        np.hypot(e.xyz[0] - p[0], e.xyz[1] - p[1])
+        for e, p in zip(result.estimates, poses, strict=True)
+    ]
+    assert float(np.median(errors)) < 0.3

@@ -8,6 +8,7 @@ solver (no marginalisation, settled at the end) and that nothing is reported unt
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -17,8 +18,9 @@ from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import Chain, GraphBuilder
+from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
+from fgloc.measurements import Anchor, Estimate, Odometry, Range, Record, mat3, record_time, vec3
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_reaches
 
@@ -48,10 +50,15 @@ class BatchSmoother:
         self._sigma_at: dict[str, tuple[float, float]] = {}  # node -> (log time, sigma)
         self._now = -np.inf
         self._solved: dict[str, int] = {}
+        self._posed: dict[str, NodeStatus] = {}  # nodes smoothed as pose graphs
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
-        """All records, in any order: sorted by time, added round by round, then solved."""
+        """All records, in any order: nodes that log odometry are smoothed as pose graphs
+        (`posegraph.py`); the rest sorted by time, added round by round, then solved."""
         start = time.perf_counter()
+        records, posed = self._pose_graphs(records)
+        if progress is not None:
+            progress(sum(r.status.measurements for r in posed))
         ordered = sorted(records, key=lambda r: (record_time(r) is not None, record_time(r) or 0))
         period = self.config.online.round_period_s
         now, last_solve = -np.inf, -np.inf
@@ -73,17 +80,39 @@ class BatchSmoother:
         self.builder.flush_deferred(now, force_all=True)
         self._solve(now)
         self.backend.settle(self.config.batch.final_iterations)
-        estimates = self._estimates()
+        estimates = self._estimates() + [e for r in posed for e in r.estimates]
+        estimates.sort(key=lambda e: (e.t, e.id))
+        counts = Counter(self.frontend.counts)
+        for r in posed:
+            counts.update(r.counts)
         return BatchResult(
             estimates,
-            self.frontend.report(),
-            dict(self.frontend.counts),
+            self.status(),
+            dict(counts),
             solve_s=time.perf_counter() - start,
             rounds=n_rounds,
         )
 
+    def _pose_graphs(self, records: Sequence[Record]) -> tuple[list[Record], list[PoseGraphResult]]:
+        """Smooth every node with odometry against the anchors; the other records remain."""
+        odometry_nodes = {r.id for r in records if isinstance(r, Odometry)}
+        if not odometry_nodes:
+            return list(records), []
+        anchors: dict[str, np.ndarray] = {}
+        for r in records:
+            if isinstance(r, Anchor):
+                anchors.setdefault(r.id, np.asarray(r.xyz, float))
+        results = []
+        for node_id in sorted(odometry_nodes - set(anchors)):
+            odometry = [r for r in records if isinstance(r, Odometry) and r.id == node_id]
+            ranges = [r for r in records if isinstance(r, Range) and node_id in (r.a, r.b)]
+            results.append(smooth_odometry_node(node_id, odometry, ranges, anchors, self.config))
+        self._posed = {r.status.node_id: r.status for r in results}
+        rest = [r for r in records if not _involves(r, odometry_nodes)]
+        return rest, results
+
     def status(self) -> list[NodeStatus]:
-        return self.frontend.report()
+        return self.frontend.report() + list(self._posed.values())
 
     def warnings(self) -> list[str]:
         return self.frontend.warnings()
@@ -159,3 +188,11 @@ class BatchSmoother:
             np.abs(times[left] - kf_times) <= np.abs(times[right] - kf_times), left, right
         )
         return [picked[j][1] for j in nearest]
+
+
+def _involves(record: Record, nodes: set[str]) -> bool:
+    """The record is a measurement of (or to) one of `nodes`."""
+    if isinstance(record, Range):
+        return record.a in nodes or record.b in nodes
+    node_id = getattr(record, "id", None)
+    return node_id in nodes and not isinstance(record, Anchor)

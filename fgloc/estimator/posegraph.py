@@ -1,0 +1,354 @@
+"""The offline smoother of a node that logs odometry: a planar pose graph solved whole.
+
+A node with `odometry` records carries a heading, which the constant-velocity point chain
+cannot: here it is a chain of GTSAM `Pose2` states, one per odometry step, joined by native
+`BetweenFactorPose2` factors (the records' own sigmas), with its ranges to anchors as native
+`RangeFactor2D` factors (Huber kernel) on the pose nearest each range in time.
+
+1. Dead reckoning gives the path up to one unknown rigid motion (x, y, heading); a search
+   over headings, each with a least-squares fit of x, y to the first ranges, places it.
+2. Levenberg-Marquardt solves the whole graph.
+3. The ranges' scale and bias (the tag's clock rate and antenna delay: Plaza's ranges run
+   about 7 % long) are fitted to the solved distances by robust least squares, where the
+   data determine them (odometry fixes the metric scale; the fit's own sigma says whether
+   it is determined), the ranges corrected, and the graph solved again, until the scale
+   settles: block-coordinate descent on the joint problem, native factors throughout.
+4. Marginals from the final solution, every `covariance_every_s`, the nearest for the rest,
+   scaled by the solution's variance factor (its cost per degree of freedom, when above 1:
+   a log's odometry sigmas of 1 mm per step are the encoder's, not the wheels' slip).
+
+Planar: heights are the anchors' mean height and are not estimated (their variance in the
+reported covariance is `UNKNOWN_VAR_M2`). Ranges from the node to nodes that are not anchors
+are counted and not used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from scipy.optimize import least_squares
+
+from fgloc.config import EstimatorConfig
+from fgloc.measurements import Estimate, Odometry, Range, mat3, vec3
+from fgloc.results import NodeStatus
+
+UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
+ALIGN_RANGES = 300  # ranges of the start of the log that place the dead-reckoned path
+HEADING_STEPS = 72  # 5 degrees apart
+SCALE_ROUNDS = 6  # range scale and bias re-fitted at most this often
+SCALE_SETTLED = 1e-4  # a change of scale below this ends the refits
+MIN_SCALE_RANGES = 20  # fewer ranges keep scale 1 and bias 0
+MAX_SCALE_SIGMA = 0.01  # a scale this uncertain is not determined: not applied
+GAP_SIGMA_MPS = 1.0  # odometry missing between two records: so much motion per second
+
+
+@dataclass
+class RangeCalibration:
+    """Measured range = scale * true distance + bias (m), per anchor, with sigmas."""
+
+    scale: float = 1.0
+    bias_m: float = 0.0
+    scale_sigma: float = math.inf
+    bias_sigma_m: float = math.inf
+    applied: bool = False
+
+
+@dataclass
+class PoseGraphResult:
+    estimates: list[Estimate]
+    status: NodeStatus
+    counts: Counter[str] = field(default_factory=Counter)
+    calibration: dict[str, RangeCalibration] = field(default_factory=dict)
+
+
+@dataclass
+class _Chain:
+    times: np.ndarray  # pose times
+    steps: list[tuple[gtsam.Pose2, np.ndarray]]  # odometry between pose i and i + 1, sigmas
+    ranges: list[tuple[int, str, float, float]]  # (pose index, anchor, range, sigma)
+
+
+def smooth_odometry_node(
+    node_id: str,
+    odometry: Sequence[Odometry],
+    ranges: Sequence[Range],
+    world_anchors: dict[str, np.ndarray],
+    config: EstimatorConfig,
+) -> PoseGraphResult:
+    """The node's poses from its odometry and its ranges to anchors, solved whole."""
+    counts: Counter[str] = Counter()
+    chain = _build_chain(node_id, odometry, ranges, world_anchors, config, counts)
+    status = NodeStatus(node_id, "pending", first_t=float(chain.times[0]))
+    status.measurements = len(odometry) + len(chain.ranges)
+    if len(chain.ranges) < 3 or len({a for _, a, _, _ in chain.ranges}) < 2:
+        status.reason = "not localisable: fewer than 3 ranges to 2 anchors over the log"
+        return PoseGraphResult([], status, counts)
+    dead_reckoned = _dead_reckon(chain)
+    start = _align(dead_reckoned, chain, world_anchors)
+    poses = [start.compose(p) for p in dead_reckoned]
+    calibration = {a: RangeCalibration() for a in world_anchors}
+    graph, values = _graph(chain, world_anchors, poses, calibration, config)
+    values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
+    for _ in range(SCALE_ROUNDS):
+        moved = _refit_calibration(chain, world_anchors, values, calibration)
+        counts["range calibration refits"] += 1
+        graph, values = _graph(chain, world_anchors, _poses(values, chain), calibration, config)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
+        if moved < SCALE_SETTLED:
+            break
+    estimates = _estimates(node_id, chain, graph, values, world_anchors, config)
+    status.state, status.reason = "tracking", "smoothed as a pose graph (odometry and ranges)"
+    status.last_t = float(chain.times[-1])
+    return PoseGraphResult(estimates, status, counts, calibration)
+
+
+# -- building ---------------------------------------------------------------------------------
+
+
+def _build_chain(
+    node_id: str,
+    odometry: Sequence[Odometry],
+    ranges: Sequence[Range],
+    world_anchors: dict[str, np.ndarray],
+    config: EstimatorConfig,
+    counts: Counter[str],
+) -> _Chain:
+    odo = sorted(odometry, key=lambda o: o.t)
+    times = [odo[0].t0] + [o.t for o in odo]
+    steps = []
+    for prev_t, o in zip(times[:-1], odo, strict=True):
+        delta = gtsam.Pose2(o.delta[0], o.delta[1], o.dyaw or 0.0)
+        step_sigma = np.broadcast_to(np.asarray(o.sigma if o.sigma is not None else 0.05), (3,))
+        sigma_yaw = o.sigma_yaw if o.sigma_yaw is not None else 0.01
+        gap_s = max(o.t0 - prev_t, 0.0)  # records missing between the two
+        sigmas = np.array([step_sigma[0], step_sigma[1], sigma_yaw]) + GAP_SIGMA_MPS * gap_s
+        steps.append((delta, sigmas))
+    t_arr = np.asarray(times)
+    attached = []
+    for r in ranges:
+        other = r.b if r.a == node_id else r.a
+        if other not in world_anchors:
+            counts["unused: range from an odometry node to a node that is not an anchor"] += 1
+            continue
+        i = int(np.clip(np.searchsorted(t_arr, r.t), 1, len(t_arr) - 1))
+        i = i if abs(t_arr[i] - r.t) < abs(t_arr[i - 1] - r.t) else i - 1
+        sigma = float(
+            np.hypot(
+                max(r.sigma or config.range.sigma_m, config.range.sigma_floor_m),
+                config.range.extra_sigma_m,
+            )
+        )
+        attached.append((i, other, r.range, sigma))
+        counts["used: range (pose graph)"] += 1
+    counts["used: odometry (pose graph)"] += len(odo)
+    return _Chain(t_arr, steps, attached)
+
+
+def _dead_reckon(chain: _Chain) -> list[gtsam.Pose2]:
+    poses = [gtsam.Pose2()]
+    for delta, _ in chain.steps:
+        poses.append(poses[-1].compose(delta))
+    return poses
+
+
+def _align(
+    dead_reckoned: list[gtsam.Pose2], chain: _Chain, world_anchors: dict[str, np.ndarray]
+) -> gtsam.Pose2:
+    """The start pose that best fits the first ranges: a heading search, x and y by robust
+    least squares from the anchors' centroid for each heading."""
+    first = chain.ranges[:ALIGN_RANGES]
+    odom_xy = np.array([[dead_reckoned[i].x(), dead_reckoned[i].y()] for i, _, _, _ in first])
+    anchor_xy = np.array([world_anchors[a][:2] for _, a, _, _ in first])
+    measured = np.array([r for _, _, r, _ in first])
+    centroid = np.mean([p[:2] for p in world_anchors.values()], axis=0)
+    best: tuple[float, gtsam.Pose2] | None = None
+    for heading in np.linspace(0.0, 2 * np.pi, HEADING_STEPS, endpoint=False):
+        c, s = np.cos(heading), np.sin(heading)
+        rotated = odom_xy @ np.array([[c, s], [-s, c]])
+
+        def residual(xy: np.ndarray, rotated: np.ndarray = rotated) -> np.ndarray:
+            return np.linalg.norm(rotated + xy - anchor_xy, axis=1) - measured
+
+        fit = least_squares(residual, centroid, loss="soft_l1", f_scale=2.0)
+        if best is None or fit.cost < best[0]:
+            best = (float(fit.cost), gtsam.Pose2(fit.x[0], fit.x[1], heading))
+    assert best is not None
+    return best[1]
+
+
+def _graph(
+    chain: _Chain,
+    world_anchors: dict[str, np.ndarray],
+    poses: list[gtsam.Pose2],
+    calibration: dict[str, RangeCalibration],
+    config: EstimatorConfig,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    graph = gtsam.NonlinearFactorGraph()
+    values = gtsam.Values()
+    for i, pose in enumerate(poses):
+        values.insert(_pose_key(i), pose)
+    for i, (delta, sigmas) in enumerate(chain.steps):
+        odo_noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        graph.add(gtsam.BetweenFactorPose2(_pose_key(i), _pose_key(i + 1), delta, odo_noise))
+    anchor_keys = {a: gtsam.symbol("b", n) for n, a in enumerate(sorted(world_anchors))}
+    exact = gtsam.noiseModel.Isotropic.Sigma(2, config.anchor.exact_sigma_m)
+    for a, key in anchor_keys.items():
+        values.insert(key, np.asarray(world_anchors[a][:2], float))
+        graph.add(gtsam.PriorFactorPoint2(key, np.asarray(world_anchors[a][:2], float), exact))
+    k = config.range.kernel_k
+    for i, a, r, sigma in chain.ranges:
+        cal = calibration[a]
+        corrected = (r - cal.bias_m) / cal.scale if cal.applied else r
+        white: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(
+            1, sigma / (cal.scale if cal.applied else 1.0)
+        )
+        noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), white)
+        graph.add(gtsam.RangeFactor2D(_pose_key(i), anchor_keys[a], corrected, noise))
+    return graph, values
+
+
+def _pose_key(i: int) -> int:
+    return int(gtsam.symbol("x", i))
+
+
+def _poses(values: gtsam.Values, chain: _Chain) -> list[gtsam.Pose2]:
+    return [values.atPose2(_pose_key(i)) for i in range(len(chain.times))]
+
+
+def _lm_params() -> gtsam.LevenbergMarquardtParams:
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    params.setRelativeErrorTol(1e-6)
+    return params
+
+
+# -- range calibration ------------------------------------------------------------------------
+
+
+def _refit_calibration(
+    chain: _Chain,
+    world_anchors: dict[str, np.ndarray],
+    values: gtsam.Values,
+    calibration: dict[str, RangeCalibration],
+) -> float:
+    """One scale and bias for all anchors (the tag's clock rate and antenna delay), fitted
+    by Huber IRLS to the solved distances; returns the change of scale. Applied when its
+    sigma shows it determined. (Measured on Plaza1: one scale and bias per anchor, fitted
+    the same way, traded the biases against the path and ended at 1.42 m RMSE; the common
+    pair gives 0.36 m.)"""
+    rows = chain.ranges
+    xy = np.array(
+        [[values.atPose2(_pose_key(i)).x(), values.atPose2(_pose_key(i)).y()] for i, *_ in rows]
+    )
+    anchor_xy = np.array([world_anchors[a][:2] for _, a, _, _ in rows])
+    dist = np.linalg.norm(xy - anchor_xy, axis=1)
+    measured = np.array([r for _, _, r, _ in rows])
+    sigma = np.array([s for *_, s in rows])
+    scale, bias, cov = _robust_line(dist, measured, sigma)
+    scale_sigma, bias_sigma = float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))
+    if scale_sigma > MAX_SCALE_SIGMA or len(rows) < MIN_SCALE_RANGES:
+        return 0.0
+    moved = 0.0
+    for cal in calibration.values():
+        moved = max(moved, abs(scale - cal.scale))
+        cal.scale, cal.bias_m, cal.applied = scale, bias, True
+        cal.scale_sigma, cal.bias_sigma_m = scale_sigma, bias_sigma
+    return moved
+
+
+def _robust_line(
+    x: np.ndarray, y: np.ndarray, sigma: np.ndarray, k: float = 1.5, rounds: int = 10
+) -> tuple[float, float, np.ndarray]:
+    """y = a x + b by Huber IRLS; (a, b) and their covariance."""
+    design = np.column_stack([x, np.ones_like(x)])
+    w = 1.0 / sigma**2
+    coef = np.array([1.0, 0.0])
+    for _ in range(rounds):
+        wd = design * w[:, None]
+        coef = np.linalg.solve(design.T @ wd, wd.T @ y)
+        z = (y - design @ coef) / sigma
+        w = np.where(np.abs(z) <= k, 1.0, k / np.maximum(np.abs(z), 1e-12)) / sigma**2
+    z = (y - design @ coef) / sigma
+    dof = max(len(y) - 2, 1)
+    scale2 = max(float(np.sum(w * sigma**2 * z**2)) / dof, 1.0)  # the residuals' own spread
+    cov = scale2 * np.linalg.inv(design.T @ (design * w[:, None]))
+    return float(coef[0]), float(coef[1]), cov
+
+
+# -- results ----------------------------------------------------------------------------------
+
+
+def _estimates(
+    node_id: str,
+    chain: _Chain,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    world_anchors: dict[str, np.ndarray],
+    config: EstimatorConfig,
+) -> list[Estimate]:
+    z_m = float(np.mean([p[2] for p in world_anchors.values()]))
+    covs = _marginals(chain, graph, values, config)
+    out = []
+    for i, t in enumerate(chain.times):
+        pose = values.atPose2(_pose_key(i))
+        cov = np.full((3, 3), 0.0)
+        if covs is not None:
+            cov[:2, :2] = covs[i][:2, :2]
+        cov[2, 2] = UNKNOWN_VAR_M2
+        out.append(
+            Estimate(
+                t=float(t),
+                id=node_id,
+                xyz=vec3(np.array([pose.x(), pose.y(), z_m])),
+                cov=mat3(cov) if covs is not None else None,
+                yaw=float(pose.theta()),
+            )
+        )
+    return out
+
+
+def _marginals(
+    chain: _Chain,
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    config: EstimatorConfig,
+) -> list[np.ndarray] | None:
+    """Pose marginals (3x3, world x, y and heading) every `covariance_every_s`, the nearest
+    for every other pose; None when covariances are off or the system is singular."""
+    if not config.batch.covariance:
+        return None
+    try:
+        marginals = gtsam.Marginals(graph, values)
+    except RuntimeError:
+        return None
+    factor = _variance_factor(graph, values)
+    step = config.batch.covariance_every_s
+    picked_t: list[float] = []
+    picked: list[np.ndarray] = []
+    for i, t in enumerate(chain.times):
+        if not picked_t or t - picked_t[-1] >= step:
+            pose = values.atPose2(_pose_key(i))
+            local = np.asarray(marginals.marginalCovariance(_pose_key(i)))
+            rot = np.eye(3)
+            c, s = math.cos(pose.theta()), math.sin(pose.theta())
+            rot[:2, :2] = [[c, -s], [s, c]]  # Pose2 marginals are in the body frame
+            picked_t.append(float(t))
+            picked.append(factor * (rot @ local @ rot.T))
+    times = np.asarray(picked_t)
+    nearest = np.clip(np.searchsorted(times, chain.times), 0, len(times) - 1)
+    left = np.clip(nearest - 1, 0, len(times) - 1)
+    use_left = np.abs(times[left] - chain.times) <= np.abs(times[nearest] - chain.times)
+    return [picked[j] for j in np.where(use_left, left, nearest)]
+
+
+def _variance_factor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
+    """The a-posteriori variance factor: twice the cost per degree of freedom, at least 1."""
+    rows = sum(graph.at(i).dim() for i in range(graph.size()) if graph.exists(i))
+    unknowns = values.dim()
+    dof = max(rows - unknowns, 1)
+    return max(2.0 * graph.error(values) / dof, 1.0)
