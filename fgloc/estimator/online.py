@@ -16,6 +16,7 @@ from factors import RangeEnd
 from factors.motion_prior import motion_prior_covariance
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FixedLagBackend
+from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddedRange, GraphBuilder, GraphDelta, Keyframe, Reweighable
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
@@ -33,6 +34,7 @@ class OnlineTracker:
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
         self._weighted: list[Reweighable] = []  # interpolated ranges in the window
+        self.correlation = ResidualCorrelation(config.range.kernel_k)
         cfg = config.online
         self.backend = FixedLagBackend(
             cfg.lag_s, cfg.marginalize_every_s, cfg.relinearize_threshold, cfg.relinearize_skip
@@ -146,7 +148,10 @@ class OnlineTracker:
             self.config.online.covariances_per_round if self.config.online.covariance else 1,
         )
         estimates = [self._estimate(n, chains[n].newest, n not in new_keyframes) for n in reported]
-        return estimates, [self._residual(r, solved) for r in ranges]
+        residuals = [self._residual(r, solved) for r in ranges]
+        for res in residuals:
+            self.correlation.observe(res.a, res.b, res.residual_m, res.sigma_m)
+        return estimates, residuals
 
     def _refresh_covariances(self, nodes: list[str], budget: int) -> None:
         """Marginals of the `budget` stalest nodes' newest keyframes (bounded time per round)."""
@@ -163,7 +168,8 @@ class OnlineTracker:
         """The node's last marginal, grown by the motion noise up to `t` when it is older."""
         if node_id not in self._cov:
             return None
-        t_cov, cov = self._cov[node_id]
+        t_cov, graph_cov = self._cov[node_id]
+        cov = self.correlation.variance_factor(node_id) * graph_cov  # errors that persist
         if t <= t_cov:
             return cov
         q = self.builder.chains[node_id].motion.q(float(np.linalg.norm(kf.v[:2])), False)
