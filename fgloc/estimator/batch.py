@@ -12,12 +12,15 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import gtsam
 import numpy as np
 
+from factors import RangeEnd
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend
+from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import Chain, GraphBuilder
+from fgloc.estimator.graph import AddedRange, Chain, GraphBuilder
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.measurements import Anchor, Estimate, Odometry, Range, Record, mat3, record_time, vec3
@@ -51,6 +54,7 @@ class BatchSmoother:
         self._now = -np.inf
         self._solved: dict[str, int] = {}
         self._posed: dict[str, NodeStatus] = {}  # nodes smoothed as pose graphs
+        self._ranges: list[AddedRange] = []  # every range in the graph, for its residual
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
         """All records, in any order: nodes that log odometry are smoothed as pose graphs
@@ -124,6 +128,7 @@ class BatchSmoother:
 
     def _solve(self, now: float) -> None:
         delta = self.builder.take(now)
+        self._ranges += delta.ranges
         if delta.factors.size() or delta.values.size():
             self.backend.update(delta)
         keys = [k for c in self.builder.chains.values() for k in (c.newest.key_p, c.newest.key_v)]
@@ -150,6 +155,7 @@ class BatchSmoother:
     def _estimates(self, covariance: bool = True) -> list[Estimate]:
         values = self.backend.all_values()
         chains: list[Chain] = [*self.builder.retired, *self.builder.chains.values()]
+        correlation = self._residual_correlation(values) if covariance else None
         out = []
         for chain in chains:
             covs = self._chain_covariances(chain) if covariance else []
@@ -158,6 +164,8 @@ class BatchSmoother:
                     continue
                 p, v = values.atPoint3(kf.key_p), values.atPoint3(kf.key_v)
                 cov = covs[i] if covs else None
+                if cov is not None and correlation is not None:
+                    cov = correlation.variance_factor(chain.node_id) * cov
                 out.append(
                     Estimate(
                         t=float(kf.t),
@@ -169,6 +177,18 @@ class BatchSmoother:
                 )
         out.sort(key=lambda e: (e.t, e.id))
         return out
+
+    def _residual_correlation(self, values: gtsam.Values) -> ResidualCorrelation:
+        """Every range's residual at the final solution, in time order, per link: how long
+        its errors persist scales the nodes' covariances (see `correlation.py`)."""
+        correlation = ResidualCorrelation(self.config.range.kernel_k)
+        for r in sorted(self._ranges, key=lambda r: r.t):
+            ends = [_end_at(e, values) for e in (r.end_a, r.end_b)]
+            if ends[0] is None or ends[1] is None:
+                continue
+            residual = r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
+            correlation.observe(r.a, r.b, residual, r.sigma_m)
+        return correlation
 
     def _chain_covariances(self, chain: Chain) -> list[np.ndarray]:
         """Marginals at keyframes `covariance_every_s` apart; every keyframe takes the
@@ -196,3 +216,15 @@ def _involves(record: Record, nodes: set[str]) -> bool:
         return record.a in nodes or record.b in nodes
     node_id = getattr(record, "id", None)
     return node_id in nodes and not isinstance(record, Anchor)
+
+
+def _end_at(end: RangeEnd, values: gtsam.Values) -> np.ndarray | None:
+    """A range end's position at the range's time, or None if it is not in the solution."""
+    if end.world_p_known is not None:
+        return np.asarray(end.world_p_known, float)
+    if end.key_p is None or not values.exists(end.key_p):
+        return None
+    p = values.atPoint3(end.key_p)
+    if end.key_v is not None and end.dt_s and values.exists(end.key_v):
+        p = p + end.dt_s * values.atPoint3(end.key_v)
+    return np.asarray(p)
