@@ -15,7 +15,8 @@ cannot: here it is a chain of GTSAM `Pose2` states, one per odometry step, joine
    settles: block-coordinate descent on the joint problem, native factors throughout.
 4. Marginals from the final solution, every `covariance_every_s`, the nearest for the rest,
    scaled by the solution's variance factor (its cost per degree of freedom, when above 1:
-   a log's odometry sigmas of 1 mm per step are the encoder's, not the wheels' slip).
+   a log's odometry sigmas of 1 mm per step are the encoder's, not the wheels' slip) and
+   by the persistence of its range errors in time (`correlation.py`).
 
 Planar: heights are the anchors' mean height and are not estimated (their variance in the
 reported covariance is `UNKNOWN_VAR_M2`). Ranges from the node to nodes that are not anchors
@@ -34,6 +35,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from fgloc.config import EstimatorConfig
+from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.measurements import Estimate, Odometry, Range, mat3, vec3
 from fgloc.results import NodeStatus
 
@@ -101,7 +103,8 @@ def smooth_odometry_node(
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
         if moved < SCALE_SETTLED:
             break
-    estimates = _estimates(node_id, chain, graph, values, world_anchors, config)
+    persistence = _persistence(node_id, chain, values, world_anchors, calibration, config)
+    estimates = _estimates(node_id, chain, graph, values, world_anchors, config, persistence)
     status.state, status.reason = "tracking", "smoothed as a pose graph (odometry and ranges)"
     status.last_t = float(chain.times[-1])
     return PoseGraphResult(estimates, status, counts, calibration)
@@ -290,9 +293,12 @@ def _estimates(
     values: gtsam.Values,
     world_anchors: dict[str, np.ndarray],
     config: EstimatorConfig,
+    persistence: float = 1.0,
 ) -> list[Estimate]:
     z_m = float(np.mean([p[2] for p in world_anchors.values()]))
     covs = _marginals(chain, graph, values, config)
+    if covs is not None:
+        covs = [persistence * c for c in covs]
     out = []
     for i, t in enumerate(chain.times):
         pose = values.atPose2(_pose_key(i))
@@ -310,6 +316,26 @@ def _estimates(
             )
         )
     return out
+
+
+def _persistence(
+    node_id: str,
+    chain: _Chain,
+    values: gtsam.Values,
+    world_anchors: dict[str, np.ndarray],
+    calibration: dict[str, RangeCalibration],
+    config: EstimatorConfig,
+) -> float:
+    """How much the range errors' persistence in time inflates the node's covariance: the
+    AR(1) factor of its residuals at the final solution, per link (`correlation.py`)."""
+    correlation = ResidualCorrelation(config.range.kernel_k)
+    for i, a, r, sigma in sorted(chain.ranges, key=lambda row: chain.times[row[0]]):
+        cal = calibration[a]
+        corrected = (r - cal.bias_m) / cal.scale if cal.applied else r
+        pose = values.atPose2(_pose_key(i))
+        dist = float(np.hypot(pose.x() - world_anchors[a][0], pose.y() - world_anchors[a][1]))
+        correlation.observe(node_id, a, corrected - dist, sigma)
+    return correlation.variance_factor(node_id)
 
 
 def _marginals(
