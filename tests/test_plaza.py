@@ -188,17 +188,14 @@ def test_plaza2_smooths_to_its_truth_with_the_range_scale_estimated() -> None:
     assert {s.node_id: s.state for s in result.status}["vehicle"] == "tracking"
 
 
-def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
+def _drive(
+    n: int = 900, seed: int = 11
+) -> tuple[list[Odometry], list[Range], dict[str, np.ndarray], list[tuple[float, float, float]]]:
     """A vehicle driving a loop among four beacons, its ranges 5 % long plus 0.3 m."""
-    from fgloc.config import load_config
-    from fgloc.estimator.posegraph import smooth_odometry_node
-
-    rng = np.random.default_rng(11)
-    beacons = {
-        f"b{i}": np.array(p, float)
-        for i, p in enumerate([(0, 0, 0), (40, 0, 0), (40, 30, 0), (0, 30, 0)])
-    }
-    dt, speed, n = 0.2, 2.0, 900  # 3 minutes: a 60 m circle, driven about twice
+    rng = np.random.default_rng(seed)
+    corners = [(0, 0, 0), (40, 0, 0), (40, 30, 0), (0, 30, 0)]
+    beacons = {f"b{i}": np.array(p, float) for i, p in enumerate(corners)}
+    dt, speed = 0.2, 2.0  # 3 minutes: a 60 m circle, driven about twice
     yaw_rate = speed / 10.0
     poses = [(20.0, 5.0, 0.0)]
     odometry: list[Odometry] = []
@@ -207,16 +204,21 @@ def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
         poses.append(
             (x + speed * dt * math.cos(th), y + speed * dt * math.sin(th), th + yaw_rate * dt)
         )
-        odometry.append(
-            Odometry(
-                k * dt, (k + 1) * dt, "car", (speed * dt, 0.0, 0.0), yaw_rate * dt, 0.01, 0.002
-            )
-        )
+        step = (speed * dt, 0.0, 0.0)
+        odometry.append(Odometry(k * dt, (k + 1) * dt, "car", step, yaw_rate * dt, 0.01, 0.002))
     ranges: list[Range] = []
     for k in range(0, n + 1, 5):
         name = f"b{(k // 5) % 4}"
         d = float(np.hypot(poses[k][0] - beacons[name][0], poses[k][1] - beacons[name][1]))
         ranges.append(Range(k * dt, "car", name, 1.05 * d + 0.3 + rng.normal(0.0, 0.1)))
+    return odometry, ranges, beacons, poses
+
+
+def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
+    from fgloc.config import load_config
+    from fgloc.estimator.posegraph import smooth_odometry_node
+
+    odometry, ranges, beacons, poses = _drive()
     result = smooth_odometry_node("car", odometry, ranges, beacons, load_config())
     cal = result.calibration["b0"]
     assert cal.applied and cal.scale_sigma < 0.01
@@ -226,3 +228,33 @@ def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
         for e, p in zip(result.estimates, poses, strict=True)
     ]
     assert float(np.median(errors)) < 0.3
+
+
+def test_repeated_odometry_and_ranges_beyond_it_are_counted_not_driven() -> None:
+    """Found by review: a log repeating its odometry drove the path twice; ranges after
+    the odometry ended all pulled on its last pose."""
+    from fgloc.config import load_config
+    from fgloc.estimator.posegraph import smooth_odometry_node
+
+    odometry, ranges, beacons, poses = _drive(n=300)
+    late = [Range(r.t + 100.0, r.a, r.b, r.range) for r in ranges]
+    result = smooth_odometry_node("car", odometry + odometry, ranges + late, beacons, load_config())
+    assert result.counts["unused: odometry overlapping the previous record"] == 300
+    assert result.counts["unused: range outside the node's odometry (or in a gap of it)"] == len(
+        late
+    )
+    assert len(result.estimates) == len(poses)
+
+
+def test_an_interrupted_smooth_keeps_its_pose_graphs_and_an_anchor_keeps_its_ranges() -> None:
+    from fgloc.config import load_config
+    from fgloc.estimator.batch import BatchSmoother
+
+    odometry, ranges, beacons, _ = _drive(n=300)
+    anchors = [Anchor(name, tuple(p)) for name, p in beacons.items()]  # type: ignore[arg-type]
+    anchor_odometry = [Odometry(o.t0, o.t, "b0", (0.0, 0.0, 0.0), 0.0) for o in odometry[:5]]
+    smoother = BatchSmoother(load_config())
+    result = smoother.smooth([*anchors, *anchor_odometry, *odometry, *ranges])
+    assert result.counts["used: range (pose graph)"] == len(ranges)  # b0's odometry: unused
+    partial = smoother.partial_estimates()
+    assert sum(e.id == "car" for e in partial) == len(odometry) + 1

@@ -343,3 +343,19 @@ def test_a_reservoir_keeps_a_bounded_uniform_sample() -> None:
     assert len(sample) == 1000 and sample.count == 100_000
     # uniform over the stream: the median of the sample near the stream's (within 5 %)
     assert abs(float(np.median(list(sample))) - 50_000) < 5_000
+
+
+def test_a_tag_in_the_plane_of_its_anchors_enters_with_its_height_open() -> None:
+    """Found by review: coplanar anchors and a tag at their height (a singular height in
+    the fit) left the tag pending for good, though its horizontal position is determined."""
+    plane = [
+        Anchor(f"a{i}", (x, y, 1.0))
+        for i, (x, y) in enumerate([(0, 0), (20, 0), (20, 20), (0, 20)])
+    ]
+    estimates, status = _tag_outcome(
+        [*plane, *static_ranges("tag", (6.0, 7.0, 1.0), plane, np.arange(0.0, 20.0, 0.2))]
+    )
+    assert status.state == "tracking" and status.undetermined is not None
+    last = estimates[-1]
+    assert np.hypot(last.xyz[0] - 6.0, last.xyz[1] - 7.0) < 0.1
+    assert np.sqrt(last.cov[2][2]) > 1.0  # the height is reported as open, not known

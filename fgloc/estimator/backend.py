@@ -138,6 +138,9 @@ class FixedLagBackend:
             item.index = int(indices[item.slot]) if item.slot < len(indices) else -1
         if self._qr_until is not None and _newest(stamps) >= self._qr_until:
             self._back_to_cholesky()
+            if self.factorization == "CHOLESKY":  # renumbered: these indices are the old
+                for item in delta.reweighable:
+                    item.index = -1
 
     def _back_to_cholesky(self) -> None:
         """The window rebuilt with Cholesky; if that fails too, QR stays for two more lags."""

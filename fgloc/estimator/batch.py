@@ -8,7 +8,6 @@ solver (no marginalisation, settled at the end) and that nothing is reported unt
 from __future__ import annotations
 
 import time
-from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -23,7 +22,17 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddedRange, Chain, GraphBuilder
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.measurements import Anchor, Estimate, Odometry, Range, Record, mat3, record_time, vec3
+from fgloc.measurements import (
+    Anchor,
+    Estimate,
+    Odometry,
+    Range,
+    Record,
+    Truth,
+    mat3,
+    record_time,
+    vec3,
+)
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_reaches
 
@@ -54,6 +63,7 @@ class BatchSmoother:
         self._now = -np.inf
         self._solved: dict[str, int] = {}
         self._posed: dict[str, NodeStatus] = {}  # nodes smoothed as pose graphs
+        self._posed_estimates: list[Estimate] = []
         self._ranges: list[AddedRange] = []  # every range in the graph, for its residual
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
@@ -84,21 +94,19 @@ class BatchSmoother:
         self.builder.flush_deferred(now, force_all=True)
         self._solve(now)
         self.backend.settle(self.config.batch.final_iterations)
-        estimates = self._estimates() + [e for r in posed for e in r.estimates]
+        estimates = self._estimates() + self._posed_estimates
         estimates.sort(key=lambda e: (e.t, e.id))
-        counts = Counter(self.frontend.counts)
-        for r in posed:
-            counts.update(r.counts)
         return BatchResult(
             estimates,
             self.status(),
-            dict(counts),
+            dict(self.frontend.counts),
             solve_s=time.perf_counter() - start,
             rounds=n_rounds,
         )
 
     def _pose_graphs(self, records: Sequence[Record]) -> tuple[list[Record], list[PoseGraphResult]]:
-        """Smooth every node with odometry against the anchors; the other records remain."""
+        """Smooth every node with odometry (that is not an anchor) against the anchors; the
+        other records remain. What a pose graph does not use of its node is counted."""
         odometry_nodes = {r.id for r in records if isinstance(r, Odometry)}
         if not odometry_nodes:
             return list(records), []
@@ -106,13 +114,25 @@ class BatchSmoother:
         for r in records:
             if isinstance(r, Anchor):
                 anchors.setdefault(r.id, np.asarray(r.xyz, float))
+        posed = odometry_nodes - set(anchors)
         results = []
-        for node_id in sorted(odometry_nodes - set(anchors)):
+        for node_id in sorted(posed):
             odometry = [r for r in records if isinstance(r, Odometry) and r.id == node_id]
             ranges = [r for r in records if isinstance(r, Range) and node_id in (r.a, r.b)]
-            results.append(smooth_odometry_node(node_id, odometry, ranges, anchors, self.config))
-        self._posed = {r.status.node_id: r.status for r in results}
-        rest = [r for r in records if not _involves(r, odometry_nodes)]
+            self._posed[node_id] = NodeStatus(node_id, "pending", "being smoothed (pose graph)")
+            result = smooth_odometry_node(node_id, odometry, ranges, anchors, self.config)
+            results.append(result)
+            self._posed[node_id] = result.status
+            self._posed_estimates += result.estimates
+            self.frontend.counts.update(result.counts)
+            self.frontend.warn(result.calibration_note())
+        rest = []
+        for r in records:
+            if not _involves(r, posed):
+                rest.append(r)
+            elif not isinstance(r, Odometry | Range | Truth | Estimate):
+                kind = type(r).__name__.lower()
+                self.frontend.counts[f"unused: {kind} of an odometry node (pose graph)"] += 1
         return rest, results
 
     def status(self) -> list[NodeStatus]:
@@ -124,7 +144,8 @@ class BatchSmoother:
     def partial_estimates(self) -> list[Estimate]:
         """The estimates of the data smoothed so far, without covariances (an interrupted
         run's results: marginals of every keyframe would hold up the exit)."""
-        return self._estimates(covariance=False)
+        partial = self._estimates(covariance=False) + self._posed_estimates
+        return sorted(partial, key=lambda e: (e.t, e.id))
 
     def _solve(self, now: float) -> None:
         delta = self.builder.take(now)

@@ -359,7 +359,10 @@ class Frontend:
         open_height = (
             abs(direction[2]) > VERTICAL_COS
             and sol.sigma_p_m <= bound_m
-            and sigma_m <= nearest_m  # beyond that the ranges bound no height at all
+            # within the nearest range the ranges bound the height; beyond, only a mirror
+            # across a horizontal plane of other ends leaves the horizontal position known
+            # (a line of other ends leaves a ring: nothing is determined)
+            and (sigma_m <= nearest_m or _horizontal_plane(ap))
         )
         st.undetermined, st.undetermined_sigma_m = None, None
         if sigma_m > bound_m:
@@ -398,6 +401,9 @@ class Frontend:
         z_sigma_m = self.config.altitude.sigma_m if node.altitudes else 0.0
         p0 = sol.world_p + (t0 - sol.t_ref) * sol.world_v
         cov_p = _entry_prior(sol, cfg.prior_inflation, cfg.min_prior_sigma_m, z_sigma_m)
+        # an open height is still within the nearest range of the fit's own
+        nearest_m = float(np.linalg.norm(node_other_ends(node) - sol.world_p, axis=1).min())
+        cov_p[2, 2] = min(cov_p[2, 2], nearest_m**2)
         self.builder.start_chain(
             node.node_id, t0, p0, sol.world_v, cov_p, cfg.vel_sigma_mps, self._motion(node.node_id)
         )
@@ -473,6 +479,18 @@ def _with_inherited_error(sol: LvSolution, node: PendingNode) -> LvSolution:
     axes = 2 if sol.cov[2, 2] == 0.0 else 3  # a height fixed from altitude stays fixed
     cov[:axes, :axes] += inherited_var * np.eye(axes)
     return replace(sol, cov=cov)
+
+
+def node_other_ends(node: PendingNode) -> np.ndarray:
+    """Where the other ends of a pending node's ranges were when heard (n x 3)."""
+    return np.array([c for _, _, c, *_ in node.ranges]).reshape(-1, 3)
+
+
+def _horizontal_plane(ap: Aperture) -> bool:
+    """The aperture's other ends span a plane (not a line), and it is horizontal."""
+    ends = {str(i): c for i, c in enumerate(ap.world_c)}
+    geometry = anchor_geometry(ends, float(np.median(ap.sigma_m)))
+    return geometry.rank == 2 and abs(float(geometry.world_axes[2][2])) > VERTICAL_COS
 
 
 def _linear_sigma_bound_m(sol: LvSolution, ap: Aperture) -> float:

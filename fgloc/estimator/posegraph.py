@@ -38,6 +38,7 @@ from fgloc.config import EstimatorConfig
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.measurements import Estimate, Odometry, Range, mat3, vec3
 from fgloc.results import NodeStatus
+from fgloc.timebase import elapsed_reaches
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
 ALIGN_RANGES = 300  # ranges of the start of the log that place the dead-reckoned path
@@ -47,6 +48,7 @@ SCALE_SETTLED = 1e-4  # a change of scale below this ends the refits
 MIN_SCALE_RANGES = 20  # fewer ranges keep scale 1 and bias 0
 MAX_SCALE_SIGMA = 0.01  # a scale this uncertain is not determined: not applied
 GAP_SIGMA_MPS = 1.0  # odometry missing between two records: so much motion per second
+GAP_SIGMA_RADPS = 0.5  # and so much turning
 
 
 @dataclass
@@ -66,6 +68,17 @@ class PoseGraphResult:
     status: NodeStatus
     counts: Counter[str] = field(default_factory=Counter)
     calibration: dict[str, RangeCalibration] = field(default_factory=dict)
+
+    def calibration_note(self) -> str:
+        """One line for status.json: the range scale and bias fitted, or that none was."""
+        applied = [c for c in self.calibration.values() if c.applied]
+        if not applied:
+            return f"'{self.status.node_id}': no range scale or bias fitted (not determined)"
+        c = applied[0]
+        return (
+            f"'{self.status.node_id}': ranges fitted as {c.scale:.4f} (+-{c.scale_sigma:.4f}) x "
+            f"distance + {c.bias_m:.3f} (+-{c.bias_sigma_m:.3f}) m, and corrected"
+        )
 
 
 @dataclass
@@ -121,7 +134,7 @@ def _build_chain(
     config: EstimatorConfig,
     counts: Counter[str],
 ) -> _Chain:
-    odo = sorted(odometry, key=lambda o: o.t)
+    odo = _without_overlaps(sorted(odometry, key=lambda o: o.t), counts)
     times = [odo[0].t0] + [o.t for o in odo]
     steps = []
     for prev_t, o in zip(times[:-1], odo, strict=True):
@@ -129,16 +142,21 @@ def _build_chain(
         step_sigma = np.broadcast_to(np.asarray(o.sigma if o.sigma is not None else 0.05), (3,))
         sigma_yaw = o.sigma_yaw if o.sigma_yaw is not None else 0.01
         gap_s = max(o.t0 - prev_t, 0.0)  # records missing between the two
-        sigmas = np.array([step_sigma[0], step_sigma[1], sigma_yaw]) + GAP_SIGMA_MPS * gap_s
-        steps.append((delta, sigmas))
+        gap = np.array([GAP_SIGMA_MPS, GAP_SIGMA_MPS, GAP_SIGMA_RADPS]) * gap_s
+        steps.append((delta, np.hypot([step_sigma[0], step_sigma[1], sigma_yaw], gap)))
     t_arr = np.asarray(times)
+    longest_step_s = 2.0 * float(np.median(np.diff(t_arr))) if len(t_arr) > 2 else math.inf
     attached = []
     for r in ranges:
         other = r.b if r.a == node_id else r.a
         if other not in world_anchors:
             counts["unused: range from an odometry node to a node that is not an anchor"] += 1
             continue
-        i = int(np.clip(np.searchsorted(t_arr, r.t), 1, len(t_arr) - 1))
+        j = int(np.searchsorted(t_arr, r.t - 1e-6))
+        if not _covered(t_arr, j, r.t, longest_step_s):
+            counts["unused: range outside the node's odometry (or in a gap of it)"] += 1
+            continue
+        i = int(np.clip(j, 1, len(t_arr) - 1))
         i = i if abs(t_arr[i] - r.t) < abs(t_arr[i - 1] - r.t) else i - 1
         sigma = float(
             np.hypot(
@@ -150,6 +168,25 @@ def _build_chain(
         counts["used: range (pose graph)"] += 1
     counts["used: odometry (pose graph)"] += len(odo)
     return _Chain(t_arr, steps, attached)
+
+
+def _covered(t_arr: np.ndarray, j: int, t: float, longest_step_s: float) -> bool:
+    """`t` (at or before pose `j`) lies within the odometry, not in a gap of it."""
+    if j < len(t_arr) and abs(t_arr[j] - t) <= 1e-6:
+        return True
+    return 0 < j < len(t_arr) and t_arr[j] - t_arr[j - 1] <= longest_step_s
+
+
+def _without_overlaps(odo: list[Odometry], counts: Counter[str]) -> list[Odometry]:
+    """Odometry in time order, a record starting before the previous one ended dropped (a
+    log that repeats itself would otherwise drive the path twice)."""
+    kept: list[Odometry] = []
+    for o in odo:
+        if kept and o.t0 < kept[-1].t - 1e-6:
+            counts["unused: odometry overlapping the previous record"] += 1
+            continue
+        kept.append(o)
+    return kept
 
 
 def _dead_reckon(chain: _Chain) -> list[gtsam.Pose2]:
@@ -245,6 +282,8 @@ def _refit_calibration(
     the same way, traded the biases against the path and ended at 1.42 m RMSE; the common
     pair gives 0.36 m.)"""
     rows = chain.ranges
+    if len(rows) < MIN_SCALE_RANGES:
+        return 0.0
     xy = np.array(
         [[values.atPose2(_pose_key(i)).x(), values.atPose2(_pose_key(i)).y()] for i, *_ in rows]
     )
@@ -252,9 +291,12 @@ def _refit_calibration(
     dist = np.linalg.norm(xy - anchor_xy, axis=1)
     measured = np.array([r for _, _, r, _ in rows])
     sigma = np.array([s for *_, s in rows])
-    scale, bias, cov = _robust_line(dist, measured, sigma)
+    try:
+        scale, bias, cov = _robust_line(dist, measured, sigma)
+    except np.linalg.LinAlgError:  # one distance only (a parked node): nothing to fit
+        return 0.0
     scale_sigma, bias_sigma = float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))
-    if scale_sigma > MAX_SCALE_SIGMA or len(rows) < MIN_SCALE_RANGES:
+    if not scale_sigma <= MAX_SCALE_SIGMA:
         return 0.0
     moved = 0.0
     for cal in calibration.values():
@@ -350,14 +392,24 @@ def _marginals(
         return None
     try:
         marginals = gtsam.Marginals(graph, values)
-    except RuntimeError:
+        return _picked_marginals(chain, values, marginals, graph, config)
+    except RuntimeError:  # an indeterminate system: estimates without covariances
         return None
+
+
+def _picked_marginals(
+    chain: _Chain,
+    values: gtsam.Values,
+    marginals: gtsam.Marginals,
+    graph: gtsam.NonlinearFactorGraph,
+    config: EstimatorConfig,
+) -> list[np.ndarray]:
     factor = _variance_factor(graph, values)
     step = config.batch.covariance_every_s
     picked_t: list[float] = []
     picked: list[np.ndarray] = []
     for i, t in enumerate(chain.times):
-        if not picked_t or t - picked_t[-1] >= step:
+        if not picked_t or elapsed_reaches(picked_t[-1], float(t), step):
             pose = values.atPose2(_pose_key(i))
             local = np.asarray(marginals.marginalCovariance(_pose_key(i)))
             rot = np.eye(3)
