@@ -5,14 +5,14 @@ No I/O and no configuration here: callers pass keys, times, values and noise mod
 """
 
 from factors.altitude import altitude_factor, altitude_residual
-from factors.cv_range import RangeEnd, cv_range_factor, cv_range_residual
+from factors.cv_range import RangeEnd, cv_range_factor, cv_range_residual, end_position
 from factors.fix import fix_factor, fix_residual
 from factors.motion_prior import (
     motion_prior_covariance,
     motion_prior_factor,
     motion_prior_residual,
 )
-from factors.noise import RobustKernel, robust_noise
+from factors.noise import RobustKernel, huber_weight, robust_noise
 
 __all__ = [
     "RangeEnd",
@@ -21,8 +21,10 @@ __all__ = [
     "altitude_residual",
     "cv_range_factor",
     "cv_range_residual",
+    "end_position",
     "fix_factor",
     "fix_residual",
+    "huber_weight",
     "motion_prior_covariance",
     "motion_prior_factor",
     "motion_prior_residual",

@@ -11,6 +11,7 @@ When both offsets are zero the model is GTSAM's native RangeFactor3, which the b
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import partial
 
@@ -41,6 +42,18 @@ class RangeEnd:
     def is_point(self) -> bool:
         """An estimated position with no time offset: what RangeFactor3 can take."""
         return self.key_p is not None and (self.key_v is None or self.dt_s == 0.0)
+
+
+def end_position(end: RangeEnd, world_points: Mapping[int, np.ndarray]) -> np.ndarray | None:
+    """An end where it was at the range's time: its keyframe's position moved on by its
+    velocity over `dt_s` (a known point as it is); None if a key is not in `world_points`."""
+    if end.world_p_known is not None:
+        return np.asarray(end.world_p_known, dtype=float)
+    if any(k not in world_points for k in end.keys):
+        return None
+    assert end.key_p is not None
+    p = np.asarray(world_points[end.key_p], dtype=float)
+    return p + end.dt_s * world_points[end.key_v] if end.key_v is not None else p
 
 
 def cv_range_residual(

@@ -33,3 +33,10 @@ def robust_noise(
         RobustKernel.DCS: gtsam.noiseModel.mEstimator.DCS.Create,
     }[kernel](k)
     return gtsam.noiseModel.Robust.Create(estimator, base)
+
+
+def huber_weight(residual_m: float, sigma_m: float, k: float) -> float:
+    """The Huber weight of a residual, for factors that cannot hold a kernel themselves:
+    1 within `k` sigmas, falling as k sigma / |residual| beyond."""
+    bound = k * sigma_m
+    return 1.0 if abs(residual_m) <= bound else bound / abs(residual_m)

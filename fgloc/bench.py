@@ -307,3 +307,9 @@ def long_batch_bench(
     sim_s = time.perf_counter() - start
     run = run_method("fgloc-batch", sim.records, config)
     return sim_s, run.wall_s, len(sim.records)
+
+
+def seed_range(spec: str) -> list[int]:
+    """Seeds from 'first-last' or one number."""
+    first, _, last = spec.partition("-")
+    return list(range(int(first), int(last or first) + 1))

@@ -260,9 +260,3 @@ def format_outliers(b: OutlierBench) -> str:
         f"{100 * IN95_TARGET[0]:.0f}-{100 * IN95_TARGET[1]:.0f} %"
     )
     return "\n".join(rows)
-
-
-def seed_range(spec: str) -> list[int]:
-    """Seeds from 'first-last' or one number."""
-    first, _, last = spec.partition("-")
-    return list(range(int(first), int(last or first) + 1))

@@ -223,12 +223,12 @@ def bench_trackio(
         format_scale_row,
         long_batch_bench,
         scale_bench,
+        seed_range,
     )
     from fgloc.config import load_config
 
     cfg = load_config(config)
-    first, _, last = seeds.partition("-")
-    seed_list = list(range(int(first), int(last or first) + 1))
+    seed_list = seed_range(seeds)
     typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
     stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo, radio=radio)
     typer.echo(format_accuracy(stats))
@@ -283,7 +283,8 @@ def bench_outliers(
     config: ConfigOpt = None,
 ) -> None:
     """Online and batch error with the profile's outliers and with a share of +3..20 m ones."""
-    from fgloc.bench_reliability import format_outliers, outlier_bench, seed_range
+    from fgloc.bench import seed_range
+    from fgloc.bench_reliability import format_outliers, outlier_bench
     from fgloc.config import load_config
 
     cfg = load_config(config)

@@ -9,6 +9,8 @@ treats differences within `TIME_EPS_S` as equal.
 
 from __future__ import annotations
 
+import numpy as np
+
 TIME_EPS_S = 1e-6  # well above the rounding of a 1.7e9 s clock, far below any period
 
 
@@ -20,3 +22,11 @@ def elapsed_reaches(t_from: float, t_to: float, duration_s: float) -> bool:
 def elapsed_exceeds(t_from: float, t_to: float, duration_s: float) -> bool:
     """`t_to - t_from > duration_s`, up to clock rounding."""
     return t_to - t_from > duration_s + TIME_EPS_S
+
+
+def nearest_index(sample_t: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """For each time in `t`, the index of the nearest time in `sample_t` (sorted, not
+    empty); a tie goes to the earlier one."""
+    right = np.clip(np.searchsorted(sample_t, t), 0, len(sample_t) - 1)
+    left = np.clip(right - 1, 0, len(sample_t) - 1)
+    return np.where(np.abs(sample_t[left] - t) <= np.abs(sample_t[right] - t), left, right)

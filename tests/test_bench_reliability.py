@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fgloc.bench import seed_range
 from fgloc.bench_reliability import (
     GrossOutlierScenario,
     MemoryBench,
@@ -15,7 +16,6 @@ from fgloc.bench_reliability import (
     format_outliers,
     memory_bench,
     outlier_bench,
-    seed_range,
 )
 from fgloc.config import load_config
 from fgloc.errors import ConfigError

@@ -145,15 +145,14 @@ class FixedLagBackend:
     def _back_to_cholesky(self) -> None:
         """The window rebuilt with Cholesky; if that fails too, QR stays for two more lags."""
         old = self.smoother
-        factors = gtsam.NonlinearFactorGraph()
         stored = old.getFactors()
-        for i in range(stored.size()):
-            if stored.exists(i):
-                factors.add(stored.at(i))
+        factors, theta = _recovered(
+            stored, stored.nrFactors(), old.calculateEstimate(), GraphDelta()
+        )
         stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         fresh = self._new_smoother("CHOLESKY")
         try:
-            fresh.update(factors, old.calculateEstimate(), stamps)
+            fresh.update(factors, theta, stamps)
         except RuntimeError:
             self._qr_until = _newest(stamps) + 2.0 * self.lag_s
             return

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors import RangeEnd
+from factors import RangeEnd, end_position
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -34,7 +34,7 @@ from fgloc.measurements import (
     vec3,
 )
 from fgloc.results import NodeStatus
-from fgloc.timebase import elapsed_reaches
+from fgloc.timebase import elapsed_reaches, nearest_index
 
 ProgressFn = Callable[[int], object]
 
@@ -222,13 +222,7 @@ class BatchSmoother:
             if not picked or elapsed_reaches(picked[-1][0], kf.t, step):
                 picked.append((kf.t, self.backend.covariance(kf.key_p)))
         times = np.array([t for t, _ in picked])
-        kf_times = np.array(chain.times)
-        right = np.clip(np.searchsorted(times, kf_times), 0, len(times) - 1)
-        left = np.clip(right - 1, 0, len(times) - 1)
-        nearest = np.where(
-            np.abs(times[left] - kf_times) <= np.abs(times[right] - kf_times), left, right
-        )
-        return [picked[j][1] for j in nearest]
+        return [picked[j][1] for j in nearest_index(times, np.array(chain.times))]
 
 
 def _involves(record: Record, nodes: set[str]) -> bool:
@@ -241,11 +235,4 @@ def _involves(record: Record, nodes: set[str]) -> bool:
 
 def _end_at(end: RangeEnd, values: gtsam.Values) -> np.ndarray | None:
     """A range end's position at the range's time, or None if it is not in the solution."""
-    if end.world_p_known is not None:
-        return np.asarray(end.world_p_known, float)
-    if end.key_p is None or not values.exists(end.key_p):
-        return None
-    p = values.atPoint3(end.key_p)
-    if end.key_v is not None and end.dt_s and values.exists(end.key_v):
-        p = p + end.dt_s * values.atPoint3(end.key_v)
-    return np.asarray(p)
+    return end_position(end, {k: values.atPoint3(k) for k in end.keys if values.exists(k)})

@@ -16,8 +16,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from factors import huber_weight
 from fgloc.config import EstimatorConfig
-from fgloc.estimator.geometry import anchor_geometry
+from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record
@@ -209,7 +210,7 @@ class Frontend:
         for node_id in (rec.a, rec.b):
             if node_id in self.builder.chains:
                 self._maneuver(node_id, rec.t, turn_evidence)
-        weight = _huber_weight(innovation, sigma_innovation, self.config)
+        weight = huber_weight(innovation, sigma_innovation, self.config.range.kernel_k)
         added = self.builder.add_range(
             rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma_innovation
         )
@@ -366,11 +367,11 @@ class Frontend:
         )
         st.undetermined, st.undetermined_sigma_m = None, None
         if sigma_m > bound_m:
-            st.undetermined = [round(float(c), 3) for c in _canonical(direction)]
+            st.undetermined = [round(float(c), 3) for c in canonical(direction)]
             st.undetermined_sigma_m = round(sigma_m, 2)
             if not open_height:
                 st.reason = (
-                    f"not localisable yet: direction {_fmt_vec(_canonical(direction), 2)} is "
+                    f"not localisable yet: direction {fmt_vec(canonical(direction), 2)} is "
                     f"undetermined (sigma {sigma_m:.1f} m, needs {bound_m:.1f} m)"
                 )
                 return False
@@ -379,7 +380,7 @@ class Frontend:
             assert sol.runner_up_p is not None
             st.reason = (
                 "not localisable yet: ambiguous, a mirror solution fits at "
-                f"{_fmt_vec(sol.runner_up_p, 1)}"
+                f"{fmt_vec(sol.runner_up_p, 1)}"
             )
             return False
         undetermined = (st.undetermined, st.undetermined_sigma_m)
@@ -499,18 +500,3 @@ def _linear_sigma_bound_m(sol: LvSolution, ap: Aperture) -> float:
     error, (2 sigma)^2 / (2 d) at the nearest other end d, stays within one range sigma."""
     d_m = np.linalg.norm(ap.world_c - sol.world_p, axis=1)
     return float(np.sqrt(2.0 * max(float(d_m.min()), 0.0) * float(np.median(ap.sigma_m)))) / 2.0
-
-
-def _canonical(v: np.ndarray) -> np.ndarray:
-    """A direction's sign fixed: its largest component positive."""
-    return v if v[np.argmax(np.abs(v))] >= 0 else -v
-
-
-def _fmt_vec(v: np.ndarray, digits: int) -> str:
-    return "(" + ", ".join(f"{c:.{digits}f}" for c in v) + ")"
-
-
-def _huber_weight(innovation_m: float, sigma_m: float, config: EstimatorConfig) -> float:
-    """The Huber weight of a range from its innovation, for factors that cannot hold a kernel."""
-    k = config.range.kernel_k * sigma_m
-    return 1.0 if abs(innovation_m) <= k else k / abs(innovation_m)

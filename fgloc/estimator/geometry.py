@@ -42,13 +42,13 @@ class AnchorGeometry:
                 f"{self.extents_m[0]:.3f} m): ranges to them give only a distance, a node's "
                 "direction from them is undetermined"
             )
-        axis = _fmt(self.world_axes[0])
+        axis = fmt_vec(canonical(self.world_axes[0]))
         if self.rank == 1:
             return (
                 f"the {self.n_anchors} anchors lie on one line (direction {axis}): a node's "
                 "rotation about that line is undetermined by them"
             )
-        normal = _fmt(self.world_axes[2])
+        normal = fmt_vec(canonical(self.world_axes[2]))
         return (
             f"the {self.n_anchors} anchors lie in one plane (normal {normal}): a node ranging "
             "only them has a mirror solution across it (height ambiguity)"
@@ -69,6 +69,10 @@ def anchor_geometry(world_p: Mapping[str, np.ndarray], resolution_m: float) -> A
     return AnchorGeometry(len(points), rank, tuple(float(e) for e in extents), vt)
 
 
-def _fmt(v: np.ndarray) -> str:
-    u = v if v[np.argmax(np.abs(v))] >= 0 else -v
-    return "(" + ", ".join(f"{c:.2f}" for c in u) + ")"
+def canonical(v: np.ndarray) -> np.ndarray:
+    """A direction's sign fixed: its largest component positive."""
+    return v if v[np.argmax(np.abs(v))] >= 0 else -v
+
+
+def fmt_vec(v: np.ndarray, digits: int = 2) -> str:
+    return "(" + ", ".join(f"{c:.{digits}f}" for c in v) + ")"

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from factors import RangeEnd
+from factors import RangeEnd, end_position, huber_weight
 from factors.motion_prior import motion_prior_covariance
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FixedLagBackend
@@ -102,10 +102,11 @@ class OnlineTracker:
         }
         kept = []
         for item in live:
-            if any(k not in values for e in (item.end_a, item.end_b) for k in e.keys):
+            distance = _distance_at(item.end_a, item.end_b, values)
+            if distance is None:
                 continue
-            residual = item.range_m - _distance_at(item.end_a, item.end_b, values)
-            weight = _huber_weight_of(residual, item.kernel_sigma_m, self.config.range.kernel_k)
+            residual = item.range_m - distance
+            weight = huber_weight(residual, item.kernel_sigma_m, self.config.range.kernel_k)
             if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
                 self.builder.reweigh(item, weight)
                 self.frontend.counts["re-weighed: interpolated range"] += 1
@@ -190,14 +191,9 @@ class OnlineTracker:
         )
 
     def _residual(self, r: AddedRange, solved: dict[int, np.ndarray]) -> RangeResidual:
-        def at(end_keys: list[int], dt: float) -> np.ndarray:
-            p = solved[end_keys[0]]
-            return p + dt * solved[end_keys[1]] if len(end_keys) > 1 and dt else p
-
-        p_a = at(r.end_a.keys, r.end_a.dt_s)
-        p_b = at(r.end_b.keys, r.end_b.dt_s)
-        estimated = float(np.linalg.norm(p_a - p_b))
-        return RangeResidual(r.t, r.a, r.b, r.range_m, r.range_m - estimated, r.sigma_m)
+        distance = _distance_at(r.end_a, r.end_b, solved)
+        assert distance is not None  # `solved` holds every key of this round's ranges
+        return RangeResidual(r.t, r.a, r.b, r.range_m, r.range_m - distance, r.sigma_m)
 
 
 def _untimed_first(record: Record) -> float:
@@ -209,19 +205,8 @@ def _untimed_first(record: Record) -> float:
 REWEIGH_RATIO = 2.0  # a weight this many times off its factor's is worth a new factor
 
 
-def _distance_at(end_a: RangeEnd, end_b: RangeEnd, values: dict[int, np.ndarray]) -> float:
-    return float(np.linalg.norm(_end_position(end_a, values) - _end_position(end_b, values)))
-
-
-def _end_position(end: RangeEnd, values: dict[int, np.ndarray]) -> np.ndarray:
-    """An end at its own time: its keyframe's position moved on by its velocity."""
-    if end.world_p_known is not None:
-        return np.asarray(end.world_p_known, float)
-    assert end.key_p is not None
-    p = values[end.key_p]
-    return p + end.dt_s * values[end.key_v] if end.key_v is not None else p
-
-
-def _huber_weight_of(residual_m: float, sigma_m: float, k: float) -> float:
-    bound = k * sigma_m
-    return 1.0 if abs(residual_m) <= bound else bound / abs(residual_m)
+def _distance_at(
+    end_a: RangeEnd, end_b: RangeEnd, world_points: dict[int, np.ndarray]
+) -> float | None:
+    p_a, p_b = end_position(end_a, world_points), end_position(end_b, world_points)
+    return None if p_a is None or p_b is None else float(np.linalg.norm(p_a - p_b))

@@ -38,7 +38,7 @@ from fgloc.config import EstimatorConfig
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.measurements import Estimate, Odometry, Range, mat3, vec3
 from fgloc.results import NodeStatus
-from fgloc.timebase import elapsed_reaches
+from fgloc.timebase import elapsed_reaches, nearest_index
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
 ALIGN_RANGES = 300  # ranges of the start of the log that place the dead-reckoned path
@@ -417,11 +417,7 @@ def _picked_marginals(
             rot[:2, :2] = [[c, -s], [s, c]]  # Pose2 marginals are in the body frame
             picked_t.append(float(t))
             picked.append(factor * (rot @ local @ rot.T))
-    times = np.asarray(picked_t)
-    nearest = np.clip(np.searchsorted(times, chain.times), 0, len(times) - 1)
-    left = np.clip(nearest - 1, 0, len(times) - 1)
-    use_left = np.abs(times[left] - chain.times) <= np.abs(times[nearest] - chain.times)
-    return [picked[j] for j in np.where(use_left, left, nearest)]
+    return [picked[j] for j in nearest_index(np.asarray(picked_t), chain.times)]
 
 
 def _variance_factor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
