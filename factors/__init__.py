@@ -12,13 +12,14 @@ from factors.motion_prior import (
     motion_prior_factor,
     motion_prior_residual,
 )
-from factors.noise import RobustKernel, huber_weight, robust_noise
+from factors.noise import RobustKernel, asymmetric_huber_weight, huber_weight, robust_noise
 
 __all__ = [
     "RangeEnd",
     "RobustKernel",
     "altitude_factor",
     "altitude_residual",
+    "asymmetric_huber_weight",
     "cv_range_factor",
     "cv_range_residual",
     "end_position",

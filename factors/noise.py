@@ -40,3 +40,10 @@ def huber_weight(residual_m: float, sigma_m: float, k: float) -> float:
     1 within `k` sigmas, falling as k sigma / |residual| beyond."""
     bound = k * sigma_m
     return 1.0 if abs(residual_m) <= bound else bound / abs(residual_m)
+
+
+def asymmetric_huber_weight(residual_m: float, sigma_m: float, k: float, k_long: float) -> float:
+    """A Huber weight whose kernel is narrower for ranges measured longer than predicted
+    (`residual_m` > 0): NLOS excess and outliers only ever lengthen a range, so a long range
+    is less likely to be noise than a short one by as much."""
+    return huber_weight(residual_m, sigma_m, k_long if residual_m > 0 else k)

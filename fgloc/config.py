@@ -57,6 +57,9 @@ class RangeConfig(BaseModel):
     )
     kernel: RobustKernel = RobustKernel.HUBER
     kernel_k: float = Field(1.5, gt=0, description="kernel width in sigmas")
+    long_kernel_k: float = Field(
+        0.75, gt=0, description="batch: kernel width for ranges longer than the solution's (NLOS)"
+    )
 
 
 class FixConfig(BaseModel):
@@ -127,6 +130,9 @@ class BatchConfig(BaseModel):
         0.0, ge=0, description="solver updates this far apart (0: every round, most accurate)"
     )
     final_iterations: int = Field(3, ge=0, description="relinearising passes after the last data")
+    refine_passes: int = Field(
+        5, ge=0, description="final LM solves, ranges re-weighed between them (0: iSAM2's as is)"
+    )
     covariance: bool = Field(
         True, description="report covariances (the gates use a few marginals per round either way)"
     )

@@ -1,8 +1,10 @@
-"""The offline smoother: every measurement of a log in one graph, solved by whole-history
-iSAM2, then estimates of every node at every keyframe from all the data (past and future).
+"""The offline smoother: every measurement of a log in one graph, then estimates of every
+node at every keyframe from all the data (past and future).
 
-It shares the frontend and graph builder with the online tracker; the difference is the
-solver (no marginalisation, settled at the end) and that nothing is reported until the end.
+It shares the frontend and graph builder with the online tracker, which decide, causally, what
+enters (whole-history iSAM2 gives them their estimates as they go). Then the whole graph is
+solved again by Levenberg-Marquardt with every interpolated range re-weighed at the solution
+(`refine.py`), and the covariances are the marginals of that final solution.
 """
 
 from __future__ import annotations
@@ -14,13 +16,14 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors import RangeEnd, end_position
+from factors import RangeEnd, asymmetric_huber_weight, end_position
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import AddedRange, Chain, GraphBuilder
+from fgloc.estimator.graph import AddedRange, Chain, GraphBuilder, Reweighable
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
+from fgloc.estimator.refine import refine
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.measurements import (
     Anchor,
@@ -65,6 +68,10 @@ class BatchSmoother:
         self._posed: dict[str, NodeStatus] = {}  # nodes smoothed as pose graphs
         self._posed_estimates: list[Estimate] = []
         self._ranges: list[AddedRange] = []  # every range in the graph, for its residual
+        self._graph = gtsam.NonlinearFactorGraph()  # every factor, for the final solve
+        self._reweighable: list[Reweighable] = []  # index: place in self._graph
+        self._final: gtsam.Values | None = None
+        self._marginals: gtsam.Marginals | None = None
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
         """All records, in any order: nodes that log odometry are smoothed as pose graphs
@@ -94,6 +101,7 @@ class BatchSmoother:
         self.builder.flush_deferred(now, force_all=True)
         self._solve(now)
         self.backend.settle(self.config.batch.final_iterations)
+        self._refine()
         estimates = self._estimates() + self._posed_estimates
         estimates.sort(key=lambda e: (e.t, e.id))
         return BatchResult(
@@ -147,9 +155,35 @@ class BatchSmoother:
         partial = self._estimates(covariance=False) + self._posed_estimates
         return sorted(partial, key=lambda e: (e.t, e.id))
 
+    def _refine(self) -> None:
+        """The final solve of the whole graph (LM, ranges re-weighed), and its marginals."""
+        passes = self.config.batch.refine_passes
+        if not passes or not self._graph.size():
+            return
+        k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
+        refined = refine(
+            self._graph,
+            self.backend.all_values(),
+            self._reweighable,
+            lambda residual, sigma: asymmetric_huber_weight(residual, sigma, k, k_long),
+            passes,
+        )
+        self._final = refined.values
+        self.frontend.counts["re-weighed: interpolated range (final solve)"] += refined.reweighed
+        if self.config.batch.covariance:
+            try:
+                self._marginals = gtsam.Marginals(self._graph, self._final)
+            except RuntimeError:  # indeterminate at the solution: iSAM2's marginals remain
+                self.frontend.counts["marginals of the final solve unavailable"] += 1
+
     def _solve(self, now: float) -> None:
         delta = self.builder.take(now)
         self._ranges += delta.ranges
+        base = self._graph.size()
+        for item in delta.reweighable:
+            item.index = base + item.slot
+        self._reweighable += delta.reweighable
+        self._graph.push_back(delta.factors)
         if delta.factors.size() or delta.values.size():
             self.backend.update(delta)
         keys = [k for c in self.builder.chains.values() for k in (c.newest.key_p, c.newest.key_v)]
@@ -173,8 +207,16 @@ class BatchSmoother:
             self._sigma_at[node_id] = cached = (self._now, sigma)
         return cached[1]
 
+    def _values(self) -> gtsam.Values:
+        return self._final if self._final is not None else self.backend.all_values()
+
+    def _covariance(self, key: int) -> np.ndarray:
+        if self._marginals is not None:
+            return np.asarray(self._marginals.marginalCovariance(key))
+        return self.backend.covariance(key)
+
     def _estimates(self, covariance: bool = True) -> list[Estimate]:
-        values = self.backend.all_values()
+        values = self._values()
         chains: list[Chain] = [*self.builder.retired, *self.builder.chains.values()]
         correlation = self._residual_correlation(values) if covariance else None
         out = []
@@ -220,7 +262,7 @@ class BatchSmoother:
         picked: list[tuple[float, np.ndarray]] = []
         for kf in chain.keyframes:
             if not picked or elapsed_reaches(picked[-1][0], kf.t, step):
-                picked.append((kf.t, self.backend.covariance(kf.key_p)))
+                picked.append((kf.t, self._covariance(kf.key_p)))
         times = np.array([t for t, _ in picked])
         return [picked[j][1] for j in nearest_index(times, np.array(chain.times))]
 

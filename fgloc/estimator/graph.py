@@ -147,6 +147,7 @@ class Reweighable:
     build: Callable[[float], gtsam.NonlinearFactor]
     slot: int
     index: int = -1
+    sigma_m: float = 0.0  # the range's own sigma
 
 
 @dataclass
@@ -309,6 +310,7 @@ class GraphBuilder:
                         rb,
                         lambda w: compose(inner_weighted(w)),
                         self.delta.factors.size() - 1,
+                        sigma_m=sigma_m,
                     )
                 )
         return result

@@ -1,0 +1,66 @@
+"""The batch's final solve: interpolated ranges re-weighed at the solution (IRLS), and NLOS
+(long) ranges given the narrower kernel."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from factors import asymmetric_huber_weight, huber_weight
+from fgloc.config import EstimatorConfig
+from fgloc.estimator.batch import BatchSmoother
+from fgloc.measurements import Range, Record
+from tests.helpers import anchors_square, static_ranges
+
+TRUE_P = (8.0, 6.0, 1.0)
+
+
+def test_the_long_kernel_applies_to_long_ranges_only() -> None:
+    assert asymmetric_huber_weight(-0.3, 0.1, 1.5, 0.75) == huber_weight(-0.3, 0.1, 1.5)
+    assert asymmetric_huber_weight(0.3, 0.1, 1.5, 0.75) == pytest.approx(0.25)
+    assert asymmetric_huber_weight(0.05, 0.1, 1.5, 0.75) == 1.0
+
+
+def _log_with_nlos_bursts(seed: int = 0) -> list[Record]:
+    """A static node ranging four anchors in turn, one every 0.05 s (so three in four of its
+    ranges fall between keyframes and are interpolated); the ranges to one anchor run 1.5 m
+    long for 2 s in every 6 s (NLOS episodes)."""
+    anchors = anchors_square()
+    records: list[Record] = list(anchors)
+    ticks = np.arange(200)
+    for i, anchor in enumerate(anchors):
+        times = 0.2 * ticks + 0.05 * ((ticks + i) % len(anchors))  # each anchor first in turn
+        ranges = static_ranges("tag", TRUE_P, [anchor], times, 0.05, seed + i)
+        for r in ranges:
+            assert isinstance(r, Range)
+            if r.b == "a0" and (r.t % 6.0) < 2.0:
+                r = Range(r.t, r.a, r.b, r.range + 1.5, r.sigma)
+            records.append(r)
+    return sorted(records, key=lambda r: getattr(r, "t", -1.0))
+
+
+def _error_m(
+    records: list[Record], refine_passes: int, long_kernel_k: float = 0.75
+) -> tuple[float, dict[str, int]]:
+    config = EstimatorConfig.model_validate(
+        {"batch": {"refine_passes": refine_passes}, "range": {"long_kernel_k": long_kernel_k}}
+    )
+    result = BatchSmoother(config).smooth(records)
+    late = [e for e in result.estimates if e.id == "tag" and e.t > 10.0]
+    errors = [np.linalg.norm(np.subtract(e.xyz, TRUE_P)[:2]) for e in late]
+    return float(np.median(errors)), result.counts
+
+
+def test_the_final_solve_reweighs_nlos_ranges_and_is_more_accurate() -> None:
+    records = _log_with_nlos_bursts()
+    before, _ = _error_m(records, refine_passes=0)
+    after, counts = _error_m(records, refine_passes=5)
+    assert counts["re-weighed: interpolated range (final solve)"] > 0
+    assert after < 0.6 * before  # measured: 0.19 -> 0.093 m
+
+
+def test_the_narrower_kernel_on_long_ranges_beats_a_symmetric_one_under_nlos() -> None:
+    records = _log_with_nlos_bursts()
+    asymmetric, _ = _error_m(records, refine_passes=5)
+    symmetric, _ = _error_m(records, refine_passes=5, long_kernel_k=1.5)
+    assert asymmetric < 0.85 * symmetric  # measured: 0.093 vs 0.125 m
