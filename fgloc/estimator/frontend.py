@@ -17,11 +17,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from factors import huber_weight
+from factors.registry import MeasurementModel, model_of
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
-from fgloc.measurements import Altitude, Anchor, Fix, Range, Record
+from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, record_time
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
@@ -79,8 +80,27 @@ class Frontend:
             self._altitude(record)
         elif isinstance(record, Anchor):
             self._anchor(record)
+        elif (model := model_of(type(record).__name__.lower())) is not None:
+            self._measurement(record, model)
         else:
             self.counts[f"unused: {type(record).__name__.lower()} records"] += 1
+
+    def _measurement(self, record: Record, model: MeasurementModel) -> None:
+        """A record of a registered type with no policy of its own: into the graph once every
+        node it names is, with its robust kernel (nodes are not entered from it)."""
+        t = record_time(record)
+        nodes = model.nodes(record)
+        if t is None:
+            return
+        for node_id in nodes:
+            if node_id not in self.builder.anchors:
+                self._touch(node_id, t)
+        if not all(self.builder.has(n) for n in nodes):
+            self.counts[f"unused: {model.kind} before its nodes are localised"] += 1
+            return
+        sigma = getattr(record, "sigma", None) or model.default_sigma
+        added = self.builder.add_measurement(model, t, nodes, model.measured(record), sigma)
+        self._count(added, model.kind)
 
     def _anchor(self, rec: Anchor) -> None:
         """A surveyed anchor. The first definition of an ID wins: a later one elsewhere is

@@ -20,7 +20,8 @@ from enum import Enum
 import gtsam
 import numpy as np
 
-from factors import RangeEnd, altitude_factor, cv_range_factor, motion_prior_factor, robust_noise
+from factors import RangeEnd, motion_prior_factor
+from factors.registry import MODELS, MeasurementModel
 from fgloc.config import EstimatorConfig
 from fgloc.keys import KeyAllocator
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
@@ -273,18 +274,10 @@ class GraphBuilder:
         caller gave it from its innovation, used where the factor cannot carry a kernel;
         such a factor is listed in the delta's `reweighable`, to be weighed again later."""
         end_a, end_b = self._locate(a, t), self._locate(b, t)
-        cfg = self.config.range
+        model, z = MODELS["range"], np.array([range_m])
 
         def inner_weighted(w: float) -> Callable[[list[int], bool], gtsam.NonlinearFactor]:
-            def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
-                noise: gtsam.noiseModel.Base
-                if interpolated:  # GTSAM 4.3 interpolation factors take no robust kernel
-                    noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma_m / np.sqrt(w))
-                else:
-                    noise = robust_noise(sigma_m, cfg.kernel, cfg.kernel_k)
-                return cv_range_factor(RangeEnd(keys[0]), RangeEnd(keys[1]), range_m, noise)
-
-            return inner
+            return self._inner(model, z, sigma_m, w)
 
         result = self._attach((a, b), (end_a, end_b), inner_weighted(weight), t)
         if result == AddResult.DEFERRED:
@@ -345,14 +338,42 @@ class GraphBuilder:
         )
 
     def add_altitude(self, t: float, node_id: str, z_m: float, sigma_m: float) -> AddResult:
-        end = self._locate(node_id, t)
+        return self.add_measurement(MODELS["altitude"], t, (node_id,), np.array([z_m]), sigma_m)
+
+    def add_measurement(
+        self,
+        model: MeasurementModel,
+        t: float,
+        nodes: tuple[str, ...],
+        measured: np.ndarray,
+        sigma_m: float,
+        weight: float = 1.0,
+    ) -> AddResult:
+        """Any registered measurement between known nodes (`factors/registry.py`): its ends
+        located at `t` (interpolated between keyframes where they fall between), its factor
+        built by the model. `weight` as in `add_range`."""
+        ends = tuple(self._locate(n, t) for n in nodes)
+        return self._attach_or_defer(
+            nodes,
+            ends,
+            self._inner(model, measured, sigma_m, weight),
+            t,
+            lambda t_: self.add_measurement(model, t_, nodes, measured, sigma_m, weight),
+        )
+
+    def _inner(
+        self, model: MeasurementModel, measured: np.ndarray, sigma_m: float, weight: float
+    ) -> Callable[[list[int], bool], gtsam.NonlinearFactor]:
+        """The model's factor on the ends' keys: with the configured robust kernel, or, inside
+        an interpolation (GTSAM 4.3's take no kernel), with its sigma widened by the weight."""
+        cfg = self.config.range
 
         def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
-            return altitude_factor(keys[0], None, 0.0, z_m, sigma_m)
+            if interpolated:
+                return model.build(keys, measured, sigma_m / np.sqrt(weight), None)
+            return model.build(keys, measured, sigma_m, (cfg.kernel, cfg.kernel_k))
 
-        return self._attach_or_defer(
-            (node_id,), (end,), inner, t, lambda t_: self.add_altitude(t_, node_id, z_m, sigma_m)
-        )
+        return inner
 
     def flush_deferred(self, now: float, force_all: bool = False) -> dict[AddResult, int]:
         """Retry waiting measurements; those waiting longer than `defer_max_s` (or all, at the
