@@ -192,3 +192,30 @@ def test_interpolated_ranges_are_weighed_again_at_the_current_estimate(online_ru
     # only a minority moves by more than a factor of two: the rest keep their factor
     ranges = counts["used: range"] + counts["deferred: range (waits for the next keyframe)"]
     assert counts["re-weighed: interpolated range"] < 0.2 * ranges  # measured 2.8 %
+
+
+def test_joint_marginals_equal_the_solver_s_own(online_run) -> None:  # type: ignore[no-untyped-def]
+    _, tracker, _ = online_run
+    keys = [c.newest.key_p for c in tracker.builder.chains.values()]
+    joint = tracker.backend.joint_covariances(keys)
+    single = tracker.backend.covariances(keys)
+    for k in keys:
+        np.testing.assert_allclose(joint[k], single[k], rtol=1e-6, atol=1e-9)
+
+
+def test_a_round_that_reorders_the_tree_leaves_its_marginals_to_the_next() -> None:
+    sim = simulated_testbed(seed=3, duration_s=20.0)
+    tracker = OnlineTracker(load_config())
+    refreshed: list[tuple[bool, int]] = []
+    refresh = tracker.backend.covariances
+    tracker.backend.covariances = lambda keys: (
+        refreshed.append(  # type: ignore[method-assign]
+            (tracker.backend.tree_rebuilt, len(keys))
+        )
+        or refresh(keys)
+    )
+    rounds = [tracker.update(r) for r in iter_rounds(sim.records, 1 / 6)]
+    reordered = sum(1 for rebuilt, _ in refreshed if rebuilt)
+    assert len(refreshed) > 60 and reordered < 0.1 * len(refreshed)  # two in a row, then due
+    late = [e for r in rounds[30:] for e in r.estimates]
+    assert late and all(e.cov is not None for e in late)

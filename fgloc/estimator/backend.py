@@ -103,6 +103,10 @@ class FixedLagBackend:
         self._qr_until: float | None = None  # on QR after a failure, until this stamp
         self.factorization = "CHOLESKY"
         self.rebuilds = 0  # new smoothers for any reason (factor indices start afresh)
+        self.tree_rebuilt = False  # the last update re-ordered and re-eliminated the whole tree
+        # keys of the last update's new factors: iSAM2 orders them last, at the top of the
+        # tree, where a marginal is cheap (a key deep in the tree costs tens of ms)
+        self.near_root: set[int] = set()
 
     def _grid_floor(self, t: float) -> float:
         """`t` rounded down to the marginalisation grid."""
@@ -133,7 +137,10 @@ class FixedLagBackend:
             self._rebuild(delta, stamps, before)
             self._qr_until = _newest(stamps) + 2.0 * self.lag_s
             return
-        indices = list(self.smoother.getISAM2Result().getNewFactorsIndices())
+        result = self.smoother.getISAM2Result()
+        self.tree_rebuilt = bool(result.getBatchReorderTriggered())
+        self.near_root = set(result.getObservedKeys())
+        indices = list(result.getNewFactorsIndices())
         for item in delta.reweighable:
             item.index = int(indices[item.slot]) if item.slot < len(indices) else -1
         if self._qr_until is not None and _newest(stamps) >= self._qr_until:
@@ -199,10 +206,30 @@ class FixedLagBackend:
         return {k: values.atPoint3(k) for k in keys}
 
     def covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
-        """Marginal covariances of several keys (one at a time: a joint marginal over keys far
-        apart in the Bayes tree costs far more than the single ones)."""
+        """Marginal covariances of several keys, one at a time from iSAM2's Bayes tree (a
+        joint marginal over keys far apart in the tree costs far more than the single ones)."""
         isam = self.smoother.getISAM2()
         return {k: np.asarray(isam.marginalCovariance(k)) for k in keys}
+
+    def joint_covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
+        """The same marginals (of Point3 keys), all at once, by eliminating all else from the window
+        linearised where iSAM2 holds it (so equal to `covariances`). After most of the tree
+        was re-eliminated (marginalisation) iSAM2's first marginal rebuilds its shortcuts to
+        the root: 15-35 ms for one key on the nine-node testbed, where this takes 6-12 ms
+        for every node."""
+        if not keys:
+            return {}
+        isam = self.smoother.getISAM2()
+        linear = isam.getFactorsUnsafe().linearize(isam.getLinearizationPoint())
+        ordering = gtsam.Ordering()
+        for k in keys:
+            ordering.push_back(k)
+        information, _ = linear.marginal(keys).hessian(ordering)
+        joint = np.linalg.inv(information)
+        dim = joint.shape[0] // len(keys)  # Point3 keys: 3 each
+        return {
+            k: joint[dim * i : dim * (i + 1), dim * i : dim * (i + 1)] for i, k in enumerate(keys)
+        }
 
 
 class FullBackend:

@@ -33,6 +33,7 @@ class OnlineTracker:
         self.frontend = Frontend(config, self.builder, self._sigma_of)
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
+        self._deferred_marginals = 0  # rounds in a row that left their marginals to the next
         self._weighted: list[Reweighable] = []  # interpolated ranges in the window
         self.correlation = ResidualCorrelation(config.range.kernel_k)
         cfg = config.online
@@ -115,7 +116,7 @@ class OnlineTracker:
         self._weighted = kept
 
     def _sigma_of(self, node_id: str) -> float:
-        """The horizontal position sigma of a node at its last estimate (m)."""
+        """The horizontal position sigma of a node at its last marginal (m)."""
         return self.sigma_m.get(node_id, 0.0)
 
     def status(self) -> list[NodeStatus]:
@@ -155,13 +156,43 @@ class OnlineTracker:
         return estimates, residuals
 
     def _refresh_covariances(self, nodes: list[str], budget: int) -> None:
-        """Marginals of the `budget` stalest nodes' newest keyframes (bounded time per round)."""
+        """Marginals of the `budget` stalest nodes' newest keyframes (bounded time per round),
+        of those measured this round: their keyframes sit at the top of the tree, where a
+        marginal is cheap; the others are propagated until they are measured again.
+
+        After an update that re-eliminated most of the tree (marginalisation, once a second)
+        iSAM2's first marginal rebuilds its shortcuts to the root, 15-35 ms on the nine-node
+        testbed; one round later the tree's top is fresh and a marginal costs under 1 ms
+        again. So such a round (at most two in a row) reports the last marginals grown by the
+        motion noise, and refreshes only the nodes that have none yet (all at once,
+        `joint_covariances`)."""
         chains = self.builder.chains
-        stale = sorted(nodes, key=lambda n: self._cov.get(n, (-np.inf, None))[0])
-        pick = stale[:budget]
-        covs = self.backend.covariances([chains[n].newest.key_p for n in pick])
-        for n in pick:
-            kf = chains[n].newest
+        if self.backend.tree_rebuilt and self._deferred_marginals < MAX_DEFERRED_ROUNDS:
+            self._deferred_marginals += 1
+            fresh = [n for n in nodes if self._unknown_covariance(n)]
+            covs = self.backend.joint_covariances([chains[n].newest.key_p for n in fresh])
+            self._keep_covariances(fresh, covs)
+            return
+        self._deferred_marginals = 0
+        stale = sorted(
+            nodes, key=lambda n: -np.inf if self._unknown_covariance(n) else self._cov[n][0]
+        )
+        near_root = self.backend.near_root
+        pick = [
+            n for n in stale if self._unknown_covariance(n) or chains[n].newest.key_p in near_root
+        ][:budget]
+        self._keep_covariances(
+            pick, self.backend.covariances([chains[n].newest.key_p for n in pick])
+        )
+
+    def _unknown_covariance(self, node_id: str) -> bool:
+        """No marginal since the node (re-)entered the graph."""
+        entry = self._cov.get(node_id)
+        return entry is None or entry[0] < self.frontend.tracking_since.get(node_id, -np.inf)
+
+    def _keep_covariances(self, nodes: list[str], covs: dict[int, np.ndarray]) -> None:
+        for n in nodes:
+            kf = self.builder.chains[n].newest
             self._cov[n] = (kf.t, covs[kf.key_p])
             self.sigma_m[n] = float(np.sqrt(covs[kf.key_p][0, 0] + covs[kf.key_p][1, 1]))
 
@@ -202,6 +233,7 @@ def _untimed_first(record: Record) -> float:
     return -np.inf if t is None else t
 
 
+MAX_DEFERRED_ROUNDS = 2  # relinearisation and marginalisation can re-order the tree in a row
 REWEIGH_RATIO = 2.0  # a weight this many times off its factor's is worth a new factor
 
 
