@@ -103,7 +103,7 @@ class FixedLagBackend:
         self._qr_until: float | None = None  # on QR after a failure, until this stamp
         self.factorization = "CHOLESKY"
         self.rebuilds = 0  # new smoothers for any reason (factor indices start afresh)
-        self.tree_rebuilt = False  # the last update re-ordered and re-eliminated the whole tree
+        self.tree_rebuilt = False  # the last update marginalised or re-ordered the whole tree
         # keys of the last update's new factors: iSAM2 orders them last, at the top of the
         # tree, where a marginal is cheap (a key deep in the tree costs tens of ms)
         self.near_root: set[int] = set()
@@ -128,8 +128,9 @@ class FixedLagBackend:
         if self.origin_s is None and delta.stamps:
             self.origin_s = min(delta.stamps.values())
         stamps: Stamps = {k: self._grid_floor(v) for k, v in delta.stamps.items()}
-        before = self.smoother.getFactors().nrFactors()
         graph = self.smoother.getFactors()
+        before = graph.nrFactors()
+        keys_before = self.smoother.getISAM2().getLinearizationPoint().size()
         removals = [i for i in delta.removals if i >= 0 and graph.exists(i)]
         try:
             self.smoother.update(delta.factors, delta.values, stamps, removals)
@@ -138,7 +139,9 @@ class FixedLagBackend:
             self._qr_until = _newest(stamps) + 2.0 * self.lag_s
             return
         result = self.smoother.getISAM2Result()
-        self.tree_rebuilt = bool(result.getBatchReorderTriggered())
+        keys_after = self.smoother.getISAM2().getLinearizationPoint().size()
+        marginalised = keys_after < keys_before + delta.values.size()
+        self.tree_rebuilt = marginalised or bool(result.getBatchReorderTriggered())
         self.near_root = set(result.getObservedKeys())
         indices = list(result.getNewFactorsIndices())
         for item in delta.reweighable:

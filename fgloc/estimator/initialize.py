@@ -245,13 +245,12 @@ def _grid_minima(ap: Aperture, z_fixed: float | None) -> list[np.ndarray]:
     dist = np.linalg.norm(cells[:, None, :] - ap.world_c[None, :, :], axis=2)
     r = (dist - ap.range_m[None, :]) / ap.sigma_m[None, :]
     cost = np.sum(np.sqrt(1.0 + r * r) - 1.0, axis=1)  # soft-l1, robust to outliers
-    order = np.argsort(cost)
     picked: list[np.ndarray] = []
-    for i in order:
-        if all(np.linalg.norm(cells[i, :2] - p[:2]) > 3.0 * GRID_STEP_M for p in picked):
-            picked.append(cells[i])
-            if len(picked) == GRID_CANDIDATES:
-                break
+    open_cells = np.ones(len(cells), dtype=bool)  # not within 3 steps of a picked cell
+    while len(picked) < GRID_CANDIDATES and open_cells.any():
+        best = int(np.argmin(np.where(open_cells, cost, np.inf)))
+        picked.append(cells[best])
+        open_cells &= np.linalg.norm(cells[:, :2] - cells[best, :2], axis=1) > 3.0 * GRID_STEP_M
     return picked
 
 
