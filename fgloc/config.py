@@ -69,7 +69,10 @@ class FixConfig(BaseModel):
     sigma_m: float = Field(3.0, gt=0, description="default when a fix has no sigma")
     bias: bool = Field(True, description="model the wandering error as a state")
     white_sigma_m: float = Field(0.5, gt=0, description="white part of the fix error")
-    bias_walk_m_sqrt_s: float = Field(0.3, gt=0, description="random walk of the bias")
+    bias_tau_s: float = Field(
+        0.0, ge=0, description="correlation time of the bias (Gauss-Markov); 0: a random walk"
+    )
+    bias_walk_m_sqrt_s: float = Field(0.3, gt=0, description="the random walk, if bias_tau_s 0")
     bias_step_s: float = Field(1.0, gt=0, description="one bias state per this many seconds")
 
 

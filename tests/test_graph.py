@@ -69,6 +69,24 @@ def test_fixes_go_through_a_bias_state_that_random_walks() -> None:
     assert len(builder.biases["n"].steps) == 3  # one state per started second
 
 
+def test_a_gauss_markov_fix_bias_stays_near_its_sigma_where_a_random_walk_grows() -> None:
+    """Ten minutes of bias states with no fix to pin them: the Gauss-Markov bias's marginal
+    sigma is its stationary one (the fix's sigma); the random walk's grows as sqrt(t)."""
+
+    def last_sigma(tau_s: float) -> float:
+        builder = _builder(**{"fix": {"bias_tau_s": tau_s, "bias_walk_m_sqrt_s": 0.3}})
+        sigma = np.full(3, 2.0)
+        for t in np.arange(0.0, 600.0, 1.0):
+            builder._bias_key("n", float(t), sigma)
+        graph, values = builder.delta.factors, builder.delta.values
+        key = builder.biases["n"].steps[-1][1]
+        marginals = gtsam.Marginals(graph, values)
+        return float(np.sqrt(marginals.marginalCovariance(key)[0, 0]))
+
+    assert last_sigma(30.0) == pytest.approx(2.0, rel=1e-3)
+    assert last_sigma(0.0) == pytest.approx(np.hypot(2.0, 0.3 * np.sqrt(599.0)), rel=1e-3)
+
+
 def test_interpolated_range_matches_the_constant_velocity_model() -> None:
     """Between two keyframes consistent with a constant velocity, the interpolated range
     factor has exactly the error of the range to the CV-extrapolated point."""

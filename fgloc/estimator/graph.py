@@ -556,12 +556,9 @@ class GraphBuilder:
             return chain.steps[-1][1]
         key = self.keys.bias(node_id)
         zero = np.zeros(3)
-        noise: gtsam.noiseModel.Base
         if chain.steps:
             t_prev, key_prev = chain.steps[-1]
-            step = self.config.fix.bias_walk_m_sqrt_s * np.sqrt(max(t - t_prev, 1e-3))
-            noise = gtsam.noiseModel.Isotropic.Sigma(3, step)
-            self.delta.factors.add(gtsam.BetweenFactorPoint3(key_prev, key, zero, noise))
+            self.delta.factors.add(self._bias_step(key_prev, key, max(t - t_prev, 1e-3), sigma))
         else:
             noise = gtsam.noiseModel.Diagonal.Sigmas(sigma)
             self.delta.factors.add(gtsam.PriorFactorPoint3(key, zero, noise))
@@ -569,6 +566,26 @@ class GraphBuilder:
         self.delta.values.insert(key, zero)
         self.delta.stamps[key] = t
         return key
+
+    def _bias_step(
+        self, key_prev: int, key: int, dt_s: float, sigma: np.ndarray
+    ) -> gtsam.NonlinearFactor:
+        """How a fix bias moves over `dt_s`: a first-order Gauss-Markov process of the fix's
+        own sigma and correlation time `fix.bias_tau_s` (b' = phi b + w, phi = exp(-dt/tau),
+        w of variance sigma^2 (1 - phi^2): it wanders, but stays near its sigma), a linear
+        factor; with tau 0, a random walk of `fix.bias_walk_m_sqrt_s`."""
+        cfg = self.config.fix
+        if cfg.bias_tau_s <= 0.0:
+            step = cfg.bias_walk_m_sqrt_s * np.sqrt(dt_s)
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, step)
+            return gtsam.BetweenFactorPoint3(key_prev, key, np.zeros(3), noise)
+        phi = float(np.exp(-dt_s / cfg.bias_tau_s))
+        walk = gtsam.noiseModel.Diagonal.Sigmas(sigma * np.sqrt(1.0 - phi**2))
+        linear = gtsam.JacobianFactor(key_prev, phi * np.eye(3), key, -np.eye(3), np.zeros(3), walk)
+        at_zero = gtsam.Values()
+        at_zero.insert(key_prev, np.zeros(3))
+        at_zero.insert(key, np.zeros(3))
+        return gtsam.LinearContainerFactor(linear, at_zero)
 
 
 def _interpolated(
