@@ -64,3 +64,18 @@ def test_the_narrower_kernel_on_long_ranges_beats_a_symmetric_one_under_nlos() -
     asymmetric, _ = _error_m(records, refine_passes=5)
     symmetric, _ = _error_m(records, refine_passes=5, long_kernel_k=1.5)
     assert asymmetric < 0.85 * symmetric  # measured: 0.093 vs 0.125 m
+
+
+def test_ranges_the_causal_gate_dropped_are_judged_again_at_the_smoothed_solution(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """With the causal gate made absurdly tight, most good ranges are dropped as they come;
+    the smoother takes back those that fit its solution, solve after solve."""
+    records = _log_with_nlos_bursts()
+    monkeypatch.setattr("fgloc.estimator.frontend.GATE_CHI2_1DOF", 0.05)
+    causal_only, _ = _error_m(records, refine_passes=0)
+    judged_again, counts = _error_m(records, refine_passes=5)
+    dropped = counts["dropped: range failing the innovation chi-square test"]
+    readmitted = counts["re-admitted: gated range fitting the smoothed solution"]
+    assert dropped > 100 and readmitted > 0.6 * dropped  # measured 451 of 591
+    assert judged_again < 0.15 * causal_only  # measured 3.02 -> 0.30 m

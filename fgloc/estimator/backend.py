@@ -70,10 +70,10 @@ def _recovered(
             factors.add(stored.at(i))
     if stored.nrFactors() == factors_before:
         factors.push_back(delta.factors)
-    return factors, _merged(estimate, delta.values)
+    return factors, merged_values(estimate, delta.values)
 
 
-def _merged(estimate: gtsam.Values, new: gtsam.Values) -> gtsam.Values:
+def merged_values(estimate: gtsam.Values, new: gtsam.Values) -> gtsam.Values:
     """The estimate plus the new values not in it yet."""
     out = gtsam.Values(estimate)
     for key in new.keys():  # noqa: SIM118 (gtsam.Values is not a mapping)

@@ -18,10 +18,17 @@ import numpy as np
 
 from factors import RangeEnd, asymmetric_huber_weight, end_position
 from fgloc.config import EstimatorConfig
-from fgloc.estimator.backend import FullBackend
+from fgloc.estimator.backend import FullBackend, merged_values
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import AddedRange, Chain, GraphBuilder, Reweighable
+from fgloc.estimator.frontend import GATE_CHI2_1DOF, Frontend
+from fgloc.estimator.graph import (
+    AddedRange,
+    AddResult,
+    Chain,
+    GraphBuilder,
+    GraphDelta,
+    Reweighable,
+)
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import refine
 from fgloc.estimator.rounds import iter_rounds
@@ -40,6 +47,7 @@ from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_reaches, nearest_index
 
 ProgressFn = Callable[[int], object]
+READMIT_ROUNDS = 3  # solves that may take back gated ranges
 
 
 @dataclass
@@ -59,6 +67,7 @@ class BatchSmoother:
         self.config = config
         self.builder = GraphBuilder(config)
         self.frontend = Frontend(config, self.builder, self._sigma_of)
+        self.frontend.gated = []
         self.backend = FullBackend(
             config.batch.relinearize_threshold, config.batch.relinearize_skip
         )
@@ -101,7 +110,7 @@ class BatchSmoother:
         self.builder.flush_deferred(now, force_all=True)
         self._solve(now)
         self.backend.settle(self.config.batch.final_iterations)
-        self._refine()
+        self._refine(now)
         estimates = self._estimates() + self._posed_estimates
         estimates.sort(key=lambda e: (e.t, e.id))
         return BatchResult(
@@ -155,35 +164,91 @@ class BatchSmoother:
         partial = self._estimates(covariance=False) + self._posed_estimates
         return sorted(partial, key=lambda e: (e.t, e.id))
 
-    def _refine(self) -> None:
-        """The final solve of the whole graph (LM, ranges re-weighed), and its marginals."""
-        passes = self.config.batch.refine_passes
-        if not passes or not self._graph.size():
+    def _refine(self, now: float) -> None:
+        """The final solve of the whole graph (LM, ranges re-weighed); then the ranges the
+        causal gate dropped are judged again at that solution, those that fit go in, and the
+        graph is solved again; covariances are the marginals of the last solution."""
+        if not self.config.batch.refine_passes or not self._graph.size():
             return
-        k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
-        refined = refine(
-            self._graph,
-            self.backend.all_values(),
-            self._reweighable,
-            lambda residual, sigma: asymmetric_huber_weight(residual, sigma, k, k_long),
-            passes,
-        )
-        self._final = refined.values
-        self.frontend.counts["re-weighed: interpolated range (final solve)"] += refined.reweighed
+        self._final = self._solve_whole(self.backend.all_values())
+        for _ in range(READMIT_ROUNDS):  # each solution may explain more of the rest
+            if not self._readmit_gated(now):
+                break
+            self._final = self._solve_whole(self._final)
         if self.config.batch.covariance:
             try:
                 self._marginals = gtsam.Marginals(self._graph, self._final)
             except RuntimeError:  # indeterminate at the solution: iSAM2's marginals remain
                 self.frontend.counts["marginals of the final solve unavailable"] += 1
 
-    def _solve(self, now: float) -> None:
-        delta = self.builder.take(now)
+    def _solve_whole(self, initial: gtsam.Values) -> gtsam.Values:
+        k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
+        refined = refine(
+            self._graph,
+            initial,
+            self._reweighable,
+            lambda residual, sigma: asymmetric_huber_weight(residual, sigma, k, k_long),
+            self.config.batch.refine_passes,
+        )
+        self._reweighable = refined.items
+        self.frontend.counts["re-weighed: interpolated range (final solve)"] += refined.reweighed
+        return refined.values
+
+    def _readmit_gated(self, now: float) -> int:
+        """Ranges the innovation gate dropped that the smoothed solution explains (the same
+        chi-square bound, on the range's own sigma) go into the graph with their robust
+        weight at that solution; returns how many (their new keyframes, if any, are added to
+        `self._final`)."""
+        gated, self.frontend.gated = self.frontend.gated or [], []
+        still_out: list[tuple[Range, float]] = []
+        if not gated:
+            return 0
+        assert self._final is not None
+        keys = [
+            k
+            for c in self.builder.chains.values()
+            for kf in c.keyframes
+            for k in (kf.key_p, kf.key_v)
+        ]
+        self.builder.apply_estimates(
+            {k: self._final.atPoint3(k) for k in keys if self._final.exists(k)}
+        )
+        k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
+        admitted = 0
+        for rec, sigma in gated:
+            if not (self.builder.has(rec.a) and self.builder.has(rec.b)):
+                continue
+            distance = np.linalg.norm(
+                self.builder.predict(rec.a, rec.t) - self.builder.predict(rec.b, rec.t)
+            )
+            residual = rec.range - float(distance)
+            if residual**2 > GATE_CHI2_1DOF * sigma**2:
+                still_out.append((rec, sigma))
+                continue
+            weight = asymmetric_huber_weight(residual, sigma, k, k_long)
+            result = self.builder.add_range(
+                rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma
+            )
+            admitted += int(result != AddResult.TOO_OLD)
+        self.frontend.gated = still_out
+        self.builder.flush_deferred(now, force_all=True)
+        self.frontend.counts["re-admitted: gated range fitting the smoothed solution"] += admitted
+        delta = self._append(self.builder.take(now))
+        self._final = merged_values(self._final, delta.values)
+        return admitted
+
+    def _append(self, delta: GraphDelta) -> GraphDelta:
+        """Keep a delta's factors in the whole graph (for the final solve)."""
         self._ranges += delta.ranges
         base = self._graph.size()
         for item in delta.reweighable:
             item.index = base + item.slot
         self._reweighable += delta.reweighable
         self._graph.push_back(delta.factors)
+        return delta
+
+    def _solve(self, now: float) -> None:
+        delta = self._append(self.builder.take(now))
         if delta.factors.size() or delta.values.size():
             self.backend.update(delta)
         keys = [k for c in self.builder.chains.values() for k in (c.newest.key_p, c.newest.key_v)]

@@ -67,6 +67,8 @@ class Frontend:
         self.last_measured: dict[str, float] = {}
         self.tracking_since: dict[str, float] = {}
         self.anchor_warning: str | None = None
+        # ranges the gate dropped, kept (when a list) for a smoother to judge again at the end
+        self.gated: list[tuple[Range, float]] | None = None
         self._warnings: list[str] = []
 
     # -- records -----------------------------------------------------------------------------
@@ -223,6 +225,8 @@ class Frontend:
         )
         if innovation**2 > GATE_CHI2_1DOF * sigma_innovation**2:
             self.counts["dropped: range failing the innovation chi-square test"] += 1
+            if self.gated is not None:
+                self.gated.append((rec, sigma))
             return
         # what the prediction's own uncertainty explains is not evidence of a turn
         steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))

@@ -34,6 +34,7 @@ class Refined:
     graph: gtsam.NonlinearFactorGraph
     passes: int  # LM solves
     reweighed: int  # factors replaced, over all passes
+    items: list[Reweighable]  # with the weights their factors now carry
     error_before: float
     error_after: float
 
@@ -59,7 +60,7 @@ def refine(
             break
         values = _solve(graph, values)
         passes += 1
-    return Refined(values, graph, passes, reweighed, error_before, graph.error(values))
+    return Refined(values, graph, passes, reweighed, items, error_before, graph.error(values))
 
 
 def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> gtsam.Values:
