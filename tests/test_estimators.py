@@ -219,3 +219,24 @@ def test_a_round_that_reorders_the_tree_leaves_its_marginals_to_the_next() -> No
     assert len(refreshed) > 60 and reordered < 0.1 * len(refreshed)  # two in a row, then due
     late = [e for r in rounds[30:] for e in r.estimates]
     assert late and all(e.cov is not None for e in late)
+
+
+def test_a_policy_plugs_into_both_solvers() -> None:
+    """Another system's rules enter through the policy factory; both solvers run them."""
+    from fgloc.estimator.frontend import Frontend
+
+    seen: list[str] = []
+
+    class Counting(Frontend):
+        def ingest(self, record) -> None:  # type: ignore[no-untyped-def]
+            seen.append(type(record).__name__)
+            super().ingest(record)
+
+    sim = simulated_testbed(seed=3, duration_s=10.0)
+    tracker = OnlineTracker(load_config(), policy=Counting)
+    for r in iter_rounds(sim.records, 1 / 6):
+        tracker.update(r)
+    online_seen = len(seen)
+    BatchSmoother(load_config(), policy=Counting).smooth(sim.records)
+    # every record at least once each (a node's buffered ranges go in again when it enters)
+    assert online_seen >= len(sim.records) and len(seen) - online_seen >= len(sim.records)

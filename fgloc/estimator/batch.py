@@ -29,6 +29,7 @@ from fgloc.estimator.graph import (
     GraphDelta,
     Reweighable,
 )
+from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import refine
 from fgloc.estimator.rounds import iter_rounds
@@ -63,10 +64,10 @@ class BatchResult:
 class BatchSmoother:
     """Smooths a whole log; one main method, `smooth`."""
 
-    def __init__(self, config: EstimatorConfig) -> None:
+    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
         self.config = config
         self.builder = GraphBuilder(config)
-        self.frontend = Frontend(config, self.builder, self._sigma_of)
+        self.frontend = policy(config, self.builder, self._sigma_of)
         self.frontend.gated = []
         self.backend = FullBackend(
             config.batch.relinearize_threshold, config.batch.relinearize_skip
@@ -96,11 +97,7 @@ class BatchSmoother:
         for round_records in iter_rounds(ordered, period):
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
-            for record in round_records:
-                self.frontend.ingest(record)
-            entered = self.frontend.initialize_pending(now)
-            self.builder.flush_deferred(now)
-            self.frontend.retire_lost(now)
+            entered, _ = advance(self.frontend, self.builder, round_records, now, None, None)
             if entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now

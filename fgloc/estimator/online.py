@@ -19,6 +19,7 @@ from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddedRange, GraphBuilder, GraphDelta, Keyframe, Reweighable
+from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
 from fgloc.results import NodeStatus, RangeResidual, RoundResult
 from fgloc.timebase import elapsed_exceeds
@@ -27,10 +28,10 @@ from fgloc.timebase import elapsed_exceeds
 class OnlineTracker:
     """Causal tracking of every node; one main method, `update`."""
 
-    def __init__(self, config: EstimatorConfig) -> None:
+    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
         self.config = config
         self.builder = GraphBuilder(config)
-        self.frontend = Frontend(config, self.builder, self._sigma_of)
+        self.frontend = policy(config, self.builder, self._sigma_of)
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
         self._deferred_marginals = 0  # rounds in a row that left their marginals to the next
@@ -48,17 +49,15 @@ class OnlineTracker:
         times = [t for r in records if (t := record_time(r)) is not None]
         if times:
             self.now = max(self.now, max(times))
-        # Before this round's records: nodes that stayed silent too long leave (and re-enter
-        # when heard again), and keyframes this update will marginalise are forgotten, so
-        # nothing new attaches to them (a gap longer than the window marginalises them all).
-        lost = self.frontend.retire_lost(self.now)
-        self.builder.prune(self.backend.cutoff(self.now))
-        for record in sorted(records, key=_untimed_first):
-            self.frontend.ingest(record)
-        entered = self.frontend.initialize_pending(
-            self.now, budget=self.config.init.solves_per_round
+        # a gap longer than the window marginalises every keyframe: none is attached to
+        entered, lost = advance(
+            self.frontend,
+            self.builder,
+            records,
+            self.now,
+            self.config.init.solves_per_round,
+            self.backend.cutoff(self.now),
         )
-        self.builder.flush_deferred(self.now)
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
             self._update(delta)
@@ -225,12 +224,6 @@ class OnlineTracker:
         distance = _distance_at(r.end_a, r.end_b, solved)
         assert distance is not None  # `solved` holds every key of this round's ranges
         return RangeResidual(r.t, r.a, r.b, r.range_m, r.range_m - distance, r.sigma_m)
-
-
-def _untimed_first(record: Record) -> float:
-    """Sort key of a round's records: untimed ones (anchors) first, then by time."""
-    t = record_time(record)
-    return -np.inf if t is None else t
 
 
 MAX_DEFERRED_ROUNDS = 2  # relinearisation and marginalisation can re-order the tree in a row
