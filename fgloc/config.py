@@ -64,7 +64,8 @@ class RangeConfig(BaseModel):
 
 class FixConfig(BaseModel):
     """Absolute fixes (GPS) err by a bias that wanders slowly, plus white noise. The bias is a
-    state per node: its prior sigma is the fix's own sigma, it random-walks between steps."""
+    state per node: its prior sigma is the fix's own sigma, it random-walks between steps
+    (or, with `bias_tau_s`, is a Gauss-Markov process of that sigma; the walk is then unused)."""
 
     sigma_m: float = Field(3.0, gt=0, description="default when a fix has no sigma")
     bias: bool = Field(True, description="model the wandering error as a state")

@@ -206,17 +206,20 @@ def test_joint_marginals_equal_the_solver_s_own(online_run) -> None:  # type: ig
 def test_a_round_that_reorders_the_tree_leaves_its_marginals_to_the_next() -> None:
     sim = simulated_testbed(seed=3, duration_s=20.0)
     tracker = OnlineTracker(load_config())
-    refreshed: list[tuple[bool, int]] = []
-    refresh = tracker.backend.covariances
-    tracker.backend.covariances = lambda keys: (
-        refreshed.append(  # type: ignore[method-assign]
-            (tracker.backend.tree_rebuilt, len(keys))
-        )
-        or refresh(keys)
-    )
-    rounds = [tracker.update(r) for r in iter_rounds(sim.records, 1 / 6)]
-    reordered = sum(1 for rebuilt, _ in refreshed if rebuilt)
-    assert len(refreshed) > 60 and reordered < 0.1 * len(refreshed)  # two in a row, then due
+    calls: list[int] = []
+    single = tracker.backend.covariances
+    tracker.backend.covariances = lambda keys: calls.append(len(keys)) or single(keys)  # type: ignore[method-assign]
+    deferred, in_a_row, longest = 0, 0, 0
+    rounds = []
+    for r in iter_rounds(sim.records, 1 / 6):
+        before = len(calls)
+        rounds.append(tracker.update(r))
+        if tracker.backend.tree_rebuilt and len(calls) == before:
+            deferred, in_a_row = deferred + 1, in_a_row + 1
+        else:
+            in_a_row = 0
+        longest = max(longest, in_a_row)
+    assert deferred > 10 and longest <= 2  # measured: marginalisation and relinearisation
     late = [e for r in rounds[30:] for e in r.estimates]
     assert late and all(e.cov is not None for e in late)
 

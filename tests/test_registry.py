@@ -84,3 +84,31 @@ def test_tdoa_records_go_into_the_graph_and_sharpen_a_tag() -> None:
     into_graph = sum(n for k, n in counts.items() if k in ("used: tdoa", DEFERRED_TDOA))
     assert into_graph > 400  # of 480: those before the tag entered are counted unused
     assert with_tdoa < 0.2 * ranges_only  # measured: 0.17 -> 0.007 m
+
+
+def _ranges_then_tdoas(switch_s: float, end_s: float) -> list[Record]:
+    """Ranges to four anchors until `switch_s`, then TDoAs only, until `end_s`."""
+    records = [r for r in _log(0.05) if not isinstance(r, Range | Tdoa) or r.t < switch_s]
+    tdoas = [r for r in _log(0.05, seed=1)[4:] if isinstance(r, Tdoa) and r.t >= switch_s]
+    shifted = [Tdoa(r.t, r.tag, r.a, r.b, r.tdoa, r.sigma) for r in tdoas if r.t < end_s]
+    return records + shifted
+
+
+def test_a_tag_hearing_only_tdoas_stays_tracked() -> None:
+    records = _ranges_then_tdoas(switch_s=6.0, end_s=30.0)
+    result = BatchSmoother(EstimatorConfig()).smooth(records)
+    last = max(e.t for e in result.estimates if e.id == "tag")
+    assert last > 29.0  # not retired as lost at 6 s + lost_s
+    assert not any("before its nodes" in k for k in result.counts if result.counts[k] > 10)
+
+
+def test_a_tdoa_naming_a_node_twice_or_only_anchors_is_counted_not_used() -> None:
+    records = _log(None)
+    bad = [
+        Tdoa(5.01, "tag", "a1", "a1", 0.0, 0.05),
+        Tdoa(5.02, "tag", "tag", "a1", 3.0, 0.05),
+        Tdoa(5.03, "a0", "a1", "a2", 3.0, 0.05),
+    ]
+    result = BatchSmoother(EstimatorConfig()).smooth(records + bad)
+    assert result.counts["unused: tdoa naming a node twice or only anchors"] == 3
+    assert any(e.id == "tag" for e in result.estimates)

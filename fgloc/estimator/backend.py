@@ -128,6 +128,7 @@ class FixedLagBackend:
         if self.origin_s is None and delta.stamps:
             self.origin_s = min(delta.stamps.values())
         stamps: Stamps = {k: self._grid_floor(v) for k, v in delta.stamps.items()}
+        self.tree_rebuilt, self.near_root = False, set()
         graph = self.smoother.getFactors()
         before = graph.nrFactors()
         keys_before = self.smoother.getISAM2().getLinearizationPoint().size()
@@ -137,6 +138,7 @@ class FixedLagBackend:
         except RuntimeError:
             self._rebuild(delta, stamps, before)
             self._qr_until = _newest(stamps) + 2.0 * self.lag_s
+            self.tree_rebuilt = True
             return
         result = self.smoother.getISAM2Result()
         keys_after = self.smoother.getISAM2().getLinearizationPoint().size()
@@ -151,6 +153,7 @@ class FixedLagBackend:
             if self.factorization == "CHOLESKY":  # renumbered: these indices are the old
                 for item in delta.reweighable:
                     item.index = -1
+                self.tree_rebuilt = True
 
     def _back_to_cholesky(self) -> None:
         """The window rebuilt with Cholesky; if that fails too, QR stays for two more lags."""
@@ -170,6 +173,10 @@ class FixedLagBackend:
         self.factorization = "CHOLESKY"
         self._qr_until = None
         self.rebuilds += 1  # every factor index is new
+
+    def idle(self) -> None:
+        """A round with nothing to add: the tree stays as it is."""
+        self.tree_rebuilt, self.near_root = False, set()
 
     def estimate(self) -> gtsam.Values:
         """The current estimate of every state in the window."""
@@ -227,8 +234,11 @@ class FixedLagBackend:
         ordering = gtsam.Ordering()
         for k in keys:
             ordering.push_back(k)
-        information, _ = linear.marginal(keys).hessian(ordering)
-        joint = np.linalg.inv(information)
+        try:
+            information, _ = linear.marginal(keys).hessian(ordering)
+            joint = np.linalg.inv(information)
+        except (RuntimeError, np.linalg.LinAlgError):  # (Cholesky) indeterminate: iSAM2's own
+            return self.covariances(keys)
         dim = joint.shape[0] // len(keys)  # Point3 keys: 3 each
         return {
             k: joint[dim * i : dim * (i + 1), dim * i : dim * (i + 1)] for i, k in enumerate(keys)
@@ -278,3 +288,6 @@ class FullBackend:
 
     def covariance(self, key: int) -> np.ndarray:
         return np.asarray(self.isam.marginalCovariance(key))
+
+    def has(self, key: int) -> bool:
+        return bool(self.isam.getLinearizationPoint().exists(key))

@@ -68,7 +68,8 @@ class BatchSmoother:
         self.config = config
         self.builder = GraphBuilder(config)
         self.frontend = policy(config, self.builder, self._sigma_of)
-        self.frontend.gated = []
+        if config.batch.refine_passes:  # the final solve judges them again
+            self.frontend.gated = []
         self.backend = FullBackend(
             config.batch.relinearize_threshold, config.batch.relinearize_skip
         )
@@ -175,7 +176,7 @@ class BatchSmoother:
         if self.config.batch.covariance:
             try:
                 self._marginals = gtsam.Marginals(self._graph, self._final)
-            except RuntimeError:  # indeterminate at the solution: iSAM2's marginals remain
+            except (RuntimeError, MemoryError):  # indeterminate, or too big: iSAM2's remain
                 self.frontend.counts["marginals of the final solve unavailable"] += 1
 
     def _solve_whole(self, initial: gtsam.Values) -> gtsam.Values:
@@ -213,8 +214,8 @@ class BatchSmoother:
         k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
         admitted = 0
         for rec, sigma in gated:
-            if not (self.builder.has(rec.a) and self.builder.has(rec.b)):
-                continue
+            if not (self._spans(rec.a, rec.t) and self._spans(rec.b, rec.t)):
+                continue  # a retired chain's, or one that would need a keyframe of its own
             distance = np.linalg.norm(
                 self.builder.predict(rec.a, rec.t) - self.builder.predict(rec.b, rec.t)
             )
@@ -226,13 +227,20 @@ class BatchSmoother:
             result = self.builder.add_range(
                 rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma
             )
-            admitted += int(result != AddResult.TOO_OLD)
+            admitted += int(result == AddResult.ADDED)
         self.frontend.gated = still_out
         self.builder.flush_deferred(now, force_all=True)
         self.frontend.counts["re-admitted: gated range fitting the smoothed solution"] += admitted
         delta = self._append(self.builder.take(now))
         self._final = merged_values(self._final, delta.values)
         return admitted
+
+    def _spans(self, node_id: str, t: float) -> bool:
+        """An anchor, or a node whose live chain has keyframes on both sides of `t`."""
+        if node_id in self.builder.anchors:
+            return True
+        chain = self.builder.chains.get(node_id)
+        return chain is not None and chain.keyframes[0].t <= t <= chain.newest.t
 
     def _append(self, delta: GraphDelta) -> GraphDelta:
         """Keep a delta's factors in the whole graph (for the final solve)."""
@@ -272,9 +280,12 @@ class BatchSmoother:
     def _values(self) -> gtsam.Values:
         return self._final if self._final is not None else self.backend.all_values()
 
-    def _covariance(self, key: int) -> np.ndarray:
+    def _covariance(self, key: int) -> np.ndarray | None:
+        """The final solution's marginal; iSAM2's when those failed (None for a key it lacks)."""
         if self._marginals is not None:
             return np.asarray(self._marginals.marginalCovariance(key))
+        if not self.backend.has(key):
+            return None
         return self.backend.covariance(key)
 
     def _estimates(self, covariance: bool = True) -> list[Estimate]:
@@ -315,13 +326,13 @@ class BatchSmoother:
             correlation.observe(r.a, r.b, residual, r.sigma_m)
         return correlation
 
-    def _chain_covariances(self, chain: Chain) -> list[np.ndarray]:
+    def _chain_covariances(self, chain: Chain) -> list[np.ndarray | None]:
         """Marginals at keyframes `covariance_every_s` apart; every keyframe takes the
         nearest one (marginals cost milliseconds each; a two-hour log has 10^6 keyframes)."""
         if not self.config.batch.covariance or not chain.keyframes:
             return []
         step = self.config.batch.covariance_every_s
-        picked: list[tuple[float, np.ndarray]] = []
+        picked: list[tuple[float, np.ndarray | None]] = []
         for kf in chain.keyframes:
             if not picked or elapsed_reaches(picked[-1][0], kf.t, step):
                 picked.append((kf.t, self._covariance(kf.key_p)))

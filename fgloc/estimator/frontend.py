@@ -22,7 +22,7 @@ from fgloc.config import EstimatorConfig
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
-from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, record_time
+from fgloc.measurements import TYPE_NAMES, Altitude, Anchor, Fix, Range, Record, record_time
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
@@ -82,17 +82,23 @@ class Frontend:
             self._altitude(record)
         elif isinstance(record, Anchor):
             self._anchor(record)
-        elif (model := model_of(type(record).__name__.lower())) is not None:
+        elif (model := model_of(TYPE_NAMES.get(type(record), ""))) is not None:
             self._measurement(record, model)
         else:
             self.counts[f"unused: {type(record).__name__.lower()} records"] += 1
 
     def _measurement(self, record: Record, model: MeasurementModel) -> None:
         """A record of a registered type with no policy of its own: into the graph once every
-        node it names is, with its robust kernel (nodes are not entered from it)."""
+        node it names is (nodes are not entered from it, and it is not gated). Its factor
+        carries the robust kernel where it lands on keyframes; between keyframes it goes in
+        interpolated, with its plain sigma. It names each node once and at least one that is
+        not an anchor (it would constrain nothing), else it is counted unused."""
         t = record_time(record)
         nodes = model.nodes(record)
         if t is None:
+            return
+        if len(set(nodes)) < len(nodes) or all(n in self.builder.anchors for n in nodes):
+            self.counts[f"unused: {model.kind} naming a node twice or only anchors"] += 1
             return
         for node_id in nodes:
             if node_id not in self.builder.anchors:
@@ -103,6 +109,10 @@ class Frontend:
         sigma = getattr(record, "sigma", None) or model.default_sigma
         added = self.builder.add_measurement(model, t, nodes, model.measured(record), sigma)
         self._count(added, model.kind)
+        if added != AddResult.TOO_OLD:
+            for node_id in nodes:
+                if node_id in self.builder.chains:
+                    self.last_measured[node_id] = max(self.last_measured.get(node_id, t), t)
 
     def _anchor(self, rec: Anchor) -> None:
         """A surveyed anchor. The first definition of an ID wins: a later one elsewhere is

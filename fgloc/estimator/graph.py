@@ -153,7 +153,8 @@ class Reweighable:
 
 @dataclass
 class BiasChain:
-    """The wandering error of one node's fixes: one state per step, as a random walk."""
+    """The wandering error of one node's fixes: one state per step, linked by a
+    random walk or a Gauss-Markov step (`GraphBuilder._bias_step`)."""
 
     node_id: str
     steps: list[tuple[float, int]] = field(default_factory=list)  # (start time, key)

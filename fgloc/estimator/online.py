@@ -18,7 +18,14 @@ from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import AddedRange, GraphBuilder, GraphDelta, Keyframe, Reweighable
+from fgloc.estimator.graph import (
+    AddedRange,
+    Chain,
+    GraphBuilder,
+    GraphDelta,
+    Keyframe,
+    Reweighable,
+)
 from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
 from fgloc.results import NodeStatus, RangeResidual, RoundResult
@@ -35,6 +42,7 @@ class OnlineTracker:
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
         self._deferred_marginals = 0  # rounds in a row that left their marginals to the next
+        self._cov_chain: dict[str, Chain] = {}  # the chain each node's marginal is of
         self._weighted: list[Reweighable] = []  # interpolated ranges in the window
         self.correlation = ResidualCorrelation(config.range.kernel_k)
         cfg = config.online
@@ -61,6 +69,8 @@ class OnlineTracker:
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
             self._update(delta)
+        else:
+            self.backend.idle()
         estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
         self.builder.prune(self.backend.cutoff(self.now))
         self._reweigh()
@@ -185,14 +195,14 @@ class OnlineTracker:
         )
 
     def _unknown_covariance(self, node_id: str) -> bool:
-        """No marginal since the node (re-)entered the graph."""
-        entry = self._cov.get(node_id)
-        return entry is None or entry[0] < self.frontend.tracking_since.get(node_id, -np.inf)
+        """No marginal of the node's current chain (it has just (re-)entered the graph)."""
+        return self._cov_chain.get(node_id) is not self.builder.chains.get(node_id)
 
     def _keep_covariances(self, nodes: list[str], covs: dict[int, np.ndarray]) -> None:
         for n in nodes:
             kf = self.builder.chains[n].newest
             self._cov[n] = (kf.t, covs[kf.key_p])
+            self._cov_chain[n] = self.builder.chains[n]
             self.sigma_m[n] = float(np.sqrt(covs[kf.key_p][0, 0] + covs[kf.key_p][1, 1]))
 
     def _covariance_at(self, node_id: str, kf: Keyframe, t: float) -> np.ndarray | None:

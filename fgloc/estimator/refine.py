@@ -1,12 +1,13 @@
 """The offline smoother's final solve: the whole graph by Levenberg-Marquardt, with the robust
 weight of every interpolated range taken again at each solution (iteratively reweighted least
-squares), until the weights settle; covariances from the marginals of the final solution.
+squares), until the weights settle (the smoother then takes its marginals).
 
 The causal pass (`batch.py`) weighed each interpolated range once, against a prediction; its
 factors cannot carry a kernel (GTSAM's interpolation factors take none), so without this step
 a range that arrived during a turn stays shunned and an NLOS range that came early stays in.
-Ranges between two keyframes carry their Huber kernel in the factor, and LM re-weighs them at
-each iteration itself.
+Ranges that land on a keyframe carry their (symmetric) Huber kernel in the factor, and LM
+re-weighs them at each iteration itself; the asymmetric kernel reaches the interpolated ones
+only (most of a log's ranges).
 
 The kernel on a range's residual at the smoothed solution is the range's own sigma: the
 solution's uncertainty is small next to it once all the data are in.
@@ -35,8 +36,6 @@ class Refined:
     passes: int  # LM solves
     reweighed: int  # factors replaced, over all passes
     items: list[Reweighable]  # with the weights their factors now carry
-    error_before: float
-    error_after: float
 
 
 def refine(
@@ -50,7 +49,6 @@ def refine(
     `index` is its place in `graph`) at the solution and solve again, up to `max_passes`
     solves or until no weight moves by more than `SETTLED_RATIO`. `graph` is modified."""
     items = list(reweighable)
-    error_before = graph.error(initial)
     values = _solve(graph, initial)
     passes, reweighed = 1, 0
     while passes < max_passes:
@@ -60,7 +58,7 @@ def refine(
             break
         values = _solve(graph, values)
         passes += 1
-    return Refined(values, graph, passes, reweighed, items, error_before, graph.error(values))
+    return Refined(values, graph, passes, reweighed, items)
 
 
 def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> gtsam.Values:
@@ -84,7 +82,8 @@ def _reweigh(
         if ends[0] is None or ends[1] is None:
             continue
         residual = item.range_m - float(np.linalg.norm(ends[0] - ends[1]))
-        weight = max(weight_of(residual, item.sigma_m), MIN_WEIGHT)
+        sigma = item.sigma_m if item.sigma_m > 0.0 else item.kernel_sigma_m
+        weight = max(weight_of(residual, sigma), MIN_WEIGHT)
         if max(weight / item.weight, item.weight / weight) <= SETTLED_RATIO:
             continue
         graph.replace(item.index, item.build(weight))
