@@ -168,14 +168,26 @@ def smooth(
     rerun_port: RerunPortOpt = 9876,
     truth: TruthOpt = None,
     progress: Annotated[bool, typer.Option(help="progress bar")] = True,
+    chunk_s: Annotated[
+        float | None, typer.Option("--chunk-s", help="smooth in chunks this long, s")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="processes for the chunks")] = None,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
     DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
-    estimates of the data smoothed so far (no covariances) and exits with code 130."""
+    estimates of the data smoothed so far (no covariances) and exits with code 130.
+    `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
+    side), in time linear in its length, `--workers` of them side by side."""
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_batch
 
     cfg = load_config(config)
+    chunking = {"chunk_s": chunk_s, "workers": workers}
+    chunking = {k: v for k, v in chunking.items() if v is not None}
+    if chunking:
+        cfg = cfg.model_copy(
+            update={"batch": cfg.batch.model_validate(cfg.batch.model_dump() | chunking)}
+        )
     records, report = read_records(str(log), strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with _stoppable():

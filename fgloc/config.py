@@ -143,6 +143,11 @@ class BatchConfig(BaseModel):
     covariance_every_s: float = Field(
         1.0, gt=0, description="marginals per node this far apart; estimates take the nearest"
     )
+    chunk_s: float = Field(
+        0.0, ge=0, description="smooth the log in chunks this long (0: the whole log at once)"
+    )
+    overlap_s: float = Field(20.0, ge=0, description="data each chunk reads beyond its span")
+    workers: int = Field(1, ge=1, description="processes smoothing chunks side by side")
 
 
 class EstimatorConfig(BaseModel):

@@ -19,13 +19,14 @@ from tqdm import tqdm
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import Interrupted, NoAnchorsError
 from fgloc.estimator.batch import BatchSmoother
+from fgloc.estimator.chunked import ChunkedSmoother
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.io.outputs import RunOutputs
 from fgloc.io.sources import open_source
 from fgloc.io.writers import status_document
 from fgloc.logformat import ReadReport, iter_records
-from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth, vec3
+from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth
 from fgloc.memory import Reservoir, release_free_heap
 from fgloc.results import NodeStatus, RoundResult
 from fgloc.viz.base import NullVisualiser, Visualiser
@@ -161,10 +162,12 @@ def run_online(
     return summary
 
 
-def _snapshot(summary: RunSummary, tracker: OnlineTracker | BatchSmoother, start: float) -> None:
+def _snapshot(
+    summary: RunSummary, tracker: OnlineTracker | BatchSmoother | ChunkedSmoother, start: float
+) -> None:
     summary.wall_s = time.perf_counter() - start
     summary.status = tracker.status()
-    summary.counts = dict(tracker.frontend.counts)
+    summary.counts = tracker.counts()
     summary.warnings = tracker.warnings()
 
 
@@ -184,7 +187,7 @@ def run_batch(
     all_records = list(records)
     require_reference(all_records)
     outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
-    smoother = BatchSmoother(config)
+    smoother = ChunkedSmoother(config) if config.batch.chunk_s > 0 else BatchSmoother(config)
     summary = RunSummary(report, out_dir=out_dir)
     start = time.perf_counter()
 
@@ -214,7 +217,7 @@ def run_batch(
         if error is not None:
             viz.close()
     try:
-        viz.setup({k: vec3(v[1]) for k, v in smoother.builder.anchors.items()}, truth)
+        viz.setup(smoother.anchor_positions(), truth)
         for rnd in _rounds_of(summary.estimates, config.online.round_period_s):
             viz.update(rnd)
         viz.finish()

@@ -153,6 +153,12 @@ class BatchSmoother:
     def status(self) -> list[NodeStatus]:
         return self.frontend.report() + list(self._posed.values())
 
+    def counts(self) -> dict[str, int]:
+        return dict(self.frontend.counts)
+
+    def anchor_positions(self) -> dict[str, tuple[float, float, float]]:
+        return {k: vec3(p) for k, p in self.builder.anchor_positions().items()}
+
     def warnings(self) -> list[str]:
         return self.frontend.warnings()
 

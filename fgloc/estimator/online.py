@@ -128,6 +128,9 @@ class OnlineTracker:
         """The horizontal position sigma of a node at its last marginal (m)."""
         return self.sigma_m.get(node_id, 0.0)
 
+    def counts(self) -> dict[str, int]:
+        return dict(self.frontend.counts)
+
     def status(self) -> list[NodeStatus]:
         return self.frontend.report()
 

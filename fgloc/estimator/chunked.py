@@ -1,0 +1,166 @@
+"""The offline smoother in bounded time per hour of log: the log cut into chunks of
+`batch.chunk_s`, each smoothed on its own with `batch.overlap_s` of the neighbouring data on
+either side, and each chunk's estimates kept over its own span only.
+
+The whole-history smoother's cost per round grows with the history; a chunk's does not, so
+the cost is linear in the log's length, and chunks are independent: `batch.workers` processes
+smooth them side by side. The overlap gives every chunk's nodes the time to enter and settle
+before the span it reports (an entry aperture is a few seconds) and a future after it.
+
+Anchors and other untimed records go to every chunk. A chunk's counts are summed (the
+overlaps' records counted in each chunk that reads them); each node's status is the one of the
+last chunk it appears in.
+"""
+
+from __future__ import annotations
+
+import bisect
+import time
+from collections import Counter
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from fgloc.config import EstimatorConfig
+from fgloc.estimator.batch import BatchResult, BatchSmoother, ProgressFn
+from fgloc.measurements import Anchor, Estimate, Record, record_time
+from fgloc.results import NodeStatus
+
+
+@dataclass(frozen=True)
+class ChunkSpan:
+    """Data from `start_s` to `end_s` are smoothed; estimates from `keep_from_s` up to (not
+    including) `keep_to_s` are kept."""
+
+    start_s: float
+    end_s: float
+    keep_from_s: float
+    keep_to_s: float
+
+
+def chunk_spans(first_s: float, last_s: float, chunk_s: float, overlap_s: float) -> list[ChunkSpan]:
+    """Spans of `chunk_s` tiling [first_s, last_s] from first_s, each widened by `overlap_s`
+    on both sides; the last one keeps everything to the end."""
+    if not chunk_s > 0.0 or overlap_s < 0.0:
+        raise ValueError(
+            f"chunks need a positive length and an overlap >= 0: {chunk_s}, {overlap_s}"
+        )
+    n = max(1, int(np.ceil((last_s - first_s) / chunk_s)))
+    spans = []
+    for k in range(n):
+        keep_from = first_s + k * chunk_s
+        keep_to = first_s + (k + 1) * chunk_s if k < n - 1 else np.inf
+        spans.append(ChunkSpan(keep_from - overlap_s, keep_to + overlap_s, keep_from, keep_to))
+    return spans
+
+
+def _smooth_chunk(records: list[Record], config: EstimatorConfig) -> tuple[BatchResult, list[str]]:
+    smoother = BatchSmoother(config)
+    result = smoother.smooth(records)
+    return result, smoother.warnings()
+
+
+class ChunkedSmoother:
+    """Smooths a log chunk by chunk; one main method, `smooth` (as `BatchSmoother`)."""
+
+    def __init__(self, config: EstimatorConfig) -> None:
+        self.config = config
+        self._status: dict[str, NodeStatus] = {}
+        self._counts: Counter[str] = Counter()
+        self._warnings: list[str] = []
+        self._estimates: list[Estimate] = []
+        self.anchors: dict[str, tuple[float, float, float]] = {}
+
+    def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
+        start = time.perf_counter()
+        untimed, timed = _split(records)
+        self.anchors = {r.id: r.xyz for r in untimed if isinstance(r, Anchor)}
+        if not timed:
+            return self._merge_one(_smooth_chunk(list(records), self.config), None, start)
+        times = [t for t, _ in timed]
+        spans = chunk_spans(
+            times[0], times[-1], self.config.batch.chunk_s, self.config.batch.overlap_s
+        )
+        chunks = [
+            untimed
+            + [
+                r
+                for _, r in timed[
+                    bisect.bisect_left(times, s.start_s) : bisect.bisect_left(times, s.end_s)
+                ]
+            ]
+            for s in spans
+        ]
+        workers = min(self.config.batch.workers, len(chunks))
+        rounds = 0
+        if workers <= 1:
+            for span, chunk in zip(spans, chunks, strict=True):
+                rounds += self._merge_one(_smooth_chunk(chunk, self.config), span, start).rounds
+                if progress is not None:
+                    progress(sum(1 for t in times if span.keep_from_s <= t < span.keep_to_s))
+        else:
+            with ProcessPoolExecutor(max_workers=workers) as pool:
+                outs = pool.map(_smooth_chunk, chunks, [self.config] * len(chunks))
+                for span, out in zip(spans, outs, strict=True):
+                    rounds += self._merge_one(out, span, start).rounds
+                    if progress is not None:
+                        progress(sum(1 for t in times if span.keep_from_s <= t < span.keep_to_s))
+        self._estimates.sort(key=lambda e: (e.t, e.id))
+        return BatchResult(
+            self._estimates,
+            self.status(),
+            dict(self._counts),
+            solve_s=time.perf_counter() - start,
+            rounds=rounds,
+        )
+
+    def _merge_one(
+        self, out: tuple[BatchResult, list[str]], span: ChunkSpan | None, start: float
+    ) -> BatchResult:
+        result, warnings = out
+        kept = [
+            e for e in result.estimates if span is None or span.keep_from_s <= e.t < span.keep_to_s
+        ]
+        self._estimates += kept
+        self._counts.update(result.counts)
+        for st in result.status:
+            self._status[st.node_id] = st
+        self._warnings += [w for w in warnings if w not in self._warnings]
+        if span is None:
+            return BatchResult(
+                kept, self.status(), dict(self._counts), time.perf_counter() - start, result.rounds
+            )
+        return result
+
+    def status(self) -> list[NodeStatus]:
+        return list(self._status.values())
+
+    def warnings(self) -> list[str]:
+        return list(self._warnings)
+
+    def counts(self) -> dict[str, int]:
+        return dict(self._counts)
+
+    def anchor_positions(self) -> dict[str, tuple[float, float, float]]:
+        return dict(self.anchors)
+
+    def partial_estimates(self) -> list[Estimate]:
+        """The chunks smoothed so far (with their covariances)."""
+        return sorted(self._estimates, key=lambda e: (e.t, e.id))
+
+
+def _split(records: Sequence[Record]) -> tuple[list[Record], list[tuple[float, Record]]]:
+    """Untimed records (and any with a time that is not finite: they go everywhere), and the
+    timed ones sorted by time."""
+    untimed: list[Record] = []
+    timed: list[tuple[float, Record]] = []
+    for r in records:
+        t = record_time(r)
+        if t is None or not np.isfinite(t):
+            untimed.append(r)
+        else:
+            timed.append((t, r))
+    timed.sort(key=lambda item: item[0])
+    return untimed, timed
