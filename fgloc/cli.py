@@ -304,6 +304,28 @@ def bench_outliers(
     typer.echo(format_outliers(result))
 
 
+@bench_app.command("chunks")
+def bench_chunks(
+    duration: Annotated[float, typer.Option(help="seconds of log")] = 300.0,
+    seed: Annotated[int, typer.Option()] = 4,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    chunk_s: Annotated[float, typer.Option("--chunk-s", help="chunk length, s")] = 60.0,
+    overlap_s: Annotated[float, typer.Option("--overlap-s", help="data either side, s")] = 20.0,
+    workers: Annotated[str, typer.Option(help="worker counts, comma separated")] = "1,2",
+    whole: Annotated[bool, typer.Option(help="also smooth the whole log at once")] = True,
+    config: ConfigOpt = None,
+) -> None:
+    """The batch smoother whole and in chunks, side by side: time and accuracy per class."""
+    from fgloc.bench_chunks import chunk_bench, format_chunks
+    from fgloc.config import load_config
+
+    counts = [int(w) for w in workers.split(",") if w.strip()]
+    rows = chunk_bench(
+        duration, seed, radio, chunk_s, overlap_s, counts, load_config(config), whole, typer.echo
+    )
+    typer.echo(format_chunks(rows, chunk_s, overlap_s))
+
+
 @import_app.command("plaza")
 def import_plaza_cmd(
     name: Annotated[str, typer.Argument(help="plaza1 or plaza2")],

@@ -136,3 +136,22 @@ def test_import_plaza_writes_a_log_the_reader_takes_strictly(tmp_path: Path) -> 
     records, report = read_log(tmp_path / "log.jsonl.gz", strict=True)
     kinds = {type(r).__name__ for r in records}
     assert {"Anchor", "Range", "Odometry"} <= kinds and report.bad == 0
+
+
+def test_smooth_in_chunks_writes_every_node(sim_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "chunked"
+    log = str(sim_dir / "log.jsonl")
+    args = ["smooth", log, "--out", str(out), "--chunk-s", "10", "--no-progress"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    ids = {json.loads(line)["id"] for line in (out / "estimates.jsonl").read_text().splitlines()}
+    truth = (sim_dir / "truth.jsonl").read_text().splitlines()
+    assert ids == {json.loads(line)["id"] for line in truth}
+    assert json.loads((out / "config.yaml").read_text().split("chunk_s:")[1].split()[0]) == 10.0
+
+
+def test_bench_chunks_prints_whole_and_chunked_rows() -> None:
+    args = ["bench", "chunks", "--duration", "20", "--chunk-s", "10", "--overlap-s", "5"]
+    result = runner.invoke(app, [*args, "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    assert "whole log" in result.output and "chunks, 1 worker" in result.output
