@@ -79,3 +79,24 @@ def test_ranges_the_causal_gate_dropped_are_judged_again_at_the_smoothed_solutio
     readmitted = counts["re-admitted: gated range fitting the smoothed solution"]
     assert dropped > 100 and readmitted > 0.6 * dropped  # measured 451 of 591
     assert judged_again < 0.15 * causal_only  # measured 3.02 -> 0.30 m
+
+
+def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """gtsam.Marginals eliminates lazily: a key near an indeterminate part raises only when
+    asked for (met on a chunk of a 300 s log). The estimate keeps iSAM2's marginal."""
+
+    class Failing:
+        def __init__(self, *args: object) -> None:
+            pass
+
+        def marginalCovariance(self, key: int) -> np.ndarray:
+            raise RuntimeError("Indeterminate linear system detected")
+
+    monkeypatch.setattr("fgloc.estimator.batch.gtsam.Marginals", Failing)
+    config = EstimatorConfig()
+    result = BatchSmoother(config).smooth(_log_with_nlos_bursts())
+    tag = [e for e in result.estimates if e.id == "tag"]
+    assert tag and all(e.cov is not None for e in tag)
+    assert result.counts["marginals of the final solve unavailable (keys)"] > 0

@@ -289,10 +289,16 @@ class BatchSmoother:
     def _covariance(self, key: int) -> np.ndarray | None:
         """The final solution's marginal; iSAM2's when those failed (None for a key it lacks)."""
         if self._marginals is not None:
-            return np.asarray(self._marginals.marginalCovariance(key))
+            try:
+                return np.asarray(self._marginals.marginalCovariance(key))
+            except RuntimeError:  # indeterminate near this key (Marginals eliminates lazily)
+                self.frontend.counts["marginals of the final solve unavailable (keys)"] += 1
         if not self.backend.has(key):
             return None
-        return self.backend.covariance(key)
+        try:
+            return self.backend.covariance(key)
+        except RuntimeError:
+            return None
 
     def _estimates(self, covariance: bool = True) -> list[Estimate]:
         values = self._values()
