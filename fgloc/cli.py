@@ -326,6 +326,23 @@ def bench_chunks(
     typer.echo(format_chunks(rows, chunk_s, overlap_s))
 
 
+@bench_app.command("uav")
+def bench_uav(
+    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "harsh",
+    tau_s: Annotated[float, typer.Option("--tau-s", help="Gauss-Markov time, s")] = 30.0,
+    config: ConfigOpt = None,
+) -> None:
+    """The UAV alone (beacons and GPS): GPS error as a random walk vs Gauss-Markov."""
+    from fgloc.bench import seed_range
+    from fgloc.bench_uav import format_uav, uav_bench
+    from fgloc.config import load_config
+
+    rows = uav_bench(seed_range(seeds), duration, radio, tau_s, load_config(config), typer.echo)
+    typer.echo(format_uav(rows, radio))
+
+
 @import_app.command("plaza")
 def import_plaza_cmd(
     name: Annotated[str, typer.Argument(help="plaza1 or plaza2")],

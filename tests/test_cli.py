@@ -155,3 +155,10 @@ def test_bench_chunks_prints_whole_and_chunked_rows() -> None:
     result = runner.invoke(app, [*args, "--workers", "1"])
     assert result.exit_code == 0, result.output
     assert "whole log" in result.output and "chunks, 1 worker" in result.output
+
+
+def test_bench_uav_prints_both_gps_error_models() -> None:
+    args = ["bench", "uav", "--seeds", "2-2", "--duration", "15", "--radio", "typical"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert "random walk" in result.output and "Gauss-Markov 30 s" in result.output
