@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors import RangeEnd, asymmetric_huber_weight, end_position
+from factors import asymmetric_huber_weight
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend, merged_values
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -31,7 +31,7 @@ from fgloc.estimator.graph import (
 )
 from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
-from fgloc.estimator.refine import refine
+from fgloc.estimator.refine import end_at, refine
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.measurements import (
     Anchor,
@@ -185,14 +185,14 @@ class BatchSmoother:
             except (RuntimeError, MemoryError):  # indeterminate, or too big: iSAM2's remain
                 self.frontend.counts["marginals of the final solve unavailable"] += 1
 
+    def _weight(self, residual_m: float, sigma_m: float) -> float:
+        """A range's robust weight at the smoothed solution (NLOS-aware: long ranges count less)."""
+        cfg = self.config.range
+        return asymmetric_huber_weight(residual_m, sigma_m, cfg.kernel_k, cfg.long_kernel_k)
+
     def _solve_whole(self, initial: gtsam.Values) -> gtsam.Values:
-        k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
         refined = refine(
-            self._graph,
-            initial,
-            self._reweighable,
-            lambda residual, sigma: asymmetric_huber_weight(residual, sigma, k, k_long),
-            self.config.batch.refine_passes,
+            self._graph, initial, self._reweighable, self._weight, self.config.batch.refine_passes
         )
         self._reweighable = refined.items
         self.frontend.counts["re-weighed: interpolated range (final solve)"] += refined.reweighed
@@ -217,7 +217,6 @@ class BatchSmoother:
         self.builder.apply_estimates(
             {k: self._final.atPoint3(k) for k in keys if self._final.exists(k)}
         )
-        k, k_long = self.config.range.kernel_k, self.config.range.long_kernel_k
         admitted = 0
         for rec, sigma in gated:
             if not (self._spans(rec.a, rec.t) and self._spans(rec.b, rec.t)):
@@ -229,7 +228,7 @@ class BatchSmoother:
             if residual**2 > GATE_CHI2_1DOF * sigma**2:
                 still_out.append((rec, sigma))
                 continue
-            weight = asymmetric_huber_weight(residual, sigma, k, k_long)
+            weight = self._weight(residual, sigma)
             result = self.builder.add_range(
                 rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma
             )
@@ -331,7 +330,7 @@ class BatchSmoother:
         its errors persist scales the nodes' covariances (see `correlation.py`)."""
         correlation = ResidualCorrelation(self.config.range.kernel_k)
         for r in sorted(self._ranges, key=lambda r: r.t):
-            ends = [_end_at(e, values) for e in (r.end_a, r.end_b)]
+            ends = [end_at(e, values) for e in (r.end_a, r.end_b)]
             if ends[0] is None or ends[1] is None:
                 continue
             residual = r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
@@ -358,8 +357,3 @@ def _involves(record: Record, nodes: set[str]) -> bool:
         return record.a in nodes or record.b in nodes
     node_id = getattr(record, "id", None)
     return node_id in nodes and not isinstance(record, Anchor)
-
-
-def _end_at(end: RangeEnd, values: gtsam.Values) -> np.ndarray | None:
-    """A range end's position at the range's time, or None if it is not in the solution."""
-    return end_position(end, {k: values.atPoint3(k) for k in end.keys if values.exists(k)})

@@ -19,7 +19,9 @@ import time
 from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
+from itertools import repeat
 
 import numpy as np
 
@@ -77,36 +79,29 @@ class ChunkedSmoother:
         start = time.perf_counter()
         untimed, timed = _split(records)
         self.anchors = {r.id: r.xyz for r in untimed if isinstance(r, Anchor)}
-        if not timed:
-            return self._merge_one(_smooth_chunk(list(records), self.config), None, start)
         times = [t for t, _ in timed]
-        spans = chunk_spans(
-            times[0], times[-1], self.config.batch.chunk_s, self.config.batch.overlap_s
+        cfg = self.config.batch
+        spans = (
+            chunk_spans(times[0], times[-1], cfg.chunk_s, cfg.overlap_s)
+            if times
+            else [ChunkSpan(-np.inf, np.inf, -np.inf, np.inf)]
         )
-        chunks = [
-            untimed
-            + [
-                r
-                for _, r in timed[
-                    bisect.bisect_left(times, s.start_s) : bisect.bisect_left(times, s.end_s)
-                ]
-            ]
-            for s in spans
-        ]
-        workers = min(self.config.batch.workers, len(chunks))
+
+        def between(lo: float, hi: float) -> slice:
+            return slice(bisect.bisect_left(times, lo), bisect.bisect_left(times, hi))
+
+        chunks = [untimed + [r for _, r in timed[between(s.start_s, s.end_s)]] for s in spans]
+        workers = min(cfg.workers, len(chunks))
         rounds = 0
-        if workers <= 1:
-            for span, chunk in zip(spans, chunks, strict=True):
-                rounds += self._merge_one(_smooth_chunk(chunk, self.config), span, start).rounds
+        with ProcessPoolExecutor(workers) if workers > 1 else nullcontext() as pool:
+            run = pool.map if pool is not None else map
+            for span, out in zip(
+                spans, run(_smooth_chunk, chunks, repeat(self.config)), strict=True
+            ):
+                rounds += self._merge_one(out, span)
                 if progress is not None:
-                    progress(sum(1 for t in times if span.keep_from_s <= t < span.keep_to_s))
-        else:
-            with ProcessPoolExecutor(max_workers=workers) as pool:
-                outs = pool.map(_smooth_chunk, chunks, [self.config] * len(chunks))
-                for span, out in zip(spans, outs, strict=True):
-                    rounds += self._merge_one(out, span, start).rounds
-                    if progress is not None:
-                        progress(sum(1 for t in times if span.keep_from_s <= t < span.keep_to_s))
+                    kept = between(span.keep_from_s, span.keep_to_s)
+                    progress(kept.stop - kept.start)
         self._estimates.sort(key=lambda e: (e.t, e.id))
         return BatchResult(
             self._estimates,
@@ -116,23 +111,16 @@ class ChunkedSmoother:
             rounds=rounds,
         )
 
-    def _merge_one(
-        self, out: tuple[BatchResult, list[str]], span: ChunkSpan | None, start: float
-    ) -> BatchResult:
+    def _merge_one(self, out: tuple[BatchResult, list[str]], span: ChunkSpan) -> int:
+        """Keep a chunk's estimates over its own span, its counts, statuses and warnings;
+        returns its rounds."""
         result, warnings = out
-        kept = [
-            e for e in result.estimates if span is None or span.keep_from_s <= e.t < span.keep_to_s
-        ]
-        self._estimates += kept
+        self._estimates += [e for e in result.estimates if span.keep_from_s <= e.t < span.keep_to_s]
         self._counts.update(result.counts)
         for st in result.status:
             self._status[st.node_id] = st
         self._warnings += [w for w in warnings if w not in self._warnings]
-        if span is None:
-            return BatchResult(
-                kept, self.status(), dict(self._counts), time.perf_counter() - start, result.rounds
-            )
-        return result
+        return result.rounds
 
     def status(self) -> list[NodeStatus]:
         return list(self._status.values())

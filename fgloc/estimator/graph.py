@@ -141,6 +141,7 @@ class Reweighable:
 
     t: float
     range_m: float
+    sigma_m: float  # the range's own sigma
     kernel_sigma_m: float  # the width the Huber kernel is taken at (the innovation's sigma)
     weight: float
     end_a: RangeEnd
@@ -148,7 +149,6 @@ class Reweighable:
     build: Callable[[float], gtsam.NonlinearFactor]
     slot: int
     index: int = -1
-    sigma_m: float = 0.0  # the range's own sigma
 
 
 @dataclass
@@ -276,11 +276,7 @@ class GraphBuilder:
         such a factor is listed in the delta's `reweighable`, to be weighed again later."""
         end_a, end_b = self._locate(a, t), self._locate(b, t)
         model, z = MODELS["range"], np.array([range_m])
-
-        def inner_weighted(w: float) -> Callable[[list[int], bool], gtsam.NonlinearFactor]:
-            return self._inner(model, z, sigma_m, w)
-
-        result = self._attach((a, b), (end_a, end_b), inner_weighted(weight), t)
+        result = self._attach((a, b), (end_a, end_b), self._inner(model, z, sigma_m, weight), t)
         if result == AddResult.DEFERRED:
             self.deferred.append(
                 Deferred(
@@ -298,13 +294,13 @@ class GraphBuilder:
                     Reweighable(
                         t,
                         range_m,
+                        sigma_m,
                         kernel_sigma_m if kernel_sigma_m is not None else sigma_m,
                         weight,
                         ra,
                         rb,
-                        lambda w: compose(inner_weighted(w)),
+                        lambda w: compose(self._inner(model, z, sigma_m, w)),
                         self.delta.factors.size() - 1,
-                        sigma_m=sigma_m,
                     )
                 )
         return result

@@ -78,12 +78,11 @@ def _reweigh(
     """Replace, in place, the factor of every item whose weight has moved; returns how many."""
     changed = 0
     for n, item in enumerate(items):
-        ends = [_position(e, values) for e in (item.end_a, item.end_b)]
+        ends = [end_at(e, values) for e in (item.end_a, item.end_b)]
         if ends[0] is None or ends[1] is None:
             continue
         residual = item.range_m - float(np.linalg.norm(ends[0] - ends[1]))
-        sigma = item.sigma_m if item.sigma_m > 0.0 else item.kernel_sigma_m
-        weight = max(weight_of(residual, sigma), MIN_WEIGHT)
+        weight = max(weight_of(residual, item.sigma_m), MIN_WEIGHT)
         if max(weight / item.weight, item.weight / weight) <= SETTLED_RATIO:
             continue
         graph.replace(item.index, item.build(weight))
@@ -92,5 +91,6 @@ def _reweigh(
     return changed
 
 
-def _position(end: RangeEnd, values: gtsam.Values) -> np.ndarray | None:
+def end_at(end: RangeEnd, values: gtsam.Values) -> np.ndarray | None:
+    """A range end's position at the range's time, or None if it is not in `values`."""
     return end_position(end, {k: values.atPoint3(k) for k in end.keys if values.exists(k)})
