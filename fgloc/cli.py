@@ -181,13 +181,8 @@ def smooth(
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_batch
 
-    cfg = load_config(config)
     chunking = {"chunk_s": chunk_s, "workers": workers}
-    chunking = {k: v for k, v in chunking.items() if v is not None}
-    if chunking:
-        cfg = cfg.model_copy(
-            update={"batch": cfg.batch.model_validate(cfg.batch.model_dump() | chunking)}
-        )
+    cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     records, report = read_records(str(log), strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with _stoppable():

@@ -162,3 +162,11 @@ def test_bench_uav_prints_both_gps_error_models() -> None:
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     assert "random walk" in result.output and "Gauss-Markov 30 s" in result.output
+
+
+def test_a_negative_chunk_length_is_a_configuration_error(
+    sim_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    log = str(sim_dir / "log.jsonl")
+    argv = ["smooth", log, "--out", str(tmp_path / "bad"), "--chunk-s", "-1", "--no-progress"]
+    assert _run_main(argv, monkeypatch) == 2
