@@ -6,7 +6,7 @@ Every result directory gets the effective configuration written next to it (`con
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, Field, ValidationError
@@ -125,6 +125,12 @@ class OnlineConfig(BaseModel):
     covariances_per_round: int = Field(
         2, ge=1, description="marginals recomputed per round (the stalest first); others propagated"
     )
+    engine: Literal["joint", "decoupled"] = Field(
+        "joint",
+        description="joint: one graph of every state; decoupled: the UAV in a graph of its own "
+        "and the nodes in shards (fgloc/estimator/decoupled.py), linear in nodes",
+    )
+    shard_nodes: int = Field(16, ge=1, description="decoupled: nodes per shard at most")
 
 
 class BatchConfig(BaseModel):

@@ -2,7 +2,8 @@
 
 Anchors get `a<i>`; every keyframe of every node gets a position key `p<n>` and a velocity
 key `v<n>` with one global counter n, so keys never collide across nodes or chains; the
-wandering error of a node's absolute fixes gets `g<m>`, one per bias step.
+wandering error of a node's absolute fixes gets `g<m>`, one per bias step; a point of a node
+that another graph estimates (the UAV in a node's graph) gets `e<k>`, one per measurement.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ ANCHOR_CHAR = "a"
 POSITION_CHAR = "p"
 VELOCITY_CHAR = "v"
 BIAS_CHAR = "g"
+EXTERNAL_CHAR = "e"
 
 
 @dataclass
@@ -24,6 +26,7 @@ class KeyAllocator:
     next_anchor: int = 0
     next_keyframe: int = 0
     next_bias: int = 0
+    next_external: int = 0
     owner: dict[int, str] = field(default_factory=dict)
 
     def anchor(self, node_id: str) -> int:
@@ -47,6 +50,13 @@ class KeyAllocator:
         key = int(gtsam.symbol(BIAS_CHAR, self.next_bias))
         self.next_bias += 1
         self.owner[key] = node_id
+        return key
+
+    def external(self) -> int:
+        """A fresh key for one point of another graph's node (no owner kept: it is
+        marginalised with its measurement, and nothing looks it up)."""
+        key = int(gtsam.symbol(EXTERNAL_CHAR, self.next_external))
+        self.next_external += 1
         return key
 
     def forget(self, keys: list[int]) -> None:

@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 
 from fgloc.estimator.graph import GraphDelta
-from fgloc.keys import ANCHOR_CHAR, BIAS_CHAR, POSITION_CHAR, VELOCITY_CHAR
+from fgloc.keys import ANCHOR_CHAR, BIAS_CHAR, EXTERNAL_CHAR, POSITION_CHAR, VELOCITY_CHAR
 
 NEVER = 1e9
 WILDFIRE_M = 0.01
@@ -23,6 +23,7 @@ def _thresholds(position_m: float) -> gtsam.ISAM2ThresholdMap:
     thresholds = gtsam.ISAM2ThresholdMap()
     for char, value in (
         (POSITION_CHAR, position_m),
+        (EXTERNAL_CHAR, position_m),
         (VELOCITY_CHAR, 2.0 * position_m),
         (ANCHOR_CHAR, NEVER),
         (BIAS_CHAR, NEVER),
@@ -100,6 +101,7 @@ class FixedLagBackend:
         self.smoother = self._new_smoother("CHOLESKY")
         self.recoveries = 0
         self.origin_s: float | None = None  # the first stamp: the rounding grid's zero
+        self.grid_offset_s = 0.0  # the grid's zero this far after the first stamp
         self._qr_until: float | None = None  # on QR after a failure, until this stamp
         self.factorization = "CHOLESKY"
         self.rebuilds = 0  # new smoothers for any reason (factor indices start afresh)
@@ -111,7 +113,7 @@ class FixedLagBackend:
     def _grid_floor(self, t: float) -> float:
         """`t` rounded down to the marginalisation grid."""
         if self.origin_s is None:
-            self.origin_s = t
+            self.origin_s = t + self.grid_offset_s
         return self.origin_s + float(np.floor((t - self.origin_s) / self.every_s)) * self.every_s
 
     def _new_smoother(self, factorization: str) -> gtsam.IncrementalFixedLagSmoother:
@@ -126,7 +128,7 @@ class FixedLagBackend:
         left (two lags later) the window is rebuilt with Cholesky again: QR is slower, and
         glibc keeps the heap its updates churn (a 2 h run grew 1.5x on QR)."""
         if self.origin_s is None and delta.stamps:
-            self.origin_s = min(delta.stamps.values())
+            self.origin_s = min(delta.stamps.values()) + self.grid_offset_s
         stamps: Stamps = {k: self._grid_floor(v) for k, v in delta.stamps.items()}
         self.tree_rebuilt, self.near_root = False, set()
         graph = self.smoother.getFactors()

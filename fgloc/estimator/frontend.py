@@ -101,7 +101,7 @@ class Frontend:
             self.counts[f"unused: {model.kind} naming a node twice or only anchors"] += 1
             return
         for node_id in nodes:
-            if node_id not in self.builder.anchors:
+            if self._own(node_id):
                 self._touch(node_id, t)
         if not all(self.builder.has(n) for n in nodes):
             self.counts[f"unused: {model.kind} before its nodes are localised"] += 1
@@ -204,7 +204,7 @@ class Frontend:
 
     def _range(self, rec: Range) -> None:
         for node_id in (rec.a, rec.b):
-            if node_id not in self.builder.anchors:
+            if self._own(node_id):
                 self._touch(node_id, rec.t)
         cfg = self.config.range
         sigma = float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
@@ -250,7 +250,12 @@ class Frontend:
         )
         self._count(added, "range")
         for node_id in (rec.a, rec.b):
-            self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
+            if self._own(node_id):
+                self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
+
+    def _own(self, node_id: str) -> bool:
+        """A node this graph estimates: not an anchor, nor another graph's node."""
+        return node_id not in self.builder.anchors and node_id not in self.builder.externals
 
     def _prediction_var(self, node_id: str, t: float) -> float:
         """Variance (m^2, per horizontal axis) of a node's predicted position at `t`: its last
@@ -258,6 +263,8 @@ class Frontend:
         q dt^3 / 3 on position, and the velocity's own growth q dt carried over dt)."""
         if node_id in self.builder.anchors:
             return 0.0
+        if node_id not in self.builder.chains:
+            return max(self.builder.externals.var_h(node_id, t), PREDICTION_SIGMA_M**2)
         sigma_h = self.uncertainty(node_id)
         base = max(0.5 * sigma_h**2, PREDICTION_SIGMA_M**2)
         dt = max(t - self.last_measured.get(node_id, t), 0.0)
@@ -267,8 +274,8 @@ class Frontend:
 
     def _settled(self, node_id: str, t: float) -> bool:
         """An anchor, or a node tracked long enough to serve as the other end of an aperture."""
-        if node_id in self.builder.anchors:
-            return True
+        if not self._own(node_id):
+            return True  # an anchor, or settled in its own graph
         return elapsed_reaches(self.tracking_since.get(node_id, t), t, self.config.init.settle_s)
 
     def _count(self, result: AddResult, kind: str) -> None:

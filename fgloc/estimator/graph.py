@@ -30,6 +30,59 @@ SAME_TIME_S = 1e-6
 MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time
 
 
+@dataclass(frozen=True)
+class ExternalState:
+    """A node estimated by another graph (upstream), as that graph gives it: a position at
+    `t`, its velocity and the position's covariance (m^2)."""
+
+    node_id: str
+    t: float
+    world_p: np.ndarray
+    world_v: np.ndarray
+    cov_p: np.ndarray
+
+    def at(self, t: float) -> np.ndarray:
+        return self.world_p + (t - self.t) * self.world_v
+
+
+class ExternalStates:
+    """The states of other graphs' nodes that this graph's measurements name, by node and time
+    (a range to the UAV in a node's graph: the UAV as its own graph solved it then). The
+    nearest state in time is used, moved on by its velocity; those older than `keep_s` go."""
+
+    def __init__(self, keep_s: float = 30.0) -> None:
+        self.keep_s = keep_s
+        self._by_node: dict[str, list[ExternalState]] = {}
+
+    def __contains__(self, node_id: object) -> bool:
+        return node_id in self._by_node
+
+    def put(self, node_id: str, state: ExternalState) -> None:
+        states = self._by_node.setdefault(node_id, [])
+        i = bisect.bisect_left([s.t for s in states], state.t)
+        if i < len(states) and abs(states[i].t - state.t) <= SAME_TIME_S:
+            states[i] = state
+        else:
+            states.insert(i, state)
+
+    def nearest(self, node_id: str, t: float) -> ExternalState:
+        states = self._by_node[node_id]
+        times = [s.t for s in states]
+        i = bisect.bisect_left(times, t)
+        near = [j for j in (i - 1, i) if 0 <= j < len(states)]
+        return states[min(near, key=lambda j: abs(times[j] - t))]
+
+    def prune(self, now: float) -> None:
+        for node_id in list(self._by_node):
+            kept = [s for s in self._by_node[node_id] if s.t >= now - self.keep_s]
+            self._by_node[node_id] = kept or self._by_node[node_id][-1:]
+
+    def var_h(self, node_id: str, t: float) -> float:
+        """Variance (m^2, per horizontal axis) of the node's position near `t`."""
+        cov = self.nearest(node_id, t).cov_p
+        return 0.5 * float(cov[0, 0] + cov[1, 1])
+
+
 @dataclass
 class Keyframe:
     t: float
@@ -38,6 +91,11 @@ class Keyframe:
     p: np.ndarray
     v: np.ndarray
     q_in: np.ndarray | None = None  # motion noise of the interval ending here
+    stamp: float = 0.0  # the solver's timestamp of its keys (a chain's newest: refreshed)
+    # points of other graphs' nodes measured from this keyframe: stamped with it, so a
+    # windowed solver marginalises them together (a point left alone with its keyframe
+    # gone is a variable without factors, which iSAM2's marginalisation cannot remove)
+    externals: list[int] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -99,6 +157,7 @@ class Where(Enum):
     BETWEEN = "between"  # between two live keyframes: interpolate
     LATER = "later"  # just after the newest keyframe: wait for the next
     TOO_OLD = "too old"  # before every live keyframe
+    EXTERNAL = "external"  # a node of another graph: a point with its prior, at that time
 
 
 @dataclass(frozen=True)
@@ -111,6 +170,7 @@ class Located:
     before: Keyframe | None = None
     after: Keyframe | None = None
     t: float = 0.0
+    external: ExternalState | None = None
 
 
 class AddResult(Enum):
@@ -189,6 +249,7 @@ class GraphBuilder:
         self.config = config
         self.keys = keys or KeyAllocator()
         self.anchors: dict[str, tuple[int, np.ndarray]] = {}
+        self.externals = ExternalStates()
         self.chains: dict[str, Chain] = {}
         self.retired: list[Chain] = []
         self.biases: dict[str, BiasChain] = {}
@@ -196,6 +257,7 @@ class GraphBuilder:
         self._by_key: dict[int, Keyframe] = {}
         self.delta = GraphDelta()
         self._interp_counter = 0
+        self._attached: list[int] = []  # the keys the last attached factor is on
         self._compose_last: Callable[
             [Callable[[list[int], bool], gtsam.NonlinearFactor]], gtsam.NonlinearFactor
         ] = lambda make: make([], False)
@@ -252,12 +314,14 @@ class GraphBuilder:
         return {node_id: p for node_id, (_, p) in self.anchors.items()}
 
     def has(self, node_id: str) -> bool:
-        return node_id in self.anchors or node_id in self.chains
+        return node_id in self.anchors or node_id in self.chains or node_id in self.externals
 
     def predict(self, node_id: str, t: float) -> np.ndarray:
         if node_id in self.anchors:
             return self.anchors[node_id][1]
-        return self.chains[node_id].predict(t)[0]
+        if node_id in self.chains:
+            return self.chains[node_id].predict(t)[0]
+        return self.externals.nearest(node_id, t).at(t)
 
     # -- measurements ------------------------------------------------------------------------
 
@@ -286,7 +350,7 @@ class GraphBuilder:
                 )
             )
         elif result == AddResult.ADDED:
-            ra, rb = _range_end(end_a), _range_end(end_b)
+            ra, rb = _range_end(end_a, self._attached[0]), _range_end(end_b, self._attached[1])
             self.delta.ranges.append(AddedRange(t, a, b, range_m, sigma_m, ra, rb))
             if Where.BETWEEN in (end_a.where, end_b.where):
                 compose = self._compose_last
@@ -404,7 +468,9 @@ class GraphBuilder:
             delta.stamps[key] = now
         for chain in self.chains.values():
             kf = chain.newest
-            delta.stamps[kf.key_p] = delta.stamps[kf.key_v] = max(now, kf.t)
+            kf.stamp = max(now, kf.t)
+            for key in (kf.key_p, kf.key_v, *kf.externals):
+                delta.stamps[key] = kf.stamp
         for bias in self.biases.values():
             delta.stamps[bias.steps[-1][1]] = max(now, bias.steps[-1][0])
         return delta
@@ -448,6 +514,8 @@ class GraphBuilder:
             return Located(Where.POINT, key, None, t=t)
         if t < self.window_start_t:  # it would attach to state being marginalised
             return Located(Where.TOO_OLD, t=t)
+        if node_id not in self.chains:
+            return Located(Where.EXTERNAL, t=t, external=self.externals.nearest(node_id, t))
         chain = self.chains[node_id]
         newest = chain.newest
         if elapsed_reaches(newest.t, t, self.config.graph.min_keyframe_dt_s):
@@ -480,6 +548,9 @@ class GraphBuilder:
             if end.where == Where.POINT:
                 assert end.key_p is not None
                 keys.append(end.key_p)
+            elif end.where == Where.EXTERNAL:
+                assert end.external is not None
+                keys.append(self._external_point(end.external, t, self._holder(ends)))
             else:
                 key_i, key_j = self._interp_keys()
                 keys.append(key_i)
@@ -494,6 +565,7 @@ class GraphBuilder:
             return factor
 
         self.delta.factors.add(compose(inner))
+        self._attached = keys
         self._compose_last = compose  # the same attachment, for a factor made anew
         return AddResult.ADDED
 
@@ -509,6 +581,31 @@ class GraphBuilder:
         if result == AddResult.DEFERRED:
             self.deferred.append(Deferred(t, nodes, retry))
         return result
+
+    def _holder(self, ends: tuple[Located, ...]) -> Keyframe | None:
+        """The newest keyframe a measurement attaches to (None: anchors only)."""
+        held = [
+            self._by_key.get(e.key_p) if e.where == Where.POINT and e.key_p else e.after
+            for e in ends
+            if e.where in (Where.POINT, Where.BETWEEN)
+        ]
+        return max((kf for kf in held if kf is not None), key=lambda kf: kf.t, default=None)
+
+    def _external_point(self, state: ExternalState, t: float, holder: Keyframe | None) -> int:
+        """A point of another graph's node at `t`, a state of this graph with that graph's
+        estimate and covariance as its prior: its uncertainty is considered here, and the
+        node is not moved by this graph. Its error's correlation over time is not modelled
+        (a persistent offset, as the UAV's GPS bias, would not average away: the tracker adds
+        it to what it reports instead). Stamped with the keyframe that holds it."""
+        key = self.keys.external()
+        world_p = state.at(t)
+        noise = gtsam.noiseModel.Gaussian.Covariance(_psd(np.asarray(state.cov_p, dtype=float)))
+        self.delta.factors.add(gtsam.PriorFactorPoint3(key, world_p, noise))
+        self.delta.values.insert(key, world_p)
+        self.delta.stamps[key] = t if holder is None else holder.stamp
+        if holder is not None:
+            holder.externals.append(key)
+        return key
 
     def _interp_keys(self) -> tuple[int, int]:
         """Keys of an interpolated state: they name it inside one factor and are never solved."""
@@ -543,7 +640,7 @@ class GraphBuilder:
         self._by_key[key_p] = self._by_key[key_v] = kf
         self.delta.values.insert(key_p, kf.p)
         self.delta.values.insert(key_v, kf.v)
-        self.delta.stamps[key_p] = self.delta.stamps[key_v] = t
+        self.delta.stamps[key_p] = self.delta.stamps[key_v] = kf.stamp = t
         self.delta.new_keyframes.setdefault(chain.node_id, []).append(kf)
         return kf
 
@@ -585,6 +682,15 @@ class GraphBuilder:
         return gtsam.LinearContainerFactor(linear, at_zero)
 
 
+PSD_FLOOR_M2 = 1e-6
+
+
+def _psd(cov: np.ndarray) -> np.ndarray:
+    """`cov` made symmetric with eigenvalues of at least PSD_FLOOR_M2."""
+    w, u = np.linalg.eigh(0.5 * (cov + cov.T))
+    return (u * np.maximum(w, PSD_FLOOR_M2)) @ u.T
+
+
 def _interpolated(
     inner: gtsam.NonlinearFactor, end: Located, key_i: int, key_j: int
 ) -> gtsam.NonlinearFactor:
@@ -605,8 +711,11 @@ def _interpolated(
     )
 
 
-def _range_end(end: Located) -> RangeEnd:
-    """The end of a range as seen after the solve: a keyframe and a time offset from it."""
+def _range_end(end: Located, key: int | None = None) -> RangeEnd:
+    """The end of a range as seen after the solve: a keyframe and a time offset from it
+    (an external point: the key it was given)."""
+    if end.where == Where.EXTERNAL:
+        return RangeEnd(key)
     if end.where == Where.BETWEEN:
         assert end.before is not None
         return RangeEnd(end.before.key_p, end.before.key_v, end.t - end.before.t)

@@ -21,6 +21,7 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import (
     AddedRange,
     Chain,
+    ExternalState,
     GraphBuilder,
     GraphDelta,
     Keyframe,
@@ -50,6 +51,9 @@ class OnlineTracker:
             cfg.lag_s, cfg.marginalize_every_s, cfg.relinearize_threshold, cfg.relinearize_skip
         )
         self.now = -np.inf
+        # an error common to this graph's nodes that it does not model (another graph's, as
+        # the UAV's in a node shard: `decoupled.py`), added to every covariance reported
+        self.persistent_cov = np.zeros((3, 3))
 
     def update(self, records: Sequence[Record]) -> RoundResult:
         """Add one round of records (in arrival order) and return the round's estimates."""
@@ -125,8 +129,37 @@ class OnlineTracker:
         self._weighted = kept
 
     def _sigma_of(self, node_id: str) -> float:
-        """The horizontal position sigma of a node at its last marginal (m)."""
+        """The horizontal position sigma of a node at its last marginal (m); of another
+        graph's node, at its newest state here."""
+        if node_id in self.builder.externals and node_id not in self.builder.chains:
+            return float(np.sqrt(2.0 * self.builder.externals.var_h(node_id, self.now)))
         return self.sigma_m.get(node_id, 0.0)
+
+    def state_at(self, node_id: str, t: float) -> ExternalState | None:
+        """A tracked node's state at `t` as another graph takes it: its keyframe at or before
+        `t` moved on by its velocity, and that keyframe's marginal grown by the motion noise;
+        None if the node is not tracked or has no marginal yet."""
+        chain = self.builder.chains.get(node_id)
+        if chain is None or node_id not in self._cov:
+            return None
+        kf = chain.keyframes[max(chain.index_at_or_before(t), 0)]
+        cov = self._covariance_at(node_id, kf, t)
+        assert cov is not None
+        return ExternalState(node_id, t, kf.p + (t - kf.t) * kf.v, kf.v.copy(), cov)
+
+    def states(self) -> dict[str, ExternalState]:
+        """Every tracked node with a marginal, at its newest keyframe (for other graphs)."""
+        out = {}
+        for node_id, chain in self.builder.chains.items():
+            if node_id in self._cov:
+                kf = chain.newest
+                cov = self._covariance_at(node_id, kf, kf.t)
+                assert cov is not None
+                out[node_id] = ExternalState(node_id, kf.t, kf.p.copy(), kf.v.copy(), cov)
+        return out
+
+    def anchor_positions(self) -> dict[str, np.ndarray]:
+        return self.builder.anchor_positions()
 
     def counts(self) -> dict[str, int]:
         return dict(self.frontend.counts)
@@ -214,6 +247,7 @@ class OnlineTracker:
             return None
         t_cov, graph_cov = self._cov[node_id]
         cov = self.correlation.variance_factor(node_id) * graph_cov  # errors that persist
+        cov = cov + self.persistent_cov
         if t <= t_cov:
             return cov
         q = self.builder.chains[node_id].motion.q(float(np.linalg.norm(kf.v[:2])), False)

@@ -42,6 +42,7 @@ from fgloc.sim.radio import (
 )
 from fgloc.sim.trajectories import (
     Polyline,
+    Raised,
     Static,
     SweepPath,
     Trajectory,
@@ -54,6 +55,8 @@ UAV_ID = "uav"
 FLOOR_Z_M = 6.0
 HELMET_Z_M = FLOOR_Z_M + 1.6
 UAV_Z_M = 8.0
+FLOOR_HEIGHT_M = 3.5
+NODES_PER_FLOOR = 18  # `scaled_scenario`: twice the testbed's nine on its 50 m x 50 m floor
 BUILDING = (0.0, 0.0, 50.0, 50.0)  # x0, y0, x1, y1 of the floor, face at y = 0
 
 
@@ -86,6 +89,8 @@ class TrackioScenario(BaseModel):
     outlier_prob: float | None = Field(None, ge=0, le=1)
     beacon_survey_sigma_m: float = Field(0.03, ge=0)
     piggyback_hop2: bool = True
+    floors: int = Field(1, ge=1, description="copies of the floor, one above the other")
+    hop2_links: int = Field(0, ge=0, description="hop1 nodes a hop2 node ranges (0: all)")
     truth_hz: float = Field(10.0, gt=0)
 
     def radio_profile(self) -> RadioProfile:
@@ -253,74 +258,126 @@ class _Radio:
 
 
 def simulate_trackio(sc: TrackioScenario) -> SimOutput:
-    """Run the scenario: the log (anchors first, then arrival order), 10 Hz truth, labels."""
+    """Run the scenario: the log (anchors first, then arrival order), 10 Hz truth, labels.
+
+    With `floors` > 1 the floor is repeated `FLOOR_HEIGHT_M` apart, each with its own nodes
+    (IDs prefixed `f<k>-` above the first) and its own UAV (`uav`, then `uav<k+1>`) flying
+    at that floor's height and ranging the same ground beacons; a floor's ranging stays on
+    that floor (each UAV runs its own channel)."""
     rng = np.random.default_rng(sc.seed)
     walls = office_walls()
     beacons = beacon_positions()
-    nodes = testbed_nodes(sc, rng)
-    uav = SimNode(UAV_ID, "uav", uav_trajectory(sc))
+    floors = [_floor(sc, k, rng) for k in range(sc.floors)]
     profile = sc.radio_profile()
     radio = _Radio(sc, walls, rng, RangeChannel(profile, rng))
     stats: dict[str, int] = {"rounds": 0, "uav_ranges": 0, "hop2_ranges": 0, "hop2_rounds": 0}
 
     round_times = np.arange(0.0, sc.duration_s, 1.0 / sc.round_hz)
-    uav_at_rounds = uav.trajectory.positions(round_times)
-    node_at_rounds = {n.id: n.trajectory.positions(round_times) for n in nodes}
-    for k, t_k in enumerate(round_times):
-        stats["rounds"] += 1
-        here = {n.id: node_at_rounds[n.id][k] for n in nodes}
-        hop1 = _uav_round(radio, float(t_k), uav_at_rounds[k], beacons, here, stats)
-        _hop2_round(radio, float(t_k), nodes, hop1, stats)
+    for uav, nodes in floors:
+        uav_at_rounds = uav.trajectory.positions(round_times)
+        node_at_rounds = {n.id: n.trajectory.positions(round_times) for n in nodes}
+        for k, t_k in enumerate(round_times):
+            here = {n.id: node_at_rounds[n.id][k] for n in nodes}
+            hop1 = _uav_round(radio, float(t_k), uav, uav_at_rounds[k], beacons, here, stats)
+            _hop2_round(radio, float(t_k), nodes, hop1, stats)
+    stats["rounds"] = len(round_times)
 
-    _emit_gps(radio.clock, sc, profile, uav, rng)
-    _emit_altitudes(radio.clock, sc, nodes)
+    for uav, nodes in floors:
+        _emit_gps(radio.clock, sc, profile, uav, rng)
+        _emit_altitudes(radio.clock, sc, nodes)
     anchors: list[Record] = [
         Anchor(bid, _perturb(bxyz, sc.beacon_survey_sigma_m, rng), sc.beacon_survey_sigma_m or None)
         for bid, bxyz in beacons.items()
     ]
-    truth = _truth(sc, [uav, *nodes])
+    everyone = [n for uav, nodes in floors for n in (uav, *nodes)]
+    truth = _truth(sc, everyone)
     records = anchors + radio.clock.ordered()
-    return SimOutput(records, truth, [uav, *nodes], beacons, walls, sc, stats, radio.labels)
+    return SimOutput(records, truth, everyone, beacons, walls, sc, stats, radio.labels)
+
+
+def scaled_scenario(n_nodes: int, **options: object) -> TrackioScenario:
+    """A testbed of `n_nodes` indoor nodes: the nine-node testbed's mix of groups (3 : 3 : 2 : 1)
+    on floors of `NODES_PER_FLOOR`, one UAV each; a hop2 node ranges its four nearest hop1
+    nodes of the round (a ranging schedule of bounded length, as a real deployment's)."""
+    floors = max(1, -(-n_nodes // NODES_PER_FLOOR))
+    per_floor = -(-n_nodes // floors)
+    counts = np.floor(per_floor * np.array([3, 3, 2, 1]) / 9).astype(int)
+    counts[0] += per_floor - int(counts.sum())
+    fields: dict[str, object] = dict(
+        n_hop1_static=int(counts[0]),
+        n_hop1_walking=int(counts[1]),
+        n_hop2_static=int(counts[2]),
+        n_hop2_walking=int(counts[3]),
+        floors=floors,
+        hop2_links=0 if n_nodes <= 9 else 4,
+    )
+    fields.update(options)
+    return TrackioScenario.model_validate(fields)
+
+
+def _floor(sc: TrackioScenario, k: int, rng: np.random.Generator) -> tuple[SimNode, list[SimNode]]:
+    """Floor `k`'s UAV and nodes: the testbed raised by k floors."""
+    dz = k * FLOOR_HEIGHT_M
+    prefix = f"f{k + 1}-" if k else ""
+    nodes = [
+        SimNode(prefix + n.id, n.group, Raised(_unraised(n.trajectory), dz))
+        for n in testbed_nodes(sc, rng)
+    ]
+    uav_id = UAV_ID if k == 0 else f"{UAV_ID}{k + 1}"
+    return SimNode(uav_id, "uav", Raised(uav_trajectory(sc), dz)), nodes
+
+
+def _unraised(traj: Trajectory) -> Static | Polyline | SweepPath:
+    assert not isinstance(traj, Raised)
+    return traj
 
 
 def _uav_round(
     radio: _Radio,
     t_k: float,
+    uav: SimNode,
     uav_p: np.ndarray,
     beacons: dict[str, tuple[float, float, float]],
     nodes_p: dict[str, np.ndarray],
     stats: dict[str, int],
-) -> list[str]:
-    """The UAV's POLL of round `t_k`: its beacons, then the nodes that hear it (hop1)."""
+) -> dict[str, np.ndarray]:
+    """The UAV's POLL of round `t_k`: its beacons, then the nodes that hear it (hop1, with
+    where they are)."""
     arrival = t_k + 0.6 / radio.sc.round_hz
     for bid, bxyz in beacons.items():  # outdoors and short: half the outliers
-        got = radio.try_range(t_k, arrival, UAV_ID, bid, uav_p, np.array(bxyz), 0.5)
+        got = radio.try_range(t_k, arrival, uav.id, bid, uav_p, np.array(bxyz), 0.5)
         stats["uav_ranges"] += int(got)
-    hop1 = [n for n, p in nodes_p.items() if radio.try_range(t_k, arrival, UAV_ID, n, uav_p, p)]
+    hop1 = {n: p for n, p in nodes_p.items() if radio.try_range(t_k, arrival, uav.id, n, uav_p, p)}
     stats["uav_ranges"] += len(hop1)
     return hop1
 
 
 def _hop2_round(
-    radio: _Radio, t_k: float, nodes: list[SimNode], hop1: list[str], stats: dict[str, int]
+    radio: _Radio,
+    t_k: float,
+    nodes: list[SimNode],
+    hop1: dict[str, np.ndarray],
+    stats: dict[str, int],
 ) -> None:
-    """Each node the UAV did not reach ranges this round's hop1 nodes, in turn."""
+    """Each node the UAV did not reach ranges this round's hop1 nodes in turn (with
+    `hop2_links`, only that many, the nearest)."""
     period = 1.0 / radio.sc.round_hz
     arrival = t_k + (period if radio.sc.piggyback_hop2 else 0.0) + 0.6 * period
     hop2 = [n for n in nodes if n.id not in hop1]
+    by_id = {n.id: n for n in nodes}
     for j, n in enumerate(hop2):
         t_j = t_k + period * (0.3 + 0.6 * j / max(1, len(hop2)))
         p_j = n.trajectory.positions(np.array([t_j]))[0]
+        peers = list(hop1)
+        if radio.sc.hop2_links and len(peers) > radio.sc.hop2_links:
+            d = [float(np.linalg.norm(hop1[h] - p_j)) for h in peers]
+            peers = [peers[i] for i in np.argsort(d)[: radio.sc.hop2_links]]
         got = 0
-        for h in hop1:
-            got += radio.try_range(t_j, arrival, n.id, h, p_j, _position_of(nodes, h, t_j))
+        for h in peers:
+            p_h = by_id[h].trajectory.positions(np.array([t_j]))[0]
+            got += radio.try_range(t_j, arrival, n.id, h, p_j, p_h)
         stats["hop2_ranges"] += got
         stats["hop2_rounds"] += int(got > 0)
-
-
-def _position_of(nodes: list[SimNode], node_id: str, t_s: float) -> np.ndarray:
-    node = next(n for n in nodes if n.id == node_id)
-    return node.trajectory.positions(np.array([t_s]))[0]
 
 
 def _emit_gps(
@@ -335,7 +392,7 @@ def _emit_gps(
     errors = gps_errors(profile, len(times), 1.0 / sc.gps_hz, rng)
     truth = uav.trajectory.positions(times)
     for t, p, err in zip(times, truth, errors, strict=True):
-        rec = Fix(float(sc.t0_s + t), UAV_ID, _round3(p + err), profile.gps_bias_m)
+        rec = Fix(float(sc.t0_s + t), uav.id, _round3(p + err), profile.gps_bias_m)
         clock.emit(float(t) + 0.01, rec)
 
 
@@ -343,8 +400,9 @@ def _emit_altitudes(clock: _Clock, sc: TrackioScenario, nodes: list[SimNode]) ->
     """Each indoor node reports its known floor height (helmet height above the floor)."""
     for i, node in enumerate(nodes):
         offset = (0.07 + 0.61 * i / max(1, len(nodes))) / sc.altitude_hz
+        z_m = float(node.trajectory.positions(np.zeros(1))[0, 2])  # its floor's helmet height
         for t in np.arange(offset, sc.duration_s, 1.0 / sc.altitude_hz):
-            rec = Altitude(float(sc.t0_s + t), node.id, HELMET_Z_M, sc.altitude_sigma_m)
+            rec = Altitude(float(sc.t0_s + t), node.id, z_m, sc.altitude_sigma_m)
             clock.emit(float(t) + 0.01, rec)
 
 

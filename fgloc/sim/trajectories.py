@@ -109,4 +109,15 @@ class SweepPath:
         return np.column_stack([x, y, z])
 
 
-Trajectory = Static | Polyline | SweepPath
+@dataclass(frozen=True)
+class Raised:
+    """A trajectory moved up by `dz_m` (the same path on a higher floor)."""
+
+    base: Static | Polyline | SweepPath
+    dz_m: float
+
+    def positions(self, t_s: np.ndarray) -> np.ndarray:
+        return self.base.positions(t_s) + np.array([0.0, 0.0, self.dz_m])
+
+
+Trajectory = Static | Polyline | SweepPath | Raised
