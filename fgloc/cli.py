@@ -104,27 +104,48 @@ def simulate_trackio_cmd(
     hop2_walking: int = 1,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
+    nodes: Annotated[
+        int | None,
+        typer.Option(
+            help="a testbed of this many indoor nodes (the groups' mix kept, 18 a floor, "
+            "one UAV a floor); replaces the four group counts",
+            min=1,
+        ),
+    ] = None,
 ) -> None:
     """The TrackIO testbed: DIR/log.jsonl, DIR/truth.jsonl, DIR/scenario.json and
     DIR/labels.jsonl (which ranges were NLOS or outliers; never in the log)."""
     from fgloc.sim.radio import radio_profile
-    from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+    from fgloc.sim.trackio import (
+        TrackioScenario,
+        scaled_scenario,
+        simulate_trackio,
+        write_simulation,
+    )
 
     radio_profile(radio)  # an unknown name is a ConfigError (exit 2), not a traceback
 
-    sc = TrackioScenario(
+    common: dict[str, object] = dict(
         seed=seed,
         duration_s=duration,
         uav_path=uav_path,
         uav_speed_mps=uav_speed,
         walk_speed_mps=walk_speed,
-        n_hop1_static=hop1_static,
-        n_hop1_walking=hop1_walking,
-        n_hop2_static=hop2_static,
-        n_hop2_walking=hop2_walking,
         radio=radio,
         t0_s=t0,
     )
+    if nodes is not None:
+        sc = scaled_scenario(nodes, **common)
+    else:
+        sc = TrackioScenario.model_validate(
+            common
+            | dict(
+                n_hop1_static=hop1_static,
+                n_hop1_walking=hop1_walking,
+                n_hop2_static=hop2_static,
+                n_hop2_walking=hop2_walking,
+            )
+        )
     sim = simulate_trackio(sc)
     log_path, truth_path = write_simulation(sim, out)
     typer.echo(f"{len(sim.records)} records -> {log_path}; truth -> {truth_path}")
@@ -214,8 +235,6 @@ def eval_cmd(
 def bench_trackio(
     seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
     duration: Annotated[float, typer.Option(help="seconds per seed")] = 120.0,
-    scale: Annotated[str, typer.Option(help="node counts, comma separated")] = "9,50,100,200,500",
-    scale_duration: Annotated[float, typer.Option(help="seconds per node count")] = 20.0,
     batch_hours: Annotated[float, typer.Option(help="long batch run (0 skips)")] = 2.0,
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
@@ -226,10 +245,7 @@ def bench_trackio(
     from fgloc.bench import (
         accuracy_bench,
         format_accuracy,
-        format_scale_header,
-        format_scale_row,
         long_batch_bench,
-        scale_bench,
         seed_range,
     )
     from fgloc.config import load_config
@@ -239,16 +255,42 @@ def bench_trackio(
     typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
     stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo, radio=radio)
     typer.echo(format_accuracy(stats))
-    if scale:
-        counts = [int(n) for n in scale.split(",")]
-        typer.echo(format_scale_header(cfg.online.round_period_s))
-        scale_bench(counts, scale_duration, cfg, log=lambda row: typer.echo(format_scale_row(row)))
     if batch_hours > 0:
         sim_s, batch_s, n = long_batch_bench(batch_hours, cfg)
         typer.echo(
             f"batch smoothing of {batch_hours:g} h of the nine-node testbed ({n} records): "
             f"{batch_s:.1f} s (simulating it took {sim_s:.1f} s)"
         )
+
+
+@bench_app.command("scale")
+def bench_scale(
+    nodes: Annotated[str, typer.Option(help="node counts, comma separated")] = "9,50,200,500,1000",
+    duration: Annotated[float, typer.Option(help="seconds of log per node count")] = 30.0,
+    workers: Annotated[str, typer.Option(help="decoupled: worker counts")] = "1,2",
+    joint_max: Annotated[int, typer.Option(help="the joint graph up to this many nodes")] = 50,
+    batch_duration: Annotated[float, typer.Option(help="batch log, seconds (0 skips)")] = 300.0,
+    seed: int = 1,
+    config: ConfigOpt = None,
+) -> None:
+    """Online latency, real-time factor, memory and accuracy against node count (joint graph
+    and decoupled engine side by side), and batch throughput at 1..N workers."""
+    from fgloc.bench_scale import (
+        batch_scale_bench,
+        format_batch_scale,
+        format_online_scale,
+        online_scale_bench,
+    )
+    from fgloc.config import load_config
+
+    cfg = load_config(config)
+    counts = [int(n) for n in nodes.split(",") if n]
+    worker_counts = [int(w) for w in workers.split(",") if w]
+    rows = online_scale_bench(counts, duration, cfg, worker_counts, joint_max, seed, typer.echo)
+    typer.echo(format_online_scale(rows, cfg.online.round_period_s))
+    if batch_duration > 0:
+        batch = batch_scale_bench(batch_duration, cfg, worker_counts, seed, typer.echo)
+        typer.echo(format_batch_scale(batch, cfg.batch.chunk_s or 60.0))
 
 
 @bench_app.command("fuzz")

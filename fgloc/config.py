@@ -131,6 +131,7 @@ class OnlineConfig(BaseModel):
         "and the nodes in shards (fgloc/estimator/decoupled.py), linear in nodes",
     )
     shard_nodes: int = Field(16, ge=1, description="decoupled: nodes per shard at most")
+    workers: int = Field(1, ge=1, description="decoupled: processes the graphs run in")
 
 
 class BatchConfig(BaseModel):

@@ -20,6 +20,7 @@ from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import Interrupted, NoAnchorsError
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother
+from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.io.outputs import RunOutputs
@@ -125,7 +126,9 @@ def run_online(
     """Causal tracking: one update per round, estimates written as they are produced and
     `status.json` refreshed every few seconds, so an interrupted run keeps what it did."""
     viz = viz or NullVisualiser()
-    tracker = OnlineTracker(config)
+    tracker: OnlineTracker | DecoupledTracker = (
+        DecoupledTracker(config) if config.online.engine == "decoupled" else OnlineTracker(config)
+    )
     outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
     summary = RunSummary(report, out_dir=out_dir)
     start = time.perf_counter()
@@ -151,6 +154,8 @@ def run_online(
     finally:
         _ended(summary, error)
         _snapshot(summary, tracker, start)
+        if isinstance(tracker, DecoupledTracker):
+            tracker.close()
         if outputs is not None:
             outputs.close(summary.document())
         if error is not None:
@@ -163,7 +168,9 @@ def run_online(
 
 
 def _snapshot(
-    summary: RunSummary, tracker: OnlineTracker | BatchSmoother | ChunkedSmoother, start: float
+    summary: RunSummary,
+    tracker: OnlineTracker | DecoupledTracker | BatchSmoother | ChunkedSmoother,
+    start: float,
 ) -> None:
     summary.wall_s = time.perf_counter() - start
     summary.status = tracker.status()
@@ -226,9 +233,9 @@ def run_batch(
     return summary
 
 
-def _anchors(tracker: OnlineTracker) -> dict[str, tuple[float, float, float]]:
+def _anchors(tracker: OnlineTracker | DecoupledTracker) -> dict[str, tuple[float, float, float]]:
     return {
-        k: (float(p[0]), float(p[1]), float(p[2])) for k, (_, p) in tracker.builder.anchors.items()
+        k: (float(p[0]), float(p[1]), float(p[2])) for k, p in tracker.anchor_positions().items()
     }
 
 

@@ -170,3 +170,34 @@ def test_a_negative_chunk_length_is_a_configuration_error(
     log = str(sim_dir / "log.jsonl")
     argv = ["smooth", log, "--out", str(tmp_path / "bad"), "--chunk-s", "-1", "--no-progress"]
     assert _run_main(argv, monkeypatch) == 2
+
+
+def test_simulate_nodes_spreads_them_over_floors_with_a_uav_each(tmp_path: Path) -> None:
+    args = ["simulate", "trackio", "--out", str(tmp_path), "--duration", "3", "--nodes", "20"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    truth = [json.loads(line) for line in (tmp_path / "truth.jsonl").read_text().splitlines()]
+    ids = {row["id"] for row in truth}
+    assert {"uav", "uav2"} <= ids
+    assert len(ids - {"uav", "uav2"}) == 20
+    assert len({row["xyz"][2] for row in truth if row["id"] in ("s1", "f2-s1")}) == 2
+
+
+def test_track_with_the_decoupled_engine_in_two_workers(sim_dir: Path, tmp_path: Path) -> None:
+    cfg = tmp_path / "decoupled.yaml"
+    cfg.write_text("online:\n  engine: decoupled\n  workers: 2\n  shard_nodes: 4\n")
+    out = tmp_path / "track"
+    args = ["track", str(sim_dir / "log.jsonl"), "--out", str(out), "--config", str(cfg)]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    status = json.loads((out / "status.json").read_text())
+    tracking = {n["id"] for n in status["nodes"] if n["state"] == "tracking"}
+    assert {"uav", "s1", "w1", "d1"} <= tracking
+    assert status["counts"]["graphs: node shards"] == 3
+
+
+def test_bench_scale_prints_joint_and_decoupled_rows() -> None:
+    args = ["bench", "scale", "--nodes", "9", "--duration", "8", "--workers", "1"]
+    result = runner.invoke(app, [*args, "--joint-max", "9", "--batch-duration", "0"])
+    assert result.exit_code == 0, result.output
+    assert "joint" in result.output and "decoupled" in result.output

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fgloc.config import EstimatorConfig, load_config
-from fgloc.estimator.decoupled import UPSTREAM, DecoupledTracker
+from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.graph import AddResult, ExternalState, GraphBuilder, MotionModel
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
@@ -75,12 +75,16 @@ def test_decoupled_accuracy_and_consistency_on_the_testbed(runs) -> None:  # typ
 
 def test_the_uav_has_its_own_graph_and_the_nodes_a_shard(runs) -> None:  # type: ignore[no-untyped-def]
     _, _, tracker = runs
-    assert tracker.shard_of["uav"] == UPSTREAM
-    assert len(tracker.shards) == 1  # nine nodes: one shard, joint among themselves
-    assert set(tracker.upstream.builder.chains) == {"uav"}
+    uav_graph = tracker.graph_of["uav"]
+    assert tracker.graphs[uav_graph].upstream
+    assert tracker.graphs[uav_graph].nodes == {"uav"}
+    shards = {tracker.graph_of[n] for n in tracker.graph_of if n != "uav"}
+    assert len(shards) == 1  # nine nodes: one shard, joint among themselves
+    assert tracker.pool.graphs[uav_graph].builder.chains.keys() == {"uav"}
     ids = [s.node_id for s in tracker.status()]
     assert len(ids) == len(set(ids))
-    assert "uav" not in [s.node_id for s in tracker.shards[0].status()]
+    (shard,) = shards
+    assert "uav" not in [s.node_id for s in tracker.pool.graphs[shard].status()]
 
 
 def test_shards_of_one_node_each_still_track_every_node_through_considered_peers() -> None:
@@ -88,7 +92,7 @@ def test_shards_of_one_node_each_still_track_every_node_through_considered_peers
     cfg.online.shard_nodes = 1
     tracker = DecoupledTracker(cfg)
     res = _run(tracker)
-    assert len(tracker.shards) == 9
+    assert tracker.counts()["graphs: node shards"] == 9
     for group in ("hop1-static", "hop1-walking", "hop2-static"):
         assert res[group].h_median < 2.0, group
     assert tracker.counts().get("used: range", 0) > 0
@@ -98,4 +102,27 @@ def test_a_range_between_two_nodes_not_placed_yet_is_counted_not_used() -> None:
     tracker = DecoupledTracker(EstimatorConfig())
     tracker.update([Anchor("a0", (0.0, 0.0, 0.0)), Range(1.0, "x", "y", 3.0, 0.1)])
     assert tracker.counts()["unused: range between two nodes not yet localised"] == 1
-    assert tracker.shards == []
+    assert tracker.graphs == []
+
+
+def test_graphs_in_two_worker_processes_give_the_same_estimates_as_in_one() -> None:
+    """The same to rounding: covariances differ in the last bit between processes."""
+    sim = simulated_testbed(seed=3, duration_s=15.0)
+    runs = []
+    for workers in (1, 2):
+        cfg = load_config()
+        cfg.online.workers = workers
+        cfg.online.shard_nodes = 4  # three shards and the UAV's graph over the workers
+        with DecoupledTracker(cfg) as tracker:
+            estimates = [
+                e for r in iter_rounds(sim.records, 1 / 6) for e in tracker.update(r).estimates
+            ]
+            runs.append((estimates, tracker.counts()))
+    (one, counts_one), (two, counts_two) = runs
+    assert counts_one["graphs: node shards"] == 3
+    assert counts_one == counts_two
+    assert [(e.id, e.t) for e in one] == [(e.id, e.t) for e in two]
+    np.testing.assert_allclose([e.xyz for e in one], [e.xyz for e in two], rtol=0, atol=1e-9)
+    cov_one = [e.cov for e in one if e.cov is not None]
+    cov_two = [e.cov for e in two if e.cov is not None]
+    np.testing.assert_allclose(cov_one, cov_two, rtol=0, atol=1e-9)
