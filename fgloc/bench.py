@@ -23,6 +23,7 @@ from fgloc.baselines.oracle import oracle_static_fits
 from fgloc.baselines.trackio import BaselineTracker
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.batch import BatchSmoother
+from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import CHI2_95, evaluate, truth_tracks
@@ -30,7 +31,14 @@ from fgloc.measurements import Estimate, Fix, Record, Truth
 from fgloc.sim.radio import radio_names, radio_profile
 from fgloc.sim.trackio import UAV_ID, SimOutput, TrackioScenario, simulate_trackio
 
-METHODS = ("naive", "trackio", "fgloc-online", "fgloc-online-nocov", "fgloc-batch")
+METHODS = (
+    "naive",
+    "trackio",
+    "fgloc-online",
+    "fgloc-online-nocov",
+    "fgloc-online-decoupled",
+    "fgloc-batch",
+)
 REFERENCES = {"oracle": "oracle (uses truth)", "gps": "gps fixes (raw)"}
 CLASSES = {
     "static": ("hop1-static",),
@@ -72,11 +80,16 @@ def run_method(method: str, records: Sequence[Record], config: EstimatorConfig) 
         return MethodRun(res.estimates, [wall / max(res.rounds, 1)], wall, res.rounds)
     step: Callable[[list[Record]], list[Estimate]]
     if method.startswith("fgloc-online"):
-        if method.endswith("nocov"):  # the same tracker, estimates without covariances
-            config = config.model_copy(
-                update={"online": config.online.model_copy(update={"covariance": False})}
-            )
-        tracker = OnlineTracker(config)
+        # -nocov: the same tracker, estimates without covariances; -decoupled: the UAV in a
+        # graph of its own and the nodes in shards, in this process
+        update: dict[str, object] = {"covariance": False} if method.endswith("nocov") else {}
+        if method.endswith("decoupled"):
+            update = {"engine": "decoupled", "workers": 1}
+        online = config.online.model_copy(update=update)
+        config = config.model_copy(update={"online": online})
+        tracker = (
+            DecoupledTracker(config) if method.endswith("decoupled") else OnlineTracker(config)
+        )
         step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
     else:
         baseline = BaselineTracker(method, period_s=period)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fgloc.config import EstimatorConfig
+from fgloc.distributed import Engine
 from fgloc.estimator.chunked import ChunkedSmoother
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
@@ -200,4 +201,55 @@ def format_batch_scale(rows: list[BatchScaleRow], chunk_s: float) -> str:
     out += [
         f"{r.workers:>8}{r.log_s:>8.0f}{r.wall_s:>8.1f}{r.hours_per_minute:>11.3f}" for r in rows
     ]
+    return "\n".join(out)
+
+
+@dataclass
+class ManyLogsRow:
+    engine: str
+    logs: int
+    finished: int
+    wall_s: float
+
+
+def many_logs_bench(
+    count: int,
+    duration_s: float,
+    config: EstimatorConfig,
+    work_dir: Path,
+    engines: Sequence[Engine] = ("local", "ray"),
+    address: str | None = None,
+    log: Callable[[str], None] = print,
+) -> list[ManyLogsRow]:
+    """`count` simulated logs (seeds 1..count) smoothed one after the other and as Ray tasks,
+    side by side; the logs are written to `work_dir` first (not timed)."""
+    from fgloc.distributed import smooth_logs
+    from fgloc.logformat import write_log
+
+    paths = []
+    for seed in range(1, count + 1):
+        path = work_dir / "logs" / f"seed{seed}.jsonl"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_log(
+            path, simulate_trackio(scaled_scenario(9, seed=seed, duration_s=duration_s)).records
+        )
+        paths.append(path)
+    rows = []
+    for engine in engines:
+        start = time.perf_counter()
+        statuses = smooth_logs(paths, work_dir / engine, config, engine, address, progress=False)
+        wall = time.perf_counter() - start
+        done = sum(s.state == "finished" for s in statuses)
+        rows.append(ManyLogsRow(engine, count, done, wall))
+        log(f"  {engine}: {done}/{count} logs in {wall:.1f} s")
+    return rows
+
+
+def format_many_logs(rows: list[ManyLogsRow], duration_s: float) -> str:
+    out = [
+        f"batch smoothing of {rows[0].logs if rows else 0} logs of {duration_s:g} s each",
+        f"{'engine':<8}{'finished':>9}{'wall s':>9}{'speed-up':>10}",
+    ]
+    base = rows[0].wall_s if rows else 1.0
+    out += [f"{r.engine:<8}{r.finished:>9}{r.wall_s:>9.1f}{base / r.wall_s:>9.2f}x" for r in rows]
     return "\n".join(out)

@@ -12,12 +12,16 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from enum import StrEnum
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from fgloc.errors import FglocError, Interrupted
+from fgloc.errors import ConfigError, FglocError, Interrupted
 from fgloc.measurements import Truth
+
+if TYPE_CHECKING:
+    from fgloc.config import EstimatorConfig
+    from fgloc.distributed import Engine
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0])
 simulate_app = typer.Typer(no_args_is_help=True, help="Write a simulated log and its truth.")
@@ -179,7 +183,7 @@ def track(
 
 @app.command()
 def smooth(
-    log: Annotated[Path, typer.Argument(help="log file (.jsonl or .jsonl.gz)")],
+    logs: Annotated[list[Path], typer.Argument(help="log file(s) (.jsonl or .jsonl.gz)")],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     config: ConfigOpt = None,
     strict: StrictOpt = False,
@@ -193,22 +197,63 @@ def smooth(
         float | None, typer.Option("--chunk-s", help="smooth in chunks this long, s")
     ] = None,
     workers: Annotated[int | None, typer.Option(help="processes for the chunks")] = None,
+    engine: Annotated[
+        str, typer.Option(help="several logs: local (one after the other) or ray")
+    ] = "local",
+    address: Annotated[
+        str | None, typer.Option(help="ray: an existing cluster (default: a local Ray)")
+    ] = None,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
     DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
     estimates of the data smoothed so far (no covariances) and exits with code 130.
     `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
-    side), in time linear in its length, `--workers` of them side by side."""
+    side), in time linear in its length, `--workers` of them side by side. Several logs (or
+    `--engine ray`): each into DIR/<log name>/, a status per log in DIR/runs.json; a bad log
+    is reported and the others finish (exit code 1 if any failed)."""
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_batch
 
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
-    records, report = read_records(str(log), strict=strict)
+    if engine not in ("local", "ray"):
+        raise ConfigError(f"unknown engine '{engine}': local or ray")
+    if len(logs) > 1 or engine == "ray":
+        _smooth_many(
+            logs, out, cfg, "ray" if engine == "ray" else "local", address, strict, progress
+        )
+        return
+    records, report = read_records(str(logs[0]), strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with _stoppable():
         summary = run_batch(records, cfg, report, out, viz, _truth(truth), progress=progress)
     _report_run(summary, out)
+
+
+def _smooth_many(
+    logs: list[Path],
+    out: Path,
+    cfg: EstimatorConfig,
+    engine: Engine,
+    address: str | None,
+    strict: bool,
+    progress: bool,
+) -> None:
+    from fgloc.distributed import smooth_logs
+
+    with _stoppable():
+        statuses = smooth_logs(logs, out, cfg, engine, address, strict, progress)
+    for st in statuses:
+        typer.echo(
+            f"{st.log}: {st.state}, {st.estimates} estimates, {st.bad_records} bad records, "
+            f"{st.wall_s:.1f} s -> {st.out_dir}"
+        )
+    failed = [st for st in statuses if st.state != "finished"]
+    typer.echo(
+        f"{len(statuses) - len(failed)} of {len(statuses)} logs smoothed -> {out / 'runs.json'}"
+    )
+    if failed:
+        raise typer.Exit(1)
 
 
 @app.command("eval")
@@ -291,6 +336,30 @@ def bench_scale(
     if batch_duration > 0:
         batch = batch_scale_bench(batch_duration, cfg, worker_counts, seed, typer.echo)
         typer.echo(format_batch_scale(batch, cfg.batch.chunk_s or 60.0))
+
+
+@bench_app.command("logs")
+def bench_logs(
+    count: Annotated[int, typer.Option(help="simulated logs (seeds 1..count)")] = 10,
+    duration: Annotated[float, typer.Option(help="seconds per log")] = 600.0,
+    address: Annotated[str | None, typer.Option(help="ray: an existing cluster")] = None,
+    work_dir: Annotated[
+        Path | None, typer.Option("--work-dir", help="where the logs and outputs go")
+    ] = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Many logs smoothed one after the other and as Ray tasks, side by side (needs
+    fgloc[distributed])."""
+    import tempfile
+
+    from fgloc.bench_scale import format_many_logs, many_logs_bench
+    from fgloc.config import load_config
+
+    with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
+        rows = many_logs_bench(
+            count, duration, load_config(config), Path(tmp), address=address, log=typer.echo
+        )
+    typer.echo(format_many_logs(rows, duration))
 
 
 @bench_app.command("fuzz")

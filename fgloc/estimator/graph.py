@@ -686,9 +686,14 @@ PSD_FLOOR_M2 = 1e-6
 
 
 def _psd(cov: np.ndarray) -> np.ndarray:
-    """`cov` made symmetric with eigenvalues of at least PSD_FLOOR_M2."""
-    w, u = np.linalg.eigh(0.5 * (cov + cov.T))
-    return (u * np.maximum(w, PSD_FLOOR_M2)) @ u.T
+    """`cov` made symmetric with eigenvalues of at least PSD_FLOOR_M2 (as it is if they are)."""
+    sym = 0.5 * (cov + cov.T)
+    try:
+        np.linalg.cholesky(sym - PSD_FLOOR_M2 * np.eye(len(sym)))
+        return sym
+    except np.linalg.LinAlgError:
+        w, u = np.linalg.eigh(sym)
+        return (u * np.maximum(w, PSD_FLOOR_M2)) @ u.T
 
 
 def _interpolated(

@@ -13,7 +13,6 @@ from collections.abc import Sequence
 import numpy as np
 
 from factors import RangeEnd, end_position, huber_weight
-from factors.motion_prior import motion_prior_covariance
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -108,17 +107,12 @@ class OnlineTracker:
         self._weighted = live
         if not live:
             return
-        estimate = self.backend.estimate()
-        values = {
-            k: estimate.atPoint3(k)
-            for k in {k for r in live for e in (r.end_a, r.end_b) for k in e.keys}
-            if estimate.exists(k)
-        }
+        values = self.backend.points(
+            sorted({k for r in live for e in (r.end_a, r.end_b) for k in e.keys})
+        )
+        distances = _distances_at([(r.end_a, r.end_b) for r in live], values)
         kept = []
-        for item in live:
-            distance = _distance_at(item.end_a, item.end_b, values)
-            if distance is None:
-                continue
+        for item, distance in zip(live, distances, strict=True):
             residual = item.range_m - distance
             weight = huber_weight(residual, item.kernel_sigma_m, self.config.range.kernel_k)
             if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
@@ -251,7 +245,7 @@ class OnlineTracker:
         if t <= t_cov:
             return cov
         q = self.builder.chains[node_id].motion.q(float(np.linalg.norm(kf.v[:2])), False)
-        return cov + motion_prior_covariance(q, t - t_cov)[:3, :3]
+        return cov + np.diag(q) * (t - t_cov) ** 3 / 3.0  # the motion prior's position block
 
     def _estimate(self, node_id: str, kf: Keyframe, coasted: bool) -> Estimate:
         t, p = kf.t, kf.p
@@ -275,6 +269,27 @@ class OnlineTracker:
 
 MAX_DEFERRED_ROUNDS = 2  # relinearisation and marginalisation can re-order the tree in a row
 REWEIGH_RATIO = 2.0  # a weight this many times off its factor's is worth a new factor
+
+
+def _distances_at(
+    ends: list[tuple[RangeEnd, RangeEnd]], world_points: dict[int, np.ndarray]
+) -> list[float]:
+    """The distance between each pair of ends at their ranges' times (every key solved)."""
+    zero = np.zeros(3)
+
+    def stack(side: int) -> np.ndarray:
+        rows = []
+        for pair in ends:
+            e = pair[side]
+            if e.world_p_known is not None:
+                rows.append(np.asarray(e.world_p_known, dtype=float))
+                continue
+            assert e.key_p is not None
+            v = world_points[e.key_v] if e.key_v is not None else zero
+            rows.append(world_points[e.key_p] + e.dt_s * v)
+        return np.array(rows).reshape(-1, 3)
+
+    return [float(d) for d in np.linalg.norm(stack(0) - stack(1), axis=1)]
 
 
 def _distance_at(

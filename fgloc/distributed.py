@@ -1,0 +1,169 @@
+"""Smoothing many logs: each log one task, on this machine one after the other (`local`) or as
+Ray tasks (`ray`: a local Ray instance by default, an existing cluster at `address`). Every
+log gets `OUT/<log name>/` as one log gets `OUT/` (its estimates, TUM files and status.json),
+and a status of its own: a bad log is reported and the others finish. A task whose worker
+process dies is run again (up to `RETRIES` times) and reported if it never finishes.
+
+Ray is the optional extra `fgloc[distributed]`; the local engine needs nothing more.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from tqdm import tqdm
+
+from fgloc.config import EstimatorConfig
+from fgloc.errors import ConfigError, Interrupted
+from fgloc.logformat import ReadReport
+
+Engine = Literal["local", "ray"]
+RETRIES = 2  # runs of a task again after its worker process died
+
+
+@dataclass
+class LogStatus:
+    """How one log's smoothing ended: `finished`, or `failed: <why>`."""
+
+    log: str
+    out_dir: str
+    state: str
+    rounds: int = 0
+    estimates: int = 0
+    bad_records: int = 0
+    wall_s: float = 0.0
+
+
+def out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
+    """`OUT/<log name>/` per log (the name without .jsonl / .gz); a name that repeats gets
+    its parent directory's name in front, then a number."""
+    taken: set[str] = set()
+    dirs = []
+    for log in logs:
+        name = log.name.removesuffix(".gz").removesuffix(".jsonl") or "log"
+        for candidate in (
+            name,
+            f"{log.parent.name}-{name}",
+            *(f"{name}-{i}" for i in range(2, 10_000)),
+        ):
+            if candidate not in taken:
+                taken.add(candidate)
+                dirs.append(out / candidate)
+                break
+    return dirs
+
+
+def smooth_log(log: str, out_dir: str, config: dict[str, Any], strict: bool) -> LogStatus:
+    """One log smoothed into `out_dir` (the task each engine runs): never raises for a bad
+    log, it says so in the status it returns (and in `out_dir/status.json`)."""
+    from fgloc.pipeline import read_records, run_batch
+
+    start = time.perf_counter()
+    report: ReadReport | None = None
+    try:
+        cfg = EstimatorConfig.model_validate(config)
+        records, report = read_records(log, strict=strict)
+        summary = run_batch(records, cfg, report, Path(out_dir), progress=False)
+    except Interrupted:
+        raise  # a stop on request stops every log
+    except Exception as err:  # one log's failure, whatever it is, must not stop the others
+        reason = f"failed: {type(err).__name__}: {err}"
+        bad = report.bad if report is not None else 0
+        return LogStatus(log, out_dir, reason, bad_records=bad, wall_s=time.perf_counter() - start)
+    return LogStatus(
+        log,
+        out_dir,
+        summary.state,
+        summary.rounds,
+        summary.n_estimates,
+        report.bad,
+        time.perf_counter() - start,
+    )
+
+
+Task = Callable[[str, str, dict[str, Any], bool], LogStatus]
+
+
+def smooth_logs(
+    logs: Sequence[Path],
+    out: Path,
+    config: EstimatorConfig,
+    engine: Engine = "local",
+    address: str | None = None,
+    strict: bool = False,
+    progress: bool = True,
+    task: Task = smooth_log,
+) -> list[LogStatus]:
+    """Every log smoothed into its own directory under `out`; the statuses in the logs'
+    order, also written to `out/runs.json`."""
+    dirs = out_dirs(logs, out)
+    jobs = [
+        (str(log), str(d), config.model_dump(mode="json"), strict)
+        for log, d in zip(logs, dirs, strict=True)
+    ]
+    with tqdm(total=len(jobs), unit="log", disable=not progress, leave=False) as bar:
+        if engine == "ray":
+            statuses = _on_ray(jobs, address, task, bar.update)
+        else:
+            statuses = []
+            for job in jobs:
+                statuses.append(task(*job))
+                bar.update(1)
+    out.mkdir(parents=True, exist_ok=True)
+    document = {"engine": engine, "logs": [asdict(s) for s in statuses]}
+    (out / "runs.json").write_text(json.dumps(document, indent=2) + "\n")
+    return statuses
+
+
+def _on_ray(
+    jobs: list[tuple[str, str, dict[str, Any], bool]],
+    address: str | None,
+    task: Task,
+    advance: Callable[[int], object],
+) -> list[LogStatus]:
+    ray = _import_ray()
+    started_here = not ray.is_initialized()
+    if started_here and address:
+        ray.init(address=address, log_to_driver=False)
+    elif started_here:
+        ray.init(include_dashboard=False, log_to_driver=False)
+    try:
+        remote = ray.remote(max_retries=RETRIES, retry_exceptions=False)(task)
+        refs = [remote.remote(*job) for job in jobs]
+        index = {ref: i for i, ref in enumerate(refs)}
+        statuses: list[LogStatus | None] = [None] * len(refs)
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = index[ref]
+                statuses[i] = _collect(ray, ref, jobs[i])
+                advance(1)
+        return [s for s in statuses if s is not None]
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _collect(ray: Any, ref: Any, job: tuple[str, str, dict[str, Any], bool]) -> LogStatus:
+    """A task's status; a task that failed in Ray itself (its worker died more often than
+    it was retried, or it raised) is reported as failed, never lost."""
+    try:
+        status: LogStatus = ray.get(ref)
+        return status
+    except ray.exceptions.RayError as err:
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        return LogStatus(job[0], job[1], f"failed: {type(err).__name__}: {reason}")
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+    except ImportError as err:
+        raise ConfigError("the ray engine needs Ray: pip install 'fgloc[distributed]'") from err
+    return ray

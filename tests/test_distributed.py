@@ -1,0 +1,151 @@
+"""Many logs at once: locally and as Ray tasks on a real local Ray head (127.0.0.1)."""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fgloc.config import load_config
+from fgloc.distributed import LogStatus, out_dirs, smooth_log, smooth_logs
+from fgloc.logformat import write_log
+from tests.helpers import simulated_testbed
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    root = tmp_path_factory.mktemp("logs")
+    paths = []
+    for seed in (1, 2):
+        path = root / f"seed{seed}.jsonl"
+        write_log(path, simulated_testbed(seed=seed, duration_s=8.0).records)
+        paths.append(path)
+    corrupt = root / "corrupt.jsonl"
+    corrupt.write_text('{"type": "range", "t": "soon"}\nnot json at all\n')
+    paths.append(corrupt)
+    return paths
+
+
+@pytest.fixture(scope="module")
+def ray_head(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A real Ray head on 127.0.0.1, started as a user would (with a token: Ray's token
+    authentication), stopped after the tests."""
+    port = _free_port()
+    ray_bin = shutil.which("ray", path=str(Path(sys.executable).parent)) or "ray"
+    temp = tmp_path_factory.mktemp("ray")
+    auth = {"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", **auth}
+    start = [ray_bin, "start", "--head", "--node-ip-address=127.0.0.1", f"--port={port}"]
+    start += ["--num-cpus=2", "--include-dashboard=false", f"--temp-dir={temp}"]
+    with pytest.MonkeyPatch.context() as mp:
+        for key, value in auth.items():
+            mp.setenv(key, value)  # this process connects as a client with the same token
+        subprocess.run(start, check=True, env=env, capture_output=True, timeout=180)
+        try:
+            yield f"127.0.0.1:{port}"
+        finally:
+            subprocess.run([ray_bin, "stop", "--force"], env=env, capture_output=True, timeout=120)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _estimates(out_dir: str) -> list[str]:
+    return (Path(out_dir) / "estimates.jsonl").read_text().splitlines()
+
+
+def test_every_log_gets_its_directory_and_a_corrupt_one_is_reported(
+    logs: list[Path], tmp_path: Path
+) -> None:
+    statuses = smooth_logs(logs, tmp_path, load_config(), progress=False)
+    assert [s.state for s in statuses[:2]] == ["finished", "finished"]
+    assert statuses[2].state.startswith("failed: NoAnchorsError")
+    assert statuses[2].bad_records == 2  # its two lines, counted
+    runs = json.loads((tmp_path / "runs.json").read_text())
+    assert [r["state"] for r in runs["logs"]] == [s.state for s in statuses]
+    assert all(_estimates(s.out_dir) for s in statuses[:2])
+
+
+def test_ray_results_are_identical_to_the_local_run(
+    logs: list[Path], tmp_path: Path, ray_head: str
+) -> None:
+    local = smooth_logs(logs, tmp_path / "local", load_config(), progress=False)
+    on_ray = smooth_logs(
+        logs, tmp_path / "ray", load_config(), engine="ray", address=ray_head, progress=False
+    )
+    assert [s.state for s in on_ray] == [s.state for s in local]
+    for a, b in zip(local[:2], on_ray[:2], strict=True):
+        rows_a = [json.loads(line) for line in _estimates(a.out_dir)]
+        rows_b = [json.loads(line) for line in _estimates(b.out_dir)]
+        assert [(r["id"], r["t"], r["xyz"]) for r in rows_a] == [
+            (r["id"], r["t"], r["xyz"]) for r in rows_b
+        ]
+        # covariances to the last bits (another process sums some products in another order)
+        cov_a = [r["cov"] for r in rows_a if "cov" in r]
+        cov_b = [r["cov"] for r in rows_b if "cov" in r]
+        np.testing.assert_allclose(cov_a, cov_b, rtol=1e-12, atol=1e-15)
+
+
+def _dies_once(log: str, out_dir: str, config: dict[str, Any], strict: bool) -> LogStatus:
+    """A task whose worker process is killed the first time it runs (a node lost)."""
+    marker = Path(out_dir + ".attempted")
+    if not marker.exists():
+        marker.parent.mkdir(parents=True, exist_ok=True)
+        marker.write_text("1")
+        os._exit(1)
+    return smooth_log(log, out_dir, config, strict)
+
+
+def _always_dies(log: str, out_dir: str, config: dict[str, Any], strict: bool) -> LogStatus:
+    os._exit(1)
+
+
+def test_a_killed_ray_worker_is_retried_and_one_that_keeps_dying_is_reported(
+    logs: list[Path], tmp_path: Path, ray_head: str
+) -> None:
+    ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
+    retried = smooth_logs(
+        logs[:1], tmp_path / "a", load_config(), "ray", ray_head, progress=False, task=_dies_once
+    )
+    assert retried[0].state == "finished"
+    lost = smooth_logs(
+        logs[:2], tmp_path / "b", load_config(), "ray", ray_head, progress=False, task=_always_dies
+    )
+    assert all(s.state.startswith("failed: ") for s in lost)
+    assert len(lost) == 2
+
+
+def test_repeated_log_names_get_distinct_directories(tmp_path: Path) -> None:
+    dirs = out_dirs([Path("a/log.jsonl"), Path("b/log.jsonl"), Path("c/log.jsonl.gz")], tmp_path)
+    assert [d.name for d in dirs] == ["log", "b-log", "c-log"]
+
+
+def test_smooth_many_logs_on_the_command_line_reports_each(
+    logs: list[Path], tmp_path: Path, ray_head: str
+) -> None:
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+
+    args = ["smooth", *map(str, logs), "--out", str(tmp_path), "--no-progress"]
+    result = CliRunner().invoke(app, [*args, "--engine", "ray", "--address", ray_head])
+    assert result.exit_code == 1, result.output  # one of the three failed
+    assert "2 of 3 logs smoothed" in result.output
+    assert "corrupt.jsonl: failed: NoAnchorsError" in result.output
+    assert (tmp_path / "seed1" / "status.json").exists()
+    assert (tmp_path / "seed2" / "estimates.jsonl").exists()
