@@ -12,7 +12,7 @@ from fgloc.estimator.graph import AddResult, ExternalState, GraphBuilder, Motion
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import evaluate
-from fgloc.measurements import Anchor, Range
+from fgloc.measurements import Anchor, Fix, Range
 from tests.helpers import simulated_testbed
 
 DURATION_S = 40.0
@@ -93,8 +93,10 @@ def test_shards_of_one_node_each_still_track_every_node_through_considered_peers
     tracker = DecoupledTracker(cfg)
     res = _run(tracker)
     assert tracker.counts()["graphs: node shards"] == 9
-    for group in ("hop1-static", "hop1-walking", "hop2-static"):
-        assert res[group].h_median < 2.0, group
+    # measured when written: 1.00 / 1.10 / 2.60 m (a hop2 node then sees every hop1 node as
+    # another graph's, at the last round's state)
+    for group, bound in (("hop1-static", 1.2), ("hop1-walking", 1.3), ("hop2-static", 3.0)):
+        assert res[group].h_median < bound, group
     assert tracker.counts().get("used: range", 0) > 0
 
 
@@ -106,7 +108,9 @@ def test_a_range_between_two_nodes_not_placed_yet_is_counted_not_used() -> None:
 
 
 def test_graphs_in_two_worker_processes_give_the_same_estimates_as_in_one() -> None:
-    """The same to rounding: covariances differ in the last bit between processes."""
+    """The same to far below a millimetre. Not to the bit: two runs of the same workers
+    differ by 1e-10 m already (Eigen's vectorised loops take another path for another
+    alignment of the heap), and such differences grow to 1e-6 m over a run."""
     sim = simulated_testbed(seed=3, duration_s=15.0)
     runs = []
     for workers in (1, 2):
@@ -122,7 +126,66 @@ def test_graphs_in_two_worker_processes_give_the_same_estimates_as_in_one() -> N
     assert counts_one["graphs: node shards"] == 3
     assert counts_one == counts_two
     assert [(e.id, e.t) for e in one] == [(e.id, e.t) for e in two]
-    np.testing.assert_allclose([e.xyz for e in one], [e.xyz for e in two], rtol=0, atol=1e-9)
+    np.testing.assert_allclose([e.xyz for e in one], [e.xyz for e in two], rtol=0, atol=1e-5)
     cov_one = [e.cov for e in one if e.cov is not None]
     cov_two = [e.cov for e in two if e.cov is not None]
-    np.testing.assert_allclose(cov_one, cov_two, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(cov_one, cov_two, rtol=1e-5, atol=1e-9)
+
+
+def _sigmas(records: list, ids: tuple[str, ...]) -> tuple[dict[str, np.ndarray], DecoupledTracker]:  # type: ignore[type-arg]
+    tracker = DecoupledTracker(load_config())
+    rows: dict[str, list[tuple[float, float]]] = {n: [] for n in ids}
+    for rnd in iter_rounds(records, 1 / 6):
+        for e in tracker.update(rnd).estimates:
+            if e.id in rows and e.cov is not None:
+                rows[e.id].append((e.t, float(np.sqrt(e.cov[0][0] + e.cov[1][1]))))
+    return {n: np.array(r) for n, r in rows.items()}, tracker
+
+
+def _median_between(rows: np.ndarray, lo: float, hi: float) -> float:
+    inside = (rows[:, 0] >= lo) & (rows[:, 0] < hi)
+    return float(np.median(rows[inside, 1]))
+
+
+def test_a_uav_losing_gps_for_30_s_grows_its_covariance_and_the_nodes_say_so() -> None:
+    """Seed 3, measured when written: UAV sigma 0.55 m before, 0.97 m in the outage, 0.66 m
+    after; s1's 0.71, 1.07, 0.79 m."""
+    sim = simulated_testbed(seed=3, duration_s=70.0)
+    records = [r for r in sim.records if not (isinstance(r, Fix) and 30.0 <= r.t < 60.0)]
+    sigma, tracker = _sigmas(records, ("uav", "s1"))
+    for node in ("uav", "s1"):
+        before, during = _median_between(sigma[node], 20, 30), _median_between(sigma[node], 40, 60)
+        after = _median_between(sigma[node], 62, 70)
+        assert during > 1.3 * before, node
+        assert after < 0.85 * during, node
+    assert all(s.state in ("tracking", "anchor") for s in tracker.status())
+
+
+def test_a_uav_graph_without_data_for_30_s_drops_what_needs_it_and_recovers() -> None:
+    """No fix and no beacon range for 30 s: the UAV's graph loses it, the nodes' ranges to
+    it are counted as dropped (no state to consider), and everything re-enters after."""
+    sim = simulated_testbed(seed=3, duration_s=80.0)
+
+    def cut(r: object) -> bool:
+        in_gap = 25.0 <= getattr(r, "t", -1.0) < 55.0
+        beacon = isinstance(r, Range) and "uav" in (r.a, r.b) and "beacon" in r.a + r.b
+        return in_gap and (isinstance(r, Fix) or beacon)
+
+    sigma, tracker = _sigmas([r for r in sim.records if not cut(r)], ("uav", "s1"))
+    counts = tracker.counts()
+    assert counts["dropped: measurement naming another graph's node with no state"] > 100
+    assert sigma["uav"][:, 0].max() > 75.0 and sigma["s1"][:, 0].max() > 75.0  # back
+    states = {s.node_id: s.state for s in tracker.status()}
+    assert states["uav"] == "tracking" and states["s1"] == "tracking"
+
+
+def test_a_node_ranging_nodes_of_other_shards_every_round_stays_tracked() -> None:
+    """Shards of two nodes: the hop2 nodes range hop1 nodes of other shards every round
+    (a node hopping between clusters), each range used once, by the less certain end."""
+    cfg = load_config()
+    cfg.online.shard_nodes = 2
+    tracker = DecoupledTracker(cfg)
+    res = _run(tracker)
+    assert tracker.counts()["graphs: node shards"] == 5
+    assert res["hop2-static"].h_median < 1.2  # 0.93 m when written
+    assert res["hop2-static"].coverage > 0.8

@@ -54,10 +54,13 @@ class OnlineTracker:
         # the UAV's in a node shard: `decoupled.py`), added to every covariance reported
         self.persistent_cov = np.zeros((3, 3))
 
-    def update(self, records: Sequence[Record]) -> RoundResult:
-        """Add one round of records (in arrival order) and return the round's estimates."""
+    def update(self, records: Sequence[Record], now: float | None = None) -> RoundResult:
+        """Add one round of records (in arrival order) and return the round's estimates.
+        `now`: the round's time when this graph is one of several (its own records may be
+        none: its nodes still coast and leave)."""
         start = time.perf_counter()
         times = [t for r in records if (t := record_time(r)) is not None]
+        times += [now] if now is not None else []
         if times:
             self.now = max(self.now, max(times))
         # a gap longer than the window marginalises every keyframe: none is attached to
