@@ -205,12 +205,13 @@ def smooth(
     ] = None,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
-    DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
-    estimates of the data smoothed so far (no covariances) and exits with code 130.
-    `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
-    side), in time linear in its length, `--workers` of them side by side. Several logs (or
-    `--engine ray`): each into DIR/<log name>/, a status per log in DIR/runs.json; a bad log
-    is reported and the others finish (exit code 1 if any failed)."""
+        DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
+        estimates of the data smoothed so far (no covariances) and exits with code 130.
+        `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
+        side), in time linear in its length, `--workers` of them side by side. Several logs (or
+        `--engine ray`): each into DIR/<log name>/, a status per log in DIR/runs.json; a bad log
+        is reported and the others finish (exit code 1 if any failed, 2 if one broke the format
+    under --strict)."""
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_batch
 
@@ -253,7 +254,9 @@ def _smooth_many(
         f"{len(statuses) - len(failed)} of {len(statuses)} logs smoothed -> {out / 'runs.json'}"
     )
     if failed:
-        raise typer.Exit(1)
+        # strict mode: a log that broke the format is exit code 2, as for one log
+        bad_format = strict and any("LogFormatError" in st.state for st in failed)
+        raise typer.Exit(2 if bad_format else 1)
 
 
 @app.command("eval")

@@ -101,22 +101,27 @@ def smooth_logs(
 ) -> list[LogStatus]:
     """Every log smoothed into its own directory under `out`; the statuses in the logs'
     order, also written to `out/runs.json`."""
-    dirs = out_dirs(logs, out)
+    # absolute paths: a Ray task runs in another working directory (on a cluster, the logs
+    # and `out` must be on a file system every node shares)
+    dirs = out_dirs(logs, out.resolve())
     jobs = [
-        (str(log), str(d), config.model_dump(mode="json"), strict)
+        (str(log.resolve()), str(d), config.model_dump(mode="json"), strict)
         for log, d in zip(logs, dirs, strict=True)
     ]
-    with tqdm(total=len(jobs), unit="log", disable=not progress, leave=False) as bar:
-        if engine == "ray":
-            statuses = _on_ray(jobs, address, task, bar.update)
-        else:
-            statuses = []
-            for job in jobs:
-                statuses.append(task(*job))
-                bar.update(1)
-    out.mkdir(parents=True, exist_ok=True)
-    document = {"engine": engine, "logs": [asdict(s) for s in statuses]}
-    (out / "runs.json").write_text(json.dumps(document, indent=2) + "\n")
+    statuses: list[LogStatus] = [LogStatus(j[0], j[1], "not run") for j in jobs]
+    try:
+        with tqdm(total=len(jobs), unit="log", disable=not progress, leave=False) as bar:
+            if engine == "ray":
+                cpus = max(1, config.batch.workers)  # a chunked log's processes
+                _on_ray(jobs, address, task, cpus, statuses, bar.update)
+            else:
+                for i, job in enumerate(jobs):
+                    statuses[i] = task(*job)
+                    bar.update(1)
+    finally:  # interrupted too: what finished is said
+        out.mkdir(parents=True, exist_ok=True)
+        document = {"engine": engine, "logs": [asdict(s) for s in statuses]}
+        (out / "runs.json").write_text(json.dumps(document, indent=2) + "\n")
     return statuses
 
 
@@ -124,8 +129,11 @@ def _on_ray(
     jobs: list[tuple[str, str, dict[str, Any], bool]],
     address: str | None,
     task: Task,
+    cpus: int,
+    statuses: list[LogStatus],
     advance: Callable[[int], object],
-) -> list[LogStatus]:
+) -> None:
+    """Fill `statuses` as the tasks end, in any order."""
     ray = _import_ray()
     started_here = not ray.is_initialized()
     if started_here and address:
@@ -133,10 +141,9 @@ def _on_ray(
     elif started_here:
         ray.init(include_dashboard=False, log_to_driver=False)
     try:
-        remote = ray.remote(max_retries=RETRIES, retry_exceptions=False)(task)
+        remote = ray.remote(max_retries=RETRIES, retry_exceptions=False, num_cpus=cpus)(task)
         refs = [remote.remote(*job) for job in jobs]
         index = {ref: i for i, ref in enumerate(refs)}
-        statuses: list[LogStatus | None] = [None] * len(refs)
         pending = list(refs)
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
@@ -144,7 +151,6 @@ def _on_ray(
                 i = index[ref]
                 statuses[i] = _collect(ray, ref, jobs[i])
                 advance(1)
-        return [s for s in statuses if s is not None]
     finally:
         if started_here:
             ray.shutdown()

@@ -62,3 +62,10 @@ class ConfigError(FglocError):
 
 class VisualiserError(FglocError):
     """The viewer could not be started or reached."""
+
+
+class WorkerError(FglocError):
+    """A worker process that runs part of the estimator failed or died; the run stops with
+    what it wrote so far."""
+
+    exit_code = 6

@@ -17,7 +17,7 @@ from typing import Any
 from tqdm import tqdm
 
 from fgloc.config import EstimatorConfig, config_yaml
-from fgloc.errors import Interrupted, NoAnchorsError
+from fgloc.errors import Interrupted, NoAnchorsError, WorkerError
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother
 from fgloc.estimator.decoupled import DecoupledTracker
@@ -153,9 +153,13 @@ def run_online(
         raise
     finally:
         _ended(summary, error)
-        _snapshot(summary, tracker, start)
-        if isinstance(tracker, DecoupledTracker):
-            tracker.close()
+        try:
+            _snapshot(summary, tracker, start)
+        except WorkerError as err:  # the graphs' workers failed: the last snapshot stands
+            summary.warnings = [*summary.warnings, f"final node status not read: {err}"]
+        finally:
+            if isinstance(tracker, DecoupledTracker):
+                tracker.close()
         if outputs is not None:
             outputs.close(summary.document())
         if error is not None:

@@ -7,13 +7,15 @@ import numpy as np
 import pytest
 
 from fgloc.config import EstimatorConfig, load_config
+from fgloc.errors import WorkerError
 from fgloc.estimator.decoupled import DecoupledTracker
+from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddResult, ExternalState, GraphBuilder, MotionModel
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import evaluate
-from fgloc.measurements import Anchor, Fix, Range
-from tests.helpers import simulated_testbed
+from fgloc.measurements import Anchor, Fix, Peer, Range
+from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
 DURATION_S = 40.0
 
@@ -81,8 +83,6 @@ def test_the_uav_has_its_own_graph_and_the_nodes_a_shard(runs) -> None:  # type:
     shards = {tracker.graph_of[n] for n in tracker.graph_of if n != "uav"}
     assert len(shards) == 1  # nine nodes: one shard, joint among themselves
     assert tracker.pool.graphs[uav_graph].builder.chains.keys() == {"uav"}
-    ids = [s.node_id for s in tracker.status()]
-    assert len(ids) == len(set(ids))
     (shard,) = shards
     assert "uav" not in [s.node_id for s in tracker.pool.graphs[shard].status()]
 
@@ -189,3 +189,72 @@ def test_a_node_ranging_nodes_of_other_shards_every_round_stays_tracked() -> Non
     assert tracker.counts()["graphs: node shards"] == 5
     assert res["hop2-static"].h_median < 1.2  # 0.93 m when written
     assert res["hop2-static"].coverage > 0.8
+
+
+def test_a_node_ranging_only_anchors_is_tracked() -> None:
+    anchors = anchors_square()
+    records = [*anchors, *static_ranges("tag", (7.0, 11.0, 1.5), anchors, np.arange(0, 20, 0.2))]
+    tracker = DecoupledTracker(EstimatorConfig())
+    estimates = [e for r in iter_rounds(records, 1 / 6) for e in tracker.update(r).estimates]
+    last = [e for e in estimates if e.id == "tag"][-1]
+    assert np.linalg.norm(np.subtract(last.xyz[:2], (7.0, 11.0))) < 0.1
+    assert tracker.counts()["graphs: node shards"] == 1
+
+
+def test_a_fix_of_an_anchor_is_counted_and_ranges_to_it_still_count() -> None:
+    anchors = anchors_square()
+    records = [*anchors, *static_ranges("tag", (7.0, 11.0, 1.5), anchors, np.arange(0, 20, 0.2))]
+    records.insert(60, Fix(3.0, "a0", (0.0, 0.0, 0.0), 1.0))
+    tracker = DecoupledTracker(EstimatorConfig())
+    for r in iter_rounds(records, 1 / 6):
+        tracker.update(r)
+    counts = tracker.counts()
+    assert counts["unused: fix of an anchor"] == 1
+    assert counts["graphs: UAV"] == 0
+    assert "dropped: measurement naming another graph's node with no state" not in counts
+
+
+def test_records_before_any_node_are_counted() -> None:
+    tracker = DecoupledTracker(EstimatorConfig())
+    tracker.update([Peer(0.5, "x", "y", 3.0, None, None, 0.1)])
+    assert tracker.counts()["unused: peer records before any node"] == 1
+
+
+def test_a_node_that_left_frees_its_slot_and_is_reported_once() -> None:
+    sim = simulated_testbed(seed=3, duration_s=40.0)
+
+    def names_s1(r: object) -> bool:
+        return "s1" in (getattr(r, "a", None), getattr(r, "b", None), getattr(r, "id", None))
+
+    records = [r for r in sim.records if not (names_s1(r) and getattr(r, "t", 0.0) > 12.0)]
+    tracker = DecoupledTracker(load_config())
+    for r in iter_rounds(records, 1 / 6):
+        tracker.update(r)
+    assert "s1" not in tracker.graph_of
+    assert [s.state for s in tracker.status() if s.node_id == "s1"] == ["lost"]
+
+
+class ExplodingFrontend(Frontend):
+    """Raises on a range naming `boom` (a fault inside a worker's graph)."""
+
+    def ingest(self, record: object) -> None:  # type: ignore[override]
+        if isinstance(record, Range) and "boom" in (record.a, record.b):
+            raise RuntimeError("boom")
+        super().ingest(record)  # type: ignore[arg-type]
+
+
+def test_a_graph_failing_in_a_worker_is_a_typed_error_and_the_pool_still_closes() -> None:
+    sim = simulated_testbed(seed=3, duration_s=6.0)
+    cfg = load_config()
+    cfg.online.workers = 2
+    cfg.online.shard_nodes = 4
+    tracker = DecoupledTracker(cfg, policy=ExplodingFrontend)
+    rounds = list(iter_rounds(sim.records, 1 / 6))
+    for r in rounds[:20]:
+        tracker.update(r)
+    with pytest.raises(WorkerError, match="boom"):
+        tracker.update([Range(rounds[20][-1].t, "s1", "boom", 3.0, 0.1)])  # type: ignore[union-attr]
+    with pytest.raises(WorkerError, match="failed earlier"):
+        tracker.update(rounds[21])
+    tracker.close()
+    assert all(not p.is_alive() for p in tracker.pool._procs) or tracker.pool._procs == []

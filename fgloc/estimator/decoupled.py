@@ -99,6 +99,8 @@ class DecoupledTracker:
         shards = self._run([self._shard_job(i, answers) for i in self._kind(False)])
         outputs = upstream + shards
         self.states = {n: s for out in outputs for n, s in out.states.items()}
+        for out in outputs:
+            self._release(out.index, out.result.lost)
         results = [out.result for out in outputs]
         return RoundResult(
             self.now,
@@ -110,7 +112,20 @@ class DecoupledTracker:
         )
 
     def _kind(self, upstream: bool) -> list[int]:
-        return [i for i, g in enumerate(self.graphs) if g.upstream == upstream]
+        """The graphs of UAVs (or the shards) with nodes or records this round: a graph
+        whose nodes all left is not run."""
+        return [
+            i
+            for i, g in enumerate(self.graphs)
+            if g.upstream == upstream and (g.nodes or g.records)
+        ]
+
+    def _release(self, index: int, lost: list[str]) -> None:
+        """Nodes that left their graph free its slot; heard again, they are placed anew."""
+        for node_id in lost:
+            if self.graph_of.get(node_id) == index:
+                del self.graph_of[node_id]
+                self.graphs[index].nodes.discard(node_id)
 
     def _run(self, jobs: list[GraphJob]) -> list[GraphOutput]:
         return self.pool.run(jobs, self.now) if jobs else []
@@ -121,21 +136,21 @@ class DecoupledTracker:
         if isinstance(record, Anchor):
             self._anchor(record)
             return [(i, record) for i in range(len(self.graphs))]
-        if isinstance(record, Fix):
+        if isinstance(record, Fix) and record.id not in self.anchor_ids:
             waited = [] if record.id in self.graph_of else self._new_graph(record.id, True)
             return [*waited, (self.graph_of[record.id], record)]
-        if isinstance(record, Altitude):
+        if isinstance(record, Fix | Altitude):
             return self._of_one_node(record.id, record)
         nodes = self._nodes_named(record)
-        if nodes is None:
-            return [(0, record)] if self.graphs else []  # not a measurement: counted there
+        if nodes is None:  # not a measurement: the first graph counts it
+            return self._to_first(record)
         own = [n for n in nodes if n not in self.anchor_ids]
         if len(set(nodes)) < len(nodes) or not own:
             self._counts[
                 f"unused: {type(record).__name__.lower()} naming a node twice or only anchors"
             ] += 1
             return []
-        return self._of_many(own, record)
+        return self._of_many(own, nodes, record)
 
     def _nodes_named(self, record: Record) -> tuple[str, ...] | None:
         if isinstance(record, Range):
@@ -147,22 +162,37 @@ class DecoupledTracker:
         if node_id in self.graph_of:
             return [(self.graph_of[node_id], record)]
         if node_id in self.anchor_ids:
-            return [(0, record)] if self.graphs else []
-        self._waiting.setdefault(node_id, []).append(record)
-        del self._waiting[node_id][:-MAX_WAITING]
+            return self._to_first(record)  # a fix or height of an anchor: counted there
+        waiting = self._waiting.setdefault(node_id, [])
+        waiting.append(record)
+        if len(waiting) > MAX_WAITING:
+            del waiting[0]
+            self._counts[f"dropped: {TYPE_NAMES[type(record)]} of a node not placed yet"] += 1
         return []
 
-    def _of_many(self, own: list[str], record: Record) -> list[tuple[int, Record]]:
+    def _to_first(self, record: Record) -> list[tuple[int, Record]]:
+        """To the first graph, whose frontend counts what it does not use."""
+        if self.graphs:
+            return [(0, record)]
+        self._counts[f"unused: {type(record).__name__.lower()} records before any node"] += 1
+        return []
+
+    def _of_many(
+        self, own: list[str], nodes: tuple[str, ...], record: Record
+    ) -> list[tuple[int, Record]]:
         """A measurement between nodes (or nodes and anchors): to the graph of its least
         certain node (a node heard first here is placed beside the one it ranges)."""
         placed = [n for n in own if n in self.graph_of]
-        if not placed:
+        if not placed and len(own) == len(nodes):
             self._counts["unused: range between two nodes not yet localised"] += 1
             return []
+        # a node heard first goes beside a node it ranges (or, ranging anchors only, into the
+        # newest shard with room)
         out: list[tuple[int, Record]] = []
         for n in own:
             if n not in self.graph_of:
                 out += self._place(n, near=placed)
+                placed.append(n)
         in_shards = [n for n in own if not self._upstream(n)]
         target = max(in_shards, key=self._uncertainty) if in_shards else own[0]
         return [*out, (self.graph_of[target], record)]
@@ -171,10 +201,10 @@ class DecoupledTracker:
         """Put a new node in a shard, beside a node it ranges while that shard has room."""
         cap = self.config.online.shard_nodes
         beside = [self.graph_of[n] for n in near if not self._upstream(n)]
-        shards = self._kind(False)
+        shards = [i for i, g in enumerate(self.graphs) if not g.upstream]
         roomy = [i for i in beside if len(self.graphs[i].nodes) < cap]
-        if not roomy and shards and len(self.graphs[shards[-1]].nodes) < cap:
-            roomy = shards[-1:]
+        # else the newest shard with room (slots free up as nodes leave)
+        roomy = roomy or [i for i in reversed(shards) if len(self.graphs[i].nodes) < cap][:1]
         if not roomy:
             return self._new_graph(node_id, False)
         return self._assign(node_id, roomy[0])
@@ -194,9 +224,14 @@ class DecoupledTracker:
         return [(index, r) for r in self._waiting.pop(node_id, [])]
 
     def _anchor(self, record: Anchor) -> None:
+        """A new anchor; a node tracked until its anchor record arrives becomes it (its graph
+        gets the record like every graph, and its frontend turns the node into the anchor)."""
         if record.id not in self.anchor_ids:
             self.anchor_ids.add(record.id)
             self._anchor_records.append(record)
+            index = self.graph_of.pop(record.id, None)
+            if index is not None:
+                self.graphs[index].nodes.discard(record.id)
 
     def _upstream(self, node_id: str) -> bool:
         index = self.graph_of.get(node_id)
@@ -212,7 +247,11 @@ class DecoupledTracker:
     def _foreign(self, index: int, record: Record) -> list[str]:
         """The nodes a record names that another graph estimates."""
         nodes = self._nodes_named(record) or ()
-        return [n for n in nodes if n in self.graph_of and self.graph_of[n] != index]
+        return [
+            n
+            for n in nodes
+            if n in self.graph_of and self.graph_of[n] != index and n not in self.anchor_ids
+        ]
 
     def _wanted(self) -> dict[int, list[tuple[str, float]]]:
         """The UAV states the shards' records need, by UAV graph (solved this round)."""
@@ -278,21 +317,22 @@ class DecoupledTracker:
     # -- reports -----------------------------------------------------------------------------
 
     def counts(self) -> dict[str, int]:
-        """Every graph's counts added (anchor-record counts once: every graph sees them)."""
+        """Every graph's counts added; of anchors, the largest (every graph sees every anchor
+        record, and a count about one anchor is in one graph)."""
         total = Counter(self._counts)
-        for i, report in self.pool.reports().items():
+        for report in self.pool.reports().values():
             for key, n in report.counts.items():
-                if i == 0 or "anchor" not in key:
-                    total[key] += n
-        total["graphs: UAV"] = len(self._kind(True))
-        total["graphs: node shards"] = len(self._kind(False))
+                total[key] = max(total[key], n) if "anchor" in key else total[key] + n
+        total["graphs: UAV"] = sum(g.upstream for g in self.graphs)
+        total["graphs: node shards"] = sum(not g.upstream for g in self.graphs)
         return dict(total)
 
     def status(self) -> list[NodeStatus]:
         seen: dict[str, NodeStatus] = {}
         for report in self.pool.reports().values():
             for st in report.status:
-                if st.node_id not in seen or seen[st.node_id].state == "anchor":
+                # a node that left one graph may be tracked in another now
+                if st.node_id not in seen or _rank(st) < _rank(seen[st.node_id]):
                     seen[st.node_id] = st
         return sorted(seen.values(), key=lambda s: (s.state != "tracking", s.node_id))
 
@@ -302,6 +342,10 @@ class DecoupledTracker:
 
     def anchor_positions(self) -> dict[str, np.ndarray]:
         return self.pool.anchor_positions(0) if self.graphs else {}
+
+
+def _rank(status: NodeStatus) -> int:
+    return {"tracking": 0, "pending": 1, "lost": 2, "anchor": 3}.get(status.state, 4)
 
 
 MAX_WAITING = 64  # records kept per node not placed yet (altitudes before its first range)

@@ -40,9 +40,17 @@ class ExternalState:
     world_p: np.ndarray
     world_v: np.ndarray
     cov_p: np.ndarray
+    q_m2_s3: np.ndarray | None = None  # its motion noise, to grow the covariance with time
 
     def at(self, t: float) -> np.ndarray:
         return self.world_p + (t - self.t) * self.world_v
+
+    def cov_at(self, t: float) -> np.ndarray:
+        """The position covariance at `t`, grown by the motion noise (white-noise
+        acceleration: q |dt|^3 / 3) for the time it is moved on."""
+        if self.q_m2_s3 is None:
+            return self.cov_p
+        return self.cov_p + np.diag(self.q_m2_s3) * abs(t - self.t) ** 3 / 3.0
 
 
 class ExternalStates:
@@ -79,7 +87,7 @@ class ExternalStates:
 
     def var_h(self, node_id: str, t: float) -> float:
         """Variance (m^2, per horizontal axis) of the node's position near `t`."""
-        cov = self.nearest(node_id, t).cov_p
+        cov = self.nearest(node_id, t).cov_at(t)
         return 0.5 * float(cov[0, 0] + cov[1, 1])
 
 
@@ -599,7 +607,7 @@ class GraphBuilder:
         it to what it reports instead). Stamped with the keyframe that holds it."""
         key = self.keys.external()
         world_p = state.at(t)
-        noise = gtsam.noiseModel.Gaussian.Covariance(_psd(np.asarray(state.cov_p, dtype=float)))
+        noise = gtsam.noiseModel.Gaussian.Covariance(_psd(np.asarray(state.cov_at(t), dtype=float)))
         self.delta.factors.add(gtsam.PriorFactorPoint3(key, world_p, noise))
         self.delta.values.insert(key, world_p)
         self.delta.stamps[key] = t if holder is None else holder.stamp

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import signal
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
@@ -14,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fgloc.config import EstimatorConfig
+from fgloc.errors import WorkerError
 from fgloc.estimator.graph import ExternalState
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.policy import PolicyFactory
@@ -103,6 +105,7 @@ class ProcessPool:
         context = mp.get_context("spawn")  # a fork would copy this process's GTSAM state
         self._pipes: list[Connection] = []
         self._procs: list[Any] = []
+        self._broken: str | None = None
         for _ in range(workers):
             ours, theirs = context.Pipe()
             proc = context.Process(target=_serve, args=(theirs, config, policy), daemon=True)
@@ -111,33 +114,50 @@ class ProcessPool:
             self._pipes.append(ours)
             self._procs.append(proc)
 
-    def _pipe(self, index: int) -> Connection:
-        return self._pipes[index % len(self._pipes)]
+    def _ask(self, requests: dict[int, tuple[str, Any]]) -> dict[int, Any]:
+        """Send each worker its request, then read every answer before raising for any: a
+        worker that failed leaves no answer unread behind it. A pool that failed once is
+        broken for good (its graphs are not what they were)."""
+        if self._broken is not None:
+            raise WorkerError(f"the graph workers failed earlier: {self._broken}")
+        for w, request in requests.items():
+            try:
+                self._pipes[w].send(request)
+            except (BrokenPipeError, OSError) as err:
+                self._broken = f"worker {w} is gone ({err})"
+                raise WorkerError(self._broken) from err
+        answers, errors = {}, []
+        for w in requests:
+            try:
+                answers[w] = _answer(self._pipes[w])
+            except WorkerError as err:
+                errors.append(f"worker {w}: {err}")
+        if errors:
+            self._broken = "; ".join(errors)
+            raise WorkerError(self._broken)
+        return answers
 
     def create(self, index: int, grid_offset_s: float) -> None:
-        self._pipe(index).send(("create", (index, grid_offset_s)))
+        self._ask({index % len(self._pipes): ("create", (index, grid_offset_s))})
 
     def run(self, jobs: list[GraphJob], now: float) -> list[GraphOutput]:
         by_pipe: dict[int, list[GraphJob]] = {}
         for job in jobs:
             by_pipe.setdefault(job.index % len(self._pipes), []).append(job)
-        for w, batch in by_pipe.items():
-            self._pipes[w].send(("run", (batch, now)))
-        outputs = [out for w in by_pipe for out in _answer(self._pipes[w])]
-        return sorted(outputs, key=lambda o: o.index)
+        answers = self._ask({w: ("run", (batch, now)) for w, batch in by_pipe.items()})
+        return sorted((out for a in answers.values() for out in a), key=lambda o: o.index)
 
     def reports(self) -> dict[int, GraphReport]:
-        for pipe in self._pipes:
-            pipe.send(("reports", None))
+        answers = self._ask({w: ("reports", None) for w in range(len(self._pipes))})
         merged: dict[int, GraphReport] = {}
-        for pipe in self._pipes:
-            merged.update(_answer(pipe))
+        for a in answers.values():
+            merged.update(a)
         return dict(sorted(merged.items()))
 
     def anchor_positions(self, index: int) -> dict[str, np.ndarray]:
-        pipe = self._pipe(index)
-        pipe.send(("anchors", index))
-        return _answer(pipe)
+        w = index % len(self._pipes)
+        positions: dict[str, np.ndarray] = self._ask({w: ("anchors", index)})[w]
+        return positions
 
     def close(self) -> None:
         for pipe, proc in zip(self._pipes, self._procs, strict=True):
@@ -147,10 +167,6 @@ class ProcessPool:
             if proc.is_alive():
                 proc.kill()
         self._pipes, self._procs = [], []
-
-
-class WorkerError(RuntimeError):
-    """A graph worker process failed; its message says how."""
 
 
 def _answer(pipe: Connection) -> Any:
@@ -164,18 +180,23 @@ def _answer(pipe: Connection) -> Any:
 
 
 def _serve(pipe: Connection, config: EstimatorConfig, policy: PolicyFactory) -> None:
-    """A worker's loop: it owns the graphs created on it."""
+    """A worker's loop: it owns the graphs created on it. Ctrl-C is the coordinator's to
+    handle (it stops the workers once it has written what it has)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     pool = LocalPool(config, policy)
     while True:
-        kind, payload = pipe.recv()
+        try:
+            kind, payload = pipe.recv()
+        except EOFError:  # the coordinator is gone
+            return
         if kind == "stop":
             return
         try:
+            out: Any = None
             if kind == "create":
                 pool.create(*payload)
-                continue
-            if kind == "run":
-                out: Any = pool.run(*payload)
+            elif kind == "run":
+                out = pool.run(*payload)
             elif kind == "reports":
                 out = pool.reports()
             else:

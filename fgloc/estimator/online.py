@@ -142,7 +142,8 @@ class OnlineTracker:
         kf = chain.keyframes[max(chain.index_at_or_before(t), 0)]
         cov = self._covariance_at(node_id, kf, t)
         assert cov is not None
-        return ExternalState(node_id, t, kf.p + (t - kf.t) * kf.v, kf.v.copy(), cov)
+        q = chain.motion.q(float(np.linalg.norm(kf.v[:2])), False)
+        return ExternalState(node_id, t, kf.p + (t - kf.t) * kf.v, kf.v.copy(), cov, q)
 
     def states(self) -> dict[str, ExternalState]:
         """Every tracked node with a marginal, at its newest keyframe (for other graphs)."""
@@ -152,7 +153,8 @@ class OnlineTracker:
                 kf = chain.newest
                 cov = self._covariance_at(node_id, kf, kf.t)
                 assert cov is not None
-                out[node_id] = ExternalState(node_id, kf.t, kf.p.copy(), kf.v.copy(), cov)
+                q = chain.motion.q(float(np.linalg.norm(kf.v[:2])), False)
+                out[node_id] = ExternalState(node_id, kf.t, kf.p.copy(), kf.v.copy(), cov, q)
         return out
 
     def anchor_positions(self) -> dict[str, np.ndarray]:
