@@ -121,7 +121,10 @@ class DecoupledTracker:
         ]
 
     def _release(self, index: int, lost: list[str]) -> None:
-        """Nodes that left their graph free its slot; heard again, they are placed anew."""
+        """Nodes that left a shard free its slot; heard again, they are placed anew. A UAV
+        keeps its graph (it re-enters there from its next fix)."""
+        if self.graphs[index].upstream:
+            return
         for node_id in lost:
             if self.graph_of.get(node_id) == index:
                 del self.graph_of[node_id]
