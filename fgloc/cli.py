@@ -219,6 +219,9 @@ def smooth(
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     if engine not in ("local", "ray"):
         raise ConfigError(f"unknown engine '{engine}': local or ray")
+    if len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0:
+        _smooth_chunks_on_ray(logs[0], out, cfg, address, strict, progress)
+        return
     if len(logs) > 1 or engine == "ray":
         _smooth_many(
             logs, out, cfg, "ray" if engine == "ray" else "local", address, strict, progress
@@ -228,6 +231,19 @@ def smooth(
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with _stoppable():
         summary = run_batch(records, cfg, report, out, viz, _truth(truth), progress=progress)
+    _report_run(summary, out)
+
+
+def _smooth_chunks_on_ray(
+    log: Path, out: Path, cfg: EstimatorConfig, address: str | None, strict: bool, progress: bool
+) -> None:
+    """One long log, its chunks as Ray tasks, into DIR/ as one log goes."""
+    from fgloc.distributed import ray_chunk_map
+    from fgloc.pipeline import read_records, run_batch
+
+    records, report = read_records(str(log), strict=strict)
+    with _stoppable(), ray_chunk_map(address) as chunk_map:
+        summary = run_batch(records, cfg, report, out, progress=progress, chunk_map=chunk_map)
     _report_run(summary, out)
 
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -19,8 +20,10 @@ from typing import Any, Literal
 from tqdm import tqdm
 
 from fgloc.config import EstimatorConfig
-from fgloc.errors import ConfigError, Interrupted
+from fgloc.errors import ConfigError, Interrupted, WorkerError
+from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
 from fgloc.logformat import ReadReport
+from fgloc.measurements import Record
 
 Engine = Literal["local", "ray"]
 RETRIES = 2  # runs of a task again after its worker process died
@@ -173,3 +176,34 @@ def _import_ray() -> Any:
     except ImportError as err:
         raise ConfigError("the ray engine needs Ray: pip install 'fgloc[distributed]'") from err
     return ray
+
+
+@contextmanager
+def ray_chunk_map(address: str | None) -> Iterator[ChunkMap]:
+    """A chunk map (`ChunkedSmoother`) that runs one long log's chunks as Ray tasks (a task
+    whose worker dies is run again, up to `RETRIES` times; one that still fails fails the
+    log, as a typed `WorkerError`)."""
+    ray = _import_ray()
+    started_here = not ray.is_initialized()
+    if started_here and address:
+        ray.init(address=address, log_to_driver=False)
+    elif started_here:
+        ray.init(include_dashboard=False, log_to_driver=False)
+    remote = ray.remote(max_retries=RETRIES)(smooth_chunk)
+
+    def run(
+        fn: object, chunks: Iterable[list[Record]], configs: Iterable[EstimatorConfig]
+    ) -> Iterator[ChunkOutput]:
+        refs = [remote.remote(c, cfg) for c, cfg in zip(chunks, configs, strict=False)]
+        for ref in refs:
+            try:
+                out: ChunkOutput = ray.get(ref)
+            except ray.exceptions.RayError as err:
+                raise WorkerError(f"a chunk's Ray task failed: {type(err).__name__}") from err
+            yield out
+
+    try:
+        yield run
+    finally:
+        if started_here:
+            ray.shutdown()

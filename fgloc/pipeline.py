@@ -19,7 +19,7 @@ from tqdm import tqdm
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import Interrupted, NoAnchorsError, WorkerError
 from fgloc.estimator.batch import BatchSmoother
-from fgloc.estimator.chunked import ChunkedSmoother
+from fgloc.estimator.chunked import ChunkedSmoother, ChunkMap
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
@@ -190,6 +190,7 @@ def run_batch(
     viz: Visualiser | None = None,
     truth: Sequence[Truth] = (),
     progress: bool = True,
+    chunk_map: ChunkMap | None = None,
 ) -> RunSummary:
     """Offline smoothing of a whole log, then the smoothed estimates written and shown.
     Interrupted, it writes the estimates of the data smoothed so far (without covariances)
@@ -198,7 +199,8 @@ def run_batch(
     all_records = list(records)
     require_reference(all_records)
     outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
-    smoother = ChunkedSmoother(config) if config.batch.chunk_s > 0 else BatchSmoother(config)
+    chunked = config.batch.chunk_s > 0
+    smoother = ChunkedSmoother(config, chunk_map) if chunked else BatchSmoother(config)
     summary = RunSummary(report, out_dir=out_dir)
     start = time.perf_counter()
 

@@ -150,3 +150,23 @@ def test_smooth_many_logs_on_the_command_line_reports_each(
     assert "corrupt.jsonl: failed: NoAnchorsError" in result.output
     assert (tmp_path / "seed1" / "status.json").exists()
     assert (tmp_path / "seed2" / "estimates.jsonl").exists()
+
+
+def test_one_long_log_s_chunks_as_ray_tasks_equal_the_local_chunks(
+    logs: list[Path], tmp_path: Path, ray_head: str
+) -> None:
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+
+    base = ["smooth", str(logs[0]), "--chunk-s", "4", "--no-progress", "--out"]
+    local = CliRunner().invoke(app, [*base, str(tmp_path / "local")])
+    on_ray = CliRunner().invoke(
+        app, [*base, str(tmp_path / "ray"), "--engine", "ray", "--address", ray_head]
+    )
+    assert local.exit_code == 0 and on_ray.exit_code == 0, on_ray.output
+    rows_a = [json.loads(x) for x in _estimates(str(tmp_path / "local"))]
+    rows_b = [json.loads(x) for x in _estimates(str(tmp_path / "ray"))]
+    assert rows_a and [(r["id"], r["t"]) for r in rows_a] == [(r["id"], r["t"]) for r in rows_b]
+    xyz_a, xyz_b = [r["xyz"] for r in rows_a], [r["xyz"] for r in rows_b]
+    np.testing.assert_allclose(xyz_a, xyz_b, rtol=0, atol=1e-9)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import bisect
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass
@@ -58,7 +58,12 @@ def chunk_spans(first_s: float, last_s: float, chunk_s: float, overlap_s: float)
     return spans
 
 
-def _smooth_chunk(records: list[Record], config: EstimatorConfig) -> tuple[BatchResult, list[str]]:
+ChunkOutput = tuple[BatchResult, list[str]]
+# (the chunk function, the chunks, their configurations) -> the outputs, in order
+ChunkMap = Callable[..., Iterator[ChunkOutput]]
+
+
+def smooth_chunk(records: list[Record], config: EstimatorConfig) -> ChunkOutput:
     smoother = BatchSmoother(config)
     result = smoother.smooth(records)
     return result, smoother.warnings()
@@ -67,8 +72,11 @@ def _smooth_chunk(records: list[Record], config: EstimatorConfig) -> tuple[Batch
 class ChunkedSmoother:
     """Smooths a log chunk by chunk; one main method, `smooth` (as `BatchSmoother`)."""
 
-    def __init__(self, config: EstimatorConfig) -> None:
+    def __init__(self, config: EstimatorConfig, chunk_map: ChunkMap | None = None) -> None:
+        """`chunk_map` runs the chunks elsewhere (a Ray cluster: `fgloc.distributed`), in
+        order; by default they run in `batch.workers` local processes."""
         self.config = config
+        self.chunk_map = chunk_map
         self._status: dict[str, NodeStatus] = {}
         self._counts: Counter[str] = Counter()
         self._warnings: list[str] = []
@@ -93,10 +101,11 @@ class ChunkedSmoother:
         chunks = [untimed + [r for _, r in timed[between(s.start_s, s.end_s)]] for s in spans]
         workers = min(cfg.workers, len(chunks))
         rounds = 0
-        with ProcessPoolExecutor(workers) if workers > 1 else nullcontext() as pool:
-            run = pool.map if pool is not None else map
+        local = workers > 1 and self.chunk_map is None
+        with ProcessPoolExecutor(workers) if local else nullcontext() as pool:
+            run = self.chunk_map or (pool.map if pool is not None else map)
             for span, out in zip(
-                spans, run(_smooth_chunk, chunks, repeat(self.config)), strict=True
+                spans, run(smooth_chunk, chunks, repeat(self.config)), strict=True
             ):
                 rounds += self._merge_one(out, span)
                 if progress is not None:
