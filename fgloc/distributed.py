@@ -137,13 +137,7 @@ def _on_ray(
     advance: Callable[[int], object],
 ) -> None:
     """Fill `statuses` as the tasks end, in any order."""
-    ray = _import_ray()
-    started_here = not ray.is_initialized()
-    if started_here and address:
-        ray.init(address=address, log_to_driver=False)
-    elif started_here:
-        ray.init(include_dashboard=False, log_to_driver=False)
-    try:
+    with _ray_session(address) as ray:
         remote = ray.remote(max_retries=RETRIES, retry_exceptions=False, num_cpus=cpus)(task)
         refs = [remote.remote(*job) for job in jobs]
         index = {ref: i for i, ref in enumerate(refs)}
@@ -154,6 +148,20 @@ def _on_ray(
                 i = index[ref]
                 statuses[i] = _collect(ray, ref, jobs[i])
                 advance(1)
+
+
+@contextmanager
+def _ray_session(address: str | None) -> Iterator[Any]:
+    """Ray, connected to the cluster at `address` or to a local instance it starts (and
+    stops again); an instance already connected is used as it is."""
+    ray = _import_ray()
+    started_here = not ray.is_initialized()
+    if started_here and address:
+        ray.init(address=address, log_to_driver=False)
+    elif started_here:
+        ray.init(include_dashboard=False, log_to_driver=False)
+    try:
+        yield ray
     finally:
         if started_here:
             ray.shutdown()
@@ -183,27 +191,18 @@ def ray_chunk_map(address: str | None) -> Iterator[ChunkMap]:
     """A chunk map (`ChunkedSmoother`) that runs one long log's chunks as Ray tasks (a task
     whose worker dies is run again, up to `RETRIES` times; one that still fails fails the
     log, as a typed `WorkerError`)."""
-    ray = _import_ray()
-    started_here = not ray.is_initialized()
-    if started_here and address:
-        ray.init(address=address, log_to_driver=False)
-    elif started_here:
-        ray.init(include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(max_retries=RETRIES)(smooth_chunk)
+    with _ray_session(address) as ray:
+        remote = ray.remote(max_retries=RETRIES)(smooth_chunk)
 
-    def run(
-        fn: object, chunks: Iterable[list[Record]], configs: Iterable[EstimatorConfig]
-    ) -> Iterator[ChunkOutput]:
-        refs = [remote.remote(c, cfg) for c, cfg in zip(chunks, configs, strict=False)]
-        for ref in refs:
-            try:
-                out: ChunkOutput = ray.get(ref)
-            except ray.exceptions.RayError as err:
-                raise WorkerError(f"a chunk's Ray task failed: {type(err).__name__}") from err
-            yield out
+        def run(
+            fn: object, chunks: Iterable[list[Record]], configs: Iterable[EstimatorConfig]
+        ) -> Iterator[ChunkOutput]:
+            refs = [remote.remote(c, cfg) for c, cfg in zip(chunks, configs, strict=False)]
+            for ref in refs:
+                try:
+                    out: ChunkOutput = ray.get(ref)
+                except ray.exceptions.RayError as err:
+                    raise WorkerError(f"a chunk's Ray task failed: {type(err).__name__}") from err
+                yield out
 
-    try:
         yield run
-    finally:
-        if started_here:
-            ray.shutdown()
