@@ -39,7 +39,16 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import ExternalState
 from fgloc.estimator.graphpool import GraphJob, GraphOutput, LocalPool, ProcessPool
 from fgloc.estimator.policy import PolicyFactory
-from fgloc.measurements import TYPE_NAMES, Altitude, Anchor, Fix, Range, Record, record_time
+from fgloc.measurements import (
+    TYPE_NAMES,
+    Altitude,
+    Anchor,
+    Fix,
+    Range,
+    Record,
+    TwrOverheard,
+    record_time,
+)
 from fgloc.results import NodeStatus, RoundResult
 
 
@@ -158,6 +167,8 @@ class DecoupledTracker:
     def _nodes_named(self, record: Record) -> tuple[str, ...] | None:
         if isinstance(record, Range):
             return (record.a, record.b)
+        if isinstance(record, TwrOverheard):  # the tag's graph turns it into a TDoA
+            return (record.tag, record.a, record.b)
         model = model_of(TYPE_NAMES.get(type(record), ""))
         return None if model is None else model.nodes(record)
 

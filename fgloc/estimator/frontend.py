@@ -22,7 +22,17 @@ from fgloc.config import EstimatorConfig
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
-from fgloc.measurements import TYPE_NAMES, Altitude, Anchor, Fix, Range, Record, record_time
+from fgloc.measurements import (
+    TYPE_NAMES,
+    Altitude,
+    Anchor,
+    Fix,
+    Range,
+    Record,
+    TwrOverheard,
+    record_time,
+)
+from fgloc.pnploc.overheard import Rejected, tdoa_from_overheard
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
@@ -82,10 +92,23 @@ class Frontend:
             self._altitude(record)
         elif isinstance(record, Anchor):
             self._anchor(record)
+        elif isinstance(record, TwrOverheard):
+            self._overheard(record)
         elif (model := model_of(TYPE_NAMES.get(type(record), ""))) is not None:
             self._measurement(record, model)
         else:
             self.counts[f"unused: {type(record).__name__.lower()} records"] += 1
+
+    def _overheard(self, rec: TwrOverheard) -> None:
+        """An exchange between anchors a tag overheard: its TDoA (PnPLoc eq. 3, rho_AB from
+        the anchors' positions where known) goes on as a `tdoa` record; an impossible one is
+        counted by its fault."""
+        out = tdoa_from_overheard(rec, self.builder.anchor_positions())
+        if isinstance(out, Rejected):
+            self.counts[f"unused: twr_overheard with {out.kind}"] += 1
+            return
+        self.counts["converted: twr_overheard to tdoa"] += 1
+        self.ingest(out)
 
     def _measurement(self, record: Record, model: MeasurementModel) -> None:
         """A record of a registered type with no policy of its own: into the graph once every

@@ -1,0 +1,171 @@
+"""PnPLoc's TDoA from an overheard TWR exchange (eq. 1-3), against an exchange simulated on
+three drifting clocks."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fgloc.measurements import Anchor, Tdoa, TwrOverheard
+from fgloc.pnploc.overheard import (
+    C_MPS,
+    Rejected,
+    rho_from_exchange,
+    tdoa_from_overheard,
+)
+from tests.helpers import static_ranges
+
+FORMULATIONS = ("eq1", "eq2", "eq3")
+MAX_PPM = 20e-6  # IEEE 802.15.4's bound on a UWB clock's drift
+
+
+def exchange(
+    world_a: np.ndarray,
+    world_b: np.ndarray,
+    world_tag: np.ndarray,
+    delay_a_s: float,
+    delay_b_s: float,
+    drift: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> TwrOverheard:
+    """POLL A->B at 0, RESPONSE after B's delay, FINAL after A's; each device measures its
+    intervals on its own clock, (1 + drift) times the true ones."""
+    drift_a, drift_b, drift_t = drift
+    rho = np.linalg.norm(world_b - world_a) / C_MPS
+    rho_at = np.linalg.norm(world_tag - world_a) / C_MPS
+    rho_bt = np.linalg.norm(world_tag - world_b) / C_MPS
+    response_tx = rho + delay_b_s
+    response_at_a = response_tx + rho
+    final_tx = response_at_a + delay_a_s
+    tag_poll, tag_response, tag_final = rho_at, response_tx + rho_bt, final_tx + rho_at
+    return TwrOverheard(
+        t=1.0,
+        tag="tag",
+        a="A",
+        b="B",
+        ra=(1 + drift_a) * response_at_a,
+        da=(1 + drift_a) * delay_a_s,
+        rb=(1 + drift_b) * (final_tx + rho - response_tx),
+        db=(1 + drift_b) * delay_b_s,
+        rt1=(1 + drift_t) * (tag_response - tag_poll),
+        rt2=(1 + drift_t) * (tag_final - tag_response),
+    )
+
+
+def true_tdoa_m(world_a: np.ndarray, world_b: np.ndarray, world_tag: np.ndarray) -> float:
+    return float(np.linalg.norm(world_b - world_tag) - np.linalg.norm(world_a - world_tag))
+
+
+point = st.tuples(*(st.floats(-15.0, 15.0),) * 2, st.floats(0.0, 10.0)).map(np.array)
+delay = st.floats(100e-6, 5e-3)
+ppm = st.floats(-MAX_PPM, MAX_PPM)
+
+
+def _apart(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.linalg.norm(a - b) > 0.5)
+
+
+@settings(max_examples=300, deadline=None)
+@given(point, point, point, delay, delay)
+def test_without_drift_every_formulation_recovers_the_tdoa(a, b, tag, d_a, d_b) -> None:  # type: ignore[no-untyped-def]
+    if not _apart(a, b):
+        return
+    rec = exchange(a, b, tag, d_a, d_b)
+    truth = true_tdoa_m(a, b, tag)
+    for anchors in ({"A": a, "B": b}, None):  # rho from positions, then from the exchange
+        for formulation in FORMULATIONS:
+            out = tdoa_from_overheard(rec, anchors, formulation)
+            assert isinstance(out, Tdoa), out
+            assert abs(out.tdoa - truth) < 1e-6, formulation
+
+
+@settings(max_examples=300, deadline=None)
+@given(point, point, point, delay, delay, ppm, ppm, ppm)
+def test_with_20_ppm_on_every_clock_the_error_is_millimetres(  # type: ignore[no-untyped-def]
+    a, b, tag, d_a, d_b, drift_a, drift_b, drift_t
+) -> None:
+    """The drift's error is a drift times a time of flight: within 40 ppm of |T_AB| + rho_AB
+    (under 2 mm across a 30 m x 30 m x 10 m space), whatever the response delays."""
+    if not _apart(a, b):
+        return
+    rec = exchange(a, b, tag, d_a, d_b, (drift_a, drift_b, drift_t))
+    truth = true_tdoa_m(a, b, tag)
+    bound_m = 2 * MAX_PPM * (abs(truth) + np.linalg.norm(b - a)) + 1e-9
+    for anchors in ({"A": a, "B": b}, None):
+        for formulation in FORMULATIONS:
+            out = tdoa_from_overheard(rec, anchors, formulation)
+            assert isinstance(out, Tdoa), out
+            assert abs(out.tdoa - truth) <= bound_m, formulation
+            assert abs(out.tdoa - truth) < 2e-3
+
+
+def test_the_anchors_time_of_flight_comes_from_the_exchange() -> None:
+    a, b = np.zeros(3), np.array([21.0, 7.0, 2.0])
+    rec = exchange(a, b, np.array([5.0, 5.0, 1.0]), 3e-4, 2e-3, (15e-6, -18e-6, 5e-6))
+    rho_m = C_MPS * rho_from_exchange(rec.ra, rec.da, rec.rb, rec.db)
+    assert abs(rho_m - np.linalg.norm(b)) < 1e-3
+
+
+def _good() -> TwrOverheard:
+    return exchange(np.zeros(3), np.array([20.0, 0, 0]), np.array([4.0, 6.0, 1.0]), 5e-4, 8e-4)
+
+
+def test_a_missing_or_negative_interval_is_rejected_with_its_name() -> None:
+    rec = _good()
+    for name, value in (("rt1", -1e-4), ("db", 0.0), ("ra", float("nan"))):
+        out = tdoa_from_overheard(replace(rec, **{name: value}))
+        assert isinstance(out, Rejected) and name in out.reason
+
+
+def test_round_trips_that_disagree_are_rejected() -> None:
+    rec = _good()
+    out = tdoa_from_overheard(replace(rec, rt2=rec.rt2 + 1e-6))
+    assert isinstance(out, Rejected) and "round trip" in out.reason
+
+
+def test_a_tdoa_longer_than_the_anchors_distance_is_rejected() -> None:
+    rec = _good()
+    shift = 2.5 * 20.0 / C_MPS  # the tag's two intervals traded: the same round trip
+    out = tdoa_from_overheard(replace(rec, rt1=rec.rt1 + shift, rt2=rec.rt2 - shift))
+    assert isinstance(out, Rejected) and "exceeds the anchors' distance" in out.reason
+
+
+def _overheard_log(world_tag: np.ndarray, seconds: float) -> list:  # type: ignore[type-arg]
+    """Four anchors taking turns at TWR, every exchange overheard by a static tag."""
+    corners = [np.array(c, float) for c in ((0, 0, 2.5), (24, 0, 3.0), (24, 28, 2.0), (0, 28, 3.5))]
+    anchors = [Anchor(f"a{i}", tuple(c)) for i, c in enumerate(corners)]  # type: ignore[arg-type]
+    pairs = [(i, j) for i in range(4) for j in range(4) if i != j]
+    records: list = list(anchors)  # type: ignore[type-arg]
+    for k, t in enumerate(np.arange(0.0, seconds, 0.05)):
+        i, j = pairs[k % len(pairs)]
+        rec = exchange(corners[i], corners[j], world_tag, 4e-4, 6e-4, (8e-6, -12e-6, 3e-6))
+        records.append(replace(rec, t=float(t), a=f"a{i}", b=f"a{j}"))
+    return records
+
+
+def test_a_tag_keeps_tracked_on_overheard_exchanges_alone_and_bad_ones_are_counted() -> None:
+    """The tag enters from two seconds of ranges to the anchors (entry from TDoA alone is
+    issue 8's tag estimator, not here yet), then hears only exchanges between anchors."""
+    from fgloc.config import EstimatorConfig
+    from fgloc.estimator.decoupled import DecoupledTracker
+    from fgloc.estimator.online import OnlineTracker
+    from fgloc.estimator.rounds import iter_rounds
+
+    world_tag = np.array([9.0, 13.0, 1.2])
+    records = _overheard_log(world_tag, 12.0)
+    records.insert(30, replace(records[30], rt1=-1.0))  # type: ignore[arg-type]
+    anchors = [r for r in records if isinstance(r, Anchor)]
+    entry = static_ranges("tag", tuple(world_tag), anchors, np.arange(0.0, 2.0, 0.2))  # type: ignore[arg-type]
+    records = sorted(records[4:] + entry, key=lambda r: r.t)  # type: ignore[attr-defined]
+    records = anchors + records
+    for tracker in (OnlineTracker(EstimatorConfig()), DecoupledTracker(EstimatorConfig())):
+        estimates = [e for r in iter_rounds(records, 1 / 6) for e in tracker.update(r).estimates]
+        late = [e for e in estimates if e.id == "tag" and e.t > 8.0]
+        measured = [e for e in late if not e.extra.get("coasted")]
+        assert len(measured) > 0.8 * len(late) > 10  # on its TDoAs, not coasting
+        assert np.linalg.norm(np.subtract(late[-1].xyz[:2], world_tag[:2])) < 0.05
+        counts = tracker.counts()
+        assert counts["unused: twr_overheard with an interval missing or not positive"] == 1
+        assert counts["converted: twr_overheard to tdoa"] > 200
