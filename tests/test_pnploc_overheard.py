@@ -9,14 +9,13 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.measurements import Anchor, Tdoa, TwrOverheard
+from fgloc.measurements import Altitude, Anchor, Tdoa, TwrOverheard
 from fgloc.pnploc.overheard import (
     C_MPS,
     Rejected,
     rho_from_exchange,
     tdoa_from_overheard,
 )
-from tests.helpers import static_ranges
 
 FORMULATIONS = ("eq1", "eq2", "eq3")
 MAX_PPM = 20e-6  # IEEE 802.15.4's bound on a UWB clock's drift
@@ -142,12 +141,15 @@ def _overheard_log(world_tag: np.ndarray, seconds: float) -> list:  # type: igno
         i, j = pairs[k % len(pairs)]
         rec = exchange(corners[i], corners[j], world_tag, 4e-4, 6e-4, (8e-6, -12e-6, 3e-6))
         records.append(replace(rec, t=float(t), a=f"a{i}", b=f"a{j}"))
+        if k % 20 == 3:  # its height, as a barometer or a known floor gives it
+            records.append(Altitude(float(t), "tag", float(world_tag[2]), 0.1))
     return records
 
 
-def test_a_tag_keeps_tracked_on_overheard_exchanges_alone_and_bad_ones_are_counted() -> None:
-    """The tag enters from two seconds of ranges to the anchors (entry from TDoA alone is
-    issue 8's tag estimator, not here yet), then hears only exchanges between anchors."""
+def test_a_tag_hearing_only_overheard_exchanges_enters_and_is_tracked() -> None:
+    """No range, no fix: the tag enters from its TDoAs' fit (its height known: the anchors
+    lie near one plane, which mirrors it) and stays tracked on them; a broken exchange is
+    counted by its fault (the joint graph and the decoupled engine)."""
     from fgloc.config import EstimatorConfig
     from fgloc.estimator.decoupled import DecoupledTracker
     from fgloc.estimator.online import OnlineTracker
@@ -156,16 +158,33 @@ def test_a_tag_keeps_tracked_on_overheard_exchanges_alone_and_bad_ones_are_count
     world_tag = np.array([9.0, 13.0, 1.2])
     records = _overheard_log(world_tag, 12.0)
     records.insert(30, replace(records[30], rt1=-1.0))  # type: ignore[arg-type]
-    anchors = [r for r in records if isinstance(r, Anchor)]
-    entry = static_ranges("tag", tuple(world_tag), anchors, np.arange(0.0, 2.0, 0.2))  # type: ignore[arg-type]
-    records = sorted(records[4:] + entry, key=lambda r: r.t)  # type: ignore[attr-defined]
-    records = anchors + records
     for tracker in (OnlineTracker(EstimatorConfig()), DecoupledTracker(EstimatorConfig())):
         estimates = [e for r in iter_rounds(records, 1 / 6) for e in tracker.update(r).estimates]
-        late = [e for e in estimates if e.id == "tag" and e.t > 8.0]
+        late = [e for e in estimates if e.id == "tag" and e.t > 4.0]
         measured = [e for e in late if not e.extra.get("coasted")]
         assert len(measured) > 0.8 * len(late) > 10  # on its TDoAs, not coasting
         assert np.linalg.norm(np.subtract(late[-1].xyz[:2], world_tag[:2])) < 0.05
         counts = tracker.counts()
+        assert counts["nodes entered from TDoAs"] == 1
         assert counts["unused: twr_overheard with an interval missing or not positive"] == 1
         assert counts["converted: twr_overheard to tdoa"] > 200
+
+
+def test_the_tdoa_fit_finds_the_point_and_refuses_what_does_not_fit() -> None:
+    from fgloc.pnploc.entry import solve_tdoa_position
+
+    corners = np.array([(0, 0, 2.5), (24, 0, 3.0), (24, 28, 2.0), (0, 28, 3.5)], float)
+    pairs = [(i, j) for i in range(4) for j in range(4) if i < j]
+    tag = np.array([17.0, 6.0, 1.0])
+    world_a, world_b = corners[[i for i, _ in pairs]], corners[[j for _, j in pairs]]
+    tdoa = np.array([true_tdoa_m(a, b, tag) for a, b in zip(world_a, world_b, strict=True)])
+    sigma = np.full(len(tdoa), 0.05)
+    mirrored = solve_tdoa_position(world_a, world_b, tdoa, sigma)  # anchors near one plane
+    assert mirrored is not None and mirrored.ambiguous
+    fix = solve_tdoa_position(world_a, world_b, tdoa, sigma, z_fixed_m=1.0)  # a known height
+    assert fix is not None and not fix.ambiguous
+    assert np.linalg.norm(fix.world_p - tag) < 1e-3
+    assert np.all(np.linalg.eigvalsh(fix.cov_p[:2, :2]) > 0)
+    broken = tdoa + np.array([0, 0, 3.0, 0, 0, 0])  # one TDoA 3 m off: no point fits
+    assert solve_tdoa_position(world_a, world_b, broken, sigma, z_fixed_m=1.0) is None
+    assert solve_tdoa_position(world_a[:2], world_b[:2], tdoa[:2], sigma[:2]) is None

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from factors import huber_weight
-from factors.registry import MeasurementModel, model_of
+from factors.registry import MODELS, MeasurementModel, model_of
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
@@ -29,9 +29,11 @@ from fgloc.measurements import (
     Fix,
     Range,
     Record,
+    Tdoa,
     TwrOverheard,
     record_time,
 )
+from fgloc.pnploc.entry import solve_tdoa_position
 from fgloc.pnploc.overheard import Rejected, tdoa_from_overheard
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
@@ -51,6 +53,7 @@ class PendingNode:
     # end's own position sigma, the record)
     ranges: deque[tuple[float, str, np.ndarray, float, float, Range]] = field(default_factory=deque)
     altitudes: deque[tuple[float, float, float | None]] = field(default_factory=deque)
+    tdoas: deque[tuple[float, Tdoa]] = field(default_factory=deque)  # between anchors
     last_attempt_t: float = -np.inf
     solved: bool = False  # the last attempt ran the solver (it costs time)
 
@@ -127,6 +130,10 @@ class Frontend:
             if self._own(node_id):
                 self._touch(node_id, t)
         if not all(self.builder.has(n) for n in nodes):
+            if isinstance(record, Tdoa) and self._to_anchors_of_pending(nodes):
+                self.pending[nodes[0]].tdoas.append((t, record))
+                self.counts["buffered: tdoa"] += 1
+                return
             self.counts[f"unused: {model.kind} before its nodes are localised"] += 1
             return
         sigma = getattr(record, "sigma", None) or model.default_sigma
@@ -136,6 +143,11 @@ class Frontend:
             for node_id in nodes:
                 if node_id in self.builder.chains:
                     self.last_measured[node_id] = max(self.last_measured.get(node_id, t), t)
+
+    def _to_anchors_of_pending(self, nodes: tuple[str, ...]) -> bool:
+        """A TDoA of a pending tag between two anchors (it can enter from such TDoAs)."""
+        tag, *ends = nodes
+        return tag in self.pending and all(e in self.builder.anchors for e in ends)
 
     def _anchor(self, rec: Anchor) -> None:
         """A surveyed anchor. The first definition of an ID wins: a later one elsewhere is
@@ -367,12 +379,16 @@ class Frontend:
             node.ranges.popleft()
         while node.altitudes and elapsed_exceeds(node.altitudes[0][0], now, 4 * cfg.aperture_s):
             node.altitudes.popleft()
+        while node.tdoas and elapsed_exceeds(node.tdoas[0][0], now, cfg.aperture_s):
+            node.tdoas.popleft()
         if not elapsed_reaches(node.last_attempt_t, now, cfg.retry_s):
             return False
         node.last_attempt_t = now
         node.solved = False
         st = self.status[node.node_id]
         ap = self._aperture(node)
+        if len(ap) < MIN_APERTURE_RANGES and node.tdoas:
+            return self._enter_from_tdoas(node, now)
         if len(ap) < MIN_APERTURE_RANGES:
             st.reason = f"not localisable yet: {len(ap)} ranges to localised nodes"
             return False
@@ -455,6 +471,57 @@ class Frontend:
         self._now_tracking(node.node_id, now, reason)
         st.undetermined, st.undetermined_sigma_m = undetermined
         self.counts["nodes entered from an aperture"] += 1
+        return True
+
+    def _enter_from_tdoas(self, node: PendingNode, now: float) -> bool:
+        """A tag that hears only TDoAs between anchors enters from their static fit over
+        the aperture (its residuals pass a chi-square test), with the fit's covariance
+        inflated as an aperture's is and a zero velocity of `init.vel_sigma_mps`; then its
+        TDoAs and heights go into the graph."""
+        cfg = self.config.init
+        anchors = self.builder.anchor_positions()
+        rows = [(r, anchors[r.a], anchors[r.b]) for _, r in node.tdoas]
+        z = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        fix = solve_tdoa_position(
+            np.array([a for _, a, _ in rows]),
+            np.array([b for *_, b in rows]),
+            np.array([r.tdoa for r, *_ in rows]),
+            np.array([r.sigma or MODELS["tdoa"].default_sigma for r, *_ in rows]),
+            z,
+        )
+        st = self.status[node.node_id]
+        node.solved = True
+        if fix is None:
+            st.reason = f"not localisable yet: {len(rows)} TDoAs do not fit one point"
+            return False
+        if fix.ambiguous:
+            assert fix.runner_up_p is not None
+            st.reason = (
+                "not localisable yet: ambiguous, its TDoAs fit at "
+                f"{fmt_vec(fix.world_p, 1)} and at {fmt_vec(fix.runner_up_p, 1)}"
+            )
+            return False
+        cov = cfg.prior_inflation**2 * fix.cov_p
+        for axis in (0, 1):
+            cov[axis, axis] = max(cov[axis, axis], cfg.min_prior_sigma_m**2)
+        cov[2, 2] = max(cov[2, 2], (self.config.altitude.sigma_m if z is not None else 1.0) ** 2)
+        t0 = node.tdoas[0][0]
+        self.builder.start_chain(
+            node.node_id,
+            t0,
+            fix.world_p,
+            np.zeros(3),
+            cov,
+            cfg.vel_sigma_mps,
+            self._motion(node.node_id),
+        )
+        self.pending.pop(node.node_id, None)
+        replay: list[Tdoa | Altitude] = [r for _, r in node.tdoas]
+        replay += [Altitude(t, node.node_id, z_, sig) for t, z_, sig in node.altitudes if t >= t0]
+        for record in sorted(replay, key=lambda r: r.t):
+            self.ingest(record)
+        self._now_tracking(node.node_id, now, "entered from its TDoAs")
+        self.counts["nodes entered from TDoAs"] += 1
         return True
 
     def _enter(self, node: PendingNode, sol: LvSolution) -> None:
