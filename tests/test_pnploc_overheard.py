@@ -179,7 +179,18 @@ def test_the_tdoa_fit_finds_the_point_and_refuses_what_does_not_fit() -> None:
     world_a, world_b = corners[[i for i, _ in pairs]], corners[[j for _, j in pairs]]
     tdoa = np.array([true_tdoa_m(a, b, tag) for a, b in zip(world_a, world_b, strict=True)])
     sigma = np.full(len(tdoa), 0.05)
-    mirrored = solve_tdoa_position(world_a, world_b, tdoa, sigma)  # anchors near one plane
+    # four anchors give three independent TDoAs: in 3-D nothing would test the fit
+    assert solve_tdoa_position(world_a, world_b, tdoa, sigma) is None
+    fifth = np.array([12.0, 14.0, 5.0])  # a fifth anchor, higher: the point is determined
+    world_a5, world_b5 = np.vstack([world_a, corners[:1]]), np.vstack([world_b, fifth[None]])
+    tdoa5 = np.append(tdoa, true_tdoa_m(corners[0], fifth, tag))
+    five = solve_tdoa_position(world_a5, world_b5, tdoa5, np.full(7, 0.05))
+    assert five is not None and not five.ambiguous and np.linalg.norm(five.world_p - tag) < 1e-3
+    flat = world_a5.copy(), world_b5.copy()  # five anchors in one plane: mirrored through it
+    for ends in flat:
+        ends[:, 2] = 3.0
+    tdoa_flat = np.array([true_tdoa_m(a, b, tag) for a, b in zip(*flat, strict=True)])
+    mirrored = solve_tdoa_position(*flat, tdoa_flat, np.full(7, 0.05))
     assert mirrored is not None and mirrored.ambiguous
     fix = solve_tdoa_position(world_a, world_b, tdoa, sigma, z_fixed_m=1.0)  # a known height
     assert fix is not None and not fix.ambiguous
@@ -188,3 +199,9 @@ def test_the_tdoa_fit_finds_the_point_and_refuses_what_does_not_fit() -> None:
     broken = tdoa + np.array([0, 0, 3.0, 0, 0, 0])  # one TDoA 3 m off: no point fits
     assert solve_tdoa_position(world_a, world_b, broken, sigma, z_fixed_m=1.0) is None
     assert solve_tdoa_position(world_a[:2], world_b[:2], tdoa[:2], sigma[:2]) is None
+    # pairs (0,1) and (2,3) only: two independent TDoAs for two unknowns, however many
+    apart = [k for k, (i, j) in enumerate(pairs) if (i, j) in ((0, 1), (2, 3))] * 10
+    undetermined = solve_tdoa_position(
+        world_a[apart], world_b[apart], tdoa[apart], sigma[apart], z_fixed_m=1.0
+    )
+    assert undetermined is None

@@ -516,7 +516,8 @@ class Frontend:
             self._motion(node.node_id),
         )
         self.pending.pop(node.node_id, None)
-        replay: list[Tdoa | Altitude] = [r for _, r in node.tdoas]
+        replay: list[Tdoa | Altitude | Range] = [r for _, r in node.tdoas]
+        replay += [rec for *_, rec in node.ranges]  # the few it had go in too
         replay += [Altitude(t, node.node_id, z_, sig) for t, z_, sig in node.altitudes if t >= t0]
         for record in sorted(replay, key=lambda r: r.t):
             self.ingest(record)

@@ -46,8 +46,8 @@ def solve_tdoa_position(
     start fits (chi-square, p = 0.999). With `z_fixed_m` the height is not estimated."""
     anchors = np.unique(np.vstack([world_a, world_b]), axis=0)
     free = 2 if z_fixed_m is not None else 3
-    if len(anchors) < free + 1 or len(tdoa_m) <= free:
-        return None
+    if _independent(world_a, world_b) <= free:
+        return None  # no more independent TDoAs than unknowns: nothing tests the fit
     lo, hi = anchors.min(axis=0), anchors.max(axis=0)
     z0 = z_fixed_m if z_fixed_m is not None else float(anchors[:, 2].mean())
 
@@ -73,7 +73,10 @@ def solve_tdoa_position(
     best = passing[0]
     try:
         cov_free = np.linalg.inv(best.jac.T @ best.jac)
+        np.linalg.cholesky(cov_free)  # a covariance, not a numerical accident
     except np.linalg.LinAlgError:
+        return None
+    if not np.all(np.isfinite(cov_free)):
         return None
     cov = np.zeros((3, 3))
     cov[:free, :free] = cov_free
@@ -82,3 +85,19 @@ def solve_tdoa_position(
     others = [f for f in passing[1:] if np.linalg.norm(full(f.x) - full(best.x)) > reach]
     runner_up = full(others[0].x) if others else None
     return TdoaFix(full(best.x), cov, 2.0 * float(best.cost), dof, runner_up)
+
+
+def _independent(world_a: np.ndarray, world_b: np.ndarray) -> int:
+    """How many of the TDoAs are independent: the anchors less the connected groups of the
+    pairs heard (pairs (0,1) and (2,3) give two, not three)."""
+    anchors = {tuple(p) for p in np.vstack([world_a, world_b])}
+    parent = {a: a for a in anchors}
+
+    def root(a: tuple[float, ...]) -> tuple[float, ...]:
+        while parent[a] != a:
+            a = parent[a]
+        return a
+
+    for a, b in zip(map(tuple, world_a), map(tuple, world_b), strict=True):
+        parent[root(a)] = root(b)
+    return len(anchors) - len({root(a) for a in anchors})

@@ -33,8 +33,8 @@ from fgloc.measurements import Tdoa, TwrOverheard
 
 C_MPS = 299_792_458.0  # the speed of light in air is 0.03 % less: below this model's error
 # an exchange whose three round trips (A's, B's, the tag's) disagree by more than this is
-# not one exchange: ten times the 802.15.4 drift bound of 20 ppm on either device ...
-MAX_DRIFT_RATIO = 200e-6
+# not one exchange: two devices 20 ppm apart each way (802.15.4's bound), and a margin ...
+MAX_DRIFT_RATIO = 50e-6
 # ... plus a few nanoseconds of timestamp noise (a DW1000 stamps to 15.6 ps, its noise is
 # about 0.1 ns; 3 ns is a metre of range)
 MAX_TIMING_ERROR_S = 3e-9
