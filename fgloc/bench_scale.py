@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fgloc.bench import CLASSES
 from fgloc.config import EstimatorConfig
 from fgloc.distributed import Engine
 from fgloc.estimator.chunked import ChunkedSmoother
@@ -27,12 +28,6 @@ from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import CHI2_95, evaluate
 from fgloc.sim.trackio import SimOutput, scaled_scenario, simulate_trackio
 
-CLASSES = {
-    "static": ("hop1-static",),
-    "walking": ("hop1-walking",),
-    "hop2": ("hop2-static", "hop2-walking"),
-    "uav": ("uav",),
-}
 WARMUP_S = 3.0  # rounds before this are start-up (entry solves), left out of the latencies
 
 

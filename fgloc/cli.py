@@ -22,6 +22,7 @@ from fgloc.measurements import Truth
 if TYPE_CHECKING:
     from fgloc.config import EstimatorConfig
     from fgloc.distributed import Engine
+    from fgloc.estimator.chunked import ChunkMap
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0])
 simulate_app = typer.Typer(no_args_is_help=True, help="Write a simulated log and its truth.")
@@ -205,13 +206,13 @@ def smooth(
     ] = None,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
-        DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
-        estimates of the data smoothed so far (no covariances) and exits with code 130.
-        `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
-        side), in time linear in its length, `--workers` of them side by side. Several logs (or
-        `--engine ray`): each into DIR/<log name>/, a status per log in DIR/runs.json; a bad log
-        is reported and the others finish (exit code 1 if any failed, 2 if one broke the format
-    under --strict)."""
+    DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
+    estimates of the data smoothed so far (no covariances) and exits with code 130.
+    `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
+    side), in time linear in its length, `--workers` of them side by side (with `--engine
+    ray`, as Ray tasks). Several logs (or one with `--engine ray` and no chunks): each into
+    DIR/<log name>/, a status per log in DIR/runs.json; a bad log is reported and the others
+    finish (exit code 1 if any failed, 2 if one broke the format under --strict)."""
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_batch
 
@@ -219,32 +220,31 @@ def smooth(
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     if engine not in ("local", "ray"):
         raise ConfigError(f"unknown engine '{engine}': local or ray")
-    if len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0:
-        _smooth_chunks_on_ray(logs[0], out, cfg, address, strict, progress)
-        return
-    if len(logs) > 1 or engine == "ray":
+    chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
+    if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
         _smooth_many(
             logs, out, cfg, "ray" if engine == "ray" else "local", address, strict, progress
         )
         return
     records, report = read_records(str(logs[0]), strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
-    with _stoppable():
-        summary = run_batch(records, cfg, report, out, viz, _truth(truth), progress=progress)
+    with _stoppable(), _chunk_map(chunks_on_ray, address) as chunk_map:
+        summary = run_batch(
+            records, cfg, report, out, viz, _truth(truth), progress=progress, chunk_map=chunk_map
+        )
     _report_run(summary, out)
 
 
-def _smooth_chunks_on_ray(
-    log: Path, out: Path, cfg: EstimatorConfig, address: str | None, strict: bool, progress: bool
-) -> None:
-    """One long log, its chunks as Ray tasks, into DIR/ as one log goes."""
+@contextmanager
+def _chunk_map(on_ray: bool, address: str | None) -> Iterator[ChunkMap | None]:
+    """Where a chunked log's chunks run: as Ray tasks, or (None) in local processes."""
+    if not on_ray:
+        yield None
+        return
     from fgloc.distributed import ray_chunk_map
-    from fgloc.pipeline import read_records, run_batch
 
-    records, report = read_records(str(log), strict=strict)
-    with _stoppable(), ray_chunk_map(address) as chunk_map:
-        summary = run_batch(records, cfg, report, out, progress=progress, chunk_map=chunk_map)
-    _report_run(summary, out)
+    with ray_chunk_map(address) as chunk_map:
+        yield chunk_map
 
 
 def _smooth_many(

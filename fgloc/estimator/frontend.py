@@ -501,10 +501,8 @@ class Frontend:
                 f"{fmt_vec(fix.world_p, 1)} and at {fmt_vec(fix.runner_up_p, 1)}"
             )
             return False
-        cov = cfg.prior_inflation**2 * fix.cov_p
-        for axis in (0, 1):
-            cov[axis, axis] = max(cov[axis, axis], cfg.min_prior_sigma_m**2)
-        cov[2, 2] = max(cov[2, 2], (self.config.altitude.sigma_m if z is not None else 1.0) ** 2)
+        z_floor_m = self.config.altitude.sigma_m if z is not None else 1.0
+        cov = _entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor_m)
         t0 = node.tdoas[0][0]
         self.builder.start_chain(
             node.node_id,
@@ -515,12 +513,8 @@ class Frontend:
             cfg.vel_sigma_mps,
             self._motion(node.node_id),
         )
-        self.pending.pop(node.node_id, None)
-        replay: list[Tdoa | Altitude | Range] = [r for _, r in node.tdoas]
-        replay += [rec for *_, rec in node.ranges]  # the few it had go in too
-        replay += [Altitude(t, node.node_id, z_, sig) for t, z_, sig in node.altitudes if t >= t0]
-        for record in sorted(replay, key=lambda r: r.t):
-            self.ingest(record)
+        # the few ranges it had go in too
+        self._replay(node, t0, [r for _, r in node.tdoas] + [rec for *_, rec in node.ranges])
         self._now_tracking(node.node_id, now, "entered from its TDoAs")
         self.counts["nodes entered from TDoAs"] += 1
         return True
@@ -533,17 +527,22 @@ class Frontend:
         # a height from the node's own altitude records, or none (the fit's own z sigma)
         z_sigma_m = self.config.altitude.sigma_m if node.altitudes else 0.0
         p0 = sol.world_p + (t0 - sol.t_ref) * sol.world_v
-        cov_p = _entry_prior(sol, cfg.prior_inflation, cfg.min_prior_sigma_m, z_sigma_m)
+        cov_p = _entry_prior(sol.cov, cfg.prior_inflation, cfg.min_prior_sigma_m, z_sigma_m)
         # an open height is still within the nearest range of the fit's own
         nearest_m = float(np.linalg.norm(node_other_ends(node) - sol.world_p, axis=1).min())
         cov_p[2, 2] = min(cov_p[2, 2], nearest_m**2)
         self.builder.start_chain(
             node.node_id, t0, p0, sol.world_v, cov_p, cfg.vel_sigma_mps, self._motion(node.node_id)
         )
+        self._replay(node, t0, [rec for *_, rec in node.ranges])
+
+    def _replay(self, node: PendingNode, t0: float, measured: list[Range | Tdoa]) -> None:
+        """A node that just entered at `t0`: its buffered measurements and its heights since
+        go into the graph as ordinary factors, in time order."""
         self.pending.pop(node.node_id, None)
-        replay: list[Record] = [rec for *_, rec in node.ranges]
+        replay: list[Range | Tdoa | Altitude] = list(measured)
         replay += [Altitude(t, node.node_id, z, sig) for t, z, sig in node.altitudes if t >= t0]
-        for record in sorted(replay, key=lambda r: r.t):  # type: ignore[union-attr]
+        for record in sorted(replay, key=lambda r: r.t):
             self.ingest(record)
 
     def retire_lost(self, now: float) -> list[str]:
@@ -588,11 +587,12 @@ class Frontend:
 
 
 def _entry_prior(
-    sol: LvSolution, inflation: float, floor_xy_m: float, floor_z_m: float
+    fit_cov: np.ndarray, inflation: float, floor_xy_m: float, floor_z_m: float
 ) -> np.ndarray:
-    """Position prior of a node entering: the fit's own covariance inflated, never tighter
-    than `floor_xy_m` horizontally nor `floor_z_m` in height (the altitude it was fixed to)."""
-    cov = inflation**2 * sol.cov[:3, :3]
+    """Position prior of a node entering: the fit's own position covariance inflated, never
+    tighter than `floor_xy_m` horizontally nor `floor_z_m` in height (the altitude it was
+    fixed to)."""
+    cov = inflation**2 * fit_cov[:3, :3]
     cov[0, 0] = max(cov[0, 0], floor_xy_m**2)
     cov[1, 1] = max(cov[1, 1], floor_xy_m**2)
     cov[2, 2] = max(cov[2, 2], floor_z_m**2)

@@ -57,7 +57,7 @@ def run_job(graph: OnlineTracker, job: GraphJob, now: float) -> GraphOutput:
     graph.builder.externals.prune(now)
     if job.persistent_cov is not None:
         graph.persistent_cov = job.persistent_cov
-    result = graph.update(job.records, now if np.isfinite(now) else None)
+    result = graph.update(job.records, now)
     answers = [graph.state_at(n, t) for n, t in job.wanted]
     return GraphOutput(job.index, result, graph.states(), answers)
 

@@ -147,15 +147,8 @@ class OnlineTracker:
 
     def states(self) -> dict[str, ExternalState]:
         """Every tracked node with a marginal, at its newest keyframe (for other graphs)."""
-        out = {}
-        for node_id, chain in self.builder.chains.items():
-            if node_id in self._cov:
-                kf = chain.newest
-                cov = self._covariance_at(node_id, kf, kf.t)
-                assert cov is not None
-                q = chain.motion.q(float(np.linalg.norm(kf.v[:2])), False)
-                out[node_id] = ExternalState(node_id, kf.t, kf.p.copy(), kf.v.copy(), cov, q)
-        return out
+        states = {n: self.state_at(n, chain.newest.t) for n, chain in self.builder.chains.items()}
+        return {n: s for n, s in states.items() if s is not None}
 
     def anchor_positions(self) -> dict[str, np.ndarray]:
         return self.builder.anchor_positions()
@@ -280,19 +273,11 @@ def _distances_at(
     ends: list[tuple[RangeEnd, RangeEnd]], world_points: dict[int, np.ndarray]
 ) -> list[float]:
     """The distance between each pair of ends at their ranges' times (every key solved)."""
-    zero = np.zeros(3)
 
     def stack(side: int) -> np.ndarray:
-        rows = []
-        for pair in ends:
-            e = pair[side]
-            if e.world_p_known is not None:
-                rows.append(np.asarray(e.world_p_known, dtype=float))
-                continue
-            assert e.key_p is not None
-            v = world_points[e.key_v] if e.key_v is not None else zero
-            rows.append(world_points[e.key_p] + e.dt_s * v)
-        return np.array(rows).reshape(-1, 3)
+        rows = [end_position(pair[side], world_points) for pair in ends]
+        assert all(r is not None for r in rows)
+        return np.array(rows, dtype=float).reshape(-1, 3)
 
     return [float(d) for d in np.linalg.norm(stack(0) - stack(1), axis=1)]
 
