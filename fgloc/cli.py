@@ -156,6 +156,50 @@ def simulate_trackio_cmd(
     typer.echo(f"{len(sim.records)} records -> {log_path}; truth -> {truth_path}")
 
 
+@simulate_app.command("pnploc")
+def simulate_pnploc_cmd(
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    space: Annotated[str, typer.Option(help="atrium, building-l or building-k")] = "building-k",
+    seed: int = 1,
+    duration: Annotated[float, typer.Option(help="seconds")] = 60.0,
+    walking: Annotated[int, typer.Option(help="walking tags", min=0)] = 1,
+    static: Annotated[int, typer.Option(help="static tags", min=0)] = 2,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    clock_ppm: Annotated[float, typer.Option(help="largest clock drift of a device")] = 20.0,
+    slot_ms: Annotated[float, typer.Option(help="TDMA slot of the anchors' schedule")] = 2.0,
+    t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
+) -> None:
+    """A PnPLoc deployment: DIR/log.jsonl (overheard TWR intervals), DIR/tdoa.jsonl (the
+    TDoAs a tag computes from them), DIR/truth.jsonl, DIR/scenario.json, DIR/schedule.json."""
+    from fgloc.sim.pnploc import PnplocScenario, simulate_pnploc, write_pnploc
+    from fgloc.sim.radio import radio_profile
+    from fgloc.sim.spaces import SPACES
+
+    radio_profile(radio)
+    if space not in SPACES:
+        raise ConfigError(f"unknown space '{space}': use one of {', '.join(SPACES)}")
+    sc = PnplocScenario.model_validate(
+        dict(
+            seed=seed,
+            space=space,
+            duration_s=duration,
+            n_walking=walking,
+            n_static=static,
+            radio=radio,
+            clock_ppm=clock_ppm,
+            slot_s=slot_ms * 1e-3,
+            t0_s=t0,
+        )
+    )
+    sim = simulate_pnploc(sc)
+    log_path, tdoa_path, truth_path = write_pnploc(sim, out)
+    typer.echo(
+        f"{len(sim.overheard)} records -> {log_path}; {len(sim.tdoa)} -> {tdoa_path}; "
+        f"truth -> {truth_path}; a round of {sim.schedule.round_s * 1e3:.0f} ms "
+        f"({sim.schedule.update_hz:.1f} Hz)"
+    )
+
+
 @app.command()
 def track(
     log: Annotated[str, typer.Argument(help="log file (.jsonl, .jsonl.gz) or serial://DEV?baud=N")],

@@ -62,6 +62,24 @@ class RangeConfig(BaseModel):
     )
 
 
+class TdoaConfig(BaseModel):
+    """TDoAs of a tag (PnPLoc). Its TDoAs are differences of its arrivals from the anchors,
+    and an arrival's error (NLOS excess, a misdetected first path) is shared by every TDoA
+    with that anchor while it persists: over `coherence_s`, n TDoAs among m anchors carry
+    about m - 1 independent errors, so each one's variance is scaled by n / (m - 1)."""
+
+    coherence_s: float = Field(1.0, gt=0, description="how long an arrival error persists")
+    min_rx_dbm: float | None = Field(
+        None, description="anchor selection: drop a TDoA heard weaker than this (dBm)"
+    )
+    max_anchors: int | None = Field(
+        None, ge=3, description="anchor selection: at most this many, the best-GDOP subset"
+    )
+    max_gdop: float | None = Field(
+        None, gt=0, description="an estimate whose anchors' GDOP is worse than this is flagged"
+    )
+
+
 class FixConfig(BaseModel):
     """Absolute fixes (GPS) err by a bias that wanders slowly, plus white noise. The bias is a
     state per node: its prior sigma is the fix's own sigma, it random-walks between steps
@@ -162,6 +180,7 @@ class EstimatorConfig(BaseModel):
     motion: MotionConfig = MotionConfig()
     range: RangeConfig = RangeConfig()
     fix: FixConfig = FixConfig()
+    tdoa: TdoaConfig = TdoaConfig()
     altitude: AltitudeConfig = AltitudeConfig()
     anchor: AnchorConfig = AnchorConfig()
     init: InitConfig = InitConfig()

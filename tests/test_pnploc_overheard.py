@@ -170,6 +170,29 @@ def test_a_tag_hearing_only_overheard_exchanges_enters_and_is_tracked() -> None:
         assert counts["converted: twr_overheard to tdoa"] > 200
 
 
+def test_the_tdoa_fit_over_a_window_finds_a_walking_tags_point_and_velocity() -> None:
+    from fgloc.pnploc.entry import solve_tdoa_position
+
+    rng = np.random.default_rng(4)
+    corners = np.array([(0, 0, 2.5), (24, 0, 3.0), (24, 28, 2.0), (0, 28, 3.5), (12, 14, 1.8)])
+    pairs = [(i, j) for i in range(5) for j in range(5) if i < j] * 12
+    t_s = np.sort(rng.uniform(0.0, 2.0, len(pairs)))
+    world_v = np.array([1.1, -0.6, 0.0])
+    tag_at = np.array([8.0, 10.0, 1.2]) + (t_s - 1.0)[:, None] * world_v
+    world_a, world_b = corners[[i for i, _ in pairs]], corners[[j for _, j in pairs]]
+    tdoa = np.array(
+        [true_tdoa_m(a, b, p) for a, b, p in zip(world_a, world_b, tag_at, strict=True)]
+    )
+    sigma = np.full(len(tdoa), 0.05)
+    noisy = tdoa + rng.normal(0.0, 0.05, len(tdoa))
+    fix = solve_tdoa_position(world_a, world_b, noisy, sigma, z_fixed_m=1.2, t_s=t_s)
+    assert fix is not None and fix.world_v is not None
+    assert np.linalg.norm(fix.world_p[:2] - [8.0, 10.0]) < 0.05
+    assert np.linalg.norm(fix.world_v - world_v) < 0.1
+    # a static fit of the same window leaves the walk in its residuals: refused
+    assert solve_tdoa_position(world_a, world_b, noisy, sigma, z_fixed_m=1.2) is None
+
+
 def test_the_tdoa_fit_finds_the_point_and_refuses_what_does_not_fit() -> None:
     from fgloc.pnploc.entry import solve_tdoa_position
 
@@ -196,7 +219,11 @@ def test_the_tdoa_fit_finds_the_point_and_refuses_what_does_not_fit() -> None:
     assert fix is not None and not fix.ambiguous
     assert np.linalg.norm(fix.world_p - tag) < 1e-3
     assert np.all(np.linalg.eigvalsh(fix.cov_p[:2, :2]) > 0)
-    broken = tdoa + np.array([0, 0, 3.0, 0, 0, 0])  # one TDoA 3 m off: no point fits
+    one_off = tdoa + np.array([0, 0, 3.0, 0, 0, 0])  # a misdetected path: set aside
+    robust = solve_tdoa_position(world_a, world_b, one_off, sigma, z_fixed_m=1.0)
+    assert robust is not None and robust.outliers == 1
+    assert np.linalg.norm(robust.world_p - tag) < 1e-3
+    broken = tdoa + np.array([0, 2.0, 3.0, 0, -2.5, 0])  # half of them off: no point fits
     assert solve_tdoa_position(world_a, world_b, broken, sigma, z_fixed_m=1.0) is None
     assert solve_tdoa_position(world_a[:2], world_b[:2], tdoa[:2], sigma[:2]) is None
     # pairs (0,1) and (2,3) only: two independent TDoAs for two unknowns, however many

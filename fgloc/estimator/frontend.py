@@ -35,11 +35,13 @@ from fgloc.measurements import (
 )
 from fgloc.pnploc.entry import solve_tdoa_position
 from fgloc.pnploc.overheard import Rejected, tdoa_from_overheard
+from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
+ENTRY_MAX_TDOAS = 240  # a TDoA-only entry fits the newest this many: a second or two of rounds
 VERTICAL_COS = 0.9  # a weakest direction within 26 degrees of vertical is a height
 PREDICTION_SIGMA_M = 0.3  # least uncertainty of a predicted position, for robust weights
 GATE_CHI2_1DOF = 23.9  # chi-square, 1 dof, p = 1e-6: a range this unlikely is not the node's
@@ -83,6 +85,7 @@ class Frontend:
         # ranges the gate dropped, kept (when a list) for a smoother to judge again at the end
         self.gated: list[tuple[Range, float]] | None = None
         self._warnings: list[str] = []
+        self.sharing = ArrivalSharing(config.tdoa.coherence_s)
 
     # -- records -----------------------------------------------------------------------------
 
@@ -136,7 +139,9 @@ class Frontend:
                 return
             self.counts[f"unused: {model.kind} before its nodes are localised"] += 1
             return
-        sigma = getattr(record, "sigma", None) or model.default_sigma
+        sigma = self._sigma(model, record)
+        if isinstance(record, Tdoa):  # its errors shared with the tag's other TDoAs
+            sigma *= float(np.sqrt(self.sharing.variance_factor(record.tag, record.a, record.b, t)))
         added = self.builder.add_measurement(model, t, nodes, model.measured(record), sigma)
         self._count(added, model.kind)
         if added != AddResult.TOO_OLD:
@@ -474,25 +479,27 @@ class Frontend:
         return True
 
     def _enter_from_tdoas(self, node: PendingNode, now: float) -> bool:
-        """A tag that hears only TDoAs between anchors enters from their static fit over
-        the aperture (its residuals pass a chi-square test), with the fit's covariance
-        inflated as an aperture's is and a zero velocity of `init.vel_sigma_mps`; then its
-        TDoAs and heights go into the graph."""
+        """A tag that hears only TDoAs between anchors enters from the robust constant-
+        velocity fit of its newest `ENTRY_MAX_TDOAS` (most of them fit, chi-square), with the
+        fit's covariance inflated as an aperture's is and its velocity of
+        `init.vel_sigma_mps`; then those TDoAs and its heights go into the graph."""
         cfg = self.config.init
         anchors = self.builder.anchor_positions()
-        rows = [(r, anchors[r.a], anchors[r.b]) for _, r in node.tdoas]
+        used = list(node.tdoas)[-ENTRY_MAX_TDOAS:]
         z = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        tdoa_model = MODELS["tdoa"]
         fix = solve_tdoa_position(
-            np.array([a for _, a, _ in rows]),
-            np.array([b for *_, b in rows]),
-            np.array([r.tdoa for r, *_ in rows]),
-            np.array([r.sigma or MODELS["tdoa"].default_sigma for r, *_ in rows]),
+            np.array([anchors[r.a] for _, r in used]),
+            np.array([anchors[r.b] for _, r in used]),
+            np.array([r.tdoa for _, r in used]),
+            np.array([self._sigma(tdoa_model, r) for _, r in used]),
             z,
+            np.array([t for t, _ in used]),
         )
         st = self.status[node.node_id]
         node.solved = True
         if fix is None:
-            st.reason = f"not localisable yet: {len(rows)} TDoAs do not fit one point"
+            st.reason = f"not localisable yet: {len(used)} TDoAs do not fit one track"
             return False
         if fix.ambiguous:
             assert fix.runner_up_p is not None
@@ -503,21 +510,32 @@ class Frontend:
             return False
         z_floor_m = self.config.altitude.sigma_m if z is not None else 1.0
         cov = _entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor_m)
-        t0 = node.tdoas[0][0]
+        t0 = used[0][0]
+        world_v = fix.world_v if fix.world_v is not None else np.zeros(3)
+        t_mid = 0.5 * (used[0][0] + used[-1][0])
         self.builder.start_chain(
             node.node_id,
             t0,
-            fix.world_p,
-            np.zeros(3),
+            fix.world_p + (t0 - t_mid) * world_v,
+            world_v,
             cov,
             cfg.vel_sigma_mps,
             self._motion(node.node_id),
         )
         # the few ranges it had go in too
-        self._replay(node, t0, [r for _, r in node.tdoas] + [rec for *_, rec in node.ranges])
+        self._replay(node, t0, [r for _, r in used] + [rec for *_, rec in node.ranges])
         self._now_tracking(node.node_id, now, "entered from its TDoAs")
         self.counts["nodes entered from TDoAs"] += 1
         return True
+
+    def _sigma(self, model: MeasurementModel, record: Record) -> float:
+        """A record's sigma (or its model's default); a TDoA is of UWB arrivals as a range
+        is, so it gets the range's floor and, in quadrature, its NLOS and multipath term."""
+        sigma = float(getattr(record, "sigma", None) or model.default_sigma)
+        if isinstance(record, Tdoa):
+            cfg = self.config.range
+            return float(np.hypot(max(sigma, cfg.sigma_floor_m), cfg.extra_sigma_m))
+        return sigma
 
     def _enter(self, node: PendingNode, sol: LvSolution) -> None:
         """Open the chain at the aperture's first range with a weak prior from the solution,

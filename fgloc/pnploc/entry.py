@@ -1,6 +1,12 @@
-"""Where a tag that hears only TDoAs is: the static least-squares point of its buffered TDoAs
-(the paper's per-epoch Levenberg-Marquardt, here over an aperture), for it to enter the
-graph. Accepted when its residuals pass a chi-square test; its covariance is the fit's."""
+"""Where a tag that hears only TDoAs is: the robust least-squares point (and, over a window
+of time, velocity) of its buffered TDoAs (the paper's per-epoch Levenberg-Marquardt, here
+over an aperture), for it to enter the graph.
+
+A window of a walking tag's TDoAs always holds some NLOS excess and a misdetected first
+path, so the fit is robust (Huber, at the range kernel's width) and the TDoAs it leaves
+beyond `INLIER_SIGMAS` are set aside; it is accepted when the rest are most of them, more of
+them are independent than there are unknowns, and they pass a chi-square test. Its
+covariance is the inliers' fit's."""
 
 from __future__ import annotations
 
@@ -11,6 +17,9 @@ from scipy.optimize import least_squares
 from scipy.stats import chi2
 
 CHI2_P = 0.999  # a fit this unlikely is not the tag's (an NLOS excess, a moved anchor)
+HUBER_K = 1.5  # sigmas: where the robust fit stops trusting a residual quadratically
+INLIER_SIGMAS = 3.0  # a TDoA farther than this from the robust fit is not used
+MIN_INLIER_SHARE = 0.6  # the fit must explain most of the TDoAs, not a chosen few
 
 
 @dataclass(frozen=True)
@@ -22,16 +31,45 @@ class TdoaFix:
     # another point that fits too (anchors near one plane mirror the tag through it): the
     # fit is not the tag's until a height or another anchor decides
     runner_up_p: np.ndarray | None = None
+    world_v: np.ndarray | None = None  # with times: the velocity over the window (m/s)
+    outliers: int = 0
 
     @property
     def ambiguous(self) -> bool:
         return self.runner_up_p is not None
 
 
-def _residuals(
-    p: np.ndarray, world_a: np.ndarray, world_b: np.ndarray, tdoa_m: np.ndarray
-) -> np.ndarray:
-    return np.linalg.norm(world_b - p, axis=1) - np.linalg.norm(world_a - p, axis=1) - tdoa_m
+@dataclass(frozen=True)
+class _Problem:
+    world_a: np.ndarray
+    world_b: np.ndarray
+    tdoa_m: np.ndarray
+    sigma_m: np.ndarray
+    dt_s: np.ndarray  # from the window's middle; zeros for a static fit
+    z_fixed_m: float | None
+    moving: bool
+
+    @property
+    def n_pos(self) -> int:
+        return 2 if self.z_fixed_m is not None else 3
+
+    @property
+    def free(self) -> int:
+        return self.n_pos * (2 if self.moving else 1)
+
+    def position(self, x: np.ndarray, dt_s: np.ndarray | float = 0.0) -> np.ndarray:
+        p = x[: self.n_pos] + (x[self.n_pos :] * np.atleast_1d(dt_s)[:, None] if self.moving else 0)
+        p = np.atleast_2d(p)
+        if self.z_fixed_m is not None:
+            p = np.column_stack([p, np.full(len(p), self.z_fixed_m)])
+        return p
+
+    def weighted(self, x: np.ndarray, keep: np.ndarray | None = None) -> np.ndarray:
+        sel = slice(None) if keep is None else keep
+        p = self.position(x, self.dt_s[sel])
+        dist_b = np.linalg.norm(self.world_b[sel] - p, axis=1)
+        dist_a = np.linalg.norm(self.world_a[sel] - p, axis=1)
+        return (dist_b - dist_a - self.tdoa_m[sel]) / self.sigma_m[sel]
 
 
 def solve_tdoa_position(
@@ -40,51 +78,82 @@ def solve_tdoa_position(
     tdoa_m: np.ndarray,
     sigma_m: np.ndarray,
     z_fixed_m: float | None = None,
+    t_s: np.ndarray | None = None,
 ) -> TdoaFix | None:
     """The point (n x 3 anchor ends, n TDoAs in metres with their sigmas) that fits best,
-    from starts spread over the anchors' box; None when too few anchors determine it or no
-    start fits (chi-square, p = 0.999). With `z_fixed_m` the height is not estimated."""
-    anchors = np.unique(np.vstack([world_a, world_b]), axis=0)
-    free = 2 if z_fixed_m is not None else 3
-    if _independent(world_a, world_b) <= free:
+    from starts spread over the anchors' box; with the TDoAs' times `t_s`, the point at the
+    window's middle and a constant velocity. None when too few anchors determine it or no
+    start leaves most TDoAs fitting (chi-square, p = 0.999). With `z_fixed_m` the height is
+    not estimated."""
+    dt = np.zeros(len(tdoa_m)) if t_s is None else t_s - 0.5 * (t_s.min() + t_s.max())
+    prob = _Problem(
+        world_a, world_b, tdoa_m, sigma_m, dt, z_fixed_m, bool(t_s is not None and np.ptp(dt) > 0)
+    )
+    if _independent(world_a, world_b) <= prob.n_pos:
         return None  # no more independent TDoAs than unknowns: nothing tests the fit
+    fits = [f for f in (_fit(prob, start) for start in _starts(prob)) if f is not None]
+    if not fits:
+        return None
+    fits.sort(key=lambda f: f.chi2)
+    best = fits[0]
+    # a passing fit farther than 3 sigma (at least 0.5 m) from the best is a second answer
+    reach = max(3.0 * float(np.sqrt(np.trace(best.cov_p))), 0.5)
+    others = [f for f in fits[1:] if np.linalg.norm(f.world_p - best.world_p) > reach]
+    return TdoaFix(
+        best.world_p,
+        best.cov_p,
+        best.chi2,
+        best.dof,
+        others[0].world_p if others else None,
+        best.world_v,
+        best.outliers,
+    )
+
+
+def _starts(prob: _Problem) -> list[np.ndarray]:
+    anchors = np.vstack([prob.world_a, prob.world_b])
     lo, hi = anchors.min(axis=0), anchors.max(axis=0)
-    z0 = z_fixed_m if z_fixed_m is not None else float(anchors[:, 2].mean())
-
-    def full(x: np.ndarray) -> np.ndarray:
-        return np.array([x[0], x[1], z0]) if free == 2 else x
-
-    def weighted(x: np.ndarray) -> np.ndarray:
-        return _residuals(full(x), world_a, world_b, tdoa_m) / sigma_m
-
-    fits = []
+    z0 = prob.z_fixed_m if prob.z_fixed_m is not None else float(anchors[:, 2].mean())
+    starts = []
     for fx in (0.25, 0.5, 0.75):
         for fy in (0.25, 0.5, 0.75):
-            for dz in (-1.0, 1.0) if free == 3 else (0.0,):  # below and above the anchors
-                start = np.array(
-                    [lo[0] + fx * (hi[0] - lo[0]), lo[1] + fy * (hi[1] - lo[1]), z0 + dz]
-                )
-                fits.append(least_squares(weighted, start[:free], method="lm"))
-    dof = len(tdoa_m) - free
-    limit = chi2.ppf(CHI2_P, dof)
-    passing = sorted((f for f in fits if 2.0 * f.cost <= limit), key=lambda f: f.cost)
-    if not passing:
+            for dz in (-1.0, 1.0) if prob.z_fixed_m is None else (0.0,):  # below and above
+                p = np.array([lo[0] + fx * (hi[0] - lo[0]), lo[1] + fy * (hi[1] - lo[1]), z0 + dz])
+                v = np.zeros(prob.n_pos) if prob.moving else np.zeros(0)
+                starts.append(np.concatenate([p[: prob.n_pos], v]))
+    return starts
+
+
+def _fit(prob: _Problem, start: np.ndarray) -> TdoaFix | None:
+    """A robust fit from `start`, then plain least squares on the TDoAs it explains; None
+    unless those are most of them, determine the point and pass the chi-square test."""
+    robust = least_squares(prob.weighted, start, loss="huber", f_scale=HUBER_K)
+    keep = np.abs(prob.weighted(robust.x)) <= INLIER_SIGMAS
+    n_in = int(keep.sum())
+    if n_in < MIN_INLIER_SHARE * len(keep) or n_in <= prob.free:
         return None
-    best = passing[0]
+    if _independent(prob.world_a[keep], prob.world_b[keep]) <= prob.n_pos:
+        return None
+    fit = least_squares(lambda x: prob.weighted(x, keep), robust.x, method="lm")
+    dof = n_in - prob.free
+    cost = 2.0 * float(fit.cost)
+    if cost > chi2.ppf(CHI2_P, dof):
+        return None
     try:
-        cov_free = np.linalg.inv(best.jac.T @ best.jac)
-        np.linalg.cholesky(cov_free)  # a covariance, not a numerical accident
+        cov_x = np.linalg.inv(fit.jac.T @ fit.jac)
+        np.linalg.cholesky(cov_x)  # a covariance, not a numerical accident
     except np.linalg.LinAlgError:
         return None
-    if not np.all(np.isfinite(cov_free)):
+    if not np.all(np.isfinite(cov_x)):
         return None
+    n = prob.n_pos
     cov = np.zeros((3, 3))
-    cov[:free, :free] = cov_free
-    # a passing fit farther than 3 sigma (at least 0.5 m) from the best is a second answer
-    reach = max(3.0 * float(np.sqrt(np.trace(cov))), 0.5)
-    others = [f for f in passing[1:] if np.linalg.norm(full(f.x) - full(best.x)) > reach]
-    runner_up = full(others[0].x) if others else None
-    return TdoaFix(full(best.x), cov, 2.0 * float(best.cost), dof, runner_up)
+    cov[:n, :n] = cov_x[:n, :n]
+    world_v = None
+    if prob.moving:
+        world_v = np.zeros(3)
+        world_v[:n] = fit.x[n:]
+    return TdoaFix(prob.position(fit.x)[0], cov, cost, dof, None, world_v, len(keep) - n_in)
 
 
 def _independent(world_a: np.ndarray, world_b: np.ndarray) -> int:

@@ -18,7 +18,7 @@ import numpy as np
 
 from fgloc.errors import ConfigError
 
-DEFAULT_SLOT_S = 1e-3  # a DW1000 frame at 6.8 Mb/s, its turnaround and a guard
+DEFAULT_SLOT_S = 2e-3  # a DW1000 frame, the microcontroller's turnaround and a guard
 DEFAULT_MAX_RESPONDERS = 8
 
 
