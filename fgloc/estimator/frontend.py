@@ -139,10 +139,15 @@ class Frontend:
                 return
             self.counts[f"unused: {model.kind} before its nodes are localised"] += 1
             return
-        sigma = self._sigma(model, record)
-        if isinstance(record, Tdoa):  # its errors shared with the tag's other TDoAs
+        sigma, weight = self._sigma(model, record), 1.0
+        if isinstance(record, Tdoa):
+            gated = self._tdoa_weight(record, sigma)
+            if gated is None:
+                return
+            # its errors are shared with the tag's other TDoAs
             sigma *= float(np.sqrt(self.sharing.variance_factor(record.tag, record.a, record.b, t)))
-        added = self.builder.add_measurement(model, t, nodes, model.measured(record), sigma)
+            weight = gated
+        added = self.builder.add_measurement(model, t, nodes, model.measured(record), sigma, weight)
         self._count(added, model.kind)
         if added != AddResult.TOO_OLD:
             for node_id in nodes:
@@ -292,6 +297,34 @@ class Frontend:
         for node_id in (rec.a, rec.b):
             if self._own(node_id):
                 self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
+
+    def _tdoa_weight(self, rec: Tdoa, sigma: float) -> float | None:
+        """A TDoA's Huber weight from its innovation against its ends' predicted positions
+        (the gradient carries their uncertainty into the TDoA), as a range's; None, and
+        counted, when it fails the innovation chi-square test (a misdetected first path)."""
+        p_tag, p_a, p_b = (self.builder.predict(n, rec.t) for n in (rec.tag, rec.a, rec.b))
+        to_a, to_b = p_a - p_tag, p_b - p_tag
+        dist_a, dist_b = (
+            max(float(np.linalg.norm(to_a)), 1e-6),
+            max(float(np.linalg.norm(to_b)), 1e-6),
+        )
+        innovation = rec.tdoa - (dist_b - dist_a)
+        grad_tag, grad_a, grad_b = to_a / dist_a - to_b / dist_b, to_a / dist_a, to_b / dist_b
+        sigma_innovation = float(
+            np.sqrt(
+                sigma**2
+                + float(grad_tag[:2] @ grad_tag[:2]) * self._prediction_var(rec.tag, rec.t)
+                + float(grad_a[:2] @ grad_a[:2]) * self._prediction_var(rec.a, rec.t)
+                + float(grad_b[:2] @ grad_b[:2]) * self._prediction_var(rec.b, rec.t)
+            )
+        )
+        if innovation**2 > GATE_CHI2_1DOF * sigma_innovation**2:
+            self.counts["dropped: tdoa failing the innovation chi-square test"] += 1
+            return None
+        if rec.tag in self.builder.chains:  # as a range's: evidence of a turn
+            steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
+            self._maneuver(rec.tag, rec.t, innovation * min(1.0, steady / sigma_innovation))
+        return huber_weight(innovation, sigma_innovation, self.config.range.kernel_k)
 
     def _own(self, node_id: str) -> bool:
         """A node this graph estimates: not an anchor, nor another graph's node."""
