@@ -371,6 +371,36 @@ def bench_trackio(
         )
 
 
+@bench_app.command("pnploc")
+def bench_pnploc(
+    space: Annotated[
+        str, typer.Option(help="atrium, building-l, building-k, a comma list or all")
+    ] = "all",
+    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "all",
+    config: ConfigOpt = None,
+) -> None:
+    """The paper's per-epoch LM and fgloc online, each without and with anchor selection."""
+    from fgloc.bench import seed_range
+    from fgloc.bench_pnploc import format_pnploc, pnploc_bench
+    from fgloc.config import load_config
+    from fgloc.sim.radio import radio_names
+    from fgloc.sim.spaces import SPACES
+
+    spaces = list(SPACES) if space == "all" else [s.strip() for s in space.split(",")]
+    for name in spaces:
+        if name not in SPACES:
+            raise ConfigError(f"unknown space '{name}': use one of {', '.join(SPACES)}")
+    radio_names(radio)
+    cfg = load_config(config)
+    typer.echo(f"PnPLoc deployments, seeds {seeds}, {duration:.0f} s each")
+    results = pnploc_bench(spaces, radio, seed_range(seeds), duration, cfg, log=typer.echo)
+    typer.echo(format_pnploc(results))
+
+
 @bench_app.command("scale")
 def bench_scale(
     nodes: Annotated[str, typer.Option(help="node counts, comma separated")] = "9,50,200,500,1000",

@@ -34,7 +34,9 @@ from fgloc.measurements import (
     record_time,
 )
 from fgloc.pnploc.entry import solve_tdoa_position
+from fgloc.pnploc.gdop import gdop
 from fgloc.pnploc.overheard import Rejected, tdoa_from_overheard
+from fgloc.pnploc.selection import AnchorSelection
 from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
@@ -86,6 +88,11 @@ class Frontend:
         self.gated: list[tuple[Range, float]] | None = None
         self._warnings: list[str] = []
         self.sharing = ArrivalSharing(config.tdoa.coherence_s)
+        tdoa = config.tdoa
+        self.selection = (
+            AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
+        )
+        self.altitude_nodes: set[str] = set()  # nodes with a height of their own
 
     # -- records -----------------------------------------------------------------------------
 
@@ -141,6 +148,8 @@ class Frontend:
             return
         sigma, weight = self._sigma(model, record), 1.0
         if isinstance(record, Tdoa):
+            if not self._selected(record, t):
+                return
             gated = self._tdoa_weight(record, sigma)
             if gated is None:
                 return
@@ -240,6 +249,7 @@ class Frontend:
         if self._not_for_anchor(rec.id, "altitude"):
             return
         self._touch(rec.id, rec.t)
+        self.altitude_nodes.add(rec.id)
         sigma = rec.sigma or self.config.altitude.sigma_m
         if rec.id in self.builder.chains:
             self._count(self.builder.add_altitude(rec.t, rec.id, rec.z, sigma), "altitude")
@@ -297,6 +307,48 @@ class Frontend:
         for node_id in (rec.a, rec.b):
             if self._own(node_id):
                 self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
+
+    def _selected(self, rec: Tdoa, t: float) -> bool:
+        """Anchor selection (`TdoaConfig`): heard strongly enough, and among the tag's
+        best-GDOP anchors; what is dropped is counted."""
+        cfg = self.config.tdoa
+        if cfg.min_rx_dbm is not None and rec.rx_dbm is not None and rec.rx_dbm < cfg.min_rx_dbm:
+            self.counts["dropped: tdoa heard below tdoa.min_rx_dbm"] += 1
+            return False
+        if self.selection is None or rec.tag not in self.builder.chains:
+            return True
+        anchors = self.builder.anchor_positions()
+        if rec.a not in anchors or rec.b not in anchors:
+            return True
+        here = self.builder.predict(rec.tag, t)
+        height_known = rec.tag in self.altitude_nodes
+        if not self.selection.admits(rec.tag, rec.a, rec.b, t, here, anchors, height_known):
+            self.counts["dropped: tdoa outside the tag's best-GDOP anchors"] += 1
+            return False
+        return True
+
+    def geometry(self, tag: str, world_p_tag: np.ndarray) -> dict[str, object]:
+        """The anchors of a tag's TDoAs in its last `tdoa.coherence_s` and their GDOP at
+        `world_p_tag` (flagged beyond `tdoa.max_gdop`), for its estimate; {} for a node
+        without TDoAs."""
+        anchors = self.builder.anchor_positions()
+        pairs = [(a, b) for a, b in self.sharing.pairs(tag) if a in anchors and b in anchors]
+        if not pairs:
+            return {}
+        value = gdop(
+            world_p_tag,
+            np.array([anchors[a] for a, _ in pairs]),
+            np.array([anchors[b] for _, b in pairs]),
+            tag in self.altitude_nodes,
+        )
+        out: dict[str, object] = {
+            "anchors": sorted({n for pair in pairs for n in pair}),
+            "gdop": round(value, 2) if np.isfinite(value) else None,
+        }
+        max_gdop = self.config.tdoa.max_gdop
+        if max_gdop is not None and not value <= max_gdop:
+            out["poor_geometry"] = True
+        return out
 
     def _tdoa_weight(self, rec: Tdoa, sigma: float) -> float | None:
         """A TDoA's Huber weight from its innovation against its ends' predicted positions

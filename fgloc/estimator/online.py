@@ -256,7 +256,7 @@ class OnlineTracker:
             xyz=vec3(p),
             cov=mat3(cov) if cov is not None else None,
             vel=vec3(kf.v),
-            extra={"coasted": True} if coasted else {},
+            extra=({"coasted": True} if coasted else {}) | self.frontend.geometry(node_id, p),
         )
 
     def _residual(self, r: AddedRange, solved: dict[int, np.ndarray]) -> RangeResidual:

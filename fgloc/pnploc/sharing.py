@@ -33,3 +33,7 @@ class ArrivalSharing:
                 if anchors[name] <= 0:
                     del anchors[name]
         return max(1.0, len(recent) / max(len(anchors) - 1, 1))
+
+    def pairs(self, tag: str) -> list[tuple[str, str]]:
+        """The distinct anchor pairs of the tag's TDoAs in its window, in first-heard order."""
+        return list(dict.fromkeys((a, b) for _, a, b in self._recent.get(tag, ())))
