@@ -1,8 +1,9 @@
 """Anchor selection for a tracked tag (PnPLoc §II-E): drop what was heard too weakly, then keep
 the TDoAs among the subset of anchors with the best GDOP at the tag's predicted position.
 
-The subset is chosen from the pairs the tag heard in its last `window_s` and chosen again
-every half window, so a walking tag moves on to the anchors of the region it enters.
+The subset is chosen from the pairs the tag heard in its last `window_s`, and chosen again
+every half window or as soon as an anchor it had not heard is heard, so a walking tag moves
+on to the anchors of the region it enters.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from fgloc.pnploc.gdop import best_anchor_subset
 class _TagChoice:
     heard: deque[tuple[float, str, str]] = field(default_factory=deque)
     anchors: frozenset[str] = frozenset()
+    considered: frozenset[str] = frozenset()  # the anchors heard when it was chosen
     next_choice_s: float = -np.inf
 
 
@@ -44,8 +46,9 @@ class AnchorSelection:
         st.heard.append((t, a, b))
         while st.heard and st.heard[0][0] < t - self.window_s:
             st.heard.popleft()
-        if t >= st.next_choice_s:
+        if t >= st.next_choice_s or not {a, b} <= st.considered:
             pairs = sorted({(x, y) for _, x, y in st.heard})
+            st.considered = frozenset(n for pair in pairs for n in pair)
             choice = best_anchor_subset(
                 world_p_tag, dict(anchor_xyz), pairs, self.max_anchors, height_known
             )
