@@ -21,20 +21,24 @@ import time
 from collections import defaultdict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from fgloc.baselines.pnploc_lm import EpochLm, EpochLmConfig
 from fgloc.config import EstimatorConfig
+from fgloc.estimator.graphpool import WorkerPipes
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import CHI2_95, evaluate
-from fgloc.measurements import Estimate, Record, Truth
+from fgloc.measurements import Anchor, Estimate, Record, Truth
+from fgloc.pnploc.fleet import TagFleet
+from fgloc.pnploc.tag import TagFilter
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
 from fgloc.sim.radio import radio_names
 from fgloc.sim.spaces import SPACES
 
-METHODS = ("lm", "lm-selected", "fgloc-online", "fgloc-online-selected")
+METHODS = ("lm", "lm-selected", "fgloc-online", "fgloc-online-selected", "fgloc-tagfilter")
 SELECTION: dict[str, float] = {"min_rx_dbm": -85.0, "max_anchors": 6, "max_gdop": 5.0}
 CLASSES = ("mobile", "static")
 
@@ -58,7 +62,10 @@ def run_pnploc_method(
     """Estimates, the latency of each round of records, and the wall time of one method."""
     period = config.online.round_period_s
     step: Callable[[list[Record]], list[Estimate]]
-    if method.startswith("lm"):
+    if method == "fgloc-tagfilter":
+        fleet = TagFleet(config)
+        step = lambda rnd: fleet.update(rnd).estimates  # noqa: E731
+    elif method.startswith("lm"):
         selection = SELECTION if method.endswith("selected") else {}
         lm = EpochLm(EpochLmConfig(epoch_s=sim.schedule.round_s, **selection))  # type: ignore[arg-type]
         step = lm.update
@@ -162,3 +169,164 @@ def _row(s: PnplocStats) -> str:
     rate = s.measured / s.tag_seconds if s.tag_seconds else np.nan
     throughput = s.measured / s.wall_s if s.wall_s else np.nan
     return f"{s.method:<23}{cells}{rate:>7.1f}{p50:>8.1f}{p99:>8.1f}{throughput:>10.0f}"
+
+
+WARMUP_S = 3.0
+
+
+class ReplayWorker:
+    """A bench worker: holds `copies` filters of each template tag and replays the template
+    tags' rounds into all of them (the records reach it before the clock starts: what is
+    timed is the estimator, not the routing of live traffic)."""
+
+    def __init__(self, config: EstimatorConfig, anchors: list[Record], copies: dict[str, int]):
+        self.filters = [
+            (tag, TagFilter({}, config, tag)) for tag, n in copies.items() for _ in range(n)
+        ]
+        for _, f in self.filters:
+            f.update(anchors)
+        self.rounds: list[dict[str, list[Record]]] = []
+
+    def handle(self, kind: str, payload: Any) -> Any:
+        if kind == "load":
+            self.rounds = payload
+            return len(self.rounds)
+        per_tag = self.rounds[payload]
+        times = []
+        for tag, f in self.filters:
+            recs = per_tag.get(tag)
+            if recs:
+                start = time.perf_counter()
+                f.update(recs)
+                times.append(time.perf_counter() - start)
+        return times
+
+
+@dataclass
+class TagScaleRow:
+    workers: int
+    tags: int
+    updates: int
+    wall_s: float
+    update_ms: np.ndarray
+    round_ms: np.ndarray
+    period_s: float
+    entry_ms: np.ndarray  # the updates of the first `WARMUP_S`, when every tag enters
+
+
+def tag_scale_bench(
+    n_tags: int,
+    workers: Sequence[int],
+    duration_s: float,
+    config: EstimatorConfig,
+    distinct: int = 20,
+    seed: int = 1,
+) -> list[TagScaleRow]:
+    """`n_tags` tags at the atrium's update rate: `distinct` simulated tags (half walking),
+    each filtered by n_tags / distinct independent filters, over each worker count."""
+    sc = PnplocScenario(
+        space="atrium",
+        seed=seed,
+        duration_s=duration_s,
+        n_walking=distinct // 2,
+        n_static=distinct - distinct // 2,
+    )
+    sim = simulate_pnploc(sc)
+    period = sim.schedule.round_s
+    anchors: list[Record] = [r for r in sim.overheard if isinstance(r, Anchor)]
+    rounds: list[dict[str, list[Record]]] = []
+    for rnd in iter_rounds([r for r in sim.overheard if not isinstance(r, Anchor)], period):
+        per_tag: dict[str, list[Record]] = defaultdict(list)
+        for rec in rnd:
+            per_tag[str(getattr(rec, "tag", None) or getattr(rec, "id", ""))].append(rec)
+        rounds.append(per_tag)
+    tags = [t.id for t in sim.tags]
+    rows = []
+    for w in workers:
+        shares = [
+            {tag: _share(n_tags, len(tags), k, w, i) for k, tag in enumerate(tags)}
+            for i in range(w)
+        ]
+        rows.append(_replay(w, shares, anchors, rounds, config, period))
+    return rows
+
+
+def _share(n_tags: int, n_templates: int, k: int, workers: int, i: int) -> int:
+    """How many copies of template k worker i holds (the n_tags spread evenly)."""
+    copies = n_tags // n_templates + (1 if k < n_tags % n_templates else 0)
+    return copies // workers + (1 if i < copies % workers else 0)
+
+
+def _replay(
+    workers: int,
+    shares: list[dict[str, int]],
+    anchors: list[Record],
+    rounds: list[dict[str, list[Record]]],
+    config: EstimatorConfig,
+    period_s: float,
+) -> TagScaleRow:
+    if workers == 1:
+        local = ReplayWorker(config, anchors, shares[0])
+        local.handle("load", rounds)
+        ask: Callable[[int], list[float]] = lambda k: local.handle("round", k)  # noqa: E731
+        pool = None
+    else:
+        pool = WorkerPipes(ReplayWorker, [(config, anchors, share) for share in shares])
+        pool.ask({i: ("load", rounds) for i in range(workers)})
+
+        def ask(k: int) -> list[float]:
+            assert pool is not None
+            answers = pool.ask({i: ("round", k) for i in range(workers)})
+            return [t for a in answers.values() for t in a]
+
+    update_s: list[float] = []
+    round_s: list[float] = []
+    entry_s: list[float] = []
+    warm = int(np.ceil(WARMUP_S / period_s))
+    try:
+        for k in range(warm):  # every tag enters at once: timed apart
+            entry_s += ask(k)
+        start = time.perf_counter()
+        for k in range(warm, len(rounds)):
+            t0 = time.perf_counter()
+            update_s += ask(k)
+            round_s.append(time.perf_counter() - t0)
+        wall = time.perf_counter() - start
+    finally:
+        if pool is not None:
+            pool.close()
+    return TagScaleRow(
+        workers,
+        sum(sum(s.values()) for s in shares),
+        len(update_s),
+        wall,
+        np.asarray(update_s) * 1e3,
+        np.asarray(round_s) * 1e3,
+        period_s,
+        np.asarray(entry_s) * 1e3,
+    )
+
+
+def format_tag_scale(rows: list[TagScaleRow]) -> str:
+    head = (
+        f"{'workers':>7}{'tags':>7}{'upd/s':>9}{'needed':>9}{'upd p50':>9}{'upd p99':>9}"
+        f"{'round p99':>11}{'period':>8}{'real-time':>11}{'entry p99':>11}"
+    )
+    out = [
+        "tag updates: one TagFilter update per tag per round of the atrium's schedule; "
+        f"ms per update and per round after the first {WARMUP_S:g} s (when every tag "
+        "enters at once: its updates' p99 last)",
+        head,
+        "-" * len(head),
+    ]
+    for r in rows:
+        needed = r.tags / r.period_s
+        rate = r.updates / r.wall_s
+        realtime = len(r.round_ms) * r.period_s / r.wall_s
+        out.append(
+            f"{r.workers:>7}{r.tags:>7}{rate:>9.0f}{needed:>9.0f}"
+            f"{np.percentile(r.update_ms, 50):>9.2f}{np.percentile(r.update_ms, 99):>9.2f}"
+            f"{np.percentile(r.round_ms, 99):>11.1f}{1e3 * r.period_s:>8.0f}{realtime:>10.2f}x"
+            f"{np.percentile(r.entry_ms, 99) if len(r.entry_ms) else np.nan:>11.1f}"
+        )
+    return "\n".join(out)

@@ -381,9 +381,14 @@ def bench_pnploc(
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
     ] = "all",
+    tags: Annotated[
+        int, typer.Option(help="instead: this many tags' filters updated at the schedule's rate")
+    ] = 0,
+    workers: Annotated[str, typer.Option(help="with --tags: worker counts, a comma list")] = "1,2",
     config: ConfigOpt = None,
 ) -> None:
-    """The paper's per-epoch LM and fgloc online, each without and with anchor selection."""
+    """The paper's per-epoch LM and fgloc online, each without and with anchor selection,
+    and fgloc's tag filter; with --tags, how many tags the tag filter keeps up with."""
     from fgloc.bench import seed_range
     from fgloc.bench_pnploc import format_pnploc, pnploc_bench
     from fgloc.config import load_config
@@ -396,6 +401,13 @@ def bench_pnploc(
             raise ConfigError(f"unknown space '{name}': use one of {', '.join(SPACES)}")
     radio_names(radio)
     cfg = load_config(config)
+    if tags:
+        from fgloc.bench_pnploc import format_tag_scale, tag_scale_bench
+
+        worker_counts = [int(w) for w in workers.split(",")]
+        typer.echo(f"{tags} tags in the atrium, {duration:.0f} s, workers {workers}")
+        typer.echo(format_tag_scale(tag_scale_bench(tags, worker_counts, duration, cfg)))
+        return
     typer.echo(f"PnPLoc deployments, seeds {seeds}, {duration:.0f} s each")
     results = pnploc_bench(spaces, radio, seed_range(seeds), duration, cfg, log=typer.echo)
     typer.echo(format_pnploc(results))

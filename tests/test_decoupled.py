@@ -11,6 +11,7 @@ from fgloc.errors import WorkerError
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddResult, ExternalState, GraphBuilder, MotionModel
+from fgloc.estimator.graphpool import ProcessPool
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import evaluate
@@ -257,4 +258,4 @@ def test_a_graph_failing_in_a_worker_is_a_typed_error_and_the_pool_still_closes(
     with pytest.raises(WorkerError, match="failed earlier"):
         tracker.update(rounds[21])
     tracker.close()
-    assert all(not p.is_alive() for p in tracker.pool._procs) or tracker.pool._procs == []
+    assert isinstance(tracker.pool, ProcessPool) and tracker.pool.alive() == 0

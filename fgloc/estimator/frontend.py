@@ -594,7 +594,7 @@ class Frontend:
             )
             return False
         z_floor_m = self.config.altitude.sigma_m if z is not None else 1.0
-        cov = _entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor_m)
+        cov = entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor_m)
         t0 = used[0][0]
         world_v = fix.world_v if fix.world_v is not None else np.zeros(3)
         t_mid = 0.5 * (used[0][0] + used[-1][0])
@@ -630,7 +630,7 @@ class Frontend:
         # a height from the node's own altitude records, or none (the fit's own z sigma)
         z_sigma_m = self.config.altitude.sigma_m if node.altitudes else 0.0
         p0 = sol.world_p + (t0 - sol.t_ref) * sol.world_v
-        cov_p = _entry_prior(sol.cov, cfg.prior_inflation, cfg.min_prior_sigma_m, z_sigma_m)
+        cov_p = entry_prior(sol.cov, cfg.prior_inflation, cfg.min_prior_sigma_m, z_sigma_m)
         # an open height is still within the nearest range of the fit's own
         nearest_m = float(np.linalg.norm(node_other_ends(node) - sol.world_p, axis=1).min())
         cov_p[2, 2] = min(cov_p[2, 2], nearest_m**2)
@@ -689,7 +689,7 @@ class Frontend:
         return sorted(self.status.values(), key=lambda s: (s.state != "tracking", s.node_id))
 
 
-def _entry_prior(
+def entry_prior(
     fit_cov: np.ndarray, inflation: float, floor_xy_m: float, floor_z_m: float
 ) -> np.ndarray:
     """Position prior of a node entering: the fit's own position covariance inflated, never

@@ -8,9 +8,10 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import signal
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -96,30 +97,51 @@ class LocalPool:
     def close(self) -> None:
         self.graphs.clear()
 
+    def handle(self, kind: str, payload: Any) -> Any:
+        """A worker's request, by kind (see `ProcessPool`)."""
+        if kind == "create":
+            return self.create(*payload)
+        if kind == "run":
+            return self.run(*payload)
+        if kind == "reports":
+            return self.reports()
+        return self.anchor_positions(payload)
 
-class ProcessPool:
-    """Graphs spread over `workers` processes (graph i on worker i mod workers); a round's
-    jobs go out to every worker before any answer is read, so the workers run together."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory, workers: int) -> None:
+class Handler(Protocol):
+    def handle(self, kind: str, payload: Any) -> Any: ...
+
+
+class WorkerPipes:
+    """Spawned processes, one pipe each, worker i serving the `Handler` that
+    `make(*worker_args[i])` builds there (both picklable). A request's answers are all read
+    before any failure is raised; a pool that failed once is broken for good."""
+
+    def __init__(self, make: Callable[..., Handler], worker_args: list[tuple[Any, ...]]) -> None:
         context = mp.get_context("spawn")  # a fork would copy this process's GTSAM state
         self._pipes: list[Connection] = []
         self._procs: list[Any] = []
         self._broken: str | None = None
-        for _ in range(workers):
+        for args in worker_args:
             ours, theirs = context.Pipe()
-            proc = context.Process(target=_serve, args=(theirs, config, policy), daemon=True)
+            proc = context.Process(target=_serve, args=(theirs, make, args), daemon=True)
             proc.start()
             theirs.close()
             self._pipes.append(ours)
             self._procs.append(proc)
 
-    def _ask(self, requests: dict[int, tuple[str, Any]]) -> dict[int, Any]:
+    def __len__(self) -> int:
+        return len(self._pipes)
+
+    def alive(self) -> int:
+        """How many worker processes are running."""
+        return sum(1 for p in self._procs if p.is_alive())
+
+    def ask(self, requests: dict[int, tuple[str, Any]]) -> dict[int, Any]:
         """Send each worker its request, then read every answer before raising for any: a
-        worker that failed leaves no answer unread behind it. A pool that failed once is
-        broken for good (its graphs are not what they were)."""
+        worker that failed leaves no answer unread behind it."""
         if self._broken is not None:
-            raise WorkerError(f"the graph workers failed earlier: {self._broken}")
+            raise WorkerError(f"the workers failed earlier: {self._broken}")
         for w, request in requests.items():
             try:
                 self._pipes[w].send(request)
@@ -137,28 +159,6 @@ class ProcessPool:
             raise WorkerError(self._broken)
         return answers
 
-    def create(self, index: int, grid_offset_s: float) -> None:
-        self._ask({index % len(self._pipes): ("create", (index, grid_offset_s))})
-
-    def run(self, jobs: list[GraphJob], now: float) -> list[GraphOutput]:
-        by_pipe: dict[int, list[GraphJob]] = {}
-        for job in jobs:
-            by_pipe.setdefault(job.index % len(self._pipes), []).append(job)
-        answers = self._ask({w: ("run", (batch, now)) for w, batch in by_pipe.items()})
-        return sorted((out for a in answers.values() for out in a), key=lambda o: o.index)
-
-    def reports(self) -> dict[int, GraphReport]:
-        answers = self._ask({w: ("reports", None) for w in range(len(self._pipes))})
-        merged: dict[int, GraphReport] = {}
-        for a in answers.values():
-            merged.update(a)
-        return dict(sorted(merged.items()))
-
-    def anchor_positions(self, index: int) -> dict[str, np.ndarray]:
-        w = index % len(self._pipes)
-        positions: dict[str, np.ndarray] = self._ask({w: ("anchors", index)})[w]
-        return positions
-
     def close(self) -> None:
         for pipe, proc in zip(self._pipes, self._procs, strict=True):
             with contextlib.suppress(BrokenPipeError, OSError):  # it died already
@@ -169,21 +169,60 @@ class ProcessPool:
         self._pipes, self._procs = [], []
 
 
+class ProcessPool:
+    """Graphs spread over `workers` processes (graph i on worker i mod workers); a round's
+    jobs go out to every worker before any answer is read, so the workers run together."""
+
+    def __init__(self, config: EstimatorConfig, policy: PolicyFactory, workers: int) -> None:
+        self._workers = WorkerPipes(LocalPool, [(config, policy)] * workers)
+
+    def _ask(self, requests: dict[int, tuple[str, Any]]) -> dict[int, Any]:
+        return self._workers.ask(requests)
+
+    def create(self, index: int, grid_offset_s: float) -> None:
+        self._ask({index % len(self._workers): ("create", (index, grid_offset_s))})
+
+    def run(self, jobs: list[GraphJob], now: float) -> list[GraphOutput]:
+        by_pipe: dict[int, list[GraphJob]] = {}
+        for job in jobs:
+            by_pipe.setdefault(job.index % len(self._workers), []).append(job)
+        answers = self._ask({w: ("run", (batch, now)) for w, batch in by_pipe.items()})
+        return sorted((out for a in answers.values() for out in a), key=lambda o: o.index)
+
+    def reports(self) -> dict[int, GraphReport]:
+        answers = self._ask({w: ("reports", None) for w in range(len(self._workers))})
+        merged: dict[int, GraphReport] = {}
+        for a in answers.values():
+            merged.update(a)
+        return dict(sorted(merged.items()))
+
+    def anchor_positions(self, index: int) -> dict[str, np.ndarray]:
+        w = index % len(self._workers)
+        positions: dict[str, np.ndarray] = self._ask({w: ("anchors", index)})[w]
+        return positions
+
+    def alive(self) -> int:
+        return self._workers.alive()
+
+    def close(self) -> None:
+        self._workers.close()
+
+
 def _answer(pipe: Connection) -> Any:
     try:
         kind, payload = pipe.recv()
     except EOFError as err:
-        raise WorkerError("a graph worker process died") from err
+        raise WorkerError("a worker process died") from err
     if kind == "error":
         raise WorkerError(payload)
     return payload
 
 
-def _serve(pipe: Connection, config: EstimatorConfig, policy: PolicyFactory) -> None:
-    """A worker's loop: it owns the graphs created on it. Ctrl-C is the coordinator's to
+def _serve(pipe: Connection, make: Callable[..., Handler], args: tuple[Any, ...]) -> None:
+    """A worker's loop: it owns what its handler holds. Ctrl-C is the coordinator's to
     handle (it stops the workers once it has written what it has)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    pool = LocalPool(config, policy)
+    handler = make(*args)
     while True:
         try:
             kind, payload = pipe.recv()
@@ -192,15 +231,6 @@ def _serve(pipe: Connection, config: EstimatorConfig, policy: PolicyFactory) -> 
         if kind == "stop":
             return
         try:
-            out: Any = None
-            if kind == "create":
-                pool.create(*payload)
-            elif kind == "run":
-                out = pool.run(*payload)
-            elif kind == "reports":
-                out = pool.reports()
-            else:
-                out = pool.anchor_positions(payload)
-            pipe.send(("ok", out))
+            pipe.send(("ok", handler.handle(kind, payload)))
         except Exception as err:  # the coordinator raises it, typed
             pipe.send(("error", f"{type(err).__name__}: {err}"))

@@ -110,18 +110,34 @@ def solve_tdoa_position(
     )
 
 
+GRID_CELLS = 16  # per horizontal axis of the anchors' box, for choosing starts
+STARTS = 3  # the best grid cells the robust fit starts from
+
+
 def _starts(prob: _Problem) -> list[np.ndarray]:
+    """The `STARTS` best points of a grid over the anchors' box (at rest), by the robust
+    cost of the TDoAs there, each at a different place (heights below and above the
+    anchors where the height is free, for the mirror through their plane)."""
     anchors = np.vstack([prob.world_a, prob.world_b])
     lo, hi = anchors.min(axis=0), anchors.max(axis=0)
     z0 = prob.z_fixed_m if prob.z_fixed_m is not None else float(anchors[:, 2].mean())
-    starts = []
-    for fx in (0.25, 0.5, 0.75):
-        for fy in (0.25, 0.5, 0.75):
-            for dz in (-1.0, 1.0) if prob.z_fixed_m is None else (0.0,):  # below and above
-                p = np.array([lo[0] + fx * (hi[0] - lo[0]), lo[1] + fy * (hi[1] - lo[1]), z0 + dz])
-                v = np.zeros(prob.n_pos) if prob.moving else np.zeros(0)
-                starts.append(np.concatenate([p[: prob.n_pos], v]))
-    return starts
+    xs = np.linspace(lo[0], hi[0], GRID_CELLS)
+    ys = np.linspace(lo[1], hi[1], GRID_CELLS)
+    zs = [z0] if prob.z_fixed_m is not None else [z0 - 1.0, z0 + 1.0]
+    grid = np.array([(x, y, z) for z in zs for x in xs for y in ys])
+    dist_b = np.linalg.norm(prob.world_b[None, :, :] - grid[:, None, :], axis=2)
+    dist_a = np.linalg.norm(prob.world_a[None, :, :] - grid[:, None, :], axis=2)
+    z = np.abs((dist_b - dist_a - prob.tdoa_m[None, :]) / prob.sigma_m[None, :])
+    cost = np.where(z <= HUBER_K, 0.5 * z**2, HUBER_K * (z - 0.5 * HUBER_K)).sum(axis=1)
+    cell = max(float(hi[0] - lo[0]), float(hi[1] - lo[1]), 1.0) / GRID_CELLS
+    chosen: list[np.ndarray] = []
+    for k in np.argsort(cost):
+        if all(np.linalg.norm(grid[k] - c) > 3.0 * cell for c in chosen):
+            chosen.append(grid[k])
+        if len(chosen) == STARTS * len(zs):
+            break
+    v = np.zeros(prob.n_pos) if prob.moving else np.zeros(0)
+    return [np.concatenate([c[: prob.n_pos], v]) for c in chosen]
 
 
 def _fit(prob: _Problem, start: np.ndarray) -> TdoaFix | None:

@@ -49,7 +49,8 @@ def position_cov(
         grad = grad[:, :2]
     weighted = grad / np.broadcast_to(np.asarray(sigma_m, dtype=float), (len(grad),))[:, None]
     info = weighted.T @ weighted
-    if np.linalg.matrix_rank(info, tol=1e-9 * max(1.0, float(np.trace(info)))) < info.shape[0]:
+    eig = np.linalg.eigvalsh(info)
+    if eig[0] <= 1e-9 * max(1.0, float(eig[-1])):
         return None
     return np.asarray(np.linalg.inv(info))
 

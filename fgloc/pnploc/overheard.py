@@ -126,3 +126,22 @@ def tdoa_from_overheard(
             f"TDoA {C_MPS * t_ab:.3f} m exceeds the anchors' distance {C_MPS * rho_ab:.3f} m",
         )
     return Tdoa(rec.t, rec.tag, rec.a, rec.b, C_MPS * t_ab, None, rec.rx_dbm)
+
+
+def tdoas_from_intervals(
+    intervals_s: np.ndarray, rho_ab_s: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Many exchanges at once (rows of ra, da, rb, db, rt1, rt2 in seconds, and the anchors'
+    times of flight): their eq. 3 TDoAs in metres, and which pass `check_exchange` and the
+    anchors'-distance bound of `tdoa_from_overheard` (the same tests, vectorised)."""
+    ra, da, rb, db, rt1, rt2 = np.asarray(intervals_s, dtype=float).T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        positive = np.all(np.isfinite(intervals_s) & (intervals_s > 0.0), axis=1)
+        tag_round = rt1 + rt2
+        tolerance = MAX_DRIFT_RATIO * tag_round + MAX_TIMING_ERROR_S
+        agree = (np.abs(ra + da - tag_round) <= tolerance) & (
+            np.abs(rb + db - tag_round) <= tolerance
+        )
+        t_ab = tdoa_eq3(ra, da, rb, db, rt1, rt2)
+        ok = positive & agree & (np.abs(t_ab) <= rho_ab_s + MAX_TIMING_ERROR_S)
+    return C_MPS * np.where(ok, t_ab, 0.0), ok
