@@ -1,0 +1,248 @@
+"""`fgloc plan`: planning commands, a thin typer layer over `fgloc.pnploc.plan` and
+`fgloc.pnploc.plan_map`. `fgloc.cli` mounts `plan_app` as `plan`; errors are fgloc's typed
+errors, which `fgloc.cli.main` turns into one line and an exit code.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import StrEnum
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from fgloc.errors import ConfigError
+from fgloc.pnploc.plan import CANDIDATE_Z_M, Thresholds
+
+if TYPE_CHECKING:
+    from fgloc.pnploc.plan import Advice
+    from fgloc.pnploc.plan_map import MapSummary, PlanMap
+    from fgloc.sim.spaces import Point3, Space
+
+plan_app = typer.Typer(
+    no_args_is_help=True, help="Planning: where to put the next anchor (PnPLoc §II-D)."
+)
+DEFAULT = Thresholds()
+
+
+class PlanRerunMode(StrEnum):
+    """`fgloc.cli.RerunMode`'s choices (not imported: `fgloc.cli` imports this module)."""
+
+    none = "none"
+    spawn = "spawn"
+    save = "save"
+    connect = "connect"
+    serve = "serve"
+
+
+@plan_app.command("anchors")
+def anchors_cmd(
+    space: Annotated[
+        str | None, typer.Option(help="built-in floor plan: atrium, building-l or building-k")
+    ] = None,
+    plan: Annotated[
+        Path | None, typer.Option("--plan", help="floor plan JSON (outline, walls, anchors)")
+    ] = None,
+    anchors: Annotated[
+        Path | None,
+        typer.Option("--anchors", help="log whose anchor records are deployed (default: plan's)"),
+    ] = None,
+    at: Annotated[str | None, typer.Option("--at", help="candidate spot X,Y[,Z] in metres")] = None,
+    measured: Annotated[
+        Path | None,
+        typer.Option("--measured", help="log of range records (rx_dbm) from the technician"),
+    ] = None,
+    tech: Annotated[
+        str | None, typer.Option("--tech", help="the technician node's ID in --measured")
+    ] = None,
+    t1: Annotated[float, typer.Option("--t1", help="T1: metres off the bisector, at most")] = (
+        DEFAULT.t1_m
+    ),
+    t2: Annotated[float, typer.Option("--t2", help="T2: metres to any anchor, at least")] = (
+        DEFAULT.t2_m
+    ),
+    t3: Annotated[
+        float, typer.Option("--t3", help="T3: dBm from the third-strongest anchor, at least")
+    ] = DEFAULT.t3_dbm,
+    cell_m: Annotated[float, typer.Option("--cell-m", help="map cell size, m")] = 0.5,
+    sigma_m: Annotated[float, typer.Option("--sigma-m", help="TDoA sigma for the error map")] = (
+        0.1
+    ),
+    z: Annotated[
+        float, typer.Option("--z", help="the next anchor's height (where --at has none), m")
+    ] = CANDIDATE_Z_M,
+    png: Annotated[Path | None, typer.Option("--png", help="write the heat map PNG here")] = None,
+    rerun: Annotated[
+        PlanRerunMode, typer.Option("--rerun", help="show the maps in Rerun")
+    ] = PlanRerunMode.none,
+    rerun_file: Annotated[
+        Path | None, typer.Option("--rerun-file", help="recording for --rerun save")
+    ] = None,
+    rerun_url: Annotated[str, typer.Option("--rerun-url", help="viewer for --rerun connect")] = (
+        "rerun+http://127.0.0.1:9876/proxy"
+    ),
+    rerun_port: Annotated[int, typer.Option("--rerun-port", help="port for --rerun serve")] = 9876,
+) -> None:
+    """Is this a good place for the next anchor (T1 off a bisector, T2 spacing, T3 power from
+    three anchors), and how far to move; with the floor's feasible region and expected tag
+    error (a GDOP heat map) as text, a PNG (--png) and a Rerun view (--rerun)."""
+    from fgloc.pnploc.floorplan import load_floor_plan
+    from fgloc.pnploc.plan_map import plan_map
+
+    floor = load_floor_plan(space, plan)
+    deployed = _deployed(anchors, floor)
+    thresholds = Thresholds(t1, t2, t3)
+    the_map = plan_map(floor, deployed, thresholds, cell_m, sigma_m, candidate_z_m=z)
+    advice = _advice(at, measured, tech, deployed, thresholds, floor, the_map, z)
+    text = format_plan(floor.name, len(deployed), the_map, advice, sigma_m)
+    typer.echo(text)
+    if png is not None or rerun != PlanRerunMode.none:
+        _outputs(
+            floor, the_map, deployed, advice, text, png, rerun, rerun_file, rerun_url, rerun_port
+        )
+
+
+def format_advice(advice: Advice) -> str:
+    """The advice as lines for the technician."""
+    where = "the measured spot" if advice.world_p is None else _xyz(advice.world_p)
+    verdict = "a good place" if advice.feasible else "not a good place"
+    heard = " ".join(advice.heard) or "none"
+    rows = [
+        f"candidate {where}: {verdict} for the next anchor",
+        f"  T1 off the bisector of {advice.pair[0]}-{advice.pair[1]}: "
+        f"{advice.t1.value:.2f} m (at most {advice.t1.limit:.2f} m)  {_verdict(advice.t1.passed)}"
+        f"; {advice.apex_m:.1f} m from its equilateral apex",
+        f"  T2 nearest anchor {advice.nearest}: {advice.t2.value:.2f} m "
+        f"(at least {advice.t2.limit:.2f} m)  {_verdict(advice.t2.passed)}",
+        f"  T3 third-strongest power: {advice.t3.value:.1f} dBm (at least {advice.t3.limit:.1f} "
+        f"dBm)  {_verdict(advice.t3.passed)}; heard at T3: {heard}",
+    ]
+    move = advice.move
+    if move is not None:
+        rows.append(
+            f"  move {move.distance_m:.1f} m {move.direction} (dx {move.dx_m:+.2f} m, "
+            f"dy {move.dy_m:+.2f} m) to {_xyz(move.world_p_to)}: {move.source}"
+        )
+    elif not advice.feasible:
+        rows.append("  no feasible spot to move to: relax the thresholds")
+    return "\n".join(rows)
+
+
+def format_summary(summary: MapSummary, sigma_m: float) -> str:
+    """The map's summary as two lines."""
+    if math.isfinite(summary.median_error_m):
+        error = (
+            f"median {summary.median_error_m:.2f} m, p90 {summary.p90_error_m:.2f} m over the "
+            f"{100 * summary.covered_share:.0f} % of the floor the TDoAs cover"
+        )
+    else:
+        error = "no part of the floor is covered"
+    return (
+        f"expected tag error (TDoA σ {sigma_m:.2f} m, height known): {error}\n"
+        f"feasible for the next anchor: {summary.feasible_m2:.1f} m² of {summary.floor_m2:.0f} m²"
+    )
+
+
+def format_plan(
+    name: str, n_anchors: int, the_map: PlanMap, advice: Advice | None, sigma_m: float
+) -> str:
+    head = (
+        f"{name}: {n_anchors} anchors deployed, {the_map.summary().floor_m2:.0f} m² of floor "
+        f"in {the_map.cell_m:g} m cells"
+    )
+    parts = [head] + ([format_advice(advice)] if advice is not None else [])
+    return "\n".join([*parts, format_summary(the_map.summary(), sigma_m)])
+
+
+def _deployed(anchors: Path | None, floor: Space) -> dict[str, Point3]:
+    if anchors is None:
+        if not floor.anchors:
+            raise ConfigError(f"{floor.name} has no anchors: give --anchors LOG")
+        return dict(floor.anchors)
+    from fgloc.logformat import read_log
+    from fgloc.pnploc.plan import deployed_anchors
+
+    return deployed_anchors(read_log(anchors)[0])
+
+
+def _advice(
+    at: str | None,
+    measured: Path | None,
+    tech: str | None,
+    deployed: dict[str, Point3],
+    thresholds: Thresholds,
+    floor: Space,
+    the_map: PlanMap,
+    z: float,
+) -> Advice | None:
+    from fgloc.pnploc.plan import advise_at, advise_measured, measured_at
+
+    if at is not None and measured is not None:
+        raise ConfigError("give the candidate by --at X,Y[,Z] or by --measured LOG, not both")
+    if at is not None:
+        spot = parse_xyz(at, z)
+        return advise_at(spot, deployed, thresholds, floor.walls, the_map.nearest_feasible)
+    if measured is None:
+        if tech is not None:
+            raise ConfigError("--tech names the technician node in --measured LOG")
+        return None
+    if tech is None:
+        raise ConfigError("--measured needs --tech ID: the technician node's ID in the log")
+    from fgloc.logformat import read_log
+
+    ranges, power = measured_at(read_log(measured)[0], tech, deployed)
+    return advise_measured(
+        ranges, power, deployed, thresholds, floor.walls, the_map.nearest_feasible, z
+    )
+
+
+def parse_xyz(text: str, z_default: float) -> Point3:
+    """A spot from `X,Y` or `X,Y,Z` (metres); a `ConfigError` otherwise."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"--at takes X,Y or X,Y,Z in metres (got '{text}')")
+    return (values[0], values[1], values[2] if len(values) == 3 else z_default)
+
+
+def _outputs(
+    floor: Space,
+    the_map: PlanMap,
+    deployed: dict[str, Point3],
+    advice: Advice | None,
+    text: str,
+    png: Path | None,
+    rerun: PlanRerunMode,
+    rerun_file: Path | None,
+    rerun_url: str,
+    rerun_port: int,
+) -> None:
+    from fgloc.viz.plan_image import plan_heatmap_rgb
+    from fgloc.viz.png import write_png
+
+    spot = advice.world_p if advice is not None else None
+    move_to = advice.move.world_p_to if advice is not None and advice.move else None
+    rgb = plan_heatmap_rgb(floor, the_map, deployed, spot, move_to)
+    if png is not None:
+        write_png(png, rgb)
+        typer.echo(f"heat map -> {png}")
+    if rerun != PlanRerunMode.none:
+        from fgloc.viz.rerun_plan import show_plan
+        from fgloc.viz.rerun_viz import RerunTarget
+
+        path = str(rerun_file) if rerun_file is not None else None
+        target = RerunTarget(rerun.value, path, rerun_url, rerun_port)
+        show_plan(target, floor, the_map, deployed, rgb, "```\n" + text + "\n```", spot, move_to)
+        if rerun == PlanRerunMode.save:
+            typer.echo(f"Rerun recording -> {path}")
+
+
+def _verdict(passed: bool) -> str:
+    return "pass" if passed else "FAIL"
+
+
+def _xyz(p: Point3) -> str:
+    return f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})"
