@@ -24,6 +24,10 @@ plan_app = typer.Typer(
     no_args_is_help=True, help="Planning: where to put the next anchor (PnPLoc §II-D)."
 )
 DEFAULT = Thresholds()
+COLOUR_KEY = (
+    "expected error from 0.01 m dark blue to 1 m yellow on a log scale; green: feasible for "
+    "the next anchor; washed out: not feasible; grey: no fix"
+)
 
 
 class PlanRerunMode(StrEnum):
@@ -228,7 +232,7 @@ def _outputs(
     rgb = plan_heatmap_rgb(floor, the_map, deployed, spot, move_to)
     if png is not None:
         write_png(png, rgb)
-        typer.echo(f"heat map -> {png}")
+        typer.echo(f"heat map -> {png} ({COLOUR_KEY})")
     if rerun != PlanRerunMode.none:
         from fgloc.viz.rerun_plan import show_plan
         from fgloc.viz.rerun_viz import RerunTarget

@@ -304,8 +304,11 @@ def _cli() -> typer.Typer:
 def test_the_cli_prints_advice_and_writes_a_png(tmp_path: Path) -> None:
     png = tmp_path / "k.png"
     args = ["plan", "anchors", "--space", "building-k", "--at", "26,4", "--cell-m", "1"]
-    result = CliRunner().invoke(_cli(), [*args, "--png", str(png)])
+    rrd = tmp_path / "plan.rrd"
+    more = ["--png", str(png), "--rerun", "save", "--rerun-file", str(rrd)]
+    result = CliRunner().invoke(_cli(), [*args, *more])
     assert result.exit_code == 0, result.output
+    assert rrd.stat().st_size > 10_000
     assert "candidate (26.00, 4.00, 2.20)" in result.output
     assert "T1 off the bisector of" in result.output and "T3 third-strongest" in result.output
     assert "expected tag error" in result.output and "feasible for the next anchor" in result.output

@@ -234,7 +234,9 @@ def advise_measured(
     z_m: float = CANDIDATE_Z_M,
 ) -> Advice:
     """The advice from measured ranges and power to deployed anchors; the spot (for the move)
-    is fitted to the ranges at height `z_m` when there are three or more."""
+    is fitted to the ranges at height `z_m` when there are three or more. An anchor with no
+    range is taken to be far (it cannot be the nearest, nor an end of the pair that counts);
+    one with no power is not heard (it does not count for T3)."""
     _check_anchors(anchors)
     known = {k: v for k, v in ranges_m.items() if k in anchors}
     edges = network_edges(anchors, walls, thresholds.t3_dbm)
