@@ -94,6 +94,8 @@ def anchors_cmd(
     from fgloc.pnploc.floorplan import load_floor_plan
     from fgloc.pnploc.plan_map import plan_map
 
+    if rerun == PlanRerunMode.save and rerun_file is None:
+        raise ConfigError("--rerun save needs a file: --rerun-file plan.rrd")
     floor = load_floor_plan(space, plan)
     deployed = _deployed(anchors, floor)
     thresholds = Thresholds(t1, t2, t3)

@@ -15,7 +15,7 @@ import typer
 from typer.testing import CliRunner
 
 from fgloc.cli_plan import plan_app
-from fgloc.errors import ConfigError, NoAnchorsError
+from fgloc.errors import ConfigError, LogFormatError, NoAnchorsError
 from fgloc.logformat import read_log, write_log
 from fgloc.measurements import Anchor, Range
 from fgloc.pnploc.floorplan import (
@@ -340,9 +340,12 @@ def test_the_cli_takes_a_plan_file_and_a_measured_log(tmp_path: Path) -> None:
         ["--space", "atrium", "--at", "1,x"],
         ["--space", "atrium", "--measured", "log.jsonl"],
         ["--space", "atrium", "--t1", "-1"],
+        ["--space", "atrium", "--measured", "missing.jsonl", "--tech", "T"],
+        ["--space", "atrium", "--anchors", "missing.jsonl"],
+        ["--space", "atrium", "--rerun", "save"],
         [],
     ],
 )
 def test_bad_cli_input_is_a_typed_error(args: list[str]) -> None:
     result = CliRunner().invoke(_cli(), ["plan", "anchors", *args, "--cell-m", "2"])
-    assert isinstance(result.exception, ConfigError), result.output
+    assert isinstance(result.exception, ConfigError | LogFormatError), result.output

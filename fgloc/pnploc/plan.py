@@ -54,8 +54,8 @@ FeasibleSpotFinder = Callable[[Point3], Point3 | None]
 class Thresholds:
     """The technician's thresholds; the paper leaves their values to them (§II-D).
 
-    - `t1_m` 1.5 m: off the bisector by a tenth of the spaces' 7-12 m anchor spacing, which
-      keeps the new triangle's apex angle within about 15° of 60° near the apex.
+    - `t1_m` 1.5 m: at the apex of an edge of the spaces' 7-12 m anchor spacing, 1.5 m off
+      the bisector keeps every angle of the new triangle within 12° (7 m) to 7° (12 m) of 60°.
     - `t2_m` 8 m: about the spacing wanted. Set near it, the band of a bisector becomes
       feasible from roughly the equilateral apex outwards, not at the middle of the edge.
     - `t3_dbm` −68 dBm: 25 m in line of sight in `RadioModel` (−40 − 20·log10 d), where it
