@@ -32,7 +32,9 @@ from fgloc.pnploc.plan import (
     apex_distance_m,
     bisector_offset_m,
     deployed_anchors,
+    gabriel_pairs,
     measured_at,
+    network_edges,
     third_strongest_dbm,
 )
 from fgloc.pnploc.plan_map import plan_map
@@ -130,6 +132,19 @@ def test_t2_and_t3_pass_and_fail_where_built_to() -> None:
     blocked = advise_at(APEX_BELOW, TRIANGLE, LOOSE, wall)
     assert blocked.t1.passed and blocked.t2.passed and not blocked.t3.passed
     assert blocked.heard == ("A1", "A2")
+
+
+def test_network_edges_are_triangle_sides_not_diagonals() -> None:
+    square = {"a": (0.0, 0.0, 2.0), "b": (10.0, 0.0, 2.5), "c": (10.0, 10.0, 2.0)}
+    square["d"] = (0.0, 10.0, 1.8)
+    assert gabriel_pairs(square) == [("a", "b"), ("a", "d"), ("b", "c"), ("c", "d")]
+    assert len(gabriel_pairs(TRIANGLE)) == 3
+    # building K's A2, A13, A10: the long A2-A10 passes A13, which sees it at 159 degrees
+    k = SPACES["building-k"]().anchors
+    sub = {n: k[n] for n in ("A2", "A13", "A10")}
+    assert gabriel_pairs(sub) == [("A10", "A13"), ("A13", "A2")]
+    behind = (Wall(22.0, 0.0, 22.0, 40.0, 0.25, 30.0),)  # cuts A1 off from A2 and A3
+    assert network_edges(TRIANGLE, behind, -68.0) == [("A2", "A3")]
 
 
 def test_third_strongest_counts_three_and_bootstraps_with_two() -> None:

@@ -11,8 +11,10 @@ spot, and how far to move to a spot that meets them.
   two are deployed: the third anchor of a network).
 
 Which bisector counts: that of the *edge* — a pair of deployed anchors that reach each other
-(predicted power at least `t3_dbm` through the plan's walls; every pair where none do) —
-whose equilateral apex is nearest the candidate. The apex of an edge of length s is the
+(predicted power at least `t3_dbm` through the plan's walls) and that no third anchor sees at
+a right angle or wider (the Gabriel graph in plan view, so a side of the network's triangles
+and not a long diagonal past another anchor) — whose equilateral apex is nearest the
+candidate. The apex of an edge of length s is the
 circle of points s from both ends; from ranges, a candidate is x = (r_A² − r_B²) / (2s) along
 the edge from its midpoint and ρ = sqrt(r_A² − (x + s/2)²) from its line, so it is
 sqrt(x² + (ρ − s·√3/2)²) from the apex: the edge whose triangle the candidate comes closest
@@ -152,15 +154,33 @@ def apex_distance_m(r_a: Ranges, r_b: Ranges, ab_m: Ranges) -> np.ndarray:
 def network_edges(
     anchors: Mapping[str, Point3], walls: tuple[Wall, ...], min_rx_dbm: float
 ) -> list[Pair]:
-    """The pairs of deployed anchors (names in order) that reach each other at `min_rx_dbm`
-    or more through `walls`; every pair when none do."""
-    pairs = list(itertools.combinations(sorted(anchors), 2))
+    """The edges of the deployed network (names in order): the pairs of the Gabriel graph
+    (`gabriel_pairs`) whose ends reach each other at `min_rx_dbm` or more through `walls`;
+    every Gabriel pair when none do."""
+    pairs = gabriel_pairs(anchors)
     linked = [
         (a, b)
         for a, b in pairs
         if predicted_rx_dbm(np.array(anchors[a]), np.array(anchors[b]), walls)[0] >= min_rx_dbm
     ]
     return linked or pairs
+
+
+def gabriel_pairs(anchors: Mapping[str, Point3]) -> list[Pair]:
+    """The pairs (A, B) that no other anchor sees at a right angle or wider in plan view (none
+    inside or on the circle on AB as diameter): the sides of the network's triangles, not the
+    long diagonals past other anchors (a square's diagonals are not edges)."""
+    names = sorted(anchors)
+    xy = np.array([anchors[n][:2] for n in names], dtype=float).reshape(len(names), 2)
+    d2 = np.square(xy[:, None, :] - xy[None, :, :]).sum(axis=2)
+    out = []
+    for i, j in itertools.combinations(range(len(names)), 2):
+        others = np.ones(len(names), bool)
+        others[[i, j]] = False
+        wide = d2[i, others] + d2[j, others] <= d2[i, j] * (1 + 1e-9)
+        if not wide.any():
+            out.append((names[i], names[j]))
+    return out
 
 
 def judge(
