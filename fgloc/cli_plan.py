@@ -24,6 +24,7 @@ plan_app = typer.Typer(
     no_args_is_help=True, help="Planning: where to put the next anchor (PnPLoc §II-D)."
 )
 DEFAULT = Thresholds()
+NEXT_ANCHOR = "next"  # the name of the anchor --what-if adds at the spot
 COLOUR_KEY = (
     "expected error from 0.01 m dark blue to 1 m yellow on a log scale; green: feasible for "
     "the next anchor; washed out: not feasible; grey: no fix"
@@ -87,6 +88,9 @@ def anchors_cmd(
         "rerun+http://127.0.0.1:9876/proxy"
     ),
     rerun_port: Annotated[int, typer.Option("--rerun-port", help="port for --rerun serve")] = 9876,
+    what_if: Annotated[
+        bool, typer.Option("--what-if", help="also the expected error with an anchor at the spot")
+    ] = False,
 ) -> None:
     """Is this a good place for the next anchor (T1 off a bisector, T2 spacing, T3 power from
     three anchors), and how far to move; with the floor's feasible region and expected tag
@@ -102,6 +106,10 @@ def anchors_cmd(
     the_map = plan_map(floor, deployed, thresholds, cell_m, sigma_m, candidate_z_m=z)
     advice = _advice(at, measured, tech, deployed, thresholds, floor, the_map, z)
     text = format_plan(floor.name, len(deployed), the_map, advice, sigma_m)
+    if what_if and advice is not None and advice.world_p is not None:
+        more = {**deployed, NEXT_ANCHOR: advice.world_p}
+        after = plan_map(floor, more, thresholds, cell_m, sigma_m, candidate_z_m=z).summary()
+        text += "\nwith an anchor at the spot: " + format_error(after)
     typer.echo(text)
     if png is not None or rerun != PlanRerunMode.none:
         _outputs(
@@ -135,17 +143,20 @@ def format_advice(advice: Advice) -> str:
     return "\n".join(rows)
 
 
+def format_error(summary: MapSummary) -> str:
+    """The expected error's median, p90 and coverage, in one phrase."""
+    if not math.isfinite(summary.median_error_m):
+        return "no part of the floor is covered"
+    return (
+        f"median {summary.median_error_m:.2f} m, p90 {summary.p90_error_m:.2f} m over the "
+        f"{100 * summary.covered_share:.0f} % of the floor the TDoAs cover"
+    )
+
+
 def format_summary(summary: MapSummary, sigma_m: float) -> str:
     """The map's summary as two lines."""
-    if math.isfinite(summary.median_error_m):
-        error = (
-            f"median {summary.median_error_m:.2f} m, p90 {summary.p90_error_m:.2f} m over the "
-            f"{100 * summary.covered_share:.0f} % of the floor the TDoAs cover"
-        )
-    else:
-        error = "no part of the floor is covered"
     return (
-        f"expected tag error (TDoA σ {sigma_m:.2f} m, height known): {error}\n"
+        f"expected tag error (TDoA σ {sigma_m:.2f} m, height known): {format_error(summary)}\n"
         f"feasible for the next anchor: {summary.feasible_m2:.1f} m² of {summary.floor_m2:.0f} m²"
     )
 

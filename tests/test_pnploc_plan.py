@@ -343,9 +343,15 @@ def test_the_cli_takes_a_plan_file_and_a_measured_log(tmp_path: Path) -> None:
         ],
     )
     args = ["plan", "anchors", "--plan", str(plan), "--measured", str(log), "--tech", "T"]
-    result = CliRunner().invoke(_cli(), [*args, "--t1", "1", "--cell-m", "1"])
+    result = CliRunner().invoke(_cli(), [*args, "--t1", "1", "--cell-m", "1", "--what-if"])
     assert result.exit_code == 0, result.output
     assert "a good place for the next anchor" in result.output
+    before, after = (
+        float(line.split("median ")[1].split(" m")[0])
+        for line in result.output.splitlines()
+        if "median" in line
+    )
+    assert "with an anchor at the spot" in result.output and after < before
 
 
 @pytest.mark.parametrize(
