@@ -108,8 +108,8 @@ def anchors_cmd(
     text = format_plan(floor.name, len(deployed), the_map, advice, sigma_m)
     if what_if and advice is not None and advice.world_p is not None:
         more = {**deployed, NEXT_ANCHOR: advice.world_p}
-        after = plan_map(floor, more, thresholds, cell_m, sigma_m, candidate_z_m=z).summary()
-        text += "\nwith an anchor at the spot: " + format_error(after)
+        after = plan_map(floor, more, thresholds, cell_m, sigma_m, candidate_z_m=z)
+        text += "\n" + format_what_if(the_map, after)
     typer.echo(text)
     if png is not None or rerun != PlanRerunMode.none:
         _outputs(
@@ -150,6 +150,16 @@ def format_error(summary: MapSummary) -> str:
     return (
         f"median {summary.median_error_m:.2f} m, p90 {summary.p90_error_m:.2f} m over the "
         f"{100 * summary.covered_share:.0f} % of the floor the TDoAs cover"
+    )
+
+
+def format_what_if(before: PlanMap, after: PlanMap) -> str:
+    """The expected error with the new anchor, on the floor covered before and in all."""
+    same = after.summary(over=before.covered)
+    return (
+        f"with an anchor at the spot: median {same.median_error_m:.2f} m, p90 "
+        f"{same.p90_error_m:.2f} m on the floor covered before; "
+        f"{100 * same.covered_share:.0f} % of the floor covered"
     )
 
 

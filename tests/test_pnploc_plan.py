@@ -233,6 +233,22 @@ def test_the_expected_error_is_lower_inside_the_anchors_hull() -> None:
     assert np.median(err[ok_out]) > 3 * np.median(err[hull])
     s = the_map.summary()
     assert 0 < s.median_error_m < s.p90_error_m and 0 < s.covered_share <= 1
+    assert the_map.summary(over=the_map.covered) == s
+
+
+def test_an_anchor_at_a_feasible_spot_lowers_the_error_where_tags_were_covered() -> None:
+    space = SPACES["building-k"]()
+    six = {k: space.anchors[k] for k in ("A1", "A2", "A12", "A13", "A11", "A10")}
+    before = plan_map(space, six, Thresholds(), cell_m=1.0)
+    assert 0.2 < before.summary().covered_share < 0.8
+    assert before.summary(over=before.inside).median_error_m == math.inf  # over half uncovered
+    spot = (29.0, 13.5, 2.2)
+    assert advise_at(spot, six, Thresholds(), space.walls).feasible
+    after = plan_map(space, {**six, "next": spot}, Thresholds(), cell_m=1.0)
+    same = after.summary(over=before.covered)
+    assert same.median_error_m < before.summary().median_error_m
+    assert same.p90_error_m < before.summary().p90_error_m
+    assert same.covered_share > before.summary().covered_share + 0.05
 
 
 def test_the_move_lands_in_a_feasible_cell_and_the_apex_without_a_plan() -> None:
@@ -346,12 +362,13 @@ def test_the_cli_takes_a_plan_file_and_a_measured_log(tmp_path: Path) -> None:
     result = CliRunner().invoke(_cli(), [*args, "--t1", "1", "--cell-m", "1", "--what-if"])
     assert result.exit_code == 0, result.output
     assert "a good place for the next anchor" in result.output
-    before, after = (
-        float(line.split("median ")[1].split(" m")[0])
+    (before, p90_before), (after, p90_after) = (
+        (float(line.split("median ")[1].split(" m")[0]), float(line.split("p90 ")[1][:4]))
         for line in result.output.splitlines()
         if "median" in line
     )
-    assert "with an anchor at the spot" in result.output and after < before
+    assert "with an anchor at the spot" in result.output
+    assert after < before and p90_after < p90_before
 
 
 @pytest.mark.parametrize(

@@ -76,17 +76,34 @@ class PlanMap:
         k = int(np.argmin(d2))
         return (float(self.xs[ix[k]]), float(self.ys[iy[k]]), self.candidate_z_m)
 
-    def summary(self) -> MapSummary:
-        floor = self.error_m[self.inside]
-        covered = floor[np.isfinite(floor)]
+    @property
+    def covered(self) -> np.ndarray:
+        """The floor cells where the TDoAs fix a tag."""
+        return np.asarray(self.inside & np.isfinite(self.error_m))
+
+    def summary(self, over: np.ndarray | None = None) -> MapSummary:
+        """Error statistics over the covered cells, or over the cells of the mask `over`
+        (another map's `covered`, to compare two deployments on the same floor; where this
+        map does not cover such a cell its error counts as infinite)."""
+        cells = self.covered if over is None else np.asarray(over)
+        errors = np.sort(np.where(self.covered, self.error_m, math.inf)[cells])
         cell_m2 = self.cell_m**2
         return MapSummary(
-            median_error_m=float(np.median(covered)) if len(covered) else math.inf,
-            p90_error_m=float(np.percentile(covered, 90)) if len(covered) else math.inf,
-            covered_share=len(covered) / max(len(floor), 1),
+            median_error_m=_quantile(errors, 0.5),
+            p90_error_m=_quantile(errors, 0.9),
+            covered_share=float(self.covered.sum()) / max(int(self.inside.sum()), 1),
             feasible_m2=float(self.feasible.sum()) * cell_m2,
             floor_m2=float(self.inside.sum()) * cell_m2,
         )
+
+
+def _quantile(sorted_errors: np.ndarray, q: float) -> float:
+    """The q-quantile of errors that may include infinities (inf if none, or if it is one)."""
+    if len(sorted_errors) == 0:
+        return math.inf
+    if np.isfinite(sorted_errors).all():
+        return float(np.quantile(sorted_errors, q))
+    return float(sorted_errors[min(int(q * len(sorted_errors)), len(sorted_errors) - 1)])
 
 
 def plan_map(
