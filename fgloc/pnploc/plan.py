@@ -14,13 +14,12 @@ Which bisector counts: that of the *edge* — a pair of deployed anchors that re
 (predicted power at least `t3_dbm` through the plan's walls) and that no third anchor sees at
 a right angle or wider (the Gabriel graph in plan view, so a side of the network's triangles
 and not a long diagonal past another anchor) — whose equilateral apex is nearest the
-candidate. The apex of an edge of length s is the
-circle of points s from both ends; from ranges, a candidate is x = (r_A² − r_B²) / (2s) along
-the edge from its midpoint and ρ = sqrt(r_A² − (x + s/2)²) from its line, so it is
-sqrt(x² + (ρ − s·√3/2)²) from the apex: the edge whose triangle the candidate comes closest
-to completing. An apex that an anchor already holds (the inner side of an edge) fails T2.
-This is a 3-D bisector plane, as ranges see it; for anchors at equal heights it is the
-plan's bisecting line.
+candidate. The apex of an edge of length s is the circle of points s from both ends; from
+ranges, a candidate is x = (r_A² − r_B²) / (2s) along the edge from its midpoint and
+ρ = sqrt(r_A² − (x + s/2)²) from its line, so it is sqrt(x² + (ρ − s·√3/2)²) from the apex:
+the edge whose triangle the candidate comes closest to completing. An apex that an anchor
+already holds (the inner side of an edge) fails T2. The bisector is a 3-D plane, as ranges
+see it; for anchors at equal heights it is the plan's bisecting line.
 
 Advice comes from a position (`advise_at`) or from the ranges and received power that a
 technician's node measured to the deployed anchors (`advise_measured`); both judge the same
@@ -117,9 +116,10 @@ class Move:
 class Advice:
     """The three thresholds at a candidate spot, and a move to a feasible one where needed.
 
-    `t1` is |offset| from the bisector of `pair` (m), `t2` the distance to `nearest` (m),
-    `t3` the third-strongest power (dBm). `heard` are the anchors at or above T3, strongest
-    first. `world_p` is the spot (given, or fitted to the ranges; None if they cannot fix
+    `t1` is |`offset_m`| from the bisector of `pair` (m, signed towards its second anchor),
+    `apex_m` the distance from that pair's equilateral apex, `t2` the distance to `nearest`
+    (m), `t3` the third-strongest power (dBm). `heard` are the anchors at or above T3,
+    strongest first. `world_p` is the spot (given, or fitted to the ranges; None if they cannot fix
     it); `move` is None when the spot is feasible or no target is known."""
 
     t1: Check
