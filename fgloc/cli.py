@@ -10,14 +10,15 @@ import signal
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
-from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from fgloc.cli_plan import plan_app
 from fgloc.errors import ConfigError, FglocError, Interrupted
 from fgloc.measurements import Truth
+from fgloc.viz.base import RerunMode
 
 if TYPE_CHECKING:
     from fgloc.config import EstimatorConfig
@@ -31,14 +32,7 @@ app.add_typer(simulate_app, name="simulate")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets to the log format.")
 app.add_typer(bench_app, name="bench")
 app.add_typer(import_app, name="import")
-
-
-class RerunMode(StrEnum):
-    none = "none"
-    spawn = "spawn"
-    save = "save"
-    connect = "connect"
-    serve = "serve"
+app.add_typer(plan_app, name="plan")
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]

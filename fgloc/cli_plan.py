@@ -6,7 +6,6 @@ errors, which `fgloc.cli.main` turns into one line and an exit code.
 from __future__ import annotations
 
 import math
-from enum import StrEnum
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
@@ -14,6 +13,7 @@ import typer
 
 from fgloc.errors import ConfigError
 from fgloc.pnploc.plan import CANDIDATE_Z_M, Thresholds
+from fgloc.viz.base import RerunMode
 
 if TYPE_CHECKING:
     from fgloc.pnploc.plan import Advice
@@ -29,16 +29,6 @@ COLOUR_KEY = (
     "expected error from 0.01 m dark blue to 1 m yellow on a log scale; green: feasible for "
     "the next anchor; washed out: not feasible; grey: no fix"
 )
-
-
-class PlanRerunMode(StrEnum):
-    """`fgloc.cli.RerunMode`'s choices (not imported: `fgloc.cli` imports this module)."""
-
-    none = "none"
-    spawn = "spawn"
-    save = "save"
-    connect = "connect"
-    serve = "serve"
 
 
 @plan_app.command("anchors")
@@ -79,8 +69,8 @@ def anchors_cmd(
     ] = CANDIDATE_Z_M,
     png: Annotated[Path | None, typer.Option("--png", help="write the heat map PNG here")] = None,
     rerun: Annotated[
-        PlanRerunMode, typer.Option("--rerun", help="show the maps in Rerun")
-    ] = PlanRerunMode.none,
+        RerunMode, typer.Option("--rerun", help="show the maps in Rerun")
+    ] = RerunMode.none,
     rerun_file: Annotated[
         Path | None, typer.Option("--rerun-file", help="recording for --rerun save")
     ] = None,
@@ -98,7 +88,7 @@ def anchors_cmd(
     from fgloc.pnploc.floorplan import load_floor_plan
     from fgloc.pnploc.plan_map import plan_map
 
-    if rerun == PlanRerunMode.save and rerun_file is None:
+    if rerun == RerunMode.save and rerun_file is None:
         raise ConfigError("--rerun save needs a file: --rerun-file plan.rrd")
     floor = load_floor_plan(space, plan)
     deployed = _deployed(anchors, floor)
@@ -111,7 +101,7 @@ def anchors_cmd(
         after = plan_map(floor, more, thresholds, cell_m, sigma_m, candidate_z_m=z)
         text += "\n" + format_what_if(the_map, after)
     typer.echo(text)
-    if png is not None or rerun != PlanRerunMode.none:
+    if png is not None or rerun != RerunMode.none:
         _outputs(
             floor, the_map, deployed, advice, text, png, rerun, rerun_file, rerun_url, rerun_port
         )
@@ -242,7 +232,7 @@ def _outputs(
     advice: Advice | None,
     text: str,
     png: Path | None,
-    rerun: PlanRerunMode,
+    rerun: RerunMode,
     rerun_file: Path | None,
     rerun_url: str,
     rerun_port: int,
@@ -256,14 +246,14 @@ def _outputs(
     if png is not None:
         write_png(png, rgb)
         typer.echo(f"heat map -> {png} ({COLOUR_KEY})")
-    if rerun != PlanRerunMode.none:
+    if rerun != RerunMode.none:
         from fgloc.viz.rerun_plan import show_plan
         from fgloc.viz.rerun_viz import RerunTarget
 
         path = str(rerun_file) if rerun_file is not None else None
         target = RerunTarget(rerun.value, path, rerun_url, rerun_port)
         show_plan(target, floor, the_map, deployed, rgb, "```\n" + text + "\n```", spot, move_to)
-        if rerun == PlanRerunMode.save:
+        if rerun == RerunMode.save:
             typer.echo(f"Rerun recording -> {path}")
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from enum import StrEnum
 from typing import TYPE_CHECKING, Protocol
 
 from fgloc.measurements import Truth
@@ -11,6 +12,16 @@ if TYPE_CHECKING:
     from fgloc.results import RoundResult
 
 Vec3 = tuple[float, float, float]
+
+
+class RerunMode(StrEnum):
+    """Where a run is shown (`fgloc.viz.rerun_viz.RerunVisualiser`), for the CLI's options."""
+
+    none = "none"
+    spawn = "spawn"
+    save = "save"
+    connect = "connect"
+    serve = "serve"
 
 
 class Visualiser(Protocol):
