@@ -1,0 +1,108 @@
+"""The tag's own filter (`fgloc.pnploc.tag`) and the fleet of them (`fgloc.pnploc.fleet`)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fgloc.config import EstimatorConfig
+from fgloc.estimator.rounds import iter_rounds
+from fgloc.eval import CHI2_95, evaluate
+from fgloc.measurements import Altitude, Anchor, Tdoa, TwrOverheard
+from fgloc.pnploc.fleet import TagFleet
+from fgloc.pnploc.overheard import C_MPS, tdoa_from_overheard, tdoas_from_intervals
+from fgloc.pnploc.tag import TagFilter
+from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
+
+
+@pytest.fixture(scope="module")
+def atrium() -> PnplocOutput:
+    return simulate_pnploc(PnplocScenario(space="atrium", radio="clean", duration_s=20, seed=2))
+
+
+interval = st.floats(1e-4, 2e-2)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(interval, interval, interval, interval, interval, interval),
+        min_size=1,
+        max_size=8,
+    ),
+    st.floats(1e-9, 1e-7),
+    st.booleans(),
+)
+def test_vectorised_conversion_is_the_scalar_one(
+    rows: list[tuple[float, ...]], rho_s: float, consistent: bool
+) -> None:
+    """Random intervals (mostly impossible exchanges) and consistent ones: the same TDoAs
+    and the same rejections as `tdoa_from_overheard`."""
+    if consistent:  # make them one exchange: round trips equal
+        rows = [(ra, da, ra + da - db, db, rt1, ra + da - rt1) for ra, da, _, db, rt1, _ in rows]
+    anchors = {"A": np.zeros(3), "B": np.array([rho_s * C_MPS, 0.0, 0.0])}
+    recs = [TwrOverheard(0.0, "tag", "A", "B", *r) for r in rows]
+    tdoa_m, ok = tdoas_from_intervals(np.array(rows), np.full(len(rows), rho_s))
+    for rec, value, good in zip(recs, tdoa_m, ok, strict=True):
+        scalar = tdoa_from_overheard(rec, anchors)
+        assert isinstance(scalar, Tdoa) == bool(good)
+        if good:
+            assert isinstance(scalar, Tdoa) and value == pytest.approx(scalar.tdoa, abs=1e-9)
+
+
+def test_the_fleet_tracks_the_atrium_honestly_and_alike_on_two_workers(
+    atrium: PnplocOutput,
+) -> None:
+    """Measured on this run: p75 0.079 m walking and 0.036 m static; 95 % and 100 % of
+    truths inside the 95 % ellipses."""
+    per_workers = {}
+    for workers in (1, 2):
+        fleet = TagFleet(EstimatorConfig(), workers)
+        try:
+            rounds = iter_rounds(atrium.overheard, 1 / 6)
+            per_workers[workers] = [e for r in rounds for e in fleet.update(r).estimates]
+        finally:
+            fleet.close()
+    one, two = per_workers[1], per_workers[2]
+    key = lambda e: (e.id, e.t)  # noqa: E731
+    assert [(e.id, e.t, e.xyz) for e in sorted(one, key=key)] == [
+        (e.id, e.t, e.xyz) for e in sorted(two, key=key)
+    ]
+    result = evaluate(one, atrium.truth)
+    p75 = {g: float(np.percentile(e, 75)) for g, e in result.errors_h.items()}
+    in95 = {g: float(np.mean(n <= CHI2_95[2])) for g, n in result.nees_h.items()}
+    assert p75["mobile"] < 0.095 and p75["static"] < 0.045
+    assert 0.9 <= in95["mobile"] <= 1.0 and 0.9 <= in95["static"] <= 1.0
+    assert all(e.extra["gdop"] < 1.0 and len(e.extra["anchors"]) >= 4 for e in one)
+
+
+def test_on_the_tag_from_its_own_messages_to_its_position(atrium: PnplocOutput) -> None:
+    """The privacy property: a library call on what one tag heard, nothing else."""
+    anchors = {r.id: r.xyz for r in atrium.overheard if isinstance(r, Anchor)}
+    mine = [
+        r
+        for r in atrium.overheard
+        if (isinstance(r, TwrOverheard) and r.tag == "static1")
+        or (isinstance(r, Altitude) and r.id == "static1")
+    ]
+    tag = TagFilter(anchors, tag_id="static1")
+    estimates = [e for r in iter_rounds(mine, 0.2) if (e := tag.update(r)) is not None]
+    truth = next(t.xyz for t in atrium.truth if t.id == "static1")
+    assert len(estimates) > 80
+    assert np.linalg.norm(np.subtract(estimates[-1].xyz[:2], truth[:2])) < 0.05
+    assert tag.counts["entered from TDoAs"] == 1
+
+
+def test_bad_messages_are_counted_and_too_few_pairs_never_enter() -> None:
+    anchors = {"A": (0.0, 0.0, 2.0), "B": (10.0, 0.0, 2.5), "C": (0.0, 10.0, 2.0)}
+    tag = TagFilter(anchors, tag_id="t")
+    bad = TwrOverheard(1.0, "t", "A", "B", -1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3)
+    stranger = TwrOverheard(1.0, "other", "A", "B", 1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3)
+    unknown = Tdoa(1.0, "t", "A", "Z", 1.0)
+    assert tag.update([bad, stranger, unknown]) is None
+    assert tag.counts["unused: twr_overheard failing the exchange checks"] == 1
+    assert tag.counts["unused: not this tag's, or an anchor not known"] == 2
+    one_pair = [Tdoa(0.01 * k, "t", "A", "B", 1.0, 0.05) for k in range(300)]  # a hyperbola
+    assert tag.update(one_pair) is None and tag.x is None
