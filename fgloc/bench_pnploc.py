@@ -64,7 +64,7 @@ def run_pnploc_method(
     step: Callable[[list[Record]], list[Estimate]]
     if method == "fgloc-tagfilter":
         fleet = TagFleet(config)
-        step = lambda rnd: fleet.update(rnd).estimates  # noqa: E731
+        step = lambda rnd: fleet.round(rnd).estimates  # noqa: E731
     elif method.startswith("lm"):
         selection = SELECTION if method.endswith("selected") else {}
         lm = EpochLm(EpochLmConfig(epoch_s=sim.schedule.round_s, **selection))  # type: ignore[arg-type]

@@ -143,13 +143,14 @@ class OnlineConfig(BaseModel):
     covariances_per_round: int = Field(
         2, ge=1, description="marginals recomputed per round (the stalest first); others propagated"
     )
-    engine: Literal["joint", "decoupled"] = Field(
+    engine: Literal["joint", "decoupled", "tagfilter"] = Field(
         "joint",
         description="joint: one graph of every state; decoupled: the UAV in a graph of its own "
-        "and the nodes in shards (fgloc/estimator/decoupled.py), linear in nodes",
+        "and the nodes in shards (fgloc/estimator/decoupled.py), linear in nodes; tagfilter: "
+        "PnPLoc tags, each its own filter over its TDoAs (fgloc/pnploc/tag.py)",
     )
     shard_nodes: int = Field(16, ge=1, description="decoupled: nodes per shard at most")
-    workers: int = Field(1, ge=1, description="decoupled: processes the graphs run in")
+    workers: int = Field(1, ge=1, description="decoupled, tagfilter: processes the graphs run in")
 
 
 class BatchConfig(BaseModel):

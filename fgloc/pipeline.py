@@ -29,6 +29,7 @@ from fgloc.io.writers import status_document
 from fgloc.logformat import ReadReport, iter_records
 from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth
 from fgloc.memory import Reservoir, release_free_heap
+from fgloc.pnploc.fleet import TagFleet
 from fgloc.results import NodeStatus, RoundResult
 from fgloc.viz.base import NullVisualiser, Visualiser
 
@@ -126,9 +127,7 @@ def run_online(
     """Causal tracking: one update per round, estimates written as they are produced and
     `status.json` refreshed every few seconds, so an interrupted run keeps what it did."""
     viz = viz or NullVisualiser()
-    tracker: OnlineTracker | DecoupledTracker = (
-        DecoupledTracker(config) if config.online.engine == "decoupled" else OnlineTracker(config)
-    )
+    tracker = _online_tracker(config)
     outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
     summary = RunSummary(report, out_dir=out_dir)
     start = time.perf_counter()
@@ -158,7 +157,7 @@ def run_online(
         except WorkerError as err:  # the graphs' workers failed: the last snapshot stands
             summary.warnings = [*summary.warnings, f"final node status not read: {err}"]
         finally:
-            if isinstance(tracker, DecoupledTracker):
+            if isinstance(tracker, DecoupledTracker | TagFleet):
                 tracker.close()
         if outputs is not None:
             outputs.close(summary.document())
@@ -171,9 +170,17 @@ def run_online(
     return summary
 
 
+def _online_tracker(config: EstimatorConfig) -> OnlineTracker | DecoupledTracker | TagFleet:
+    if config.online.engine == "decoupled":
+        return DecoupledTracker(config)
+    if config.online.engine == "tagfilter":
+        return TagFleet(config, config.online.workers)
+    return OnlineTracker(config)
+
+
 def _snapshot(
     summary: RunSummary,
-    tracker: OnlineTracker | DecoupledTracker | BatchSmoother | ChunkedSmoother,
+    tracker: OnlineTracker | DecoupledTracker | TagFleet | BatchSmoother | ChunkedSmoother,
     start: float,
 ) -> None:
     summary.wall_s = time.perf_counter() - start
@@ -239,7 +246,9 @@ def run_batch(
     return summary
 
 
-def _anchors(tracker: OnlineTracker | DecoupledTracker) -> dict[str, tuple[float, float, float]]:
+def _anchors(
+    tracker: OnlineTracker | DecoupledTracker | TagFleet,
+) -> dict[str, tuple[float, float, float]]:
     return {
         k: (float(p[0]), float(p[1]), float(p[2])) for k, p in tracker.anchor_positions().items()
     }

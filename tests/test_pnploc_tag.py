@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -62,7 +65,7 @@ def test_the_fleet_tracks_the_atrium_honestly_and_alike_on_two_workers(
         fleet = TagFleet(EstimatorConfig(), workers)
         try:
             rounds = iter_rounds(atrium.overheard, 1 / 6)
-            per_workers[workers] = [e for r in rounds for e in fleet.update(r).estimates]
+            per_workers[workers] = [e for r in rounds for e in fleet.round(r).estimates]
         finally:
             fleet.close()
     one, two = per_workers[1], per_workers[2]
@@ -106,3 +109,23 @@ def test_bad_messages_are_counted_and_too_few_pairs_never_enter() -> None:
     assert tag.counts["unused: not this tag's, or an anchor not known"] == 2
     one_pair = [Tdoa(0.01 * k, "t", "A", "B", 1.0, 0.05) for k in range(300)]  # a hyperbola
     assert tag.update(one_pair) is None and tag.x is None
+
+
+def test_fgloc_track_runs_the_tag_filter_engine(atrium: PnplocOutput, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+    from fgloc.logformat import read_log, write_log
+
+    log, config = tmp_path / "log.jsonl", tmp_path / "tagfilter.yaml"
+    write_log(log, atrium.overheard)
+    config.write_text("online:\n  engine: tagfilter\n  workers: 2\n")
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["track", str(log), "--out", str(out), "--config", str(config)])
+    assert res.exit_code == 0, res.output
+    estimates, report = read_log(out / "estimates.jsonl")
+    assert report.bad == 0 and {e.id for e in estimates} == {t.id for t in atrium.tags}
+    status = json.loads((out / "status.json").read_text())
+    states = {n["id"]: n["state"] for n in status["nodes"]}
+    assert all(states[t.id] == "tracking" for t in atrium.tags)
+    assert status["counts"]["entered from TDoAs"] == len(atrium.tags)

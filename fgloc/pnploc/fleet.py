@@ -12,10 +12,15 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.graphpool import WorkerPipes
-from fgloc.measurements import Anchor, Estimate, Record
+from fgloc.measurements import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, record_time
 from fgloc.pnploc.tag import TagFilter
+from fgloc.results import NodeStatus, RoundResult
+
+TAG_RECORDS = (TwrOverheard, Tdoa, Altitude)
 
 
 @dataclass
@@ -31,10 +36,13 @@ class TagWorker:
         self.config = config
         self.anchors: list[Anchor] = []
         self.tags: dict[str, TagFilter] = {}
+        self.unused: dict[str, int] = defaultdict(int)
 
     def handle(self, kind: str, payload: Any) -> Any:
         if kind == "counts":
             return self.counts()
+        if kind == "status":
+            return [tag.status() for tag in self.tags.values()]
         return self.round(payload)
 
     def round(self, records: Iterable[Record]) -> FleetRound:
@@ -44,8 +52,12 @@ class TagWorker:
                 self.anchors.append(rec)
                 for tag in self.tags.values():
                     tag.update([rec])
-            else:
+            elif type(rec) in TAG_RECORDS:
                 per_tag[_tag_of(rec)].append(rec)
+            else:
+                self.unused[
+                    f"unused: {type(rec).__name__.lower()} (the tag filter takes TDoAs)"
+                ] += 1
         out = FleetRound([])
         for tag_id, recs in per_tag.items():
             if tag_id not in self.tags:
@@ -60,7 +72,7 @@ class TagWorker:
         return out
 
     def counts(self) -> dict[str, int]:
-        total: dict[str, int] = defaultdict(int)
+        total: dict[str, int] = defaultdict(int, self.unused)
         for tag in self.tags.values():
             for k, v in tag.counts.items():
                 total[k] += v
@@ -68,11 +80,43 @@ class TagWorker:
 
 
 class TagFleet:
+    """Every tag's filter; `update` is one round. Also an online engine of `fgloc track`
+    (`online.engine: tagfilter`): `update` gives the round as the trackers do, `round`
+    also each tag update's time."""
+
     def __init__(self, config: EstimatorConfig, workers: int = 1) -> None:
         self._local = TagWorker(config) if workers == 1 else None
         self._pool = WorkerPipes(TagWorker, [(config,)] * workers) if workers > 1 else None
+        self._anchors: dict[str, np.ndarray] = {}
+        self.now = -np.inf
 
-    def update(self, records: Iterable[Record]) -> FleetRound:
+    def update(self, records: list[Record], now: float | None = None) -> RoundResult:
+        start = time.perf_counter()
+        out = self.round(records)
+        times = [t for r in records if (t := record_time(r)) is not None]
+        self.now = max([self.now, *times] if now is None else [self.now, now])
+        return RoundResult(self.now, out.estimates, latency_s=time.perf_counter() - start)
+
+    def anchor_positions(self) -> dict[str, np.ndarray]:
+        return dict(self._anchors)
+
+    def status(self) -> list[NodeStatus]:
+        anchors = [NodeStatus(a, "anchor") for a in sorted(self._anchors)]
+        if self._local is not None:
+            return anchors + self._local.handle("status", None)
+        assert self._pool is not None
+        answers = self._pool.ask({w: ("status", None) for w in range(len(self._pool))})
+        tags = [s for a in answers.values() for s in a]
+        return anchors + sorted(tags, key=lambda s: s.node_id)
+
+    def warnings(self) -> list[str]:
+        return []
+
+    def round(self, records: Iterable[Record]) -> FleetRound:
+        records = list(records)
+        for rec in records:
+            if isinstance(rec, Anchor):
+                self._anchors[rec.id] = np.asarray(rec.xyz, dtype=float)
         if self._local is not None:
             return self._local.round(records)
         assert self._pool is not None
@@ -82,8 +126,10 @@ class TagFleet:
             if isinstance(rec, Anchor):
                 for part in parts:
                     part.append(rec)
-            else:
+            elif type(rec) in TAG_RECORDS:
                 parts[zlib.crc32(_tag_of(rec).encode()) % n].append(rec)
+            else:
+                parts[0].append(rec)  # counted unused there
         answers = self._pool.ask({w: ("round", part) for w, part in enumerate(parts) if part})
         merged = FleetRound([])
         for answer in answers.values():

@@ -46,6 +46,7 @@ from fgloc.measurements import Altitude, Anchor, Estimate, Record, Tdoa, TwrOver
 from fgloc.pnploc.entry import solve_tdoa_position
 from fgloc.pnploc.gdop import tdoa_gradients
 from fgloc.pnploc.overheard import C_MPS, tdoas_from_intervals
+from fgloc.results import NodeStatus
 
 ITERATIONS = 2  # Gauss-Newton steps of the iterated update
 TURN_P = 0.01  # a batch this unlikely under the prediction: the tag is turning
@@ -155,6 +156,19 @@ class TagFilter:
         self.recent: deque[tuple[float, int, frozenset[int]]] = deque()  # sharing window
         self.persistence = _Persistence(self.config.range.kernel_k)
         self.counts: dict[str, int] = {}
+        self.first_t, self.last_t, self.measured = np.inf, -np.inf, 0
+
+    def status(self) -> NodeStatus:
+        """Tracking, or pending with why; lost after `online.lost_s` without TDoAs."""
+        seen = dict(
+            first_t=self.first_t if np.isfinite(self.first_t) else None,
+            last_t=self.last_t if np.isfinite(self.last_t) else None,
+            measurements=self.measured,
+        )
+        if self.x is None:
+            reason = "not localisable yet: its TDoAs do not fit one track"
+            return NodeStatus(self.tag_id, "pending", reason, **seen)  # type: ignore[arg-type]
+        return NodeStatus(self.tag_id, "tracking", "", **seen)  # type: ignore[arg-type]
 
     def update(self, messages: Iterable[Record]) -> Estimate | None:
         """Take what the tag heard since the last update; its estimate (None while it
@@ -162,6 +176,9 @@ class TagFilter:
         batch = self._read(messages)
         if batch is None or not len(batch):
             return None
+        self.first_t = min(self.first_t, float(batch.t_s[0]))
+        self.last_t = max(self.last_t, float(batch.t_s[-1]))
+        self.measured += len(batch)
         if self.x is None or batch.t_s.max() - self.t > self.config.online.lost_s:
             return self._enter(batch)
         return self._step(batch)
