@@ -66,7 +66,11 @@ class TdoaConfig(BaseModel):
     """TDoAs of a tag (PnPLoc). Its TDoAs are differences of its arrivals from the anchors,
     and an arrival's error (NLOS excess, a misdetected first path) is shared by every TDoA
     with that anchor while it persists: over `coherence_s`, n TDoAs among m anchors carry
-    about m - 1 independent errors, so each one's variance is scaled by n / (m - 1)."""
+    about m - 1 independent errors, so each one's variance is scaled by n / (m - 1).
+
+    Every estimate from TDoAs carries the anchors used and their GDOP; beyond `max_gdop` it
+    is flagged `poor_geometry` (5: where GNSS calls geometry no better than fair). Anchor
+    selection (PnPLoc §II-E) is off unless `min_rx_dbm` or `max_anchors` is set."""
 
     coherence_s: float = Field(1.0, gt=0, description="how long an arrival error persists")
     min_rx_dbm: float | None = Field(
@@ -76,7 +80,7 @@ class TdoaConfig(BaseModel):
         None, ge=3, description="anchor selection: at most this many, the best-GDOP subset"
     )
     max_gdop: float | None = Field(
-        None, gt=0, description="an estimate whose anchors' GDOP is worse than this is flagged"
+        5.0, gt=0, description="an estimate whose anchors' GDOP is worse than this is flagged"
     )
 
 

@@ -129,3 +129,59 @@ def test_fgloc_track_runs_the_tag_filter_engine(atrium: PnplocOutput, tmp_path: 
     states = {n["id"]: n["state"] for n in status["nodes"]}
     assert all(states[t.id] == "tracking" for t in atrium.tags)
     assert status["counts"]["entered from TDoAs"] == len(atrium.tags)
+
+
+def _tdoas_at(
+    anchors: dict[str, tuple[float, float, float]], world_p: np.ndarray, seconds: float
+) -> list[Tdoa]:
+    """Noisy TDoAs of a static tag at `world_p` from every anchor pair, 5 rounds a second."""
+    rng = np.random.default_rng(7)
+    names = sorted(anchors)
+    out = []
+    for k in range(int(5 * seconds)):
+        for i, a in enumerate(names):
+            for b in names[i + 1 :]:
+                pa, pb = np.asarray(anchors[a]), np.asarray(anchors[b])
+                true = np.linalg.norm(pb - world_p) - np.linalg.norm(pa - world_p)
+                out.append(Tdoa(0.2 * k, "t", a, b, float(true + rng.normal(0, 0.05)), 0.05))
+    return out
+
+
+SQUARE = {
+    "A": (0.0, 0.0, 2.0),
+    "B": (20.0, 0.0, 2.6),
+    "C": (20.0, 20.0, 2.2),
+    "D": (0.0, 20.0, 2.8),
+}
+
+
+def test_a_tag_outside_the_anchors_hull_is_flagged_by_its_gdop() -> None:
+    inside, outside = TagFilter(SQUARE, tag_id="t"), TagFilter(SQUARE, tag_id="t")
+    height = [Altitude(0.0, "t", 1.2, 0.1)]
+    for tag, spot in ((inside, (8.0, 12.0, 1.2)), (outside, (70.0, 10.0, 1.2))):
+        records = height + _tdoas_at(SQUARE, np.array(spot), 4.0)
+        estimates = [e for r in iter_rounds(records, 0.2) if (e := tag.update(r)) is not None]
+        last = estimates[-1]
+        assert np.linalg.norm(np.subtract(last.xyz[:2], spot[:2])) < 3.0 * np.sqrt(
+            last.cov[0][0] + last.cov[1][1]  # type: ignore[index]
+        )
+        if tag is inside:
+            assert last.extra["gdop"] < 2.0 and "poor_geometry" not in last.extra
+        else:
+            assert last.extra["gdop"] > 5.0 and last.extra["poor_geometry"]
+            assert tag.counts["estimates flagged: poor geometry (GDOP over tdoa.max_gdop)"] > 0
+
+
+def test_a_moved_anchor_is_counted_and_warned_and_two_pairs_say_why_they_wait() -> None:
+    tag = TagFilter(SQUARE, tag_id="t")
+    tag.update([Anchor("A", (0.0, 0.0, 2.0)), Anchor("B", (25.0, 0.0, 2.6))])
+    assert tag.counts == {
+        "anchor records repeated": 1,
+        "anchor records conflicting (first definition kept)": 1,
+    }
+    assert "anchor 'B' redefined 5.00 m" in tag.warnings[0]
+    two_pairs = [
+        r for r in _tdoas_at(SQUARE, np.array([8.0, 12.0, 1.2]), 4.0) if r.a == "A" and r.b in "BC"
+    ]
+    assert tag.update(two_pairs) is None
+    assert tag.status().state == "pending" and "2 anchor pair(s) heard" in tag.status().reason

@@ -348,6 +348,7 @@ class Frontend:
         max_gdop = self.config.tdoa.max_gdop
         if max_gdop is not None and not value <= max_gdop:
             out["poor_geometry"] = True
+            self.counts["estimates flagged: poor geometry (GDOP over tdoa.max_gdop)"] += 1
         return out
 
     def _tdoa_weight(self, rec: Tdoa, sigma: float) -> float | None:

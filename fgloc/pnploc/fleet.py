@@ -43,6 +43,8 @@ class TagWorker:
             return self.counts()
         if kind == "status":
             return [tag.status() for tag in self.tags.values()]
+        if kind == "warnings":
+            return list(dict.fromkeys(w for tag in self.tags.values() for w in tag.warnings))
         return self.round(payload)
 
     def round(self, records: Iterable[Record]) -> FleetRound:
@@ -110,7 +112,11 @@ class TagFleet:
         return anchors + sorted(tags, key=lambda s: s.node_id)
 
     def warnings(self) -> list[str]:
-        return []
+        if self._local is not None:
+            return list(self._local.handle("warnings", None))
+        assert self._pool is not None
+        answers = self._pool.ask({w: ("warnings", None) for w in range(len(self._pool))})
+        return list(dict.fromkeys(w for a in answers.values() for w in a))
 
     def round(self, records: Iterable[Record]) -> FleetRound:
         records = list(records)

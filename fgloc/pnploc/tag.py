@@ -142,6 +142,8 @@ class TagFilter:
     ) -> None:
         self.config = config or EstimatorConfig()
         self.tag_id = tag_id
+        self.counts: dict[str, int] = {}
+        self.warnings: list[str] = []
         self.names: list[str] = []
         self.index: dict[str, int] = {}
         self.world_anchors = np.zeros((0, 3))
@@ -155,8 +157,8 @@ class TagFilter:
         self.pending: _Batch | None = None
         self.recent: deque[tuple[float, int, frozenset[int]]] = deque()  # sharing window
         self.persistence = _Persistence(self.config.range.kernel_k)
-        self.counts: dict[str, int] = {}
         self.first_t, self.last_t, self.measured = np.inf, -np.inf, 0
+        self.reason = "not localisable yet: no TDoAs heard"
 
     def status(self) -> NodeStatus:
         """Tracking, or pending with why; lost after `online.lost_s` without TDoAs."""
@@ -166,8 +168,7 @@ class TagFilter:
             measurements=self.measured,
         )
         if self.x is None:
-            reason = "not localisable yet: its TDoAs do not fit one track"
-            return NodeStatus(self.tag_id, "pending", reason, **seen)  # type: ignore[arg-type]
+            return NodeStatus(self.tag_id, "pending", self.reason, **seen)  # type: ignore[arg-type]
         return NodeStatus(self.tag_id, "tracking", "", **seen)  # type: ignore[arg-type]
 
     def update(self, messages: Iterable[Record]) -> Estimate | None:
@@ -186,11 +187,25 @@ class TagFilter:
     # -- input -------------------------------------------------------------------------------
 
     def _anchor(self, name: str, xyz: tuple[float, float, float] | np.ndarray) -> None:
-        if name not in self.index:
-            self.index[name] = len(self.names)
-            self.names.append(name)
-            self.world_anchors = np.vstack([self.world_anchors, np.zeros(3)])
-        self.world_anchors[self.index[name]] = np.asarray(xyz, dtype=float)
+        """A new anchor; one told again keeps its first position (as the graph engines
+        do), and a move beyond its survey's noise is counted and warned of."""
+        world_p = np.asarray(xyz, dtype=float)
+        if name in self.index:
+            moved = float(np.linalg.norm(world_p - self.world_anchors[self.index[name]]))
+            if moved <= 3.0 * self.config.anchor.exact_sigma_m:
+                self._count("anchor records repeated", 1)
+                return
+            self._count("anchor records conflicting (first definition kept)", 1)
+            warning = (
+                f"anchor '{name}' redefined {moved:.2f} m from its first position; "
+                "the first definition is kept"
+            )
+            if warning not in self.warnings:
+                self.warnings.append(warning)
+            return
+        self.index[name] = len(self.names)
+        self.names.append(name)
+        self.world_anchors = np.vstack([self.world_anchors, world_p])
 
     def _read(self, messages: Iterable[Record]) -> _Batch | None:
         overheard: list[TwrOverheard] = []
@@ -275,6 +290,14 @@ class TagFilter:
             rows.t_s,
         )
         if fix is None or fix.ambiguous:
+            pairs = len(set(zip(rows.ia.tolist(), rows.ib.tolist(), strict=True)))
+            self.reason = (
+                f"not localisable yet: {pairs} anchor pair(s) heard, fewer than three"
+                if pairs < 3
+                else "not localisable yet: ambiguous, mirrored through the anchors' plane"
+                if fix is not None
+                else f"not localisable yet: {len(rows)} TDoAs do not fit one track"
+            )
             return None
         cfg = self.config.init
         z_floor = self.z_m[1] if self.z_m is not None else 1.0
@@ -418,6 +441,7 @@ class TagFilter:
             limit = self.config.tdoa.max_gdop
             if limit is not None and not value <= limit:
                 extra["poor_geometry"] = True
+                self._count("estimates flagged: poor geometry (GDOP over tdoa.max_gdop)", 1)
         P = self.persistence.variance_factor() * 0.5 * (self.P + self.P.T)
         return Estimate(
             self.t, self.tag_id, vec3(p), mat3(P[:3, :3]), vec3(self.x[3:]), extra=extra
