@@ -185,3 +185,25 @@ def test_a_moved_anchor_is_counted_and_warned_and_two_pairs_say_why_they_wait() 
     ]
     assert tag.update(two_pairs) is None
     assert tag.status().state == "pending" and "2 anchor pair(s) heard" in tag.status().reason
+
+
+def test_rerun_shows_each_tags_anchors_and_gdop(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    from fgloc.measurements import Estimate
+    from fgloc.results import RoundResult
+    from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
+
+    path = tmp_path / "tags.rrd"
+    viz = RerunVisualiser(RerunTarget("save", path=str(path)))
+    viz.setup({a: p for a, p in SQUARE.items()}, [])
+    flagged = {"anchors": ["A", "B", "C"], "gdop": 7.5, "poor_geometry": True}
+    viz.update(RoundResult(1.0, [Estimate(1.0, "t", (70.0, 10.0, 1.2), extra=flagged)]))
+    viz.finish()
+    viz.close()
+    rerun = Path(sys.executable).with_name("rerun")
+    printed = subprocess.run(
+        [str(rerun), "rrd", "print", str(path)], capture_output=True, text=True, timeout=60
+    ).stdout
+    assert "/tdoa/t/anchors" in printed and "/plots/gdop/t" in printed

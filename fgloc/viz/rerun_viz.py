@@ -26,7 +26,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from fgloc.errors import VisualiserError
-from fgloc.measurements import Truth
+from fgloc.measurements import Estimate, Truth
 from fgloc.results import RoundResult
 from fgloc.viz.base import Vec3
 
@@ -37,11 +37,14 @@ UAV_COLOR = (40, 120, 255)
 NODE_COLOR = (40, 200, 90)
 TRUTH_COLOR = (150, 150, 150)
 EDGE_COLOR = (255, 80, 80, 90)
+ANCHOR_LINK_COLOR = (230, 160, 20, 60)  # a TDoA tag to the anchors it used
+POOR_GEOMETRY_COLOR = (255, 40, 40, 160)
 PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 
 
 def blueprint() -> rrb.Blueprint:
-    """The default layout: the 3-D world on the left, residual plots on the right."""
+    """The default layout: the 3-D world on the left; on the right the range residuals,
+    and for TDoA tags their GDOP and the anchors each used at the cursor (red: flagged)."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(
@@ -53,7 +56,15 @@ def blueprint() -> rrb.Blueprint:
                     end=rrb.TimeRangeBoundary.cursor_relative(),
                 ),
             ),
-            rrb.TimeSeriesView(name="range residuals (m)", origin="plots/residuals"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(name="range residuals (m)", origin="plots/residuals"),
+                rrb.TimeSeriesView(name="TDoA tags: GDOP", origin="plots/gdop"),
+                rrb.Spatial3DView(
+                    name="TDoA tags: anchors used",
+                    origin="/",
+                    contents=["+ /world/anchors", "+ /world/nodes/**", "+ /tdoa/**"],
+                ),
+            ),
             column_shares=[3, 2],
         ),
         collapse_panels=True,
@@ -77,6 +88,7 @@ class RerunVisualiser:
         self.target = target
         self.rec = rr.RecordingStream("fgloc", recording_id=recording_name)
         self._server: subprocess.Popen[bytes] | None = None
+        self._anchors: dict[str, Vec3] = {}
         self._open_sink()
         self.rec.send_blueprint(blueprint())
 
@@ -123,6 +135,7 @@ class RerunVisualiser:
     # -- Visualiser ----------------------------------------------------------------------
 
     def setup(self, anchors: Mapping[str, Vec3], truth: Sequence[Truth]) -> None:
+        self._anchors = dict(anchors)
         if anchors:
             self.rec.log(
                 "world/anchors",
@@ -163,6 +176,8 @@ class RerunVisualiser:
             self.rec.log(f"world/trails/{est.id}", rr.Points3D([est.xyz], colors=color, radii=0.05))
             if est.cov is not None:
                 self.rec.log(f"world/nodes/{est.id}/cov", _ellipsoid(est.xyz, est.cov, color))
+            if "gdop" in est.extra:
+                self._anchors_used(est)
         strips = [
             [positions[r.a], positions[r.b]]
             for r in result.residuals
@@ -176,6 +191,18 @@ class RerunVisualiser:
                     per_node[node_id].append(r.residual_m)
         for node_id, values in per_node.items():
             self.rec.log(f"plots/residuals/{node_id}", rr.Scalars(float(np.mean(values))))
+
+    def _anchors_used(self, est: Estimate) -> None:
+        """A TDoA tag's anchors as lines from it (red when flagged poor geometry) and its
+        GDOP as a plot."""
+        used = [self._anchors[a] for a in est.extra.get("anchors", ()) if a in self._anchors]
+        color = POOR_GEOMETRY_COLOR if est.extra.get("poor_geometry") else ANCHOR_LINK_COLOR
+        self.rec.log(
+            f"tdoa/{est.id}/anchors",
+            rr.LineStrips3D([[est.xyz, p] for p in used], colors=color, radii=0.01),
+        )
+        if est.extra["gdop"] is not None:
+            self.rec.log(f"plots/gdop/{est.id}", rr.Scalars(float(est.extra["gdop"])))
 
     def finish(self) -> None:
         """After a complete run: flush, and keep a server up for the viewer until Ctrl-C."""
