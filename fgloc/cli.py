@@ -379,12 +379,13 @@ def bench_pnploc(
         int, typer.Option(help="instead: this many tags' filters updated at the schedule's rate")
     ] = 0,
     workers: Annotated[str, typer.Option(help="with --tags: worker counts, a comma list")] = "1,2",
+    methods: Annotated[str, typer.Option(help="a comma list of the rows, or all")] = "all",
     config: ConfigOpt = None,
 ) -> None:
     """The paper's per-epoch LM and fgloc online, each without and with anchor selection,
     and fgloc's tag filter; with --tags, how many tags the tag filter keeps up with."""
     from fgloc.bench import seed_range
-    from fgloc.bench_pnploc import format_pnploc, pnploc_bench
+    from fgloc.bench_pnploc import METHODS, format_pnploc, pnploc_bench
     from fgloc.config import load_config
     from fgloc.sim.radio import radio_names
     from fgloc.sim.spaces import SPACES
@@ -403,7 +404,13 @@ def bench_pnploc(
         typer.echo(format_tag_scale(tag_scale_bench(tags, worker_counts, duration, cfg)))
         return
     typer.echo(f"PnPLoc deployments, seeds {seeds}, {duration:.0f} s each")
-    results = pnploc_bench(spaces, radio, seed_range(seeds), duration, cfg, log=typer.echo)
+    rows = list(METHODS) if methods == "all" else [m.strip() for m in methods.split(",")]
+    for row in rows:
+        if row not in METHODS:
+            raise ConfigError(f"unknown method '{row}': use {', '.join(METHODS)} or all")
+    results = pnploc_bench(
+        spaces, radio, seed_range(seeds), duration, cfg, methods=rows, log=typer.echo
+    )
     typer.echo(format_pnploc(results))
 
 

@@ -48,7 +48,7 @@ from fgloc.pnploc.gdop import tdoa_gradients
 from fgloc.pnploc.overheard import C_MPS, tdoas_from_intervals
 from fgloc.results import NodeStatus
 
-ITERATIONS = 2  # Gauss-Newton steps of the iterated update
+ITERATIONS = 3  # Gauss-Newton steps of the iterated update at most
 TURN_P = 0.01  # a batch this unlikely under the prediction: the tag is turning
 TURN_CHI2 = float(chi2.ppf(1.0 - TURN_P, 2))
 DEFAULT_TDOA_SIGMA_M = 0.15
@@ -401,8 +401,11 @@ class TagFilter:
         x, info = x_prior.copy(), info_prior
         k = self.config.range.kernel_k
         sd = np.sqrt(b.var_m2)
+        relinearize_m = self.config.online.relinearize_threshold
         r, H, step = b.tdoa_m, np.zeros((len(b), 6)), np.zeros(6)
         for i in range(ITERATIONS):
+            if i > 0 and float(np.linalg.norm(step[:3])) < relinearize_m:
+                break  # relinearising would move it less than the graph would bother to
             h, H = at_prior if i == 0 else self._model(x, b)
             r = b.tdoa_m - h
             z = np.abs(r) / sd
