@@ -34,7 +34,6 @@ import operator
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import cast
 
 import numpy as np
 from scipy.stats import chi2
@@ -85,6 +84,9 @@ class _Batch:
         )
 
 
+REFRESH = 5
+
+
 class _Persistence:
     """Lag-one correlation of each anchor pair's normalised residuals, vectorised (the
     arithmetic of `fgloc.estimator.correlation.ResidualCorrelation`)."""
@@ -96,6 +98,8 @@ class _Persistence:
         self.zz = np.zeros(0)
         self.z2 = np.zeros(0)
         self.pairs = np.zeros(0, dtype=int)
+        self._calls = 0
+        self._factor: float | None = None
 
     def observe(self, pair_keys: np.ndarray, z: np.ndarray) -> None:
         # a pair twice in one update (it spanned two rounds) counts once: its last residual
@@ -121,6 +125,14 @@ class _Persistence:
         self.last[idx] = z
 
     def variance_factor(self) -> float:
+        """(1 + rho) / (1 - rho) over the pairs, weighted by their residuals; recomputed
+        every `REFRESH` updates (it moves by `ALPHA` an update)."""
+        self._calls += 1
+        if self._calls % REFRESH == 1 or self._factor is None:
+            self._factor = self._compute()
+        return self._factor
+
+    def _compute(self) -> float:
         weight = self.pairs.sum()
         if weight == 0:
             return 1.0
@@ -214,12 +226,8 @@ class TagFilter:
         for rec in messages:
             kind = type(rec)  # not isinstance: this loop sees every record the tag hears
             if kind is TwrOverheard or kind is Tdoa:
-                heard = cast("TwrOverheard | Tdoa", rec)
-                if heard.tag == self.tag_id and heard.a in index and heard.b in index:
-                    if kind is TwrOverheard:
-                        overheard.append(cast(TwrOverheard, heard))
-                    else:
-                        tdoas.append(cast(Tdoa, heard))
+                if rec.tag == self.tag_id and rec.a in index and rec.b in index:  # type: ignore[union-attr]
+                    (overheard if kind is TwrOverheard else tdoas).append(rec)  # type: ignore[arg-type]
                 else:
                     unused += 1
             elif isinstance(rec, Anchor):
@@ -348,13 +356,17 @@ class TagFilter:
             w = min(float(np.linalg.norm(self.x[3:5])) / m.speed_ref_mps, 1.0)
             q_xy = m.q_static_xy + w * (m.q_move_xy - m.q_static_xy)
         q = np.array([q_xy, q_xy, m.q_z])
-        F = np.eye(6)
-        F[:3, 3:] = dt * np.eye(3)
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = np.diag(q * dt**3 / 3.0)
-        Q[:3, 3:] = Q[3:, :3] = np.diag(q * dt**2 / 2.0)
-        Q[3:, 3:] = np.diag(q * dt)
-        self.x, self.P, self.t = F @ self.x, F @ self.P @ F.T + Q, max(t, self.t)
+        # F = [[I, dt I], [0, I]] applied blockwise; Q of white-noise acceleration
+        P, x = self.P, self.x
+        A, B, C = P[:3, :3], P[:3, 3:], P[3:, 3:]
+        B_next = B + dt * C
+        P_next = np.empty((6, 6))
+        P_next[:3, :3] = A + dt * (B + B.T) + dt * dt * C + np.diag(q * dt**3 / 3.0)
+        P_next[:3, 3:] = B_next + np.diag(q * dt**2 / 2.0)
+        P_next[3:, :3] = P_next[:3, 3:].T
+        P_next[3:, 3:] = C + np.diag(q * dt)
+        self.x = np.concatenate([x[:3] + dt * x[3:], x[3:]])
+        self.P, self.t = P_next, max(t, self.t)
 
     def _model(self, x: np.ndarray, b: _Batch) -> tuple[np.ndarray, np.ndarray]:
         """Predicted TDoAs and their Jacobian (n x 6) w.r.t. the state (`b.t_s` relative
@@ -383,14 +395,18 @@ class TagFilter:
     def _turning(self, H: np.ndarray, innovation: np.ndarray, var: np.ndarray) -> bool:
         """Whether the horizontal shift the batch's TDoAs alone ask for fails a chi-square
         test (2 dof, p = `TURN_P`) against the prediction's and the shift's covariance."""
-        H_xy = H[:, :2] / var[:, None]
-        info = H[:, :2].T @ H_xy
-        if np.linalg.det(info) <= 1e-12 * max(float(np.trace(info)), 1e-300) ** 2:
+        w = 1.0 / var
+        gx, gy = H[:, 0], H[:, 1]
+        a, b, c = float(w @ (gx * gx)), float(w @ (gx * gy)), float(w @ (gy * gy))
+        det = a * c - b * b
+        if det <= 1e-12 * max(a + c, 1e-300) ** 2:
             return False  # the batch does not fix the horizontal position
-        cov_shift = np.linalg.inv(info)
-        shift = cov_shift @ (H_xy.T @ innovation)
-        s = self.P[:2, :2] + cov_shift
-        return float(shift @ np.linalg.solve(s, shift)) > TURN_CHI2
+        ux, uy = float(w @ (gx * innovation)), float(w @ (gy * innovation))
+        sx, sy = (c * ux - b * uy) / det, (a * uy - b * ux) / det  # the shift, (info)^-1 u
+        # s = P_xy + info^-1, 2 x 2, and the shift's Mahalanobis distance under it
+        s11, s12, s22 = self.P[0, 0] + c / det, self.P[0, 1] - b / det, self.P[1, 1] + a / det
+        det_s = s11 * s22 - s12 * s12
+        return (s22 * sx * sx - 2.0 * s12 * sx * sy + s11 * sy * sy) / det_s > TURN_CHI2
 
     def _iterated_update(self, b: _Batch, at_prior: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """Gauss-Newton on prior + Huber-weighted TDoAs (the iterated EKF), information form.
@@ -452,9 +468,16 @@ class TagFilter:
 
 
 def _gdop(grad: np.ndarray, height_known: bool) -> float:
-    """sqrt(trace((HᵀH)⁻¹)) of TDoA gradients, as `fgloc.pnploc.gdop.gdop`."""
+    """sqrt(trace((HᵀH)⁻¹)) of TDoA gradients, as `fgloc.pnploc.gdop.gdop`: the trace of an
+    inverse is the sum of the principal minors of one order less over the determinant."""
     g = grad[:, :2] if height_known else grad
-    eig = np.linalg.eigvalsh(g.T @ g)
-    if eig[0] <= 1e-9 * max(1.0, float(eig[-1])):
+    info = g.T @ g
+    det = float(np.linalg.det(info))
+    scale = float(np.trace(info))
+    if det <= 1e-9 * max(scale, 1.0) ** len(info):
         return float("inf")
-    return float(np.sqrt(np.sum(1.0 / eig)))
+    if len(info) == 2:
+        minors = scale
+    else:
+        minors = sum(info[i, i] * info[j, j] - info[i, j] ** 2 for i, j in ((0, 1), (0, 2), (1, 2)))
+    return float(np.sqrt(minors / det))
