@@ -3,7 +3,8 @@
 Anchors get `a<i>`; every keyframe of every node gets a position key `p<n>` and a velocity
 key `v<n>` with one global counter n, so keys never collide across nodes or chains; the
 wandering error of a node's absolute fixes gets `g<m>`, one per bias step; a point of a node
-that another graph estimates (the UAV in a node's graph) gets `e<k>`, one per measurement.
+that another graph estimates (the UAV in a node's graph) gets `e<k>`, one per measurement;
+a Locate3D node's pose gets `x<i>`.
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ POSITION_CHAR = "p"
 VELOCITY_CHAR = "v"
 BIAS_CHAR = "g"
 EXTERNAL_CHAR = "e"
+POSE_CHAR = "x"  # a Locate3D node's Pose3 (position and orientation), one per node
+
+
+def pose_key(index: int) -> int:
+    return int(gtsam.symbol(POSE_CHAR, index))
 
 
 @dataclass

@@ -1,0 +1,86 @@
+"""Locate3D's first slice: the peer factor's conventions, and a room of peers with unknown
+orientations solved from no prior layout."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import pytest
+
+from factors.attitude import attitude_factor
+from factors.peer import angles_of, body_unit, peer_factor
+from fgloc.locate3d.network import solve_network
+from fgloc.measurements import Peer
+from fgloc.sim.locate3d import small_scenario
+
+
+def _values(*poses: gtsam.Pose3) -> gtsam.Values:
+    values = gtsam.Values()
+    for k, pose in enumerate(poses):
+        values.insert(k, pose)
+    return values
+
+
+def test_peer_factor_reads_angles_in_the_measuring_nodes_body_frame() -> None:
+    """Azimuth and elevation as the log format defines them, in a's body axes with
+    world_R_body = Rz(yaw) Ry(pitch) Rx(roll): zero error at the truth, not elsewhere."""
+    a = gtsam.Pose3(gtsam.Rot3.Ypr(0.7, 0.1, -0.05), np.array([1.0, 2.0, 3.0]))
+    b = gtsam.Pose3(gtsam.Rot3.Ypr(-1.0, 0.0, 0.0), np.array([4.0, -1.0, 3.5]))
+    body = a.rotation().unrotate(b.translation() - a.translation())
+    az, el = angles_of(body)
+    np.testing.assert_allclose(body_unit(az, el) * np.linalg.norm(body), body, atol=1e-12)
+    dist = float(np.linalg.norm(body))
+    factor = peer_factor(0, 1, dist, az, el, 0.1, 0.05)
+    np.testing.assert_allclose(factor.unwhitenedError(_values(a, b)), 0.0, atol=1e-12)
+    turned = gtsam.Pose3(gtsam.Rot3.Ypr(0.8, 0.1, -0.05), a.translation())  # 0.1 rad more yaw
+    assert np.linalg.norm(factor.unwhitenedError(_values(turned, b))[:2]) == pytest.approx(
+        0.1, rel=0.2
+    )
+    range_only = peer_factor(0, 1, dist, None, None, 0.1, 0.05)
+    assert range_only.dim() == 1 and factor.dim() == 3
+
+
+def test_attitude_factor_sees_tilt_and_not_yaw() -> None:
+    tilted = gtsam.Pose3(gtsam.Rot3.Ypr(1.2, 0.05, -0.03), np.zeros(3))
+    factor = attitude_factor(0, -0.03, 0.05, 0.01)
+    assert np.linalg.norm(factor.unwhitenedError(_values(tilted))) < 1e-12
+    other_yaw = gtsam.Pose3(gtsam.Rot3.Ypr(-2.0, 0.05, -0.03), np.zeros(3))
+    assert np.linalg.norm(factor.unwhitenedError(_values(other_yaw))) < 1e-12
+    more_pitch = gtsam.Pose3(gtsam.Rot3.Ypr(1.2, 0.15, -0.03), np.zeros(3))
+    assert np.linalg.norm(factor.unwhitenedError(_values(more_pitch))) == pytest.approx(
+        0.1, rel=0.05
+    )
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_a_room_of_peers_is_located_and_oriented_from_no_prior_layout(seed: int) -> None:
+    """Measured (seeds 1-3): position median 0.06-0.13 m (largest 0.26 m), heading median
+    1.4-2.5° (largest 4.3°)."""
+    sim = small_scenario(seed)
+    result = solve_network(sim.records)
+    position, heading = [], []
+    for est in result.estimates:
+        truth = sim.poses[est.id]
+        position.append(np.linalg.norm(np.subtract(est.xyz, truth.translation())))
+        assert est.rpy is not None
+        heading.append(abs(np.angle(np.exp(1j * (est.rpy[2] - truth.rotation().yaw())))))
+    assert np.median(position) < 0.15 and max(position) < 0.3
+    assert np.rad2deg(np.median(heading)) < 2.8 and np.rad2deg(max(heading)) < 5.0
+    assert result.counts["peer: range only"] > 0  # angles outside the field of view still count
+
+
+def test_bad_links_are_counted_and_a_node_without_angles_has_no_heading() -> None:
+    sim = small_scenario(1)
+    twice = [r for r in sim.records if isinstance(r, Peer)][:3]
+    blind = "n10"  # it measures no angles: its own heading is not observed
+    records = [
+        Peer(r.t, r.a, r.b, r.range, None, None, r.sigma_range, r.sigma_angle)
+        if isinstance(r, Peer) and r.a == blind
+        else r
+        for r in sim.records
+    ]
+    result = solve_network(records + twice)
+    assert result.counts["unused: peer link listed twice (first kept)"] == 3
+    est = next(e for e in result.estimates if e.id == blind)
+    assert est.rpy is None and est.extra["orientation"] == "undetermined"
+    assert np.linalg.norm(np.subtract(est.xyz, sim.poses[blind].translation())) < 0.4
