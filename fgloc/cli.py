@@ -414,6 +414,15 @@ def bench_pnploc(
     typer.echo(format_pnploc(results))
 
 
+@bench_app.command("locate3d")
+def bench_locate3d(seeds: Annotated[str, typer.Option(help="first-last")] = "1-5") -> None:
+    """Locate3D's small room from no prior layout: position and orientation error."""
+    from fgloc.bench import seed_range
+    from fgloc.bench_locate3d import format_locate3d, locate3d_bench
+
+    typer.echo(format_locate3d(locate3d_bench(seed_range(seeds))))
+
+
 @bench_app.command("scale")
 def bench_scale(
     nodes: Annotated[str, typer.Option(help="node counts, comma separated")] = "9,50,200,500,1000",

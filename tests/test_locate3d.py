@@ -84,3 +84,19 @@ def test_bad_links_are_counted_and_a_node_without_angles_has_no_heading() -> Non
     est = next(e for e in result.estimates if e.id == blind)
     assert est.rpy is None and est.extra["orientation"] == "undetermined"
     assert np.linalg.norm(np.subtract(est.xyz, sim.poses[blind].translation())) < 0.4
+
+
+def test_bench_locate3d_prints_every_seed_and_the_pooled_row() -> None:
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+
+    res = CliRunner().invoke(app, ["bench", "locate3d", "--seeds", "1-2"])
+    assert res.exit_code == 0, res.output
+    rows = [
+        line.split()
+        for line in res.output.splitlines()
+        if line.split()[:1] in (["1"], ["2"], ["all"])
+    ]
+    assert [r[0] for r in rows] == ["1", "2", "all"]
+    assert all(float(r[1]) < 0.15 for r in rows)  # position medians, m
