@@ -263,3 +263,47 @@ def _verdict(passed: bool) -> str:
 
 def _xyz(p: Point3) -> str:
     return f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})"
+
+
+@plan_app.command("edges")
+def edges_cmd(
+    candidates: Annotated[Path, typer.Argument(help="log of candidate records (and anchors)")],
+    out: Annotated[Path, typer.Option("--out", help="where the measure records go (.jsonl)")],
+    anchors: Annotated[
+        Path | None, typer.Option("--anchors", help="log whose anchor records are deployed")
+    ] = None,
+    estimates: Annotated[
+        Path | None,
+        typer.Option("--estimates", help="current estimates: ranges for candidates without one"),
+    ] = None,
+    strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
+) -> None:
+    """Locate3D's edge selection (Algorithm 1): the minimum spanning tree of the candidate
+    links by their circle of uncertainty, anchors as one vertex; writes `measure` records."""
+    import numpy as np
+
+    from fgloc.locate3d.plan import plan_edges
+    from fgloc.logformat import read_log, write_log
+    from fgloc.measurements import Anchor, Candidate, Estimate
+
+    records, report = read_log(candidates, strict=strict)
+    if anchors is not None:
+        records += read_log(anchors, strict=strict)[0]
+    world_p = None
+    if estimates is not None:
+        world_p = {
+            e.id: np.asarray(e.xyz)
+            for e in read_log(estimates, strict=strict)[0]
+            if isinstance(e, Estimate)
+        }
+    links = [r for r in records if isinstance(r, Candidate)]
+    if not links:
+        raise ConfigError(f"{candidates}: no candidate records to plan from")
+    plan = plan_edges(links, [r.id for r in records if isinstance(r, Anchor)], world_p)
+    write_log(out, plan.measures)
+    typer.echo(
+        f"{len(plan.measures)} links to measure of {len(links)} candidates -> {out}; "
+        f"{plan.components} connected group(s)"
+        + (" (the candidates do not connect every node)" if plan.components > 1 else "")
+        + (f"; {report.bad} bad lines skipped" if report.bad else "")
+    )

@@ -3,6 +3,8 @@ orientations solved from no prior layout."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gtsam
 import numpy as np
 import pytest
@@ -100,3 +102,91 @@ def test_bench_locate3d_prints_every_seed_and_the_pooled_row() -> None:
     ]
     assert [r[0] for r in rows] == ["1", "2", "all"]
     assert all(float(r[1]) < 0.15 for r in rows)  # position medians, m
+
+
+def test_edge_plan_is_the_spanning_tree_that_prefers_angles_short_links_and_anchors() -> None:
+    from fgloc.locate3d.plan import link_weight, plan_edges
+    from fgloc.measurements import Candidate
+
+    links = [
+        Candidate("A1", "A2", 5.0, True, True),  # between anchors: never needed
+        Candidate("A1", "x", 10.0, True, False),
+        Candidate("A2", "x", 12.0, True, True),  # longer, but with angles: preferred
+        Candidate("x", "y", 4.0, True, True),
+        Candidate("A1", "y", 3.0, False, False),  # short but NLOS and range only
+        Candidate("z", "w", 2.0, True, True),  # a group of its own
+    ]
+    plan = plan_edges(links, ["A1", "A2"])
+    chosen = {tuple(sorted((m.a, m.b))) for m in plan.measures}
+    assert chosen == {("A2", "x"), ("x", "y"), ("w", "z")}
+    assert plan.components == 2
+    assert link_weight(12.0, True, True) < link_weight(10.0, False, True)
+    unknown = [Candidate("A1", "x"), Candidate("x", "y", 4.0, True, True)]
+    assert {(m.a, m.b) for m in plan_edges(unknown, ["A1"]).measures} == {("x", "y")}
+    located = plan_edges(unknown, ["A1"], {"A1": np.zeros(3), "x": np.array([3.0, 4.0, 0.0])})
+    assert len(located.measures) == 2
+
+
+def test_medium_plan_spans_every_node_and_beats_random_trees() -> None:
+    """1,000 nodes: a tree of n - anchors links (one vertex for the anchors), lighter than
+    any of 20 random spanning trees of the same candidates."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    from fgloc.locate3d.plan import ANCHORS_VERTEX, link_weight, plan_edges
+    from fgloc.sim.locate3d import medium_scenario
+
+    sim = medium_scenario(1)
+    plan = plan_edges(sim.candidates, sim.anchors)
+    assert plan.components == 1 and len(plan.measures) == len(sim.poses) - len(sim.anchors)
+    anchors = set(sim.anchors)
+    names = sorted({ANCHORS_VERTEX} | (set(sim.poses) - anchors))
+    index = {n: i for i, n in enumerate(names)}
+    vertex = lambda n: index[ANCHORS_VERTEX if n in anchors else n]  # noqa: E731
+    kept = [c for c in sim.candidates if vertex(c.a) != vertex(c.b)]
+    cost = np.array([link_weight(c.range_est or 0.0, c.angle_ok, c.los) for c in kept])
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        shape = (len(names), len(names))
+        random_tree = minimum_spanning_tree(
+            coo_matrix(
+                (
+                    rng.random(len(kept)) + 1e-9,
+                    ([vertex(c.a) for c in kept], [vertex(c.b) for c in kept]),
+                ),
+                shape=shape,
+            ).tocsr()
+        ).tocoo()
+        picked = {(int(i), int(j)) for i, j in zip(random_tree.row, random_tree.col, strict=True)}
+        total = sum(
+            w
+            for c, w in zip(kept, cost, strict=True)
+            if (vertex(c.a), vertex(c.b)) in picked or (vertex(c.b), vertex(c.a)) in picked
+        )
+        assert plan.weight <= total
+
+
+def test_cli_plans_edges_from_candidate_records(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+    from fgloc.logformat import read_log, write_log
+    from fgloc.measurements import Anchor, Candidate, Measure
+
+    log = tmp_path / "candidates.jsonl"
+    write_log(
+        log,
+        [
+            Anchor("A1", (0.0, 0.0, 0.0)),
+            Candidate("A1", "x", 3.0, True, True),
+            Candidate("x", "y", 2.0),
+        ],
+    )
+    out = tmp_path / "plan.jsonl"
+    res = CliRunner().invoke(app, ["plan", "edges", str(log), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    measures, _ = read_log(out)
+    assert {(m.a, m.b) for m in measures if isinstance(m, Measure)} == {("A1", "x"), ("x", "y")}
+    empty = tmp_path / "empty.jsonl"
+    write_log(empty, [Anchor("A1", (0.0, 0.0, 0.0))])
+    assert CliRunner().invoke(app, ["plan", "edges", str(empty), "--out", str(out)]).exit_code != 0
