@@ -116,7 +116,7 @@ def test_edge_plan_is_the_spanning_tree_that_prefers_angles_short_links_and_anch
         Candidate("A1", "y", 3.0, False, False),  # short but NLOS and range only
         Candidate("z", "w", 2.0, True, True),  # a group of its own
     ]
-    plan = plan_edges(links, ["A1", "A2"])
+    plan = plan_edges(links, ["A1", "A2"], rigid=False)
     chosen = {tuple(sorted((m.a, m.b))) for m in plan.measures}
     assert chosen == {("A2", "x"), ("x", "y"), ("w", "z")}
     assert plan.components == 2
@@ -190,3 +190,57 @@ def test_cli_plans_edges_from_candidate_records(tmp_path: Path) -> None:
     empty = tmp_path / "empty.jsonl"
     write_log(empty, [Anchor("A1", (0.0, 0.0, 0.0))])
     assert CliRunner().invoke(app, ["plan", "edges", str(empty), "--out", str(out)]).exit_code != 0
+
+
+def test_rigidity_rules_place_what_links_determine_and_group_the_rest() -> None:
+    from fgloc.locate3d.rigidity import Link, determinacy
+
+    mutual = lambda a, b: Link(a, b, True, True)  # noqa: E731
+    links = [
+        Link("A1", "A2", True, False),  # A1 sees A2: A1 is oriented
+        mutual("A1", "x"),  # A1 sees x: x placed; x sees A1: x oriented
+        mutual("x", "y"),  # a chain of bearings carries on
+        Link("y", "z"),  # one range only: z is not determined
+        Link("z", "w"),
+        *(Link(f"q{k}", "t") for k in range(4)),  # four ranges to placed nodes: t placed
+        *(mutual("x", f"q{k}") for k in range(4)),
+    ]
+    state = determinacy(
+        ["A1", "A2", "x", "y", "z", "w", "t", "q0", "q1", "q2", "q3"], links, ["A1", "A2"]
+    )
+    assert {"A1", "x", "y", "t", "q0"} <= state.placed and {"A1", "x", "y"} <= state.oriented
+    assert "t" not in state.oriented  # placed by ranges, its heading not seen
+    assert state.open_groups == [{"z", "w"}]
+    resected = determinacy(
+        ["A1", "A2", "r"], [Link("r", "A1", True), Link("r", "A2", True)], ["A1", "A2"]
+    )
+    assert "r" in resected.placed and "r" in resected.oriented  # two own bearings to anchors
+    local = determinacy(["u", "v"], [mutual("u", "v")], [])
+    assert local.placed == {"u", "v"}  # no anchor: a frame of their own
+
+
+def test_the_plan_adds_critical_links_where_the_tree_leaves_a_node_free() -> None:
+    from fgloc.locate3d.plan import plan_edges
+    from fgloc.measurements import Candidate
+
+    links = [
+        Candidate("A1", "A2", 8.0, True, True),
+        Candidate("A1", "x", 5.0, True, True),
+        Candidate("x", "y", 0.5, True, False),  # the tree's cheapest way to y: range only
+        Candidate("A1", "y", 9.0, True, True),  # longer, angles both ways: critical
+    ]
+    plan = plan_edges(links, ["A1", "A2"])
+    tree = [m for m in plan.measures if not m.extra.get("critical")]
+    critical = [(m.a, m.b) for m in plan.measures if m.extra.get("critical")]
+    assert {(m.a, m.b) for m in tree} == {("A1", "x"), ("x", "y")} and plan.critical == 2
+    assert critical == [("A1", "A2"), ("A1", "y")]  # the anchors oriented, then y tied in
+
+
+def test_estimates_say_whether_their_node_is_determined() -> None:
+    sim = small_scenario(2)
+    lonely = Peer(0.0, "n1", "n99", 3.0, None, None, 0.1, None)  # one range only
+    result = solve_network([*sim.records, lonely])
+    by_id = {e.id: e for e in result.estimates}
+    assert by_id["n99"].extra["determined"] is False
+    assert all(e.extra["determined"] for i, e in by_id.items() if i != "n99")
+    assert result.counts["nodes not uniquely determined (rigidity)"] == 1

@@ -9,8 +9,9 @@ chi-square bound. A link measured twice in the same direction is counted and its
 record kept. `attitude` records (an IMU's roll and pitch) constrain the tilt: with bearings
 only inside a ±60° cone, the rotation about the boresight is otherwise poorly determined. A
 node that measured no angle of its own has no heading to estimate: its estimate has no
-`rpy` and says `"orientation": "undetermined"`. Without anchors the result is in the frame
-of the start's root.
+`rpy` and says `"orientation": "undetermined"`. Every estimate says whether the links
+determine its node uniquely (`"determined"`, by the rules of `rigidity.py`). Without
+anchors the result is in the frame of the start's root.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from factors.peer import body_unit, peer_factor
 from fgloc.config import EstimatorConfig
 from fgloc.keys import pose_key
 from fgloc.locate3d.initialize import tree_start
+from fgloc.locate3d.rigidity import Link, determinacy
 from fgloc.measurements import Anchor, Attitude, Estimate, Peer, Record, mat3, vec3
 
 DEFAULT_SIGMA_RANGE_M = 0.1
@@ -86,6 +88,7 @@ def solve_network(
     covs = _covariances(graph, solved, nodes, index)
     t = max((p.t for p in peers), default=0.0)
     oriented = {p.a for p in peers if p.azimuth is not None}
+    fixed = determinacy(nodes, _links(peers), anchors.keys())
     estimates = [
         Estimate(
             t,
@@ -93,13 +96,29 @@ def solve_network(
             vec3(poses[n].translation()),
             mat3(covs[n]) if n in covs else None,
             rpy=vec3(poses[n].rotation().rpy()) if n in oriented else None,
-            extra={} if n in oriented else {"orientation": "undetermined"},
+            extra=({} if n in oriented else {"orientation": "undetermined"})
+            | {"determined": n in fixed.placed},
         )
         for n in nodes
         if n not in anchors
     ]
+    counts["nodes not uniquely determined (rigidity)"] += sum(
+        1 for e in estimates if not e.extra["determined"]
+    )
     counts["nodes with orientation undetermined"] += sum(1 for e in estimates if e.rpy is None)
     return NetworkResult(estimates, counts, poses)
+
+
+def _links(peers: list[Peer]) -> list[Link]:
+    """The measured links as the rigidity rules take them: ranged both ways or one, with
+    who saw whom."""
+    seen: dict[tuple[str, str], list[bool]] = {}
+    for p in peers:
+        u, v = sorted((p.a, p.b))
+        sees = seen.setdefault((u, v), [False, False])
+        if p.azimuth is not None:
+            sees[0 if p.a == u else 1] = True
+    return [Link(u, v, ab, ba) for (u, v), (ab, ba) in seen.items()]
 
 
 def _unique_links(peers: list[Peer], counts: Counter[str]) -> list[Peer]:

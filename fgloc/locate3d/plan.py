@@ -11,7 +11,9 @@ link or, `NLOS_FACTOR` times larger, of one that is not.
 
 Anchors are known together, so they are one vertex of the tree: a link to any anchor ties a
 node to the world frame, which is how anchors' links are favoured. A network the feasible
-links do not connect gives a tree per component, and the plan says how many.
+links do not connect gives a tree per component, and the plan says how many. With `rigid`
+(the default) the tree gets the critical links that tie in the parts it leaves free to move
+(`rigidity.py`), marked `"critical": true`.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
+from fgloc.locate3d.rigidity import Link, determinacy
 from fgloc.measurements import Candidate, Measure
 
 SIGMA_LOS_M = 0.1
@@ -35,7 +38,8 @@ ANCHORS_VERTEX = "__anchors__"
 class EdgePlan:
     measures: list[Measure]
     components: int  # trees in the plan (1: the feasible links connect every node)
-    weight: float
+    weight: float  # of the tree
+    critical: int = 0  # links added beyond the tree for rigidity
 
 
 def link_weight(range_m: float, angle_ok: bool | None, los: bool | None) -> float:
@@ -48,6 +52,7 @@ def plan_edges(
     candidates: Iterable[Candidate],
     anchors: Iterable[str] = (),
     world_p: Mapping[str, np.ndarray] | None = None,
+    rigid: bool = True,
 ) -> EdgePlan:
     """The spanning tree of the candidates by `link_weight`. A candidate without a range
     estimate takes the distance between `world_p` of its ends, and is skipped when neither
@@ -55,9 +60,12 @@ def plan_edges(
     anchor_set = set(anchors)
     vertex = lambda n: ANCHORS_VERTEX if n in anchor_set else n  # noqa: E731
     best: dict[tuple[str, str], tuple[float, Candidate]] = {}
+    between_anchors: list[Candidate] = []
     for c in candidates:
         u, v = sorted((vertex(c.a), vertex(c.b)))
         if u == v:
+            if c.a != c.b and c.angle_ok:
+                between_anchors.append(c)  # they orient the anchors (rigidity)
             continue
         r = c.range_est
         if r is None and world_p is not None and c.a in world_p and c.b in world_p:
@@ -76,11 +84,60 @@ def plan_edges(
     weights = [max(w, 1e-12) for w, _ in best.values()]  # csgraph takes 0 as no edge
     graph = coo_matrix((weights, (rows, cols)), shape=(len(names), len(names))).tocsr()
     tree = minimum_spanning_tree(graph).tocoo()
-    chosen = {tuple(sorted((names[i], names[j]))) for i, j in zip(tree.row, tree.col, strict=True)}
+    chosen: set[tuple[str, str]] = set()
+    for i, j in zip(tree.row, tree.col, strict=True):
+        u, v = sorted((names[i], names[j]))
+        chosen.add((u, v))
     measures = [
         Measure(c.a, c.b, {"weight": round(w, 6)})
         for (u, v), (w, c) in best.items()
         if (u, v) in chosen
     ]
     components, _ = connected_components(graph, directed=False)
-    return EdgePlan(measures, int(components), float(tree.sum()))
+    critical = _critical_links(best, chosen, anchor_set, between_anchors) if rigid else []
+    return EdgePlan(measures + critical, int(components), float(tree.sum()), len(critical))
+
+
+def _critical_links(
+    best: dict[tuple[str, str], tuple[float, Candidate]],
+    chosen: set[tuple[str, str]],
+    anchors: set[str],
+    between_anchors: list[Candidate],
+) -> list[Measure]:
+    """Links beyond the tree that tie in what it leaves undetermined (`rigidity.py`): in
+    rounds, each open node takes the lightest links the rules can use now — one with angles
+    both ways to a node that is placed and oriented, or else two to placed nodes (a
+    resection) — until a round adds none. Links between anchors with angles both ways come
+    first: they orient the anchors, whose positions alone do not fix their bearings."""
+    planned = [best[pair][1] for pair in chosen] + between_anchors
+    nodes = {n for c in [*(c for _, c in best.values()), *between_anchors] for n in (c.a, c.b)}
+    added = [Measure(c.a, c.b, {"critical": True}) for c in between_anchors]
+    by_node: dict[str, list[tuple[float, Candidate]]] = {}
+    for w, c in sorted(best.values(), key=lambda wc: wc[0]):
+        if c.angle_ok:
+            for n in (c.a, c.b):
+                by_node.setdefault(n, []).append((w, c))
+    while True:
+        state = determinacy(nodes, [_link(c) for c in planned], anchors)
+        have = {tuple(sorted((c.a, c.b))) for c in planned}
+        round_links: list[tuple[float, Candidate]] = []
+        for n in sorted(nodes - state.placed):
+            usable = [
+                (w, c)
+                for w, c in by_node.get(n, [])
+                if (c.b if c.a == n else c.a) in state.placed
+                and tuple(sorted((c.a, c.b))) not in have
+            ]
+            to_oriented = [
+                wc for wc in usable if (wc[1].b if wc[1].a == n else wc[1].a) in state.oriented
+            ]
+            round_links += to_oriented[:1] or (usable[:2] if len(usable) >= 2 else [])
+        if not round_links:
+            return added
+        for w, c in dict.fromkeys(round_links):
+            planned.append(c)
+            added.append(Measure(c.a, c.b, {"weight": round(w, 6), "critical": True}))
+
+
+def _link(c: Candidate) -> Link:
+    return Link(c.a, c.b, bool(c.angle_ok), bool(c.angle_ok))
