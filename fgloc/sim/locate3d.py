@@ -151,35 +151,13 @@ def small_scenario(
         turn = gtsam.Rot3.Ypr(facing, rng.normal(0, tilt_rad), rng.normal(0, tilt_rad))
         poses[f"n{k + 1}"] = gtsam.Pose3(turn, where)
     anchors = list(poses)[:n_anchors]
-    records: list[Record] = [Anchor(a, tuple(poses[a].translation())) for a in anchors]
+    records: list[Record] = [Anchor(a, _xyz(poses[a].translation())) for a in anchors]
     for a, pa in poses.items():
         for b, pb in poses.items():
-            if a == b:
-                continue
-            d = pb.translation() - pa.translation()
-            body = pa.rotation().unrotate(d)
-            measured = float(np.linalg.norm(d) + rng.normal(0, sigma_range_m))
-            off_axis = np.arccos(np.clip(body[0] / np.linalg.norm(body), -1, 1))
-            az: float | None = None
-            el: float | None = None
-            if off_axis <= FOV_RAD:
-                az, el = angles_of(body)
-                az += float(rng.normal(0, sigma_angle_rad))
-                el += float(rng.normal(0, sigma_angle_rad))
-            records.append(Peer(0.0, a, b, measured, az, el, sigma_range_m, sigma_angle_rad))
-    for n, p in poses.items():  # each node's IMU: its tilt, to a degree
-        roll, pitch = p.rotation().roll(), p.rotation().pitch()
-        records.append(
-            Attitude(
-                0.0,
-                n,
-                float(roll + rng.normal(0, sigma_tilt_rad)),
-                float(pitch + rng.normal(0, sigma_tilt_rad)),
-                None,
-                sigma_tilt_rad,
-            )
-        )
+            if a != b:
+                records.append(_peer(pa, pb, a, b, 0.0, sigma_range_m, sigma_angle_rad, rng))
+    records += _attitudes(poses, sigma_tilt_rad, rng)
     truth = [
-        Truth(0.0, n, tuple(p.translation()), float(p.rotation().yaw())) for n, p in poses.items()
+        Truth(0.0, n, _xyz(p.translation()), float(p.rotation().yaw())) for n, p in poses.items()
     ]
     return Locate3dOutput(records, truth, poses, anchors)
