@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import TypeVar
 
 import numpy as np
 
@@ -43,7 +44,9 @@ from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
-ENTRY_MAX_TDOAS = 240  # a TDoA-only entry fits the newest this many: a second or two of rounds
+Row = TypeVar("Row")
+ENTRY_WINDOW_S = 2.0  # a TDoA-only entry fits its newest this long (a velocity needs 1 s)
+ENTRY_MAX_TDOAS = 240  # of them, evenly thinned to at most this many
 VERTICAL_COS = 0.9  # a weakest direction within 26 degrees of vertical is a height
 PREDICTION_SIGMA_M = 0.3  # least uncertainty of a predicted position, for robust weights
 GATE_CHI2_1DOF = 23.9  # chi-square, 1 dof, p = 1e-6: a range this unlikely is not the node's
@@ -566,12 +569,14 @@ class Frontend:
 
     def _enter_from_tdoas(self, node: PendingNode, now: float) -> bool:
         """A tag that hears only TDoAs between anchors enters from the robust constant-
-        velocity fit of its newest `ENTRY_MAX_TDOAS` (most of them fit, chi-square), with the
+        velocity fit of its newest `ENTRY_WINDOW_S` of TDoAs, thinned to `ENTRY_MAX_TDOAS`
+        (most of them fit, chi-square), with the
         fit's covariance inflated as an aperture's is and its velocity of
         `init.vel_sigma_mps`; then those TDoAs and its heights go into the graph."""
         cfg = self.config.init
         anchors = self.builder.anchor_positions()
-        used = list(node.tdoas)[-ENTRY_MAX_TDOAS:]
+        newest = node.tdoas[-1][0]
+        used = entry_rows([row for row in node.tdoas if row[0] >= newest - ENTRY_WINDOW_S])
         z = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
         tdoa_model = MODELS["tdoa"]
         fix = solve_tdoa_position(
@@ -688,6 +693,12 @@ class Frontend:
 
     def report(self) -> list[NodeStatus]:
         return sorted(self.status.values(), key=lambda s: (s.state != "tracking", s.node_id))
+
+
+def entry_rows(rows: list[Row]) -> list[Row]:
+    """At most `ENTRY_MAX_TDOAS` of `rows`, evenly spaced, the newest kept."""
+    step = int(np.ceil(len(rows) / ENTRY_MAX_TDOAS))
+    return rows[::-1][::step][::-1] if step > 1 else rows
 
 
 def entry_prior(

@@ -20,6 +20,8 @@ CHI2_P = 0.999  # a fit this unlikely is not the tag's (an NLOS excess, a moved 
 HUBER_K = 1.5  # sigmas: where the robust fit stops trusting a residual quadratically
 INLIER_SIGMAS = 3.0  # a TDoA farther than this from the robust fit is not used
 MIN_INLIER_SHARE = 0.6  # the fit must explain most of the TDoAs, not a chosen few
+MIN_MOVING_APERTURE_S = 1.0  # a velocity is fitted over at least this long a window
+MAX_SPEED_MPS = 3.5  # a fit walking faster than this is not a person's: refused
 
 
 @dataclass(frozen=True)
@@ -86,9 +88,9 @@ def solve_tdoa_position(
     start leaves most TDoAs fitting (chi-square, p = 0.999). With `z_fixed_m` the height is
     not estimated."""
     dt = np.zeros(len(tdoa_m)) if t_s is None else t_s - 0.5 * (t_s.min() + t_s.max())
-    prob = _Problem(
-        world_a, world_b, tdoa_m, sigma_m, dt, z_fixed_m, bool(t_s is not None and np.ptp(dt) > 0)
-    )
+    # a velocity needs an aperture: over a round or two it is noise, not motion
+    moving = bool(t_s is not None and np.ptp(dt) >= MIN_MOVING_APERTURE_S)
+    prob = _Problem(world_a, world_b, tdoa_m, sigma_m, dt, z_fixed_m, moving)
     if _independent(world_a, world_b) <= prob.n_pos:
         return None  # no more independent TDoAs than unknowns: nothing tests the fit
     fits = [f for f in (_fit(prob, start) for start in _starts(prob)) if f is not None]
@@ -169,6 +171,8 @@ def _fit(prob: _Problem, start: np.ndarray) -> TdoaFix | None:
     if prob.moving:
         world_v = np.zeros(3)
         world_v[:n] = fit.x[n:]
+        if np.linalg.norm(world_v[:2]) > MAX_SPEED_MPS:
+            return None
     return TdoaFix(prob.position(fit.x)[0], cov, cost, dof, None, world_v, len(keep) - n_in)
 
 

@@ -37,23 +37,25 @@ class TagWorker:
         self.anchors: list[Anchor] = []
         self.tags: dict[str, TagFilter] = {}
         self.unused: dict[str, int] = defaultdict(int)
+        self.known: dict[str, Anchor] = {}
+        self.warnings_seen: dict[str, None] = {}
 
     def handle(self, kind: str, payload: Any) -> Any:
         if kind == "counts":
             return self.counts()
         if kind == "status":
-            return [tag.status() for tag in self.tags.values()]
+            return [tag.status(payload) for tag in self.tags.values()]
         if kind == "warnings":
-            return list(dict.fromkeys(w for tag in self.tags.values() for w in tag.warnings))
+            return list(self.warnings_seen)
         return self.round(payload)
 
     def round(self, records: Iterable[Record]) -> FleetRound:
         per_tag: dict[str, list[Record]] = defaultdict(list)
         for rec in records:
             if isinstance(rec, Anchor):
-                self.anchors.append(rec)
-                for tag in self.tags.values():
-                    tag.update([rec])
+                if self._anchor(rec):
+                    for tag in self.tags.values():
+                        tag.update([rec])
             elif type(rec) in TAG_RECORDS:
                 per_tag[_tag_of(rec)].append(rec)
             else:
@@ -73,6 +75,29 @@ class TagWorker:
                 out.estimates.append(est)
         return out
 
+    def _anchor(self, rec: Anchor) -> bool:
+        """A new anchor (True), or one told again: counted here once, its first position
+        kept (as each tag keeps it)."""
+        first = self.known.get(rec.id)
+        if first is None:
+            self.known[rec.id] = rec
+            self.anchors.append(rec)
+            return True
+        moved = float(np.linalg.norm(np.subtract(rec.xyz, first.xyz)))
+        same = moved <= 3.0 * self.config.anchor.exact_sigma_m
+        self.unused[
+            "anchor records repeated"
+            if same
+            else "anchor records conflicting (first definition kept)"
+        ] += 1
+        if not same:
+            self.warnings_seen.setdefault(
+                f"anchor '{rec.id}' redefined {moved:.2f} m from its first position; "
+                "the first definition is kept",
+                None,
+            )
+        return False
+
     def counts(self) -> dict[str, int]:
         total: dict[str, int] = defaultdict(int, self.unused)
         for tag in self.tags.values():
@@ -87,6 +112,7 @@ class TagFleet:
     also each tag update's time."""
 
     def __init__(self, config: EstimatorConfig, workers: int = 1) -> None:
+        self.config = config
         self._local = TagWorker(config) if workers == 1 else None
         self._pool = WorkerPipes(TagWorker, [(config,)] * workers) if workers > 1 else None
         self._anchors: dict[str, np.ndarray] = {}
@@ -104,25 +130,31 @@ class TagFleet:
 
     def status(self) -> list[NodeStatus]:
         anchors = [NodeStatus(a, "anchor") for a in sorted(self._anchors)]
+        now = self.now if np.isfinite(self.now) else None
         if self._local is not None:
-            return anchors + self._local.handle("status", None)
+            return anchors + self._local.handle("status", now)
         assert self._pool is not None
-        answers = self._pool.ask({w: ("status", None) for w in range(len(self._pool))})
+        answers = self._pool.ask({w: ("status", now) for w in range(len(self._pool))})
         tags = [s for a in answers.values() for s in a]
         return anchors + sorted(tags, key=lambda s: s.node_id)
 
     def warnings(self) -> list[str]:
+        ignored = (
+            ["tdoa.max_anchors is not used by the tagfilter engine (every anchor heard is)"]
+            if self.config.tdoa.max_anchors
+            else []
+        )
         if self._local is not None:
-            return list(self._local.handle("warnings", None))
+            return ignored + list(self._local.handle("warnings", None))
         assert self._pool is not None
         answers = self._pool.ask({w: ("warnings", None) for w in range(len(self._pool))})
-        return list(dict.fromkeys(w for a in answers.values() for w in a))
+        return ignored + list(dict.fromkeys(w for a in answers.values() for w in a))
 
     def round(self, records: Iterable[Record]) -> FleetRound:
         records = list(records)
         for rec in records:
             if isinstance(rec, Anchor):
-                self._anchors[rec.id] = np.asarray(rec.xyz, dtype=float)
+                self._anchors.setdefault(rec.id, np.asarray(rec.xyz, dtype=float))
         if self._local is not None:
             return self._local.round(records)
         assert self._pool is not None

@@ -40,7 +40,7 @@ from scipy.stats import chi2
 
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.correlation import ALPHA, MAX_RHO, MIN_PAIRS
-from fgloc.estimator.frontend import ENTRY_MAX_TDOAS, GATE_CHI2_1DOF, entry_prior
+from fgloc.estimator.frontend import ENTRY_WINDOW_S, GATE_CHI2_1DOF, entry_prior, entry_rows
 from fgloc.measurements import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, mat3, vec3
 from fgloc.pnploc.entry import solve_tdoa_position
 from fgloc.pnploc.gdop import tdoa_gradients
@@ -50,6 +50,8 @@ from fgloc.results import NodeStatus
 ITERATIONS = 3  # Gauss-Newton steps of the iterated update at most
 TURN_P = 0.01  # a batch this unlikely under the prediction: the tag is turning
 TURN_CHI2 = float(chi2.ppf(1.0 - TURN_P, 2))
+MIN_KEPT_SHARE = 0.2  # an update keeping fewer of its TDoAs than this does not fit ...
+MISFIT_UPDATES = 5  # ... and after this many in a row the tag enters afresh
 DEFAULT_TDOA_SIGMA_M = 0.15
 
 
@@ -170,10 +172,13 @@ class TagFilter:
         self.recent: deque[tuple[float, int, frozenset[int]]] = deque()  # sharing window
         self.persistence = _Persistence(self.config.range.kernel_k)
         self.first_t, self.last_t, self.measured = np.inf, -np.inf, 0
+        self.misfits = 0  # updates in a row that kept under `MIN_KEPT_SHARE` of their TDoAs
+        self.z_new = False  # a height arrived since the last update
         self.reason = "not localisable yet: no TDoAs heard"
 
-    def status(self) -> NodeStatus:
-        """Tracking, or pending with why; lost after `online.lost_s` without TDoAs."""
+    def status(self, now: float | None = None) -> NodeStatus:
+        """Tracking, or pending with why; lost when `now` is `online.lost_s` past its last
+        TDoA."""
         seen = dict(
             first_t=self.first_t if np.isfinite(self.first_t) else None,
             last_t=self.last_t if np.isfinite(self.last_t) else None,
@@ -181,6 +186,9 @@ class TagFilter:
         )
         if self.x is None:
             return NodeStatus(self.tag_id, "pending", self.reason, **seen)  # type: ignore[arg-type]
+        if now is not None and now - self.last_t > self.config.online.lost_s:
+            reason = f"lost: no TDoA for {now - self.last_t:.1f} s"
+            return NodeStatus(self.tag_id, "lost", reason, **seen)  # type: ignore[arg-type]
         return NodeStatus(self.tag_id, "tracking", "", **seen)  # type: ignore[arg-type]
 
     def update(self, messages: Iterable[Record]) -> Estimate | None:
@@ -189,6 +197,13 @@ class TagFilter:
         batch = self._read(messages)
         if batch is None or not len(batch):
             return None
+        ahead = _after_a_gap(batch.t_s, self.config.online.lost_s)
+        if ahead.any():  # a clock jump or a corrupt time, not a tag that moved on
+            self._count("unused: tdoa far ahead of the update's other records", int(ahead.sum()))
+            batch = batch.take(~ahead)
+        if self.misfits >= MISFIT_UPDATES:  # its TDoAs stopped fitting: enter afresh
+            self._count("re-entered: its TDoAs stopped fitting the track", 1)
+            self.x, self.pending, self.misfits = None, None, 0
         self.first_t = min(self.first_t, float(batch.t_s[0]))
         self.last_t = max(self.last_t, float(batch.t_s[-1]))
         self.measured += len(batch)
@@ -234,6 +249,7 @@ class TagFilter:
                 self._anchor(rec.id, rec.xyz)
             elif isinstance(rec, Altitude) and rec.id == self.tag_id:
                 self.z_m = (rec.z, rec.sigma or self.config.altitude.sigma_m)
+                self.z_new = True
         self._count("unused: not this tag's, or an anchor not known", unused)
         parts = [p for p in (self._converted(overheard), self._direct(tdoas)) if p is not None]
         if not parts:
@@ -287,8 +303,9 @@ class TagFilter:
 
     def _enter(self, batch: _Batch) -> Estimate | None:
         joined = batch if self.pending is None else _Batch.join(self.pending, batch)
-        self.pending = joined.take(slice(-ENTRY_MAX_TDOAS, None))  # type: ignore[arg-type]
-        rows = self.pending
+        joined = joined.take(np.argsort(joined.t_s, kind="stable"))
+        self.pending = joined.take(joined.t_s >= joined.t_s[-1] - ENTRY_WINDOW_S)
+        rows = self.pending.take(np.array(entry_rows(list(range(len(self.pending))))))
         fix = solve_tdoa_position(
             self.world_anchors[rows.ia],
             self.world_anchors[rows.ib],
@@ -323,15 +340,20 @@ class TagFilter:
     # -- tracking ----------------------------------------------------------------------------
 
     def _step(self, batch: _Batch) -> Estimate:
-        t_mid = float(np.mean(batch.t_s))
-        self._predict(t_mid)
-        batch.var_m2 = batch.var_m2 * self._sharing(batch)
-        batch.t_s = batch.t_s - t_mid
+        """Predict to the batch's middle (a late batch stays at the state's time), gate and
+        weigh each TDoA on its own variance, update on the variance its shared errors
+        leave (`sharing`), then the height if a new one came."""
+        t_ref = max(float(np.mean(batch.t_s)), self.t)
+        self._predict(t_ref)
+        shared = self._sharing(batch)
+        batch.t_s = batch.t_s - t_ref
         kept, h, H = self._gate(batch)
+        self.misfits = self.misfits + 1 if kept.mean() < MIN_KEPT_SHARE else 0
         used = batch.take(kept)
-        grad = self._iterated_update(used, (h[kept], H[kept])) if len(used) else None
-        if self.z_m is not None:
+        grad = self._iterated_update(used, (h[kept], H[kept]), shared) if len(used) else None
+        if self.z_m is not None and self.z_new:
             self._height_update()
+            self.z_new = False
         return self._estimate(used, grad)
 
     def _sharing(self, batch: _Batch) -> float:
@@ -408,10 +430,14 @@ class TagFilter:
         det_s = s11 * s22 - s12 * s12
         return (s22 * sx * sx - 2.0 * s12 * sx * sy + s11 * sy * sy) / det_s > TURN_CHI2
 
-    def _iterated_update(self, b: _Batch, at_prior: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-        """Gauss-Newton on prior + Huber-weighted TDoAs (the iterated EKF), information form.
-        Feeds the residuals after the update (linearised) to the persistence; returns the
-        TDoAs' gradients w.r.t. the position at the last linearisation."""
+    def _iterated_update(
+        self, b: _Batch, at_prior: tuple[np.ndarray, np.ndarray], shared: float = 1.0
+    ) -> np.ndarray:
+        """Gauss-Newton on prior + Huber-weighted TDoAs (the iterated EKF), information form;
+        the weights from each TDoA's own variance, its information divided by `shared` (the
+        errors it shares with the tag's other TDoAs). Feeds the residuals after the update
+        (linearised) to the persistence; returns the TDoAs' gradients w.r.t. the position at
+        the last linearisation."""
         assert self.x is not None
         x_prior, info_prior = self.x, np.linalg.inv(self.P)
         x, info = x_prior.copy(), info_prior
@@ -426,12 +452,12 @@ class TagFilter:
             r = b.tdoa_m - h
             z = np.abs(r) / sd
             w = np.where(z <= k, 1.0, k / np.maximum(z, 1e-12))  # as `factors.huber_weight`
-            wd = w / b.var_m2
+            wd = w / (b.var_m2 * shared)
             info = info_prior + H.T @ (wd[:, None] * H)
             step = np.linalg.solve(info, info_prior @ (x_prior - x) + H.T @ (wd * r))
             x = x + step
         self.x, self.P = x, np.linalg.inv(info)
-        self.persistence.observe(b.ia * 1_000_003 + b.ib, (r - H @ step) / sd)
+        self.persistence.observe(b.ia * 1_000_003 + b.ib, (r - H @ step) / (sd * np.sqrt(shared)))
         return np.asarray(H[:, :3])
 
     def _height_update(self) -> None:
@@ -446,11 +472,12 @@ class TagFilter:
         gradients `grad` where the update has them)."""
         assert self.x is not None
         p = self.x[:3]
-        extra: dict[str, object] = {}
+        extra: dict[str, object] = {"coasted": True}  # none of its TDoAs went in
         if len(used):
             if grad is None:
                 grad = tdoa_gradients(p, self.world_anchors[used.ia], self.world_anchors[used.ib])
-            value = _gdop(grad, self.z_m is not None)
+            _, first = np.unique(used.ia * 1_000_003 + used.ib, return_index=True)
+            value = _gdop(grad[first], self.z_m is not None)  # one row per pair, as the graph
             heard = np.zeros(len(self.names), dtype=bool)
             heard[used.ia] = heard[used.ib] = True
             extra = {
@@ -467,6 +494,16 @@ class TagFilter:
         )
 
 
+def _after_a_gap(t_s: np.ndarray, gap_s: float) -> np.ndarray:
+    """The records after the first silence longer than `gap_s` in an update's sorted times
+    (`t_s` is sorted): one corrupt time far ahead must not make the tag re-enter there."""
+    gaps = np.flatnonzero(np.diff(t_s) > gap_s)
+    out = np.zeros(len(t_s), dtype=bool)
+    if len(gaps):
+        out[gaps[0] + 1 :] = True
+    return out
+
+
 def _gdop(grad: np.ndarray, height_known: bool) -> float:
     """sqrt(trace((HᵀH)⁻¹)) of TDoA gradients, as `fgloc.pnploc.gdop.gdop`: the trace of an
     inverse is the sum of the principal minors of one order less over the determinant."""
@@ -474,7 +511,8 @@ def _gdop(grad: np.ndarray, height_known: bool) -> float:
     info = g.T @ g
     det = float(np.linalg.det(info))
     scale = float(np.trace(info))
-    if det <= 1e-9 * max(scale, 1.0) ** len(info):
+    eig = np.linalg.eigvalsh(info)
+    if eig[0] <= 1e-9 * max(1.0, float(eig[-1])):  # as `gdop.position_cov`
         return float("inf")
     if len(info) == 2:
         minors = scale
