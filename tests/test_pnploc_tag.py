@@ -207,3 +207,31 @@ def test_rerun_shows_each_tags_anchors_and_gdop(tmp_path: Path) -> None:
         [str(rerun), "rrd", "print", str(path)], capture_output=True, text=True, timeout=60
     ).stdout
     assert "/tdoa/t/anchors" in printed and "/plots/gdop/t" in printed
+
+
+def test_a_tag_without_heights_and_with_a_corrupt_time_stays_on_track() -> None:
+    """Review cases: no altitude records (one round's fit once gave 86 m/s and the filter
+    diverged), and one record 1e6 s ahead (it froze the tag there)."""
+    import dataclasses
+
+    sim = simulate_pnploc(PnplocScenario(space="atrium", radio="typical", duration_s=20, seed=3))
+    records = [r for r in sim.overheard if not isinstance(r, Altitude)]
+    k = next(i for i, r in enumerate(records) if isinstance(r, TwrOverheard) and r.t > 5.0)
+    records.insert(k, dataclasses.replace(records[k], t=records[k].t + 1e6))  # type: ignore[type-var]
+    fleet = TagFleet(EstimatorConfig())
+    estimates = [e for r in iter_rounds(records, 1 / 6) for e in fleet.round(r).estimates]
+    assert max(e.t for e in estimates) < 21.0
+    errors = evaluate(estimates, sim.truth).errors_h
+    assert max(float(np.max(e)) for e in errors.values()) < 1.0  # measured 0.41 m
+    assert fleet.counts()["unused: tdoa far ahead of the update's other records"] == 1
+
+
+def test_a_silent_tag_is_reported_lost_and_anchors_are_counted_once(atrium: PnplocOutput) -> None:
+    fleet = TagFleet(EstimatorConfig())
+    for r in iter_rounds(atrium.overheard, 1 / 6):
+        fleet.update(r)
+    anchors = [r for r in atrium.overheard if isinstance(r, Anchor)]
+    fleet.update(anchors, now=atrium.scenario.duration_s + 60.0)  # told again, a minute on
+    states = {s.node_id: s.state for s in fleet.status()}
+    assert all(states[t.id] == "lost" for t in atrium.tags)
+    assert fleet.counts()["anchor records repeated"] == len(anchors)
