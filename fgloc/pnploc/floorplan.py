@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from fgloc.errors import ConfigError
-from fgloc.sim.radio import Wall
+from fgloc.sim.radio import Wall, crossed_walls
 from fgloc.sim.spaces import SPACES, Point3, Space
 
 RX_AT_1M_DBM = -40.0  # RadioModel.rx_dbm's power at 1 m in line of sight
@@ -110,26 +110,11 @@ def wall_loss_db(
     """The summed `loss_db` of the walls each path from `world_p_from` (n x 2 or 3) to
     `world_p_to` crosses, by the strict test of `RadioModel.crossings` (touching is not
     crossing)."""
-    p = np.atleast_2d(np.asarray(world_p_from, dtype=float))[:, :2]
+    p = np.atleast_2d(np.asarray(world_p_from, dtype=float))
     if not walls:
         return np.zeros(len(p))
-    q = np.asarray(world_p_to, dtype=float)[:2]
-    w = np.array([[x.x1, x.y1, x.x2, x.y2, x.loss_db] for x in walls])
-    a, b = w[:, 0:2], w[:, 2:4]  # (m, 2)
-    d1 = _orient(a, b, p[:, None, :])  # (n, m): p against each wall
-    d2 = _orient(a, b, q[None, None, :])
-    d3 = _orient(p[:, None, :], q, a[None, :, :])
-    d4 = _orient(p[:, None, :], q, b[None, :, :])
-    crosses = (d1 * d2 < 0) & (d3 * d4 < 0)
-    return np.asarray(crosses @ w[:, 4])
-
-
-def _orient(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """The sign of the turn u -> v -> w (broadcast over leading axes)."""
-    return np.asarray(
-        (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1])
-        - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0])
-    )
+    loss = np.array([w.loss_db for w in walls])
+    return np.asarray(crossed_walls(p, np.asarray(world_p_to, dtype=float), walls) @ loss)
 
 
 def anchor_array(anchors: Mapping[str, Point3]) -> tuple[list[str], np.ndarray]:

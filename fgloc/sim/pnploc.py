@@ -140,12 +140,13 @@ class _Link:
 class _Air:
     """Message arrivals of one run: which are heard, when, and how strongly."""
 
-    walls: _Walls
+    walls: tuple[Wall, ...]
     channel: RangeChannel
     rng: np.random.Generator
 
     def link(self, p_tx: np.ndarray, p_rx: np.ndarray) -> _Link:
-        return _Link([*self.walls.crossed(p_tx, p_rx), BODY], float(np.linalg.norm(p_tx - p_rx)))
+        crossed = TAG_LINK.crossings(p_tx, p_rx, self.walls)
+        return _Link([*crossed, BODY], float(np.linalg.norm(p_tx - p_rx)))
 
     def heard(self, model: RadioModel, link: _Link) -> bool:
         return bool(self.rng.random() < model.success_prob(link.dist_m, link.walls))
@@ -162,35 +163,13 @@ class _Air:
         return TAG_LINK.rx_dbm(link.dist_m, link.walls, self.rng)
 
 
-class _Walls:
-    """The walls a straight link crosses in plan view, for many links at once."""
-
-    def __init__(self, walls: tuple[Wall, ...]) -> None:
-        self.walls = walls
-        self.ends = np.array([[w.x1, w.y1, w.x2, w.y2] for w in walls]).reshape(-1, 4)
-
-    def crossed(self, p: np.ndarray, q: np.ndarray) -> list[Wall]:
-        a, b = self.ends[:, :2], self.ends[:, 2:]
-        d1, d2 = _orient(a, b, p[:2]), _orient(a, b, q[:2])
-        d3, d4 = _orient(p[:2], q[:2], a), _orient(p[:2], q[:2], b)
-        hit = (d1 * d2 < 0) & (d3 * d4 < 0)
-        return [self.walls[i] for i in np.flatnonzero(hit)]
-
-
-def _orient(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    u, v, w = np.atleast_2d(u), np.atleast_2d(v), np.atleast_2d(w)
-    return np.asarray(
-        (v[:, 0] - u[:, 0]) * (w[:, 1] - u[:, 1]) - (v[:, 1] - u[:, 1]) * (w[:, 0] - u[:, 0])
-    )
-
-
 def simulate_pnploc(sc: PnplocScenario) -> PnplocOutput:
     """Run the deployment: every round of the schedule, every cycle, every tag."""
     rng = np.random.default_rng(sc.seed)
     space = sc.floor()
     schedule = ranging_schedule(anchor_reach(space), space.anchors, sc.slot_s, sc.max_responders)
     tags = tag_trajectories(sc, space, rng)
-    air = _Air(_Walls(space.walls), RangeChannel(sc.radio_profile(), rng), rng)
+    air = _Air(space.walls, RangeChannel(sc.radio_profile(), rng), rng)
     devices = [*sorted(space.anchors), *(t.id for t in tags)]
     drift = {d: float(rng.uniform(-1.0, 1.0)) * sc.clock_ppm * 1e-6 for d in devices}
     run = _Run(sc, space, air, drift)

@@ -11,6 +11,7 @@ share of wall crossings instead of as white noise on every one (see `PROFILES`).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass
 from typing import Literal, get_args
 
@@ -161,7 +162,9 @@ class RadioModel:
 
     def crossings(self, a: np.ndarray, b: np.ndarray, walls: tuple[Wall, ...]) -> list[Wall]:
         """The walls the straight path from `a` to `b` goes through (in plan view)."""
-        return [w for w in walls if _segments_cross(a[:2], b[:2], w)]
+        if not walls:
+            return []
+        return [walls[i] for i in np.flatnonzero(crossed_walls(a, b, walls)[0])]
 
     def success_prob(self, dist_m: float, walls: list[Wall]) -> float:
         """Chance a ranging exchange completes over `dist_m` through `walls`."""
@@ -253,12 +256,30 @@ def gps_errors(profile: RadioProfile, n: int, dt_s: float, rng: np.random.Genera
     return out
 
 
-def _segments_cross(p: np.ndarray, q: np.ndarray, wall: Wall) -> bool:
-    a, b = np.array([wall.x1, wall.y1]), np.array([wall.x2, wall.y2])
+@functools.lru_cache(maxsize=64)
+def _wall_ends(walls: tuple[Wall, ...]) -> np.ndarray:
+    return np.array([[w.x1, w.y1, w.x2, w.y2] for w in walls], dtype=float).reshape(-1, 4)
 
-    def orient(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> float:
-        return float((v[0] - u[0]) * (w[1] - u[1]) - (v[1] - u[1]) * (w[0] - u[0]))
 
-    d1, d2 = orient(a, b, p), orient(a, b, q)
-    d3, d4 = orient(p, q, a), orient(p, q, b)
-    return (d1 * d2 < 0) and (d3 * d4 < 0)
+def crossed_walls(
+    world_p_from: np.ndarray, world_p_to: np.ndarray, walls: tuple[Wall, ...]
+) -> np.ndarray:
+    """Which of `walls` (columns) the straight path from each of `world_p_from` (rows; n x 2
+    or 3, or one point) to `world_p_to` crosses in plan view: each end strictly on either
+    side of the wall's line, and the wall's ends strictly on either side of the path's
+    (touching is not crossing)."""
+    ends = _wall_ends(walls)
+    a, b = ends[:, 0:2], ends[:, 2:4]  # (m, 2)
+    p = np.atleast_2d(np.asarray(world_p_from, dtype=float))[:, None, :2]  # (n, 1, 2)
+    q = np.asarray(world_p_to, dtype=float)[:2]
+    d1, d2 = _orient(a, b, p), _orient(a, b, q)
+    d3, d4 = _orient(p, q, a), _orient(p, q, b)
+    return np.asarray((d1 * d2 < 0) & (d3 * d4 < 0))
+
+
+def _orient(u: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The sign of the turn u -> v -> w (broadcast over leading axes)."""
+    return np.asarray(
+        (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1])
+        - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0])
+    )
