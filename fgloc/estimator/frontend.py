@@ -437,12 +437,7 @@ class Frontend:
     # -- node lifecycle ----------------------------------------------------------------------
 
     def _motion(self, node_id: str) -> MotionModel:
-        m = self.config.motion
-        if node_id in m.overrides:
-            return MotionModel.constant(*m.overrides[node_id])
-        if node_id in self.fixed_nodes:
-            return MotionModel.constant(m.q_fixed_xy, m.q_fixed_z)
-        return MotionModel(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
+        return MotionModel.of_node(self.config.motion, node_id, node_id in self.fixed_nodes)
 
     def _now_tracking(self, node_id: str, t: float, reason: str) -> None:
         self.pending.pop(node_id, None)

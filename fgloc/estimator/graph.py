@@ -22,7 +22,7 @@ import numpy as np
 
 from factors import RangeEnd, motion_prior_factor
 from factors.registry import MODELS, MeasurementModel
-from fgloc.config import EstimatorConfig
+from fgloc.config import EstimatorConfig, MotionConfig
 from fgloc.keys import KeyAllocator
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 
@@ -119,6 +119,16 @@ class MotionModel:
     @classmethod
     def constant(cls, q_xy: float, q_z: float) -> MotionModel:
         return cls(q_xy, q_xy, 1.0, q_xy, q_z)
+
+    @classmethod
+    def of_node(cls, m: MotionConfig, node_id: str, has_fixes: bool = False) -> MotionModel:
+        """A node's model: its override, the fast one of nodes with absolute fixes, or the
+        indoor one whose noise grows with speed."""
+        if node_id in m.overrides:
+            return cls.constant(*m.overrides[node_id])
+        if has_fixes:
+            return cls.constant(m.q_fixed_xy, m.q_fixed_z)
+        return cls(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
 
     def q(self, speed_mps: float, turning: bool) -> np.ndarray:
         if turning:

@@ -62,8 +62,18 @@ def gdop(
     height_known: bool = False,
 ) -> float:
     """sqrt(trace((HᵀH)⁻¹)) at unit σ; infinite where the pairs do not fix the tag."""
-    cov = position_cov(world_p_tag, world_p_a, world_p_b, 1.0, height_known)
-    return float("inf") if cov is None else float(np.sqrt(np.trace(cov)))
+    return gdop_of_gradients(tdoa_gradients(world_p_tag, world_p_a, world_p_b), height_known)
+
+
+def gdop_of_gradients(grad: np.ndarray, height_known: bool = False) -> float:
+    """GDOP from the TDoA gradient rows themselves (one per pair): the square root of the
+    sum of the inverse eigenvalues of HᵀH; infinite where it is singular (the test of
+    `position_cov`)."""
+    g = grad[:, :2] if height_known else grad
+    eig = np.linalg.eigvalsh(g.T @ g)
+    if eig[0] <= 1e-9 * max(1.0, float(eig[-1])):
+        return float("inf")
+    return float(np.sqrt(np.sum(1.0 / eig)))
 
 
 @dataclass(frozen=True)

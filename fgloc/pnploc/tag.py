@@ -41,9 +41,10 @@ from scipy.stats import chi2
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.correlation import ALPHA, MAX_RHO, MIN_PAIRS
 from fgloc.estimator.frontend import ENTRY_WINDOW_S, GATE_CHI2_1DOF, entry_prior, entry_rows
+from fgloc.estimator.graph import MotionModel
 from fgloc.measurements import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, mat3, vec3
 from fgloc.pnploc.entry import solve_tdoa_position
-from fgloc.pnploc.gdop import tdoa_gradients
+from fgloc.pnploc.gdop import gdop_of_gradients, tdoa_gradients
 from fgloc.pnploc.overheard import C_MPS, tdoas_from_intervals
 from fgloc.results import NodeStatus
 
@@ -156,6 +157,7 @@ class TagFilter:
     ) -> None:
         self.config = config or EstimatorConfig()
         self.tag_id = tag_id
+        self.motion = MotionModel.of_node(self.config.motion, tag_id)  # as the graph's tags
         self.counts: dict[str, int] = {}
         self.warnings: list[str] = []
         self.names: list[str] = []
@@ -371,13 +373,7 @@ class TagFilter:
     def _predict(self, t: float) -> None:
         assert self.x is not None
         dt = max(t - self.t, 0.0)
-        m = self.config.motion
-        if t < self.turn_until:
-            q_xy = m.q_turn_xy
-        else:
-            w = min(float(np.linalg.norm(self.x[3:5])) / m.speed_ref_mps, 1.0)
-            q_xy = m.q_static_xy + w * (m.q_move_xy - m.q_static_xy)
-        q = np.array([q_xy, q_xy, m.q_z])
+        q = self.motion.q(float(np.linalg.norm(self.x[3:5])), t < self.turn_until)
         # F = [[I, dt I], [0, I]] applied blockwise; Q of white-noise acceleration
         P, x = self.P, self.x
         A, B, C = P[:3, :3], P[:3, 3:], P[3:, 3:]
@@ -477,7 +473,9 @@ class TagFilter:
             if grad is None:
                 grad = tdoa_gradients(p, self.world_anchors[used.ia], self.world_anchors[used.ib])
             _, first = np.unique(used.ia * 1_000_003 + used.ib, return_index=True)
-            value = _gdop(grad[first], self.z_m is not None)  # one row per pair, as the graph
+            value = gdop_of_gradients(
+                grad[first], self.z_m is not None
+            )  # one row per pair, as the graph
             heard = np.zeros(len(self.names), dtype=bool)
             heard[used.ia] = heard[used.ib] = True
             extra = {
@@ -502,20 +500,3 @@ def _after_a_gap(t_s: np.ndarray, gap_s: float) -> np.ndarray:
     if len(gaps):
         out[gaps[0] + 1 :] = True
     return out
-
-
-def _gdop(grad: np.ndarray, height_known: bool) -> float:
-    """sqrt(trace((HᵀH)⁻¹)) of TDoA gradients, as `fgloc.pnploc.gdop.gdop`: the trace of an
-    inverse is the sum of the principal minors of one order less over the determinant."""
-    g = grad[:, :2] if height_known else grad
-    info = g.T @ g
-    det = float(np.linalg.det(info))
-    scale = float(np.trace(info))
-    eig = np.linalg.eigvalsh(info)
-    if eig[0] <= 1e-9 * max(1.0, float(eig[-1])):  # as `gdop.position_cov`
-        return float("inf")
-    if len(info) == 2:
-        minors = scale
-    else:
-        minors = sum(info[i, i] * info[j, j] - info[i, j] ** 2 for i, j in ((0, 1), (0, 2), (1, 2)))
-    return float(np.sqrt(minors / det))
