@@ -12,43 +12,28 @@ claims does.
 from __future__ import annotations
 
 from collections import Counter, deque
-from collections.abc import Hashable, Sequence
-
-Pair = tuple[Hashable, Hashable]
 
 
 class ArrivalSharing:
-    """Per tag, the TDoAs of its last `coherence_s` (one at a time, or an update's batch)
-    and the anchors they name."""
-
     def __init__(self, coherence_s: float) -> None:
         self.coherence_s = coherence_s
-        self._recent: dict[str, deque[tuple[float, Sequence[Pair]]]] = {}
-        self._anchors: dict[str, Counter[Hashable]] = {}
-        self._count: dict[str, int] = {}
+        self._recent: dict[str, deque[tuple[float, str, str]]] = {}
+        self._anchors: dict[str, Counter[str]] = {}
 
     def variance_factor(self, tag: str, a: str, b: str, t: float) -> float:
         """Count this TDoA into the tag's window ending at `t`; the factor for it (>= 1)."""
-        return self.add(tag, t, ((a, b),))
-
-    def add(self, tag: str, t: float, pairs: Sequence[Pair]) -> float:
-        """Count TDoAs of these anchor pairs, heard by `t`, into the tag's window; the
-        factor n / (m - 1) for them (>= 1)."""
         recent = self._recent.setdefault(tag, deque())
         anchors = self._anchors.setdefault(tag, Counter())
-        recent.append((t, pairs))
-        anchors.update(end for pair in pairs for end in pair)
-        n = self._count.get(tag, 0) + len(pairs)
+        recent.append((t, a, b))
+        anchors.update((a, b))
         while recent and recent[0][0] < t - self.coherence_s:
-            _, old = recent.popleft()
-            n -= len(old)
-            anchors.subtract(end for pair in old for end in pair)
-            for name in {end for pair in old for end in pair}:
+            _, old_a, old_b = recent.popleft()
+            anchors.subtract((old_a, old_b))
+            for name in (old_a, old_b):
                 if anchors[name] <= 0:
                     del anchors[name]
-        self._count[tag] = n
-        return max(1.0, n / max(len(anchors) - 1, 1))
+        return max(1.0, len(recent) / max(len(anchors) - 1, 1))
 
-    def pairs(self, tag: str) -> list[Pair]:
+    def pairs(self, tag: str) -> list[tuple[str, str]]:
         """The distinct anchor pairs of the tag's TDoAs in its window, in first-heard order."""
-        return list(dict.fromkeys(p for _, pairs in self._recent.get(tag, ()) for p in pairs))
+        return list(dict.fromkeys((a, b) for _, a, b in self._recent.get(tag, ())))

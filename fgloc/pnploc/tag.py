@@ -31,6 +31,7 @@ Example, on the tag::
 from __future__ import annotations
 
 import operator
+from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
@@ -45,7 +46,6 @@ from fgloc.measurements import Altitude, Anchor, Estimate, Record, Tdoa, TwrOver
 from fgloc.pnploc.entry import solve_tdoa_position
 from fgloc.pnploc.gdop import gdop_of_gradients, tdoa_gradients
 from fgloc.pnploc.overheard import C_MPS, tdoas_from_intervals
-from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 
 ITERATIONS = 3  # Gauss-Newton steps of the iterated update at most
@@ -171,7 +171,7 @@ class TagFilter:
         self.z_m: tuple[float, float] | None = None  # its known height and sigma
         self.turn_until = -np.inf
         self.pending: _Batch | None = None
-        self.sharing = ArrivalSharing(self.config.tdoa.coherence_s)
+        self.recent: deque[tuple[float, int, frozenset[int]]] = deque()  # sharing window
         self.persistence = _Persistence(self.config.range.kernel_k)
         self.first_t, self.last_t, self.measured = np.inf, -np.inf, 0
         self.misfits = 0  # updates in a row that kept under `MIN_KEPT_SHARE` of their TDoAs
@@ -347,9 +347,7 @@ class TagFilter:
         leave (`sharing`), then the height if a new one came."""
         t_ref = max(float(np.mean(batch.t_s)), self.t)
         self._predict(t_ref)
-        # n / (m - 1) over the tag's last `tdoa.coherence_s`, n TDoAs among m anchors
-        pairs = list(zip(batch.ia.tolist(), batch.ib.tolist(), strict=True))
-        shared = self.sharing.add(self.tag_id, float(batch.t_s.max()), pairs)
+        shared = self._sharing(batch)
         batch.t_s = batch.t_s - t_ref
         kept, h, H = self._gate(batch)
         self.misfits = self.misfits + 1 if kept.mean() < MIN_KEPT_SHARE else 0
@@ -359,6 +357,18 @@ class TagFilter:
             self._height_update()
             self.z_new = False
         return self._estimate(used, grad)
+
+    def _sharing(self, batch: _Batch) -> float:
+        """n / (m - 1) over the tag's last `tdoa.coherence_s`, n TDoAs among m anchors."""
+        t_end = float(batch.t_s.max())
+        self.recent.append(
+            (t_end, len(batch), frozenset(np.concatenate([batch.ia, batch.ib]).tolist()))
+        )
+        while self.recent and self.recent[0][0] < t_end - self.config.tdoa.coherence_s:
+            self.recent.popleft()
+        n = sum(count for _, count, _ in self.recent)
+        anchors = frozenset().union(*(names for _, _, names in self.recent))
+        return max(1.0, n / max(len(anchors) - 1, 1))
 
     def _predict(self, t: float) -> None:
         assert self.x is not None
