@@ -291,18 +291,13 @@ class Frontend:
                 sigma**2 + self._prediction_var(rec.a, rec.t) + self._prediction_var(rec.b, rec.t)
             )
         )
-        if innovation**2 > GATE_CHI2_1DOF * sigma_innovation**2:
-            self.counts["dropped: range failing the innovation chi-square test"] += 1
+        weight = self._innovation_weight(
+            "range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b)
+        )
+        if weight is None:
             if self.gated is not None:
                 self.gated.append((rec, sigma))
             return
-        # what the prediction's own uncertainty explains is not evidence of a turn
-        steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
-        turn_evidence = innovation * min(1.0, steady / sigma_innovation)
-        for node_id in (rec.a, rec.b):
-            if node_id in self.builder.chains:
-                self._maneuver(node_id, rec.t, turn_evidence)
-        weight = huber_weight(innovation, sigma_innovation, self.config.range.kernel_k)
         added = self.builder.add_range(
             rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma_innovation
         )
@@ -374,12 +369,31 @@ class Frontend:
                 + float(grad_b[:2] @ grad_b[:2]) * self._prediction_var(rec.b, rec.t)
             )
         )
+        return self._innovation_weight(
+            "tdoa", innovation, sigma, sigma_innovation, rec.t, (rec.tag,)
+        )
+
+    def _innovation_weight(
+        self,
+        kind: str,
+        innovation: float,
+        sigma: float,
+        sigma_innovation: float,
+        t: float,
+        movers: tuple[str, ...],
+    ) -> float | None:
+        """A measurement's Huber weight on its innovation, or None (counted) when it fails
+        the innovation chi-square test; what the innovation says of a turn goes to the
+        tracked `movers`."""
         if innovation**2 > GATE_CHI2_1DOF * sigma_innovation**2:
-            self.counts["dropped: tdoa failing the innovation chi-square test"] += 1
+            self.counts[f"dropped: {kind} failing the innovation chi-square test"] += 1
             return None
-        if rec.tag in self.builder.chains:  # as a range's: evidence of a turn
-            steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
-            self._maneuver(rec.tag, rec.t, innovation * min(1.0, steady / sigma_innovation))
+        # what the prediction's own uncertainty explains is not evidence of a turn
+        steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
+        turn_evidence = innovation * min(1.0, steady / sigma_innovation)
+        for node_id in movers:
+            if node_id in self.builder.chains:
+                self._maneuver(node_id, t, turn_evidence)
         return huber_weight(innovation, sigma_innovation, self.config.range.kernel_k)
 
     def _own(self, node_id: str) -> bool:
