@@ -32,7 +32,7 @@ from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval import CHI2_95, evaluate
 from fgloc.measurements import Anchor, Estimate, Record, Truth
-from fgloc.pnploc.fleet import TagFleet
+from fgloc.pnploc.fleet import TagFleet, tag_of
 from fgloc.pnploc.tag import TagFilter
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
 from fgloc.sim.radio import radio_names
@@ -238,7 +238,7 @@ def tag_scale_bench(
     for rnd in iter_rounds([r for r in sim.overheard if not isinstance(r, Anchor)], period):
         per_tag: dict[str, list[Record]] = defaultdict(list)
         for rec in rnd:
-            per_tag[str(getattr(rec, "tag", None) or getattr(rec, "id", ""))].append(rec)
+            per_tag[tag_of(rec)].append(rec)
         rounds.append(per_tag)
     tags = [t.id for t in sim.tags]
     rows = []

@@ -167,11 +167,10 @@ def simulate_pnploc_cmd(
     TDoAs a tag computes from them), DIR/truth.jsonl, DIR/scenario.json, DIR/schedule.json."""
     from fgloc.sim.pnploc import PnplocScenario, simulate_pnploc, write_pnploc
     from fgloc.sim.radio import radio_profile
-    from fgloc.sim.spaces import SPACES
+    from fgloc.sim.spaces import space_named
 
     radio_profile(radio)
-    if space not in SPACES:
-        raise ConfigError(f"unknown space '{space}': use one of {', '.join(SPACES)}")
+    space_named(space)
     sc = PnplocScenario.model_validate(
         dict(
             seed=seed,
@@ -388,12 +387,9 @@ def bench_pnploc(
     from fgloc.bench_pnploc import METHODS, format_pnploc, pnploc_bench
     from fgloc.config import load_config
     from fgloc.sim.radio import radio_names
-    from fgloc.sim.spaces import SPACES
+    from fgloc.sim.spaces import space_names
 
-    spaces = list(SPACES) if space == "all" else [s.strip() for s in space.split(",")]
-    for name in spaces:
-        if name not in SPACES:
-            raise ConfigError(f"unknown space '{name}': use one of {', '.join(SPACES)}")
+    spaces = space_names(space)
     radio_names(radio)
     cfg = load_config(config)
     if tags:

@@ -57,7 +57,7 @@ class TagWorker:
                     for tag in self.tags.values():
                         tag.update([rec])
             elif type(rec) in TAG_RECORDS:
-                per_tag[_tag_of(rec)].append(rec)
+                per_tag[tag_of(rec)].append(rec)
             else:
                 self.unused[
                     f"unused: {type(rec).__name__.lower()} (the tag filter takes TDoAs)"
@@ -165,7 +165,7 @@ class TagFleet:
                 for part in parts:
                     part.append(rec)
             elif type(rec) in TAG_RECORDS:
-                parts[zlib.crc32(_tag_of(rec).encode()) % n].append(rec)
+                parts[zlib.crc32(tag_of(rec).encode()) % n].append(rec)
             else:
                 parts[0].append(rec)  # counted unused there
         answers = self._pool.ask({w: ("round", part) for w, part in enumerate(parts) if part})
@@ -192,5 +192,6 @@ class TagFleet:
             self._pool.close()
 
 
-def _tag_of(rec: Record) -> str:
+def tag_of(rec: Record) -> str:
+    """The tag a record is of: a TDoA's or exchange's `tag`, an altitude's `id`."""
     return str(getattr(rec, "tag", None) or getattr(rec, "id", ""))

@@ -26,7 +26,7 @@ import numpy as np
 
 from fgloc.errors import ConfigError
 from fgloc.sim.radio import Wall, crossed_walls
-from fgloc.sim.spaces import SPACES, Point3, Space
+from fgloc.sim.spaces import Point3, Space, space_named
 
 RX_AT_1M_DBM = -40.0  # RadioModel.rx_dbm's power at 1 m in line of sight
 
@@ -83,9 +83,8 @@ def load_floor_plan(space: str | None, plan: str | Path | None) -> Space:
         raise ConfigError("give a floor plan: --space NAME or --plan FILE.json (one of them)")
     if plan is not None:
         return read_floor_plan_json(plan)
-    if space not in SPACES:
-        raise ConfigError(f"unknown space '{space}': use one of {', '.join(SPACES)}")
-    return SPACES[space]()
+    assert space is not None
+    return space_named(space)
 
 
 def predicted_rx_dbm(

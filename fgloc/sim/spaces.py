@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fgloc.errors import ConfigError
 from fgloc.sim.radio import Wall
 from fgloc.sim.trajectories import Point2
 
@@ -204,3 +205,18 @@ def building_k() -> Space:
 
 
 SPACES = {"atrium": atrium, "building-l": building_l, "building-k": building_k}
+
+
+def space_named(name: str) -> Space:
+    """The named built-in space; a `ConfigError` naming the choices for an unknown name."""
+    if name not in SPACES:
+        raise ConfigError(f"unknown space '{name}': use one of {', '.join(SPACES)}")
+    return SPACES[name]()
+
+
+def space_names(spec: str) -> list[str]:
+    """Space names from `all`, one name, or a comma-separated list (each checked)."""
+    names = list(SPACES) if spec == "all" else [s.strip() for s in spec.split(",")]
+    for name in names:
+        space_named(name)
+    return names
