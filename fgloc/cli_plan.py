@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from fgloc.errors import ConfigError
-from fgloc.pnploc.plan import CANDIDATE_Z_M, Thresholds
+from fgloc.pnploc.thresholds import CANDIDATE_Z_M, Thresholds
 from fgloc.viz.base import RerunMode
 
 if TYPE_CHECKING:

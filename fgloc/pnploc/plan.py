@@ -40,37 +40,15 @@ import numpy as np
 from fgloc.errors import ConfigError, NoAnchorsError
 from fgloc.measurements import Anchor, Range, Record
 from fgloc.pnploc.floorplan import predicted_rx_dbm
+from fgloc.pnploc.thresholds import CANDIDATE_Z_M, Thresholds
 from fgloc.sim.radio import Wall
 from fgloc.sim.spaces import Point3
 
 Pair = tuple[str, str]
-CANDIDATE_Z_M = 2.2  # the middle of the 1.6-2.8 m the spaces' anchors are mounted at
 HALF_SQRT3 = math.sqrt(3.0) / 2.0
 Ranges = np.ndarray | float  # one value or many, elementwise
 FeasibleSpotFinder = Callable[[Point3], Point3 | None]
 """The nearest feasible spot to a point (`PlanMap.nearest_feasible`); None if there is none."""
-
-
-@dataclass(frozen=True)
-class Thresholds:
-    """The technician's thresholds; the paper leaves their values to them (§II-D).
-
-    - `t1_m` 1.5 m: at the apex of an edge of the spaces' 7-12 m anchor spacing, 1.5 m off
-      the bisector keeps every angle of the new triangle within 12° (7 m) to 7° (12 m) of 60°.
-    - `t2_m` 8 m: about the spacing wanted. Set near it, the band of a bisector becomes
-      feasible from roughly the equilateral apex outwards, not at the middle of the edge.
-    - `t3_dbm` −68 dBm: 25 m in line of sight in `RadioModel` (−40 − 20·log10 d), where it
-      completes 99 % of exchanges; through two partitions (5 dB), 14 m.
-    """
-
-    t1_m: float = 1.5
-    t2_m: float = 8.0
-    t3_dbm: float = -68.0
-
-    def __post_init__(self) -> None:
-        values = (self.t1_m, self.t2_m, self.t3_dbm)
-        if not all(math.isfinite(v) for v in values) or self.t1_m <= 0 or self.t2_m < 0:
-            raise ConfigError("thresholds need T1 > 0 m, T2 >= 0 m and a finite T3 in dBm")
 
 
 @dataclass(frozen=True)
