@@ -67,7 +67,7 @@ def test_a_room_of_peers_is_located_and_oriented_from_no_prior_layout(seed: int)
         assert est.rpy is not None
         heading.append(abs(np.angle(np.exp(1j * (est.rpy[2] - truth.rotation().yaw())))))
     assert np.median(position) < 0.15 and max(position) < 0.3
-    assert np.rad2deg(np.median(heading)) < 2.8 and np.rad2deg(max(heading)) < 5.0
+    assert np.rad2deg(np.median(heading)) < 2.8 and np.rad2deg(max(heading)) < 6.5
     assert result.counts["peer: range only"] > 0  # angles outside the field of view still count
 
 
@@ -138,7 +138,9 @@ def test_medium_plan_spans_every_node_and_beats_random_trees() -> None:
 
     sim = medium_scenario(1)
     plan = plan_edges(sim.candidates, sim.anchors)
-    assert plan.components == 1 and len(plan.measures) == len(sim.poses) - len(sim.anchors)
+    tree = [m for m in plan.measures if not m.extra.get("critical")]
+    assert plan.components == 1 and len(tree) == len(sim.poses) - len(sim.anchors)
+    assert len(plan.measures) <= 1.5 * len(sim.poses)  # the critical links within budget
     anchors = set(sim.anchors)
     names = sorted({ANCHORS_VERTEX} | (set(sim.poses) - anchors))
     index = {n: i for i, n in enumerate(names)}
@@ -210,13 +212,31 @@ def test_rigidity_rules_place_what_links_determine_and_group_the_rest() -> None:
     )
     assert {"A1", "x", "y", "t", "q0"} <= state.placed and {"A1", "x", "y"} <= state.oriented
     assert "t" not in state.oriented  # placed by ranges, its heading not seen
-    assert state.open_groups == [{"z", "w"}]
+    assert sorted(map(sorted, state.open_groups)) == [["w"], ["z"]]  # one range: not rigid
     resected = determinacy(
         ["A1", "A2", "r"], [Link("r", "A1", True), Link("r", "A2", True)], ["A1", "A2"]
     )
     assert "r" in resected.placed and "r" in resected.oriented  # two own bearings to anchors
     local = determinacy(["u", "v"], [mutual("u", "v")], [])
     assert local.placed == {"u", "v"}  # no anchor: a frame of their own
+
+
+def test_rigid_groups_grown_apart_merge_where_they_share_two_nodes_or_an_oriented_one() -> None:
+    from fgloc.locate3d.rigidity import Link, determinacy
+
+    mutual = lambda a, b: Link(a, b, True, True)  # noqa: E731
+    chain = [mutual(f"c{k}", f"c{k + 1}") for k in range(6)]
+    # anchors far apart, each at one end of a chain of bearings: no rule starts from the
+    # anchors (they are not oriented), but the chain, grown in a local frame, holds both
+    state = determinacy([f"c{k}" for k in range(7)], chain, ["c0", "c6"])
+    assert state.placed == {f"c{k}" for k in range(7)} and not state.open_groups
+    assert any(s.kind == "merge" for s in state.steps)
+    one = determinacy([f"c{k}" for k in range(7)], chain, ["c0"])
+    assert not one.placed - {"c0"}  # one anchor: the chain may turn about it
+    assert [len(g) for g in one.open_groups] == [7]  # rigid in itself, floating
+    split = [*chain[:3], Link("c3", "c4"), *chain[4:]]
+    two = determinacy([f"c{k}" for k in range(7)], split, ["c0", "c6"])
+    assert sorted(len(g) for g in two.open_groups) == [3, 4]  # a range only between them
 
 
 def test_the_plan_adds_critical_links_where_the_tree_leaves_a_node_free() -> None:

@@ -1,128 +1,213 @@
 """A start for a peer network without any prior layout (Locate3D leaves the first estimate
 to future work; fgloc may not).
 
-With angles, a spanning tree fixes every node relative to its parent: from a root (an
-anchor where there is one), a child is placed along the parent's measured bearing at the
-measured range, and its yaw is taken from its own bearing back to any placed node — the
-reciprocal-angle relation of the paper's eq. 8, (θ_ij + γ_i) - (θ_ji + γ_j) = π, solved
-link by link. Nodes reached by ranges only are trilaterated from three or more placed
-neighbours. The layout, built in the root's frame, is then turned about z and shifted onto
-the anchors (least squares); roll and pitch start level and are left to the solver.
+The rigidity decomposition (`rigidity.py`) already says, rule by rule, how each node is
+fixed relative to the nodes before it; this module replays those steps with the measured
+numbers, each group in its own frame:
+
+- "seen": a child along its oriented parent's measured bearing, at the measured range;
+- "orient": a placed node's yaw from its own bearings to placed nodes (the reciprocal-angle
+  relation of eq. 8, (θ_ij + γ_i) - (θ_ji + γ_j) = π, in least squares over them);
+- "resection": position and yaw together from two or more own bearings (a 2-D Procrustes);
+- "trilateration": ranges to four or more placed nodes (linear, then refined);
+- "merge": the absorbed group's frame turned about z and shifted onto the shared nodes.
+
+Bearings are levelled with each node's IMU tilt (`attitude` records) first, so every frame
+differs from the world by a yaw and a shift only. Groups that float (not tied to the
+anchors, or to their component's reference) are put next to what they are linked to: they
+are undetermined, and their estimates say so.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import gtsam
 import numpy as np
 from scipy.optimize import least_squares
 
 from factors.peer import body_unit
+from fgloc.locate3d.relax import relax_group
+from fgloc.locate3d.rigidity import WORLD, Determinacy, Step
 from fgloc.measurements import Peer
 
-Angles = dict[tuple[str, str], tuple[np.ndarray, float]]  # (a, b) -> (a's body unit, range)
+Frame = dict[str, np.ndarray]  # node -> position in the group's frame
 
 
-def tree_start(
-    nodes: Sequence[str], peers: Sequence[Peer], anchors: dict[str, np.ndarray]
+def decomposition_start(
+    state: Determinacy,
+    peers: Sequence[Peer],
+    anchors: Mapping[str, np.ndarray],
+    tilt: Mapping[str, gtsam.Rot3] | None = None,
 ) -> dict[str, gtsam.Pose3]:
-    """A pose for every node (unreachable ones at the anchors' centroid, level)."""
-    angles: Angles = {
-        (p.a, p.b): (body_unit(p.azimuth, p.elevation), p.range)
-        for p in peers
-        if p.azimuth is not None and p.elevation is not None
-    }
-    ranges: dict[str, dict[str, float]] = defaultdict(dict)
-    for p in peers:
-        ranges[p.a][p.b] = ranges[p.b][p.a] = p.range
-    if not nodes:
-        return {}
-    root = _root(nodes, angles, anchors)
-    world_p: dict[str, np.ndarray] = {root: anchors.get(root, np.zeros(3))}
-    yaw: dict[str, float] = {root: 0.0}
-    progress = True
-    while progress:
-        progress = _grow_by_angles(world_p, yaw, angles) or _grow_by_ranges(world_p, ranges)
-        for n in list(world_p):
-            if n not in yaw:
-                found = _yaw_from_reciprocal(n, world_p, angles)
-                if found is not None:
-                    yaw[n] = found
-    centre = np.mean(list(anchors.values()), axis=0) if anchors else np.zeros(3)
-    poses = {n: gtsam.Pose3(gtsam.Rot3.Yaw(yaw.get(n, 0.0)), world_p.get(n, centre)) for n in nodes}
-    return _onto_anchors(poses, anchors, set(world_p))
-
-
-def _root(nodes: Sequence[str], angles: Angles, anchors: dict[str, np.ndarray]) -> str:
-    degree: dict[str, int] = defaultdict(int)
-    for a, b in angles:
-        degree[a] += 1
-        degree[b] += 1
-    pool = [n for n in nodes if n in anchors] or list(nodes)
-    return max(pool, key=lambda n: (degree[n], n))
-
-
-def _grow_by_angles(world_p: dict[str, np.ndarray], yaw: dict[str, float], angles: Angles) -> bool:
-    """Place every node a placed, oriented node measured with angles; True if any."""
-    grew = False
-    for (a, b), (u, r) in angles.items():
-        if a in world_p and a in yaw and b not in world_p:
-            world_p[b] = world_p[a] + gtsam.Rot3.Yaw(yaw[a]).rotate(u * r)
-            grew = True
-    return grew
-
-
-def _yaw_from_reciprocal(n: str, world_p: dict[str, np.ndarray], angles: Angles) -> float | None:
-    """n's yaw from its own bearings to placed nodes (eq. 8, a circular mean over them)."""
-    offsets = []
-    for (a, b), (u, _) in angles.items():
-        if a == n and b in world_p:
-            seen = world_p[b] - world_p[n]
-            if np.hypot(seen[0], seen[1]) > 1e-6 and np.hypot(u[0], u[1]) > 1e-6:
-                offsets.append(np.arctan2(seen[1], seen[0]) - np.arctan2(u[1], u[0]))
-    if not offsets:
-        return None
-    return float(np.arctan2(np.mean(np.sin(offsets)), np.mean(np.cos(offsets))))
-
-
-def _grow_by_ranges(world_p: dict[str, np.ndarray], ranges: dict[str, dict[str, float]]) -> bool:
-    """Trilaterate one node with three or more placed neighbours (the best-connected)."""
-    candidates = [
-        (sum(1 for m in ranges[n] if m in world_p), n) for n in ranges if n not in world_p
-    ]
-    candidates = [(k, n) for k, n in candidates if k >= 3]
-    if not candidates:
-        return False
-    _, n = max(candidates)
-    known = [(world_p[m], r) for m, r in ranges[n].items() if m in world_p]
-    centres = np.array([c for c, _ in known])
-    dist = np.array([r for _, r in known])
-    fit = least_squares(
-        lambda x: np.linalg.norm(centres - x, axis=1) - dist,
-        centres.mean(axis=0) + np.array([0.5, 0.5, 0.0]),
-        loss="huber",
-    )
-    world_p[n] = fit.x
-    return True
-
-
-def _onto_anchors(
-    poses: dict[str, gtsam.Pose3], anchors: dict[str, np.ndarray], placed: set[str]
-) -> dict[str, gtsam.Pose3]:
-    """Turn about z and shift the layout onto the placed anchors (least squares)."""
-    pairs = [(poses[a].translation(), xyz) for a, xyz in anchors.items() if a in placed]
-    if len(pairs) < 2:
-        return poses
-    src = np.array([s for s, _ in pairs])
-    dst = np.array([d for _, d in pairs])
-    src_c, dst_c = src - src.mean(axis=0), dst - dst.mean(axis=0)
-    cross = np.sum(src_c[:, 0] * dst_c[:, 1] - src_c[:, 1] * dst_c[:, 0])
-    dot = np.sum(src_c[:, 0] * dst_c[:, 0] + src_c[:, 1] * dst_c[:, 1])
-    turn = gtsam.Rot3.Yaw(float(np.arctan2(cross, dot)))
-    shift = dst.mean(axis=0) - turn.rotate(src.mean(axis=0))
+    """A pose for every node of `state` (world frame where the anchors reach)."""
+    replay = _Replay(peers, anchors, tilt or {})
+    for step in state.steps:
+        replay.apply(step)
+    for group in state.groups:
+        fixed = {a: anchors[a] for a in group.members if a in anchors} if group.id == WORLD else {}
+        relax_group(
+            replay.frames[group.id], replay.yaws[group.id], replay.level, replay.range, fixed
+        )
+    world_p, yaw = replay.assemble(state, anchors)
+    level = gtsam.Rot3()
     return {
-        n: gtsam.Pose3(turn.compose(p.rotation()), turn.rotate(p.translation()) + shift)
-        for n, p in poses.items()
+        n: gtsam.Pose3(
+            gtsam.Rot3.Yaw(yaw.get(n, 0.0)).compose((tilt or {}).get(n, level)), world_p[n]
+        )
+        for n in state.group_of
     }
+
+
+def tilt_of(roll_rad: float, pitch_rad: float) -> gtsam.Rot3:
+    return gtsam.Rot3.Ypr(0.0, pitch_rad, roll_rad)
+
+
+def _yaw_fit(level: np.ndarray, world: np.ndarray) -> float:
+    """The turn about z that best takes the rows of `level` onto those of `world`."""
+    cross = np.sum(level[:, 0] * world[:, 1] - level[:, 1] * world[:, 0])
+    dot = np.sum(level[:, 0] * world[:, 0] + level[:, 1] * world[:, 1])
+    return float(np.arctan2(cross, dot))
+
+
+def _turn(yaw_rad: float, v: np.ndarray) -> np.ndarray:
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    v = np.asarray(v, dtype=float)
+    return np.array([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1], v[..., 2]]).T
+
+
+class _Replay:
+    def __init__(
+        self,
+        peers: Sequence[Peer],
+        anchors: Mapping[str, np.ndarray],
+        tilt: Mapping[str, gtsam.Rot3],
+    ) -> None:
+        self.anchors = anchors
+        self.level: dict[tuple[str, str], np.ndarray] = {}  # a's bearing to b, levelled, x range
+        sums: dict[tuple[str, str], list[float]] = defaultdict(list)
+        for p in peers:
+            sums[tuple(sorted((p.a, p.b)))].append(p.range)  # type: ignore[index]
+            if p.azimuth is not None and p.elevation is not None:
+                turn = tilt.get(p.a, gtsam.Rot3())
+                self.level[(p.a, p.b)] = turn.rotate(body_unit(p.azimuth, p.elevation) * p.range)
+        self.range = {pair: float(np.mean(r)) for pair, r in sums.items()}
+        self.frames: dict[int, Frame] = defaultdict(dict)
+        self.yaws: dict[int, dict[str, float]] = defaultdict(dict)
+
+    def apply(self, step: Step) -> None:
+        g, n = step.group, step.node
+        if step.kind == "anchor":
+            self.frames[g][n] = np.asarray(self.anchors[n], dtype=float)
+        elif step.kind == "seed":
+            self.frames[g][n] = np.zeros(3)
+            self.yaws[g][n] = 0.0
+        elif step.kind == "place":
+            self._place(g, n, step.rule, step.refs)
+        elif step.kind == "orient":
+            self._orient(g, n, step.refs)
+        elif step.kind == "merge":
+            self._merge(g, step.absorbed, step.refs)
+
+    def _place(self, g: int, n: str, rule: str, refs: tuple[str, ...]) -> None:
+        frame, yaws = self.frames[g], self.yaws[g]
+        if rule == "seen":
+            m = refs[0]
+            frame[n] = frame[m] + _turn(yaws[m], self.level[(m, n)])
+        elif rule == "resection":
+            level = np.array([self.level[(n, m)] for m in refs])
+            where = np.array([frame[m] for m in refs])
+            yaw = _yaw_fit(level - level.mean(axis=0), where - where.mean(axis=0))
+            frame[n] = np.mean(where - _turn(yaw, level), axis=0)
+            yaws[n] = yaw
+        else:
+            frame[n] = _trilaterate(
+                np.array([frame[m] for m in refs]),
+                np.array([self.range[tuple(sorted((n, m)))] for m in refs]),  # type: ignore[index]
+            )
+
+    def _orient(self, g: int, n: str, refs: tuple[str, ...]) -> None:
+        frame = self.frames[g]
+        level = np.array([self.level[(n, m)] for m in refs])
+        self.yaws[g][n] = _yaw_fit(level, np.array([frame[m] - frame[n] for m in refs]))
+
+    def _merge(self, keep: int, gone: int, shared: tuple[str, ...]) -> None:
+        to, frm = self.frames[keep], self.frames.pop(gone)
+        yaw_to, yaw_frm = self.yaws[keep], self.yaws.pop(gone)
+        common = sorted(frm.keys() & to.keys()) if len(shared) > 1 else list(shared)
+        if len(common) == 1:
+            turn = yaw_to[common[0]] - yaw_frm[common[0]]
+        else:
+            a = np.array([frm[s] for s in common])
+            b = np.array([to[s] for s in common])
+            turn = _yaw_fit(a - a.mean(axis=0), b - b.mean(axis=0))
+        shift = np.mean([to[s] - _turn(turn, frm[s]) for s in common], axis=0)
+        for m, p in frm.items():
+            if m not in to:
+                to[m] = _turn(turn, p) + shift
+        for m, y in yaw_frm.items():
+            yaw_to.setdefault(m, y + turn)
+
+    def assemble(
+        self, state: Determinacy, anchors: Mapping[str, np.ndarray]
+    ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """Every node in its reference frame; floating groups shifted next to what they
+        are linked to (in rounds, so a chain of them follows), the rest at the anchors'
+        centroid."""
+        world_p: dict[str, np.ndarray] = {}
+        yaw: dict[str, float] = {}
+        pending = []
+        for group in state.groups:
+            if group.reference:
+                world_p.update(self.frames[group.id])
+                yaw.update(self.yaws[group.id])
+            else:
+                pending.append(group)
+        neighbours: dict[str, list[str]] = defaultdict(list)
+        for a, b in self.range:
+            neighbours[a].append(b)
+            neighbours[b].append(a)
+        while pending:
+            left = []
+            for group in pending:
+                frame = self.frames[group.id]
+                ties = [(m, m) for m in group.members if m in world_p]
+                ties = ties or [
+                    (m, o) for m in group.members for o in neighbours[m] if o in world_p
+                ]
+                if not ties:
+                    left.append(group)
+                    continue
+                shift = np.mean([world_p[o] - frame[m] for m, o in ties], axis=0)
+                for m in group.members:
+                    if m not in world_p:
+                        world_p[m] = frame[m] + shift
+                        if m in self.yaws[group.id]:
+                            yaw[m] = self.yaws[group.id][m]
+            if len(left) == len(pending):
+                break
+            pending = left
+        centre = np.mean(list(anchors.values()), axis=0) if anchors else np.zeros(3)
+        for n in state.group_of:
+            world_p.setdefault(n, centre)
+        return world_p, yaw
+
+
+def _trilaterate(centres: np.ndarray, ranges: np.ndarray) -> np.ndarray:
+    """The point at `ranges` from `centres` (four or more): the linear solution of the
+    differences of squared ranges, refined with a Huber loss."""
+    a = 2.0 * (centres[1:] - centres[0])
+    b = (
+        ranges[0] ** 2
+        - ranges[1:] ** 2
+        + np.sum(centres[1:] ** 2, axis=1)
+        - np.sum(centres[0] ** 2)
+    )
+    guess = np.linalg.lstsq(a, b, rcond=None)[0]
+    if not np.all(np.isfinite(guess)):
+        guess = centres.mean(axis=0)
+    fit = least_squares(
+        lambda x: np.linalg.norm(centres - x, axis=1) - ranges, guess, loss="huber", f_scale=0.3
+    )
+    return np.asarray(fit.x)

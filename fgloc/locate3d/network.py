@@ -26,14 +26,16 @@ from factors.attitude import attitude_factor
 from factors.peer import body_unit, peer_factor
 from fgloc.config import EstimatorConfig
 from fgloc.keys import pose_key
-from fgloc.locate3d.initialize import tree_start
-from fgloc.locate3d.rigidity import Link, determinacy
+from fgloc.locate3d.incremental import Factor, grow_and_solve, polish
+from fgloc.locate3d.initialize import decomposition_start, tilt_of
+from fgloc.locate3d.rigidity import WORLD, Determinacy, Link, determinacy
 from fgloc.measurements import Anchor, Attitude, Estimate, Peer, Record, mat3, vec3
 
 DEFAULT_SIGMA_RANGE_M = 0.1
 DEFAULT_SIGMA_ANGLE_RAD = np.deg2rad(4.0)
 DEFAULT_SIGMA_TILT_RAD = np.deg2rad(1.0)  # an IMU's roll and pitch
 FOV_RAD = np.deg2rad(60.0)
+FOV_MARGIN_SIGMAS = 2.0  # a true bearing at the edge of the view, measured with its noise
 ANGLE_GATE_SIGMAS = 5.0  # an angle this far from the start's bearing is not believed
 
 
@@ -42,6 +44,7 @@ class NetworkResult:
     estimates: list[Estimate]
     counts: Counter[str] = field(default_factory=Counter)
     poses: dict[str, gtsam.Pose3] = field(default_factory=dict)
+    rigidity: Determinacy | None = None
 
 
 def solve_network(
@@ -51,62 +54,106 @@ def solve_network(
     config = config or EstimatorConfig()
     counts: Counter[str] = Counter()
     anchors = {r.id: np.asarray(r.xyz, dtype=float) for r in records if isinstance(r, Anchor)}
+    attitudes = {r.id: r for r in records if isinstance(r, Attitude)}
+    tilt = {n: tilt_of(a.roll, a.pitch) for n, a in attitudes.items()}
     peers = _unique_links([r for r in records if isinstance(r, Peer)], counts)
-    peers = [_in_view(p, fov_rad, counts) for p in peers]
+    peers = _reciprocal_agreement([_in_view(p, fov_rad, counts) for p in peers], tilt, counts)
     nodes = sorted({n for p in peers for n in (p.a, p.b)} | set(anchors))
     index = {n: i for i, n in enumerate(nodes)}
-    start = tree_start(nodes, peers, anchors)
-    peers = [_agreeing(p, start, counts) for p in peers]
+    state = determinacy(nodes, _links(peers), anchors.keys())
+    start = decomposition_start(state, peers, anchors, tilt)
+    key_of = {n: pose_key(index[n]) for n in nodes}
+    factors = _factors(peers, attitudes, index, config, counts)
+    factors += _gauge(index, start, state)
+    priors = _anchor_priors(index, anchors, config)
+    solved, iterations = grow_and_solve(factors, priors, start, key_of, state, anchors)
+    poses = {n: solved.atPose3(key_of[n]) for n in nodes}
+    agreeing = [_agreeing(p, poses, counts) for p in peers]
+    if agreeing != peers:  # wrong angles set aside: solve again from here, without them
+        peers = agreeing
+        state = determinacy(nodes, _links(peers), anchors.keys())
+        factors = _factors(peers, attitudes, index, config, Counter())
+        factors += _gauge(index, poses, state) + priors
+        solved, more = polish(factors, solved)
+        iterations += more
+        poses = {n: solved.atPose3(key_of[n]) for n in nodes}
+    counts["solver iterations"] += iterations
     graph = gtsam.NonlinearFactorGraph()
-    kernel = (config.range.kernel, config.range.kernel_k)
-    for p in peers:
-        graph.add(
-            peer_factor(
-                pose_key(index[p.a]),
-                pose_key(index[p.b]),
-                p.range,
-                p.azimuth,
-                p.elevation,
-                p.sigma_range or DEFAULT_SIGMA_RANGE_M,
-                p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD,
-                kernel,
-            )
-        )
-    for att in (r for r in records if isinstance(r, Attitude) and r.id in index):
-        sigma = att.sigma or DEFAULT_SIGMA_TILT_RAD
-        graph.add(attitude_factor(pose_key(index[att.id]), att.roll, att.pitch, sigma))
-        counts["attitude factors"] += 1
-    _gauge(graph, nodes, index, anchors, start, config)
-    values = gtsam.Values()
-    for n in nodes:
-        values.insert(pose_key(index[n]), start[n])
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(100)
-    solved = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+    for factor, _ in factors + priors:
+        graph.add(factor)
     counts["peer factors"] += len(peers)
-    poses = {n: solved.atPose3(pose_key(index[n])) for n in nodes}
     covs = _covariances(graph, solved, nodes, index)
     t = max((p.t for p in peers), default=0.0)
-    oriented = {p.a for p in peers if p.azimuth is not None}
-    fixed = determinacy(nodes, _links(peers), anchors.keys())
-    estimates = [
-        Estimate(
-            t,
-            n,
-            vec3(poses[n].translation()),
-            mat3(covs[n]) if n in covs else None,
-            rpy=vec3(poses[n].rotation().rpy()) if n in oriented else None,
-            extra=({} if n in oriented else {"orientation": "undetermined"})
-            | {"determined": n in fixed.placed},
+    estimates = [_estimate(t, n, poses[n], covs.get(n), state) for n in nodes if n not in anchors]
+    _count_groups(state, anchors, estimates, counts)
+    return NetworkResult(estimates, counts, poses, state)
+
+
+def _factors(
+    peers: list[Peer],
+    attitudes: dict[str, Attitude],
+    index: dict[str, int],
+    config: EstimatorConfig,
+    counts: Counter[str],
+) -> list[Factor]:
+    """A native bearing-range (or range) factor per peer record, an attitude factor per IMU
+    tilt; each with the nodes it ties."""
+    kernel = (config.range.kernel, config.range.kernel_k)
+    out: list[Factor] = []
+    for p in peers:
+        factor = peer_factor(
+            pose_key(index[p.a]),
+            pose_key(index[p.b]),
+            p.range,
+            p.azimuth,
+            p.elevation,
+            p.sigma_range or DEFAULT_SIGMA_RANGE_M,
+            p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD,
+            kernel,
         )
-        for n in nodes
-        if n not in anchors
-    ]
+        out.append((factor, (p.a, p.b)))
+    for att in (a for a in attitudes.values() if a.id in index):
+        sigma = att.sigma or DEFAULT_SIGMA_TILT_RAD
+        out.append(
+            (attitude_factor(pose_key(index[att.id]), att.roll, att.pitch, sigma), (att.id,))
+        )
+        counts["attitude factors"] += 1
+    return out
+
+
+def _estimate(
+    t: float, n: str, pose: gtsam.Pose3, cov: np.ndarray | None, state: Determinacy
+) -> Estimate:
+    """One node's estimate; heading only where the node's own bearings fixed it, and where
+    the node stands: determined or not, its rigid group, and its frame."""
+    group = state.group_of[n]
+    oriented = n in next(g.oriented for g in state.groups if g.id == group)
+    frame = "world" if state.has_world(n) else f"local:{state.component_of[n]}"
+    return Estimate(
+        t,
+        n,
+        vec3(pose.translation()),
+        mat3(cov) if cov is not None else None,
+        rpy=vec3(pose.rotation().rpy()) if oriented else None,
+        extra=({} if oriented else {"orientation": "undetermined"})
+        | {"determined": n in state.placed, "group": group, "frame": frame},
+    )
+
+
+def _count_groups(
+    state: Determinacy,
+    anchors: dict[str, np.ndarray],
+    estimates: list[Estimate],
+    counts: Counter[str],
+) -> None:
     counts["nodes not uniquely determined (rigidity)"] += sum(
         1 for e in estimates if not e.extra["determined"]
     )
     counts["nodes with orientation undetermined"] += sum(1 for e in estimates if e.rpy is None)
-    return NetworkResult(estimates, counts, poses)
+    counts["rigid groups floating (not tied to the reference)"] += len(state.open_groups)
+    local = {e.extra["frame"] for e in estimates if e.extra["frame"] != "world"}
+    if local:
+        counts["components solved in a local frame of their own"] += len(local)
 
 
 def _links(peers: list[Peer]) -> list[Link]:
@@ -123,7 +170,7 @@ def _links(peers: list[Peer]) -> list[Link]:
 
 def _unique_links(peers: list[Peer], counts: Counter[str]) -> list[Peer]:
     seen: set[tuple[str, str]] = set()
-    out = []
+    out: list[Peer] = []
     for p in peers:
         if (p.a, p.b) in seen:
             counts["unused: peer link listed twice (first kept)"] += 1
@@ -138,25 +185,65 @@ def _range_only(p: Peer) -> Peer:
 
 
 def _in_view(p: Peer, fov_rad: float, counts: Counter[str]) -> Peer:
-    """Angles outside the field of view (off the body's x axis) count as range only."""
+    """Angles outside the field of view (off the body's x axis, by more than their noise
+    could carry a bearing at its edge) count as range only."""
     if p.azimuth is None or p.elevation is None:
         counts["peer: range only"] += 1
         return _range_only(p)
     off_axis = float(np.arccos(np.clip(body_unit(p.azimuth, p.elevation)[0], -1.0, 1.0)))
-    if off_axis > fov_rad:
+    if off_axis > fov_rad + FOV_MARGIN_SIGMAS * (p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD):
         counts["peer: angles outside the field of view, used as range only"] += 1
         return _range_only(p)
     return p
 
 
-def _agreeing(p: Peer, start: dict[str, gtsam.Pose3], counts: Counter[str]) -> Peer:
-    """Angles far from the bearing the start predicts (a reflection, a wrong peak) count
-    as range only; the start's own angles came from a spanning tree of these records, so
-    only grossly wrong ones are caught here."""
+RECIPROCAL_GATE_SIGMAS = 5.0
+
+
+def _reciprocal_agreement(
+    peers: list[Peer], tilt: dict[str, gtsam.Rot3], counts: Counter[str]
+) -> list[Peer]:
+    """a's bearing to b and b's to a, levelled by each one's tilt, must point in opposite
+    directions in height: their elevations sum to zero whatever the yaws. Where they are
+    further apart than the angles' noise allows, one of the two is wrong and nothing says
+    which: both are used as range only, and counted."""
+    by_pair = {(p.a, p.b): p for p in peers if p.azimuth is not None and p.elevation is not None}
+    wrong: set[tuple[str, str]] = set()
+    for (a, b), p in by_pair.items():
+        q = by_pair.get((b, a))
+        if q is None or (b, a) in wrong:
+            continue
+        up_ab = _level_elevation(p, tilt.get(a))
+        up_ba = _level_elevation(q, tilt.get(b))
+        sigma = np.hypot(
+            p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD, q.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD
+        )
+        sigma = float(np.hypot(sigma, 2 * DEFAULT_SIGMA_TILT_RAD))
+        if abs(up_ab + up_ba) > RECIPROCAL_GATE_SIGMAS * sigma:
+            wrong |= {(a, b), (b, a)}
+    if wrong:
+        counts["peer: reciprocal angles contradict each other, both used as range only"] += (
+            len(wrong) // 2
+        )
+    return [_range_only(p) if (p.a, p.b) in wrong else p for p in peers]
+
+
+def _level_elevation(p: Peer, tilt: gtsam.Rot3 | None) -> float:
+    assert p.azimuth is not None and p.elevation is not None
+    u = body_unit(p.azimuth, p.elevation)
+    if tilt is not None:
+        u = tilt.rotate(u)
+    return float(np.arcsin(np.clip(u[2], -1.0, 1.0)))
+
+
+def _agreeing(p: Peer, solved: dict[str, gtsam.Pose3], counts: Counter[str]) -> Peer:
+    """Angles far from the bearing the solution predicts (a reflection, a wrong peak)
+    count as range only: the solution is the one every other link agrees on, so an angle
+    it misses by `ANGLE_GATE_SIGMAS` is not believed."""
     if p.azimuth is None or p.elevation is None:
         return p
     sigma = p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD
-    a, b = start[p.a], start[p.b]
+    a, b = solved[p.a], solved[p.b]
     predicted = a.rotation().unrotate(b.translation() - a.translation())
     predicted = predicted / max(float(np.linalg.norm(predicted)), 1e-9)
     measured = body_unit(p.azimuth, p.elevation)
@@ -167,26 +254,47 @@ def _agreeing(p: Peer, start: dict[str, gtsam.Pose3], counts: Counter[str]) -> P
     return p
 
 
-def _gauge(
-    graph: gtsam.NonlinearFactorGraph,
-    nodes: list[str],
-    index: dict[str, int],
-    anchors: dict[str, np.ndarray],
-    start: dict[str, gtsam.Pose3],
-    config: EstimatorConfig,
-) -> None:
-    """Anchors' positions as priors on their translations; without anchors, the start's
-    root pose fixed (a local frame)."""
-    sigma = config.anchor.exact_sigma_m
-    for a, xyz in anchors.items():
-        noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma)
-        graph.add(
-            gtsam.PoseTranslationPrior3D(pose_key(index[a]), gtsam.Pose3(gtsam.Rot3(), xyz), noise)
+WEAK_SIGMAS = np.array([np.pi, np.pi, np.pi, 1e4, 1e4, 1e4])  # rad, m: "not known"
+
+
+def _anchor_priors(
+    index: dict[str, int], anchors: dict[str, np.ndarray], config: EstimatorConfig
+) -> list[Factor]:
+    """Anchors' positions as priors on their poses' translations."""
+    exact = gtsam.noiseModel.Isotropic.Sigma(3, config.anchor.exact_sigma_m)
+    return [
+        (
+            gtsam.PoseTranslationPrior3D(pose_key(index[a]), gtsam.Pose3(gtsam.Rot3(), xyz), exact),
+            (a,),
         )
-    if not anchors and nodes:
-        root = nodes[0]
-        noise = gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)
-        graph.add(gtsam.PriorFactorPose3(pose_key(index[root]), start[root], noise))
+        for a, xyz in anchors.items()
+    ]
+
+
+def _gauge(
+    index: dict[str, int], start: dict[str, gtsam.Pose3], state: Determinacy
+) -> list[Factor]:
+    """A component without anchors gets its reference group's first node fixed (a local
+    frame). What the links leave free — a floating group's place, the heading of a node
+    that saw nothing — gets a prior that says it is not known, so the solve and its
+    covariances stay well posed."""
+    out: list[Factor] = []
+    tight = gtsam.noiseModel.Isotropic.Sigma(6, 1e-3)
+    weak = gtsam.noiseModel.Diagonal.Sigmas(WEAK_SIGMAS)
+    for group in state.groups:
+        first = sorted(group.members)[0]
+        if group.reference and group.id != WORLD:
+            out.append(
+                (gtsam.PriorFactorPose3(pose_key(index[first]), start[first], tight), (first,))
+            )
+        elif not group.reference:
+            out.append(
+                (gtsam.PriorFactorPose3(pose_key(index[first]), start[first], weak), (first,))
+            )
+        for n in sorted(group.members - group.oriented):
+            if state.group_of[n] == group.id:
+                out.append((gtsam.PriorFactorPose3(pose_key(index[n]), start[n], weak), (n,)))
+    return out
 
 
 def _covariances(

@@ -25,13 +25,14 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
-from fgloc.locate3d.rigidity import Link, determinacy
+from fgloc.locate3d.rigidity import TRILATERATION_RANGES, Determinacy, Link, determinacy
 from fgloc.measurements import Candidate, Measure
 
 SIGMA_LOS_M = 0.1
 NLOS_FACTOR = 3.0
 ANGLE_FACTOR = 2.0 * np.deg2rad(4.0) / (2.0 * np.pi)  # a ±σ sector of the circle
 ANCHORS_VERTEX = "__anchors__"
+LINKS_PER_NODE = 1.5  # the most a plan measures, tree and critical links together
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ def plan_edges(
     anchors: Iterable[str] = (),
     world_p: Mapping[str, np.ndarray] | None = None,
     rigid: bool = True,
+    links_per_node: float | None = LINKS_PER_NODE,
 ) -> EdgePlan:
     """The spanning tree of the candidates by `link_weight`. A candidate without a range
     estimate takes the distance between `world_p` of its ends, and is skipped when neither
@@ -94,7 +96,9 @@ def plan_edges(
         if (u, v) in chosen
     ]
     components, _ = connected_components(graph, directed=False)
-    critical = _critical_links(best, chosen, anchor_set, between_anchors) if rigid else []
+    n_nodes = len({n for _, c in best.values() for n in (c.a, c.b)})
+    budget = None if links_per_node is None else int(links_per_node * n_nodes)
+    critical = _critical_links(best, chosen, anchor_set, between_anchors, budget) if rigid else []
     return EdgePlan(measures + critical, int(components), float(tree.sum()), len(critical))
 
 
@@ -103,40 +107,96 @@ def _critical_links(
     chosen: set[tuple[str, str]],
     anchors: set[str],
     between_anchors: list[Candidate],
+    budget: int | None,
 ) -> list[Measure]:
-    """Links beyond the tree that tie in what it leaves undetermined (`rigidity.py`): in
-    rounds, each open node takes the lightest links the rules can use now — one with angles
-    both ways to a node that is placed and oriented, or else two to placed nodes (a
-    resection) — until a round adds none. Links between anchors with angles both ways come
-    first: they orient the anchors, whose positions alone do not fix their bearings."""
+    """Links beyond the tree that tie in the rigid groups it leaves floating (`rigidity.py`):
+    in rounds, each floating group takes the lightest link with angles both ways to a node
+    the reference holds (one such link fixes the whole group: the far end is placed by
+    the near end's bearing and oriented by its own), or, where it has none, to another
+    group, so that a later round can tie the two in together; until a round adds none or
+    the budget of links is spent. Links between anchors with angles both ways come first:
+    they orient the anchors, whose positions alone do not fix their bearings."""
     planned = [best[pair][1] for pair in chosen] + between_anchors
     nodes = {n for c in [*(c for _, c in best.values()), *between_anchors] for n in (c.a, c.b)}
     added = [Measure(c.a, c.b, {"critical": True}) for c in between_anchors]
-    by_node: dict[str, list[tuple[float, Candidate]]] = {}
-    for w, c in sorted(best.values(), key=lambda wc: wc[0]):
-        if c.angle_ok:
-            for n in (c.a, c.b):
-                by_node.setdefault(n, []).append((w, c))
-    while True:
+    by_weight = sorted(best.values(), key=lambda wc: wc[0])
+    have = {_pair(c) for c in planned}
+    while budget is None or len(planned) < budget:
         state = determinacy(nodes, [_link(c) for c in planned], anchors)
-        have = {tuple(sorted((c.a, c.b))) for c in planned}
-        round_links: list[tuple[float, Candidate]] = []
-        for n in sorted(nodes - state.placed):
-            usable = [
-                (w, c)
-                for w, c in by_node.get(n, [])
-                if (c.b if c.a == n else c.a) in state.placed
-                and tuple(sorted((c.a, c.b))) not in have
-            ]
-            to_oriented = [
-                wc for wc in usable if (wc[1].b if wc[1].a == n else wc[1].a) in state.oriented
-            ]
-            round_links += to_oriented[:1] or (usable[:2] if len(usable) >= 2 else [])
+        round_links = _round(state, by_weight, have)
+        if budget is not None:
+            round_links = round_links[: budget - len(planned)]
         if not round_links:
             return added
-        for w, c in dict.fromkeys(round_links):
+        for w, c in round_links:
             planned.append(c)
+            have.add(_pair(c))
             added.append(Measure(c.a, c.b, {"weight": round(w, 6), "critical": True}))
+    return added
+
+
+def _round(
+    state: Determinacy,
+    by_weight: list[tuple[float, Candidate]],
+    have: set[tuple[str, str]],
+) -> list[tuple[float, Candidate]]:
+    """Links for each floating group: one with angles to the reference if it can, else one
+    with angles to another group (the lightest of each kind); a group with no angles to
+    use gets ranges instead, enough to trilaterate one of its nodes."""
+    floating = {g.id for g in state.groups if not g.reference}
+    to_reference: dict[int, tuple[float, Candidate]] = {}
+    to_other: dict[int, tuple[float, Candidate]] = {}
+    ranges: dict[str, list[tuple[float, Candidate]]] = {}
+    for w, c in by_weight:
+        if _pair(c) in have:
+            continue
+        if not c.angle_ok:
+            for near, far in ((c.a, c.b), (c.b, c.a)):
+                if near not in state.placed and far in state.placed:
+                    ranges.setdefault(near, []).append((w, c))
+            continue
+        for near, far in ((c.a, c.b), (c.b, c.a)):
+            g = state.group_of.get(near)
+            if g not in floating or g is None:
+                continue
+            if far in state.placed:
+                to_reference.setdefault(g, (w, c))
+            elif state.group_of.get(far) != g:
+                to_other.setdefault(g, (w, c))
+    picks = [to_reference.get(g) or to_other.get(g) for g in sorted(floating)]
+    unique = dict.fromkeys(wc for wc in picks if wc is not None)
+    tied = set(to_reference) | set(to_other)
+    for group in state.groups:
+        if group.id in floating and group.id not in tied:
+            unique.update(dict.fromkeys(_trilateration_links(group.members, ranges, state, have)))
+    return sorted(unique, key=lambda wc: wc[0])
+
+
+def _trilateration_links(
+    members: set[str],
+    ranges: dict[str, list[tuple[float, Candidate]]],
+    state: Determinacy,
+    have: set[tuple[str, str]],
+) -> list[tuple[float, Candidate]]:
+    """The lightest ranges that give one of the group's nodes four to placed nodes (the
+    node needing the least weight), or none where no node can get there."""
+    placed_ranges = {n: 0 for n in members}
+    for u, v in have:
+        for near, far in ((u, v), (v, u)):
+            if near in placed_ranges and far in state.placed:
+                placed_ranges[near] += 1
+    options = []
+    for n in sorted(members - state.placed):
+        need = TRILATERATION_RANGES - placed_ranges[n]
+        extra = ranges.get(n, [])[: max(need, 0)]
+        if len(extra) == need:
+            options.append((sum(w for w, _ in extra), n, extra))
+    return min(options, key=lambda o: (o[0], o[1]))[2] if options else []
+
+
+def _pair(c: Candidate) -> tuple[str, str]:
+    u, v = sorted((c.a, c.b))
+    return u, v
 
 
 def _link(c: Candidate) -> Link:

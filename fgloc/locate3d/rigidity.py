@@ -1,18 +1,28 @@
-"""Which nodes a set of links determines (Locate3D §2.2.3), constructively: nodes whose tilt
-is known (an IMU) have four unknowns each, position and yaw, and a link fixes them by rules
-that each add a generically unique solution, so what they reach is uniquely determined:
+"""Which nodes a set of links determines, and the rigid subgraphs they fall into (Locate3D
+§2.2.3), constructively. Nodes whose tilt is known (an IMU) have four unknowns each,
+position and yaw, and a link fixes them by rules that each add a generically unique
+solution:
 
 - a placed node with a bearing to another placed node is oriented (its yaw, eq. 8);
-- a placed, oriented node's bearing and range to another node places it;
-- a node's own bearings and ranges to two placed nodes place and orient it (resection: the
-  angle between its two bearings, yaw-free, and the two ranges);
-- four ranges to placed nodes place a node (trilateration in 3-D);
-- anchors are placed; with no anchor, the first node of a group is its frame's origin.
+- a placed, oriented node's bearing and range to another node places it ("seen");
+- a node's own bearings and ranges to two placed nodes place and orient it ("resection":
+  the angle between its two bearings, yaw-free, and the two ranges);
+- four ranges to placed nodes place a node ("trilateration" in 3-D).
 
-What no rule reaches is not uniquely determined by these links (this is a sufficient test:
-a node it leaves open may still be fixed by a combination the rules do not try). The groups
-of such nodes, connected among themselves, are the parts a plan must tie in: a critical
-link joins a group to what is determined.
+A rigid subgraph grows by these rules from a seed: the anchors (placed in the world frame,
+not oriented: a position does not say which way a node faces) or, where the anchors do not
+reach, any node left over, which is the origin of a local frame. Two subgraphs that share
+two nodes, or one node oriented in both, are one rigid body and merge (the anchors' group
+absorbs any that holds two anchors). What the anchors' group holds at the end is uniquely
+determined in the world; without anchors in a connected component, its largest group is
+the component's reference frame. Every other group is rigid in itself but free to move
+against the reference: the critical links a plan adds are the ones that join them.
+
+The test is sufficient, not necessary (a node the rules leave in a floating group may still
+be fixed by a combination they do not try), linear in the links, and it runs on a city.
+Every rule it applies is a `Step`; `initialize.py` replays them to compute a start.
+`rigidity_matrix` and `degrees_of_freedom` give the linear-algebra view of the same
+question (the null space of the constraints' Jacobian), for checking it.
 """
 
 from __future__ import annotations
@@ -23,6 +33,8 @@ from dataclasses import dataclass, field
 
 TRILATERATION_RANGES = 4
 RESECTION_BEARINGS = 2
+WORLD = 0  # the anchors' group
+WEAK_RULES = ("resection", "trilateration")
 
 
 @dataclass(frozen=True)
@@ -35,75 +47,244 @@ class Link:
     b_sees_a: bool = False
 
 
+@dataclass(frozen=True)
+class Step:
+    """One rule applied, in order. kind: "anchor", "seed", "place" (rule "seen",
+    "resection" or "trilateration", from `refs`), "orient" (from bearings to `refs`) or
+    "merge" (group `absorbed` into `group`, through the shared nodes `refs`)."""
+
+    kind: str
+    group: int
+    node: str = ""
+    rule: str = ""
+    refs: tuple[str, ...] = ()
+    absorbed: int = -1
+
+
+@dataclass
+class RigidGroup:
+    id: int
+    members: set[str]
+    oriented: set[str]
+    reference: bool  # the world (anchors) or its component's local reference frame
+    anchors: int = 0
+
+
 @dataclass
 class Determinacy:
-    placed: set[str] = field(default_factory=set)
+    placed: set[str] = field(default_factory=set)  # in a reference group: uniquely determined
     oriented: set[str] = field(default_factory=set)
-    open_groups: list[set[str]] = field(default_factory=list)  # not placed, connected
+    groups: list[RigidGroup] = field(default_factory=list)  # reference groups first
+    group_of: dict[str, int] = field(default_factory=dict)
+    steps: list[Step] = field(default_factory=list)
+    component_of: dict[str, int] = field(default_factory=dict)  # connected by any link
+    anchored: set[int] = field(default_factory=set)  # components that hold an anchor
 
     def determined(self, node: str) -> bool:
         return node in self.placed
 
+    def has_world(self, node: str) -> bool:
+        """Whether the node's component holds an anchor (else it has a frame of its own)."""
+        return self.component_of[node] in self.anchored
+
+    @property
+    def open_groups(self) -> list[set[str]]:
+        """The nodes of each floating group (not tied to a reference)."""
+        return [g.members for g in self.groups if not g.reference]
+
 
 def determinacy(nodes: Iterable[str], links: Sequence[Link], anchors: Iterable[str]) -> Determinacy:
     nodes = set(nodes)
-    sees: dict[str, set[str]] = defaultdict(set)
-    ranged: dict[str, set[str]] = defaultdict(set)
-    for link in links:
-        ranged[link.a].add(link.b)
-        ranged[link.b].add(link.a)
-        if link.a_sees_b:
-            sees[link.a].add(link.b)
-        if link.b_sees_a:
-            sees[link.b].add(link.a)
-    out = Determinacy(placed={a for a in anchors if a in nodes})
-    if not out.placed and nodes:  # a local frame: the best-connected node at its origin
-        root = max(sorted(nodes), key=lambda n: len(ranged[n]))
-        out.placed.add(root)
-        out.oriented.add(root)
-    _propagate(out, nodes, sees, ranged)
-    out.open_groups = _groups(nodes - out.placed, ranged)
-    return out
+    return _Decomposition(nodes, links, [a for a in sorted(set(anchors)) if a in nodes]).run()
 
 
-def _propagate(
-    out: Determinacy, nodes: set[str], sees: dict[str, set[str]], ranged: dict[str, set[str]]
-) -> None:
-    """Apply the rules until none adds anything, visiting a node again only when one of its
-    neighbours changed (linear in the links)."""
-    queue = deque(sorted(nodes))
-    queued = set(queue)
-    while queue:
-        n = queue.popleft()
-        queued.discard(n)
-        changed = False
-        if n in out.placed and n not in out.oriented and sees[n] & out.placed:
-            out.oriented.add(n)
-            changed = True
-        if n not in out.placed:
-            seen = any(n in sees[m] for m in ranged[n] & out.oriented)
-            resected = len(sees[n] & out.placed) >= RESECTION_BEARINGS
-            if seen or resected or len(ranged[n] & out.placed) >= TRILATERATION_RANGES:
-                out.placed.add(n)
-                changed = True
-                if sees[n] & out.placed:
-                    out.oriented.add(n)
-        if changed:
-            for m in (n, *sorted(ranged[n])):
-                if m not in queued:
-                    queue.append(m)
-                    queued.add(m)
+class _Decomposition:
+    def __init__(self, nodes: set[str], links: Sequence[Link], anchors: list[str]) -> None:
+        self.nodes = nodes
+        self.anchors = anchors
+        self.sees: dict[str, set[str]] = defaultdict(set)
+        self.ranged: dict[str, set[str]] = defaultdict(set)
+        for link in links:
+            self.ranged[link.a].add(link.b)
+            self.ranged[link.b].add(link.a)
+            if link.a_sees_b:
+                self.sees[link.a].add(link.b)
+            if link.b_sees_a:
+                self.sees[link.b].add(link.a)
+        self.members: dict[int, set[str]] = {}
+        self.oriented: dict[int, set[str]] = {}
+        self.of: dict[str, set[int]] = defaultdict(set)
+        self.merged_into: dict[int, int] = {}
+        self.steps: list[Step] = []
+        self.queue: deque[str] = deque()
+        self.queued: set[str] = set()
 
+    def run(self) -> Determinacy:
+        self._new_group(WORLD)
+        for a in self.anchors:
+            self._place(WORLD, a, Step("anchor", WORLD, a))
+        self._grow(WORLD, self.anchors)
+        mutual = {n: sum(1 for m in self.sees[n] if n in self.sees[m]) for n in self.nodes}
+        order = sorted(self.nodes, key=lambda n: (-mutual[n], -len(self.sees[n]), n))
+        for seed in order:
+            if not self.of[seed]:
+                g = self._new_group(len(self.members) + len(self.merged_into))
+                self._place(g, seed, Step("seed", g, seed))
+                if self.sees[seed]:
+                    self.oriented[g].add(seed)
+                self._grow(g, [seed])
+        return self._result()
 
-def _groups(open_nodes: set[str], ranged: dict[str, set[str]]) -> list[set[str]]:
-    groups, left = [], set(open_nodes)
-    while left:
-        seed = left.pop()
-        group, stack = {seed}, [seed]
-        while stack:
-            for m in ranged[stack.pop()] & left:
-                left.discard(m)
-                group.add(m)
-                stack.append(m)
-        groups.append(group)
-    return sorted(groups, key=lambda g: (-len(g), sorted(g)[0]))
+    def _new_group(self, g: int) -> int:
+        self.members[g], self.oriented[g] = set(), set()
+        return g
+
+    def _find(self, g: int) -> int:
+        while g in self.merged_into:
+            g = self.merged_into[g]
+        return g
+
+    def _push(self, nodes: Iterable[str]) -> None:
+        for n in nodes:
+            if n not in self.queued:
+                self.queue.append(n)
+                self.queued.add(n)
+
+    def _grow(self, g: int, frontier: Iterable[str]) -> None:
+        """Apply the rules to group g until none adds anything, visiting a node again only
+        when a neighbour changed (linear in the links). Bearings seen from an oriented node
+        go first; a resection or a trilateration waits until no such bearing is left, and
+        then the best-supported one is taken: the sets come out the same in any order, but
+        the start `initialize.py` replays from them is only as good as its weakest step."""
+        for n in frontier:
+            self._push([n, *sorted(self.ranged[n])])
+        deferred: set[str] = set()
+        while True:
+            while self.queue:
+                n = self.queue.popleft()
+                self.queued.discard(n)
+                g = self._find(g)
+                step = self._rule(g, n)
+                if step is not None and step.rule in WEAK_RULES:
+                    deferred.add(n)
+                elif step is not None:
+                    self._take(g, n, step)
+            g = self._find(g)
+            weak = [(s, n) for n in sorted(deferred) if (s := self._rule(g, n)) is not None]
+            deferred = {n for _, n in weak}
+            if not weak:
+                return
+            step, n = max(weak, key=lambda sn: (sn[0].rule == "resection", len(sn[0].refs)))
+            deferred.discard(n)
+            self._take(g, n, step)
+
+    def _take(self, g: int, n: str, step: Step) -> None:
+        if step.kind == "orient":
+            self._orient(g, n, list(step.refs))
+        else:
+            self._place(g, n, step)
+            g = self._find(g)
+            if n in self.members[g] and n not in self.oriented[g]:
+                seen = sorted(self.sees[n] & self.members[g])
+                if seen:
+                    self._orient(g, n, seen)
+        self._push([n, *sorted(self.ranged[n])])
+
+    def _rule(self, g: int, n: str) -> Step | None:
+        """The rule that now applies to n in group g, if any."""
+        members, oriented = self.members[g], self.oriented[g]
+        if n in members:
+            seen = sorted(self.sees[n] & members)
+            return Step("orient", g, n, refs=tuple(seen)) if seen and n not in oriented else None
+        by = sorted(m for m in self.ranged[n] & oriented if n in self.sees[m])
+        if by:
+            return Step("place", g, n, "seen", (by[0],))
+        own = sorted(self.sees[n] & members)
+        if len(own) >= RESECTION_BEARINGS:
+            return Step("place", g, n, "resection", tuple(own))
+        near = sorted(self.ranged[n] & members)
+        if len(near) >= TRILATERATION_RANGES:
+            return Step("place", g, n, "trilateration", tuple(near))
+        return None
+
+    def _place(self, g: int, n: str, step: Step) -> None:
+        self.members[g].add(n)
+        self.of[n].add(g)
+        self.steps.append(step)
+        self._merge_through(g, n)
+
+    def _orient(self, g: int, n: str, seen: list[str]) -> None:
+        self.oriented[g].add(n)
+        self.steps.append(Step("orient", g, n, refs=tuple(seen)))
+        self._merge_through(g, n)
+
+    def _merge_through(self, g: int, n: str) -> None:
+        """Merge g with every other group n is in, where they now share two nodes or n is
+        oriented in both; then the same for the nodes a merge brought in."""
+        check = [n]
+        while check:
+            m = check.pop()
+            for other in sorted(self.of[m]):
+                g, other = self._find(g), self._find(other)
+                if g == other:
+                    continue
+                small, large = sorted((self.members[g], self.members[other]), key=len)
+                shared = sorted(x for x in small if x in large)
+                both = m in self.oriented[g] and m in self.oriented[other]
+                if len(shared) >= 2 or both:
+                    moved = self._merge(g, other, tuple([m] if both else shared[:2]))
+                    check += [x for x in moved if len(self.of[x]) > 1]
+
+    def _merge(self, g: int, other: int, shared: tuple[str, ...]) -> list[str]:
+        keep, gone = sorted((g, other), key=lambda k: (k != WORLD, -len(self.members[k]), k))
+        self.steps.append(Step("merge", keep, refs=shared, absorbed=gone))
+        self.merged_into[gone] = keep
+        moved = sorted(self.members.pop(gone))
+        self.members[keep].update(moved)
+        self.oriented[keep] |= self.oriented.pop(gone)
+        for m in moved:
+            self.of[m].discard(gone)
+            self.of[m].add(keep)
+        self._push(moved)
+        return moved
+
+    def _result(self) -> Determinacy:
+        component_of = self._components()
+        anchored = {component_of[a] for a in self.anchors}
+        reference: dict[int, int] = {}  # component -> its reference group
+        live = sorted(self.members, key=lambda g: (g != WORLD, -len(self.members[g]), g))
+        for g in live:
+            for c in {component_of[m] for m in self.members[g]}:
+                if c not in reference and (g == WORLD or c not in anchored):
+                    reference[c] = g
+        anchors = set(self.anchors)
+        ref_groups = set(reference.values())
+        groups = [
+            RigidGroup(g, set(self.members[g]), set(self.oriented[g]), g in ref_groups)
+            for g in live
+            if self.members[g]
+        ]
+        for grp in groups:
+            grp.anchors = len(grp.members & anchors)
+        groups.sort(key=lambda grp: (not grp.reference, grp.id != WORLD, -len(grp.members)))
+        rank = {grp.id: k for k, grp in enumerate(groups)}
+        group_of = {n: min(self.of[n], key=lambda g: rank[g]) for n in self.nodes}
+        placed = {n for n in self.nodes if groups[rank[group_of[n]]].reference}
+        oriented = {n for n in placed if n in self.oriented[group_of[n]]}
+        return Determinacy(placed, oriented, groups, group_of, self.steps, component_of, anchored)
+
+    def _components(self) -> dict[str, int]:
+        component_of: dict[str, int] = {}
+        count = 0
+        for start in sorted(self.nodes):
+            if start in component_of:
+                continue
+            k = component_of[start] = count
+            count += 1
+            stack = [start]
+            while stack:
+                for m in self.ranged[stack.pop()]:
+                    if m not in component_of:
+                        component_of[m] = k
+                        stack.append(m)
+        return component_of

@@ -44,6 +44,7 @@ def medium_scenario(
     sigma_angle_rad: float = float(np.deg2rad(4.0)),
     tilt_rad: float = float(np.deg2rad(3.0)),
     sigma_tilt_rad: float = float(np.deg2rad(1.0)),
+    reach_m: float = MEDIUM_REACH_M,
 ) -> Locate3dOutput:
     """Locate3D's medium scenario: `n_nodes` in 200 m x 200 m x 50 m at random yaws, the
     first `n_anchors` of them anchors; every pair within 30 m is a feasible link (a
@@ -66,7 +67,7 @@ def medium_scenario(
     records: list[Record] = [Anchor(a, _xyz(poses[a].translation())) for a in anchors]
     candidates: list[Candidate] = []
     for i in range(len(names)):
-        near = np.flatnonzero(np.linalg.norm(where[i + 1 :] - where[i], axis=1) <= MEDIUM_REACH_M)
+        near = np.flatnonzero(np.linalg.norm(where[i + 1 :] - where[i], axis=1) <= reach_m)
         for j in near + i + 1:
             a, b = names[i], names[int(j)]
             nlos = bool(rng.random() < NLOS_SHARE)
