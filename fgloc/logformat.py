@@ -212,6 +212,13 @@ SCHEMA: dict[str, list[tuple[str, Check, bool]]] = {
         ("rt2", _nonneg, True),
         ("rx_dbm", _number, False),
     ],
+    "camera_track": [
+        ("t", _time, True),
+        ("camera", _node_id, True),
+        ("track", _node_id, True),
+        ("xyz", _vec3, True),
+        ("sigma", _positive, False),
+    ],
     "candidate": [
         ("a", _node_id, True),
         ("b", _node_id, True),

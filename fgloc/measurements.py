@@ -141,6 +141,27 @@ class TwrOverheard:
 
 
 @dataclass(frozen=True, slots=True)
+class CameraTrack:
+    """One detection of a person by `camera` at `t`: world position `xyz` (m) of the tracked
+    point, on the camera's own `track` (a camera-local ID, not a node ID).
+
+    An extension of v1 (the input of virtual anchors): a track says nothing about which node,
+    if any, the person carries; `fgloc.locate3d.virtual` registers tracks to nodes. `sigma`
+    (m, per axis) defaults to `CAMERA_SIGMA_M`.
+    """
+
+    t: float
+    camera: str
+    track: str
+    xyz: Vec3
+    sigma: float | None = None
+    extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+CAMERA_SIGMA_M = 0.1  # the documented default of a camera_track's sigma
+
+
+@dataclass(frozen=True, slots=True)
 class Candidate:
     """A link that could be measured (input of edge planning)."""
 
@@ -202,6 +223,7 @@ Record = (
     | Odometry
     | Tdoa
     | TwrOverheard
+    | CameraTrack
     | Candidate
     | Measure
     | Truth
@@ -218,6 +240,7 @@ RECORD_TYPES: dict[str, type] = {
     "odometry": Odometry,
     "tdoa": Tdoa,
     "twr_overheard": TwrOverheard,
+    "camera_track": CameraTrack,
     "candidate": Candidate,
     "measure": Measure,
     "truth": Truth,
