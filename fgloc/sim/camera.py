@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fgloc.errors import ConfigError
 from fgloc.logformat import write_log
 from fgloc.measurements import CameraTrack, Estimate, Truth, vec3
 
@@ -65,20 +66,36 @@ class CameraSim:
 
 
 def simulate_camera(sc: CameraScenario) -> CameraSim:
-    rng = np.random.default_rng(sc.seed)
+    _check(sc)
+    # one stream each for the walks, the frame, the node errors and the cameras: the same
+    # seed gives the same people and tracks in the world and a local frame, at any noise
+    walk_rng, frame_rng, node_rng, camera_rng = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(4)
+    )
     t_s = np.arange(0.0, sc.duration_s, 1.0 / sc.camera_rate_hz)
-    walks = _people(rng, sc, t_s)
-    names = list(walks)
-    carriers = _carriers(rng, sc, names)
+    walks = _people(walk_rng, sc, t_s)
+    carriers = _carriers(walk_rng, sc, list(walks))
     node_of = {person: f"n{k + 1}" for k, person in enumerate(carriers)}
-    yaw, offset = _local_frame(rng, sc.local_frame)
+    yaw, offset = _local_frame(frame_rng, sc.local_frame)
     nodes = {
-        node: _node_trajectory(rng, sc, t_s, walks[person], yaw, offset)
+        node: _node_trajectory(node_rng, sc, t_s, walks[person], yaw, offset)
         for person, node in node_of.items()
     }
-    tracks, person_of = _camera_tracks(rng, sc, t_s, walks)
+    tracks, person_of = _camera_tracks(camera_rng, sc, t_s, walks)
     truth = {p: (t_s, _lift(xy, sc.head_z_m)) for p, xy in walks.items()}
     return CameraSim(sc, tracks, nodes, truth, node_of, person_of, yaw, vec3(offset))
+
+
+def _check(sc: CameraScenario) -> None:
+    pairs = sc.lockstep_pairs
+    if pairs < 0 or sc.people < 2 * pairs:
+        raise ConfigError(f"{sc.people} people cannot make {pairs} lockstep pair(s)")
+    if not pairs <= sc.with_node <= sc.people - pairs:
+        raise ConfigError(
+            f"{sc.with_node} nodes: each of the {pairs} pair(s) has one, and no companion does"
+        )
+    if sc.duration_s <= 0 or not sc.views:
+        raise ConfigError("a camera scenario needs a positive duration and at least one view")
 
 
 def _people(rng: np.random.Generator, sc: CameraScenario, t_s: np.ndarray) -> dict[str, np.ndarray]:
