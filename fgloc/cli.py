@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from fgloc.cli_plan import plan_app
+from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted
 from fgloc.measurements import Truth
 from fgloc.viz.base import RerunMode
@@ -33,6 +34,7 @@ import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets to 
 app.add_typer(bench_app, name="bench")
 app.add_typer(import_app, name="import")
 app.add_typer(plan_app, name="plan")
+register_virtual(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]

@@ -4,19 +4,30 @@ camera tracks to nodes by trajectory correlation, the fixes it yields, and the C
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
-from fgloc.errors import LogFormatError
+from fgloc.cli import app
+from fgloc.errors import ConfigError, LogFormatError
 from fgloc.locate3d.virtual import (
     RegistrationParams,
     fit_pair,
+    node_trajectories,
     register_tracks,
     virtual_anchor_fixes,
 )
-from fgloc.logformat import ReadReport, iter_records, parse_record, record_to_json, write_records
-from fgloc.measurements import CameraTrack
+from fgloc.logformat import (
+    ReadReport,
+    iter_records,
+    parse_record,
+    read_log,
+    record_to_json,
+    write_records,
+)
+from fgloc.measurements import CameraTrack, Estimate
 from fgloc.sim.camera import (
     CameraScenario,
     companion_walk,
@@ -174,3 +185,37 @@ def test_a_registered_track_gives_fixes_of_its_node_with_the_camera_sigma() -> N
     truth = walk[np.searchsorted(T_S, [f.t for f in fixes])]
     error = np.linalg.norm(np.array([f.xyz[:2] for f in fixes]) - truth, axis=1)
     assert float(np.max(error)) < 0.25
+
+
+# ---------------------------------------------------------------------------------------------
+# the command line
+
+
+def test_simulate_camera_writes_a_log_the_reader_takes_and_node_trajectories(
+    tmp_path: Path,
+) -> None:
+    result = CliRunner().invoke(
+        app, ["simulate", "camera", "--out", str(tmp_path), "--duration", "20", "--local-frame"]
+    )
+    assert result.exit_code == 0, result.output
+    records, report = read_log(tmp_path / "log.jsonl", strict=True)
+    assert records and all(isinstance(r, CameraTrack) for r in records) and report.bad == 0
+    estimates = read_log(tmp_path / "nodes.jsonl", strict=True)[0]
+    nodes = node_trajectories(e for e in estimates if isinstance(e, Estimate))
+    assert len(nodes) == 6 and all(len(t) == 80 for t, _ in nodes.values())
+
+
+def test_bench_virtual_prints_its_table() -> None:
+    result = CliRunner().invoke(
+        app,
+        ["bench", "virtual", "--seeds", "1", "--duration", "45", "--people", "6", "--nodes", "3"],
+    )
+    assert result.exit_code == 0, result.output
+    assert "FALSE" in result.output and "seeds 1 (parameters chosen on seeds 1-3)" in result.output
+    rows = [line for line in result.output.splitlines() if line.endswith("%") and " all " in line]
+    assert len(rows) == 8 and all(line.split()[-6] == "0" for line in rows)  # no false
+
+
+def test_a_bad_camera_count_is_one_clear_error() -> None:
+    result = CliRunner().invoke(app, ["bench", "virtual", "--cameras", "3", "--seeds", "1"])
+    assert isinstance(result.exception, ConfigError) and "1 or 2" in str(result.exception)
