@@ -94,37 +94,46 @@ def _scenario(base: CameraScenario, case: VirtualCase, seed: int) -> CameraScena
     )
 
 
+@dataclass(frozen=True)
+class _Window:
+    """One window's outcome: registrations (all, correct), carriers in view, fix errors."""
+
+    registrations: list[Registration]
+    correct: list[Registration]
+    carriers_in_view: set[str]
+    fix_error_m: list[float]
+    fix_in95: list[bool]
+
+
+def _window(sim: CameraSim, t0: float, t1: float, params: RegistrationParams) -> _Window:
+    person_of_node = {node: person for person, node in sim.node_of.items()}
+    tracks = [r for r in sim.tracks if t0 <= r.t < t1]
+    regs = register_tracks(tracks, _cut(sim.nodes, t0, t1), params)
+    good = [r for r in regs if _person(sim, r) == person_of_node[r.node]]
+    in_view = {sim.person_of[(r.camera, r.track)] for r in tracks} & set(sim.node_of)
+    errors, sigmas = _fix_errors(sim, virtual_anchor_fixes(tracks, regs), person_of_node)
+    in95 = [e <= IN95_SCALE * s for e, s in zip(errors, sigmas, strict=True)]
+    return _Window(regs, good, in_view, errors, in95)
+
+
 def _row(
     case: VirtualCase, sim: CameraSim, window_s: float, params: RegistrationParams
 ) -> VirtualRow:
-    person_of_node = {node: person for person, node in sim.node_of.items()}
+    starts = np.arange(0.0, sim.scenario.duration_s - window_s + 1e-9, window_s)
+    windows = [_window(sim, float(t0), float(t0) + window_s, params) for t0 in starts]
     seen = {sim.person_of[(r.camera, r.track)] for r in sim.tracks}
-    registered, correct, false, visible, hits = set(), set(), 0, 0, 0
-    errors, in95 = [], []
-    for t0 in np.arange(0.0, sim.scenario.duration_s - window_s + 1e-9, window_s):
-        tracks = [r for r in sim.tracks if t0 <= r.t < t0 + window_s]
-        regs = register_tracks(tracks, _cut(sim.nodes, t0, t0 + window_s), params)
-        good = [r for r in regs if _person(sim, r) == person_of_node[r.node]]
-        registered |= {r.node for r in regs}
-        correct |= {r.node for r in good}
-        false += len(regs) - len(good)
-        in_view = {sim.person_of[(r.camera, r.track)] for r in tracks} & set(sim.node_of)
-        visible += len(in_view)
-        hits += len({r.node for r in good})
-        e, s = _fix_errors(sim, virtual_anchor_fixes(tracks, regs), person_of_node)
-        errors += e
-        in95 += [err <= IN95_SCALE * sig for err, sig in zip(e, s, strict=True)]
+    in95 = [ok for w in windows for ok in w.fix_in95]
     return VirtualRow(
         case,
         sim.scenario.seed,
         len(seen),
         len(seen & set(sim.node_of)),
-        len(registered),
-        len(correct),
-        false,
-        visible,
-        hits,
-        np.array(errors),
+        len({r.node for w in windows for r in w.registrations}),
+        len({r.node for w in windows for r in w.correct}),
+        sum(len(w.registrations) - len(w.correct) for w in windows),
+        sum(len(w.carriers_in_view) for w in windows),
+        sum(len({r.node for r in w.correct}) for w in windows),
+        np.array([e for w in windows for e in w.fix_error_m]),
         float(np.mean(in95)) if in95 else float("nan"),
     )
 

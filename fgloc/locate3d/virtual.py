@@ -232,7 +232,7 @@ def register_tracks(
     ]
     judged = [(c, _rival_p(c, cams, locs, params)) for c in candidates]
     kept = [(c, p) for c, p in judged if p < params.beta]
-    return [_registration(c, p, grid, params) for c, p in _one_to_one(kept, cams)]
+    return [_registration(c, p, grid, params) for c, p in _one_to_one(kept, cams, params.alpha)]
 
 
 def _grid(times: list[np.ndarray], step_s: float) -> np.ndarray:
@@ -308,7 +308,7 @@ def _same_person(a: _Sampled, b: _Sampled, mask: np.ndarray, alpha: float) -> bo
 
 
 def _one_to_one(
-    kept: list[tuple[_Candidate, float]], cams: Mapping[TrackKey, _Sampled]
+    kept: list[tuple[_Candidate, float]], cams: Mapping[TrackKey, _Sampled], alpha: float
 ) -> list[tuple[_Candidate, float]]:
     """Drop every pair that shares its track with another node, or its node with another
     person's track at the same time."""
@@ -316,7 +316,7 @@ def _one_to_one(
     for (i, (a, _)), (j, (b, _)) in combinations(enumerate(kept), 2):
         same_track = a.track == b.track
         at_once = a.node == b.node and bool(np.any(a.mask & b.mask))
-        if at_once and _same_person(cams[a.track], cams[b.track], a.mask & b.mask, 0.01):
+        if at_once and _same_person(cams[a.track], cams[b.track], a.mask & b.mask, alpha):
             at_once = False
         if same_track or at_once:
             clash |= {i, j}
