@@ -16,7 +16,9 @@ anchors the result is in the frame of the start's root.
 
 from __future__ import annotations
 
+import time
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import gtsam
@@ -45,14 +47,23 @@ class NetworkResult:
     counts: Counter[str] = field(default_factory=Counter)
     poses: dict[str, gtsam.Pose3] = field(default_factory=dict)
     rigidity: Determinacy | None = None
+    seconds: dict[str, float] = field(default_factory=dict)  # wall time per stage
 
 
 def solve_network(
-    records: list[Record], config: EstimatorConfig | None = None, fov_rad: float = FOV_RAD
+    records: list[Record],
+    config: EstimatorConfig | None = None,
+    fov_rad: float = FOV_RAD,
+    previous: Mapping[str, gtsam.Pose3] | None = None,
+    covariances: bool = True,
 ) -> NetworkResult:
-    """Every node's position and orientation from the peer records (and anchors)."""
+    """Every node's position and orientation from the peer records (and anchors). With
+    `previous` poses (the last solution, the nodes since moved a little), an update: the
+    solve starts from them, and is done again from no prior layout only where that does
+    not fit the measurements as well."""
     config = config or EstimatorConfig()
     counts: Counter[str] = Counter()
+    clock = _Stages()
     anchors = {r.id: np.asarray(r.xyz, dtype=float) for r in records if isinstance(r, Anchor)}
     attitudes = {r.id: r for r in records if isinstance(r, Attitude)}
     tilt = {n: tilt_of(a.roll, a.pitch) for n, a in attitudes.items()}
@@ -60,33 +71,90 @@ def solve_network(
     peers = _reciprocal_agreement([_in_view(p, fov_rad, counts) for p in peers], tilt, counts)
     nodes = sorted({n for p in peers for n in (p.a, p.b)} | set(anchors))
     index = {n: i for i, n in enumerate(nodes)}
+    key_of = {n: pose_key(index[n]) for n in nodes}
     state = determinacy(nodes, _links(peers), anchors.keys())
     start = decomposition_start(state, peers, anchors, tilt)
-    key_of = {n: pose_key(index[n]) for n in nodes}
+    if previous is not None:
+        start = {n: previous.get(n, pose) for n, pose in start.items()}
+    clock.lap("initialize")
     factors = _factors(peers, attitudes, index, config, counts)
     factors += _gauge(index, start, state)
     priors = _anchor_priors(index, anchors, config)
-    solved, iterations = grow_and_solve(factors, priors, start, key_of, state, anchors)
+    if previous is None:
+        solved, iterations = grow_and_solve(factors, priors, start, key_of, state, anchors)
+    else:
+        solved, iterations = _update(factors, priors, start, key_of, state, anchors, counts)
     poses = {n: solved.atPose3(key_of[n]) for n in nodes}
     agreeing = [_agreeing(p, poses, counts) for p in peers]
     if agreeing != peers:  # wrong angles set aside: solve again from here, without them
         peers = agreeing
         state = determinacy(nodes, _links(peers), anchors.keys())
         factors = _factors(peers, attitudes, index, config, Counter())
-        factors += _gauge(index, poses, state) + priors
-        solved, more = polish(factors, solved)
+        factors += _gauge(index, poses, state)
+        solved, more = polish(factors + priors, solved)
         iterations += more
         poses = {n: solved.atPose3(key_of[n]) for n in nodes}
     counts["solver iterations"] += iterations
-    graph = gtsam.NonlinearFactorGraph()
-    for factor, _ in factors + priors:
-        graph.add(factor)
     counts["peer factors"] += len(peers)
-    covs = _covariances(graph, solved, nodes, index)
+    clock.lap("solve")
+    covs = _covariances(factors + priors, solved, nodes, key_of) if covariances else {}
+    clock.lap("covariances")
     t = max((p.t for p in peers), default=0.0)
     estimates = [_estimate(t, n, poses[n], covs.get(n), state) for n in nodes if n not in anchors]
     _count_groups(state, anchors, estimates, counts)
-    return NetworkResult(estimates, counts, poses, state)
+    return NetworkResult(estimates, counts, poses, state, clock.seconds)
+
+
+def _update(
+    factors: list[Factor],
+    priors: list[Factor],
+    start: dict[str, gtsam.Pose3],
+    key_of: dict[str, int],
+    state: Determinacy,
+    anchors: dict[str, np.ndarray],
+    counts: Counter[str],
+) -> tuple[gtsam.Values, int]:
+    """From the last solution; from no prior layout instead where the measurements are
+    more than a chi-square bound away from what it reaches (nodes moved too far for it)."""
+    values = gtsam.Values()
+    for n, pose in start.items():
+        values.insert(key_of[n], pose)
+    solved, iterations = polish(factors + priors, values)
+    if _fits(factors + priors, solved):
+        return solved, iterations
+    counts["updates solved again from no prior layout"] += 1
+    cold, more = grow_and_solve(factors, priors, start, key_of, state, anchors)
+    return (
+        cold if _error(factors + priors, cold) < _error(factors + priors, solved) else solved
+    ), (iterations + more)
+
+
+FIT_SIGMAS = 5.0  # how far above its expected value the chi-square of a fit may be
+
+
+def _error(factors: list[Factor], values: gtsam.Values) -> float:
+    return float(sum(f.error(values) for f, _ in factors))
+
+
+def _fits(factors: list[Factor], values: gtsam.Values) -> bool:
+    """Twice the graph's error is a chi-square with about as many degrees of freedom as it
+    has residuals less its unknowns; a fit is believed within `FIT_SIGMAS` of that."""
+    dims = sum(f.dim() for f, _ in factors) - 6 * values.size()
+    dims = max(dims, 1)
+    return 2.0 * _error(factors, values) <= dims + FIT_SIGMAS * np.sqrt(2.0 * dims)
+
+
+class _Stages:
+    """Wall time per stage, s."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = {}
+        self._last = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + now - self._last
+        self._last = now
 
 
 def _factors(
@@ -254,7 +322,7 @@ def _agreeing(p: Peer, solved: dict[str, gtsam.Pose3], counts: Counter[str]) -> 
     return p
 
 
-WEAK_SIGMAS = np.array([np.pi, np.pi, np.pi, 1e4, 1e4, 1e4])  # rad, m: "not known"
+WEAK_SIGMAS = np.array([np.pi, np.pi, np.pi, 100.0, 100.0, 100.0])  # rad, m: "not known"
 
 
 def _anchor_priors(
@@ -298,17 +366,20 @@ def _gauge(
 
 
 def _covariances(
-    graph: gtsam.NonlinearFactorGraph, solved: gtsam.Values, nodes: list[str], index: dict[str, int]
+    factors: list[Factor], solved: gtsam.Values, nodes: list[str], key_of: dict[str, int]
 ) -> dict[str, np.ndarray]:
     """Position covariance (world axes) of every node; none where the graph leaves a node
     undetermined."""
+    graph = gtsam.NonlinearFactorGraph()
+    for factor, _ in factors:
+        graph.add(factor)
     try:
         marginals = gtsam.Marginals(graph, solved)
     except RuntimeError:
         return {}
     out = {}
     for n in nodes:
-        cov6 = marginals.marginalCovariance(pose_key(index[n]))  # tangent: rotation, translation
-        R = solved.atPose3(pose_key(index[n])).rotation().matrix()
+        cov6 = marginals.marginalCovariance(key_of[n])  # tangent: rotation, translation
+        R = solved.atPose3(key_of[n]).rotation().matrix()
         out[n] = R @ cov6[3:, 3:] @ R.T  # Pose3's translation tangent is in the body frame
     return out
