@@ -134,18 +134,19 @@ def test_medium_plan_spans_every_node_and_beats_random_trees() -> None:
     from scipy.sparse.csgraph import minimum_spanning_tree
 
     from fgloc.locate3d.plan import ANCHORS_VERTEX, link_weight, plan_edges
-    from fgloc.sim.locate3d import medium_scenario
+    from fgloc.sim.locate3d import network_scenario
 
-    sim = medium_scenario(1)
-    plan = plan_edges(sim.candidates, sim.anchors)
-    tree = [m for m in plan.measures if not m.extra.get("critical")]
-    assert plan.components == 1 and len(tree) == len(sim.poses) - len(sim.anchors)
-    assert len(plan.measures) <= 1.5 * len(sim.poses)  # the critical links within budget
+    sim = network_scenario("medium", 1)
+    candidates = sim.candidates()
+    plan = plan_edges(candidates, sim.anchors)
+    tree = [m for m in plan.measures if not m.extra.get("critical") and not m.extra.get("loop")]
+    assert plan.components == 1 and len(tree) == len(sim.names) - len(sim.anchors)
+    assert len(plan.measures) <= 1.5 * len(sim.names)  # critical and loop links within budget
     anchors = set(sim.anchors)
-    names = sorted({ANCHORS_VERTEX} | (set(sim.poses) - anchors))
+    names = sorted({ANCHORS_VERTEX} | (set(sim.names) - anchors))
     index = {n: i for i, n in enumerate(names)}
     vertex = lambda n: index[ANCHORS_VERTEX if n in anchors else n]  # noqa: E731
-    kept = [c for c in sim.candidates if vertex(c.a) != vertex(c.b)]
+    kept = [c for c in candidates if vertex(c.a) != vertex(c.b)]
     cost = np.array([link_weight(c.range_est or 0.0, c.angle_ok, c.los) for c in kept])
     rng = np.random.default_rng(0)
     for _ in range(20):

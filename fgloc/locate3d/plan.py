@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
+from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
 from fgloc.locate3d.rigidity import TRILATERATION_RANGES, Determinacy, Link, determinacy
 from fgloc.measurements import Candidate, Measure
@@ -41,6 +41,7 @@ class EdgePlan:
     components: int  # trees in the plan (1: the feasible links connect every node)
     weight: float  # of the tree
     critical: int = 0  # links added beyond the tree for rigidity
+    loops: int = 0  # links added beyond those to close the tree's longest loops
 
 
 def link_weight(range_m: float, angle_ok: bool | None, los: bool | None) -> float:
@@ -99,7 +100,12 @@ def plan_edges(
     n_nodes = len({n for _, c in best.values() for n in (c.a, c.b)})
     budget = None if links_per_node is None else int(links_per_node * n_nodes)
     critical = _critical_links(best, chosen, anchor_set, between_anchors, budget) if rigid else []
-    return EdgePlan(measures + critical, int(components), float(tree.sum()), len(critical))
+    planned = chosen | {_pair(_as_candidate(m)) for m in critical}
+    left = 0 if budget is None else budget - len(measures) - len(critical)
+    loops = _loop_links(best, planned, tree, names, left) if rigid and left > 0 else []
+    return EdgePlan(
+        measures + critical + loops, int(components), float(tree.sum()), len(critical), len(loops)
+    )
 
 
 def _critical_links(
@@ -166,32 +172,109 @@ def _round(
     picks = [to_reference.get(g) or to_other.get(g) for g in sorted(floating)]
     unique = dict.fromkeys(wc for wc in picks if wc is not None)
     tied = set(to_reference) | set(to_other)
+    placed_ranges: dict[str, int] = {}
+    for u, v in have:
+        for near, far in ((u, v), (v, u)):
+            if near not in state.placed and far in state.placed:
+                placed_ranges[near] = placed_ranges.get(near, 0) + 1
     for group in state.groups:
         if group.id in floating and group.id not in tied:
-            unique.update(dict.fromkeys(_trilateration_links(group.members, ranges, state, have)))
+            links = _trilateration_links(group.members - state.placed, ranges, placed_ranges)
+            unique.update(dict.fromkeys(links))
     return sorted(unique, key=lambda wc: wc[0])
 
 
 def _trilateration_links(
     members: set[str],
     ranges: dict[str, list[tuple[float, Candidate]]],
-    state: Determinacy,
-    have: set[tuple[str, str]],
+    placed_ranges: dict[str, int],
 ) -> list[tuple[float, Candidate]]:
     """The lightest ranges that give one of the group's nodes four to placed nodes (the
     node needing the least weight), or none where no node can get there."""
-    placed_ranges = {n: 0 for n in members}
-    for u, v in have:
-        for near, far in ((u, v), (v, u)):
-            if near in placed_ranges and far in state.placed:
-                placed_ranges[near] += 1
     options = []
-    for n in sorted(members - state.placed):
-        need = TRILATERATION_RANGES - placed_ranges[n]
+    for n in sorted(members):
+        need = TRILATERATION_RANGES - placed_ranges.get(n, 0)
         extra = ranges.get(n, [])[: max(need, 0)]
-        if len(extra) == need:
+        if need > 0 and len(extra) == need:
             options.append((sum(w for w, _ in extra), n, extra))
     return min(options, key=lambda o: (o[0], o[1]))[2] if options else []
+
+
+def _loop_links(
+    best: dict[tuple[str, str], tuple[float, Candidate]],
+    planned: set[tuple[str, str]],
+    tree: coo_matrix,
+    names: list[str],
+    budget: int,
+) -> list[Measure]:
+    """What budget the tree and the critical links leave goes to loops. Along the tree, the
+    uncertainty of where one end is seen from the other adds up link by link (the sum of
+    the weights on the tree path between them); a candidate link whose own weight is far
+    below that sum closes a loop that pins the drift down. The candidates that save the
+    most (path weight less own weight) are taken, each node in one loop at most, so that
+    the loops spread over the network."""
+    index = {n: i for i, n in enumerate(names)}
+    pool = [(u, v, w, c) for (u, v), (w, c) in best.items() if (u, v) not in planned]
+    if not pool:
+        return []
+    path = _tree_path_weights(
+        tree,
+        np.array([index[u] for u, _, _, _ in pool]),
+        np.array([index[v] for _, v, _, _ in pool]),
+    )
+    saving = path - np.array([w for _, _, w, _ in pool])
+    used: set[str] = set()
+    out: list[Measure] = []
+    for k in np.argsort(-saving):
+        u, v, w, c = pool[int(k)]
+        if saving[k] <= 0 or len(out) >= budget:
+            break
+        if u in used or v in used:
+            continue
+        used |= {u, v}
+        out.append(Measure(c.a, c.b, {"weight": round(w, 6), "loop": True}))
+    return out
+
+
+def _tree_path_weights(tree: coo_matrix, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The summed weight of the tree path between a[k] and b[k], for all k at once: depth
+    from a root by Dijkstra on the tree, the lowest common ancestor by binary lifting. A
+    pair in different trees of a forest gets an infinite path."""
+    n = tree.shape[0]
+    sym = (tree + tree.T).tocsr()
+    depth_w = np.full(n, np.inf)
+    hops = np.zeros(n, dtype=int)
+    parent = np.arange(n)
+    for root in range(n):
+        if np.isfinite(depth_w[root]):
+            continue
+        order, pred = breadth_first_order(sym, root, directed=False, return_predecessors=True)
+        depth_w[root] = 0.0
+        for v in order[1:]:
+            p = pred[v]
+            parent[v] = p
+            hops[v] = hops[p] + 1
+            depth_w[v] = depth_w[p] + sym[p, v]
+    levels = max(1, int(np.ceil(np.log2(max(hops.max(), 1) + 1))))
+    up = [parent]
+    for _ in range(levels):
+        up.append(up[-1][up[-1]])
+    x, y = a.copy(), b.copy()
+    swap = hops[x] < hops[y]
+    x[swap], y[swap] = y[swap], x[swap]
+    for k in range(levels, -1, -1):  # lift x to y's depth
+        lift = hops[x] - (1 << k) >= hops[y]
+        x[lift] = up[k][x[lift]]
+    for k in range(levels, -1, -1):
+        differ = up[k][x] != up[k][y]
+        x[differ], y[differ] = up[k][x[differ]], up[k][y[differ]]
+    lca = np.where(x == y, x, parent[x])
+    same_tree = up[-1][a] == up[-1][b]
+    return np.where(same_tree, depth_w[a] + depth_w[b] - 2.0 * depth_w[lca], np.inf)
+
+
+def _as_candidate(m: Measure) -> Candidate:
+    return Candidate(m.a, m.b)
 
 
 def _pair(c: Candidate) -> tuple[str, str]:

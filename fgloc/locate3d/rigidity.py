@@ -27,6 +27,7 @@ question (the null space of the constraints' Jacobian), for checking it.
 
 from __future__ import annotations
 
+import heapq
 from collections import defaultdict, deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -158,7 +159,7 @@ class _Decomposition:
         the start `initialize.py` replays from them is only as good as its weakest step."""
         for n in frontier:
             self._push([n, *sorted(self.ranged[n])])
-        deferred: set[str] = set()
+        deferred: list[tuple[int, int, str]] = []  # a heap: resections first, then support
         while True:
             while self.queue:
                 n = self.queue.popleft()
@@ -166,17 +167,19 @@ class _Decomposition:
                 g = self._find(g)
                 step = self._rule(g, n)
                 if step is not None and step.rule in WEAK_RULES:
-                    deferred.add(n)
+                    rank = 0 if step.rule == "resection" else 1
+                    heapq.heappush(deferred, (rank, -len(step.refs), n))
                 elif step is not None:
                     self._take(g, n, step)
             g = self._find(g)
-            weak = [(s, n) for n in sorted(deferred) if (s := self._rule(g, n)) is not None]
-            deferred = {n for _, n in weak}
-            if not weak:
+            while deferred:
+                n = heapq.heappop(deferred)[2]
+                step = self._rule(g, n)
+                if step is not None:
+                    self._take(g, n, step)
+                    break
+            else:
                 return
-            step, n = max(weak, key=lambda sn: (sn[0].rule == "resection", len(sn[0].refs)))
-            deferred.discard(n)
-            self._take(g, n, step)
 
     def _take(self, g: int, n: str, step: Step) -> None:
         if step.kind == "orient":
