@@ -10,11 +10,15 @@ mean 3), and the share of truths inside the 95 % ellipse (NEES below 5.991, resp
 An honest estimator gets about 95 % and a mean NEES near 2 (3); an overconfident one less
 and more. Estimates without a usable `cov` (absent, not finite, not positive definite) are
 left out of these numbers and counted.
+
+Heading: where an estimate has an orientation (`rpy`, else `yaw`) and its node's truth has a
+`yaw` (interpolated along the shorter arc), the absolute heading error, median and p90 in
+degrees per class. Estimates of nodes that have no truth at all are skipped and counted.
 """
 
 from __future__ import annotations
 
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -51,6 +55,9 @@ class ClassStats:
     nees_h: float = float("nan")
     in95_3d: float = float("nan")
     nees_3d: float = float("nan")
+    heading_n: int = 0
+    heading_median_deg: float = float("nan")
+    heading_p90_deg: float = float("nan")
 
 
 @dataclass
@@ -61,6 +68,8 @@ class EvalResult:
     errors_h: dict[str, np.ndarray] = field(default_factory=dict)  # per group, pooled
     nees_h: dict[str, np.ndarray] = field(default_factory=dict)  # estimates with a cov only
     nees_3d: dict[str, np.ndarray] = field(default_factory=dict)
+    no_truth: int = 0  # estimates skipped: their node has no truth
+    no_truth_nodes: int = 0
 
     def by_group(self) -> dict[str, ClassStats]:
         return {c.group: c for c in self.classes}
@@ -68,15 +77,24 @@ class EvalResult:
 
 @dataclass
 class TruthTrack:
-    """One node's truth in time order, with its class."""
+    """One node's truth in time order, with its class; the times that carry a `yaw`, and
+    those yaws unwrapped (empty where the truth has no heading)."""
 
     t: np.ndarray
     xyz: np.ndarray
     group: str
+    yaw_t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    yaw: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def at(self, t: np.ndarray) -> np.ndarray:
         """Positions (n x 3) at times `t`, linearly interpolated, held at the ends."""
         return np.column_stack([np.interp(t, self.t, self.xyz[:, i]) for i in range(3)])
+
+    def yaw_at(self, t: np.ndarray) -> np.ndarray:
+        """Headings at times `t` (radians, not wrapped); NaN where the truth has none."""
+        if not len(self.yaw):
+            return np.full(len(t), np.nan)
+        return np.interp(t, self.yaw_t, self.yaw)
 
 
 def truth_tracks(truth: Iterable[Truth]) -> dict[str, TruthTrack]:
@@ -88,8 +106,13 @@ def truth_tracks(truth: Iterable[Truth]) -> dict[str, TruthTrack]:
     for node_id, recs in rows.items():
         recs.sort(key=lambda r: r.t)
         group = next((r.group for r in recs if r.group), None) or _guess_group(recs)
+        with_yaw = [r for r in recs if r.yaw is not None]
         out[node_id] = TruthTrack(
-            np.array([r.t for r in recs]), np.array([r.xyz for r in recs], float), group
+            np.array([r.t for r in recs]),
+            np.array([r.xyz for r in recs], float),
+            group,
+            np.array([r.t for r in with_yaw], float),
+            np.unwrap(np.array([r.yaw for r in with_yaw], float)),
         )
     return out
 
@@ -110,18 +133,22 @@ def evaluate(
     consistency of the estimates' covariances."""
     tracks = truth_tracks(truth)
     per_node: dict[str, list[Estimate]] = defaultdict(list)
+    no_truth: Counter[str] = Counter()
     for est in estimates:
         if est.id in tracks:
             per_node[est.id].append(est)
+        else:
+            no_truth[est.id] += 1
     groups: dict[str, list[str]] = defaultdict(list)
     for node_id, track in tracks.items():
         groups[track.group].append(node_id)
-    result = EvalResult([])
+    result = EvalResult([], no_truth=no_truth.total(), no_truth_nodes=len(no_truth))
     for group, node_ids in sorted(groups.items()):
         pairs = [(tracks[n], per_node.get(n, [])) for n in node_ids]
         diff, covs = _errors(pairs)
         h, d3 = np.linalg.norm(diff[:, :2], axis=1), np.linalg.norm(diff, axis=1)
         nees_h, nees_3d, missing = _nees(diff, covs)
+        heading = np.degrees(_heading_errors(pairs))
         covered, total = 0, 0
         for track, ests in pairs:
             c, n = _coverage(track, np.array([e.t for e in ests]), span, tolerance_s)
@@ -143,6 +170,9 @@ def evaluate(
                 nees_h=_mean(nees_h),
                 in95_3d=_share_below(nees_3d, CHI2_95[3]),
                 nees_3d=_mean(nees_3d),
+                heading_n=len(heading),
+                heading_median_deg=_percentiles(heading)[0],
+                heading_p90_deg=_percentiles(heading)[2],
             )
         )
     return result
@@ -159,6 +189,20 @@ def _errors(
             diffs.append(xyz - track.at(np.array([e.t for e in ests])))
             covs += [e.cov for e in ests]
     return np.concatenate(diffs), covs
+
+
+def _heading_errors(pairs: list[tuple[TruthTrack, list[Estimate]]]) -> np.ndarray:
+    """Absolute heading errors (radians, in [0, pi]) of the estimates that have an orientation,
+    against truths that have a yaw."""
+    out = [np.zeros(0)]
+    for track, ests in pairs:
+        oriented = [e for e in ests if e.rpy is not None or e.yaw is not None]
+        if oriented and len(track.yaw):
+            yaw = np.array([e.rpy[2] if e.rpy is not None else e.yaw for e in oriented], float)
+            d = yaw - track.yaw_at(np.array([e.t for e in oriented]))
+            out.append(np.abs((d + np.pi) % (2 * np.pi) - np.pi))
+    errors = np.concatenate(out)
+    return errors[np.isfinite(errors)]
 
 
 def _nees(diff: np.ndarray, covs: list[Mat3 | None]) -> tuple[np.ndarray, np.ndarray, int]:
@@ -235,7 +279,25 @@ def format_table(result: EvalResult) -> str:
             f"{c.group:<14}{c.with_cov:>8}{c.no_cov:>8}{_pct(c.in95_h):>9}{_num(c.nees_h):>8}"
             f"{_pct(c.in95_3d):>9}{_num(c.nees_3d):>9}"
         )
+    rows += _heading_rows(result)
+    if result.no_truth:
+        n, ids = result.no_truth, result.no_truth_nodes
+        rows += ["", f"skipped, no truth for their node: {n} estimates ({ids} node ids)"]
     return "\n".join(rows)
+
+
+def _heading_rows(result: EvalResult) -> list[str]:
+    """The heading table, where any class has estimates with an orientation and truth yaw."""
+    if not any(c.heading_n for c in result.classes):
+        return []
+    head = f"{'heading':<14}{'n':>8}{'med deg':>9}{'p90 deg':>9}"
+    rows = ["", head, "-" * len(head)]
+    for c in result.classes:
+        rows.append(
+            f"{c.group:<14}{c.heading_n:>8}{_num(c.heading_median_deg):>9}"
+            f"{_num(c.heading_p90_deg):>9}"
+        )
+    return rows
 
 
 def _pct(share: float) -> str:

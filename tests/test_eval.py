@@ -104,3 +104,26 @@ def test_rmse_and_the_table_of_consistency() -> None:
     assert max(len(line) for line in table.splitlines()) <= 100
     static_row = next(r for r in table.splitlines()[-3:] if r.startswith("static"))
     assert static_row.split()[1:] == ["0", "20", "-", "-", "-", "-"]
+
+
+def test_heading_error_is_measured_along_the_shorter_arc() -> None:
+    truth = [Truth(float(t), "w", (float(t), 0.0, 0.0), yaw=np.pi - 0.01) for t in range(10)]
+    ests = [
+        Estimate(float(t), "w", (float(t), 0.0, 0.0), rpy=(0.0, 0.0, -np.pi + 0.02))
+        for t in range(10)
+    ]
+    ests += [Estimate(0.5, "w", (0.5, 0.0, 0.0))]  # no orientation: left out of heading
+    c = evaluate(ests, truth).by_group()["mobile"]
+    assert c.heading_n == 10
+    assert c.heading_median_deg == pytest.approx(np.degrees(0.03))
+    assert "heading" in format_table(evaluate(ests, truth))
+    assert "heading" not in format_table(evaluate(ests, _truth()))
+
+
+def test_estimates_of_nodes_without_truth_are_skipped_and_counted() -> None:
+    ests = [Estimate(float(t), "ghost", (0.0, 0.0, 0.0)) for t in range(4)]
+    ests += [Estimate(1.0, "still", (5.0, 5.0, 1.0))]
+    res = evaluate(ests, _truth())
+    assert (res.no_truth, res.no_truth_nodes) == (4, 1)
+    assert res.by_group()["static"].estimates == 1
+    assert "no truth for their node: 4 estimates (1 node ids)" in format_table(res)
