@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from fgloc.align import ALIGN_HELP, AlignMode
 from fgloc.cli_plan import plan_app
 from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted
@@ -318,8 +319,12 @@ def _smooth_many(
 def eval_cmd(
     estimates: Annotated[Path, typer.Argument(help="estimates.jsonl")],
     truth: Annotated[Path, typer.Argument(help="truth.jsonl")],
+    align: Annotated[AlignMode, typer.Option(help=ALIGN_HELP)] = AlignMode.none,
 ) -> None:
-    """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node."""
+    """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node.
+
+    With --align, each frame's fitted transform (or why it could not be fitted) comes first."""
+    from fgloc.align import align_estimates, format_fits
     from fgloc.eval import evaluate, format_table
     from fgloc.logformat import read_log
     from fgloc.measurements import Estimate, Truth
@@ -331,6 +336,9 @@ def eval_cmd(
     span = (min(r.t for r in truths), max(r.t for r in truths)) if truths else None
     if est_report.bad:
         typer.echo(est_report.summary())
+    if align != AlignMode.none:
+        ests, fits = align_estimates(ests, truths, align)
+        typer.echo(format_fits(fits, align))
     typer.echo(format_table(evaluate(ests, truths, span)))
 
 

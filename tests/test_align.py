@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
+from typer.testing import CliRunner
 
 from fgloc.align import AlignMode, align_estimates, fit_rigid, fit_yaw, format_fits
+from fgloc.cli import app
 from fgloc.eval import evaluate
+from fgloc.logformat import write_log
 from fgloc.measurements import Estimate, Truth
 
 
@@ -180,3 +185,20 @@ def test_covariance_and_heading_turn_with_the_positions() -> None:
     assert aligned[0].rpy == pytest.approx((0.1, 0.0, 0.2 + np.pi / 2))
     assert evaluate(aligned, truth).by_group()["static"].heading_median_deg < 1e-9
     assert evaluate(ests, truth).by_group()["static"].heading_median_deg == pytest.approx(90.0)
+
+
+def test_cli_eval_align_prints_the_fits_then_the_table(tmp_path: Path) -> None:
+    ests, truth = _three_frames()
+    write_log(tmp_path / "estimates.jsonl", ests)
+    write_log(tmp_path / "truth.jsonl", truth)
+    args = ["eval", str(tmp_path / "estimates.jsonl"), str(tmp_path / "truth.jsonl")]
+    result = CliRunner().invoke(app, [*args, "--align", "rigid"])
+    assert result.exit_code == 0, result.output
+    assert "frame local:1: rotated 114.59 deg about (0.00, 0.00, -1.00)" in result.output
+    assert "frame world: left as it is (4 estimates)" in result.output
+    assert "2 frames aligned, 0 with too few points" in result.output
+    static = next(r for r in result.output.splitlines() if r.startswith("static"))
+    assert float(static.split()[3]) == pytest.approx(0.0)  # h_med: the world node's 0.5 m ...
+    plain = CliRunner().invoke(app, args)
+    assert plain.exit_code == 0 and "frame" not in plain.output
+    assert CliRunner().invoke(app, [*args, "--align", "mirror"]).exit_code != 0
