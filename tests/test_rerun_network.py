@@ -4,7 +4,11 @@ planned 60-node network and of the room."""
 
 from __future__ import annotations
 
+import re
+import subprocess
+import sys
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 
@@ -12,7 +16,7 @@ from fgloc.locate3d.network import NetworkResult, solve_network
 from fgloc.locate3d.plan import EdgePlan, plan_edges
 from fgloc.locate3d.rigidity import Determinacy, RigidGroup
 from fgloc.measurements import Measure, Peer, Truth
-from fgloc.sim.locate3d import Layout, network_scenario
+from fgloc.sim.locate3d import Layout, network_scenario, small_scenario
 from fgloc.viz import network_style as style
 
 TINY = Layout("tiny", (50.0, 50.0, 10.0), 60, 4, 20.0)
@@ -112,3 +116,50 @@ def test_the_summary_counts_groups_undetermined_nodes_and_link_kinds() -> None:
     assert f"| undetermined nodes (in a floating group) | {undetermined} |" in text
     assert f"| critical links | {plan.critical} |" in text
     assert "12 of them left out" in text
+
+
+def _printed(path: Path, *options: str) -> str:
+    rerun = Path(sys.executable).with_name("rerun")
+    return subprocess.run(
+        [str(rerun), "rrd", "print", *options, str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    ).stdout
+
+
+def test_a_planned_network_is_saved_with_every_layer(tmp_path: Path) -> None:
+    from fgloc.viz.rerun_network import show_network
+    from fgloc.viz.rerun_viz import RerunTarget
+
+    result, peers, plan, truth = planned_tiny()
+    path = tmp_path / "network.rrd"
+    show_network(RerunTarget("save", path=str(path)), result, peers, plan, truth)
+    assert path.stat().st_size > 50_000
+    printed = _printed(path)
+    for entity in (
+        "/world/nodes ", "/world/undetermined", "/world/anchors", "/world/axes",
+        "/world/links/angles", "/world/links/range_only", "/world/plan/tree",
+        "/world/plan/critical", "/world/truth ", "/world/truth/error", "/world/covariance",
+        "/summary",
+    ):  # fmt: skip
+        assert entity in printed, entity
+
+
+def test_epochs_of_the_walking_room_go_on_the_epoch_timeline(tmp_path: Path) -> None:
+    from fgloc.viz.rerun_network import NetworkFrame, show_network_epochs
+    from fgloc.viz.rerun_viz import RerunTarget
+
+    room = small_scenario(1, epochs=2)
+    frames = []
+    for scene in room.epochs:
+        records = scene.records()
+        peers = [r for r in records if isinstance(r, Peer)]
+        frames.append(NetworkFrame(solve_network(records), peers, None, room.truth, scene.t))
+    path = tmp_path / "room.rrd"
+    show_network_epochs(RerunTarget("save", path=str(path)), frames)
+    printed = _printed(path, "-vv")
+    assert path.stat().st_size > 20_000
+    assert re.search(r"with 2 rows \(.*\) - /world/nodes -", printed)  # one row an epoch
+    assert "index_name: epoch" in printed
+    assert "Points3D:positions" in printed
