@@ -29,6 +29,7 @@ ENTRY_SIGMAS = np.array([1.0, 1.0, 1.0, 100.0, 100.0, 100.0])  # rad, m
 BATCHES = 50  # the graph grows in about this many updates
 MIN_BATCH = 10
 MAX_ITERATIONS = 100
+RELATIVE_ERROR_TOL = 1e-3  # of the error: a thousandth of it is not worth an iteration
 
 
 Factor = tuple[gtsam.NonlinearFactor, tuple[str, ...]]  # with the nodes it ties
@@ -58,19 +59,45 @@ def grow_and_solve(
     key_of: Mapping[str, int],
     state: Determinacy,
     anchors: Mapping[str, np.ndarray],
-) -> tuple[gtsam.Values, int]:
-    """The solution of `factors` and `anchor_priors`, and the final solve's iterations.
+) -> tuple[gtsam.Values, int, bool]:
+    """The solution of `factors` and `anchor_priors`, the iterations it took, and whether it
+    had to be grown.
 
-    In three stages: the network grown in its own frame (each anchored component held by
-    its first node, the anchors' priors left out, so a heading carried wrongly into the
-    group is not forced onto the anchors before the group is consistent); that solution
-    turned about z and shifted onto all the anchors it holds (a Procrustes fit, well posed
-    once the group spans them); then everything together, from there."""
+    First straight from `start`: where the links close enough loops, the relaxed start is
+    already in the right basin, and a chi-square test of the fit says so. Where it is not
+    (a tree-like plan, the drift of long chains), grown, in three stages: the network grown
+    in its own frame (each anchored component held by its first node, the anchors' priors
+    left out, so a heading carried wrongly into the group is not forced onto the anchors
+    before the group is consistent); that solution turned about z and shifted onto all the
+    anchors it holds (a Procrustes fit, well posed once the group spans them); then
+    everything together from there. The better fit of the two is kept."""
+    whole = list(factors) + list(anchor_priors)
+    values = gtsam.Values()
+    for n, pose in start.items():
+        values.insert(key_of[n], pose)
+    direct, iterations = polish(whole, values)
+    if fits(whole, direct):
+        return direct, iterations, False
     order, parent = grown_order(state)
     gauges = _stage_gauges(order, start, key_of, state)
     local = _grow(list(factors) + gauges, start, key_of, order, parent)
-    placed = _onto_anchors(local, key_of, state, anchors)
-    return polish(list(factors) + list(anchor_priors), placed)
+    grown, more = polish(whole, _onto_anchors(local, key_of, state, anchors))
+    best = grown if graph_error(whole, grown) < graph_error(whole, direct) else direct
+    return best, iterations + more, True
+
+
+FIT_SIGMAS = 5.0  # how far above its expected value the chi-square of a fit may be
+
+
+def graph_error(factors: Sequence[Factor], values: gtsam.Values) -> float:
+    return float(sum(f.error(values) for f, _ in factors))
+
+
+def fits(factors: Sequence[Factor], values: gtsam.Values) -> bool:
+    """Twice the graph's error is a chi-square with about as many degrees of freedom as it
+    has residuals less its unknowns; a fit is believed within `FIT_SIGMAS` of that."""
+    dims = max(sum(f.dim() for f, _ in factors) - 6 * values.size(), 1)
+    return 2.0 * graph_error(factors, values) <= dims + FIT_SIGMAS * np.sqrt(2.0 * dims)
 
 
 def _stage_gauges(
@@ -163,6 +190,7 @@ def polish(factors: Sequence[Factor], values: gtsam.Values) -> tuple[gtsam.Value
         graph.add(factor)
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(MAX_ITERATIONS)
+    params.setRelativeErrorTol(RELATIVE_ERROR_TOL)
     optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
     return optimizer.optimize(), optimizer.iterations()
 

@@ -45,16 +45,23 @@ def decomposition_start(
     replay = _Replay(peers, anchors, tilt or {})
     for step in state.steps:
         replay.apply(step)
+    level_from: dict[str, list[tuple[str, np.ndarray]]] = defaultdict(list)
+    range_from: dict[str, list[tuple[str, float]]] = defaultdict(list)
+    for (a, b), v in replay.level.items():
+        level_from[a].append((b, v))
+    for (a, b), r in replay.range.items():
+        range_from[a].append((b, r))
     for group in state.groups:
+        frame, yaws = replay.frames[group.id], replay.yaws[group.id]
         fixed = {a: anchors[a] for a in group.members if a in anchors} if group.id == WORLD else {}
-        relax_group(
-            replay.frames[group.id], replay.yaws[group.id], replay.level, replay.range, fixed
-        )
+        level = {(a, b): v for a in yaws for b, v in level_from[a] if b in frame}
+        ranges = {(a, b): r for a in frame for b, r in range_from[a] if b in frame}
+        relax_group(frame, yaws, level, ranges, fixed)
     world_p, yaw = replay.assemble(state, anchors)
-    level = gtsam.Rot3()
+    upright = gtsam.Rot3()
     return {
         n: gtsam.Pose3(
-            gtsam.Rot3.Yaw(yaw.get(n, 0.0)).compose((tilt or {}).get(n, level)), world_p[n]
+            gtsam.Rot3.Yaw(yaw.get(n, 0.0)).compose((tilt or {}).get(n, upright)), world_p[n]
         )
         for n in state.group_of
     }

@@ -31,12 +31,13 @@ from fgloc.keys import pose_key
 from fgloc.locate3d.incremental import Factor, grow_and_solve, polish
 from fgloc.locate3d.initialize import decomposition_start, tilt_of
 from fgloc.locate3d.rigidity import WORLD, Determinacy, Link, determinacy
-from fgloc.measurements import Anchor, Attitude, Estimate, Peer, Record, mat3, vec3
+from fgloc.measurements import Anchor, Attitude, Estimate, Peer, Record, mat3, record_time, vec3
 
 DEFAULT_SIGMA_RANGE_M = 0.1
 DEFAULT_SIGMA_ANGLE_RAD = np.deg2rad(4.0)
 DEFAULT_SIGMA_TILT_RAD = np.deg2rad(1.0)  # an IMU's roll and pitch
 FOV_RAD = np.deg2rad(60.0)
+COVARIANCE_NODES = 5000  # marginals of larger networks take longer than their solve
 FOV_MARGIN_SIGMAS = 2.0  # a true bearing at the edge of the view, measured with its noise
 ANGLE_GATE_SIGMAS = 5.0  # an angle this far from the start's bearing is not believed
 
@@ -55,12 +56,13 @@ def solve_network(
     config: EstimatorConfig | None = None,
     fov_rad: float = FOV_RAD,
     previous: Mapping[str, gtsam.Pose3] | None = None,
-    covariances: bool = True,
+    covariances: bool | None = None,
 ) -> NetworkResult:
     """Every node's position and orientation from the peer records (and anchors). With
     `previous` poses (the last solution, the nodes since moved a little), an update: the
-    solve starts from them, and is done again from no prior layout only where that does
-    not fit the measurements as well."""
+    solve starts from them, and is grown from no prior layout only where that does not
+    fit the measurements (`grow_and_solve`). Covariances (`covariances`, by default up to
+    `COVARIANCE_NODES` nodes) come from the solved graph's marginals."""
     config = config or EstimatorConfig()
     counts: Counter[str] = Counter()
     clock = _Stages()
@@ -80,10 +82,9 @@ def solve_network(
     factors = _factors(peers, attitudes, index, config, counts)
     factors += _gauge(index, start, state)
     priors = _anchor_priors(index, anchors, config)
-    if previous is None:
-        solved, iterations = grow_and_solve(factors, priors, start, key_of, state, anchors)
-    else:
-        solved, iterations = _update(factors, priors, start, key_of, state, anchors, counts)
+    solved, iterations, grown = grow_and_solve(factors, priors, start, key_of, state, anchors)
+    if grown:
+        counts["solves grown in order (the direct fit failed its chi-square test)"] += 1
     poses = {n: solved.atPose3(key_of[n]) for n in nodes}
     agreeing = [_agreeing(p, poses, counts) for p in peers]
     if agreeing != peers:  # wrong angles set aside: solve again from here, without them
@@ -97,51 +98,16 @@ def solve_network(
     counts["solver iterations"] += iterations
     counts["peer factors"] += len(peers)
     clock.lap("solve")
+    if covariances is None:
+        covariances = len(nodes) <= COVARIANCE_NODES
+        if not covariances:
+            counts[f"covariances not computed (more than {COVARIANCE_NODES} nodes)"] += 1
     covs = _covariances(factors + priors, solved, nodes, key_of) if covariances else {}
     clock.lap("covariances")
     t = max((p.t for p in peers), default=0.0)
     estimates = [_estimate(t, n, poses[n], covs.get(n), state) for n in nodes if n not in anchors]
     _count_groups(state, anchors, estimates, counts)
     return NetworkResult(estimates, counts, poses, state, clock.seconds)
-
-
-def _update(
-    factors: list[Factor],
-    priors: list[Factor],
-    start: dict[str, gtsam.Pose3],
-    key_of: dict[str, int],
-    state: Determinacy,
-    anchors: dict[str, np.ndarray],
-    counts: Counter[str],
-) -> tuple[gtsam.Values, int]:
-    """From the last solution; from no prior layout instead where the measurements are
-    more than a chi-square bound away from what it reaches (nodes moved too far for it)."""
-    values = gtsam.Values()
-    for n, pose in start.items():
-        values.insert(key_of[n], pose)
-    solved, iterations = polish(factors + priors, values)
-    if _fits(factors + priors, solved):
-        return solved, iterations
-    counts["updates solved again from no prior layout"] += 1
-    cold, more = grow_and_solve(factors, priors, start, key_of, state, anchors)
-    return (
-        cold if _error(factors + priors, cold) < _error(factors + priors, solved) else solved
-    ), (iterations + more)
-
-
-FIT_SIGMAS = 5.0  # how far above its expected value the chi-square of a fit may be
-
-
-def _error(factors: list[Factor], values: gtsam.Values) -> float:
-    return float(sum(f.error(values) for f, _ in factors))
-
-
-def _fits(factors: list[Factor], values: gtsam.Values) -> bool:
-    """Twice the graph's error is a chi-square with about as many degrees of freedom as it
-    has residuals less its unknowns; a fit is believed within `FIT_SIGMAS` of that."""
-    dims = sum(f.dim() for f, _ in factors) - 6 * values.size()
-    dims = max(dims, 1)
-    return 2.0 * _error(factors, values) <= dims + FIT_SIGMAS * np.sqrt(2.0 * dims)
 
 
 class _Stages:
@@ -186,6 +152,28 @@ def _factors(
             (attitude_factor(pose_key(index[att.id]), att.roll, att.pitch, sigma), (att.id,))
         )
         counts["attitude factors"] += 1
+    return out
+
+
+def solve_epochs(
+    records: list[Record], config: EstimatorConfig | None = None, epoch_s: float = 1.0
+) -> list[NetworkResult]:
+    """A network that moves: its timed records in epochs of `epoch_s` (peers, attitudes),
+    each solved with the untimed ones (anchors) as an update from the epoch before."""
+    static = [r for r in records if record_time(r) is None]
+    epochs: dict[int, list[Record]] = {}
+    for r in records:
+        t = record_time(r)
+        if t is not None:
+            epochs.setdefault(int(np.floor(t / epoch_s)), []).append(r)
+    out: list[NetworkResult] = []
+    previous: dict[str, gtsam.Pose3] | None = None
+    for k in sorted(epochs):
+        if not any(isinstance(r, Peer) for r in epochs[k]):
+            continue
+        result = solve_network(static + epochs[k], config, previous=previous)
+        out.append(result)
+        previous = result.poses
     return out
 
 

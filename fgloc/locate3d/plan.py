@@ -100,7 +100,7 @@ def plan_edges(
     n_nodes = len({n for _, c in best.values() for n in (c.a, c.b)})
     budget = None if links_per_node is None else int(links_per_node * n_nodes)
     critical = _critical_links(best, chosen, anchor_set, between_anchors, budget) if rigid else []
-    planned = chosen | {_pair(_as_candidate(m)) for m in critical}
+    planned = chosen | {_pair(Candidate(vertex(m.a), vertex(m.b))) for m in critical}
     left = 0 if budget is None else budget - len(measures) - len(critical)
     loops = _loop_links(best, planned, tree, names, left) if rigid and left > 0 else []
     return EdgePlan(
@@ -271,10 +271,6 @@ def _tree_path_weights(tree: coo_matrix, a: np.ndarray, b: np.ndarray) -> np.nda
     lca = np.where(x == y, x, parent[x])
     same_tree = up[-1][a] == up[-1][b]
     return np.where(same_tree, depth_w[a] + depth_w[b] - 2.0 * depth_w[lca], np.inf)
-
-
-def _as_candidate(m: Measure) -> Candidate:
-    return Candidate(m.a, m.b)
 
 
 def _pair(c: Candidate) -> tuple[str, str]:

@@ -20,15 +20,14 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import gtsam
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.linalg import spsolve
 
 RANGE_FIRST_WEIGHT = 1e-3
 UNIT_WEIGHT = 1.0 / np.deg2rad(4.0)  # as stiff as one bearing's angle
 # (range rows' weight, unit rows' weight) per pass: the first is the convex relaxation
 PASSES = ((RANGE_FIRST_WEIGHT, 0.0), (1.0, UNIT_WEIGHT), (1.0, UNIT_WEIGHT), (1.0, UNIT_WEIGHT))
-RIDGE = 1e-9  # keeps the normal equations positive definite where a heading is unseen
+RIDGE = 1e-6  # a faint unit-norm row: keeps the system well posed on the convex pass
 
 
 def relax_group(
@@ -45,6 +44,8 @@ def relax_group(
     (the replayed directions they are linearized about may be off by the drift this is
     here to remove; faint, they only settle what no bearing does), then at full weight
     about the first solution."""
+    if len(frame) < 2:
+        return
     for range_weight, unit_weight in PASSES:
         _relax_once(
             frame,
@@ -73,10 +74,10 @@ def _relax_once(
     members = sorted(frame)
     if len(members) < 2:
         return
-    pos = {n: 3 * i for i, n in enumerate(members)}
+    pos = {n: int(gtsam.symbol("p", i)) for i, n in enumerate(members)}
     oriented = sorted(n for n in yaws if n in pos)
-    cs = {n: 3 * len(members) + 2 * i for i, n in enumerate(oriented)}
-    gauge = {} if len(fixed) >= 2 else ({oriented[0]: True} if oriented else {})
+    cs = {n: int(gtsam.symbol("h", i)) for i, n in enumerate(oriented)}
+    gauge = [] if len(fixed) >= 2 else oriented[:1]
     if not fixed and not gauge:
         return
     rows = _Rows()
@@ -93,66 +94,67 @@ def _relax_once(
     for n, xyz in fixed.items():
         if n in pos:
             rows.anchor(pos[n], xyz)
-    if unit_weight > 0:
-        for n in oriented:
-            rows.unit(cs[n], yaws[n], unit_weight)
+    for n in oriented:
+        rows.unit(cs[n], yaws[n], unit_weight)  # faint (RIDGE) on the first pass
     for n in gauge:
         rows.anchor(pos[n], frame[n])
         rows.heading(cs[n], yaws[n])
-    x = rows.solve(3 * len(members) + 2 * len(oriented))
+    x = rows.solve()
     if x is None:
         return
     for n in members:
-        frame[n] = x[pos[n] : pos[n] + 3]
+        frame[n] = x.at(pos[n])
     for n in oriented:
-        c, s = x[cs[n]], x[cs[n] + 1]
+        c, s = x.at(cs[n])
         if np.hypot(c, s) > 1e-6:
             yaws[n] = float(np.arctan2(s, c))
 
 
 class _Rows:
-    """A sparse system built row by row: A x = b, each row with its weight."""
+    """The linear system as GTSAM Jacobian factors (whitened: unit noise), solved by GTSAM's
+    sparse elimination, which orders a spatial graph far better than a general LU."""
 
     STIFF = 1e3  # weight of a gauge row
 
     def __init__(self) -> None:
-        self.i: list[int] = []
-        self.j: list[int] = []
-        self.v: list[float] = []
-        self.b: list[float] = []
-
-    def _row(self, cols: list[int], vals: list[float], rhs: float, w: float) -> None:
-        k = len(self.b)
-        self.i += [k] * len(cols)
-        self.j += cols
-        self.v += [w * x for x in vals]
-        self.b.append(w * rhs)
+        self.graph = gtsam.GaussianFactorGraph()
+        self.unit3 = gtsam.noiseModel.Unit.Create(3)
+        self.unit2 = gtsam.noiseModel.Unit.Create(2)
+        self.unit1 = gtsam.noiseModel.Unit.Create(1)
 
     def bearing(self, pa: int, pb: int, ca: int, v: np.ndarray, w: float) -> None:
         vx, vy, vz = (float(x) for x in v)
-        self._row([pb, pa, ca, ca + 1], [1.0, -1.0, -vx, vy], 0.0, w)
-        self._row([pb + 1, pa + 1, ca, ca + 1], [1.0, -1.0, -vy, -vx], 0.0, w)
-        self._row([pb + 2, pa + 2], [1.0, -1.0], vz, w)
+        turn = np.array([[vx, -vy], [vy, vx], [0.0, 0.0]])
+        eye = w * np.eye(3)
+        self.graph.add(
+            gtsam.JacobianFactor(
+                pb, eye, pa, -eye, ca, -w * turn, np.array([0.0, 0.0, w * vz]), self.unit3
+            )
+        )
 
     def range(self, pa: int, pb: int, u: np.ndarray, r: float, w: float) -> None:
-        cols = [pb, pb + 1, pb + 2, pa, pa + 1, pa + 2]
-        self._row(cols, [*(float(x) for x in u), *(-float(x) for x in u)], r, w)
+        row = w * np.asarray(u, dtype=float).reshape(1, 3)
+        self.graph.add(gtsam.JacobianFactor(pb, row, pa, -row, np.array([w * r]), self.unit1))
 
     def anchor(self, p: int, xyz: np.ndarray) -> None:
-        for k in range(3):
-            self._row([p + k], [1.0], float(xyz[k]), self.STIFF)
+        self.graph.add(
+            gtsam.JacobianFactor(
+                p, self.STIFF * np.eye(3), self.STIFF * np.asarray(xyz, dtype=float), self.unit3
+            )
+        )
 
     def unit(self, c: int, yaw_rad: float, w: float) -> None:
         """c² + s² = 1 linearized about the heading: c cos γ + s sin γ = 1."""
-        self._row([c, c + 1], [float(np.cos(yaw_rad)), float(np.sin(yaw_rad))], 1.0, w)
+        w = max(w, RIDGE)
+        row = w * np.array([[np.cos(yaw_rad), np.sin(yaw_rad)]])
+        self.graph.add(gtsam.JacobianFactor(c, row, np.array([w]), self.unit1))
 
     def heading(self, c: int, yaw_rad: float) -> None:
-        self._row([c], [1.0], float(np.cos(yaw_rad)), self.STIFF)
-        self._row([c + 1], [1.0], float(np.sin(yaw_rad)), self.STIFF)
+        target = self.STIFF * np.array([np.cos(yaw_rad), np.sin(yaw_rad)])
+        self.graph.add(gtsam.JacobianFactor(c, self.STIFF * np.eye(2), target, self.unit2))
 
-    def solve(self, n: int) -> np.ndarray | None:
-        a = coo_matrix((self.v, (self.i, self.j)), shape=(len(self.b), n)).tocsr()
-        normal = (a.T @ a).tocsc()
-        normal = normal + RIDGE * coo_matrix((np.ones(n), (range(n), range(n))), shape=(n, n))
-        x = spsolve(normal.tocsc(), a.T @ np.asarray(self.b))
-        return np.asarray(x) if np.all(np.isfinite(x)) else None
+    def solve(self) -> gtsam.VectorValues | None:
+        try:
+            return self.graph.optimize()
+        except RuntimeError:  # a part the rows leave free: keep the replayed start there
+            return None

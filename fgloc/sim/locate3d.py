@@ -7,7 +7,8 @@ range and angle of arrival in their own body frames.
   walk (their heading turns with their path, the device held facing ahead).
 - medium: 1,000 nodes in 200 m x 200 m x 50 m at random yaws, 4 of them anchors (4-20),
   reach 30 m.
-- city: 30,000 nodes in 3800 m x 3800 m x 200 m, 15 anchors, reach 100 m.
+- city: 30,000 nodes in 3800 m x 3800 m x 200 m, 15 anchors, reach 150 m (a node every
+  22 m or so: at 100 m, too few links have angles both ways to tie the network together).
 
 In the medium and city scenarios every pair within reach is a feasible link: a `candidate`
 with a rough range from signal strength (log-normal, 20 %), whether it is line of sight and
@@ -90,7 +91,7 @@ class Layout:
 
 LAYOUTS = {
     "medium": Layout("medium", (200.0, 200.0, 50.0), 1000, 4, 30.0),
-    "city": Layout("city", (3800.0, 3800.0, 200.0), 30000, 15, 100.0),
+    "city": Layout("city", (3800.0, 3800.0, 200.0), 30000, 15, 150.0),
 }
 SCENARIOS = ("small", *LAYOUTS)
 
