@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from fgloc.align import ALIGN_HELP, AlignMode
+from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
 from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted
@@ -36,6 +37,7 @@ app.add_typer(bench_app, name="bench")
 app.add_typer(import_app, name="import")
 app.add_typer(plan_app, name="plan")
 register_virtual(app)
+register_network(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
@@ -418,15 +420,6 @@ def bench_pnploc(
         spaces, radio, seed_range(seeds), duration, cfg, methods=rows, log=typer.echo
     )
     typer.echo(format_pnploc(results))
-
-
-@bench_app.command("locate3d")
-def bench_locate3d(seeds: Annotated[str, typer.Option(help="first-last")] = "1-5") -> None:
-    """Locate3D's small room from no prior layout: position and orientation error."""
-    from fgloc.bench import seed_range
-    from fgloc.bench_locate3d import format_locate3d, locate3d_bench
-
-    typer.echo(format_locate3d(locate3d_bench(seed_range(seeds))))
 
 
 @bench_app.command("scale")

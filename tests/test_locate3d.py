@@ -88,20 +88,17 @@ def test_bad_links_are_counted_and_a_node_without_angles_has_no_heading() -> Non
     assert np.linalg.norm(np.subtract(est.xyz, sim.poses[blind].translation())) < 0.4
 
 
-def test_bench_locate3d_prints_every_seed_and_the_pooled_row() -> None:
+def test_bench_locate3d_prints_the_walking_room_with_and_without_angles() -> None:
     from typer.testing import CliRunner
 
     from fgloc.cli import app
 
-    res = CliRunner().invoke(app, ["bench", "locate3d", "--seeds", "1-2"])
+    res = CliRunner().invoke(app, ["bench", "locate3d", "--scenario", "small", "--seeds", "1"])
     assert res.exit_code == 0, res.output
-    rows = [
-        line.split()
-        for line in res.output.splitlines()
-        if line.split()[:1] in (["1"], ["2"], ["all"])
-    ]
-    assert [r[0] for r in rows] == ["1", "2", "all"]
-    assert all(float(r[1]) < 0.15 for r in rows)  # position medians, m
+    rows = {line.split()[2]: line.split() for line in res.output.splitlines() if "small" in line}
+    assert set(rows) == {"all", "range-only"}
+    assert float(rows["all"][4]) < 0.1 and float(rows["all"][6]) < 3.0  # m, deg (bench 0.058, 1.5)
+    assert rows["all"][10] == "100.0%" and rows["range-only"][10] != "100.0%"
 
 
 def test_edge_plan_is_the_spanning_tree_that_prefers_angles_short_links_and_anchors() -> None:
@@ -265,3 +262,120 @@ def test_estimates_say_whether_their_node_is_determined() -> None:
     assert by_id["n99"].extra["determined"] is False
     assert all(e.extra["determined"] for i, e in by_id.items() if i != "n99")
     assert result.counts["nodes not uniquely determined (rigidity)"] == 1
+
+
+def test_a_walking_room_is_tracked_epoch_by_epoch() -> None:
+    from fgloc.locate3d.network import solve_epochs
+
+    sim = small_scenario(1, epochs=4)
+    results = solve_epochs(sim.records)
+    truth = {(t.t, t.id): t.xyz for t in sim.truth}
+    assert [r.estimates[0].t for r in results] == [0.0, 1.0, 2.0, 3.0]
+    for result in results:
+        errors = [np.linalg.norm(np.subtract(e.xyz, truth[(e.t, e.id)])) for e in result.estimates]
+        assert np.median(errors) < 0.12 and max(errors) < 0.3  # bench: 0.06 median
+
+
+def test_the_planned_medium_network_is_located_from_no_prior_layout() -> None:
+    """1,000 nodes, 4 anchors, only the planned links (at most 1.5 a node) measured."""
+    from fgloc.locate3d.plan import plan_edges
+    from fgloc.sim.locate3d import network_scenario
+
+    sc = network_scenario("medium", 1)
+    plan = plan_edges(sc.candidates(), sc.anchors)
+    assert plan.loops > 0 and len(plan.measures) <= 1.5 * len(sc.names)
+    result = solve_network(sc.records([(m.a, m.b) for m in plan.measures]))
+    truth = sc.poses
+    errors = [
+        np.linalg.norm(np.subtract(e.xyz, truth[e.id].translation())) for e in result.estimates
+    ]
+    assert np.median(errors) < 3.5  # bench: 2.7 to 2.8 m on seed 1
+    assert sum(e.extra["determined"] for e in result.estimates) >= 0.98 * len(result.estimates)
+
+
+def test_landmark_mds_recovers_a_point_set_up_to_a_rigid_motion() -> None:
+    from fgloc.locate3d.initialize import _kabsch, _landmark_mds
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(0, 50, (40, 3))
+    far = np.linalg.norm(points[:12, None] - points[None], axis=2)  # 12 landmarks
+    xyz = _landmark_mds(far, list(range(12)))
+    turn, shift = _kabsch(xyz, points)
+    assert np.allclose(xyz @ turn.T + shift, points, atol=1e-6)
+
+
+def test_a_disconnected_network_is_solved_per_component_each_in_its_frame() -> None:
+    room = small_scenario(1)
+    far = [
+        Peer(
+            p.t, "f" + p.a, "f" + p.b, p.range, p.azimuth, p.elevation, p.sigma_range, p.sigma_angle
+        )
+        for p in small_scenario(2).records
+        if isinstance(p, Peer)
+    ]
+    result = solve_network([*room.records, *far])
+    frames = {e.id: e.extra["frame"] for e in result.estimates}
+    local = {frames[n] for n in frames if n.startswith("f")}
+    assert len(local) == 1 and local.pop().startswith("local:")
+    assert all(frames[n] == "world" for n in frames if not n.startswith("f"))
+    assert result.counts["components solved in a local frame of their own"] == 1
+    assert all(e.extra["determined"] for e in result.estimates)  # in their own frames
+
+
+def test_contradictory_reciprocal_angles_are_set_aside_and_counted() -> None:
+    sim = small_scenario(3)
+    records = []
+    flipped = False
+    for r in sim.records:
+        if (
+            isinstance(r, Peer)
+            and r.elevation is not None
+            and r.azimuth is not None
+            and abs(r.azimuth) < 0.3
+            and abs(r.elevation) < 0.2
+            and not flipped
+        ):
+            back = next(q for q in sim.records if isinstance(q, Peer) and (q.a, q.b) == (r.b, r.a))
+            if back.elevation is not None:
+                r = Peer(
+                    r.t,
+                    r.a,
+                    r.b,
+                    r.range,
+                    r.azimuth,
+                    r.elevation + 0.8,  # 46 degrees: a wrong peak
+                    r.sigma_range,
+                    r.sigma_angle,
+                )
+                flipped = True
+        records.append(r)
+    result = solve_network(records)
+    assert (
+        result.counts["peer: reciprocal angles contradict each other, both used as range only"] == 1
+    )
+
+
+def test_cli_simulates_and_locates_a_network(tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+
+    runner = CliRunner()
+    sim_dir, out = tmp_path / "sim", tmp_path / "out"
+    res = runner.invoke(app, ["simulate", "locate3d", "--out", str(sim_dir), "--epochs", "3"])
+    assert res.exit_code == 0, res.output
+    with (sim_dir / "log.jsonl").open("a") as log:
+        log.write('{"type":"peer","t":1.0,"a":"n1"}\n')  # a broken record: skipped, counted
+    res = runner.invoke(app, ["network", str(sim_dir / "log.jsonl"), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    status = json.loads((out / "status.json").read_text())
+    assert status["epochs"] == 3 and status["read"]["bad"] == 1 and status["determined"] == 21
+    assert status["bad_lines"][0]["line"] > 0
+    res = runner.invoke(app, ["eval", str(out / "estimates.jsonl"), str(sim_dir / "truth.jsonl")])
+    assert res.exit_code == 0, res.output
+    strict = runner.invoke(
+        app, ["network", str(sim_dir / "log.jsonl"), "--out", str(out), "--strict"]
+    )
+    assert strict.exit_code != 0

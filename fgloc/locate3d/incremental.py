@@ -80,7 +80,10 @@ def grow_and_solve(
         return direct, iterations, False
     order, parent = grown_order(state)
     gauges = _stage_gauges(order, start, key_of, state)
-    local = _grow(list(factors) + gauges, start, key_of, order, parent)
+    try:
+        local = _grow(list(factors) + gauges, start, key_of, order, parent)
+    except RuntimeError:  # a partial graph too poorly conditioned to eliminate
+        return direct, iterations, False
     grown, more = polish(whole, _onto_anchors(local, key_of, state, anchors))
     best = grown if graph_error(whole, grown) < graph_error(whole, direct) else direct
     return best, iterations + more, True

@@ -26,6 +26,8 @@ from collections.abc import Mapping, Sequence
 import gtsam
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from factors.peer import body_unit
 from fgloc.locate3d.relax import relax_group
@@ -58,6 +60,7 @@ def decomposition_start(
         ranges = {(a, b): r for a in frame for b, r in range_from[a] if b in frame}
         relax_group(frame, yaws, level, ranges, fixed)
     world_p, yaw = replay.assemble(state, anchors)
+    _scaled_start(world_p, state, replay.range)
     upright = gtsam.Rot3()
     return {
         n: gtsam.Pose3(
@@ -199,6 +202,79 @@ class _Replay:
         for n in state.group_of:
             world_p.setdefault(n, centre)
         return world_p, yaw
+
+
+LANDMARKS = 64  # of a landmark MDS: enough for 3-D, few enough for a city
+
+
+def _scaled_start(
+    world_p: dict[str, np.ndarray],
+    state: Determinacy,
+    ranges: Mapping[tuple[str, str], float],
+) -> None:
+    """Nodes no rule placed with anything (alone in their group: reached by ranges only,
+    too few to trilaterate) start where a landmark multidimensional scaling of the
+    shortest-path distances over the ranges puts them, turned and shifted (a reflection
+    allowed: distances cannot tell a mirror image) onto the nodes the rules did place."""
+    alone = {n for g in state.groups if not g.reference and len(g.members) == 1 for n in g.members}
+    if not alone:
+        return
+    names = sorted({n for pair in ranges for n in pair})
+    index = {n: i for i, n in enumerate(names)}
+    rows = [index[a] for a, _ in ranges] + [index[b] for _, b in ranges]
+    cols = [index[b] for _, b in ranges] + [index[a] for a, _ in ranges]
+    dist = list(ranges.values()) * 2
+    graph = coo_matrix((dist, (rows, cols)), shape=(len(names), len(names))).tocsr()
+    _, label = connected_components(graph, directed=False)
+    for comp in set(label[[index[n] for n in alone if n in index]]):
+        members = [names[i] for i in np.flatnonzero(label == comp)]
+        if len(members) >= 5:
+            _scale_component(world_p, members, graph, index, alone)
+
+
+def _scale_component(
+    world_p: dict[str, np.ndarray],
+    members: list[str],
+    graph: csr_matrix,
+    index: dict[str, int],
+    alone: set[str],
+) -> None:
+    rng = np.random.default_rng(0)
+    ids = np.array([index[n] for n in members])
+    marks = rng.choice(ids, size=min(LANDMARKS, len(ids)), replace=False)
+    far = dijkstra(graph, indices=marks)[:, ids]  # landmarks x members
+    far[~np.isfinite(far)] = np.nanmax(far[np.isfinite(far)])
+    xyz = _landmark_mds(far, [int(np.flatnonzero(ids == m)[0]) for m in marks])
+    known = [k for k, n in enumerate(members) if n not in alone]
+    if len(known) >= 4:
+        src = xyz[known]
+        dst = np.array([world_p[members[k]] for k in known])
+        turn, shift = _kabsch(src, dst)
+        xyz = xyz @ turn.T + shift
+    for k, n in enumerate(members):
+        if n in alone:
+            world_p[n] = xyz[k]
+
+
+def _landmark_mds(far: np.ndarray, marks: list[int]) -> np.ndarray:
+    """de Silva and Tenenbaum's landmark MDS in 3-D: classical MDS of the landmarks, every
+    point triangulated from its distances to them."""
+    sq = far**2
+    lm = sq[:, marks]
+    centre = np.eye(len(marks)) - 1.0 / len(marks)
+    values, vectors = np.linalg.eigh(-0.5 * centre @ lm @ centre)
+    top = np.argsort(values)[::-1][:3]
+    scale = np.sqrt(np.maximum(values[top], 1e-12))
+    pseudo = vectors[:, top] / scale  # (landmarks, 3)
+    return -0.5 * (sq - lm.mean(axis=1, keepdims=True)).T @ pseudo
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation or reflection and shift taking src onto dst (least squares)."""
+    s0, d0 = src.mean(axis=0), dst.mean(axis=0)
+    u, _, vt = np.linalg.svd((src - s0).T @ (dst - d0))
+    turn = (u @ vt).T
+    return turn, d0 - turn @ s0
 
 
 def _trilaterate(centres: np.ndarray, ranges: np.ndarray) -> np.ndarray:

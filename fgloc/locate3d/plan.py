@@ -56,10 +56,12 @@ def plan_edges(
     world_p: Mapping[str, np.ndarray] | None = None,
     rigid: bool = True,
     links_per_node: float | None = LINKS_PER_NODE,
+    tree_rng: np.random.Generator | None = None,
 ) -> EdgePlan:
     """The spanning tree of the candidates by `link_weight`. A candidate without a range
     estimate takes the distance between `world_p` of its ends, and is skipped when neither
-    is known; links between two anchors are not needed."""
+    is known; links between two anchors are not needed. With `tree_rng` the tree is a
+    random spanning tree instead (a baseline), completed the same way."""
     anchor_set = set(anchors)
     vertex = lambda n: ANCHORS_VERTEX if n in anchor_set else n  # noqa: E731
     best: dict[tuple[str, str], tuple[float, Candidate]] = {}
@@ -85,6 +87,8 @@ def plan_edges(
     rows = [index[u] for u, _ in best]
     cols = [index[v] for _, v in best]
     weights = [max(w, 1e-12) for w, _ in best.values()]  # csgraph takes 0 as no edge
+    if tree_rng is not None:
+        weights = list(tree_rng.uniform(1.0, 2.0, len(weights)))
     graph = coo_matrix((weights, (rows, cols)), shape=(len(names), len(names))).tocsr()
     tree = minimum_spanning_tree(graph).tocoo()
     chosen: set[tuple[str, str]] = set()
@@ -103,9 +107,8 @@ def plan_edges(
     planned = chosen | {_pair(Candidate(vertex(m.a), vertex(m.b))) for m in critical}
     left = 0 if budget is None else budget - len(measures) - len(critical)
     loops = _loop_links(best, planned, tree, names, left) if rigid and left > 0 else []
-    return EdgePlan(
-        measures + critical + loops, int(components), float(tree.sum()), len(critical), len(loops)
-    )
+    weight = float(sum(best[pair][0] for pair in chosen))
+    return EdgePlan(measures + critical + loops, int(components), weight, len(critical), len(loops))
 
 
 def _critical_links(
