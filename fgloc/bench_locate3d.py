@@ -6,7 +6,9 @@ profile, each measured by several methods side by side:
 - tree: the spanning tree alone;
 - random: a random spanning tree, completed like the plan (critical and loop links);
 - range-2n, range-3n: range-only baselines with 2n - 3 and 3n - 4 links (the shortest);
-- all: every feasible link, with angles.
+- all: every feasible link, with angles;
+- update (with plan): the nodes moved up to 1 m, the planned links measured again and
+  solved from the plan's solution.
 
 For each: 3-D position error, heading error of the nodes that measured angles, the links
 measured, how many nodes the links determine, NEES of the plan's covariances, and the wall
@@ -36,6 +38,7 @@ from fgloc.measurements import Candidate, Peer, Record
 from fgloc.sim.locate3d import NetworkScenario, network_scenario, small_scenario
 
 METHODS = ("plan", "tree", "random", "range-2n", "range-3n", "all")
+ROWS = (*METHODS[:1], "update", *METHODS[1:])  # "plan" is followed by its update
 SMALL_METHODS = ("all", "range-only")
 TUNED_ON = "seeds 1-3, profile typical"
 RANDOM_TREES = 100
@@ -53,7 +56,8 @@ class Locate3dRow:
     with_angles: int  # peer records with angles
     determined: int
     nodes: int
-    nees: float | None
+    nees: float | None  # mean
+    nees_median: float | None
     seconds: dict[str, float] = field(default_factory=dict)
     tree_rank: float | None = None  # share of random trees lighter than the plan's
 
@@ -72,7 +76,8 @@ def locate3d_bench(
             else:
                 sc = network_scenario(scenario, seed, profile)
                 candidates = sc.candidates()
-                rows += [_network(scenario, sc, candidates, m) for m in methods]
+                for m in methods:
+                    rows += _network(scenario, sc, candidates, m)
     return rows
 
 
@@ -108,13 +113,14 @@ def _small(seed: int, profile: str, method: str) -> Locate3dRow:
         sum(sum(e.extra["determined"] for e in r.estimates) for r in results),
         sum(len(r.estimates) for r in results),
         float(np.mean(nees)) if nees else None,
+        float(np.median(nees)) if nees else None,
         seconds,
     )
 
 
 def _network(
     scenario: str, sc: NetworkScenario, candidates: list[Candidate], method: str
-) -> Locate3dRow:
+) -> list[Locate3dRow]:
     start = time.perf_counter()
     plan, links = _links(sc, candidates, method)
     plan_s = time.perf_counter() - start
@@ -125,8 +131,25 @@ def _network(
     result = solve_network(records, covariances=None if method == "plan" else False)
     row = _row(scenario, sc, method, records, result)
     row.seconds = {"read": read_s, "plan": plan_s, **result.seconds}
-    if method == "plan" and plan is not None:
-        row.tree_rank = _tree_rank(plan, candidates, sc.anchors, sc.seed)
+    if method != "plan" or plan is None:
+        return [row]
+    row.tree_rank = _tree_rank(plan, candidates, sc.anchors, sc.seed)
+    return [row, _update(scenario, sc, links, result)]
+
+
+UPDATE_STEP_M = 1.0  # how far nodes move between the plan's solve and its update
+
+
+def _update(
+    scenario: str, sc: NetworkScenario, links: list[tuple[str, str]], last: NetworkResult
+) -> Locate3dRow:
+    """The nodes a second later, up to `UPDATE_STEP_M` away: the planned links measured
+    again and solved from the last solution."""
+    moved = sc.moved(UPDATE_STEP_M)
+    records = moved.records(links)
+    result = solve_network(records, previous=last.poses)
+    row = _row(scenario, moved, "update", records, result)
+    row.seconds = {"read": _read_seconds(records), "plan": 0.0, **result.seconds}
     return row
 
 
@@ -193,6 +216,7 @@ def _row(
         sum(1 for e in result.estimates if e.extra["determined"]),
         len(result.estimates),
         float(np.mean(nees)) if nees else None,
+        float(np.median(nees)) if nees else None,
     )
 
 
@@ -248,13 +272,13 @@ def _tree_rank(
 def format_locate3d(rows: list[Locate3dRow]) -> str:
     head = (
         f"{'scenario':<8}{'profile':<9}{'method':<10}{'seeds':>6}{'pos med':>9}{'pos p90':>9}"
-        f"{'head med':>9}{'links':>8}{'/node':>7}{'angles':>8}{'determ':>8}{'NEES':>7}"
+        f"{'head med':>9}{'links':>8}{'/node':>7}{'angles':>8}{'determ':>8}{'NEES':>7}{'NEESmd':>7}"
         f"{'read s':>8}{'plan s':>8}{'init s':>8}{'solve s':>8}"
     )
     out = [
         "Locate3D from no prior layout: 3-D position error (m), heading error (deg) of "
         "nodes that measured angles, links measured (per node), peer records with angles, "
-        "share of nodes determined, NEES (3 expected), wall time per stage (mean per seed) "
+        "share of nodes determined, NEES mean and median (3 and 2.37 expected), wall time per stage (mean per seed) "
         f"[tuned on {TUNED_ON}]",
         head,
         "-" * len(head),
@@ -275,7 +299,7 @@ def format_locate3d(rows: list[Locate3dRow]) -> str:
 
 
 def _order(key: tuple[str, str, str]) -> tuple[int, str, int]:
-    methods = list(METHODS) + list(SMALL_METHODS)
+    methods = list(ROWS) + list(SMALL_METHODS)
     scenarios = ["small", "medium", "city"]
     s = scenarios.index(key[0]) if key[0] in scenarios else 9
     return (s, key[1], methods.index(key[2]) if key[2] in methods else 99)
@@ -288,6 +312,7 @@ def _line(scenario: str, profile: str, method: str, group: list[Locate3dRow]) ->
     links = np.mean([r.links for r in group])
     per_node = np.mean([r.links / max(r.nodes + 1, 1) for r in group])
     nees = [r.nees for r in group if r.nees is not None]
+    medians = [r.nees_median for r in group if r.nees_median is not None]
     stage = lambda k: np.mean([r.seconds.get(k, 0.0) for r in group])  # noqa: E731
     return (
         f"{scenario:<8}{profile:<9}{method:<10}{len(group):>6}{np.median(pos):>9.3f}"
@@ -296,6 +321,7 @@ def _line(scenario: str, profile: str, method: str, group: list[Locate3dRow]) ->
         f"{np.mean([r.with_angles for r in group]):>8.0f}"
         f"{sum(r.determined for r in group) / max(nodes, 1):>8.1%}"
         f"{(np.mean(nees) if nees else float('nan')):>7.2f}"
+        f"{(np.median(medians) if medians else float('nan')):>7.2f}"
         f"{stage('read'):>8.2f}{stage('plan'):>8.2f}{stage('initialize'):>8.2f}"
         f"{stage('solve') + stage('covariances'):>8.2f}"
     )
