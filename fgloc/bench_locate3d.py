@@ -278,7 +278,8 @@ def format_locate3d(rows: list[Locate3dRow]) -> str:
     out = [
         "Locate3D from no prior layout: 3-D position error (m), heading error (deg) of "
         "nodes that measured angles, links measured (per node), peer records with angles, "
-        "share of nodes determined, NEES mean and median (3 and 2.37 expected), wall time per stage (mean per seed) "
+        "share of nodes determined, NEES mean and median (3 and 2.37 expected), "
+        "wall time per stage (mean per seed) "
         f"[tuned on {TUNED_ON}]",
         head,
         "-" * len(head),
