@@ -52,6 +52,7 @@ class Locate3dRow:
     method: str
     position_m: np.ndarray
     heading_deg: np.ndarray
+    orientation_deg: np.ndarray  # the whole rotation's error (roll and pitch too)
     links: int
     with_angles: int  # peer records with angles
     determined: int
@@ -88,7 +89,7 @@ def _small(seed: int, profile: str, method: str) -> Locate3dRow:
     results = solve_epochs(records)
     truth = {(t.t, t.id): t for t in sim.truth}
     poses = {s.t: s.poses for s in sim.epochs}
-    position, heading, nees = [], [], []
+    position, heading, whole, nees = [], [], [], []
     for result in results:
         for stage, s in result.seconds.items():
             seconds[stage] = seconds.get(stage, 0.0) + s
@@ -98,6 +99,7 @@ def _small(seed: int, profile: str, method: str) -> Locate3dRow:
             position.append(float(np.linalg.norm(diff)))
             if est.rpy is not None:
                 heading.append(_heading_deg(result.poses[est.id], true_pose))
+                whole.append(_rotation_deg(result.poses[est.id], true_pose))
             if est.cov is not None:
                 nees.append(float(diff @ np.linalg.solve(np.array(est.cov), diff)))
     peers = [r for r in records if isinstance(r, Peer)]
@@ -108,6 +110,7 @@ def _small(seed: int, profile: str, method: str) -> Locate3dRow:
         method,
         np.array(position),
         np.array(heading),
+        np.array(whole),
         len(peers) // 2,
         sum(1 for p in peers if p.azimuth is not None),
         sum(sum(e.extra["determined"] for e in r.estimates) for r in results),
@@ -195,12 +198,13 @@ def _row(
     result: NetworkResult,
 ) -> Locate3dRow:
     truth = sc.poses
-    position, heading, nees = [], [], []
+    position, heading, whole, nees = [], [], [], []
     for est in result.estimates:
         diff = np.subtract(est.xyz, truth[est.id].translation())
         position.append(float(np.linalg.norm(diff)))
         if est.rpy is not None:
             heading.append(_heading_deg(result.poses[est.id], truth[est.id]))
+            whole.append(_rotation_deg(result.poses[est.id], truth[est.id]))
         if est.cov is not None and est.extra["determined"]:
             nees.append(float(diff @ np.linalg.solve(np.array(est.cov), diff)))
     peers = [r for r in records if isinstance(r, Peer)]
@@ -211,6 +215,7 @@ def _row(
         method,
         np.array(position),
         np.array(heading),
+        np.array(whole),
         len(peers) // 2,
         sum(1 for p in peers if p.azimuth is not None),
         sum(1 for e in result.estimates if e.extra["determined"]),
@@ -223,6 +228,11 @@ def _row(
 def _heading_deg(solved: gtsam.Pose3, truth: gtsam.Pose3) -> float:
     turn = solved.rotation().yaw() - truth.rotation().yaw()
     return float(np.rad2deg(abs(np.angle(np.exp(1j * turn)))))
+
+
+def _rotation_deg(solved: gtsam.Pose3, truth: gtsam.Pose3) -> float:
+    turn = gtsam.Rot3.Logmap(truth.rotation().between(solved.rotation()))
+    return float(np.rad2deg(np.linalg.norm(turn)))
 
 
 def _range_only(r: Record) -> Record:
@@ -272,12 +282,14 @@ def _tree_rank(
 def format_locate3d(rows: list[Locate3dRow]) -> str:
     head = (
         f"{'scenario':<8}{'profile':<9}{'method':<10}{'seeds':>6}{'pos med':>9}{'pos p90':>9}"
-        f"{'head med':>9}{'links':>8}{'/node':>7}{'angles':>8}{'determ':>8}{'NEES':>7}{'NEESmd':>7}"
+        f"{'head med':>9}{'rot med':>8}{'links':>8}{'/node':>7}{'angles':>8}{'determ':>8}"
+        f"{'NEES':>7}{'NEESmd':>7}"
         f"{'read s':>8}{'plan s':>8}{'init s':>8}{'solve s':>8}"
     )
     out = [
-        "Locate3D from no prior layout: 3-D position error (m), heading error (deg) of "
-        "nodes that measured angles, links measured (per node), peer records with angles, "
+        "Locate3D from no prior layout: 3-D position error (m), heading and whole-rotation "
+        "error (deg) of nodes that measured angles, links measured (per node), peer records "
+        "with angles, "
         "share of nodes determined, NEES mean and median (3 and 2.37 expected), "
         "wall time per stage (mean per seed) "
         f"[tuned on {TUNED_ON}]",
@@ -309,6 +321,7 @@ def _order(key: tuple[str, str, str]) -> tuple[int, str, int]:
 def _line(scenario: str, profile: str, method: str, group: list[Locate3dRow]) -> str:
     pos = np.concatenate([r.position_m for r in group])
     head = np.concatenate([r.heading_deg for r in group])
+    rot = np.concatenate([r.orientation_deg for r in group])
     nodes = sum(r.nodes for r in group)
     links = np.mean([r.links for r in group])
     per_node = np.mean([r.links / max(r.nodes + 1, 1) for r in group])
@@ -318,7 +331,8 @@ def _line(scenario: str, profile: str, method: str, group: list[Locate3dRow]) ->
     return (
         f"{scenario:<8}{profile:<9}{method:<10}{len(group):>6}{np.median(pos):>9.3f}"
         f"{np.percentile(pos, 90):>9.3f}"
-        f"{(np.median(head) if len(head) else float('nan')):>9.2f}{links:>8.0f}{per_node:>7.2f}"
+        f"{(np.median(head) if len(head) else float('nan')):>9.2f}"
+        f"{(np.median(rot) if len(rot) else float('nan')):>8.2f}{links:>8.0f}{per_node:>7.2f}"
         f"{np.mean([r.with_angles for r in group]):>8.0f}"
         f"{sum(r.determined for r in group) / max(nodes, 1):>8.1%}"
         f"{(np.mean(nees) if nees else float('nan')):>7.2f}"

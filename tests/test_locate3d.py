@@ -98,7 +98,8 @@ def test_bench_locate3d_prints_the_walking_room_with_and_without_angles() -> Non
     rows = {line.split()[2]: line.split() for line in res.output.splitlines() if "small" in line}
     assert set(rows) == {"all", "range-only"}
     assert float(rows["all"][4]) < 0.1 and float(rows["all"][6]) < 3.0  # m, deg (bench 0.058, 1.5)
-    assert rows["all"][10] == "100.0%" and rows["range-only"][10] != "100.0%"
+    assert float(rows["all"][7]) < 3.5  # whole rotation, deg
+    assert rows["all"][11] == "100.0%" and rows["range-only"][11] != "100.0%"
 
 
 def test_edge_plan_is_the_spanning_tree_that_prefers_angles_short_links_and_anchors() -> None:
