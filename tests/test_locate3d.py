@@ -380,3 +380,34 @@ def test_cli_simulates_and_locates_a_network(tmp_path: Path) -> None:
         app, ["network", str(sim_dir / "log.jsonl"), "--out", str(out), "--strict"]
     )
     assert strict.exit_code != 0
+
+
+def test_the_rigidity_matrix_counts_the_motions_the_links_leave_free() -> None:
+    from fgloc.locate3d.rigidity import Link, degrees_of_freedom, rigidity_matrix
+
+    rng = np.random.default_rng(5)
+    where = {f"c{k}": rng.uniform(0, 20, 3) for k in range(80)}
+    yaw = {n: 0.0 for n in where}
+    chain = [Link(f"c{k}", f"c{k + 1}", True, True) for k in range(79)]
+    matrix, _ = rigidity_matrix(chain, where, yaw)
+    assert degrees_of_freedom(matrix) == 4  # rigid: translation and yaw of the whole
+    one_range = [*chain[:40], Link("c40", "c41"), *chain[41:]]
+    assert degrees_of_freedom(rigidity_matrix(one_range, where, yaw)[0]) == 4 + 3
+    anchored = rigidity_matrix(chain, where, yaw, fixed=["c0", "c79"])[0]
+    assert degrees_of_freedom(anchored) == 0  # two anchors fix translation and yaw
+    pair = rigidity_matrix([Link("c0", "c1")], where, yaw)[0]
+    assert degrees_of_freedom(pair) == 8 - 1
+
+
+def test_the_rigidity_matrix_agrees_with_the_rules_on_the_small_room() -> None:
+    from fgloc.locate3d.network import _links
+    from fgloc.locate3d.rigidity import degrees_of_freedom, determinacy, rigidity_matrix
+
+    sim = small_scenario(1)
+    peers = [r for r in sim.records if isinstance(r, Peer)]
+    links = _links(peers)
+    where = {n: p.translation() for n, p in sim.poses.items()}
+    yaw = {n: p.rotation().yaw() for n, p in sim.poses.items()}
+    state = determinacy(sorted(where), links, sim.anchors)
+    assert len(state.placed) == len(where)
+    assert degrees_of_freedom(rigidity_matrix(links, where, yaw, fixed=sim.anchors)[0]) == 0

@@ -31,6 +31,11 @@ import heapq
 from collections import defaultdict, deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+    from scipy.sparse import csr_matrix
 
 TRILATERATION_RANGES = 4
 RESECTION_BEARINGS = 2
@@ -291,3 +296,93 @@ class _Decomposition:
                         component_of[m] = k
                         stack.append(m)
         return component_of
+
+
+def rigidity_matrix(
+    links: Sequence[Link],
+    where: dict[str, np.ndarray],
+    yaw: dict[str, float],
+    fixed: Iterable[str] = (),
+) -> tuple[csr_matrix, list[str]]:
+    """The rigidity matrix of the links at a layout: a row per constraint (a range; a
+    bearing's two angles, seen by its measuring node), a column per unknown — x, y, z and
+    yaw of every node, less the positions of those in `fixed` (anchors: their yaw stays an
+    unknown). Each row is the constraint's gradient; motions in its null space move no
+    measurement. Sparse: four nonzeros a node per row at most."""
+    import numpy as np
+    from scipy.sparse import coo_matrix
+
+    fixed = set(fixed)
+    nodes = sorted({n for link in links for n in (link.a, link.b)})
+    col = {n: 4 * k for k, n in enumerate(nodes)}
+    rows: list[int] = []
+    cols: list[int] = []
+    vals: list[float] = []
+
+    def put(r: int, node: str, grad_p: np.ndarray, grad_yaw: float) -> None:
+        c = col[node]
+        for k in range(3):
+            if node not in fixed and grad_p[k] != 0.0:
+                rows.append(r)
+                cols.append(c + k)
+                vals.append(float(grad_p[k]))
+        if grad_yaw != 0.0:
+            rows.append(r)
+            cols.append(c + 3)
+            vals.append(float(grad_yaw))
+
+    r = 0
+    for link in links:
+        d = where[link.b] - where[link.a]
+        dist = float(np.linalg.norm(d))
+        u = d / dist
+        put(r, link.a, -u, 0.0)
+        put(r, link.b, u, 0.0)
+        r += 1
+        for a, b, sees in ((link.a, link.b, link.a_sees_b), (link.b, link.a, link.b_sees_a)):
+            if not sees:
+                continue
+            dab = where[b] - where[a]
+            horiz = float(np.hypot(dab[0], dab[1]))
+            # azimuth in a's levelled frame: atan2(dy, dx) - yaw_a
+            g_az = np.array([-dab[1], dab[0], 0.0]) / max(horiz**2, 1e-12)
+            put(r, b, g_az, 0.0)
+            put(r, a, -g_az, -1.0)
+            r += 1
+            # elevation: atan2(dz, horizontal), yaw-free
+            g_el = np.array([-dab[0] * dab[2], -dab[1] * dab[2], horiz**2]) / max(
+                horiz * float(dab @ dab), 1e-12
+            )
+            put(r, b, g_el, 0.0)
+            put(r, a, -g_el, 0.0)
+            r += 1
+    matrix = coo_matrix((vals, (rows, cols)), shape=(r, 4 * len(nodes))).tocsr()
+    known = {col[n] + k for n in fixed if n in col for k in range(3)}
+    keep = [c for c in range(4 * len(nodes)) if c not in known]
+    return matrix[:, keep], nodes
+
+
+def degrees_of_freedom(matrix: csr_matrix, tolerance: float = 1e-8, most: int = 24) -> int:
+    """How many independent motions leave every constraint unchanged: the dimension of the
+    rigidity matrix's null space, counted as the eigenvalues of RᵀR below `tolerance`
+    (relative to the largest), found by sparse shift-invert Lanczos near zero (at most
+    `most` of them: more means a network far from rigid). Columns no row touches (a
+    node's yaw that it never measured with) are motions too."""
+    import numpy as np
+    from scipy.sparse.linalg import eigsh
+
+    gram = (matrix.T @ matrix).tocsc()
+    touched = np.asarray(abs(gram).sum(axis=0)).ravel() > 0
+    free = int(np.count_nonzero(~touched))
+    gram = gram[touched][:, touched]
+    size = gram.shape[0]
+    if size == 0:
+        return free
+    scale = float(abs(gram).max())
+    k = min(most, size - 1)
+    if k < 1 or size <= 64:
+        values = np.linalg.eigvalsh(gram.toarray())
+    else:
+        shift = -1e-6 * scale  # just below zero: the factorization stays regular
+        values = eigsh(gram, k=k, sigma=shift, which="LM")[0]
+    return free + int(np.count_nonzero(values < tolerance * scale))
