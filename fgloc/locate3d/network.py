@@ -141,7 +141,7 @@ def _factors(
             p.range,
             p.azimuth,
             p.elevation,
-            p.sigma_range or DEFAULT_SIGMA_RANGE_M,
+            _range_sigma(p, config),
             p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD,
             kernel,
         )
@@ -175,6 +175,13 @@ def solve_epochs(
         out.append(result)
         previous = result.poses
     return out
+
+
+def _range_sigma(p: Peer, config: EstimatorConfig) -> float:
+    """fgloc's range model, as for every other range: the record's sigma (or the default),
+    with the NLOS and multipath term in quadrature, never below the floor."""
+    sigma = float(np.hypot(p.sigma_range or config.range.sigma_m, config.range.extra_sigma_m))
+    return max(sigma, config.range.sigma_floor_m)
 
 
 def _estimate(
