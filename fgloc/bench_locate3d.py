@@ -265,7 +265,8 @@ def _tree_rank(
     cost = np.array([link_weight(c.range_est or 0.0, c.angle_ok, c.los) for c in kept])
     rng = np.random.default_rng([seed, 8])
     lighter = 0
-    for _ in range(RANDOM_TREES):
+    trees = _random_trees(len(kept))
+    for _ in range(trees):
         shape = (len(names), len(names))
         random = coo_matrix((rng.random(len(kept)) + 1e-9, (rows, cols)), shape=shape).tocsr()
         tree = minimum_spanning_tree(random).tocoo()
@@ -276,7 +277,12 @@ def _tree_rank(
             if (int(r), int(c)) in chosen or (int(c), int(r)) in chosen
         )
         lighter += weight < plan.weight
-    return lighter / RANDOM_TREES
+    return lighter / trees
+
+
+def _random_trees(candidates: int) -> int:
+    """`RANDOM_TREES`, or fewer where the candidates are many (the city's 1.2 million)."""
+    return RANDOM_TREES if candidates <= 100_000 else RANDOM_TREES // 5
 
 
 def format_locate3d(rows: list[Locate3dRow]) -> str:
@@ -306,7 +312,8 @@ def format_locate3d(rows: list[Locate3dRow]) -> str:
     if ranks:
         out.append(
             f"the plan's spanning tree is lighter than {100 * (1 - max(ranks)):.0f} % or more "
-            f"of {RANDOM_TREES} random spanning trees in every seed"
+            f"of the random spanning trees ({RANDOM_TREES}, 20 above 100,000 candidates) in "
+            "every seed"
         )
     return "\n".join(out)
 

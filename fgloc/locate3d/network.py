@@ -60,8 +60,9 @@ def solve_network(
 ) -> NetworkResult:
     """Every node's position and orientation from the peer records (and anchors). With
     `previous` poses (the last solution, the nodes since moved a little), an update: the
-    solve starts from them, and is grown from no prior layout only where that does not
-    fit the measurements (`grow_and_solve`). Covariances (`covariances`, by default up to
+    solve starts from them and stays in their basin (a node new since starts from no prior
+    layout); without, it starts from no prior layout and is grown where the direct fit
+    fails its chi-square test (`grow_and_solve`). Covariances (`covariances`, by default up to
     `COVARIANCE_NODES` nodes) come from the solved graph's marginals."""
     config = config or EstimatorConfig()
     counts: Counter[str] = Counter()
@@ -75,16 +76,21 @@ def solve_network(
     index = {n: i for i, n in enumerate(nodes)}
     key_of = {n: pose_key(index[n]) for n in nodes}
     state = determinacy(nodes, _links(peers), anchors.keys())
-    start = decomposition_start(state, peers, anchors, tilt)
-    if previous is not None:
-        start = {n: previous.get(n, pose) for n, pose in start.items()}
+    if previous is not None and all(n in previous for n in nodes):
+        start = {n: previous[n] for n in nodes}  # an update: the last solution is the start
+    else:
+        start = decomposition_start(state, peers, anchors, tilt)
+        start = {n: (previous or {}).get(n, pose) for n, pose in start.items()}
     clock.lap("initialize")
     factors = _factors(peers, attitudes, index, config, counts)
     factors += _gauge(index, start, state)
     priors = _anchor_priors(index, anchors, config)
-    solved, iterations, grown = grow_and_solve(factors, priors, start, key_of, state, anchors)
-    if grown:
-        counts["solves grown in order (the direct fit failed its chi-square test)"] += 1
+    if previous is not None:
+        solved, iterations = polish(factors + priors, _values(start, key_of))
+    else:
+        solved, iterations, grown = grow_and_solve(factors, priors, start, key_of, state, anchors)
+        if grown:
+            counts["solves grown in order (the direct fit failed its chi-square test)"] += 1
     poses = {n: solved.atPose3(key_of[n]) for n in nodes}
     agreeing = [_agreeing(p, poses, counts) for p in peers]
     if agreeing != peers:  # wrong angles set aside: solve again from here, without them
@@ -175,6 +181,13 @@ def solve_epochs(
         out.append(result)
         previous = result.poses
     return out
+
+
+def _values(poses: Mapping[str, gtsam.Pose3], key_of: dict[str, int]) -> gtsam.Values:
+    values = gtsam.Values()
+    for n, pose in poses.items():
+        values.insert(key_of[n], pose)
+    return values
 
 
 def _range_sigma(p: Peer, config: EstimatorConfig) -> float:
