@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli_virtual import command_group
 from fgloc.errors import ConfigError
 from fgloc.viz.base import RerunMode
 
@@ -19,15 +20,8 @@ OutOpt = Annotated[Path, typer.Option("--out", help="output directory")]
 
 def register(app: typer.Typer) -> None:
     app.command("network")(network_cmd)
-    _group(app, "simulate").command("locate3d")(simulate_locate3d_cmd)
-    _group(app, "bench").command("locate3d")(bench_locate3d_cmd)
-
-
-def _group(app: typer.Typer, name: str) -> typer.Typer:
-    for group in app.registered_groups:
-        if group.name == name and group.typer_instance is not None:
-            return group.typer_instance
-    raise ConfigError(f"the CLI has no '{name}' group to add Locate3D commands to")
+    command_group(app, "simulate").command("locate3d")(simulate_locate3d_cmd)
+    command_group(app, "bench").command("locate3d")(bench_locate3d_cmd)
 
 
 def network_cmd(

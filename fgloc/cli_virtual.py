@@ -25,15 +25,16 @@ DurationOpt = Annotated[float, typer.Option(help="seconds per seed")]
 
 def register(app: typer.Typer) -> None:
     """Add `bench virtual` and `simulate camera` to `app`'s `bench` and `simulate` groups."""
-    _group(app, "bench").command("virtual")(bench_virtual)
-    _group(app, "simulate").command("camera")(simulate_camera_cmd)
+    command_group(app, "bench").command("virtual")(bench_virtual)
+    command_group(app, "simulate").command("camera")(simulate_camera_cmd)
 
 
-def _group(app: typer.Typer, name: str) -> typer.Typer:
+def command_group(app: typer.Typer, name: str) -> typer.Typer:
+    """The sub-command group `name` (`bench`, `simulate`) that `fgloc.cli` mounted on `app`."""
     for group in app.registered_groups:
         if group.name == name and group.typer_instance is not None:
             return group.typer_instance
-    raise ConfigError(f"the CLI has no '{name}' group to add virtual-anchor commands to")
+    raise ConfigError(f"the CLI has no '{name}' group to add commands to")
 
 
 def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:
