@@ -376,6 +376,27 @@ def bench_trackio(
         )
 
 
+@bench_app.command("turns")
+def bench_turns(
+    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "all",
+    config: ConfigOpt = None,
+) -> None:
+    """Turn detection on the walking hop1 nodes: recall, false alarms per node-minute, delay,
+    and the error after turns with turn handling on and off."""
+    from fgloc.bench import seed_range
+    from fgloc.bench_turns import format_turns, turns_bench
+    from fgloc.config import load_config
+    from fgloc.sim.radio import radio_names
+
+    seed_list = seed_range(seeds)
+    rows = turns_bench(seed_list, duration, radio_names(radio), load_config(config))
+    typer.echo(format_turns(rows, seed_list, duration))
+
+
 @bench_app.command("pnploc")
 def bench_pnploc(
     space: Annotated[

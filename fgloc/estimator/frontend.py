@@ -83,6 +83,7 @@ class Frontend:
         self.pending: dict[str, PendingNode] = {}
         self.fixed_nodes: set[str] = set()
         self.counts: Counter[str] = Counter()
+        self.turn_events: list[tuple[str, float]] = []  # (node, t) where a detected turn began
         self.innovation: dict[str, tuple[float, float]] = {}  # (mean, mean square change)
         self.last_measured: dict[str, float] = {}
         self.tracking_since: dict[str, float] = {}
@@ -446,6 +447,7 @@ class Frontend:
             chain = self.builder.chains[node_id]
             if t > chain.turn_until:
                 self.counts["turns detected (innovation)"] += 1
+                self.turn_events.append((node_id, t))
             chain.turn_until = t + cfg.turn_hold_s
 
     # -- node lifecycle ----------------------------------------------------------------------

@@ -26,6 +26,7 @@ class Policy(Protocol):
     last_measured: dict[str, float]  # node -> newest measurement in the graph (s)
     tracking_since: dict[str, float]  # node -> when it last entered the graph (s)
     gated: list[tuple[Range, float]] | None  # dropped ranges, kept for a smoother if a list
+    turn_events: list[tuple[str, float]]  # (node, t) where a detected turn began
 
     def ingest(self, record: Record) -> None: ...
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]: ...
