@@ -1,0 +1,1 @@
+"""TrackIO (Dhekne et al.): its protocols as models."""
