@@ -18,6 +18,7 @@ import typer
 from fgloc.align import ALIGN_HELP, AlignMode
 from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
+from fgloc.cli_protocol import register as register_protocol
 from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted
 from fgloc.measurements import Truth
@@ -38,6 +39,7 @@ app.add_typer(import_app, name="import")
 app.add_typer(plan_app, name="plan")
 register_virtual(app)
 register_network(app)
+register_protocol(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
