@@ -31,10 +31,10 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
-from fgloc.locate3d.network import NetworkResult, solve_epochs, solve_network
+from fgloc.locate3d.network import NetworkResult, range_only, solve_epochs, solve_network
 from fgloc.locate3d.plan import ANCHORS_VERTEX, EdgePlan, link_weight, plan_edges
 from fgloc.logformat import read_log, write_log
-from fgloc.measurements import Candidate, Peer, Record
+from fgloc.measurements import Candidate, Estimate, Peer, Record
 from fgloc.sim.locate3d import NetworkScenario, network_scenario, small_scenario
 
 METHODS = ("plan", "tree", "random", "range-2n", "range-3n", "all")
@@ -87,36 +87,25 @@ def _small(seed: int, profile: str, method: str) -> Locate3dRow:
     records = sim.records if method == "all" else [_range_only(r) for r in sim.records]
     seconds: dict[str, float] = {"read": _read_seconds(records), "plan": 0.0}
     results = solve_epochs(records)
-    truth = {(t.t, t.id): t for t in sim.truth}
     poses = {s.t: s.poses for s in sim.epochs}
-    position, heading, whole, nees = [], [], [], []
+    scores = _Scores()
     for result in results:
         for stage, s in result.seconds.items():
             seconds[stage] = seconds.get(stage, 0.0) + s
         for est in result.estimates:
-            true_pose = poses[est.t][est.id]
-            diff = np.subtract(est.xyz, truth[(est.t, est.id)].xyz)
-            position.append(float(np.linalg.norm(diff)))
-            if est.rpy is not None:
-                heading.append(_heading_deg(result.poses[est.id], true_pose))
-                whole.append(_rotation_deg(result.poses[est.id], true_pose))
-            if est.cov is not None:
-                nees.append(float(diff @ np.linalg.solve(np.array(est.cov), diff)))
+            scores.add(est, result.poses[est.id], poses[est.t][est.id], est.cov is not None)
     peers = [r for r in records if isinstance(r, Peer)]
     return Locate3dRow(
         "small",
         seed,
         profile,
         method,
-        np.array(position),
-        np.array(heading),
-        np.array(whole),
+        *scores.errors(),
         len(peers) // 2,
         sum(1 for p in peers if p.azimuth is not None),
         sum(sum(e.extra["determined"] for e in r.estimates) for r in results),
         sum(len(r.estimates) for r in results),
-        float(np.mean(nees)) if nees else None,
-        float(np.median(nees)) if nees else None,
+        *scores.nees(),
         seconds,
     )
 
@@ -198,31 +187,51 @@ def _row(
     result: NetworkResult,
 ) -> Locate3dRow:
     truth = sc.poses
-    position, heading, whole, nees = [], [], [], []
+    scores = _Scores()
     for est in result.estimates:
-        diff = np.subtract(est.xyz, truth[est.id].translation())
-        position.append(float(np.linalg.norm(diff)))
-        if est.rpy is not None:
-            heading.append(_heading_deg(result.poses[est.id], truth[est.id]))
-            whole.append(_rotation_deg(result.poses[est.id], truth[est.id]))
-        if est.cov is not None and est.extra["determined"]:
-            nees.append(float(diff @ np.linalg.solve(np.array(est.cov), diff)))
+        with_cov = est.cov is not None and bool(est.extra["determined"])
+        scores.add(est, result.poses[est.id], truth[est.id], with_cov)
     peers = [r for r in records if isinstance(r, Peer)]
     return Locate3dRow(
         scenario,
         sc.seed,
         sc.profile.name,
         method,
-        np.array(position),
-        np.array(heading),
-        np.array(whole),
+        *scores.errors(),
         len(peers) // 2,
         sum(1 for p in peers if p.azimuth is not None),
         sum(1 for e in result.estimates if e.extra["determined"]),
         len(result.estimates),
-        float(np.mean(nees)) if nees else None,
-        float(np.median(nees)) if nees else None,
+        *scores.nees(),
     )
+
+
+class _Scores:
+    """Errors of a run's estimates against the truth: position, heading and whole rotation
+    (nodes with a heading), NEES (those `add` is told to use the covariance of)."""
+
+    def __init__(self) -> None:
+        self.position: list[float] = []
+        self.heading: list[float] = []
+        self.whole: list[float] = []
+        self.nees_values: list[float] = []
+
+    def add(self, est: Estimate, solved: gtsam.Pose3, truth: gtsam.Pose3, with_cov: bool) -> None:
+        diff = np.subtract(est.xyz, truth.translation())
+        self.position.append(float(np.linalg.norm(diff)))
+        if est.rpy is not None:
+            self.heading.append(_heading_deg(solved, truth))
+            self.whole.append(_rotation_deg(solved, truth))
+        if with_cov and est.cov is not None:
+            self.nees_values.append(float(diff @ np.linalg.solve(np.array(est.cov), diff)))
+
+    def errors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array(self.position), np.array(self.heading), np.array(self.whole)
+
+    def nees(self) -> tuple[float | None, float | None]:
+        if not self.nees_values:
+            return None, None
+        return float(np.mean(self.nees_values)), float(np.median(self.nees_values))
 
 
 def _heading_deg(solved: gtsam.Pose3, truth: gtsam.Pose3) -> float:
@@ -236,9 +245,7 @@ def _rotation_deg(solved: gtsam.Pose3, truth: gtsam.Pose3) -> float:
 
 
 def _range_only(r: Record) -> Record:
-    if isinstance(r, Peer):
-        return Peer(r.t, r.a, r.b, r.range, None, None, r.sigma_range, None, r.rx_dbm)
-    return r
+    return range_only(r) if isinstance(r, Peer) else r
 
 
 def _read_seconds(records: list[Record]) -> float:

@@ -23,6 +23,7 @@ from collections.abc import Mapping, Sequence
 import gtsam
 import numpy as np
 
+from fgloc.locate3d.initialize import yaw_fit
 from fgloc.locate3d.rigidity import Determinacy
 
 ENTRY_SIGMAS = np.array([1.0, 1.0, 1.0, 100.0, 100.0, 100.0])  # rad, m
@@ -72,10 +73,7 @@ def grow_and_solve(
     anchors it holds (a Procrustes fit, well posed once the group spans them); then
     everything together from there. The better fit of the two is kept."""
     whole = list(factors) + list(anchor_priors)
-    values = gtsam.Values()
-    for n, pose in start.items():
-        values.insert(key_of[n], pose)
-    direct, iterations = polish(whole, values)
+    direct, iterations = polish(whole, values_of(start, key_of))
     if fits(whole, direct):
         return direct, iterations, False
     order, parent = grown_order(state)
@@ -153,6 +151,14 @@ def _grow(
     return current
 
 
+def values_of(poses: Mapping[str, gtsam.Pose3], key_of: Mapping[str, int]) -> gtsam.Values:
+    """Poses by node as GTSAM values under the nodes' keys."""
+    values = gtsam.Values()
+    for n, pose in poses.items():
+        values.insert(key_of[n], pose)
+    return values
+
+
 def _onto_anchors(
     poses: dict[str, gtsam.Pose3],
     key_of: Mapping[str, int],
@@ -177,12 +183,7 @@ def _fit(
 ) -> gtsam.Pose3:
     src = np.array([poses[a].translation() for a in held])
     dst = np.array([anchors[a] for a in held])
-    yaw = 0.0
-    if len(held) >= 2:
-        s, d = src - src.mean(axis=0), dst - dst.mean(axis=0)
-        cross = np.sum(s[:, 0] * d[:, 1] - s[:, 1] * d[:, 0])
-        dot = np.sum(s[:, 0] * d[:, 0] + s[:, 1] * d[:, 1])
-        yaw = float(np.arctan2(cross, dot))
+    yaw = yaw_fit(src - src.mean(axis=0), dst - dst.mean(axis=0)) if len(held) >= 2 else 0.0
     turn = gtsam.Rot3.Yaw(yaw)
     return gtsam.Pose3(turn, dst.mean(axis=0) - turn.rotate(src.mean(axis=0)))
 

@@ -74,7 +74,7 @@ def tilt_of(roll_rad: float, pitch_rad: float) -> gtsam.Rot3:
     return gtsam.Rot3.Ypr(0.0, pitch_rad, roll_rad)
 
 
-def _yaw_fit(level: np.ndarray, world: np.ndarray) -> float:
+def yaw_fit(level: np.ndarray, world: np.ndarray) -> float:
     """The turn about z that best takes the rows of `level` onto those of `world`."""
     cross = np.sum(level[:, 0] * world[:, 1] - level[:, 1] * world[:, 0])
     dot = np.sum(level[:, 0] * world[:, 0] + level[:, 1] * world[:, 1])
@@ -128,7 +128,7 @@ class _Replay:
         elif rule == "resection":
             level = np.array([self.level[(n, m)] for m in refs])
             where = np.array([frame[m] for m in refs])
-            yaw = _yaw_fit(level - level.mean(axis=0), where - where.mean(axis=0))
+            yaw = yaw_fit(level - level.mean(axis=0), where - where.mean(axis=0))
             frame[n] = np.mean(where - _turn(yaw, level), axis=0)
             yaws[n] = yaw
         else:
@@ -140,7 +140,7 @@ class _Replay:
     def _orient(self, g: int, n: str, refs: tuple[str, ...]) -> None:
         frame = self.frames[g]
         level = np.array([self.level[(n, m)] for m in refs])
-        self.yaws[g][n] = _yaw_fit(level, np.array([frame[m] - frame[n] for m in refs]))
+        self.yaws[g][n] = yaw_fit(level, np.array([frame[m] - frame[n] for m in refs]))
 
     def _merge(self, keep: int, gone: int, shared: tuple[str, ...]) -> None:
         to, frm = self.frames[keep], self.frames.pop(gone)
@@ -151,7 +151,7 @@ class _Replay:
         else:
             a = np.array([frm[s] for s in common])
             b = np.array([to[s] for s in common])
-            turn = _yaw_fit(a - a.mean(axis=0), b - b.mean(axis=0))
+            turn = yaw_fit(a - a.mean(axis=0), b - b.mean(axis=0))
         shift = np.mean([to[s] - _turn(turn, frm[s]) for s in common], axis=0)
         for m, p in frm.items():
             if m not in to:

@@ -28,7 +28,7 @@ from factors.attitude import attitude_factor
 from factors.peer import body_unit, peer_factor
 from fgloc.config import EstimatorConfig
 from fgloc.keys import pose_key
-from fgloc.locate3d.incremental import Factor, grow_and_solve, polish
+from fgloc.locate3d.incremental import Factor, grow_and_solve, polish, values_of
 from fgloc.locate3d.initialize import decomposition_start, tilt_of
 from fgloc.locate3d.rigidity import WORLD, Determinacy, Link, determinacy
 from fgloc.measurements import Anchor, Attitude, Estimate, Peer, Record, mat3, record_time, vec3
@@ -86,7 +86,7 @@ def solve_network(
     factors += _gauge(index, start, state)
     priors = _anchor_priors(index, anchors, config)
     if previous is not None:
-        solved, iterations = polish(factors + priors, _values(start, key_of))
+        solved, iterations = polish(factors + priors, values_of(start, key_of))
     else:
         solved, iterations, grown = grow_and_solve(factors, priors, start, key_of, state, anchors)
         if grown:
@@ -183,13 +183,6 @@ def solve_epochs(
     return out
 
 
-def _values(poses: Mapping[str, gtsam.Pose3], key_of: dict[str, int]) -> gtsam.Values:
-    values = gtsam.Values()
-    for n, pose in poses.items():
-        values.insert(key_of[n], pose)
-    return values
-
-
 def _range_sigma(p: Peer, config: EstimatorConfig) -> float:
     """fgloc's range model, as for every other range: the record's sigma (or the default),
     with the NLOS and multipath term in quadrature, never below the floor."""
@@ -256,7 +249,8 @@ def _unique_links(peers: list[Peer], counts: Counter[str]) -> list[Peer]:
     return out
 
 
-def _range_only(p: Peer) -> Peer:
+def range_only(p: Peer) -> Peer:
+    """The record without its angles."""
     return Peer(p.t, p.a, p.b, p.range, None, None, p.sigma_range, p.sigma_angle, p.rx_dbm)
 
 
@@ -265,11 +259,11 @@ def _in_view(p: Peer, fov_rad: float, counts: Counter[str]) -> Peer:
     could carry a bearing at its edge) count as range only."""
     if p.azimuth is None or p.elevation is None:
         counts["peer: range only"] += 1
-        return _range_only(p)
+        return range_only(p)
     off_axis = float(np.arccos(np.clip(body_unit(p.azimuth, p.elevation)[0], -1.0, 1.0)))
     if off_axis > fov_rad + FOV_MARGIN_SIGMAS * (p.sigma_angle or DEFAULT_SIGMA_ANGLE_RAD):
         counts["peer: angles outside the field of view, used as range only"] += 1
-        return _range_only(p)
+        return range_only(p)
     return p
 
 
@@ -301,7 +295,7 @@ def _reciprocal_agreement(
         counts["peer: reciprocal angles contradict each other, both used as range only"] += (
             len(wrong) // 2
         )
-    return [_range_only(p) if (p.a, p.b) in wrong else p for p in peers]
+    return [range_only(p) if (p.a, p.b) in wrong else p for p in peers]
 
 
 def _level_elevation(p: Peer, tilt: gtsam.Rot3 | None) -> float:
@@ -326,7 +320,7 @@ def _agreeing(p: Peer, solved: dict[str, gtsam.Pose3], counts: Counter[str]) -> 
     angle = float(np.arccos(np.clip(predicted @ measured, -1.0, 1.0)))
     if angle > max(ANGLE_GATE_SIGMAS * sigma, np.deg2rad(30.0)):
         counts["peer: angles inconsistent with the orientation, used as range only"] += 1
-        return _range_only(p)
+        return range_only(p)
     return p
 
 
