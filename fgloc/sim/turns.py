@@ -10,6 +10,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from fgloc.eval import truth_tracks
 from fgloc.measurements import Truth
 
 MIN_TURN_DEG = 45.0
@@ -20,17 +21,12 @@ MERGE_S = 2.0
 
 def turn_times(truth: Iterable[Truth]) -> dict[str, list[float]]:
     """Each node's turn times (s), from its truth samples."""
-    by_node: dict[str, list[Truth]] = {}
-    for rec in truth:
-        by_node.setdefault(rec.id, []).append(rec)
-    return {n: _turns(sorted(recs, key=lambda r: r.t)) for n, recs in by_node.items()}
+    return {n: _turns(track.t, track.xyz[:, :2]) for n, track in truth_tracks(truth).items()}
 
 
-def _turns(recs: list[Truth]) -> list[float]:
-    if len(recs) < 3:
+def _turns(t: np.ndarray, xy: np.ndarray) -> list[float]:
+    if len(t) < 3:
         return []
-    t = np.array([r.t for r in recs])
-    xy = np.array([r.xyz[:2] for r in recs])
     step = np.diff(xy, axis=0)
     dt = np.maximum(np.diff(t), 1e-9)
     speed = np.linalg.norm(step, axis=1) / dt
