@@ -3,7 +3,7 @@ hop1 nodes, per seed and radio profile. A true turn (`fgloc.sim.turns`) is detec
 the online tracker flags the node within `EARLY_S` before to `LATE_S` after it; a flag
 near no true turn is a false alarm. Error around turns: the horizontal error of the node's
 online estimates in the `AFTER_S` after each true turn, with turn handling (the default)
-and without (the turn threshold out of reach), in the same run."""
+and without (`motion.turn_detector: off`), in the same run."""
 
 from __future__ import annotations
 
@@ -24,7 +24,6 @@ EARLY_S = 1.0
 LATE_S = 3.0
 AFTER_S = 5.0
 GROUP = "hop1-walking"
-OFF_THRESHOLD_M = 1e6  # a turn threshold no innovation reaches: turn handling off
 
 
 @dataclass
@@ -60,7 +59,7 @@ def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: Estima
     turns = turn_times(truth)
     tracks = truth_tracks(truth)
     on, events = _run(sim.records, config)
-    motion = config.motion.model_copy(update={"turn_threshold_m": OFF_THRESHOLD_M})
+    motion = config.motion.model_copy(update={"turn_detector": "off"})
     off, _ = _run(sim.records, config.model_copy(update={"motion": motion}))
     for node in sorted(walkers):
         flagged = [t for n, t in events if n == node]

@@ -34,6 +34,13 @@ class MotionConfig(BaseModel):
     overrides: dict[str, tuple[float, float]] = Field(
         default_factory=dict, description="per node id: constant (q_xy, q_z)"
     )
+    turn_detector: Literal["glr", "innovation", "off"] = Field(
+        "glr",
+        description="glr: a likelihood-ratio test of a velocity change on the node's ranges "
+        "(fgloc.trackio.turns); innovation: the RMS change of range innovations",
+    )
+    turn_p_false: float = Field(1e-2, gt=0, lt=1, description="glr: false-alarm probability")
+    turn_window_s: float = Field(5.0, gt=0, description="glr: ranges a test looks back over")
     turn_threshold_m: float = Field(0.85, gt=0, description="RMS change of range innovation")
     turn_hold_s: float = Field(1.0, ge=0, description="how long q stays raised")
     turn_alpha: float = Field(0.3, gt=0, le=1, description="innovation smoothing weight")
@@ -131,6 +138,9 @@ class OnlineConfig(BaseModel):
         1.0, gt=0, description="marginalise old states in batches this far apart"
     )
     round_period_s: float = Field(1.0 / 6.0, gt=0, description="one update per ranging round")
+    hop_window_s: float = Field(
+        0.5, gt=0, description="a node's hop is from the links heard in this long (piggyback delay)"
+    )
     relinearize_threshold: float = Field(0.1, gt=0, description="m (velocities: twice, m/s)")
     relinearize_skip: int = Field(5, ge=1)
     coast_s: float = Field(2.0, ge=0, description="report a node not measured for this long")

@@ -31,6 +31,7 @@ from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth
 from fgloc.memory import Reservoir, release_free_heap
 from fgloc.pnploc.fleet import TagFleet
 from fgloc.results import NodeStatus, RoundResult
+from fgloc.trackio.hops import HopEstimator, RoundHops, hops_offline
 from fgloc.viz.base import NullVisualiser, Visualiser
 
 
@@ -130,11 +131,14 @@ def run_online(
     tracker = _online_tracker(config)
     outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
     summary = RunSummary(report, out_dir=out_dir)
+    hops = RoundHops(HopEstimator(config.online.hop_window_s))
     start = time.perf_counter()
     error: BaseException | None = None
     try:
         for rnd in _ReferenceCheck(records).rounds(config.online.round_period_s):
             result = tracker.update(rnd)
+            hops.update(rnd, result.t)
+            result.estimates = hops.annotate(result.estimates)
             if summary.rounds == 0:
                 viz.setup(_anchors(tracker), truth)
             summary.rounds += 1
@@ -143,7 +147,7 @@ def run_online(
             if outputs is not None:
                 outputs.write(result.estimates)
                 if outputs.due():
-                    _snapshot(summary, tracker, start)
+                    _snapshot(summary, tracker, start, hops)
                     outputs.checkpoint(summary.document())
                     release_free_heap()
             viz.update(result)
@@ -153,7 +157,7 @@ def run_online(
     finally:
         _ended(summary, error)
         try:
-            _snapshot(summary, tracker, start)
+            _snapshot(summary, tracker, start, hops)
         except WorkerError as err:  # the graphs' workers failed: the last snapshot stands
             summary.warnings = [*summary.warnings, f"final node status not read: {err}"]
         finally:
@@ -182,9 +186,12 @@ def _snapshot(
     summary: RunSummary,
     tracker: OnlineTracker | DecoupledTracker | TagFleet | BatchSmoother | ChunkedSmoother,
     start: float,
+    hops: RoundHops | None = None,
 ) -> None:
     summary.wall_s = time.perf_counter() - start
     summary.status = tracker.status()
+    if hops is not None:
+        hops.status(summary.status)
     summary.counts = tracker.counts()
     summary.warnings = tracker.warnings()
 
@@ -217,12 +224,16 @@ def run_batch(
             _snapshot(summary, smoother, start)
             outputs.checkpoint(summary.document())
 
+    hops: RoundHops | None = None
     error: BaseException | None = None
     try:
         with tqdm(total=len(all_records), unit="rec", disable=not progress, leave=False) as bar:
             result = smoother.smooth(all_records, progress=advance)
         summary.rounds = result.rounds
-        summary.add(result.estimates, keep=True)
+        hops, annotated = hops_offline(
+            all_records, result.estimates, config.online.hop_window_s, config.online.round_period_s
+        )
+        summary.add(annotated, keep=True)
     except BaseException as err:
         error = err
         if isinstance(err, KeyboardInterrupt | Interrupted):
@@ -230,7 +241,7 @@ def run_batch(
         raise
     finally:
         _ended(summary, error)
-        _snapshot(summary, smoother, start)
+        _snapshot(summary, smoother, start, hops)
         if outputs is not None:
             outputs.write(summary.estimates)
             outputs.close(summary.document())

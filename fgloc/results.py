@@ -22,6 +22,8 @@ class NodeStatus:
     ambiguous: bool = False
     undetermined: list[float] | None = None  # world direction the data leave open (unit)
     undetermined_sigma_m: float | None = None  # the position sigma along it
+    hop: int | None = None  # TrackIO's hop this round (0: a UAV), where known
+    hop_changes: int = 0  # how often the hop changed
 
 
 @dataclass

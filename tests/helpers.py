@@ -12,7 +12,10 @@ from fgloc.sim.trackio import SimOutput, TrackioScenario, simulate_trackio
 
 @lru_cache(maxsize=8)
 def simulated_testbed(seed: int = 3, duration_s: float = 40.0, **options: object) -> SimOutput:
-    """The simulated TrackIO testbed, cached across tests."""
+    """The simulated TrackIO testbed. Its rounds are the fixed 6 Hz ones unless asked
+    (`ranging="protocol"`, the simulator's default): the estimator tests' bounds were
+    measured on them, and the protocol's rounds have tests of their own."""
+    options = {"ranging": "fixed"} | options
     return simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, **options))
 
 

@@ -150,11 +150,15 @@ class FixedLagBackend:
         indices = list(result.getNewFactorsIndices())
         for item in delta.reweighable:
             item.index = int(indices[item.slot]) if item.slot < len(indices) else -1
+        for kf in delta.motion:
+            kf.motion_index = int(indices[kf.motion_slot]) if kf.motion_slot < len(indices) else -1
         if self._qr_until is not None and _newest(stamps) >= self._qr_until:
             self._back_to_cholesky()
             if self.factorization == "CHOLESKY":  # renumbered: these indices are the old
                 for item in delta.reweighable:
                     item.index = -1
+                for kf in delta.motion:
+                    kf.motion_index = -1
                 self.tree_rebuilt = True
 
     def _back_to_cholesky(self) -> None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors import asymmetric_huber_weight
+from factors import asymmetric_huber_weight, motion_prior_factor
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend, merged_values
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -28,6 +28,7 @@ from fgloc.estimator.graph import (
     GraphBuilder,
     GraphDelta,
     Reweighable,
+    intervals_to_loosen,
 )
 from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
@@ -81,6 +82,7 @@ class BatchSmoother:
         self._ranges: list[AddedRange] = []  # every range in the graph, for its residual
         self._graph = gtsam.NonlinearFactorGraph()  # every factor, for the final solve
         self._reweighable: list[Reweighable] = []  # index: place in self._graph
+        self._turn_breaks: list[tuple[str, float, float]] = []  # detected turns' breaks
         self._final: gtsam.Values | None = None
         self._marginals: gtsam.Marginals | None = None
 
@@ -99,6 +101,8 @@ class BatchSmoother:
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
             entered, _ = advance(self.frontend, self.builder, round_records, now, None, None)
+            self._turn_breaks += self.frontend.turn_breaks
+            self.frontend.turn_breaks = []
             if entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now
@@ -174,6 +178,7 @@ class BatchSmoother:
         graph is solved again; covariances are the marginals of the last solution."""
         if not self.config.batch.refine_passes or not self._graph.size():
             return
+        self._loosen_at_turns()
         self._final = self._solve_whole(self.backend.all_values())
         for _ in range(READMIT_ROUNDS):  # each solution may explain more of the rest
             if not self._readmit_gated(now):
@@ -184,6 +189,23 @@ class BatchSmoother:
                 self._marginals = gtsam.Marginals(self._graph, self._final)
             except (RuntimeError, MemoryError):  # indeterminate, or too big: iSAM2's remain
                 self.frontend.counts["marginals of the final solve unavailable"] += 1
+
+    def _loosen_at_turns(self) -> None:
+        """The motion priors at each detected turn's break get the turn's motion noise in
+        the final solve's graph (as the online tracker does in its window)."""
+        for node_id, t0, t1 in self._turn_breaks:
+            chain = self.builder.chains.get(node_id)
+            if chain is None:
+                continue
+            for prev, kf, q in intervals_to_loosen(chain, t0, t1):
+                kf.q_in = q
+                self._graph.replace(
+                    kf.motion_index,
+                    motion_prior_factor(
+                        prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, q
+                    ),
+                )
+                self.frontend.counts["turns: motion priors loosened (final solve)"] += 1
 
     def _weight(self, residual_m: float, sigma_m: float) -> float:
         """A range's robust weight at the smoothed solution (NLOS-aware: long ranges count less)."""
@@ -253,6 +275,8 @@ class BatchSmoother:
         base = self._graph.size()
         for item in delta.reweighable:
             item.index = base + item.slot
+        for kf in delta.motion:
+            kf.motion_index = base + kf.motion_slot
         self._reweighable += delta.reweighable
         self._graph.push_back(delta.factors)
         return delta

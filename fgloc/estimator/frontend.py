@@ -20,6 +20,7 @@ import numpy as np
 from factors import huber_weight
 from factors.registry import MODELS, MeasurementModel, model_of
 from fgloc.config import EstimatorConfig
+from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
@@ -41,6 +42,7 @@ from fgloc.pnploc.selection import AnchorSelection
 from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.trackio.turns import TurnDetector, TurnTestConfig
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -84,7 +86,14 @@ class Frontend:
         self.fixed_nodes: set[str] = set()
         self.counts: Counter[str] = Counter()
         self.turn_events: list[tuple[str, float]] = []  # (node, t) where a detected turn began
+        # (node, from, to): the span of a detected turn's break, not yet acted on
+        self.turn_breaks: list[tuple[str, float, float]] = []
         self.innovation: dict[str, tuple[float, float]] = {}  # (mean, mean square change)
+        motion = config.motion
+        self.innovation_correlation = ResidualCorrelation(config.range.kernel_k)
+        self.turns = TurnDetector(
+            TurnTestConfig(window_s=motion.turn_window_s, p_false=motion.turn_p_false)
+        )
         self.last_measured: dict[str, float] = {}
         self.tracking_since: dict[str, float] = {}
         self.anchor_warning: str | None = None
@@ -295,6 +304,9 @@ class Frontend:
         weight = self._innovation_weight(
             "range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b)
         )
+        if self.config.motion.turn_detector == "glr":
+            self.innovation_correlation.observe(rec.a, rec.b, innovation, sigma_innovation)
+            self._turn_samples(rec, sigma)
         if weight is None:
             if self.gated is not None:
                 self.gated.append((rec, sigma))
@@ -392,9 +404,12 @@ class Frontend:
         # what the prediction's own uncertainty explains is not evidence of a turn
         steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
         turn_evidence = innovation * min(1.0, steady / sigma_innovation)
-        for node_id in movers:
-            if node_id in self.builder.chains:
-                self._maneuver(node_id, t, turn_evidence)
+        # the likelihood-ratio test takes ranges; other measurements (TDoA) keep this one
+        detector = self.config.motion.turn_detector
+        if detector == "innovation" or (detector == "glr" and kind != "range"):
+            for node_id in movers:
+                if node_id in self.builder.chains:
+                    self._maneuver(node_id, t, turn_evidence)
         return huber_weight(innovation, sigma_innovation, self.config.range.kernel_k)
 
     def _own(self, node_id: str) -> bool:
@@ -432,6 +447,36 @@ class Frontend:
 
     # -- turn detection ----------------------------------------------------------------------
 
+    def _turn_samples(self, rec: Range, sigma: float) -> None:
+        """Each moving end's range to the other end's prediction, for the turn test; a node
+        whose test is due is tested (`fgloc.trackio.turns`)."""
+        for node_id, other in ((rec.a, rec.b), (rec.b, rec.a)):
+            if node_id not in self.builder.chains or node_id in self.fixed_nodes:
+                continue
+            sigma_other = float(np.sqrt(self._prediction_var(other, rec.t)))
+            world_p_other = self.builder.predict(other, rec.t)
+            self.turns.add(
+                node_id, rec.t, world_p_other, rec.range, float(np.hypot(sigma, sigma_other))
+            )
+            # a node that just entered is still converging: its first window is no test
+            since = self.tracking_since.get(node_id, rec.t)
+            settled = elapsed_reaches(since, rec.t, self.turns.config.window_s)
+            if settled and self.turns.due(node_id, rec.t):
+                world_p, world_v = self.builder.chains[node_id].predict(rec.t)
+                factor = self.innovation_correlation.variance_factor(node_id)
+                turn = self.turns.test(node_id, rec.t, world_p, world_v, factor)
+                if turn is not None:
+                    self._turned(node_id, turn.t_s)
+                    half = self.turns.config.break_step_s
+                    self.turn_breaks.append((node_id, turn.break_t_s - half, turn.break_t_s + half))
+
+    def _turned(self, node_id: str, t: float) -> None:
+        chain = self.builder.chains[node_id]
+        if t > chain.turn_until:
+            self.counts["turns detected"] += 1
+            self.turn_events.append((node_id, t))
+        chain.turn_until = t + self.config.motion.turn_hold_s
+
     def _maneuver(self, node_id: str, t: float, innovation_m: float) -> None:
         """Turn detection: the innovation's departure from its slowly varying mean (the link's
         NLOS bias), smoothed; above the threshold the node's motion noise is raised."""
@@ -444,11 +489,7 @@ class Frontend:
         mean = cfg.bias_alpha * innovation_m + (1 - cfg.bias_alpha) * mean
         self.innovation[node_id] = (mean, change)
         if change > cfg.turn_threshold_m**2:
-            chain = self.builder.chains[node_id]
-            if t > chain.turn_until:
-                self.counts["turns detected (innovation)"] += 1
-                self.turn_events.append((node_id, t))
-            chain.turn_until = t + cfg.turn_hold_s
+            self._turned(node_id, t)
 
     # -- node lifecycle ----------------------------------------------------------------------
 
@@ -685,6 +726,7 @@ class Frontend:
 
     def _retire(self, node_id: str, reason: str) -> str:
         self.builder.drop_chain(node_id)
+        self.turns.forget(node_id)
         st = self.status[node_id]
         st.state, st.reason = "lost", reason
         return node_id

@@ -99,6 +99,10 @@ class Keyframe:
     p: np.ndarray
     v: np.ndarray
     q_in: np.ndarray | None = None  # motion noise of the interval ending here
+    # the motion prior of that interval: its place in its delta's factors, and in the
+    # solver's graph once solved (-1: not known), so that a turn can loosen it
+    motion_slot: int = -1
+    motion_index: int = -1
     stamp: float = 0.0  # the solver's timestamp of its keys (a chain's newest: refreshed)
     # points of other graphs' nodes measured from this keyframe: stamped with it, so a
     # windowed solver marginalises them together (a point left alone with its keyframe
@@ -249,6 +253,7 @@ class GraphDelta:
     new_keyframes: dict[str, list[Keyframe]] = field(default_factory=dict)
     reweighable: list[Reweighable] = field(default_factory=list)
     removals: list[int] = field(default_factory=list)  # solver indices of replaced factors
+    motion: list[Keyframe] = field(default_factory=list)  # motion priors added (slots set)
 
 
 @dataclass
@@ -386,6 +391,22 @@ class GraphBuilder:
                     )
                 )
         return result
+
+    def loosen_motion(self, node_id: str, t0: float, t1: float, edge_t: float) -> int:
+        """A turn between `t0` and `t1`: the motion priors of the node's intervals that
+        overlap it are replaced by ones with the turn's motion noise, so the velocity may
+        change there (the aperture is cut at the turn, not only after it was detected).
+        Only intervals already in the solver and starting after `edge_t` (clear of the
+        window's edge) are replaced; returns how many."""
+        chain = self.chains.get(node_id)
+        if chain is None:
+            return 0
+        loosened = intervals_to_loosen(chain, t0, t1, edge_t)
+        for prev, kf, q in loosened:
+            self.delta.removals.append(kf.motion_index)
+            kf.q_in = q
+            self._add_motion_prior(prev, kf)
+        return len(loosened)
 
     def reweigh(self, item: Reweighable, weight: float) -> None:
         """Replace an interpolated range's factor by one with a new robust weight."""
@@ -651,9 +672,7 @@ class GraphBuilder:
         if chain.keyframes:
             prev = chain.newest
             kf.q_in = chain.motion.q(float(np.linalg.norm(prev.v[:2])), t <= chain.turn_until)
-            self.delta.factors.add(
-                motion_prior_factor(prev.key_p, prev.key_v, prev.t, key_p, key_v, t, kf.q_in)
-            )
+            self._add_motion_prior(prev, kf)
         chain.append(kf)
         self._by_key[key_p] = self._by_key[key_v] = kf
         self.delta.values.insert(key_p, kf.p)
@@ -661,6 +680,14 @@ class GraphBuilder:
         self.delta.stamps[key_p] = self.delta.stamps[key_v] = kf.stamp = t
         self.delta.new_keyframes.setdefault(chain.node_id, []).append(kf)
         return kf
+
+    def _add_motion_prior(self, prev: Keyframe, kf: Keyframe) -> None:
+        assert kf.q_in is not None
+        self.delta.factors.add(
+            motion_prior_factor(prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, kf.q_in)
+        )
+        kf.motion_slot, kf.motion_index = self.delta.factors.size() - 1, -1
+        self.delta.motion.append(kf)
 
     def _bias_key(self, node_id: str, t: float, sigma: np.ndarray) -> int:
         chain = self.biases.setdefault(node_id, BiasChain(node_id))
@@ -701,6 +728,22 @@ class GraphBuilder:
 
 
 PSD_FLOOR_M2 = 1e-6
+
+
+def intervals_to_loosen(
+    chain: Chain, t0: float, t1: float, edge_t: float = -np.inf
+) -> list[tuple[Keyframe, Keyframe, np.ndarray]]:
+    """The intervals (keyframe before, keyframe after, the turn's motion noise) of a chain
+    that overlap `t0`..`t1`, start after `edge_t`, are in a solver's graph (their motion
+    prior's index is known) and do not have the turn's noise already."""
+    out = []
+    for prev, kf in zip(chain.keyframes, chain.keyframes[1:], strict=False):
+        if kf.t < t0 or prev.t > t1 or prev.t < edge_t or kf.motion_index < 0:
+            continue
+        q = chain.motion.q(float(np.linalg.norm(prev.v[:2])), True)
+        if kf.q_in is None or not np.all(kf.q_in >= q):
+            out.append((prev, kf, q))
+    return out
 
 
 def _psd(cov: np.ndarray) -> np.ndarray:

@@ -72,6 +72,7 @@ class OnlineTracker:
             self.config.init.solves_per_round,
             self.backend.cutoff(self.now),
         )
+        self._loosen_at_turns()
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
             self._update(delta)
@@ -84,11 +85,23 @@ class OnlineTracker:
             self.now, estimates, residuals, time.perf_counter() - start, entered, lost
         )
 
+    def _loosen_at_turns(self) -> None:
+        """Turns the frontend detected this round: the motion priors at each break are
+        loosened (see `GraphBuilder.loosen_motion`), clear of the window's edge."""
+        breaks, self.frontend.turn_breaks = self.frontend.turn_breaks, []
+        edge = self.backend.cutoff(self.now) + self.config.online.marginalize_every_s
+        for node_id, t0, t1 in breaks:
+            if self.builder.loosen_motion(node_id, t0, t1, edge):
+                self.frontend.counts["turns: motion priors loosened at the break"] += 1
+
     def _update(self, delta: GraphDelta) -> None:
         rebuilds = self.backend.rebuilds
         self.backend.update(delta)
         if self.backend.rebuilds != rebuilds:  # a rebuilt window: every index is new
             self._weighted = []
+            for chain in self.builder.chains.values():
+                for kf in chain.keyframes:
+                    kf.motion_index = -1
         self._weighted += [r for r in delta.reweighable if r.index >= 0]
 
     def _reweigh(self) -> None:

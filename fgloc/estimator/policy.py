@@ -27,6 +27,7 @@ class Policy(Protocol):
     tracking_since: dict[str, float]  # node -> when it last entered the graph (s)
     gated: list[tuple[Range, float]] | None  # dropped ranges, kept for a smoother if a list
     turn_events: list[tuple[str, float]]  # (node, t) where a detected turn began
+    turn_breaks: list[tuple[str, float, float]]  # (node, from, to) of turns to act on
 
     def ingest(self, record: Record) -> None: ...
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]: ...

@@ -55,6 +55,8 @@ def _node_document(s: NodeStatus) -> dict[str, Any]:
         "measurements": s.measurements,
         "ambiguous": s.ambiguous,
     }
+    if s.hop is not None or s.hop_changes:
+        doc["hop"], doc["hop_changes"] = s.hop, s.hop_changes
     if s.undetermined is not None:
         doc["undetermined"] = {"world_direction": s.undetermined, "sigma_m": s.undetermined_sigma_m}
     return doc

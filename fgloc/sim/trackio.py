@@ -1,12 +1,13 @@
 """The TrackIO testbed (§4.2, §5) as a simulator.
 
 A UAV flies a WAVY or STRAIGHT 30 m path about 10 m outside the face (y = 0) of a 50 m x 50 m
-office floor and runs concurrent two-way ranging at 6 Hz: one POLL to every responder that
+office floor and runs concurrent two-way ranging in rounds: one POLL to every responder that
 hears it (the hop1 nodes of that round and the four ground beacons), then each node that did
-not hear it (hop2 this round) ranges the hop1 nodes it reaches. hop1-hop2 ranges reach the
-ground station piggybacked on the next round's DIST_EST, so they arrive up to one round late,
-as in §3.3. Beacons sit at different heights on the corners of a 5 m x 5 m vehicle; the UAV
-also has a GPS whose error wanders slowly; indoor nodes report their known floor height.
+not hear it (hop2 this round) ranges the hop1 nodes it reaches (hop3: the hop2 nodes).
+hop1-hop2 ranges reach the ground station piggybacked on the next round's DIST_EST, so they
+arrive a round late, as in §3.3. Beacons sit at different heights on the corners of a
+5 m x 5 m vehicle; the UAV also has a GPS whose error wanders slowly; indoor nodes report
+their known floor height.
 Link loss grows with distance and walls (Fig. 5). How noisy ranges and GPS are is the
 scenario's radio profile (`fgloc.sim.radio.PROFILES`): white noise, positive NLOS excess in
 episodes on a share of wall crossings, a few gross outliers, the GPS bias and how fast it
@@ -14,7 +15,16 @@ wanders. The default, `typical`, keeps the numbers of the simulator before profi
 NLOS excess now comes in episodes).
 
 Node groups: hop1 3 static + 3 walking (LINE, TRIANGLE, RECT with sharp turns), hop2
-2 static + 1 walking (SINU); more nodes of each group are placed at random when asked.
+2 static + 1 walking (SINU); more nodes of each group are placed at random when asked, and
+hop3 nodes (none by default) in an annex north of the building that only hop2 nodes reach.
+
+Rounds (`ranging`): by default as TrackIO's concurrent ranging protocol runs them
+(`fgloc.sim.protocol_rounds`): the round's links decide who is hop1, hop2 or hop3, the
+protocol's schedule when each range is taken and when it arrives, and a round lasts as long
+as its schedule (about 0.23 s for the testbed, not the paper's 1/6 s). `fixed` keeps the
+earlier rounds, `round_hz` apart with ranges at fixed offsets. Several UAVs (`uavs`) fly
+outside different faces of the building, each with its own vehicle of four beacons and its
+own GPS; a node may be ranged by any of them.
 """
 
 from __future__ import annotations
@@ -30,6 +40,7 @@ from pydantic import BaseModel, Field
 
 from fgloc.logformat import write_log
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Truth
+from fgloc.sim.protocol_rounds import ProtocolRounds
 from fgloc.sim.radio import (
     RadioModel,
     RadioName,
@@ -58,6 +69,27 @@ UAV_Z_M = 8.0
 FLOOR_HEIGHT_M = 3.5
 NODES_PER_FLOOR = 18  # `scaled_scenario`: twice the testbed's nine on its 50 m x 50 m floor
 BUILDING = (0.0, 0.0, 50.0, 50.0)  # x0, y0, x1, y1 of the floor, face at y = 0
+# hop3 nodes: an annex north of the building, beyond the hop1 nodes' reach (42 m at most)
+# but within the hop2 nodes'
+ANNEX_Y_M = (64.0, 76.0)
+
+
+@dataclass(frozen=True)
+class Face:
+    """Where one UAV flies (a line 10 m outside a face of the building) and where its ground
+    beacons' vehicle stands."""
+
+    name: str
+    line: tuple[tuple[float, float], tuple[float, float]]
+    vehicle_xy: tuple[float, float]
+
+
+FACES = (
+    Face("south", ((10.0, -10.0), (40.0, -10.0)), (25.0, -22.0)),
+    Face("east", ((60.0, 10.0), (60.0, 40.0)), (72.0, 25.0)),
+    Face("north", ((40.0, 60.0), (10.0, 60.0)), (25.0, 72.0)),
+    Face("west", ((-10.0, 40.0), (-10.0, 10.0)), (-22.0, 25.0)),
+)
 
 
 class TrackioScenario(BaseModel):
@@ -80,6 +112,8 @@ class TrackioScenario(BaseModel):
     n_hop1_walking: int = Field(3, ge=0)
     n_hop2_static: int = Field(2, ge=0)
     n_hop2_walking: int = Field(1, ge=0)
+    n_hop3_static: int = Field(0, ge=0, description="in the annex north of the building")
+    n_hop3_walking: int = Field(0, ge=0)
     round_hz: float = Field(6.0, gt=0)
     gps_hz: float = Field(5.0, gt=0)
     gps_sigma_m: float | None = Field(None, gt=0)
@@ -89,7 +123,16 @@ class TrackioScenario(BaseModel):
     outlier_prob: float | None = Field(None, ge=0, le=1)
     beacon_survey_sigma_m: float = Field(0.03, ge=0)
     piggyback_hop2: bool = True
+    ranging: Literal["protocol", "fixed"] = Field(
+        "protocol",
+        description="protocol: rounds as TrackIO's concurrent ranging runs them "
+        "(fgloc.trackio.protocol: who is heard, when each range is taken and arrives, a round "
+        "as long as its schedule); fixed: every round round_hz apart, ranges at fixed offsets",
+    )
     floors: int = Field(1, ge=1, description="copies of the floor, one above the other")
+    uavs: int = Field(
+        1, ge=1, le=len(FACES), description="UAVs per floor, one per face: south, east, north, west"
+    )
     hop2_links: int = Field(0, ge=0, description="hop1 nodes a hop2 node ranges (0: all)")
     truth_hz: float = Field(10.0, gt=0)
 
@@ -128,6 +171,10 @@ class SimOutput:
     scenario: TrackioScenario
     stats: dict[str, int] = field(default_factory=dict)
     labels: list[RangeLabel] = field(default_factory=list)
+    # with the protocol's rounds: each round's start (log clock) and its true hops, and
+    # how long each round took (s)
+    hops: list[tuple[float, dict[str, int]]] = field(default_factory=list)
+    round_latencies_s: list[float] = field(default_factory=list)
 
 
 def office_walls() -> tuple[Wall, ...]:
@@ -149,18 +196,27 @@ def office_walls() -> tuple[Wall, ...]:
     return tuple(exterior + interior)
 
 
-def beacon_positions() -> dict[str, tuple[float, float, float]]:
-    """Four beacons on the roof corners of a 5 m x 5 m vehicle, at different heights."""
-    cx, cy = 25.0, -22.0
+def beacon_positions(uavs: int = 1) -> dict[str, tuple[float, float, float]]:
+    """Four beacons on the roof corners of a 5 m x 5 m vehicle, at different heights, for
+    each UAV's face (the first four, `beacon1`-`beacon4`, on the south)."""
     corners = ((-2.5, -2.5, 1.0), (2.5, -2.5, 1.8), (2.5, 2.5, 2.6), (-2.5, 2.5, 3.4))
-    return {f"beacon{i + 1}": (cx + dx, cy + dy, z) for i, (dx, dy, z) in enumerate(corners)}
+    out = {}
+    for k, face in enumerate(FACES[:uavs]):
+        cx, cy = face.vehicle_xy
+        for i, (dx, dy, z) in enumerate(corners):
+            out[f"beacon{4 * k + i + 1}"] = (cx + dx, cy + dy, z)
+    return out
 
 
-def uav_trajectory(sc: TrackioScenario) -> SweepPath:
-    if sc.uav_path == "wavy":
-        vertices = sinusoid_vertices((10.0, -10.0), (40.0, -10.0), 5.0, 1.0)
-    else:
-        vertices = ((10.0, -10.0), (40.0, -10.0))
+def face_beacons(k: int) -> list[str]:
+    """The beacons of the `k`-th face's vehicle."""
+    return [f"beacon{4 * k + i + 1}" for i in range(4)]
+
+
+def uav_trajectory(sc: TrackioScenario, k: int = 0) -> SweepPath:
+    """The `k`-th face's UAV: 30 m along the face, 10 m out, WAVY or STRAIGHT."""
+    a, b = FACES[k].line
+    vertices = sinusoid_vertices(a, b, 5.0, 1.0) if sc.uav_path == "wavy" else (a, b)
     return SweepPath(vertices, UAV_Z_M, sc.uav_speed_mps)
 
 
@@ -190,6 +246,12 @@ def testbed_nodes(sc: TrackioScenario, rng: np.random.Generator) -> list[SimNode
     for i in range(sc.n_hop2_walking):
         traj = fixed_walk2[i] if i < 1 else _random_walk(rng, 34.0, 48.0, z, sc.hop2_speed_mps)
         nodes.append(SimNode(f"m{i + 1}", "hop2-walking", traj))
+    y3 = ANNEX_Y_M
+    for i in range(sc.n_hop3_static):
+        nodes.append(SimNode(f"e{i + 1}", "hop3-static", Static((*_random_xy(rng, *y3), z))))
+    for i in range(sc.n_hop3_walking):
+        traj = _random_walk(rng, y3[0], y3[1], z, sc.hop2_speed_mps)
+        nodes.append(SimNode(f"n{i + 1}", "hop3-walking", traj))
     return nodes
 
 
@@ -233,6 +295,32 @@ class _Radio:
     link: RadioModel = field(default_factory=RadioModel)
     labels: list[RangeLabel] = field(default_factory=list)
 
+    def link_ok(self, a: str, b: str, p_a: np.ndarray, p_b: np.ndarray) -> bool:
+        """Draw whether the link `a`-`b` completes its exchanges (one draw a round)."""
+        walls = self.link.crossings(p_a, p_b, self.walls)
+        d = float(np.linalg.norm(p_a - p_b))
+        return bool(self.rng.random() < self.link.success_prob(d, walls))
+
+    def take(
+        self,
+        t_s: float,
+        arrival_s: float,
+        a: str,
+        b: str,
+        p_a: np.ndarray,
+        p_b: np.ndarray,
+        outlier_scale: float = 1.0,
+    ) -> None:
+        """Measure the range `a` to `b` at run time `t_s` (its link completed)."""
+        walls = self.link.crossings(p_a, p_b, self.walls)
+        d = float(np.linalg.norm(p_a - p_b))
+        measured, label = self.channel.measure(t_s, a, b, d, walls, outlier_scale)
+        rx = self.link.rx_dbm(d, walls, self.rng)
+        t = float(self.sc.t0_s + t_s)
+        sigma = self.channel.profile.sigma_m
+        self.clock.emit(arrival_s, Range(t, a, b, round(measured, 4), sigma, round(rx, 1)))
+        self.labels.append(dataclasses.replace(label, t=t))
+
     def try_range(
         self,
         t_s: float,
@@ -266,33 +354,83 @@ def simulate_trackio(sc: TrackioScenario) -> SimOutput:
     that floor (each UAV runs its own channel)."""
     rng = np.random.default_rng(sc.seed)
     walls = office_walls()
-    beacons = beacon_positions()
+    beacons = beacon_positions(sc.uavs)
     floors = [_floor(sc, k, rng) for k in range(sc.floors)]
     profile = sc.radio_profile()
     radio = _Radio(sc, walls, rng, RangeChannel(profile, rng))
     stats: dict[str, int] = {"rounds": 0, "uav_ranges": 0, "hop2_ranges": 0, "hop2_rounds": 0}
 
-    round_times = np.arange(0.0, sc.duration_s, 1.0 / sc.round_hz)
-    for uav, nodes in floors:
-        uav_at_rounds = uav.trajectory.positions(round_times)
-        node_at_rounds = {n.id: n.trajectory.positions(round_times) for n in nodes}
-        for k, t_k in enumerate(round_times):
-            here = {n.id: node_at_rounds[n.id][k] for n in nodes}
-            hop1 = _uav_round(radio, float(t_k), uav, uav_at_rounds[k], beacons, here, stats)
-            _hop2_round(radio, float(t_k), nodes, hop1, stats)
-    stats["rounds"] = len(round_times)
+    hops: list[tuple[float, dict[str, int]]] = []
+    latencies: list[float] = []
+    if sc.ranging == "protocol":
+        for uavs, nodes in floors:
+            for k, uav in enumerate(uavs):
+                mine = {b: beacons[b] for b in face_beacons(k)}
+                _protocol_rounds(radio, uav, nodes, mine, stats, hops, latencies)
+    else:
+        round_times = np.arange(0.0, sc.duration_s, 1.0 / sc.round_hz)
+        for uavs, nodes in floors:
+            node_at_rounds = {n.id: n.trajectory.positions(round_times) for n in nodes}
+            for j, uav in enumerate(uavs):
+                mine = {b: beacons[b] for b in face_beacons(j)}
+                uav_at_rounds = uav.trajectory.positions(round_times)
+                for k, t_k in enumerate(round_times):
+                    here = {n.id: node_at_rounds[n.id][k] for n in nodes}
+                    hop1 = _uav_round(radio, float(t_k), uav, uav_at_rounds[k], mine, here, stats)
+                    _hop2_round(radio, float(t_k), nodes, hop1, stats)
+        stats["rounds"] = len(round_times)
 
-    for uav, nodes in floors:
-        _emit_gps(radio.clock, sc, profile, uav, rng)
+    for uavs, nodes in floors:
+        for uav in uavs:
+            _emit_gps(radio.clock, sc, profile, uav, rng)
         _emit_altitudes(radio.clock, sc, nodes)
     anchors: list[Record] = [
         Anchor(bid, _perturb(bxyz, sc.beacon_survey_sigma_m, rng), sc.beacon_survey_sigma_m or None)
         for bid, bxyz in beacons.items()
     ]
-    everyone = [n for uav, nodes in floors for n in (uav, *nodes)]
+    everyone = [n for uavs, nodes in floors for n in (*uavs, *nodes)]
     truth = _truth(sc, everyone)
     records = anchors + radio.clock.ordered()
-    return SimOutput(records, truth, everyone, beacons, walls, sc, stats, radio.labels)
+    return SimOutput(
+        records, truth, everyone, beacons, walls, sc, stats, radio.labels, hops, latencies
+    )
+
+
+def _protocol_rounds(
+    radio: _Radio,
+    uav: SimNode,
+    nodes: list[SimNode],
+    beacons: dict[str, tuple[float, float, float]],
+    stats: dict[str, int],
+    hops: list[tuple[float, dict[str, int]]],
+    latencies: list[float],
+) -> None:
+    """One UAV's rounds under the concurrent protocol (`fgloc.sim.protocol_rounds`)."""
+    sc = radio.sc
+    trajectories = {n.id: n.trajectory for n in (uav, *nodes)}
+    fixed = {b: np.asarray(p, dtype=float) for b, p in beacons.items()}
+
+    def at(node_id: str, t_s: float) -> np.ndarray:
+        if node_id in fixed:
+            return fixed[node_id]
+        return trajectories[node_id].positions(np.array([t_s]))[0]
+
+    rounds = ProtocolRounds(uav.id, list(beacons), [n.id for n in nodes], sc.hop2_links)
+    t_s = 0.0
+    while t_s < sc.duration_s:
+        rnd = rounds.round(t_s, at, radio.link_ok)
+        for r in rnd.ranges:
+            if r.t_s >= sc.duration_s:
+                continue
+            scale = 0.5 if r.b in fixed else 1.0  # outdoors and short: half the outliers
+            radio.take(r.t_s, r.arrival_s, r.a, r.b, at(r.a, r.t_s), at(r.b, r.t_s), scale)
+            kind = "uav_ranges" if r.a == uav.id else f"hop{rnd.hops.get(r.a, 0)}_ranges"
+            stats[kind] = stats.get(kind, 0) + 1
+        stats["ranges_lost_in_relay"] = stats.get("ranges_lost_in_relay", 0) + rnd.lost_in_relay
+        stats["rounds"] = stats.get("rounds", 0) + 1
+        hops.append((float(sc.t0_s + t_s), rnd.hops))
+        latencies.append(rnd.latency_s)
+        t_s += max(1.0 / sc.round_hz, rnd.latency_s)
 
 
 def scaled_scenario(n_nodes: int, **options: object) -> TrackioScenario:
@@ -315,16 +453,22 @@ def scaled_scenario(n_nodes: int, **options: object) -> TrackioScenario:
     return TrackioScenario.model_validate(fields)
 
 
-def _floor(sc: TrackioScenario, k: int, rng: np.random.Generator) -> tuple[SimNode, list[SimNode]]:
-    """Floor `k`'s UAV and nodes: the testbed raised by k floors."""
+def _floor(
+    sc: TrackioScenario, k: int, rng: np.random.Generator
+) -> tuple[list[SimNode], list[SimNode]]:
+    """Floor `k`'s UAVs and nodes: the testbed raised by k floors."""
     dz = k * FLOOR_HEIGHT_M
     prefix = f"f{k + 1}-" if k else ""
     nodes = [
         SimNode(prefix + n.id, n.group, Raised(_unraised(n.trajectory), dz))
         for n in testbed_nodes(sc, rng)
     ]
-    uav_id = UAV_ID if k == 0 else f"{UAV_ID}{k + 1}"
-    return SimNode(uav_id, "uav", Raised(uav_trajectory(sc), dz)), nodes
+    uavs = []
+    for j, face in enumerate(FACES[: sc.uavs]):
+        base = UAV_ID if j == 0 else f"{UAV_ID}-{face.name}"
+        uav_id = base if k == 0 else f"{base}{k + 1}"
+        uavs.append(SimNode(uav_id, "uav", Raised(uav_trajectory(sc, j), dz)))
+    return uavs, nodes
 
 
 def _unraised(traj: Trajectory) -> Static | Polyline | SweepPath:
