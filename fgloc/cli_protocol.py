@@ -1,6 +1,7 @@
-"""`fgloc bench protocol`: TrackIO's concurrent ranging against pairwise two-way ranging, a thin
-typer layer over `fgloc.bench_protocol`. `fgloc.cli` calls `register(app)` once, after it has
-mounted its `bench` group."""
+"""`fgloc bench protocol` (TrackIO's concurrent ranging against pairwise two-way ranging) and
+`fgloc bench multihop` (hops, hop3 and several UAVs), thin typer layers over
+`fgloc.bench_protocol` and `fgloc.bench_multihop`. `fgloc.cli` calls `register(app)` once,
+after it has mounted its `bench` group."""
 
 from __future__ import annotations
 
@@ -13,7 +14,29 @@ from fgloc.errors import ConfigError
 
 
 def register(app: typer.Typer) -> None:
-    command_group(app, "bench").command("protocol")(bench_protocol_cmd)
+    bench = command_group(app, "bench")
+    bench.command("protocol")(bench_protocol_cmd)
+    bench.command("multihop")(bench_multihop_cmd)
+
+
+def bench_multihop_cmd(
+    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "all",
+    config: Annotated[str | None, typer.Option(help="estimator configuration (YAML)")] = None,
+) -> None:
+    """Multi-hop tracking with hop3 nodes, hop estimates against the simulator's, two UAVs,
+    and the re-fix of turning hop1 nodes by hop2 nodes, on the protocol's rounds."""
+    from fgloc.bench import seed_range
+    from fgloc.bench_multihop import format_multihop, multihop_bench
+    from fgloc.config import load_config
+    from fgloc.sim.radio import radio_names
+
+    seed_list = seed_range(seeds)
+    rows = multihop_bench(seed_list, duration, radio_names(radio), load_config(config))
+    typer.echo(format_multihop(rows, seed_list, duration))
 
 
 def bench_protocol_cmd(

@@ -60,15 +60,20 @@ def test_a_gap_longer_than_the_lag_is_bridged_and_tracking_goes_on() -> None:
 
 
 def test_a_two_hour_pause_of_the_logger_retires_the_nodes_and_they_re_enter() -> None:
+    """After the pause the nodes enter again from nothing: they track as well as a run that
+    starts afresh at the same moment of the walk (the unbroken log, with 20 s more history,
+    is no fair yardstick)."""
     sim = simulated_testbed(seed=1, duration_s=60.0)
     t0 = sim.scenario.t0_s
     records = _shifted(list(sim.records), t0 + 20.0, 7200.0)
     truth = _shifted(list(sim.truth), t0 + 20.0, 7200.0)
     paused = _hop1_error_after(records, truth, t0 + 7200.0 + 40.0)  # type: ignore[arg-type]
-    unbroken = _hop1_error_after(list(sim.records), sim.truth, t0 + 40.0)
-    # measured 0.72 / 0.74 m after the pause, 0.78 / 0.81 m on the unbroken log
+    fresh = [r for r in sim.records if (record_time(r) or t0 + 20.0) >= t0 + 20.0]
+    restarted = _hop1_error_after(fresh, sim.truth, t0 + 40.0)
+    # measured at this commit: 0.37 / 0.40 m after the pause, 0.46 / 0.51 m started afresh
+    # (seeds 2-4: ratios 0.48 / 0.36, 0.98 / 0.93, 1.05 / 1.03)
     for group in ("hop1-static", "hop1-walking"):
-        assert paused[group] < 1.2 * unbroken[group]
+        assert paused[group] < 1.2 * restarted[group]
 
 
 def test_tum_file_names_cannot_collide() -> None:

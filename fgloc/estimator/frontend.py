@@ -404,9 +404,9 @@ class Frontend:
         # what the prediction's own uncertainty explains is not evidence of a turn
         steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
         turn_evidence = innovation * min(1.0, steady / sigma_innovation)
-        # the likelihood-ratio test takes ranges; other measurements (TDoA) keep this one
-        detector = self.config.motion.turn_detector
-        if detector == "innovation" or (detector == "glr" and kind != "range"):
+        # with the likelihood-ratio test of turns, this one stays: it catches what a test
+        # of one velocity change does not (a state gone stale over a gap, re-entry, TDoA)
+        if self.config.motion.turn_detector != "off":
             for node_id in movers:
                 if node_id in self.builder.chains:
                     self._maneuver(node_id, t, turn_evidence)

@@ -171,9 +171,9 @@ class SimOutput:
     scenario: TrackioScenario
     stats: dict[str, int] = field(default_factory=dict)
     labels: list[RangeLabel] = field(default_factory=list)
-    # with the protocol's rounds: each round's start (log clock) and its true hops, and
-    # how long each round took (s)
-    hops: list[tuple[float, dict[str, int]]] = field(default_factory=list)
+    # with the protocol's rounds: each UAV's rounds, their start (log clock) and true hops,
+    # and how long each round took (s)
+    hops: dict[str, list[tuple[float, dict[str, int]]]] = field(default_factory=dict)
     round_latencies_s: list[float] = field(default_factory=list)
 
 
@@ -360,7 +360,7 @@ def simulate_trackio(sc: TrackioScenario) -> SimOutput:
     radio = _Radio(sc, walls, rng, RangeChannel(profile, rng))
     stats: dict[str, int] = {"rounds": 0, "uav_ranges": 0, "hop2_ranges": 0, "hop2_rounds": 0}
 
-    hops: list[tuple[float, dict[str, int]]] = []
+    hops: dict[str, list[tuple[float, dict[str, int]]]] = {}
     latencies: list[float] = []
     if sc.ranging == "protocol":
         for uavs, nodes in floors:
@@ -402,7 +402,7 @@ def _protocol_rounds(
     nodes: list[SimNode],
     beacons: dict[str, tuple[float, float, float]],
     stats: dict[str, int],
-    hops: list[tuple[float, dict[str, int]]],
+    hops: dict[str, list[tuple[float, dict[str, int]]]],
     latencies: list[float],
 ) -> None:
     """One UAV's rounds under the concurrent protocol (`fgloc.sim.protocol_rounds`)."""
@@ -428,7 +428,7 @@ def _protocol_rounds(
             stats[kind] = stats.get(kind, 0) + 1
         stats["ranges_lost_in_relay"] = stats.get("ranges_lost_in_relay", 0) + rnd.lost_in_relay
         stats["rounds"] = stats.get("rounds", 0) + 1
-        hops.append((float(sc.t0_s + t_s), rnd.hops))
+        hops.setdefault(uav.id, []).append((float(sc.t0_s + t_s), rnd.hops))
         latencies.append(rnd.latency_s)
         t_s += max(1.0 / sc.round_hz, rnd.latency_s)
 
