@@ -138,6 +138,9 @@ class OnlineConfig(BaseModel):
         1.0, gt=0, description="marginalise old states in batches this far apart"
     )
     round_period_s: float = Field(1.0 / 6.0, gt=0, description="one update per ranging round")
+    silence_s: float = Field(
+        5.0, gt=0, description="a UAV without fixes or an anchor unranged this long is reported"
+    )
     hop_window_s: float = Field(
         0.5, gt=0, description="a node's hop is from the links heard in this long (piggyback delay)"
     )

@@ -42,6 +42,7 @@ from fgloc.pnploc.selection import AnchorSelection
 from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.trackio.silence import Silence
 from fgloc.trackio.turns import TurnDetector, TurnTestConfig
 
 MAX_INDOOR_SPEED_MPS = 3.5
@@ -106,10 +107,17 @@ class Frontend:
             AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
         )
         self.altitude_nodes: set[str] = set()  # nodes with a height of their own
+        # a UAV whose fixes stop, an anchor nobody ranges any more: reported, not fatal
+        self.fix_silence = Silence("fix", config.online.silence_s)
+        self.anchor_silence = Silence("range to anchor", config.online.silence_s)
 
     # -- records -----------------------------------------------------------------------------
 
     def ingest(self, record: Record) -> None:
+        t = getattr(record, "t", None)
+        if isinstance(t, float | int):
+            self.fix_silence.seen(float(t))
+            self.anchor_silence.seen(float(t))
         if isinstance(record, Range):
             self._range(record)
         elif isinstance(record, Fix):
@@ -218,7 +226,8 @@ class Frontend:
     def warnings(self) -> list[str]:
         """Warnings about the anchors and the log, oldest first."""
         head = [self.anchor_warning] if self.anchor_warning else []
-        return head + self._warnings
+        quiet = self.fix_silence.messages() + self.anchor_silence.messages()
+        return head + self._warnings + quiet
 
     def _not_for_anchor(self, node_id: str, kind: str) -> bool:
         """Anchors are surveyed: a fix or height of one is counted and not used."""
@@ -244,6 +253,7 @@ class Frontend:
             return
         self._touch(rec.id, rec.t)
         self.fixed_nodes.add(rec.id)
+        self.fix_silence.heard(rec.id, rec.t)
         sigma = np.broadcast_to(np.asarray(rec.sigma, float), (3,))
         z = np.asarray(rec.xyz, float)
         if rec.id in self.builder.chains:
@@ -274,6 +284,8 @@ class Frontend:
         for node_id in (rec.a, rec.b):
             if self._own(node_id):
                 self._touch(node_id, rec.t)
+            elif node_id in self.builder.anchors:
+                self.anchor_silence.heard(node_id, rec.t)
         cfg = self.config.range
         sigma = float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
         known_a, known_b = self.builder.has(rec.a), self.builder.has(rec.b)
