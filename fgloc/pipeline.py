@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,7 @@ class RunSummary:
     rounds: int = 0
     state: str = "running"
     t_last: float | None = None
+    extra_status: Callable[[], dict[str, Any]] | None = None  # e.g. the live links' counts
 
     def add(self, estimates: Sequence[Estimate], keep: bool) -> None:
         self.n_estimates += len(estimates)
@@ -68,7 +69,10 @@ class RunSummary:
             "t_last": self.t_last,
             "wall_s": round(self.wall_s, 3),
         }
-        return status_document(self.status, self.counts, self.report, run, self.warnings)
+        doc = status_document(self.status, self.counts, self.report, run, self.warnings)
+        if self.extra_status is not None:
+            doc["live"] = self.extra_status()
+        return doc
 
 
 def read_records(spec: str, strict: bool = False) -> tuple[Iterator[Record], ReadReport]:
@@ -87,16 +91,22 @@ def require_reference(records: Sequence[Record]) -> None:
         )
 
 
+RoundCutter = Callable[[Iterable[Record], float], Iterator[list[Record]]]
+
+
 class _ReferenceCheck:
     """Passes records through; fails once the first round shows no anchor or fix at all."""
 
-    def __init__(self, records: Iterable[Record], rounds_to_wait: int = 30) -> None:
+    def __init__(
+        self, records: Iterable[Record], rounds_to_wait: int = 30, cut: RoundCutter = iter_rounds
+    ) -> None:
         self.records = records
         self.rounds_to_wait = rounds_to_wait
+        self.cut = cut
 
     def rounds(self, period_s: float) -> Iterator[list[Record]]:
         seen = False
-        for n, rnd in enumerate(iter_rounds(self.records, period_s), start=1):
+        for n, rnd in enumerate(self.cut(self.records, period_s), start=1):
             seen = seen or any(isinstance(r, Anchor | Fix) for r in rnd)
             if not seen and n >= self.rounds_to_wait:
                 require_reference(rnd)
@@ -123,17 +133,25 @@ def run_online(
     viz: Visualiser | None = None,
     truth: Sequence[Truth] = (),
     keep_estimates: bool = False,
+    cut: RoundCutter = iter_rounds,
+    on_round: Callable[[RoundResult, RunSummary], None] | None = None,
+    extra_status: Callable[[], dict[str, Any]] | None = None,
 ) -> RunSummary:
     """Causal tracking: one update per round, estimates written as they are produced and
-    `status.json` refreshed every few seconds, so an interrupted run keeps what it did."""
+    `status.json` refreshed every few seconds, so an interrupted run keeps what it did.
+
+    `cut` groups the records into rounds (a live source cuts on idle links too, see
+    `fgloc.live.merge`); `on_round` is called after each round has been written and shown;
+    `extra_status` adds a `live` section to `status.json`."""
     viz = viz or NullVisualiser()
     tracker = _online_tracker(config)
     outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
     summary = RunSummary(report, out_dir=out_dir)
+    summary.extra_status = extra_status
     start = time.perf_counter()
     error: BaseException | None = None
     try:
-        for rnd in _ReferenceCheck(records).rounds(config.online.round_period_s):
+        for rnd in _ReferenceCheck(records, cut=cut).rounds(config.online.round_period_s):
             result = tracker.update(rnd)
             if summary.rounds == 0:
                 viz.setup(_anchors(tracker), truth)
@@ -147,6 +165,8 @@ def run_online(
                     outputs.checkpoint(summary.document())
                     release_free_heap()
             viz.update(result)
+            if on_round is not None:
+                on_round(result, summary)
     except BaseException as err:
         error = err
         raise

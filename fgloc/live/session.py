@@ -1,0 +1,320 @@
+"""`fgloc track SOURCE... --protocol P` on live links, and `fgloc replay CAPTURE...`.
+
+A live run: every port opened first (a bad one is one line and exit code 2), one capture per
+source (`DIR/capture.<n>.fgcap`: every byte, before it is parsed), the parsed records in
+`DIR/log.jsonl`, and the online tracker's usual outputs. The latency from the last byte of a
+round's measurements to its estimates being written and shown is measured every round and
+reported (the run summary, `status.json`'s `live.latency_ms`, Rerun's `plots/latency_ms`).
+A replay runs the same decoders, merge and round cuts over the captured frames, with the
+configuration, protocol and mapping the captures recorded, and gives the same estimates.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fgloc.config import EstimatorConfig, config_yaml
+from fgloc.errors import OutputError
+from fgloc.live.capture import (
+    RX,
+    CaptureError,
+    CaptureWriter,
+    Frame,
+    capture_name,
+    merged_frames,
+    read_capture,
+)
+from fgloc.live.mapping import Mapping, check_sources, mapping_from_json
+from fgloc.live.merge import IDLE_S, LiveStream, ReplayFrames, record_line
+from fgloc.live.ports import Link, PortSpec, Sequencer, open_port, parse_port_spec
+from fgloc.live.protocols import Decoder, SourceContext, decoder_for
+from fgloc.logformat import ReadReport
+from fgloc.measurements import Record, Truth
+from fgloc.memory import Reservoir
+from fgloc.results import RoundResult
+from fgloc.viz.base import NullVisualiser, Visualiser
+
+LOG_NAME = "log.jsonl"
+
+
+@dataclass
+class LiveOptions:
+    protocol: str = "jsonl"
+    duration_s: float | None = None  # stop after this long (host clock)
+    until_idle_s: float | None = None  # stop once no byte arrived for this long
+    idle_s: float = IDLE_S
+    baud: int = 115200
+
+
+@dataclass
+class LiveResult:
+    summary: Any  # fgloc.pipeline.RunSummary
+    latency_ms: dict[str, float]
+    live: dict[str, Any]
+
+
+class _LineSink:
+    """`DIR/log.jsonl`: the parsed records, whole lines in one write per frame."""
+
+    def __init__(self, path: Path) -> None:
+        try:
+            self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        except OSError as err:
+            raise OutputError(f"cannot create {path}: {err}") from err
+
+    def write(self, records: list[Record]) -> None:
+        data = "".join(record_line(r) for r in records).encode()
+        while data:
+            data = data[os.write(self.fd, data) :]
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+class _LiveFrames:
+    """The sequencer's frames, ending after `duration_s` or `until_idle_s` without bytes."""
+
+    def __init__(self, seq: Sequencer, opts: LiveOptions) -> None:
+        self.seq = seq
+        now = time.time()
+        self.stop_at = now + opts.duration_s if opts.duration_s else None
+        self.until_idle = opts.until_idle_s
+        self.last_rx = now
+
+    def next(self, deadline: float | None) -> Frame | bool | None:
+        while True:
+            stops = [s for s in (self.stop_at, self._idle_stop()) if s is not None]
+            wait = min([d for d in (deadline, *stops) if d is not None], default=None)
+            frame = self.seq.get(wait)
+            if frame is not None:
+                if frame.kind == RX:
+                    self.last_rx = frame.t
+                return frame
+            now = time.time()
+            if any(now >= s for s in stops):
+                return False
+            if deadline is not None and now >= deadline:
+                return None
+
+    def _idle_stop(self) -> float | None:
+        return None if self.until_idle is None else self.last_rx + self.until_idle
+
+
+def _decoders(
+    ports: list[PortSpec], protocol: str, mapping: Mapping
+) -> tuple[list[Decoder], list[str]]:
+    anchors: set[str] = set()
+    decoders, protocols = [], []
+    for p in ports:
+        name = p.protocol or protocol
+        ctx = SourceContext(p.spec, mapping, mapping.source_device(p.spec), anchors)
+        decoders.append(decoder_for(name, ctx))
+        protocols.append(name)
+    specs = [p.spec for p in ports]
+    check_sources(mapping, specs, needs_device=False)
+    for p, d in zip(ports, decoders, strict=True):
+        if d.needs_device and mapping.source_device(p.spec) is None:
+            check_sources(mapping, [p.spec], needs_device=True)
+    return decoders, protocols
+
+
+def _clear_outputs(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        for old in [*out.glob("capture.*.fgcap"), out / LOG_NAME]:
+            old.unlink(missing_ok=True)
+    except OSError as err:
+        raise OutputError(f"cannot use output folder {out}: {err}") from err
+
+
+class _Latency:
+    """Byte-to-estimate latency per round, and when each link's tracking resumed."""
+
+    def __init__(self, stream: LiveStream, viz: Visualiser, clock: bool) -> None:
+        self.stream, self.viz, self.clock = stream, viz, clock
+        self.values = Reservoir()
+        self.resume_s: list[float] = []
+        self._pending = 0
+
+    def __call__(self, result: RoundResult, summary: Any) -> None:
+        if self.stream.round_arrival is None or not result.estimates:
+            return
+        if self.clock:
+            ms = (time.time() - self.stream.round_arrival) * 1e3
+            self.values.add(ms)
+            scalar = getattr(self.viz, "scalar", None)
+            if callable(scalar):
+                scalar("plots/latency_ms", ms, result.t)
+        while self._pending < len(self.stream.resumed):
+            _, t_up = self.stream.resumed[self._pending]
+            self.resume_s.append(self.stream.round_arrival - t_up)
+            self._pending += 1
+
+    def document(self) -> dict[str, float]:
+        v = np.asarray(self.values.values)
+        if not len(v):
+            return {"rounds": 0}
+        return {
+            "rounds": int(self.values.count),
+            "p50": round(float(np.percentile(v, 50)), 2),
+            "p99": round(float(np.percentile(v, 99)), 2),
+            "max": round(float(v.max()), 2),
+        }
+
+
+def track_live(
+    specs: list[str],
+    config: EstimatorConfig,
+    out: Path,
+    mapping: Mapping,
+    opts: LiveOptions,
+    viz: Visualiser | None = None,
+    truth: Iterable[Truth] = (),
+) -> LiveResult:
+    """Track from live links until stopped (Ctrl-C, SIGTERM, `duration_s`, `until_idle_s`)."""
+
+    ports = [parse_port_spec(s, opts.baud) for s in specs]
+    decoders, protocols = _decoders(ports, opts.protocol, mapping)
+    conns = []
+    try:
+        for p in ports:
+            conns.append(open_port(p))
+    except BaseException:
+        for c in conns:
+            c.close()
+        raise
+    _clear_outputs(out)
+    captures = [
+        CaptureWriter(out / capture_name(i), _header(i, p, proto, mapping, config, opts))
+        for i, (p, proto) in enumerate(zip(ports, protocols, strict=True))
+    ]
+    seq = Sequencer(captures)
+    links = [
+        Link(
+            i,
+            p,
+            c,
+            seq,
+            d.start_bytes,
+            getattr(d, "stream_command", b""),
+            (d.poll_bytes, d.poll_period_s),
+        )
+        for i, (p, c, d) in enumerate(zip(ports, conns, decoders, strict=True))
+    ]
+    sink = _LineSink(out / LOG_NAME)
+    stream = LiveStream(_LiveFrames(seq, opts), decoders, sink, opts.idle_s)
+    return _run(stream, specs, config, out, viz, list(truth), links, captures, sink, clock=True)
+
+
+def _run(
+    stream: LiveStream,
+    names: list[str],
+    config: EstimatorConfig,
+    out: Path,
+    viz: Visualiser | None,
+    truth: list[Truth],
+    links: list[Link],
+    captures: list[CaptureWriter],
+    sink: _LineSink,
+    clock: bool,
+) -> LiveResult:
+    from fgloc.pipeline import run_online
+
+    viz = viz or NullVisualiser()
+    latency = _Latency(stream, viz, clock)
+    report = ReadReport(source=", ".join(names))
+
+    def live_doc() -> dict[str, Any]:
+        report.records = stream.records
+        report.bad = sum(d.counts["bad_frames"] for d in stream.decoders)
+        doc = stream.document(names)
+        doc["latency_ms"] = latency.document()
+        doc["resume_s"] = [round(s, 3) for s in latency.resume_s]
+        return doc
+
+    for link in links:
+        link.start()
+    try:
+        summary = run_online(
+            (),
+            config,
+            report,
+            out,
+            viz,
+            truth,
+            cut=lambda _records, period: stream.rounds(period),
+            on_round=latency,
+            extra_status=live_doc,
+        )
+    finally:
+        for link in links:
+            link.stop()
+        for link in links:
+            link.join(timeout=2.0)
+        for c in captures:
+            c.close()
+        sink.close()
+    return LiveResult(summary, latency.document(), live_doc())
+
+
+def _header(
+    index: int,
+    port: PortSpec,
+    protocol: str,
+    mapping: Mapping,
+    config: EstimatorConfig,
+    opts: LiveOptions,
+) -> dict[str, Any]:
+    return {
+        "index": index,
+        "source": port.spec,
+        "protocol": protocol,
+        "baud": port.baud,
+        "mapping": mapping.to_json(),
+        "config": config_yaml(config),
+        "idle_s": opts.idle_s,
+        "started": time.time(),
+    }
+
+
+def capture_paths(paths: list[Path]) -> list[Path]:
+    """Capture files named, or every capture in a named folder."""
+    out: list[Path] = []
+    for p in paths:
+        out += sorted(p.glob("capture.*.fgcap")) if p.is_dir() else [p]
+    if not out:
+        raise CaptureError(f"no capture files in {', '.join(map(str, paths))}")
+    return out
+
+
+def replay(paths: list[Path], out: Path, viz: Visualiser | None = None) -> LiveResult:
+    """Re-parse captures as the live run did and track: the same estimates, bit for bit."""
+    import yaml
+
+    captures = [read_capture(p) for p in capture_paths(paths)]
+    captures.sort(key=lambda c: int(c.header.get("index", 0)))
+    head = captures[0].header
+    config = EstimatorConfig.model_validate(yaml.safe_load(head["config"]))
+    mapping = mapping_from_json(head["mapping"], f"{captures[0].path} (header)")
+    names = [str(c.header["source"]) for c in captures]
+    ports = [
+        PortSpec(n, n, int(c.header.get("baud", 0)), str(c.header["protocol"]))
+        for n, c in zip(names, captures, strict=True)
+    ]
+    for i, c in enumerate(captures):
+        c.frames = [Frame(f.seq, f.t, f.kind, f.data, i) for f in c.frames]
+    decoders, _ = _decoders(ports, "jsonl", mapping)
+    _clear_outputs(out)
+    sink = _LineSink(out / LOG_NAME)
+    frames: Iterator[Frame] = merged_frames(captures)
+    stream = LiveStream(ReplayFrames(frames), decoders, sink, float(head.get("idle_s", IDLE_S)))
+    result = _run(stream, names, config, out, viz, [], [], [], sink, clock=False)
+    result.live["truncated_captures"] = [str(c.path) for c in captures if c.truncated]
+    return result
