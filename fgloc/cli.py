@@ -21,6 +21,8 @@ from fgloc.cli_plan import plan_app
 from fgloc.cli_protocol import register as register_protocol
 from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted
+from fgloc.live.cli_live import ProtocolOpt, is_live, pin_hash_seed, track_sources
+from fgloc.live.cli_live import register as register_live
 from fgloc.measurements import Truth
 from fgloc.viz.base import RerunMode
 
@@ -40,6 +42,7 @@ app.add_typer(plan_app, name="plan")
 register_virtual(app)
 register_network(app)
 register_protocol(app)
+register_live(app, bench_app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
@@ -202,7 +205,13 @@ def simulate_pnploc_cmd(
 
 @app.command()
 def track(
-    log: Annotated[str, typer.Argument(help="log file (.jsonl, .jsonl.gz) or serial://DEV?baud=N")],
+    sources: Annotated[
+        list[str],
+        typer.Argument(
+            help="log file (.jsonl, .jsonl.gz), device (/dev/ttyACM0), serial://DEV?baud=N "
+            "or a pyserial URL (socket://HOST:PORT, rfc2217://, loop://); several are merged"
+        ),
+    ],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     config: ConfigOpt = None,
     strict: StrictOpt = False,
@@ -211,16 +220,42 @@ def track(
     rerun_url: RerunUrlOpt = "rerun+http://127.0.0.1:9876/proxy",
     rerun_port: RerunPortOpt = 9876,
     truth: TruthOpt = None,
+    protocol: ProtocolOpt = "jsonl",
+    mapping: Annotated[
+        Path | None, typer.Option("--mapping", help="device IDs -> nodes (YAML or JSON)")
+    ] = None,
+    baud: Annotated[int, typer.Option(help="devices without ?baud=N")] = 115200,
+    duration: Annotated[float | None, typer.Option(help="live: stop after this long, s")] = None,
+    until_idle: Annotated[
+        float | None, typer.Option("--until-idle", help="live: stop after this long without bytes")
+    ] = None,
 ) -> None:
     """Online, causal tracking: DIR/estimates.jsonl and DIR/tum/<id>.tum appended as produced,
     DIR/status.json rewritten every few seconds. fgloc's own earlier outputs in DIR are
-    removed first. Ctrl-C stops with exit code 130 after flushing everything."""
+    removed first. Ctrl-C stops with exit code 130 after flushing everything. Devices and
+    URLs are read live (`docs/live-devices.md`): every byte to DIR/capture.<n>.fgcap before
+    it is parsed, the records to DIR/log.jsonl."""
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_online
 
     cfg = load_config(config)
-    records, report = read_records(log, strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
+    if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
+        with _stoppable():
+            track_sources(
+                sources,
+                out,
+                protocol,
+                mapping,
+                baud,
+                duration,
+                until_idle,
+                cfg,
+                viz,
+                _truth(truth),
+            )
+        return
+    records, report = read_records(sources[0], strict=strict)
     with _stoppable():
         summary = run_online(records, cfg, report, out, viz, _truth(truth))
     _report_run(summary, out)
@@ -649,6 +684,7 @@ def _raise_on_sigterm(signum: int, frame: object) -> None:
 def main() -> None:
     """Entry point: typed errors become one line on stderr and the error's exit code; Ctrl-C
     and SIGTERM stop the run after its outputs are flushed (exit 130 and 143)."""
+    pin_hash_seed()  # live runs and replays: the same estimates from the same bytes
     signal.signal(signal.SIGTERM, _raise_on_sigterm)
     signal.signal(signal.SIGINT, signal.default_int_handler)  # also when started in background
     try:

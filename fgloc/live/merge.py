@@ -7,8 +7,10 @@ byte (Unix s). A device that timestamps its records (jsonl) keeps its own times 
 source does (they share a clock, e.g. one gateway); when they are mixed, each timestamping
 device's clock is put on the host clock by one offset, fixed at its first record: host
 arrival minus its `t`. Records then go into rounds as `fgloc track` cuts a log (a round closes
-when a record at or past its end arrives), and also when every link has been quiet for
-`idle_s` (10 ms) after a byte: a live round need not wait for the next round's first byte.
+when a record at or past its end arrives, here only once it holds a measurement between
+nodes), and also when every link has been quiet for
+`idle_s` (10 ms) after a byte, if the round holds a measurement between nodes (a range, not
+only fixes and heights): a live round need not wait for the next round's first byte.
 Both rules read only arrival times and bytes that are in the captures, so a replay cuts the
 same rounds and gives the same estimates, bit for bit.
 """
@@ -26,10 +28,11 @@ from typing import Any, Protocol
 from fgloc.live.capture import EVENT, RX, Frame
 from fgloc.live.protocols import Decoder
 from fgloc.logformat import record_to_json
-from fgloc.measurements import Odometry, Record, record_time
+from fgloc.measurements import Altitude, Anchor, Attitude, Fix, Odometry, Record, record_time
 from fgloc.timebase import TIME_EPS_S
 
 IDLE_S = 0.010
+_ABSOLUTE = (Anchor, Fix, Altitude, Attitude)
 
 
 class Frames(Protocol):
@@ -93,12 +96,13 @@ class LiveStream:
         index = -math.inf
         t_rx: float | None = None
         while True:
-            deadline = t_rx + self.idle_s if current and t_rx is not None else None
+            quiet = _measures(current) and t_rx is not None
+            deadline = t_rx + self.idle_s if quiet and t_rx is not None else None
             frame = self.frames.next(deadline)
             if frame is False:
                 break
             if frame is None or frame is True:
-                if current:
+                if _measures(current):
                     self.round_arrival = arrival
                     yield current
                     current = []
@@ -108,7 +112,7 @@ class LiveStream:
                 continue
             if frame.kind != RX:
                 continue
-            if current and t_rx is not None and frame.t - t_rx >= self.idle_s:
+            if _measures(current) and t_rx is not None and frame.t - t_rx >= self.idle_s:
                 self.round_arrival = arrival
                 yield current
                 current = []
@@ -121,7 +125,7 @@ class LiveStream:
                     origin = t if origin is None else origin
                     k = math.floor((t - origin + TIME_EPS_S) / period_s)
                     if k > index:
-                        if current:
+                        if _measures(current):
                             self.round_arrival = arrival
                             yield current
                             current = []
@@ -190,6 +194,14 @@ class LiveStream:
                 for name, d, link in zip(names, self.decoders, self.links, strict=True)
             ],
         }
+
+
+def _measures(records: list[Record]) -> bool:
+    """Whether a round holds a measurement between nodes (a range, a peer, a TDoA...): an
+    idle cut closes only such a round. A fix or a height alone waits for the next ranges
+    (updates of a fix alone cost accuracy: the UAV entered and moved on its GPS, and its
+    ranges then arrived to a graph that had moved on)."""
+    return any(not isinstance(r, _ABSOLUTE) for r in records)
 
 
 class ReplayFrames:
