@@ -6,7 +6,9 @@ A frame that cannot be parsed raises `FrameError` inside the protocol's frame pa
 error its fuzzing may see) and is counted here. `reset()` is called when the link comes back:
 a half-received frame is dropped (counted `partial`) and parsing resynchronizes.
 
-A decoder that sees bytes but no valid frame for `DETECT_S` (1 s, by arrival time) asks the
+A decoder that sees bytes it cannot explain (at least 32, neither frames nor the device's
+other output such as a shell prompt) and no valid frame for `DETECT_S` (1 s, by arrival
+time since the first byte of the connection) asks the
 other protocols whether they recognize the bytes, and reports the source as `wrong protocol`
 (or `no valid frame: wrong baud rate or protocol`); a recognized other protocol is not parsed
 as garbage forever: its bytes are captured and counted, and parsing stops until the link is
@@ -26,6 +28,7 @@ from fgloc.measurements import Anchor, Fix, Range, Record
 
 DETECT_S = 1.0
 SNIFF_BYTES = 4096
+MIN_UNEXPLAINED = 32  # bytes that are neither frames nor the device's other output
 MAX_DISTANCE_M = 1e5
 MAX_COORD_M = 1e7
 
@@ -86,6 +89,7 @@ class Decoder:
         self._first_t: float | None = None
         self._sniff = bytearray()
         self._stopped = False
+        self._unexplained_at_connect = 0
 
     # -- what every protocol implements
     def _feed(self, data: bytes, t: float) -> list[Record]:
@@ -94,6 +98,13 @@ class Decoder:
     def _drop_partial(self) -> bool:
         """Drop a half-received frame; True if there was one."""
         raise NotImplementedError
+
+    def _pending_bytes(self) -> int:
+        """Bytes held for a frame not yet complete."""
+        raise NotImplementedError
+
+    def _unexplained(self) -> int:
+        return self.counts["garbage_bytes"] + self.counts["bad_frame_bytes"]
 
     @classmethod
     def looks_like(cls, data: bytes) -> bool:
@@ -112,7 +123,12 @@ class Decoder:
         if len(self._sniff) < SNIFF_BYTES:
             self._sniff += data[: SNIFF_BYTES - len(self._sniff)]
         records = self._feed(data, t)
-        if not self.counts["frames_since_connect"] and t - self._first_t >= DETECT_S:
+        unexplained = self._unexplained() + self._pending_bytes()
+        if (
+            not self.counts["frames_since_connect"]
+            and t - self._first_t >= DETECT_S
+            and unexplained - self._unexplained_at_connect >= MIN_UNEXPLAINED
+        ):
             self._detect()
         return records
 
@@ -120,8 +136,9 @@ class Decoder:
         self.counts["frames"] += 1
         self.counts["frames_since_connect"] += 1
 
-    def frame_bad(self, err: FrameError) -> None:
+    def frame_bad(self, err: FrameError, nbytes: int = 0) -> None:
         self.counts["bad_frames"] += 1
+        self.counts["bad_frame_bytes"] += nbytes
         self.counts[f"bad: {str(err)[:60]}"] += 1
 
     def reset(self) -> None:
@@ -130,6 +147,7 @@ class Decoder:
             self.counts["partial"] += 1
         self._first_t, self._sniff = None, bytearray()
         self.counts["frames_since_connect"] = 0
+        self._unexplained_at_connect = self._unexplained()
         self._stopped = False
         self.problem = None
 

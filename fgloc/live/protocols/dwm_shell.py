@@ -159,7 +159,7 @@ class ShellDecoder(Decoder):
             try:
                 report = self.parse_frame(line)
             except FrameError as err:
-                self.frame_bad(err)
+                self.frame_bad(err, len(line) + 1)
                 continue
             if report is None:
                 self.counts["shell_lines"] += 1
@@ -173,6 +173,9 @@ class ShellDecoder(Decoder):
 
     def _drop_partial(self) -> bool:
         return self.lines.drop()
+
+    def _pending_bytes(self) -> int:
+        return len(self.lines.buf)
 
     @classmethod
     def looks_like(cls, data: bytes) -> bool:

@@ -153,7 +153,7 @@ class TlvDecoder(Decoder):
         try:
             report = self.parse_frame(frame)
         except FrameError as err:
-            self.frame_bad(err)
+            self.frame_bad(err, len(frame))
             return []
         if report is None:
             self.counts["device_errors"] += 1
@@ -169,6 +169,9 @@ class TlvDecoder(Decoder):
         had = bool(self.buf)
         self.buf = bytearray()
         return had
+
+    def _pending_bytes(self) -> int:
+        return len(self.buf)
 
     @classmethod
     def looks_like(cls, data: bytes) -> bool:

@@ -49,7 +49,7 @@ class JsonlDecoder(Decoder):
             try:
                 record = self.parse_frame(line)
             except FrameError as err:
-                self.frame_bad(err)
+                self.frame_bad(err, len(line) + 1)
                 continue
             if record is None:
                 continue
@@ -65,6 +65,9 @@ class JsonlDecoder(Decoder):
 
     def _drop_partial(self) -> bool:
         return self.lines.drop()
+
+    def _pending_bytes(self) -> int:
+        return len(self.lines.buf)
 
     @classmethod
     def looks_like(cls, data: bytes) -> bool:
