@@ -321,7 +321,7 @@ class Emulator:
                 now = time.time()
                 if unplug_at is not None and not unplugged and now >= start + unplug_at:
                     self._unplug()
-                    unplugged, back_at = True, now + self.opts.unplug_for
+                    unplugged, back_at = True, time.time() + self.opts.unplug_for
                 if back_at is not None and now >= back_at:
                     self._replug()
                     back_at = None

@@ -69,13 +69,26 @@ def parse_port_spec(spec: str, default_baud: int = 115200) -> PortSpec:
     return PortSpec(spec, target, int(baud_text), own.get("protocol"))
 
 
+def _keeping_serial() -> Any:
+    """pyserial's port class, made not to flush its input when it opens: bytes the device
+    sent between its return and fgloc reopening it are received, not thrown away."""
+    import serial
+
+    class KeepInputSerial(serial.Serial):
+        def _reset_input_buffer(self) -> None:
+            return None
+
+    return KeepInputSerial
+
+
 def open_port(port: PortSpec) -> Any:
-    """The open pyserial port; PortError (one line) if it cannot be opened."""
+    """The open pyserial port; PortError (one line) if it cannot be opened. A device port
+    is opened exclusively and without flushing what the kernel holds for it."""
     import serial
 
     try:
         if port.is_device:
-            return serial.Serial(port.url, port.baud, timeout=READ_TIMEOUT_S, exclusive=True)
+            return _keeping_serial()(port.url, port.baud, timeout=READ_TIMEOUT_S, exclusive=True)
         return serial.serial_for_url(port.url, port.baud, timeout=READ_TIMEOUT_S)
     except (serial.SerialException, ValueError, OSError) as err:
         text = str(err)

@@ -142,6 +142,8 @@ class ShellDecoder(Decoder):
             raise FrameError(f"not ASCII at byte {err.start}") from err
         if text.startswith("dwm>"):
             text = text[4:].strip()
+        if text.startswith("{"):
+            raise FrameError("not shell output: a JSON object")
         if text.startswith("DIST,"):
             return parse_lec(text.split(","))
         if text.startswith("POS,"):
@@ -162,7 +164,7 @@ class ShellDecoder(Decoder):
                 self.frame_bad(err, len(line) + 1)
                 continue
             if report is None:
-                self.counts["shell_lines"] += 1
+                self.counts["shell_lines"] += bool(line.strip())
                 if any(b < 9 or b > 126 for b in line.translate(None, b"\t")):
                     self.counts["garbage_bytes"] += len(line)
                 continue
