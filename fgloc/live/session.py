@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from fgloc.config import EstimatorConfig, config_yaml
-from fgloc.errors import OutputError
+from fgloc.errors import NoAnchorsError, OutputError
 from fgloc.live.capture import (
     RX,
     CaptureError,
@@ -225,7 +225,6 @@ def _run(
     sink: _LineSink,
     clock: bool,
 ) -> LiveResult:
-    from fgloc.pipeline import run_online
 
     viz = viz or NullVisualiser()
     latency = _Latency(stream, viz, clock)
@@ -242,7 +241,7 @@ def _run(
     for link in links:
         link.start()
     try:
-        summary = run_online(
+        summary = _online(
             (),
             config,
             report,
@@ -252,6 +251,7 @@ def _run(
             cut=lambda _records, period: stream.rounds(period),
             on_round=latency,
             extra_status=live_doc,
+            problems=stream.problems,
         )
     finally:
         for link in links:
@@ -262,6 +262,18 @@ def _run(
             c.close()
         sink.close()
     return LiveResult(summary, latency.document(), live_doc())
+
+
+def _online(*args: Any, problems: list[str], **kwargs: Any) -> Any:
+    """`run_online`, and a run that never saw an anchor names what its sources did wrong."""
+    from fgloc.pipeline import run_online
+
+    try:
+        return run_online(*args, **kwargs)
+    except NoAnchorsError as err:
+        if not problems:
+            raise
+        raise NoAnchorsError(f"{err} What the sources did: {'; '.join(problems)}") from err
 
 
 def _header(
