@@ -26,6 +26,9 @@ def pin_hash_seed() -> None:
     argv = sys.argv[1:]
     if os.environ.get("PYTHONHASHSEED") == HASH_SEED or not argv:
         return
+    main_file = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "")
+    if main_file.name not in ("cli.py", "fgloc"):  # called as a library (tests): never exec
+        return
     if argv[0] not in ("track", "replay"):
         return
     env = dict(os.environ, PYTHONHASHSEED=HASH_SEED)
