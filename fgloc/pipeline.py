@@ -160,13 +160,13 @@ def run_online(
             summary.add(result.estimates, keep_estimates)
             if outputs is not None:
                 outputs.write(result.estimates)
-                if outputs.due():
-                    _snapshot(summary, tracker, start)
-                    outputs.checkpoint(summary.document())
-                    release_free_heap()
             viz.update(result)
-            if on_round is not None:
+            if on_round is not None:  # the round's estimates are out: written and shown
                 on_round(result, summary)
+            if outputs is not None and outputs.due():
+                _snapshot(summary, tracker, start)
+                outputs.checkpoint(summary.document())
+                release_free_heap()
     except BaseException as err:
         error = err
         raise

@@ -102,6 +102,21 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     app.command("replay")(replay_cmd)
     app.command("emulate")(emulate_cmd)
     bench_app.command("serial-fuzz")(serial_fuzz_cmd)
+    bench_app.command("live")(bench_live_cmd)
+
+
+def bench_live_cmd(
+    protocols: Annotated[str, typer.Option(help="comma list of protocols")] = "jsonl",
+    duration: Annotated[float, typer.Option(help="seconds of scenario per run")] = 30.0,
+    unplug: Annotated[bool, typer.Option(help="also a run with a 1 s unplug")] = True,
+) -> None:
+    """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
+    tracking takes to resume after the device is unplugged and plugged back."""
+    from fgloc.live.bench_live import format_live, live_bench
+
+    names = [p.strip() for p in protocols.split(",") if p.strip()]
+    rows = [live_bench(p, duration, unplug, typer.echo) for p in names]
+    typer.echo(format_live(rows, duration))
 
 
 def replay_cmd(

@@ -142,20 +142,32 @@ class _Latency:
         self.values = Reservoir()
         self.resume_s: list[float] = []
         self._pending = 0
+        self._next_counts = -np.inf
 
     def __call__(self, result: RoundResult, summary: Any) -> None:
         if self.stream.round_arrival is None or not result.estimates:
             return
+        scalar = getattr(self.viz, "scalar", None)
         if self.clock:
             ms = (time.time() - self.stream.round_arrival) * 1e3
             self.values.add(ms)
-            scalar = getattr(self.viz, "scalar", None)
             if callable(scalar):
                 scalar("plots/latency_ms", ms, result.t)
+        if callable(scalar) and result.t >= self._next_counts:
+            self._next_counts = result.t + 1.0
+            self._log_counts(scalar, result.t)
         while self._pending < len(self.stream.resumed):
             _, t_up = self.stream.resumed[self._pending]
             self.resume_s.append(self.stream.round_arrival - t_up)
             self._pending += 1
+
+    def _log_counts(self, scalar: Any, t: float) -> None:
+        """Each link's counts on Rerun's `plots/links/<n>/...`, once a second of log time."""
+        for i, (link, dec) in enumerate(zip(self.stream.links, self.stream.decoders, strict=True)):
+            scalar(f"plots/links/{i}/reconnects", link.reconnects, t)
+            scalar(f"plots/links/{i}/gap_s", sum(link.gaps_s), t)
+            for key in ("bad_frames", "garbage_bytes", "partial"):
+                scalar(f"plots/links/{i}/{key}", dec.counts[key], t)
 
     def document(self) -> dict[str, float]:
         v = np.asarray(self.values.values)

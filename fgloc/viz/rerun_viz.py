@@ -192,6 +192,11 @@ class RerunVisualiser:
         for node_id, values in per_node.items():
             self.rec.log(f"plots/residuals/{node_id}", rr.Scalars(float(np.mean(values))))
 
+    def scalar(self, path: str, value: float, t: float) -> None:
+        """One value on a plot at log time `t` (a live run's latency and link counts)."""
+        self.rec.set_time(TIMELINE, duration=t)
+        self.rec.log(path, rr.Scalars(float(value)))
+
     def _anchors_used(self, est: Estimate) -> None:
         """A TDoA tag's anchors as lines from it (red when flagged poor geometry) and its
         GDOP as a plot."""
