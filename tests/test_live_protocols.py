@@ -234,3 +234,16 @@ def test_rounds_cut_on_idle_links_only_once_they_hold_a_range() -> None:
 def test_fuzzed_frames_raise_only_the_typed_error(protocol: str) -> None:
     row = fuzz_protocol(protocol, 400, seed=1)
     assert row.untyped == [] and row.typed > 0 and row.parsed > 0
+
+
+def test_several_log_files_merge_in_time_order(tmp_path: Path) -> None:
+    from fgloc.live.merge import merge_logs
+    from fgloc.logformat import write_log
+
+    write_log(tmp_path / "a.jsonl", [Range(0.0, "u", "b1", 1.0), Range(2.0, "u", "b1", 1.0)])
+    write_log(tmp_path / "b.jsonl", [Anchor("b1", (0.0, 0.0, 0.0)), Range(1.0, "g", "b1", 2.0)])
+    records, report = merge_logs([str(tmp_path / "a.jsonl"), str(tmp_path / "b.jsonl")])
+    out = list(records)
+    assert [type(r).__name__ for r in out] == ["Anchor", "Range", "Range", "Range"]
+    assert [getattr(r, "t", None) for r in out] == [None, 0.0, 1.0, 2.0]
+    assert report.records == 4

@@ -60,9 +60,25 @@ def track_sources(
     viz: Any,
     truth: Any,
 ) -> None:
-    """`fgloc track` on live sources: run, then print the run and link summary."""
+    """`fgloc track` on live sources: run, then print the run and link summary. Several log
+    files (no device among them) are merged by record time instead."""
     from fgloc.live.mapping import load_mapping
     from fgloc.live.session import LiveOptions, track_live
+
+    files = [s for s in specs if not is_live(s)]
+    if files and len(files) < len(specs):
+        raise ConfigError(
+            "give log files or devices, not both: replay a device's capture "
+            "with `fgloc replay` to combine it with a log"
+        )
+    if files:
+        from fgloc.cli import _report_run
+        from fgloc.live.merge import merge_logs
+        from fgloc.pipeline import run_online
+
+        records, report = merge_logs(files)
+        _report_run(run_online(records, cfg, report, out, viz, truth), out)
+        return
 
     opts = LiveOptions(protocol, duration, until_idle, baud=baud)
     result = track_live(specs, cfg, out, load_mapping(mapping), opts, viz, truth)

@@ -216,3 +216,32 @@ class ReplayFrames:
 
 def record_line(record: Record) -> str:
     return json.dumps(record_to_json(record), separators=(",", ":")) + "\n"
+
+
+def merge_logs(paths: list[str]) -> tuple[Iterator[Record], Any]:
+    """Several log files on one clock as one stream in time order (untimed records, the
+    anchors, first), with one read report for them all."""
+    import heapq
+
+    from fgloc.logformat import ReadReport
+    from fgloc.pipeline import read_records
+
+    streams, reports = zip(*(read_records(p) for p in paths), strict=True)
+    report = ReadReport(source=", ".join(paths))
+
+    def keyed(i: int, records: Iterator[Record]) -> Iterator[tuple[float, int, Record]]:
+        for r in records:
+            t = record_time(r)
+            yield (-math.inf if t is None else t, i, r)
+
+    def merged() -> Iterator[Record]:
+        for _, _, r in heapq.merge(*(keyed(i, s) for i, s in enumerate(streams))):
+            yield r
+        for part in reports:
+            report.lines += part.lines
+            report.records += part.records
+            report.bad += part.bad
+            report.by_reason.update(part.by_reason)
+            report.first_bad += part.first_bad
+
+    return merged(), report
