@@ -51,7 +51,7 @@ def _info(path: Path) -> dict[str, Any]:
 
 
 @contextmanager
-def _emulator(tmp: Path, *args: str) -> Iterator[Path]:
+def _emulator(tmp: Path, *args: str, finish: bool = True) -> Iterator[Path]:
     info = tmp / "em" / "info.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "fgloc.cli", "emulate", "trackio", "--info", str(info), *args],
@@ -66,7 +66,8 @@ def _emulator(tmp: Path, *args: str) -> Iterator[Path]:
             assert time.monotonic() < deadline, "the emulator did not start"
             time.sleep(0.05)
         yield info
-        proc.wait(timeout=60)
+        if finish:
+            proc.wait(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -157,7 +158,7 @@ def test_dwm1001_tlv_over_tcp_polls_and_tracks(tmp_path: Path) -> None:
 
 def test_an_unplugged_device_comes_back_and_nothing_received_is_lost(tmp_path: Path) -> None:
     args = ("--protocol", "jsonl", "--pty", "--duration", "8", "--unplug-at", "3")
-    with _emulator(tmp_path, *args, "--unplug-for", "1") as info:
+    with _emulator(tmp_path, *args, "--unplug-for", "1", "--noise", "0.03") as info:
         (source,) = _info(info)["sources"]
         run = _track(source, "--out", str(tmp_path / "run"), "--until-idle", "3")
     assert run.returncode == 0, run.stderr
@@ -170,13 +171,16 @@ def test_an_unplugged_device_comes_back_and_nothing_received_is_lost(tmp_path: P
     assert len(before) == doc["unplug"]["sent_before"][0]
     status = json.loads((tmp_path / "run" / "status.json").read_text())["live"]
     assert status["sources"][0]["reconnects"] == 1
+    assert status["sources"][0]["parser"]["bad_frames"] > 0  # the noisy lines, counted
+    assert status["sources"][0]["rx_bytes"] == sum(doc["sent_bytes"])
     resumed = up_t - doc["unplug"]["back_wall"] + status["resume_s"][0]
     assert 0 <= resumed < 2.0
     assert "tracking resumed" in run.stdout
 
 
 def test_a_killed_run_leaves_outputs_that_replay_and_eval_read(tmp_path: Path) -> None:
-    with _emulator(tmp_path, "--protocol", "jsonl", "--pty", "--duration", "8") as info:
+    args = ("--protocol", "jsonl", "--pty", "--duration", "8")
+    with _emulator(tmp_path, *args, finish=False) as info:
         (source,) = _info(info)["sources"]
         track = subprocess.Popen(
             [sys.executable, "-m", "fgloc.cli", "track", source, "--out", str(tmp_path / "run")],

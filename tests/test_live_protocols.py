@@ -247,3 +247,30 @@ def test_several_log_files_merge_in_time_order(tmp_path: Path) -> None:
     assert [type(r).__name__ for r in out] == ["Anchor", "Range", "Range", "Range"]
     assert [getattr(r, "t", None) for r in out] == [None, 0.0, 1.0, 2.0]
     assert report.records == 4
+
+
+class _Plots:
+    def __init__(self) -> None:
+        self.values: dict[str, list[float]] = {}
+
+    def scalar(self, path: str, value: float, t: float) -> None:
+        self.values.setdefault(path, []).append(value)
+
+
+def test_latency_and_link_counts_reach_the_viewer_and_the_status() -> None:
+    import time
+
+    from fgloc.live.session import _Latency
+    from fgloc.measurements import Estimate
+    from fgloc.results import RoundResult
+
+    stream = LiveStream(ReplayFrames(iter([])), [_decoder("jsonl")])
+    plots = _Plots()
+    latency = _Latency(stream, plots, clock=True)  # type: ignore[arg-type]
+    stream.round_arrival = time.time() - 0.020  # the round's last byte came 20 ms ago
+    latency(RoundResult(1.0, [Estimate(1.0, "uav", (0.0, 0.0, 0.0))]), None)
+    (ms,) = plots.values["plots/latency_ms"]
+    assert 20.0 <= ms < 1000.0
+    assert plots.values["plots/links/0/reconnects"] == [0]
+    doc = latency.document()
+    assert doc["rounds"] == 1 and doc["p99"] >= 20.0

@@ -172,6 +172,9 @@ def emulate_cmd(
     devices: Annotated[
         str | None, typer.Option(help="DWM: only these measuring nodes, comma separated")
     ] = None,
+    noise: Annotated[
+        float, typer.Option(help="share of frames with garbage before them / cut short")
+    ] = 0.0,
 ) -> None:
     """Play a scenario in real time as devices on ptys or TCP ports (loopback); the sources
     to give `fgloc track`, the mapping file and the truth are written beside --info."""
@@ -199,6 +202,8 @@ def emulate_cmd(
         unplug_at=unplug_at,
         unplug_for=unplug_for,
         devices=set(devices.split(",")) if devices else None,
+        noise=noise,
+        seed=seed,
     )
     emulator = Emulator(records, opts)
     typer.echo(

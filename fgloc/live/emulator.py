@@ -11,7 +11,8 @@ out and counted.
 
 A device starts playing when its client is there (a pty whose settings a program changed,
 or that sent bytes; a TCP connection; the shell's `lec`; the first poll), or after
-`start_timeout_s`. `unplug_at`/`unplug_for` take every device away for a while as a USB
+`start_timeout_s`. `noise` puts random bytes before a share of the frames and cuts another
+share short (a noisy link). `unplug_at`/`unplug_for` take every device away for a while as a USB
 unplug does: the pty closes (its /dev/pts goes; the stable link in `link_dir`, like a
 /dev/serial/by-id name, points at the new one on return) or the TCP port stops listening.
 """
@@ -21,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import random
 import socket
 import termios
 import time
@@ -240,6 +242,8 @@ class EmulatorOptions:
     unplug_for: float = 1.0
     start_timeout_s: float = 30.0
     devices: set[str] | None = None
+    noise: float = 0.0  # share of frames with garbage before them, and of frames cut short
+    seed: int = 0
 
 
 class Emulator:
@@ -248,6 +252,7 @@ class Emulator:
     def __init__(self, records: list[Record], opts: EmulatorOptions) -> None:
         self.opts = opts
         self.records = records
+        self.rng = random.Random(opts.seed)
         if opts.protocol == "jsonl":
             self.scripts = jsonl_script(records)
         else:
@@ -334,6 +339,10 @@ class Emulator:
             self._serve_input(0.0)
 
     def _emit(self, i: int, data: bytes) -> None:
+        if self.opts.noise and self.rng.random() < self.opts.noise:  # a noisy line
+            data = self.rng.randbytes(self.rng.randint(1, 40)) + data
+        if self.opts.noise and self.rng.random() < self.opts.noise:  # a frame cut short
+            data = data[: self.rng.randrange(max(len(data), 1))]
         if self.opts.protocol == "dwm1001-tlv":
             self.latest[i] = data  # the answer to the next poll
         elif self.streaming[i]:
