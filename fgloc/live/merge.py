@@ -10,7 +10,9 @@ arrival minus its `t`. Records then go into rounds as `fgloc track` cuts a log (
 when a record at or past its end arrives, here only once it holds a measurement between
 nodes), and also when every link has been quiet for
 `idle_s` (10 ms) after a byte, if the round holds a measurement between nodes (a range, not
-only fixes and heights): a live round need not wait for the next round's first byte.
+only fixes and heights): a live round need not wait for the next round's first byte. A
+DWM1001 report (a `lec` line, a `dwm_loc_get` answer) is its device's whole ranging round:
+the round closes right after it, without the idle wait.
 Both rules read only arrival times and bytes that are in the captures, so a replay cuts the
 same rounds and gives the same estimates, bit for bit.
 """
@@ -132,6 +134,10 @@ class LiveStream:
                         index = k
                 current.append(record)
                 arrival = frame.t
+            if records and self.decoders[frame.source].report_is_round and _measures(current):
+                self.round_arrival = arrival  # a device's report is a whole ranging round
+                yield current
+                current = []
         if current:
             self.round_arrival = arrival
             yield current

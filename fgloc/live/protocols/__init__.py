@@ -81,6 +81,7 @@ class Decoder:
     poll_bytes = b""  # sent every poll_period_s (a request/response protocol)
     poll_period_s = 0.0
     needs_device = False  # its frames do not name the device that measured them
+    report_is_round = False  # each frame is a device's whole ranging round (close it at once)
 
     def __init__(self, ctx: SourceContext) -> None:
         self.ctx = ctx

@@ -127,6 +127,7 @@ class ShellDecoder(Decoder):
     name = "dwm1001-shell"
     start_bytes = b"\r\r"  # then, after the shell is up, `lec`
     needs_device = True
+    report_is_round = True
     stream_command = b"lec\r"
 
     def __init__(self, ctx: SourceContext) -> None:

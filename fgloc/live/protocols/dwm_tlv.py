@@ -106,6 +106,7 @@ class TlvDecoder(Decoder):
     poll_bytes = LOC_GET
     poll_period_s = 0.05
     needs_device = True
+    report_is_round = True
 
     def __init__(self, ctx: SourceContext) -> None:
         super().__init__(ctx)
