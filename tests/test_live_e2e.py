@@ -136,6 +136,31 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+def test_one_port_unplugged_the_others_keep_tracking(tmp_path: Path) -> None:
+    args = ("--protocol", "dwm1001-shell", "--pty", "--duration", "7", "--devices", "uav,s2")
+    unplug = ("--unplug-at", "2.5", "--unplug-for", "1.5", "--unplug-devices", "s2")
+    with _emulator(tmp_path, *args, *unplug) as info:
+        doc = _info(info)
+        run = _track(
+            *doc["sources"],
+            "--protocol", "dwm1001-shell",
+            "--mapping", doc["mapping"],
+            "--out", str(tmp_path / "run"),
+            "--until-idle", "2.5",
+        )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    doc = _info(info)
+    live = json.loads((tmp_path / "run" / "status.json").read_text())["live"]
+    by_name = {Path(s["source"]).name: s for s in live["sources"]}
+    assert by_name["dev-s2"]["reconnects"] == 1 and by_name["dev-uav"]["reconnects"] == 0
+    records, _ = read_log(tmp_path / "run" / "log.jsonl")
+    down, back = doc["unplug"]["down_wall"], doc["unplug"]["back_wall"]
+    uav_in_gap = [r for r in records if isinstance(r, Range) and r.a == "uav" and down < r.t < back]
+    s2_in_gap = [r for r in records if isinstance(r, Range) and r.a == "s2" and down < r.t < back]
+    assert len(uav_in_gap) > 20 and not s2_in_gap  # the UAV's port went on, 6 rounds a second
+    assert any(isinstance(r, Range) and r.a == "s2" and r.t > back for r in records)
+
+
 def test_dwm1001_tlv_over_tcp_polls_and_tracks(tmp_path: Path) -> None:
     port = _free_port()
     args = ("--protocol", "dwm1001-tlv", "--tcp", f"127.0.0.1:{port}", "--duration", "6")
@@ -148,8 +173,10 @@ def test_dwm1001_tlv_over_tcp_polls_and_tracks(tmp_path: Path) -> None:
             "--mapping", doc["mapping"],
             "--out", str(tmp_path / "run"),
             "--until-idle", "1.5",
+            "--rerun", "save",
         )  # fmt: skip
     assert run.returncode == 0, run.stderr
+    assert (tmp_path / "run" / "recording.rrd").stat().st_size > 10_000  # streamed to Rerun
     cap = read_capture(tmp_path / "run" / "capture.0.fgcap")
     assert any(f.data == b"\x0c\x00" for f in cap.frames)  # the polls are captured too
     errors = _errors(tmp_path / "run", _truth(info, host_clock=True))

@@ -169,6 +169,9 @@ def emulate_cmd(
         float | None, typer.Option("--unplug-at", help="take the devices away at this second")
     ] = None,
     unplug_for: Annotated[float, typer.Option("--unplug-for", help="for this long, s")] = 1.0,
+    unplug_devices: Annotated[
+        str | None, typer.Option("--unplug-devices", help="only these devices (default all)")
+    ] = None,
     devices: Annotated[
         str | None, typer.Option(help="DWM: only these measuring nodes, comma separated")
     ] = None,
@@ -204,6 +207,7 @@ def emulate_cmd(
         devices=set(devices.split(",")) if devices else None,
         noise=noise,
         seed=seed,
+        unplug_devices=set(unplug_devices.split(",")) if unplug_devices else None,
     )
     emulator = Emulator(records, opts)
     typer.echo(

@@ -243,6 +243,7 @@ class EmulatorOptions:
     start_timeout_s: float = 30.0
     devices: set[str] | None = None
     noise: float = 0.0  # share of frames with garbage before them, and of frames cut short
+    unplug_devices: set[str] | None = None  # the devices unplugged (None: all)
     seed: int = 0
 
 
@@ -333,7 +334,7 @@ class Emulator:
                 if now >= due:
                     break
                 self._serve_input(min(due - now, 0.005))
-            if back_at is not None:  # the device is away: what it measured is lost
+            if back_at is not None and self._away(i):  # away: what it measured is lost
                 continue
             self._emit(i, self.scripts[i].frames[k][1])
             self._serve_input(0.0)
@@ -377,22 +378,29 @@ class Emulator:
         else:
             box.clear()
 
+    def _away(self, i: int) -> bool:
+        only = self.opts.unplug_devices
+        return only is None or self.scripts[i].name in only
+
     def _unplug(self) -> None:
         self.info["unplug"] = {
             "at_wall": time.time(),
             "sent_before": [len(tr.sent) for tr in self.transports],
+            "devices": [s.name for i, s in enumerate(self.scripts) if self._away(i)],
         }
         time.sleep(0.2)  # what was written drains to the reader first, as a UART's FIFO does
-        for tr in self.transports:
-            tr.unplug()
+        for i, tr in enumerate(self.transports):
+            if self._away(i):
+                tr.unplug()
         self.info["unplug"]["down_wall"] = time.time()
         self._write_info()
 
     def _replug(self) -> None:
         for i, tr in enumerate(self.transports):
-            tr.plug()
-            self.streaming[i] = self.opts.protocol in ("jsonl", "dwm1001-tlv")
-            self.inbox[i].clear()
+            if self._away(i):
+                tr.plug()
+                self.streaming[i] = self.opts.protocol in ("jsonl", "dwm1001-tlv")
+                self.inbox[i].clear()
         self.info["unplug"]["back_wall"] = time.time()
         self._write_info()
 
