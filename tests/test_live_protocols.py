@@ -274,3 +274,47 @@ def test_latency_and_link_counts_reach_the_viewer_and_the_status() -> None:
     assert plots.values["plots/links/0/reconnects"] == [0]
     doc = latency.document()
     assert doc["rounds"] == 1 and doc["p99"] >= 20.0
+
+
+class _FakeConn:
+    """A port that answers with `reply` and then fails as an unplugged device does."""
+
+    def __init__(self, reply: bytes) -> None:
+        self.reply, self.written, self.in_waiting = reply, bytearray(), 0
+
+    def read(self, n: int) -> bytes:
+        import time
+
+        if self.reply:
+            out, self.reply, self.since = self.reply, b"", time.monotonic()
+            return out
+        if b"lec" in self.written or time.monotonic() - self.since > 0.5:
+            raise OSError("unplugged")
+        time.sleep(0.01)  # a read that timed out
+        return b""
+
+    def write(self, data: bytes) -> None:
+        self.written += data
+
+    def close(self) -> None:
+        return None
+
+
+class _NoCapture:
+    def append(self, frame: Frame) -> None:
+        return None
+
+
+@pytest.mark.parametrize(("reply", "sends_lec"), [(b"\r\ndwm> ", True), (LEC, False)])
+def test_the_shell_stream_is_started_unless_it_is_already_running(
+    reply: bytes, sends_lec: bool
+) -> None:
+    from fgloc.live.ports import Link, PortSpec, Sequencer
+
+    conn = _FakeConn(reply)
+    seq = Sequencer([_NoCapture()])  # type: ignore[list-item]
+    link = Link(0, PortSpec("x", "x", 115200), conn, seq, b"\r\r", b"lec\r", (b"", 0.0))
+    with pytest.raises(OSError):
+        link._serve(conn)
+    assert conn.written.startswith(b"\r\r") and (b"lec\r" in conn.written) == sends_lec
+    assert [f.kind for f in seq.queue][:2] == [1, 0]  # the command sent, then the reply

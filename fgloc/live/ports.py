@@ -103,6 +103,11 @@ def open_port(port: PortSpec) -> Any:
         ) from err
 
 
+def _streaming(data: bytes) -> bool:
+    """Whether a DWM1001 shell is already printing distances."""
+    return b"DIST," in data or b"\nPOS," in data
+
+
 class Sequencer:
     """One sequence of every source's events: seq and arrival time taken under one lock, the
     frame captured, then queued for the main thread."""
@@ -179,8 +184,9 @@ class Link(threading.Thread):
 
     def _serve(self, conn: Any) -> None:
         self._send(conn, self.start_bytes)
-        if self.stream_bytes:
-            self._read_for(conn, SHELL_WAKE_S)
+        # the shell's `lec` toggles the stream: not sent to a device already streaming (a
+        # network bridge that dropped and came back while the device went on)
+        if self.stream_bytes and not _streaming(self._read_for(conn, SHELL_WAKE_S)):
             self._send(conn, self.stream_bytes)
         request, period = self.poll
         next_poll = time.monotonic()
@@ -194,12 +200,14 @@ class Link(threading.Thread):
             if chunk:
                 self.seq.put(self.index, RX, chunk)
 
-    def _read_for(self, conn: Any, seconds: float) -> None:
-        end = time.monotonic() + seconds
+    def _read_for(self, conn: Any, seconds: float) -> bytes:
+        end, got = time.monotonic() + seconds, bytearray()
         while time.monotonic() < end and not self.stop_event.is_set():
             chunk = conn.read(conn.in_waiting or 1)
             if chunk:
                 self.seq.put(self.index, RX, chunk)
+                got += chunk
+        return bytes(got)
 
     def _send(self, conn: Any, data: bytes) -> None:
         if data:
