@@ -45,7 +45,7 @@ from typing import IO, Any
 
 from fgloc.errors import LogFormatError, RecordError
 from fgloc.io.sources import MAX_LINE_BYTES, FileSource, LineFault
-from fgloc.measurements import RECORD_TYPES, TYPE_NAMES, Odometry, Record, record_time
+from fgloc.measurements import RECORD_TYPES, TYPE_NAMES, Odometry, Record, Region, record_time
 
 MAX_LATE_S = 1.0
 MAX_ABS_TIME_S = 1e12  # about 31,700 years either side of any epoch
@@ -138,6 +138,79 @@ def _boolean(value: Any, name: str) -> bool:
     return value
 
 
+MAX_REGION_VERTICES = 256
+MAX_REGION_COORD_M = 1e7  # a local ENU frame: 10,000 km either way
+MIN_REGION_AREA_M2 = 1e-6
+
+
+def _polygon(value: Any, name: str) -> tuple[tuple[float, float], ...]:
+    """A simple polygon: 3 to `MAX_REGION_VERTICES` [x, y] vertices within the frame's
+    bound, a non-zero area, no edge crossing another (either winding; not closed by
+    repeating the first vertex)."""
+    if not isinstance(value, list | tuple) or not 3 <= len(value) <= MAX_REGION_VERTICES:
+        raise RecordError(
+            f"field '{name}' must be a list of 3 to {MAX_REGION_VERTICES} [x, y] vertices"
+        )
+    points = []
+    for vertex in value:
+        if not isinstance(vertex, list | tuple) or len(vertex) != 2:
+            raise RecordError(f"field '{name}': every vertex must be [x, y]")
+        x, y = (_number(v, name) for v in vertex)
+        if max(abs(x), abs(y)) > MAX_REGION_COORD_M:
+            raise RecordError(f"field '{name}': a vertex is beyond {MAX_REGION_COORD_M:g} m")
+        points.append((x, y))
+    area = 0.5 * sum(
+        a[0] * b[1] - b[0] * a[1] for a, b in zip(points, points[1:] + points[:1], strict=True)
+    )
+    if abs(area) < MIN_REGION_AREA_M2:
+        raise RecordError(f"field '{name}' encloses no area (degenerate polygon)")
+    if _self_intersecting(points):
+        raise RecordError(f"field '{name}' is self-intersecting (edges cross)")
+    return tuple(points)
+
+
+def _self_intersecting(points: list[tuple[float, float]]) -> bool:
+    """Two edges that are not neighbours touch or cross (a repeated vertex counts)."""
+    n = len(points)
+    edges = [(points[i], points[(i + 1) % n]) for i in range(n)]
+    for i in range(n):
+        for j in range(i + 1, n):
+            if j == i + 1 or (i == 0 and j == n - 1):
+                continue
+            if _segments_touch(*edges[i], *edges[j]):
+                return True
+    return False
+
+
+def _segments_touch(
+    p: tuple[float, float], q: tuple[float, float], r: tuple[float, float], s: tuple[float, float]
+) -> bool:
+    def orient(a: tuple[float, float], b: tuple[float, float], c: tuple[float, float]) -> float:
+        return (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+
+    def within(a: tuple[float, float], b: tuple[float, float], c: tuple[float, float]) -> bool:
+        return min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and min(a[1], b[1]) <= c[1] <= max(
+            a[1], b[1]
+        )
+
+    d1, d2, d3, d4 = orient(r, s, p), orient(r, s, q), orient(p, q, r), orient(p, q, s)
+    if ((d1 > 0) != (d2 > 0)) and ((d3 > 0) != (d4 > 0)) and d1 * d2 < 0 and d3 * d4 < 0:
+        return True
+    return any(
+        d == 0 and within(a, b, c)
+        for d, a, b, c in ((d1, r, s, p), (d2, r, s, q), (d3, p, q, r), (d4, p, q, s))
+    )
+
+
+def _node_ids(value: Any, name: str) -> tuple[str, ...] | None:
+    """A non-empty list of node IDs, or the string "all" (every node: as if absent)."""
+    if value == "all":
+        return None
+    if not isinstance(value, list | tuple) or not value:
+        raise RecordError(f"field '{name}' must be a non-empty list of node IDs or \"all\"")
+    return tuple(_node_id(v, name) for v in value)
+
+
 Check = Callable[[Any, str], Any]
 # (field name, checker, required); a `None` value of an optional field means absent
 SCHEMA: dict[str, list[tuple[str, Check, bool]]] = {
@@ -219,6 +292,14 @@ SCHEMA: dict[str, list[tuple[str, Check, bool]]] = {
         ("xyz", _vec3, True),
         ("sigma", _positive, False),
     ],
+    "region": [
+        ("polygon", _polygon, True),
+        ("inside", _boolean, True),
+        ("id", _node_id, False),
+        ("z_min", _number, False),
+        ("z_max", _number, False),
+        ("applies_to", _node_ids, False),
+    ],
     "candidate": [
         ("a", _node_id, True),
         ("b", _node_id, True),
@@ -262,7 +343,9 @@ def parse_record(obj: Any) -> Record:
             if required:
                 raise RecordError(f"{kind}: missing field '{name}'")
             continue
-        values[name] = check(raw, name)
+        checked = check(raw, name)
+        if checked is not None:
+            values[name] = checked
     known = {name for name, _, _ in SCHEMA[kind]} | {"type"}
     extra = {k: v for k, v in obj.items() if k not in known}
     if extra:
@@ -278,6 +361,9 @@ def _check_semantics(record: Record) -> None:
         raise RecordError(f"'a' and 'b' are the same node ({_show(a)})")
     if isinstance(record, Odometry) and record.t < record.t0:
         raise RecordError(f"odometry: 't' is before 't0' (by {record.t0 - record.t:.6g} s)")
+    z_min, z_max = getattr(record, "z_min", None), getattr(record, "z_max", None)
+    if isinstance(record, Region) and z_min is not None and z_max is not None and z_min > z_max:
+        raise RecordError(f"region: 'z_min' {z_min:g} is above 'z_max' {z_max:g}")
 
 
 def record_to_json(record: Record) -> dict[str, Any]:

@@ -162,6 +162,29 @@ CAMERA_SIGMA_M = 0.1  # the documented default of a camera_track's sigma
 
 
 @dataclass(frozen=True, slots=True)
+class Region:
+    """What a responder team knows of where its nodes can be: a prism, the horizontal
+    `polygon` (x, y vertices in metres, ENU, either winding, not self-intersecting) between
+    heights `z_min` and `z_max` (each open where absent), that the nodes are `inside` (a
+    building's footprint) or outside (`inside` false: the far side of the flight line, a
+    courtyard).
+
+    An extension of v1, untimed (it holds for the whole log, like an `anchor`). It applies
+    to the nodes listed in `applies_to`, or to every node that is not an anchor where that is
+    absent. The tracker uses it to choose between mirror solutions at entry
+    (`fgloc.trackio.region`); it is never a factor in the graph.
+    """
+
+    polygon: tuple[tuple[float, float], ...]
+    inside: bool
+    id: str | None = None
+    z_min: float | None = None
+    z_max: float | None = None
+    applies_to: tuple[str, ...] | None = None
+    extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+@dataclass(frozen=True, slots=True)
 class Candidate:
     """A link that could be measured (input of edge planning)."""
 
@@ -224,6 +247,7 @@ Record = (
     | Tdoa
     | TwrOverheard
     | CameraTrack
+    | Region
     | Candidate
     | Measure
     | Truth
@@ -241,6 +265,7 @@ RECORD_TYPES: dict[str, type] = {
     "tdoa": Tdoa,
     "twr_overheard": TwrOverheard,
     "camera_track": CameraTrack,
+    "region": Region,
     "candidate": Candidate,
     "measure": Measure,
     "truth": Truth,
