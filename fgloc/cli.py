@@ -118,6 +118,9 @@ def simulate_trackio_cmd(
             min=1,
         ),
     ] = None,
+    region: Annotated[
+        bool, typer.Option("--region", help="write the building's footprint as a region record")
+    ] = False,
 ) -> None:
     """The TrackIO testbed: DIR/log.jsonl, DIR/truth.jsonl, DIR/scenario.json and
     DIR/labels.jsonl (which ranges were NLOS or outliers; never in the log)."""
@@ -139,6 +142,7 @@ def simulate_trackio_cmd(
         walk_speed_mps=walk_speed,
         radio=radio,
         t0_s=t0,
+        region=region,
     )
     if nodes is not None:
         sc = scaled_scenario(nodes, **common)

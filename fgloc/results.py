@@ -22,6 +22,7 @@ class NodeStatus:
     ambiguous: bool = False
     undetermined: list[float] | None = None  # world direction the data leave open (unit)
     undetermined_sigma_m: float | None = None  # the position sigma along it
+    mirror: dict[str, object] | None = None  # mirror hypotheses at entry: which won, how, when
 
 
 @dataclass

@@ -46,6 +46,7 @@ from fgloc.measurements import (
     Fix,
     Range,
     Record,
+    Region,
     TwrOverheard,
     record_time,
 )
@@ -72,7 +73,7 @@ class DecoupledTracker:
         self.graphs: list[_Graph] = []
         self.graph_of: dict[str, int] = {}  # node -> the graph that estimates it
         self.anchor_ids: set[str] = set()
-        self._anchor_records: list[Anchor] = []
+        self._anchor_records: list[Anchor | Region] = []  # every graph gets them, and regions
         self._waiting: dict[str, list[Record]] = {}  # records of nodes not placed yet
         self.states: dict[str, ExternalState] = {}  # every node's newest state, last round
         self._counts: Counter[str] = Counter()
@@ -147,6 +148,9 @@ class DecoupledTracker:
     def _destinations(self, record: Record) -> list[tuple[int, Record]]:
         if isinstance(record, Anchor):
             self._anchor(record)
+            return [(i, record) for i in range(len(self.graphs))]
+        if isinstance(record, Region):  # every graph's entries choose between mirrors by it
+            self._anchor_records.append(record)
             return [(i, record) for i in range(len(self.graphs))]
         if isinstance(record, Fix) and record.id not in self.anchor_ids:
             waited = [] if record.id in self.graph_of else self._new_graph(record.id, True)

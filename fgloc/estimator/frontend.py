@@ -30,6 +30,7 @@ from fgloc.measurements import (
     Fix,
     Range,
     Record,
+    Region,
     Tdoa,
     TwrOverheard,
     record_time,
@@ -41,6 +42,7 @@ from fgloc.pnploc.selection import AnchorSelection
 from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.trackio.mirror import MirrorResolver
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -97,6 +99,7 @@ class Frontend:
             AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
         )
         self.altitude_nodes: set[str] = set()  # nodes with a height of their own
+        self.mirror = MirrorResolver()  # regions, and the mirror hypotheses at entry
 
     # -- records -----------------------------------------------------------------------------
 
@@ -111,6 +114,9 @@ class Frontend:
             self._anchor(record)
         elif isinstance(record, TwrOverheard):
             self._overheard(record)
+        elif isinstance(record, Region):
+            self.mirror.add_region(record)
+            self.counts["used: region"] += 1
         elif (model := model_of(TYPE_NAMES.get(type(record), ""))) is not None:
             self._measurement(record, model)
         else:
@@ -503,7 +509,50 @@ class Frontend:
             st.reason = "not localisable yet: no solution fits the ranges"
             return False
         sol = _with_inherited_error(sol, node)
-        return self._accept(node, sol, ap, now)
+        decision = self.mirror.resolve(
+            node.node_id,
+            sol,
+            ap,
+            _end_sigmas(node),
+            lambda p, v: self._refit(node, ap, sol, p, v),
+            now,
+        )
+        st.mirror = decision.report
+        if decision.contradiction is not None:
+            self.counts["entry attempts whose ranges contradict a region"] += 1
+            self.warn(
+                f"region {decision.contradiction} contradicts the ranges of '{node.node_id}': "
+                "no solution in it passes the chi-square test; the ranges decide alone"
+            )
+        if decision.chosen is None:
+            st.reason = decision.reason
+            return False
+        return self._accept(node, decision.chosen, ap, now)
+
+    def _refit(
+        self,
+        node: PendingNode,
+        ap: Aperture,
+        like: LvSolution,
+        guess_p: np.ndarray,
+        guess_v: np.ndarray,
+    ) -> LvSolution | None:
+        """The fit of the same model as `like` (static or moving) started at one guess only:
+        a mirror hypothesis of the aperture."""
+        z_fixed = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        static = not np.any(like.cov[3:, 3:])
+        sol = solve_lv(
+            ap,
+            like.t_ref,
+            z_fixed=z_fixed,
+            guess_p=guess_p,
+            guess_v=None if static else guess_v,
+            static=static,
+            multi_start=False,
+            vel_sigma_mps=None if static else self.config.init.vel_sigma_mps / 2,
+            max_speed_mps=None if static else MAX_INDOOR_SPEED_MPS,
+        )
+        return _with_inherited_error(sol, node) if sol is not None else None
 
     def _solve(self, node: PendingNode, ap: Aperture) -> LvSolution | None:
         """Model selection at entry: the node is taken as moving only if a constant-velocity
@@ -738,6 +787,11 @@ def _with_inherited_error(sol: LvSolution, node: PendingNode) -> LvSolution:
     axes = 2 if sol.cov[2, 2] == 0.0 else 3  # a height fixed from altitude stays fixed
     cov[:axes, :axes] += inherited_var * np.eye(axes)
     return replace(sol, cov=cov)
+
+
+def _end_sigmas(node: PendingNode) -> np.ndarray:
+    """Per buffered range (the aperture's rows): its other end's own position sigma (m)."""
+    return np.array([s for _, _, _, _, s, _ in node.ranges], float)
 
 
 def node_other_ends(node: PendingNode) -> np.ndarray:

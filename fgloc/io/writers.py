@@ -57,4 +57,6 @@ def _node_document(s: NodeStatus) -> dict[str, Any]:
     }
     if s.undetermined is not None:
         doc["undetermined"] = {"world_direction": s.undetermined, "sigma_m": s.undetermined_sigma_m}
+    if s.mirror is not None:
+        doc["mirror"] = s.mirror
     return doc

@@ -29,7 +29,7 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from fgloc.logformat import write_log
-from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Truth
+from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Region, Truth
 from fgloc.sim.radio import (
     RadioModel,
     RadioName,
@@ -92,6 +92,7 @@ class TrackioScenario(BaseModel):
     floors: int = Field(1, ge=1, description="copies of the floor, one above the other")
     hop2_links: int = Field(0, ge=0, description="hop1 nodes a hop2 node ranges (0: all)")
     truth_hz: float = Field(10.0, gt=0)
+    region: bool = Field(False, description="write the building's footprint as a region record")
 
     def radio_profile(self) -> RadioProfile:
         """The named profile with this scenario's overrides."""
@@ -291,8 +292,18 @@ def simulate_trackio(sc: TrackioScenario) -> SimOutput:
     ]
     everyone = [n for uav, nodes in floors for n in (uav, *nodes)]
     truth = _truth(sc, everyone)
-    records = anchors + radio.clock.ordered()
+    regions: list[Record] = [building_region(sc)] if sc.region else []
+    records = anchors + regions + radio.clock.ordered()
     return SimOutput(records, truth, everyone, beacons, walls, sc, stats, radio.labels)
+
+
+def building_region(sc: TrackioScenario) -> Region:
+    """What a responder team knows: its nodes are inside the building, its floors' footprint
+    from the floor of the first to the ceiling of the last."""
+    x0, y0, x1, y1 = BUILDING
+    z_top = FLOOR_Z_M + sc.floors * FLOOR_HEIGHT_M
+    polygon = ((x0, y0), (x1, y0), (x1, y1), (x0, y1))
+    return Region(polygon, True, "building", FLOOR_Z_M, z_top)
 
 
 def scaled_scenario(n_nodes: int, **options: object) -> TrackioScenario:
