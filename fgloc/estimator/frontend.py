@@ -525,7 +525,11 @@ class Frontend:
                 "no solution in it passes the chi-square test; the ranges decide alone"
             )
         if decision.chosen is None:
-            st.reason = decision.reason
+            # the fit's own tests say first what else is open (an undetermined direction)
+            st.ambiguous = False
+            self._accept(node, replace(sol, ambiguous=True, runner_up_p=sol.world_p), ap, now)
+            if st.ambiguous:
+                st.reason = decision.reason
             return False
         return self._accept(node, decision.chosen, ap, now)
 
