@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.stats import norm
+from typer.testing import CliRunner
 
+from fgloc.cli import app
 from fgloc.config import load_config
 from fgloc.errors import LogFormatError
 from fgloc.estimator.initialize import Aperture, solve_lv
@@ -19,7 +22,7 @@ from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.logformat import ReadReport, iter_records, parse_record, record_to_json, write_records
 from fgloc.measurements import Record, Region
-from fgloc.sim.trackio import TrackioScenario, simulate_trackio
+from fgloc.sim.trackio import TrackioScenario, building_region, simulate_trackio
 from fgloc.trackio.mirror import (
     GEOMETRY_CHI2,
     WALD_BOUND,
@@ -273,3 +276,28 @@ def test_a_contradicting_region_is_warned_about_and_the_bending_path_decides() -
     assert tracker.frontend.counts["entry attempts whose ranges contradict a region"] >= 1
     hop1 = [s for s in tracker.status() if s.node_id[0] in "sw"]
     assert len(hop1) == 6 and all(s.state == "tracking" for s in hop1)
+
+
+# -- the command line ------------------------------------------------------------------------
+
+
+def test_simulate_with_region_writes_the_building_and_the_bench_prints_its_rows(
+    tmp_path: Path,
+) -> None:
+    runner = CliRunner()
+    out = tmp_path / "sim"
+    args = ["simulate", "trackio", "--out", str(out), "--duration", "2", "--region"]
+    assert runner.invoke(app, args).exit_code == 0
+    regions = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    regions = [r for r in regions if r["type"] == "region"]
+    assert regions == [record_to_json(building_region(TrackioScenario(region=True)))]
+    result = runner.invoke(
+        app, ["bench", "mirror", "--seeds", "1", "--duration", "6", "--radio", "clean"]
+    )
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert [line.split()[1:4] for line in lines[3:]] == [
+        ["straight", "+", "region"],
+        ["straight", "no", "region"],
+        ["wavy", "no", "region"],
+    ]
