@@ -29,6 +29,8 @@ from fgloc.trackio.mirror import (
     MirrorResolver,
     off_line_sigmas2,
     principal_line,
+    reflected,
+    symmetric,
 )
 from fgloc.trackio.region import RegionPrism, signed_distance
 
@@ -301,3 +303,16 @@ def test_simulate_with_region_writes_the_building_and_the_bench_prints_its_rows(
         ["straight", "no", "region"],
         ["wavy", "no", "region"],
     ]
+
+
+def test_on_a_line_a_candidate_and_its_exact_reflection_are_judged_as_a_pair() -> None:
+    ap = _aperture("straight")
+    sol = solve_lv(ap, float(ap.t_s.mean()), z_fixed=7.6, static=True)
+    assert sol is not None
+    c0, n = principal_line(ap.world_c)
+    image = reflected(sol, c0, n)
+    assert image.world_p[1] == pytest.approx(-20.0 - sol.world_p[1])
+    assert image.cov[0, 1] == pytest.approx(-sol.cov[0, 1])
+    assert image.cost == sol.cost and image.inconsistency() == sol.inconsistency()
+    pair = symmetric([sol], c0, n)
+    assert [round(float(c.world_p[1])) for c in pair] == [8, -28]

@@ -7,11 +7,12 @@ a fit started from its reflection through the other ends' principal line, and th
 runner-up. They are judged, in this order, by
 
 1. the ranges alone: a candidate failing the chi-square test (`LvSolution.inconsistency`)
-   is out;
-2. the regions (`fgloc.trackio.region`): a candidate whose probability of lying where the
-   regions allow is under `REGION_ALPHA` is out. If no candidate in the regions passes the
-   chi-square test, the region contradicts the ranges: that is reported and the regions
-   are set aside for this node (the range evidence decides, as without a region);
+   and worse than the best by a likelihood ratio beyond Wald's bound (below) is out;
+2. the regions (`fgloc.trackio.region`): a candidate that fails the chi-square test or whose
+   probability of lying where the regions allow is under `REGION_ALPHA` is out. If no
+   candidate in the regions passes the chi-square test, the region contradicts the ranges:
+   that is reported and the regions are set aside for this node (the range evidence
+   decides, as without a region);
 3. a sequential probability ratio test (Wald) between the two best left, on the
    log-likelihood ratio of the ranges: disjoint blocks of an aperture's length, each
    scored under both hypotheses' fits of that block (the fits' own Gaussian model), are
@@ -97,24 +98,31 @@ class MirrorResolver:
     ) -> MirrorDecision:
         """Which fit a pending node enters with, if any (see the module docstring)."""
         candidates = [sol, *alternatives(sol, ap, refit)]
+        if off_line_sigmas2(ap, end_sigma_m, np.ones(len(ap), bool)) <= GEOMETRY_CHI2:
+            candidates = symmetric(candidates, *principal_line(ap.world_c))
         regions = [r for r in self.regions if r.applies(node_id)]
         p_region = [p_allowed(regions, node_id, c.world_p, c.cov) for c in candidates]
         fits = [c.inconsistency() is None for c in candidates]
         if len(candidates) == 1 and (not regions or p_region[0] >= REGION_ALPHA):
             self.forget(node_id)
             return MirrorDecision(sol)
-        pool = [i for i, ok in enumerate(fits) if ok]
-        in_region = [i for i in pool if p_region[i] >= REGION_ALPHA]
+        least = min(c.cost for c in candidates)
+        # the ranges rule a candidate out when it fails their chi-square test and is worse than
+        # the best by a decisive likelihood ratio: failing the test alone, as the best nearly
+        # does too, is no evidence between them
+        pool = [i for i, c in enumerate(candidates) if fits[i] or c.cost - least < WALD_BOUND]
+        in_region = [i for i in pool if fits[i] and p_region[i] >= REGION_ALPHA]
         contradiction = None
-        if regions and not in_region and pool:
+        if regions and not in_region and any(fits[i] for i in pool):
             contradiction = ", ".join(r.name for r in regions)
-        elif regions:
+        by_region = bool(regions) and bool(in_region) and len(in_region) < len(pool)
+        if regions and in_region:
             pool = in_region
         report = _report(candidates, p_region, fits, regions, now, contradiction)
-        if not pool:
+        if not any(fits[i] for i in pool):  # nothing fits: the entry tests say so
             return MirrorDecision(sol, report=report, contradiction=contradiction)
         if len(pool) == 1:
-            how = _single_reason(len(candidates), len(in_region), fits, bool(regions))
+            how = _single_reason(len(candidates), by_region)
             chosen = candidates[pool[0]]
             rejected = [_xyz(c.world_p) for c in candidates if c is not chosen]
             how |= {
@@ -190,15 +198,43 @@ class MirrorResolver:
         return float((sol.world_p[:2] - track.world_c0) @ track.world_n)
 
 
+def symmetric(
+    candidates: list[LvSolution], world_c0: np.ndarray, world_n: np.ndarray
+) -> list[LvSolution]:
+    """For other ends on a line within their own error: each candidate, the best first, with
+    its exact reflection through the line's vertical plane in place of the fit found near
+    it. The ranges cannot tell them apart there (what the fits differ by is the other ends'
+    own error), so a pair is judged as one, by the better fit's residuals."""
+    out: list[LvSolution] = []
+    for c in sorted(candidates, key=lambda c: c.cost):
+        if any(np.linalg.norm(c.world_p - o.world_p) <= DISTINCT_M for o in out):
+            continue
+        out.append(c)
+        image = reflected(c, world_c0, world_n)
+        if np.linalg.norm(image.world_p - c.world_p) > DISTINCT_M:
+            out.append(image)
+    return out
+
+
+def reflected(sol: LvSolution, world_c0: np.ndarray, world_n: np.ndarray) -> LvSolution:
+    """`sol` mirrored through the vertical plane of the horizontal line (c0, normal n):
+    position, velocity and covariance."""
+    m = np.eye(3)
+    m[:2, :2] -= 2.0 * np.outer(world_n, world_n)
+    p = sol.world_p.copy()
+    p[:2] -= 2.0 * float((p[:2] - world_c0) @ world_n) * world_n
+    m6 = np.kron(np.eye(2), m)
+    return replace(
+        sol, world_p=p, world_v=m @ sol.world_v, cov=m6 @ sol.cov @ m6.T, runner_up_p=None
+    )
+
+
 def alternatives(sol: LvSolution, ap: Aperture, refit: Refit) -> list[LvSolution]:
     """Fits other than `sol`, at least `DISTINCT_M` from it and from each other: one started
     from the reflection of `sol` through the vertical plane of the other ends' principal
     line, one from the solver's runner-up."""
-    c0, n = principal_line(ap.world_c)
-    p, v = sol.world_p.copy(), sol.world_v.copy()
-    p[:2] -= 2.0 * float((p[:2] - c0) @ n) * n
-    v[:2] -= 2.0 * float(v[:2] @ n) * n
-    starts = [(p, v)]
+    image = reflected(sol, *principal_line(ap.world_c))
+    starts = [(image.world_p, image.world_v)]
     if sol.runner_up_p is not None:
         starts.append((np.asarray(sol.runner_up_p, float), sol.world_v))
     found: list[LvSolution] = []
@@ -255,10 +291,8 @@ def _decided(sol: LvSolution) -> LvSolution:
     return replace(sol, ambiguous=False, runner_up_p=None)
 
 
-def _single_reason(
-    n_candidates: int, n_in_region: int, fits: list[bool], with_regions: bool
-) -> dict[str, object]:
-    if with_regions and sum(fits) > n_in_region:
+def _single_reason(n_candidates: int, by_region: bool) -> dict[str, object]:
+    if by_region:
         return {"decided_by": "region"}
     if n_candidates > 1:
         return {"decided_by": "ranges: the other hypotheses fail the chi-square test"}
