@@ -157,6 +157,8 @@ _ONE_OF_EACH = (
     b'"rb":1.1e-3,"db":3e-4,"rt1":5e-4,"rt2":6e-4,"rx_dbm":-88.0}',
     b'{"type":"camera_track","t":1.65,"camera":"cam1","track":"17","xyz":[4.2,3.1,1.7],'
     b'"sigma":0.08}',
+    b'{"type":"region","id":"building","polygon":[[0,0],[50,0],[50,50],[0,50]],"z_min":6.0,'
+    b'"z_max":9.5,"inside":true,"applies_to":["n1","n2"]}',
     b'{"type":"candidate","a":"n1","b":"n2","range_est":10.0,"los":true,"angle_ok":false}',
     b'{"type":"measure","a":"n1","b":"n2","reason":"spanning tree"}',
     b'{"type":"truth","t":1.7,"id":"n1","xyz":[1.0,1.0,7.6],"yaw":0.3,"group":"hop1-static"}',
