@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from fgloc.align import ALIGN_HELP, AlignMode
+from fgloc.cli_mirror import register as register_mirror
 from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
 from fgloc.cli_protocol import register as register_protocol
@@ -43,6 +44,7 @@ register_virtual(app)
 register_network(app)
 register_protocol(app)
 register_live(app, bench_app)
+register_mirror(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
@@ -121,6 +123,9 @@ def simulate_trackio_cmd(
             min=1,
         ),
     ] = None,
+    region: Annotated[
+        bool, typer.Option("--region", help="write the building's footprint as a region record")
+    ] = False,
 ) -> None:
     """The TrackIO testbed: DIR/log.jsonl, DIR/truth.jsonl, DIR/scenario.json and
     DIR/labels.jsonl (which ranges were NLOS or outliers; never in the log)."""
@@ -142,6 +147,7 @@ def simulate_trackio_cmd(
         walk_speed_mps=walk_speed,
         radio=radio,
         t0_s=t0,
+        region=region,
     )
     if nodes is not None:
         sc = scaled_scenario(nodes, **common)

@@ -24,6 +24,7 @@ class NodeStatus:
     undetermined_sigma_m: float | None = None  # the position sigma along it
     hop: int | None = None  # TrackIO's hop this round (0: a UAV), where known
     hop_changes: int = 0  # how often the hop changed
+    mirror: dict[str, object] | None = None  # mirror hypotheses at entry: which won, how, when
 
 
 @dataclass

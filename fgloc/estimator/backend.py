@@ -193,6 +193,13 @@ class FixedLagBackend:
         graph = self.smoother.getFactors()
         return 0 <= index < graph.size() and graph.exists(index)
 
+    def holds_on(self, index: int, keys: tuple[int, ...]) -> bool:
+        """The solver's graph has, at `index`, a factor on exactly these keys (a slot that
+        marginalisation emptied may have been given to another factor since)."""
+        if not self.holds(index):
+            return False
+        return tuple(self.smoother.getFactors().at(index).keys()) == keys
+
     def _rebuild(self, delta: GraphDelta, stamps: Stamps, factors_before: int) -> None:
         """A new smoother over the window (the failed update may have stored its factors
         and values already; neither is added twice)."""

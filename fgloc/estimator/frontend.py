@@ -31,6 +31,7 @@ from fgloc.measurements import (
     Fix,
     Range,
     Record,
+    Region,
     Tdoa,
     TwrOverheard,
     record_time,
@@ -42,8 +43,9 @@ from fgloc.pnploc.selection import AnchorSelection
 from fgloc.pnploc.sharing import ArrivalSharing
 from fgloc.results import NodeStatus
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.trackio.mirror import MirrorResolver
 from fgloc.trackio.silence import Silence
-from fgloc.trackio.turns import TurnDetector, TurnTestConfig
+from fgloc.trackio.turns import Turn, TurnDetector, TurnTestConfig
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -110,6 +112,7 @@ class Frontend:
         # a UAV whose fixes stop, an anchor nobody ranges any more: reported, not fatal
         self.fix_silence = Silence("fix", config.online.silence_s)
         self.anchor_silence = Silence("range to anchor", config.online.silence_s)
+        self.mirror = MirrorResolver()  # regions, and the mirror hypotheses at entry
 
     # -- records -----------------------------------------------------------------------------
 
@@ -128,6 +131,9 @@ class Frontend:
             self._anchor(record)
         elif isinstance(record, TwrOverheard):
             self._overheard(record)
+        elif isinstance(record, Region):
+            self.mirror.add_region(record)
+            self.counts["used: region"] += 1
         elif (model := model_of(TYPE_NAMES.get(type(record), ""))) is not None:
             self._measurement(record, model)
         else:
@@ -477,7 +483,11 @@ class Frontend:
                 world_p, world_v = self.builder.chains[node_id].predict(rec.t)
                 factor = self.innovation_correlation.variance_factor(node_id)
                 turn = self.turns.test(node_id, rec.t, world_p, world_v, factor)
-                if turn is not None:
+                if turn is not None and not _walkable(turn):
+                    # a leg faster than anyone walks: the ranges disagree for another reason
+                    # (a stale state after a gap, another node's error), not a turn
+                    self.counts["turn tests set aside: a leg faster than walking"] += 1
+                elif turn is not None:
                     self._turned(node_id, turn.t_s)
                     half = self.turns.config.break_step_s
                     self.turn_breaks.append((node_id, turn.break_t_s - half, turn.break_t_s + half))
@@ -556,7 +566,54 @@ class Frontend:
             st.reason = "not localisable yet: no solution fits the ranges"
             return False
         sol = _with_inherited_error(sol, node)
-        return self._accept(node, sol, ap, now)
+        decision = self.mirror.resolve(
+            node.node_id,
+            sol,
+            ap,
+            _end_sigmas(node),
+            lambda p, v: self._refit(node, ap, sol, p, v),
+            now,
+        )
+        st.mirror = decision.report
+        if decision.contradiction is not None:
+            self.counts["entry attempts whose ranges contradict a region"] += 1
+            self.warn(
+                f"region {decision.contradiction} contradicts the ranges of '{node.node_id}': "
+                "no solution in it passes the chi-square test; the ranges decide alone"
+            )
+        if decision.chosen is None:
+            # the fit's own tests say first what else is open (an undetermined direction)
+            st.ambiguous = False
+            self._accept(node, replace(sol, ambiguous=True, runner_up_p=sol.world_p), ap, now)
+            if st.ambiguous:
+                st.reason = decision.reason
+            return False
+        return self._accept(node, decision.chosen, ap, now)
+
+    def _refit(
+        self,
+        node: PendingNode,
+        ap: Aperture,
+        like: LvSolution,
+        guess_p: np.ndarray,
+        guess_v: np.ndarray,
+    ) -> LvSolution | None:
+        """The fit of the same model as `like` (static or moving) started at one guess only:
+        a mirror hypothesis of the aperture."""
+        z_fixed = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        static = not np.any(like.cov[3:, 3:])
+        sol = solve_lv(
+            ap,
+            like.t_ref,
+            z_fixed=z_fixed,
+            guess_p=guess_p,
+            guess_v=None if static else guess_v,
+            static=static,
+            multi_start=False,
+            vel_sigma_mps=None if static else self.config.init.vel_sigma_mps / 2,
+            max_speed_mps=None if static else MAX_INDOOR_SPEED_MPS,
+        )
+        return _with_inherited_error(sol, node) if sol is not None else None
 
     def _solve(self, node: PendingNode, ap: Aperture) -> LvSolution | None:
         """Model selection at entry: the node is taken as moving only if a constant-velocity
@@ -792,6 +849,17 @@ def _with_inherited_error(sol: LvSolution, node: PendingNode) -> LvSolution:
     axes = 2 if sol.cov[2, 2] == 0.0 else 3  # a height fixed from altitude stays fixed
     cov[:axes, :axes] += inherited_var * np.eye(axes)
     return replace(sol, cov=cov)
+
+
+def _walkable(turn: Turn) -> bool:
+    """Both legs of a detected turn at an indoor node's speeds."""
+    legs = (turn.world_v_before[:2], turn.world_v_after[:2])
+    return all(float(np.linalg.norm(v)) <= MAX_INDOOR_SPEED_MPS for v in legs)
+
+
+def _end_sigmas(node: PendingNode) -> np.ndarray:
+    """Per buffered range (the aperture's rows): its other end's own position sigma (m)."""
+    return np.array([s for _, _, _, _, s, _ in node.ranges], float)
 
 
 def node_other_ends(node: PendingNode) -> np.ndarray:

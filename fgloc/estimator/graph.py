@@ -392,16 +392,28 @@ class GraphBuilder:
                 )
         return result
 
-    def loosen_motion(self, node_id: str, t0: float, t1: float, edge_t: float) -> int:
+    def loosen_motion(
+        self,
+        node_id: str,
+        t0: float,
+        t1: float,
+        edge_t: float,
+        holds: Callable[[int, tuple[int, ...]], bool] = lambda index, keys: True,
+    ) -> int:
         """A turn between `t0` and `t1`: the motion priors of the node's intervals that
         overlap it are replaced by ones with the turn's motion noise, so the velocity may
         change there (the aperture is cut at the turn, not only after it was detected).
         Only intervals already in the solver and starting after `edge_t` (clear of the
-        window's edge) are replaced; returns how many."""
+        window's edge), whose factor `holds(index, keys)` confirms is still there, are
+        replaced; returns how many."""
         chain = self.chains.get(node_id)
         if chain is None:
             return 0
-        loosened = intervals_to_loosen(chain, t0, t1, edge_t)
+        loosened = [
+            (prev, kf, q)
+            for prev, kf, q in intervals_to_loosen(chain, t0, t1, edge_t)
+            if holds(kf.motion_index, (prev.key_p, prev.key_v, kf.key_p, kf.key_v))
+        ]
         for prev, kf, q in loosened:
             self.delta.removals.append(kf.motion_index)
             kf.q_in = q

@@ -91,7 +91,7 @@ class OnlineTracker:
         breaks, self.frontend.turn_breaks = self.frontend.turn_breaks, []
         edge = self.backend.cutoff(self.now) + self.config.online.marginalize_every_s
         for node_id, t0, t1 in breaks:
-            if self.builder.loosen_motion(node_id, t0, t1, edge):
+            if self.builder.loosen_motion(node_id, t0, t1, edge, self.backend.holds_on):
                 self.frontend.counts["turns: motion priors loosened at the break"] += 1
 
     def _update(self, delta: GraphDelta) -> None:

@@ -110,6 +110,11 @@ class TurnDetector:
         if len(w.t) < cfg.min_ranges:
             return None
         dt = np.array(w.t) - now_s  # times relative to the test's: the same on any clock
+        # a window with a hole (the node unheard for longer than a leg: its state across it
+        # is a coast, not a track) or not yet full (after entry) is no test
+        full = dt[-1] - dt[0] >= cfg.window_s - cfg.test_every_s - TIME_EPS_S
+        if not full or float(np.max(np.diff(dt), initial=0.0)) > cfg.min_leg_s:
+            return None
         breaks = _break_grid(dt, cfg)
         if not len(breaks):
             return None
