@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from fgloc.align import ALIGN_HELP, AlignMode
+from fgloc.cli_floors import register as register_floors
 from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
 from fgloc.cli_protocol import register as register_protocol
@@ -40,6 +41,7 @@ app.add_typer(plan_app, name="plan")
 register_virtual(app)
 register_network(app)
 register_protocol(app)
+register_floors(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
