@@ -68,9 +68,7 @@ def floors_bench(
 
 def _scenario(seed: int, radio: str, floors: int, track_s: float, **kw: object) -> SweepScenario:
     sweep = SweepScenario.model_validate(dict(seed=seed, radio=radio, floors=floors, **kw))
-    z_lo, z_hi = sweep.sweep_span_m()
-    sweep_s = sweep.settle_s + 2.0 * (z_hi - z_lo) / sweep.climb_mps
-    return sweep.model_copy(update={"duration_s": sweep_s + track_s})
+    return sweep.model_copy(update={"duration_s": sweep.sweep_end_s() + 0.5 + track_s})
 
 
 def _seed(

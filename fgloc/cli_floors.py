@@ -32,7 +32,7 @@ def simulate_sweep_cmd(
         int | None, typer.Option(help="floors the sweep reaches, from the lowest (default all)")
     ] = None,
     duration: Annotated[float, typer.Option(help="seconds")] = 60.0,
-    climb: Annotated[float, typer.Option(help="the UAV's climb in the sweep, m/s")] = 1.0,
+    climb: Annotated[float, typer.Option(help="the UAV's climb in the sweep, m/s")] = 0.5,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
 ) -> None:

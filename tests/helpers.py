@@ -39,3 +39,38 @@ def static_ranges(
             d = float(np.linalg.norm(np.subtract(world_p, a.xyz)))
             out.append(Range(float(t), node, a.id, d + rng.normal(0.0, sigma_m), sigma_m))
     return out
+
+
+@lru_cache(maxsize=8)
+def simulated_sweep(seed: int = 1, radio: str = "clean", **options: object):  # type: ignore[no-untyped-def]
+    """The simulated multi-floor sweep (`fgloc.sim.sweep`), cached across tests; the log
+    ends this long after the sweep: `track_s` (default 0)."""
+    from fgloc.sim.sweep import SweepScenario, simulate_sweep
+
+    track_s = float(options.pop("track_s", 0.0))  # type: ignore[arg-type]
+    sc = SweepScenario.model_validate(dict(seed=seed, radio=radio, duration_s=1.0, **options))
+    return simulate_sweep(sc.model_copy(update={"duration_s": sc.sweep_end_s() + 0.5 + track_s}))
+
+
+def hover_sweep_ranges(
+    rho_m: float,
+    z_m: float,
+    walk_mps: float = 0.0,
+    sigma_m: float = 0.1,
+    seed: int = 0,
+    z_span_m: tuple[float, float] = (5.0, 17.0),
+):  # type: ignore[no-untyped-def]
+    """Ranges from a UAV hovering at the origin's xy and climbing through `z_span_m` and
+    back at 1 m/s (bobbing 2 m every 4 s), 6 Hz, to a node `rho_m` away at height `z_m`,
+    walking straight across at `walk_mps`; a `SweepRanges`."""
+    from fgloc.trackio.sweepfit import SweepRanges
+
+    rng = np.random.default_rng(seed)
+    lo, hi = z_span_m
+    t = np.arange(0.0, 2.0 * (hi - lo), 1.0 / 6.0)
+    uav_z = hi - np.abs(t - (hi - lo)) + 2.0 * np.sin(2 * np.pi * t / 4.0)
+    world_c = np.column_stack([np.zeros_like(t), np.zeros_like(t), uav_z])
+    node_xy = np.column_stack([walk_mps * (t - t.mean()), np.full_like(t, rho_m)])
+    d = np.sqrt(np.sum(node_xy**2, axis=1) + (uav_z - z_m) ** 2)
+    r = d + rng.normal(0.0, sigma_m, len(t))
+    return SweepRanges(t, world_c, r, np.full(len(t), sigma_m))

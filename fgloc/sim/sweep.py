@@ -47,7 +47,7 @@ from fgloc.sim.trackio import (
 )
 from fgloc.sim.trajectories import Polyline, Raised, Static, SweepPath
 
-SWEEP_MARGIN_M = 2.0  # the sweep starts and ends this far beyond the outer floors' helmets
+SWEEP_MARGIN_M = 2.5  # the sweep reaches this far beyond the outer floors' helmets
 CARRY_M = HELMET_Z_M - FLOOR_Z_M  # a node's height above its floor's slab (a helmet)
 SLAB = {"bias_m": 0.25, "loss_db": 10.0}  # a concrete floor: NLOS excess mean, link loss
 
@@ -63,7 +63,7 @@ class SweepScenario(BaseModel):
     sweep_floors: int | None = Field(
         None, ge=1, description="floors the sweep reaches, from the lowest (None: all)"
     )
-    climb_mps: float = Field(1.0, gt=0, description="the UAV's vertical speed in the sweep")
+    climb_mps: float = Field(0.5, gt=0, description="the UAV's vertical speed in the sweep")
     bob_m: float = Field(2.0, ge=0, description="the sweep bobs up and down this much")
     bob_period_s: float = Field(4.0, gt=0, description="in this period")
     settle_s: float = Field(3.0, ge=0, description="the UAV hovers this long before it climbs")
@@ -82,10 +82,14 @@ class SweepScenario(BaseModel):
         return [FLOOR_Z_M + k * FLOOR_HEIGHT_M for k in range(self.floors)]
 
     def sweep_span_m(self) -> tuple[float, float]:
-        """The heights the UAV climbs from and to."""
+        """The lowest and highest the UAV goes in the sweep (its bobbing included)."""
         reached = min(self.sweep_floors or self.floors, self.floors)
         top = FLOOR_Z_M + (reached - 1) * FLOOR_HEIGHT_M + CARRY_M
         return HELMET_Z_M - SWEEP_MARGIN_M, top + SWEEP_MARGIN_M
+
+    def sweep_end_s(self) -> float:
+        """When the sweep ends (s since the log's start): the UAV then leaves its hover."""
+        return uav_climb(self).sweep_end_s
 
     def track_z_m(self) -> float:
         """The UAV's height after the sweep: the middle floor's helmets."""
@@ -188,7 +192,9 @@ def sweep_nodes(sc: SweepScenario, rng: np.random.Generator) -> tuple[list[SimNo
 
 
 def uav_climb(sc: SweepScenario) -> ClimbPath:
-    z_lo, z_hi = sc.sweep_span_m()
+    lowest, highest = sc.sweep_span_m()
+    z_lo = lowest + sc.bob_m  # the climb's ends, so that the bobbing stays within the span
+    z_hi = max(highest - sc.bob_m, z_lo)
     horizontal = uav_trajectory(TrackioScenario(uav_speed_mps=sc.uav_speed_mps))
     flat = SweepPath(horizontal.vertices, 0.0, horizontal.speed_mps, alt_wobble_m=0.0)
     return ClimbPath(
