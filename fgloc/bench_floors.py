@@ -5,8 +5,9 @@ After one sweep: the share of nodes whose floor is correct, wrong and undetermin
 nodes, and of the nodes the UAV reached in the sweep), the height error of the nodes with a
 floor (median, p90) and the share of them whose true height is inside the fit's 95 %
 interval. Then tracking on, online, from `SETTLE_S` after the sweep: horizontal and vertical
-error of the indoor nodes, with the found heights as `altitude` records and with none (full
-3-D); `--reference` adds the true floors' heights (sigma `REFERENCE_SIGMA_M`). A second table
+error of the indoor nodes (those whose floor was found, and the others), with the found
+heights as `altitude` records and with none (full 3-D); `--reference` adds the true floors'
+heights (sigma `REFERENCE_SIGMA_M`). A second table
 runs the sweep short of the top floor: that floor's nodes must come out undetermined, the
 others as before.
 """
@@ -28,7 +29,7 @@ from fgloc.trackio.floors import Building, FloorFinder, FloorReport, heights_fro
 
 SETTLE_S = 5.0  # tracking errors count from this long after the sweep
 REFERENCE_SIGMA_M = 0.3
-TUNED_ON = "typical seeds 1-2 (the sweep's climb, bob and the walker's q)"
+TUNED_ON = "typical seeds 1-3 (the sweep's climb, bob and the walker's q)"
 METHODS = ("found heights", "no heights (3-D)", "true heights")
 
 
@@ -92,12 +93,14 @@ def _seed(
     if reference:
         inputs[METHODS[2]] = with_heights(sim.records, _true_heights(sim, report.sweep_t[1]))
     tracks = truth_tracks(sim.truth)
+    found = {n for n, v in report.nodes.items() if v.floor is not None}
     for method, records in inputs.items():
         ests = [e for e in _track(records, config) if e.id in sim.floor_of]
         ests = [e for e in ests if e.t >= report.sweep_t[1] + SETTLE_S]
-        h, v = _errors(ests, tracks)
-        row.horizontal_m.setdefault(method, []).extend(h)
-        row.vertical_m.setdefault(method, []).extend(v)
+        for subset, keep in (("floor found", True), ("undetermined", False)):
+            h, v = _errors([e for e in ests if (e.id in found) == keep], tracks)
+            row.horizontal_m.setdefault(f"{method} | {subset}", []).extend(h)
+            row.vertical_m.setdefault(f"{method} | {subset}", []).extend(v)
 
 
 def _score_floors(row: FloorRow, sim: SweepOutput, report: FloorReport) -> None:
@@ -218,8 +221,8 @@ def format_floors(rows: list[FloorRow], seeds: Sequence[int], track_s: float) ->
         )
     out += [
         "",
-        "| profile | tracking with | horizontal med / p90 m | vertical med / p90 m |",
-        "|---|---|---|---|",
+        "| profile | tracking with | nodes | horizontal med / p90 m | vertical med / p90 m |",
+        "|---|---|---|---|---|",
     ]
     for r in rows:
         for method in r.horizontal_m:

@@ -47,6 +47,10 @@ WALK_Q = 0.01  # m^2/s^3 on the distance to the UAV: a walker (the tracker's str
 MIN_RANGES = 12
 CHI2_STATIC_P = 1e-3  # a standing-still fit this unlikely: the node walks
 ALTITUDE_HZ = 1.0
+# the UAV's vertical q (m^2/s^3) in the sweep: bobbing 2 m every 4 s is 5 m/s^2 of
+# acceleration, beyond the level flight's `motion.q_fixed_z` (tested: its height's errors
+# then match its sigma, 0.5 m rms on typical)
+SWEEP_Q_Z = 5.0
 
 
 @dataclass(frozen=True)
@@ -170,9 +174,13 @@ class UavTrack:
 
 
 def track_reference(records: Sequence[Record], config: EstimatorConfig) -> list[UavTrack]:
-    """Track every node with fixes (the UAV) from its fixes and its ranges to anchors."""
+    """Track every node with fixes (the UAV) from its fixes and its ranges to anchors, its
+    vertical motion noise raised to `SWEEP_Q_Z` (the sweep is a vertical manoeuvre)."""
     anchors = {r.id for r in records if isinstance(r, Anchor)}
     fixed = {r.id for r in records if isinstance(r, Fix)}
+    m = config.motion
+    overrides = {n: m.overrides.get(n, (m.q_fixed_xy, SWEEP_Q_Z)) for n in fixed}
+    config = config.model_copy(update={"motion": m.model_copy(update={"overrides": overrides})})
     keep = [
         r
         for r in records
