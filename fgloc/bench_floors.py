@@ -4,7 +4,9 @@
 After one sweep: the share of nodes whose floor is correct, wrong and undetermined (of all
 nodes, and of the nodes the UAV reached in the sweep), the height error of the nodes with a
 floor (median, p90) and the share of them whose true height is inside the fit's 95 %
-interval. Then tracking on, online, from `SETTLE_S` after the sweep: horizontal and vertical
+interval; and the floors once the nodes out of the UAV's reach have been fitted through the
+found ones (`fgloc.trackio.multihop`, from the tracking with the found heights). Then
+tracking on, online, from `SETTLE_S` after the sweep: horizontal and vertical
 error of the indoor nodes (those whose floor was found, and the others), with the found
 heights as `altitude` records and with none (full 3-D); `--reference` adds the true floors'
 heights (sigma `REFERENCE_SIGMA_M`). A second table
@@ -26,6 +28,9 @@ from fgloc.eval import truth_tracks
 from fgloc.measurements import Altitude, Estimate, Record
 from fgloc.sim.sweep import CARRY_M, SweepOutput, SweepScenario, simulate_sweep
 from fgloc.trackio.floors import Building, FloorFinder, FloorReport, heights_from, with_heights
+from fgloc.trackio.multihop import SETTLE_S as HOP_SETTLE_S
+from fgloc.trackio.multihop import WINDOW_S as HOP_WINDOW_S
+from fgloc.trackio.multihop import multihop_floors
 
 SETTLE_S = 5.0  # tracking errors count from this long after the sweep
 REFERENCE_SIGMA_M = 0.3
@@ -42,6 +47,8 @@ class FloorRow:
     wrong: int = 0
     undetermined: int = 0
     correct_reached: int = 0
+    hop_correct: int = 0  # after the multi-hop pass
+    hop_wrong: int = 0
     z_err_m: list[float] = field(default_factory=list)
     z_inside: list[bool] = field(default_factory=list)
     horizontal_m: dict[str, list[float]] = field(default_factory=dict)
@@ -95,8 +102,10 @@ def _seed(
     tracks = truth_tracks(sim.truth)
     found = {n for n, v in report.nodes.items() if v.floor is not None}
     for method, records in inputs.items():
-        ests = [e for e in _track(records, config) if e.id in sim.floor_of]
-        ests = [e for e in ests if e.t >= report.sweep_t[1] + SETTLE_S]
+        ests = _track(records, config)
+        if method == METHODS[0]:
+            _score_multihop(row, sim, multihop_floors(report, sim.records, ests, config))
+        ests = [e for e in ests if e.id in sim.floor_of and e.t >= sweep_end + SETTLE_S]
         for subset, keep in (("floor found", True), ("undetermined", False)):
             h, v = _errors([e for e in ests if (e.id in found) == keep], tracks)
             row.horizontal_m.setdefault(f"{method} | {subset}", []).extend(h)
@@ -120,6 +129,14 @@ def _score_floors(row: FloorRow, sim: SweepOutput, report: FloorReport) -> None:
         err = node.z_m - (sim.floor_z_m[true_floor] + CARRY_M)
         row.z_err_m.append(abs(err))
         row.z_inside.append(abs(err) <= 1.96 * node.sigma_z_m)
+
+
+def _score_multihop(row: FloorRow, sim: SweepOutput, report: FloorReport) -> None:
+    for node_id, true_floor in sim.floor_of.items():
+        node = report.nodes.get(node_id)
+        if node is not None and node.floor is not None:
+            row.hop_correct += int(node.floor == true_floor)
+            row.hop_wrong += int(node.floor != true_floor)
 
 
 def _true_heights(sim: SweepOutput, t_from: float) -> list[Altitude]:
@@ -209,15 +226,17 @@ def format_floors(rows: list[FloorRow], seeds: Sequence[int], track_s: float) ->
         f"{TUNED_ON}); tracking errors (m) online from {SETTLE_S:.0f} s after the sweep "
         f"for {track_s:.0f} s",
         "| profile | nodes | correct | wrong | undetermined | correct of reached "
-        "| height err med / p90 m | in 95 % |",
-        "|---|---|---|---|---|---|---|---|",
+        f"| height err med / p90 m | in 95 % | + multi-hop ({HOP_SETTLE_S + HOP_WINDOW_S:.0f} s "
+        "later): correct / wrong |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         out.append(
             f"| {r.radio} | {r.nodes} | {_pct(r.correct, r.nodes)} | {_pct(r.wrong, r.nodes)} "
             f"| {_pct(r.undetermined, r.nodes)} | {_pct(r.correct_reached, r.reached)} "
             f"({r.reached} reached) | {_med_p90(r.z_err_m)} "
-            f"| {_pct(sum(r.z_inside), len(r.z_inside))} |"
+            f"| {_pct(sum(r.z_inside), len(r.z_inside))} "
+            f"| {_pct(r.hop_correct, r.nodes)} / {_pct(r.hop_wrong, r.nodes)} |"
         )
     out += [
         "",

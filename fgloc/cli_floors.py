@@ -76,8 +76,9 @@ def floors_cmd(
     """Every node's floor from the UAV's vertical sweep (TrackIO §3.5): DIR/floors.json (each
     node's floor, its probability and height, or why undetermined), DIR/heights.jsonl (the
     found heights as `altitude` records from the sweep's end); with --track, the online
-    tracking of the log with them into DIR (as `fgloc track`), each estimate carrying its
-    node's `floor` and `floor_prob`, and status.json a `floors` section."""
+    tracking of the log with them into DIR (as `fgloc track`), then the floors of nodes out
+    of the UAV's reach through the found ones; each estimate carries its node's `floor` and
+    `floor_prob` as finally found, and status.json a `floors` section."""
     from fgloc.config import load_config
     from fgloc.logformat import read_log, write_log
     from fgloc.trackio.floors import Building, FloorFinder, heights_from
@@ -93,9 +94,9 @@ def floors_cmd(
         write_log(out / HEIGHTS_NAME, heights)
     except OSError as exc:
         raise OutputError(f"cannot write {out}: {exc}") from exc
-    _echo_floors(floors.document())
     if track:
-        _track_with_floors(records, report, heights, floors, cfg, out)
+        floors = _track_with_floors(records, report, heights, floors, cfg, out, min_prob)
+    _echo_floors(floors.document())
     _write_json(out / FLOORS_NAME, floors.document())
     typer.echo(f"floors -> {out / FLOORS_NAME}; {len(heights)} heights -> {out / HEIGHTS_NAME}")
 
@@ -128,19 +129,25 @@ def _echo_floors(doc: dict) -> None:
             typer.echo(f"  {node_id}: floor undetermined: {node['reason']}")
 
 
-def _track_with_floors(records, report, heights, floors, cfg, out: Path) -> None:  # type: ignore[no-untyped-def]
+def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_prob: float):  # type: ignore[no-untyped-def]
+    """Track with the heights, then find the floors of nodes out of the sweep's reach
+    through the found ones; the estimates get their node's floor as finally found."""
     from fgloc.logformat import read_log, write_log
+    from fgloc.measurements import Estimate
     from fgloc.pipeline import run_online
     from fgloc.trackio.floors import with_floor, with_heights
+    from fgloc.trackio.multihop import multihop_floors
 
     summary = run_online(with_heights(records, heights), cfg, report, out)
     estimates_path, status_path = out / "estimates.jsonl", out / "status.json"
-    estimates, _ = read_log(estimates_path)
-    write_log(estimates_path, [with_floor(e, floors) for e in estimates])  # type: ignore[arg-type]
+    estimates = [e for e in read_log(estimates_path)[0] if isinstance(e, Estimate)]
+    floors = multihop_floors(floors, records, estimates, cfg, min_prob)
+    write_log(estimates_path, [with_floor(e, floors) for e in estimates])
     status = json.loads(status_path.read_text(encoding="utf-8"))
     status["floors"] = floors.document()
     _write_json(status_path, status)
     typer.echo(f"{summary.rounds} rounds, {summary.n_estimates} estimates -> {estimates_path}")
+    return floors
 
 
 def _write_json(path: Path, doc: dict) -> None:

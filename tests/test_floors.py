@@ -176,3 +176,24 @@ def test_cli_simulate_sweep_then_floors(tmp_path: Path) -> None:
     )
     assert isinstance(res.exception, ConfigError)  # not a building file: exit code 2 in main
     assert "floor_z_m" in str(res.exception)
+
+
+def test_floors_out_of_the_uavs_reach_through_the_found_ones() -> None:
+    from fgloc.bench_floors import _track
+    from fgloc.trackio.multihop import multihop_floors
+
+    sim = simulated_sweep(1, "clean", track_s=16.0)
+    cfg = EstimatorConfig()
+    report = FloorFinder(Building(tuple(sim.floor_z_m)), cfg).find(sim.records)
+    t_end = sim.scenario.t0_s + sim.scenario.duration_s
+    heights = heights_from(report, report.sweep_t[1], t_end, cfg)
+    estimates = _track(with_heights(sim.records, heights), cfg)
+    after = multihop_floors(report, sim.records, estimates, cfg)
+    hop = [v for n, v in after.nodes.items() if v.via == "multi-hop" and v.floor is not None]
+    assert len(hop) >= 3
+    assert all(v.floor == sim.floor_of[v.node_id] for v in hop)
+    for n, v in report.nodes.items():  # what the sweep found stays
+        if v.floor is not None:
+            assert after.nodes[n].floor == v.floor
+    undetermined = [v for v in after.nodes.values() if v.floor is None]
+    assert all(v.reason for v in undetermined)

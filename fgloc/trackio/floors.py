@@ -47,6 +47,7 @@ WALK_Q = 0.01  # m^2/s^3 on the distance to the UAV: a walker (the tracker's str
 MIN_RANGES = 12
 CHI2_STATIC_P = 1e-3  # a standing-still fit this unlikely: the node walks
 ALTITUDE_HZ = 1.0
+PASS_SIGMAS = 1.0  # the sweep passed a height: the UAV was a sigma beyond it either way
 # the UAV's vertical q (m^2/s^3) in the sweep: bobbing 2 m every 4 s is 5 m/s^2 of
 # acceleration, beyond the level flight's `motion.q_fixed_z` (tested: its height's errors
 # then match its sigma, 0.5 m rms on typical)
@@ -99,6 +100,7 @@ class NodeFloor:
     probs: list[float] = field(default_factory=list)
     reason: str = ""
     fit: HeightFit | None = None
+    via: str = "sweep"
 
     def document(self) -> dict[str, object]:
         return {
@@ -108,6 +110,7 @@ class NodeFloor:
             "z_m": None if self.z_m is None else round(self.z_m, 3),
             "sigma_z_m": None if self.sigma_z_m is None else round(self.sigma_z_m, 3),
             "probs": [round(p, 4) for p in self.probs],
+            "via": self.via,
             "reason": self.reason,
         }
 
@@ -295,7 +298,7 @@ class FloorFinder:
         )
         result.fit = best
         lo, hi = float(data.world_c[:, 2].min()), float(data.world_c[:, 2].max())
-        if not (lo + best.sigma_z_m <= best.z_m <= hi - best.sigma_z_m):
+        if not (lo + PASS_SIGMAS * best.sigma_z_m <= best.z_m <= hi - PASS_SIGMAS * best.sigma_z_m):
             result.reason = (
                 f"the sweep did not pass its height: fitted {best.z_m:.1f} +- "
                 f"{best.sigma_z_m:.1f} m, the UAV ranged it from {lo:.1f} to {hi:.1f} m"
