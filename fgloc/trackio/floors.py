@@ -123,6 +123,7 @@ class FloorReport:
     uav_z_span_m: tuple[float, float]
     nodes: dict[str, NodeFloor]
     building: Building
+    uav_id: str | None = None
 
     def document(self) -> dict[str, object]:
         return {
@@ -259,7 +260,7 @@ class FloorFinder:
             nodes[node_id] = NodeFloor(
                 node_id, None, 0.0, None, None, reason="not ranged in the sweep"
             )
-        return FloorReport(window, span, nodes, self.building)
+        return FloorReport(window, span, nodes, self.building, uav.node_id)
 
     def node_floor(
         self, node_id: str, rows: list[tuple[float, str, float, float]], uav: UavTrack

@@ -8,7 +8,8 @@ standing still or moving by the frontend's own model choice) over `WINDOW_S` of 
 to them, from `SETTLE_S` after the sweep. Its height sigma gets the error it inherits from
 their heights (combined as information, each node once), and the same decision as the
 sweep's follows: P(floor) >= `min_prob` from the height's posterior (its covariance scaled
-by the inliers' chi-square per degree of freedom, never below 1), at most a quarter of the
+by the inliers' chi-square per degree of freedom, never below 1, and by their correlation
+in time, as the sweep's fit), at most a quarter of the
 ranges beyond 4 sigma, a mirror solution counted as half the posterior, and the fitted
 height within two sigmas of the other ends' heights (beyond, it is likely a mirror across
 their plane).
@@ -32,10 +33,12 @@ from fgloc.estimator.initialize import (
 )
 from fgloc.measurements import Estimate, Range, Record
 from fgloc.trackio.floors import FloorReport, NodeFloor, floor_probabilities
+from fgloc.trackio.sweepfit import correlation_factor
 
 SETTLE_S = 5.0
 WINDOW_S = 10.0
 MIN_RANGES = 12
+PASSES = 3  # nodes found in one pass are other ends in the next
 MAX_INDOOR_SPEED_MPS = 3.5
 
 
@@ -51,39 +54,62 @@ def multihop_floors(
     t0 = report.sweep_t[1] + SETTLE_S
     window = (t0, t0 + WINDOW_S)
     tracks = _tracks(estimates)
+    in_window = [r for r in records if isinstance(r, Range) and window[0] <= r.t <= window[1]]
+    for _ in range(PASSES):
+        before = sum(v.floor is not None for v in report.nodes.values())
+        report = _pass(report, in_window, tracks, config, min_prob)
+        if sum(v.floor is not None for v in report.nodes.values()) == before:
+            break
+    return report
+
+
+def _pass(
+    report: FloorReport,
+    ranges: list[Range],
+    tracks: dict[str, np.ndarray],
+    config: EstimatorConfig,
+    min_prob: float,
+) -> FloorReport:
+    """One pass: every undetermined node from its ranges to the found nodes (and the UAV,
+    at its tracked height) as they stand."""
     found = {n: v for n, v in report.nodes.items() if v.floor is not None and n in tracks}
+    ends = set(found) | ({report.uav_id} & set(tracks) if report.uav_id else set())
     rows: dict[str, list[tuple[float, str, float, float]]] = defaultdict(list)
-    for r in records:
-        if isinstance(r, Range) and window[0] <= r.t <= window[1]:
-            for me, other in ((r.a, r.b), (r.b, r.a)):
-                node = report.nodes.get(me)
-                if node is not None and node.floor is None and other in found:
-                    rows[me].append((r.t, other, r.range, float(r.sigma or config.range.sigma_m)))
+    for r in ranges:
+        for me, other in ((r.a, r.b), (r.b, r.a)):
+            node = report.nodes.get(me)
+            if node is not None and node.floor is None and other in ends:
+                rows[me].append((r.t, other, r.range, float(r.sigma or config.range.sigma_m)))
     nodes = dict(report.nodes)
     for node_id, mine in rows.items():
         nodes[node_id] = _node_floor(nodes[node_id], mine, found, tracks, report, config, min_prob)
     return replace(report, nodes=nodes)
 
 
-def _tracks(estimates: Sequence[Estimate]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per node: estimate times, and x, y and the horizontal variance (m^2) along one axis."""
+def _tracks(estimates: Sequence[Estimate]) -> dict[str, np.ndarray]:
+    """Per node, rows of: estimate time, x, y, z, the horizontal variance (m^2) along one
+    axis and the height's variance."""
     by_node: dict[str, list[Estimate]] = defaultdict(list)
     for e in estimates:
         by_node[e.id].append(e)
     out = {}
     for node_id, ests in by_node.items():
         ests.sort(key=lambda e: e.t)
-        var = [0.5 * (e.cov[0][0] + e.cov[1][1]) if e.cov is not None else 1.0 for e in ests]
-        rows = [(e.xyz[0], e.xyz[1], v) for e, v in zip(ests, var, strict=True)]
-        out[node_id] = (np.array([e.t for e in ests]), np.array(rows))
+        out[node_id] = np.array([(e.t, *e.xyz, *_variances(e)) for e in ests])
     return out
+
+
+def _variances(e: Estimate) -> tuple[float, float]:
+    if e.cov is None:
+        return 1.0, 1.0
+    return 0.5 * (e.cov[0][0] + e.cov[1][1]), e.cov[2][2]
 
 
 def _node_floor(
     before: NodeFloor,
     rows: list[tuple[float, str, float, float]],
     found: dict[str, NodeFloor],
-    tracks: dict[str, tuple[np.ndarray, np.ndarray]],
+    tracks: dict[str, np.ndarray],
     report: FloorReport,
     config: EstimatorConfig,
     min_prob: float,
@@ -95,10 +121,14 @@ def _node_floor(
     world_c = np.zeros((len(rows), 3))
     end_var = np.zeros(len(rows))  # the other end's position variance along the range
     for i, (ti, other, _, _) in enumerate(rows):
-        times, xyv = tracks[other]
-        world_c[i, :2] = [np.interp(ti, times, xyv[:, k]) for k in range(2)]
-        world_c[i, 2] = float(found[other].z_m or 0.0)
-        end_var[i] = float(np.interp(ti, times, xyv[:, 2]))
+        track = tracks[other]
+        at = [float(np.interp(ti, track[:, 0], track[:, k])) for k in range(1, 6)]
+        world_c[i] = at[:3]
+        end_var[i] = at[3]
+        if other in found:  # a found node's height is its floor's fit, not its track's
+            world_c[i, 2] = float(found[other].z_m or 0.0)
+        else:
+            end_var[i] += at[4]
     cfg = config.range
     s = np.maximum([r[3] for r in rows], cfg.sigma_floor_m)
     sigma = np.sqrt(s**2 + cfg.extra_sigma_m**2 + end_var)
@@ -111,10 +141,12 @@ def _node_floor(
     inlier = np.abs(r) <= OUTLIER_SIGMAS
     if np.sum(~inlier) > MAX_OUTLIER_SHARE * len(r) or np.sum(inlier) <= sol.dim + 1:
         return replace(base, reason=base.reason + f"{np.sum(~inlier)} of {len(r)} ranges off")
-    # the inliers' variance factor (NLOS through slabs and walls), never below 1
+    # the inliers' variance factor (NLOS through slabs and walls), never below 1, and their
+    # correlation in time (an NLOS episode lengthens many ranges at once), as the sweep's fit
     factor = max(1.0, float(np.sum(r[inlier] ** 2)) / float(np.sum(inlier) - sol.dim))
+    factor *= correlation_factor(r, t)
     # the other ends' errors persist over the window: each node's once, not once a range
-    inherited = 1.0 / sum(1.0 / _end_var(found[e], tracks[e]) for e in ends)
+    inherited = 1.0 / sum(1.0 / _end_var(found.get(e), tracks[e]) for e in ends)
     z, sigma_z = float(sol.world_p[2]), float(np.sqrt(factor * sol.cov[2, 2] + inherited))
     probs = floor_probabilities(z, sigma_z, report.building)
     if sol.ambiguous and sol.runner_up_p is not None:
@@ -137,8 +169,11 @@ def _node_floor(
     return out
 
 
-def _end_var(node: NodeFloor, track: tuple[np.ndarray, np.ndarray]) -> float:
-    return float((node.sigma_z_m or 1.0) ** 2 + np.median(track[1][:, 2]))
+def _end_var(node: NodeFloor | None, track: np.ndarray) -> float:
+    """An other end's height variance (its floor's fit, or its track's: the UAV) and
+    horizontal variance, typical over the window."""
+    var_z = (node.sigma_z_m or 1.0) ** 2 if node is not None else float(np.median(track[:, 5]))
+    return float(var_z + np.median(track[:, 4]))
 
 
 def _solve(ap: Aperture, config: EstimatorConfig) -> LvSolution | None:

@@ -185,7 +185,7 @@ def _summary(model: _Model, theta: np.ndarray, knots: np.ndarray) -> HeightFit |
     e = model.range_error(theta) / model.data.sigma_m
     chi2 = float(np.sum(model.weights * e**2))
     dof = max(len(e) - 2.0, 1.0)
-    factor = max(1.0, chi2 / dof) * _correlation_factor(e, model.data.t_s)
+    factor = max(1.0, chi2 / dof) * correlation_factor(e, model.data.t_s)
     if not np.isfinite(cov[0, 0]) or cov[0, 0] <= 0:
         return None
     cost = 0.5 * float(np.sum(model.residuals(theta) ** 2))
@@ -202,7 +202,7 @@ def _summary(model: _Model, theta: np.ndarray, knots: np.ndarray) -> HeightFit |
     )
 
 
-def _correlation_factor(e: np.ndarray, t_s: np.ndarray) -> float:
+def correlation_factor(e: np.ndarray, t_s: np.ndarray) -> float:
     """(1 + rho) / (1 - rho) of the residuals' lag-one correlation in time (clipped at the
     long kernel's bound: an outlier is not a trend)."""
     if len(e) < 10:
