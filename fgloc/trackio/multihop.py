@@ -70,10 +70,11 @@ def _pass(
     config: EstimatorConfig,
     min_prob: float,
 ) -> FloorReport:
-    """One pass: every undetermined node from its ranges to the found nodes (and the UAV,
-    at its tracked height) as they stand."""
+    """One pass: every undetermined node from its ranges to the found nodes as they stand.
+    Not the UAV's: after the sweep it flies level, and its ranges mirror a node across its
+    plane (with them, harsh seeds 1-5 gave 18 % wrong floors)."""
     found = {n: v for n, v in report.nodes.items() if v.floor is not None and n in tracks}
-    ends = set(found) | ({report.uav_id} & set(tracks) if report.uav_id else set())
+    ends = set(found)
     rows: dict[str, list[tuple[float, str, float, float]]] = defaultdict(list)
     for r in ranges:
         for me, other in ((r.a, r.b), (r.b, r.a)):
