@@ -38,7 +38,7 @@ from fgloc.trackio.sweepfit import correlation_factor
 SETTLE_S = 5.0
 WINDOW_S = 10.0
 MIN_RANGES = 12
-PASSES = 3  # nodes found in one pass are other ends in the next
+PASSES = 1  # more (nodes found in one pass as other ends in the next): harsh 10 % wrong
 MAX_INDOOR_SPEED_MPS = 3.5
 
 
