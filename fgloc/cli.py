@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from fgloc.align import ALIGN_HELP, AlignMode
+from fgloc.cli_floors import register as register_floors
 from fgloc.cli_mirror import register as register_mirror
 from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
@@ -45,6 +46,7 @@ register_network(app)
 register_protocol(app)
 register_live(app, bench_app)
 register_mirror(app)
+register_floors(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
