@@ -32,6 +32,7 @@ class TurnRow:
     true_turns: int = 0
     detected: int = 0
     false_alarms: int = 0
+    innovation_flags: int = 0  # the innovation check beside the test (stale states)
     node_minutes: float = 0.0
     delay_s: list[float] = field(default_factory=list)
     around_on_m: list[float] = field(default_factory=list)
@@ -58,11 +59,12 @@ def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: Estima
     truth = [t for t in sim.truth if t.id in walkers]
     turns = turn_times(truth)
     tracks = truth_tracks(truth)
-    on, events = _run(sim.records, config)
+    on, events, jumps = _run(sim.records, config)
     motion = config.motion.model_copy(update={"turn_detector": "off"})
-    off, _ = _run(sim.records, config.model_copy(update={"motion": motion}))
+    off, _, _ = _run(sim.records, config.model_copy(update={"motion": motion}))
     for node in sorted(walkers):
         flagged = [t for n, t in events if n == node]
+        row.innovation_flags += sum(1 for n, _ in jumps if n == node)
         true = turns.get(node, [])
         row.true_turns += len(true)
         row.node_minutes += duration_s / 60.0
@@ -88,12 +90,14 @@ def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: Estima
             whole += list(err)
 
 
-def _run(records, config: EstimatorConfig) -> tuple[list[Estimate], list[tuple[str, float]]]:  # type: ignore[no-untyped-def]
+def _run(records, config: EstimatorConfig):  # type: ignore[no-untyped-def]
+    """The online estimates, the turns detected and the innovation jumps flagged."""
     tracker = OnlineTracker(config)
     estimates: list[Estimate] = []
     for rnd in iter_rounds(records, config.online.round_period_s):
         estimates += tracker.update(rnd).estimates
-    return estimates, list(tracker.frontend.turn_events)
+    frontend = tracker.frontend
+    return estimates, list(frontend.turn_events), list(getattr(frontend, "maneuver_events", []))
 
 
 def _horizontal(ests: list[Estimate], track) -> np.ndarray:  # type: ignore[no-untyped-def]
@@ -108,13 +112,14 @@ def _horizontal(ests: list[Estimate], track) -> np.ndarray:  # type: ignore[no-u
 def format_turns(rows: list[TurnRow], seeds: Sequence[int], duration_s: float) -> str:
     head = (
         f"{'radio':<9}{'turns':>6}{'recall':>8}{'false/min':>10}{'delay s':>8}"
-        f"{'around on':>10}{'around off':>11}{'walk on':>9}{'walk off':>9}"
+        f"{'around on':>10}{'around off':>11}{'walk on':>9}{'walk off':>9}{'jumps/min':>10}"
     )
     out = [
         f"Turn detection, walking hop1 nodes, seeds {seeds[0]}-{seeds[-1]}, {duration_s:.0f} s: "
         f"recall (a flag {EARLY_S:.0f} s before to {LATE_S:.0f} s after), false alarms per "
         f"node-minute, median delay; horizontal median error (m) in the {AFTER_S:.0f} s after "
-        "turns and over the whole walk, with turn handling on and off",
+        "turns and over the whole walk, with turn handling on and off; jumps: the innovation "
+        "check beside the test (a stale state: motion noise raised, not a turn) per node-minute",
         head,
         "-" * len(head),
     ]
@@ -125,5 +130,6 @@ def format_turns(rows: list[TurnRow], seeds: Sequence[int], duration_s: float) -
             f"{r.false_alarms / max(r.node_minutes, 1e-9):>10.2f}{med(r.delay_s):>8.2f}"
             f"{med(r.around_on_m):>10.2f}{med(r.around_off_m):>11.2f}"
             f"{med(r.walking_on_m):>9.2f}{med(r.walking_off_m):>9.2f}"
+            f"{r.innovation_flags / max(r.node_minutes, 1e-9):>10.2f}"
         )
     return "\n".join(out)

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
 
 import typer
+from pydantic import ValidationError
 
 from fgloc.align import ALIGN_HELP, AlignMode
 from fgloc.cli_floors import register as register_floors
@@ -115,6 +116,12 @@ def simulate_trackio_cmd(
     hop1_walking: int = 3,
     hop2_static: int = 2,
     hop2_walking: int = 1,
+    hop3_static: Annotated[int, typer.Option(help="nodes in the annex only hop2 reaches")] = 0,
+    hop3_walking: int = 0,
+    uavs: Annotated[int, typer.Option(help="UAVs, one per face: south, east, north, west")] = 1,
+    ranging: Annotated[
+        str, typer.Option(help="protocol (TrackIO's concurrent rounds) or fixed (6 Hz)")
+    ] = "protocol",
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
     nodes: Annotated[
@@ -150,19 +157,26 @@ def simulate_trackio_cmd(
         radio=radio,
         t0_s=t0,
         region=region,
+        uavs=uavs,
+        ranging=ranging,
     )
-    if nodes is not None:
-        sc = scaled_scenario(nodes, **common)
-    else:
-        sc = TrackioScenario.model_validate(
-            common
-            | dict(
-                n_hop1_static=hop1_static,
-                n_hop1_walking=hop1_walking,
-                n_hop2_static=hop2_static,
-                n_hop2_walking=hop2_walking,
-            )
-        )
+    groups = dict(
+        n_hop1_static=hop1_static,
+        n_hop1_walking=hop1_walking,
+        n_hop2_static=hop2_static,
+        n_hop2_walking=hop2_walking,
+        n_hop3_static=hop3_static,
+        n_hop3_walking=hop3_walking,
+    )
+    try:
+        if nodes is not None:
+            sc = scaled_scenario(nodes, **common)
+        else:
+            sc = TrackioScenario.model_validate(common | groups)
+    except ValidationError as exc:  # a bad option value: one line, exit code 2
+        err = exc.errors()[0]
+        where = ".".join(str(x) for x in err["loc"])
+        raise ConfigError(f"simulate trackio: {where}: {err['msg']}") from exc
     sim = simulate_trackio(sc)
     log_path, truth_path = write_simulation(sim, out)
     typer.echo(f"{len(sim.records)} records -> {log_path}; truth -> {truth_path}")

@@ -75,3 +75,34 @@ def test_two_uavs_each_with_its_beacons_and_gps_range_the_same_nodes() -> None:
     assert {f"beacon{i}" for i in range(1, 5)} <= ranged["uav"]
     assert {f"beacon{i}" for i in range(5, 9)} <= ranged["uav-east"]
     assert ranged["uav"] & ranged["uav-east"] - {f"beacon{i}" for i in range(1, 9)}
+
+
+def test_simulate_trackio_takes_the_new_options_and_refuses_bad_ones(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from typer.testing import CliRunner
+
+    from fgloc.cli import app
+
+    run = CliRunner().invoke
+    ok = run(
+        app,
+        [
+            "simulate",
+            "trackio",
+            "--out",
+            str(tmp_path / "a"),
+            "--duration",
+            "5",
+            "--uavs",
+            "2",
+            "--hop3-static",
+            "1",
+            "--ranging",
+            "fixed",
+        ],
+    )
+    assert ok.exit_code == 0, ok.output
+    bad = run(app, ["simulate", "trackio", "--out", str(tmp_path / "b"), "--uavs", "9"])
+    from fgloc.errors import ConfigError
+
+    assert isinstance(bad.exception, ConfigError) and "uavs" in str(bad.exception)
+    assert bad.exception.exit_code == 2

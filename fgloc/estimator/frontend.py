@@ -89,6 +89,7 @@ class Frontend:
         self.fixed_nodes: set[str] = set()
         self.counts: Counter[str] = Counter()
         self.turn_events: list[tuple[str, float]] = []  # (node, t) where a detected turn began
+        self.maneuver_events: list[tuple[str, float]] = []  # innovation jumps beside the test
         # (node, from, to): the span of a detected turn's break, not yet acted on
         self.turn_breaks: list[tuple[str, float, float]] = []
         self.innovation: dict[str, tuple[float, float]] = {}  # (mean, mean square change)
@@ -492,11 +493,18 @@ class Frontend:
                     half = self.turns.config.break_step_s
                     self.turn_breaks.append((node_id, turn.break_t_s - half, turn.break_t_s + half))
 
-    def _turned(self, node_id: str, t: float) -> None:
+    def _turned(self, node_id: str, t: float, by_innovation: bool = False) -> None:
+        """A detected turn (or, beside the likelihood-ratio test, a jump of the range
+        innovations: a stale state, kept apart in `maneuver_events`): the node's motion noise
+        is raised for `turn_hold_s`."""
         chain = self.builder.chains[node_id]
         if t > chain.turn_until:
-            self.counts["turns detected"] += 1
-            self.turn_events.append((node_id, t))
+            if by_innovation and self.config.motion.turn_detector == "glr":
+                self.counts["innovation jumps (motion noise raised)"] += 1
+                self.maneuver_events.append((node_id, t))
+            else:
+                self.counts["turns detected"] += 1
+                self.turn_events.append((node_id, t))
         chain.turn_until = t + self.config.motion.turn_hold_s
 
     def _maneuver(self, node_id: str, t: float, innovation_m: float) -> None:
@@ -511,7 +519,7 @@ class Frontend:
         mean = cfg.bias_alpha * innovation_m + (1 - cfg.bias_alpha) * mean
         self.innovation[node_id] = (mean, change)
         if change > cfg.turn_threshold_m**2:
-            self._turned(node_id, t)
+            self._turned(node_id, t, by_innovation=True)
 
     # -- node lifecycle ----------------------------------------------------------------------
 
