@@ -59,7 +59,8 @@ def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: Estima
     truth = [t for t in sim.truth if t.id in walkers]
     turns = turn_times(truth)
     tracks = truth_tracks(truth)
-    on, events, jumps = _run(sim.records, config)
+    on, turns_found, jumps = _run(sim.records, config)
+    events = sorted(turns_found + jumps, key=lambda e: e[1])  # both flag a change of motion
     motion = config.motion.model_copy(update={"turn_detector": "off"})
     off, _, _ = _run(sim.records, config.model_copy(update={"motion": motion}))
     for node in sorted(walkers):
@@ -118,8 +119,9 @@ def format_turns(rows: list[TurnRow], seeds: Sequence[int], duration_s: float) -
         f"Turn detection, walking hop1 nodes, seeds {seeds[0]}-{seeds[-1]}, {duration_s:.0f} s: "
         f"recall (a flag {EARLY_S:.0f} s before to {LATE_S:.0f} s after), false alarms per "
         f"node-minute, median delay; horizontal median error (m) in the {AFTER_S:.0f} s after "
-        "turns and over the whole walk, with turn handling on and off; jumps: the innovation "
-        "check beside the test (a stale state: motion noise raised, not a turn) per node-minute",
+        "turns and over the whole walk, with turn handling on and off. A flag is the likelihood-"
+        "ratio test's or the innovation check's beside it (jumps: how many of the flags per "
+        "node-minute were the check's)",
         head,
         "-" * len(head),
     ]

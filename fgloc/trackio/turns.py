@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 from scipy.stats import chi2
@@ -121,18 +122,18 @@ class TurnDetector:
         rows = _Rows(dt, np.array(w.other), np.array(w.range_m), np.array(w.sigma_m))
         z = float(world_p_now[2])
         start0 = np.array([world_p_now[0], world_p_now[1], world_v_now[0], world_v_now[1]])
-        theta0, cost0 = _fit(rows, _basis_uniform(rows.dt), start0, z)
-        best = (np.inf, 0.0, theta0)
-        for tau in breaks:
-            basis = _basis_break(rows.dt, tau)
-            # the H0 path in H1's parameters: position at tau, the same velocity both sides
-            p_tau = theta0[:2] + tau * theta0[2:]
-            start1 = np.concatenate([p_tau, theta0[2:], theta0[2:]])
-            theta1, cost1 = _fit(rows, basis, start1, z)
-            if cost1 < best[0]:
-                best = (cost1, tau, theta1)
-        statistic = (cost0 - best[0]) / max(variance_factor, 1.0)
-        threshold = float(chi2.isf(cfg.p_false / len(breaks), df=2))
+        theta0, cost0 = _fit(rows, _legs_uniform(rows.dt), start0.reshape(1, 2, 2), z)
+        # every break at once; each started from the H0 path in its parameters: the
+        # position at the break, the same velocity both sides
+        p0, v0 = theta0[0, 0], theta0[0, 1]
+        p_tau = p0[None, :] + breaks[:, None] * v0[None, :]
+        v = np.broadcast_to(v0, p_tau.shape)
+        theta1, cost1 = _fit(rows, _legs_break(rows.dt, breaks), np.stack([p_tau, v, v], 1), z)
+        k = int(np.argmin(cost1))
+        best = (float(cost1[k]), float(breaks[k]), theta1[k])
+        cost0_h0 = float(cost0[0])
+        statistic = (cost0_h0 - best[0]) / max(variance_factor, 1.0)
+        threshold = _threshold(cfg.p_false, len(breaks))
         if statistic <= threshold:
             return None
         tau, theta1 = best[1], best[2]
@@ -143,8 +144,8 @@ class TurnDetector:
             now_s + tau,
             float(statistic),
             threshold,
-            np.array([*theta1[2:4], 0.0]),
-            np.array([*theta1[4:6], 0.0]),
+            np.array([*theta1[1], 0.0]),
+            np.array([*theta1[2], 0.0]),
         )
 
     @staticmethod
@@ -162,6 +163,12 @@ class _Rows:
     sigma_m: np.ndarray
 
 
+@lru_cache(maxsize=256)
+def _threshold(p_false: float, n_breaks: int) -> float:
+    """The chi-square (2 dof) level of one test over `n_breaks` breaks (Bonferroni)."""
+    return float(chi2.isf(p_false / n_breaks, df=2))
+
+
 def _break_grid(dt: np.ndarray, cfg: TurnTestConfig) -> np.ndarray:
     """Break times (relative, s) `min_leg_s` inside the window's ends, `break_step_s` apart."""
     lo, hi = dt[0] + cfg.min_leg_s, dt[-1] - cfg.min_leg_s
@@ -171,50 +178,52 @@ def _break_grid(dt: np.ndarray, cfg: TurnTestConfig) -> np.ndarray:
     return lo + cfg.break_step_s * np.arange(max(n, 0) + 1)
 
 
-def _basis_uniform(dt: np.ndarray) -> np.ndarray:
-    """(n, 2, 4): horizontal position = B @ [px, py, vx, vy], position at the test time."""
-    n = len(dt)
-    basis = np.zeros((n, 2, 4))
-    basis[:, 0, 0] = basis[:, 1, 1] = 1.0
-    basis[:, 0, 2] = basis[:, 1, 3] = dt
-    return basis
+def _legs_uniform(dt: np.ndarray) -> np.ndarray:
+    """(1, n, 2): horizontal position = p + dt v, the position at the test's time."""
+    return np.stack([np.ones_like(dt), dt], axis=1)[None]
 
 
-def _basis_break(dt: np.ndarray, tau: float) -> np.ndarray:
-    """(n, 2, 6): position at the break tau, the velocity before it, the velocity after."""
-    n = len(dt)
-    basis = np.zeros((n, 2, 6))
-    basis[:, 0, 0] = basis[:, 1, 1] = 1.0
-    before = np.where(dt < tau, dt - tau, 0.0)
-    after = np.where(dt >= tau, dt - tau, 0.0)
-    basis[:, 0, 2] = basis[:, 1, 3] = before
-    basis[:, 0, 4] = basis[:, 1, 5] = after
-    return basis
+def _legs_break(dt: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """(m, n, 3) for m breaks: position = p + before v1 + after v2, p at the break."""
+    rel = dt[None, :] - taus[:, None]
+    before, after = np.where(rel < 0.0, rel, 0.0), np.where(rel >= 0.0, rel, 0.0)
+    return np.stack([np.ones_like(rel), before, after], axis=2)
 
 
-def _fit(rows: _Rows, basis: np.ndarray, theta: np.ndarray, z: float) -> tuple[np.ndarray, float]:
-    """Robust Gauss-Newton on the ranges; returns the parameters and the fit's cost, twice
-    the Huber loss of the normalised residuals (the chi-square where residuals are small)."""
+def _fit(
+    rows: _Rows, legs: np.ndarray, theta: np.ndarray, z: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust Gauss-Newton on the ranges for a batch of m models: the horizontal position of
+    row n is `sum_l legs[m, n, l] * theta[m, l]` (`theta` (m, L, 2): a position and
+    velocities); returns the parameters and each fit's cost, twice the Huber loss of the
+    normalised residuals (the chi-square where residuals are small)."""
+    theta = np.array(theta, dtype=float)
+    m, n, n_legs = legs.shape
+    damping = 1e-9 * np.eye(2 * n_legs)
     for _ in range(ITERATIONS):
-        u, r = _unit_and_residual(rows, basis, theta, z)
-        w = _huber_weights(r / rows.sigma_m)
-        jac = np.einsum("ni,nik->nk", u[:, :2], basis) / rows.sigma_m[:, None]
-        sw = np.sqrt(w)
-        step, *_ = np.linalg.lstsq(jac * sw[:, None], -(r / rows.sigma_m) * sw, rcond=None)
-        theta = theta + step
+        u, r = _unit_and_residual(rows, legs, theta, z)
+        x = r / rows.sigma_m
+        w = _huber_weights(x)
+        jac = (legs[..., :, None] * u[..., None, :2]).reshape(m, n, 2 * n_legs)
+        jac /= rows.sigma_m[:, None]
+        jw_t = np.swapaxes(jac * w[..., None], 1, 2)
+        normal = jw_t @ jac + damping
+        gradient = (jw_t @ x[..., None])[..., 0]
+        step = -np.linalg.solve(normal, gradient[..., None])[..., 0]
+        theta = theta + step.reshape(m, n_legs, 2)
         if float(np.abs(step).max()) < 1e-4:
             break
-    _, r = _unit_and_residual(rows, basis, theta, z)
-    return theta, float(np.sum(_huber_cost(r / rows.sigma_m)))
+    _, r = _unit_and_residual(rows, legs, theta, z)
+    return theta, np.sum(_huber_cost(r / rows.sigma_m), axis=1)
 
 
 def _unit_and_residual(
-    rows: _Rows, basis: np.ndarray, theta: np.ndarray, z: float
+    rows: _Rows, legs: np.ndarray, theta: np.ndarray, z: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    xy = np.einsum("nik,k->ni", basis, theta)
-    diff = np.column_stack([xy, np.full(len(xy), z)]) - rows.other
-    dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-6)
-    return diff / dist[:, None], dist - rows.range_m
+    xy = legs @ theta  # (m, n, 2)
+    diff = np.concatenate([xy, np.full(xy.shape[:2] + (1,), z)], axis=2) - rows.other
+    dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-6)
+    return diff / dist[..., None], dist - rows.range_m
 
 
 def _huber_weights(x: np.ndarray) -> np.ndarray:
