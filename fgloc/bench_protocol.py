@@ -79,3 +79,24 @@ def format_protocol(rows: list[ProtocolRow]) -> str:
             f" {r.sequential_s * 1e3:>13.1f} {1 / r.sequential_s:>6.2f} {r.speedup:>7.2f}x"
         )
     return "\n".join(lines)
+
+
+def simulated_rounds(seeds: Iterable[int], duration_s: float = 60.0) -> str:
+    """How the simulated testbed's rounds ran under the protocol (`ranging: protocol`): the
+    round latency (median, p90), the update rate, and each node-round's hop, per seed."""
+    import numpy as np
+
+    from fgloc.sim.trackio import TrackioScenario, simulate_trackio
+
+    lines = [f"simulated testbed (9 nodes + 4 beacons), protocol rounds, {duration_s:.0f} s:"]
+    for seed in seeds:
+        sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s))
+        latency = np.array(sim.round_latencies_s)
+        hops = [h for rounds in sim.hops.values() for _, hs in rounds for h in hs.values()]
+        share = {k: hops.count(k) / max(len(hops), 1) for k in (1, 2, 3)}
+        lines.append(
+            f"  seed {seed}: {len(latency)} rounds, latency median {np.median(latency) * 1e3:.1f}"
+            f" ms, p90 {np.percentile(latency, 90) * 1e3:.1f} ms, {len(latency) / duration_s:.2f}"
+            f" Hz; node-rounds at hop 1 / 2 / 3: {share[1]:.0%} / {share[2]:.0%} / {share[3]:.0%}"
+        )
+    return "\n".join(lines)

@@ -44,6 +44,9 @@ def bench_protocol_cmd(
     beacons: Annotated[int, typer.Option(help="ground beacons the UAV ranges")] = 4,
     hop2_share: Annotated[float, typer.Option(help="share of the nodes in hop2")] = 1 / 3,
     hop2_hears: Annotated[int, typer.Option(help="hop1 nodes each hop2 node hears")] = 3,
+    simulated: Annotated[
+        int, typer.Option(help="also the simulated testbed's rounds, seeds 1..N (0: none)")
+    ] = 3,
 ) -> None:
     """Round latency and update rate of TrackIO's concurrent ranging (§3.3) and of plain
     pairwise TWR, and the speed-up, for topologies of growing size."""
@@ -54,3 +57,7 @@ def bench_protocol_cmd(
     except ValueError as exc:
         raise ConfigError(f"--sizes must be integers separated by commas, not {sizes!r}") from exc
     typer.echo(format_protocol(protocol_bench(counts, beacons, hop2_share, hop2_hears)))
+    if simulated:
+        from fgloc.bench_protocol import simulated_rounds
+
+        typer.echo(simulated_rounds(range(1, simulated + 1)))

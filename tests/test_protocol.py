@@ -172,8 +172,10 @@ def test_bench_rows_and_cli() -> None:
     assert [(r.hop1, r.hop2, r.beacons) for r in rows] == [(4, 1, 4), (6, 3, 4)]
     assert all(r.speedup > 1 for r in rows)
     assert "speed-up" in format_protocol(rows)
-    result = CliRunner().invoke(app, ["bench", "protocol", "--sizes", "5,9"])
+    result = CliRunner().invoke(app, ["bench", "protocol", "--sizes", "5,9", "--simulated", "0"])
     assert result.exit_code == 0, result.output
     assert result.output.count("\n") == 3
+    sim = CliRunner().invoke(app, ["bench", "protocol", "--sizes", "5", "--simulated", "1"])
+    assert sim.exit_code == 0 and "seed 1:" in sim.output and "Hz" in sim.output
     bad = CliRunner().invoke(app, ["bench", "protocol", "--sizes", "five"])
     assert bad.exit_code != 0
