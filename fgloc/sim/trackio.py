@@ -333,16 +333,9 @@ class _Radio:
         outlier_scale: float = 1.0,
     ) -> bool:
         """Range `a` to `b` at run time `t_s` if the exchange completes; True if it did."""
-        walls = self.link.crossings(p_a, p_b, self.walls)
-        d = float(np.linalg.norm(p_a - p_b))
-        if self.rng.random() >= self.link.success_prob(d, walls):
+        if not self.link_ok(a, b, p_a, p_b):
             return False
-        measured, label = self.channel.measure(t_s, a, b, d, walls, outlier_scale)
-        rx = self.link.rx_dbm(d, walls, self.rng)
-        t = float(self.sc.t0_s + t_s)
-        sigma = self.channel.profile.sigma_m
-        self.clock.emit(arrival_s, Range(t, a, b, round(measured, 4), sigma, round(rx, 1)))
-        self.labels.append(dataclasses.replace(label, t=t))
+        self.take(t_s, arrival_s, a, b, p_a, p_b, outlier_scale)
         return True
 
 
