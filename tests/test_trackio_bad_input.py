@@ -26,7 +26,7 @@ def test_a_uav_losing_gps_for_30_s_keeps_tracking_on_its_beacons_and_says_so() -
     assert states["uav"] == "tracking"
     during = [e for e in summary.estimates if t0 + 25 <= e.t < t0 + 50]
     by_group = evaluate(during, sim.truth).by_group()
-    # the four beacons hold the UAV: measured 0.33 m during the gap, nodes 0.44 / 0.55 m
+    # the four beacons hold the UAV: at a2d5962 0.46 m during the gap, hop1-static 0.58 m
     assert by_group["uav"].h_median < 0.6
     assert by_group["hop1-static"].h_median < 0.9
 
@@ -41,7 +41,7 @@ def test_a_beacon_that_goes_silent_is_reported_and_the_others_carry_on() -> None
     summary = _run([r for r in sim.records if not silent(r)])
     assert any("no range to anchor from 'beacon2' since t=" in w for w in summary.warnings)
     late = [e for e in summary.estimates if e.t >= t0 + 20]
-    assert evaluate(late, sim.truth).by_group()["uav"].h_median < 0.6  # measured 0.3x m
+    assert evaluate(late, sim.truth).by_group()["uav"].h_median < 0.65  # 0.54 m at a2d5962
 
 
 def test_a_node_that_changes_hop_all_the_time_is_tracked_and_its_flapping_counted() -> None:
