@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from factors import asymmetric_huber_weight, motion_prior_factor
+from factors import asymmetric_huber_weight
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FullBackend, merged_values
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -28,6 +28,7 @@ from fgloc.estimator.graph import (
     GraphBuilder,
     GraphDelta,
     Reweighable,
+    interval_prior,
     intervals_to_loosen,
 )
 from fgloc.estimator.policy import PolicyFactory, advance
@@ -199,12 +200,7 @@ class BatchSmoother:
                 continue
             for prev, kf, q in intervals_to_loosen(chain, t0, t1):
                 kf.q_in = q
-                self._graph.replace(
-                    kf.motion_index,
-                    motion_prior_factor(
-                        prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, q
-                    ),
-                )
+                self._graph.replace(kf.motion_index, interval_prior(prev, kf))
                 self.frontend.counts["turns: motion priors loosened (final solve)"] += 1
 
     def _weight(self, residual_m: float, sigma_m: float) -> float:

@@ -118,10 +118,10 @@ class Frontend:
     # -- records -----------------------------------------------------------------------------
 
     def ingest(self, record: Record) -> None:
-        t = getattr(record, "t", None)
-        if isinstance(t, float | int):
-            self.fix_silence.seen(float(t))
-            self.anchor_silence.seen(float(t))
+        t = record_time(record)
+        if t is not None:
+            self.fix_silence.seen(t)
+            self.anchor_silence.seen(t)
         if isinstance(record, Range):
             self._range(record)
         elif isinstance(record, Fix):
@@ -311,21 +311,16 @@ class Frontend:
             self.counts["unused: range between two nodes not yet localised"] += 1
 
     def _range_in_graph(self, rec: Range, sigma: float) -> None:
-        predicted = float(
-            np.linalg.norm(self.builder.predict(rec.a, rec.t) - self.builder.predict(rec.b, rec.t))
-        )
-        innovation = rec.range - predicted
-        sigma_innovation = float(
-            np.sqrt(
-                sigma**2 + self._prediction_var(rec.a, rec.t) + self._prediction_var(rec.b, rec.t)
-            )
-        )
+        world_p = {n: self.builder.predict(n, rec.t) for n in (rec.a, rec.b)}
+        var_h = {n: self._prediction_var(n, rec.t) for n in (rec.a, rec.b)}
+        innovation = rec.range - float(np.linalg.norm(world_p[rec.a] - world_p[rec.b]))
+        sigma_innovation = float(np.sqrt(sigma**2 + var_h[rec.a] + var_h[rec.b]))
         weight = self._innovation_weight(
             "range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b)
         )
         if self.config.motion.turn_detector == "glr":
             self.innovation_correlation.observe(rec.a, rec.b, innovation, sigma_innovation)
-            self._turn_samples(rec, sigma)
+            self._turn_samples(rec, sigma, world_p, var_h)
         if weight is None:
             if self.gated is not None:
                 self.gated.append((rec, sigma))
@@ -466,17 +461,21 @@ class Frontend:
 
     # -- turn detection ----------------------------------------------------------------------
 
-    def _turn_samples(self, rec: Range, sigma: float) -> None:
-        """Each moving end's range to the other end's prediction, for the turn test; a node
-        whose test is due is tested (`fgloc.trackio.turns`)."""
+    def _turn_samples(
+        self,
+        rec: Range,
+        sigma: float,
+        predicted: dict[str, np.ndarray],
+        var_h: dict[str, float],
+    ) -> None:
+        """Each moving end's range to the other end's prediction (`predicted`, its variance
+        `var_h`: the innovation's), for the turn test; a node whose test is due is tested
+        (`fgloc.trackio.turns`)."""
         for node_id, other in ((rec.a, rec.b), (rec.b, rec.a)):
             if node_id not in self.builder.chains or node_id in self.fixed_nodes:
                 continue
-            sigma_other = float(np.sqrt(self._prediction_var(other, rec.t)))
-            world_p_other = self.builder.predict(other, rec.t)
-            self.turns.add(
-                node_id, rec.t, world_p_other, rec.range, float(np.hypot(sigma, sigma_other))
-            )
+            sigma_pair = float(np.hypot(sigma, np.sqrt(var_h[other])))
+            self.turns.add(node_id, rec.t, predicted[other], rec.range, sigma_pair)
             # a node that just entered is still converging: its first window is no test
             since = self.tracking_since.get(node_id, rec.t)
             settled = elapsed_reaches(since, rec.t, self.turns.config.window_s)

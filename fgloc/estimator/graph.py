@@ -694,10 +694,7 @@ class GraphBuilder:
         return kf
 
     def _add_motion_prior(self, prev: Keyframe, kf: Keyframe) -> None:
-        assert kf.q_in is not None
-        self.delta.factors.add(
-            motion_prior_factor(prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, kf.q_in)
-        )
+        self.delta.factors.add(interval_prior(prev, kf))
         kf.motion_slot, kf.motion_index = self.delta.factors.size() - 1, -1
         self.delta.motion.append(kf)
 
@@ -740,6 +737,12 @@ class GraphBuilder:
 
 
 PSD_FLOOR_M2 = 1e-6
+
+
+def interval_prior(prev: Keyframe, kf: Keyframe) -> gtsam.NonlinearFactor:
+    """The motion prior of the interval from `prev` to `kf`, with `kf`'s motion noise."""
+    assert kf.q_in is not None
+    return motion_prior_factor(prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, kf.q_in)
 
 
 def intervals_to_loosen(

@@ -296,11 +296,16 @@ class _Radio:
     link: RadioModel = field(default_factory=RadioModel)
     labels: list[RangeLabel] = field(default_factory=list)
 
+    def _path(self, p_a: np.ndarray, p_b: np.ndarray) -> tuple[list[Wall], float]:
+        """The walls between two points and their distance (m)."""
+        return self.link.crossings(p_a, p_b, self.walls), float(np.linalg.norm(p_a - p_b))
+
+    def _completes(self, walls: list[Wall], d: float) -> bool:
+        return bool(self.rng.random() < self.link.success_prob(d, walls))
+
     def link_ok(self, a: str, b: str, p_a: np.ndarray, p_b: np.ndarray) -> bool:
         """Draw whether the link `a`-`b` completes its exchanges (one draw a round)."""
-        walls = self.link.crossings(p_a, p_b, self.walls)
-        d = float(np.linalg.norm(p_a - p_b))
-        return bool(self.rng.random() < self.link.success_prob(d, walls))
+        return self._completes(*self._path(p_a, p_b))
 
     def take(
         self,
@@ -313,8 +318,18 @@ class _Radio:
         outlier_scale: float = 1.0,
     ) -> None:
         """Measure the range `a` to `b` at run time `t_s` (its link completed)."""
-        walls = self.link.crossings(p_a, p_b, self.walls)
-        d = float(np.linalg.norm(p_a - p_b))
+        self._measure(t_s, arrival_s, a, b, *self._path(p_a, p_b), outlier_scale)
+
+    def _measure(
+        self,
+        t_s: float,
+        arrival_s: float,
+        a: str,
+        b: str,
+        walls: list[Wall],
+        d: float,
+        outlier_scale: float,
+    ) -> None:
         measured, label = self.channel.measure(t_s, a, b, d, walls, outlier_scale)
         rx = self.link.rx_dbm(d, walls, self.rng)
         t = float(self.sc.t0_s + t_s)
@@ -333,9 +348,10 @@ class _Radio:
         outlier_scale: float = 1.0,
     ) -> bool:
         """Range `a` to `b` at run time `t_s` if the exchange completes; True if it did."""
-        if not self.link_ok(a, b, p_a, p_b):
+        walls, d = self._path(p_a, p_b)
+        if not self._completes(walls, d):
             return False
-        self.take(t_s, arrival_s, a, b, p_a, p_b, outlier_scale)
+        self._measure(t_s, arrival_s, a, b, walls, d, outlier_scale)
         return True
 
 
