@@ -41,7 +41,7 @@ def test_a_beacon_that_goes_silent_is_reported_and_the_others_carry_on() -> None
     summary = _run([r for r in sim.records if not silent(r)])
     assert any("no range to anchor from 'beacon2' since t=" in w for w in summary.warnings)
     late = [e for e in summary.estimates if e.t >= t0 + 20]
-    assert evaluate(late, sim.truth).by_group()["uav"].h_median < 0.65  # 0.54 m at a2d5962
+    assert evaluate(late, sim.truth).by_group()["uav"].h_median < 0.6  # 0.54 m at a2d5962
 
 
 def test_a_node_that_changes_hop_all_the_time_is_tracked_and_its_flapping_counted() -> None:
