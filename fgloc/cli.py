@@ -23,7 +23,7 @@ from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
 from fgloc.cli_protocol import register as register_protocol
 from fgloc.cli_virtual import register as register_virtual
-from fgloc.errors import ConfigError, FglocError, Interrupted
+from fgloc.errors import ConfigError, FglocError, Interrupted, VisualiserError
 from fgloc.live.cli_live import ProtocolOpt, is_live, pin_hash_seed, track_sources
 from fgloc.live.cli_live import register as register_live
 from fgloc.measurements import Truth
@@ -64,6 +64,8 @@ TruthOpt = Annotated[Path | None, typer.Option("--truth", help="truth file to sh
 
 
 def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: int = 9876):  # type: ignore[no-untyped-def]
+    """The run's view; a view that cannot be opened is one line on stderr, and the run goes
+    on without it."""
     from fgloc.viz.base import NullVisualiser
 
     if mode == RerunMode.none:
@@ -71,8 +73,13 @@ def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: i
     from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
 
     if mode == RerunMode.save and path is None:
+        out.mkdir(parents=True, exist_ok=True)  # the run's own folder: the run makes it too
         path = out / "recording.rrd"
-    return RerunVisualiser(RerunTarget(mode.value, str(path) if path else None, url, port))
+    try:
+        return RerunVisualiser(RerunTarget(mode.value, str(path) if path else None, url, port))
+    except VisualiserError as err:
+        typer.echo(f"fgloc: rerun: {err}; the run goes on without the view", err=True)
+        return NullVisualiser()
 
 
 def _truth(path: Path | None) -> list[Truth]:
@@ -687,6 +694,30 @@ def demo(
         typer.echo(
             f"Rerun recording -> {out / 'recording.rrd'} (open with: rerun {out / 'recording.rrd'})"
         )
+
+
+@app.command()
+def snapshot(
+    recording: Annotated[Path, typer.Argument(help="a Rerun recording (.rrd) fgloc wrote")],
+    at: Annotated[float, typer.Option("--at", help="log time to show, s")],
+    out: Annotated[Path, typer.Option("--out", help="the PNG to write")],
+    view: Annotated[
+        str | None, typer.Option(help="only the view whose name starts with this (e.g. world)")
+    ] = None,
+    size: Annotated[str, typer.Option(help="viewer size WIDTHxHEIGHT, logical points")] = (
+        "1920x1080"
+    ),
+) -> None:
+    """The default view of a recording at time T, as a PNG for a report: Rerun's viewer,
+    headless (software Vulkan is enough: Debian's mesa-vulkan-drivers), on 127.0.0.1."""
+    from fgloc.viz.snapshot import snapshot as render
+
+    try:
+        width, height = (int(v) for v in size.lower().split("x"))
+    except ValueError as err:
+        raise ConfigError(f"--size is WIDTHxHEIGHT, not {size!r}") from err
+    timeline = render(recording, at, out, view, (width, height))
+    typer.echo(f"{out}: {recording} at {timeline.name} = {at:g} s")
 
 
 @contextmanager

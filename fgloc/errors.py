@@ -69,3 +69,10 @@ class WorkerError(FglocError):
     what it wrote so far."""
 
     exit_code = 6
+
+
+class RendererError(VisualiserError):
+    """No picture can be rendered here: the headless viewer did not start (no Vulkan
+    driver: Debian's mesa-vulkan-drivers gives a software one) or did not answer."""
+
+    exit_code = 7

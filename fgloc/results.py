@@ -37,6 +37,22 @@ class RangeResidual:
     range_m: float
     residual_m: float
     sigma_m: float
+    weight: float = 1.0  # the robust weight its factor got (0: gated, not in the graph)
+    innovation_m: float | None = None  # measured minus predicted, before the solve
+    innovation_sigma_m: float | None = None  # the innovation's sigma (range and prediction)
+    flag: str = ""  # what the estimator decided: "", "downweighted", "nlos" or "outlier"
+
+
+RANGE_FLAGS = ("", "downweighted", "nlos", "outlier")
+
+
+@dataclass
+class NodeDiagnostics:
+    """What the tracker did to one node this round, for the viewer's per-node plots."""
+
+    motion_q_xy: float  # the motion noise of its newest interval, m^2/s^3 per axis
+    turning: bool  # a turn detected (its motion priors loosened) this round or still on
+    since_measured_s: float  # log time since it was last measured (a coverage gap), s
 
 
 @dataclass
@@ -49,3 +65,4 @@ class RoundResult:
     latency_s: float = 0.0
     entered: list[str] = field(default_factory=list)
     lost: list[str] = field(default_factory=list)
+    diagnostics: dict[str, NodeDiagnostics] = field(default_factory=dict)

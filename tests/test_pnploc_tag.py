@@ -206,7 +206,7 @@ def test_rerun_shows_each_tags_anchors_and_gdop(tmp_path: Path) -> None:
     printed = subprocess.run(
         [str(rerun), "rrd", "print", str(path)], capture_output=True, text=True, timeout=60
     ).stdout
-    assert "/tdoa/t/anchors" in printed and "/plots/gdop/t" in printed
+    assert "/world/tdoa/t" in printed and "/plots/gdop/t" in printed
 
 
 def test_a_tag_without_heights_and_with_a_corrupt_time_stays_on_track() -> None:

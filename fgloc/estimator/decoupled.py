@@ -119,6 +119,7 @@ class DecoupledTracker:
             time.perf_counter() - start,
             [n for r in results for n in r.entered],
             [n for r in results for n in r.lost],
+            {n: d for r in results for n, d in r.diagnostics.items()},
         )
 
     def _kind(self, upstream: bool) -> list[int]:

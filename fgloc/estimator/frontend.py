@@ -41,7 +41,7 @@ from fgloc.pnploc.gdop import gdop
 from fgloc.pnploc.overheard import Rejected, tdoa_from_overheard
 from fgloc.pnploc.selection import AnchorSelection
 from fgloc.pnploc.sharing import ArrivalSharing
-from fgloc.results import NodeStatus
+from fgloc.results import NodeStatus, RangeResidual
 from fgloc.timebase import elapsed_exceeds, elapsed_reaches
 from fgloc.trackio.mirror import MirrorResolver
 from fgloc.trackio.silence import Silence
@@ -103,6 +103,9 @@ class Frontend:
         self.anchor_warning: str | None = None
         # ranges the gate dropped, kept (when a list) for a smoother to judge again at the end
         self.gated: list[tuple[Range, float]] | None = None
+        # this round's ranges that failed the innovation test, for the viewer (taken by the
+        # tracker each round)
+        self.round_outliers: list[RangeResidual] = []
         self._warnings: list[str] = []
         self.sharing = ArrivalSharing(config.tdoa.coherence_s)
         tdoa = config.tdoa
@@ -324,9 +327,23 @@ class Frontend:
         if weight is None:
             if self.gated is not None:
                 self.gated.append((rec, sigma))
+            self.round_outliers.append(
+                RangeResidual(
+                    rec.t,
+                    rec.a,
+                    rec.b,
+                    rec.range,
+                    innovation,
+                    sigma,
+                    0.0,
+                    innovation,
+                    sigma_innovation,
+                    "outlier",
+                )
+            )
             return
         added = self.builder.add_range(
-            rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma_innovation
+            rec.t, rec.a, rec.b, rec.range, sigma, weight, sigma_innovation, innovation
         )
         self._count(added, "range")
         for node_id in (rec.a, rec.b):

@@ -212,6 +212,9 @@ class AddedRange:
     sigma_m: float
     end_a: RangeEnd
     end_b: RangeEnd
+    weight: float = 1.0  # the robust weight it was given from its innovation
+    innovation_m: float | None = None
+    innovation_sigma_m: float | None = None
 
 
 @dataclass
@@ -357,10 +360,12 @@ class GraphBuilder:
         sigma_m: float,
         weight: float = 1.0,
         kernel_sigma_m: float | None = None,
+        innovation_m: float | None = None,
     ) -> AddResult:
         """Add one range between two known nodes. `weight` (0..1] is the robust weight the
-        caller gave it from its innovation, used where the factor cannot carry a kernel;
-        such a factor is listed in the delta's `reweighable`, to be weighed again later."""
+        caller gave it from its innovation (`innovation_m`, of sigma `kernel_sigma_m`), used
+        where the factor cannot carry a kernel; such a factor is listed in the delta's
+        `reweighable`, to be weighed again later."""
         end_a, end_b = self._locate(a, t), self._locate(b, t)
         model, z = MODELS["range"], np.array([range_m])
         result = self._attach((a, b), (end_a, end_b), self._inner(model, z, sigma_m, weight), t)
@@ -369,12 +374,16 @@ class GraphBuilder:
                 Deferred(
                     t,
                     (a, b),
-                    lambda t_: self.add_range(t_, a, b, range_m, sigma_m, weight, kernel_sigma_m),
+                    lambda t_: self.add_range(
+                        t_, a, b, range_m, sigma_m, weight, kernel_sigma_m, innovation_m
+                    ),
                 )
             )
         elif result == AddResult.ADDED:
             ra, rb = _range_end(end_a, self._attached[0]), _range_end(end_b, self._attached[1])
-            self.delta.ranges.append(AddedRange(t, a, b, range_m, sigma_m, ra, rb))
+            self.delta.ranges.append(
+                AddedRange(t, a, b, range_m, sigma_m, ra, rb, weight, innovation_m, kernel_sigma_m)
+            )
             if Where.BETWEEN in (end_a.where, end_b.where):
                 compose = self._compose_last
                 self.delta.reweighable.append(

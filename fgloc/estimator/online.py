@@ -28,7 +28,7 @@ from fgloc.estimator.graph import (
 )
 from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
-from fgloc.results import NodeStatus, RangeResidual, RoundResult
+from fgloc.results import NodeDiagnostics, NodeStatus, RangeResidual, RoundResult
 from fgloc.timebase import elapsed_exceeds
 
 
@@ -72,27 +72,52 @@ class OnlineTracker:
             self.config.init.solves_per_round,
             self.backend.cutoff(self.now),
         )
-        self._loosen_at_turns()
+        turned = self._loosen_at_turns()
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
             self._update(delta)
         else:
             self.backend.idle()
         estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
+        residuals += self.frontend.round_outliers
+        self.frontend.round_outliers = []
+        diagnostics = self._diagnostics([e.id for e in estimates], turned)
         self.builder.prune(self.backend.cutoff(self.now))
         self._reweigh()
         return RoundResult(
-            self.now, estimates, residuals, time.perf_counter() - start, entered, lost
+            self.now,
+            estimates,
+            residuals,
+            time.perf_counter() - start,
+            entered,
+            lost,
+            diagnostics,
         )
 
-    def _loosen_at_turns(self) -> None:
+    def _loosen_at_turns(self) -> set[str]:
         """Turns the frontend detected this round: the motion priors at each break are
-        loosened (see `GraphBuilder.loosen_motion`), clear of the window's edge."""
+        loosened (see `GraphBuilder.loosen_motion`), clear of the window's edge. Returns
+        the nodes that turned."""
         breaks, self.frontend.turn_breaks = self.frontend.turn_breaks, []
         edge = self.backend.cutoff(self.now) + self.config.online.marginalize_every_s
         for node_id, t0, t1 in breaks:
             if self.builder.loosen_motion(node_id, t0, t1, edge, self.backend.holds_on):
                 self.frontend.counts["turns: motion priors loosened at the break"] += 1
+        return {node_id for node_id, _, _ in breaks}
+
+    def _diagnostics(self, nodes: list[str], turned: set[str]) -> dict[str, NodeDiagnostics]:
+        """Each reported node's motion noise, turn state and time since it was last measured."""
+        out = {}
+        for node_id in nodes:
+            chain = self.builder.chains[node_id]
+            q = chain.newest.q_in
+            last = self.frontend.last_measured.get(node_id, self.now)
+            out[node_id] = NodeDiagnostics(
+                motion_q_xy=float(q[0]) if q is not None else 0.0,
+                turning=node_id in turned or self.now <= chain.turn_until,
+                since_measured_s=max(0.0, self.now - last),
+            )
+        return out
 
     def _update(self, delta: GraphDelta) -> None:
         rebuilds = self.backend.rebuilds
@@ -275,7 +300,27 @@ class OnlineTracker:
     def _residual(self, r: AddedRange, solved: dict[int, np.ndarray]) -> RangeResidual:
         distance = _distance_at(r.end_a, r.end_b, solved)
         assert distance is not None  # `solved` holds every key of this round's ranges
-        return RangeResidual(r.t, r.a, r.b, r.range_m, r.range_m - distance, r.sigma_m)
+        residual = r.range_m - distance
+        return RangeResidual(
+            r.t,
+            r.a,
+            r.b,
+            r.range_m,
+            residual,
+            r.sigma_m,
+            r.weight,
+            r.innovation_m,
+            r.innovation_sigma_m,
+            _flag(r.weight, r.innovation_m if r.innovation_m is not None else residual),
+        )
+
+
+def _flag(weight: float, innovation_m: float) -> str:
+    """What the robust kernel decided of a range in the graph: nothing (full weight), a long
+    range down-weighted ("nlos": NLOS only ever lengthens a range), or a short one."""
+    if weight >= 1.0:
+        return ""
+    return "nlos" if innovation_m > 0 else "downweighted"
 
 
 MAX_DEFERRED_ROUNDS = 2  # relinearisation and marginalisation can re-order the tree in a row

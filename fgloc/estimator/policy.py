@@ -18,7 +18,7 @@ import numpy as np
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.graph import GraphBuilder
 from fgloc.measurements import Range, Record, record_time
-from fgloc.results import NodeStatus
+from fgloc.results import NodeStatus, RangeResidual
 
 
 class Policy(Protocol):
@@ -28,6 +28,7 @@ class Policy(Protocol):
     gated: list[tuple[Range, float]] | None  # dropped ranges, kept for a smoother if a list
     turn_events: list[tuple[str, float]]  # (node, t) where a detected turn began
     turn_breaks: list[tuple[str, float, float]]  # (node, from, to) of turns to act on
+    round_outliers: list[RangeResidual]  # this round's ranges that failed the gate
 
     def ingest(self, record: Record) -> None: ...
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]: ...

@@ -1,74 +1,44 @@
-"""The Rerun view of a run: anchors, the UAV's path, each node's estimate with its covariance
-ellipsoid and truth, the ranges of each round as lines, and per-node range residual plots.
+"""Where a Rerun recording goes (a file, a spawned viewer, a viewer to connect to, or a
+loopback server), and the visualiser the pipeline talks to: `TrackioView` (what is drawn,
+`fgloc.viz.trackio_view`) behind the `Visualiser` interface.
 
-Entity tree: `world/anchors` (static), `world/nodes/<id>` (estimate and ellipsoid),
-`world/trails/<id>` (estimated path), `world/truth/<id>`, `world/edges` (this round's ranges),
-`plots/residuals/<id>`. One timeline, `time` (seconds of the log's clock).
-This is the only module of fgloc that imports rerun.
+A live target (spawn, connect, serve) is sent every round; a file gets its rows in columns,
+a chunk per entity every `max_rows` rows and at the end. A target that cannot be opened (no
+display to spawn a viewer on, a refused connect URL, a file in a folder that does not
+exist) raises `VisualiserError`, one line, before the run starts; the CLI then runs without
+the view. This and `trackio_view`, `columns`, `rerun_network`, `rerun_plan` and `snapshot`
+are the modules of fgloc that import rerun.
 """
 
 from __future__ import annotations
 
 import ctypes
+import os
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections import defaultdict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlparse
 
-import numpy as np
 import rerun as rr
-import rerun.blueprint as rrb
 
 from fgloc.errors import VisualiserError
-from fgloc.measurements import Estimate, Truth
+from fgloc.measurements import Truth
 from fgloc.results import RoundResult
 from fgloc.viz.base import Vec3
+from fgloc.viz.style import SIGMA_SCALE
+from fgloc.viz.trackio_view import TrackioView, blueprint
 
-TIMELINE = "time"
-SIGMA_SCALE = 2.0  # ellipsoids at two sigma
-ANCHOR_COLOR = (230, 160, 20)
-UAV_COLOR = (40, 120, 255)
-NODE_COLOR = (40, 200, 90)
-TRUTH_COLOR = (150, 150, 150)
-EDGE_COLOR = (255, 80, 80, 90)
-ANCHOR_LINK_COLOR = (230, 160, 20, 60)  # a TDoA tag to the anchors it used
-POOR_GEOMETRY_COLOR = (255, 40, 40, 160)
+__all__ = ["SIGMA_SCALE", "RerunTarget", "RerunVisualiser", "blueprint"]
+
 PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
-
-
-def blueprint() -> rrb.Blueprint:
-    """The default layout: the 3-D world on the left; on the right the range residuals,
-    and for TDoA tags their GDOP and the anchors each used at the cursor (red: flagged)."""
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial3DView(
-                name="world",
-                origin="world",
-                time_ranges=rrb.VisibleTimeRange(
-                    TIMELINE,
-                    start=rrb.TimeRangeBoundary.cursor_relative(seconds=-20.0),
-                    end=rrb.TimeRangeBoundary.cursor_relative(),
-                ),
-            ),
-            rrb.Vertical(
-                rrb.TimeSeriesView(name="range residuals (m)", origin="plots/residuals"),
-                rrb.TimeSeriesView(name="TDoA tags: GDOP", origin="plots/gdop"),
-                rrb.Spatial3DView(
-                    name="TDoA tags: anchors used",
-                    origin="/",
-                    contents=["+ /world/anchors", "+ /world/nodes/**", "+ /tdoa/**"],
-                ),
-            ),
-            column_shares=[3, 2],
-        ),
-        collapse_panels=True,
-    )
+CONNECT_TIMEOUT_S = 2.0
+SPAWN_WAIT_S = 10.0
 
 
 @dataclass
@@ -82,34 +52,82 @@ class RerunTarget:
 
 
 class RerunVisualiser:
-    """Streams a run to Rerun."""
+    """Streams a run to Rerun: the sink here, what is drawn in `TrackioView`."""
 
-    def __init__(self, target: RerunTarget, recording_name: str = "fgloc") -> None:
+    def __init__(
+        self, target: RerunTarget, recording_name: str = "fgloc", max_rows: int = 20_000
+    ) -> None:
         self.target = target
         self.rec = rr.RecordingStream("fgloc", recording_id=recording_name)
         self._server: subprocess.Popen[bytes] | None = None
-        self._anchors: dict[str, Vec3] = {}
+        self.live = target.mode != "save"
         self._open_sink()
         self.rec.send_blueprint(blueprint())
+        self.view = TrackioView(self.rec, max_rows)
 
     def _open_sink(self) -> None:
         mode = self.target.mode
         if mode == "save":
-            if not self.target.path:
-                raise VisualiserError("--rerun save needs a file: --rerun-file run.rrd")
-            Path(self.target.path).parent.mkdir(parents=True, exist_ok=True)
-            try:
-                self.rec.save(self.target.path)
-            except RuntimeError as err:
-                raise VisualiserError(f"cannot write {self.target.path}: {err}") from err
+            self._save()
         elif mode == "spawn":
-            self.rec.spawn()
+            self._spawn()
         elif mode == "connect":
-            self.rec.connect_grpc(self.target.url)
+            self._connect(self.target.url or "rerun+http://127.0.0.1:9876/proxy")
         elif mode == "serve":
             self._serve_loopback()
         else:
             raise VisualiserError(f"unknown --rerun mode '{mode}' (spawn, save, connect, serve)")
+
+    def _save(self) -> None:
+        if not self.target.path:
+            raise VisualiserError("--rerun save needs a file: --rerun-file run.rrd")
+        path = Path(self.target.path)
+        if not path.parent.is_dir():
+            raise VisualiserError(f"cannot write the recording {path}: no folder {path.parent}")
+        try:
+            self.rec.save(str(path))
+        except (RuntimeError, OSError) as err:
+            raise VisualiserError(f"cannot write the recording {path}: {err}") from err
+
+    def _spawn(self) -> None:
+        """A native viewer on this machine's display, listening on `target.port` (or a
+        free port); its gRPC server binds to 127.0.0.1."""
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise VisualiserError(
+                "cannot spawn a Rerun viewer: no display (DISPLAY and WAYLAND_DISPLAY unset); "
+                "use --rerun serve or --rerun save"
+            )
+        port = self.target.port if self.target.port else _free_loopback_port()
+        if _listening("127.0.0.1", port):  # a viewer is already up there: use it
+            self._connect(f"rerun+http://127.0.0.1:{port}/proxy")
+            return
+        viewer = subprocess.Popen(
+            [_rerun_executable(), "--bind", "127.0.0.1", "--port", str(port)],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            start_new_session=True,  # the viewer stays when the run ends
+        )
+        deadline = time.monotonic() + SPAWN_WAIT_S
+        while not _listening("127.0.0.1", port):
+            if viewer.poll() is not None or time.monotonic() > deadline:
+                raise VisualiserError(
+                    f"the Rerun viewer did not start (exit code {viewer.poll()}); "
+                    "use --rerun serve or --rerun save"
+                )
+            time.sleep(0.1)
+        self._connect(f"rerun+http://127.0.0.1:{port}/proxy")
+
+    def _connect(self, url: str) -> None:
+        """Stream to a running viewer, checked first: a refused URL fails here, not silently
+        later."""
+        parsed = urlparse(url)
+        if parsed.scheme not in ("rerun", "rerun+http", "rerun+https") or not parsed.hostname:
+            raise VisualiserError(f"not a Rerun viewer URL: {url} (rerun+http://HOST:PORT/proxy)")
+        port = parsed.port or (443 if parsed.scheme == "rerun+https" else 9876)
+        if not _listening(parsed.hostname, port):
+            raise VisualiserError(f"cannot connect to the Rerun viewer at {url}: refused")
+        self.url = url
+        self.rec.connect_grpc(url)
 
     def _serve_loopback(self) -> None:
         """A Rerun gRPC server bound to 127.0.0.1 only; the run streams into it. The server is
@@ -135,83 +153,31 @@ class RerunVisualiser:
     # -- Visualiser ----------------------------------------------------------------------
 
     def setup(self, anchors: Mapping[str, Vec3], truth: Sequence[Truth]) -> None:
-        self._anchors = dict(anchors)
-        if anchors:
-            self.rec.log(
-                "world/anchors",
-                rr.Points3D(
-                    list(anchors.values()),
-                    labels=list(anchors.keys()),
-                    colors=ANCHOR_COLOR,
-                    radii=0.25,
-                ),
-                static=True,
-            )
-        self._send_truth(truth)
-
-    def _send_truth(self, truth: Sequence[Truth]) -> None:
-        """All truth in one bulk send per node (columnar)."""
-        per_node: dict[str, list[Truth]] = defaultdict(list)
-        for rec in truth:
-            per_node[rec.id].append(rec)
-        for node_id, rows in per_node.items():
-            rows.sort(key=lambda r: r.t)
-            self.rec.send_columns(
-                f"world/truth/{node_id}",
-                indexes=[rr.TimeColumn(TIMELINE, duration=[r.t for r in rows])],
-                columns=rr.Points3D.columns(
-                    positions=[r.xyz for r in rows], colors=[TRUTH_COLOR] * len(rows)
-                ),
-            )
+        self.view.setup(anchors, truth)
+        self._send_blueprint()
+        if self.live:
+            self.view.flush()
 
     def update(self, result: RoundResult) -> None:
-        self.rec.set_time(TIMELINE, duration=result.t)
-        positions = {}
-        for est in result.estimates:
-            color = UAV_COLOR if est.id == "uav" else NODE_COLOR
-            positions[est.id] = est.xyz
-            self.rec.log(
-                f"world/nodes/{est.id}", rr.Points3D([est.xyz], labels=[est.id], colors=color)
-            )
-            self.rec.log(f"world/trails/{est.id}", rr.Points3D([est.xyz], colors=color, radii=0.05))
-            if est.cov is not None:
-                self.rec.log(f"world/nodes/{est.id}/cov", _ellipsoid(est.xyz, est.cov, color))
-            if "gdop" in est.extra:
-                self._anchors_used(est)
-        strips = [
-            [positions[r.a], positions[r.b]]
-            for r in result.residuals
-            if r.a in positions and r.b in positions
-        ]
-        self.rec.log("world/edges", rr.LineStrips3D(strips, colors=EDGE_COLOR, radii=0.02))
-        per_node: dict[str, list[float]] = defaultdict(list)
-        for r in result.residuals:
-            for node_id in (r.a, r.b):
-                if node_id != "uav":
-                    per_node[node_id].append(r.residual_m)
-        for node_id, values in per_node.items():
-            self.rec.log(f"plots/residuals/{node_id}", rr.Scalars(float(np.mean(values))))
+        self.view.update(result)
+        if self.live:
+            if self.view.new_nodes:  # their trails need the time range: a live view learns
+                self._send_blueprint()  # of them as they come (a file, at the end)
+            self.view.flush()
+
+    def _send_blueprint(self) -> None:
+        self.rec.send_blueprint(blueprint(sorted(self.view.node_ids), self.view.eye()))
+        self.view.new_nodes = False
 
     def scalar(self, path: str, value: float, t: float) -> None:
-        """One value on a plot at log time `t` (a live run's latency and link counts)."""
-        self.rec.set_time(TIMELINE, duration=t)
-        self.rec.log(path, rr.Scalars(float(value)))
-
-    def _anchors_used(self, est: Estimate) -> None:
-        """A TDoA tag's anchors as lines from it (red when flagged poor geometry) and its
-        GDOP as a plot."""
-        used = [self._anchors[a] for a in est.extra.get("anchors", ()) if a in self._anchors]
-        color = POOR_GEOMETRY_COLOR if est.extra.get("poor_geometry") else ANCHOR_LINK_COLOR
-        self.rec.log(
-            f"tdoa/{est.id}/anchors",
-            rr.LineStrips3D([[est.xyz, p] for p in used], colors=color, radii=0.01),
-        )
-        if est.extra["gdop"] is not None:
-            self.rec.log(f"plots/gdop/{est.id}", rr.Scalars(float(est.extra["gdop"])))
+        """One value on a plot at log time `t` (a live run's link counts)."""
+        self.view.buf.scalar(path, t, value)
+        if self.live:
+            self.view.flush()
 
     def finish(self) -> None:
         """After a complete run: flush, and keep a server up for the viewer until Ctrl-C."""
-        self.rec.flush()
+        self._flush()
         if self._server is not None:
             print(f"Rerun server on {self.url} (loopback only); Ctrl-C to stop")
             try:
@@ -219,9 +185,16 @@ class RerunVisualiser:
             finally:
                 self.close()
 
-    def close(self) -> None:
-        """Stop the server, if this visualiser started one (always called, idempotent)."""
+    def _flush(self) -> None:
+        if self.view.new_nodes:
+            self._send_blueprint()
+        self.view.flush()
         self.rec.flush()
+
+    def close(self) -> None:
+        """Send what is buffered, stop the server if this visualiser started one (always
+        called, idempotent)."""
+        self._flush()
         server, self._server = self._server, None
         if server is None or server.poll() is not None:
             return
@@ -258,34 +231,9 @@ def _die_with_parent() -> None:
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
-def _ellipsoid(
-    center: Vec3, cov: Sequence[Sequence[float]], color: tuple[int, ...]
-) -> rr.Ellipsoids3D:
-    w, V = np.linalg.eigh(np.asarray(cov, dtype=float))
-    if np.linalg.det(V) < 0:
-        V[:, 0] = -V[:, 0]
-    half = SIGMA_SCALE * np.sqrt(np.maximum(w, 1e-8))
-    return rr.Ellipsoids3D(
-        centers=[center],
-        half_sizes=[half],
-        quaternions=[rr.Quaternion(xyzw=_quat_xyzw(V))],
-        colors=[(*color[:3], 60)],
-        fill_mode=rr.components.FillMode.TransparentFillMajorWireframe,
-    )
-
-
-def _quat_xyzw(R: np.ndarray) -> list[float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix."""
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        return [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    i = int(np.argmax(np.diag(R)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-    q = [0.0, 0.0, 0.0, 0.0]
-    q[i] = s / 4
-    q[j] = (R[j, i] + R[i, j]) / s
-    q[k] = (R[k, i] + R[i, k]) / s
-    q[3] = (R[k, j] - R[j, k]) / s
-    return q
+def _listening(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=CONNECT_TIMEOUT_S):
+            return True
+    except OSError:
+        return False

@@ -1,0 +1,236 @@
+"""Pictures of a recording for reports: Rerun's own viewer, headless (no window; software
+Vulkan is enough: Debian's `mesa-vulkan-drivers`), opens the recording with its default
+blueprint, moves the time cursor and paints it into a PNG.
+
+`HeadlessViewer` is the viewer (the render test drives it too); `snapshot` is what
+`fgloc snapshot` runs. The viewer's server binds to 127.0.0.1 and the viewer ends with the
+`with` block.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import subprocess
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, NoReturn
+
+from fgloc.errors import ConfigError, OutputError, RendererError, SourceError
+from fgloc.viz.rerun_viz import _free_loopback_port, _listening, _rerun_executable
+
+if TYPE_CHECKING:
+    from rerun.experimental import ViewerClient
+
+START_TIMEOUT_S = 30.0
+LOAD_TIMEOUT_S = 60.0
+STABLE_TRIES = 20
+STABLE_PAUSE_S = 0.2
+TIMELINES = ("time", "epoch")  # fgloc's: a run's log time, a network's epochs
+
+
+@dataclass
+class Timeline:
+    name: str
+    start_s: float
+    end_s: float
+
+
+class HeadlessViewer:
+    """A headless Rerun viewer of `size` (width x height, logical points) on a free
+    loopback port."""
+
+    def __init__(self, size: tuple[int, int] = (1920, 1080)) -> None:
+        self.size = size
+        self._log = tempfile.TemporaryFile()  # noqa: SIM115 (the viewer's output, closed in __exit__)
+        self._proc: subprocess.Popen[bytes] | None = None
+        self.client: ViewerClient | None = None
+        self._default_blueprint: dict[str, Any] | None = None
+
+    def __enter__(self) -> HeadlessViewer:
+        from rerun.experimental import ViewerClient
+
+        port = _free_loopback_port()
+        self._proc = subprocess.Popen(
+            [
+                _rerun_executable(),
+                "--headless",
+                "--bind",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--hide-welcome-screen",
+                "--window-size",
+                f"{self.size[0]}x{self.size[1]}",
+            ],
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+        )
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not _listening("127.0.0.1", port):
+            if self._proc.poll() is not None or time.monotonic() > deadline:
+                self._fail("did not start")
+            time.sleep(0.1)
+        self.client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+        return self
+
+    def _fail(self, what: str) -> NoReturn:
+        reason = self._reason()
+        self.close()
+        raise RendererError(f"the headless Rerun viewer {what}: {reason}")
+
+    def _reason(self) -> str:
+        """The viewer's own error line, else its exit code."""
+        self._log.seek(0)
+        lines = self._log.read().decode(errors="replace").splitlines()
+        errors = [ln for ln in lines if "adapter" in ln or "panic" in ln or "ERROR" in ln]
+        if errors:
+            hint = " (no Vulkan driver? Debian: apt-get install mesa-vulkan-drivers)"
+            return errors[-1].strip()[-300:] + (hint if "adapter" in errors[-1] else "")
+        code = self._proc.poll() if self._proc is not None else None
+        return f"exit code {code}" if code is not None else "no answer"
+
+    def open(self, path: Path) -> Timeline | None:
+        """Open a recording (or a blueprint, `.rbl`) and wait until it has loaded; the
+        recording's fgloc timeline (None for a blueprint)."""
+        client = self._client()
+        blueprint = path.suffix == ".rbl"
+        try:  # a blueprint is for the recording on screen: it stays there
+            client.open(str(path.resolve()), navigate=not blueprint)
+        except RuntimeError as err:
+            raise SourceError(f"{path}: the viewer cannot open it: {err}") from err
+        deadline = time.monotonic() + LOAD_TIMEOUT_S
+        while True:
+            state = client.get_state()
+            timelines = [
+                tl for rec in state.recordings for tl in rec.timelines if tl.name in TIMELINES
+            ]
+            if not state.loading and (timelines or blueprint):
+                break
+            if time.monotonic() > deadline:
+                self._fail(f"did not load {path} in {LOAD_TIMEOUT_S:g} s")
+            time.sleep(0.1)
+        if blueprint:
+            return None
+        tl = timelines[0]
+        return Timeline(tl.name, (tl.start or 0) / 1e9, (tl.end or 0) / 1e9)
+
+    def seek(self, timeline: str, t_s: float) -> None:
+        self._client().set_time(timeline, duration=t_s, play_state="paused")
+
+    def screenshot(self, view: str | None = None) -> bytes:
+        """A PNG of the whole viewer, or of the view whose name starts with `view`."""
+        client = self._client()
+        view_id = None
+        if view is not None:
+            names = {v.name: v.view_id for v in client.get_state().views}
+            matches = [vid for name, vid in names.items() if name.startswith(view)]
+            if not matches:
+                raise ConfigError(f"no view named '{view}…' (views: {', '.join(sorted(names))})")
+            view_id = matches[0]
+        # the viewer fetches a recording's chunks as it needs them: a picture is done when
+        # it paints the same twice in a row
+        previous = None
+        for _ in range(STABLE_TRIES):
+            try:
+                png = client.take_screenshot(view_id)
+            except RuntimeError as err:
+                self._fail(f"did not paint ({err})")
+            if previous is not None and _pixels(png) == _pixels(previous):
+                return png
+            previous = png
+            time.sleep(STABLE_PAUSE_S)
+        self._fail(f"did not settle on a picture in {STABLE_TRIES} tries")
+
+    def narrow(self, view: str, contents: list[str], grid: bool = True) -> None:
+        """Show in the view whose name starts with `view` only the entities `contents`
+        (paths, `/**` for a subtree; `- path` leaves one out), on or off the line grid;
+        the rest of the recording's blueprint stays as it is (`restore` puts it back)."""
+        client = self._client()
+        if self._default_blueprint is None:
+            self._default_blueprint = client.get_blueprint(of="recording").blueprint
+        blueprint = json.loads(json.dumps(self._default_blueprint))
+        view_key = self._view_key(blueprint, view)
+        blueprint[f"{view_key}/ViewContents"] = {
+            "ViewContents": {"query": [_rule(p) for p in contents]}
+        }
+        blueprint[f"{view_key}/LineGrid3D"] = {"LineGrid3D": {"visible": grid}}
+        client.set_blueprint(blueprint, of="recording")
+
+    def restore(self) -> None:
+        if self._default_blueprint is not None:
+            self._client().set_blueprint(self._default_blueprint, of="recording")
+
+    @staticmethod
+    def _view_key(blueprint: dict[str, Any], view: str) -> str:
+        for key, value in blueprint.items():
+            name = value.get("ViewBlueprint", {}).get("display_name", "")
+            if key.startswith("/view/") and name.startswith(view):
+                return key
+        raise ConfigError(f"no view named '{view}…' in the recording's blueprint")
+
+    def _client(self) -> ViewerClient:
+        if self.client is None:
+            raise RendererError("the headless viewer is not running (use it in a `with`)")
+        return self.client
+
+    def close(self) -> None:
+        proc, self._proc = self._proc, None
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self.client = None
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+        self._log.close()
+
+
+def _pixels(png: bytes) -> bytes:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(png)) as image:
+        return image.convert("RGB").tobytes()
+
+
+def _rule(path: str) -> str:
+    """A view-contents rule: `+ path` unless it already says `+` or `-`."""
+    return path if path[:1] in "+-" else f"+ {path}"
+
+
+def snapshot(
+    recording: Path,
+    at_s: float,
+    out: Path,
+    view: str | None = None,
+    size: tuple[int, int] = (1920, 1080),
+) -> Timeline:
+    """The default view of `recording` at log time `at_s` (or one view of it) as a PNG at
+    `out`; returns the recording's timeline."""
+    if not recording.is_file():
+        raise SourceError(f"no recording {recording}")
+    if not out.parent.is_dir():
+        raise OutputError(f"cannot write {out}: no folder {out.parent}")
+    with HeadlessViewer(size) as viewer:
+        timeline = viewer.open(recording)
+        assert timeline is not None
+        if not timeline.start_s <= at_s <= timeline.end_s:
+            raise ConfigError(
+                f"--at {at_s:g} is outside the recording's {timeline.name} "
+                f"({timeline.start_s:g} to {timeline.end_s:g} s)"
+            )
+        viewer.seek(timeline.name, at_s)
+        out.write_bytes(viewer.screenshot(view))
+    return timeline
