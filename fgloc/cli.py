@@ -52,13 +52,23 @@ register_floors(app)
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
 StrictOpt = Annotated[bool, typer.Option("--strict", help="the first bad line is an error")]
-RerunOpt = Annotated[RerunMode, typer.Option("--rerun", help="show the run in Rerun")]
+RerunOpt = Annotated[
+    RerunMode,
+    typer.Option(
+        "--rerun",
+        help="show the run in Rerun: spawn (a viewer on this display), save (to --rerun-file), "
+        "connect (to the viewer at --rerun-url), serve (a gRPC server for viewers to connect "
+        "to, bound to 127.0.0.1 only, at --rerun-port). Spawned viewers and servers bind to "
+        "127.0.0.1 only. A view that cannot be opened is one line, and the run goes on.",
+    ),
+]
 RerunFileOpt = Annotated[
     Path | None, typer.Option("--rerun-file", help="recording for --rerun save")
 ]
 RerunUrlOpt = Annotated[str, typer.Option("--rerun-url", help="viewer for --rerun connect")]
 RerunPortOpt = Annotated[
-    int, typer.Option("--rerun-port", help="loopback port for --rerun serve (0: a free one)")
+    int,
+    typer.Option("--rerun-port", help="127.0.0.1 port for --rerun serve and spawn (0: a free one)"),
 ]
 TruthOpt = Annotated[Path | None, typer.Option("--truth", help="truth file to show in the viewer")]
 

@@ -269,7 +269,7 @@ def test_latency_and_link_counts_reach_the_viewer_and_the_status() -> None:
     latency = _Latency(stream, plots, clock=True)  # type: ignore[arg-type]
     stream.round_arrival = time.time() - 0.020  # the round's last byte came 20 ms ago
     latency(RoundResult(1.0, [Estimate(1.0, "uav", (0.0, 0.0, 0.0))]), None)
-    (ms,) = plots.values["plots/latency_ms"]
+    (ms,) = plots.values["plots/latency_ms/live"]
     assert 20.0 <= ms < 1000.0
     assert plots.values["plots/links/0/reconnects"] == [0]
     doc = latency.document()

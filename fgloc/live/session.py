@@ -4,7 +4,7 @@ A live run: every port opened first (a bad one is one line and exit code 2), one
 source (`DIR/capture.<n>.fgcap`: every byte, before it is parsed), the parsed records in
 `DIR/log.jsonl`, and the online tracker's usual outputs. The latency from the last byte of a
 round's measurements to its estimates being written and shown is measured every round and
-reported (the run summary, `status.json`'s `live.latency_ms`, Rerun's `plots/latency_ms`).
+reported (the run summary, `status.json`'s `live.latency_ms`, Rerun's `plots/latency_ms/live`).
 A replay runs the same decoders, merge and round cuts over the captured frames, with the
 configuration, protocol and mapping the captures recorded, and gives the same estimates.
 """
@@ -40,6 +40,7 @@ from fgloc.measurements import Record, Truth
 from fgloc.memory import Reservoir
 from fgloc.results import RoundResult
 from fgloc.viz.base import NullVisualiser, Visualiser
+from fgloc.viz.style import LATENCY, LINKS
 
 LOG_NAME = "log.jsonl"
 
@@ -152,7 +153,7 @@ class _Latency:
             ms = (time.time() - self.stream.round_arrival) * 1e3
             self.values.add(ms)
             if callable(scalar):
-                scalar("plots/latency_ms", ms, result.t)
+                scalar(f"{LATENCY}/live", ms, result.t)
         if callable(scalar) and result.t >= self._next_counts:
             self._next_counts = result.t + 1.0
             self._log_counts(scalar, result.t)
@@ -164,10 +165,10 @@ class _Latency:
     def _log_counts(self, scalar: Any, t: float) -> None:
         """Each link's counts on Rerun's `plots/links/<n>/...`, once a second of log time."""
         for i, (link, dec) in enumerate(zip(self.stream.links, self.stream.decoders, strict=True)):
-            scalar(f"plots/links/{i}/reconnects", link.reconnects, t)
-            scalar(f"plots/links/{i}/gap_s", sum(link.gaps_s), t)
+            scalar(f"{LINKS}/{i}/reconnects", link.reconnects, t)
+            scalar(f"{LINKS}/{i}/gap_s", sum(link.gaps_s), t)
             for key in ("bad_frames", "garbage_bytes", "partial"):
-                scalar(f"plots/links/{i}/{key}", dec.counts[key], t)
+                scalar(f"{LINKS}/{i}/{key}", dec.counts[key], t)
 
     def document(self) -> dict[str, float]:
         v = np.asarray(self.values.values)

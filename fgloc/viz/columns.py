@@ -55,6 +55,17 @@ class ColumnBuffer:
         if len(rows.times_s) >= self.max_rows:
             self._send(path, rows)
 
+    def pending(self, path: str) -> tuple[list[float], list[int], dict[str, list[Any]]]:
+        """The rows of `path` not sent yet: times, instances per row, flat components."""
+        rows = self._rows.get(path)
+        if rows is None:
+            return [], [], {}
+        return (
+            list(rows.times_s),
+            list(rows.lengths),
+            {k: list(v) for k, v in rows.components.items()},
+        )
+
     def scalar(self, path: str, t: float, value: float) -> None:
         self.add(path, rr.Scalars, t, scalars=[float(value)])
 

@@ -28,7 +28,7 @@ if TYPE_CHECKING:
 START_TIMEOUT_S = 30.0
 LOAD_TIMEOUT_S = 60.0
 STABLE_TRIES = 20
-STABLE_PAUSE_S = 0.2
+STABLE_PAUSE_S = 0.05
 TIMELINES = ("time", "epoch")  # fgloc's: a run's log time, a network's epochs
 
 
@@ -49,6 +49,7 @@ class HeadlessViewer:
         self._proc: subprocess.Popen[bytes] | None = None
         self.client: ViewerClient | None = None
         self._default_blueprint: dict[str, Any] | None = None
+        self.url = ""  # where an SDK streams to it
 
     def __enter__(self) -> HeadlessViewer:
         from rerun.experimental import ViewerClient
@@ -74,7 +75,8 @@ class HeadlessViewer:
             if self._proc.poll() is not None or time.monotonic() > deadline:
                 self._fail("did not start")
             time.sleep(0.1)
-        self.client = ViewerClient.connect(f"rerun+http://127.0.0.1:{port}/proxy")
+        self.url = f"rerun+http://127.0.0.1:{port}/proxy"
+        self.client = ViewerClient.connect(self.url)
         return self
 
     def _fail(self, what: str) -> NoReturn:
@@ -86,12 +88,23 @@ class HeadlessViewer:
         """The viewer's own error line, else its exit code."""
         self._log.seek(0)
         lines = self._log.read().decode(errors="replace").splitlines()
-        errors = [ln for ln in lines if "adapter" in ln or "panic" in ln or "ERROR" in ln]
+        errors = [ln for ln in lines if "ERROR" in ln or "panicked" in ln or "No graphics" in ln]
         if errors:
             hint = " (no Vulkan driver? Debian: apt-get install mesa-vulkan-drivers)"
-            return errors[-1].strip()[-300:] + (hint if "adapter" in errors[-1] else "")
+            return errors[-1].strip()[-300:] + (hint if "adapter" in " ".join(errors) else "")
         code = self._proc.poll() if self._proc is not None else None
         return f"exit code {code}" if code is not None else "no answer"
+
+    def wait_for_recording(self, timeout_s: float = LOAD_TIMEOUT_S) -> Timeline:
+        """The fgloc timeline of a recording streamed to the viewer (`url`), once one is."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            for rec in self._client().get_state().recordings:
+                for tl in rec.timelines:
+                    if tl.name in TIMELINES:
+                        return Timeline(tl.name, (tl.start or 0) / 1e9, (tl.end or 0) / 1e9)
+            time.sleep(0.2)
+        self._fail(f"received no recording in {timeout_s:g} s")
 
     def open(self, path: Path) -> Timeline | None:
         """Open a recording (or a blueprint, `.rbl`) and wait until it has loaded; the
@@ -122,28 +135,36 @@ class HeadlessViewer:
         self._client().set_time(timeline, duration=t_s, play_state="paused")
 
     def screenshot(self, view: str | None = None) -> bytes:
-        """A PNG of the whole viewer, or of the view whose name starts with `view`."""
-        client = self._client()
-        view_id = None
-        if view is not None:
-            names = {v.name: v.view_id for v in client.get_state().views}
-            matches = [vid for name, vid in names.items() if name.startswith(view)]
-            if not matches:
-                raise ConfigError(f"no view named '{view}…' (views: {', '.join(sorted(names))})")
-            view_id = matches[0]
-        # the viewer fetches a recording's chunks as it needs them: a picture is done when
-        # it paints the same twice in a row
+        """A PNG of the whole viewer, or of the view whose name starts with `view`, once
+        it has settled: the viewer fetches a recording's chunks as it needs them, so a
+        picture is done when it paints the same twice in a row."""
         previous = None
         for _ in range(STABLE_TRIES):
-            try:
-                png = client.take_screenshot(view_id)
-            except RuntimeError as err:
-                self._fail(f"did not paint ({err})")
+            png = self._paint(view)
             if previous is not None and _pixels(png) == _pixels(previous):
                 return png
             previous = png
             time.sleep(STABLE_PAUSE_S)
         self._fail(f"did not settle on a picture in {STABLE_TRIES} tries")
+
+    def _paint(self, view: str | None) -> bytes:
+        client = self._client()
+        for _ in range(STABLE_TRIES):  # a view's id changes when its blueprint is replaced
+            view_id = self._view_id(view) if view is not None else None
+            try:
+                return client.take_screenshot(view_id)
+            except (RuntimeError, ConnectionError) as err:
+                if "not found" not in str(err):
+                    self._fail(f"did not paint ({err})")
+            time.sleep(STABLE_PAUSE_S)
+        self._fail(f"has no view '{view}'")
+
+    def _view_id(self, view: str) -> str:
+        names = {v.name: v.view_id for v in self._client().get_state().views}
+        matches = [vid for name, vid in names.items() if name.startswith(view)]
+        if not matches:
+            raise ConfigError(f"no view named '{view}…' (views: {', '.join(sorted(names))})")
+        return matches[0]
 
     def narrow(self, view: str, contents: list[str], grid: bool = True) -> None:
         """Show in the view whose name starts with `view` only the entities `contents`
@@ -159,6 +180,21 @@ class HeadlessViewer:
         }
         blueprint[f"{view_key}/LineGrid3D"] = {"LineGrid3D": {"visible": grid}}
         client.set_blueprint(blueprint, of="recording")
+
+    def show_tab(self, tab: str) -> None:
+        """Bring the tab named `tab` to the front of its tab container."""
+        client = self._client()
+        blueprint = client.get_blueprint(of="recording").blueprint
+        for key, value in blueprint.items():
+            if value.get("ContainerBlueprint", {}).get("display_name") == tab:
+                child = key.lstrip("/")
+                for parent in blueprint.values():
+                    box = parent.get("ContainerBlueprint", {})
+                    if box.get("container_kind") == "Tabs" and child in box.get("contents", []):
+                        box["active_tab"] = child
+                        client.set_blueprint(blueprint, of="recording")
+                        return
+        raise ConfigError(f"no tab named '{tab}' in the recording's blueprint")
 
     def restore(self) -> None:
         if self._default_blueprint is not None:

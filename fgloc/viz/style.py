@@ -85,5 +85,6 @@ FLAG_COUNTS = "plots/flags"  # per round: ranges gated, nlos, down-weighted, bey
 INNOVATION = "plots/innovation"  # per node: RMS of its ranges' innovations / sigma
 SINCE_MEASURED = "plots/since_measured_s"  # per node: a coverage gap grows it
 MOTION = "plots/motion"  # per node: motion noise q (m^2/s^3); /turn: 1 while turning
-LATENCY = "plots/latency_ms"
+LATENCY = "plots/latency_ms"  # /estimator: the update's own time; /live: arrival -> estimate
+LINKS = "plots/links"  # a live run's links: reconnects, gaps, bad frames
 GDOP = "plots/gdop"

@@ -35,6 +35,8 @@ TRAIL_RADIUS_M = 0.04
 TRUTH_RADIUS_M = 0.05
 TRUTH_BOX_M = 0.3  # half the side of the cube around a node's true position now
 LINE_RADIUS_M = 0.02
+LEGEND_ROWS = 4
+LEGEND_COLUMN = 10.0  # legend units between its columns
 PLOT_WINDOW_S = 30.0  # the plots show this long before the cursor (and a third after)
 
 
@@ -81,7 +83,13 @@ def blueprint(node_ids: Sequence[str] = (), eye: tuple[Vec3, Vec3] | None = None
     """The default layout: the 3-D world and the legend on the left, the plots in tabs on
     the right (the last `PLOT_WINDOW_S` around the cursor); the entity tree open, the time
     panel paused at the start."""
-    legend = rrb.Spatial2DView(name="legend", origin=style.LEGEND)
+    legend = rrb.Spatial2DView(
+        name="legend",
+        origin=style.LEGEND,
+        visual_bounds=rrb.VisualBounds2D(
+            x_range=(-0.65 * LEGEND_COLUMN, 3.6 * LEGEND_COLUMN), y_range=(-0.8, LEGEND_ROWS)
+        ),
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(world_view(node_ids, eye=eye), legend, row_shares=[4, 1]),
@@ -134,7 +142,12 @@ def _node_plots() -> rrb.Container:
 
 def _run_plots() -> rrb.Container:
     return rrb.Vertical(
-        _plot("estimator latency per round, ms", style.LATENCY),
+        _plot(
+            "latency per round, ms (estimator; live: arrival to estimate)",
+            style.LATENCY,
+            legend=True,
+        ),
+        _plot("live links: reconnects, gaps (s), bad frames", style.LINKS, legend=True),
         _plot("TDoA tags: GDOP", style.GDOP),
         name="run",
     )
@@ -151,7 +164,8 @@ class TrackioView:
         self._shown: dict[str, float] = {}  # node -> time of its last estimate shown
         self._styled: set[str] = set()  # plot entities whose series style is logged
         self.node_ids: set[str] = set()  # every node with a trail or truth
-        self.new_nodes = False  # a node appeared since the last `blueprint_changed`
+        self.new_nodes = False  # a node appeared since the blueprint was last sent
+        self._first_xyz: dict[str, Vec3] = {}  # each node's first estimate, for the camera
 
     # -- once ---------------------------------------------------------------------------
 
@@ -182,8 +196,9 @@ class TrackioView:
         for (_, color), name in zip(style.RESIDUAL_BANDS, bounds, strict=True):
             items.append((f"range, residual {name}", color[:3]))
         items.append(("range gated (outlier)", style.GATED[:3]))
-        rows = 4
-        xy = [(10.0 * (k // rows), 1.0 * (k % rows)) for k in range(len(items))]
+        xy = [
+            (LEGEND_COLUMN * (k // LEGEND_ROWS), 1.0 * (k % LEGEND_ROWS)) for k in range(len(items))
+        ]
         self.rec.log(
             style.LEGEND,
             rr.Points2D(
@@ -198,6 +213,16 @@ class TrackioView:
 
     def _static_styles(self) -> None:
         rec = self.rec
+        rec.log(
+            f"{style.LATENCY}/estimator",
+            rr.SeriesLines(colors=(120, 200, 255), names="estimator"),
+            static=True,
+        )
+        rec.log(
+            f"{style.LATENCY}/live",
+            rr.SeriesLines(colors=(255, 170, 60), names="arrival to estimate"),
+            static=True,
+        )
         counts = {"gated": style.GATED, "nlos": style.FLAGGED, "downweighted": (250, 220, 60)}
         counts |= {"beyond_clip": (200, 200, 200)}
         for name, color in counts.items():
@@ -239,10 +264,12 @@ class TrackioView:
             )
 
     def eye(self) -> tuple[Vec3, Vec3] | None:
-        """A camera on the nodes' truth and the anchors (position, look target), from the
-        south-west and above, far enough to see them all; None without either."""
+        """A camera on the nodes' truth, their first estimates and the anchors (position,
+        look target), from the south-west and above, far enough to see them all; None
+        without any."""
         points = [xyz for _, xyz in self._truth.values()] + [
-            np.array(list(self.anchors.values()), dtype=float).reshape(-1, 3)
+            np.array(list(self.anchors.values()), dtype=float).reshape(-1, 3),
+            np.array(list(self._first_xyz.values()), dtype=float).reshape(-1, 3),
         ]
         cloud = (
             np.concatenate([p for p in points if len(p)]) if any(len(p) for p in points) else None
@@ -262,21 +289,24 @@ class TrackioView:
         positions = {e.id: e.xyz for e in result.estimates}
         colors = {e.id: _class_of(e).color for e in result.estimates}
         for est in result.estimates:
-            self._node(t, est)
+            self._node(est)
         self._clear_stale(t)
         self._errors(t, positions)
         self._ranges(t, result.residuals, positions | self.anchors)
         self._range_plots(t, result.residuals, colors)
         self._node_plots(t, result, colors)
-        self.buf.scalar(style.LATENCY, t, 1000.0 * result.latency_s)
+        self.buf.scalar(f"{style.LATENCY}/estimator", t, 1000.0 * result.latency_s)
 
-    def _node(self, t: float, est: Estimate) -> None:
+    def _node(self, est: Estimate) -> None:
+        """A node's estimate, at its own time (the time estimates.jsonl gives it)."""
+        t = est.t
         cls = _class_of(est)
         path = f"{style.NODES}/{est.id}"
         self._shown[est.id] = t
         if est.id not in self.node_ids:
             self.node_ids.add(est.id)
             self.new_nodes = True
+        self._first_xyz.setdefault(est.id, est.xyz)
         self.buf.add(
             f"{style.TRAILS}/{est.id}",
             rr.Points3D,

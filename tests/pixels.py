@@ -1,0 +1,66 @@
+"""Pixel checks for the render test: what a deterministic render of a view holds."""
+
+from __future__ import annotations
+
+import io
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+from PIL import Image
+from scipy import ndimage
+
+BACKGROUND_TOLERANCE = 4  # a channel this close to the background's is background
+WHITE_MIN = 200  # truth is white: every channel at least this
+
+
+@dataclass
+class Blob:
+    """One drawn thing: its pixels and its bounding box (height, width), in pixels."""
+
+    area_px: int
+    height_px: int
+    width_px: int
+
+
+def rgb(png: bytes) -> np.ndarray:
+    with Image.open(io.BytesIO(png)) as image:
+        return np.asarray(image.convert("RGB")).astype(int)
+
+
+def background(image: np.ndarray) -> tuple[int, int, int]:
+    """The most common colour."""
+    counts = Counter(map(tuple, image.reshape(-1, 3)[::5]))
+    r, g, b = counts.most_common(1)[0][0]
+    return (int(r), int(g), int(b))
+
+
+def foreground(image: np.ndarray) -> np.ndarray:
+    """Pixels that differ from the background, the image's 2-pixel border left out (a
+    view's frame)."""
+    mask = np.abs(image - np.array(background(image))).max(axis=2) > BACKGROUND_TOLERANCE
+    mask[:2, :] = mask[-2:, :] = False
+    mask[:, :2] = mask[:, -2:] = False
+    return mask
+
+
+def blobs(image: np.ndarray, grow_px: int = 2, min_area_px: int = 10) -> list[Blob]:
+    """The drawn things: foreground pixels within `grow_px` of each other are one thing
+    (a marker and its label box, the wires of one ellipsoid)."""
+    mask = foreground(image)
+    labels, _ = ndimage.label(ndimage.binary_dilation(mask, iterations=grow_px))
+    out = []
+    for k, box in enumerate(ndimage.find_objects(labels), start=1):
+        area = int(np.sum(mask[box] & (labels[box] == k)))
+        if box is not None and area >= min_area_px:
+            out.append(Blob(area, box[0].stop - box[0].start, box[1].stop - box[1].start))
+    return out
+
+
+def white_pixels(image: np.ndarray) -> int:
+    return int(np.sum(image.min(axis=2) >= WHITE_MIN))
+
+
+def drawn_share(image: np.ndarray) -> float:
+    """The share of the image that is not background."""
+    return float(np.mean(foreground(image)))

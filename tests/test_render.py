@@ -1,0 +1,178 @@
+"""The demo recording rendered by Rerun's own viewer, headless (software Vulkan), and its
+pictures checked pixel by pixel: at 6 s and 60 s, in the default view, one label box and
+one ellipsoid per estimated node (each node's entities shown alone in the same view, the
+grid off), truth drawn for every node with truth, and no view of the open tab empty.
+
+No renderer (no Vulkan driver: `.ci/system-packages` installs one) fails the test with
+the viewer's reason; it is never skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from fgloc.viz.snapshot import HeadlessViewer
+from fgloc.viz.trackio_view import STALE_S
+from tests import pixels
+
+TIMES_S = (6.0, 60.0)
+VIEWER_SIZE = (1280, 800)  # logical points: smaller paints faster on a software renderer
+WORLD = "world now"
+LABEL_HEIGHT_MAX_PX = 40  # one line of label text in its box, and the marker above it
+LABEL_CHAR_PX = 12  # the width of a label box: about this per character, and a margin
+LABEL_MARGIN_PX = 30
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`fgloc demo` as a user runs it: its recording, estimates and truth."""
+    out = tmp_path_factory.mktemp("demo")
+    subprocess.run(
+        [sys.executable, "-m", "fgloc.cli", "demo", "--out", str(out)],
+        check=True,
+        capture_output=True,
+        timeout=300,
+    )
+    return out
+
+
+@pytest.fixture(scope="module")
+def viewer(demo: Path) -> Iterator[HeadlessViewer]:
+    with HeadlessViewer(size=VIEWER_SIZE) as v:
+        v.open(demo / "recording.rrd")
+        yield v
+
+
+def _ids_at(path: Path, t_s: float, window_s: float) -> set[str]:
+    """The nodes with a record in `path` (JSON lines) within `window_s` before `t_s`."""
+    ids = set()
+    with path.open() as lines:
+        for line in lines:
+            rec = json.loads(line)
+            if t_s - window_s < rec["t"] <= t_s:
+                ids.add(rec["id"])
+    return ids
+
+
+def _shot(viewer: HeadlessViewer, contents: list[str], t_s: float):  # type: ignore[no-untyped-def]
+    viewer.narrow(WORLD, contents, grid=False)
+    viewer.seek("time", t_s)
+    return pixels.rgb(viewer.screenshot(WORLD))
+
+
+@pytest.mark.parametrize("t_s", TIMES_S)
+def test_one_label_and_one_ellipsoid_per_estimated_node(
+    viewer: HeadlessViewer, demo: Path, t_s: float
+) -> None:
+    nodes = sorted(_ids_at(demo / "estimates.jsonl", t_s, STALE_S))
+    assert len(nodes) >= 5, nodes
+    for node_id in nodes:
+        marker = pixels.blobs(_shot(viewer, [f"/world/nodes/{node_id}"], t_s))
+        assert len(marker) == 1, (node_id, marker)
+        assert marker[0].height_px <= LABEL_HEIGHT_MAX_PX, (node_id, marker)
+        assert marker[0].width_px <= LABEL_CHAR_PX * len(node_id) + LABEL_MARGIN_PX
+        ellipsoid = pixels.blobs(_shot(viewer, [f"/world/nodes/{node_id}/cov"], t_s))
+        assert len(ellipsoid) == 1, (node_id, ellipsoid)
+    viewer.restore()
+
+
+@pytest.mark.parametrize("t_s", TIMES_S)
+def test_truth_is_drawn_for_every_node_with_truth(
+    viewer: HeadlessViewer, demo: Path, t_s: float
+) -> None:
+    nodes = sorted(_ids_at(demo / "truth.jsonl", t_s, 1.0))
+    assert nodes
+    for node_id in nodes:
+        truth = _shot(viewer, [f"/world/truth/{node_id}/**"], t_s)
+        assert pixels.white_pixels(truth) >= 4, node_id
+    viewer.restore()
+    viewer.seek("time", t_s)
+    world = pixels.rgb(viewer.screenshot(WORLD))
+    assert pixels.white_pixels(world) >= 4 * len(nodes)
+
+
+TABS = {  # the plots' tabs and the views each shows, beside the world and the legend
+    "ranges": ("range residual", "robust weight", "ranges flagged"),
+    "nodes": ("innovation", "since last measured", "motion noise"),
+    "run": ("latency per round",),  # (live links: none in a file run)
+}
+
+
+@pytest.mark.parametrize("t_s", TIMES_S)
+def test_no_view_is_empty(viewer: HeadlessViewer, t_s: float) -> None:
+    """Every view of the tab that opens draws something; at 60 s, of every tab (the TDoA
+    tags' GDOP aside: the demo has no tags)."""
+    viewer.restore()
+    viewer.seek("time", t_s)
+    tabs = TABS if t_s == TIMES_S[-1] else dict(list(TABS.items())[:1])
+    for tab, views in tabs.items():
+        viewer.show_tab(tab)
+        for name in (WORLD, "legend", *views):
+            share = pixels.drawn_share(pixels.rgb(viewer.screenshot(name)))
+            assert share > 0.002, (tab, name, share)
+    viewer.restore()
+
+
+def test_ranges_of_the_round_are_drawn(viewer: HeadlessViewer) -> None:
+    """The round's ranges alone: lines in the picture (which ranges: `test_rerun_view`)."""
+    image = _shot(viewer, ["/world/ranges"], 60.0)
+    assert pixels.drawn_share(image) > 0.0005
+    viewer.restore()
+
+
+def test_the_recording_is_compact(demo: Path) -> None:
+    """`rerun rrd stats` finds no unoptimised chunks in the demo's recording."""
+    rerun = Path(sys.executable).with_name("rerun")
+    stats = subprocess.run(
+        [str(rerun), "rrd", "stats", str(demo / "recording.rrd")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    printed = stats.stdout + stats.stderr
+    assert "effective" in printed
+    assert "unoptimized" not in printed, printed[-600:]
+
+
+def test_a_run_streams_to_a_viewer_it_connects_to(demo: Path, tmp_path: Path) -> None:
+    """`fgloc track --rerun connect`: the rounds arrive as they are solved, and the view
+    shows the nodes (the first 30 s of the demo's log)."""
+    log = tmp_path / "log.jsonl"
+    with (demo / "log.jsonl").open() as src, log.open("w") as dst:
+        dst.writelines(ln for ln in src if json.loads(ln).get("t", 0.0) <= 30.0)
+    with HeadlessViewer(size=VIEWER_SIZE) as live:
+        run = subprocess.run(
+            [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(tmp_path / "o"),
+             "--rerun", "connect", "--rerun-url", live.url],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+        assert run.returncode == 0 and "rerun" not in run.stderr, run.stderr
+        timeline = live.wait_for_recording()
+        assert timeline.end_s > 25.0
+        live.narrow(WORLD, ["/world/nodes/**"], grid=False)
+        live.seek(timeline.name, 25.0)
+        assert len(pixels.blobs(pixels.rgb(live.screenshot(WORLD)))) >= 5
+
+
+def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
+    demo: Path, tmp_path: Path
+) -> None:
+    png = tmp_path / "view.png"
+    cli = [sys.executable, "-m", "fgloc.cli", "snapshot", str(demo / "recording.rrd")]
+    done = subprocess.run(
+        [*cli, "--at", "60", "--out", str(png), "--size", "1280x800"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert pixels.rgb(png.read_bytes()).shape[:2] == (800, 1280)
+    outside = subprocess.run(
+        [*cli, "--at", "1000", "--out", str(png)], capture_output=True, text=True, timeout=120
+    )
+    assert outside.returncode == 2 and "outside the recording" in outside.stderr
