@@ -22,6 +22,7 @@ from fgloc.cli_mirror import register as register_mirror
 from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
 from fgloc.cli_protocol import register as register_protocol
+from fgloc.cli_view import register as register_view
 from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted, VisualiserError
 from fgloc.live.cli_live import ProtocolOpt, is_live, pin_hash_seed, track_sources
@@ -48,6 +49,7 @@ register_protocol(app)
 register_live(app, bench_app)
 register_mirror(app)
 register_floors(app)
+register_view(app)
 
 
 ConfigOpt = Annotated[Path | None, typer.Option("--config", help="YAML overrides")]
@@ -704,30 +706,6 @@ def demo(
         typer.echo(
             f"Rerun recording -> {out / 'recording.rrd'} (open with: rerun {out / 'recording.rrd'})"
         )
-
-
-@app.command()
-def snapshot(
-    recording: Annotated[Path, typer.Argument(help="a Rerun recording (.rrd) fgloc wrote")],
-    at: Annotated[float, typer.Option("--at", help="log time to show, s")],
-    out: Annotated[Path, typer.Option("--out", help="the PNG to write")],
-    view: Annotated[
-        str | None, typer.Option(help="only the view whose name starts with this (e.g. world)")
-    ] = None,
-    size: Annotated[str, typer.Option(help="viewer size WIDTHxHEIGHT, logical points")] = (
-        "1920x1080"
-    ),
-) -> None:
-    """The default view of a recording at time T, as a PNG for a report: Rerun's viewer,
-    headless (software Vulkan is enough: Debian's mesa-vulkan-drivers), on 127.0.0.1."""
-    from fgloc.viz.snapshot import snapshot as render
-
-    try:
-        width, height = (int(v) for v in size.lower().split("x"))
-    except ValueError as err:
-        raise ConfigError(f"--size is WIDTHxHEIGHT, not {size!r}") from err
-    timeline = render(recording, at, out, view, (width, height))
-    typer.echo(f"{out}: {recording} at {timeline.name} = {at:g} s")
 
 
 @contextmanager
