@@ -146,7 +146,7 @@ def test_a_planned_network_is_saved_with_every_layer(tmp_path: Path) -> None:
         assert entity in printed, entity
 
 
-def test_epochs_of_the_walking_room_go_on_the_epoch_timeline(tmp_path: Path) -> None:
+def test_epochs_of_the_walking_room_go_on_the_time_timeline(tmp_path: Path) -> None:
     from fgloc.viz.rerun_network import NetworkFrame, show_network_epochs
     from fgloc.viz.rerun_viz import RerunTarget
 
@@ -161,5 +161,5 @@ def test_epochs_of_the_walking_room_go_on_the_epoch_timeline(tmp_path: Path) -> 
     printed = _printed(path, "-vv")
     assert path.stat().st_size > 20_000
     assert re.search(r"with 2 rows \(.*\) - /world/nodes -", printed)  # one row an epoch
-    assert "index_name: epoch" in printed
+    assert "index_name: time" in printed  # the timeline of every fgloc recording
     assert "Points3D:positions" in printed

@@ -24,7 +24,7 @@ Color = tuple[int, int, int]
 Pair = tuple[str, str]
 
 REFERENCE = (110, 140, 180)  # calm slate blue
-ANCHOR = (240, 150, 20)
+ANCHOR = (240, 150, 20)  # as every fgloc view's (`fgloc.viz.style.ANCHOR`)
 GOLDEN = 0.618033988749895
 RESERVED_HUES = (colorsys.rgb_to_hsv(*(c / 255 for c in REFERENCE))[0], 30 / 360)
 HUE_GAP = 0.05  # a floating group's hue stays this far from a reserved one
@@ -172,6 +172,6 @@ def summary_markdown(
         f"### Peer network\n\n| | |\n|---|---|\n{table}{note}\n\n"
         "Slate blue: reference groups (determined). Other colours: one per floating group. "
         "Grey halo: undetermined. Orange: anchors. Axes: red x (boresight), green y, blue z. "
-        "Links: cyan with angles, dim grey range only; plan: white tree, magenta critical; "
-        "truth: grey points, red error lines."
+        "Links: cyan with angles, dim grey range only; plan: pale gold tree, magenta critical; "
+        "truth: white points, red error lines."
     )

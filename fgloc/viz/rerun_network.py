@@ -6,8 +6,10 @@ ellipsoids for a small network; the counts as a text document.
 Entity tree: `world/nodes`, `world/undetermined`, `world/anchors`, `world/axes`,
 `world/links/angles`, `world/links/range_only`, `world/plan/tree`, `world/plan/critical`,
 `world/truth`, `world/truth/error`, `world/covariance`, `summary`. Static, or on the timeline
-`epoch` (seconds) where a frame has a time, so the epochs of a walking network can be
-scrubbed. Every layer is one archetype call, whatever the size of the network (a city:
+`time` (seconds, as every fgloc recording) where a frame has a time, so the epochs of a
+walking network can be scrubbed. The colours of truth, errors and anchors, and the 2-sigma
+ellipsoids, are those of every fgloc view (`fgloc.viz.style`). Every layer is one archetype
+call, whatever the size of the network (a city:
 30,000 nodes). The recording goes where a `RerunTarget` says, through `RerunVisualiser`
 (which owns the sinks), so this module only logs.
 """
@@ -28,9 +30,10 @@ from fgloc.locate3d.plan import EdgePlan
 from fgloc.locate3d.rigidity import Determinacy
 from fgloc.measurements import Peer, Truth
 from fgloc.viz import network_style as style
+from fgloc.viz import style as view_style
 from fgloc.viz.rerun_viz import SIGMA_SCALE, RerunTarget, RerunVisualiser
 
-TIMELINE = "epoch"
+TIMELINE = view_style.TIMELINE
 LABEL_LIMIT = 300  # nodes labelled with their ids up to this many
 COVARIANCE_LIMIT = 2000  # ellipsoids drawn up to this many nodes
 UNDETERMINED_HALO = (160, 160, 160, 110)
@@ -39,11 +42,11 @@ AXIS_SHARES = (1.0, 0.5, 0.5)
 LINK_STYLES = {  # kind: entity, colour, radius (ui points)
     "angles": ("world/links/angles", (40, 200, 220, 150), 0.8),
     "range_only": ("world/links/range_only", (150, 150, 150, 90), 0.5),
-    "tree": ("world/plan/tree", (245, 245, 245, 200), 1.2),
+    "tree": ("world/plan/tree", (250, 215, 110, 210), 1.2),  # pale gold: white is truth
     "critical": ("world/plan/critical", (255, 40, 220, 255), 2.5),
 }
-TRUTH_COLOUR = (120, 120, 120)
-ERROR_COLOUR = (255, 60, 60, 200)
+TRUTH_COLOUR = view_style.TRUTH
+ERROR_COLOUR = view_style.ERROR
 
 
 @dataclass
@@ -59,14 +62,17 @@ class NetworkFrame:
 
 
 def network_blueprint() -> rrb.Blueprint:
-    """The 3-D network on the left, the counts and the colours' legend on the right."""
+    """The 3-D network on the left, the counts and the colours' legend on the right; the
+    entity tree open, the time panel paused at the first epoch."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Spatial3DView(name="network", origin="world"),
             rrb.TextDocumentView(name="summary", origin="summary"),
             column_shares=[4, 1],
         ),
-        collapse_panels=True,
+        rrb.BlueprintPanel(state="expanded"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE, play_state="paused"),
     )
 
 
@@ -78,16 +84,15 @@ def show_network(
     truth: Sequence[Truth] = (),
     epoch_t: float | None = None,
 ) -> None:
-    """Log one network to `target` (on the `epoch` timeline at `epoch_t`, else static); a
+    """Log one network to `target` (on the `time` timeline at `epoch_t`, else static); a
     `serve` target stays up until Ctrl-C."""
     show_network_epochs(target, [NetworkFrame(result, peers, plan, truth, epoch_t)])
 
 
 def show_network_epochs(target: RerunTarget, frames: Iterable[NetworkFrame]) -> None:
     """Log several epochs of a network into one recording, for scrubbing."""
-    viz = RerunVisualiser(target, recording_name="fgloc-network")
+    viz = RerunVisualiser(target, recording_name="fgloc-network", layout=network_blueprint())
     try:
-        viz.rec.send_blueprint(network_blueprint())
         for frame in frames:
             log_network(viz.rec, frame)
         viz.finish()

@@ -47,10 +47,9 @@ def show_plan(
     move_to: Point3 | None = None,
 ) -> None:
     """Log the maps and the advice to `target`; a `serve` target stays up until Ctrl-C."""
-    viz = RerunVisualiser(target, recording_name="fgloc-plan")
+    viz = RerunVisualiser(target, recording_name="fgloc-plan", layout=plan_blueprint())
     try:
         rec = viz.rec
-        rec.send_blueprint(plan_blueprint())
         rec.log("plan/heatmap", rr.Image(heatmap_rgb), static=True)
         _log_floor(rec, space, plan_map, anchors)
         if candidate is not None:

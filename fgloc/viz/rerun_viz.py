@@ -26,6 +26,7 @@ from pathlib import Path
 from urllib.parse import urlparse
 
 import rerun as rr
+import rerun.blueprint as rrb
 
 from fgloc.errors import VisualiserError
 from fgloc.measurements import Truth
@@ -55,14 +56,21 @@ class RerunVisualiser:
     """Streams a run to Rerun: the sink here, what is drawn in `TrackioView`."""
 
     def __init__(
-        self, target: RerunTarget, recording_name: str = "fgloc", max_rows: int = 20_000
+        self,
+        target: RerunTarget,
+        recording_name: str = "fgloc",
+        max_rows: int = 20_000,
+        layout: rrb.Blueprint | None = None,
     ) -> None:
+        """`layout`: a view of its own (a network's, a plan's), sent instead of the
+        tracking view's blueprint."""
         self.target = target
         self.rec = rr.RecordingStream("fgloc", recording_id=recording_name)
         self._server: subprocess.Popen[bytes] | None = None
         self.live = target.mode != "save"
         self._open_sink()
-        self.rec.send_blueprint(blueprint())
+        self._own_layout = layout is not None
+        self.rec.send_blueprint(layout if layout is not None else blueprint())
         self.view = TrackioView(self.rec, max_rows)
 
     def _open_sink(self) -> None:
@@ -166,6 +174,8 @@ class RerunVisualiser:
             self.view.flush()
 
     def _send_blueprint(self) -> None:
+        if self._own_layout:
+            return
         self.rec.send_blueprint(blueprint(sorted(self.view.node_ids), self.view.eye()))
         self.view.new_nodes = False
 
