@@ -30,7 +30,7 @@ from fgloc.logformat import ReadReport, iter_records
 from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth
 from fgloc.memory import Reservoir, release_free_heap
 from fgloc.pnploc.fleet import TagFleet
-from fgloc.results import NodeStatus, RoundResult
+from fgloc.results import NodeStatus, RangeResidual, RoundResult
 from fgloc.trackio.hops import HopEstimator, RoundHops, hops_offline
 from fgloc.viz.base import NullVisualiser, Visualiser
 
@@ -249,6 +249,7 @@ def run_batch(
     try:
         with tqdm(total=len(all_records), unit="rec", disable=not progress, leave=False) as bar:
             result = smoother.smooth(all_records, progress=advance)
+        residuals = result.residuals
         summary.rounds = result.rounds
         hops, annotated = hops_offline(
             all_records, result.estimates, config.online.hop_window_s, config.online.round_period_s
@@ -269,7 +270,7 @@ def run_batch(
             viz.close()
     try:
         viz.setup(smoother.anchor_positions(), truth)
-        for rnd in _rounds_of(summary.estimates, config.online.round_period_s):
+        for rnd in _rounds_of(summary.estimates, config.online.round_period_s, residuals):
             viz.update(rnd)
         viz.finish()
     finally:
@@ -285,10 +286,16 @@ def _anchors(
     }
 
 
-def _rounds_of(estimates: Sequence[Estimate], period_s: float) -> Iterator[RoundResult]:
-    """Smoothed estimates regrouped into rounds, to replay them in the viewer."""
+def _rounds_of(
+    estimates: Sequence[Estimate], period_s: float, residuals: Sequence[RangeResidual] = ()
+) -> Iterator[RoundResult]:
+    """Smoothed estimates and the ranges' residuals at the smoothed solution regrouped
+    into rounds, to replay them in the viewer."""
     buckets: dict[int, list[Estimate]] = defaultdict(list)
+    ranges: dict[int, list[RangeResidual]] = defaultdict(list)
     for est in estimates:
         buckets[int(est.t // period_s)].append(est)
-    for k in sorted(buckets):
-        yield RoundResult(t=(k + 1) * period_s, estimates=buckets[k])
+    for res in residuals:
+        ranges[int(res.t // period_s)].append(res)
+    for k in sorted(buckets.keys() | ranges.keys()):
+        yield RoundResult(t=(k + 1) * period_s, estimates=buckets[k], residuals=ranges[k])

@@ -46,7 +46,7 @@ from fgloc.measurements import (
     record_time,
     vec3,
 )
-from fgloc.results import NodeStatus
+from fgloc.results import NodeStatus, RangeResidual
 from fgloc.timebase import elapsed_reaches, nearest_index
 
 ProgressFn = Callable[[int], object]
@@ -61,6 +61,7 @@ class BatchResult:
     solve_s: float = 0.0
     rounds: int = 0
     timing: dict[str, float] = field(default_factory=dict)
+    residuals: list[RangeResidual] = field(default_factory=list)  # at the smoothed solution
 
 
 class BatchSmoother:
@@ -122,7 +123,26 @@ class BatchSmoother:
             dict(self.frontend.counts),
             solve_s=time.perf_counter() - start,
             rounds=n_rounds,
+            residuals=self._final_residuals(),
         )
+
+    def _final_residuals(self) -> list[RangeResidual]:
+        """Every range in the graph at the smoothed solution, with the NLOS-aware weight
+        the final solve gave it ("nlos" for a long range it down-weighted, "downweighted"
+        for a short one), in time order, for the viewer."""
+        values = self._values()
+        out = []
+        for r in sorted(self._ranges, key=lambda r: r.t):
+            ends = [end_at(e, values) for e in (r.end_a, r.end_b)]
+            if ends[0] is None or ends[1] is None:
+                continue
+            residual = r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
+            weight = self._weight(residual, r.sigma_m)
+            flag = "" if weight >= 1.0 else ("nlos" if residual > 0 else "downweighted")
+            out.append(
+                RangeResidual(r.t, r.a, r.b, r.range_m, residual, r.sigma_m, weight, flag=flag)
+            )
+        return out
 
     def _pose_graphs(self, records: Sequence[Record]) -> tuple[list[Record], list[PoseGraphResult]]:
         """Smooth every node with odometry (that is not an anchor) against the anchors; the
