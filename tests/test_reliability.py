@@ -330,7 +330,7 @@ def test_ranges_of_a_tag_far_from_a_square_still_localise_it() -> None:
 def test_rerun_serve_uses_the_installed_rerun_a_free_port_and_stops_with_close() -> None:
     from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser, _rerun_executable
 
-    assert Path(_rerun_executable()).parent == Path(sys.executable).parent
+    assert Path(_rerun_executable()).is_relative_to(sys.prefix)  # the one installed here
     viz = RerunVisualiser(RerunTarget("serve", port=0))
     server = viz._server
     assert server is not None and server.poll() is None

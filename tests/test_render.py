@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -141,12 +142,17 @@ def test_the_recording_is_compact(demo: Path) -> None:
     assert "unoptimized" not in printed, printed[-600:]
 
 
+def _first_seconds(demo: Path, tmp_path: Path, seconds: float) -> Path:
+    log = tmp_path / "log.jsonl"
+    with (demo / "log.jsonl").open() as src, log.open("w") as dst:
+        dst.writelines(ln for ln in src if json.loads(ln).get("t", 0.0) <= seconds)
+    return log
+
+
 def test_a_run_streams_to_a_viewer_it_connects_to(demo: Path, tmp_path: Path) -> None:
     """`fgloc track --rerun connect`: the rounds arrive as they are solved, and the view
     shows the nodes (the first 30 s of the demo's log)."""
-    log = tmp_path / "log.jsonl"
-    with (demo / "log.jsonl").open() as src, log.open("w") as dst:
-        dst.writelines(ln for ln in src if json.loads(ln).get("t", 0.0) <= 30.0)
+    log = _first_seconds(demo, tmp_path, 30.0)
     with HeadlessViewer(size=VIEWER_SIZE) as live:
         run = subprocess.run(
             [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(tmp_path / "o"),
@@ -159,6 +165,28 @@ def test_a_run_streams_to_a_viewer_it_connects_to(demo: Path, tmp_path: Path) ->
         live.narrow(WORLD, ["/world/nodes/**"], grid=False)
         live.seek(timeline.name, 25.0)
         assert len(pixels.blobs(pixels.rgb(live.screenshot(WORLD)))) >= 5
+
+
+def test_a_viewer_that_goes_away_mid_run_is_one_line_and_the_run_goes_on(
+    demo: Path, tmp_path: Path
+) -> None:
+    log = _first_seconds(demo, tmp_path, 60.0)
+    out = tmp_path / "o"
+    with HeadlessViewer(size=VIEWER_SIZE) as live:
+        run = subprocess.Popen(
+            [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(out),
+             "--rerun", "connect", "--rerun-url", live.url],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        live.wait_for_recording()
+    _, stderr = run.communicate(timeout=300)  # the viewer stopped with the `with`
+    assert run.returncode == 0, stderr
+    assert [ln for ln in stderr.splitlines() if ln.startswith("fgloc")] == [
+        ln for ln in stderr.splitlines() if "the view is gone" in ln
+    ]
+    assert sum("the view is gone" in ln for ln in stderr.splitlines()) <= 1
+    estimates = (out / "estimates.jsonl").read_text().splitlines()
+    assert json.loads(estimates[-1])["t"] > 55.0  # it tracked to the end of the log
 
 
 def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
@@ -176,3 +204,16 @@ def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
         [*cli, "--at", "1000", "--out", str(png)], capture_output=True, text=True, timeout=120
     )
     assert outside.returncode == 2 and "outside the recording" in outside.stderr
+
+
+def test_the_recording_opens_at_its_start_paused(demo: Path) -> None:
+    with HeadlessViewer(size=VIEWER_SIZE) as fresh:
+        timeline = fresh.open(demo / "recording.rrd")
+        assert timeline is not None and fresh.client is not None
+        fresh.screenshot()  # painted, so playing would have moved the cursor
+        first = fresh.client.get_state().recordings[0]
+        time.sleep(1.0)
+        later = fresh.client.get_state().recordings[0]
+    assert first.current_timeline == later.current_timeline == "time"
+    assert first.current_time is not None and later.current_time == first.current_time
+    assert first.current_time / 1e9 <= timeline.start_s + 0.5

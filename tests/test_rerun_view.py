@@ -172,3 +172,21 @@ def test_the_run_goes_on_without_a_view_that_cannot_open(
     lines = [ln for ln in run.stderr.splitlines() if "rerun" in ln]
     assert len(lines) == 1 and "the run goes on without the view" in lines[0], run.stderr
     assert (tmp_path / "o" / "estimates.jsonl").stat().st_size > 0
+
+
+def test_a_served_view_listens_on_loopback_only() -> None:
+    import psutil
+
+    viz = RerunVisualiser(RerunTarget("serve", port=0))
+    try:
+        assert viz._server is not None
+        server = psutil.Process(viz._server.pid)  # `rerun` runs the viewer binary beneath it
+        listening = [
+            c.laddr
+            for p in [server, *server.children(recursive=True)]
+            for c in p.net_connections(kind="inet")
+            if c.status == psutil.CONN_LISTEN
+        ]
+    finally:
+        viz.close()
+    assert listening and all(addr.ip == "127.0.0.1" for addr in listening), listening

@@ -13,6 +13,7 @@ are the modules of fgloc that import rerun.
 from __future__ import annotations
 
 import ctypes
+import importlib.util
 import os
 import shutil
 import signal
@@ -68,6 +69,7 @@ class RerunVisualiser:
         self.rec = rr.RecordingStream("fgloc", recording_id=recording_name)
         self._server: subprocess.Popen[bytes] | None = None
         self.live = target.mode != "save"
+        self.lost = False  # the viewer went away: nothing more is sent
         self._open_sink()
         self._own_layout = layout is not None
         self.rec.send_blueprint(layout if layout is not None else blueprint())
@@ -164,26 +166,30 @@ class RerunVisualiser:
         self.view.setup(anchors, truth)
         self._send_blueprint()
         if self.live:
-            self.view.flush()
+            self._send()
 
     def update(self, result: RoundResult) -> None:
+        if self.lost:
+            return
         self.view.update(result)
         if self.live:
             if self.view.new_nodes:  # their trails need the time range: a live view learns
                 self._send_blueprint()  # of them as they come (a file, at the end)
-            self.view.flush()
+            self._send()
 
     def _send_blueprint(self) -> None:
-        if self._own_layout:
+        if self._own_layout or self.lost:
             return
         self.rec.send_blueprint(blueprint(sorted(self.view.node_ids), self.view.eye()))
         self.view.new_nodes = False
 
     def scalar(self, path: str, value: float, t: float) -> None:
         """One value on a plot at log time `t` (a live run's link counts)."""
+        if self.lost:
+            return
         self.view.buf.scalar(path, t, value)
         if self.live:
-            self.view.flush()
+            self._send()
 
     def finish(self) -> None:
         """After a complete run: flush, and keep a server up for the viewer until Ctrl-C."""
@@ -195,11 +201,23 @@ class RerunVisualiser:
             finally:
                 self.close()
 
+    def _send(self, flush: bool = False) -> None:
+        """Send the buffered rows (and flush the stream); a viewer or server gone away (its
+        connection severed) is one line on stderr, and the run goes on without the view."""
+        try:
+            self.view.flush()
+            if flush:
+                self.rec.flush()
+        except RuntimeError as err:
+            self.lost = True
+            print(f"fgloc: rerun: the view is gone ({err}); the run goes on", file=sys.stderr)
+
     def _flush(self) -> None:
+        if self.lost:
+            return
         if self.view.new_nodes:
             self._send_blueprint()
-        self.view.flush()
-        self.rec.flush()
+        self._send(flush=True)
 
     def close(self) -> None:
         """Send what is buffered, stop the server if this visualiser started one (always
@@ -208,6 +226,7 @@ class RerunVisualiser:
         server, self._server = self._server, None
         if server is None or server.poll() is not None:
             return
+        self.lost = True  # nothing is sent to a stopped server
         server.terminate()
         try:
             server.wait(timeout=5.0)
@@ -217,6 +236,14 @@ class RerunVisualiser:
 
 
 def _rerun_executable() -> str:
+    """The viewer binary rerun-sdk installs (`rerun_cli/rerun`): run directly, so stopping
+    the process stops the viewer (the `rerun` script beside this Python runs it as a child,
+    which outlives a terminated script); else that script, else `rerun` on PATH."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin is not None:
+        binary = Path(spec.origin).with_name("rerun")
+        if binary.is_file() and os.access(binary, os.X_OK):
+            return str(binary)
     beside = Path(sys.executable).with_name("rerun")
     if beside.is_file():
         return str(beside)
