@@ -12,7 +12,13 @@ from factors.motion_prior import (
     motion_prior_factor,
     motion_prior_residual,
 )
-from factors.noise import RobustKernel, asymmetric_huber_weight, huber_weight, robust_noise
+from factors.noise import (
+    RobustKernel,
+    asymmetric_huber_weight,
+    huber_weight,
+    kernel_weight,
+    robust_noise,
+)
 
 __all__ = [
     "RangeEnd",
@@ -26,6 +32,7 @@ __all__ = [
     "fix_factor",
     "fix_residual",
     "huber_weight",
+    "kernel_weight",
     "motion_prior_covariance",
     "motion_prior_factor",
     "motion_prior_residual",

@@ -18,6 +18,14 @@ class RobustKernel(StrEnum):
     DCS = "dcs"
 
 
+_ESTIMATORS = {
+    RobustKernel.HUBER: gtsam.noiseModel.mEstimator.Huber.Create,
+    RobustKernel.CAUCHY: gtsam.noiseModel.mEstimator.Cauchy.Create,
+    RobustKernel.TUKEY: gtsam.noiseModel.mEstimator.Tukey.Create,
+    RobustKernel.DCS: gtsam.noiseModel.mEstimator.DCS.Create,
+}
+
+
 def robust_noise(
     sigmas: float | np.ndarray, kernel: RobustKernel, k: float, dim: int = 1
 ) -> gtsam.noiseModel.Base:
@@ -26,13 +34,15 @@ def robust_noise(
     base = gtsam.noiseModel.Diagonal.Sigmas(sig)
     if kernel == RobustKernel.NONE:
         return base
-    estimator = {
-        RobustKernel.HUBER: gtsam.noiseModel.mEstimator.Huber.Create,
-        RobustKernel.CAUCHY: gtsam.noiseModel.mEstimator.Cauchy.Create,
-        RobustKernel.TUKEY: gtsam.noiseModel.mEstimator.Tukey.Create,
-        RobustKernel.DCS: gtsam.noiseModel.mEstimator.DCS.Create,
-    }[kernel](k)
-    return gtsam.noiseModel.Robust.Create(estimator, base)
+    return gtsam.noiseModel.Robust.Create(_ESTIMATORS[kernel](k), base)
+
+
+def kernel_weight(kernel: RobustKernel, residual_m: float, sigma_m: float, k: float) -> float:
+    """The weight `kernel` at `k` sigmas gives a residual (what `robust_noise` applies to it
+    at the solution): 1 without a kernel."""
+    if kernel == RobustKernel.NONE:
+        return 1.0
+    return float(_ESTIMATORS[kernel](k).weight(residual_m / sigma_m))  # type: ignore[attr-defined]
 
 
 def huber_weight(residual_m: float, sigma_m: float, k: float) -> float:

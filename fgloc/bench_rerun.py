@@ -192,7 +192,8 @@ def rrd_stats(path: Path) -> tuple[int, int, bool]:
     # the counts group their thousands with a (narrow, no-break) space
     bound = re.search(r"theoretical lower bound:([^a-z]*)chunks", text)
     effective = re.search(r"effective:([^a-z(]*)chunks", text)
-    assert bound is not None and effective is not None, text[-500:]
+    if bound is None or effective is None:
+        raise RuntimeError(f"rerun rrd stats printed no chunk counts: {text[-300:]}")
     return (
         int(re.sub(r"\D", "", effective.group(1))),
         int(re.sub(r"\D", "", bound.group(1))),
@@ -206,7 +207,6 @@ def open_seconds(path: Path, at_s: float) -> float:
     with HeadlessViewer(size=(1280, 800)) as viewer:
         start = time.perf_counter()
         timeline = viewer.open(path)
-        assert timeline is not None
         viewer.seek(timeline.name, min(at_s, timeline.end_s))
         viewer.screenshot()
         return time.perf_counter() - start

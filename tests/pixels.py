@@ -12,6 +12,7 @@ from scipy import ndimage
 
 BACKGROUND_TOLERANCE = 4  # a channel this close to the background's is background
 WHITE_MIN = 200  # truth is white: every channel at least this
+COLOUR_SPREAD = 40  # a pixel whose channels spread this far is in colour, not grey
 
 
 @dataclass
@@ -51,14 +52,22 @@ def blobs(image: np.ndarray, grow_px: int = 2, min_area_px: int = 10) -> list[Bl
     labels, _ = ndimage.label(ndimage.binary_dilation(mask, iterations=grow_px))
     out = []
     for k, box in enumerate(ndimage.find_objects(labels), start=1):
+        if box is None:
+            continue
         area = int(np.sum(mask[box] & (labels[box] == k)))
-        if box is not None and area >= min_area_px:
+        if area >= min_area_px:
             out.append(Blob(area, box[0].stop - box[0].start, box[1].stop - box[1].start))
     return out
 
 
 def white_pixels(image: np.ndarray) -> int:
     return int(np.sum(image.min(axis=2) >= WHITE_MIN))
+
+
+def coloured_share(image: np.ndarray) -> float:
+    """The share of the image in colour: data, not the greys of a view's axes, grid and
+    frame."""
+    return float(np.mean(image.max(axis=2) - image.min(axis=2) > COLOUR_SPREAD))
 
 
 def drawn_share(image: np.ndarray) -> float:

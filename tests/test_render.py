@@ -24,6 +24,7 @@ from tests import pixels
 
 TIMES_S = (6.0, 60.0)
 VIEWER_SIZE = (1280, 800)  # logical points: smaller paints faster on a software renderer
+MIN_COLOURED = 0.001  # a view that shows data has at least this share of coloured pixels
 WORLD = "world now"
 LABEL_HEIGHT_MAX_PX = 40  # one line of label text in its box, and the marker above it
 LABEL_CHAR_PX = 12  # the width of a label box: about this per character, and a margin
@@ -115,8 +116,11 @@ def test_no_view_is_empty(viewer: HeadlessViewer, t_s: float) -> None:
     for tab, views in tabs.items():
         viewer.show_tab(tab)
         for name in (WORLD, "legend", *views):
-            share = pixels.drawn_share(pixels.rgb(viewer.screenshot(name)))
-            assert share > 0.002, (tab, name, share)
+            share = pixels.coloured_share(pixels.rgb(viewer.screenshot(name)))
+            assert share > MIN_COLOURED, (tab, name, share)
+    viewer.show_tab("run")
+    empty = pixels.coloured_share(pixels.rgb(viewer.screenshot("TDoA tags")))
+    assert empty < MIN_COLOURED / 10, empty  # the check sees an empty plot as empty
     viewer.restore()
 
 

@@ -190,3 +190,12 @@ def test_a_served_view_listens_on_loopback_only() -> None:
     finally:
         viz.close()
     assert listening and all(addr.ip == "127.0.0.1" for addr in listening), listening
+
+
+def test_the_reported_weight_is_the_kernels_at_the_solution() -> None:
+    from factors import RobustKernel, huber_weight, kernel_weight
+
+    assert kernel_weight(RobustKernel.HUBER, 0.3, 0.1, 1.5) == pytest.approx(0.5)
+    assert kernel_weight(RobustKernel.HUBER, 0.3, 0.1, 1.5) == huber_weight(0.3, 0.1, 1.5)
+    assert kernel_weight(RobustKernel.CAUCHY, 0.3, 0.1, 1.5) == pytest.approx(1 / (1 + 2**2))
+    assert kernel_weight(RobustKernel.NONE, 30.0, 0.1, 1.5) == 1.0

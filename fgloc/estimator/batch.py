@@ -10,7 +10,7 @@ solved again by Levenberg-Marquardt with every interpolated range re-weighed at 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -105,6 +105,7 @@ class BatchSmoother:
             entered, _ = advance(self.frontend, self.builder, round_records, now, None, None)
             self._turn_breaks += self.frontend.turn_breaks
             self.frontend.turn_breaks = []
+            self.frontend.round_outliers = []  # the final solve judges the gated ranges
             if entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now
@@ -127,22 +128,36 @@ class BatchSmoother:
         )
 
     def _final_residuals(self) -> list[RangeResidual]:
-        """Every range in the graph at the smoothed solution, with the NLOS-aware weight
-        the final solve gave it ("nlos" for a long range it down-weighted, "downweighted"
-        for a short one), in time order, for the viewer."""
-        values = self._values()
+        """Every range at the smoothed solution, in time order, for the viewer: those in the
+        graph with the NLOS-aware weight the final solve gave them ("nlos" for a long range
+        it down-weighted, "downweighted" for a short one), and those the gate kept out
+        ("outlier", weight 0)."""
         out = []
-        for r in sorted(self._ranges, key=lambda r: r.t):
-            ends = [end_at(e, values) for e in (r.end_a, r.end_b)]
-            if ends[0] is None or ends[1] is None:
-                continue
-            residual = r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
+        for r, residual in self._solved_ranges(self._values()):
             weight = self._weight(residual, r.sigma_m)
             flag = "" if weight >= 1.0 else ("nlos" if residual > 0 else "downweighted")
             out.append(
                 RangeResidual(r.t, r.a, r.b, r.range_m, residual, r.sigma_m, weight, flag=flag)
             )
+        for rec, sigma in self.frontend.gated or []:
+            if self._spans(rec.a, rec.t) and self._spans(rec.b, rec.t):
+                ends = [self.builder.predict(n, rec.t) for n in (rec.a, rec.b)]
+                residual = rec.range - float(np.linalg.norm(ends[0] - ends[1]))
+                out.append(
+                    RangeResidual(
+                        rec.t, rec.a, rec.b, rec.range, residual, sigma, 0.0, flag="outlier"
+                    )
+                )
+        out.sort(key=lambda r: r.t)
         return out
+
+    def _solved_ranges(self, values: gtsam.Values) -> Iterator[tuple[AddedRange, float]]:
+        """Every range in the graph whose ends `values` hold, in time order, with its
+        residual there (m)."""
+        for r in sorted(self._ranges, key=lambda r: r.t):
+            ends = [end_at(e, values) for e in (r.end_a, r.end_b)]
+            if ends[0] is not None and ends[1] is not None:
+                yield r, r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
 
     def _pose_graphs(self, records: Sequence[Record]) -> tuple[list[Record], list[PoseGraphResult]]:
         """Smooth every node with odometry (that is not an anchor) against the anchors; the
@@ -369,11 +384,7 @@ class BatchSmoother:
         """Every range's residual at the final solution, in time order, per link: how long
         its errors persist scales the nodes' covariances (see `correlation.py`)."""
         correlation = ResidualCorrelation(self.config.range.kernel_k)
-        for r in sorted(self._ranges, key=lambda r: r.t):
-            ends = [end_at(e, values) for e in (r.end_a, r.end_b)]
-            if ends[0] is None or ends[1] is None:
-                continue
-            residual = r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
+        for r, residual in self._solved_ranges(values):
             correlation.observe(r.a, r.b, residual, r.sigma_m)
         return correlation
 

@@ -215,6 +215,7 @@ class AddedRange:
     weight: float = 1.0  # the robust weight it was given from its innovation
     innovation_m: float | None = None
     innovation_sigma_m: float | None = None
+    interpolated: bool = False  # its factor holds `weight` (no kernel; `Reweighable`)
 
 
 @dataclass

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from factors import RangeEnd, end_position, huber_weight
+from factors import RangeEnd, end_position, huber_weight, kernel_weight
 from fgloc.config import EstimatorConfig
 from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -301,6 +301,14 @@ class OnlineTracker:
         distance = _distance_at(r.end_a, r.end_b, solved)
         assert distance is not None  # `solved` holds every key of this round's ranges
         residual = r.range_m - distance
+        cfg = self.config.range
+        # the weight its factor applies at this solution: its kernel's, or the one an
+        # interpolated factor was built with
+        weight = (
+            r.weight
+            if r.interpolated
+            else kernel_weight(cfg.kernel, residual, r.sigma_m, cfg.kernel_k)
+        )
         return RangeResidual(
             r.t,
             r.a,
@@ -308,19 +316,19 @@ class OnlineTracker:
             r.range_m,
             residual,
             r.sigma_m,
-            r.weight,
+            weight,
             r.innovation_m,
             r.innovation_sigma_m,
-            _flag(r.weight, r.innovation_m if r.innovation_m is not None else residual),
+            _flag(weight, residual),
         )
 
 
-def _flag(weight: float, innovation_m: float) -> str:
-    """What the robust kernel decided of a range in the graph: nothing (full weight), a long
+def _flag(weight: float, residual_m: float) -> str:
+    """What the robust weight says of a range in the graph: nothing (full weight), a long
     range down-weighted ("nlos": NLOS only ever lengthens a range), or a short one."""
     if weight >= 1.0:
         return ""
-    return "nlos" if innovation_m > 0 else "downweighted"
+    return "nlos" if residual_m > 0 else "downweighted"
 
 
 MAX_DEFERRED_ROUNDS = 2  # relinearisation and marginalisation can re-order the tree in a row

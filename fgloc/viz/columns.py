@@ -3,11 +3,12 @@ per flush, instead of one per entity per round, so a recording is compact (`reru
 stats` finds nothing to optimise) and a long one opens in seconds.
 
 A live view flushes every round; a recording to a file flushes when an entity holds
-`max_rows` rows, and at the end.
+`max_rows` rows, every `max_wait_s` of wall time, and at the end.
 """
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,15 +31,23 @@ class _Rows:
 class ColumnBuffer:
     """Per-entity rows of one archetype each, sent as columns on the `time` timeline."""
 
-    def __init__(self, rec: rr.RecordingStream, max_rows: int = 20_000) -> None:
+    def __init__(
+        self, rec: rr.RecordingStream, max_rows: int = 20_000, max_wait_s: float = 60.0
+    ) -> None:
+        """Rows go out when an entity holds `max_rows`, and all of them every `max_wait_s`
+        of wall time (a run killed loses at most that much of its view)."""
         self.rec = rec
         self.max_rows = max_rows
+        self.max_wait_s = max_wait_s
         self._rows: dict[str, _Rows] = {}
+        self._sent_at = time.monotonic()
 
     def add(self, path: str, archetype: Any, t: float, **components: Sequence[Any]) -> None:
         """One row of `path` at log time `t`: every component a sequence with one item per
         instance, all of the same length (zero: the entity shows nothing from `t` on)."""
         rows = self._rows.get(path)
+        if rows is None and not any(len(v) for v in components.values()):
+            return  # an empty row of an entity that never showed anything: nothing to clear
         if rows is None:
             rows = self._rows[path] = _Rows(archetype, components={k: [] for k in components})
         if rows.archetype is not archetype or rows.components.keys() != components.keys():
@@ -54,6 +63,8 @@ class ColumnBuffer:
                 rows.shapes[name] = None if isinstance(values[0], str) else np.shape(values[0])
         if len(rows.times_s) >= self.max_rows:
             self._send(path, rows)
+        if time.monotonic() - self._sent_at > self.max_wait_s:
+            self.flush()
 
     def pending(self, path: str) -> tuple[list[float], list[int], dict[str, list[Any]]]:
         """The rows of `path` not sent yet: times, instances per row, flat components."""
@@ -71,6 +82,7 @@ class ColumnBuffer:
 
     def flush(self) -> None:
         """Send every entity's rows."""
+        self._sent_at = time.monotonic()
         for path, rows in self._rows.items():
             if rows.times_s:
                 self._send(path, rows)

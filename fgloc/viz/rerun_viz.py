@@ -117,23 +117,24 @@ class RerunVisualiser:
             stderr=subprocess.DEVNULL,
             start_new_session=True,  # the viewer stays when the run ends
         )
-        deadline = time.monotonic() + SPAWN_WAIT_S
-        while not _listening("127.0.0.1", port):
-            if viewer.poll() is not None or time.monotonic() > deadline:
-                raise VisualiserError(
-                    f"the Rerun viewer did not start (exit code {viewer.poll()}); "
-                    "use --rerun serve or --rerun save"
-                )
-            time.sleep(0.1)
+        if not _wait_listening(viewer, port):
+            viewer.kill()
+            raise VisualiserError(
+                f"the Rerun viewer did not start (exit code {viewer.wait()}); "
+                "use --rerun serve or --rerun save"
+            )
         self._connect(f"rerun+http://127.0.0.1:{port}/proxy")
 
     def _connect(self, url: str) -> None:
         """Stream to a running viewer, checked first: a refused URL fails here, not silently
         later."""
-        parsed = urlparse(url)
+        try:
+            parsed = urlparse(url)
+            port = parsed.port or (443 if parsed.scheme == "rerun+https" else 9876)
+        except ValueError as err:  # a port out of range or not a number, a broken host
+            raise VisualiserError(f"not a Rerun viewer URL: {url} ({err})") from err
         if parsed.scheme not in ("rerun", "rerun+http", "rerun+https") or not parsed.hostname:
             raise VisualiserError(f"not a Rerun viewer URL: {url} (rerun+http://HOST:PORT/proxy)")
-        port = parsed.port or (443 if parsed.scheme == "rerun+https" else 9876)
         if not _listening(parsed.hostname, port):
             raise VisualiserError(f"cannot connect to the Rerun viewer at {url}: refused")
         self.url = url
@@ -145,14 +146,18 @@ class RerunVisualiser:
         even when fgloc is killed (the kernel sends it SIGTERM when its parent dies)."""
         exe = _rerun_executable()
         port = self.target.port or _free_loopback_port()
+        if _listening("127.0.0.1", port):
+            raise VisualiserError(f"127.0.0.1:{port} is in use: --rerun-port 0 picks a free one")
         self._server = subprocess.Popen(
             [exe, "--serve-grpc", "--bind", "127.0.0.1", "--port", str(port)],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
             preexec_fn=_die_with_parent,
         )
-        time.sleep(1.0)
-        if self._server.poll() is not None:
+        if not _wait_listening(self._server, port):
+            self._server.kill()
+            self._server.wait()
+            self._server = None
             raise VisualiserError(
                 f"the Rerun server did not start on 127.0.0.1:{port} (is the port in use? "
                 "--rerun-port 0 picks a free one)"
@@ -266,6 +271,17 @@ def _die_with_parent() -> None:
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
+def _wait_listening(process: subprocess.Popen[bytes], port: int) -> bool:
+    """Whether `process` listens on 127.0.0.1:`port` within `SPAWN_WAIT_S` (False: it
+    exited, or did not in time)."""
+    deadline = time.monotonic() + SPAWN_WAIT_S
+    while not _listening("127.0.0.1", port):
+        if process.poll() is not None or time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
 
 
 def _listening(host: str, port: int) -> bool:

@@ -20,16 +20,23 @@ from types import TracebackType
 from typing import TYPE_CHECKING, Any, NoReturn
 
 from fgloc.errors import ConfigError, OutputError, RendererError, SourceError
-from fgloc.viz.rerun_viz import _free_loopback_port, _listening, _rerun_executable
+from fgloc.viz.rerun_viz import (
+    _die_with_parent,
+    _free_loopback_port,
+    _listening,
+    _rerun_executable,
+)
 
 if TYPE_CHECKING:
     from rerun.experimental import ViewerClient
 
 START_TIMEOUT_S = 30.0
 LOAD_TIMEOUT_S = 60.0
+RRD_MAGIC = b"RRF2"  # the first bytes of an .rrd file
+IDLE_GIVE_UP_S = 5.0  # the viewer done loading, with no recording to show, this long
 STABLE_TRIES = 20
 STABLE_PAUSE_S = 0.05
-TIMELINES = ("time", "epoch")  # fgloc's: a run's log time, a network's epochs
+TIMELINES = ("time",)  # every fgloc recording's: seconds of the log's clock
 
 
 @dataclass
@@ -52,8 +59,20 @@ class HeadlessViewer:
         self.url = ""  # where an SDK streams to it
 
     def __enter__(self) -> HeadlessViewer:
+        try:
+            self._start()
+        except BaseException:  # a failed or interrupted start leaves nothing running
+            self.close()
+            self._log.close()
+            raise
+        return self
+
+    def _start(self) -> None:
         from rerun.experimental import ViewerClient
 
+        width, height = self.size
+        if width <= 0 or height <= 0:
+            raise ConfigError(f"a viewer size is positive, not {width}x{height}")
         port = _free_loopback_port()
         self._proc = subprocess.Popen(
             [
@@ -69,6 +88,7 @@ class HeadlessViewer:
             ],
             stdout=self._log,
             stderr=subprocess.STDOUT,
+            preexec_fn=_die_with_parent,  # a killed fgloc takes its viewer with it
         )
         deadline = time.monotonic() + START_TIMEOUT_S
         while not _listening("127.0.0.1", port):
@@ -77,7 +97,6 @@ class HeadlessViewer:
             time.sleep(0.1)
         self.url = f"rerun+http://127.0.0.1:{port}/proxy"
         self.client = ViewerClient.connect(self.url)
-        return self
 
     def _fail(self, what: str) -> NoReturn:
         reason = self._reason()
@@ -106,30 +125,46 @@ class HeadlessViewer:
             time.sleep(0.2)
         self._fail(f"received no recording in {timeout_s:g} s")
 
-    def open(self, path: Path) -> Timeline | None:
-        """Open a recording (or a blueprint, `.rbl`) and wait until it has loaded; the
-        recording's fgloc timeline (None for a blueprint)."""
+    def open(self, path: Path) -> Timeline:
+        """Open a recording and wait until it has loaded; its fgloc timeline."""
+        _check_recording(path)
         client = self._client()
-        blueprint = path.suffix == ".rbl"
-        try:  # a blueprint is for the recording on screen: it stays there
-            client.open(str(path.resolve()), navigate=not blueprint)
-        except RuntimeError as err:
+        try:
+            client.open(str(path.resolve()))
+        except (RuntimeError, ConnectionError) as err:
             raise SourceError(f"{path}: the viewer cannot open it: {err}") from err
         deadline = time.monotonic() + LOAD_TIMEOUT_S
-        while True:
-            state = client.get_state()
-            timelines = [
-                tl for rec in state.recordings for tl in rec.timelines if tl.name in TIMELINES
-            ]
-            if not state.loading and (timelines or blueprint):
-                break
-            if time.monotonic() > deadline:
-                self._fail(f"did not load {path} in {LOAD_TIMEOUT_S:g} s")
+        idle_since = None  # when the viewer stopped loading without a recording to show
+        while time.monotonic() < deadline:
+            timeline, loading = self._loaded()
+            if timeline is not None and not loading:
+                return timeline
+            if loading:
+                idle_since = None
+            elif idle_since is None:
+                idle_since = time.monotonic()
+            elif time.monotonic() - idle_since > IDLE_GIVE_UP_S:
+                raise SourceError(
+                    f"{path}: the viewer read no fgloc recording from it ({self._reason()})"
+                )
             time.sleep(0.1)
-        if blueprint:
-            return None
-        tl = timelines[0]
-        return Timeline(tl.name, (tl.start or 0) / 1e9, (tl.end or 0) / 1e9)
+        self._fail(f"did not load {path} in {LOAD_TIMEOUT_S:g} s")
+
+    def _loaded(self) -> tuple[Timeline | None, bool]:
+        """The fgloc timeline of what the viewer has open (if any), and whether it is still
+        loading; a viewer that died or stopped answering fails."""
+        if self._proc is not None and self._proc.poll() is not None:
+            self._fail("stopped")
+        try:
+            state = self._client().get_state()
+        except (RuntimeError, ConnectionError) as err:
+            self._fail(f"did not answer ({err})")
+        for rec in state.recordings:
+            for tl in rec.timelines:
+                if tl.name in TIMELINES and tl.end is not None:
+                    timeline = Timeline(tl.name, (tl.start or 0) / 1e9, tl.end / 1e9)
+                    return timeline, bool(state.loading)
+        return None, bool(state.loading)
 
     def seek(self, timeline: str, t_s: float) -> None:
         self._client().set_time(timeline, duration=t_s, play_state="paused")
@@ -150,7 +185,7 @@ class HeadlessViewer:
     def _paint(self, view: str | None) -> bytes:
         client = self._client()
         for _ in range(STABLE_TRIES):  # a view's id changes when its blueprint is replaced
-            view_id = self._view_id(view) if view is not None else None
+            view_id = self._reveal(view) if view is not None else None
             try:
                 return client.take_screenshot(view_id)
             except (RuntimeError, ConnectionError) as err:
@@ -159,12 +194,21 @@ class HeadlessViewer:
             time.sleep(STABLE_PAUSE_S)
         self._fail(f"has no view '{view}'")
 
-    def _view_id(self, view: str) -> str:
-        names = {v.name: v.view_id for v in self._client().get_state().views}
-        matches = [vid for name, vid in names.items() if name.startswith(view)]
-        if not matches:
-            raise ConfigError(f"no view named '{view}…' (views: {', '.join(sorted(names))})")
-        return matches[0]
+    def _reveal(self, view: str) -> str:
+        """The id of the view named `view` (else the one name that starts with it), its tab
+        brought to the front."""
+        client = self._client()
+        names = {v.name: v.view_id for v in client.get_state().views}
+        matches = [n for n in names if n == view] or [n for n in names if n.startswith(view)]
+        if len(matches) != 1:
+            listed = ", ".join(sorted(matches or names))
+            which = "several views" if matches else "no view"
+            raise ConfigError(f"{which} named '{view}…' (views: {listed})")
+        view_id = names[matches[0]]
+        blueprint = client.get_blueprint(of="recording").blueprint
+        if _front(blueprint, f"view/{view_id}"):
+            client.set_blueprint(blueprint, of="recording")
+        return view_id
 
     def narrow(self, view: str, contents: list[str], grid: bool = True) -> None:
         """Show in the view whose name starts with `view` only the entities `contents`
@@ -241,6 +285,35 @@ def _pixels(png: bytes) -> bytes:
         return image.convert("RGB").tobytes()
 
 
+def _front(blueprint: dict[str, Any], child: str) -> bool:
+    """Make every tab container above `child` (a blueprint path without its leading /)
+    show the branch that holds it; whether anything changed."""
+    changed = False
+    while True:
+        parents = [
+            (key, box)
+            for key, value in blueprint.items()
+            if child in (box := value.get("ContainerBlueprint", {})).get("contents", [])
+        ]
+        if not parents:
+            return changed
+        key, box = parents[0]
+        if box.get("container_kind") == "Tabs" and box.get("active_tab") != child:
+            box["active_tab"] = child
+            changed = True
+        child = key.lstrip("/")
+
+
+def _check_recording(path: Path) -> None:
+    """A file that starts as an .rrd does (typed errors for anything else)."""
+    if not path.is_file():
+        raise SourceError(f"no recording {path}")
+    with path.open("rb") as f:
+        magic = f.read(4)
+    if magic != RRD_MAGIC:
+        raise SourceError(f"{path} is not a Rerun recording (.rrd)")
+
+
 def _rule(path: str) -> str:
     """A view-contents rule: `+ path` unless it already says `+` or `-`."""
     return path if path[:1] in "+-" else f"+ {path}"
@@ -255,13 +328,13 @@ def snapshot(
 ) -> Timeline:
     """The default view of `recording` at log time `at_s` (or one view of it) as a PNG at
     `out`; returns the recording's timeline."""
-    if not recording.is_file():
-        raise SourceError(f"no recording {recording}")
+    _check_recording(recording)
+    if out.is_dir():
+        raise ConfigError(f"--out {out} is a folder: name the PNG to write")
     if not out.parent.is_dir():
         raise OutputError(f"cannot write {out}: no folder {out.parent}")
     with HeadlessViewer(size) as viewer:
         timeline = viewer.open(recording)
-        assert timeline is not None
         if not timeline.start_s <= at_s <= timeline.end_s:
             raise ConfigError(
                 f"--at {at_s:g} is outside the recording's {timeline.name} "

@@ -166,6 +166,8 @@ class TrackioView:
         self.node_ids: set[str] = set()  # every node with a trail or truth
         self.new_nodes = False  # a node appeared since the blueprint was last sent
         self._first_xyz: dict[str, Vec3] = {}  # each node's first estimate, for the camera
+        self._latest: dict[str, tuple[float, Vec3]] = {}  # node -> its shown estimate (t, xyz)
+        self._tags: set[str] = set()  # nodes with TDoA lines
 
     # -- once ---------------------------------------------------------------------------
 
@@ -286,16 +288,17 @@ class TrackioView:
 
     def update(self, result: RoundResult) -> None:
         t = result.t
-        positions = {e.id: e.xyz for e in result.estimates}
         colors = {e.id: _class_of(e).color for e in result.estimates}
         for est in result.estimates:
             self._node(est)
         self._clear_stale(t)
-        self._errors(t, positions)
+        self._errors(t)
+        positions = {n: xyz for n, (_, xyz) in self._latest.items()}
         self._ranges(t, result.residuals, positions | self.anchors)
         self._range_plots(t, result.residuals, colors)
         self._node_plots(t, result, colors)
-        self.buf.scalar(f"{style.LATENCY}/estimator", t, 1000.0 * result.latency_s)
+        if result.latency_s > 0:  # a batch replay's rounds took no time of their own
+            self.buf.scalar(f"{style.LATENCY}/estimator", t, 1000.0 * result.latency_s)
 
     def _node(self, est: Estimate) -> None:
         """A node's estimate, at its own time (the time estimates.jsonl gives it)."""
@@ -303,6 +306,9 @@ class TrackioView:
         cls = _class_of(est)
         path = f"{style.NODES}/{est.id}"
         self._shown[est.id] = t
+        self._latest[est.id] = (t, est.xyz)
+        if "gdop" in est.extra:
+            self._tags.add(est.id)
         if est.id not in self.node_ids:
             self.node_ids.add(est.id)
             self.new_nodes = True
@@ -352,12 +358,17 @@ class TrackioView:
                     f"{path}/cov", rr.Ellipsoids3D, t, centers=[], half_sizes=[],
                     quaternions=[], colors=[],
                 )  # fmt: skip
-                del self._shown[node_id]
+                if node_id in self._tags:
+                    self.buf.add(
+                        f"{style.TDOA}/{node_id}", rr.LineStrips3D, t, strips=[], colors=[]
+                    )
+                del self._shown[node_id], self._latest[node_id]
 
-    def _errors(self, t: float, positions: Mapping[str, Vec3]) -> None:
+    def _errors(self, t: float) -> None:
+        """Each shown estimate to the truth at the estimate's own time."""
         strips = []
-        for node_id, xyz in positions.items():
-            true = self._truth_at(node_id, t)
+        for node_id, (t_est, xyz) in self._latest.items():
+            true = self._truth_at(node_id, t_est)
             if true is not None:
                 strips.append([xyz, true])
         n = len(strips)
