@@ -703,9 +703,9 @@ def demo(
     span = (sim.scenario.t0_s, sim.scenario.t0_s + duration)
     typer.echo(format_table(evaluate(summary.estimates, sim.truth, span)))
     if rerun == RerunMode.save:
-        typer.echo(
-            f"Rerun recording -> {out / 'recording.rrd'} (open with: rerun {out / 'recording.rrd'})"
-        )
+        rrd = out / "recording.rrd"
+        typer.echo(f"Rerun recording -> {rrd} (open with: rerun {rrd})")
+        typer.echo(f"a picture of it: fgloc snapshot {rrd} --at 60 --out view.png")
 
 
 @contextmanager
