@@ -135,7 +135,9 @@ def _node_plots() -> rrb.Container:
     return rrb.Vertical(
         _plot("innovation / sigma, RMS per node", style.INNOVATION, (0.0, style.RESIDUAL_CLIP)),
         _plot("since last measured, s (coverage gaps)", style.SINCE_MEASURED),
-        _plot("motion noise q, m²/s³ (turn: /turn = 1)", style.MOTION),
+        _plot(
+            "motion noise, log10 q (q in m²/s³); crosses at 1: turning", style.MOTION, (-4.5, 1.5)
+        ),
         name="nodes",
     )
 
@@ -438,7 +440,7 @@ class TrackioView:
             color = colors.get(node_id, style.UNKNOWN.color)
             for path, value in (
                 (f"{style.SINCE_MEASURED}/{node_id}", d.since_measured_s),
-                (f"{style.MOTION}/{node_id}", d.motion_q_xy),
+                (f"{style.MOTION}/{node_id}", float(np.log10(max(d.motion_q_xy, 1e-9)))),
                 (f"{style.MOTION}/{node_id}/turn", float(d.turning)),
             ):
                 self._series(path, color, marker="cross" if path.endswith("/turn") else None)
