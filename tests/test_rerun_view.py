@@ -55,6 +55,8 @@ def test_columns_keep_rows_of_any_length_and_refuse_uneven_components() -> None:
     rec = rr.RecordingStream("fgloc-test", recording_id="columns")
     rec.memory_recording()
     buf = ColumnBuffer(rec, max_rows=3)
+    buf.add("never", rr.Points3D, 0.0, positions=[], colors=[])
+    assert buf.pending("never") == ([], [], {})  # nothing shown yet: nothing to clear
     buf.add("p", rr.Points3D, 0.0, positions=[(0, 0, 0), (1, 1, 1)], colors=[(1, 2, 3)] * 2)
     buf.add("p", rr.Points3D, 1.0, positions=[], colors=[])
     assert buf.pending("p")[:2] == ([0.0, 1.0], [2, 0])

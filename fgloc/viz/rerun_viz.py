@@ -232,12 +232,19 @@ class RerunVisualiser:
         if server is None or server.poll() is not None:
             return
         self.lost = True  # nothing is sent to a stopped server
-        server.terminate()
-        try:
-            server.wait(timeout=5.0)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
+        stop_process(server)
+
+
+def stop_process(process: subprocess.Popen[bytes]) -> None:
+    """SIGTERM, and SIGKILL after 5 s; reaped either way."""
+    if process.poll() is not None:
+        return
+    process.terminate()
+    try:
+        process.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
 
 
 def _rerun_executable() -> str:

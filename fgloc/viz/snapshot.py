@@ -25,6 +25,7 @@ from fgloc.viz.rerun_viz import (
     _free_loopback_port,
     _listening,
     _rerun_executable,
+    stop_process,
 )
 
 if TYPE_CHECKING:
@@ -259,13 +260,8 @@ class HeadlessViewer:
 
     def close(self) -> None:
         proc, self._proc = self._proc, None
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        if proc is not None:
+            stop_process(proc)
         self.client = None
 
     def __exit__(
