@@ -73,18 +73,22 @@ def prepare_output_dir(out_dir: Path) -> None:
         raise OutputError(f"cannot use output folder {out_dir}: {err}") from err
 
 
-class _AppendFile:
-    """A file written only in whole lines, each batch in one `os.write` call."""
+class AppendFile:
+    """A file written in whole records (lines, frames), each batch in one `os.write` call
+    (its rest, if the kernel took only part). `truncate`: start it empty."""
 
-    def __init__(self, path: Path) -> None:
+    def __init__(self, path: Path, truncate: bool = False) -> None:
+        flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (os.O_TRUNC if truncate else 0)
         try:
-            self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+            self.fd = os.open(path, flags, 0o644)
         except OSError as err:
             raise OutputError(f"cannot create {path}: {err}") from err
         self.path = path
 
     def write_lines(self, lines: list[str]) -> None:
-        data = "".join(lines).encode()
+        self.write("".join(lines).encode())
+
+    def write(self, data: bytes) -> None:
         try:
             while data:
                 data = data[os.write(self.fd, data) :]
@@ -102,8 +106,8 @@ class RunOutputs:
         prepare_output_dir(out_dir)
         self.out_dir = out_dir
         write_text_atomic(out_dir / CONFIG_NAME, config_yaml)
-        self._estimates = _AppendFile(out_dir / ESTIMATES_NAME)
-        self._tum: dict[str, _AppendFile] = {}
+        self._estimates = AppendFile(out_dir / ESTIMATES_NAME)
+        self._tum: dict[str, AppendFile] = {}
         self.checkpoint_s = checkpoint_s
         self._last_checkpoint = -float("inf")
         self.count = 0
@@ -124,9 +128,9 @@ class RunOutputs:
             self._tum_file(node_id).write_lines(lines)
         self.count += len(rows)
 
-    def _tum_file(self, node_id: str) -> _AppendFile:
+    def _tum_file(self, node_id: str) -> AppendFile:
         if node_id not in self._tum:
-            self._tum[node_id] = _AppendFile(self.out_dir / TUM_DIR / tum_file_name(node_id))
+            self._tum[node_id] = AppendFile(self.out_dir / TUM_DIR / tum_file_name(node_id))
         return self._tum[node_id]
 
     def due(self) -> bool:

@@ -16,14 +16,14 @@ stops cleanly at the last complete frame.
 from __future__ import annotations
 
 import json
-import os
 import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fgloc.errors import FglocError, OutputError
+from fgloc.errors import FglocError
+from fgloc.io.outputs import AppendFile
 
 MAGIC = b"FGCAP1 "
 FRAME = struct.Struct("<QdBI")
@@ -58,27 +58,17 @@ class CaptureWriter:
 
     def __init__(self, path: Path, header: dict[str, Any]) -> None:
         self.path = path
-        try:
-            self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
-        except OSError as err:
-            raise OutputError(f"cannot create {path}: {err}") from err
-        self._write(MAGIC + json.dumps(header, separators=(",", ":")).encode() + b"\n")
+        self.file = AppendFile(path, truncate=True)
+        self.file.write(MAGIC + json.dumps(header, separators=(",", ":")).encode() + b"\n")
         self.bytes_rx = 0
 
     def append(self, frame: Frame) -> None:
-        self._write(FRAME.pack(frame.seq, frame.t, frame.kind, len(frame.data)) + frame.data)
+        self.file.write(FRAME.pack(frame.seq, frame.t, frame.kind, len(frame.data)) + frame.data)
         if frame.kind == RX:
             self.bytes_rx += len(frame.data)
 
-    def _write(self, data: bytes) -> None:
-        try:
-            while data:
-                data = data[os.write(self.fd, data) :]
-        except OSError as err:
-            raise OutputError(f"cannot write {self.path}: {err}") from err
-
     def close(self) -> None:
-        os.close(self.fd)
+        self.file.close()
 
 
 @dataclass

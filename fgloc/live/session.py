@@ -11,7 +11,6 @@ configuration, protocol and mapping the captures recorded, and gives the same es
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ import numpy as np
 
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import NoAnchorsError, OutputError
+from fgloc.io.outputs import AppendFile
 from fgloc.live.capture import (
     RX,
     CaptureError,
@@ -65,18 +65,13 @@ class _LineSink:
     """`DIR/log.jsonl`: the parsed records, whole lines in one write per frame."""
 
     def __init__(self, path: Path) -> None:
-        try:
-            self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
-        except OSError as err:
-            raise OutputError(f"cannot create {path}: {err}") from err
+        self.file = AppendFile(path, truncate=True)
 
     def write(self, records: list[Record]) -> None:
-        data = "".join(record_line(r) for r in records).encode()
-        while data:
-            data = data[os.write(self.fd, data) :]
+        self.file.write_lines([record_line(r) for r in records])
 
     def close(self) -> None:
-        os.close(self.fd)
+        self.file.close()
 
 
 class _LiveFrames:
