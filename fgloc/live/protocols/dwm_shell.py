@@ -19,15 +19,13 @@ import re
 
 from fgloc.live.protocols import (
     MAX_DISTANCE_M,
-    Decoder,
     DeviceReport,
     FrameError,
     Ranged,
-    SourceContext,
     finite,
     register,
 )
-from fgloc.live.protocols.lines import Lines
+from fgloc.live.protocols.lines import LineDecoder
 from fgloc.measurements import Record
 
 MAX_LINE = 2048
@@ -123,16 +121,13 @@ def parse_les(text: str) -> DeviceReport:
 
 
 @register
-class ShellDecoder(Decoder):
+class ShellDecoder(LineDecoder):
     name = "dwm1001-shell"
     start_bytes = b"\r\r"  # then, after the shell is up, `lec`
     needs_device = True
     report_is_round = True
     stream_command = b"lec\r"
-
-    def __init__(self, ctx: SourceContext) -> None:
-        super().__init__(ctx)
-        self.lines = Lines(MAX_LINE)
+    max_line = MAX_LINE
 
     @staticmethod
     def parse_frame(line: bytes) -> DeviceReport | None:
@@ -158,12 +153,7 @@ class ShellDecoder(Decoder):
 
     def _feed(self, data: bytes, t: float) -> list[Record]:
         out: list[Record] = []
-        for line in self.lines.feed(data):
-            try:
-                report = self.parse_frame(line)
-            except FrameError as err:
-                self.frame_bad(err, len(line) + 1)
-                continue
+        for line, report in self._parsed(data):
             if report is None:
                 self.counts["shell_lines"] += bool(line.strip())
                 if any(b < 9 or b > 126 for b in line.translate(None, b"\t")):
@@ -171,14 +161,7 @@ class ShellDecoder(Decoder):
                 continue
             self.frame_ok()
             out += self.records_of(report, t)
-        self.counts["overlong_lines"] = self.lines.overlong
         return out
-
-    def _drop_partial(self) -> bool:
-        return self.lines.drop()
-
-    def _pending_bytes(self) -> int:
-        return len(self.lines.buf)
 
     @classmethod
     def looks_like(cls, data: bytes) -> bool:

@@ -10,8 +10,8 @@ from __future__ import annotations
 import json
 
 from fgloc.errors import RecordError
-from fgloc.live.protocols import Decoder, FrameError, SourceContext, register
-from fgloc.live.protocols.lines import Lines
+from fgloc.live.protocols import FrameError, SourceContext, register
+from fgloc.live.protocols.lines import LineDecoder
 from fgloc.logformat import MAX_LATE_S, parse_record
 from fgloc.measurements import Record, record_time
 
@@ -19,12 +19,12 @@ MAX_LINE = 1 << 16
 
 
 @register
-class JsonlDecoder(Decoder):
+class JsonlDecoder(LineDecoder):
     name = "jsonl"
+    max_line = MAX_LINE
 
     def __init__(self, ctx: SourceContext) -> None:
         super().__init__(ctx)
-        self.lines = Lines(MAX_LINE)
         self.clock = -float("inf")
 
     @staticmethod
@@ -45,12 +45,7 @@ class JsonlDecoder(Decoder):
 
     def _feed(self, data: bytes, t: float) -> list[Record]:
         out = []
-        for line in self.lines.feed(data):
-            try:
-                record = self.parse_frame(line)
-            except FrameError as err:
-                self.frame_bad(err, len(line) + 1)
-                continue
+        for _, record in self._parsed(data):
             if record is None:
                 continue
             rt = record_time(record)
@@ -60,14 +55,7 @@ class JsonlDecoder(Decoder):
             self.clock = max(self.clock, rt if rt is not None else self.clock)
             self.frame_ok()
             out.append(record)
-        self.counts["overlong_lines"] = self.lines.overlong
         return out
-
-    def _drop_partial(self) -> bool:
-        return self.lines.drop()
-
-    def _pending_bytes(self) -> int:
-        return len(self.lines.buf)
 
     @classmethod
     def looks_like(cls, data: bytes) -> bool:

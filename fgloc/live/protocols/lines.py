@@ -1,6 +1,12 @@
-"""Cutting a byte stream into lines, for the text protocols: bounded, resynchronizing."""
+"""Cutting a byte stream into lines, for the text protocols: bounded, resynchronizing;
+and the decoder of a line protocol, which parses each whole line."""
 
 from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+from fgloc.live.protocols import Decoder, FrameError, SourceContext
 
 
 class Lines:
@@ -36,3 +42,36 @@ class Lines:
         had = bool(self.buf) or self.skipping
         self.buf, self.skipping = bytearray(), False
         return had
+
+
+class LineDecoder(Decoder):
+    """A protocol of text lines: each whole line (at most `max_line` bytes) goes through the
+    subclass's `parse_frame`; a line it refuses is a bad frame, counted with its bytes."""
+
+    max_line = 2048
+
+    def __init__(self, ctx: SourceContext) -> None:
+        super().__init__(ctx)
+        self.lines = Lines(self.max_line)
+
+    @staticmethod
+    def parse_frame(line: bytes) -> Any:
+        raise NotImplementedError
+
+    def _parsed(self, data: bytes) -> Iterator[tuple[bytes, Any]]:
+        """Each line `data` completes with what `parse_frame` made of it (None: not data);
+        the refused ones counted as bad frames, the overlong ones as `overlong_lines`."""
+        for line in self.lines.feed(data):
+            try:
+                frame = self.parse_frame(line)
+            except FrameError as err:
+                self.frame_bad(err, len(line) + 1)
+                continue
+            yield line, frame
+        self.counts["overlong_lines"] = self.lines.overlong
+
+    def _drop_partial(self) -> bool:
+        return self.lines.drop()
+
+    def _pending_bytes(self) -> int:
+        return len(self.lines.buf)
