@@ -195,31 +195,34 @@ class HeadlessViewer:
             time.sleep(STABLE_PAUSE_S)
         self._fail(f"has no view '{view}'")
 
-    def _reveal(self, view: str) -> str:
-        """The id of the view named `view` (else the one name that starts with it), its tab
-        brought to the front."""
-        client = self._client()
-        names = {v.name: v.view_id for v in client.get_state().views}
+    def _match(self, view: str) -> str:
+        """The id of the view named `view`, else of the one name that starts with it."""
+        names = {v.name: v.view_id for v in self._client().get_state().views}
         matches = [n for n in names if n == view] or [n for n in names if n.startswith(view)]
         if len(matches) != 1:
             listed = ", ".join(sorted(matches or names))
             which = "several views" if matches else "no view"
             raise ConfigError(f"{which} named '{view}…' (views: {listed})")
-        view_id = names[matches[0]]
+        return names[matches[0]]
+
+    def _reveal(self, view: str) -> str:
+        """The id of the view `view` names (`_match`), its tab brought to the front."""
+        client = self._client()
+        view_id = self._match(view)
         blueprint = client.get_blueprint(of="recording").blueprint
         if _front(blueprint, f"view/{view_id}"):
             client.set_blueprint(blueprint, of="recording")
         return view_id
 
     def narrow(self, view: str, contents: list[str], grid: bool = True) -> None:
-        """Show in the view whose name starts with `view` only the entities `contents`
+        """Show in the view `view` names (`_match`) only the entities `contents`
         (paths, `/**` for a subtree; `- path` leaves one out), on or off the line grid;
         the rest of the recording's blueprint stays as it is (`restore` puts it back)."""
         client = self._client()
         if self._default_blueprint is None:
             self._default_blueprint = client.get_blueprint(of="recording").blueprint
         blueprint = json.loads(json.dumps(self._default_blueprint))
-        view_key = self._view_key(blueprint, view)
+        view_key = f"/view/{self._match(view)}"
         blueprint[f"{view_key}/ViewContents"] = {
             "ViewContents": {"query": [_rule(p) for p in contents]}
         }
@@ -230,28 +233,19 @@ class HeadlessViewer:
         """Bring the tab named `tab` to the front of its tab container."""
         client = self._client()
         blueprint = client.get_blueprint(of="recording").blueprint
-        for key, value in blueprint.items():
-            if value.get("ContainerBlueprint", {}).get("display_name") == tab:
-                child = key.lstrip("/")
-                for parent in blueprint.values():
-                    box = parent.get("ContainerBlueprint", {})
-                    if box.get("container_kind") == "Tabs" and child in box.get("contents", []):
-                        box["active_tab"] = child
-                        client.set_blueprint(blueprint, of="recording")
-                        return
-        raise ConfigError(f"no tab named '{tab}' in the recording's blueprint")
+        keys = [
+            key
+            for key, value in blueprint.items()
+            if value.get("ContainerBlueprint", {}).get("display_name") == tab
+        ]
+        if not keys:
+            raise ConfigError(f"no tab named '{tab}' in the recording's blueprint")
+        if _front(blueprint, keys[0].lstrip("/")):
+            client.set_blueprint(blueprint, of="recording")
 
     def restore(self) -> None:
         if self._default_blueprint is not None:
             self._client().set_blueprint(self._default_blueprint, of="recording")
-
-    @staticmethod
-    def _view_key(blueprint: dict[str, Any], view: str) -> str:
-        for key, value in blueprint.items():
-            name = value.get("ViewBlueprint", {}).get("display_name", "")
-            if key.startswith("/view/") and name.startswith(view):
-                return key
-        raise ConfigError(f"no view named '{view}…' in the recording's blueprint")
 
     def _client(self) -> ViewerClient:
         if self.client is None:
