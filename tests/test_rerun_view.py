@@ -201,3 +201,16 @@ def test_the_reported_weight_is_the_kernels_at_the_solution() -> None:
     assert kernel_weight(RobustKernel.HUBER, 0.3, 0.1, 1.5) == huber_weight(0.3, 0.1, 1.5)
     assert kernel_weight(RobustKernel.CAUCHY, 0.3, 0.1, 1.5) == pytest.approx(1 / (1 + 2**2))
     assert kernel_weight(RobustKernel.NONE, 30.0, 0.1, 1.5) == 1.0
+
+
+def test_ellipsoid_axes_rebuild_the_covariance() -> None:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=(3, 3))
+    cov = a @ a.T + 0.1 * np.eye(3)
+    halves, quats = style.ellipsoid_axes(np.array([cov, np.diag([4.0, 1.0, 0.25])]))
+    rot = Rotation.from_quat(quats[0]).as_matrix()
+    sigmas = halves[0] / style.SIGMA_SCALE
+    np.testing.assert_allclose(rot @ np.diag(sigmas**2) @ rot.T, cov, atol=1e-9)
+    np.testing.assert_allclose(sorted(halves[1]), [1.0, 2.0, 4.0])

@@ -17,7 +17,7 @@ import rerun as rr
 from fgloc.measurements import Truth
 from fgloc.results import RoundResult
 from fgloc.viz.base import Vec3
-from fgloc.viz.trackio_view import _ellipsoid
+from fgloc.viz.style import ellipsoid_axes
 
 NODE_COLOR = (40, 200, 90)
 TRUTH_COLOR = (150, 150, 150)
@@ -61,7 +61,8 @@ class RowsVisualiser:
             )
             self.rec.log(f"world/trails/{est.id}", rr.Points3D([est.xyz], radii=0.05))
             if est.cov is not None:
-                half, quat = _ellipsoid(est.cov)
+                halves, quats = ellipsoid_axes(np.array([est.cov]))
+                half, quat = halves[0], quats[0]
                 self.rec.log(
                     f"world/nodes/{est.id}/cov",
                     rr.Ellipsoids3D(

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from scipy.spatial.transform import Rotation
 
 from fgloc.errors import VisualiserError
 from fgloc.locate3d.network import NetworkResult
@@ -31,7 +30,7 @@ from fgloc.locate3d.rigidity import Determinacy
 from fgloc.measurements import Peer, Truth
 from fgloc.viz import network_style as style
 from fgloc.viz import style as view_style
-from fgloc.viz.rerun_viz import SIGMA_SCALE, RerunTarget, RerunVisualiser
+from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
 
 TIMELINE = view_style.TIMELINE
 LABEL_LIMIT = 300  # nodes labelled with their ids up to this many
@@ -232,12 +231,11 @@ def _log_covariances(log: _Logger, scene: _Scene) -> None:
     if not with_cov or len(scene.nodes) > COVARIANCE_LIMIT:
         log("world/covariance", None)
         return
-    w, V = np.linalg.eigh(np.array([e.cov for e in with_cov], dtype=float))
-    V[np.linalg.det(V) < 0, :, 0] *= -1.0  # a rotation, not a reflection
+    half_sizes, quaternions = view_style.ellipsoid_axes(np.array([e.cov for e in with_cov]))
     ellipsoids = rr.Ellipsoids3D(
         centers=np.array([e.xyz for e in with_cov], dtype=float),
-        half_sizes=SIGMA_SCALE * np.sqrt(np.maximum(w, 1e-8)),
-        quaternions=Rotation.from_matrix(V).as_quat(),  # x, y, z, w
+        half_sizes=half_sizes,
+        quaternions=quaternions,  # x, y, z, w
         colors=(110, 140, 180, 50),
         fill_mode=rr.components.FillMode.MajorWireframe,
     )

@@ -33,10 +33,9 @@ from fgloc.errors import VisualiserError
 from fgloc.measurements import Truth
 from fgloc.results import RoundResult
 from fgloc.viz.base import Vec3
-from fgloc.viz.style import SIGMA_SCALE
 from fgloc.viz.trackio_view import TrackioView, blueprint
 
-__all__ = ["SIGMA_SCALE", "RerunTarget", "RerunVisualiser", "blueprint"]
+__all__ = ["RerunTarget", "RerunVisualiser", "blueprint"]
 
 PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 CONNECT_TIMEOUT_S = 2.0

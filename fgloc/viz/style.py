@@ -1,7 +1,7 @@
 """One view style for every fgloc recording (TrackIO, PnPLoc, Locate3D): the node classes
-and their colours, the colours of truth, errors, anchors and ranges, and the entity paths
-the views share. Plain data: no rerun here (`fgloc.viz.trackio_view` turns it into an
-annotation context and a legend).
+and their colours, the colours of truth, errors, anchors and ranges, the covariance
+ellipsoids, and the entity paths the views share. No rerun here (`fgloc.viz.trackio_view`
+turns it into a view and its legend).
 
 The README's "Rerun view" section documents these; keep the two in step.
 """
@@ -9,6 +9,9 @@ The README's "Rerun view" section documents these; keep the two in step.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
 
 Color = tuple[int, int, int]
 Rgba = tuple[int, int, int, int]
@@ -63,6 +66,14 @@ def residual_color(z: float, gated: bool = False) -> Rgba:
     if gated:
         return GATED
     return next(color for bound, color in RESIDUAL_BANDS if abs(z) <= bound)
+
+
+def ellipsoid_axes(covs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The `SIGMA_SCALE`-sigma ellipsoids of (n, 3, 3) covariances (m^2): half sizes (n, 3),
+    m, and rotations as quaternions (n, 4), x, y, z, w."""
+    w, V = np.linalg.eigh(np.asarray(covs, dtype=float).reshape(-1, 3, 3))
+    V[np.linalg.det(V) < 0, :, 0] *= -1.0  # a rotation, not a reflection
+    return SIGMA_SCALE * np.sqrt(np.maximum(w, 1e-8)), Rotation.from_matrix(V).as_quat()
 
 
 def link_name(a: str, b: str) -> str:

@@ -163,7 +163,6 @@ class TrackioView:
         self.buf = ColumnBuffer(rec, max_rows)
         self.anchors: dict[str, Vec3] = {}
         self._truth: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # id -> (t s, xyz m)
-        self._shown: dict[str, float] = {}  # node -> time of its last estimate shown
         self._styled: set[str] = set()  # plot entities whose series style is logged
         self.node_ids: set[str] = set()  # every node with a trail or truth
         self.new_nodes = False  # a node appeared since the blueprint was last sent
@@ -307,7 +306,6 @@ class TrackioView:
         t = est.t
         cls = _class_of(est)
         path = f"{style.NODES}/{est.id}"
-        self._shown[est.id] = t
         self._latest[est.id] = (t, est.xyz)
         if "gdop" in est.extra:
             self._tags.add(est.id)
@@ -334,7 +332,8 @@ class TrackioView:
             radii=[NODE_RADIUS_M],
         )
         if est.cov is not None:
-            half, quat = _ellipsoid(est.cov)
+            halves, quats = style.ellipsoid_axes(np.array([est.cov]))
+            half, quat = halves[0], quats[0]
             self.buf.add(
                 f"{path}/cov",
                 rr.Ellipsoids3D,
@@ -349,7 +348,7 @@ class TrackioView:
 
     def _clear_stale(self, t: float) -> None:
         """Nodes not estimated for `STALE_S` leave the view (an empty row)."""
-        for node_id, last in list(self._shown.items()):
+        for node_id, (last, _) in list(self._latest.items()):
             if t - last > STALE_S:
                 path = f"{style.NODES}/{node_id}"
                 self.buf.add(
@@ -364,7 +363,7 @@ class TrackioView:
                     self.buf.add(
                         f"{style.TDOA}/{node_id}", rr.LineStrips3D, t, strips=[], colors=[]
                     )
-                del self._shown[node_id], self._latest[node_id]
+                del self._latest[node_id]
 
     def _errors(self, t: float) -> None:
         """Each shown estimate to the truth at the estimate's own time."""
@@ -410,9 +409,10 @@ class TrackioView:
         for r in residuals:
             link = style.link_name(r.a, r.b)
             z = _z(r)
-            self._series(f"{style.RESIDUALS}/{link}", _link_color(r, colors), points=True)
+            color = _link_color(r, colors)
+            self._series(f"{style.RESIDUALS}/{link}", color, points=True)
             self.buf.scalar(f"{style.RESIDUALS}/{link}", t, float(np.clip(z, -clip, clip)))
-            self._series(f"{style.WEIGHTS}/{link}", _link_color(r, colors), points=True)
+            self._series(f"{style.WEIGHTS}/{link}", color, points=True)
             self.buf.scalar(f"{style.WEIGHTS}/{link}", t, r.weight)
             if r.flag:
                 self._series(f"{style.RESIDUALS}/{link}/flagged", style.FLAGGED, marker="cross")
@@ -508,30 +508,3 @@ def _link_color(r: RangeResidual, colors: Mapping[str, style.Color]) -> style.Co
         if node_id in colors:
             return colors[node_id]
     return style.ANCHOR.color
-
-
-def _ellipsoid(cov: Sequence[Sequence[float]]) -> tuple[list[float], list[float]]:
-    """The half sizes (SIGMA_SCALE sigmas, m) and rotation (quaternion x, y, z, w) of a
-    covariance's ellipsoid."""
-    w, V = np.linalg.eigh(np.asarray(cov, dtype=float))
-    if np.linalg.det(V) < 0:
-        V[:, 0] = -V[:, 0]
-    half = style.SIGMA_SCALE * np.sqrt(np.maximum(w, 1e-8))
-    return [float(h) for h in half], quat_xyzw(V)
-
-
-def quat_xyzw(R: np.ndarray) -> list[float]:
-    """Unit quaternion (x, y, z, w) of a rotation matrix."""
-    tr = np.trace(R)
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        return [(R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, s / 4]
-    i = int(np.argmax(np.diag(R)))
-    j, k = (i + 1) % 3, (i + 2) % 3
-    s = 2.0 * np.sqrt(1.0 + R[i, i] - R[j, j] - R[k, k])
-    q = [0.0, 0.0, 0.0, 0.0]
-    q[i] = s / 4
-    q[j] = (R[j, i] + R[i, j]) / s
-    q[k] = (R[k, i] + R[i, k]) / s
-    q[3] = (R[k, j] - R[j, k]) / s
-    return [float(v) for v in q]
