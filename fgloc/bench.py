@@ -22,6 +22,7 @@ import numpy as np
 from fgloc.baselines.oracle import oracle_static_fits
 from fgloc.baselines.trackio import BaselineTracker
 from fgloc.config import EstimatorConfig
+from fgloc.errors import ConfigError
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
@@ -257,6 +258,11 @@ def long_batch_bench(
 
 
 def seed_range(spec: str) -> list[int]:
-    """Seeds from 'first-last' or one number."""
-    first, _, last = spec.partition("-")
-    return list(range(int(first), int(last or first) + 1))
+    """Seeds from 'first-last', one number or a comma list of them (the CLI's `--seeds`);
+    a bad spec (not numbers, a range that runs backwards) is a ConfigError."""
+    from fgloc.cli_types import seeds_from
+
+    try:
+        return seeds_from(spec)
+    except ValueError as err:
+        raise ConfigError(f"seeds {spec!r}: {err}") from None

@@ -22,6 +22,15 @@ from fgloc.cli_mirror import register as register_mirror
 from fgloc.cli_network import register as register_network
 from fgloc.cli_plan import plan_app
 from fgloc.cli_protocol import register as register_protocol
+from fgloc.cli_types import (
+    IntList,
+    counts_of,
+    counts_option,
+    duration_option,
+    scenario_from,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.cli_view import register as register_view
 from fgloc.cli_virtual import register as register_virtual
 from fgloc.errors import ConfigError, FglocError, Interrupted, VisualiserError
@@ -127,7 +136,7 @@ def _report_run(summary, out: Path) -> None:  # type: ignore[no-untyped-def]
 def simulate_trackio_cmd(
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     seed: int = 1,
-    duration: Annotated[float, typer.Option(help="seconds")] = 120.0,
+    duration: Annotated[float, duration_option("seconds")] = 120.0,
     uav_path: Annotated[str, typer.Option(help="wavy or straight")] = "wavy",
     uav_speed: Annotated[float, typer.Option(help="m/s")] = 5.0,
     walk_speed: Annotated[float, typer.Option(help="m/s")] = 1.3,
@@ -206,7 +215,7 @@ def simulate_pnploc_cmd(
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     space: Annotated[str, typer.Option(help="atrium, building-l or building-k")] = "building-k",
     seed: int = 1,
-    duration: Annotated[float, typer.Option(help="seconds")] = 60.0,
+    duration: Annotated[float, duration_option("seconds")] = 60.0,
     walking: Annotated[int, typer.Option(help="walking tags", min=0)] = 1,
     static: Annotated[int, typer.Option(help="static tags", min=0)] = 2,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
@@ -222,7 +231,8 @@ def simulate_pnploc_cmd(
 
     radio_profile(radio)
     space_named(space)
-    sc = PnplocScenario.model_validate(
+    sc = scenario_from(
+        PnplocScenario,
         dict(
             seed=seed,
             space=space,
@@ -233,7 +243,8 @@ def simulate_pnploc_cmd(
             clock_ppm=clock_ppm,
             slot_s=slot_ms * 1e-3,
             t0_s=t0,
-        )
+        ),
+        "simulate pnploc",
     )
     sim = simulate_pnploc(sc)
     log_path, tdoa_path, truth_path = write_pnploc(sim, out)
@@ -424,8 +435,8 @@ def eval_cmd(
 
 @bench_app.command("trackio")
 def bench_trackio(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 120.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 120.0,
     batch_hours: Annotated[float, typer.Option(help="long batch run (0 skips)")] = 2.0,
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
@@ -437,12 +448,11 @@ def bench_trackio(
         accuracy_bench,
         format_accuracy,
         long_batch_bench,
-        seed_range,
     )
     from fgloc.config import load_config
 
     cfg = load_config(config)
-    seed_list = seed_range(seeds)
+    seed_list = list(seeds)
     typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
     stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo, radio=radio)
     typer.echo(format_accuracy(stats))
@@ -456,8 +466,8 @@ def bench_trackio(
 
 @bench_app.command("turns")
 def bench_turns(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
     ] = "all",
@@ -465,12 +475,11 @@ def bench_turns(
 ) -> None:
     """Turn detection on the walking hop1 nodes: recall, false alarms per node-minute, delay,
     and the error after turns with turn handling on and off."""
-    from fgloc.bench import seed_range
     from fgloc.bench_turns import format_turns, turns_bench
     from fgloc.config import load_config
     from fgloc.sim.radio import radio_names
 
-    seed_list = seed_range(seeds)
+    seed_list = list(seeds)
     rows = turns_bench(seed_list, duration, radio_names(radio), load_config(config))
     typer.echo(format_turns(rows, seed_list, duration))
 
@@ -480,21 +489,22 @@ def bench_pnploc(
     space: Annotated[
         str, typer.Option(help="atrium, building-l, building-k, a comma list or all")
     ] = "all",
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
     ] = "all",
     tags: Annotated[
         int, typer.Option(help="instead: this many tags' filters updated at the schedule's rate")
     ] = 0,
-    workers: Annotated[str, typer.Option(help="with --tags: worker counts, a comma list")] = "1,2",
+    workers: Annotated[
+        IntList, counts_option("with --tags: worker counts, a comma list")
+    ] = counts_of("1,2"),
     methods: Annotated[str, typer.Option(help="a comma list of the rows, or all")] = "all",
     config: ConfigOpt = None,
 ) -> None:
     """The paper's per-epoch LM and fgloc online, each without and with anchor selection,
     and fgloc's tag filter; with --tags, how many tags the tag filter keeps up with."""
-    from fgloc.bench import seed_range
     from fgloc.bench_pnploc import METHODS, format_pnploc, pnploc_bench
     from fgloc.config import load_config
     from fgloc.sim.radio import radio_names
@@ -506,7 +516,7 @@ def bench_pnploc(
     if tags:
         from fgloc.bench_pnploc import format_tag_scale, tag_scale_bench
 
-        worker_counts = [int(w) for w in workers.split(",")]
+        worker_counts = list(workers)
         typer.echo(f"{tags} tags in the atrium, {duration:.0f} s, workers {workers}")
         typer.echo(format_tag_scale(tag_scale_bench(tags, worker_counts, duration, cfg)))
         return
@@ -515,17 +525,17 @@ def bench_pnploc(
     for row in rows:
         if row not in METHODS:
             raise ConfigError(f"unknown method '{row}': use {', '.join(METHODS)} or all")
-    results = pnploc_bench(
-        spaces, radio, seed_range(seeds), duration, cfg, methods=rows, log=typer.echo
-    )
+    results = pnploc_bench(spaces, radio, list(seeds), duration, cfg, methods=rows, log=typer.echo)
     typer.echo(format_pnploc(results))
 
 
 @bench_app.command("scale")
 def bench_scale(
-    nodes: Annotated[str, typer.Option(help="node counts, comma separated")] = "9,50,200,500,1000",
-    duration: Annotated[float, typer.Option(help="seconds of log per node count")] = 30.0,
-    workers: Annotated[str, typer.Option(help="decoupled: worker counts")] = "1,2",
+    nodes: Annotated[IntList, counts_option("node counts, comma separated")] = counts_of(
+        "9,50,200,500,1000"
+    ),
+    duration: Annotated[float, duration_option("seconds of log per node count")] = 30.0,
+    workers: Annotated[IntList, counts_option("decoupled: worker counts")] = counts_of("1,2"),
     joint_max: Annotated[int, typer.Option(help="the joint graph up to this many nodes")] = 50,
     batch_duration: Annotated[float, typer.Option(help="batch log, seconds (0 skips)")] = 300.0,
     seed: int = 1,
@@ -542,8 +552,7 @@ def bench_scale(
     from fgloc.config import load_config
 
     cfg = load_config(config)
-    counts = [int(n) for n in nodes.split(",") if n]
-    worker_counts = [int(w) for w in workers.split(",") if w]
+    counts, worker_counts = list(nodes), list(workers)
     rows = online_scale_bench(counts, duration, cfg, worker_counts, joint_max, seed, typer.echo)
     typer.echo(format_online_scale(rows, cfg.online.round_period_s))
     if batch_duration > 0:
@@ -554,7 +563,7 @@ def bench_scale(
 @bench_app.command("logs")
 def bench_logs(
     count: Annotated[int, typer.Option(help="simulated logs (seeds 1..count)")] = 10,
-    duration: Annotated[float, typer.Option(help="seconds per log")] = 600.0,
+    duration: Annotated[float, duration_option("seconds per log")] = 600.0,
     address: Annotated[str | None, typer.Option(help="ray: an existing cluster")] = None,
     work_dir: Annotated[
         Path | None, typer.Option("--work-dir", help="where the logs and outputs go")
@@ -607,30 +616,29 @@ def bench_memory(
 
 @bench_app.command("outliers")
 def bench_outliers(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-3",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-3"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
     share: Annotated[float, typer.Option(help="share of ranges that are gross outliers")] = 0.05,
     config: ConfigOpt = None,
 ) -> None:
     """Online and batch error with the profile's outliers and with a share of +3..20 m ones."""
-    from fgloc.bench import seed_range
     from fgloc.bench_reliability import format_outliers, outlier_bench
     from fgloc.config import load_config
 
     cfg = load_config(config)
-    result = outlier_bench(seed_range(seeds), duration, cfg, radio, share, log=typer.echo)
+    result = outlier_bench(list(seeds), duration, cfg, radio, share, log=typer.echo)
     typer.echo(format_outliers(result))
 
 
 @bench_app.command("chunks")
 def bench_chunks(
-    duration: Annotated[float, typer.Option(help="seconds of log")] = 300.0,
+    duration: Annotated[float, duration_option("seconds of log")] = 300.0,
     seed: Annotated[int, typer.Option()] = 4,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
     chunk_s: Annotated[float, typer.Option("--chunk-s", help="chunk length, s")] = 60.0,
     overlap_s: Annotated[float, typer.Option("--overlap-s", help="data either side, s")] = 20.0,
-    workers: Annotated[str, typer.Option(help="worker counts, comma separated")] = "1,2",
+    workers: Annotated[IntList, counts_option("worker counts, comma separated")] = counts_of("1,2"),
     whole: Annotated[bool, typer.Option(help="also smooth the whole log at once")] = True,
     config: ConfigOpt = None,
 ) -> None:
@@ -638,7 +646,7 @@ def bench_chunks(
     from fgloc.bench_chunks import chunk_bench, format_chunks
     from fgloc.config import load_config
 
-    counts = [int(w) for w in workers.split(",") if w.strip()]
+    counts = list(workers)
     rows = chunk_bench(
         duration, seed, radio, chunk_s, overlap_s, counts, load_config(config), whole, typer.echo
     )
@@ -647,18 +655,17 @@ def bench_chunks(
 
 @bench_app.command("uav")
 def bench_uav(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "harsh",
     tau_s: Annotated[float, typer.Option("--tau-s", help="Gauss-Markov time, s")] = 30.0,
     config: ConfigOpt = None,
 ) -> None:
     """The UAV alone (beacons and GPS): GPS error as a random walk vs Gauss-Markov."""
-    from fgloc.bench import seed_range
     from fgloc.bench_uav import format_uav, uav_bench
     from fgloc.config import load_config
 
-    rows = uav_bench(seed_range(seeds), duration, radio, tau_s, load_config(config), typer.echo)
+    rows = uav_bench(list(seeds), duration, radio, tau_s, load_config(config), typer.echo)
     typer.echo(format_uav(rows, radio))
 
 
@@ -681,7 +688,7 @@ def import_plaza_cmd(
 def demo(
     out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("fgloc-demo"),
     seed: int = 1,
-    duration: Annotated[float, typer.Option(help="seconds")] = 120.0,
+    duration: Annotated[float, duration_option("seconds")] = 120.0,
     rerun: RerunOpt = RerunMode.save,
 ) -> None:
     """The main job on the built-in default: simulate the TrackIO testbed, track it online,
@@ -743,13 +750,22 @@ def main() -> None:
         sys.exit(130)
     except typer.Exit as done:
         sys.exit(done.exit_code)
-    except typer.TyperException as err:  # usage errors: typer prints them itself
+    except typer.TyperException as err:  # usage errors (a bad option value): one line
         show = getattr(err, "show", None)
-        if callable(show):
-            show()
+        if _usage_line(err) is None and callable(show):
+            show()  # `fgloc` alone: the help
         else:
-            typer.echo(f"fgloc: error: {err}", err=True)
+            typer.echo(_usage_line(err) or f"fgloc: error: {err}", err=True)
         sys.exit(int(getattr(err, "exit_code", 2)))
+
+
+def _usage_line(err: typer.TyperException) -> str | None:
+    """A usage error as one line with where to look for help; None for help shown on purpose
+    (a command group given no command)."""
+    ctx = getattr(err, "ctx", None)
+    if ctx is None or type(err).__name__ == "NoArgsIsHelpError":
+        return None
+    return f"fgloc: error: {err.format_message()} (see '{ctx.command_path} --help')"
 
 
 if __name__ == "__main__":

@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli_types import IntList, duration_option, scenario_from, seeds_of, seeds_option
 from fgloc.cli_virtual import command_group
 from fgloc.errors import ConfigError, OutputError
 
@@ -31,7 +32,7 @@ def simulate_sweep_cmd(
     sweep_floors: Annotated[
         int | None, typer.Option(help="floors the sweep reaches, from the lowest (default all)")
     ] = None,
-    duration: Annotated[float, typer.Option(help="seconds")] = 60.0,
+    duration: Annotated[float, duration_option("seconds")] = 60.0,
     climb: Annotated[float, typer.Option(help="the UAV's climb in the sweep, m/s")] = 0.5,
     radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
@@ -43,7 +44,8 @@ def simulate_sweep_cmd(
     from fgloc.sim.sweep import SweepScenario, simulate_sweep, write_sweep
 
     radio_profile(radio)
-    sc = SweepScenario.model_validate(
+    sc = scenario_from(
+        SweepScenario,
         dict(
             seed=seed,
             floors=floors,
@@ -52,7 +54,8 @@ def simulate_sweep_cmd(
             climb_mps=climb,
             radio=radio,
             t0_s=t0,
-        )
+        ),
+        "simulate sweep",
     )
     sim = simulate_sweep(sc)
     log_path, truth_path, building_path = write_sweep(sim, out)
@@ -160,7 +163,7 @@ def _write_json(path: Path, doc: dict) -> None:
 
 
 def bench_floors_cmd(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     radio: Annotated[str, typer.Option(help="clean, typical, harsh, a list or all")] = "all",
     track_s: Annotated[float, typer.Option("--track-s", help="tracking after the sweep, s")] = 30.0,
     floors: Annotated[int, typer.Option(help="floors with nodes", min=2)] = 3,
@@ -169,11 +172,10 @@ def bench_floors_cmd(
     """Floor finding per radio profile: floors correct, wrong, undetermined after one sweep,
     height error, then the online tracking error with the found heights and without; and a
     sweep short of the top floor."""
-    from fgloc.bench import seed_range
     from fgloc.bench_floors import floors_bench, format_floors, format_missed, missed_floor_bench
     from fgloc.sim.radio import radio_names
 
-    seed_list = seed_range(seeds)
+    seed_list = list(seeds)
     radios = radio_names(radio)
     rows = floors_bench(seed_list, radios, track_s, floors, reference)
     typer.echo(format_floors(rows, seed_list, track_s))

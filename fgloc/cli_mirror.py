@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli_types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.cli_virtual import command_group
 
 
@@ -17,8 +18,8 @@ def register(app: typer.Typer) -> None:
 
 
 def bench_mirror_cmd(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 40.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 40.0,
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
     ] = "all",
@@ -27,11 +28,10 @@ def bench_mirror_cmd(
     """STRAIGHT flight with the building's region, STRAIGHT and WAVY without: nodes on the
     wrong side of the flight line, the hop1 nodes' error and consistency, when they entered,
     and what decided between the mirror hypotheses."""
-    from fgloc.bench import seed_range
     from fgloc.bench_mirror import format_mirror, mirror_bench
     from fgloc.config import load_config
     from fgloc.sim.radio import radio_names
 
-    seed_list = seed_range(seeds)
+    seed_list = list(seeds)
     rows = mirror_bench(seed_list, duration, radio_names(radio), load_config(config))
     typer.echo(format_mirror(rows, seed_list, duration))

@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli_types import IntList, seeds_of, seeds_option
 from fgloc.cli_virtual import command_group
 from fgloc.errors import ConfigError
 from fgloc.viz.base import RerunMode
@@ -111,7 +112,9 @@ def simulate_locate3d_cmd(
     links: Annotated[
         str, typer.Option(help="medium/city: what is measured, plan (the edge plan) or all")
     ] = "plan",
-    epochs: Annotated[int, typer.Option(help="small: epochs of a second, three nodes walk")] = 10,
+    epochs: Annotated[
+        int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
+    ] = 10,
 ) -> None:
     """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
     DIR/truth.jsonl; medium and city also DIR/candidates.jsonl (the feasible links) and
@@ -150,7 +153,7 @@ def simulate_locate3d_cmd(
 
 def bench_locate3d_cmd(
     scenario: Annotated[str, typer.Option(help="small, medium, city or all")] = "small",
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     profiles: Annotated[str, typer.Option(help="clean, typical, harsh or all")] = "typical",
     methods: Annotated[
         str, typer.Option(help="plan, tree, random, range-2n, range-3n, all (comma-separated)")
@@ -158,7 +161,6 @@ def bench_locate3d_cmd(
 ) -> None:
     """Locate3D from no prior layout, per scenario, noise profile and method side by side:
     position and heading error, links measured, nodes determined, NEES, wall time per stage."""
-    from fgloc.bench import seed_range
     from fgloc.bench_locate3d import METHODS, SMALL_METHODS, format_locate3d, locate3d_bench
     from fgloc.sim.locate3d import PEER_PROFILES, SCENARIOS
 
@@ -174,5 +176,5 @@ def bench_locate3d_cmd(
     rows = []
     for name in names:
         wanted = ["all", "range-only"] if name == "small" else chosen
-        rows += locate3d_bench(name, seed_range(seeds), noise, wanted)
+        rows += locate3d_bench(name, list(seeds), noise, wanted)
     typer.echo(format_locate3d(rows))

@@ -9,8 +9,15 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli_types import (
+    IntList,
+    counts_of,
+    counts_option,
+    duration_option,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.cli_virtual import command_group
-from fgloc.errors import ConfigError
 
 
 def register(app: typer.Typer) -> None:
@@ -20,8 +27,8 @@ def register(app: typer.Typer) -> None:
 
 
 def bench_multihop_cmd(
-    seeds: Annotated[str, typer.Option(help="first-last")] = "1-5",
-    duration: Annotated[float, typer.Option(help="seconds per seed")] = 60.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
     radio: Annotated[
         str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
     ] = "all",
@@ -29,18 +36,19 @@ def bench_multihop_cmd(
 ) -> None:
     """Multi-hop tracking with hop3 nodes, hop estimates against the simulator's, two UAVs,
     and the re-fix of turning hop1 nodes by hop2 nodes, on the protocol's rounds."""
-    from fgloc.bench import seed_range
     from fgloc.bench_multihop import format_multihop, multihop_bench
     from fgloc.config import load_config
     from fgloc.sim.radio import radio_names
 
-    seed_list = seed_range(seeds)
+    seed_list = list(seeds)
     rows = multihop_bench(seed_list, duration, radio_names(radio), load_config(config))
     typer.echo(format_multihop(rows, seed_list, duration))
 
 
 def bench_protocol_cmd(
-    sizes: Annotated[str, typer.Option(help="node counts, comma-separated")] = "5,9,20,50,100",
+    sizes: Annotated[IntList, counts_option("node counts, comma-separated")] = counts_of(
+        "5,9,20,50,100"
+    ),
     beacons: Annotated[int, typer.Option(help="ground beacons the UAV ranges")] = 4,
     hop2_share: Annotated[float, typer.Option(help="share of the nodes in hop2")] = 1 / 3,
     hop2_hears: Annotated[int, typer.Option(help="hop1 nodes each hop2 node hears")] = 3,
@@ -52,10 +60,7 @@ def bench_protocol_cmd(
     pairwise TWR, and the speed-up, for topologies of growing size."""
     from fgloc.bench_protocol import format_protocol, protocol_bench
 
-    try:
-        counts = [int(s) for s in sizes.split(",") if s.strip()]
-    except ValueError as exc:
-        raise ConfigError(f"--sizes must be integers separated by commas, not {sizes!r}") from exc
+    counts = list(sizes)
     typer.echo(format_protocol(protocol_bench(counts, beacons, hop2_share, hop2_hears)))
     if simulated:
         from fgloc.bench_protocol import simulated_rounds

@@ -9,18 +9,19 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli_types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.errors import ConfigError
 
 VIEWS = {
     1: ((0.0, 0.0, 20.0, 15.0),),
     2: ((0.0, 0.0, 12.0, 15.0), (8.0, 0.0, 20.0, 15.0)),  # overlapping by 4 m
 }
-SeedsOpt = Annotated[str, typer.Option(help="first-last (parameters were chosen on 1-3)")]
+SeedsOpt = Annotated[IntList, seeds_option("first-last (parameters were chosen on 1-3)")]
 CamerasOpt = Annotated[int, typer.Option(help="1: one camera on 20 m x 15 m; 2: two halves")]
 PeopleOpt = Annotated[int, typer.Option(help="people walking, companions included")]
 NodesOpt = Annotated[int, typer.Option("--nodes", help="people who carry a node")]
 PairsOpt = Annotated[int, typer.Option(help="node carriers with a node-less companion")]
-DurationOpt = Annotated[float, typer.Option(help="seconds per seed")]
+DurationOpt = Annotated[float, duration_option("seconds per seed")]
 
 
 def register(app: typer.Typer) -> None:
@@ -44,7 +45,7 @@ def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:
 
 
 def bench_virtual(
-    seeds: SeedsOpt = "4-8",
+    seeds: SeedsOpt = seeds_of("4-8"),
     duration: DurationOpt = 180.0,
     window: Annotated[float, typer.Option(help="registration window, s (the paper's 45)")] = 45.0,
     cameras: CamerasOpt = 1,
@@ -54,7 +55,6 @@ def bench_virtual(
 ) -> None:
     """Virtual-anchor registration per noise case and seed: registered, correct and FALSE
     registrations, the share registered per window, and the error of the fixes."""
-    from fgloc.bench import seed_range
     from fgloc.bench_virtual import TUNED_ON, format_virtual, virtual_bench
     from fgloc.sim.camera import CameraScenario
 
@@ -70,9 +70,7 @@ def bench_virtual(
         f"{people} people, {nodes} with nodes, {pairs} lockstep pair(s), {cameras} camera(s), "
         f"{duration:.0f} s, {window:.0f} s windows"
     )
-    typer.echo(
-        format_virtual(virtual_bench(seed_range(seeds), scenario=sc, window_s=window), window)
-    )
+    typer.echo(format_virtual(virtual_bench(list(seeds), scenario=sc, window_s=window), window))
 
 
 def simulate_camera_cmd(

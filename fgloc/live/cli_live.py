@@ -10,6 +10,7 @@ from typing import Annotated, Any
 
 import typer
 
+from fgloc.cli_types import duration_option
 from fgloc.errors import ConfigError
 
 ProtocolOpt = Annotated[str, typer.Option("--protocol", help="jsonl, dwm1001-shell or dwm1001-tlv")]
@@ -123,7 +124,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
 def bench_live_cmd(
     protocols: Annotated[str, typer.Option(help="comma list of protocols")] = "jsonl",
-    duration: Annotated[float, typer.Option(help="seconds of scenario per run")] = 30.0,
+    duration: Annotated[float, duration_option("seconds of scenario per run")] = 30.0,
     unplug: Annotated[bool, typer.Option(help="also a run with a 1 s unplug")] = True,
 ) -> None:
     """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
@@ -162,7 +163,7 @@ def emulate_cmd(
     link_dir: Annotated[
         Path | None, typer.Option("--link-dir", help="where the ptys' stable links go")
     ] = None,
-    duration: Annotated[float, typer.Option(help="trackio: seconds")] = 60.0,
+    duration: Annotated[float, duration_option("trackio: seconds")] = 60.0,
     seed: int = 1,
     speed: Annotated[float, typer.Option(help="real time x this")] = 1.0,
     unplug_at: Annotated[

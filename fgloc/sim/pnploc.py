@@ -28,12 +28,13 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from fgloc.logformat import write_log
 from fgloc.measurements import Altitude, Anchor, Record, Tdoa, Truth, TwrOverheard
 from fgloc.pnploc.overheard import C_MPS, tdoa_from_overheard
 from fgloc.pnploc.schedule import Cycle, Schedule, ranging_schedule
+from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
 from fgloc.sim.radio import RadioModel, RadioName, RadioProfile, RangeChannel, Wall, radio_profile
 from fgloc.sim.spaces import SPACES, TAG_Z_M, Space
 from fgloc.sim.trajectories import Polyline, Static, Trajectory
@@ -51,7 +52,9 @@ class PnplocScenario(BaseModel):
 
     seed: int = 1
     space: SpaceName = "building-k"
-    duration_s: float = Field(60.0, gt=0)
+    model_config = ConfigDict(allow_inf_nan=False)  # inf s or Hz would never end
+
+    duration_s: float = Field(60.0, gt=0, le=MAX_DURATION_S)
     t0_s: float = 0.0
     radio: RadioName = "typical"
     n_walking: int = Field(1, ge=0)
@@ -60,9 +63,9 @@ class PnplocScenario(BaseModel):
     clock_ppm: float = Field(20.0, ge=0, description="each device's drift is uniform within this")
     slot_s: float = Field(2e-3, gt=0)
     max_responders: int = Field(8, ge=1)
-    altitude_hz: float = Field(1.0, gt=0)
+    altitude_hz: float = Field(1.0, gt=0, le=MAX_RATE_HZ)
     altitude_sigma_m: float = Field(0.2, gt=0)
-    truth_hz: float = Field(10.0, gt=0)
+    truth_hz: float = Field(10.0, gt=0, le=MAX_RATE_HZ)
     write_tdoa_sigma: bool = Field(True, description="tdoa.jsonl records carry their sigma")
 
     def radio_profile(self) -> RadioProfile:

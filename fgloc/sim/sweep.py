@@ -27,10 +27,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from fgloc.logformat import write_log
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Truth
+from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
 from fgloc.sim.radio import RadioModel, RadioName, RangeChannel, Wall, gps_errors, radio_profile
 from fgloc.sim.trackio import (
     BUILDING,
@@ -56,7 +57,9 @@ class SweepScenario(BaseModel):
     """Options of the floor-finding run; the testbed's values where it has them."""
 
     seed: int = 1
-    duration_s: float = Field(45.0, gt=0)
+    model_config = ConfigDict(allow_inf_nan=False)  # inf s or Hz would never end
+
+    duration_s: float = Field(45.0, gt=0, le=MAX_DURATION_S)
     t0_s: float = 0.0
     radio: RadioName = "typical"
     floors: int = Field(3, ge=1, description="floors with nodes, one above the other")
@@ -68,14 +71,17 @@ class SweepScenario(BaseModel):
     bob_period_s: float = Field(4.0, gt=0, description="in this period")
     settle_s: float = Field(3.0, ge=0, description="the UAV hovers this long before it climbs")
     uav_speed_mps: float = Field(5.0, gt=0)
-    round_hz: float = Field(6.0, gt=0)
-    gps_hz: float = Field(5.0, gt=0)
+    round_hz: float = Field(6.0, gt=0, le=MAX_RATE_HZ)
+    gps_hz: float = Field(5.0, gt=0, le=MAX_RATE_HZ)
     hop2_links: int = Field(4, ge=0, description="nodes a hop2 node ranges (0: all)")
     altitude_hz: float | None = Field(
-        None, gt=0, description="also write each node's true height this often (a reference)"
+        None,
+        gt=0,
+        le=MAX_RATE_HZ,
+        description="also write each node's true height this often (a reference)",
     )
     altitude_sigma_m: float = Field(0.3, gt=0)
-    truth_hz: float = Field(10.0, gt=0)
+    truth_hz: float = Field(10.0, gt=0, le=MAX_RATE_HZ)
 
     def floor_z_m(self) -> list[float]:
         """The slab height of every floor with nodes, lowest first."""

@@ -36,10 +36,11 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
 from fgloc.logformat import write_log
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Region, Truth
+from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
 from fgloc.sim.protocol_rounds import ProtocolRounds
 from fgloc.sim.radio import (
     RadioModel,
@@ -101,7 +102,9 @@ class TrackioScenario(BaseModel):
     """
 
     seed: int = 1
-    duration_s: float = Field(120.0, gt=0)
+    model_config = ConfigDict(allow_inf_nan=False)  # inf s or Hz would never end
+
+    duration_s: float = Field(120.0, gt=0, le=MAX_DURATION_S)
     t0_s: float = 0.0
     radio: RadioName = "typical"
     uav_path: Literal["wavy", "straight"] = "wavy"
@@ -114,10 +117,10 @@ class TrackioScenario(BaseModel):
     n_hop2_walking: int = Field(1, ge=0)
     n_hop3_static: int = Field(0, ge=0, description="in the annex north of the building")
     n_hop3_walking: int = Field(0, ge=0)
-    round_hz: float = Field(6.0, gt=0)
-    gps_hz: float = Field(5.0, gt=0)
+    round_hz: float = Field(6.0, gt=0, le=MAX_RATE_HZ)
+    gps_hz: float = Field(5.0, gt=0, le=MAX_RATE_HZ)
     gps_sigma_m: float | None = Field(None, gt=0)
-    altitude_hz: float = Field(1.0, gt=0)
+    altitude_hz: float = Field(1.0, gt=0, le=MAX_RATE_HZ)
     altitude_sigma_m: float = Field(0.3, gt=0)
     range_sigma_m: float | None = Field(None, gt=0)
     outlier_prob: float | None = Field(None, ge=0, le=1)
@@ -134,7 +137,7 @@ class TrackioScenario(BaseModel):
         1, ge=1, le=len(FACES), description="UAVs per floor, one per face: south, east, north, west"
     )
     hop2_links: int = Field(0, ge=0, description="hop1 nodes a hop2 node ranges (0: all)")
-    truth_hz: float = Field(10.0, gt=0)
+    truth_hz: float = Field(10.0, gt=0, le=MAX_RATE_HZ)
     region: bool = Field(False, description="write the building's footprint as a region record")
 
     def radio_profile(self) -> RadioProfile:
