@@ -5,17 +5,25 @@ Every result directory gets the effective configuration written next to it (`con
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from factors.noise import RobustKernel
 from fgloc.errors import ConfigError
 
 
-class MotionConfig(BaseModel):
+class Section(BaseModel):
+    """A part of the configuration: an unknown key (a typo, `lag_sec` for `lag_s`) is an
+    error, never silently ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class MotionConfig(Section):
     """White-noise-acceleration spectral densities, m^2/s^3 per world axis.
 
     An indoor node's horizontal q grows with its estimated speed, from `q_static_xy` when
@@ -47,7 +55,7 @@ class MotionConfig(BaseModel):
     bias_alpha: float = Field(0.05, gt=0, le=1, description="smoothing of the link bias")
 
 
-class GraphConfig(BaseModel):
+class GraphConfig(Section):
     """Where keyframes go. A measurement opens a keyframe at its own time unless the node's
     newest keyframe is closer than `min_keyframe_dt_s`; then it waits for the next keyframe
     and enters interpolated between the two (GP interpolation under the motion prior)."""
@@ -56,7 +64,7 @@ class GraphConfig(BaseModel):
     defer_max_s: float = Field(0.5, gt=0, description="then open a keyframe anyway")
 
 
-class RangeConfig(BaseModel):
+class RangeConfig(Section):
     sigma_m: float = Field(0.10, gt=0, description="default when a record has no sigma")
     sigma_floor_m: float = Field(0.05, gt=0, description="no range is trusted more than this")
     extra_sigma_m: float = Field(
@@ -69,7 +77,7 @@ class RangeConfig(BaseModel):
     )
 
 
-class TdoaConfig(BaseModel):
+class TdoaConfig(Section):
     """TDoAs of a tag (PnPLoc). Its TDoAs are differences of its arrivals from the anchors,
     and an arrival's error (NLOS excess, a misdetected first path) is shared by every TDoA
     with that anchor while it persists: over `coherence_s`, n TDoAs among m anchors carry
@@ -91,7 +99,7 @@ class TdoaConfig(BaseModel):
     )
 
 
-class FixConfig(BaseModel):
+class FixConfig(Section):
     """Absolute fixes (GPS) err by a bias that wanders slowly, plus white noise. The bias is a
     state per node: its prior sigma is the fix's own sigma, it random-walks between steps
     (or, with `bias_tau_s`, is a Gauss-Markov process of that sigma; the walk is then unused)."""
@@ -106,17 +114,17 @@ class FixConfig(BaseModel):
     bias_step_s: float = Field(1.0, gt=0, description="one bias state per this many seconds")
 
 
-class AltitudeConfig(BaseModel):
+class AltitudeConfig(Section):
     sigma_m: float = Field(0.5, gt=0, description="default when an altitude has no sigma")
 
 
-class AnchorConfig(BaseModel):
+class AnchorConfig(Section):
     exact_sigma_m: float = Field(
         1e-3, gt=0, description="prior sigma of an anchor surveyed as exact (sigma 0 or absent)"
     )
 
 
-class InitConfig(BaseModel):
+class InitConfig(Section):
     """When a node not yet in the graph may enter it (the first synthetic aperture)."""
 
     aperture_s: float = Field(3.0, gt=0, description="how much history the solver uses")
@@ -132,7 +140,7 @@ class InitConfig(BaseModel):
     vel_sigma_mps: float = Field(1.5, gt=0, description="velocity prior of a node entering")
 
 
-class OnlineConfig(BaseModel):
+class OnlineConfig(Section):
     lag_s: float = Field(3.0, gt=0, description="fixed-lag window")
     marginalize_every_s: float = Field(
         1.0, gt=0, description="marginalise old states in batches this far apart"
@@ -170,7 +178,7 @@ class OnlineConfig(BaseModel):
     workers: int = Field(1, ge=1, description="decoupled, tagfilter: processes the graphs run in")
 
 
-class BatchConfig(BaseModel):
+class BatchConfig(Section):
     relinearize_threshold: float = Field(0.05, gt=0, description="m (velocities: twice, m/s)")
     relinearize_skip: int = Field(3, ge=1)
     update_every_s: float = Field(
@@ -193,7 +201,7 @@ class BatchConfig(BaseModel):
     workers: int = Field(1, ge=1, description="processes smoothing chunks side by side")
 
 
-class EstimatorConfig(BaseModel):
+class EstimatorConfig(Section):
     graph: GraphConfig = GraphConfig()
     motion: MotionConfig = MotionConfig()
     range: RangeConfig = RangeConfig()
@@ -214,21 +222,74 @@ def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, **overrides: Any) -> EstimatorConfig:
-    """The defaults, overridden by a YAML file (any subset of fields) and then by `overrides`."""
+    """The defaults, overridden by a YAML file (any subset of fields) and then by `overrides`.
+
+    Anything wrong is one ConfigError line: a file that is not YAML text or not a mapping, an
+    unknown key (with the nearest valid one), a value out of its range."""
     data: dict[str, Any] = EstimatorConfig().model_dump(mode="json")
     if path is not None:
-        try:
-            loaded = yaml.safe_load(Path(path).read_text()) or {}
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f"cannot read config {path}: {err}") from err
-        if not isinstance(loaded, dict):
-            raise ConfigError(f"config {path} must be a mapping of sections")
-        data = _merge(data, loaded)
+        data = _merge(data, read_config_file(path))
     data = _merge(data, overrides)
     try:
         return EstimatorConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(f"invalid configuration: {err}") from err
+        where = f"config {path}" if path is not None else "configuration"
+        raise ConfigError(f"{where}: {explain(err, EstimatorConfig)}") from None
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The mapping a YAML config file holds (empty for an empty file)."""
+    try:
+        text = Path(path).read_bytes().decode("utf-8")
+    except OSError as err:
+        raise ConfigError(f"cannot read config {path}: {err.strerror or err}") from None
+    except UnicodeDecodeError as err:
+        raise ConfigError(
+            f"config {path} is not a text file (byte 0x{err.object[err.start]:02x} at offset "
+            f"{err.start}): give a YAML file of sections such as `online: {{lag_s: 3}}`"
+        ) from None
+    try:
+        loaded = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or type(err).__name__
+        raise ConfigError(f"config {path} is not valid YAML: {problem}{at}") from None
+    if loaded is None:
+        return {}
+    if not isinstance(loaded, dict):
+        raise ConfigError(
+            f"config {path} must be a mapping of sections "
+            f"({', '.join(EstimatorConfig.model_fields)})"
+            f", not a {type(loaded).__name__}"
+        )
+    return loaded
+
+
+def explain(err: ValidationError, model: type[BaseModel]) -> str:
+    """The first problem of a validation error as one line: where, what, and for an unknown
+    key the nearest valid one."""
+    first = err.errors()[0]
+    loc = [str(part) for part in first["loc"]]
+    where = ".".join(loc) or "the configuration"
+    more = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    if first["type"] == "extra_forbidden":
+        valid = _keys_at(model, loc[:-1])
+        near = difflib.get_close_matches(loc[-1], valid, n=1)
+        hint = f"did you mean '{near[0]}'?" if near else f"valid keys: {', '.join(valid)}"
+        return f"{where}: unknown key; {hint}{more}"
+    return f"{where}: {first['msg']} (got {first.get('input')!r}){more}"
+
+
+def _keys_at(model: type[BaseModel], loc: list[str]) -> list[str]:
+    """The field names of the section at `loc` (empty if it is not a section)."""
+    for part in loc:
+        field = model.model_fields.get(part)
+        annotation = field.annotation if field is not None else None
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return []
+        model = annotation
+    return list(model.model_fields)
 
 
 def config_yaml(config: EstimatorConfig) -> str:
