@@ -169,18 +169,15 @@ def test_parse_record_rejects_booleans_as_numbers() -> None:
         parse_record({"type": "altitude", "t": 1, "id": "n", "z": True})
 
 
-def test_a_missing_file_is_a_format_error_and_a_non_gzip_file_one_bad_line(tmp_path: Path) -> None:
+def test_a_missing_file_and_a_non_gzip_file_named_gz_are_format_errors(tmp_path: Path) -> None:
     with pytest.raises(LogFormatError) as err:
         read_log(tmp_path / "missing.jsonl")
     assert "no such file" in str(err.value)
     bad_gz = tmp_path / "broken.jsonl.gz"
     bad_gz.write_bytes(b"this is not gzip")
-    records, report = read_log(bad_gz)
-    assert records == [] and report.bad == 1
-    assert report.first_bad[0].line_no == 1
-    assert "gzip stream corrupt" in report.first_bad[0].reason
-    with pytest.raises(LogFormatError):
-        read_log(bad_gz, strict=True)
+    for strict in (False, True):  # was one bad line, then "no anchor and no fix records"
+        with pytest.raises(LogFormatError, match=r"not a gzip file \(incorrect header check\)"):
+            read_log(bad_gz, strict=strict)
 
 
 def test_nan_survives_nowhere() -> None:

@@ -11,6 +11,7 @@ source ends there; every line before it has been delivered).
 
 from __future__ import annotations
 
+import sys
 import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -26,6 +27,8 @@ KEEP_HEAD_BYTES = 120  # how much of a faulty line is kept to show
 GZIP_MAGIC = b"\x1f\x8b"
 _GZIP_WBITS = 16 + zlib.MAX_WBITS  # zlib reads the gzip header and checks the CRC and length
 _CHUNK = 1 << 16
+_GZIP_FAULT = "gzip stream corrupt: "
+_NOT_GZIP = {"incorrect header check", "unknown compression method", "unknown header flags set"}
 
 
 @dataclass(frozen=True)
@@ -142,27 +145,57 @@ def iter_stream_lines(stream: IO[bytes], gzipped: bool = False) -> Iterator[byte
         for chunk in chunks:
             yield from splitter.feed(chunk)
     except (OSError, EOFError, zlib.error) as err:
-        yield splitter.fault(f"gzip stream corrupt: {err}" if gunzip else f"read failed: {err}")
+        yield splitter.fault(f"{_GZIP_FAULT}{err}" if gunzip else f"read failed: {err}")
         return
     yield from splitter.end()
 
 
+def _first_line_readable(
+    lines: Iterator[bytes | LineFault], name: str, named_gz: bool
+) -> Iterator[bytes | LineFault]:
+    """`lines`, unless the stream is not gzip at all (random bytes, plain text named `.gz`):
+    that is a LogFormatError saying so, not a log that seems to hold no records. A gzip
+    stream corrupt or cut later (even within its first line) is read up to the break."""
+    first = next(lines, None)
+    if isinstance(first, LineFault) and first.reason.startswith(_GZIP_FAULT):
+        cause = first.reason.removeprefix(_GZIP_FAULT).rpartition(": ")[2]
+        if cause in _NOT_GZIP:
+            hint = "; a plain JSON Lines log is named .jsonl" if named_gz else ""
+            raise LogFormatError(name, 0, f"not a gzip file ({cause}){hint}")
+    if first is not None:
+        yield first
+        yield from lines
+
+
 class FileSource:
-    """The lines of a log file: gzip if its name ends in `.gz` or its first bytes say so."""
+    """The lines of a log file, a named pipe, or (path `-`) standard input: gzip if its name
+    ends in `.gz` or its first bytes say so."""
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self.name = str(path)
+        self.name = "stdin" if str(path) == "-" else str(path)
 
     def lines(self) -> Iterator[bytes | LineFault]:
+        named_gz = self.path.suffix == ".gz"
+        if str(self.path) == "-":
+            lines = iter_stream_lines(sys.stdin.buffer)
+            yield from _first_line_readable(lines, self.name, named_gz=False)
+            return
+        with self._open() as stream:
+            lines = iter_stream_lines(stream, gzipped=named_gz)
+            yield from _first_line_readable(lines, self.name, named_gz)
+
+    def _open(self) -> IO[bytes]:
         try:
-            stream = open(self.path, "rb")  # noqa: SIM115 (closed by the with below)
+            return open(self.path, "rb")  # the caller closes it
         except FileNotFoundError as err:
             raise LogFormatError(self.name, 0, "no such file") from err
+        except IsADirectoryError as err:
+            raise LogFormatError(
+                self.name, 0, "is a directory, not a log (give the .jsonl or .jsonl.gz in it)"
+            ) from err
         except OSError as err:
             raise LogFormatError(self.name, 0, f"cannot open ({err.strerror or err})") from err
-        with stream:
-            yield from iter_stream_lines(stream, gzipped=self.path.suffix == ".gz")
 
 
 class SerialSource:

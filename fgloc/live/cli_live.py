@@ -37,14 +37,16 @@ def pin_hash_seed() -> None:
 
 
 def is_live(spec: str) -> bool:
-    """A source that is a device or a URL rather than a log file."""
+    """A source that is a device or a URL rather than a log file. A named pipe and `-`
+    (standard input) are read as logs; so is a directory, which is then an error that says
+    so (it is not a device)."""
     if "://" in spec:
         return True
     path = Path(spec.split("?")[0])
     if spec.startswith("/dev/"):
         return True
     try:
-        return path.exists() and not path.is_file()
+        return path.exists() and not (path.is_file() or path.is_dir() or path.is_fifo())
     except OSError:
         return False
 
