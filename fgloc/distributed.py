@@ -17,13 +17,12 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from tqdm import tqdm
-
 from fgloc.config import EstimatorConfig
 from fgloc.errors import ConfigError, Interrupted, WorkerError
 from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
 from fgloc.logformat import ReadReport
 from fgloc.measurements import Record
+from fgloc.progress import progress_bar as tqdm  # a bar on a terminal only
 
 Engine = Literal["local", "ray"]
 RETRIES = 2  # runs of a task again after its worker process died

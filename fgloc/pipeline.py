@@ -14,8 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import Interrupted, NoAnchorsError, WorkerError
 from fgloc.estimator.batch import BatchSmoother
@@ -30,6 +28,7 @@ from fgloc.logformat import ReadReport, iter_records
 from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth
 from fgloc.memory import Reservoir, release_free_heap
 from fgloc.pnploc.fleet import TagFleet
+from fgloc.progress import progress_bar as tqdm  # a bar on a terminal only
 from fgloc.results import NodeStatus, RangeResidual, RoundResult
 from fgloc.trackio.hops import HopEstimator, RoundHops, hops_offline
 from fgloc.viz.base import NullVisualiser, Visualiser
