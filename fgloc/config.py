@@ -18,9 +18,9 @@ from fgloc.errors import ConfigError
 
 class Section(BaseModel):
     """A part of the configuration: an unknown key (a typo, `lag_sec` for `lag_s`) is an
-    error, never silently ignored."""
+    error, never silently ignored; so is an infinite or NaN number."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class MotionConfig(Section):

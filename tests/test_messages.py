@@ -145,6 +145,7 @@ def test_track_reads_a_named_pipe_and_stdin_as_a_log(log: Path, tmp_path: Path) 
         ("onlin:\n  lag_s: 5\n", "onlin: unknown key; did you mean 'online'?"),
         ("motion: {turn_detectr: 'off'}\n", "did you mean 'turn_detector'?"),
         ("online: {lag_s: -1}\n", "online.lag_s: Input should be greater than 0"),
+        ("batch: {chunk_s: .inf}\n", "batch.chunk_s: Input should be a finite number"),
         ("- online\n- batch\n", "must be a mapping of sections"),
         ("online: [\n", "is not valid YAML"),
     ],
@@ -212,6 +213,8 @@ def test_the_configs_fgloc_ships_and_writes_still_validate(tmp_path: Path) -> No
         (["simulate", "camera", "--out", "o", "--duration", "inf"], "not a duration"),
         (["simulate", "pnploc", "--out", "o", "--clock-ppm", "nan"], "clock_ppm"),
         (["simulate", "trackio", "--out", "o", "--uav-speed", "inf"], "uav_speed_mps"),
+        (["smooth", "log.jsonl", "--out", "o", "--chunk-s", "nan"], "batch.chunk_s"),
+        (["bench", "live", "--protocols", "bogus"], "unknown protocol 'bogus'"),
     ],
 )
 def test_a_bad_option_value_is_exit_2_and_one_line(

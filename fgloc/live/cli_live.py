@@ -132,8 +132,12 @@ def bench_live_cmd(
     """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
     tracking takes to resume after the device is unplugged and plugged back."""
     from fgloc.live.bench_live import format_live, live_bench
+    from fgloc.live.protocols import protocol_names
 
     names = [p.strip() for p in protocols.split(",") if p.strip()]
+    for name in names or [""]:
+        if name not in protocol_names():
+            raise ConfigError(f"unknown protocol '{name}': use {', '.join(protocol_names())}")
     rows = [live_bench(p, duration, unplug, typer.echo) for p in names]
     typer.echo(format_live(rows, duration))
 
