@@ -158,6 +158,7 @@ def simulate_trackio_cmd(
             help="a testbed of this many indoor nodes (the groups' mix kept, 18 a floor, "
             "one UAV a floor); replaces the four group counts",
             min=1,
+            max=10_000,
         ),
     ] = None,
     region: Annotated[
@@ -536,7 +537,9 @@ def bench_scale(
     ),
     duration: Annotated[float, duration_option("seconds of log per node count")] = 30.0,
     workers: Annotated[IntList, counts_option("decoupled: worker counts")] = counts_of("1,2"),
-    joint_max: Annotated[int, typer.Option(help="the joint graph up to this many nodes")] = 50,
+    joint_max: Annotated[
+        int, typer.Option(help="the joint graph up to this many nodes", min=0)
+    ] = 50,
     batch_duration: Annotated[float, typer.Option(help="batch log, seconds (0 skips)")] = 300.0,
     seed: int = 1,
     config: ConfigOpt = None,
@@ -562,7 +565,7 @@ def bench_scale(
 
 @bench_app.command("logs")
 def bench_logs(
-    count: Annotated[int, typer.Option(help="simulated logs (seeds 1..count)")] = 10,
+    count: Annotated[int, typer.Option(help="simulated logs (seeds 1..count)", min=1)] = 10,
     duration: Annotated[float, duration_option("seconds per log")] = 600.0,
     address: Annotated[str | None, typer.Option(help="ray: an existing cluster")] = None,
     work_dir: Annotated[

@@ -101,6 +101,17 @@ def _parsed(parse: Any, text: str) -> IntList:
         raise typer.BadParameter(str(err)) from None
 
 
+def parse_positive(text: Any, most: float) -> float:
+    """A finite number above 0 and at most `most`."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise typer.BadParameter(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and 0 < value <= most):
+        raise typer.BadParameter(f"{text} is not a number above 0 and at most {most:g}")
+    return value
+
+
 def parse_duration(text: Any) -> float:
     """Seconds: a finite number above 0 and at most MAX_DURATION_S (inf or 1e12 would run
     for ever, with memory growing)."""
@@ -132,6 +143,10 @@ def seeds_option(help: str = "first-last, or a comma list of seeds and ranges") 
 
 def counts_option(help: str, *names: str) -> Any:
     return typer.Option(*names, parser=parse_counts, metavar="N,N,...", help=help)
+
+
+def positive_option(help: str, most: float) -> Any:
+    return typer.Option(parser=lambda text: parse_positive(text, most), help=help)
 
 
 def duration_option(help: str = "seconds") -> Any:

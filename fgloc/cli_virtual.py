@@ -12,15 +12,22 @@ import typer
 from fgloc.cli_types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.errors import ConfigError
 
+MAX_PEOPLE = 1_000  # in one camera simulation
 VIEWS = {
     1: ((0.0, 0.0, 20.0, 15.0),),
     2: ((0.0, 0.0, 12.0, 15.0), (8.0, 0.0, 20.0, 15.0)),  # overlapping by 4 m
 }
 SeedsOpt = Annotated[IntList, seeds_option("first-last (parameters were chosen on 1-3)")]
 CamerasOpt = Annotated[int, typer.Option(help="1: one camera on 20 m x 15 m; 2: two halves")]
-PeopleOpt = Annotated[int, typer.Option(help="people walking, companions included")]
-NodesOpt = Annotated[int, typer.Option("--nodes", help="people who carry a node")]
-PairsOpt = Annotated[int, typer.Option(help="node carriers with a node-less companion")]
+PeopleOpt = Annotated[
+    int, typer.Option(help="people walking, companions included", min=1, max=MAX_PEOPLE)
+]
+NodesOpt = Annotated[
+    int, typer.Option("--nodes", help="people who carry a node", min=0, max=MAX_PEOPLE)
+]
+PairsOpt = Annotated[
+    int, typer.Option(help="node carriers with a node-less companion", min=0, max=MAX_PEOPLE)
+]
 DurationOpt = Annotated[float, duration_option("seconds per seed")]
 
 

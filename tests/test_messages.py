@@ -215,6 +215,13 @@ def test_the_configs_fgloc_ships_and_writes_still_validate(tmp_path: Path) -> No
         (["simulate", "trackio", "--out", "o", "--uav-speed", "inf"], "uav_speed_mps"),
         (["smooth", "log.jsonl", "--out", "o", "--chunk-s", "nan"], "batch.chunk_s"),
         (["bench", "live", "--protocols", "bogus"], "unknown protocol 'bogus'"),
+        (["bench", "scale", "--joint-max", "-1"], "--joint-max"),
+        (["bench", "logs", "--count", "0"], "--count"),
+        (["simulate", "trackio", "--out", "o", "--hop1-static", "100000000"], "n_hop1_static"),
+        (["simulate", "trackio", "--out", "o", "--nodes", "100000000"], "--nodes"),
+        (["simulate", "camera", "--out", "o", "--people", "100000000"], "--people"),
+        (["emulate", "trackio", "--pty", "--speed", "0"], "--speed"),
+        (["emulate", "trackio", "--pty", "--speed", "nan"], "--speed"),
     ],
 )
 def test_a_bad_option_value_is_exit_2_and_one_line(

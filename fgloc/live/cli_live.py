@@ -10,13 +10,14 @@ from typing import Annotated, Any
 
 import typer
 
-from fgloc.cli_types import duration_option
+from fgloc.cli_types import duration_option, positive_option
 from fgloc.errors import ConfigError
 
 ProtocolOpt = Annotated[str, typer.Option("--protocol", help="jsonl, dwm1001-shell or dwm1001-tlv")]
 
 
 HASH_SEED = "0"
+MAX_SPEED = 1_000.0  # emulated real time x this at most
 
 
 def pin_hash_seed() -> None:
@@ -171,7 +172,7 @@ def emulate_cmd(
     ] = None,
     duration: Annotated[float, duration_option("trackio: seconds")] = 60.0,
     seed: int = 1,
-    speed: Annotated[float, typer.Option(help="real time x this")] = 1.0,
+    speed: Annotated[float, positive_option("real time x this", MAX_SPEED)] = 1.0,
     unplug_at: Annotated[
         float | None, typer.Option("--unplug-at", help="take the devices away at this second")
     ] = None,

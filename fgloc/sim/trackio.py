@@ -40,7 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from fgloc.logformat import write_log
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Region, Truth
-from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
+from fgloc.sim import MAX_DURATION_S, MAX_NODES, MAX_RATE_HZ
 from fgloc.sim.protocol_rounds import ProtocolRounds
 from fgloc.sim.radio import (
     RadioModel,
@@ -111,12 +111,14 @@ class TrackioScenario(BaseModel):
     uav_speed_mps: float = Field(5.0, gt=0)  # the speed of the paper's own simulation (§3.1.1)
     walk_speed_mps: float = Field(1.3, gt=0)
     hop2_speed_mps: float = Field(1.0, gt=0)
-    n_hop1_static: int = Field(3, ge=0)
-    n_hop1_walking: int = Field(3, ge=0)
-    n_hop2_static: int = Field(2, ge=0)
-    n_hop2_walking: int = Field(1, ge=0)
-    n_hop3_static: int = Field(0, ge=0, description="in the annex north of the building")
-    n_hop3_walking: int = Field(0, ge=0)
+    n_hop1_static: int = Field(3, ge=0, le=MAX_NODES)
+    n_hop1_walking: int = Field(3, ge=0, le=MAX_NODES)
+    n_hop2_static: int = Field(2, ge=0, le=MAX_NODES)
+    n_hop2_walking: int = Field(1, ge=0, le=MAX_NODES)
+    n_hop3_static: int = Field(
+        0, ge=0, le=MAX_NODES, description="in the annex north of the building"
+    )
+    n_hop3_walking: int = Field(0, ge=0, le=MAX_NODES)
     round_hz: float = Field(6.0, gt=0, le=MAX_RATE_HZ)
     gps_hz: float = Field(5.0, gt=0, le=MAX_RATE_HZ)
     gps_sigma_m: float | None = Field(None, gt=0)
