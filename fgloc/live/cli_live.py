@@ -10,12 +10,14 @@ from typing import Annotated, Any
 
 import typer
 
+from fgloc.cli_types import duration_option, positive_option
 from fgloc.errors import ConfigError
 
 ProtocolOpt = Annotated[str, typer.Option("--protocol", help="jsonl, dwm1001-shell or dwm1001-tlv")]
 
 
 HASH_SEED = "0"
+MAX_SPEED = 1_000.0  # emulated real time x this at most
 
 
 def pin_hash_seed() -> None:
@@ -36,14 +38,16 @@ def pin_hash_seed() -> None:
 
 
 def is_live(spec: str) -> bool:
-    """A source that is a device or a URL rather than a log file."""
+    """A source that is a device or a URL rather than a log file. A named pipe and `-`
+    (standard input) are read as logs; so is a directory, which is then an error that says
+    so (it is not a device)."""
     if "://" in spec:
         return True
     path = Path(spec.split("?")[0])
     if spec.startswith("/dev/"):
         return True
     try:
-        return path.exists() and not path.is_file()
+        return path.exists() and not (path.is_file() or path.is_dir() or path.is_fifo())
     except OSError:
         return False
 
@@ -123,14 +127,18 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
 def bench_live_cmd(
     protocols: Annotated[str, typer.Option(help="comma list of protocols")] = "jsonl",
-    duration: Annotated[float, typer.Option(help="seconds of scenario per run")] = 30.0,
+    duration: Annotated[float, duration_option("seconds of scenario per run")] = 30.0,
     unplug: Annotated[bool, typer.Option(help="also a run with a 1 s unplug")] = True,
 ) -> None:
     """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
     tracking takes to resume after the device is unplugged and plugged back."""
     from fgloc.live.bench_live import format_live, live_bench
+    from fgloc.live.protocols import protocol_names
 
     names = [p.strip() for p in protocols.split(",") if p.strip()]
+    for name in names or [""]:
+        if name not in protocol_names():
+            raise ConfigError(f"unknown protocol '{name}': use {', '.join(protocol_names())}")
     rows = [live_bench(p, duration, unplug, typer.echo) for p in names]
     typer.echo(format_live(rows, duration))
 
@@ -162,9 +170,9 @@ def emulate_cmd(
     link_dir: Annotated[
         Path | None, typer.Option("--link-dir", help="where the ptys' stable links go")
     ] = None,
-    duration: Annotated[float, typer.Option(help="trackio: seconds")] = 60.0,
+    duration: Annotated[float, duration_option("trackio: seconds")] = 60.0,
     seed: int = 1,
-    speed: Annotated[float, typer.Option(help="real time x this")] = 1.0,
+    speed: Annotated[float, positive_option("real time x this", MAX_SPEED)] = 1.0,
     unplug_at: Annotated[
         float | None, typer.Option("--unplug-at", help="take the devices away at this second")
     ] = None,
