@@ -13,6 +13,7 @@ from pydantic import BaseModel, Field, ValidationError
 
 from factors.noise import RobustKernel
 from fgloc.errors import ConfigError
+from fgloc.logformat import DEFAULT_LIMITS as _LIM
 
 
 class MotionConfig(BaseModel):
@@ -193,6 +194,23 @@ class BatchConfig(BaseModel):
     workers: int = Field(1, ge=1, description="processes smoothing chunks side by side")
 
 
+class LimitsConfig(BaseModel):
+    """Physical plausibility bands of the log reader (docs/safety.md): a record with a value
+    outside them is a bad line, counted by reason (an error under --strict), never estimator
+    input. Defaults are `fgloc.logformat.Limits`."""
+
+    max_range_m: float = Field(_LIM.max_range_m, gt=0, description="range, peer, |tdoa|")
+    max_coord_m: float = Field(_LIM.max_coord_m, gt=0, description="|x|, |y|, odometry delta")
+    max_height_m: float = Field(_LIM.max_height_m, gt=0, description="|z|, altitude, region z")
+    min_sigma_m: float = Field(_LIM.min_sigma_m, gt=0, description="any sigma in metres")
+    max_sigma_m: float = Field(_LIM.max_sigma_m, gt=0)
+    min_sigma_rad: float = Field(_LIM.min_sigma_rad, gt=0, description="any sigma in radians")
+    max_sigma_rad: float = Field(_LIM.max_sigma_rad, gt=0)
+    max_angle_rad: float = Field(_LIM.max_angle_rad, gt=0, description="measured angles")
+    max_interval_s: float = Field(_LIM.max_interval_s, gt=0, description="twr_overheard")
+    max_abs_rx_dbm: float = Field(_LIM.max_abs_rx_dbm, gt=0)
+
+
 class EstimatorConfig(BaseModel):
     graph: GraphConfig = GraphConfig()
     motion: MotionConfig = MotionConfig()
@@ -204,6 +222,7 @@ class EstimatorConfig(BaseModel):
     init: InitConfig = InitConfig()
     online: OnlineConfig = OnlineConfig()
     batch: BatchConfig = BatchConfig()
+    limits: LimitsConfig = LimitsConfig()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

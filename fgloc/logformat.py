@@ -5,7 +5,8 @@ counted by reason and reported with its true line number (the first few in full)
 comes out of it. `strict=True` turns the first bad line into a `LogFormatError`. A line is bad
 when it is not UTF-8, longer than 1 MiB, not a JSON object (or nested too deep, or holding an
 integer literal too long to convert), not a known record, a field is missing, of the wrong type
-or out of range (times must lie within ±1e12 s), or it breaks the time order below. A gzip
+or out of range (times must lie within ±1e12 s), beyond a physical plausibility limit (`Limits`
+below: a range of 4.3e6 m, a sigma of 1e200), or it breaks the time order below. A gzip
 stream that turns out corrupt or truncated keeps every record before the bad byte and counts
 the corruption as one bad line, where it happened.
 
@@ -27,6 +28,11 @@ record (or a run shorter than `HOLD_RECORDS`) cannot move the clock; two far-fut
 a row confirm each other, and the records after them are then out of order. A held jump costs
 latency on a live source (its records wait for the next timed record), and in strict mode a
 later bad line can raise before a held jump is found bad.
+
+A clock that jumps back (a logger's clock reset, two files joined) leaves every record after it
+out of order until the log catches up. `BACK_JUMP_RUN` (3) or more timed records in a row that
+are out of order become one warning in the report, naming the jump, its line and how many lines
+it cost (the first `KEEP_WARNINGS`; the others are counted).
 """
 
 from __future__ import annotations
@@ -38,14 +44,23 @@ import json
 import math
 import re
 from collections import Counter, deque
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 from fgloc.errors import LogFormatError, RecordError
 from fgloc.io.sources import MAX_LINE_BYTES, FileSource, LineFault
-from fgloc.measurements import RECORD_TYPES, TYPE_NAMES, Odometry, Record, Region, record_time
+from fgloc.measurements import (
+    RECORD_TYPES,
+    TYPE_NAMES,
+    Estimate,
+    Odometry,
+    Record,
+    Region,
+    Truth,
+    record_time,
+)
 
 MAX_LATE_S = 1.0
 MAX_ABS_TIME_S = 1e12  # about 31,700 years either side of any epoch
@@ -54,6 +69,8 @@ HOLD_LINES = 256
 KEEP_BAD_LINES = 20
 KEEP_TEXT = 120
 MAX_REASON_CLASSES = 100
+BACK_JUMP_RUN = 3
+KEEP_WARNINGS = 10
 
 # ---------------------------------------------------------------------------------------------
 # field checkers: each takes the raw JSON value and returns the typed value or raises RecordError
@@ -326,8 +343,141 @@ SCHEMA: dict[str, list[tuple[str, Check, bool]]] = {
     ],
 }
 
+# ---------------------------------------------------------------------------------------------
+# physical plausibility: finite values no sensor produces are bad lines, not estimator input
 
-def parse_record(obj: Any) -> Record:
+
+class PlausibilityLimits(Protocol):
+    """The bands a record's values must lie in (the config's `limits` section has them all)."""
+
+    @property
+    def max_range_m(self) -> float: ...
+    @property
+    def max_coord_m(self) -> float: ...
+    @property
+    def max_height_m(self) -> float: ...
+    @property
+    def min_sigma_m(self) -> float: ...
+    @property
+    def max_sigma_m(self) -> float: ...
+    @property
+    def min_sigma_rad(self) -> float: ...
+    @property
+    def max_sigma_rad(self) -> float: ...
+    @property
+    def max_angle_rad(self) -> float: ...
+    @property
+    def max_interval_s(self) -> float: ...
+    @property
+    def max_abs_rx_dbm(self) -> float: ...
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The reader's documented defaults (docs/safety.md): generous for every real and
+    simulated data set fgloc knows (the longest range in them is 150 m, the farthest anchor
+    3.7 km from the origin, the smallest sigma 1 mm, the longest TWR interval 18 ms)."""
+
+    max_range_m: float = 1e4  # range, peer range, |tdoa|, candidate range_est
+    max_coord_m: float = 1e5  # |x|, |y| of a position (anchor, fix, truth...), odometry delta
+    max_height_m: float = 1e4  # |z| of a position, an altitude, a region's z_min / z_max
+    min_sigma_m: float = 1e-4  # every sigma in metres (an anchor's may also be 0: exact)
+    max_sigma_m: float = 1e4
+    min_sigma_rad: float = 1e-6  # sigma_angle, an attitude's sigma, odometry sigma_yaw
+    max_sigma_rad: float = 10.0
+    max_angle_rad: float = 2 * math.pi  # azimuth, elevation, roll, pitch, yaw, dyaw (measured)
+    max_interval_s: float = 1.0  # twr_overheard ra, da, rb, db, rt1, rt2
+    max_abs_rx_dbm: float = 1000.0
+
+
+DEFAULT_LIMITS = Limits()
+
+# field -> its band; the "sigma" of an attitude is in radians
+_FIELD_BANDS: dict[str, str] = {
+    "range": "range",
+    "range_est": "range",
+    "tdoa": "range",
+    "xyz": "position",
+    "delta": "coord",
+    "z": "height",
+    "z_min": "height",
+    "z_max": "height",
+    "sigma": "sigma_m",
+    "sigma_range": "sigma_m",
+    "sigma_angle": "sigma_rad",
+    "sigma_yaw": "sigma_rad",
+    "azimuth": "angle",
+    "elevation": "angle",
+    "roll": "angle",
+    "pitch": "angle",
+    "yaw": "angle",
+    "dyaw": "angle",
+    "ra": "interval",
+    "da": "interval",
+    "rb": "interval",
+    "db": "interval",
+    "rt1": "interval",
+    "rt2": "interval",
+    "rx_dbm": "rx",
+}
+_OUTPUT_TYPES = (Truth, Estimate)  # what fgloc wrote: their angles may be unwrapped
+
+
+def check_limits(record: Record, limits: PlausibilityLimits = DEFAULT_LIMITS) -> None:
+    """Raise RecordError if a value of `record` lies outside its physical band (`Limits`).
+
+    The reader calls it on every record; a source that builds records itself (a device
+    decoder) can call it too."""
+    kind = TYPE_NAMES[type(record)]
+    for name, band in _FIELD_BANDS.items():
+        value = getattr(record, name, None)
+        if value is None:
+            continue
+        if band == "sigma_m" and kind == "attitude":
+            band = "sigma_rad"
+        if band == "angle" and isinstance(record, _OUTPUT_TYPES):
+            continue
+        if band == "sigma_m" and kind == "anchor" and value == 0:
+            continue  # exact
+        values = value if isinstance(value, tuple) else (value,)
+        for axis, v in enumerate(values):
+            _check_band(kind, name, band, v, axis, limits)
+
+
+def _check_band(
+    kind: str, name: str, band: str, value: float, axis: int, limits: PlausibilityLimits
+) -> None:
+    if band == "position":
+        band = "height" if axis == 2 else "coord"
+    if band in ("sigma_m", "sigma_rad"):
+        unit = band.removeprefix("sigma_")
+        low, high = getattr(limits, f"min_{band}"), getattr(limits, f"max_{band}")
+        if not low <= value <= high:
+            raise RecordError(
+                f"implausible {kind}: field '{name}' outside limits.min_{band}..max_{band} "
+                f"({value:g} {unit}, band {low:g} to {high:g})"
+            )
+        return
+    knob, unit = _BAND_KNOBS[band]
+    limit = getattr(limits, knob)
+    if abs(value) > limit:
+        raise RecordError(
+            f"implausible {kind}: field '{name}' beyond limits.{knob} "
+            f"(|{value:g}| > {limit:g}{unit})"
+        )
+
+
+_BAND_KNOBS: dict[str, tuple[str, str]] = {
+    "range": ("max_range_m", " m"),
+    "coord": ("max_coord_m", " m"),
+    "height": ("max_height_m", " m"),
+    "angle": ("max_angle_rad", " rad"),
+    "interval": ("max_interval_s", " s"),
+    "rx": ("max_abs_rx_dbm", " dBm"),
+}
+
+
+def parse_record(obj: Any, limits: PlausibilityLimits = DEFAULT_LIMITS) -> Record:
     """Turn one decoded JSON object into its typed record; raises RecordError saying why not."""
     if not isinstance(obj, dict):
         raise RecordError("line is not a JSON object")
@@ -352,6 +502,7 @@ def parse_record(obj: Any) -> Record:
         values["extra"] = extra
     record: Record = RECORD_TYPES[kind](**values)
     _check_semantics(record)
+    check_limits(record, limits)
     return record
 
 
@@ -367,17 +518,48 @@ def _check_semantics(record: Record) -> None:
 
 
 def record_to_json(record: Record) -> dict[str, Any]:
-    """The JSON object of a record: its type first, absent optional fields left out."""
+    """The JSON object of a record: its type first, absent optional fields left out.
+
+    An estimate never carries a NaN or an infinity into JSON (which has neither): a non-finite
+    covariance, velocity or angle is left out, and a non-finite time or position raises
+    RecordError (`finite_estimates` drops such estimates before they are written)."""
     out: dict[str, Any] = {"type": TYPE_NAMES[type(record)]}
+    estimate = record if isinstance(record, Estimate) else None
     for f in fields(record):
         if f.name == "extra":
             continue
         value = getattr(record, f.name)
         if value is None:
             continue
+        if estimate is not None and not _all_finite(value):
+            if f.name in ("t", "xyz"):
+                raise RecordError(f"estimate of {_show(estimate.id)}: non-finite '{f.name}'")
+            continue
         out[f.name] = _to_json_value(value)
     out.update(record.extra)
     return out
+
+
+def _all_finite(value: Any) -> bool:
+    if isinstance(value, tuple):
+        return all(_all_finite(v) for v in value)
+    return not isinstance(value, float) or math.isfinite(value)
+
+
+def finite_estimates(estimates: Sequence[Estimate]) -> tuple[list[Estimate], int]:
+    """The estimates whose time and position are finite, and how many were not (a solver
+    that diverged); only those can be written."""
+    kept = [e for e in estimates if math.isfinite(e.t) and _all_finite(e.xyz)]
+    return kept, len(estimates) - len(kept)
+
+
+def record_line(record: Record) -> str:
+    """One record as one line of the log format: compact JSON, never NaN or Infinity (a
+    non-finite value in the `extra` fields raises RecordError too)."""
+    try:
+        return json.dumps(record_to_json(record), separators=(",", ":"), allow_nan=False) + "\n"
+    except ValueError as err:
+        raise RecordError(f"{TYPE_NAMES[type(record)]}: a non-finite value ({err})") from err
 
 
 def _to_json_value(value: Any) -> Any:
@@ -423,6 +605,14 @@ class ReadReport:
     blank: int = 0
     by_reason: Counter[str] = field(default_factory=Counter)
     first_bad: list[BadLine] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)  # the first `KEEP_WARNINGS`
+    more_warnings: int = 0
+
+    def warn(self, text: str) -> None:
+        if len(self.warnings) < KEEP_WARNINGS:
+            self.warnings.append(text)
+        else:
+            self.more_warnings += 1
 
     def add_bad(self, line_no: int, reason: str, text: str) -> None:
         self.bad += 1
@@ -443,6 +633,9 @@ class ReadReport:
         rows = [head]
         rows += [f"  {count:6d} x {reason}" for reason, count in self.by_reason.most_common()]
         rows += [f"  line {b.line_no}: {b.reason}" for b in self.first_bad[:show]]
+        rows += [f"  warning: {w}" for w in self.warnings]
+        if self.more_warnings:
+            rows.append(f"  warning: {self.more_warnings} more such warnings")
         return "\n".join(rows)
 
 
@@ -478,6 +671,15 @@ class _Jump:
     stayed: list[float] = field(default_factory=list)  # timed records behind it, in a row
 
 
+@dataclass
+class _BackJump:
+    """A run of timed records in a row that were all out of order."""
+
+    line_no: int
+    back_s: float
+    lines: int = 1
+
+
 class _TimeOrder:
     """The time-order rule of the module docstring: takes parsed lines in file order, gives
     back the records that pass in the same order, and hands the others to `bad`."""
@@ -490,6 +692,7 @@ class _TimeOrder:
         self._jump: _Jump | None = None
         self._queue: deque[_Entry] = deque()  # held entries go back here once decided
         self._out: list[Record] = []
+        self._back: _BackJump | None = None
 
     def push(self, entry: _Entry) -> list[Record]:
         """The records released by this line (none while a jump is held)."""
@@ -502,6 +705,7 @@ class _TimeOrder:
         while self._jump is not None:
             self._decide(confirmed=not self._jump.stayed)
             out += self._drain()
+        self._end_back_jump()
         return out
 
     def _drain(self) -> list[Record]:
@@ -525,11 +729,25 @@ class _TimeOrder:
                 f"out of order by more than {self.max_late_s:g} s ({late})",
                 entry.text,
             )
+            if self._back is None:
+                self._back = _BackJump(entry.line_no, self.clock - t)
+            else:
+                self._back.lines += 1
         else:
             if t is not None:
+                self._end_back_jump()
                 self._report.late_used += t < self.clock
                 self.clock = max(self.clock, t)
             self._out.append(entry.record)
+
+    def _end_back_jump(self) -> None:
+        """A run of out-of-order records has ended: warn if it was long enough to matter."""
+        back, self._back = self._back, None
+        if back is not None and back.lines >= BACK_JUMP_RUN:
+            self._report.warn(
+                f"time jumps back {back.back_s:.3f} s at line {back.line_no}: {back.lines} "
+                "lines from there dropped as out of order (a clock reset, or logs joined?)"
+            )
 
     def _watch(self, jump: _Jump, entry: _Entry) -> None:
         jump.held.append(entry)
@@ -547,6 +765,7 @@ class _TimeOrder:
         jump, self._jump = self._jump, None
         assert jump is not None
         if confirmed:
+            self._end_back_jump()
             self.clock = jump.t
             self._out.append(jump.entry.record)
         else:
@@ -561,11 +780,13 @@ def iter_records(
     report: ReadReport,
     strict: bool = False,
     max_late_s: float = MAX_LATE_S,
+    limits: PlausibilityLimits = DEFAULT_LIMITS,
 ) -> Iterator[Record]:
     """Yield the good records of a stream of lines in file order, filling `report` with the rest.
 
     Lines are `bytes` (decoded here, one at a time), `str`, or a source's `LineFault`s; never
     raises on their content except, when `strict`, LogFormatError for the first bad line.
+    `limits` are the physical bands of `check_limits` (a config's `limits` section).
     """
 
     def bad(line_no: int, reason: str, text: str) -> None:
@@ -576,7 +797,7 @@ def iter_records(
     order = _TimeOrder(max_late_s, bad, report)
     for line_no, line in enumerate(lines, start=1):
         report.lines = line_no
-        entry = _parse_line(line, line_no, bad, report)
+        entry = _parse_line(line, line_no, bad, report, limits)
         if entry is not None:
             released = order.push(entry)
             report.records += len(released)
@@ -591,6 +812,7 @@ def _parse_line(
     line_no: int,
     bad: Callable[[int, str, str], None],
     report: ReadReport,
+    limits: PlausibilityLimits,
 ) -> _Entry | None:
     """The parsed line, or None for a blank line or a bad one (handed to `bad`)."""
     try:
@@ -598,7 +820,7 @@ def _parse_line(
         if not text:
             report.blank += 1
             return None
-        record = parse_record(_decode(text))
+        record = parse_record(_decode(text), limits)
     except RecordError as err:
         bad(line_no, str(err), _preview(line))
         return None
@@ -645,12 +867,15 @@ def _decode(text: str) -> Any:
         raise RecordError("not valid JSON (an integer literal too long)") from err
 
 
-def read_log(path: str | Path, strict: bool = False) -> tuple[list[Record], ReadReport]:
+def read_log(
+    path: str | Path, strict: bool = False, limits: PlausibilityLimits = DEFAULT_LIMITS
+) -> tuple[list[Record], ReadReport]:
     """Read a whole log file: its good records in file order and the report of what was skipped.
 
     Raises LogFormatError only for a file that cannot be opened, or in strict mode."""
     report = ReadReport(source=str(path))
-    records = list(iter_records(FileSource(Path(path)).lines(), report, strict=strict))
+    lines = FileSource(Path(path)).lines()
+    records = list(iter_records(lines, report, strict=strict, limits=limits))
     return records, report
 
 
@@ -664,6 +889,6 @@ def write_records(stream: IO[str], records: Iterable[Record]) -> int:
     """Write records to an open text stream, one JSON object per line."""
     count = 0
     for record in records:
-        stream.write(json.dumps(record_to_json(record), separators=(",", ":")) + "\n")
+        stream.write(record_line(record))
         count += 1
     return count

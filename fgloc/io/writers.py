@@ -33,6 +33,7 @@ def status_document(
             "bad": report.bad,
             "by_reason": dict(report.by_reason),
             "first_bad": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
+            "warnings": report.warnings,
         },
     }
 
