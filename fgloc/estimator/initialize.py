@@ -13,6 +13,7 @@ straight flight line) are reported as ambiguity.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -231,27 +232,49 @@ def _range_residuals(model: _Model, x: np.ndarray, ap: Aperture) -> np.ndarray:
 
 GRID_STEP_M = 1.0
 GRID_CANDIDATES = 4  # basins started from: a second mode must be found to be reported
+GRID_MAX_SIDE = 512  # cells a side at most: beyond a reach of 255 m the step grows instead
+GRID_CHUNK_VALUES = 1 << 20  # cells x ranges evaluated at once (8 MB per array)
 
 
 def _grid_minima(ap: Aperture, z_fixed: float | None) -> list[np.ndarray]:
     """Starting points from a global search: the static cost on a horizontal grid around the
-    other ends (out to the longest range), its best cell and the best cells of other basins."""
+    other ends (out to the longest range), its best cell and the best cells of other basins.
+
+    The grid is 1 m cells out to a reach of 255 m, and at most `GRID_MAX_SIDE` cells a side
+    beyond (coarser cells: a start, refined by the solver), so that no range can make it
+    unbounded; its cost is evaluated in chunks of `GRID_CHUNK_VALUES`."""
     center = ap.world_c.mean(axis=0)
     reach = float(ap.range_m.max()) + 2.0
-    axis = np.arange(-reach, reach + GRID_STEP_M, GRID_STEP_M)
+    if not math.isfinite(reach) or not np.all(np.isfinite(center)):
+        return []
+    step = GRID_STEP_M
+    if 2.0 * reach / step + 2.0 > GRID_MAX_SIDE:
+        step = 2.0 * reach / (GRID_MAX_SIDE - 2)
+    axis = np.arange(-reach, reach + step, step)
     gx, gy = np.meshgrid(center[0] + axis, center[1] + axis, indexing="ij")
     z = z_fixed if z_fixed is not None else float(center[2])
     cells = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, z)])
-    dist = np.linalg.norm(cells[:, None, :] - ap.world_c[None, :, :], axis=2)
-    r = (dist - ap.range_m[None, :]) / ap.sigma_m[None, :]
-    cost = np.sum(np.sqrt(1.0 + r * r) - 1.0, axis=1)  # soft-l1, robust to outliers
+    cost = _grid_cost(cells, ap)
     picked: list[np.ndarray] = []
     open_cells = np.ones(len(cells), dtype=bool)  # not within 3 steps of a picked cell
     while len(picked) < GRID_CANDIDATES and open_cells.any():
         best = int(np.argmin(np.where(open_cells, cost, np.inf)))
         picked.append(cells[best])
-        open_cells &= np.linalg.norm(cells[:, :2] - cells[best, :2], axis=1) > 3.0 * GRID_STEP_M
+        open_cells &= np.linalg.norm(cells[:, :2] - cells[best, :2], axis=1) > 3.0 * step
     return picked
+
+
+def _grid_cost(cells: np.ndarray, ap: Aperture) -> np.ndarray:
+    """The soft-l1 static cost of every cell (robust to outliers), a chunk of cells at a time:
+    each cell's sum is the same whatever the chunk."""
+    cost = np.empty(len(cells))
+    rows = max(1, GRID_CHUNK_VALUES // max(len(ap), 1))
+    for start in range(0, len(cells), rows):
+        part = cells[start : start + rows]
+        dist = np.linalg.norm(part[:, None, :] - ap.world_c[None, :, :], axis=2)
+        r = (dist - ap.range_m[None, :]) / ap.sigma_m[None, :]
+        cost[start : start + rows] = np.sum(np.sqrt(1.0 + r * r) - 1.0, axis=1)
+    return cost
 
 
 def _covariance(jac: np.ndarray, model: _Model) -> np.ndarray:
