@@ -11,7 +11,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import typer
 from pydantic import ValidationError
@@ -577,13 +577,36 @@ def bench_logs(
 
 @bench_app.command("fuzz")
 def bench_fuzz(
-    inputs: Annotated[int, typer.Option(help="mutated inputs (one mutated line each)")] = 100_000,
+    inputs: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="mutated inputs, one mutated line each (readers: default 100000; extreme: "
+            "a seeded sample, default 400 of the about 1100 there are, all if more)",
+        ),
+    ] = None,
     seed: int = 0,
+    mode: Annotated[
+        Literal["readers", "extreme"],
+        typer.Option(
+            help="readers: every log reader on mutated lines; extreme: extreme finite values "
+            "in every numeric field through the whole track path (reader, online, batch)",
+        ),
+    ] = "readers",
 ) -> None:
-    """Fuzz every log reader with mutated real lines; exit 1 on any untyped exception."""
+    """Fuzz the log readers (or, `--mode extreme`, the track path); exit 1 on any untyped
+    exception (extreme: also invalid JSON out, or a peak memory over 2x the clean run's)."""
+    if mode == "extreme":
+        from fgloc.fuzz_extreme import DEFAULT_INPUTS, fuzz_extreme
+
+        extreme = fuzz_extreme(inputs or DEFAULT_INPUTS, seed=seed, log=typer.echo)
+        typer.echo(extreme.summary())
+        if not extreme.passed:
+            raise typer.Exit(1)
+        return
     from fgloc.fuzz import fuzz_log_reader
 
-    report = fuzz_log_reader(inputs, seed=seed)
+    report = fuzz_log_reader(inputs or 100_000, seed=seed)
     typer.echo(report.summary())
     if report.untyped or report.invariant:
         raise typer.Exit(1)

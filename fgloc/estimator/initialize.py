@@ -184,6 +184,7 @@ def solve_lv(
     model = _Model(t_ref, z_fixed, static, squared, vel_sigma_mps)
     if len(ap) < model.dim + 1:
         return None
+    starts = model.starts(ap, guess_p, guess_v)[: None if multi_start or guess_p is None else 1]
     fits = [
         least_squares(
             model.residuals,
@@ -195,9 +196,8 @@ def solve_lv(
             method="trf",
             max_nfev=60,
         )
-        for x0 in model.starts(ap, guess_p, guess_v)[
-            : None if multi_start or guess_p is None else 1
-        ]
+        for x0 in starts
+        if np.all(np.isfinite(model.residuals(x0, ap)))  # a range of 1e300 overflows
     ]
     if max_speed_mps is not None:
         fits = [f for f in fits if np.linalg.norm(model.unpack(f.x)[1]) <= max_speed_mps]
