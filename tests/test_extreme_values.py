@@ -353,3 +353,19 @@ def test_extreme_finite_values_in_any_record_never_break_track(
     assert outcome.invalid_json == 0
     assert outcome.seconds < 120.0  # generous: about 1 s
     assert (outcome.max_rss_kb - before) / 1024 < 500
+
+
+# ---------------------------------------------------------------------------------------------
+# other sizes that grew with a value
+
+
+def test_a_gap_in_time_is_not_millions_of_empty_chunks() -> None:
+    from fgloc.estimator.chunked import chunk_spans
+
+    dense = [float(t) for t in np.arange(100.0, 225.0, 0.5)]
+    assert chunk_spans(100.0, 224.5, 50.0, 10.0, dense) == chunk_spans(100.0, 224.5, 50.0, 10.0)
+    times = [0.0, 1.7e9 - 5.0, 1.7e9]
+    spans = chunk_spans(0.0, 1.7e9, 60.0, 20.0, times)
+    assert [s.keep_from_s for s in spans] == [0.0, 60.0 * 28_333_333]  # of 28,333,334
+    assert spans[-1].keep_to_s == math.inf
+    assert all(any(s.keep_from_s <= t < s.keep_to_s for s in spans) for t in times)
