@@ -54,6 +54,7 @@ from fgloc.io.sources import MAX_LINE_BYTES, FileSource, LineFault
 from fgloc.measurements import (
     RECORD_TYPES,
     TYPE_NAMES,
+    Anchor,
     Estimate,
     Odometry,
     Record,
@@ -423,25 +424,33 @@ _FIELD_BANDS: dict[str, str] = {
 _OUTPUT_TYPES = (Truth, Estimate)  # what fgloc wrote: their angles may be unwrapped
 
 
+def _bands_of(cls: type) -> list[tuple[str, str]]:
+    """(field, band) of a record type's checked fields."""
+    out = []
+    for f in fields(cls):
+        band = _FIELD_BANDS.get(f.name)
+        if band == "sigma_m" and cls is RECORD_TYPES["attitude"]:
+            band = "sigma_rad"
+        if band is not None and not (band == "angle" and cls in _OUTPUT_TYPES):
+            out.append((f.name, band))
+    return out
+
+
+_TYPE_BANDS = {cls: _bands_of(cls) for cls in RECORD_TYPES.values()}
+
+
 def check_limits(record: Record, limits: PlausibilityLimits = DEFAULT_LIMITS) -> None:
     """Raise RecordError if a value of `record` lies outside its physical band (`Limits`).
 
     The reader calls it on every record; a source that builds records itself (a device
     decoder) can call it too."""
-    kind = TYPE_NAMES[type(record)]
-    for name, band in _FIELD_BANDS.items():
-        value = getattr(record, name, None)
-        if value is None:
-            continue
-        if band == "sigma_m" and kind == "attitude":
-            band = "sigma_rad"
-        if band == "angle" and isinstance(record, _OUTPUT_TYPES):
-            continue
-        if band == "sigma_m" and kind == "anchor" and value == 0:
-            continue  # exact
+    for name, band in _TYPE_BANDS[type(record)]:
+        value = getattr(record, name)
+        if value is None or (band == "sigma_m" and value == 0 and isinstance(record, Anchor)):
+            continue  # absent, or an exact anchor
         values = value if isinstance(value, tuple) else (value,)
         for axis, v in enumerate(values):
-            _check_band(kind, name, band, v, axis, limits)
+            _check_band(TYPE_NAMES[type(record)], name, band, v, axis, limits)
 
 
 def _check_band(
@@ -449,9 +458,9 @@ def _check_band(
 ) -> None:
     if band == "position":
         band = "height" if axis == 2 else "coord"
-    if band in ("sigma_m", "sigma_rad"):
-        unit = band.removeprefix("sigma_")
-        low, high = getattr(limits, f"min_{band}"), getattr(limits, f"max_{band}")
+    if band in _SIGMA_KNOBS:
+        low_knob, high_knob, unit = _SIGMA_KNOBS[band]
+        low, high = getattr(limits, low_knob), getattr(limits, high_knob)
         if not low <= value <= high:
             raise RecordError(
                 f"implausible {kind}: field '{name}' outside limits.min_{band}..max_{band} "
@@ -467,6 +476,10 @@ def _check_band(
         )
 
 
+_SIGMA_KNOBS = {
+    "sigma_m": ("min_sigma_m", "max_sigma_m", "m"),
+    "sigma_rad": ("min_sigma_rad", "max_sigma_rad", "rad"),
+}
 _BAND_KNOBS: dict[str, tuple[str, str]] = {
     "range": ("max_range_m", " m"),
     "coord": ("max_coord_m", " m"),
