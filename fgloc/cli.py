@@ -582,7 +582,7 @@ def bench_fuzz(
         typer.Option(
             min=1,
             help="mutated inputs, one mutated line each (readers: default 100000; extreme: "
-            "a seeded sample, default 400 of the about 1100 there are, all if more)",
+            "a seeded sample, default 400 of the about 1070 there are, all if more)",
         ),
     ] = None,
     seed: int = 0,

@@ -6,7 +6,7 @@ The inputs: every numeric field of one line of each record type (its first and l
 for a vector or a matrix) with each value of `EXTREMES` (1e300, 1e200, a uint32 millimetre
 glitch of 4.3e6, 1e20, 0, the smallest subnormal, huge integers, values at the edge of the
 reader's bands...), on a 5 s simulated TrackIO log (with one line of each record type it does
-not write added) and a 3 s PnPLoc log: about 1,100, of which a run takes a seeded sample. An
+not write added) and a 3 s PnPLoc log: about 1,070, of which a run takes a seeded sample. An
 input passes when nothing but fgloc's typed errors is raised, the reader is total (the checks
 of `fgloc.fuzz`: lenient and strict agree), every line of `estimates.jsonl` and `status.json`
 is strict JSON (no NaN, no Infinity), and the run's peak memory is within `MAX_MEMORY_RATIO`
@@ -47,7 +47,7 @@ EXTREMES: tuple[float | int, ...] = (
     9999.0, -9999.0, 1e-4, 99999.0,
 )  # fmt: skip
 MAX_MEMORY_RATIO = 2.0
-DEFAULT_INPUTS = 400  # a seeded sample of the about 1,100 there are: a few minutes
+DEFAULT_INPUTS = 400  # a seeded sample of the about 1,070 there are: a few minutes
 KEEP_FAILURES = 5
 BATCH_EVERY = 8  # one estimator run in this many also runs the batch smoother
 
@@ -123,17 +123,27 @@ def numeric_paths(obj: Any, prefix: Path_ = ()) -> list[Path_]:
 
 
 def slots(lines: Sequence[bytes], rng: random.Random) -> list[tuple[int, Path_]]:
-    """One line of each record type in the log (chosen by `rng`) and every numeric field in
-    it: the field's number, or the first and the last of its numbers (a position's x and z, a
-    covariance's first and last diagonal entry, a polygon's first and last coordinate)."""
+    """One line of each record type in the log (chosen by `rng`), and one range of a node
+    that is still entering (between two nodes that are not anchors, in its first aperture:
+    its value sizes the entry's grid search), with every numeric field in it: the field's
+    number, or the first and the last of its numbers (a position's x and z, a covariance's
+    first and last diagonal entry, a polygon's first and last coordinate)."""
+    objs = [json.loads(line) for line in lines]
+    anchors = {o["id"] for o in objs if o["type"] == "anchor"}
     by_type: dict[str, list[int]] = {}
-    for i, line in enumerate(lines):
-        by_type.setdefault(json.loads(line)["type"], []).append(i)
+    for i, obj in enumerate(objs):
+        by_type.setdefault(obj["type"], []).append(i)
+    entering = [
+        i
+        for i in by_type.get("range", [])
+        if 1.0 <= objs[i]["t"] <= 2.5 and not {objs[i]["a"], objs[i]["b"]} & anchors
+    ]
+    chosen = [rng.choice(by_type[kind]) for kind in sorted(by_type)]
+    chosen += [rng.choice(entering)] if entering else []
     out = []
-    for kind in sorted(by_type):
-        i = rng.choice(by_type[kind])
+    for i in chosen:
         by_field: dict[str | int, list[Path_]] = {}
-        for path in numeric_paths(json.loads(lines[i])):
+        for path in numeric_paths(objs[i]):
             by_field.setdefault(path[0], []).append(path)
         for paths in by_field.values():
             out += [(i, path) for path in dict.fromkeys((paths[0], paths[-1]))]

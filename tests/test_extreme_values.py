@@ -287,12 +287,14 @@ def test_the_issues_values_run_through_track_cleanly(kind: str, field: str, valu
 
 
 def test_one_range_of_a_kilometre_costs_no_more_than_twice_the_memory() -> None:
+    """At c07515a this log took 60 s and 3.6 GB against 5 s and 180 MB clean."""
     code = (
         "import json, resource, sys\n"
         "from fgloc.fuzz_extreme import base_log, run_track, with_value\n"
         "lines = list(base_log('trackio'))\n"
-        "if sys.argv[1] == 'long':\n"
-        "    i = next(i for i, l in enumerate(lines) if b'\"range\",' in l)\n"
+        "if sys.argv[1] == 'long':\n"  # a range that w1's entry grid search sees
+        "    i = next(i for i, l in enumerate(lines)\n"
+        '             if b\'"a":"uav","b":"w1"\' in l and json.loads(l)[\'t\'] > 1.5)\n'
         "    lines[i] = with_value(lines[i], ('range',), 1000.0)\n"
         "o = run_track(lines, batch=False)\n"
         "assert o.untyped is None, o.untyped\n"

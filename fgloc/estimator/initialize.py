@@ -233,7 +233,7 @@ def _range_residuals(model: _Model, x: np.ndarray, ap: Aperture) -> np.ndarray:
 GRID_STEP_M = 1.0
 GRID_CANDIDATES = 4  # basins started from: a second mode must be found to be reported
 GRID_MAX_SIDE = 512  # cells a side at most: beyond a reach of 255 m the step grows instead
-GRID_CHUNK_VALUES = 1 << 20  # cells x ranges evaluated at once (8 MB per array)
+GRID_CHUNK_VALUES = 1 << 18  # cells x ranges evaluated at once (2 MB per array)
 
 
 def _grid_minima(ap: Aperture, z_fixed: float | None) -> list[np.ndarray]:
