@@ -85,8 +85,9 @@ def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: i
     from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
 
     if mode == RerunMode.save and path is None:
-        out.mkdir(parents=True, exist_ok=True)  # the run's own folder: the run makes it too
-        path = out / "recording.rrd"
+        from fgloc.io.outputs import claim_recording
+
+        path = claim_recording(out)  # the run's own folder, held until the run ends
     try:
         return RerunVisualiser(RerunTarget(mode.value, str(path) if path else None, url, port))
     except VisualiserError as err:
@@ -277,8 +278,10 @@ def track(
     URLs are read live (`docs/live-devices.md`): every byte to DIR/capture.<n>.fgcap before
     it is parsed, the records to DIR/log.jsonl."""
     from fgloc.config import load_config
+    from fgloc.io.folder import declare_inputs
     from fgloc.pipeline import read_records, run_online
 
+    declare_inputs(*sources, config, truth, mapping)  # never replaced by the run's outputs
     cfg = load_config(config)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
@@ -334,8 +337,10 @@ def smooth(
     DIR/<log name>/, a status per log in DIR/runs.json; a bad log is reported and the others
     finish (exit code 1 if any failed, 2 if one broke the format under --strict)."""
     from fgloc.config import load_config
+    from fgloc.io.folder import declare_inputs
     from fgloc.pipeline import read_records, run_batch
 
+    declare_inputs(*logs, config, truth)  # never replaced by the run's outputs
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     if engine not in ("local", "ray"):

@@ -9,6 +9,7 @@ Ray is the optional extra `fgloc[distributed]`; the local engine needs nothing m
 
 from __future__ import annotations
 
+import itertools
 import json
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -22,6 +23,8 @@ from tqdm import tqdm
 from fgloc.config import EstimatorConfig
 from fgloc.errors import ConfigError, Interrupted, WorkerError
 from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
+from fgloc.io.folder import RUNS_NAME, OutputFolder, Product, folder_name
+from fgloc.io.outputs import write_text_atomic
 from fgloc.logformat import ReadReport
 from fgloc.measurements import Record
 
@@ -44,19 +47,19 @@ class LogStatus:
 
 def out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
     """`OUT/<log name>/` per log (the name without .jsonl / .gz); a name that repeats gets
-    its parent directory's name in front, then a number."""
+    its parent directory's name in front, then a number. Each is one folder strictly inside
+    `OUT`, never one of fgloc's own names there, one per log (`fgloc.io.folder.folder_name`;
+    letter case ignored, for case-insensitive file systems)."""
     taken: set[str] = set()
     dirs = []
     for log in logs:
         name = log.name.removesuffix(".gz").removesuffix(".jsonl") or "log"
-        for candidate in (
-            name,
-            f"{log.parent.name}-{name}",
-            *(f"{name}-{i}" for i in range(2, 10_000)),
-        ):
-            if candidate not in taken:
-                taken.add(candidate)
-                dirs.append(out / candidate)
+        numbered = (f"{name}-{i}" for i in itertools.count(2))
+        for candidate in itertools.chain((name, f"{log.parent.name}-{name}"), numbered):
+            folder = folder_name(candidate)
+            if folder.lower() not in taken:
+                taken.add(folder.lower())
+                dirs.append(out / folder)
                 break
     return dirs
 
@@ -103,10 +106,12 @@ def smooth_logs(
     task: Task = smooth_log,
 ) -> list[LogStatus]:
     """Every log smoothed into its own directory under `out`; the statuses in the logs'
-    order, also written to `out/runs.json`."""
+    order, also written to `out/runs.json`. `out` is held for the whole run, checked and
+    cleared of fgloc's earlier per-log folders first (`fgloc.io.folder`)."""
     # absolute paths: a Ray task runs in another working directory (on a cluster, the logs
     # and `out` must be on a file system every node shares)
     dirs = out_dirs(logs, out.resolve())
+    folder = _claim(out, dirs, logs)
     jobs = [
         (str(log.resolve()), str(d), config.model_dump(mode="json"), strict)
         for log, d in zip(logs, dirs, strict=True)
@@ -122,10 +127,26 @@ def smooth_logs(
                     statuses[i] = task(*job)
                     bar.update(1)
     finally:  # interrupted too: what finished is said
-        out.mkdir(parents=True, exist_ok=True)
         document = {"engine": engine, "logs": [asdict(s) for s in statuses]}
-        (out / "runs.json").write_text(json.dumps(document, indent=2) + "\n")
+        try:
+            write_text_atomic(out / RUNS_NAME, json.dumps(document, indent=2) + "\n")
+        finally:
+            folder.close()
     return statuses
+
+
+def _claim(out: Path, dirs: list[Path], logs: Sequence[Path]) -> OutputFolder:
+    """`out` held, checked, fgloc's earlier `runs.json` and log folders removed, the new
+    ones listed."""
+    folder = OutputFolder(out)
+    folder.open([Product("runs", (RUNS_NAME, *(d.name for d in dirs)))], logs)
+    try:
+        for name in (*(d.name for d in dirs), RUNS_NAME):
+            folder.add(name, "runs")
+    except BaseException:
+        folder.close()
+        raise
+    return folder
 
 
 def _on_ray(

@@ -76,3 +76,14 @@ class RendererError(VisualiserError):
     driver: Debian's mesa-vulkan-drivers gives a software one) or did not answer."""
 
     exit_code = 7
+
+
+class UnsafeOutputError(FglocError):
+    """A run would replace or remove a file fgloc did not write (or one of its own inputs):
+    it refuses before touching anything, naming the path."""
+
+    exit_code = 2
+
+
+class FolderInUseError(UnsafeOutputError):
+    """Another fgloc run holds the output folder."""

@@ -146,7 +146,11 @@ def run_online(
     `extra_status` adds a `live` section to `status.json`."""
     viz = viz or NullVisualiser()
     tracker = _online_tracker(config)
-    outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
+    outputs = (
+        RunOutputs(out_dir, config_yaml(config), inputs=[report.source])
+        if out_dir is not None
+        else None
+    )
     summary = RunSummary(report, out_dir=out_dir)
     summary.extra_status = extra_status
     hops = RoundHops(HopEstimator(config.online.hop_window_s))
@@ -232,7 +236,11 @@ def run_batch(
     viz = viz or NullVisualiser()
     all_records = list(records)
     require_reference(all_records)
-    outputs = RunOutputs(out_dir, config_yaml(config)) if out_dir is not None else None
+    outputs = (
+        RunOutputs(out_dir, config_yaml(config), inputs=[report.source])
+        if out_dir is not None
+        else None
+    )
     chunked = config.batch.chunk_s > 0
     smoother = ChunkedSmoother(config, chunk_map) if chunked else BatchSmoother(config)
     summary = RunSummary(report, out_dir=out_dir)

@@ -6,24 +6,25 @@
 - `status.json` (node states, counts, read report, warnings, run state) is rewritten
   atomically — a temporary file, then a rename — at most every `checkpoint_s` of wall time
   and at the end; `config.yaml` is written atomically at the start.
-- The outputs of an earlier run in the same folder are removed first (only the files fgloc
-  writes), so stale results never sit beside new ones.
-- Node IDs become file names injectively (percent-encoding), so `a/b` and `a_b` never collide.
+- The folder is held by one run at a time, and the outputs of an earlier run in it are removed
+  first, only those fgloc's manifest lists (`fgloc.io.folder`): stale results never sit
+  beside new ones, and a user's files are never touched.
+- Node IDs become file names injectively (`fgloc.io.folder.safe_name`), so `a/b`, `a_b` and
+  a long ID's shortened form never collide.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
-import shutil
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 from fgloc.errors import OutputError
+from fgloc.io.folder import ESTIMATES, RECORDING, OutputFolder, Product, safe_name
 from fgloc.logformat import record_to_json
 from fgloc.measurements import Estimate
 
@@ -31,20 +32,12 @@ ESTIMATES_NAME = "estimates.jsonl"
 STATUS_NAME = "status.json"
 CONFIG_NAME = "config.yaml"
 TUM_DIR = "tum"
-OWN_FILES = (ESTIMATES_NAME, STATUS_NAME, CONFIG_NAME)  # a recording is rewritten by --rerun save
-MAX_NAME_BYTES = 200
+_held: list[OutputFolder] = []  # folders this process holds until it ends (`claim_recording`)
 
 
 def tum_file_name(node_id: str) -> str:
-    """The TUM file of a node: its ID percent-encoded (injective: `a/b` -> `a%2Fb`, `a_b`
-    stays), with very long IDs shortened by a hash of the whole ID."""
-    name = quote(node_id, safe="-_")
-    if name.startswith("."):  # no hidden files, no `.` or `..`
-        name = "%2E" + name[1:]
-    if len(name.encode()) > MAX_NAME_BYTES:
-        digest = hashlib.sha1(node_id.encode()).hexdigest()[:16]
-        name = f"{name[: MAX_NAME_BYTES - 20]}~{digest}"
-    return f"{name}.tum"
+    """The TUM file of a node: a plain file name, one per ID (`safe_name`)."""
+    return f"{safe_name(node_id)}.tum"
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -60,25 +53,56 @@ def write_text_atomic(path: Path, text: str) -> None:
         raise OutputError(f"cannot write {path}: {err}") from err
 
 
-def prepare_output_dir(out_dir: Path) -> None:
-    """Create the folder (typed error if it cannot be), and clear fgloc's own earlier outputs."""
+def prepare_output_dir(out_dir: Path, inputs: Sequence[Path | str] = ()) -> OutputFolder:
+    """Lock the folder (typed error if it cannot be used), refuse what is not fgloc's, clear
+    fgloc's own earlier estimates there and list the new ones (`estimates.jsonl`,
+    `status.json`, `config.yaml`, `tum/`) before they are written."""
+    folder = OutputFolder(out_dir)
+    folder.open([ESTIMATES], inputs)
     try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-        for name in OWN_FILES:
-            (out_dir / name).unlink(missing_ok=True)
-        if (out_dir / TUM_DIR).is_dir():
-            shutil.rmtree(out_dir / TUM_DIR)
-        (out_dir / TUM_DIR).mkdir()
+        for name in (CONFIG_NAME, ESTIMATES_NAME, STATUS_NAME, TUM_DIR):
+            folder.add(name, ESTIMATES.group)
+        (out_dir / TUM_DIR).mkdir(exist_ok=True)
     except OSError as err:
+        folder.close()
         raise OutputError(f"cannot use output folder {out_dir}: {err}") from err
+    except BaseException:
+        folder.close()
+        raise
+    return folder
+
+
+@contextmanager
+def own_files(out_dir: Path, product: Product, inputs: Sequence[Path | str] = ()) -> Iterator[None]:
+    """While writing `product`'s files (all of `product.names`, no patterns) into `out_dir`:
+    the folder held, fgloc's earlier ones removed (others refused), the new ones listed."""
+    folder = OutputFolder(out_dir)
+    folder.open([product], inputs)
+    try:
+        for name in product.names:
+            folder.add(name, product.group)
+        yield
+    finally:
+        folder.close()
+
+
+def claim_recording(out_dir: Path) -> Path:
+    """`out_dir/recording.rrd` for `--rerun save`, listed as fgloc's (an earlier one of
+    fgloc's removed; one that is not refused), the folder held until this process ends."""
+    folder = OutputFolder(out_dir)
+    folder.open([RECORDING])
+    folder.add(RECORDING.names[0], RECORDING.group)
+    _held.append(folder)
+    return out_dir / RECORDING.names[0]
 
 
 class AppendFile:
     """A file written in whole records (lines, frames), each batch in one `os.write` call
     (its rest, if the kernel took only part). `truncate`: start it empty."""
 
-    def __init__(self, path: Path, truncate: bool = False) -> None:
+    def __init__(self, path: Path, truncate: bool = False, exclusive: bool = False) -> None:
         flags = os.O_WRONLY | os.O_CREAT | os.O_APPEND | (os.O_TRUNC if truncate else 0)
+        flags |= os.O_EXCL if exclusive else 0  # never into a file that is already there
         try:
             self.fd = os.open(path, flags, 0o644)
         except OSError as err:
@@ -102,11 +126,21 @@ class AppendFile:
 class RunOutputs:
     """The files of one run in `out_dir`; `write()` per round, `checkpoint()` often, `close()`."""
 
-    def __init__(self, out_dir: Path, config_yaml: str, checkpoint_s: float = 2.0) -> None:
-        prepare_output_dir(out_dir)
+    def __init__(
+        self,
+        out_dir: Path,
+        config_yaml: str,
+        checkpoint_s: float = 2.0,
+        inputs: Sequence[Path | str] = (),
+    ) -> None:
+        self.folder = prepare_output_dir(out_dir, inputs)
         self.out_dir = out_dir
-        write_text_atomic(out_dir / CONFIG_NAME, config_yaml)
-        self._estimates = AppendFile(out_dir / ESTIMATES_NAME)
+        try:
+            write_text_atomic(out_dir / CONFIG_NAME, config_yaml)
+            self._estimates = AppendFile(out_dir / ESTIMATES_NAME, exclusive=True)
+        except BaseException:
+            self.folder.close()
+            raise
         self._tum: dict[str, AppendFile] = {}
         self.checkpoint_s = checkpoint_s
         self._last_checkpoint = -float("inf")
@@ -130,7 +164,9 @@ class RunOutputs:
 
     def _tum_file(self, node_id: str) -> AppendFile:
         if node_id not in self._tum:
-            self._tum[node_id] = AppendFile(self.out_dir / TUM_DIR / tum_file_name(node_id))
+            name = tum_file_name(node_id)
+            self.folder.add(f"{TUM_DIR}/{name}", ESTIMATES.group)
+            self._tum[node_id] = AppendFile(self.out_dir / TUM_DIR / name, exclusive=True)
         return self._tum[node_id]
 
     def due(self) -> bool:
@@ -144,7 +180,10 @@ class RunOutputs:
 
     def close(self, status: dict[str, Any]) -> None:
         """The final `status.json`, and every file closed."""
-        self.checkpoint(status)
-        self._estimates.close()
-        for f in self._tum.values():
-            f.close()
+        try:
+            self.checkpoint(status)
+        finally:
+            self._estimates.close()
+            for f in self._tum.values():
+                f.close()
+            self.folder.close()

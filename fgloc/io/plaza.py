@@ -26,6 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from fgloc.errors import ConfigError, LogFormatError, OutputError
+from fgloc.io.folder import IMPORT
+from fgloc.io.outputs import own_files
 from fgloc.logformat import ReadReport, write_log
 from fgloc.measurements import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth
 
@@ -101,8 +103,9 @@ def import_plaza(name: str, out_dir: Path, data_dir: Path | None = None) -> Impo
         *range_records(td, beacons, td_source),
     ]
     timed.sort(key=lambda r: r.t)  # stable; Plaza1's TD file has two blocks out of order
-    _write(report, report.log_path, [*anchors, *timed])
-    _write(report, report.truth_path, truth_records(ground_truth, yaw_offset))
+    with own_files(Path(out_dir), IMPORT):  # fgloc's earlier ones replaced, no others
+        _write(report, report.log_path, [*anchors, *timed])
+        _write(report, report.truth_path, truth_records(ground_truth, yaw_offset))
     return report
 
 

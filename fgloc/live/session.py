@@ -12,7 +12,7 @@ configuration, protocol and mapping the captures recorded, and gives the same es
 from __future__ import annotations
 
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from fgloc.config import EstimatorConfig, config_yaml
-from fgloc.errors import NoAnchorsError, OutputError
+from fgloc.errors import NoAnchorsError
+from fgloc.io.folder import CAPTURES, LIVE_LOG, OutputFolder
 from fgloc.io.outputs import AppendFile
 from fgloc.live.capture import (
     RX,
@@ -64,14 +65,21 @@ class LiveResult:
 class _LineSink:
     """`DIR/log.jsonl`: the parsed records, whole lines in one write per frame."""
 
-    def __init__(self, path: Path) -> None:
-        self.file = AppendFile(path, truncate=True)
+    def __init__(self, path: Path, folder: OutputFolder) -> None:
+        self.folder = folder  # held, with the run's outputs, until the sink closes
+        try:
+            folder.add(path.name, LIVE_LOG.group)
+            self.file = AppendFile(path, exclusive=True)
+        except BaseException:
+            folder.close()
+            raise
 
     def write(self, records: list[Record]) -> None:
         self.file.write_lines([record_line(r) for r in records])
 
     def close(self) -> None:
         self.file.close()
+        self.folder.close()
 
 
 class _LiveFrames:
@@ -121,13 +129,18 @@ def _decoders(
     return decoders, protocols
 
 
-def _clear_outputs(out: Path) -> None:
+def _clear_outputs(out: Path, captures: int, inputs: Sequence[Path] = ()) -> OutputFolder:
+    """`out` locked and checked, fgloc's earlier captures (a live run) and `log.jsonl`
+    removed, the new ones listed before they are written (`fgloc.io.folder`)."""
+    folder = OutputFolder(out)
+    folder.open([LIVE_LOG, CAPTURES] if captures else [LIVE_LOG], inputs)
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        for old in [*out.glob("capture.*.fgcap"), out / LOG_NAME]:
-            old.unlink(missing_ok=True)
-    except OSError as err:
-        raise OutputError(f"cannot use output folder {out}: {err}") from err
+        for i in range(captures):
+            folder.add(capture_name(i), CAPTURES.group)
+    except BaseException:
+        folder.close()
+        raise
+    return folder
 
 
 class _Latency:
@@ -198,7 +211,7 @@ def track_live(
         for c in conns:
             c.close()
         raise
-    _clear_outputs(out)
+    folder = _clear_outputs(out, len(ports))
     captures = [
         CaptureWriter(out / capture_name(i), _header(i, p, proto, mapping, config, opts))
         for i, (p, proto) in enumerate(zip(ports, protocols, strict=True))
@@ -216,7 +229,7 @@ def track_live(
         )
         for i, (p, c, d) in enumerate(zip(ports, conns, decoders, strict=True))
     ]
-    sink = _LineSink(out / LOG_NAME)
+    sink = _LineSink(out / LOG_NAME, folder)
     stream = LiveStream(_LiveFrames(seq, opts), decoders, sink, opts.idle_s)
     return _run(stream, specs, config, out, viz, list(truth), links, captures, sink, clock=True)
 
@@ -331,8 +344,7 @@ def replay(paths: list[Path], out: Path, viz: Visualiser | None = None) -> LiveR
     for i, c in enumerate(captures):
         c.frames = [Frame(f.seq, f.t, f.kind, f.data, i) for f in c.frames]
     decoders, _ = _decoders(ports, "jsonl", mapping)
-    _clear_outputs(out)
-    sink = _LineSink(out / LOG_NAME)
+    sink = _LineSink(out / LOG_NAME, _clear_outputs(out, 0, [c.path for c in captures]))
     frames: Iterator[Frame] = merged_frames(captures)
     stream = LiveStream(ReplayFrames(frames), decoders, sink, float(head.get("idle_s", IDLE_S)))
     result = _run(stream, names, config, out, viz, [], [], [], sink, clock=False)

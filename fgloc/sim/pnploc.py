@@ -300,17 +300,20 @@ def _truth(sc: PnplocScenario, tags: list[SimTag]) -> list[Truth]:
 def write_pnploc(out: PnplocOutput, out_dir: Path) -> tuple[Path, Path, Path]:
     """Write `log.jsonl` (overheard intervals), `tdoa.jsonl`, `truth.jsonl`, `scenario.json`
     and `schedule.json` (each anchor's slots, the round and the update rate) to `out_dir`."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from fgloc.io.folder import PNPLOC_SIMULATION
+    from fgloc.io.outputs import own_files
+
     paths = out_dir / "log.jsonl", out_dir / "tdoa.jsonl", out_dir / "truth.jsonl"
-    write_log(paths[0], out.overheard)
-    write_log(paths[1], out.tdoa)
-    write_log(paths[2], out.truth)
-    (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
-    schedule = {
-        "round_s": out.schedule.round_s,
-        "update_hz": out.schedule.update_hz,
-        "slot_s": out.schedule.slot_s,
-        "slots": {a: out.schedule.slots_of(a) for a in sorted(out.space.anchors)},
-    }
-    (out_dir / "schedule.json").write_text(json.dumps(schedule, indent=1) + "\n")
+    with own_files(out_dir, PNPLOC_SIMULATION):  # fgloc's earlier ones replaced, no others
+        write_log(paths[0], out.overheard)
+        write_log(paths[1], out.tdoa)
+        write_log(paths[2], out.truth)
+        (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
+        schedule = {
+            "round_s": out.schedule.round_s,
+            "update_hz": out.schedule.update_hz,
+            "slot_s": out.schedule.slot_s,
+            "slots": {a: out.schedule.slots_of(a) for a in sorted(out.space.anchors)},
+        }
+        (out_dir / "schedule.json").write_text(json.dumps(schedule, indent=1) + "\n")
     return paths

@@ -597,15 +597,19 @@ def write_simulation(out: SimOutput, out_dir: Path) -> tuple[Path, Path]:
     `labels.jsonl` is not a log: one `range_label` object per range of the log, matched to
     it by (`t`, `a`, `b`), with its `true_m` distance and the `noise_m`, `nlos_m` and
     `outlier_m` parts of its error, `walls` crossed and how many of them were NLOS."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from fgloc.io.folder import TRACKIO_SIMULATION
+    from fgloc.io.outputs import own_files
+
     log_path, truth_path = out_dir / "log.jsonl", out_dir / "truth.jsonl"
-    write_log(log_path, out.records)
-    write_log(truth_path, out.truth)
-    (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
-    with (out_dir / "labels.jsonl").open("w", encoding="utf-8") as f:
-        for label in out.labels:
-            f.write(json.dumps({"type": "range_label", **_rounded(dataclasses.asdict(label))}))
-            f.write("\n")
+    with own_files(out_dir, TRACKIO_SIMULATION):  # fgloc's earlier ones replaced, no others
+        write_log(log_path, out.records)
+        write_log(truth_path, out.truth)
+        (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
+        with (out_dir / "labels.jsonl").open("w", encoding="utf-8") as f:
+            for label in out.labels:
+                row = {"type": "range_label", **_rounded(dataclasses.asdict(label))}
+                f.write(json.dumps(row))
+                f.write("\n")
     return log_path, truth_path
 
 
