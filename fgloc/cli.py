@@ -95,6 +95,15 @@ def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: i
         return NullVisualiser()
 
 
+def _declare_inputs(ctx: typer.Context, *paths: Path | str | None) -> None:
+    """The command's input files, which no output folder it opens may replace (until the
+    command ends)."""
+    from fgloc.io.folder import declare_inputs
+
+    declare_inputs(*paths)
+    ctx.call_on_close(declare_inputs)
+
+
 def _truth(path: Path | None) -> list[Truth]:
     if path is None:
         return []
@@ -247,6 +256,7 @@ def simulate_pnploc_cmd(
 
 @app.command()
 def track(
+    ctx: typer.Context,
     sources: Annotated[
         list[str],
         typer.Argument(
@@ -278,10 +288,9 @@ def track(
     URLs are read live (`docs/live-devices.md`): every byte to DIR/capture.<n>.fgcap before
     it is parsed, the records to DIR/log.jsonl."""
     from fgloc.config import load_config
-    from fgloc.io.folder import declare_inputs
     from fgloc.pipeline import read_records, run_online
 
-    declare_inputs(*sources, config, truth, mapping)  # never replaced by the run's outputs
+    _declare_inputs(ctx, *sources, config, truth, mapping)
     cfg = load_config(config)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
@@ -307,6 +316,7 @@ def track(
 
 @app.command()
 def smooth(
+    ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="log file(s) (.jsonl or .jsonl.gz)")],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     config: ConfigOpt = None,
@@ -337,10 +347,9 @@ def smooth(
     DIR/<log name>/, a status per log in DIR/runs.json; a bad log is reported and the others
     finish (exit code 1 if any failed, 2 if one broke the format under --strict)."""
     from fgloc.config import load_config
-    from fgloc.io.folder import declare_inputs
     from fgloc.pipeline import read_records, run_batch
 
-    declare_inputs(*logs, config, truth)  # never replaced by the run's outputs
+    _declare_inputs(ctx, *logs, config, truth)
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     if engine not in ("local", "ray"):

@@ -22,9 +22,9 @@ from hypothesis import strategies as st
 from fgloc.config import load_config
 from fgloc.estimator.geometry import anchor_geometry
 from fgloc.eval import evaluate
-from fgloc.io.outputs import tum_file_name
+from fgloc.io.outputs import RunOutputs, tum_file_name
 from fgloc.logformat import ReadReport, read_log, write_log
-from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, record_time
+from fgloc.measurements import Altitude, Anchor, Estimate, Fix, Range, Record, record_time
 from fgloc.pipeline import run_online
 from fgloc.sim.trackio import write_simulation
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
@@ -294,15 +294,30 @@ def test_stale_outputs_of_an_earlier_run_are_cleared(tmp_path: Path) -> None:
     log = tmp_path / "log.jsonl"
     write_log(log, _node_log(anchors_square()))
     out = tmp_path / "run"
-    (out / "tum").mkdir(parents=True)
-    (out / "tum" / "ghost.tum").write_text("1 2 3 4 0 0 0 1\n")
-    (out / "estimates.jsonl").write_text('{"type":"estimate","t":0,"id":"ghost","xyz":[0,0,0]}\n')
+    earlier = RunOutputs(out, "")  # an earlier run's outputs: fgloc's, so listed as such
+    earlier.write([Estimate(0.0, "ghost", (0.0, 0.0, 0.0))])
+    earlier.close({})
     (out / "notes.txt").write_text("mine")
     done = subprocess.run([*FGLOC, "track", str(log), "--out", str(out)], capture_output=True)
     assert done.returncode == 0, done.stderr
     assert not (out / "tum" / "ghost.tum").exists()
     assert all(e.id == "tag" for e in read_log(out / "estimates.jsonl")[0])  # type: ignore[union-attr]
     assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_files_at_output_names_that_fgloc_did_not_write_are_refused(tmp_path: Path) -> None:
+    """Issue 22: these used to be deleted as stale outputs; without a manifest that lists
+    them they are the user's, so the run refuses (exit 2, one line) and leaves them."""
+    log = tmp_path / "log.jsonl"
+    write_log(log, _node_log(anchors_square()))
+    out = tmp_path / "run"
+    (out / "tum").mkdir(parents=True)
+    (out / "tum" / "ghost.tum").write_text("1 2 3 4 0 0 0 1\n")
+    (out / "estimates.jsonl").write_text('{"type":"estimate","t":0,"id":"ghost","xyz":[0,0,0]}\n')
+    done = subprocess.run([*FGLOC, "track", str(log), "--out", str(out)], capture_output=True)
+    assert done.returncode == 2 and len(done.stderr.splitlines()) == 1, done.stderr
+    assert (out / "tum" / "ghost.tum").read_text() == "1 2 3 4 0 0 0 1\n"
+    assert "ghost" in (out / "estimates.jsonl").read_text()
 
 
 def test_an_output_folder_that_cannot_be_created_is_one_line_and_exit_5(tmp_path: Path) -> None:

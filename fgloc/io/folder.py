@@ -39,7 +39,8 @@ _declared: list[Path] = []  # the inputs of this process's command (`declare_inp
 
 def declare_inputs(*paths: Path | str | None) -> None:
     """The files a command reads (its logs, --config, --truth, --mapping): every output
-    folder opened after this refuses to replace them. Each command sets its own."""
+    folder opened after this refuses to replace them. Each command sets its own, and clears
+    them (no paths) when it ends."""
     _declared[:] = [Path(p) for p in paths if p is not None]
 
 
@@ -208,7 +209,9 @@ class OutputFolder:
 
     def _remove(self, stale: list[str]) -> None:
         """Files first, then folders deepest first, each only if empty."""
-        try:
+        root = self.path.resolve()
+        stale = [r for r in stale if (self.path / r).parent.resolve() == (root / r).parent]
+        try:  # (a listed path under a link that leaves DIR is never followed)
             for rel in stale:
                 path = self.path / rel
                 if path.is_symlink() or path.is_file():
