@@ -84,7 +84,7 @@ def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: i
         return NullVisualiser()
     from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
 
-    if mode == RerunMode.save and path is None:
+    if mode == RerunMode.save and path in (None, out / "recording.rrd"):
         from fgloc.io.outputs import claim_recording
 
         path = claim_recording(out)  # the run's own folder, held until the run ends

@@ -360,3 +360,42 @@ def test_every_log_gets_its_own_folder_strictly_inside_out(
         assert len(d.name.encode()) < 255
         assert d.name.lower() not in {n.lower() for n in OWN_NAMES}
         assert not d.name.startswith(".") and not d.name.lower().startswith("capture.")
+
+
+def test_a_live_run_replaces_fgloc_s_captures_and_refuses_a_users(tmp_path: Path) -> None:
+    from fgloc.live.session import _clear_outputs
+
+    folder = _clear_outputs(tmp_path, 2)  # what a live run with two sources lists first
+    for name in ("capture.0.fgcap", "capture.1.fgcap", "log.jsonl"):
+        (tmp_path / name).write_text("fgloc's\n")
+    folder.add("log.jsonl", "live-log")
+    folder.close()
+    _clear_outputs(tmp_path, 1).close()  # a new run: the earlier captures and log go
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == []
+    (tmp_path / "capture.3.fgcap").write_text("mine\n")
+    with pytest.raises(UnsafeOutputError, match=r"capture\.3\.fgcap"):
+        _clear_outputs(tmp_path, 1)
+    assert (tmp_path / "capture.3.fgcap").read_text() == "mine\n"
+
+
+def test_a_replay_into_the_captures_folder_keeps_the_captures(tmp_path: Path) -> None:
+    from fgloc.live.session import _clear_outputs
+
+    live = _clear_outputs(tmp_path, 1)
+    (tmp_path / "capture.0.fgcap").write_text("frames\n")
+    live.close()
+    _clear_outputs(tmp_path, 0, [tmp_path / "capture.0.fgcap"]).close()  # what replay does
+    assert (tmp_path / "capture.0.fgcap").read_text() == "frames\n"
+
+
+def test_a_users_recording_is_refused_and_fgloc_s_own_replaced(tmp_path: Path) -> None:
+    from fgloc.io import outputs
+
+    (tmp_path / "recording.rrd").write_text("mine\n")
+    with pytest.raises(UnsafeOutputError, match=r"recording\.rrd"):
+        outputs.claim_recording(tmp_path)
+    assert (tmp_path / "recording.rrd").read_text() == "mine\n"
+    (tmp_path / "recording.rrd").unlink()
+    assert outputs.claim_recording(tmp_path) == tmp_path / "recording.rrd"
+    outputs._held.pop().close()  # held until the process ends, in a CLI run
+    assert read_manifest(tmp_path) == {"recording.rrd": "recording"}

@@ -282,6 +282,10 @@ TRACKIO_SIMULATION = Product(
 PNPLOC_SIMULATION = Product(
     "simulation", ("log.jsonl", "tdoa.jsonl", "truth.jsonl", "scenario.json", "schedule.json")
 )
+CAMERA_SIMULATION = Product("simulation", ("log.jsonl", "nodes.jsonl", "truth.jsonl"))
+SWEEP_SIMULATION = Product(
+    "simulation", ("log.jsonl", "truth.jsonl", "scenario.json", "building.json")
+)
 IMPORT = Product("import", ("log.jsonl.gz", "truth.jsonl.gz"))
 OWN_NAMES = (
     *ESTIMATES.names,
@@ -291,6 +295,8 @@ OWN_NAMES = (
     RUNS_NAME,
     *TRACKIO_SIMULATION.names,
     *PNPLOC_SIMULATION.names,
+    *CAMERA_SIMULATION.names,
+    *SWEEP_SIMULATION.names,
     *IMPORT.names,
     MANIFEST_NAME,
     LOCK_NAME,

@@ -268,13 +268,16 @@ def write_camera_sim(sim: CameraSim, out_dir: Path) -> tuple[Path, Path, Path]:
     """`log.jsonl` (camera_track records), `nodes.jsonl` (the node trajectories as `estimate`
     records, as the UWB estimator writes them) and `truth.jsonl` (every person: a carrier
     under its node ID, the others under their person ID with group `no-node`)."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from fgloc.io.folder import CAMERA_SIMULATION
+    from fgloc.io.outputs import own_files
+
     paths = (out_dir / "log.jsonl", out_dir / "nodes.jsonl", out_dir / "truth.jsonl")
-    write_log(paths[0], sim.tracks)
     estimates = sorted(_estimates(sim.nodes), key=_time_of)
     truth = sorted(_truth_records(sim), key=_time_of)
-    write_log(paths[1], estimates)
-    write_log(paths[2], truth)
+    with own_files(out_dir, CAMERA_SIMULATION):  # fgloc's earlier ones replaced, no others
+        write_log(paths[0], sim.tracks)
+        write_log(paths[1], estimates)
+        write_log(paths[2], truth)
     return paths
 
 

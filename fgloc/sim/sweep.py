@@ -343,16 +343,19 @@ def _round3(v: np.ndarray) -> tuple[float, float, float]:
 def write_sweep(out: SweepOutput, out_dir: Path) -> tuple[Path, Path, Path]:
     """Write `log.jsonl`, `truth.jsonl`, `scenario.json` and `building.json` (the floors'
     slab heights, which `fgloc floors` reads, and each node's true floor) into `out_dir`."""
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from fgloc.io.folder import SWEEP_SIMULATION
+    from fgloc.io.outputs import own_files
+
     log_path, truth_path = out_dir / "log.jsonl", out_dir / "truth.jsonl"
     building_path = out_dir / "building.json"
-    write_log(log_path, out.records)
-    write_log(truth_path, out.truth)
-    (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
     building = {
         "floor_z_m": out.floor_z_m,
         "sweep_end_t": out.scenario.t0_s + out.sweep_end_s,
         "true_floor": out.floor_of,
     }
-    building_path.write_text(json.dumps(building, indent=2) + "\n")
+    with own_files(out_dir, SWEEP_SIMULATION):  # fgloc's earlier ones replaced, no others
+        write_log(log_path, out.records)
+        write_log(truth_path, out.truth)
+        (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
+        building_path.write_text(json.dumps(building, indent=2) + "\n")
     return log_path, truth_path, building_path
