@@ -399,3 +399,21 @@ def test_a_users_recording_is_refused_and_fgloc_s_own_replaced(tmp_path: Path) -
     assert outputs.claim_recording(tmp_path) == tmp_path / "recording.rrd"
     outputs._held.pop().close()  # held until the process ends, in a CLI run
     assert read_manifest(tmp_path) == {"recording.rrd": "recording"}
+
+
+def test_smoothing_logs_with_hostile_names_through_the_cli(
+    log: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The issue's cases end to end: `...jsonl` wrote into OUT/.. and `runs.json.jsonl`
+    ended in an IsADirectoryError."""
+    logs = [tmp_path / "logs" / "...jsonl", tmp_path / "logs" / "runs.json.jsonl"]
+    logs[0].parent.mkdir()
+    for p in logs:
+        p.write_bytes(log.read_bytes())
+    out = tmp_path / "out"
+    argv = ["smooth", *map(str, logs), "--out", str(out), "--no-progress"]
+    assert _main(argv, monkeypatch) == 0
+    assert sorted(os.listdir(tmp_path)) == ["logs", "out"]
+    runs = json.loads((out / "runs.json").read_text())["logs"]
+    assert [Path(r["out_dir"]).name for r in runs] == ["%2E.", "%72uns.json"]
+    assert all((Path(r["out_dir"]) / "estimates.jsonl").stat().st_size > 0 for r in runs)

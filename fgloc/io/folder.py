@@ -161,7 +161,7 @@ class OutputFolder:
         self, products: Sequence[Product], stale: list[str], inputs: Iterable[Path | str]
     ) -> None:
         root = self.path.resolve()
-        own_folders = {rel for rel in self.entries if (self.path / rel).is_dir()}
+        own_folders = {r for r in self.entries if "/" not in r and (self.path / r).is_dir()}
         for given in inputs:
             path = Path(given).resolve()
             if not path.is_relative_to(root) or path == root:
