@@ -18,7 +18,7 @@ from hypothesis import strategies as st
 from fgloc.cli import main
 from fgloc.config import load_config
 from fgloc.distributed import LogStatus, out_dirs, smooth_logs
-from fgloc.errors import FolderInUseError, UnsafeOutputError
+from fgloc.errors import FolderInUseError, OutputError, UnsafeOutputError
 from fgloc.io.folder import (
     ESTIMATES,
     LOCK_NAME,
@@ -417,3 +417,19 @@ def test_smoothing_logs_with_hostile_names_through_the_cli(
     runs = json.loads((out / "runs.json").read_text())["logs"]
     assert [Path(r["out_dir"]).name for r in runs] == ["%2E.", "%72uns.json"]
     assert all((Path(r["out_dir"]) / "estimates.jsonl").stat().st_size > 0 for r in runs)
+
+
+@pytest.mark.parametrize("name", [LOCK_NAME, MANIFEST_NAME, ".status.json.tmp"])
+def test_a_planted_link_at_fgloc_s_hidden_names_is_never_written_through(
+    name: str, tmp_path: Path
+) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("mine\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / name).symlink_to(victim)
+    try:  # refused (the lock, the temporary file), or the link replaced (the manifest)
+        RunOutputs(out, "").close({})
+    except OutputError:
+        assert name != MANIFEST_NAME
+    assert victim.read_text() == "mine\n"

@@ -64,18 +64,21 @@ class _Lock:
     def __init__(self, folder: Path) -> None:
         self.path = folder / LOCK_NAME
         try:
-            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
         except OSError as err:
             raise OutputError(f"cannot use output folder {folder}: {err}") from err
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             holder = os.pread(self.fd, 32, 0).decode(errors="replace").strip() or "?"
             os.close(self.fd)
             raise FolderInUseError(
                 f"{folder} is in use by another fgloc run (pid {holder}): wait for it to end, "
                 "or choose another --out"
             ) from None
+        except OSError as err:  # a file system without locks: no run is safe there
+            os.close(self.fd)
+            raise OutputError(f"cannot lock output folder {folder}: {err}") from err
         os.ftruncate(self.fd, 0)
         os.pwrite(self.fd, f"{os.getpid()}\n".encode(), 0)
         self.users = 0
@@ -239,7 +242,8 @@ class OutputFolder:
         ]
         write_text_atomic(self.path / MANIFEST_NAME, "".join(lines))
         try:
-            self._journal = os.open(self.path / MANIFEST_NAME, os.O_WRONLY | os.O_APPEND)
+            flags = os.O_WRONLY | os.O_APPEND | os.O_NOFOLLOW
+            self._journal = os.open(self.path / MANIFEST_NAME, flags)
         except OSError as err:
             raise OutputError(f"cannot write {self.path / MANIFEST_NAME}: {err}") from err
 
