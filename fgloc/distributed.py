@@ -23,7 +23,8 @@ from tqdm import tqdm
 from fgloc.config import EstimatorConfig
 from fgloc.errors import ConfigError, Interrupted, WorkerError
 from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
-from fgloc.io.folder import RUNS_NAME, OutputFolder, Product, folder_name
+from fgloc.io.folder import OutputFolder
+from fgloc.io.names import RUNS_NAME, Product, folder_name
 from fgloc.io.outputs import write_text_atomic
 from fgloc.logformat import ReadReport
 from fgloc.measurements import Record
@@ -48,7 +49,7 @@ class LogStatus:
 def out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
     """`OUT/<log name>/` per log (the name without .jsonl / .gz); a name that repeats gets
     its parent directory's name in front, then a number. Each is one folder strictly inside
-    `OUT`, never one of fgloc's own names there, one per log (`fgloc.io.folder.folder_name`;
+    `OUT`, never one of fgloc's own names there, one per log (`fgloc.io.names.folder_name`;
     letter case ignored, for case-insensitive file systems)."""
     taken: set[str] = set()
     dirs = []

@@ -19,14 +19,8 @@ from fgloc.cli import main
 from fgloc.config import load_config
 from fgloc.distributed import LogStatus, out_dirs, smooth_logs
 from fgloc.errors import FolderInUseError, OutputError, UnsafeOutputError
-from fgloc.io.folder import (
-    ESTIMATES,
-    LOCK_NAME,
-    MANIFEST_NAME,
-    OWN_NAMES,
-    OutputFolder,
-    read_manifest,
-)
+from fgloc.io.folder import OutputFolder, read_manifest
+from fgloc.io.names import ESTIMATES, LOCK_NAME, MANIFEST_NAME, OWN_NAMES
 from fgloc.io.outputs import RunOutputs, tum_file_name
 from fgloc.logformat import write_log
 from fgloc.measurements import Estimate
@@ -240,7 +234,8 @@ def test_a_users_folder_at_a_log_folder_s_name_is_refused(tmp_path: Path) -> Non
 
 
 HOLDER = (
-    "import sys; from pathlib import Path; from fgloc.io.folder import OutputFolder, ESTIMATES\n"
+    "import sys; from pathlib import Path; from fgloc.io.folder import OutputFolder\n"
+    "from fgloc.io.names import ESTIMATES\n"
     "OutputFolder(Path(sys.argv[1])).open([ESTIMATES]); print('ready', flush=True)\n"
     "sys.stdin.read()\n"
 )

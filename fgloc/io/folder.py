@@ -22,18 +22,14 @@ from __future__ import annotations
 
 import fcntl
 import fnmatch
-import hashlib
 import json
 import os
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from urllib.parse import quote
 
 from fgloc.errors import FolderInUseError, OutputError, UnsafeOutputError
+from fgloc.io.names import FOLDER_FILES, LOCK_NAME, MANIFEST_NAME, Product
 
-MANIFEST_NAME = ".fgloc-outputs.jsonl"
-LOCK_NAME = ".fgloc.lock"
 _declared: list[Path] = []  # the inputs of this process's command (`declare_inputs`)
 
 
@@ -45,17 +41,6 @@ def declare_inputs(*paths: Path | str | None) -> None:
 
 
 _LOCKS: dict[Path, _Lock] = {}  # this process's locks, by resolved folder
-
-
-@dataclass(frozen=True)
-class Product:
-    """What one part of a run writes in DIR: `group` names it in the manifest; `names` are
-    the top-level names it owns (file names, folder names, or `fnmatch` patterns);
-    `folders` are those of `names` it fills with files of its own (`tum`)."""
-
-    group: str
-    names: tuple[str, ...]
-    folders: tuple[str, ...] = ()
 
 
 class _Lock:
@@ -201,7 +186,7 @@ class OutputFolder:
     def _check_folder(self, folder: str) -> None:
         """A folder of fgloc's may hold a user's files (left as they are), but none with a
         name the run could write there."""
-        pattern = _FOLDER_FILES.get(folder, "*")
+        pattern = FOLDER_FILES.get(folder, "*")
         for name in _top_names(self.path / folder):
             rel = f"{folder}/{name}"
             if rel not in self.entries and fnmatch.fnmatchcase(name, pattern):
@@ -246,65 +231,6 @@ class OutputFolder:
             self._journal = os.open(self.path / MANIFEST_NAME, flags)
         except OSError as err:
             raise OutputError(f"cannot write {self.path / MANIFEST_NAME}: {err}") from err
-
-
-_FOLDER_FILES = {"tum": "*.tum"}  # the names a run writes in its folders
-MAX_NAME_BYTES = 200
-
-
-def safe_name(text: str) -> str:
-    """A plain file name for any text, injective: percent-encoding (`/` -> `%2F`, `%` ->
-    `%25`, `~` -> `%7E`, a leading `.` -> `%2E`), and a text whose encoding is longer than
-    `MAX_NAME_BYTES` shortened to its start, `~` and the SHA-256 of the whole text (`~`
-    appears in no other name, so a shortened name never equals an ordinary one)."""
-    name = quote(text, safe="-_", errors="surrogatepass").replace("~", "%7E")
-    if name.startswith("."):  # no hidden files, no `.` or `..`
-        name = "%2E" + name[1:]
-    if len(name) > MAX_NAME_BYTES:  # ASCII: characters are bytes
-        digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()
-        name = f"{name[: MAX_NAME_BYTES - len(digest) - 1]}~{digest}"
-    return name
-
-
-def folder_name(text: str) -> str:
-    """`safe_name`, and never one of fgloc's own names in DIR (in any letter case: the first
-    character is then percent-encoded too), so a log's folder cannot take their place."""
-    name = safe_name(text)
-    if any(fnmatch.fnmatch(name.lower(), own.lower()) for own in OWN_NAMES):
-        name = f"%{ord(name[0]):02X}{name[1:]}"
-    return name
-
-
-ESTIMATES = Product("estimates", ("estimates.jsonl", "status.json", "config.yaml", "tum"), ("tum",))
-RECORDING = Product("recording", ("recording.rrd",))
-LIVE_LOG = Product("live-log", ("log.jsonl",))
-CAPTURES = Product("captures", ("capture.*.fgcap",))
-RUNS_NAME = "runs.json"
-TRACKIO_SIMULATION = Product(
-    "simulation", ("log.jsonl", "truth.jsonl", "scenario.json", "labels.jsonl")
-)
-PNPLOC_SIMULATION = Product(
-    "simulation", ("log.jsonl", "tdoa.jsonl", "truth.jsonl", "scenario.json", "schedule.json")
-)
-CAMERA_SIMULATION = Product("simulation", ("log.jsonl", "nodes.jsonl", "truth.jsonl"))
-SWEEP_SIMULATION = Product(
-    "simulation", ("log.jsonl", "truth.jsonl", "scenario.json", "building.json")
-)
-IMPORT = Product("import", ("log.jsonl.gz", "truth.jsonl.gz"))
-OWN_NAMES = (
-    *ESTIMATES.names,
-    *RECORDING.names,
-    *LIVE_LOG.names,
-    *CAPTURES.names,
-    RUNS_NAME,
-    *TRACKIO_SIMULATION.names,
-    *PNPLOC_SIMULATION.names,
-    *CAMERA_SIMULATION.names,
-    *SWEEP_SIMULATION.names,
-    *IMPORT.names,
-    MANIFEST_NAME,
-    LOCK_NAME,
-)  # the names a run writes in its folders
 
 
 def _owns(product: Product, rel: str) -> bool:

@@ -9,7 +9,7 @@
 - The folder is held by one run at a time, and the outputs of an earlier run in it are removed
   first, only those fgloc's manifest lists (`fgloc.io.folder`): stale results never sit
   beside new ones, and a user's files are never touched.
-- Node IDs become file names injectively (`fgloc.io.folder.safe_name`), so `a/b`, `a_b` and
+- Node IDs become file names injectively (`fgloc.io.names.safe_name`), so `a/b`, `a_b` and
   a long ID's shortened form never collide.
 """
 
@@ -24,7 +24,8 @@ from pathlib import Path
 from typing import Any
 
 from fgloc.errors import OutputError
-from fgloc.io.folder import ESTIMATES, RECORDING, OutputFolder, Product, safe_name
+from fgloc.io.folder import OutputFolder
+from fgloc.io.names import ESTIMATES, RECORDING, Product, safe_name
 from fgloc.logformat import record_to_json
 from fgloc.measurements import Estimate
 

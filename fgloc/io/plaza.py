@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from fgloc.errors import ConfigError, LogFormatError, OutputError
-from fgloc.io.folder import IMPORT
+from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
 from fgloc.logformat import ReadReport, write_log
 from fgloc.measurements import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth

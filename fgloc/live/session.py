@@ -21,7 +21,8 @@ import numpy as np
 
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import NoAnchorsError
-from fgloc.io.folder import CAPTURES, LIVE_LOG, OutputFolder
+from fgloc.io.folder import OutputFolder
+from fgloc.io.names import CAPTURES, LIVE_LOG
 from fgloc.io.outputs import AppendFile
 from fgloc.live.capture import (
     RX,

@@ -268,7 +268,7 @@ def write_camera_sim(sim: CameraSim, out_dir: Path) -> tuple[Path, Path, Path]:
     """`log.jsonl` (camera_track records), `nodes.jsonl` (the node trajectories as `estimate`
     records, as the UWB estimator writes them) and `truth.jsonl` (every person: a carrier
     under its node ID, the others under their person ID with group `no-node`)."""
-    from fgloc.io.folder import CAMERA_SIMULATION
+    from fgloc.io.names import CAMERA_SIMULATION
     from fgloc.io.outputs import own_files
 
     paths = (out_dir / "log.jsonl", out_dir / "nodes.jsonl", out_dir / "truth.jsonl")

@@ -300,7 +300,7 @@ def _truth(sc: PnplocScenario, tags: list[SimTag]) -> list[Truth]:
 def write_pnploc(out: PnplocOutput, out_dir: Path) -> tuple[Path, Path, Path]:
     """Write `log.jsonl` (overheard intervals), `tdoa.jsonl`, `truth.jsonl`, `scenario.json`
     and `schedule.json` (each anchor's slots, the round and the update rate) to `out_dir`."""
-    from fgloc.io.folder import PNPLOC_SIMULATION
+    from fgloc.io.names import PNPLOC_SIMULATION
     from fgloc.io.outputs import own_files
 
     paths = out_dir / "log.jsonl", out_dir / "tdoa.jsonl", out_dir / "truth.jsonl"

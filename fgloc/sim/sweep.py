@@ -343,7 +343,7 @@ def _round3(v: np.ndarray) -> tuple[float, float, float]:
 def write_sweep(out: SweepOutput, out_dir: Path) -> tuple[Path, Path, Path]:
     """Write `log.jsonl`, `truth.jsonl`, `scenario.json` and `building.json` (the floors'
     slab heights, which `fgloc floors` reads, and each node's true floor) into `out_dir`."""
-    from fgloc.io.folder import SWEEP_SIMULATION
+    from fgloc.io.names import SWEEP_SIMULATION
     from fgloc.io.outputs import own_files
 
     log_path, truth_path = out_dir / "log.jsonl", out_dir / "truth.jsonl"

@@ -597,7 +597,7 @@ def write_simulation(out: SimOutput, out_dir: Path) -> tuple[Path, Path]:
     `labels.jsonl` is not a log: one `range_label` object per range of the log, matched to
     it by (`t`, `a`, `b`), with its `true_m` distance and the `noise_m`, `nlos_m` and
     `outlier_m` parts of its error, `walls` crossed and how many of them were NLOS."""
-    from fgloc.io.folder import TRACKIO_SIMULATION
+    from fgloc.io.names import TRACKIO_SIMULATION
     from fgloc.io.outputs import own_files
 
     log_path, truth_path = out_dir / "log.jsonl", out_dir / "truth.jsonl"
