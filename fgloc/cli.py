@@ -93,14 +93,24 @@ def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: i
         return NullVisualiser()
     from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
 
-    if mode == RerunMode.save and path is None:
-        out.mkdir(parents=True, exist_ok=True)  # the run's own folder: the run makes it too
-        path = out / "recording.rrd"
+    if mode == RerunMode.save and path in (None, out / "recording.rrd"):
+        from fgloc.io.outputs import claim_recording
+
+        path = claim_recording(out)  # the run's own folder, held until the run ends
     try:
         return RerunVisualiser(RerunTarget(mode.value, str(path) if path else None, url, port))
     except VisualiserError as err:
         typer.echo(f"fgloc: rerun: {err}; the run goes on without the view", err=True)
         return NullVisualiser()
+
+
+def _declare_inputs(ctx: typer.Context, *paths: Path | str | None) -> None:
+    """The command's input files, which no output folder it opens may replace (until the
+    command ends)."""
+    from fgloc.io.folder import declare_inputs
+
+    declare_inputs(*paths)
+    ctx.call_on_close(declare_inputs)
 
 
 def _truth(path: Path | None) -> list[Truth]:
@@ -258,6 +268,7 @@ def simulate_pnploc_cmd(
 
 @app.command()
 def track(
+    ctx: typer.Context,
     sources: Annotated[
         list[str],
         typer.Argument(
@@ -291,6 +302,7 @@ def track(
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_online
 
+    _declare_inputs(ctx, *sources, config, truth, mapping)
     cfg = load_config(config)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
@@ -316,6 +328,7 @@ def track(
 
 @app.command()
 def smooth(
+    ctx: typer.Context,
     logs: Annotated[list[Path], typer.Argument(help="log file(s) (.jsonl or .jsonl.gz)")],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     config: ConfigOpt = None,
@@ -348,6 +361,7 @@ def smooth(
     from fgloc.config import load_config
     from fgloc.pipeline import read_records, run_batch
 
+    _declare_inputs(ctx, *logs, config, truth)
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     if engine not in ("local", "ray"):
