@@ -718,38 +718,42 @@ def _stoppable() -> Iterator[None]:
         raise Interrupted("interrupted (Ctrl-C)", signal.SIGINT) from err
 
 
-def _raise_on_sigterm(signum: int, frame: object) -> None:
-    raise Interrupted("stopped by SIGTERM", signum)
-
-
 def main() -> None:
     """Entry point: typed errors become one line on stderr and the error's exit code; Ctrl-C
-    and SIGTERM stop the run after its outputs are flushed (exit 130 and 143)."""
+    and SIGTERM stop the run after its outputs are flushed (exit 130 and 143; the first
+    signal starts the stop, later ones cannot cut the flush short: `fgloc.stops`)."""
+    from fgloc import stops
+
     pin_hash_seed()  # live runs and replays: the same estimates from the same bytes
-    signal.signal(signal.SIGTERM, _raise_on_sigterm)
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # also when started in background
+    for signum in (signal.SIGINT, signal.SIGTERM):  # SIGINT also when started in background
+        signal.signal(signum, stops.on_signal)
     try:
-        code = app(standalone_mode=False)  # typer returns (not raises) 130 on Ctrl-C it caught
-        if isinstance(code, int) and code:
-            sys.exit(code)
-    except Interrupted as err:
-        typer.echo(f"fgloc: {err}; the results so far are written", err=True)
-        sys.exit(err.exit_code)
-    except FglocError as err:
-        typer.echo(f"fgloc: error: {err}", err=True)
-        sys.exit(err.exit_code)
-    except (KeyboardInterrupt, typer.Abort):
-        typer.echo("fgloc: interrupted (Ctrl-C); the results so far are written", err=True)
-        sys.exit(130)
-    except typer.Exit as done:
-        sys.exit(done.exit_code)
-    except typer.TyperException as err:  # usage errors: typer prints them itself
-        show = getattr(err, "show", None)
-        if callable(show):
-            show()
-        else:
+        try:
+            code = app(standalone_mode=False)  # typer returns (not raises) 130 on Ctrl-C it caught
+            if isinstance(code, int) and code:
+                sys.exit(code)
+        except Interrupted as err:
+            typer.echo(f"fgloc: {err}; the results so far are written", err=True)
+            sys.exit(err.exit_code)
+        except FglocError as err:
             typer.echo(f"fgloc: error: {err}", err=True)
-        sys.exit(int(getattr(err, "exit_code", 2)))
+            stopped = stops.requested()  # e.g. workers that the same Ctrl-C stopped
+            sys.exit(err.exit_code if stopped is None else 128 + stopped)
+        except (KeyboardInterrupt, typer.Abort):
+            typer.echo("fgloc: interrupted (Ctrl-C); the results so far are written", err=True)
+            sys.exit(130)
+        except typer.Exit as done:
+            sys.exit(done.exit_code)
+        except typer.TyperException as err:  # usage errors: typer prints them itself
+            show = getattr(err, "show", None)
+            if callable(show):
+                show()
+            else:
+                typer.echo(f"fgloc: error: {err}", err=True)
+            sys.exit(int(getattr(err, "exit_code", 2)))
+    finally:  # the outputs are written: a signal now must not turn the exit into a kill
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_IGN)  # (Python resets its own handlers first)
 
 
 if __name__ == "__main__":

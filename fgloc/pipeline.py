@@ -16,6 +16,7 @@ from typing import Any
 
 from tqdm import tqdm
 
+from fgloc import stops
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import Interrupted, NoAnchorsError, WorkerError
 from fgloc.estimator.batch import BatchSmoother
@@ -163,35 +164,50 @@ def run_online(
             summary.latencies_s.add(result.latency_s)
             summary.add(result.estimates, keep_estimates)
             if outputs is not None:
-                outputs.write(result.estimates)
+                with stops.held():  # the round's lines go out whole, in every file
+                    outputs.write(result.estimates)
             viz.update(result)
             if on_round is not None:  # the round's estimates are out: written and shown
                 on_round(result, summary)
             if outputs is not None and outputs.due():
                 _snapshot(summary, tracker, start, hops)
-                outputs.checkpoint(summary.document())
+                with stops.held():  # no temporary file left half-written
+                    outputs.checkpoint(summary.document())
                 release_free_heap()
     except BaseException as err:
         error = err
         raise
     finally:
-        _ended(summary, error)
-        try:
-            _snapshot(summary, tracker, start, hops)
-        except WorkerError as err:  # the graphs' workers failed: the last snapshot stands
-            summary.warnings = [*summary.warnings, f"final node status not read: {err}"]
-        finally:
-            if isinstance(tracker, DecoupledTracker | TagFleet):
-                tracker.close()
-        if outputs is not None:
-            outputs.close(summary.document())
-        if error is not None:
-            viz.close()
+        with stops.held():  # a signal now must not cut the final flush short
+            _close_online(summary, error, tracker, start, hops, outputs)
+            if error is not None:
+                viz.close()
     try:
         viz.finish()
     finally:
         viz.close()
     return summary
+
+
+def _close_online(
+    summary: RunSummary,
+    error: BaseException | None,
+    tracker: OnlineTracker | DecoupledTracker | TagFleet,
+    start: float,
+    hops: RoundHops,
+    outputs: RunOutputs | None,
+) -> None:
+    """The end of an online run: how it ended, the final node status and `status.json`."""
+    _ended(summary, error)
+    try:
+        _snapshot(summary, tracker, start, hops)
+    except WorkerError as err:  # the graphs' workers failed: the last snapshot stands
+        summary.warnings = [*summary.warnings, f"final node status not read: {err}"]
+    finally:
+        if isinstance(tracker, DecoupledTracker | TagFleet):
+            tracker.close()
+    if outputs is not None:
+        outputs.close(summary.document())
 
 
 def _online_tracker(config: EstimatorConfig) -> OnlineTracker | DecoupledTracker | TagFleet:
@@ -242,7 +258,8 @@ def run_batch(
         bar.update(n_records)
         if outputs is not None and outputs.due():
             _snapshot(summary, smoother, start)
-            outputs.checkpoint(summary.document())
+            with stops.held():  # no temporary file left half-written
+                outputs.checkpoint(summary.document())
 
     hops: RoundHops | None = None
     error: BaseException | None = None
@@ -257,17 +274,18 @@ def run_batch(
         summary.add(annotated, keep=True)
     except BaseException as err:
         error = err
-        if isinstance(err, KeyboardInterrupt | Interrupted):
-            summary.add(smoother.partial_estimates(), keep=True)
         raise
     finally:
-        _ended(summary, error)
-        _snapshot(summary, smoother, start, hops)
-        if outputs is not None:
-            outputs.write(summary.estimates)
-            outputs.close(summary.document())
-        if error is not None:
-            viz.close()
+        with stops.held():  # later signals are noted: the estimates so far are written whole
+            if isinstance(error, KeyboardInterrupt | Interrupted):
+                summary.add(smoother.partial_estimates(), keep=True)
+            _ended(summary, error)
+            _snapshot(summary, smoother, start, hops)
+            if outputs is not None:
+                outputs.write(summary.estimates)
+                outputs.close(summary.document())
+            if error is not None:
+                viz.close()
     try:
         viz.setup(smoother.anchor_positions(), truth)
         for rnd in _rounds_of(summary.estimates, config.online.round_period_s, residuals):
