@@ -324,6 +324,9 @@ def smooth(
     address: Annotated[
         str | None, typer.Option(help="ray: an existing cluster (default: a local Ray)")
     ] = None,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", min=0.1, help="ray: give up connecting after, s")
+    ] = 30.0,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
     DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
@@ -343,12 +346,18 @@ def smooth(
     chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
     if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
         _smooth_many(
-            logs, out, cfg, "ray" if engine == "ray" else "local", address, strict, progress
+            logs,
+            out,
+            cfg,
+            "ray" if engine == "ray" else "local",
+            (address, connect_timeout),
+            strict,
+            progress,
         )
         return
     records, report = read_records(str(logs[0]), strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
-    with _stoppable(), _chunk_map(chunks_on_ray, address) as chunk_map:
+    with _stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
         summary = run_batch(
             records, cfg, report, out, viz, _truth(truth), progress=progress, chunk_map=chunk_map
         )
@@ -356,14 +365,16 @@ def smooth(
 
 
 @contextmanager
-def _chunk_map(on_ray: bool, address: str | None) -> Iterator[ChunkMap | None]:
+def _chunk_map(
+    on_ray: bool, address: str | None, connect_timeout_s: float
+) -> Iterator[ChunkMap | None]:
     """Where a chunked log's chunks run: as Ray tasks, or (None) in local processes."""
     if not on_ray:
         yield None
         return
     from fgloc.distributed import ray_chunk_map
 
-    with ray_chunk_map(address) as chunk_map:
+    with ray_chunk_map(address, connect_timeout_s) as chunk_map:
         yield chunk_map
 
 
@@ -372,14 +383,17 @@ def _smooth_many(
     out: Path,
     cfg: EstimatorConfig,
     engine: Engine,
-    address: str | None,
+    cluster: tuple[str | None, float],  # ray: its address (None: a local Ray), connect timeout
     strict: bool,
     progress: bool,
 ) -> None:
     from fgloc.distributed import smooth_logs
 
+    address, timeout_s = cluster
     with _stoppable():
-        statuses = smooth_logs(logs, out, cfg, engine, address, strict, progress)
+        statuses = smooth_logs(
+            logs, out, cfg, engine, address, strict, progress, connect_timeout_s=timeout_s
+        )
     for st in statuses:
         typer.echo(
             f"{st.log}: {st.state}, {st.estimates} estimates, {st.bad_records} bad records, "

@@ -9,7 +9,11 @@ Ray is the optional extra `fgloc[distributed]`; the local engine needs nothing m
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
+import signal
+import socket
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
@@ -27,6 +31,8 @@ from fgloc.measurements import Record
 
 Engine = Literal["local", "ray"]
 RETRIES = 2  # runs of a task again after its worker process died
+CONNECT_TIMEOUT_S = 30.0  # a Ray cluster that does not answer within this is an error
+LOOPBACK = "127.0.0.1"
 
 
 @dataclass
@@ -101,6 +107,7 @@ def smooth_logs(
     strict: bool = False,
     progress: bool = True,
     task: Task = smooth_log,
+    connect_timeout_s: float = CONNECT_TIMEOUT_S,
 ) -> list[LogStatus]:
     """Every log smoothed into its own directory under `out`; the statuses in the logs'
     order, also written to `out/runs.json`."""
@@ -116,7 +123,7 @@ def smooth_logs(
         with tqdm(total=len(jobs), unit="log", disable=not progress, leave=False) as bar:
             if engine == "ray":
                 cpus = max(1, config.batch.workers)  # a chunked log's processes
-                _on_ray(jobs, address, task, cpus, statuses, bar.update)
+                _on_ray(jobs, (address, connect_timeout_s), task, cpus, statuses, bar.update)
             else:
                 for i, job in enumerate(jobs):
                     statuses[i] = task(*job)
@@ -130,14 +137,14 @@ def smooth_logs(
 
 def _on_ray(
     jobs: list[tuple[str, str, dict[str, Any], bool]],
-    address: str | None,
+    cluster: tuple[str | None, float],  # its address (None: a local Ray), connect timeout
     task: Task,
     cpus: int,
     statuses: list[LogStatus],
     advance: Callable[[int], object],
 ) -> None:
     """Fill `statuses` as the tasks end, in any order."""
-    with _ray_session(address) as ray:
+    with _ray_session(*cluster) as ray:
         remote = ray.remote(max_retries=RETRIES, retry_exceptions=False, num_cpus=cpus)(task)
         refs = [remote.remote(*job) for job in jobs]
         index = {ref: i for i, ref in enumerate(refs)}
@@ -151,20 +158,119 @@ def _on_ray(
 
 
 @contextmanager
-def _ray_session(address: str | None) -> Iterator[Any]:
+def _ray_session(
+    address: str | None, connect_timeout_s: float = CONNECT_TIMEOUT_S
+) -> Iterator[Any]:
     """Ray, connected to the cluster at `address` or to a local instance it starts (and
-    stops again); an instance already connected is used as it is."""
+    stops again); an instance already connected is used as it is. A cluster that cannot be
+    reached within `connect_timeout_s` is a `WorkerError` (Ray itself would retry for ever);
+    the local instance listens on 127.0.0.1 only."""
     ray = _import_ray()
-    started_here = not ray.is_initialized()
-    if started_here and address:
-        ray.init(address=address, log_to_driver=False)
-    elif started_here:
-        ray.init(include_dashboard=False, log_to_driver=False)
-    try:
+    if ray.is_initialized():
         yield ray
-    finally:
-        if started_here:
+        return
+    with _loopback_stays_loopback(not address or _on_loopback(address)):
+        _init_ray(ray, address, connect_timeout_s)
+        try:
+            yield ray
+        finally:
             ray.shutdown()
+
+
+def _init_ray(ray: Any, address: str | None, timeout_s: float) -> None:
+    """`ray.init`, after a check that the cluster answers at all, keeping fgloc's own SIGINT
+    and SIGTERM handlers (`ray.init` replaces the SIGTERM one)."""
+    if address and address not in ("auto", "local") and "://" not in address:
+        _probe(address, timeout_s)
+    kwargs: dict[str, Any] = {"log_to_driver": False}
+    if address:
+        kwargs["address"] = address
+    else:  # a local instance: this machine only (no dashboard, every service on loopback)
+        kwargs.update(include_dashboard=False, _node_ip_address=LOOPBACK)
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        ray.init(**kwargs)
+    except (ConnectionError, ValueError, RuntimeError, ray.exceptions.RayError) as err:
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        where = f"the Ray cluster at {address}" if address else "a local Ray instance"
+        raise WorkerError(f"cannot connect to {where}: {reason}") from err
+    finally:
+        for signum, handler in handlers.items():
+            if handler is not None:
+                signal.signal(signum, handler)
+
+
+def _probe(address: str, timeout_s: float) -> None:
+    """A TCP connection to the cluster's `host:port`, so that nothing listening there (or
+    no route to it) is said within the timeout instead of Ray's endless retries."""
+    host, _, port = address.rpartition(":")
+    try:
+        number = int(port)
+    except ValueError:
+        raise ConfigError(f"a Ray address is host:port, not '{address}'") from None
+    deadline = time.monotonic() + timeout_s
+    try:
+        with socket.create_connection((host.strip("[]"), number), timeout=timeout_s) as conn:
+            speaks = os.environ.get("RAY_USE_TLS", "0") in ("0", "") and _speaks_grpc(
+                conn, deadline
+            )
+    except OSError as err:
+        timed_out = isinstance(err, TimeoutError)
+        reason = f"no answer within {timeout_s:g} s" if timed_out else (err.strerror or str(err))
+        raise WorkerError(
+            f"cannot reach the Ray cluster at {address}: {reason} "
+            "(is `ray start --head` running there?)"
+        ) from err
+    if speaks is False:
+        raise WorkerError(
+            f"{address} does not answer as a Ray cluster (no gRPC answer within {timeout_s:g} s)"
+        )
+
+
+def _speaks_grpc(conn: socket.socket, deadline: float) -> bool | None:
+    """Whether the server answers an HTTP/2 preface with its SETTINGS frame, as Ray's GCS
+    (gRPC) does; None when it closed the connection without a word (let Ray say why)."""
+    conn.sendall(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + bytes([0, 0, 0, 4, 0, 0, 0, 0, 0]))
+    head = b""
+    while len(head) < 9:
+        conn.settimeout(max(0.001, deadline - time.monotonic()))
+        try:
+            chunk = conn.recv(9 - len(head))
+        except TimeoutError:
+            return False
+        if not chunk:
+            return None if not head else False
+        head += chunk
+    return head[3] == 4  # frame type 4: SETTINGS
+
+
+def _on_loopback(address: str) -> bool:
+    host = address.rpartition(":")[0].strip("[]")
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return host == "localhost"
+
+
+@contextmanager
+def _loopback_stays_loopback(active: bool) -> Iterator[None]:
+    """Ray replaces a loopback address (of the cluster, of this node) by this host's
+    interface address when it takes itself to be on a cluster (Ray 2.x,
+    `services.get_node_ip_address`): while a session on this machine lasts, it is not."""
+    try:
+        from ray._private import ray_constants
+    except ImportError:  # another Ray layout: nothing to keep
+        active = False
+    if not active:
+        yield
+        return
+    before = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        if before is not None:
+            ray_constants.ENABLE_RAY_CLUSTER = before
 
 
 def _collect(ray: Any, ref: Any, job: tuple[str, str, dict[str, Any], bool]) -> LogStatus:
@@ -187,11 +293,13 @@ def _import_ray() -> Any:
 
 
 @contextmanager
-def ray_chunk_map(address: str | None) -> Iterator[ChunkMap]:
+def ray_chunk_map(
+    address: str | None, connect_timeout_s: float = CONNECT_TIMEOUT_S
+) -> Iterator[ChunkMap]:
     """A chunk map (`ChunkedSmoother`) that runs one long log's chunks as Ray tasks (a task
     whose worker dies is run again, up to `RETRIES` times; one that still fails fails the
     log, as a typed `WorkerError`)."""
-    with _ray_session(address) as ray:
+    with _ray_session(address, connect_timeout_s) as ray:
         remote = ray.remote(max_retries=RETRIES)(smooth_chunk)
 
         def run(

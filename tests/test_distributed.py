@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import os
 import secrets
@@ -17,11 +18,13 @@ import numpy as np
 import pytest
 
 from fgloc.config import load_config
-from fgloc.distributed import LogStatus, out_dirs, smooth_log, smooth_logs
+from fgloc.distributed import LogStatus, _probe, out_dirs, smooth_log, smooth_logs
+from fgloc.errors import ConfigError, WorkerError
 from fgloc.logformat import write_log
 from tests.helpers import simulated_testbed
 
 ray = pytest.importorskip("ray")
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -79,6 +82,81 @@ def test_every_log_gets_its_directory_and_a_corrupt_one_is_reported(
     runs = json.loads((tmp_path / "runs.json").read_text())
     assert [r["state"] for r in runs["logs"]] == [s.state for s in statuses]
     assert all(_estimates(s.out_dir) for s in statuses[:2])
+
+
+_LISTENING = """
+import json, signal, psutil
+from fgloc.distributed import _ray_session
+def answer():
+    return 42
+signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a handler of fgloc's own
+with _ray_session(None) as ray:
+    assert ray.get(ray.remote(answer).remote()) == 42
+    listening = []
+    for proc in psutil.Process().children(recursive=True):
+        try:
+            conns = proc.net_connections(kind="inet")
+        except psutil.Error:
+            continue
+        listening += [c.laddr.ip for c in conns if c.status == psutil.CONN_LISTEN]
+    kept = signal.getsignal(signal.SIGTERM) == signal.SIG_IGN
+print(json.dumps({"listening": listening, "handler_kept": kept}))
+"""
+
+
+def test_a_local_ray_that_fgloc_starts_listens_on_loopback_only() -> None:
+    """Every listening socket of the Ray processes fgloc starts (GCS, raylet, workers,
+    agents) is on 127.0.0.1, and fgloc's SIGTERM handler survives `ray.init`. In a child
+    process: Ray keeps the first session's authentication for the rest of a process."""
+    pytest.importorskip("psutil")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    env["RAY_USAGE_STATS_ENABLED"] = "0"
+    done = subprocess.run(
+        [sys.executable, "-c", _LISTENING],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
+    assert done.returncode == 0, done.stderr
+    found = json.loads(done.stdout.strip().splitlines()[-1])
+    assert found["handler_kept"]
+    assert len(found["listening"]) >= 2, found  # the GCS and the raylet at least
+    for ip in found["listening"]:
+        assert ipaddress.ip_address(ip.removeprefix("::ffff:")).is_loopback, found
+
+
+def test_an_unreachable_cluster_is_one_line_and_exit_code_6_within_the_timeout(
+    logs: list[Path], tmp_path: Path
+) -> None:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    args = ["smooth", str(logs[0]), "--out", str(tmp_path / "out"), "--engine", "ray"]
+    args += ["--address", "127.0.0.1:1", "--connect-timeout", "3", "--no-progress"]
+    done = subprocess.run(
+        [sys.executable, "-m", "fgloc.cli", *args],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,  # Ray itself would retry for ever
+        check=False,
+    )
+    assert done.returncode == 6, done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert "cannot reach the Ray cluster at 127.0.0.1:1" in line
+
+
+def test_a_port_that_does_not_speak_grpc_fails_within_the_timeout() -> None:
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        address = f"127.0.0.1:{server.getsockname()[1]}"
+        with pytest.raises(WorkerError, match="does not answer as a Ray cluster"):
+            _probe(address, 0.5)  # it accepts (the backlog) and never says a word
+    with pytest.raises(ConfigError):
+        _probe("127.0.0.1:port", 0.5)
 
 
 def test_ray_results_are_identical_to_the_local_run(
