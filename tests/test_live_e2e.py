@@ -276,3 +276,37 @@ def test_a_device_speaking_another_protocol_is_reported(tmp_path: Path) -> None:
     assert "speaks jsonl, not dwm1001-shell" in run.stdout + run.stderr, run.stderr
     status = json.loads((tmp_path / "run" / "status.json").read_text())["live"]
     assert any("jsonl" in p for p in status["problems"])
+
+
+def test_a_live_run_stopped_by_ctrl_c_solves_what_it_received_as_its_replay(
+    tmp_path: Path,
+) -> None:
+    """Ctrl-C (twice, then SIGTERM) mid-run: the links stop, every frame they captured is
+    still cut and solved, so the replay of the captures gives the same estimates."""
+    with _emulator(
+        tmp_path, "--protocol", "jsonl", "--pty", "--duration", "8", finish=False
+    ) as info:
+        (source,) = _info(info)["sources"]
+        track = subprocess.Popen(
+            [sys.executable, "-m", "fgloc.cli", "track", source, "--out", str(tmp_path / "run")],
+            env=_env(),
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        estimates = tmp_path / "run" / "estimates.jsonl"
+        deadline = time.monotonic() + 60
+        while not (estimates.exists() and estimates.stat().st_size > 5_000):
+            assert track.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        for sig in (signal.SIGINT, signal.SIGINT, signal.SIGTERM):
+            track.send_signal(sig)
+            time.sleep(0.02)
+        _, err = track.communicate(timeout=60)
+    assert track.returncode == 130, err
+    status = json.loads((tmp_path / "run" / "status.json").read_text())
+    assert status["run"]["state"] == "interrupted"
+    replay = _fgloc("replay", str(tmp_path / "run"), "--out", str(tmp_path / "replay"))
+    assert replay.returncode == 0, replay.stderr
+    live = estimates.read_bytes()
+    assert live and live == (tmp_path / "replay" / "estimates.jsonl").read_bytes()

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from fgloc import stops
 from fgloc.config import EstimatorConfig, config_yaml
 from fgloc.errors import NoAnchorsError, OutputError
 from fgloc.io.outputs import AppendFile
@@ -43,6 +44,7 @@ from fgloc.viz.base import NullVisualiser, Visualiser
 from fgloc.viz.style import LATENCY, LINKS
 
 LOG_NAME = "log.jsonl"
+POLL_S = 0.1  # a live run sees a stop signal within this
 
 
 @dataclass
@@ -75,29 +77,44 @@ class _LineSink:
 
 
 class _LiveFrames:
-    """The sequencer's frames, ending after `duration_s` or `until_idle_s` without bytes."""
+    """The sequencer's frames, ending after `duration_s`, `until_idle_s` without bytes, or a
+    signal (Ctrl-C, SIGTERM: `fgloc.stops`). At the end the links stop first, then every
+    frame they captured is still handed out: a stopped run solves what it received, as its
+    replay does."""
 
-    def __init__(self, seq: Sequencer, opts: LiveOptions) -> None:
-        self.seq = seq
+    def __init__(self, seq: Sequencer, opts: LiveOptions, links: list[Link]) -> None:
+        self.seq, self.links = seq, links
         now = time.time()
         self.stop_at = now + opts.duration_s if opts.duration_s else None
         self.until_idle = opts.until_idle_s
         self.last_rx = now
+        self.draining = False
 
     def next(self, deadline: float | None) -> Frame | bool | None:
-        while True:
-            stops = [s for s in (self.stop_at, self._idle_stop()) if s is not None]
-            wait = min([d for d in (deadline, *stops) if d is not None], default=None)
+        while not self.draining:
+            ends = [s for s in (self.stop_at, self._idle_stop()) if s is not None]
+            now = time.time()
+            # woken every POLL_S to see a signal: a held one only sets a flag
+            wait = min(d for d in (deadline, *ends, now + POLL_S) if d is not None)
             frame = self.seq.get(wait)
             if frame is not None:
                 if frame.kind == RX:
                     self.last_rx = frame.t
                 return frame
             now = time.time()
-            if any(now >= s for s in stops):
-                return False
-            if deadline is not None and now >= deadline:
+            if any(now >= s for s in ends) or stops.requested() is not None:
+                self._stop_links()
+            elif deadline is not None and now >= deadline:
                 return None
+        frame = self.seq.get(0.0)  # what the links captured before they stopped
+        return False if frame is None else frame
+
+    def _stop_links(self) -> None:
+        for link in self.links:
+            link.stop()
+        for link in self.links:
+            link.join(timeout=2.0)
+        self.draining = True
 
     def _idle_stop(self) -> float | None:
         return None if self.until_idle is None else self.last_rx + self.until_idle
@@ -217,8 +234,9 @@ def track_live(
         for i, (p, c, d) in enumerate(zip(ports, conns, decoders, strict=True))
     ]
     sink = _LineSink(out / LOG_NAME)
-    stream = LiveStream(_LiveFrames(seq, opts), decoders, sink, opts.idle_s)
-    return _run(stream, specs, config, out, viz, list(truth), links, captures, sink, clock=True)
+    stream = LiveStream(_LiveFrames(seq, opts, links), decoders, sink, opts.idle_s)
+    with stops.held():  # a signal ends the frames: what was received is solved first
+        return _run(stream, specs, config, out, viz, list(truth), links, captures, sink, True)
 
 
 def _run(
@@ -256,7 +274,7 @@ def _run(
             out,
             viz,
             truth,
-            cut=lambda _records, period: stream.rounds(period),
+            cut=lambda _records, period: _rounds(stream, period),
             on_round=latency,
             extra_status=live_doc,
             problems=stream.problems,
@@ -270,6 +288,12 @@ def _run(
             c.close()
         sink.close()
     return LiveResult(summary, latency.document(), live_doc())
+
+
+def _rounds(stream: LiveStream, period_s: float) -> Iterator[list[Record]]:
+    """The stream's rounds; after the last, a signal that ended it stops the run (typed)."""
+    yield from stream.rounds(period_s)
+    stops.raise_if_requested()
 
 
 def _online(*args: Any, problems: list[str], **kwargs: Any) -> Any:
