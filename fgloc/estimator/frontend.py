@@ -49,6 +49,8 @@ from fgloc.trackio.turns import Turn, TurnDetector, TurnTestConfig
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
+MANY_PENDING = 100  # this many nodes waiting to enter is warned about (junk IDs?)
+PUT_OFF = "entry attempts put off (init.solves_per_round)"
 Row = TypeVar("Row")
 ENTRY_WINDOW_S = 2.0  # a TDoA-only entry fits its newest this long (a velocity needs 1 s)
 ENTRY_MAX_TDOAS = 240  # of them, evenly thinned to at most this many
@@ -237,7 +239,17 @@ class Frontend:
         """Warnings about the anchors and the log, oldest first."""
         head = [self.anchor_warning] if self.anchor_warning else []
         quiet = self.fix_silence.messages() + self.anchor_silence.messages()
-        return head + self._warnings + quiet
+        return head + self._warnings + quiet + self._many_pending()
+
+    def _many_pending(self) -> list[str]:
+        if len(self.pending) < MANY_PENDING:
+            return []
+        put_off = self.counts[PUT_OFF]
+        return [
+            f"{len(self.pending):,} nodes pending: heard, not localisable yet (unknown or "
+            f"corrupt IDs?); {put_off:,} entry attempts put off by the per-round budget, the "
+            "best-determined nodes tried first"
+        ]
 
     def _not_for_anchor(self, node_id: str, kind: str) -> bool:
         """Anchors are surveyed: a fix or height of one is counted and not used."""
@@ -551,19 +563,44 @@ class Frontend:
         self.tracking_since[node_id] = t
 
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]:
-        """Try to bring pending nodes into the graph, the longest-waiting first and at most
-        `budget` solves per call (bounded time per round); returns the IDs that entered."""
+        """Try to bring pending nodes into the graph, at most `budget` solves per call
+        (bounded time per round); returns the IDs that entered. The longest-waiting go
+        first, in turn, while that reaches every node waiting with an aperture within
+        `init.aperture_s`; when more wait than that (many unknown IDs: a corrupt or hostile
+        log), the best-determined go first (the most ranges, then the most other ends),
+        so real nodes enter while junk IDs wait. Solves put off are counted."""
         entered = []
         queue = sorted(self.pending.values(), key=lambda n: n.last_attempt_t)
+        if budget is not None and self._contenders(queue, now) > self._capacity(budget):
+            queue.sort(key=_entry_priority)
+            self.counts["entry rounds with more nodes waiting than the budget reaches"] += 1
         attempts = 0
-        for node in queue:
+        for i, node in enumerate(queue):
             if budget is not None and attempts >= budget:
+                if put_off := self._contenders(queue[i:], now):
+                    self.counts[PUT_OFF] += put_off
                 break
             before = node.last_attempt_t
             if self._try_enter(node, now):
                 entered.append(node.node_id)
             attempts += int(node.last_attempt_t != before and node.solved)
         return entered
+
+    def _contenders(self, nodes: list[PendingNode], now: float) -> int:
+        """How many of `nodes` are due for a try and hold enough to solve (an upper bound:
+        their oldest ranges may be about to expire)."""
+        retry_s = self.config.init.retry_s
+        return sum(
+            1
+            for n in nodes
+            if (len(n.ranges) >= MIN_APERTURE_RANGES or n.tdoas)
+            and elapsed_reaches(n.last_attempt_t, now, retry_s)
+        )
+
+    def _capacity(self, budget: int) -> int:
+        """How many waiting nodes `budget` solves a round try, in turn, within an aperture."""
+        rounds = self.config.init.aperture_s / self.config.online.round_period_s
+        return budget * max(1, int(rounds))
 
     def _try_enter(self, node: PendingNode, now: float) -> bool:
         cfg = self.config.init
@@ -839,6 +876,13 @@ class Frontend:
 
     def report(self) -> list[NodeStatus]:
         return sorted(self.status.values(), key=lambda s: (s.state != "tracking", s.node_id))
+
+
+def _entry_priority(node: PendingNode) -> tuple[int, int, float, float]:
+    """Best-determined first: the most ranges in its aperture (a real node soon has tens, an
+    ID heard once a few), then the most distinct other ends, then the longest waiting."""
+    ends = {other for _, other, *_ in node.ranges}
+    return (-len(node.ranges), -len(ends), node.last_attempt_t, node.first_t)
 
 
 def entry_rows(rows: list[Row]) -> list[Row]:
