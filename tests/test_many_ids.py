@@ -80,3 +80,13 @@ def test_smooth_with_ids_heard_once_smooths_the_real_nodes_and_warns() -> None:
     summary = run_batch(_with_junk(1_000, 1), load_config(), ReadReport(), progress=False)
     assert _tracking(summary) >= REAL
     assert any(w.startswith("1,000 nodes pending") for w in summary.warnings)
+
+
+def test_smooth_solves_few_entries_a_round_when_junk_ids_crowd_in() -> None:
+    """1,000 IDs of four random ranges each: the smoother (no budget of its own) tries at
+    most `OVERLOADED_SOLVES` entries a round, the real nodes first (at c07515a every one
+    was solved every retry: `smooth` took 148 s instead of 4 s; now 7 s)."""
+    summary = run_batch(_with_junk(1_000, 4), load_config(), ReadReport(), progress=False)
+    assert _tracking(summary) >= REAL
+    assert summary.counts[PUT_OFF] > 1_000
+    assert summary.counts["entry rounds with more nodes waiting than the budget reaches"] > 0

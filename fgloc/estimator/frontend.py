@@ -51,6 +51,9 @@ MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
 MANY_PENDING = 100  # this many nodes waiting to enter is warned about (junk IDs?)
 PUT_OFF = "entry attempts put off (init.solves_per_round)"
+# a smoother (no budget) solves at most this many entries a round once more nodes wait than
+# one a round would reach: thousands of junk IDs worth a solve each cost bounded time
+OVERLOADED_SOLVES = 1
 Row = TypeVar("Row")
 ENTRY_WINDOW_S = 2.0  # a TDoA-only entry fits its newest this long (a velocity needs 1 s)
 ENTRY_MAX_TDOAS = 240  # of them, evenly thinned to at most this many
@@ -568,12 +571,14 @@ class Frontend:
         first, in turn, while that reaches every node waiting with an aperture within
         `init.aperture_s`; when more wait than that (many unknown IDs: a corrupt or hostile
         log), the best-determined go first (the most ranges, then the most other ends),
-        so real nodes enter while junk IDs wait. Solves put off are counted."""
+        so real nodes enter while junk IDs wait (and a smoother, with no budget, solves at
+        most `OVERLOADED_SOLVES` a round). Solves put off are counted."""
         entered = []
         queue = sorted(self.pending.values(), key=lambda n: n.last_attempt_t)
-        if budget is not None and self._contenders(queue, now) > self._capacity(budget):
+        if self._contenders(queue, now) > self._capacity(budget or 1):
             queue.sort(key=_entry_priority)
             self.counts["entry rounds with more nodes waiting than the budget reaches"] += 1
+            budget = OVERLOADED_SOLVES if budget is None else budget
         attempts = 0
         for i, node in enumerate(queue):
             if budget is not None and attempts >= budget:
