@@ -765,9 +765,10 @@ def main() -> None:
             else:
                 typer.echo(f"fgloc: error: {err}", err=True)
             sys.exit(int(getattr(err, "exit_code", 2)))
-    finally:  # the outputs are written: a signal now must not turn the exit into a kill
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, signal.SIG_IGN)  # (Python resets its own handlers first)
+    finally:  # stopping, the outputs are written: a late signal must not turn the exit into
+        if stops.requested() is not None:  # a kill (Python resets its own handlers at exit)
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(signum, signal.SIG_IGN)
 
 
 if __name__ == "__main__":
