@@ -349,6 +349,9 @@ def smooth(
     address: Annotated[
         str | None, typer.Option(help="ray: an existing cluster (default: a local Ray)")
     ] = None,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", min=0.1, help="ray: give up connecting after, s")
+    ] = 30.0,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
     DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
@@ -369,12 +372,18 @@ def smooth(
     chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
     if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
         _smooth_many(
-            logs, out, cfg, "ray" if engine == "ray" else "local", address, strict, progress
+            logs,
+            out,
+            cfg,
+            "ray" if engine == "ray" else "local",
+            (address, connect_timeout),
+            strict,
+            progress,
         )
         return
     records, report = read_records(str(logs[0]), strict=strict)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
-    with _stoppable(), _chunk_map(chunks_on_ray, address) as chunk_map:
+    with _stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
         summary = run_batch(
             records, cfg, report, out, viz, _truth(truth), progress=progress, chunk_map=chunk_map
         )
@@ -382,14 +391,16 @@ def smooth(
 
 
 @contextmanager
-def _chunk_map(on_ray: bool, address: str | None) -> Iterator[ChunkMap | None]:
+def _chunk_map(
+    on_ray: bool, address: str | None, connect_timeout_s: float
+) -> Iterator[ChunkMap | None]:
     """Where a chunked log's chunks run: as Ray tasks, or (None) in local processes."""
     if not on_ray:
         yield None
         return
     from fgloc.distributed import ray_chunk_map
 
-    with ray_chunk_map(address) as chunk_map:
+    with ray_chunk_map(address, connect_timeout_s) as chunk_map:
         yield chunk_map
 
 
@@ -398,14 +409,17 @@ def _smooth_many(
     out: Path,
     cfg: EstimatorConfig,
     engine: Engine,
-    address: str | None,
+    cluster: tuple[str | None, float],  # ray: its address (None: a local Ray), connect timeout
     strict: bool,
     progress: bool,
 ) -> None:
     from fgloc.distributed import smooth_logs
 
+    address, timeout_s = cluster
     with _stoppable():
-        statuses = smooth_logs(logs, out, cfg, engine, address, strict, progress)
+        statuses = smooth_logs(
+            logs, out, cfg, engine, address, strict, progress, connect_timeout_s=timeout_s
+        )
     for st in statuses:
         typer.echo(
             f"{st.log}: {st.state}, {st.estimates} estimates, {st.bad_records} bad records, "
@@ -765,38 +779,43 @@ def _stoppable() -> Iterator[None]:
         raise Interrupted("interrupted (Ctrl-C)", signal.SIGINT) from err
 
 
-def _raise_on_sigterm(signum: int, frame: object) -> None:
-    raise Interrupted("stopped by SIGTERM", signum)
-
-
 def main() -> None:
     """Entry point: typed errors become one line on stderr and the error's exit code; Ctrl-C
-    and SIGTERM stop the run after its outputs are flushed (exit 130 and 143)."""
+    and SIGTERM stop the run after its outputs are flushed (exit 130 and 143; the first
+    signal starts the stop, later ones cannot cut the flush short: `fgloc.stops`)."""
+    from fgloc import stops
+
     pin_hash_seed()  # live runs and replays: the same estimates from the same bytes
-    signal.signal(signal.SIGTERM, _raise_on_sigterm)
-    signal.signal(signal.SIGINT, signal.default_int_handler)  # also when started in background
+    for signum in (signal.SIGINT, signal.SIGTERM):  # SIGINT also when started in background
+        signal.signal(signum, stops.on_signal)
     try:
-        code = app(standalone_mode=False)  # typer returns (not raises) 130 on Ctrl-C it caught
-        if isinstance(code, int) and code:
-            sys.exit(code)
-    except Interrupted as err:
-        typer.echo(f"fgloc: {err}; the results so far are written", err=True)
-        sys.exit(err.exit_code)
-    except FglocError as err:
-        typer.echo(f"fgloc: error: {err}", err=True)
-        sys.exit(err.exit_code)
-    except (KeyboardInterrupt, typer.Abort):
-        typer.echo("fgloc: interrupted (Ctrl-C); the results so far are written", err=True)
-        sys.exit(130)
-    except typer.Exit as done:
-        sys.exit(done.exit_code)
-    except typer.TyperException as err:  # usage errors (a bad option value): one line
-        show = getattr(err, "show", None)
-        if _usage_line(err) is None and callable(show):
-            show()  # `fgloc` alone: the help
-        else:
-            typer.echo(_usage_line(err) or f"fgloc: error: {err}", err=True)
-        sys.exit(int(getattr(err, "exit_code", 2)))
+        try:
+            code = app(standalone_mode=False)  # typer returns (not raises) 130 on Ctrl-C it caught
+            if isinstance(code, int) and code:
+                sys.exit(code)
+        except Interrupted as err:
+            typer.echo(f"fgloc: {err}; the results so far are written", err=True)
+            sys.exit(err.exit_code)
+        except FglocError as err:
+            typer.echo(f"fgloc: error: {err}", err=True)
+            stopped = stops.requested()  # e.g. workers that the same Ctrl-C stopped
+            sys.exit(err.exit_code if stopped is None else 128 + stopped)
+        except (KeyboardInterrupt, typer.Abort):
+            typer.echo("fgloc: interrupted (Ctrl-C); the results so far are written", err=True)
+            sys.exit(130)
+        except typer.Exit as done:
+            sys.exit(done.exit_code)
+        except typer.TyperException as err:  # usage errors (a bad option value): one line
+            show = getattr(err, "show", None)
+            if _usage_line(err) is None and callable(show):
+                show()  # `fgloc` alone: the help
+            else:
+                typer.echo(_usage_line(err) or f"fgloc: error: {err}", err=True)
+            sys.exit(int(getattr(err, "exit_code", 2)))
+    finally:  # stopping, the outputs are written: a late signal must not turn the exit into
+        if stops.requested() is not None:  # a kill (Python resets its own handlers at exit)
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(signum, signal.SIG_IGN)
 
 
 def _usage_line(err: typer.TyperException) -> str | None:
