@@ -320,7 +320,7 @@ def track(
                 _truth(truth),
             )
         return
-    records, report = read_records(sources[0], strict=strict)
+    records, report = read_records(sources[0], strict=strict, limits=cfg.limits)
     with _stoppable():
         summary = run_online(records, cfg, report, out, viz, _truth(truth))
     _report_run(summary, out)
@@ -381,7 +381,7 @@ def smooth(
             progress,
         )
         return
-    records, report = read_records(str(logs[0]), strict=strict)
+    records, report = read_records(str(logs[0]), strict=strict, limits=cfg.limits)
     viz = _visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with _stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
         summary = run_batch(

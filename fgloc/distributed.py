@@ -79,7 +79,7 @@ def smooth_log(log: str, out_dir: str, config: dict[str, Any], strict: bool) -> 
     report: ReadReport | None = None
     try:
         cfg = EstimatorConfig.model_validate(config)
-        records, report = read_records(log, strict=strict)
+        records, report = read_records(log, strict=strict, limits=cfg.limits)
         summary = run_batch(records, cfg, report, Path(out_dir), progress=False)
     except Interrupted:
         raise  # a stop on request stops every log

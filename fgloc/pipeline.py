@@ -25,7 +25,13 @@ from fgloc.estimator.rounds import iter_rounds
 from fgloc.io.outputs import RunOutputs
 from fgloc.io.sources import open_source
 from fgloc.io.writers import status_document
-from fgloc.logformat import ReadReport, iter_records
+from fgloc.logformat import (
+    DEFAULT_LIMITS,
+    PlausibilityLimits,
+    ReadReport,
+    finite_estimates,
+    iter_records,
+)
 from fgloc.measurements import Anchor, Estimate, Fix, Record, Truth
 from fgloc.memory import Reservoir, release_free_heap
 from fgloc.pnploc.fleet import TagFleet
@@ -53,6 +59,13 @@ class RunSummary:
     state: str = "running"
     t_last: float | None = None
     extra_status: Callable[[], dict[str, Any]] | None = None  # e.g. the live links' counts
+    not_finite: int = 0  # estimates a diverged solve gave with a non-finite time or position
+
+    def finite(self, estimates: Sequence[Estimate]) -> list[Estimate]:
+        """The estimates that can be written (finite time and position); the rest counted."""
+        kept, dropped = finite_estimates(estimates)
+        self.not_finite += dropped
+        return kept
 
     def add(self, estimates: Sequence[Estimate], keep: bool) -> None:
         self.n_estimates += len(estimates)
@@ -76,11 +89,14 @@ class RunSummary:
         return doc
 
 
-def read_records(spec: str, strict: bool = False) -> tuple[Iterator[Record], ReadReport]:
-    """A lazy stream of the good records of a log (or a serial port) and its read report."""
+def read_records(
+    spec: str, strict: bool = False, limits: PlausibilityLimits = DEFAULT_LIMITS
+) -> tuple[Iterator[Record], ReadReport]:
+    """A lazy stream of the good records of a log (or a serial port) and its read report;
+    a value outside `limits` (the configuration's `limits` section) is a bad line."""
     source = open_source(spec)
     report = ReadReport(source=source.name)
-    return iter_records(source.lines(), report, strict=strict), report
+    return iter_records(source.lines(), report, strict=strict, limits=limits), report
 
 
 def require_reference(records: Sequence[Record]) -> None:
@@ -160,7 +176,7 @@ def run_online(
         for rnd in _ReferenceCheck(records, cut=cut).rounds(config.online.round_period_s):
             result = tracker.update(rnd)
             hops.update(rnd, result.t)
-            result.estimates = hops.annotate(result.estimates)
+            result.estimates = hops.annotate(summary.finite(result.estimates))
             if summary.rounds == 0:
                 viz.setup(_anchors(tracker), truth)
             summary.rounds += 1
@@ -232,6 +248,8 @@ def _snapshot(
     if hops is not None:
         hops.status(summary.status)
     summary.counts = tracker.counts()
+    if summary.not_finite:
+        summary.counts["estimates not written: a non-finite time or position"] = summary.not_finite
     summary.warnings = tracker.warnings()
 
 
@@ -278,14 +296,14 @@ def run_batch(
         hops, annotated = hops_offline(
             all_records, result.estimates, config.online.hop_window_s, config.online.round_period_s
         )
-        summary.add(annotated, keep=True)
+        summary.add(summary.finite(annotated), keep=True)
     except BaseException as err:
         error = err
         raise
     finally:
         with stops.held():  # later signals are noted: the estimates so far are written whole
             if isinstance(error, KeyboardInterrupt | Interrupted):
-                summary.add(smoother.partial_estimates(), keep=True)
+                summary.add(summary.finite(smoother.partial_estimates()), keep=True)
             _ended(summary, error)
             _snapshot(summary, smoother, start, hops)
             if outputs is not None:

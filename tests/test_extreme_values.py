@@ -371,3 +371,37 @@ def test_a_gap_in_time_is_not_millions_of_empty_chunks() -> None:
     assert [s.keep_from_s for s in spans] == [0.0, 60.0 * 28_333_333]  # of 28,333,334
     assert spans[-1].keep_to_s == math.inf
     assert all(any(s.keep_from_s <= t < s.keep_to_s for s in spans) for t in times)
+
+
+def test_track_and_smooth_read_with_the_configs_limits(tmp_path: Path) -> None:
+    """The `limits` section of `--config` is the band the command's reader applies: with
+    max_range_m 5, every longer range of the log is a bad line counted by that band."""
+    from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+
+    log, _ = write_simulation(simulate_trackio(TrackioScenario(seed=1, duration_s=4)), tmp_path)
+    cfg = tmp_path / "tight.yaml"
+    cfg.write_text("limits: {max_range_m: 5.0}\n")
+    ranges = [json.loads(line) for line in log.read_text().splitlines()]
+    longer = sum(1 for r in ranges if r.get("type") == "range" and r["range"] > 5.0)
+    assert longer > 0
+    for command in ("track", "smooth"):
+        out = tmp_path / command
+        args = [command, str(log), "--out", str(out), "--config", str(cfg)]
+        done = subprocess.run(
+            [sys.executable, "-m", "fgloc.cli", *args], capture_output=True, text=True, timeout=300
+        )
+        assert done.returncode == 0, done.stderr
+        read = json.loads((out / "status.json").read_text())["read"]
+        by_band = sum(n for reason, n in read["by_reason"].items() if "max_range_m" in reason)
+        assert by_band == longer, (command, read["by_reason"])
+
+
+def test_a_non_finite_estimate_is_counted_not_written() -> None:
+    from fgloc.logformat import ReadReport
+    from fgloc.pipeline import RunSummary
+
+    summary = RunSummary(ReadReport(source="x"))
+    good = Estimate(t=1.0, id="n", xyz=(1.0, 2.0, 3.0))
+    bad = Estimate(t=1.0, id="m", xyz=(math.nan, 2.0, 3.0))
+    assert summary.finite([good, bad]) == [good]
+    assert summary.not_finite == 1

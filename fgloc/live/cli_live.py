@@ -80,7 +80,7 @@ def track_sources(
         from fgloc.live.merge import merge_logs
         from fgloc.pipeline import run_online
 
-        records, report = merge_logs(files)
+        records, report = merge_logs(files, cfg.limits)
         _report_run(run_online(records, cfg, report, out, viz, truth), out)
         return
 

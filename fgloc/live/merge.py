@@ -224,15 +224,17 @@ def record_line(record: Record) -> str:
     return json.dumps(record_to_json(record), separators=(",", ":")) + "\n"
 
 
-def merge_logs(paths: list[str]) -> tuple[Iterator[Record], Any]:
+def merge_logs(paths: list[str], limits: Any = None) -> tuple[Iterator[Record], Any]:
     """Several log files on one clock as one stream in time order (untimed records, the
-    anchors, first), with one read report for them all."""
+    anchors, first), with one read report for them all; `limits`: the reader's plausibility
+    bands (the configuration's `limits` section; None: the reader's defaults)."""
     import heapq
 
-    from fgloc.logformat import ReadReport
+    from fgloc.logformat import DEFAULT_LIMITS, ReadReport
     from fgloc.pipeline import read_records
 
-    streams, reports = zip(*(read_records(p) for p in paths), strict=True)
+    bands = DEFAULT_LIMITS if limits is None else limits
+    streams, reports = zip(*(read_records(p, limits=bands) for p in paths), strict=True)
     report = ReadReport(source=", ".join(paths))
 
     def keyed(i: int, records: Iterator[Record]) -> Iterator[tuple[float, int, Record]]:
