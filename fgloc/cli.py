@@ -27,6 +27,7 @@ from fgloc.cli_types import (
     counts_of,
     counts_option,
     duration_option,
+    live_duration_option,
     scenario_from,
     seeds_of,
     seeds_option,
@@ -289,9 +290,12 @@ def track(
         Path | None, typer.Option("--mapping", help="device IDs -> nodes (YAML or JSON)")
     ] = None,
     baud: Annotated[int, typer.Option(help="devices without ?baud=N")] = 115200,
-    duration: Annotated[float | None, typer.Option(help="live: stop after this long, s")] = None,
+    duration: Annotated[
+        float | None, live_duration_option("live: stop after this long, s", "--duration")
+    ] = None,
     until_idle: Annotated[
-        float | None, typer.Option("--until-idle", help="live: stop after this long without bytes")
+        float | None,
+        live_duration_option("live: stop after this long without bytes", "--until-idle"),
     ] = None,
 ) -> None:
     """Online, causal tracking: DIR/estimates.jsonl and DIR/tum/<id>.tum appended as produced,

@@ -19,6 +19,7 @@ from fgloc.sim import MAX_DURATION_S
 
 M = TypeVar("M", bound=BaseModel)
 MAX_LIST = 1_000  # values in one comma list or seed range
+MAX_LIVE_S = 366 * 86_400.0  # a live run's --duration / --until-idle: a year (inf, nan: typos)
 
 
 class IntList(tuple[int, ...]):
@@ -126,6 +127,20 @@ def parse_duration(text: Any) -> float:
     return value
 
 
+def parse_live_duration(text: Any) -> float:
+    """A live run's seconds (`track --duration`, `--until-idle`): finite, above 0 and at most
+    MAX_LIVE_S (nan never compares, so it never stopped; 0 meant no limit)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise typer.BadParameter(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(value) or value <= 0:
+        raise typer.BadParameter(f"{text} is not a duration: give seconds above 0")
+    if value > MAX_LIVE_S:
+        raise typer.BadParameter(f"{text} s is longer than a year ({MAX_LIVE_S:.0f} s)")
+    return value
+
+
 def scenario_from(model: type[M], values: dict[str, Any], command: str) -> M:
     """`model` validated from option values; a bad one is a ConfigError (exit 2) naming the
     field, one line."""
@@ -151,3 +166,7 @@ def positive_option(help: str, most: float) -> Any:
 
 def duration_option(help: str = "seconds") -> Any:
     return typer.Option(parser=parse_duration, help=help)
+
+
+def live_duration_option(help: str, *names: str) -> Any:
+    return typer.Option(*names, parser=parse_live_duration, metavar="SECONDS", help=help)

@@ -26,7 +26,7 @@ from typing import Any
 from fgloc.errors import OutputError
 from fgloc.io.folder import OutputFolder
 from fgloc.io.names import ESTIMATES, RECORDING, Product, safe_name
-from fgloc.logformat import record_to_json
+from fgloc.logformat import record_line
 from fgloc.measurements import Estimate
 
 ESTIMATES_NAME = "estimates.jsonl"
@@ -153,9 +153,7 @@ class RunOutputs:
         rows = list(estimates)
         if not rows:
             return
-        self._estimates.write_lines(
-            [json.dumps(record_to_json(e), separators=(",", ":")) + "\n" for e in rows]
-        )
+        self._estimates.write_lines([record_line(e) for e in rows])  # never a NaN
         per_node: dict[str, list[str]] = {}
         for e in rows:
             x, y, z = e.xyz

@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fgloc.live.merge import record_line
 from fgloc.live.protocols import DeviceReport, Ranged
 from fgloc.live.protocols.dwm_tlv import LOC_GET, encode_response
+from fgloc.logformat import record_line
 from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, record_time
 
 

@@ -29,7 +29,6 @@ from typing import Any, Protocol
 
 from fgloc.live.capture import EVENT, RX, Frame
 from fgloc.live.protocols import Decoder
-from fgloc.logformat import record_to_json
 from fgloc.measurements import Altitude, Anchor, Attitude, Fix, Odometry, Record, record_time
 from fgloc.timebase import TIME_EPS_S
 
@@ -218,10 +217,6 @@ class ReplayFrames:
 
     def next(self, deadline: float | None) -> Frame | bool | None:
         return next(self._frames, False)
-
-
-def record_line(record: Record) -> str:
-    return json.dumps(record_to_json(record), separators=(",", ":")) + "\n"
 
 
 def merge_logs(paths: list[str], limits: Any = None) -> tuple[Iterator[Record], Any]:

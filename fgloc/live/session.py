@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from fgloc import stops
-from fgloc.config import EstimatorConfig, config_yaml
-from fgloc.errors import NoAnchorsError
+from fgloc.config import EstimatorConfig, config_yaml, explain
+from fgloc.errors import ConfigError, NoAnchorsError
 from fgloc.io.folder import OutputFolder
 from fgloc.io.names import CAPTURES, LIVE_LOG
 from fgloc.io.outputs import AppendFile
@@ -35,10 +35,10 @@ from fgloc.live.capture import (
     read_capture,
 )
 from fgloc.live.mapping import Mapping, check_sources, mapping_from_json
-from fgloc.live.merge import IDLE_S, LiveStream, ReplayFrames, record_line
+from fgloc.live.merge import IDLE_S, LiveStream, ReplayFrames
 from fgloc.live.ports import Link, PortSpec, Sequencer, open_port, parse_port_spec
 from fgloc.live.protocols import Decoder, SourceContext, decoder_for
-from fgloc.logformat import ReadReport
+from fgloc.logformat import ReadReport, record_line
 from fgloc.measurements import Record, Truth
 from fgloc.memory import Reservoir
 from fgloc.results import RoundResult
@@ -352,14 +352,35 @@ def capture_paths(paths: list[Path]) -> list[Path]:
     return out
 
 
+def _capture_config(head: dict[str, Any], path: Path) -> EstimatorConfig:
+    """The configuration a capture's header holds (the live run's, in full); one that is not
+    valid (an edited or foreign capture) is a ConfigError naming the capture, one line."""
+    import yaml
+    from pydantic import ValidationError
+
+    where = f"capture {path} (header): config"
+    text = head.get("config")
+    if not isinstance(text, str):
+        raise ConfigError(f"{where}: missing, or not the text of a configuration")
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        problem = getattr(err, "problem", None) or type(err).__name__
+        raise ConfigError(f"{where}: not valid YAML ({problem})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: not a mapping of sections, a {type(data).__name__}")
+    try:
+        return EstimatorConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(f"{where}: {explain(err, EstimatorConfig)}") from None
+
+
 def replay(paths: list[Path], out: Path, viz: Visualiser | None = None) -> LiveResult:
     """Re-parse captures as the live run did and track: the same estimates, bit for bit."""
-    import yaml
-
     captures = [read_capture(p) for p in capture_paths(paths)]
     captures.sort(key=lambda c: int(c.header.get("index", 0)))
     head = captures[0].header
-    config = EstimatorConfig.model_validate(yaml.safe_load(head["config"]))
+    config = _capture_config(head, captures[0].path)
     mapping = mapping_from_json(head["mapping"], f"{captures[0].path} (header)")
     names = [str(c.header["source"]) for c in captures]
     ports = [
