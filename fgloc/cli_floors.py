@@ -66,6 +66,7 @@ def simulate_sweep_cmd(
 
 
 def floors_cmd(
+    ctx: typer.Context,
     log: Annotated[Path, typer.Argument(help="log file (.jsonl, .jsonl.gz) with a sweep")],
     building: Annotated[Path, typer.Option(help="JSON with the floors' slab heights")],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
@@ -81,26 +82,36 @@ def floors_cmd(
     found heights as `altitude` records from the sweep's end); with --track, the online
     tracking of the log with them into DIR (as `fgloc track`), then the floors of nodes out
     of the UAV's reach through the found ones; each estimate carries its node's `floor` and
-    `floor_prob` as finally found, and status.json a `floors` section."""
+    `floor_prob` as finally found, and status.json a `floors` section. DIR is held, and
+    fgloc's own earlier outputs of these kinds there replaced, as by `fgloc track`."""
     from fgloc.config import load_config
-    from fgloc.logformat import read_log, write_log
+    from fgloc.io.folder import OutputFolder, declare_inputs
+    from fgloc.io.names import ESTIMATES, FLOORS
+    from fgloc.io.outputs import write_text_atomic
+    from fgloc.logformat import read_log, record_line
     from fgloc.trackio.floors import Building, FloorFinder, heights_from
 
+    declare_inputs(log, building, config)
+    ctx.call_on_close(declare_inputs)
     cfg = load_config(config)
-    finder = FloorFinder(Building.from_json(building), cfg, min_prob)
-    records, report = read_log(log)
-    floors = finder.find(records, _window(sweep))
-    t_end = max((getattr(r, "t", floors.sweep_t[1]) for r in records), default=0.0)
-    heights = heights_from(floors, floors.sweep_t[1], t_end, cfg)
+    window = _window(sweep)
+    folder = OutputFolder(out)  # held to the end (refusing first): the tracking shares it
+    folder.open([FLOORS, ESTIMATES] if track else [FLOORS])
     try:
-        out.mkdir(parents=True, exist_ok=True)
-        write_log(out / HEIGHTS_NAME, heights)
-    except OSError as exc:
-        raise OutputError(f"cannot write {out}: {exc}") from exc
-    if track:
-        floors = _track_with_floors(records, report, heights, floors, cfg, out, min_prob)
-    _echo_floors(floors.document())
-    _write_json(out / FLOORS_NAME, floors.document())
+        finder = FloorFinder(Building.from_json(building), cfg, min_prob)
+        records, report = read_log(log)
+        floors = finder.find(records, window)
+        t_end = max((getattr(r, "t", floors.sweep_t[1]) for r in records), default=0.0)
+        heights = heights_from(floors, floors.sweep_t[1], t_end, cfg)
+        for name in FLOORS.names:
+            folder.add(name, FLOORS.group)
+        write_text_atomic(out / HEIGHTS_NAME, "".join(record_line(h) for h in heights))
+        if track:
+            floors = _track_with_floors(records, report, heights, floors, cfg, out, min_prob)
+        _echo_floors(floors.document())
+        write_text_atomic(out / FLOORS_NAME, json.dumps(floors.document(), indent=2) + "\n")
+    finally:
+        folder.close()
     typer.echo(f"floors -> {out / FLOORS_NAME}; {len(heights)} heights -> {out / HEIGHTS_NAME}")
 
 
@@ -134,8 +145,10 @@ def _echo_floors(doc: dict) -> None:
 
 def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_prob: float):  # type: ignore[no-untyped-def]
     """Track with the heights, then find the floors of nodes out of the sweep's reach
-    through the found ones; the estimates get their node's floor as finally found."""
-    from fgloc.logformat import read_log, write_log
+    through the found ones; the estimates get their node's floor as finally found (the
+    run's own estimates.jsonl and status.json, each replaced atomically)."""
+    from fgloc.io.outputs import write_text_atomic
+    from fgloc.logformat import read_log, record_line
     from fgloc.measurements import Estimate
     from fgloc.pipeline import run_online
     from fgloc.trackio.floors import with_floor, with_heights
@@ -145,21 +158,16 @@ def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_pro
     estimates_path, status_path = out / "estimates.jsonl", out / "status.json"
     estimates = [e for e in read_log(estimates_path)[0] if isinstance(e, Estimate)]
     floors = multihop_floors(floors, records, estimates, cfg, min_prob)
-    write_log(estimates_path, [with_floor(e, floors) for e in estimates])
-    status = json.loads(status_path.read_text(encoding="utf-8"))
+    lines = [record_line(with_floor(e, floors)) for e in estimates]
+    write_text_atomic(estimates_path, "".join(lines))
+    try:
+        status = json.loads(status_path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise OutputError(f"cannot read back {status_path}: {exc}") from exc
     status["floors"] = floors.document()
-    _write_json(status_path, status)
+    write_text_atomic(status_path, json.dumps(status, indent=2) + "\n")
     typer.echo(f"{summary.rounds} rounds, {summary.n_estimates} estimates -> {estimates_path}")
     return floors
-
-
-def _write_json(path: Path, doc: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
-        tmp.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
-        tmp.replace(path)
-    except OSError as exc:
-        raise OutputError(f"cannot write {path}: {exc}") from exc
 
 
 def bench_floors_cmd(

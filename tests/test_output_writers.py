@@ -6,13 +6,27 @@ options and a replay's capture are checked like every other value."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
 from fgloc.cli import main
+from fgloc.io.folder import read_manifest
+from fgloc.io.names import LOCK_NAME
 from fgloc.live.capture import CaptureWriter
+
+ROOT = Path(__file__).resolve().parents[1]
+HOLDER = (
+    "import sys; from pathlib import Path; from fgloc.io.folder import OutputFolder\n"
+    "OutputFolder(Path(sys.argv[1])).open([]); print('ready', flush=True)\n"
+    "sys.stdin.read()\n"
+)
 
 
 def _main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
@@ -32,6 +46,29 @@ def _one_line_error(capsys: pytest.CaptureFixture[str], *words: str) -> str:
 
 @pytest.mark.parametrize("option", ["--duration", "--until-idle"])
 @pytest.mark.parametrize("value", ["inf", "nan", "-inf", "0", "-1", "1e300", "abc"])
+@contextmanager
+def _held(folder: Path) -> Iterator[None]:
+    """`folder` locked by another process for the block (it said so before the block)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    cmd = [sys.executable, "-c", HOLDER, str(folder)]
+    holder = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == b"ready\n"
+        yield
+    finally:
+        holder.send_signal(signal.SIGKILL)
+        holder.wait()
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    """Every file under `folder` and its bytes (the lock's pid left out)."""
+    return {
+        str(p.relative_to(folder)): p.read_bytes()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file() and p.name != LOCK_NAME
+    }
+
+
 def test_live_durations_are_finite_seconds_above_zero(
     option: str,
     value: str,
@@ -69,3 +106,161 @@ def test_a_replayed_capture_with_an_invalid_config_is_one_line(
     CaptureWriter(capture, header).close()
     assert _main(["replay", str(capture), "--out", str(tmp_path / "again")], monkeypatch) == 2
     _one_line_error(capsys, str(capture), "config", *words)
+
+
+# --- fgloc floors ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from fgloc.sim.sweep import SweepScenario, simulate_sweep, write_sweep
+
+    folder = tmp_path_factory.mktemp("sweep")
+    write_sweep(simulate_sweep(SweepScenario(seed=1, duration_s=20)), folder)
+    return folder
+
+
+def _floors(sweep: Path, out: Path, *more: str, log: Path | None = None) -> list[str]:
+    log = log or sweep / "log.jsonl"
+    return [
+        "floors",
+        str(log),
+        "--building",
+        str(sweep / "building.json"),
+        "--out",
+        str(out),
+        *more,
+    ]
+
+
+def test_floors_lists_what_it_writes_and_replaces_only_that(
+    sweep: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (tmp_path / "notes.txt").write_text("mine\n")
+    assert _main(_floors(sweep, tmp_path, "--no-track"), monkeypatch) == 0
+    assert read_manifest(tmp_path) == {"heights.jsonl": "floors", "floors.json": "floors"}
+    first = _tree(tmp_path)
+    assert _main(_floors(sweep, tmp_path, "--no-track"), monkeypatch) == 0
+    assert _tree(tmp_path) == first  # the same files, its own replaced, the user's kept
+
+
+@pytest.mark.parametrize(
+    ("name", "more"),
+    [
+        ("heights.jsonl", ["--no-track"]),
+        ("floors.json", ["--no-track"]),
+        ("estimates.jsonl", []),
+        ("tum", []),
+    ],
+)
+def test_floors_refuses_a_user_s_file_at_its_output_names(
+    name: str,
+    more: list[str],
+    sweep: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    mine = tmp_path / name
+    if name == "tum":
+        mine.mkdir()
+        (mine / "a.tum").write_text("mine\n")
+    else:
+        mine.write_text("mine\n")
+    before = _tree(tmp_path)
+    assert _main(_floors(sweep, tmp_path, *more), monkeypatch) == 2
+    _one_line_error(capsys, "was not written by fgloc")
+    assert {k: v for k, v in _tree(tmp_path).items() if not k.startswith(".")} == before
+
+
+def test_floors_refuses_an_input_it_would_overwrite(
+    sweep: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert _main(_floors(sweep, tmp_path, "--no-track"), monkeypatch) == 0
+    log = tmp_path / "heights.jsonl"  # fgloc's own file, now given as the log
+    kept = log.read_bytes()
+    assert _main(_floors(sweep, tmp_path, "--no-track", log=log), monkeypatch) == 2
+    _one_line_error(capsys, str(log), "where this run writes")
+    assert log.read_bytes() == kept
+
+
+def test_floors_on_a_held_folder_says_so(
+    sweep: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with _held(tmp_path):
+        assert _main(_floors(sweep, tmp_path), monkeypatch) == 2
+    _one_line_error(capsys, "in use by another fgloc run")
+    assert not (tmp_path / "heights.jsonl").exists()
+
+
+# --- fgloc simulate locate3d, fgloc network ----------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def peers(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from fgloc.logformat import write_log
+    from fgloc.sim.locate3d import small_scenario
+
+    path = tmp_path_factory.mktemp("peers") / "log.jsonl"
+    write_log(path, small_scenario(1, epochs=2).records)
+    return path
+
+
+def test_simulate_locate3d_replaces_only_its_own_files(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "truth.jsonl").write_text("mine\n")
+    argv = ["simulate", "locate3d", "--out", str(tmp_path), "--epochs", "2"]
+    assert _main(argv, monkeypatch) == 2
+    _one_line_error(capsys, str(tmp_path / "truth.jsonl"), "not written by fgloc")
+    assert (tmp_path / "truth.jsonl").read_text() == "mine\n"
+    (tmp_path / "truth.jsonl").unlink()
+    (tmp_path / "notes.txt").write_text("mine\n")
+    assert _main(argv, monkeypatch) == 0
+    assert _main(argv, monkeypatch) == 0
+    assert read_manifest(tmp_path) == {"log.jsonl": "simulation", "truth.jsonl": "simulation"}
+    assert (tmp_path / "notes.txt").read_text() == "mine\n"
+
+
+def test_network_lists_its_outputs_and_keeps_the_simulation_beside_them(
+    peers: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    log = tmp_path / "log.jsonl"
+    log.write_bytes(peers.read_bytes())
+    for _ in range(2):
+        assert _main(["network", str(log), "--out", str(tmp_path)], monkeypatch) == 0
+    assert read_manifest(tmp_path) == {"estimates.jsonl": "estimates", "status.json": "estimates"}
+    assert log.read_bytes() == peers.read_bytes()
+    assert not (tmp_path / "tum").exists()
+
+
+@pytest.mark.parametrize("name", ["estimates.jsonl", "status.json"])
+def test_network_refuses_a_user_s_file_and_an_input_at_its_output_names(
+    name: str,
+    peers: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    (tmp_path / name).write_text("mine\n")
+    assert _main(["network", str(peers), "--out", str(tmp_path)], monkeypatch) == 2
+    _one_line_error(capsys, str(tmp_path / name), "not written by fgloc")
+    assert (tmp_path / name).read_text() == "mine\n"
+    (tmp_path / name).write_bytes(peers.read_bytes())  # the log itself, at an output name
+    given = tmp_path / name
+    assert _main(["network", str(given), "--out", str(tmp_path)], monkeypatch) == 2
+    _one_line_error(capsys, str(given), "where this run writes")
+    assert given.read_bytes() == peers.read_bytes()
+
+
+def test_network_on_a_held_folder_says_so(
+    peers: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with _held(tmp_path):
+        assert _main(["network", str(peers), "--out", str(tmp_path)], monkeypatch) == 2
+        with _held(tmp_path / "sim"):
+            argv = ["simulate", "locate3d", "--out", str(tmp_path / "sim"), "--epochs", "1"]
+            assert _main(argv, monkeypatch) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all("in use by another fgloc run" in line for line in err), err
+    assert not (tmp_path / "estimates.jsonl").exists()

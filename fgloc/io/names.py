@@ -66,7 +66,13 @@ CAMERA_SIMULATION = Product("simulation", ("log.jsonl", "nodes.jsonl", "truth.js
 SWEEP_SIMULATION = Product(
     "simulation", ("log.jsonl", "truth.jsonl", "scenario.json", "building.json")
 )
+LOCATE3D_SIMULATION = Product(
+    "simulation", ("log.jsonl", "truth.jsonl", "candidates.jsonl", "plan.jsonl")
+)
+NETWORK_RECORDING = Product("network-recording", ("network.rrd",))  # `fgloc network --rerun save`
+EMULATOR_FILES = ("mapping.yaml", "truth.jsonl")  # beside the emulator's --info file
 IMPORT = Product("import", ("log.jsonl.gz", "truth.jsonl.gz"))
+FLOORS = Product("floors", ("heights.jsonl", "floors.json"))  # `fgloc floors`, beside ESTIMATES
 OWN_NAMES = (
     *ESTIMATES.names,
     *RECORDING.names,
@@ -77,7 +83,11 @@ OWN_NAMES = (
     *PNPLOC_SIMULATION.names,
     *CAMERA_SIMULATION.names,
     *SWEEP_SIMULATION.names,
+    *LOCATE3D_SIMULATION.names,
+    *NETWORK_RECORDING.names,
+    *EMULATOR_FILES,
     *IMPORT.names,
+    *FLOORS.names,
     MANIFEST_NAME,
     LOCK_NAME,
 )
