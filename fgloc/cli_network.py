@@ -45,7 +45,8 @@ def network_cmd(
     timed in several epochs are solved epoch by epoch, each from the last."""
     import time
 
-    from fgloc.io.outputs import prepare_output_dir, write_text_atomic
+    from fgloc.io.names import ESTIMATES, NETWORK_RECORDING
+    from fgloc.io.outputs import output_folder, write_text_atomic
     from fgloc.locate3d.network import solve_epochs
     from fgloc.logformat import read_log, write_log
     from fgloc.measurements import Measure, Peer
@@ -55,38 +56,44 @@ def network_cmd(
     read_s = time.perf_counter() - start
     if not any(isinstance(r, Peer) for r in records):
         raise ConfigError(f"{log}: no peer records to locate a network from")
-    prepare_output_dir(out)
-    results = solve_epochs(records, epoch_s=epoch_s)
-    estimates = [e for r in results for e in r.estimates]
-    write_log(out / "estimates.jsonl", estimates)
-    seconds: dict[str, float] = {"read": read_s}
-    counts: dict[str, int] = {}
-    for r in results:
-        for k, v in r.seconds.items():
-            seconds[k] = seconds.get(k, 0.0) + v
-        for k, n in r.counts.items():
-            counts[k] = counts.get(k, 0) + n
-    seconds["total"] = time.perf_counter() - start
-    status = {
-        "epochs": len(results),
-        "estimates": len(estimates),
-        "determined": sum(1 for e in estimates if e.extra.get("determined")),
-        "counts": counts,
-        "seconds": {k: round(v, 3) for k, v in seconds.items()},
-        "read": {"lines": report.lines, "records": report.records, "bad": report.bad},
-        "bad_lines": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
-    }
-    write_text_atomic(out / "status.json", json.dumps(status, indent=2) + "\n")
-    if report.bad:
-        typer.echo(report.summary())
-    typer.echo(
-        f"{len(estimates)} estimates in {len(results)} epoch(s), "
-        f"{status['determined']} determined -> {out}/estimates.jsonl "
-        f"({seconds['total']:.1f} s)"
-    )
-    if rerun != RerunMode.none:
-        measures = [m for m in read_log(plan)[0] if isinstance(m, Measure)] if plan else []
-        _show(results, records, measures, rerun, rerun_file or out / "network.rrd")
+    own_rrd = rerun == RerunMode.save and rerun_file is None  # a name fgloc chose, in DIR
+    products = [ESTIMATES, NETWORK_RECORDING] if own_rrd else [ESTIMATES]
+    with output_folder(out, products, [log, *([plan] if plan else [])]) as folder:
+        for name in ("estimates.jsonl", "status.json"):
+            folder.add(name, ESTIMATES.group)
+        if own_rrd:
+            folder.add(NETWORK_RECORDING.names[0], NETWORK_RECORDING.group)
+        results = solve_epochs(records, epoch_s=epoch_s)
+        estimates = [e for r in results for e in r.estimates]
+        write_log(out / "estimates.jsonl", estimates)
+        seconds: dict[str, float] = {"read": read_s}
+        counts: dict[str, int] = {}
+        for r in results:
+            for k, v in r.seconds.items():
+                seconds[k] = seconds.get(k, 0.0) + v
+            for k, n in r.counts.items():
+                counts[k] = counts.get(k, 0) + n
+        seconds["total"] = time.perf_counter() - start
+        status = {
+            "epochs": len(results),
+            "estimates": len(estimates),
+            "determined": sum(1 for e in estimates if e.extra.get("determined")),
+            "counts": counts,
+            "seconds": {k: round(v, 3) for k, v in seconds.items()},
+            "read": {"lines": report.lines, "records": report.records, "bad": report.bad},
+            "bad_lines": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
+        }
+        write_text_atomic(out / "status.json", json.dumps(status, indent=2) + "\n")
+        if report.bad:
+            typer.echo(report.summary())
+        typer.echo(
+            f"{len(estimates)} estimates in {len(results)} epoch(s), "
+            f"{status['determined']} determined -> {out}/estimates.jsonl "
+            f"({seconds['total']:.1f} s)"
+        )
+        if rerun != RerunMode.none:
+            measures = [m for m in read_log(plan)[0] if isinstance(m, Measure)] if plan else []
+            _show(results, records, measures, rerun, rerun_file or out / "network.rrd")
 
 
 def _show(results, records, measures, mode: RerunMode, path: Path) -> None:  # type: ignore[no-untyped-def]
@@ -119,6 +126,8 @@ def simulate_locate3d_cmd(
     """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
     DIR/truth.jsonl; medium and city also DIR/candidates.jsonl (the feasible links) and
     DIR/plan.jsonl (the measure records the log measured)."""
+    from fgloc.io.names import LOCATE3D_SIMULATION
+    from fgloc.io.outputs import output_folder
     from fgloc.locate3d.plan import plan_edges
     from fgloc.logformat import write_log
     from fgloc.sim.locate3d import SCENARIOS, network_scenario, small_scenario
@@ -127,24 +136,29 @@ def simulate_locate3d_cmd(
         raise ConfigError(f"unknown scenario '{scenario}': use {', '.join(SCENARIOS)}")
     if links not in ("plan", "all"):
         raise ConfigError(f"--links must be plan or all, not '{links}'")
-    out.mkdir(parents=True, exist_ok=True)
-    if scenario == "small":
-        sim = small_scenario(seed, profile=profile, epochs=epochs)
-        write_log(out / "log.jsonl", sim.records)
-        write_log(out / "truth.jsonl", sim.truth)
-        typer.echo(f"small room, {epochs} epoch(s): {len(sim.records)} records -> {out}")
-        return
-    sc = network_scenario(scenario, seed, profile)
-    candidates = sc.candidates()
-    write_log(out / "candidates.jsonl", [*sc.records([])[: len(sc.anchors)], *candidates])
-    chosen = None
-    if links == "plan":
-        plan = plan_edges(candidates, sc.anchors)
-        write_log(out / "plan.jsonl", plan.measures)
-        chosen = [(m.a, m.b) for m in plan.measures]
-    records = sc.records(chosen)
-    write_log(out / "log.jsonl", records)
-    write_log(out / "truth.jsonl", sc.truth())
+    with output_folder(out, [LOCATE3D_SIMULATION]) as folder:
+        group = LOCATE3D_SIMULATION.group
+        if scenario == "small":
+            sim = small_scenario(seed, profile=profile, epochs=epochs)
+            for name, rows in (("log.jsonl", sim.records), ("truth.jsonl", sim.truth)):
+                folder.add(name, group)
+                write_log(out / name, rows)
+            typer.echo(f"small room, {epochs} epoch(s): {len(sim.records)} records -> {out}")
+            return
+        sc = network_scenario(scenario, seed, profile)
+        candidates = sc.candidates()
+        folder.add("candidates.jsonl", group)
+        write_log(out / "candidates.jsonl", [*sc.records([])[: len(sc.anchors)], *candidates])
+        chosen = None
+        if links == "plan":
+            plan = plan_edges(candidates, sc.anchors)
+            folder.add("plan.jsonl", group)
+            write_log(out / "plan.jsonl", plan.measures)
+            chosen = [(m.a, m.b) for m in plan.measures]
+        records = sc.records(chosen)
+        for name, rows in (("log.jsonl", records), ("truth.jsonl", sc.truth())):
+            folder.add(name, group)
+            write_log(out / name, rows)
     typer.echo(
         f"{scenario}: {len(sc.names)} nodes, {len(candidates)} feasible links, "
         f"{len(chosen) if chosen is not None else len(candidates)} measured -> {out}"

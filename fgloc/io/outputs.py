@@ -75,17 +75,27 @@ def prepare_output_dir(out_dir: Path, inputs: Sequence[Path | str] = ()) -> Outp
 
 
 @contextmanager
+def output_folder(
+    out_dir: Path, products: Sequence[Product], inputs: Sequence[Path | str] = ()
+) -> Iterator[OutputFolder]:
+    """`out_dir` open for `products` while the block runs: held, fgloc's earlier outputs of
+    those kinds removed (others refused); the block lists (`add`) each file before writing it."""
+    folder = OutputFolder(out_dir)
+    folder.open(products, inputs)
+    try:
+        yield folder
+    finally:
+        folder.close()
+
+
+@contextmanager
 def own_files(out_dir: Path, product: Product, inputs: Sequence[Path | str] = ()) -> Iterator[None]:
     """While writing `product`'s files (all of `product.names`, no patterns) into `out_dir`:
     the folder held, fgloc's earlier ones removed (others refused), the new ones listed."""
-    folder = OutputFolder(out_dir)
-    folder.open([product], inputs)
-    try:
+    with output_folder(out_dir, [product], inputs) as folder:
         for name in product.names:
             folder.add(name, product.group)
         yield
-    finally:
-        folder.close()
 
 
 def claim_recording(out_dir: Path) -> Path:
