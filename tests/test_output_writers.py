@@ -264,3 +264,55 @@ def test_network_on_a_held_folder_says_so(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all("in use by another fgloc run" in line for line in err), err
     assert not (tmp_path / "estimates.jsonl").exists()
+
+
+# --- fgloc emulate -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["truth.jsonl", "mapping.yaml", "dev-uav", "dev-uav.new"])
+def test_the_emulator_refuses_a_user_s_file_where_it_writes(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / name).write_text("mine\n")
+    argv = ["emulate", "trackio", "--protocol", "dwm1001-shell", "--pty", "--devices", "uav"]
+    argv += ["--duration", "2", "--info", str(tmp_path / "info.json")]
+    assert _main(argv, monkeypatch) == 2
+    _one_line_error(capsys, str(tmp_path / name), "not written by fgloc")
+    assert (tmp_path / name).read_text() == "mine\n"
+    assert not (tmp_path / "info.json").exists()
+
+
+def test_the_emulator_on_a_held_folder_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["emulate", "trackio", "--pty", "--duration", "2", "--info", str(tmp_path / "i.json")]
+    with _held(tmp_path):
+        assert _main(argv, monkeypatch) == 2
+    _one_line_error(capsys, "in use by another fgloc run")
+    assert not (tmp_path / "truth.jsonl").exists()
+
+
+def test_the_emulator_s_pty_link_replaces_and_removes_only_its_own_link(tmp_path: Path) -> None:
+    from fgloc.errors import OutputError
+    from fgloc.live.emulator import _remove_own_link, _Transport
+
+    other = tmp_path / "elsewhere"
+    other.write_text("mine\n")
+    link = tmp_path / "link"
+    link.symlink_to(other)
+    _remove_own_link(link, "/dev/pts/999")  # a link, but not to what the emulator made
+    assert link.is_symlink()
+    _remove_own_link(other)  # a file: never removed
+    assert other.read_text() == "mine\n"
+    odd = _Transport("pty", "../../a/b", tmp_path, None)
+    assert Path(odd.spec).parent == tmp_path  # a node ID is one plain name in the folder
+    (tmp_path / Path(odd.spec).name).write_text("mine\n")
+    with pytest.raises(OutputError, match="not the emulator's link"):
+        odd.plug()
+    odd.unplug()
+    assert (tmp_path / Path(odd.spec).name).read_text() == "mine\n"
+    tr = _Transport("pty", "uav", tmp_path, None)
+    tr.plug()
+    assert Path(tr.spec).is_symlink()
+    tr.unplug()
+    assert not os.path.lexists(tr.spec) and other.read_text() == "mine\n"

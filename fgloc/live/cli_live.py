@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 from pathlib import Path
@@ -196,7 +197,7 @@ def emulate_cmd(
         raise ConfigError(f"unknown protocol '{protocol}': use {', '.join(protocol_names())}")
     if pty == (tcp is not None):
         raise ConfigError("give exactly one of --pty and --tcp HOST:PORT")
-    records = _scenario(scenario, duration, seed, info.parent)
+    records, truth = _scenario(scenario, duration, seed)
     host_port = ("127.0.0.1", 0)
     if tcp is not None:
         host, _, port = tcp.rpartition(":")
@@ -218,28 +219,66 @@ def emulate_cmd(
         unplug_devices=set(unplug_devices.split(",")) if unplug_devices else None,
     )
     emulator = Emulator(records, opts)
-    typer.echo(
-        f"emulating {len(emulator.scripts)} {protocol} device(s): "
-        + ", ".join(tr.spec for tr in emulator.transports)
-        + f" (info -> {info})"
-    )
-    done = emulator.run()
+    with contextlib.ExitStack() as held:  # the folders it writes in, held while it plays
+        inputs = [] if scenario == "trackio" else [Path(scenario)]
+        _claim_emulator_files(held, emulator, info, truth is not None, inputs)
+        if truth is not None:
+            from fgloc.logformat import write_log
+
+            write_log(info.parent / "truth.jsonl", truth)
+        typer.echo(
+            f"emulating {len(emulator.scripts)} {protocol} device(s): "
+            + ", ".join(tr.spec for tr in emulator.transports)
+            + f" (info -> {info})"
+        )
+        done = emulator.run()
     typer.echo(f"done: {sum(done['sent_bytes'])} bytes sent")
 
 
-def _scenario(name: str, duration: float, seed: int, out: Path) -> list[Any]:
-    from fgloc.logformat import read_log, write_log
+def _claim_emulator_files(
+    held: contextlib.ExitStack, emulator: Any, info: Path, truth: bool, inputs: list[Path]
+) -> None:
+    """List the emulator's files (the info file, mapping.yaml, truth.jsonl beside it; the
+    ptys' links and their `.new` in the link folder) in their folders' manifests, each folder
+    held while it plays: an earlier emulator's files there are replaced, a user's refused."""
+    from glob import escape
 
-    out.mkdir(parents=True, exist_ok=True)
+    from fgloc.io.names import Product
+    from fgloc.io.outputs import output_folder
+
+    beside = [info.name, *(["mapping.yaml"] if emulator.opts.protocol != "jsonl" else [])]
+    beside += ["truth.jsonl"] if truth else []
+    links = [
+        name
+        for tr in emulator.transports
+        if tr.kind == "pty"
+        for name in (Path(tr.spec).name, Path(tr.spec).name + ".new")
+    ]
+    link_dir = emulator.opts.link_dir
+    info.parent.mkdir(parents=True, exist_ok=True)
+    if link_dir.resolve() == info.parent.resolve():
+        folders = {info.parent: beside + links}
+    else:
+        folders = {info.parent: beside, link_dir: links}
+    for folder, names in folders.items():
+        product = Product("emulator", tuple(escape(n) for n in names))
+        opened = held.enter_context(output_folder(folder, [product], inputs))
+        for name in names:
+            opened.add(name, product.group)
+
+
+def _scenario(name: str, duration: float, seed: int) -> tuple[list[Any], list[Any] | None]:
+    """The records to play, and their truth (trackio)."""
+    from fgloc.logformat import read_log
+
     if name == "trackio":
         from fgloc.measurements import Truth
         from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
         sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration))
-        write_log(out / "truth.jsonl", [t for t in sim.truth if isinstance(t, Truth)])
-        return list(sim.records)
+        return list(sim.records), [t for t in sim.truth if isinstance(t, Truth)]
     records, _ = read_log(name)
-    return records
+    return records, None
 
 
 def serial_fuzz_cmd(

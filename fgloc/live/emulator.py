@@ -19,7 +19,6 @@ unplug does: the pty closes (its /dev/pts goes; the stable link in `link_dir`, l
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import random
@@ -31,6 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fgloc.errors import OutputError
+from fgloc.io.names import safe_name
+from fgloc.io.outputs import write_text_atomic
 from fgloc.live.protocols import DeviceReport, Ranged
 from fgloc.live.protocols.dwm_tlv import LOC_GET, encode_response
 from fgloc.logformat import record_line
@@ -122,6 +124,18 @@ def lec_line(report: DeviceReport) -> bytes:
     return (",".join(parts) + "\r\n").encode()
 
 
+def _remove_own_link(link: Path, target: str | None = None) -> None:
+    """Remove `link` if it is a symbolic link (to `target`, if given): the emulator's own; a
+    file or folder there, or a link elsewhere, is left as it is."""
+    try:
+        if link.is_symlink() and (target is None or os.readlink(link) == target):
+            link.unlink()
+    except FileNotFoundError:
+        pass
+    except OSError as err:
+        raise OutputError(f"cannot remove the emulator's link {link}: {err}") from err
+
+
 class _Transport:
     """One device's end of a link: a pty (with a stable symlink) or a TCP listener."""
 
@@ -132,13 +146,14 @@ class _Transport:
         self.server: socket.socket | None = None
         self.client: socket.socket | None = None
         self.attrs: Any = None
+        self.linked: str | None = None  # the pty the stable link points at
         self.sent = bytearray()
         self.dropped = 0
 
     @property
     def spec(self) -> str:
-        if self.kind == "pty":
-            return str(self.link_dir / f"dev-{self.name}")
+        if self.kind == "pty":  # one plain name per node ID, inside link_dir (`safe_name`)
+            return str(self.link_dir / f"dev-{safe_name(self.name)}")
         assert self.tcp is not None
         return f"socket://{self.tcp[0]}:{self.tcp[1]}"
 
@@ -150,10 +165,15 @@ class _Transport:
             self.fd, self.slave, self.attrs = master, slave, termios.tcgetattr(slave)
             link = Path(self.spec)
             tmp = link.with_name(link.name + ".new")
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            tmp.symlink_to(os.ttyname(slave))
-            os.replace(tmp, link)
+            _remove_own_link(tmp)
+            if os.path.lexists(link) and not link.is_symlink():  # only ever a link of ours
+                raise OutputError(f"{link} is not the emulator's link: move it")
+            self.linked = os.ttyname(slave)
+            try:
+                tmp.symlink_to(self.linked)
+                os.replace(tmp, link)
+            except OSError as err:
+                raise OutputError(f"cannot link {link}: {err}") from err
         else:
             assert self.tcp is not None
             srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -169,8 +189,7 @@ class _Transport:
                 os.close(fd)
         self.fd = self.slave = None
         if self.kind == "pty":
-            with contextlib.suppress(FileNotFoundError):
-                Path(self.spec).unlink()
+            _remove_own_link(Path(self.spec), self.linked)
         for s in (self.client, self.server):
             if s is not None:
                 s.close()
@@ -284,7 +303,7 @@ class Emulator:
         if self.opts.protocol != "jsonl" and self.opts.info is not None:
             mapping = self.opts.info.with_name("mapping.yaml")
             doc = mapping_document(self.records, self.scripts, specs)
-            mapping.write_text(json.dumps(doc, indent=2) + "\n")
+            write_text_atomic(mapping, json.dumps(doc, indent=2) + "\n")
             self.info["mapping"] = str(mapping)
         self.info["sources"] = specs
         self._write_info()
@@ -407,6 +426,4 @@ class Emulator:
     def _write_info(self) -> None:
         if self.opts.info is None:
             return
-        tmp = self.opts.info.with_name(self.opts.info.name + ".tmp")
-        tmp.write_text(json.dumps(self.info, indent=2) + "\n")
-        os.replace(tmp, self.opts.info)
+        write_text_atomic(self.opts.info, json.dumps(self.info, indent=2) + "\n")
