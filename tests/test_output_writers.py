@@ -316,3 +316,29 @@ def test_the_emulator_s_pty_link_replaces_and_removes_only_its_own_link(tmp_path
     assert Path(tr.spec).is_symlink()
     tr.unplug()
     assert not os.path.lexists(tr.spec) and other.read_text() == "mine\n"
+
+
+# --- fgloc import plaza: the committed data sets -----------------------------------------------
+
+
+@pytest.mark.parametrize("name", ["plaza1", "plaza2"])
+def test_the_documented_import_reruns_in_the_committed_folder_byte_for_byte(
+    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`fgloc import plaza plaza1 --out datasets/plaza/plaza1` (datasets/plaza/README.md):
+    the folder's manifest is the one a fresh import writes, so the rerun is not refused, and
+    the gzip header holds no time, so it writes the very bytes committed."""
+    from fgloc.io.names import MANIFEST_NAME
+    from fgloc.io.plaza import gtsam_data_dir
+
+    if not (gtsam_data_dir() / "Plaza1_DR.txt").is_file():
+        pytest.skip("gtsam ships without Data/")
+    committed = ROOT / "datasets" / "plaza" / name
+    fresh, again = tmp_path / "fresh", tmp_path / "again"
+    assert _main(["import", "plaza", name, "--out", str(fresh)], monkeypatch) == 0
+    assert (fresh / MANIFEST_NAME).read_bytes() == (committed / MANIFEST_NAME).read_bytes()
+    again.mkdir()
+    for path in committed.iterdir():
+        (again / path.name).write_bytes(path.read_bytes())
+    assert _main(["import", "plaza", name, "--out", str(again)], monkeypatch) == 0
+    assert _tree(again) == _tree(committed) == _tree(fresh)

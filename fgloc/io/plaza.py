@@ -16,6 +16,8 @@ Lines that do not parse are skipped and counted per file, never fatal.
 
 from __future__ import annotations
 
+import gzip
+import io
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -28,7 +30,7 @@ import numpy as np
 from fgloc.errors import ConfigError, LogFormatError, OutputError
 from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
-from fgloc.logformat import ReadReport, write_log
+from fgloc.logformat import ReadReport, write_records
 from fgloc.measurements import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth
 
 VEHICLE = "vehicle"
@@ -110,9 +112,15 @@ def import_plaza(name: str, out_dir: Path, data_dir: Path | None = None) -> Impo
 
 
 def _write(report: ImportReport, path: Path, records: Sequence[Record]) -> None:
+    """A `.jsonl.gz` whose gzip header holds no time of writing (mtime 0): a rerun of an
+    import writes the very same bytes, so the committed data sets stay as they are."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_log(path, records)
+        with (
+            gzip.GzipFile(path, "wb", mtime=0) as binary,
+            io.TextIOWrapper(binary, encoding="utf-8") as stream,
+        ):
+            write_records(stream, records)
     except OSError as err:
         raise OutputError(f"cannot write {path}: {err}") from err
     report.written.update(TYPE_NAMES[type(r)] for r in records)
