@@ -34,7 +34,7 @@ from fgloc.cli_types import (
 )
 from fgloc.cli_view import register as register_view
 from fgloc.cli_virtual import register as register_virtual
-from fgloc.errors import ConfigError, FglocError, Interrupted, VisualiserError
+from fgloc.errors import ConfigError, FglocError, Interrupted, OutputError, VisualiserError
 from fgloc.live.cli_live import ProtocolOpt, is_live, pin_hash_seed, track_sources
 from fgloc.live.cli_live import register as register_live
 from fgloc.measurements import Truth
@@ -99,8 +99,12 @@ def _visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: i
 
         path = claim_recording(out)  # the run's own folder, held until the run ends
     try:
+        if mode == RerunMode.save and path is not None and path != out / "recording.rrd":
+            from fgloc.io.outputs import claim_file
+
+            claim_file(path)  # the user's name: fgloc's earlier file replaced, theirs refused
         return RerunVisualiser(RerunTarget(mode.value, str(path) if path else None, url, port))
-    except VisualiserError as err:
+    except (VisualiserError, OutputError) as err:  # (no such folder: the run goes on)
         typer.echo(f"fgloc: rerun: {err}; the run goes on without the view", err=True)
         return NullVisualiser()
 

@@ -46,7 +46,7 @@ def network_cmd(
     import time
 
     from fgloc.io.names import ESTIMATES, NETWORK_RECORDING
-    from fgloc.io.outputs import output_folder, write_text_atomic
+    from fgloc.io.outputs import claim_file, output_folder, write_text_atomic
     from fgloc.locate3d.network import solve_epochs
     from fgloc.logformat import read_log, write_log
     from fgloc.measurements import Measure, Peer
@@ -91,6 +91,8 @@ def network_cmd(
             f"{status['determined']} determined -> {out}/estimates.jsonl "
             f"({seconds['total']:.1f} s)"
         )
+        if rerun == RerunMode.save and rerun_file is not None:
+            claim_file(rerun_file, [log, *([plan] if plan else [])])  # a user's file refused
         if rerun != RerunMode.none:
             measures = [m for m in read_log(plan)[0] if isinstance(m, Measure)] if plan else []
             _show(results, records, measures, rerun, rerun_file or out / "network.rrd")

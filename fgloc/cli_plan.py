@@ -102,9 +102,24 @@ def anchors_cmd(
         text += "\n" + format_what_if(the_map, after)
     typer.echo(text)
     if png is not None or rerun != RerunMode.none:
-        _outputs(
-            floor, the_map, deployed, advice, text, png, rerun, rerun_file, rerun_url, rerun_port
-        )
+        from fgloc.io.folder import declare_inputs
+
+        declare_inputs(plan, anchors, measured)  # no output here may replace them
+        try:
+            _outputs(
+                floor,
+                the_map,
+                deployed,
+                advice,
+                text,
+                png,
+                rerun,
+                rerun_file,
+                rerun_url,
+                rerun_port,
+            )
+        finally:
+            declare_inputs()
 
 
 def format_advice(advice: Advice) -> str:
@@ -237,6 +252,7 @@ def _outputs(
     rerun_url: str,
     rerun_port: int,
 ) -> None:
+    from fgloc.io.outputs import claim_file, owned_file
     from fgloc.viz.plan_image import plan_heatmap_rgb
     from fgloc.viz.png import write_png
 
@@ -244,12 +260,15 @@ def _outputs(
     move_to = advice.move.world_p_to if advice is not None and advice.move else None
     rgb = plan_heatmap_rgb(floor, the_map, deployed, spot, move_to)
     if png is not None:
-        write_png(png, rgb)
+        with owned_file(png):  # fgloc's earlier one replaced; a user's file refused
+            write_png(png, rgb)
         typer.echo(f"heat map -> {png} ({COLOUR_KEY})")
     if rerun != RerunMode.none:
         from fgloc.viz.rerun_plan import show_plan
         from fgloc.viz.rerun_viz import RerunTarget
 
+        if rerun == RerunMode.save and rerun_file is not None:
+            claim_file(rerun_file)  # fgloc's earlier one replaced; a user's file refused
         path = str(rerun_file) if rerun_file is not None else None
         target = RerunTarget(rerun.value, path, rerun_url, rerun_port)
         show_plan(target, floor, the_map, deployed, rgb, "```\n" + text + "\n```", spot, move_to)
@@ -282,6 +301,7 @@ def edges_cmd(
     links by their circle of uncertainty, anchors as one vertex; writes `measure` records."""
     import numpy as np
 
+    from fgloc.io.outputs import owned_file
     from fgloc.locate3d.plan import plan_edges
     from fgloc.logformat import read_log, write_log
     from fgloc.measurements import Anchor, Candidate, Estimate
@@ -300,7 +320,9 @@ def edges_cmd(
     if not links:
         raise ConfigError(f"{candidates}: no candidate records to plan from")
     plan = plan_edges(links, [r.id for r in records if isinstance(r, Anchor)], world_p)
-    write_log(out, plan.measures)
+    inputs = [p for p in (candidates, anchors, estimates) if p is not None]
+    with owned_file(out, inputs):  # fgloc's earlier one replaced; a user's file refused
+        write_log(out, plan.measures)
     typer.echo(
         f"{len(plan.measures)} links to measure of {len(links)} candidates -> {out}; "
         f"{plan.components} connected group(s)"

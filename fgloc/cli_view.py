@@ -31,13 +31,15 @@ def snapshot_cmd(
 ) -> None:
     """The default view of a recording at time T, as a PNG for a report: Rerun's viewer,
     headless (software Vulkan is enough: Debian's mesa-vulkan-drivers), on 127.0.0.1 only."""
+    from fgloc.io.outputs import owned_file
     from fgloc.viz.snapshot import snapshot
 
     try:
         width, height = (int(v) for v in size.lower().split("x"))
     except ValueError as err:
         raise ConfigError(f"--size is WIDTHxHEIGHT, not {size!r}") from err
-    timeline = snapshot(recording, at, out, view, (width, height))
+    with owned_file(out, [recording]):  # fgloc's earlier PNG replaced; a user's file refused
+        timeline = snapshot(recording, at, out, view, (width, height))
     typer.echo(f"{out}: {recording} at {timeline.name} = {at:g} s")
 
 

@@ -44,8 +44,6 @@ def _one_line_error(capsys: pytest.CaptureFixture[str], *words: str) -> str:
     return err
 
 
-@pytest.mark.parametrize("option", ["--duration", "--until-idle"])
-@pytest.mark.parametrize("value", ["inf", "nan", "-inf", "0", "-1", "1e300", "abc"])
 @contextmanager
 def _held(folder: Path) -> Iterator[None]:
     """`folder` locked by another process for the block (it said so before the block)."""
@@ -69,6 +67,8 @@ def _tree(folder: Path) -> dict[str, bytes]:
     }
 
 
+@pytest.mark.parametrize("option", ["--duration", "--until-idle"])
+@pytest.mark.parametrize("value", ["inf", "nan", "-inf", "0", "-1", "1e300", "abc"])
 def test_live_durations_are_finite_seconds_above_zero(
     option: str,
     value: str,
@@ -342,3 +342,85 @@ def test_the_documented_import_reruns_in_the_committed_folder_byte_for_byte(
         (again / path.name).write_bytes(path.read_bytes())
     assert _main(["import", "plaza", name, "--out", str(again)], monkeypatch) == 0
     assert _tree(again) == _tree(committed) == _tree(fresh)
+
+
+# --- single files the user names: plan edges --out, plan anchors --png, snapshot --out, -------
+# --- --rerun-file ------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def candidates(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from fgloc.logformat import write_log
+    from fgloc.sim.locate3d import network_scenario
+
+    sc = network_scenario("medium", 1, "typical")
+    path = tmp_path_factory.mktemp("cands") / "candidates.jsonl"
+    write_log(path, [*sc.records([])[: len(sc.anchors)], *sc.candidates()[:3000]])
+    return path
+
+
+def test_plan_edges_replaces_its_own_file_and_refuses_a_user_s_or_its_input(
+    candidates: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = tmp_path / "plan.jsonl"
+    for _ in range(2):  # the second run replaces the first's file
+        assert _main(["plan", "edges", str(candidates), "--out", str(out)], monkeypatch) == 0
+    assert read_manifest(tmp_path) == {"plan.jsonl": "file plan.jsonl"}
+    mine = tmp_path / "mine.jsonl"
+    mine.write_text("mine\n")
+    assert _main(["plan", "edges", str(candidates), "--out", str(mine)], monkeypatch) == 2
+    _one_line_error(capsys, str(mine), "not written by fgloc")
+    assert mine.read_text() == "mine\n"
+    kept = candidates.read_bytes()
+    assert _main(["plan", "edges", str(candidates), "--out", str(candidates)], monkeypatch) == 2
+    _one_line_error(capsys, str(candidates))
+    assert candidates.read_bytes() == kept
+    argv = ["plan", "edges", str(candidates), "--out", str(tmp_path / "no" / "p.jsonl")]
+    assert _main(argv, monkeypatch) == 5
+    _one_line_error(capsys, "no folder")
+
+
+def test_plan_anchors_png_refuses_a_user_s_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    png = tmp_path / "map.png"
+    png.write_text("mine\n")
+    argv = ["plan", "anchors", "--space", "atrium", "--cell-m", "2", "--png", str(png)]
+    assert _main(argv, monkeypatch) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(png) in err[0] and "not written by fgloc" in err[0], err
+    assert png.read_text() == "mine\n"
+
+
+def test_snapshot_refuses_a_user_s_png_and_its_recording_before_opening_a_viewer(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recording = tmp_path / "recording.rrd"
+    recording.write_bytes(b"not really a recording")
+    png = tmp_path / "view.png"
+    png.write_text("mine\n")
+    for out in (png, recording):
+        argv = ["snapshot", str(recording), "--at", "1", "--out", str(out)]
+        assert _main(argv, monkeypatch) == 2
+        _one_line_error(capsys, str(out))
+    assert png.read_text() == "mine\n"
+    assert recording.read_bytes() == b"not really a recording"
+
+
+def test_a_rerun_file_the_user_names_is_not_overwritten(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from fgloc.logformat import write_log
+    from fgloc.sim.trackio import TrackioScenario, simulate_trackio
+
+    log = tmp_path / "log.jsonl"
+    write_log(log, simulate_trackio(TrackioScenario(seed=1, duration_s=4)).records)
+    mine = tmp_path / "mine.rrd"
+    mine.write_text("mine\n")
+    argv = ["track", str(log), "--out", str(tmp_path / "run"), "--rerun", "save"]
+    assert _main([*argv, "--rerun-file", str(mine)], monkeypatch) == 2
+    _one_line_error(capsys, str(mine), "not written by fgloc")
+    assert mine.read_text() == "mine\n"

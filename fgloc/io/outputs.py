@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from fgloc.errors import OutputError
+from fgloc.errors import OutputError, UnsafeOutputError
 from fgloc.io.folder import OutputFolder
 from fgloc.io.names import ESTIMATES, RECORDING, Product, safe_name
 from fgloc.logformat import record_line
@@ -34,6 +34,7 @@ STATUS_NAME = "status.json"
 CONFIG_NAME = "config.yaml"
 TUM_DIR = "tum"
 _held: list[OutputFolder] = []  # folders this process holds until it ends (`claim_recording`)
+_held_files: list[Any] = []  # and single files' folders (`claim_file`)
 
 
 def tum_file_name(node_id: str) -> str:
@@ -96,6 +97,32 @@ def own_files(out_dir: Path, product: Product, inputs: Sequence[Path | str] = ()
         for name in product.names:
             folder.add(name, product.group)
         yield
+
+
+@contextmanager
+def owned_file(path: Path, inputs: Sequence[Path | str] = ()) -> Iterator[Path]:
+    """A single file the user names (`snapshot --out view.png`, `plan edges --out p.jsonl`,
+    `--png`, `--rerun-file`) while the block writes it: listed in the manifest of its folder
+    (which must exist) and the folder held; one that fgloc wrote there before is replaced, a
+    file no manifest lists (the user's) is refused, and so is an input at that path."""
+    from glob import escape
+
+    if path.is_dir() and not path.is_symlink():
+        raise UnsafeOutputError(f"{path} is a folder: name the file to write")
+    if not path.parent.is_dir():
+        raise OutputError(f"cannot write {path}: no folder {path.parent}")
+    product = Product(f"file {path.name}", (escape(path.name),))
+    with output_folder(path.parent, [product], inputs) as folder:
+        folder.add(path.name, product.group)
+        yield path
+
+
+def claim_file(path: Path, inputs: Sequence[Path | str] = ()) -> Path:
+    """`owned_file` for a file written until this process ends (a `--rerun-file` recording)."""
+    holder = owned_file(path, inputs)
+    holder.__enter__()
+    _held_files.append(holder)
+    return path
 
 
 def claim_recording(out_dir: Path) -> Path:
