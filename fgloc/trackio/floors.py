@@ -20,7 +20,9 @@ UAV, with no `altitude` records, and those heights as `altitude` records for tra
 
 The heights go on as `altitude` records (`heights_from`), one a second from the sweep's
 end, each with the fitted sigma times sqrt(records per `online.lag_s`), so that the online
-window holds the fit's information once, not once per record.
+window holds the fit's information once, not once per record; inside the log, only within
+`HEIGHT_GAP_S` of a record, so that a gap in time (a last line at t = 1e12 s) costs no
+heights; beyond its ends (a span the caller asks for), at most `MAX_BLIND_SPAN_S`.
 """
 
 from __future__ import annotations
@@ -52,6 +54,12 @@ PASS_SIGMAS = 1.0  # the sweep passed a height: the UAV was a sigma beyond it ei
 # acceleration, beyond the level flight's `motion.q_fixed_z` (tested: its height's errors
 # then match its sigma, 0.5 m rms on typical)
 SWEEP_Q_Z = 5.0
+# heights go only where the log has records within this (s): a gap in the log (a logger
+# stopped, a clock jump) is not heights for every second of it
+HEIGHT_GAP_S = 10.0
+# heights before the log's first or after its last record (or with no record times known):
+# at most this (s)
+MAX_BLIND_SPAN_S = 86_400.0
 
 
 @dataclass(frozen=True)
@@ -124,6 +132,8 @@ class FloorReport:
     nodes: dict[str, NodeFloor]
     building: Building
     uav_id: str | None = None
+    # the log's times as spans with no gap longer than `HEIGHT_GAP_S` (not in the document)
+    data_spans: tuple[tuple[float, float], ...] = ()
 
     def document(self) -> dict[str, object]:
         return {
@@ -260,7 +270,9 @@ class FloorFinder:
             nodes[node_id] = NodeFloor(
                 node_id, None, 0.0, None, None, reason="not ranged in the sweep"
             )
-        return FloorReport(window, span, nodes, self.building, uav.node_id)
+        return FloorReport(
+            window, span, nodes, self.building, uav.node_id, data_spans(records, HEIGHT_GAP_S)
+        )
 
     def node_floor(
         self, node_id: str, rows: list[tuple[float, str, float, float]], uav: UavTrack
@@ -359,21 +371,71 @@ def _ranges_by_node(
     return out
 
 
+def data_spans(records: Iterable[Record], gap_s: float) -> tuple[tuple[float, float], ...]:
+    """The records' times as (first, last) spans, split where no record is within `gap_s`."""
+    times = sorted(t for r in records if (t := record_time(r)) is not None and np.isfinite(t))
+    spans: list[tuple[float, float]] = []
+    for t in times:
+        if spans and t - spans[-1][1] <= gap_s:
+            spans[-1] = (spans[-1][0], t)
+        else:
+            spans.append((t, t))
+    return tuple(spans)
+
+
 def heights_from(
     report: FloorReport, t_from: float, t_to: float, config: EstimatorConfig
 ) -> list[Altitude]:
     """`altitude` records of every node whose floor was found: its fitted height, one a
-    second from `t_from` to `t_to`, each with the fit's sigma times sqrt(records per
-    `online.lag_s`) so that the tracker's window holds the fit's information once."""
+    second from `t_from` to `t_to` (where the log has a record within `HEIGHT_GAP_S`), each
+    with the fit's sigma times sqrt(records per `online.lag_s`) so that the tracker's window
+    holds the fit's information once. A ConfigError for more than `MAX_BLIND_SPAN_S` before
+    the log's first or after its last record (all of it, when the report knows no times)."""
     per_window = max(1.0, ALTITUDE_HZ * config.online.lag_s)
+    times = _height_times(report.data_spans, t_from, t_to)
     out = []
     for node in report.nodes.values():
         if node.floor is None or node.z_m is None or node.sigma_z_m is None:
             continue
         sigma = node.sigma_z_m * float(np.sqrt(per_window))
-        for t in np.arange(t_from, t_to, 1.0 / ALTITUDE_HZ):
+        for t in times:
             out.append(Altitude(float(t), node.node_id, round(node.z_m, 3), round(sigma, 3)))
     return sorted(out, key=lambda a: a.t)
+
+
+def _height_times(spans: Sequence[tuple[float, float]], t_from: float, t_to: float) -> np.ndarray:
+    """The times of `np.arange(t_from, t_to, 1 / ALTITUDE_HZ)` (the same floats) that lie
+    within `HEIGHT_GAP_S` of a span of the log, or before its first or after its last record
+    (a span the caller asked for: at most `MAX_BLIND_SPAN_S`), without making the others."""
+    step = 1.0 / ALTITUDE_HZ
+    n = max(int(np.ceil((t_to - t_from) / step)), 0) if t_to > t_from else 0
+    first = spans[0][0] if spans else t_to
+    last = spans[-1][1] if spans else t_to
+    blind = max(min(first, t_to) - t_from, 0.0) + max(t_to - max(last, t_from), 0.0)
+    if blind > MAX_BLIND_SPAN_S:
+        raise ConfigError(
+            f"heights over {blind:.3g} s of [{t_from:.3f}, {t_to:.3f}] s with no record "
+            f"times to say where the log has data (at most {MAX_BLIND_SPAN_S:g} s)"
+        )
+    spans = [(t_from, first), *spans, (last, t_to)]
+    ranges: list[tuple[int, int]] = []
+    for lo, hi in spans:
+        i_lo = max(0, int(np.floor((lo - HEIGHT_GAP_S - t_from) / step)))
+        i_hi = min(n, int(np.ceil((hi + HEIGHT_GAP_S - t_from) / step)) + 1)
+        if i_lo >= i_hi:
+            continue
+        if ranges and i_lo <= ranges[-1][1]:
+            ranges[-1] = (ranges[-1][0], max(ranges[-1][1], i_hi))
+        else:
+            ranges.append((i_lo, i_hi))
+    if not ranges:
+        return np.zeros(0)
+    # np.arange's own floats: start + i * ((start + step) - start)
+    delta = (t_from + step) - t_from
+    index = np.concatenate([np.arange(a, b, dtype=float) for a, b in ranges])
+    out = t_from + index * delta
+    out[index == 0] = t_from
+    return out
 
 
 def with_heights(records: Iterable[Record], heights: Sequence[Altitude]) -> Iterator[Record]:

@@ -29,6 +29,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 KNOT_S = 0.5
+# a walker's distance track has at most this many knots (a sweep of ten minutes): its dense
+# Jacobian grows with their square, and a longer "sweep" is a clock jump, not a hover
+MAX_KNOTS = 1201
 KERNEL_SHORT = 1.5
 KERNEL_LONG = 0.75
 IRLS_PASSES = 4
@@ -152,8 +155,8 @@ class _Model:
 
 def fit_height(data: SweepRanges, start_z_m: float, q_move: float | None) -> HeightFit | None:
     """Fit the node's height from `start_z_m` and its distance track; `q_move` None fits a
-    node standing still. None when the ranges cannot carry the fit (fewer than four, or a
-    singular solution)."""
+    node standing still. None when the ranges cannot carry the fit (fewer than four, a
+    singular solution, or a walker's ranges spread over more than `MAX_KNOTS` knots)."""
     if len(data) < 4:
         return None
     dz = data.world_c[:, 2] - start_z_m
@@ -163,6 +166,8 @@ def fit_height(data: SweepRanges, start_z_m: float, q_move: float | None) -> Hei
         theta = np.array([start_z_m, float(np.sqrt(np.median(g0)))])
     else:
         t_lo, t_hi = float(data.t_s.min()), float(data.t_s.max())
+        if not (t_hi - t_lo) / KNOT_S < MAX_KNOTS - 1:
+            return None
         knots = t_lo + KNOT_S * np.arange(int(np.ceil((t_hi - t_lo) / KNOT_S)) + 1)
         g_knots = np.interp(knots, data.t_s, g0)
         theta = np.concatenate([[start_z_m, 1.0], g_knots])
