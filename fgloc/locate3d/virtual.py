@@ -221,7 +221,7 @@ def register_tracks(
         return []
     series = {k: _track_series(v) for k, v in grouped.items()}
     node_series = {n: _node_series(*tx) for n, tx in nodes.items()}
-    grid = _grid([s.t_s for s, _ in series.values()], params.grid_s)
+    grid = _grid([s.t_s for s, _ in series.values()], params.grid_s, params.max_gap_s)
     cams = {k: _Sampled(*s.at(grid, params.max_gap_s), sigma) for k, (s, sigma) in series.items()}
     locs = {n: _Sampled(*s.at(grid, params.max_gap_s)) for n, s in node_series.items()}
     candidates = [
@@ -235,11 +235,23 @@ def register_tracks(
     return [_registration(c, p, grid, params) for c, p in _one_to_one(kept, cams, params.alpha)]
 
 
-def _grid(times: list[np.ndarray], step_s: float) -> np.ndarray:
-    """Times on multiples of `step_s` covering every track."""
-    lo = min(float(t[0]) for t in times)
-    hi = max(float(t[-1]) for t in times)
-    return np.arange(np.ceil(lo / step_s), np.floor(hi / step_s) + 1) * step_s
+def _grid(times: list[np.ndarray], step_s: float, max_gap_s: float) -> np.ndarray:
+    """Times on multiples of `step_s` covering every track where it is seen: a gap of more
+    than `max_gap_s` in a track (where it is valid nowhere) holds none, so that a clock jump
+    of 1e12 s costs nothing. The points kept are those of the whole span's grid."""
+    first = np.ceil(min(float(t[0]) for t in times) / step_s)
+    last = np.floor(max(float(t[-1]) for t in times) / step_s)
+    pieces = []
+    for t in times:
+        cut = np.flatnonzero(np.diff(t) > max_gap_s)
+        for lo, hi in zip(t[np.r_[0, cut + 1]], t[np.r_[cut, len(t) - 1]], strict=True):
+            a = max(first, np.ceil(float(lo) / step_s) - 1)
+            b = min(last, np.floor(float(hi) / step_s) + 1)
+            if a <= b:
+                pieces.append(np.arange(a, b + 1))
+    if not pieces:
+        return np.zeros(0)
+    return np.unique(np.concatenate(pieces)) * step_s
 
 
 def _sigma(cam: _Sampled, params: RegistrationParams) -> float:
