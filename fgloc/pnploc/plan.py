@@ -46,6 +46,10 @@ from fgloc.sim.spaces import Point3
 
 Pair = tuple[str, str]
 HALF_SQRT3 = math.sqrt(3.0) / 2.0
+# the spot's grid search: 1 m cells up to this many a side (1 km), coarser beyond (anchors
+# 100 km apart, a range of 10 km), its cost evaluated this many cells at a time
+MAX_GRID_SIDE = 1024
+GRID_CHUNK = 65_536
 Ranges = np.ndarray | float  # one value or many, elementwise
 FeasibleSpotFinder = Callable[[Point3], Point3 | None]
 """The nearest feasible spot to a point (`PlanMap.nearest_feasible`); None if there is none."""
@@ -280,8 +284,8 @@ def locate_from_ranges(
     ranges_m: Mapping[str, float], anchors: Mapping[str, Point3], z_m: float
 ) -> Point3 | None:
     """The plan position at height `z_m` that fits the ranges best (a 1 m grid search over
-    the anchors' box widened by the longest range, then Gauss-Newton); None with fewer than
-    three ranges."""
+    the anchors' box widened by the longest range, coarser beyond `MAX_GRID_SIDE` cells a
+    side, then Gauss-Newton); None with fewer than three ranges."""
     names = [k for k in ranges_m if k in anchors]
     if len(names) < 3:
         return None
@@ -289,10 +293,10 @@ def locate_from_ranges(
     r = np.array([ranges_m[k] for k in names])
     dz2 = np.square(world_a[:, 2] - z_m)
     lo, hi = world_a[:, :2].min(axis=0) - r.max(), world_a[:, :2].max(axis=0) + r.max()
-    gx, gy = np.meshgrid(np.arange(lo[0], hi[0] + 1.0), np.arange(lo[1], hi[1] + 1.0))
+    step = max(1.0, float(np.max(hi - lo)) / (MAX_GRID_SIDE - 1))
+    gx, gy = np.meshgrid(np.arange(lo[0], hi[0] + step, step), np.arange(lo[1], hi[1] + step, step))
     grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
-    cost = np.square(np.sqrt(_sq_plan(grid, world_a) + dz2) - r).sum(axis=1)
-    xy = grid[int(np.argmin(cost))]
+    xy = grid[_best_cell(grid, world_a, dz2, r)]
     for _ in range(20):
         diff = xy - world_a[:, :2]
         pred = np.sqrt(np.square(diff).sum(axis=1) + dz2) + 1e-9
@@ -302,6 +306,19 @@ def locate_from_ranges(
         if float(np.linalg.norm(step)) < 1e-9:
             break
     return (float(xy[0]), float(xy[1]), float(z_m))
+
+
+def _best_cell(grid: np.ndarray, world_a: np.ndarray, dz2: np.ndarray, r: np.ndarray) -> int:
+    """The index of the grid cell whose ranges fit `r` best (the first of equals), the cost
+    evaluated `GRID_CHUNK` cells at a time."""
+    best, best_cost = 0, np.inf
+    for start in range(0, len(grid), GRID_CHUNK):
+        part = grid[start : start + GRID_CHUNK]
+        cost = np.square(np.sqrt(_sq_plan(part, world_a) + dz2) - r).sum(axis=1)
+        k = int(np.argmin(cost))
+        if cost[k] < best_cost:
+            best, best_cost = start + k, float(cost[k])
+    return best
 
 
 def _sq_plan(grid: np.ndarray, world_a: np.ndarray) -> np.ndarray:
