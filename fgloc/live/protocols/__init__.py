@@ -13,6 +13,10 @@ other protocols whether they recognize the bytes, and reports the source as `wro
 (or `no valid frame: wrong baud rate or protocol`); a recognized other protocol is not parsed
 as garbage forever: its bytes are captured and counted, and parsing stops until the link is
 reconnected.
+
+A record a decoder builds (`records_of`, `jsonl`) is checked against the plausibility bands
+(`fgloc.logformat.check_limits`, the context's `limits`) as the log reader checks a line: one
+outside them is skipped and counted as a bad frame, by reason (`bad: implausible range: ...`).
 """
 
 from __future__ import annotations
@@ -22,8 +26,9 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from fgloc.errors import FglocError
+from fgloc.errors import FglocError, RecordError
 from fgloc.live.mapping import Device, Mapping
+from fgloc.logformat import DEFAULT_LIMITS, PlausibilityLimits, check_limits
 from fgloc.measurements import Anchor, Fix, Range, Record
 
 DETECT_S = 1.0
@@ -71,6 +76,7 @@ class SourceContext:
     mapping: Mapping = field(default_factory=Mapping)
     device: Device | None = None
     anchors_seen: set[str] = field(default_factory=set)  # shared by every source of a run
+    limits: PlausibilityLimits = DEFAULT_LIMITS  # the bands a record must lie in
 
 
 class Decoder:
@@ -142,6 +148,15 @@ class Decoder:
         self.counts["bad_frame_bytes"] += nbytes
         self.counts[f"bad: {str(err)[:60]}"] += 1
 
+    def plausible(self, record: Record) -> bool:
+        """Whether `record` lies in the context's bands; if not, it is counted a bad frame."""
+        try:
+            check_limits(record, self.ctx.limits)
+        except RecordError as err:
+            self.frame_bad(FrameError(str(err)))
+            return False
+        return True
+
     def reset(self) -> None:
         """The link came back: resynchronize, and judge the protocol afresh."""
         if self._drop_partial():
@@ -184,15 +199,17 @@ class Decoder:
                 self.counts["unmapped_devices"] += 1
                 continue
             if dev.anchor and r.xyz is not None and dev.node not in self.ctx.anchors_seen:
-                self.ctx.anchors_seen.add(dev.node)
-                out.append(Anchor(dev.node, r.xyz, mapping.anchor_sigma_m))
+                anchor = Anchor(dev.node, r.xyz, mapping.anchor_sigma_m)
+                if self.plausible(anchor):
+                    self.ctx.anchors_seen.add(dev.node)
+                    out.append(anchor)
             if dev.node == me.node:
                 self.counts["self_ranges"] += 1
                 continue
             out.append(Range(t, me.node, dev.node, r.distance_m, dev.sigma))
         if report.pos is not None and report.pos_qf > 0 and not me.anchor:
             out.append(Fix(t, me.node, report.pos, mapping.fix_sigma_m))
-        return out
+        return [rec for rec in out if isinstance(rec, Anchor) or self.plausible(rec)]
 
 
 PROTOCOLS: dict[str, type[Decoder]] = {}

@@ -1,7 +1,8 @@
 """`jsonl`: the log format itself over the link, one record a line (`log-format.md`).
 
 The device (or a gateway) timestamps its records: `t` is kept as sent. A line that is not a
-record is counted by reason, as the log reader does; records more than 1 s behind the
+record (or one outside the plausibility bands of the context's `limits`) is counted by
+reason, as the log reader does; records more than 1 s behind the
 source's newest time are counted `out of order` and not used.
 """
 
@@ -46,7 +47,7 @@ class JsonlDecoder(LineDecoder):
     def _feed(self, data: bytes, t: float) -> list[Record]:
         out = []
         for _, record in self._parsed(data):
-            if record is None:
+            if record is None or not self.plausible(record):
                 continue
             rt = record_time(record)
             if rt is not None and rt < self.clock - MAX_LATE_S:
