@@ -6,11 +6,14 @@ The inputs: every numeric field of one line of each record type (its first and l
 for a vector or a matrix) with each value of `EXTREMES` (1e300, 1e200, a uint32 millimetre
 glitch of 4.3e6, 1e20, 0, the smallest subnormal, huge integers, values at the edge of the
 reader's bands...), on a 5 s simulated TrackIO log (with one line of each record type it does
-not write added) and a 3 s PnPLoc log: about 1,070, of which a run takes a seeded sample. An
-input passes when nothing but fgloc's typed errors is raised, the reader is total (the checks
-of `fgloc.fuzz`: lenient and strict agree), every line of `estimates.jsonl` and `status.json`
-is strict JSON (no NaN, no Infinity), and the run's peak memory is within `MAX_MEMORY_RATIO`
-of the clean log's.
+not write added) and a 3 s PnPLoc log: about 1,070, of which a run takes a seeded sample.
+Every run also takes the time jumps (`TIME_JUMPS`, about 20): one line mid-log (or the last)
+at t = +-1e12 s, the log's accepted edge, and the times from mid-log on moved by +-1e9 s, to
+1e12 s, back by 1,000 s, or to 1e12 s for a few lines and back: a value of a time sizes
+nothing (no grid, no loop over the seconds of a gap). An input passes when nothing but
+fgloc's typed errors is raised, the reader is total (the checks of `fgloc.fuzz`: lenient and
+strict agree), every line of `estimates.jsonl` and `status.json` is strict JSON (no NaN, no
+Infinity), and the run's peak memory is within `MAX_MEMORY_RATIO` of the clean log's.
 
 Memory is the peak resident set (`ru_maxrss`) of a fresh child process per batch of inputs,
 against a child that runs the clean log (online, batch, online): GTSAM's C++ allocates outside
@@ -50,6 +53,16 @@ MAX_MEMORY_RATIO = 2.0
 DEFAULT_INPUTS = 400  # a seeded sample of the about 1,070 there are: a few minutes
 KEEP_FAILURES = 5
 BATCH_EVERY = 8  # one estimator run in this many also runs the batch smoother
+JUMP_LINES = 20  # a jump there and back: this many lines at the far time
+# (where, how): "line" sets the time of one line (mid-log, or the log's last) to the value;
+# "from" adds it to every time from mid-log on; "there" moves `JUMP_LINES` lines from mid-log
+# by it, the log going on as before after them; a value None moves them to 1e12 s
+TIME_JUMPS: tuple[tuple[str, float | None], ...] = (
+    ("line", 1e12), ("line", -1e12), ("line", 999_999_999_999.999), ("last", 1e12),
+    ("from", 1e9), ("from", -1e9), ("from", -1000.0), ("from", None), ("there", None),
+    ("there", 1e9),
+)  # fmt: skip
+TIME_EDGE_S = 1e12
 
 
 # ---------------------------------------------------------------------------------------------
@@ -160,6 +173,38 @@ def with_value(line: bytes, path: Path_, value: float | int) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
 
+def _shifted(line: bytes, dt: float | None, to: float) -> bytes:
+    """The line with its times (`t`, an odometry's `t0`) moved by `dt`, or (None) so that
+    `t` lands on `to`; an untimed line as it is."""
+    obj = json.loads(line)
+    t = obj.get("t")
+    if not isinstance(t, int | float) or isinstance(t, bool):
+        return line
+    move = to - float(t) if dt is None else dt
+    for key in ("t", "t0"):
+        if isinstance(obj.get(key), int | float):
+            obj[key] = float(obj[key]) + move
+    return json.dumps(obj, separators=(",", ":")).encode()
+
+
+def with_time_jump(
+    lines: Sequence[bytes], where: str, value: float | None
+) -> tuple[int, tuple[bytes, ...]]:
+    """The log with one of `TIME_JUMPS` in it, and the index of its first changed line."""
+    timed = [i for i, line in enumerate(lines) if math.isfinite(_time_of(line))]
+    mid = timed[len(timed) // 2]
+    if where in ("line", "last"):
+        i = mid if where == "line" else timed[-1]
+        assert value is not None
+        return i, (*lines[:i], _shifted(lines[i], None, value), *lines[i + 1 :])
+    stop = len(lines) if where == "from" else min(mid + JUMP_LINES, len(lines))
+    # to the edge: the last moved line just inside it
+    last_t = max(_time_of(line) for line in lines[mid:stop])
+    dt = TIME_EDGE_S - 1.0 - last_t if value is None else value
+    moved = [_shifted(line, dt, 0.0) for line in lines[mid:stop]]
+    return mid, (*lines[:mid], *moved, *lines[stop:])
+
+
 # ---------------------------------------------------------------------------------------------
 # one estimator run, in a child process
 
@@ -241,6 +286,8 @@ class ExtremeFailure:
 
     def describe(self) -> str:
         where = f"{self.log} line {self.line + 1} {'.'.join(map(str, self.path))} = {self.value!r}"
+        if self.path and self.path[0] == "time jump":
+            where = f"{self.log} line {self.line + 1}: time jump {self.path[1]} {self.value!r}"
         return f"{where}: {self.kind}\n  " + self.detail.strip().replace("\n", "\n  ")
 
 
@@ -250,6 +297,7 @@ class ExtremeReport:
 
     seed: int
     inputs: int = 0
+    time_inputs: int = 0  # of them, logs with a time jump (`TIME_JUMPS`)
     rejected: int = 0  # inputs whose mutated line the reader skipped (by reason below)
     estimator_runs: int = 0
     batch_runs: int = 0
@@ -272,7 +320,8 @@ class ExtremeReport:
     def summary(self) -> str:
         clean = ", ".join(f"{k} {v:.0f} MB" for k, v in sorted(self.clean_rss_mb.items()))
         rows = [
-            f"fuzz extreme values (seed {self.seed}): {self.inputs} inputs, {self.rejected} "
+            f"fuzz extreme values (seed {self.seed}): {self.inputs} inputs "
+            f"({self.time_inputs} time jumps), {self.rejected} "
             f"rejected by the reader; {self.estimator_runs} estimator runs "
             f"({self.batch_runs} batch)",
             f"  untyped exceptions: {self.untyped}, broken reader invariants: {self.invariant}, "
@@ -299,7 +348,9 @@ class _Input:
     key: tuple[Any, ...]  # inputs with one key give the estimator the same records
 
 
-def _inputs(rng: random.Random, n_inputs: int | None, logs: Sequence[str]) -> list[_Input]:
+def _inputs(
+    rng: random.Random, n_inputs: int | None, logs: Sequence[str], time_jumps: bool
+) -> list[_Input]:
     out = []
     for log in logs:
         lines = base_log(log)
@@ -309,6 +360,18 @@ def _inputs(rng: random.Random, n_inputs: int | None, logs: Sequence[str]) -> li
                 out.append(_Input(log, i, path, value, data, (log, i, path, value)))
     if n_inputs is not None and n_inputs < len(out):
         out = rng.sample(out, n_inputs)
+    return out + (_time_inputs(logs) if time_jumps else [])
+
+
+def _time_inputs(logs: Sequence[str]) -> list[_Input]:
+    """Every log with each of `TIME_JUMPS` (not sampled: each run has them all)."""
+    out = []
+    for log in logs:
+        for where, value in TIME_JUMPS:
+            i, data = with_time_jump(base_log(log), where, value)
+            shown = TIME_EDGE_S if value is None else value
+            key = (log, "time jump", where, value)
+            out.append(_Input(log, i, ("time jump", where), shown, data, key))
     return out
 
 
@@ -343,13 +406,16 @@ def fuzz_extreme(
     batch_size: int = 16,
     log: Callable[[str], None] | None = None,
     logs: Sequence[str] = LOGS,
+    time_jumps: bool = True,
 ) -> ExtremeReport:
-    """Run the extreme-values fuzz on a seeded sample of `n_inputs` (None: every input);
-    `ExtremeReport.summary()` is the text to print, `passed` the verdict."""
+    """Run the extreme-values fuzz on a seeded sample of `n_inputs` (None: every input),
+    and (`time_jumps`) every log with each time jump; `ExtremeReport.summary()` is the text
+    to print, `passed` the verdict."""
     rng, report = random.Random(seed), ExtremeReport(seed)
     started = time.perf_counter()
-    inputs = _inputs(rng, n_inputs, logs)
+    inputs = _inputs(rng, n_inputs, logs, time_jumps)
     report.inputs = len(inputs)
+    report.time_inputs = sum(inp.path[:1] == ("time jump",) for inp in inputs)
     for inp in inputs:
         _check_reader(inp, report)
     runs: dict[tuple[Any, ...], list[_Input]] = {}
