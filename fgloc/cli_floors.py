@@ -87,7 +87,7 @@ def floors_cmd(
     from fgloc.config import load_config
     from fgloc.io.folder import OutputFolder, declare_inputs
     from fgloc.io.names import ESTIMATES, FLOORS
-    from fgloc.io.outputs import write_text_atomic
+    from fgloc.io.outputs import json_document, write_text_atomic
     from fgloc.logformat import read_log, record_line
     from fgloc.trackio.floors import Building, FloorFinder, heights_from
 
@@ -109,7 +109,7 @@ def floors_cmd(
         if track:
             floors = _track_with_floors(records, report, heights, floors, cfg, out, min_prob)
         _echo_floors(floors.document())
-        write_text_atomic(out / FLOORS_NAME, json.dumps(floors.document(), indent=2) + "\n")
+        write_text_atomic(out / FLOORS_NAME, json_document(floors.document()))
     finally:
         folder.close()
     typer.echo(f"floors -> {out / FLOORS_NAME}; {len(heights)} heights -> {out / HEIGHTS_NAME}")
@@ -147,7 +147,7 @@ def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_pro
     """Track with the heights, then find the floors of nodes out of the sweep's reach
     through the found ones; the estimates get their node's floor as finally found (the
     run's own estimates.jsonl and status.json, each replaced atomically)."""
-    from fgloc.io.outputs import write_text_atomic
+    from fgloc.io.outputs import json_document, write_text_atomic
     from fgloc.logformat import read_log, record_line
     from fgloc.measurements import Estimate
     from fgloc.pipeline import run_online
@@ -165,7 +165,7 @@ def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_pro
     except (OSError, ValueError) as exc:
         raise OutputError(f"cannot read back {status_path}: {exc}") from exc
     status["floors"] = floors.document()
-    write_text_atomic(status_path, json.dumps(status, indent=2) + "\n")
+    write_text_atomic(status_path, json_document(status))
     typer.echo(f"{summary.rounds} rounds, {summary.n_estimates} estimates -> {estimates_path}")
     return floors
 

@@ -5,7 +5,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
@@ -46,7 +45,7 @@ def network_cmd(
     import time
 
     from fgloc.io.names import ESTIMATES, NETWORK_RECORDING
-    from fgloc.io.outputs import claim_file, output_folder, write_text_atomic
+    from fgloc.io.outputs import claim_file, json_document, output_folder, write_text_atomic
     from fgloc.locate3d.network import solve_epochs
     from fgloc.logformat import read_log, write_log
     from fgloc.measurements import Measure, Peer
@@ -83,7 +82,7 @@ def network_cmd(
             "read": {"lines": report.lines, "records": report.records, "bad": report.bad},
             "bad_lines": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
         }
-        write_text_atomic(out / "status.json", json.dumps(status, indent=2) + "\n")
+        write_text_atomic(out / "status.json", json_document(status))
         if report.bad:
             typer.echo(report.summary())
         typer.echo(

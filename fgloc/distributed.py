@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import ipaddress
 import itertools
-import json
 import os
 import signal
 import socket
@@ -22,12 +21,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from fgloc import stops
 from fgloc.config import EstimatorConfig
 from fgloc.errors import ConfigError, Interrupted, WorkerError
 from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
 from fgloc.io.folder import OutputFolder
 from fgloc.io.names import RUNS_NAME, Product, folder_name
-from fgloc.io.outputs import write_text_atomic
+from fgloc.io.outputs import json_document, write_text_atomic
 from fgloc.logformat import ReadReport
 from fgloc.measurements import Record
 from fgloc.progress import progress_bar as tqdm  # a bar on a terminal only
@@ -136,7 +136,8 @@ def smooth_logs(
     finally:  # interrupted too: what finished is said
         document = {"engine": engine, "logs": [asdict(s) for s in statuses]}
         try:
-            write_text_atomic(out / RUNS_NAME, json.dumps(document, indent=2) + "\n")
+            with stops.held():  # a second signal must not cut the list of what finished
+                write_text_atomic(out / RUNS_NAME, json_document(document))
         finally:
             folder.close()
     return statuses

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 import subprocess
@@ -428,3 +429,26 @@ def test_a_planted_link_at_fgloc_s_hidden_names_is_never_written_through(
     except OutputError:
         assert name != MANIFEST_NAME
     assert victim.read_text() == "mine\n"
+
+
+def test_a_report_document_never_holds_nan() -> None:
+    """`status.json` and the other report documents are strict JSON: a non-finite number
+    (a diverged solve, a mean of nothing) is written as null."""
+    from fgloc.io.outputs import json_document
+
+    text = json_document({"a": math.nan, "b": [1.0, math.inf, {"c": -math.inf}], "d": "x"})
+    assert json.loads(text) == {"a": None, "b": [1.0, None, {"c": None}], "d": "x"}
+    json.loads(text, parse_constant=lambda name: pytest.fail(f"{name} written"))
+
+
+def test_live_decoders_take_the_configs_limits() -> None:
+    from fgloc.config import load_config
+    from fgloc.live.mapping import Mapping
+    from fgloc.live.ports import PortSpec
+    from fgloc.live.session import _decoders
+
+    cfg = load_config(limits={"max_range_m": 7.0})
+    decoders, _ = _decoders(
+        [PortSpec("loop://", "loop://", 0, "jsonl")], "jsonl", Mapping(), cfg.limits
+    )
+    assert decoders[0].ctx.limits.max_range_m == 7.0

@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Iterable, Iterator, Sequence
@@ -40,6 +41,23 @@ _held_files: list[Any] = []  # and single files' folders (`claim_file`)
 def tum_file_name(node_id: str) -> str:
     """The TUM file of a node: a plain file name, one per ID (`safe_name`)."""
     return f"{safe_name(node_id)}.tum"
+
+
+def _finite(value: Any) -> Any:
+    """`value` with every non-finite float (a diverged solve, an empty mean) made null."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
+
+
+def json_document(doc: Any) -> str:
+    """A report document (`status.json`, `floors.json`) as strict JSON text: NaN and
+    Infinity, which JSON does not have, are written as null."""
+    return json.dumps(_finite(doc), indent=2, allow_nan=False) + "\n"
 
 
 def write_text_atomic(path: Path, text: str) -> None:
@@ -213,7 +231,7 @@ class RunOutputs:
     def checkpoint(self, status: dict[str, Any]) -> None:
         """Rewrite `status.json` now, atomically."""
         self._last_checkpoint = time.monotonic()
-        write_text_atomic(self.out_dir / STATUS_NAME, json.dumps(status, indent=2) + "\n")
+        write_text_atomic(self.out_dir / STATUS_NAME, json_document(status))
 
     def close(self, status: dict[str, Any]) -> None:
         """The final `status.json`, and every file closed."""

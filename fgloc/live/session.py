@@ -38,7 +38,7 @@ from fgloc.live.mapping import Mapping, check_sources, mapping_from_json
 from fgloc.live.merge import IDLE_S, LiveStream, ReplayFrames
 from fgloc.live.ports import Link, PortSpec, Sequencer, open_port, parse_port_spec
 from fgloc.live.protocols import Decoder, SourceContext, decoder_for
-from fgloc.logformat import ReadReport, record_line
+from fgloc.logformat import PlausibilityLimits, ReadReport, record_line
 from fgloc.measurements import Record, Truth
 from fgloc.memory import Reservoir
 from fgloc.results import RoundResult
@@ -130,13 +130,15 @@ class _LiveFrames:
 
 
 def _decoders(
-    ports: list[PortSpec], protocol: str, mapping: Mapping
+    ports: list[PortSpec], protocol: str, mapping: Mapping, limits: PlausibilityLimits
 ) -> tuple[list[Decoder], list[str]]:
+    """One decoder per port; `limits`: the configuration's plausibility bands."""
     anchors: set[str] = set()
     decoders, protocols = [], []
     for p in ports:
         name = p.protocol or protocol
-        ctx = SourceContext(p.spec, mapping, mapping.source_device(p.spec), anchors)
+        device = mapping.source_device(p.spec)
+        ctx = SourceContext(p.spec, mapping, device, anchors, limits)
         decoders.append(decoder_for(name, ctx))
         protocols.append(name)
     specs = [p.spec for p in ports]
@@ -220,7 +222,7 @@ def track_live(
     """Track from live links until stopped (Ctrl-C, SIGTERM, `duration_s`, `until_idle_s`)."""
 
     ports = [parse_port_spec(s, opts.baud) for s in specs]
-    decoders, protocols = _decoders(ports, opts.protocol, mapping)
+    decoders, protocols = _decoders(ports, opts.protocol, mapping, config.limits)
     conns = []
     try:
         for p in ports:
@@ -389,7 +391,7 @@ def replay(paths: list[Path], out: Path, viz: Visualiser | None = None) -> LiveR
     ]
     for i, c in enumerate(captures):
         c.frames = [Frame(f.seq, f.t, f.kind, f.data, i) for f in c.frames]
-    decoders, _ = _decoders(ports, "jsonl", mapping)
+    decoders, _ = _decoders(ports, "jsonl", mapping, config.limits)
     sink = _LineSink(out / LOG_NAME, _clear_outputs(out, 0, [c.path for c in captures]))
     frames: Iterator[Frame] = merged_frames(captures)
     stream = LiveStream(ReplayFrames(frames), decoders, sink, float(head.get("idle_s", IDLE_S)))
