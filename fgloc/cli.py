@@ -835,5 +835,22 @@ def _usage_line(err: typer.TyperException) -> str | None:
     return f"fgloc: error: {err.format_message()} (see '{ctx.command_path} --help')"
 
 
+def console() -> None:
+    """The `fgloc` command (and `python -m fgloc.cli`): `main`, and once it has returned, its
+    outputs written, a late Ctrl-C or SIGTERM (one that lands while Python shuts down) can no
+    longer turn the exit into a traceback or a kill. Library callers of `main` keep their own
+    signal handling."""
+    from fgloc import stops
+
+    try:
+        try:
+            main()
+        finally:
+            stops.finish()
+    except Interrupted as err:  # a signal as main returned: its outputs are whole
+        stops.finish()
+        sys.exit(err.exit_code)
+
+
 if __name__ == "__main__":
-    main()
+    console()

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from factors.noise import RobustKernel
 from fgloc.errors import ConfigError
@@ -205,18 +205,34 @@ class BatchConfig(Section):
 class LimitsConfig(Section):
     """Physical plausibility bands of the log reader (docs/safety.md): a record with a value
     outside them is a bad line, counted by reason (an error under --strict), never estimator
-    input. Defaults are `fgloc.logformat.Limits`."""
+    input. Defaults are `fgloc.logformat.Limits`. Each band may be widened only up to a hard
+    cap (`le`, `ge`) within which the estimator's arithmetic stays finite and determined:
+    beyond it a value overflows a square or swamps every other measurement's weight."""
 
-    max_range_m: float = Field(_LIM.max_range_m, gt=0, description="range, peer, |tdoa|")
-    max_coord_m: float = Field(_LIM.max_coord_m, gt=0, description="|x|, |y|, odometry delta")
-    max_height_m: float = Field(_LIM.max_height_m, gt=0, description="|z|, altitude, region z")
-    min_sigma_m: float = Field(_LIM.min_sigma_m, gt=0, description="any sigma in metres")
-    max_sigma_m: float = Field(_LIM.max_sigma_m, gt=0)
-    min_sigma_rad: float = Field(_LIM.min_sigma_rad, gt=0, description="any sigma in radians")
-    max_sigma_rad: float = Field(_LIM.max_sigma_rad, gt=0)
-    max_angle_rad: float = Field(_LIM.max_angle_rad, gt=0, description="measured angles")
-    max_interval_s: float = Field(_LIM.max_interval_s, gt=0, description="twr_overheard")
-    max_abs_rx_dbm: float = Field(_LIM.max_abs_rx_dbm, gt=0)
+    max_range_m: float = Field(_LIM.max_range_m, gt=0, le=1e5, description="range, peer, |tdoa|")
+    max_coord_m: float = Field(
+        _LIM.max_coord_m, gt=0, le=1e6, description="|x|, |y|, odometry delta"
+    )
+    max_height_m: float = Field(
+        _LIM.max_height_m, gt=0, le=1e5, description="|z|, altitude, region z"
+    )
+    min_sigma_m: float = Field(_LIM.min_sigma_m, ge=1e-6, description="any sigma in metres")
+    max_sigma_m: float = Field(_LIM.max_sigma_m, gt=0, le=1e5)
+    min_sigma_rad: float = Field(_LIM.min_sigma_rad, ge=1e-9, description="any sigma in radians")
+    max_sigma_rad: float = Field(_LIM.max_sigma_rad, gt=0, le=100.0)
+    max_angle_rad: float = Field(_LIM.max_angle_rad, gt=0, le=100.0, description="measured angles")
+    max_interval_s: float = Field(_LIM.max_interval_s, gt=0, le=60.0, description="twr_overheard")
+    max_abs_rx_dbm: float = Field(_LIM.max_abs_rx_dbm, gt=0, le=1e4)
+
+    @model_validator(mode="after")
+    def _bands_not_empty(self) -> LimitsConfig:
+        for low, high in (("min_sigma_m", "max_sigma_m"), ("min_sigma_rad", "max_sigma_rad")):
+            if getattr(self, low) >= getattr(self, high):
+                raise ValueError(
+                    f"{low} ({getattr(self, low):g}) must be below {high} "
+                    f"({getattr(self, high):g}): no sigma could pass"
+                )
+        return self
 
 
 class EstimatorConfig(Section):

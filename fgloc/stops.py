@@ -26,6 +26,7 @@ class _Stop:
     later: int = 0  # signals after it, noted only
     raised: bool = False  # the typed stop has been raised for `first`
     holding: int = 0  # depth of `held()` blocks
+    finished: bool = False  # the command has returned: a signal changes nothing any more
 
 
 _stop = _Stop()
@@ -44,6 +45,8 @@ def interrupted(signum: int) -> Interrupted:
 
 def on_signal(signum: int, frame: object) -> None:
     """The handler of SIGINT and SIGTERM (see the module's docstring)."""
+    if _stop.finished:
+        return
     if _stop.first is not None:
         _stop.later += 1
         os.write(2, b"fgloc: stopping: writing the results so far\n")  # async-signal-safe
@@ -79,6 +82,15 @@ def held() -> Iterator[None]:
         raise_if_requested()
 
 
+def finish() -> None:
+    """The command has returned, its outputs written: later signals are ignored, also while
+    Python shuts down (which would otherwise reset the handlers and die of the signal)."""
+    _stop.finished = True
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
+
+
 def reset() -> None:
     """Forget earlier signals (a new run in the same process, e.g. a test)."""
     _stop.first, _stop.later, _stop.raised, _stop.holding = None, 0, False, 0
+    _stop.finished = False

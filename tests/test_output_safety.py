@@ -100,6 +100,7 @@ def test_a_file_of_the_users_at_an_output_name_is_refused_untouched(
     before = _tree(tmp_path)
     assert _main(["track", str(log), "--out", str(tmp_path)], monkeypatch) == 2
     assert _tree(tmp_path) == before
+    assert not (tmp_path / LOCK_NAME).exists()  # a refusal leaves not even its lock file
 
 
 def test_a_config_or_truth_the_run_would_write_is_refused(
@@ -163,7 +164,7 @@ def test_a_simulation_refuses_a_users_truth_file(tmp_path: Path) -> None:
     (tmp_path / "truth.jsonl").write_text("mine\n")
     with pytest.raises(UnsafeOutputError, match=r"truth\.jsonl"):
         write_simulation(simulate_trackio(TrackioScenario(seed=1, duration_s=2)), tmp_path)
-    assert sorted(os.listdir(tmp_path)) == [LOCK_NAME, "truth.jsonl"]
+    assert sorted(os.listdir(tmp_path)) == ["truth.jsonl"]  # not even a lock file left
 
 
 def test_a_hostile_manifest_never_removes_outside_the_folder(tmp_path: Path) -> None:

@@ -61,7 +61,7 @@ def _status(out: Path) -> dict[str, object] | None:
         return None
 
 
-def _assert_outputs_valid(out: Path) -> int:
+def _assert_outputs_valid(out: Path, state: str = "interrupted") -> int:
     """Every file parses to its last line; returns the number of estimates."""
     lines = (out / "estimates.jsonl").read_text().splitlines()
     rows = [json.loads(line) for line in lines]
@@ -71,7 +71,7 @@ def _assert_outputs_valid(out: Path) -> int:
         assert text.endswith("\n")
         assert all(len(row.split()) == 8 for row in text.splitlines())
     status = _status(out)
-    assert status is not None and status["run"]["state"] == "interrupted"  # type: ignore[index]
+    assert status is not None and status["run"]["state"] == state  # type: ignore[index]
     assert status["run"]["estimates"] == len(rows)  # type: ignore[index]
     return len(rows)
 
@@ -110,6 +110,26 @@ def test_track_signalled_three_times_keeps_every_file_whole(log: Path, tmp_path:
     assert proc.returncode == 128 + signal.SIGINT, stderr
     assert "Traceback" not in stderr
     assert _assert_outputs_valid(out) > 0
+
+
+def test_a_signal_after_the_run_has_ended_is_no_traceback_and_no_kill(
+    log: Path, tmp_path: Path
+) -> None:
+    """Ctrl-C as `track` prints its last line (its outputs are written): the command exits 0,
+    or 130 if main was still returning, never killed by the signal (-2) or with an
+    "Exception ignored" traceback from Python's shutdown."""
+    for attempt in range(3):
+        out = tmp_path / f"run{attempt}"
+        proc = _start("track", str(log), "--out", str(out))
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "estimates ->" in line:  # the last line: the run is done
+                break
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=120)
+        assert proc.returncode in (0, 128 + signal.SIGINT), stderr
+        assert "Traceback" not in stderr and "Exception ignored" not in stderr
+        assert _assert_outputs_valid(out, state="finished") > 0
 
 
 def test_sigterm_first_is_exit_code_143(log: Path, tmp_path: Path) -> None:

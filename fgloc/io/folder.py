@@ -103,12 +103,23 @@ class OutputFolder:
             self.path.mkdir(parents=True, exist_ok=True)
         except OSError as err:
             raise OutputError(f"cannot use output folder {self.path}: {err}") from err
+        lock_was_there = os.path.lexists(self.path / LOCK_NAME)
         self._lock = _Lock.take(self.path)
         try:
             self.entries = read_manifest(self.path)
             stale = self._stale(products)
             self._check_inputs(products, stale, [*inputs, *_declared])
             self._check_unlisted(products)
+        except UnsafeOutputError:
+            # refused before touching anything: the lock file this call made goes too
+            if not lock_was_there and self._lock.users == 1:
+                (self.path / LOCK_NAME).unlink(missing_ok=True)
+            self.close()
+            raise
+        except BaseException:
+            self.close()
+            raise
+        try:
             self._remove(stale)
             self._rewrite_manifest()
         except BaseException:
