@@ -127,6 +127,9 @@ def _truth(path: Path | None) -> list[Truth]:
     return [r for r in records if isinstance(r, Truth)]
 
 
+REPORT_NODES = 20  # nodes not tracking named in a run's summary; status.json has them all
+
+
 def _report_run(summary, out: Path) -> None:  # type: ignore[no-untyped-def]
     import numpy as np
 
@@ -139,9 +142,11 @@ def _report_run(summary, out: Path) -> None:  # type: ignore[no-untyped-def]
         )
     else:
         typer.echo(f"{summary.rounds} rounds in {summary.wall_s:.1f} s")
-    for st in summary.status:
-        if st.state not in ("tracking", "anchor"):
-            typer.echo(f"  {st.node_id}: {st.state}: {st.reason}")
+    others = [st for st in summary.status if st.state not in ("tracking", "anchor")]
+    for st in others[:REPORT_NODES]:
+        typer.echo(f"  {st.node_id}: {st.state}: {st.reason}")
+    if len(others) > REPORT_NODES:  # 10,000 junk ids are not 10,000 lines
+        typer.echo(f"  ... and {len(others) - REPORT_NODES:,} more not tracking (status.json)")
     for warning in summary.warnings:
         typer.echo(f"  warning: {warning}")
     typer.echo(f"{summary.n_estimates} estimates -> {out / 'estimates.jsonl'}, {out / 'tum'}")

@@ -49,6 +49,8 @@ def seeds_from(text: str) -> list[int]:
     seeds: list[int] = []
     what = "seeds are FIRST-LAST, N or a comma list of them"
     for item in text.split(","):
+        if item.strip().startswith("-"):
+            raise ValueError(f"{item.strip()!r}: seeds are 0 or more ({what})")
         first, dash, last = item.strip().partition("-")
         lo = _whole(first, what)
         hi = _whole(last, what) if dash else lo

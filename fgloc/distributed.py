@@ -11,13 +11,15 @@ from __future__ import annotations
 
 import ipaddress
 import itertools
+import json
 import os
 import signal
 import socket
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -27,13 +29,14 @@ from fgloc.errors import ConfigError, Interrupted, WorkerError
 from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
 from fgloc.io.folder import OutputFolder
 from fgloc.io.names import RUNS_NAME, Product, folder_name
-from fgloc.io.outputs import json_document, write_text_atomic
+from fgloc.io.outputs import STATUS_NAME, json_document, write_text_atomic
 from fgloc.logformat import ReadReport
 from fgloc.measurements import Record
 from fgloc.progress import progress_bar as tqdm  # a bar on a terminal only
 
 Engine = Literal["local", "ray"]
 RETRIES = 2  # runs of a task again after its worker process died
+CONNECT_GRACE_S = 2.0  # beyond --connect-timeout, for ray.init to report a failure itself
 CONNECT_TIMEOUT_S = 30.0  # a Ray cluster that does not answer within this is an error
 LOOPBACK = "127.0.0.1"
 
@@ -133,7 +136,8 @@ def smooth_logs(
                 for i, job in enumerate(jobs):
                     statuses[i] = task(*job)
                     bar.update(1)
-    finally:  # interrupted too: what finished is said
+    finally:  # interrupted too: what finished is said, and what a stop cut short
+        statuses = [_as_its_folder_says(s) for s in statuses]
         document = {"engine": engine, "logs": [asdict(s) for s in statuses]}
         try:
             with stops.held():  # a second signal must not cut the list of what finished
@@ -141,6 +145,24 @@ def smooth_logs(
         finally:
             folder.close()
     return statuses
+
+
+def _as_its_folder_says(status: LogStatus) -> LogStatus:
+    """A log that a stop caught under way has no status from its task; its folder's
+    `status.json` says how far it got (`interrupted`, and the estimates written)."""
+    if status.state != "not run":
+        return status
+    try:
+        run = json.loads((Path(status.out_dir) / STATUS_NAME).read_text())["run"]
+        return replace(
+            status,
+            state=str(run["state"]),
+            rounds=int(run.get("rounds", 0)),
+            estimates=int(run.get("estimates", 0)),
+            wall_s=float(run.get("wall_s", 0.0)),
+        )
+    except (OSError, ValueError, KeyError, TypeError):
+        return status  # not started: no status.json
 
 
 def _claim(out: Path, dirs: list[Path], logs: Sequence[Path]) -> OutputFolder:
@@ -207,9 +229,12 @@ def _init_ray(ray: Any, address: str | None, timeout_s: float) -> None:
     kwargs: dict[str, Any] = {"log_to_driver": False}
     if address:
         kwargs["address"] = address
+        # Ray's C++ client logs every retry of a peer that is not a Ray head: errors only
+        os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")
     else:  # a local instance: this machine only (no dashboard, every service on loopback)
         kwargs.update(include_dashboard=False, _node_ip_address=LOOPBACK)
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    watchdog = _ConnectWatchdog(address, timeout_s) if address else None
     try:
         ray.init(**kwargs)
     except (ConnectionError, ValueError, RuntimeError, ray.exceptions.RayError) as err:
@@ -217,9 +242,38 @@ def _init_ray(ray: Any, address: str | None, timeout_s: float) -> None:
         where = f"the Ray cluster at {address}" if address else "a local Ray instance"
         raise WorkerError(f"cannot connect to {where}: {reason}") from err
     finally:
+        if watchdog is not None:
+            watchdog.cancel()
         for signum, handler in handlers.items():
             if handler is not None:
                 signal.signal(signum, handler)
+
+
+class _ConnectWatchdog:
+    """Ends the process when `ray.init` has not connected within the timeout: a peer that
+    speaks HTTP/2 but is no Ray head (the Ray Client port, another gRPC service) passes the
+    probe, and `ray.init` then retries in C++ for ever, deaf to Ctrl-C. No log has been
+    smoothed yet (every task waits for the connection), so one line and the exit code of a
+    `WorkerError` are all there is to say; the kernel lets go of the output folder's lock."""
+
+    def __init__(self, address: str, timeout_s: float) -> None:
+        self.address = address
+        self.timeout_s = timeout_s
+        self.timer = threading.Timer(timeout_s + CONNECT_GRACE_S, self._expire)
+        self.timer.daemon = True
+        self.timer.start()
+
+    def _expire(self) -> None:
+        line = (
+            f"fgloc: error: cannot connect to the Ray cluster at {self.address}: no Ray head "
+            f"answered within {self.timeout_s:g} s (--connect-timeout); is it the head's "
+            "GCS port (6379 by default)?\n"
+        )
+        os.write(2, line.encode())
+        os._exit(WorkerError.exit_code)
+
+    def cancel(self) -> None:
+        self.timer.cancel()
 
 
 def _probe(address: str, timeout_s: float) -> None:

@@ -159,6 +159,52 @@ def test_a_port_that_does_not_speak_grpc_fails_within_the_timeout() -> None:
         _probe("127.0.0.1:port", 0.5)
 
 
+def test_a_peer_that_speaks_http2_but_is_no_ray_head_ends_within_the_timeout(
+    logs: list[Path], tmp_path: Path
+) -> None:
+    """An HTTP/2 speaker passes the probe, and Ray's client would then retry for ever, deaf
+    to Ctrl-C: the watchdog ends the run with one line and exit code 6."""
+    import threading
+
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+    peers: list[socket.socket] = []
+
+    def answer() -> None:
+        server.settimeout(0.2)
+        while server.fileno() != -1:
+            try:
+                peer, _ = server.accept()
+            except OSError:
+                continue
+            peer.sendall(b"\x00\x00\x00\x04\x00\x00\x00\x00\x00")  # an empty SETTINGS
+            peers.append(peer)
+
+    threading.Thread(target=answer, daemon=True).start()
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    address = f"127.0.0.1:{server.getsockname()[1]}"
+    args = ["smooth", str(logs[0]), "--out", str(tmp_path / "out"), "--engine", "ray"]
+    args += ["--address", address, "--connect-timeout", "2", "--no-progress"]
+    try:
+        done = subprocess.run(
+            [sys.executable, "-m", "fgloc.cli", *args],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            check=False,
+        )
+    finally:
+        server.close()
+        for peer in peers:
+            peer.close()
+    assert done.returncode == 6, done.stderr
+    assert "no Ray head answered within 2 s" in done.stderr.strip().splitlines()[-1]
+    assert "Traceback" not in done.stderr
+
+
 def test_ray_results_are_identical_to_the_local_run(
     logs: list[Path], tmp_path: Path, ray_head: str
 ) -> None:
@@ -248,3 +294,30 @@ def test_one_long_log_s_chunks_as_ray_tasks_equal_the_local_chunks(
     assert rows_a and [(r["id"], r["t"]) for r in rows_a] == [(r["id"], r["t"]) for r in rows_b]
     xyz_a, xyz_b = [r["xyz"] for r in rows_a], [r["xyz"] for r in rows_b]
     np.testing.assert_allclose(xyz_a, xyz_b, rtol=0, atol=1e-9)
+
+
+def test_runs_json_says_how_far_a_stopped_log_got(logs: list[Path], tmp_path: Path) -> None:
+    """A stop during the second log: runs.json says it was interrupted with the estimates its
+    folder holds (it said "not run", 0 estimates), and the log after it was not run."""
+    from fgloc.errors import Interrupted
+
+    def stopped_in_the_second(log: str, out_dir: str, config: dict[str, Any], s: bool) -> Any:
+        if len(list(Path(out_dir).parent.glob("*/status.json"))) == 0:
+            return smooth_log(log, out_dir, config, s)
+        run = {"state": "interrupted", "rounds": 3, "estimates": 17, "wall_s": 0.5}
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "status.json").write_text(json.dumps({"run": run}))
+        raise Interrupted("interrupted (Ctrl-C)")
+
+    out = tmp_path / "out"
+    with pytest.raises(Interrupted):
+        smooth_logs(
+            [logs[0], logs[1], logs[0]],
+            out,
+            load_config(),
+            progress=False,
+            task=stopped_in_the_second,
+        )
+    runs = json.loads((out / "runs.json").read_text())["logs"]
+    assert [r["state"] for r in runs] == ["finished", "interrupted", "not run"]
+    assert runs[1]["estimates"] == 17

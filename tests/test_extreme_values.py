@@ -405,3 +405,18 @@ def test_a_non_finite_estimate_is_counted_not_written() -> None:
     bad = Estimate(t=1.0, id="m", xyz=(math.nan, 2.0, 3.0))
     assert summary.finite([good, bad]) == [good]
     assert summary.not_finite == 1
+
+
+@pytest.mark.parametrize(
+    "limits",
+    ["{max_sigma_m: 1.0e+300}", "{max_coord_m: 1.0e+300}", "{min_sigma_m: 10, max_sigma_m: 1}"],
+)
+def test_limits_widen_only_to_their_hard_caps(limits: str, tmp_path: Path) -> None:
+    """A band widened past the range the estimator's arithmetic holds (the overflow and the
+    indeterminate system come back), or one no value could pass, is a config error."""
+    from fgloc.errors import ConfigError
+
+    path = tmp_path / "limits.yaml"
+    path.write_text(f"limits: {limits}\n")
+    with pytest.raises(ConfigError, match="limits"):
+        load_config(path)

@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import random
 from functools import lru_cache
+from pathlib import Path
+
+import pytest
 
 from fgloc.config import load_config
 from fgloc.estimator.frontend import PUT_OFF
@@ -90,3 +93,19 @@ def test_smooth_solves_few_entries_a_round_when_junk_ids_crowd_in() -> None:
     assert _tracking(summary) >= REAL
     assert summary.counts[PUT_OFF] > 1_000
     assert summary.counts["entry rounds with more nodes waiting than the budget reaches"] > 0
+
+
+def test_a_runs_summary_names_a_few_waiting_nodes_not_ten_thousand(
+    capsys: pytest.CaptureFixture[str], tmp_path: Path
+) -> None:
+    from fgloc.cli import REPORT_NODES, _report_run
+    from fgloc.results import NodeStatus
+
+    summary = RunSummary(ReadReport(source="x"))
+    summary.status = [
+        NodeStatus(f"junk{i}", "pending", "no measurement yet") for i in range(10_000)
+    ]
+    _report_run(summary, tmp_path)
+    lines = capsys.readouterr().out.splitlines()
+    assert sum("junk" in line for line in lines) == REPORT_NODES
+    assert any("and 9,980 more not tracking" in line for line in lines)

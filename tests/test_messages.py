@@ -247,6 +247,8 @@ def test_one_parser_for_seeds_and_counts() -> None:
             seeds_from(bad)
     with pytest.raises(ConfigError, match="runs backwards"):
         seed_range("5-1")  # the library's own entry, for callers outside the CLI
+    with pytest.raises(ValueError, match="seeds are 0 or more"):
+        seeds_from("-3")  # it said "'' is not a whole number"
 
 
 @pytest.mark.parametrize("duration", [math.inf, math.nan, -1.0, 0.0, 1e9])
