@@ -115,32 +115,29 @@ def parse_positive(text: Any, most: float) -> float:
     return value
 
 
-def parse_duration(text: Any) -> float:
-    """Seconds: a finite number above 0 and at most MAX_DURATION_S (inf or 1e12 would run
-    for ever, with memory growing)."""
+def _seconds(text: Any, most: float, most_name: str) -> float:
+    """A finite number of seconds above 0 and at most `most` (`most_name`: a day, a year)."""
     try:
         value = float(text)
     except (TypeError, ValueError):
         raise typer.BadParameter(f"{text!r} is not a number of seconds") from None
     if not math.isfinite(value) or value <= 0:
         raise typer.BadParameter(f"{text} is not a duration: give seconds above 0")
-    if value > MAX_DURATION_S:
-        raise typer.BadParameter(f"{text} s is longer than a day ({MAX_DURATION_S:.0f} s)")
+    if value > most:
+        raise typer.BadParameter(f"{text} s is longer than {most_name} ({most:.0f} s)")
     return value
+
+
+def parse_duration(text: Any) -> float:
+    """Seconds: a finite number above 0 and at most MAX_DURATION_S (inf or 1e12 would run
+    for ever, with memory growing)."""
+    return _seconds(text, MAX_DURATION_S, "a day")
 
 
 def parse_live_duration(text: Any) -> float:
     """A live run's seconds (`track --duration`, `--until-idle`): finite, above 0 and at most
     MAX_LIVE_S (nan never compares, so it never stopped; 0 meant no limit)."""
-    try:
-        value = float(text)
-    except (TypeError, ValueError):
-        raise typer.BadParameter(f"{text!r} is not a number of seconds") from None
-    if not math.isfinite(value) or value <= 0:
-        raise typer.BadParameter(f"{text} is not a duration: give seconds above 0")
-    if value > MAX_LIVE_S:
-        raise typer.BadParameter(f"{text} s is longer than a year ({MAX_LIVE_S:.0f} s)")
-    return value
+    return _seconds(text, MAX_LIVE_S, "a year")
 
 
 def scenario_from(model: type[M], values: dict[str, Any], command: str) -> M:

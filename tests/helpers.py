@@ -1,13 +1,46 @@
-"""Synthetic data for the tests, in one place."""
+"""Synthetic data for the tests, and the ways they run fgloc's command line, in one place."""
 
 from __future__ import annotations
 
+import sys
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
+import pytest
 
 from fgloc.measurements import Anchor, Range, Record
 from fgloc.sim.trackio import SimOutput, TrackioScenario, simulate_trackio
+
+# the device mapping of the live decoders' tests: a UAV's tag, an anchor and a node
+LIVE_MAPPING: dict[str, Any] = {
+    "devices": {
+        "C0A1": {"node": "uav"},
+        "1000": {"node": "beacon1", "anchor": True},
+        "1005": {"node": "s1", "sigma": 0.2},
+    },
+    "sources": {"/dev/ttyACM0": "c0a1"},
+    "fix_sigma_m": 2.5,
+}
+
+
+def run_main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
+    """`fgloc ARGV` through the real entry point, in this process: its exit code."""
+    from fgloc.cli import main
+
+    monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
+    with pytest.raises(SystemExit) as done:
+        main()
+        raise SystemExit(0)
+    return int(done.value.code or 0)
+
+
+def one_line_error(capsys: pytest.CaptureFixture[str], *words: str) -> str:
+    """The run's stderr is one line, no traceback, holding every one of `words`."""
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
+    assert all(w in err for w in words), err
+    return err
 
 
 @lru_cache(maxsize=8)

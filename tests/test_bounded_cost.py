@@ -38,6 +38,7 @@ from fgloc.trackio.floors import (
     heights_from,
 )
 from fgloc.trackio.sweepfit import MAX_KNOTS, SweepRanges, fit_height
+from tests.helpers import LIVE_MAPPING as MAPPING
 from tests.helpers import hover_sweep_ranges
 
 # ---------------------------------------------------------------------------------------------
@@ -258,16 +259,6 @@ def test_the_time_jumps_move_only_times_and_stay_in_the_band() -> None:
 
 # ---------------------------------------------------------------------------------------------
 # live decoders: the reader's bands on the records they build
-
-MAPPING = {
-    "devices": {
-        "C0A1": {"node": "uav"},
-        "1000": {"node": "beacon1", "anchor": True},
-        "1005": {"node": "s1", "sigma": 0.2},
-    },
-    "sources": {"/dev/ttyACM0": "c0a1"},
-    "fix_sigma_m": 2.5,
-}
 
 
 def _decoder(protocol: str, limits: Limits | None = None):  # type: ignore[no-untyped-def]

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 from typer.testing import CliRunner
 
-from fgloc.cli import app, main
+from fgloc.cli import app
 from fgloc.io.writers import read_tum_trajectory_file
+from tests.helpers import run_main as _run_main
 
 runner = CliRunner()
 
@@ -23,14 +23,6 @@ def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     )
     assert result.exit_code == 0, result.output
     return out
-
-
-def _run_main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
-    monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
-    with pytest.raises(SystemExit) as done:
-        main()
-        raise SystemExit(0)
-    return int(done.value.code or 0)
 
 
 def test_simulate_writes_log_truth_and_scenario(sim_dir: Path) -> None:

@@ -16,16 +16,7 @@ from fgloc.live.merge import LiveStream, ReplayFrames
 from fgloc.live.protocols import FrameError, SourceContext, decoder_for, frame_parser
 from fgloc.live.protocols.dwm_tlv import TlvDecoder
 from fgloc.measurements import Anchor, Fix, Range
-
-MAPPING = {
-    "devices": {
-        "C0A1": {"node": "uav"},
-        "1000": {"node": "beacon1", "anchor": True},
-        "1005": {"node": "s1", "sigma": 0.2},
-    },
-    "sources": {"/dev/ttyACM0": "c0a1"},
-    "fix_sigma_m": 2.5,
-}
+from tests.helpers import LIVE_MAPPING as MAPPING
 
 LEC = (
     b"DIST,2,AN0,1000,22.56,-24.47,0.99,20.47,AN1,1005,0.00,0.00,0.00,16.21,"

@@ -18,12 +18,12 @@ from pydantic import ValidationError
 
 import fgloc
 from fgloc.bench import seed_range
-from fgloc.cli import main
 from fgloc.cli_types import counts_from, seeds_from
 from fgloc.config import EstimatorConfig, config_yaml, load_config
 from fgloc.errors import ConfigError
 from fgloc.progress import PlainProgress
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+from tests.helpers import run_main
 
 ROOT = Path(fgloc.__file__).resolve().parents[1]
 
@@ -39,11 +39,7 @@ def _run_main(
     argv: list[str], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> tuple[int, str]:
     """`fgloc ARGV` through the real entry point: its exit code and its stderr."""
-    monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
-    with pytest.raises(SystemExit) as done:
-        main()
-        raise SystemExit(0)
-    return int(done.value.code or 0), capsys.readouterr().err
+    return run_main(argv, monkeypatch), capsys.readouterr().err
 
 
 def _one_line(err: str) -> str:

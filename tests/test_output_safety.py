@@ -16,7 +16,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.cli import main
 from fgloc.config import load_config
 from fgloc.distributed import LogStatus, out_dirs, smooth_logs
 from fgloc.errors import FolderInUseError, OutputError, UnsafeOutputError
@@ -26,6 +25,8 @@ from fgloc.io.outputs import RunOutputs, tum_file_name
 from fgloc.logformat import write_log
 from fgloc.measurements import Estimate
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+from tests.helpers import one_line_error as _one_line_error
+from tests.helpers import run_main as _main
 
 ROOT = Path(__file__).resolve().parents[1]
 HOSTILE = ["", ".", "..", "...", "/", "~", "%", "%7E", "a/b", "a_b", "tum", "TUM", "runs.json"]
@@ -38,14 +39,6 @@ def log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
-    monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
-    with pytest.raises(SystemExit) as done:
-        main()
-        raise SystemExit(0)
-    return int(done.value.code or 0)
-
-
 def _tree(folder: Path) -> dict[str, bytes]:
     """Every file under `folder` and its bytes (the lock's pid left out)."""
     return {
@@ -53,12 +46,6 @@ def _tree(folder: Path) -> dict[str, bytes]:
         for p in sorted(folder.rglob("*"))
         if p.is_file() and p.name != LOCK_NAME
     }
-
-
-def _one_line_error(capsys: pytest.CaptureFixture[str], *words: str) -> None:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert all(w in err for w in words), err
 
 
 @pytest.mark.parametrize("command", ["smooth", "track"])

@@ -16,10 +16,11 @@ from pathlib import Path
 
 import pytest
 
-from fgloc.cli import main
 from fgloc.io.folder import read_manifest
 from fgloc.io.names import LOCK_NAME
 from fgloc.live.capture import CaptureWriter
+from tests.helpers import one_line_error as _one_line_error
+from tests.helpers import run_main as _main
 
 ROOT = Path(__file__).resolve().parents[1]
 HOLDER = (
@@ -27,21 +28,6 @@ HOLDER = (
     "OutputFolder(Path(sys.argv[1])).open([]); print('ready', flush=True)\n"
     "sys.stdin.read()\n"
 )
-
-
-def _main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
-    monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
-    with pytest.raises(SystemExit) as done:
-        main()
-        raise SystemExit(0)
-    return int(done.value.code or 0)
-
-
-def _one_line_error(capsys: pytest.CaptureFixture[str], *words: str) -> str:
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err, err
-    assert all(w in err for w in words), err
-    return err
 
 
 @contextmanager
