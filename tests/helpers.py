@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fgloc.measurements import Anchor, Range, Record
+from fgloc.core.records import Anchor, Range, Record
 from fgloc.sim.trackio import SimOutput, TrackioScenario, simulate_trackio
 
 # the device mapping of the live decoders' tests: a UAV's tag, an anchor and a node
@@ -26,7 +26,7 @@ LIVE_MAPPING: dict[str, Any] = {
 
 def run_main(argv: list[str], monkeypatch: pytest.MonkeyPatch) -> int:
     """`fgloc ARGV` through the real entry point, in this process: its exit code."""
-    from fgloc.cli import main
+    from fgloc.cli.main import main
 
     monkeypatch.setattr(sys, "argv", ["fgloc", *argv])
     with pytest.raises(SystemExit) as done:
@@ -99,7 +99,7 @@ def hover_sweep_ranges(
     """Ranges from a UAV hovering at the origin's xy and climbing through `z_span_m` and
     back at 1 m/s (bobbing 2 m every 4 s), 6 Hz, to a node `rho_m` away at height `z_m`,
     walking straight across at `walk_mps`; a `SweepRanges`."""
-    from fgloc.trackio.sweepfit import SweepRanges
+    from fgloc.systems.trackio.sweepfit import SweepRanges
 
     rng = np.random.default_rng(seed)
     lo, hi = z_span_m

@@ -11,11 +11,11 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from typer.testing import CliRunner
 
-from fgloc.align import AlignMode, align_estimates, fit_rigid, fit_yaw, format_fits
-from fgloc.cli import app
-from fgloc.eval import evaluate
-from fgloc.logformat import write_log
-from fgloc.measurements import Estimate, Truth
+from fgloc.cli.main import app
+from fgloc.core.records import Estimate, Truth
+from fgloc.eval.align import AlignMode, align_estimates, fit_rigid, fit_yaw, format_fits
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import write_log
 
 
 def _rz(yaw: float) -> np.ndarray:

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgloc.bench import seed_range
-from fgloc.bench_reliability import (
+from fgloc.bench.reliability import (
     GrossOutlierScenario,
     MemoryBench,
     MemoryRun,
@@ -17,8 +16,9 @@ from fgloc.bench_reliability import (
     memory_bench,
     outlier_bench,
 )
-from fgloc.config import load_config
-from fgloc.errors import ConfigError
+from fgloc.bench.trackio import seed_range
+from fgloc.core.config import load_config
+from fgloc.core.errors import ConfigError
 from fgloc.sim.trackio import simulate_trackio
 
 
@@ -79,7 +79,7 @@ def test_seed_range() -> None:
 def test_cli_bench_outliers_names_a_bad_radio() -> None:
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     result = CliRunner().invoke(app, ["bench", "outliers", "--radio", "loud", "--seeds", "1"])
     assert isinstance(result.exception, ConfigError)

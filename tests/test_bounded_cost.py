@@ -13,23 +13,23 @@ import time
 import numpy as np
 import pytest
 
-from fgloc.config import EstimatorConfig
-from fgloc.errors import ConfigError
-from fgloc.estimator.rounds import iter_rounds
-from fgloc.fuzz_extreme import (
+from fgloc.bench.fuzz_extreme import (
     MAX_MEMORY_RATIO,
     TIME_JUMPS,
     base_log,
     with_time_jump,
 )
-from fgloc.live.mapping import mapping_from_json
-from fgloc.live.protocols import SourceContext, decoder_for
-from fgloc.locate3d import virtual
-from fgloc.locate3d.virtual import RegistrationParams, register_tracks
-from fgloc.logformat import Limits
-from fgloc.measurements import Anchor, CameraTrack, Estimate, Range
-from fgloc.pnploc.plan import locate_from_ranges
-from fgloc.trackio.floors import (
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import Anchor, CameraTrack, Estimate, Range
+from fgloc.estimator.rounds import iter_rounds
+from fgloc.io.live.mapping import mapping_from_json
+from fgloc.io.live.protocols import SourceContext, decoder_for
+from fgloc.io.logformat import Limits
+from fgloc.systems.locate3d import virtual
+from fgloc.systems.locate3d.virtual import RegistrationParams, register_tracks
+from fgloc.systems.pnploc.plan import locate_from_ranges
+from fgloc.systems.trackio.floors import (
     HEIGHT_GAP_S,
     Building,
     FloorReport,
@@ -37,7 +37,7 @@ from fgloc.trackio.floors import (
     data_spans,
     heights_from,
 )
-from fgloc.trackio.sweepfit import MAX_KNOTS, SweepRanges, fit_height
+from fgloc.systems.trackio.sweepfit import MAX_KNOTS, SweepRanges, fit_height
 from tests.helpers import LIVE_MAPPING as MAPPING
 from tests.helpers import hover_sweep_ranges
 
@@ -154,7 +154,7 @@ def test_a_gap_of_1e9_s_is_one_step_of_the_rounds_not_1e10_empty_ones() -> None:
 
 
 def test_the_viewers_rounds_of_a_smoothed_run_skip_a_long_gap() -> None:
-    from fgloc.pipeline import _rounds_of
+    from fgloc.pipeline.loop import _rounds_of
 
     ests = [Estimate(t, "n1", (0.0, 0.0, 0.0)) for t in (0.0, 0.3, 1e9, 1e12)]
     assert [len(r.estimates) for r in _rounds_of(ests, 0.1)] == [1, 1, 1, 1]
@@ -190,7 +190,7 @@ def test_the_plans_spot_search_is_todays_indoors_and_bounded_for_1e5_m_anchors()
 
 _CHILD = (
     "import json, sys\n"
-    "from fgloc.fuzz_extreme import base_log, run_track, with_time_jump, with_value\n"
+    "from fgloc.bench.fuzz_extreme import base_log, run_track, with_time_jump, with_value\n"
     "lines = list(base_log('trackio'))\n"
     "kind = sys.argv[1]\n"
     "if kind in ('from', 'there', 'line', 'last'):\n"

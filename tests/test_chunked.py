@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother, chunk_spans
 from tests.test_refine import TRUE_P, _log_with_nlos_bursts

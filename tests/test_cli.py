@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from fgloc.cli import app
+from fgloc.cli.main import app
 from fgloc.io.writers import read_tum_trajectory_file
 from tests.helpers import run_main as _run_main
 
@@ -121,7 +121,7 @@ def test_bench_fuzz_prints_no_untyped_exception() -> None:
 
 
 def test_import_plaza_writes_a_log_the_reader_takes_strictly(tmp_path: Path) -> None:
-    from fgloc.logformat import read_log
+    from fgloc.io.logformat import read_log
 
     result = runner.invoke(app, ["import", "plaza", "plaza2", "--out", str(tmp_path)])
     assert result.exit_code == 0, result.output

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fgloc.config import load_config
-from fgloc.eval import evaluate
-from fgloc.logformat import read_log
-from fgloc.measurements import Truth
-from fgloc.pipeline import run_online
+from fgloc.core.config import load_config
+from fgloc.core.records import Truth
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import read_log
+from fgloc.pipeline.loop import run_online
 
 SAMPLE = Path(__file__).resolve().parents[1] / "datasets" / "trackio-sim"
 

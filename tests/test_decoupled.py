@@ -6,16 +6,16 @@ import gtsam
 import numpy as np
 import pytest
 
-from fgloc.config import EstimatorConfig, load_config
-from fgloc.errors import WorkerError
+from fgloc.core.config import EstimatorConfig, load_config
+from fgloc.core.errors import WorkerError
+from fgloc.core.records import Anchor, Fix, Peer, Range
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import AddResult, ExternalState, GraphBuilder, MotionModel
 from fgloc.estimator.graphpool import ProcessPool
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.eval import evaluate
-from fgloc.measurements import Anchor, Fix, Peer, Range
+from fgloc.eval.metrics import evaluate
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
 DURATION_S = 40.0

@@ -17,10 +17,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from fgloc.config import load_config
-from fgloc.distributed import LogStatus, _probe, out_dirs, smooth_log, smooth_logs
-from fgloc.errors import ConfigError, WorkerError
-from fgloc.logformat import write_log
+from fgloc.core.config import load_config
+from fgloc.core.errors import ConfigError, WorkerError
+from fgloc.io.logformat import write_log
+from fgloc.pipeline.distributed import LogStatus, _probe, out_dirs, smooth_log, smooth_logs
 from tests.helpers import simulated_testbed
 
 ray = pytest.importorskip("ray")
@@ -86,7 +86,7 @@ def test_every_log_gets_its_directory_and_a_corrupt_one_is_reported(
 
 _LISTENING = """
 import json, signal, psutil
-from fgloc.distributed import _ray_session
+from fgloc.pipeline.distributed import _ray_session
 def answer():
     return 42
 signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a handler of fgloc's own
@@ -136,7 +136,7 @@ def test_an_unreachable_cluster_is_one_line_and_exit_code_6_within_the_timeout(
     args = ["smooth", str(logs[0]), "--out", str(tmp_path / "out"), "--engine", "ray"]
     args += ["--address", "127.0.0.1:1", "--connect-timeout", "3", "--no-progress"]
     done = subprocess.run(
-        [sys.executable, "-m", "fgloc.cli", *args],
+        [sys.executable, "-m", "fgloc", *args],
         env=env,
         capture_output=True,
         text=True,
@@ -189,7 +189,7 @@ def test_a_peer_that_speaks_http2_but_is_no_ray_head_ends_within_the_timeout(
     args += ["--address", address, "--connect-timeout", "2", "--no-progress"]
     try:
         done = subprocess.run(
-            [sys.executable, "-m", "fgloc.cli", *args],
+            [sys.executable, "-m", "fgloc", *args],
             env=env,
             capture_output=True,
             text=True,
@@ -265,7 +265,7 @@ def test_smooth_many_logs_on_the_command_line_reports_each(
 ) -> None:
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     args = ["smooth", *map(str, logs), "--out", str(tmp_path), "--no-progress"]
     result = CliRunner().invoke(app, [*args, "--engine", "ray", "--address", ray_head])
@@ -281,7 +281,7 @@ def test_one_long_log_s_chunks_as_ray_tasks_equal_the_local_chunks(
 ) -> None:
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     base = ["smooth", str(logs[0]), "--chunk-s", "4", "--no-progress", "--out"]
     local = CliRunner().invoke(app, [*base, str(tmp_path / "local")])
@@ -299,7 +299,7 @@ def test_one_long_log_s_chunks_as_ray_tasks_equal_the_local_chunks(
 def test_runs_json_says_how_far_a_stopped_log_got(logs: list[Path], tmp_path: Path) -> None:
     """A stop during the second log: runs.json says it was interrupted with the estimates its
     folder holds (it said "not run", 0 estimates), and the log after it was not run."""
-    from fgloc.errors import Interrupted
+    from fgloc.core.errors import Interrupted
 
     def stopped_in_the_second(log: str, out_dir: str, config: dict[str, Any], s: bool) -> Any:
         if len(list(Path(out_dir).parent.glob("*/status.json"))) == 0:

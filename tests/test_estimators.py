@@ -7,15 +7,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from fgloc.config import load_config
-from fgloc.errors import NoAnchorsError
+from fgloc.core.config import load_config
+from fgloc.core.errors import NoAnchorsError
+from fgloc.core.records import Range
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.eval import evaluate
-from fgloc.logformat import ReadReport
-from fgloc.measurements import Range
-from fgloc.pipeline import require_reference, run_online
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import ReadReport
+from fgloc.pipeline.loop import require_reference, run_online
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
 DURATION_S = 40.0

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgloc.eval import CHI2_95, evaluate, format_table
-from fgloc.measurements import Estimate, Truth
+from fgloc.core.records import Estimate, Truth
+from fgloc.eval.metrics import CHI2_95, evaluate, format_table
 
 
 def _truth() -> list[Truth]:

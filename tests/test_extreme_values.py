@@ -17,11 +17,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fgloc.config import config_yaml, load_config
-from fgloc.errors import LogFormatError, RecordError
-from fgloc.estimator import initialize
-from fgloc.estimator.initialize import Aperture, solve_lv
-from fgloc.fuzz_extreme import (
+from fgloc.bench.fuzz_extreme import (
     EXTREMES,
     MAX_MEMORY_RATIO,
     base_log,
@@ -30,8 +26,12 @@ from fgloc.fuzz_extreme import (
     run_track,
     with_value,
 )
-from fgloc.io.writers import status_document
-from fgloc.logformat import (
+from fgloc.core.config import config_yaml, load_config
+from fgloc.core.errors import LogFormatError, RecordError
+from fgloc.core.records import Estimate
+from fgloc.estimator import initialize
+from fgloc.estimator.initialize import Aperture, solve_lv
+from fgloc.io.logformat import (
     DEFAULT_LIMITS,
     ReadReport,
     finite_estimates,
@@ -41,7 +41,7 @@ from fgloc.logformat import (
     record_to_json,
     write_records,
 )
-from fgloc.measurements import Estimate
+from fgloc.io.writers import status_document
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets"
 
@@ -290,7 +290,7 @@ def test_one_range_of_a_kilometre_costs_no_more_than_twice_the_memory() -> None:
     """At c07515a this log took 60 s and 3.6 GB against 5 s and 180 MB clean."""
     code = (
         "import json, resource, sys\n"
-        "from fgloc.fuzz_extreme import base_log, run_track, with_value\n"
+        "from fgloc.bench.fuzz_extreme import base_log, run_track, with_value\n"
         "lines = list(base_log('trackio'))\n"
         "if sys.argv[1] == 'long':\n"  # a range that w1's entry grid search sees
         "    i = next(i for i, l in enumerate(lines)\n"
@@ -388,7 +388,7 @@ def test_track_and_smooth_read_with_the_configs_limits(tmp_path: Path) -> None:
         out = tmp_path / command
         args = [command, str(log), "--out", str(out), "--config", str(cfg)]
         done = subprocess.run(
-            [sys.executable, "-m", "fgloc.cli", *args], capture_output=True, text=True, timeout=300
+            [sys.executable, "-m", "fgloc", *args], capture_output=True, text=True, timeout=300
         )
         assert done.returncode == 0, done.stderr
         read = json.loads((out / "status.json").read_text())["read"]
@@ -397,8 +397,8 @@ def test_track_and_smooth_read_with_the_configs_limits(tmp_path: Path) -> None:
 
 
 def test_a_non_finite_estimate_is_counted_not_written() -> None:
-    from fgloc.logformat import ReadReport
-    from fgloc.pipeline import RunSummary
+    from fgloc.io.logformat import ReadReport
+    from fgloc.pipeline.loop import RunSummary
 
     summary = RunSummary(ReadReport(source="x"))
     good = Estimate(t=1.0, id="n", xyz=(1.0, 2.0, 3.0))
@@ -414,7 +414,7 @@ def test_a_non_finite_estimate_is_counted_not_written() -> None:
 def test_limits_widen_only_to_their_hard_caps(limits: str, tmp_path: Path) -> None:
     """A band widened past the range the estimator's arithmetic holds (the overflow and the
     indeterminate system come back), or one no value could pass, is a config error."""
-    from fgloc.errors import ConfigError
+    from fgloc.core.errors import ConfigError
 
     path = tmp_path / "limits.yaml"
     path.write_text(f"limits: {limits}\n")

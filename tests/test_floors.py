@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fgloc.cli import app
-from fgloc.config import EstimatorConfig
-from fgloc.errors import ConfigError
-from fgloc.measurements import Altitude, Anchor, Range
-from fgloc.trackio.floors import (
+from fgloc.cli.main import app
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import Altitude, Anchor, Range
+from fgloc.systems.trackio.floors import (
     Building,
     FloorFinder,
     floor_probabilities,
@@ -22,7 +22,7 @@ from fgloc.trackio.floors import (
     with_floor,
     with_heights,
 )
-from fgloc.trackio.sweepfit import fit_height
+from fgloc.systems.trackio.sweepfit import fit_height
 from tests.helpers import hover_sweep_ranges, simulated_sweep
 
 BUILDING = Building((6.0, 9.5, 13.0))
@@ -114,7 +114,7 @@ def test_heights_go_in_once_per_window_and_in_time_order() -> None:
     merged = list(with_heights(stream, [Altitude(100.0, "b", 7.6, 0.3)]))
     assert [type(r).__name__ for r in merged] == ["Range", "Altitude", "Range", "Range"]
     node = found[0]
-    from fgloc.measurements import Estimate
+    from fgloc.core.records import Estimate
 
     est = with_floor(Estimate(1.0, node.node_id, (0.0, 0.0, 0.0)), report)
     assert est.extra["floor"] == (node.floor or 0) + 1 and est.extra["floor_prob"] >= 0.95
@@ -179,8 +179,8 @@ def test_cli_simulate_sweep_then_floors(tmp_path: Path) -> None:
 
 
 def test_floors_out_of_the_uavs_reach_through_the_found_ones() -> None:
-    from fgloc.bench_floors import _track
-    from fgloc.trackio.multihop import multihop_floors
+    from fgloc.bench.floors import _track
+    from fgloc.systems.trackio.multihop import multihop_floors
 
     sim = simulated_sweep(1, "clean", track_s=16.0)
     cfg = EstimatorConfig()

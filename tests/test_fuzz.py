@@ -9,7 +9,7 @@ import random
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.fuzz import (
+from fgloc.bench.fuzz import (
     TARGETS,
     Target,
     check_input,
@@ -18,7 +18,7 @@ from fgloc.fuzz import (
     log_corpus,
     mutate,
 )
-from fgloc.logformat import ReadReport
+from fgloc.io.logformat import ReadReport
 
 
 def _problems(data: bytes) -> list[str]:

@@ -6,7 +6,7 @@ import gtsam
 import numpy as np
 import pytest
 
-from fgloc.config import load_config
+from fgloc.core.config import load_config
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 
 STILL = MotionModel.constant(1e-4, 1e-4)

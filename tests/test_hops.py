@@ -1,12 +1,12 @@
-"""TrackIO hops (fgloc.trackio.hops): who heard whom, each round."""
+"""TrackIO hops (fgloc.systems.trackio.hops): who heard whom, each round."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from fgloc.measurements import Anchor, Estimate, Fix, Range
-from fgloc.trackio.hops import HopEstimator, RoundHops, hops_offline
+from fgloc.core.records import Anchor, Estimate, Fix, Range
+from fgloc.systems.trackio.hops import HopEstimator, RoundHops, hops_offline
 
 
 def _ranges(t: float, pairs: list[tuple[str, str]]) -> list[Range]:

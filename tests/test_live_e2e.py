@@ -20,10 +20,10 @@ from typing import Any
 
 import pytest
 
-from fgloc.eval import evaluate
-from fgloc.live.capture import EVENT, RX, read_capture
-from fgloc.logformat import read_log
-from fgloc.measurements import Estimate, Range, Truth
+from fgloc.core.records import Estimate, Range, Truth
+from fgloc.eval.metrics import evaluate
+from fgloc.io.live.capture import EVENT, RX, read_capture
+from fgloc.io.logformat import read_log
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="ptys and termios: Linux")
@@ -37,7 +37,7 @@ def _env() -> dict[str, str]:
 
 def _fgloc(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "fgloc.cli", *args],
+        [sys.executable, "-m", "fgloc", *args],
         env=_env(),
         capture_output=True,
         text=True,
@@ -54,7 +54,7 @@ def _info(path: Path) -> dict[str, Any]:
 def _emulator(tmp: Path, *args: str, finish: bool = True) -> Iterator[Path]:
     info = tmp / "em" / "info.json"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fgloc.cli", "emulate", "trackio", "--info", str(info), *args],
+        [sys.executable, "-m", "fgloc", "emulate", "trackio", "--info", str(info), *args],
         env=_env(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -210,7 +210,7 @@ def test_a_killed_run_leaves_outputs_that_replay_and_eval_read(tmp_path: Path) -
     with _emulator(tmp_path, *args, finish=False) as info:
         (source,) = _info(info)["sources"]
         track = subprocess.Popen(
-            [sys.executable, "-m", "fgloc.cli", "track", source, "--out", str(tmp_path / "run")],
+            [sys.executable, "-m", "fgloc", "track", source, "--out", str(tmp_path / "run")],
             env=_env(),
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
@@ -288,7 +288,7 @@ def test_a_live_run_stopped_by_ctrl_c_solves_what_it_received_as_its_replay(
     ) as info:
         (source,) = _info(info)["sources"]
         track = subprocess.Popen(
-            [sys.executable, "-m", "fgloc.cli", "track", source, "--out", str(tmp_path / "run")],
+            [sys.executable, "-m", "fgloc", "track", source, "--out", str(tmp_path / "run")],
             env=_env(),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,

@@ -9,13 +9,13 @@ from pathlib import Path
 
 import pytest
 
-from fgloc.live.capture import EVENT, RX, CaptureWriter, Frame, merged_frames, read_capture
-from fgloc.live.fuzz_protocols import fuzz_protocol
-from fgloc.live.mapping import MappingError, check_sources, load_mapping, mapping_from_json
-from fgloc.live.merge import LiveStream, ReplayFrames
-from fgloc.live.protocols import FrameError, SourceContext, decoder_for, frame_parser
-from fgloc.live.protocols.dwm_tlv import TlvDecoder
-from fgloc.measurements import Anchor, Fix, Range
+from fgloc.bench.fuzz_protocols import fuzz_protocol
+from fgloc.core.records import Anchor, Fix, Range
+from fgloc.io.live.capture import EVENT, RX, CaptureWriter, Frame, merged_frames, read_capture
+from fgloc.io.live.mapping import MappingError, check_sources, load_mapping, mapping_from_json
+from fgloc.io.live.protocols import FrameError, SourceContext, decoder_for, frame_parser
+from fgloc.io.live.protocols.dwm_tlv import TlvDecoder
+from fgloc.pipeline.merge import LiveStream, ReplayFrames
 from tests.helpers import LIVE_MAPPING as MAPPING
 
 LEC = (
@@ -228,8 +228,8 @@ def test_fuzzed_frames_raise_only_the_typed_error(protocol: str) -> None:
 
 
 def test_several_log_files_merge_in_time_order(tmp_path: Path) -> None:
-    from fgloc.live.merge import merge_logs
-    from fgloc.logformat import write_log
+    from fgloc.io.logformat import write_log
+    from fgloc.pipeline.merge import merge_logs
 
     write_log(tmp_path / "a.jsonl", [Range(0.0, "u", "b1", 1.0), Range(2.0, "u", "b1", 1.0)])
     write_log(tmp_path / "b.jsonl", [Anchor("b1", (0.0, 0.0, 0.0)), Range(1.0, "g", "b1", 2.0)])
@@ -251,9 +251,9 @@ class _Plots:
 def test_latency_and_link_counts_reach_the_viewer_and_the_status() -> None:
     import time
 
-    from fgloc.live.session import _Latency
-    from fgloc.measurements import Estimate
-    from fgloc.results import RoundResult
+    from fgloc.core.records import Estimate
+    from fgloc.core.results import RoundResult
+    from fgloc.pipeline.live import _Latency
 
     stream = LiveStream(ReplayFrames(iter([])), [_decoder("jsonl")])
     plots = _Plots()
@@ -300,7 +300,7 @@ class _NoCapture:
 def test_the_shell_stream_is_started_unless_it_is_already_running(
     reply: bytes, sends_lec: bool
 ) -> None:
-    from fgloc.live.ports import Link, PortSpec, Sequencer
+    from fgloc.io.live.ports import Link, PortSpec, Sequencer
 
     conn = _FakeConn(reply)
     seq = Sequencer([_NoCapture()])  # type: ignore[list-item]

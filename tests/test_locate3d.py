@@ -11,9 +11,9 @@ import pytest
 
 from factors.attitude import attitude_factor
 from factors.peer import angles_of, body_unit, peer_factor
-from fgloc.locate3d.network import solve_network
-from fgloc.measurements import Peer
+from fgloc.core.records import Peer
 from fgloc.sim.locate3d import small_scenario
+from fgloc.systems.locate3d.network import solve_network
 
 
 def _values(*poses: gtsam.Pose3) -> gtsam.Values:
@@ -91,7 +91,7 @@ def test_bad_links_are_counted_and_a_node_without_angles_has_no_heading() -> Non
 def test_bench_locate3d_prints_the_walking_room_with_and_without_angles() -> None:
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     res = CliRunner().invoke(app, ["bench", "locate3d", "--scenario", "small", "--seeds", "1"])
     assert res.exit_code == 0, res.output
@@ -103,8 +103,8 @@ def test_bench_locate3d_prints_the_walking_room_with_and_without_angles() -> Non
 
 
 def test_edge_plan_is_the_spanning_tree_that_prefers_angles_short_links_and_anchors() -> None:
-    from fgloc.locate3d.plan import link_weight, plan_edges
-    from fgloc.measurements import Candidate
+    from fgloc.core.records import Candidate
+    from fgloc.systems.locate3d.plan import link_weight, plan_edges
 
     links = [
         Candidate("A1", "A2", 5.0, True, True),  # between anchors: never needed
@@ -131,8 +131,8 @@ def test_medium_plan_spans_every_node_and_beats_random_trees() -> None:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import minimum_spanning_tree
 
-    from fgloc.locate3d.plan import ANCHORS_VERTEX, link_weight, plan_edges
     from fgloc.sim.locate3d import network_scenario
+    from fgloc.systems.locate3d.plan import ANCHORS_VERTEX, link_weight, plan_edges
 
     sim = network_scenario("medium", 1)
     candidates = sim.candidates()
@@ -170,9 +170,9 @@ def test_medium_plan_spans_every_node_and_beats_random_trees() -> None:
 def test_cli_plans_edges_from_candidate_records(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
-    from fgloc.logformat import read_log, write_log
-    from fgloc.measurements import Anchor, Candidate, Measure
+    from fgloc.cli.main import app
+    from fgloc.core.records import Anchor, Candidate, Measure
+    from fgloc.io.logformat import read_log, write_log
 
     log = tmp_path / "candidates.jsonl"
     write_log(
@@ -194,7 +194,7 @@ def test_cli_plans_edges_from_candidate_records(tmp_path: Path) -> None:
 
 
 def test_rigidity_rules_place_what_links_determine_and_group_the_rest() -> None:
-    from fgloc.locate3d.rigidity import Link, determinacy
+    from fgloc.systems.locate3d.rigidity import Link, determinacy
 
     mutual = lambda a, b: Link(a, b, True, True)  # noqa: E731
     links = [
@@ -221,7 +221,7 @@ def test_rigidity_rules_place_what_links_determine_and_group_the_rest() -> None:
 
 
 def test_rigid_groups_grown_apart_merge_where_they_share_two_nodes_or_an_oriented_one() -> None:
-    from fgloc.locate3d.rigidity import Link, determinacy
+    from fgloc.systems.locate3d.rigidity import Link, determinacy
 
     mutual = lambda a, b: Link(a, b, True, True)  # noqa: E731
     chain = [mutual(f"c{k}", f"c{k + 1}") for k in range(6)]
@@ -239,8 +239,8 @@ def test_rigid_groups_grown_apart_merge_where_they_share_two_nodes_or_an_oriente
 
 
 def test_the_plan_adds_critical_links_where_the_tree_leaves_a_node_free() -> None:
-    from fgloc.locate3d.plan import plan_edges
-    from fgloc.measurements import Candidate
+    from fgloc.core.records import Candidate
+    from fgloc.systems.locate3d.plan import plan_edges
 
     links = [
         Candidate("A1", "A2", 8.0, True, True),
@@ -266,7 +266,7 @@ def test_estimates_say_whether_their_node_is_determined() -> None:
 
 
 def test_a_walking_room_is_tracked_epoch_by_epoch() -> None:
-    from fgloc.locate3d.network import solve_epochs
+    from fgloc.systems.locate3d.network import solve_epochs
 
     sim = small_scenario(1, epochs=4)
     results = solve_epochs(sim.records)
@@ -279,8 +279,8 @@ def test_a_walking_room_is_tracked_epoch_by_epoch() -> None:
 
 def test_the_planned_medium_network_is_located_from_no_prior_layout() -> None:
     """1,000 nodes, 4 anchors, only the planned links (at most 1.5 a node) measured."""
-    from fgloc.locate3d.plan import plan_edges
     from fgloc.sim.locate3d import network_scenario
+    from fgloc.systems.locate3d.plan import plan_edges
 
     sc = network_scenario("medium", 1)
     plan = plan_edges(sc.candidates(), sc.anchors)
@@ -295,7 +295,7 @@ def test_the_planned_medium_network_is_located_from_no_prior_layout() -> None:
 
 
 def test_landmark_mds_recovers_a_point_set_up_to_a_rigid_motion() -> None:
-    from fgloc.locate3d.initialize import _kabsch, _landmark_mds
+    from fgloc.systems.locate3d.initialize import _kabsch, _landmark_mds
 
     rng = np.random.default_rng(3)
     points = rng.uniform(0, 50, (40, 3))
@@ -361,7 +361,7 @@ def test_cli_simulates_and_locates_a_network(tmp_path: Path) -> None:
 
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     runner = CliRunner()
     sim_dir, out = tmp_path / "sim", tmp_path / "out"
@@ -383,7 +383,7 @@ def test_cli_simulates_and_locates_a_network(tmp_path: Path) -> None:
 
 
 def test_the_rigidity_matrix_counts_the_motions_the_links_leave_free() -> None:
-    from fgloc.locate3d.rigidity import Link, degrees_of_freedom, rigidity_matrix
+    from fgloc.systems.locate3d.rigidity import Link, degrees_of_freedom, rigidity_matrix
 
     rng = np.random.default_rng(5)
     where = {f"c{k}": rng.uniform(0, 20, 3) for k in range(80)}
@@ -400,8 +400,8 @@ def test_the_rigidity_matrix_counts_the_motions_the_links_leave_free() -> None:
 
 
 def test_the_rigidity_matrix_agrees_with_the_rules_on_the_small_room() -> None:
-    from fgloc.locate3d.network import _links
-    from fgloc.locate3d.rigidity import degrees_of_freedom, determinacy, rigidity_matrix
+    from fgloc.systems.locate3d.network import _links
+    from fgloc.systems.locate3d.rigidity import degrees_of_freedom, determinacy, rigidity_matrix
 
     sim = small_scenario(1)
     peers = [r for r in sim.records if isinstance(r, Peer)]

@@ -15,19 +15,8 @@ from typing import Any
 
 import pytest
 
-from fgloc.errors import LogFormatError, RecordError, SourceError
-from fgloc.estimator.rounds import iter_rounds
-from fgloc.io.sources import MAX_LINE_BYTES, FileSource, SerialSource, open_source
-from fgloc.logformat import (
-    ReadReport,
-    iter_records,
-    parse_record,
-    read_log,
-    record_to_json,
-    write_log,
-    write_records,
-)
-from fgloc.measurements import (
+from fgloc.core.errors import LogFormatError, RecordError, SourceError
+from fgloc.core.records import (
     Altitude,
     Anchor,
     Attitude,
@@ -42,6 +31,17 @@ from fgloc.measurements import (
     Truth,
     TwrOverheard,
 )
+from fgloc.estimator.rounds import iter_rounds
+from fgloc.io.logformat import (
+    ReadReport,
+    iter_records,
+    parse_record,
+    read_log,
+    record_to_json,
+    write_log,
+    write_records,
+)
+from fgloc.io.sources import MAX_LINE_BYTES, FileSource, SerialSource, open_source
 
 ONE_OF_EACH = [
     Anchor("b1", (1.0, 2.0, 3.0), 0.02),

@@ -10,12 +10,12 @@ from pathlib import Path
 
 import pytest
 
-from fgloc.config import load_config
+from fgloc.core.config import load_config
+from fgloc.core.records import Range, Record, record_time
 from fgloc.estimator.frontend import PUT_OFF
-from fgloc.eval import evaluate
-from fgloc.logformat import ReadReport
-from fgloc.measurements import Range, Record, record_time
-from fgloc.pipeline import RunSummary, run_batch, run_online
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import ReadReport
+from fgloc.pipeline.loop import RunSummary, run_batch, run_online
 from fgloc.sim.trackio import SimOutput
 from tests.helpers import simulated_testbed
 
@@ -98,8 +98,8 @@ def test_smooth_solves_few_entries_a_round_when_junk_ids_crowd_in() -> None:
 def test_a_runs_summary_names_a_few_waiting_nodes_not_ten_thousand(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    from fgloc.cli import REPORT_NODES, _report_run
-    from fgloc.results import NodeStatus
+    from fgloc.cli.main import REPORT_NODES, _report_run
+    from fgloc.core.results import NodeStatus
 
     summary = RunSummary(ReadReport(source="x"))
     summary.status = [

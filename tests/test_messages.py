@@ -17,11 +17,11 @@ import pytest
 from pydantic import ValidationError
 
 import fgloc
-from fgloc.bench import seed_range
-from fgloc.cli_types import counts_from, seeds_from
-from fgloc.config import EstimatorConfig, config_yaml, load_config
-from fgloc.errors import ConfigError
-from fgloc.progress import PlainProgress
+from fgloc.bench.trackio import seed_range
+from fgloc.cli.types import counts_from, seeds_from
+from fgloc.core.config import EstimatorConfig, config_yaml, load_config
+from fgloc.core.errors import ConfigError
+from fgloc.core.progress import PlainProgress
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
 from tests.helpers import run_main
 
@@ -53,7 +53,7 @@ def _child(args: list[str], **kwargs: Any) -> subprocess.CompletedProcess[bytes]
     """`fgloc ARGS` in a child process, stdout and stderr pipes (not terminals)."""
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     return subprocess.run(
-        [sys.executable, "-m", "fgloc.cli", *args],
+        [sys.executable, "-m", "fgloc", *args],
         env=env,
         capture_output=True,
         timeout=120,

@@ -14,16 +14,16 @@ import pytest
 from scipy.stats import norm
 from typer.testing import CliRunner
 
-from fgloc.cli import app
-from fgloc.config import load_config
-from fgloc.errors import LogFormatError
+from fgloc.cli.main import app
+from fgloc.core.config import load_config
+from fgloc.core.errors import LogFormatError
+from fgloc.core.records import Record, Region
 from fgloc.estimator.initialize import Aperture, solve_lv
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.logformat import ReadReport, iter_records, parse_record, record_to_json, write_records
-from fgloc.measurements import Record, Region
+from fgloc.io.logformat import ReadReport, iter_records, parse_record, record_to_json, write_records
 from fgloc.sim.trackio import TrackioScenario, building_region, simulate_trackio
-from fgloc.trackio.mirror import (
+from fgloc.systems.trackio.mirror import (
     GEOMETRY_CHI2,
     WALD_BOUND,
     MirrorResolver,
@@ -32,7 +32,7 @@ from fgloc.trackio.mirror import (
     reflected,
     symmetric,
 )
-from fgloc.trackio.region import RegionPrism, signed_distance
+from fgloc.systems.trackio.region import RegionPrism, signed_distance
 
 BUILDING = ((0.0, 0.0), (50.0, 0.0), (50.0, 50.0), (0.0, 50.0))
 

@@ -8,8 +8,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from fgloc.baselines.oracle import oracle_static_fits
-from fgloc.measurements import Range, Record, Truth
+from fgloc.bench.baselines.oracle import oracle_static_fits
+from fgloc.core.records import Range, Record, Truth
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
 NODE_P = (6.0, 13.0, 1.2)

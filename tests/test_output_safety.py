@@ -16,14 +16,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.config import load_config
-from fgloc.distributed import LogStatus, out_dirs, smooth_logs
-from fgloc.errors import FolderInUseError, OutputError, UnsafeOutputError
+from fgloc.core.config import load_config
+from fgloc.core.errors import FolderInUseError, OutputError, UnsafeOutputError
+from fgloc.core.records import Estimate
 from fgloc.io.folder import OutputFolder, read_manifest
+from fgloc.io.logformat import write_log
 from fgloc.io.names import ESTIMATES, LOCK_NAME, MANIFEST_NAME, OWN_NAMES
 from fgloc.io.outputs import RunOutputs, tum_file_name
-from fgloc.logformat import write_log
-from fgloc.measurements import Estimate
+from fgloc.pipeline.distributed import LogStatus, out_dirs, smooth_logs
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
 from tests.helpers import one_line_error as _one_line_error
 from tests.helpers import run_main as _main
@@ -260,7 +260,7 @@ def test_a_second_cli_run_on_a_held_folder_exits_2_touching_nothing(
     held.open([ESTIMATES])
     try:
         before = _tree(tmp_path)
-        cmd = [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(tmp_path)]
+        cmd = [sys.executable, "-m", "fgloc", "track", str(log), "--out", str(tmp_path)]
         done = subprocess.run(cmd, capture_output=True, text=True, env=_env(), timeout=120)
     finally:
         held.close()
@@ -347,7 +347,7 @@ def test_every_log_gets_its_own_folder_strictly_inside_out(
 
 
 def test_a_live_run_replaces_fgloc_s_captures_and_refuses_a_users(tmp_path: Path) -> None:
-    from fgloc.live.session import _clear_outputs
+    from fgloc.pipeline.live import _clear_outputs
 
     folder = _clear_outputs(tmp_path, 2)  # what a live run with two sources lists first
     for name in ("capture.0.fgcap", "capture.1.fgcap", "log.jsonl"):
@@ -363,7 +363,7 @@ def test_a_live_run_replaces_fgloc_s_captures_and_refuses_a_users(tmp_path: Path
 
 
 def test_a_replay_into_the_captures_folder_keeps_the_captures(tmp_path: Path) -> None:
-    from fgloc.live.session import _clear_outputs
+    from fgloc.pipeline.live import _clear_outputs
 
     live = _clear_outputs(tmp_path, 1)
     (tmp_path / "capture.0.fgcap").write_text("frames\n")
@@ -430,10 +430,10 @@ def test_a_report_document_never_holds_nan() -> None:
 
 
 def test_live_decoders_take_the_configs_limits() -> None:
-    from fgloc.config import load_config
-    from fgloc.live.mapping import Mapping
-    from fgloc.live.ports import PortSpec
-    from fgloc.live.session import _decoders
+    from fgloc.core.config import load_config
+    from fgloc.io.live.mapping import Mapping
+    from fgloc.io.live.ports import PortSpec
+    from fgloc.pipeline.live import _decoders
 
     cfg = load_config(limits={"max_range_m": 7.0})
     decoders, _ = _decoders(

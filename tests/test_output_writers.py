@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 from fgloc.io.folder import read_manifest
+from fgloc.io.live.capture import CaptureWriter
 from fgloc.io.names import LOCK_NAME
-from fgloc.live.capture import CaptureWriter
 from tests.helpers import one_line_error as _one_line_error
 from tests.helpers import run_main as _main
 
@@ -184,7 +184,7 @@ def test_floors_on_a_held_folder_says_so(
 
 @pytest.fixture(scope="module")
 def peers(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from fgloc.logformat import write_log
+    from fgloc.io.logformat import write_log
     from fgloc.sim.locate3d import small_scenario
 
     path = tmp_path_factory.mktemp("peers") / "log.jsonl"
@@ -279,8 +279,8 @@ def test_the_emulator_on_a_held_folder_says_so(
 
 
 def test_the_emulator_s_pty_link_replaces_and_removes_only_its_own_link(tmp_path: Path) -> None:
-    from fgloc.errors import OutputError
-    from fgloc.live.emulator import _remove_own_link, _Transport
+    from fgloc.core.errors import OutputError
+    from fgloc.io.live.emulator import _remove_own_link, _Transport
 
     other = tmp_path / "elsewhere"
     other.write_text("mine\n")
@@ -336,7 +336,7 @@ def test_the_documented_import_reruns_in_the_committed_folder_byte_for_byte(
 
 @pytest.fixture(scope="module")
 def candidates(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from fgloc.logformat import write_log
+    from fgloc.io.logformat import write_log
     from fgloc.sim.locate3d import network_scenario
 
     sc = network_scenario("medium", 1, "typical")
@@ -399,7 +399,7 @@ def test_snapshot_refuses_a_user_s_png_and_its_recording_before_opening_a_viewer
 def test_a_rerun_file_the_user_names_is_not_overwritten(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from fgloc.logformat import write_log
+    from fgloc.io.logformat import write_log
     from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
     log = tmp_path / "log.jsonl"

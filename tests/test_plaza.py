@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from scipy.io import savemat
 
-from fgloc.errors import ConfigError, LogFormatError
+from fgloc.core.errors import ConfigError, LogFormatError
+from fgloc.core.records import Anchor, Odometry, Range, Record, Truth
+from fgloc.io.logformat import read_log
 from fgloc.io.plaza import gtsam_data_dir, import_plaza
-from fgloc.logformat import read_log
-from fgloc.measurements import Anchor, Odometry, Range, Record, Truth
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets" / "plaza"
 GT = [[10.0, 0.0, 0.0, 0.1], [10.5, 0.0, 0.0, 0.1], [11.0, 1.0, 0.0, 0.1], [11.5, 3.0, 0.5, 0.6]]
@@ -172,9 +172,9 @@ def test_committed_log_agrees_with_its_truth(name: str) -> None:
 
 
 def test_plaza2_smooths_to_its_truth_with_the_range_scale_estimated() -> None:
-    from fgloc.config import load_config
+    from fgloc.core.config import load_config
     from fgloc.estimator.batch import BatchSmoother
-    from fgloc.eval import evaluate
+    from fgloc.eval.metrics import evaluate
 
     log, _ = read_log(DATASETS / "plaza2" / "log.jsonl.gz", strict=True)
     truth, _ = read_log(DATASETS / "plaza2" / "truth.jsonl.gz", strict=True)
@@ -215,7 +215,7 @@ def _drive(
 
 
 def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
-    from fgloc.config import load_config
+    from fgloc.core.config import load_config
     from fgloc.estimator.posegraph import smooth_odometry_node
 
     odometry, ranges, beacons, poses = _drive()
@@ -233,7 +233,7 @@ def test_a_range_scale_is_found_and_undone_on_a_synthetic_drive() -> None:
 def test_repeated_odometry_and_ranges_beyond_it_are_counted_not_driven() -> None:
     """Found by review: a log repeating its odometry drove the path twice; ranges after
     the odometry ended all pulled on its last pose."""
-    from fgloc.config import load_config
+    from fgloc.core.config import load_config
     from fgloc.estimator.posegraph import smooth_odometry_node
 
     odometry, ranges, beacons, poses = _drive(n=300)
@@ -247,7 +247,7 @@ def test_repeated_odometry_and_ranges_beyond_it_are_counted_not_driven() -> None
 
 
 def test_an_interrupted_smooth_keeps_its_pose_graphs_and_an_anchor_keeps_its_ranges() -> None:
-    from fgloc.config import load_config
+    from fgloc.core.config import load_config
     from fgloc.estimator.batch import BatchSmoother
 
     odometry, ranges, beacons, _ = _drive(n=300)

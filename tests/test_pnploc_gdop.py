@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from factors.tdoa import tdoa_residual
-from fgloc.pnploc.gdop import best_anchor_subset, gdop, position_cov, tdoa_gradients
+from fgloc.systems.pnploc.gdop import best_anchor_subset, gdop, position_cov, tdoa_gradients
 
 SQUARE = {
     "a0": np.array([0.0, 0.0, 2.0]),
@@ -71,7 +71,7 @@ def test_best_subset_is_the_exhaustive_minimum_and_dropping_finds_a_fixing_set(
         used = [p for p in pairs if p[0] in subset and p[1] in subset]
         if used:
             assert gdop(tag, *_ends(anchors, used), height_known=True) >= choice.gdop - 1e-12
-    monkeypatch.setattr("fgloc.pnploc.gdop.MAX_SUBSETS", 0)
+    monkeypatch.setattr("fgloc.systems.pnploc.gdop.MAX_SUBSETS", 0)
     dropped = best_anchor_subset(tag, anchors, pairs, max_anchors, height_known=True)
     assert len(dropped.anchors) == max_anchors
     assert choice.gdop <= dropped.gdop < float("inf")

@@ -9,8 +9,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.measurements import Altitude, Anchor, Tdoa, TwrOverheard
-from fgloc.pnploc.overheard import (
+from fgloc.core.records import Altitude, Anchor, Tdoa, TwrOverheard
+from fgloc.systems.pnploc.overheard import (
     C_MPS,
     Rejected,
     rho_from_exchange,
@@ -150,7 +150,7 @@ def test_a_tag_hearing_only_overheard_exchanges_enters_and_is_tracked() -> None:
     """No range, no fix: the tag enters from its TDoAs' fit (its height known: the anchors
     lie near one plane, which mirrors it) and stays tracked on them; a broken exchange is
     counted by its fault (the joint graph and the decoupled engine)."""
-    from fgloc.config import EstimatorConfig
+    from fgloc.core.config import EstimatorConfig
     from fgloc.estimator.decoupled import DecoupledTracker
     from fgloc.estimator.online import OnlineTracker
     from fgloc.estimator.rounds import iter_rounds
@@ -171,7 +171,7 @@ def test_a_tag_hearing_only_overheard_exchanges_enters_and_is_tracked() -> None:
 
 
 def test_the_tdoa_fit_over_a_window_finds_a_walking_tags_point_and_velocity() -> None:
-    from fgloc.pnploc.entry import solve_tdoa_position
+    from fgloc.systems.pnploc.entry import solve_tdoa_position
 
     rng = np.random.default_rng(4)
     corners = np.array([(0, 0, 2.5), (24, 0, 3.0), (24, 28, 2.0), (0, 28, 3.5), (12, 14, 1.8)])
@@ -194,7 +194,7 @@ def test_the_tdoa_fit_over_a_window_finds_a_walking_tags_point_and_velocity() ->
 
 
 def test_the_tdoa_fit_finds_the_point_and_refuses_what_does_not_fit() -> None:
-    from fgloc.pnploc.entry import solve_tdoa_position
+    from fgloc.systems.pnploc.entry import solve_tdoa_position
 
     corners = np.array([(0, 0, 2.5), (24, 0, 3.0), (24, 28, 2.0), (0, 28, 3.5)], float)
     pairs = [(i, j) for i in range(4) for j in range(4) if i < j]

@@ -14,18 +14,18 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from fgloc.cli_plan import plan_app
-from fgloc.errors import ConfigError, LogFormatError, NoAnchorsError
-from fgloc.logformat import read_log, write_log
-from fgloc.measurements import Anchor, Range
-from fgloc.pnploc.floorplan import (
+from fgloc.cli.plan import plan_app
+from fgloc.core.errors import ConfigError, LogFormatError, NoAnchorsError
+from fgloc.core.records import Anchor, Range
+from fgloc.io.logformat import read_log, write_log
+from fgloc.systems.pnploc.floorplan import (
     floor_plan_from_json,
     predicted_rx_dbm,
     read_floor_plan_json,
     wall_loss_db,
     write_floor_plan_json,
 )
-from fgloc.pnploc.plan import (
+from fgloc.systems.pnploc.plan import (
     Thresholds,
     advise_at,
     advise_measured,
@@ -37,11 +37,11 @@ from fgloc.pnploc.plan import (
     network_edges,
     third_strongest_dbm,
 )
-from fgloc.pnploc.plan_map import plan_map
-from fgloc.sim.radio import RadioModel, Wall
-from fgloc.sim.spaces import SPACES, Space
+from fgloc.systems.pnploc.plan_map import plan_map
 from fgloc.viz.plan_image import ANCHOR, plan_heatmap_rgb
 from fgloc.viz.png import PNG_SIGNATURE, colormap, encode_png, write_png
+from fgloc.world.radio import RadioModel, Wall
+from fgloc.world.spaces import SPACES, Space
 
 SIDE_M = 10.0
 # an equilateral triangle of side 10 m, anchors at one height, on an open 60 m x 50 m floor

@@ -9,19 +9,19 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fgloc.baselines.pnploc_lm import EpochLm, EpochLmConfig
-from fgloc.bench_pnploc import run_pnploc_method
-from fgloc.cli import app
-from fgloc.config import EstimatorConfig
-from fgloc.errors import ConfigError
-from fgloc.eval import CHI2_95, evaluate, truth_tracks
-from fgloc.measurements import Tdoa, TwrOverheard
-from fgloc.pnploc.overheard import tdoa_from_overheard
-from fgloc.pnploc.schedule import ranging_schedule
-from fgloc.pnploc.selection import AnchorSelection
-from fgloc.pnploc.sharing import ArrivalSharing
+from fgloc.bench.baselines.pnploc_lm import EpochLm, EpochLmConfig
+from fgloc.bench.pnploc import run_pnploc_method
+from fgloc.cli.main import app
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import Tdoa, TwrOverheard
+from fgloc.eval.metrics import CHI2_95, evaluate, truth_tracks
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, anchor_reach, simulate_pnploc
-from fgloc.sim.spaces import SPACES
+from fgloc.systems.pnploc.overheard import tdoa_from_overheard
+from fgloc.systems.pnploc.schedule import ranging_schedule
+from fgloc.systems.pnploc.selection import AnchorSelection
+from fgloc.systems.pnploc.sharing import ArrivalSharing
+from fgloc.world.spaces import SPACES
 
 ANCHORS = {"A": (0.0, 0.0, 2.0), "B": (10.0, 0.0, 2.0), "C": (0.0, 10.0, 2.0), "D": (9.0, 9.0, 2.5)}
 

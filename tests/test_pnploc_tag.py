@@ -1,4 +1,5 @@
-"""The tag's own filter (`fgloc.pnploc.tag`) and the fleet of them (`fgloc.pnploc.fleet`)."""
+"""The tag's own filter (`fgloc.systems.pnploc.tag`) and the fleet of them
+(`fgloc.systems.pnploc.fleet`)."""
 
 from __future__ import annotations
 
@@ -10,14 +11,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Altitude, Anchor, Tdoa, TwrOverheard
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.eval import CHI2_95, evaluate
-from fgloc.measurements import Altitude, Anchor, Tdoa, TwrOverheard
-from fgloc.pnploc.fleet import TagFleet
-from fgloc.pnploc.overheard import C_MPS, tdoa_from_overheard, tdoas_from_intervals
-from fgloc.pnploc.tag import TagFilter
+from fgloc.eval.metrics import CHI2_95, evaluate
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
+from fgloc.systems.pnploc.fleet import TagFleet
+from fgloc.systems.pnploc.overheard import C_MPS, tdoa_from_overheard, tdoas_from_intervals
+from fgloc.systems.pnploc.tag import TagFilter
 
 
 @pytest.fixture(scope="module")
@@ -114,8 +115,8 @@ def test_bad_messages_are_counted_and_too_few_pairs_never_enter() -> None:
 def test_fgloc_track_runs_the_tag_filter_engine(atrium: PnplocOutput, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
-    from fgloc.logformat import read_log, write_log
+    from fgloc.cli.main import app
+    from fgloc.io.logformat import read_log, write_log
 
     log, config = tmp_path / "log.jsonl", tmp_path / "tagfilter.yaml"
     write_log(log, atrium.overheard)
@@ -191,8 +192,8 @@ def test_rerun_shows_each_tags_anchors_and_gdop(tmp_path: Path) -> None:
     import subprocess
     import sys
 
-    from fgloc.measurements import Estimate
-    from fgloc.results import RoundResult
+    from fgloc.core.records import Estimate
+    from fgloc.core.results import RoundResult
     from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
 
     path = tmp_path / "tags.rrd"

@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
 
-from fgloc.bench_protocol import bench_topology, format_protocol, protocol_bench
-from fgloc.cli import app
-from fgloc.errors import ConfigError
-from fgloc.trackio.protocol import (
+from fgloc.bench.protocol import bench_topology, format_protocol, protocol_bench
+from fgloc.cli.main import app
+from fgloc.core.errors import ConfigError
+from fgloc.systems.trackio.protocol import (
     PAIR_FINAL_AIRTIME_S,
     POLL_AIRTIME_S,
     RESP_AIRTIME_S,

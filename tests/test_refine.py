@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from factors import asymmetric_huber_weight, huber_weight
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Range, Record
 from fgloc.estimator.batch import BatchSmoother
-from fgloc.measurements import Range, Record
 from tests.helpers import anchors_square, static_ranges
 
 TRUE_P = (8.0, 6.0, 1.0)

@@ -9,9 +9,9 @@ from gtsam.utils.numerical_derivative import numericalDerivative11
 
 from factors.registry import MODELS, model_of
 from factors.tdoa import tdoa_factor, tdoa_residual
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Range, Record, Tdoa
 from fgloc.estimator.batch import BatchSmoother
-from fgloc.measurements import Range, Record, Tdoa
 from tests.helpers import anchors_square
 
 RNG = np.random.default_rng(11)

@@ -19,17 +19,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fgloc.config import load_config
+from fgloc.core.config import load_config
+from fgloc.core.records import Altitude, Anchor, Estimate, Fix, Range, Record, record_time
 from fgloc.estimator.geometry import anchor_geometry
-from fgloc.eval import evaluate
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import ReadReport, read_log, write_log
 from fgloc.io.outputs import RunOutputs, tum_file_name
-from fgloc.logformat import ReadReport, read_log, write_log
-from fgloc.measurements import Altitude, Anchor, Estimate, Fix, Range, Record, record_time
-from fgloc.pipeline import run_online
+from fgloc.pipeline.loop import run_online
 from fgloc.sim.trackio import write_simulation
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
-FGLOC = [sys.executable, "-m", "fgloc.cli"]
+FGLOC = [sys.executable, "-m", "fgloc"]
 
 
 def _shifted(records: list[Record], after_t: float, by_s: float) -> list[Record]:
@@ -355,7 +355,7 @@ def test_rerun_serve_uses_the_installed_rerun_a_free_port_and_stops_with_close()
 
 
 def test_a_reservoir_keeps_a_bounded_uniform_sample() -> None:
-    from fgloc.memory import Reservoir
+    from fgloc.core.memory import Reservoir
 
     sample = Reservoir(size=1000, seed=3)
     for i in range(100_000):

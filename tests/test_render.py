@@ -36,7 +36,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """`fgloc demo` as a user runs it: its recording, estimates and truth."""
     out = tmp_path_factory.mktemp("demo")
     subprocess.run(
-        [sys.executable, "-m", "fgloc.cli", "demo", "--out", str(out)],
+        [sys.executable, "-m", "fgloc", "demo", "--out", str(out)],
         check=True,
         capture_output=True,
         timeout=300,
@@ -159,7 +159,7 @@ def test_a_run_streams_to_a_viewer_it_connects_to(demo: Path, tmp_path: Path) ->
     log = _first_seconds(demo, tmp_path, 30.0)
     with HeadlessViewer(size=VIEWER_SIZE) as live:
         run = subprocess.run(
-            [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(tmp_path / "o"),
+            [sys.executable, "-m", "fgloc", "track", str(log), "--out", str(tmp_path / "o"),
              "--rerun", "connect", "--rerun-url", live.url],
             capture_output=True, text=True, timeout=300,
         )  # fmt: skip
@@ -178,7 +178,7 @@ def test_a_viewer_that_goes_away_mid_run_is_one_line_and_the_run_goes_on(
     out = tmp_path / "o"
     with HeadlessViewer(size=VIEWER_SIZE) as live:
         run = subprocess.Popen(
-            [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(out),
+            [sys.executable, "-m", "fgloc", "track", str(log), "--out", str(out),
              "--rerun", "connect", "--rerun-url", live.url],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
@@ -197,7 +197,7 @@ def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
     demo: Path, tmp_path: Path
 ) -> None:
     png = tmp_path / "view.png"
-    cli = [sys.executable, "-m", "fgloc.cli", "snapshot", str(demo / "recording.rrd")]
+    cli = [sys.executable, "-m", "fgloc", "snapshot", str(demo / "recording.rrd")]
     done = subprocess.run(
         [*cli, "--at", "60", "--out", str(png), "--size", "1280x800"],
         capture_output=True, text=True, timeout=120,

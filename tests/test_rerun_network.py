@@ -12,11 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fgloc.locate3d.network import NetworkResult, solve_network
-from fgloc.locate3d.plan import EdgePlan, plan_edges
-from fgloc.locate3d.rigidity import Determinacy, RigidGroup
-from fgloc.measurements import Measure, Peer, Truth
+from fgloc.core.records import Measure, Peer, Truth
 from fgloc.sim.locate3d import Layout, network_scenario, small_scenario
+from fgloc.systems.locate3d.network import NetworkResult, solve_network
+from fgloc.systems.locate3d.plan import EdgePlan, plan_edges
+from fgloc.systems.locate3d.rigidity import Determinacy, RigidGroup
 from fgloc.viz import network_style as style
 
 TINY = Layout("tiny", (50.0, 50.0, 10.0), 60, 4, 20.0)

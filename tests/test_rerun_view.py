@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 import rerun as rr
 
-from fgloc.config import load_config
-from fgloc.errors import VisualiserError
+from fgloc.core.config import load_config
+from fgloc.core.errors import VisualiserError
+from fgloc.core.records import Estimate, Range
+from fgloc.core.results import RANGE_FLAGS, NodeDiagnostics, RangeResidual, RoundResult
 from fgloc.estimator.online import OnlineTracker
-from fgloc.logformat import record_to_json
-from fgloc.measurements import Estimate, Range
-from fgloc.results import RANGE_FLAGS, NodeDiagnostics, RangeResidual, RoundResult
+from fgloc.io.logformat import record_to_json
 from fgloc.viz import style
 from fgloc.viz.columns import ColumnBuffer
 from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
@@ -163,8 +163,7 @@ def test_the_run_goes_on_without_a_view_that_cannot_open(
     log.write_text("".join(json.dumps(record_to_json(r)) + "\n" for r in records))
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     run = subprocess.run(
-        [sys.executable, "-m", "fgloc.cli", "track", str(log), "--out", str(tmp_path / "o")]
-        + options,
+        [sys.executable, "-m", "fgloc", "track", str(log), "--out", str(tmp_path / "o")] + options,
         capture_output=True,
         text=True,
         timeout=120,

@@ -1,7 +1,7 @@
 """Signals in a running `fgloc smooth` / `fgloc track` (real child processes): Ctrl-C twice
 then SIGTERM, 20 ms apart, once the run is under way. Every output stays valid to its last
 complete record, the estimates computed so far are written, and the exit code is 128 + the
-first signal. The handler itself (`fgloc.stops`) in process: the first signal raises, later
+first signal. The handler itself (`fgloc.core.stops`) in process: the first signal raises, later
 ones are counted, and a held block raises the first one when it ends."""
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 
-from fgloc import stops
-from fgloc.errors import Interrupted
-from fgloc.logformat import write_log
+from fgloc.core import stops
+from fgloc.core.errors import Interrupted
+from fgloc.io.logformat import write_log
 from tests.helpers import simulated_testbed
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +30,7 @@ def _start(*args: str) -> subprocess.Popen[str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
     return subprocess.Popen(
-        [sys.executable, "-m", "fgloc.cli", *args],
+        [sys.executable, "-m", "fgloc", *args],
         env=env,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

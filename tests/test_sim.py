@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from fgloc.errors import ConfigError
-from fgloc.logformat import ReadReport, iter_records, write_records
-from fgloc.measurements import Altitude, Anchor, Fix, Range, record_time
-from fgloc.sim.radio import (
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import Altitude, Anchor, Fix, Range, record_time
+from fgloc.io.logformat import ReadReport, iter_records, write_records
+from fgloc.sim.trackio import SimOutput, TrackioScenario, write_simulation
+from fgloc.world.radio import (
     RADIO_NAMES,
     RadioModel,
     RangeChannel,
@@ -23,7 +24,6 @@ from fgloc.sim.radio import (
     radio_names,
     radio_profile,
 )
-from fgloc.sim.trackio import SimOutput, TrackioScenario, write_simulation
 from tests.helpers import simulated_testbed
 
 

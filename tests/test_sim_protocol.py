@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from fgloc.bench_multihop import _hop_agreement
-from fgloc.config import load_config
-from fgloc.logformat import ReadReport
-from fgloc.measurements import Fix, Range
-from fgloc.pipeline import run_online
+from fgloc.bench.multihop import _hop_agreement
+from fgloc.core.config import load_config
+from fgloc.core.records import Fix, Range
+from fgloc.io.logformat import ReadReport
+from fgloc.pipeline.loop import run_online
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
-from fgloc.trackio.protocol import TWR_EXCHANGE_S
+from fgloc.systems.trackio.protocol import TWR_EXCHANGE_S
 
 
 def _sim(**options: object):  # type: ignore[no-untyped-def]
@@ -80,7 +80,7 @@ def test_two_uavs_each_with_its_beacons_and_gps_range_the_same_nodes() -> None:
 def test_simulate_trackio_takes_the_new_options_and_refuses_bad_ones(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from typer.testing import CliRunner
 
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     run = CliRunner().invoke
     ok = run(
@@ -102,7 +102,7 @@ def test_simulate_trackio_takes_the_new_options_and_refuses_bad_ones(tmp_path) -
     )
     assert ok.exit_code == 0, ok.output
     bad = run(app, ["simulate", "trackio", "--out", str(tmp_path / "b"), "--uavs", "9"])
-    from fgloc.errors import ConfigError
+    from fgloc.core.errors import ConfigError
 
     assert isinstance(bad.exception, ConfigError) and "uavs" in str(bad.exception)
     assert bad.exception.exit_code == 2

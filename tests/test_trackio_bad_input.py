@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from fgloc.config import load_config
-from fgloc.eval import evaluate
-from fgloc.logformat import ReadReport
-from fgloc.measurements import Fix, Range, Record
-from fgloc.pipeline import RunSummary, run_online
-from fgloc.trackio.silence import Silence
+from fgloc.core.config import load_config
+from fgloc.core.records import Fix, Range, Record
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import ReadReport
+from fgloc.pipeline.loop import RunSummary, run_online
+from fgloc.systems.trackio.silence import Silence
 from tests.helpers import simulated_testbed
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from typer.testing import CliRunner
 
-from fgloc.measurements import Truth
+from fgloc.core.records import Truth
 from fgloc.sim.trajectories import Polyline
 from fgloc.sim.turns import turn_times
 
@@ -26,7 +26,7 @@ def test_standing_still_and_walking_straight_have_no_turns() -> None:
 
 
 def test_bench_turns_prints_recall_and_false_alarms() -> None:
-    from fgloc.cli import app
+    from fgloc.cli.main import app
 
     res = CliRunner().invoke(
         app, ["bench", "turns", "--seeds", "1", "--duration", "20", "--radio", "typical"]
@@ -36,7 +36,7 @@ def test_bench_turns_prints_recall_and_false_alarms() -> None:
     assert int(row[1]) > 0 and row[2].endswith("%")
 
 
-# -- the likelihood-ratio turn test (fgloc.trackio.turns) ------------------------------------
+# -- the likelihood-ratio turn test (fgloc.systems.trackio.turns) --------------------------------
 
 UAV_SPEED_MPS = 5.0
 SIGMA_M = 0.15
@@ -45,7 +45,7 @@ SIGMA_M = 0.15
 def _walk_ranges(detector, walk, rng, t_end: float, every_s: float = 1 / 6):  # type: ignore[no-untyped-def]
     """Ranges at 6 Hz from a UAV flying past at 5 m/s and two fixed beacons; the detector's
     tests as they fall due, with the truth as the prediction. Returns the turns found."""
-    from fgloc.trackio.turns import TurnDetector
+    from fgloc.systems.trackio.turns import TurnDetector
 
     assert isinstance(detector, TurnDetector)
     beacons = [np.array([0.0, -20.0, 2.0]), np.array([30.0, -15.0, 3.0])]
@@ -65,7 +65,7 @@ def _walk_ranges(detector, walk, rng, t_end: float, every_s: float = 1 / 6):  # 
 
 
 def test_a_right_angle_turn_is_found_at_its_corner_once() -> None:
-    from fgloc.trackio.turns import TurnDetector
+    from fgloc.systems.trackio.turns import TurnDetector
 
     corner_s = 10.0  # 1.3 m/s along x, then along y
     walk = Polyline(((0.0, 5.0), (13.0, 5.0), (13.0, 30.0)), 1.6, 1.3, closed=False, bob_m=0.0)
@@ -82,14 +82,14 @@ def test_a_right_angle_turn_is_found_at_its_corner_once() -> None:
 
 
 def test_a_straight_walk_raises_no_turn() -> None:
-    from fgloc.trackio.turns import TurnDetector
+    from fgloc.systems.trackio.turns import TurnDetector
 
     walk = Polyline(((0.0, 5.0), (40.0, 5.0)), 1.6, 1.3, closed=False, bob_m=0.0)
     assert _walk_ranges(TurnDetector(), walk, np.random.default_rng(4), 25.0) == []
 
 
 def test_correlated_range_errors_weaken_the_evidence() -> None:
-    from fgloc.trackio.turns import TurnDetector, TurnTestConfig
+    from fgloc.systems.trackio.turns import TurnDetector, TurnTestConfig
 
     walk = Polyline(((0.0, 5.0), (13.0, 5.0), (13.0, 30.0)), 1.6, 1.3, closed=False, bob_m=0.0)
     cfg = TurnTestConfig(test_every_s=100.0)  # one test, at the end

@@ -10,16 +10,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fgloc.cli import app
-from fgloc.errors import ConfigError, LogFormatError
-from fgloc.locate3d.virtual import (
-    RegistrationParams,
-    fit_pair,
-    node_trajectories,
-    register_tracks,
-    virtual_anchor_fixes,
-)
-from fgloc.logformat import (
+from fgloc.cli.main import app
+from fgloc.core.errors import ConfigError, LogFormatError
+from fgloc.core.records import CameraTrack, Estimate
+from fgloc.io.logformat import (
     ReadReport,
     iter_records,
     parse_record,
@@ -27,13 +21,19 @@ from fgloc.logformat import (
     record_to_json,
     write_records,
 )
-from fgloc.measurements import CameraTrack, Estimate
 from fgloc.sim.camera import (
     CameraScenario,
     companion_walk,
     gauss_markov,
     random_waypoint_walk,
     simulate_camera,
+)
+from fgloc.systems.locate3d.virtual import (
+    RegistrationParams,
+    fit_pair,
+    node_trajectories,
+    register_tracks,
+    virtual_anchor_fixes,
 )
 
 # ---------------------------------------------------------------------------------------------

@@ -17,7 +17,20 @@ import gtsam
 import numpy as np
 
 from factors import asymmetric_huber_weight
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import (
+    Anchor,
+    Estimate,
+    Odometry,
+    Range,
+    Record,
+    Truth,
+    mat3,
+    record_time,
+    vec3,
+)
+from fgloc.core.results import NodeStatus, RangeResidual
+from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, merged_values
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import GATE_CHI2_1DOF, Frontend
@@ -35,19 +48,6 @@ from fgloc.estimator.policy import PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import end_at, refine
 from fgloc.estimator.rounds import iter_rounds
-from fgloc.measurements import (
-    Anchor,
-    Estimate,
-    Odometry,
-    Range,
-    Record,
-    Truth,
-    mat3,
-    record_time,
-    vec3,
-)
-from fgloc.results import NodeStatus, RangeResidual
-from fgloc.timebase import elapsed_reaches, nearest_index
 
 ProgressFn = Callable[[int], object]
 READMIT_ROUNDS = 3  # solves that may take back gated ranges

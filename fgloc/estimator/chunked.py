@@ -25,10 +25,10 @@ from itertools import repeat
 
 import numpy as np
 
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Anchor, Estimate, Record, record_time
+from fgloc.core.results import NodeStatus
 from fgloc.estimator.batch import BatchResult, BatchSmoother, ProgressFn
-from fgloc.measurements import Anchor, Estimate, Record, record_time
-from fgloc.results import NodeStatus
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ class ChunkedSmoother:
     """Smooths a log chunk by chunk; one main method, `smooth` (as `BatchSmoother`)."""
 
     def __init__(self, config: EstimatorConfig, chunk_map: ChunkMap | None = None) -> None:
-        """`chunk_map` runs the chunks elsewhere (a Ray cluster: `fgloc.distributed`), in
+        """`chunk_map` runs the chunks elsewhere (a Ray cluster: `fgloc.pipeline.distributed`), in
         order; by default they run in `batch.workers` local processes."""
         self.config = config
         self.chunk_map = chunk_map

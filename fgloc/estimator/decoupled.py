@@ -34,12 +34,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from factors.registry import model_of
-from fgloc.config import EstimatorConfig
-from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import ExternalState
-from fgloc.estimator.graphpool import GraphJob, GraphOutput, LocalPool, ProcessPool
-from fgloc.estimator.policy import PolicyFactory
-from fgloc.measurements import (
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import (
     TYPE_NAMES,
     Altitude,
     Anchor,
@@ -50,7 +46,11 @@ from fgloc.measurements import (
     TwrOverheard,
     record_time,
 )
-from fgloc.results import NodeStatus, RoundResult
+from fgloc.core.results import NodeStatus, RoundResult
+from fgloc.estimator.frontend import Frontend
+from fgloc.estimator.graph import ExternalState
+from fgloc.estimator.graphpool import GraphJob, GraphOutput, LocalPool, ProcessPool
+from fgloc.estimator.policy import PolicyFactory
 
 
 @dataclass

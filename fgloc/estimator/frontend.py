@@ -19,12 +19,8 @@ import numpy as np
 
 from factors import huber_weight
 from factors.registry import MODELS, MeasurementModel, model_of
-from fgloc.config import EstimatorConfig
-from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
-from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
-from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
-from fgloc.measurements import (
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import (
     TYPE_NAMES,
     Altitude,
     Anchor,
@@ -36,16 +32,20 @@ from fgloc.measurements import (
     TwrOverheard,
     record_time,
 )
-from fgloc.pnploc.entry import solve_tdoa_position
-from fgloc.pnploc.gdop import gdop
-from fgloc.pnploc.overheard import Rejected, tdoa_from_overheard
-from fgloc.pnploc.selection import AnchorSelection
-from fgloc.pnploc.sharing import ArrivalSharing
-from fgloc.results import NodeStatus, RangeResidual
-from fgloc.timebase import elapsed_exceeds, elapsed_reaches
-from fgloc.trackio.mirror import MirrorResolver
-from fgloc.trackio.silence import Silence
-from fgloc.trackio.turns import Turn, TurnDetector, TurnTestConfig
+from fgloc.core.results import NodeStatus, RangeResidual
+from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.estimator.correlation import ResidualCorrelation
+from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
+from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
+from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
+from fgloc.systems.pnploc.entry import solve_tdoa_position
+from fgloc.systems.pnploc.gdop import gdop
+from fgloc.systems.pnploc.overheard import Rejected, tdoa_from_overheard
+from fgloc.systems.pnploc.selection import AnchorSelection
+from fgloc.systems.pnploc.sharing import ArrivalSharing
+from fgloc.systems.trackio.mirror import MirrorResolver
+from fgloc.systems.trackio.silence import Silence
+from fgloc.systems.trackio.turns import Turn, TurnDetector, TurnTestConfig
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -502,7 +502,7 @@ class Frontend:
     ) -> None:
         """Each moving end's range to the other end's prediction (`predicted`, its variance
         `var_h`: the innovation's), for the turn test; a node whose test is due is tested
-        (`fgloc.trackio.turns`)."""
+        (`fgloc.systems.trackio.turns`)."""
         for node_id, other in ((rec.a, rec.b), (rec.b, rec.a)):
             if node_id not in self.builder.chains or node_id in self.fixed_nodes:
                 continue

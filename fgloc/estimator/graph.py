@@ -22,9 +22,9 @@ import numpy as np
 
 from factors import RangeEnd, motion_prior_factor
 from factors.registry import MODELS, MeasurementModel
-from fgloc.config import EstimatorConfig, MotionConfig
-from fgloc.keys import KeyAllocator
-from fgloc.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.core.config import EstimatorConfig, MotionConfig
+from fgloc.core.keys import KeyAllocator
+from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
 
 SAME_TIME_S = 1e-6
 MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time

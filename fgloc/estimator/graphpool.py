@@ -15,13 +15,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from fgloc.config import EstimatorConfig
-from fgloc.errors import WorkerError
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.errors import WorkerError
+from fgloc.core.records import Record
+from fgloc.core.results import NodeStatus, RoundResult
 from fgloc.estimator.graph import ExternalState
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.policy import PolicyFactory
-from fgloc.measurements import Record
-from fgloc.results import NodeStatus, RoundResult
 
 
 @dataclass

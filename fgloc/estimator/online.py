@@ -13,7 +13,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from factors import RangeEnd, end_position, huber_weight, kernel_weight
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Estimate, Record, mat3, record_time, vec3
+from fgloc.core.results import NodeDiagnostics, NodeStatus, RangeResidual, RoundResult
+from fgloc.core.timebase import elapsed_exceeds
 from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
@@ -27,9 +30,6 @@ from fgloc.estimator.graph import (
     Reweighable,
 )
 from fgloc.estimator.policy import PolicyFactory, advance
-from fgloc.measurements import Estimate, Record, mat3, record_time, vec3
-from fgloc.results import NodeDiagnostics, NodeStatus, RangeResidual, RoundResult
-from fgloc.timebase import elapsed_exceeds
 
 
 class OnlineTracker:

@@ -15,10 +15,10 @@ from typing import Protocol
 
 import numpy as np
 
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Range, Record, record_time
+from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.estimator.graph import GraphBuilder
-from fgloc.measurements import Range, Record, record_time
-from fgloc.results import NodeStatus, RangeResidual
 
 
 class Policy(Protocol):

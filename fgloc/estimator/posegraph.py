@@ -34,11 +34,11 @@ import gtsam
 import numpy as np
 from scipy.optimize import least_squares
 
-from fgloc.config import EstimatorConfig
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Estimate, Odometry, Range, mat3, vec3
+from fgloc.core.results import NodeStatus
+from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.measurements import Estimate, Odometry, Range, mat3, vec3
-from fgloc.results import NodeStatus
-from fgloc.timebase import elapsed_reaches, nearest_index
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
 ALIGN_RANGES = 300  # ranges of the start of the log that place the dead-reckoned path

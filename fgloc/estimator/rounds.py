@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Iterator
 
-from fgloc.measurements import Record, record_time
-from fgloc.timebase import TIME_EPS_S
+from fgloc.core.records import Record, record_time
+from fgloc.core.timebase import TIME_EPS_S
 
 
 def iter_rounds(records: Iterable[Record], period_s: float) -> Iterator[list[Record]]:

@@ -27,7 +27,7 @@ import os
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-from fgloc.errors import FolderInUseError, OutputError, UnsafeOutputError
+from fgloc.core.errors import FolderInUseError, OutputError, UnsafeOutputError
 from fgloc.io.names import FOLDER_FILES, LOCK_NAME, MANIFEST_NAME, Product
 
 _declared: list[Path] = []  # the inputs of this process's command (`declare_inputs`)

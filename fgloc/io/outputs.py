@@ -24,11 +24,11 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from fgloc.errors import OutputError, UnsafeOutputError
+from fgloc.core.errors import OutputError, UnsafeOutputError
+from fgloc.core.records import Estimate
 from fgloc.io.folder import OutputFolder
+from fgloc.io.logformat import record_line
 from fgloc.io.names import ESTIMATES, RECORDING, Product, safe_name
-from fgloc.logformat import record_line
-from fgloc.measurements import Estimate
 
 ESTIMATES_NAME = "estimates.jsonl"
 STATUS_NAME = "status.json"

@@ -27,11 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from fgloc.errors import ConfigError, LogFormatError, OutputError
+from fgloc.core.errors import ConfigError, LogFormatError, OutputError
+from fgloc.core.records import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth
+from fgloc.io.logformat import ReadReport, write_records
 from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
-from fgloc.logformat import ReadReport, write_records
-from fgloc.measurements import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth
 
 VEHICLE = "vehicle"
 # heading of the ground truth minus the direction of the vehicle's body +x, per data set

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import IO, Any, Protocol
 from urllib.parse import parse_qs, urlparse
 
-from fgloc.errors import LogFormatError, SourceError
+from fgloc.core.errors import LogFormatError, SourceError
 
 MAX_LINE_BYTES = 1 << 20  # 1 MiB, not counting the newline
 KEEP_HEAD_BYTES = 120  # how much of a faulty line is kept to show

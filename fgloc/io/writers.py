@@ -7,8 +7,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from fgloc.logformat import ReadReport
-from fgloc.results import NodeStatus
+from fgloc.core.results import NodeStatus
+from fgloc.io.logformat import ReadReport
 
 
 def status_document(

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from fgloc.errors import ConfigError
-from fgloc.logformat import write_log
-from fgloc.measurements import CameraTrack, Estimate, Truth, vec3
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import CameraTrack, Estimate, Truth, vec3
+from fgloc.io.logformat import write_log
 
 Rect = tuple[float, float, float, float]  # x_min, y_min, x_max, y_max (world, m)
 Series = tuple[np.ndarray, np.ndarray]  # times (N,) s and positions (N, 3) m

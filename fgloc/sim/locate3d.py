@@ -32,9 +32,9 @@ import gtsam
 import numpy as np
 from scipy.spatial import cKDTree
 
-from fgloc.errors import ConfigError
-from fgloc.measurements import Anchor, Attitude, Candidate, Peer, Record, Truth
-from fgloc.sim.radio import radio_profile
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import Anchor, Attitude, Candidate, Peer, Record, Truth
+from fgloc.world.radio import radio_profile
 
 FOV_RAD = np.deg2rad(60.0)
 ROOM = (6.0, 8.0, 0.3, 2.5)  # x, y extents; z from, to

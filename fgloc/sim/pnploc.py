@@ -1,5 +1,5 @@
 """PnPLoc's deployments (§IV-A) as a simulator: anchors run the pipelined TWR schedule of
-`fgloc.pnploc.schedule` and tags overhear it.
+`fgloc.systems.pnploc.schedule` and tags overhear it.
 
 Every message is simulated as events on a global clock. A POLL from the initiator A at T0;
 each responder B_i, in its TDMA slot after hearing the POLL, sends its RESPONSE; A sends one
@@ -7,7 +7,7 @@ FINAL. Each device measures its intervals on its own clock, which runs fast or s
 constant drift (±20 ppm, IEEE 802.15.4's bound), and stamps each arrival with noise. An
 arrival's time of flight carries the profile's noise (σ at the distance over √2 per
 arrival, so a two-way range has the profile's σ), the positive NLOS excess of the walls it
-crosses (episodes per link and wall, as in `fgloc.sim.radio`), a share of people in the way
+crosses (episodes per link and wall, as in `fgloc.world.radio`), a share of people in the way
 (a body-loss pseudo-wall on every link) and, rarely, a misdetected first path. A message is
 lost with the link budget's odds (distance and wall loss); the tag logs one exchange when it
 heard POLL, RESPONSE and FINAL.
@@ -30,14 +30,14 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from fgloc.logformat import write_log
-from fgloc.measurements import Altitude, Anchor, Record, Tdoa, Truth, TwrOverheard
-from fgloc.pnploc.overheard import C_MPS, tdoa_from_overheard
-from fgloc.pnploc.schedule import Cycle, Schedule, ranging_schedule
+from fgloc.core.records import Altitude, Anchor, Record, Tdoa, Truth, TwrOverheard
+from fgloc.io.logformat import write_log
 from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
-from fgloc.sim.radio import RadioModel, RadioName, RadioProfile, RangeChannel, Wall, radio_profile
-from fgloc.sim.spaces import SPACES, TAG_Z_M, Space
 from fgloc.sim.trajectories import Polyline, Static, Trajectory
+from fgloc.systems.pnploc.overheard import C_MPS, tdoa_from_overheard
+from fgloc.systems.pnploc.schedule import Cycle, Schedule, ranging_schedule
+from fgloc.world.radio import RadioModel, RadioName, RadioProfile, RangeChannel, Wall, radio_profile
+from fgloc.world.spaces import SPACES, TAG_Z_M, Space
 
 SpaceName = Literal["atrium", "building-l", "building-k"]
 BODY = Wall(0.0, 0.0, 0.0, 0.0, 0.08, 3.0)  # people in the way: on every link, in episodes

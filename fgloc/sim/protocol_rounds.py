@@ -1,5 +1,5 @@
 """The simulated testbed's rounds as TrackIO's concurrent ranging protocol runs them
-(`fgloc.trackio.protocol`): who is heard decides each round's topology, the protocol's
+(`fgloc.systems.trackio.protocol`): who is heard decides each round's topology, the protocol's
 schedule decides when each range is taken and when it reaches the ground station, and the
 round lasts as long as the schedule (never shorter than the scenario's round period).
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgloc.trackio.protocol import UAV, Schedule, Topology, concurrent_round
+from fgloc.systems.trackio.protocol import UAV, Schedule, Topology, concurrent_round
 
 Positions = Callable[[str, float], np.ndarray]  # (node id, run time s) -> position (m)
 LinkDraw = Callable[[str, str, np.ndarray, np.ndarray], bool]  # does this link complete?

@@ -29,10 +29,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from fgloc.logformat import write_log
-from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Truth
+from fgloc.core.records import Altitude, Anchor, Fix, Range, Record, Truth
+from fgloc.io.logformat import write_log
 from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
-from fgloc.sim.radio import RadioModel, RadioName, RangeChannel, Wall, gps_errors, radio_profile
 from fgloc.sim.trackio import (
     BUILDING,
     FLOOR_HEIGHT_M,
@@ -47,6 +46,7 @@ from fgloc.sim.trackio import (
     uav_trajectory,
 )
 from fgloc.sim.trajectories import Polyline, Raised, Static, SweepPath
+from fgloc.world.radio import RadioModel, RadioName, RangeChannel, Wall, gps_errors, radio_profile
 
 SWEEP_MARGIN_M = 2.5  # the sweep reaches this far beyond the outer floors' helmets
 CARRY_M = HELMET_Z_M - FLOOR_Z_M  # a node's height above its floor's slab (a helmet)

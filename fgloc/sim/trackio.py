@@ -9,7 +9,7 @@ arrive a round late, as in §3.3. Beacons sit at different heights on the corner
 5 m x 5 m vehicle; the UAV also has a GPS whose error wanders slowly; indoor nodes report
 their known floor height.
 Link loss grows with distance and walls (Fig. 5). How noisy ranges and GPS are is the
-scenario's radio profile (`fgloc.sim.radio.PROFILES`): white noise, positive NLOS excess in
+scenario's radio profile (`fgloc.world.radio.PROFILES`): white noise, positive NLOS excess in
 episodes on a share of wall crossings, a few gross outliers, the GPS bias and how fast it
 wanders. The default, `typical`, keeps the numbers of the simulator before profiles (its
 NLOS excess now comes in episodes).
@@ -38,20 +38,10 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from fgloc.logformat import write_log
-from fgloc.measurements import Altitude, Anchor, Fix, Range, Record, Region, Truth
+from fgloc.core.records import Altitude, Anchor, Fix, Range, Record, Region, Truth
+from fgloc.io.logformat import write_log
 from fgloc.sim import MAX_DURATION_S, MAX_NODES, MAX_RATE_HZ
 from fgloc.sim.protocol_rounds import ProtocolRounds
-from fgloc.sim.radio import (
-    RadioModel,
-    RadioName,
-    RadioProfile,
-    RangeChannel,
-    RangeLabel,
-    Wall,
-    gps_errors,
-    radio_profile,
-)
 from fgloc.sim.trajectories import (
     Polyline,
     Raised,
@@ -61,6 +51,16 @@ from fgloc.sim.trajectories import (
     rectangle,
     regular_polygon,
     sinusoid_vertices,
+)
+from fgloc.world.radio import (
+    RadioModel,
+    RadioName,
+    RadioProfile,
+    RangeChannel,
+    RangeLabel,
+    Wall,
+    gps_errors,
+    radio_profile,
 )
 
 UAV_ID = "uav"
@@ -131,7 +131,8 @@ class TrackioScenario(BaseModel):
     ranging: Literal["protocol", "fixed"] = Field(
         "protocol",
         description="protocol: rounds as TrackIO's concurrent ranging runs them "
-        "(fgloc.trackio.protocol: who is heard, when each range is taken and arrives, a round "
+        "(fgloc.systems.trackio.protocol: who is heard, when each range is taken and arrives, "
+        "a round "
         "as long as its schedule); fixed: every round round_hz apart, ranges at fixed offsets",
     )
     floors: int = Field(1, ge=1, description="copies of the floor, one above the other")

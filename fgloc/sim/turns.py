@@ -10,8 +10,8 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from fgloc.eval import truth_tracks
-from fgloc.measurements import Truth
+from fgloc.core.records import Truth
+from fgloc.eval.metrics import truth_tracks
 
 MIN_TURN_DEG = 45.0
 WINDOW_S = 1.5

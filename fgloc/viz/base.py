@@ -6,10 +6,10 @@ from collections.abc import Mapping, Sequence
 from enum import StrEnum
 from typing import TYPE_CHECKING, Protocol
 
-from fgloc.measurements import Truth
+from fgloc.core.records import Truth
 
 if TYPE_CHECKING:
-    from fgloc.results import RoundResult
+    from fgloc.core.results import RoundResult
 
 Vec3 = tuple[float, float, float]
 

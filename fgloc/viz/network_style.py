@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fgloc.locate3d.plan import EdgePlan
-from fgloc.locate3d.rigidity import Determinacy
-from fgloc.measurements import Peer, Truth
+from fgloc.core.records import Peer, Truth
+from fgloc.systems.locate3d.plan import EdgePlan
+from fgloc.systems.locate3d.rigidity import Determinacy
 
 Color = tuple[int, int, int]
 Pair = tuple[str, str]

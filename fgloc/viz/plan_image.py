@@ -14,9 +14,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from fgloc.pnploc.plan_map import PlanMap
-from fgloc.sim.spaces import Point3, Space
+from fgloc.systems.pnploc.plan_map import PlanMap
 from fgloc.viz.png import colormap
+from fgloc.world.spaces import Point3, Space
 
 ERROR_LO_M, ERROR_HI_M = 0.01, 1.0
 UNCOVERED = (70, 70, 70)

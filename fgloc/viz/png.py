@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fgloc.errors import OutputError
+from fgloc.core.errors import OutputError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # viridis at five stops: dark blue-violet (low) to yellow (high)

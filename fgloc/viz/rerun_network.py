@@ -23,11 +23,11 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from fgloc.errors import VisualiserError
-from fgloc.locate3d.network import NetworkResult
-from fgloc.locate3d.plan import EdgePlan
-from fgloc.locate3d.rigidity import Determinacy
-from fgloc.measurements import Peer, Truth
+from fgloc.core.errors import VisualiserError
+from fgloc.core.records import Peer, Truth
+from fgloc.systems.locate3d.network import NetworkResult
+from fgloc.systems.locate3d.plan import EdgePlan
+from fgloc.systems.locate3d.rigidity import Determinacy
 from fgloc.viz import network_style as style
 from fgloc.viz import style as view_style
 from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser

@@ -15,10 +15,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from fgloc.pnploc.plan_map import PlanMap
-from fgloc.sim.spaces import Point3, Space
+from fgloc.systems.pnploc.plan_map import PlanMap
 from fgloc.viz.plan_image import ANCHOR, CANDIDATE, MOVE, cell_colours
 from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
+from fgloc.world.spaces import Point3, Space
 
 WALL_HEIGHT_M = 2.5
 

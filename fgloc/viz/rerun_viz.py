@@ -29,9 +29,9 @@ from urllib.parse import urlparse
 import rerun as rr
 import rerun.blueprint as rrb
 
-from fgloc.errors import VisualiserError
-from fgloc.measurements import Truth
-from fgloc.results import RoundResult
+from fgloc.core.errors import VisualiserError
+from fgloc.core.records import Truth
+from fgloc.core.results import RoundResult
 from fgloc.viz.base import Vec3
 from fgloc.viz.trackio_view import TrackioView, blueprint
 

@@ -19,7 +19,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, NoReturn
 
-from fgloc.errors import ConfigError, OutputError, RendererError, SourceError
+from fgloc.core.errors import ConfigError, OutputError, RendererError, SourceError
 from fgloc.viz.rerun_viz import (
     _die_with_parent,
     _free_loopback_port,

@@ -21,8 +21,8 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from fgloc.measurements import Estimate, Truth
-from fgloc.results import RangeResidual, RoundResult
+from fgloc.core.records import Estimate, Truth
+from fgloc.core.results import RangeResidual, RoundResult
 from fgloc.viz import style
 from fgloc.viz.base import Vec3
 from fgloc.viz.columns import ColumnBuffer

@@ -1,0 +1,5 @@
+"""`python -m fgloc`: the fgloc command."""
+
+from fgloc.cli.main import console
+
+console()

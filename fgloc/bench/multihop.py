@@ -1,0 +1,168 @@
+"""`fgloc bench multihop`: TrackIO's multi-hop tracking (§3.2) and several UAVs on the
+simulated testbed, with the concurrent protocol's rounds.
+
+Per radio profile, seeds pooled, online (`fgloc track`'s pipeline, hops written with the
+estimates):
+
+- `hops`: the testbed with hop3 nodes in the annex (2 static, 1 walking), one UAV: the
+  horizontal median per class, and how often each estimate's hop equals the simulator's
+  true hop of that round;
+- `two uavs`: the same nodes with a second UAV on the east face;
+- `re-fix`: walking hop1 nodes in the `AFTER_S` after their true turns, with the hop2 and
+  hop3 nodes' ranges to them and without (the spatial aperture of hop2 nodes, Fig. 11).
+"""
+
+from __future__ import annotations
+
+import bisect
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Estimate, Range, Record
+from fgloc.eval.metrics import evaluate, truth_tracks
+from fgloc.io.logformat import ReadReport
+from fgloc.pipeline.loop import run_online
+from fgloc.sim.trackio import SimOutput, TrackioScenario, simulate_trackio
+from fgloc.sim.turns import turn_times
+
+CLASSES = {
+    "hop1 static": ("hop1-static",),
+    "hop1 walking": ("hop1-walking",),
+    "hop2": ("hop2-static", "hop2-walking"),
+    "hop3": ("hop3-static", "hop3-walking"),
+    "uav": ("uav",),
+}
+AFTER_S = 5.0
+HOP3 = {"n_hop3_static": 2, "n_hop3_walking": 1}
+
+
+@dataclass
+class Row:
+    radio: str
+    setup: str
+    errors: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    hop_right: int = 0
+    hop_total: int = 0
+    hop_changes: int = 0
+    node_minutes: float = 0.0
+
+
+def multihop_bench(
+    seeds: Sequence[int], duration_s: float, radios: Sequence[str], config: EstimatorConfig
+) -> list[Row]:
+    rows = []
+    for radio in radios:
+        by_setup = {s: Row(radio, s) for s in ("hops", "two uavs", "re-fix on", "re-fix off")}
+        for seed in seeds:
+            base = dict(seed=seed, duration_s=duration_s, radio=radio, **HOP3)
+            sim = simulate_trackio(TrackioScenario.model_validate(base))
+            _score(by_setup["hops"], sim, list(sim.records), config)
+            two = simulate_trackio(TrackioScenario.model_validate(base | {"uavs": 2}))
+            _score(by_setup["two uavs"], two, list(two.records), config)
+            _refix(by_setup["re-fix on"], sim, list(sim.records), config)
+            _refix(by_setup["re-fix off"], sim, _without_downstream(sim), config)
+        rows += list(by_setup.values())
+    return rows
+
+
+def _run(records: list[Record], config: EstimatorConfig) -> tuple[list[Estimate], int]:
+    summary = run_online(records, config, ReadReport(), keep_estimates=True)
+    return summary.estimates, sum(s.hop_changes for s in summary.status)
+
+
+def _score(row: Row, sim: SimOutput, records: list[Record], config: EstimatorConfig) -> None:
+    estimates, changes = _run(records, config)
+    by_group = evaluate(estimates, sim.truth).errors_h
+    for name, groups in CLASSES.items():
+        for g in groups:
+            row.errors[name] += list(by_group.get(g, []))
+    right, total = _hop_agreement(estimates, sim.hops)
+    row.hop_right += right
+    row.hop_total += total
+    row.hop_changes += changes
+    indoor = sum(1 for n in sim.nodes if n.group != "uav")
+    row.node_minutes += indoor * sim.scenario.duration_s / 60.0
+
+
+def _hop_agreement(
+    estimates: Sequence[Estimate], true_hops: dict[str, list[tuple[float, dict[str, int]]]]
+) -> tuple[int, int]:
+    """Estimates whose `hop` equals the node's true hop: the smallest over the UAVs of its
+    hop in each UAV's round the estimate falls in (nodes with a true hop then only)."""
+    starts = {uav: [t for t, _ in rounds] for uav, rounds in true_hops.items()}
+    right = total = 0
+    for e in estimates:
+        if e.extra.get("hop", 0) == 0:
+            continue
+        hops = []
+        for uav, rounds in true_hops.items():
+            k = bisect.bisect_right(starts[uav], e.t) - 1
+            if k >= 0 and e.id in rounds[k][1]:
+                hops.append(rounds[k][1][e.id])
+        if hops:
+            total += 1
+            right += int(e.extra["hop"] == min(hops))
+    return right, total
+
+
+def _refix(row: Row, sim: SimOutput, records: list[Record], config: EstimatorConfig) -> None:
+    walkers = {n.id for n in sim.nodes if n.group == "hop1-walking"}
+    truth = [t for t in sim.truth if t.id in walkers]
+    turns, tracks = turn_times(truth), truth_tracks(truth)
+    estimates, _ = _run(records, config)
+    for node in walkers:
+        mine = [e for e in estimates if e.id == node]
+        if not mine:
+            continue
+        times = np.array([e.t for e in mine])
+        xy = np.array([e.xyz[:2] for e in mine])
+        err = np.linalg.norm(xy - tracks[node].at(times)[:, :2], axis=1)
+        near = np.zeros(len(mine), dtype=bool)
+        for t in turns.get(node, []):
+            near |= (times >= t) & (times <= t + AFTER_S)
+        row.errors["hop1 walking"] += list(err[near])
+
+
+def _without_downstream(sim: SimOutput) -> list[Record]:
+    """The log without the ranges between walking hop1 nodes and hop2 or hop3 nodes."""
+    group = {n.id: n.group for n in sim.nodes}
+    walkers = {n for n, g in group.items() if g == "hop1-walking"}
+    downstream = {n for n, g in group.items() if g.startswith(("hop2", "hop3"))}
+
+    def keep(r: Record) -> bool:
+        if not isinstance(r, Range):
+            return True
+        ends = {r.a, r.b}
+        return not (ends & walkers and ends & downstream)
+
+    return [r for r in sim.records if keep(r)]
+
+
+def format_multihop(rows: list[Row], seeds: Sequence[int], duration_s: float) -> str:
+    head = (
+        f"{'radio':<9}{'setup':<12}"
+        + "".join(f"{c:>14}" for c in CLASSES)
+        + (f"{'hop right':>11}{'changes/node-min':>18}")
+    )
+    out = [
+        f"Multi-hop and several UAVs, protocol rounds, seeds {seeds[0]}-{seeds[-1]}, "
+        f"{duration_s:.0f} s each, online: horizontal median (m) per class; the share of "
+        "estimates whose hop is the round's true hop; hop changes per node-minute. re-fix: "
+        f"walking hop1 nodes in the {AFTER_S:.0f} s after true turns, with (on) and without "
+        "(off) the hop2/hop3 nodes' ranges to them",
+        head,
+        "-" * len(head),
+    ]
+    for r in rows:
+        cells = "".join(
+            f"{np.median(r.errors[c]):>14.2f}" if r.errors.get(c) else f"{'-':>14}" for c in CLASSES
+        )
+        hop = f"{r.hop_right / r.hop_total:>11.1%}" if r.hop_total else f"{'-':>11}"
+        minutes = max(r.node_minutes, 1e-9)
+        flaps = f"{r.hop_changes / minutes:>18.2f}" if r.hop_total else f"{'-':>18}"
+        out.append(f"{r.radio:<9}{r.setup:<12}{cells}{hop}{flaps}")
+    return "\n".join(out)

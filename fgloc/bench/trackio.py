@@ -1,0 +1,268 @@
+"""`fgloc bench trackio`: the simulated TrackIO testbed, seeds side by side, for naive
+multilateration, TrackIO's location-velocity solver, fgloc online and fgloc batch, under one
+or several radio profiles (`fgloc.world.radio.PROFILES`); then how the online update time grows
+with the number of nodes, and the batch time of a long log.
+
+Per profile, two tables: the horizontal error per class (median, p90, RMSE), with two
+reference rows that no estimator can beat on its own data: the static-node oracle (a Huber
+fit of each static node to the TRUE positions of what it ranged, `fgloc.bench.baselines.oracle`)
+and the UAV's raw GPS fixes; then the covariance consistency per class (share of truths
+inside the 95 % ellipse, horizontal NEES), coverage and latency.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fgloc.bench.baselines.oracle import oracle_static_fits
+from fgloc.bench.baselines.trackio import BaselineTracker
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.errors import ConfigError
+from fgloc.core.records import Estimate, Fix, Record, Truth
+from fgloc.estimator.batch import BatchSmoother
+from fgloc.estimator.decoupled import DecoupledTracker
+from fgloc.estimator.online import OnlineTracker
+from fgloc.estimator.rounds import iter_rounds
+from fgloc.eval.metrics import CHI2_95, evaluate, truth_tracks
+from fgloc.sim.trackio import UAV_ID, SimOutput, TrackioScenario, simulate_trackio
+from fgloc.world.radio import radio_names, radio_profile
+
+METHODS = (
+    "naive",
+    "trackio",
+    "fgloc-online",
+    "fgloc-online-nocov",
+    "fgloc-online-decoupled",
+    "fgloc-batch",
+)
+REFERENCES = {"oracle": "oracle (uses truth)", "gps": "gps fixes (raw)"}
+CLASSES = {
+    "static": ("hop1-static",),
+    "walking": ("hop1-walking",),
+    "hop2": ("hop2-static", "hop2-walking"),
+    "uav": ("uav",),
+}
+
+
+@dataclass
+class MethodRun:
+    estimates: list[Estimate]
+    round_latency_s: list[float]
+    wall_s: float
+    rounds: int
+
+
+@dataclass
+class MethodStats:
+    """One method's (or reference row's) numbers under one radio profile, seeds pooled."""
+
+    errors: dict[str, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
+    coverage: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    latency_s: list[float] = field(default_factory=list)
+    wall_s: float = 0.0
+    rounds: int = 0
+    nees_h: dict[str, list[np.ndarray]] = field(default_factory=lambda: defaultdict(list))
+    method: str = ""
+    radio: str = "typical"
+
+
+def run_method(method: str, records: Sequence[Record], config: EstimatorConfig) -> MethodRun:
+    """Run one method over one log, timing every round (batch: the whole solve)."""
+    period = config.online.round_period_s
+    if method == "fgloc-batch":
+        start = time.perf_counter()
+        res = BatchSmoother(config).smooth(records)
+        wall = time.perf_counter() - start
+        return MethodRun(res.estimates, [wall / max(res.rounds, 1)], wall, res.rounds)
+    step: Callable[[list[Record]], list[Estimate]]
+    if method.startswith("fgloc-online"):
+        # -nocov: the same tracker, estimates without covariances; -decoupled: the UAV in a
+        # graph of its own and the nodes in shards, in this process
+        update: dict[str, object] = {"covariance": False} if method.endswith("nocov") else {}
+        if method.endswith("decoupled"):
+            update = {"engine": "decoupled", "workers": 1}
+        online = config.online.model_copy(update=update)
+        config = config.model_copy(update={"online": online})
+        tracker = (
+            DecoupledTracker(config) if method.endswith("decoupled") else OnlineTracker(config)
+        )
+        step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
+    else:
+        baseline = BaselineTracker(method, period_s=period)
+        step = baseline.update
+    estimates, latency = [], []
+    start = time.perf_counter()
+    for rnd in iter_rounds(records, period):
+        t0 = time.perf_counter()
+        estimates += step(rnd)
+        latency.append(time.perf_counter() - t0)
+    return MethodRun(estimates, latency, time.perf_counter() - start, len(latency))
+
+
+def accuracy_bench(
+    seeds: Sequence[int],
+    duration_s: float,
+    config: EstimatorConfig,
+    methods: Sequence[str] = METHODS,
+    log: Callable[[str], None] = print,
+    radio: str = "typical",
+    references: bool = True,
+) -> dict[str, MethodStats]:
+    """Every method over every seed under the radio profile(s) `radio` (a name, a comma
+    list, or `all`), plus the reference rows. Keys are the method names when `radio` is one
+    profile, `profile/method` otherwise; `format_accuracy` prints one table per profile."""
+    names = radio_names(radio)
+    stats: dict[str, MethodStats] = {}
+    for name in names:
+        rows = [*methods, *(REFERENCES if references else ())]
+        per = {m: MethodStats(method=m, radio=name) for m in rows}
+        for seed in seeds:
+            sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, radio=name))
+            span = (sim.scenario.t0_s, sim.scenario.t0_s + duration_s)
+            for method in methods:
+                run = run_method(method, sim.records, config)
+                _accumulate(per[method], run, sim.truth, span)
+                log(f"  {name} seed {seed} {method:<18} {run.wall_s:7.2f} s")
+            if references:
+                _accumulate_references(per, sim)
+        stats.update({(m if len(names) == 1 else f"{name}/{m}"): s for m, s in per.items()})
+    return stats
+
+
+def _accumulate(
+    stats: MethodStats, run: MethodRun, truth: Sequence[Truth], span: tuple[float, float]
+) -> None:
+    result = evaluate(run.estimates, truth, span)
+    by_group = result.by_group()
+    for name, groups in CLASSES.items():
+        for g in groups:
+            if g in result.errors_h:
+                stats.errors[name].append(result.errors_h[g])
+                stats.nees_h[name].append(result.nees_h[g])
+                stats.coverage[name].append(by_group[g].coverage)
+    stats.latency_s += run.round_latency_s
+    stats.wall_s += run.wall_s
+    stats.rounds += run.rounds
+
+
+def _accumulate_references(per: dict[str, MethodStats], sim: SimOutput) -> None:
+    """The oracle's static errors (hop2: static hop2 nodes only) and the raw GPS error."""
+    for fit in oracle_static_fits(sim.records, sim.truth):
+        name = next(c for c, groups in CLASSES.items() if fit.group in groups)
+        per["oracle"].errors[name].append(np.array([fit.error_h_m]))
+    uav = truth_tracks(t for t in sim.truth if t.id == UAV_ID)[UAV_ID]
+    fixes = [f for f in sim.records if isinstance(f, Fix) and f.id == UAV_ID]
+    diff = np.array([f.xyz for f in fixes]) - uav.at(np.array([f.t for f in fixes]))
+    per["gps"].errors["uav"].append(np.linalg.norm(diff[:, :2], axis=1))
+
+
+def format_accuracy(stats: dict[str, MethodStats]) -> str:
+    """Per radio profile: the error table, then consistency, coverage and latency."""
+    radios = list(dict.fromkeys(s.radio for s in stats.values()))
+    blocks = []
+    for radio in radios:
+        rows = [s for s in stats.values() if s.radio == radio]
+        blocks.append(
+            "\n".join([_profile_line(radio), _error_table(rows), "", _consistency_table(rows)])
+        )
+    return "\n\n".join(blocks)
+
+
+def _profile_line(radio: str) -> str:
+    p = radio_profile(radio)
+    return (
+        f"radio profile '{radio}': range sigma {p.sigma_m:.2f} m, {100 * p.outlier_prob:.1f} % "
+        f"outliers up to +{p.outlier_max_m:g} m, GPS bias {p.gps_bias_m:g} m over "
+        f"{p.gps_tau_s:g} s\n  NLOS on {100 * p.nlos_share:.0f} % of wall crossings in "
+        f"{p.nlos_coherence_s:g} s episodes, mean excess {p.nlos_scale:g} x the wall's "
+        f"(at most {p.nlos_max_m:g} m)"
+    )
+
+
+def _error_table(rows: list[MethodStats]) -> str:
+    groups = "".join(f"{' ' + c + ' ':-^18}" + " " for c in CLASSES)
+    head = f"{'method':<20}" + " ".join(f"{'med':>6}{'p90':>6}{'rmse':>6}" for _ in CLASSES)
+    out = ["horizontal error (m) per class, seeds pooled", f"{'':<20}{groups}".rstrip(), head]
+    out.append("-" * len(head))
+    for s in rows:
+        label = REFERENCES.get(s.method, s.method)
+        cells = " ".join(_error_cells(s.errors[c]) for c in CLASSES)
+        out.append(f"{label:<20}{cells}".rstrip())
+    if any(s.method == "oracle" for s in rows):
+        out.append("oracle: each static node fitted to the true positions it ranged (hop2: static)")
+    return "\n".join(out)
+
+
+def _error_cells(arrays: list[np.ndarray]) -> str:
+    e = np.concatenate(arrays) if arrays else np.zeros(0)
+    if not len(e):
+        return f"{'-':>6}{'-':>6}{'-':>6}"
+    med, p90 = np.percentile(e, [50, 90])
+    return f"{med:>6.2f}{p90:>6.2f}{np.sqrt(np.mean(e**2)):>6.2f}"
+
+
+def _consistency_table(rows: list[MethodStats]) -> str:
+    groups = "".join(f"{' ' + c + ' ':-^12}" + " " for c in CLASSES)
+    head = (
+        f"{'method':<19}"
+        + "".join(f"{'in95':>6}{'NEES':>6} " for _ in CLASSES)
+        + f"{'cover':>7}{'lat p50':>8}{'lat p99':>8}{'rnd/s':>6}"
+    )
+    out = [
+        "share inside the 95 % ellipse and mean NEES, horizontal (honest: 95 %, 2); coverage; "
+        "ms per round",
+        f"{'':<19}{groups}".rstrip(),
+        head,
+        "-" * len(head),
+    ]
+    for s in (s for s in rows if s.method not in REFERENCES):
+        cells = "".join(_consistency_cells(s.nees_h[c]) for c in CLASSES)
+        cover = [v for c in ("static", "walking", "hop2") for v in s.coverage[c]]
+        lat = np.asarray(s.latency_s) * 1e3
+        p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
+        rate = s.rounds / s.wall_s if s.wall_s else np.nan
+        out.append(
+            f"{s.method:<19}{cells}{_pct(float(np.mean(cover)) if cover else np.nan):>7}"
+            f"{p50:>8.1f}{p99:>8.1f}{rate:>6.0f}"
+        )
+    return "\n".join(out)
+
+
+def _consistency_cells(arrays: list[np.ndarray]) -> str:
+    nees = np.concatenate(arrays) if arrays else np.zeros(0)
+    if not len(nees):
+        return f"{'-':>6}{'-':>6} "
+    mean = float(np.mean(nees))
+    shown = f"{mean:.2f}" if mean < 10 else f"{mean:.1f}" if mean < 100 else f"{mean:.0f}"
+    return f"{_pct(float(np.mean(nees <= CHI2_95[2]))):>6}{shown:>6} "
+
+
+def _pct(share: float) -> str:
+    return "-" if np.isnan(share) else f"{100 * share:.1f}%"
+
+
+def long_batch_bench(
+    hours: float, config: EstimatorConfig, seed: int = 1
+) -> tuple[float, float, int]:
+    """Seconds to simulate and seconds to smooth `hours` of the nine-node testbed."""
+    start = time.perf_counter()
+    sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=3600.0 * hours))
+    sim_s = time.perf_counter() - start
+    run = run_method("fgloc-batch", sim.records, config)
+    return sim_s, run.wall_s, len(sim.records)
+
+
+def seed_range(spec: str) -> list[int]:
+    """Seeds from 'first-last', one number or a comma list of them (the CLI's `--seeds`);
+    a bad spec (not numbers, a range that runs backwards) is a ConfigError."""
+    from fgloc.cli.types import seeds_from
+
+    try:
+        return seeds_from(spec)
+    except ValueError as err:
+        raise ConfigError(f"seeds {spec!r}: {err}") from None

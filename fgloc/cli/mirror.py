@@ -1,0 +1,37 @@
+"""`fgloc bench mirror`: the flight line's mirror ambiguity, resolved by a region record or by
+the sequential test as the UAV's path bends; a thin typer layer over `fgloc.bench.mirror`.
+`fgloc.cli.main` calls `register(app)` once, after it has mounted its `bench` group."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
+from fgloc.cli.virtual import command_group
+
+
+def register(app: typer.Typer) -> None:
+    command_group(app, "bench").command("mirror")(bench_mirror_cmd)
+
+
+def bench_mirror_cmd(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 40.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "all",
+    config: Annotated[Path | None, typer.Option("--config", help="YAML overrides")] = None,
+) -> None:
+    """STRAIGHT flight with the building's region, STRAIGHT and WAVY without: nodes on the
+    wrong side of the flight line, the hop1 nodes' error and consistency, when they entered,
+    and what decided between the mirror hypotheses."""
+    from fgloc.bench.mirror import format_mirror, mirror_bench
+    from fgloc.core.config import load_config
+    from fgloc.world.radio import radio_names
+
+    seed_list = list(seeds)
+    rows = mirror_bench(seed_list, duration, radio_names(radio), load_config(config))
+    typer.echo(format_mirror(rows, seed_list, duration))

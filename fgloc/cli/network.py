@@ -1,0 +1,195 @@
+"""`fgloc network`, `fgloc simulate locate3d` and `fgloc bench locate3d`: peer networks
+(Locate3D), a thin typer layer over `fgloc.systems.locate3d`, `fgloc.sim.locate3d` and
+`fgloc.bench.locate3d`. `fgloc.cli.main` calls `register(app)` once, after it has mounted its
+`bench` and `simulate` groups."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fgloc.cli.types import IntList, seeds_of, seeds_option
+from fgloc.cli.virtual import command_group
+from fgloc.core.errors import ConfigError
+from fgloc.viz.base import RerunMode
+
+OutOpt = Annotated[Path, typer.Option("--out", help="output directory")]
+
+
+def register(app: typer.Typer) -> None:
+    app.command("network")(network_cmd)
+    command_group(app, "simulate").command("locate3d")(simulate_locate3d_cmd)
+    command_group(app, "bench").command("locate3d")(bench_locate3d_cmd)
+
+
+def network_cmd(
+    log: Annotated[Path, typer.Argument(help="log of peer, attitude and anchor records")],
+    out: OutOpt,
+    epoch_s: Annotated[
+        float, typer.Option("--epoch-s", help="a moving network: solve in epochs this long, s")
+    ] = 1.0,
+    plan: Annotated[
+        Path | None, typer.Option("--plan", help="the measure records of the plan (for the view)")
+    ] = None,
+    strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
+    rerun: Annotated[RerunMode, typer.Option(help="show the network in Rerun")] = RerunMode.none,
+    rerun_file: Annotated[Path | None, typer.Option(help="--rerun save: the .rrd")] = None,
+) -> None:
+    """Locate and orient a peer network (Locate3D) from no prior layout: DIR/estimates.jsonl
+    (each node's position, covariance, orientation where its own angles fix it, and whether
+    it is determined, its rigid group and its frame: world, or local:<k> for a component
+    without anchors) and DIR/status.json (counts, skipped lines, wall time per stage). Peers
+    timed in several epochs are solved epoch by epoch, each from the last."""
+    import time
+
+    from fgloc.core.records import Measure, Peer
+    from fgloc.io.logformat import read_log, write_log
+    from fgloc.io.names import ESTIMATES, NETWORK_RECORDING
+    from fgloc.io.outputs import claim_file, json_document, output_folder, write_text_atomic
+    from fgloc.systems.locate3d.network import solve_epochs
+
+    start = time.perf_counter()
+    records, report = read_log(log, strict=strict)
+    read_s = time.perf_counter() - start
+    if not any(isinstance(r, Peer) for r in records):
+        raise ConfigError(f"{log}: no peer records to locate a network from")
+    own_rrd = rerun == RerunMode.save and rerun_file is None  # a name fgloc chose, in DIR
+    products = [ESTIMATES, NETWORK_RECORDING] if own_rrd else [ESTIMATES]
+    with output_folder(out, products, [log, *([plan] if plan else [])]) as folder:
+        for name in ("estimates.jsonl", "status.json"):
+            folder.add(name, ESTIMATES.group)
+        if own_rrd:
+            folder.add(NETWORK_RECORDING.names[0], NETWORK_RECORDING.group)
+        results = solve_epochs(records, epoch_s=epoch_s)
+        estimates = [e for r in results for e in r.estimates]
+        write_log(out / "estimates.jsonl", estimates)
+        seconds: dict[str, float] = {"read": read_s}
+        counts: dict[str, int] = {}
+        for r in results:
+            for k, v in r.seconds.items():
+                seconds[k] = seconds.get(k, 0.0) + v
+            for k, n in r.counts.items():
+                counts[k] = counts.get(k, 0) + n
+        seconds["total"] = time.perf_counter() - start
+        status = {
+            "epochs": len(results),
+            "estimates": len(estimates),
+            "determined": sum(1 for e in estimates if e.extra.get("determined")),
+            "counts": counts,
+            "seconds": {k: round(v, 3) for k, v in seconds.items()},
+            "read": {"lines": report.lines, "records": report.records, "bad": report.bad},
+            "bad_lines": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
+        }
+        write_text_atomic(out / "status.json", json_document(status))
+        if report.bad:
+            typer.echo(report.summary())
+        typer.echo(
+            f"{len(estimates)} estimates in {len(results)} epoch(s), "
+            f"{status['determined']} determined -> {out}/estimates.jsonl "
+            f"({seconds['total']:.1f} s)"
+        )
+        if rerun == RerunMode.save and rerun_file is not None:
+            claim_file(rerun_file, [log, *([plan] if plan else [])])  # a user's file refused
+        if rerun != RerunMode.none:
+            measures = [m for m in read_log(plan)[0] if isinstance(m, Measure)] if plan else []
+            _show(results, records, measures, rerun, rerun_file or out / "network.rrd")
+
+
+def _show(results, records, measures, mode: RerunMode, path: Path) -> None:  # type: ignore[no-untyped-def]
+    from fgloc.core.records import Peer
+    from fgloc.systems.locate3d.plan import EdgePlan
+    from fgloc.viz.rerun_network import NetworkFrame, show_network_epochs
+    from fgloc.viz.rerun_viz import RerunTarget
+
+    plan = EdgePlan(measures, 1, 0.0, sum(1 for m in measures if m.extra.get("critical")))
+    frames = []
+    for r in results:
+        t = r.estimates[0].t if r.estimates else 0.0
+        peers = [p for p in records if isinstance(p, Peer) and p.t == t]
+        frames.append(NetworkFrame(r, peers, plan if measures else None, (), t))
+    show_network_epochs(RerunTarget(mode.value, str(path)), frames)
+
+
+def simulate_locate3d_cmd(
+    out: OutOpt,
+    scenario: Annotated[str, typer.Option(help="small, medium or city")] = "small",
+    seed: int = 1,
+    profile: Annotated[str, typer.Option(help="noise: clean, typical or harsh")] = "typical",
+    links: Annotated[
+        str, typer.Option(help="medium/city: what is measured, plan (the edge plan) or all")
+    ] = "plan",
+    epochs: Annotated[
+        int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
+    ] = 10,
+) -> None:
+    """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
+    DIR/truth.jsonl; medium and city also DIR/candidates.jsonl (the feasible links) and
+    DIR/plan.jsonl (the measure records the log measured)."""
+    from fgloc.io.logformat import write_log
+    from fgloc.io.names import LOCATE3D_SIMULATION
+    from fgloc.io.outputs import output_folder
+    from fgloc.sim.locate3d import SCENARIOS, network_scenario, small_scenario
+    from fgloc.systems.locate3d.plan import plan_edges
+
+    if scenario not in SCENARIOS:
+        raise ConfigError(f"unknown scenario '{scenario}': use {', '.join(SCENARIOS)}")
+    if links not in ("plan", "all"):
+        raise ConfigError(f"--links must be plan or all, not '{links}'")
+    with output_folder(out, [LOCATE3D_SIMULATION]) as folder:
+        group = LOCATE3D_SIMULATION.group
+        if scenario == "small":
+            sim = small_scenario(seed, profile=profile, epochs=epochs)
+            for name, rows in (("log.jsonl", sim.records), ("truth.jsonl", sim.truth)):
+                folder.add(name, group)
+                write_log(out / name, rows)
+            typer.echo(f"small room, {epochs} epoch(s): {len(sim.records)} records -> {out}")
+            return
+        sc = network_scenario(scenario, seed, profile)
+        candidates = sc.candidates()
+        folder.add("candidates.jsonl", group)
+        write_log(out / "candidates.jsonl", [*sc.records([])[: len(sc.anchors)], *candidates])
+        chosen = None
+        if links == "plan":
+            plan = plan_edges(candidates, sc.anchors)
+            folder.add("plan.jsonl", group)
+            write_log(out / "plan.jsonl", plan.measures)
+            chosen = [(m.a, m.b) for m in plan.measures]
+        records = sc.records(chosen)
+        for name, rows in (("log.jsonl", records), ("truth.jsonl", sc.truth())):
+            folder.add(name, group)
+            write_log(out / name, rows)
+    typer.echo(
+        f"{scenario}: {len(sc.names)} nodes, {len(candidates)} feasible links, "
+        f"{len(chosen) if chosen is not None else len(candidates)} measured -> {out}"
+    )
+
+
+def bench_locate3d_cmd(
+    scenario: Annotated[str, typer.Option(help="small, medium, city or all")] = "small",
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    profiles: Annotated[str, typer.Option(help="clean, typical, harsh or all")] = "typical",
+    methods: Annotated[
+        str, typer.Option(help="plan, tree, random, range-2n, range-3n, all (comma-separated)")
+    ] = "plan,tree,random,range-2n,range-3n,all",
+) -> None:
+    """Locate3D from no prior layout, per scenario, noise profile and method side by side:
+    position and heading error, links measured, nodes determined, NEES, wall time per stage."""
+    from fgloc.bench.locate3d import METHODS, SMALL_METHODS, format_locate3d, locate3d_bench
+    from fgloc.sim.locate3d import PEER_PROFILES, SCENARIOS
+
+    names = list(SCENARIOS) if scenario == "all" else [scenario]
+    for name in names:
+        if name not in SCENARIOS:
+            raise ConfigError(f"unknown scenario '{name}': use {', '.join(SCENARIOS)} or all")
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    for m in chosen:
+        if m not in METHODS + SMALL_METHODS:
+            raise ConfigError(f"unknown method '{m}': use {', '.join(METHODS + SMALL_METHODS)}")
+    noise = list(PEER_PROFILES) if profiles == "all" else [p.strip() for p in profiles.split(",")]
+    rows = []
+    for name in names:
+        wanted = ["all", "range-only"] if name == "small" else chosen
+        rows += locate3d_bench(name, list(seeds), noise, wanted)
+    typer.echo(format_locate3d(rows))

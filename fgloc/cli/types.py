@@ -1,0 +1,171 @@
+"""Value types of the command line: seed ranges, lists of whole numbers and durations, parsed
+and checked where typer reads them, so that a bad value is a usage error (exit code 2, one
+line naming the option) before any work starts, never a traceback or an empty table.
+
+One parser per kind of value, shared by every command that takes one (`--seeds 1-5`,
+`--workers 1,2`, `--nodes 9,50`, `--duration 60`).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, TypeVar
+
+import typer
+from pydantic import BaseModel, ValidationError
+
+from fgloc.core.errors import ConfigError
+from fgloc.sim import MAX_DURATION_S
+
+M = TypeVar("M", bound=BaseModel)
+MAX_LIST = 1_000  # values in one comma list or seed range
+MAX_LIVE_S = 366 * 86_400.0  # a live run's --duration / --until-idle: a year (inf, nan: typos)
+
+
+class IntList(tuple[int, ...]):
+    """Whole numbers parsed from the command line; prints as the text the user typed."""
+
+    text: str
+
+    def __new__(cls, values: list[int], text: str) -> IntList:
+        self = super().__new__(cls, values)
+        self.text = text
+        return self
+
+    def __str__(self) -> str:
+        return self.text
+
+
+def _whole(item: str, what: str) -> int:
+    try:
+        return int(item.strip())
+    except ValueError:
+        raise ValueError(f"{item.strip()!r} is not a whole number ({what})") from None
+
+
+def seeds_from(text: str) -> list[int]:
+    """Seeds from 'first-last', one number, or a comma list of both ('1-3,7'), each range
+    running upwards; at most MAX_LIST seeds. Raises ValueError saying what is wrong."""
+    seeds: list[int] = []
+    what = "seeds are FIRST-LAST, N or a comma list of them"
+    for item in text.split(","):
+        if item.strip().startswith("-"):
+            raise ValueError(f"{item.strip()!r}: seeds are 0 or more ({what})")
+        first, dash, last = item.strip().partition("-")
+        lo = _whole(first, what)
+        hi = _whole(last, what) if dash else lo
+        if hi < lo:
+            raise ValueError(f"the range {item.strip()!r} runs backwards (did you mean {hi}-{lo}?)")
+        if len(seeds) + hi - lo + 1 > MAX_LIST:
+            raise ValueError(f"{text!r} is more than {MAX_LIST} seeds")
+        seeds += range(lo, hi + 1)
+    return seeds
+
+
+def counts_from(text: str) -> list[int]:
+    """A comma list of positive whole numbers (worker counts, node counts, sizes). Raises
+    ValueError saying what is wrong."""
+    items = [s for s in text.split(",") if s.strip()]
+    if not items:
+        raise ValueError("give at least one number, e.g. 1,2")
+    if len(items) > MAX_LIST:
+        raise ValueError(f"more than {MAX_LIST} numbers")
+    counts = [_whole(s, "a comma list of counts, e.g. 1,2") for s in items]
+    for n in counts:
+        if n < 1:
+            raise ValueError(f"{n} is not a count: each must be 1 or more")
+    return counts
+
+
+def seeds_of(text: str) -> IntList:
+    """The seeds of `text` (a default for `seeds_option`); ValueError if it is not one."""
+    return IntList(seeds_from(text), text)
+
+
+def counts_of(text: str) -> IntList:
+    """The counts of `text` (a default for `counts_option`); ValueError if it is not one."""
+    return IntList(counts_from(text), text)
+
+
+def parse_seeds(text: str | IntList) -> IntList:
+    """`seeds_from` as a typer parser: a bad value is a usage error naming the option."""
+    return text if isinstance(text, IntList) else _parsed(seeds_of, text)
+
+
+def parse_counts(text: str | IntList) -> IntList:
+    """`counts_from` as a typer parser."""
+    return text if isinstance(text, IntList) else _parsed(counts_of, text)
+
+
+def _parsed(parse: Any, text: str) -> IntList:
+    try:
+        return parse(text)
+    except ValueError as err:
+        raise typer.BadParameter(str(err)) from None
+
+
+def parse_positive(text: Any, most: float) -> float:
+    """A finite number above 0 and at most `most`."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise typer.BadParameter(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and 0 < value <= most):
+        raise typer.BadParameter(f"{text} is not a number above 0 and at most {most:g}")
+    return value
+
+
+def _seconds(text: Any, most: float, most_name: str) -> float:
+    """A finite number of seconds above 0 and at most `most` (`most_name`: a day, a year)."""
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        raise typer.BadParameter(f"{text!r} is not a number of seconds") from None
+    if not math.isfinite(value) or value <= 0:
+        raise typer.BadParameter(f"{text} is not a duration: give seconds above 0")
+    if value > most:
+        raise typer.BadParameter(f"{text} s is longer than {most_name} ({most:.0f} s)")
+    return value
+
+
+def parse_duration(text: Any) -> float:
+    """Seconds: a finite number above 0 and at most MAX_DURATION_S (inf or 1e12 would run
+    for ever, with memory growing)."""
+    return _seconds(text, MAX_DURATION_S, "a day")
+
+
+def parse_live_duration(text: Any) -> float:
+    """A live run's seconds (`track --duration`, `--until-idle`): finite, above 0 and at most
+    MAX_LIVE_S (nan never compares, so it never stopped; 0 meant no limit)."""
+    return _seconds(text, MAX_LIVE_S, "a year")
+
+
+def scenario_from(model: type[M], values: dict[str, Any], command: str) -> M:
+    """`model` validated from option values; a bad one is a ConfigError (exit 2) naming the
+    field, one line."""
+    try:
+        return model.model_validate(values)
+    except ValidationError as exc:
+        err = exc.errors()[0]
+        where = ".".join(str(x) for x in err["loc"])
+        raise ConfigError(f"{command}: {where}: {err['msg']}") from None
+
+
+def seeds_option(help: str = "first-last, or a comma list of seeds and ranges") -> Any:
+    return typer.Option(parser=parse_seeds, metavar="SEEDS", help=help)
+
+
+def counts_option(help: str, *names: str) -> Any:
+    return typer.Option(*names, parser=parse_counts, metavar="N,N,...", help=help)
+
+
+def positive_option(help: str, most: float) -> Any:
+    return typer.Option(parser=lambda text: parse_positive(text, most), help=help)
+
+
+def duration_option(help: str = "seconds") -> Any:
+    return typer.Option(parser=parse_duration, help=help)
+
+
+def live_duration_option(help: str, *names: str) -> Any:
+    return typer.Option(*names, parser=parse_live_duration, metavar="SECONDS", help=help)

@@ -1,0 +1,115 @@
+"""`fgloc bench virtual` and `fgloc simulate camera`: virtual anchors (Locate3D §3.2), a thin
+typer layer over `fgloc.bench.virtual` and `fgloc.sim.camera`. `fgloc.cli.main` calls
+`register(app)` once, after it has mounted its `bench` and `simulate` groups."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
+from fgloc.core.errors import ConfigError
+
+MAX_PEOPLE = 1_000  # in one camera simulation
+VIEWS = {
+    1: ((0.0, 0.0, 20.0, 15.0),),
+    2: ((0.0, 0.0, 12.0, 15.0), (8.0, 0.0, 20.0, 15.0)),  # overlapping by 4 m
+}
+SeedsOpt = Annotated[IntList, seeds_option("first-last (parameters were chosen on 1-3)")]
+CamerasOpt = Annotated[int, typer.Option(help="1: one camera on 20 m x 15 m; 2: two halves")]
+PeopleOpt = Annotated[
+    int, typer.Option(help="people walking, companions included", min=1, max=MAX_PEOPLE)
+]
+NodesOpt = Annotated[
+    int, typer.Option("--nodes", help="people who carry a node", min=0, max=MAX_PEOPLE)
+]
+PairsOpt = Annotated[
+    int, typer.Option(help="node carriers with a node-less companion", min=0, max=MAX_PEOPLE)
+]
+DurationOpt = Annotated[float, duration_option("seconds per seed")]
+
+
+def register(app: typer.Typer) -> None:
+    """Add `bench virtual` and `simulate camera` to `app`'s `bench` and `simulate` groups."""
+    command_group(app, "bench").command("virtual")(bench_virtual)
+    command_group(app, "simulate").command("camera")(simulate_camera_cmd)
+
+
+def command_group(app: typer.Typer, name: str) -> typer.Typer:
+    """The sub-command group `name` (`bench`, `simulate`) that `fgloc.cli.main` mounted on `app`."""
+    for group in app.registered_groups:
+        if group.name == name and group.typer_instance is not None:
+            return group.typer_instance
+    raise ConfigError(f"the CLI has no '{name}' group to add commands to")
+
+
+def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:
+    if cameras not in VIEWS:
+        raise ConfigError(f"--cameras must be 1 or 2, not {cameras}")
+    return VIEWS[cameras]
+
+
+def bench_virtual(
+    seeds: SeedsOpt = seeds_of("4-8"),
+    duration: DurationOpt = 180.0,
+    window: Annotated[float, typer.Option(help="registration window, s (the paper's 45)")] = 45.0,
+    cameras: CamerasOpt = 1,
+    people: PeopleOpt = 12,
+    nodes: NodesOpt = 6,
+    pairs: PairsOpt = 1,
+) -> None:
+    """Virtual-anchor registration per noise case and seed: registered, correct and FALSE
+    registrations, the share registered per window, and the error of the fixes."""
+    from fgloc.bench.virtual import TUNED_ON, format_virtual, virtual_bench
+    from fgloc.sim.camera import CameraScenario
+
+    sc = CameraScenario(
+        duration_s=duration,
+        people=people,
+        with_node=nodes,
+        lockstep_pairs=pairs,
+        views=_views(cameras),
+    )
+    typer.echo(
+        f"Virtual anchors: seeds {seeds} (parameters chosen on seeds {TUNED_ON}), "
+        f"{people} people, {nodes} with nodes, {pairs} lockstep pair(s), {cameras} camera(s), "
+        f"{duration:.0f} s, {window:.0f} s windows"
+    )
+    typer.echo(format_virtual(virtual_bench(list(seeds), scenario=sc, window_s=window), window))
+
+
+def simulate_camera_cmd(
+    out: Annotated[Path, typer.Option("--out", help="output folder")],
+    seed: int = 1,
+    duration: DurationOpt = 120.0,
+    cameras: CamerasOpt = 1,
+    people: PeopleOpt = 12,
+    nodes: NodesOpt = 6,
+    pairs: PairsOpt = 1,
+    node_sigma: Annotated[float, typer.Option(help="node trajectory error, m")] = 0.3,
+    camera_sigma: Annotated[float, typer.Option(help="camera error, m")] = 0.08,
+    local_frame: Annotated[bool, typer.Option(help="nodes in a random local frame")] = False,
+) -> None:
+    """Write people walking past cameras: log.jsonl (camera_track records), nodes.jsonl (the
+    node trajectories as estimate records) and truth.jsonl."""
+    from fgloc.sim.camera import CameraScenario, simulate_camera, write_camera_sim
+
+    sc = CameraScenario(
+        seed=seed,
+        duration_s=duration,
+        people=people,
+        with_node=nodes,
+        lockstep_pairs=pairs,
+        views=_views(cameras),
+        node_sigma_m=node_sigma,
+        camera_sigma_m=camera_sigma,
+        local_frame=local_frame,
+    )
+    sim = simulate_camera(sc)
+    paths = write_camera_sim(sim, out)
+    typer.echo(
+        f"wrote {len(sim.tracks)} camera_track records on {len(sim.person_of)} tracks, "
+        f"{len(sim.nodes)} node trajectories: {', '.join(str(p) for p in paths)}"
+    )

@@ -1,0 +1,236 @@
+"""Turn detection (TrackIO §3.1.2) by a generalized likelihood-ratio test on a node's ranges.
+
+A walker's constant-velocity model is wrong across a turn. Over the last `window_s` of a
+node's ranges (to the UAV, beacons, other nodes: each with the other end's predicted
+position and a sigma that includes that end's uncertainty), two models are fitted by robust
+Gauss-Newton: one constant horizontal velocity (H0), and a velocity that changes at a break
+time tau inside the window, the path continuous at tau (H1). Under H0 the drop in the fit's
+chi-square from H0 to H1 at one tau is chi-square with 2 degrees of freedom (the velocity
+change); the largest drop over the grid of breaks is tested at the false-alarm probability
+`p_false` shared among the grid's breaks (Bonferroni), after dividing by the node's
+variance factor for correlated range errors (NLOS excess persists: many ranges are worth
+few). Nothing here is fitted to one simulator: the test's level is a probability, the
+sigmas are the ranges'.
+
+A detected break cuts the node's aperture there: ranges before it are dropped from the
+test's window, so the same turn is not found twice and the next test sees only the new leg.
+The paper fits Gaussian mixtures to the residuals of one fit; testing a second model against
+the first asks the same question (is the velocity uniform?) with a known false-alarm rate.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+from scipy.stats import chi2
+
+from fgloc.core.timebase import TIME_EPS_S, elapsed_exceeds, elapsed_reaches
+
+HUBER_K = 2.0  # robust kernel on normalised residuals: NLOS and outliers do not make turns
+ITERATIONS = 6
+
+
+@dataclass(frozen=True)
+class TurnTestConfig:
+    window_s: float = 5.0  # ranges a test looks back over
+    test_every_s: float = 0.5  # how often a node is tested
+    p_false: float = 1e-2  # false-alarm probability of one test
+    break_step_s: float = 0.25  # grid of break times
+    min_leg_s: float = 0.75  # data on each side of a break
+    min_ranges: int = 12
+
+
+@dataclass(frozen=True)
+class Turn:
+    """A detected velocity change: when it was found (`t_s`), the break (`break_t_s`), the
+    likelihood-ratio statistic and its threshold, and the velocities either side (m/s)."""
+
+    node_id: str
+    t_s: float
+    break_t_s: float
+    statistic: float
+    threshold: float
+    world_v_before: np.ndarray
+    world_v_after: np.ndarray
+
+
+@dataclass
+class _Window:
+    t: deque[float] = field(default_factory=deque)
+    other: deque[np.ndarray] = field(default_factory=deque)
+    range_m: deque[float] = field(default_factory=deque)
+    sigma_m: deque[float] = field(default_factory=deque)
+    last_test_t: float = -np.inf
+
+
+class TurnDetector:
+    """Per-node windows of ranges and the likelihood-ratio test of a velocity change."""
+
+    def __init__(self, config: TurnTestConfig | None = None) -> None:
+        self.config = config or TurnTestConfig()
+        self._windows: dict[str, _Window] = {}
+
+    def add(
+        self, node_id: str, t_s: float, world_p_other: np.ndarray, range_m: float, sigma_m: float
+    ) -> None:
+        """One range of `node_id` to a point predicted at `world_p_other`, with its sigma."""
+        w = self._windows.setdefault(node_id, _Window())
+        w.t.append(t_s)
+        w.other.append(np.asarray(world_p_other, dtype=float))
+        w.range_m.append(range_m)
+        w.sigma_m.append(sigma_m)
+        while w.t and elapsed_exceeds(w.t[0], t_s, self.config.window_s):
+            for q in (w.t, w.other, w.range_m, w.sigma_m):
+                q.popleft()
+
+    def forget(self, node_id: str) -> None:
+        self._windows.pop(node_id, None)
+
+    def due(self, node_id: str, now_s: float) -> bool:
+        w = self._windows.get(node_id)
+        return w is not None and elapsed_reaches(w.last_test_t, now_s, self.config.test_every_s)
+
+    def test(
+        self,
+        node_id: str,
+        now_s: float,
+        world_p_now: np.ndarray,
+        world_v_now: np.ndarray,
+        variance_factor: float = 1.0,
+    ) -> Turn | None:
+        """Test the node's window at `now_s`, starting the fits from its predicted position
+        and velocity; a detected turn cuts the window at its break."""
+        w = self._windows.get(node_id)
+        cfg = self.config
+        if w is None:
+            return None
+        w.last_test_t = now_s
+        if len(w.t) < cfg.min_ranges:
+            return None
+        dt = np.array(w.t) - now_s  # times relative to the test's: the same on any clock
+        # a window with a hole (the node unheard for longer than a leg: its state across it
+        # is a coast, not a track) or not yet full (after entry) is no test
+        full = dt[-1] - dt[0] >= cfg.window_s - cfg.test_every_s - TIME_EPS_S
+        if not full or float(np.max(np.diff(dt), initial=0.0)) > cfg.min_leg_s:
+            return None
+        breaks = _break_grid(dt, cfg)
+        if not len(breaks):
+            return None
+        rows = _Rows(dt, np.array(w.other), np.array(w.range_m), np.array(w.sigma_m))
+        z = float(world_p_now[2])
+        start0 = np.array([world_p_now[0], world_p_now[1], world_v_now[0], world_v_now[1]])
+        theta0, cost0 = _fit(rows, _legs_uniform(rows.dt), start0.reshape(1, 2, 2), z)
+        # every break at once; each started from the H0 path in its parameters: the
+        # position at the break, the same velocity both sides
+        p0, v0 = theta0[0, 0], theta0[0, 1]
+        p_tau = p0[None, :] + breaks[:, None] * v0[None, :]
+        v = np.broadcast_to(v0, p_tau.shape)
+        theta1, cost1 = _fit(rows, _legs_break(rows.dt, breaks), np.stack([p_tau, v, v], 1), z)
+        k = int(np.argmin(cost1))
+        best = (float(cost1[k]), float(breaks[k]), theta1[k])
+        cost0_h0 = float(cost0[0])
+        statistic = (cost0_h0 - best[0]) / max(variance_factor, 1.0)
+        threshold = _threshold(cfg.p_false, len(breaks))
+        if statistic <= threshold:
+            return None
+        tau, theta1 = best[1], best[2]
+        self._cut(w, now_s + tau)
+        return Turn(
+            node_id,
+            now_s,
+            now_s + tau,
+            float(statistic),
+            threshold,
+            np.array([*theta1[1], 0.0]),
+            np.array([*theta1[2], 0.0]),
+        )
+
+    @staticmethod
+    def _cut(w: _Window, break_t_s: float) -> None:
+        while w.t and elapsed_exceeds(w.t[0], break_t_s, 0.0):
+            for q in (w.t, w.other, w.range_m, w.sigma_m):
+                q.popleft()
+
+
+@dataclass(frozen=True)
+class _Rows:
+    dt: np.ndarray  # sample time relative to the test's time (s)
+    other: np.ndarray  # (n, 3) other ends (m)
+    range_m: np.ndarray
+    sigma_m: np.ndarray
+
+
+@lru_cache(maxsize=256)
+def _threshold(p_false: float, n_breaks: int) -> float:
+    """The chi-square (2 dof) level of one test over `n_breaks` breaks (Bonferroni)."""
+    return float(chi2.isf(p_false / n_breaks, df=2))
+
+
+def _break_grid(dt: np.ndarray, cfg: TurnTestConfig) -> np.ndarray:
+    """Break times (relative, s) `min_leg_s` inside the window's ends, `break_step_s` apart."""
+    lo, hi = dt[0] + cfg.min_leg_s, dt[-1] - cfg.min_leg_s
+    n = int(np.floor((hi - lo) / cfg.break_step_s + TIME_EPS_S / cfg.break_step_s))
+    if hi < lo - TIME_EPS_S:
+        return np.zeros(0)
+    return lo + cfg.break_step_s * np.arange(max(n, 0) + 1)
+
+
+def _legs_uniform(dt: np.ndarray) -> np.ndarray:
+    """(1, n, 2): horizontal position = p + dt v, the position at the test's time."""
+    return np.stack([np.ones_like(dt), dt], axis=1)[None]
+
+
+def _legs_break(dt: np.ndarray, taus: np.ndarray) -> np.ndarray:
+    """(m, n, 3) for m breaks: position = p + before v1 + after v2, p at the break."""
+    rel = dt[None, :] - taus[:, None]
+    before, after = np.where(rel < 0.0, rel, 0.0), np.where(rel >= 0.0, rel, 0.0)
+    return np.stack([np.ones_like(rel), before, after], axis=2)
+
+
+def _fit(
+    rows: _Rows, legs: np.ndarray, theta: np.ndarray, z: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Robust Gauss-Newton on the ranges for a batch of m models: the horizontal position of
+    row n is `sum_l legs[m, n, l] * theta[m, l]` (`theta` (m, L, 2): a position and
+    velocities); returns the parameters and each fit's cost, twice the Huber loss of the
+    normalised residuals (the chi-square where residuals are small)."""
+    theta = np.array(theta, dtype=float)
+    m, n, n_legs = legs.shape
+    damping = 1e-9 * np.eye(2 * n_legs)
+    for _ in range(ITERATIONS):
+        u, r = _unit_and_residual(rows, legs, theta, z)
+        x = r / rows.sigma_m
+        w = _huber_weights(x)
+        jac = (legs[..., :, None] * u[..., None, :2]).reshape(m, n, 2 * n_legs)
+        jac /= rows.sigma_m[:, None]
+        jw_t = np.swapaxes(jac * w[..., None], 1, 2)
+        normal = jw_t @ jac + damping
+        gradient = (jw_t @ x[..., None])[..., 0]
+        step = -np.linalg.solve(normal, gradient[..., None])[..., 0]
+        theta = theta + step.reshape(m, n_legs, 2)
+        if float(np.abs(step).max()) < 1e-4:
+            break
+    _, r = _unit_and_residual(rows, legs, theta, z)
+    return theta, np.sum(_huber_cost(r / rows.sigma_m), axis=1)
+
+
+def _unit_and_residual(
+    rows: _Rows, legs: np.ndarray, theta: np.ndarray, z: float
+) -> tuple[np.ndarray, np.ndarray]:
+    xy = legs @ theta  # (m, n, 2)
+    diff = np.concatenate([xy, np.full(xy.shape[:2] + (1,), z)], axis=2) - rows.other
+    dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-6)
+    return diff / dist[..., None], dist - rows.range_m
+
+
+def _huber_weights(x: np.ndarray) -> np.ndarray:
+    a = np.abs(x)
+    return np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-12))
+
+
+def _huber_cost(x: np.ndarray) -> np.ndarray:
+    a = np.abs(x)
+    return np.where(a <= HUBER_K, a * a, 2.0 * HUBER_K * a - HUBER_K * HUBER_K)
