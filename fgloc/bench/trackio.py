@@ -260,7 +260,7 @@ def long_batch_bench(
 def seed_range(spec: str) -> list[int]:
     """Seeds from 'first-last', one number or a comma list of them (the CLI's `--seeds`);
     a bad spec (not numbers, a range that runs backwards) is a ConfigError."""
-    from fgloc.cli.types import seeds_from
+    from fgloc.core.lists import seeds_from
 
     try:
         return seeds_from(spec)

@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from factors.noise import RobustKernel
 from fgloc.core.errors import ConfigError
-from fgloc.io.logformat import DEFAULT_LIMITS as _LIM
+from fgloc.core.limits import DEFAULT_LIMITS as _LIM
 
 
 class Section(BaseModel):
@@ -205,7 +205,7 @@ class BatchConfig(Section):
 class LimitsConfig(Section):
     """Physical plausibility bands of the log reader (docs/safety.md): a record with a value
     outside them is a bad line, counted by reason (an error under --strict), never estimator
-    input. Defaults are `fgloc.io.logformat.Limits`. Each band may be widened only up to a hard
+    input. Defaults are `fgloc.core.limits.Limits`. Each band may be widened only up to a hard
     cap (`le`, `ge`) within which the estimator's arithmetic stays finite and determined:
     beyond it a value overflows a square or swamps every other measurement's weight."""
 

@@ -230,7 +230,6 @@ class OutputFolder:
                 del self.entries[rel]
 
     def _rewrite_manifest(self) -> None:
-        from fgloc.io.outputs import write_text_atomic
 
         lines = [
             json.dumps({"path": r, "group": g}, ensure_ascii=False) + "\n"
@@ -296,3 +295,17 @@ def _remove_folder(folder: Path) -> None:
         inner.close()
     (folder / LOCK_NAME).unlink(missing_ok=True)
     folder.rmdir()
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Replace `path` with `text` so that a reader sees the old file or the new, never half."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
+        with open(fd, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {err}") from err

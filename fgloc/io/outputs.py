@@ -26,7 +26,7 @@ from typing import Any
 
 from fgloc.core.errors import OutputError, UnsafeOutputError
 from fgloc.core.records import Estimate
-from fgloc.io.folder import OutputFolder
+from fgloc.io.folder import OutputFolder, write_text_atomic
 from fgloc.io.logformat import record_line
 from fgloc.io.names import ESTIMATES, RECORDING, Product, safe_name
 
@@ -58,20 +58,6 @@ def json_document(doc: Any) -> str:
     """A report document (`status.json`, `floors.json`) as strict JSON text: NaN and
     Infinity, which JSON does not have, are written as null."""
     return json.dumps(_finite(doc), indent=2, allow_nan=False) + "\n"
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Replace `path` with `text` so that a reader sees the old file or the new, never half."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_NOFOLLOW, 0o644)
-        with open(fd, "w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-    except OSError as err:
-        raise OutputError(f"cannot write {path}: {err}") from err
 
 
 def prepare_output_dir(out_dir: Path, inputs: Sequence[Path | str] = ()) -> OutputFolder:

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-Point2 = tuple[float, float]
+from fgloc.world.spaces import Point2
 
 
 @dataclass(frozen=True)

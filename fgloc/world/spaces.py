@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from fgloc.core.errors import ConfigError
-from fgloc.sim.trajectories import Point2
 from fgloc.world.radio import Wall
 
 Point3 = tuple[float, float, float]
@@ -25,6 +24,9 @@ TAG_Z_M = 1.2
 EXTERIOR = (0.25, 8.0)  # bias_m, loss_db of an outer wall (concrete)
 INTERIOR = (0.06, 2.5)  # of a drywall partition
 DOOR_M = 1.0
+
+
+Point2 = tuple[float, float]  # (x, y), m
 
 
 @dataclass(frozen=True)

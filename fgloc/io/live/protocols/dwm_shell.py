@@ -18,7 +18,7 @@ from __future__ import annotations
 import re
 
 from fgloc.core.records import Record
-from fgloc.io.live.protocols import (
+from fgloc.io.live.protocols.base import (
     MAX_DISTANCE_M,
     DeviceReport,
     FrameError,

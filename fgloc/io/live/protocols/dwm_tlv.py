@@ -21,7 +21,7 @@ from __future__ import annotations
 import struct
 
 from fgloc.core.records import Record
-from fgloc.io.live.protocols import (
+from fgloc.io.live.protocols.base import (
     MAX_DISTANCE_M,
     Decoder,
     DeviceReport,

@@ -12,7 +12,7 @@ import json
 
 from fgloc.core.errors import RecordError
 from fgloc.core.records import Record, record_time
-from fgloc.io.live.protocols import FrameError, SourceContext, register
+from fgloc.io.live.protocols.base import FrameError, SourceContext, register
 from fgloc.io.live.protocols.lines import LineDecoder
 from fgloc.io.logformat import MAX_LATE_S, parse_record
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from typing import Any
 
-from fgloc.io.live.protocols import Decoder, FrameError, SourceContext
+from fgloc.io.live.protocols.base import Decoder, FrameError, SourceContext
 
 
 class Lines:
