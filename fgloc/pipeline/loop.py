@@ -12,7 +12,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from fgloc.core import stops
 from fgloc.core.config import EstimatorConfig, config_yaml
@@ -132,6 +132,21 @@ class _ReferenceCheck:
             require_reference([])
 
 
+def drive(
+    step: Callable[[list[Record]], R],
+    records: Iterable[Record],
+    period_s: float,
+    cut: RoundCutter = iter_rounds,
+) -> Iterator[tuple[list[Record], R, float]]:
+    """The round loop: the records cut into rounds of `period_s`, each handed to `step`;
+    yields the round, what `step` returned and the wall time it took, s. Every command and
+    benchmark that runs rounds runs them here."""
+    for rnd in cut(records, period_s):
+        t0 = time.perf_counter()
+        out = step(rnd)
+        yield rnd, out, time.perf_counter() - t0
+
+
 def _ended(summary: RunSummary, err: BaseException | None) -> None:
     """Record how the run ended: finished, interrupted (Ctrl-C, SIGTERM) or failed."""
     if err is None:
@@ -161,7 +176,7 @@ def run_online(
     `fgloc.pipeline.merge`); `on_round` is called after each round has been written and shown;
     `extra_status` adds a `live` section to `status.json`."""
     viz = viz or NullVisualiser()
-    tracker = _online_tracker(config)
+    tracker = make_tracker(config)
     outputs = (
         RunOutputs(out_dir, config_yaml(config), inputs=[report.source])
         if out_dir is not None
@@ -229,7 +244,13 @@ def _close_online(
         outputs.close(summary.document())
 
 
-def _online_tracker(config: EstimatorConfig) -> OnlineTracker | DecoupledTracker | TagFleet:
+Tracker = OnlineTracker | DecoupledTracker | TagFleet
+R = TypeVar("R")
+
+
+def make_tracker(config: EstimatorConfig) -> Tracker:
+    """The one engine factory: the online tracker `config.online.engine` names (the joint
+    graph, the decoupled shards, or one filter per PnPLoc tag)."""
     if config.online.engine == "decoupled":
         return DecoupledTracker(config)
     if config.online.engine == "tagfilter":
