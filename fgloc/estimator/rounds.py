@@ -3,10 +3,15 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator
+import time
+from collections.abc import Callable, Iterable, Iterator
+from typing import TypeVar
 
 from fgloc.core.records import Record, record_time
 from fgloc.core.timebase import TIME_EPS_S
+
+R = TypeVar("R")
+RoundCutter = Callable[[Iterable[Record], float], Iterator[list[Record]]]
 
 
 def iter_rounds(records: Iterable[Record], period_s: float) -> Iterator[list[Record]]:
@@ -43,3 +48,18 @@ def iter_rounds(records: Iterable[Record], period_s: float) -> Iterator[list[Rec
         current.append(record)
     if current:
         yield current
+
+
+def drive(
+    step: Callable[[list[Record]], R],
+    records: Iterable[Record],
+    period_s: float,
+    cut: RoundCutter = iter_rounds,
+) -> Iterator[tuple[list[Record], R, float]]:
+    """The round loop: the records cut into rounds of `period_s`, each handed to `step`;
+    yields the round, what `step` returned and the wall time it took, s. Every command and
+    benchmark that runs rounds runs them here (`fgloc.pipeline.loop` re-exports it)."""
+    for rnd in cut(records, period_s):
+        t0 = time.perf_counter()
+        out = step(rnd)
+        yield rnd, out, time.perf_counter() - t0

@@ -12,7 +12,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from fgloc.core import stops
 from fgloc.core.config import EstimatorConfig, config_yaml
@@ -25,7 +25,7 @@ from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother, ChunkMap
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
+from fgloc.estimator.rounds import drive, iter_rounds
 from fgloc.io.logformat import (
     DEFAULT_LIMITS,
     PlausibilityLimits,
@@ -132,21 +132,6 @@ class _ReferenceCheck:
             require_reference([])
 
 
-def drive(
-    step: Callable[[list[Record]], R],
-    records: Iterable[Record],
-    period_s: float,
-    cut: RoundCutter = iter_rounds,
-) -> Iterator[tuple[list[Record], R, float]]:
-    """The round loop: the records cut into rounds of `period_s`, each handed to `step`;
-    yields the round, what `step` returned and the wall time it took, s. Every command and
-    benchmark that runs rounds runs them here."""
-    for rnd in cut(records, period_s):
-        t0 = time.perf_counter()
-        out = step(rnd)
-        yield rnd, out, time.perf_counter() - t0
-
-
 def _ended(summary: RunSummary, err: BaseException | None) -> None:
     """Record how the run ended: finished, interrupted (Ctrl-C, SIGTERM) or failed."""
     if err is None:
@@ -245,7 +230,7 @@ def _close_online(
 
 
 Tracker = OnlineTracker | DecoupledTracker | TagFleet
-R = TypeVar("R")
+__all__ = ["drive", "make_smoother", "make_tracker"]
 
 
 def make_tracker(config: EstimatorConfig) -> Tracker:
@@ -256,6 +241,14 @@ def make_tracker(config: EstimatorConfig) -> Tracker:
     if config.online.engine == "tagfilter":
         return TagFleet(config, config.online.workers)
     return OnlineTracker(config)
+
+
+def make_smoother(
+    config: EstimatorConfig, chunked: bool = False, chunk_map: ChunkMap | None = None
+) -> BatchSmoother | ChunkedSmoother:
+    """The one batch factory: the whole-log smoother, or the log in chunks (run by
+    `chunk_map`, a Ray cluster, where it is given; else in `batch.workers` processes)."""
+    return ChunkedSmoother(config, chunk_map) if chunked else BatchSmoother(config)
 
 
 def _snapshot(
@@ -296,7 +289,7 @@ def run_batch(
         else None
     )
     chunked = config.batch.chunk_s > 0
-    smoother = ChunkedSmoother(config, chunk_map) if chunked else BatchSmoother(config)
+    smoother = make_smoother(config, chunked, chunk_map)
     summary = RunSummary(report, out_dir=out_dir)
     start = time.perf_counter()
 
