@@ -7,9 +7,11 @@ unlucky operator would (see the reliability issue), and keeps it fixed.
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -235,11 +237,41 @@ def _start(args: list[str]) -> subprocess.Popen[str]:
     )
 
 
-def _wait_for(path: Path, timeout_s: float = 60.0) -> None:
+def _wait_for(path: Path, timeout_s: float = 60.0, lines: int = 0) -> None:
+    """Until `path` exists and holds at least `lines` whole lines (the run's own output
+    shows how far it got: no guess of how long that takes)."""
     deadline = time.monotonic() + timeout_s
-    while not path.exists():
-        assert time.monotonic() < deadline, f"{path} never appeared"
+    while not path.exists() or _whole_lines(path) < lines:
+        assert time.monotonic() < deadline, f"{path} never had {lines} lines"
         time.sleep(0.05)
+
+
+def _whole_lines(path: Path) -> int:
+    try:
+        return path.read_bytes().count(b"\n")
+    except FileNotFoundError:
+        return 0
+
+
+def _wait_for_line(proc: subprocess.Popen[str], start: str, timeout_s: float = 120.0) -> str:
+    """The first line of the child's stderr that starts with `start` (its ready line)."""
+    found: queue.Queue[str] = queue.Queue()
+    seen: list[str] = []
+
+    def read() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            seen.append(line)
+            if line.startswith(start):
+                found.put(line)
+                return
+
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        line = found.get(timeout=timeout_s)
+    except queue.Empty:
+        raise AssertionError(f"no line starting {start!r} in {timeout_s} s: {seen}") from None
+    return line
 
 
 def _assert_outputs_readable(out: Path) -> int:
@@ -258,8 +290,7 @@ def test_track_stopped_by_a_signal_flushes_and_says_so(
 ) -> None:
     out = tmp_path / "run"
     proc = _start(["track", str(long_log), "--out", str(out)])
-    _wait_for(out / "status.json")
-    time.sleep(1.0)
+    _wait_for(out / "estimates.jsonl", lines=50)  # it is tracking: rounds are written
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == code, err
@@ -271,8 +302,7 @@ def test_track_stopped_by_a_signal_flushes_and_says_so(
 def test_track_killed_at_any_moment_leaves_readable_outputs(long_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
     proc = _start(["track", str(long_log), "--out", str(out)])
-    _wait_for(out / "status.json")
-    time.sleep(1.5)
+    _wait_for(out / "estimates.jsonl", lines=50)
     proc.kill()
     proc.communicate(timeout=30)
     assert _assert_outputs_readable(out) > 0
@@ -280,9 +310,9 @@ def test_track_killed_at_any_moment_leaves_readable_outputs(long_log: Path, tmp_
 
 def test_smooth_interrupted_writes_what_it_smoothed(long_log: Path, tmp_path: Path) -> None:
     out = tmp_path / "run"
-    proc = _start(["smooth", str(long_log), "--out", str(out), "--no-progress"])
-    _wait_for(out / "config.yaml")
-    time.sleep(3.0)
+    proc = _start(["smooth", str(long_log), "--out", str(out)])
+    # off a terminal, progress is plain lines: the first says a tenth of the log is smoothed
+    _wait_for_line(proc, "smoothing: ")
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
