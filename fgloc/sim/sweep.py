@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from fgloc.core.records import Altitude, Anchor, Fix, Range, Record, Truth
 from fgloc.io.logformat import write_log
 from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
-from fgloc.sim.trackio import (
+from fgloc.sim.testbed import (
     BUILDING,
     FLOOR_HEIGHT_M,
     FLOOR_Z_M,

@@ -6,8 +6,8 @@ A live target (spawn, connect, serve) is sent every round; a file gets its rows 
 a chunk per entity every `max_rows` rows and at the end. A target that cannot be opened (no
 display to spawn a viewer on, a refused connect URL, a file in a folder that does not
 exist) raises `VisualiserError`, one line, before the run starts; the CLI then runs without
-the view. This and `trackio_view`, `columns`, `rerun_network`, `rerun_plan` and `snapshot`
-are the modules of fgloc that import rerun.
+the view. This and `trackio_view`, `trackio_layout`, `columns`, `rerun_network`, `rerun_plan`
+and `snapshot` are the modules of fgloc that import rerun.
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ from fgloc.core.errors import VisualiserError
 from fgloc.core.records import Truth
 from fgloc.core.results import RoundResult
 from fgloc.viz.base import Vec3
-from fgloc.viz.trackio_view import TrackioView, blueprint
+from fgloc.viz.trackio_layout import blueprint
+from fgloc.viz.trackio_view import TrackioView
 
 __all__ = ["RerunTarget", "RerunVisualiser", "blueprint"]
 
