@@ -3,7 +3,7 @@ and their colours, the colours of truth, errors, anchors and ranges, the covaria
 ellipsoids, and the entity paths the views share. No rerun here (`fgloc.viz.trackio_view`
 turns it into a view and its legend).
 
-The README's "Rerun view" section documents these; keep the two in step.
+docs/rerun-view.md documents these; keep the two in step.
 """
 
 from __future__ import annotations
