@@ -7,13 +7,41 @@ Fields a record carries that v1 does not name are kept in `extra` so that a log 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import MISSING, dataclass, field
+from typing import Any, Literal
 
 import numpy as np
 
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
+
+# How the log reader checks a field's JSON value (it holds one checker per kind)
+Check = Literal[
+    "time",  # a number within ±1e12 s
+    "node",  # a non-empty string ID
+    "number",
+    "nonneg",
+    "positive",
+    "vec3",
+    "sigma3",  # a positive number, or 3 of them (one per axis)
+    "mat3",
+    "boolean",
+    "polygon",  # [x, y] vertices of a simple polygon
+    "node_ids",  # a list of IDs, or "all"
+]
+# Which plausibility band of `fgloc.core.limits.Limits` a field's value must lie in
+# ("position": x and y within the coordinate band, z within the height band)
+Band = Literal[
+    "range", "position", "coord", "height", "sigma_m", "sigma_rad", "angle", "interval", "rx"
+]
+
+
+def spec(check: Check, band: Band | None = None, unit: str = "", optional: bool = False) -> Any:
+    """A record field with what the log format says of it (`log-format.md`): how its JSON
+    value is checked, the plausibility band it must lie in, its unit; an optional field
+    defaults to None (absent). The reader's table (`fgloc.io.schema`) is derived from these."""
+    meta = {"check": check, "band": band, "unit": unit}
+    return field(default=None if optional else MISSING, metadata=meta)
 
 
 def _extra() -> dict[str, Any]:
@@ -24,9 +52,9 @@ def _extra() -> dict[str, Any]:
 class Anchor:
     """A static node at a surveyed position; sigma 0 or None means exact."""
 
-    id: str
-    xyz: Vec3
-    sigma: float | None = None
+    id: str = spec("node")
+    xyz: Vec3 = spec("vec3", "position", "m")
+    sigma: float | None = spec("nonneg", "sigma_m", "m", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -34,10 +62,10 @@ class Anchor:
 class Fix:
     """An absolute position observation of node `id` at time `t` (GPS, RTK, a camera)."""
 
-    t: float
-    id: str
-    xyz: Vec3
-    sigma: float | Vec3
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    xyz: Vec3 = spec("vec3", "position", "m")
+    sigma: float | Vec3 = spec("sigma3", "sigma_m", "m")
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -45,10 +73,10 @@ class Fix:
 class Altitude:
     """An observation of the height (world z) of node `id` alone."""
 
-    t: float
-    id: str
-    z: float
-    sigma: float | None = None
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    z: float = spec("number", "height", "m")
+    sigma: float | None = spec("positive", "sigma_m", "m", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -56,12 +84,12 @@ class Altitude:
 class Range:
     """A two-way-ranging distance between nodes `a` and `b` at time `t`."""
 
-    t: float
-    a: str
-    b: str
-    range: float
-    sigma: float | None = None
-    rx_dbm: float | None = None
+    t: float = spec("time", unit="s")
+    a: str = spec("node")
+    b: str = spec("node")
+    range: float = spec("nonneg", "range", "m")
+    sigma: float | None = spec("positive", "sigma_m", "m", optional=True)
+    rx_dbm: float | None = spec("number", "rx", "dBm", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -69,15 +97,15 @@ class Range:
 class Peer:
     """Node `a` measured node `b`: a distance and, where present, angles in `a`'s body frame."""
 
-    t: float
-    a: str
-    b: str
-    range: float
-    azimuth: float | None = None
-    elevation: float | None = None
-    sigma_range: float | None = None
-    sigma_angle: float | None = None
-    rx_dbm: float | None = None
+    t: float = spec("time", unit="s")
+    a: str = spec("node")
+    b: str = spec("node")
+    range: float = spec("nonneg", "range", "m")
+    azimuth: float | None = spec("number", "angle", "rad", optional=True)
+    elevation: float | None = spec("number", "angle", "rad", optional=True)
+    sigma_range: float | None = spec("positive", "sigma_m", "m", optional=True)
+    sigma_angle: float | None = spec("positive", "sigma_rad", "rad", optional=True)
+    rx_dbm: float | None = spec("number", "rx", "dBm", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -85,12 +113,12 @@ class Peer:
 class Attitude:
     """A node's own IMU tilt (and heading where it has one)."""
 
-    t: float
-    id: str
-    roll: float
-    pitch: float
-    yaw: float | None = None
-    sigma: float | None = None
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    roll: float = spec("number", "angle", "rad")
+    pitch: float = spec("number", "angle", "rad")
+    yaw: float | None = spec("number", "angle", "rad", optional=True)
+    sigma: float | None = spec("positive", "sigma_rad", "rad", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -98,13 +126,14 @@ class Attitude:
 class Odometry:
     """A node's own motion from `t0` to `t`: `delta` in its body frame at `t0`, and yaw change."""
 
-    t0: float
-    t: float
-    id: str
-    delta: Vec3
-    dyaw: float | None = None
-    sigma: float | Vec3 | None = None  # of `delta`: one for all three components, or one each
-    sigma_yaw: float | None = None
+    t0: float = spec("time", unit="s")
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    delta: Vec3 = spec("vec3", "coord", "m")
+    dyaw: float | None = spec("number", "angle", "rad", optional=True)
+    # of `delta`: one for all three components, or one each
+    sigma: float | Vec3 | None = spec("sigma3", "sigma_m", "m", optional=True)
+    sigma_yaw: float | None = spec("positive", "sigma_rad", "rad", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -112,13 +141,13 @@ class Odometry:
 class Tdoa:
     """Time difference of arrival at `tag`, in metres: |p_b - p_tag| - |p_a - p_tag|."""
 
-    t: float
-    tag: str
-    a: str
-    b: str
-    tdoa: float
-    sigma: float | None = None
-    rx_dbm: float | None = None
+    t: float = spec("time", unit="s")
+    tag: str = spec("node")
+    a: str = spec("node")
+    b: str = spec("node")
+    tdoa: float = spec("number", "range", "m")
+    sigma: float | None = spec("positive", "sigma_m", "m", optional=True)
+    rx_dbm: float | None = spec("number", "rx", "dBm", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -126,17 +155,17 @@ class Tdoa:
 class TwrOverheard:
     """One TWR exchange between anchors `a` (initiator) and `b`, overheard by `tag` (seconds)."""
 
-    t: float
-    tag: str
-    a: str
-    b: str
-    ra: float
-    da: float
-    rb: float
-    db: float
-    rt1: float
-    rt2: float
-    rx_dbm: float | None = None
+    t: float = spec("time", unit="s")
+    tag: str = spec("node")
+    a: str = spec("node")
+    b: str = spec("node")
+    ra: float = spec("nonneg", "interval", "s")
+    da: float = spec("nonneg", "interval", "s")
+    rb: float = spec("nonneg", "interval", "s")
+    db: float = spec("nonneg", "interval", "s")
+    rt1: float = spec("nonneg", "interval", "s")
+    rt2: float = spec("nonneg", "interval", "s")
+    rx_dbm: float | None = spec("number", "rx", "dBm", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -150,11 +179,11 @@ class CameraTrack:
     (m, per axis) defaults to `CAMERA_SIGMA_M`.
     """
 
-    t: float
-    camera: str
-    track: str
-    xyz: Vec3
-    sigma: float | None = None
+    t: float = spec("time", unit="s")
+    camera: str = spec("node")
+    track: str = spec("node")
+    xyz: Vec3 = spec("vec3", "position", "m")
+    sigma: float | None = spec("positive", "sigma_m", "m", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -175,12 +204,12 @@ class Region:
     (`fgloc.systems.trackio.region`); it is never a factor in the graph.
     """
 
-    polygon: tuple[tuple[float, float], ...]
-    inside: bool
-    id: str | None = None
-    z_min: float | None = None
-    z_max: float | None = None
-    applies_to: tuple[str, ...] | None = None
+    polygon: tuple[tuple[float, float], ...] = spec("polygon", unit="m")
+    inside: bool = spec("boolean")
+    id: str | None = spec("node", optional=True)
+    z_min: float | None = spec("number", "height", "m", optional=True)
+    z_max: float | None = spec("number", "height", "m", optional=True)
+    applies_to: tuple[str, ...] | None = spec("node_ids", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -188,11 +217,11 @@ class Region:
 class Candidate:
     """A link that could be measured (input of edge planning)."""
 
-    a: str
-    b: str
-    range_est: float | None = None
-    los: bool | None = None
-    angle_ok: bool | None = None
+    a: str = spec("node")
+    b: str = spec("node")
+    range_est: float | None = spec("nonneg", "range", "m", optional=True)
+    los: bool | None = spec("boolean", optional=True)
+    angle_ok: bool | None = spec("boolean", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -200,9 +229,12 @@ class Candidate:
 class Measure:
     """A link a plan chooses to measure next (output of edge planning)."""
 
-    a: str
-    b: str
+    a: str = spec("node")
+    b: str = spec("node")
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+# Truth and Estimate are what fgloc wrote: their angles may be unwrapped (no angle band)
 
 
 @dataclass(frozen=True, slots=True)
@@ -213,11 +245,11 @@ class Truth:
     (for example `hop1-static`, `hop1-walking`, `hop2-static`, `uav`).
     """
 
-    t: float
-    id: str
-    xyz: Vec3
-    yaw: float | None = None
-    group: str | None = None
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    xyz: Vec3 = spec("vec3", "position", "m")
+    yaw: float | None = spec("number", unit="rad", optional=True)
+    group: str | None = spec("node", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 
@@ -225,13 +257,13 @@ class Truth:
 class Estimate:
     """The estimate of node `id` at `t`: position, 3x3 covariance (m^2), velocity (m/s)."""
 
-    t: float
-    id: str
-    xyz: Vec3
-    cov: Mat3 | None = None
-    vel: Vec3 | None = None
-    yaw: float | None = None
-    rpy: Vec3 | None = None
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    xyz: Vec3 = spec("vec3", "position", "m")
+    cov: Mat3 | None = spec("mat3", unit="m^2", optional=True)
+    vel: Vec3 | None = spec("vec3", unit="m/s", optional=True)
+    yaw: float | None = spec("number", unit="rad", optional=True)
+    rpy: Vec3 | None = spec("vec3", unit="rad", optional=True)
     extra: dict[str, Any] = field(default_factory=_extra, compare=False)
 
 

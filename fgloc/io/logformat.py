@@ -45,7 +45,7 @@ import math
 import re
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import IO, Any, Protocol
 
@@ -55,11 +55,12 @@ from fgloc.core.records import (
     RECORD_TYPES,
     TYPE_NAMES,
     Anchor,
+    Band,
+    Check,
     Estimate,
     Odometry,
     Record,
     Region,
-    Truth,
     record_time,
 )
 from fgloc.io.sources import MAX_LINE_BYTES, FileSource, LineFault
@@ -230,120 +231,37 @@ def _node_ids(value: Any, name: str) -> tuple[str, ...] | None:
     return tuple(_node_id(v, name) for v in value)
 
 
-Check = Callable[[Any, str], Any]
-# (field name, checker, required); a `None` value of an optional field means absent
-SCHEMA: dict[str, list[tuple[str, Check, bool]]] = {
-    "anchor": [("id", _node_id, True), ("xyz", _vec3, True), ("sigma", _nonneg, False)],
-    "fix": [
-        ("t", _time, True),
-        ("id", _node_id, True),
-        ("xyz", _vec3, True),
-        ("sigma", _sigma_scalar_or_vec3, True),
-    ],
-    "altitude": [
-        ("t", _time, True),
-        ("id", _node_id, True),
-        ("z", _number, True),
-        ("sigma", _positive, False),
-    ],
-    "range": [
-        ("t", _time, True),
-        ("a", _node_id, True),
-        ("b", _node_id, True),
-        ("range", _nonneg, True),
-        ("sigma", _positive, False),
-        ("rx_dbm", _number, False),
-    ],
-    "peer": [
-        ("t", _time, True),
-        ("a", _node_id, True),
-        ("b", _node_id, True),
-        ("range", _nonneg, True),
-        ("azimuth", _number, False),
-        ("elevation", _number, False),
-        ("sigma_range", _positive, False),
-        ("sigma_angle", _positive, False),
-        ("rx_dbm", _number, False),
-    ],
-    "attitude": [
-        ("t", _time, True),
-        ("id", _node_id, True),
-        ("roll", _number, True),
-        ("pitch", _number, True),
-        ("yaw", _number, False),
-        ("sigma", _positive, False),
-    ],
-    "odometry": [
-        ("t0", _time, True),
-        ("t", _time, True),
-        ("id", _node_id, True),
-        ("delta", _vec3, True),
-        ("dyaw", _number, False),
-        ("sigma", _sigma_scalar_or_vec3, False),
-        ("sigma_yaw", _positive, False),
-    ],
-    "tdoa": [
-        ("t", _time, True),
-        ("tag", _node_id, True),
-        ("a", _node_id, True),
-        ("b", _node_id, True),
-        ("tdoa", _number, True),
-        ("sigma", _positive, False),
-        ("rx_dbm", _number, False),
-    ],
-    "twr_overheard": [
-        ("t", _time, True),
-        ("tag", _node_id, True),
-        ("a", _node_id, True),
-        ("b", _node_id, True),
-        ("ra", _nonneg, True),
-        ("da", _nonneg, True),
-        ("rb", _nonneg, True),
-        ("db", _nonneg, True),
-        ("rt1", _nonneg, True),
-        ("rt2", _nonneg, True),
-        ("rx_dbm", _number, False),
-    ],
-    "camera_track": [
-        ("t", _time, True),
-        ("camera", _node_id, True),
-        ("track", _node_id, True),
-        ("xyz", _vec3, True),
-        ("sigma", _positive, False),
-    ],
-    "region": [
-        ("polygon", _polygon, True),
-        ("inside", _boolean, True),
-        ("id", _node_id, False),
-        ("z_min", _number, False),
-        ("z_max", _number, False),
-        ("applies_to", _node_ids, False),
-    ],
-    "candidate": [
-        ("a", _node_id, True),
-        ("b", _node_id, True),
-        ("range_est", _nonneg, False),
-        ("los", _boolean, False),
-        ("angle_ok", _boolean, False),
-    ],
-    "measure": [("a", _node_id, True), ("b", _node_id, True)],
-    "truth": [
-        ("t", _time, True),
-        ("id", _node_id, True),
-        ("xyz", _vec3, True),
-        ("yaw", _number, False),
-        ("group", _node_id, False),
-    ],
-    "estimate": [
-        ("t", _time, True),
-        ("id", _node_id, True),
-        ("xyz", _vec3, True),
-        ("cov", _mat3, False),
-        ("vel", _vec3, False),
-        ("yaw", _number, False),
-        ("rpy", _vec3, False),
-    ],
+Checker = Callable[[Any, str], Any]
+CHECKERS: dict[Check, Checker] = {
+    "time": _time,
+    "node": _node_id,
+    "number": _number,
+    "nonneg": _nonneg,
+    "positive": _positive,
+    "vec3": _vec3,
+    "sigma3": _sigma_scalar_or_vec3,
+    "mat3": _mat3,
+    "boolean": _boolean,
+    "polygon": _polygon,
+    "node_ids": _node_ids,
 }
+
+
+def _schema_of(cls: type) -> list[tuple[str, Checker, bool]]:
+    """(field name, checker, required) of a record type's logged fields, in their order."""
+    return [
+        (f.name, CHECKERS[f.metadata["check"]], f.default is MISSING)
+        for f in fields(cls)
+        if "check" in f.metadata
+    ]
+
+
+# type name -> its fields, derived from the records (`fgloc.core.records.spec`); a `None`
+# value of an optional field means absent
+SCHEMA: dict[str, list[tuple[str, Checker, bool]]] = {
+    name: _schema_of(cls) for name, cls in RECORD_TYPES.items()
+}
+_KNOWN = {kind: {name for name, _, _ in table} | {"type"} for kind, table in SCHEMA.items()}
 
 # ---------------------------------------------------------------------------------------------
 # physical plausibility: finite values no sensor produces are bad lines, not estimator input
@@ -374,47 +292,9 @@ class PlausibilityLimits(Protocol):
     def max_abs_rx_dbm(self) -> float: ...
 
 
-# field -> its band; the "sigma" of an attitude is in radians
-_FIELD_BANDS: dict[str, str] = {
-    "range": "range",
-    "range_est": "range",
-    "tdoa": "range",
-    "xyz": "position",
-    "delta": "coord",
-    "z": "height",
-    "z_min": "height",
-    "z_max": "height",
-    "sigma": "sigma_m",
-    "sigma_range": "sigma_m",
-    "sigma_angle": "sigma_rad",
-    "sigma_yaw": "sigma_rad",
-    "azimuth": "angle",
-    "elevation": "angle",
-    "roll": "angle",
-    "pitch": "angle",
-    "yaw": "angle",
-    "dyaw": "angle",
-    "ra": "interval",
-    "da": "interval",
-    "rb": "interval",
-    "db": "interval",
-    "rt1": "interval",
-    "rt2": "interval",
-    "rx_dbm": "rx",
-}
-_OUTPUT_TYPES = (Truth, Estimate)  # what fgloc wrote: their angles may be unwrapped
-
-
-def _bands_of(cls: type) -> list[tuple[str, str]]:
+def _bands_of(cls: type) -> list[tuple[str, Band]]:
     """(field, band) of a record type's checked fields."""
-    out = []
-    for f in fields(cls):
-        band = _FIELD_BANDS.get(f.name)
-        if band == "sigma_m" and cls is RECORD_TYPES["attitude"]:
-            band = "sigma_rad"
-        if band is not None and not (band == "angle" and cls in _OUTPUT_TYPES):
-            out.append((f.name, band))
-    return out
+    return [(f.name, f.metadata["band"]) for f in fields(cls) if f.metadata.get("band")]
 
 
 _TYPE_BANDS = {cls: _bands_of(cls) for cls in RECORD_TYPES.values()}
@@ -490,7 +370,7 @@ def parse_record(obj: Any, limits: PlausibilityLimits = DEFAULT_LIMITS) -> Recor
         checked = check(raw, name)
         if checked is not None:
             values[name] = checked
-    known = {name for name, _, _ in SCHEMA[kind]} | {"type"}
+    known = _KNOWN[kind]
     extra = {k: v for k, v in obj.items() if k not in known}
     if extra:
         values["extra"] = extra
