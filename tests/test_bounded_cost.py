@@ -21,11 +21,11 @@ from fgloc.bench.fuzz_extreme import (
 )
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import ConfigError
+from fgloc.core.limits import Limits
 from fgloc.core.records import Anchor, CameraTrack, Estimate, Range
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.io.live.mapping import mapping_from_json
 from fgloc.io.live.protocols import SourceContext, decoder_for
-from fgloc.io.logformat import Limits
 from fgloc.systems.locate3d import virtual
 from fgloc.systems.locate3d.virtual import RegistrationParams, register_tracks
 from fgloc.systems.pnploc.plan import locate_from_ranges

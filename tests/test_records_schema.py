@@ -8,7 +8,7 @@ from dataclasses import MISSING, fields
 import pytest
 
 from fgloc.core.records import RECORD_TYPES, Attitude, Estimate, Odometry, Truth
-from fgloc.io.logformat import SCHEMA, parse_record
+from fgloc.io.schema import SCHEMA, parse_record
 
 
 @pytest.mark.parametrize("kind", sorted(RECORD_TYPES))

@@ -1,10 +1,17 @@
 """The log reader's plausibility limits: one band per kind of value (docs/safety.md), shared
-by the reader (`fgloc.io.logformat`) and the configuration (`fgloc.core.config`)."""
+by the reader (`fgloc.io.logformat`), the device decoders and the configuration
+(`fgloc.core.config`), and `check_limits`, which holds a record to them. Finite values no
+sensor produces are bad lines, not estimator input; which band a field lies in is part of the
+record's definition (`fgloc.core.records.spec`)."""
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Protocol
+
+from fgloc.core.errors import RecordError
+from fgloc.core.records import RECORD_TYPES, TYPE_NAMES, Anchor, Band, Record
 
 
 @dataclass(frozen=True)
@@ -26,3 +33,87 @@ class Limits:
 
 
 DEFAULT_LIMITS = Limits()
+
+
+class PlausibilityLimits(Protocol):
+    """The bands a record's values must lie in (the config's `limits` section has them all)."""
+
+    @property
+    def max_range_m(self) -> float: ...
+    @property
+    def max_coord_m(self) -> float: ...
+    @property
+    def max_height_m(self) -> float: ...
+    @property
+    def min_sigma_m(self) -> float: ...
+    @property
+    def max_sigma_m(self) -> float: ...
+    @property
+    def min_sigma_rad(self) -> float: ...
+    @property
+    def max_sigma_rad(self) -> float: ...
+    @property
+    def max_angle_rad(self) -> float: ...
+    @property
+    def max_interval_s(self) -> float: ...
+    @property
+    def max_abs_rx_dbm(self) -> float: ...
+
+
+def _bands_of(cls: type) -> list[tuple[str, Band]]:
+    """(field, band) of a record type's checked fields."""
+    return [(f.name, f.metadata["band"]) for f in fields(cls) if f.metadata.get("band")]
+
+
+_TYPE_BANDS = {cls: _bands_of(cls) for cls in RECORD_TYPES.values()}
+
+
+def check_limits(record: Record, limits: PlausibilityLimits = DEFAULT_LIMITS) -> None:
+    """Raise RecordError if a value of `record` lies outside its physical band (`Limits`).
+
+    The reader calls it on every record; a source that builds records itself (a device
+    decoder) can call it too."""
+    for name, band in _TYPE_BANDS[type(record)]:
+        value = getattr(record, name)
+        if value is None or (band == "sigma_m" and value == 0 and isinstance(record, Anchor)):
+            continue  # absent, or an exact anchor
+        values = value if isinstance(value, tuple) else (value,)
+        for axis, v in enumerate(values):
+            _check_band(TYPE_NAMES[type(record)], name, band, v, axis, limits)
+
+
+def _check_band(
+    kind: str, name: str, band: str, value: float, axis: int, limits: PlausibilityLimits
+) -> None:
+    if band == "position":
+        band = "height" if axis == 2 else "coord"
+    if band in _SIGMA_KNOBS:
+        low_knob, high_knob, unit = _SIGMA_KNOBS[band]
+        low, high = getattr(limits, low_knob), getattr(limits, high_knob)
+        if not low <= value <= high:
+            raise RecordError(
+                f"implausible {kind}: field '{name}' outside limits.min_{band}..max_{band} "
+                f"({value:g} {unit}, band {low:g} to {high:g})"
+            )
+        return
+    knob, unit = _BAND_KNOBS[band]
+    limit = getattr(limits, knob)
+    if abs(value) > limit:
+        raise RecordError(
+            f"implausible {kind}: field '{name}' beyond limits.{knob} "
+            f"(|{value:g}| > {limit:g}{unit})"
+        )
+
+
+_SIGMA_KNOBS = {
+    "sigma_m": ("min_sigma_m", "max_sigma_m", "m"),
+    "sigma_rad": ("min_sigma_rad", "max_sigma_rad", "rad"),
+}
+_BAND_KNOBS: dict[str, tuple[str, str]] = {
+    "range": ("max_range_m", " m"),
+    "coord": ("max_coord_m", " m"),
+    "height": ("max_height_m", " m"),
+    "angle": ("max_angle_rad", " rad"),
+    "interval": ("max_interval_s", " s"),
+    "rx": ("max_abs_rx_dbm", " dBm"),
+}

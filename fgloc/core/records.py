@@ -15,7 +15,7 @@ import numpy as np
 Vec3 = tuple[float, float, float]
 Mat3 = tuple[Vec3, Vec3, Vec3]
 
-# How the log reader checks a field's JSON value (it holds one checker per kind)
+# How the log reader checks a field's JSON value (`fgloc.io.schema` has one checker per kind)
 Check = Literal[
     "time",  # a number within ±1e12 s
     "node",  # a non-empty string ID
