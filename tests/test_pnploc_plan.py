@@ -3,15 +3,16 @@ plan format and `fgloc plan anchors`."""
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import struct
-import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
 import typer
+from PIL import Image
 from typer.testing import CliRunner
 
 from fgloc.cli.plan import plan_app
@@ -61,21 +62,14 @@ class _ZeroNoise:
 
 
 def _pixel(png: bytes, row: int, col: int) -> tuple[int, ...]:
-    """Decode an 8-bit RGB PNG written with filter 0 and read one pixel."""
-    width, height = struct.unpack(">II", png[16:24])
-    pos, idat = 8, b""
-    while pos < len(png):
-        (length,) = struct.unpack(">I", png[pos : pos + 4])
-        kind, data = png[pos + 4 : pos + 8], png[pos + 8 : pos + 8 + length]
-        (crc,) = struct.unpack(">I", png[pos + 8 + length : pos + 12 + length])
-        assert crc == zlib.crc32(kind + data) & 0xFFFFFFFF
-        idat += data if kind == b"IDAT" else b""
-        pos += 12 + length
-    raw = zlib.decompress(idat)
-    assert len(raw) == height * (1 + 3 * width)
-    start = row * (1 + 3 * width)
-    assert raw[start] == 0
-    return tuple(raw[start + 1 + 3 * col : start + 4 + 3 * col])
+    """Decode a PNG (with Pillow) and read one pixel."""
+    return tuple(int(v) for v in _decoded(png)[row, col])
+
+
+def _decoded(png: bytes) -> np.ndarray:
+    with Image.open(io.BytesIO(png)) as image:
+        assert image.format == "PNG" and image.mode == "RGB"
+        return np.asarray(image)
 
 
 def test_the_bisector_offset_from_ranges_is_the_signed_distance_from_the_plane() -> None:
@@ -281,6 +275,11 @@ def test_png_bytes_decode() -> None:
     assert tuple(colormap(np.array([0.0, 1.0]), 0.0, 1.0)[1]) == (253, 231, 37)
     with pytest.raises(ValueError):
         encode_png(np.zeros((3, 3), np.uint8))
+
+
+def test_a_png_decodes_to_the_very_pixels_encoded() -> None:
+    noise = np.random.default_rng(0).integers(0, 256, (31, 17, 3), dtype=np.uint8)
+    assert np.array_equal(_decoded(encode_png(noise)), noise)
 
 
 def test_the_heat_map_draws_anchors_where_they_are(tmp_path: Path) -> None:

@@ -1,21 +1,16 @@
-"""A small PNG writer (8-bit RGB, no dependency beyond zlib) and a colour map.
-
-PNG (ISO/IEC 15948): the 8-byte signature, then chunks of length, type, data and the CRC-32
-of type and data: IHDR (width, height, bit depth 8, colour type 2 = RGB), IDAT (the zlib
-stream of the rows, each led by filter byte 0) and IEND.
-"""
+"""PNG files of RGB images (8-bit, written by Pillow) and a colour map."""
 
 from __future__ import annotations
 
-import struct
-import zlib
+import io
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 
 from fgloc.core.errors import OutputError
 
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"  # the first 8 bytes of every PNG file
 # viridis at five stops: dark blue-violet (low) to yellow (high)
 VIRIDIS = np.array(
     [(68, 1, 84), (59, 82, 139), (33, 145, 140), (94, 201, 98), (253, 231, 37)], dtype=float
@@ -27,15 +22,9 @@ def encode_png(rgb: np.ndarray) -> bytes:
     image = np.asarray(rgb)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8 or image.size == 0:
         raise ValueError(f"expected a non-empty H x W x 3 uint8 image, got {image.shape}")
-    height, width = image.shape[:2]
-    rows = np.concatenate([np.zeros((height, 1), np.uint8), image.reshape(height, -1)], axis=1)
-    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return (
-        PNG_SIGNATURE
-        + _chunk(b"IHDR", header)
-        + _chunk(b"IDAT", zlib.compress(rows.tobytes(), 6))
-        + _chunk(b"IEND", b"")
-    )
+    out = io.BytesIO()
+    Image.fromarray(image, mode="RGB").save(out, format="PNG")
+    return out.getvalue()
 
 
 def write_png(path: str | Path, rgb: np.ndarray) -> None:
@@ -56,8 +45,3 @@ def colormap(values: np.ndarray, vmin: float, vmax: float) -> np.ndarray:
     lo = np.minimum(t.astype(int), len(VIRIDIS) - 2)
     frac = (t - lo)[..., None]
     return np.asarray(np.rint(VIRIDIS[lo] * (1 - frac) + VIRIDIS[lo + 1] * frac), dtype=np.uint8)
-
-
-def _chunk(kind: bytes, data: bytes) -> bytes:
-    crc = zlib.crc32(kind + data) & 0xFFFFFFFF
-    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
