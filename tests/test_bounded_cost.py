@@ -22,6 +22,7 @@ from fgloc.bench.fuzz_extreme import (
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import ConfigError
 from fgloc.core.limits import Limits
+from fgloc.core.reasons import implausible
 from fgloc.core.records import Anchor, CameraTrack, Estimate, Range
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.io.live.mapping import mapping_from_json
@@ -277,8 +278,8 @@ def test_a_shell_distance_and_anchor_beyond_the_bands_are_skipped_and_counted() 
     assert dec.counts["bad_frames"] == 2
     reasons = sorted(k for k in dec.counts if k.startswith("bad: implausible"))
     assert len(reasons) == 2  # counted by reason, as the reader counts a bad line
-    assert reasons[0].startswith("bad: implausible anchor: field 'xyz' beyond limits")
-    assert reasons[1].startswith("bad: implausible range: field 'range' beyond limits")
+    assert reasons[0].startswith(f"bad: {implausible('anchor', 'xyz', 'max_coord_m')}")
+    assert reasons[1].startswith(f"bad: {implausible('range', 'range', 'max_range_m')}")
     again = dec.feed(b"DIST,1,AN0,1000,1.00,0.00,0.99,20.47\r\n", 2.0)
     assert [type(r).__name__ for r in again] == ["Anchor", "Range"]  # not taken as seen
 

@@ -28,6 +28,7 @@ from fgloc.bench.fuzz_extreme import (
 )
 from fgloc.core.config import config_yaml, load_config
 from fgloc.core.errors import LogFormatError, RecordError
+from fgloc.core.reasons import Skip, implausible
 from fgloc.core.records import Estimate
 from fgloc.estimator import initialize
 from fgloc.estimator.initialize import Aperture, solve_lv
@@ -100,7 +101,7 @@ def test_the_bands_are_the_configs_limits_section() -> None:
     line = '{"type":"range","t":1,"a":"u","b":"a1","range":60}'
     assert _read([line])[1].bad == 0
     assert _read([line], limits=cfg.limits)[1].by_reason == {
-        "implausible range: field 'range' beyond limits.max_range_m": 1
+        implausible("range", "range", "max_range_m"): 1
     }
     assert load_config().limits.max_range_m == DEFAULT_LIMITS.max_range_m
     assert "limits:\n  max_range_m: 10000.0" in config_yaml(load_config())
@@ -212,7 +213,7 @@ def test_a_jump_back_in_time_is_one_warning() -> None:
     lines = [ANCHOR] + [_timed(t) for t in range(20)] + [_timed(t - 1000.0 + 19) for t in range(8)]
     records, report = _read(lines)
     assert len(records) == 21 and report.bad == 8
-    assert report.by_reason == {"out of order by more than 1 s": 8}
+    assert report.by_reason == {Skip.OUT_OF_ORDER: 8}
     assert report.warnings == [
         "time jumps back 1000.000 s at line 22: 8 lines from there dropped as out of order "
         "(a clock reset, or logs joined?)"

@@ -16,6 +16,7 @@ from typing import Any
 import pytest
 
 from fgloc.core.errors import LogFormatError, RecordError, SourceError
+from fgloc.core.reasons import Skip
 from fgloc.core.records import (
     Altitude,
     Anchor,
@@ -275,7 +276,7 @@ def test_one_record_from_the_future_does_not_rule_the_log() -> None:
     assert times == [10, 10.1, 10.2, 10.3, 10.4, 10.5]  # was: only 10, 10.1 and 7210
     assert report.bad == 1 and report.first_bad[0].line_no == 3
     assert report.first_bad[0].reason == "from the future: 7199.600 s ahead of the log's clock"
-    assert report.by_reason == {"from the future": 1}
+    assert report.by_reason == {Skip.FROM_FUTURE: 1}
 
 
 def test_a_real_gap_is_confirmed_by_the_records_after_it() -> None:

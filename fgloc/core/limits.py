@@ -11,6 +11,7 @@ from dataclasses import dataclass, fields
 from typing import Protocol
 
 from fgloc.core.errors import RecordError
+from fgloc.core.reasons import implausible, implausible_sigma
 from fgloc.core.records import RECORD_TYPES, TYPE_NAMES, Anchor, Band, Record
 
 
@@ -92,17 +93,14 @@ def _check_band(
         low, high = getattr(limits, low_knob), getattr(limits, high_knob)
         if not low <= value <= high:
             raise RecordError(
-                f"implausible {kind}: field '{name}' outside limits.min_{band}..max_{band} "
+                f"{implausible_sigma(kind, name, band)} "
                 f"({value:g} {unit}, band {low:g} to {high:g})"
             )
         return
     knob, unit = _BAND_KNOBS[band]
     limit = getattr(limits, knob)
     if abs(value) > limit:
-        raise RecordError(
-            f"implausible {kind}: field '{name}' beyond limits.{knob} "
-            f"(|{value:g}| > {limit:g}{unit})"
-        )
+        raise RecordError(f"{implausible(kind, name, knob)} (|{value:g}| > {limit:g}{unit})")
 
 
 _SIGMA_KNOBS = {

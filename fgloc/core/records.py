@@ -2,6 +2,9 @@
 
 Frames and units follow `log-format.md`: metres in a local ENU world frame, seconds, radians.
 Fields a record carries that v1 does not name are kept in `extra` so that a log round-trips.
+These dataclasses are the one definition of the format's fields: each field says (`spec`) how
+the reader checks it, its unit and its plausibility band, and the reader's table
+(`fgloc.io.schema.SCHEMA`) and band checks (`fgloc.core.limits`) are derived from them.
 """
 
 from __future__ import annotations

@@ -52,6 +52,7 @@ from typing import IO, Any
 
 from fgloc.core.errors import LogFormatError, RecordError
 from fgloc.core.limits import DEFAULT_LIMITS, Limits, PlausibilityLimits, check_limits
+from fgloc.core.reasons import Skip, out_of_order
 from fgloc.core.records import Record, record_time
 from fgloc.io.schema import (
     MAX_ABS_TIME_S,
@@ -146,7 +147,7 @@ class ReadReport:
         self.bad += 1
         kind = _reason_class(reason)
         if kind not in self.by_reason and len(self.by_reason) >= MAX_REASON_CLASSES:
-            kind = "other reasons"
+            kind = Skip.OTHER.value
         self.by_reason[kind] += 1
         if len(self.first_bad) < KEEP_BAD_LINES or line_no < self.first_bad[-1].line_no:
             bisect.insort(self.first_bad, BadLine(line_no, reason, text[:KEEP_TEXT]), key=_line)
@@ -252,11 +253,7 @@ class _TimeOrder:
             self._jump = _Jump(entry, t)
         elif t is not None and t < self.clock - self.max_late_s:
             late = f"{self.clock - t:.3f} s late"
-            self._bad(
-                entry.line_no,
-                f"out of order by more than {self.max_late_s:g} s ({late})",
-                entry.text,
-            )
+            self._bad(entry.line_no, f"{out_of_order(self.max_late_s)} ({late})", entry.text)
             if self._back is None:
                 self._back = _BackJump(entry.line_no, self.clock - t)
             else:
@@ -298,7 +295,7 @@ class _TimeOrder:
             self._out.append(jump.entry.record)
         else:
             ahead = jump.t - max(self.clock, *jump.stayed)
-            reason = f"from the future: {ahead:.3f} s ahead of the log's clock"
+            reason = f"{Skip.FROM_FUTURE}: {ahead:.3f} s ahead of the log's clock"
             self._bad(jump.entry.line_no, reason, jump.entry.text)
         self._queue.extendleft(reversed(jump.held))
 
@@ -368,7 +365,9 @@ def _line_text(line: bytes | str | LineFault, first: bool) -> str:
             line = line.decode("utf-8")
         except UnicodeDecodeError as err:
             byte = line[err.start]
-            raise RecordError(f"not UTF-8 (byte 0x{byte:02x} at column {err.start + 1})") from err
+            raise RecordError(
+                f"{Skip.NOT_UTF8} (byte 0x{byte:02x} at column {err.start + 1})"
+            ) from err
     else:
         _check_length(len(line) - line.endswith("\n"))
     return (line.removeprefix("\ufeff") if first else line).strip()
@@ -376,7 +375,7 @@ def _line_text(line: bytes | str | LineFault, first: bool) -> str:
 
 def _check_length(length: int) -> None:
     if length > MAX_LINE_BYTES:
-        raise RecordError(f"line longer than {MAX_LINE_BYTES} bytes")
+        raise RecordError(Skip.TOO_LONG.value)
 
 
 def _preview(line: bytes | str | LineFault) -> str:
@@ -388,11 +387,11 @@ def _decode(text: str) -> Any:
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
-        raise RecordError(f"not valid JSON ({err.msg})") from err
+        raise RecordError(f"{Skip.NOT_JSON} ({err.msg})") from err
     except RecursionError as err:
-        raise RecordError("not valid JSON (nested too deep)") from err
+        raise RecordError(f"{Skip.NOT_JSON} (nested too deep)") from err
     except ValueError as err:  # an integer literal beyond Python's 4300-digit conversion limit
-        raise RecordError("not valid JSON (an integer literal too long)") from err
+        raise RecordError(f"{Skip.NOT_JSON} (an integer literal too long)") from err
 
 
 def read_log(

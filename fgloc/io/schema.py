@@ -15,6 +15,7 @@ from typing import Any
 
 from fgloc.core.errors import RecordError
 from fgloc.core.limits import DEFAULT_LIMITS, PlausibilityLimits, check_limits
+from fgloc.core.reasons import Skip, missing_field
 from fgloc.core.records import (
     RECORD_TYPES,
     TYPE_NAMES,
@@ -219,10 +220,10 @@ _KNOWN = {kind: {name for name, _, _ in table} | {"type"} for kind, table in SCH
 def parse_record(obj: Any, limits: PlausibilityLimits = DEFAULT_LIMITS) -> Record:
     """Turn one decoded JSON object into its typed record; raises RecordError saying why not."""
     if not isinstance(obj, dict):
-        raise RecordError("line is not a JSON object")
+        raise RecordError(Skip.NOT_OBJECT.value)
     kind = obj.get("type")
     if not isinstance(kind, str):
-        raise RecordError("missing 'type' string")
+        raise RecordError(Skip.NO_TYPE.value)
     if kind not in SCHEMA:
         raise RecordError(f"unknown type {_show(kind)}")
     values: dict[str, Any] = {}
@@ -230,7 +231,7 @@ def parse_record(obj: Any, limits: PlausibilityLimits = DEFAULT_LIMITS) -> Recor
         raw = obj.get(name)
         if raw is None:
             if required:
-                raise RecordError(f"{kind}: missing field '{name}'")
+                raise RecordError(missing_field(kind, name))
             continue
         checked = check(raw, name)
         if checked is not None:
@@ -248,9 +249,9 @@ def parse_record(obj: Any, limits: PlausibilityLimits = DEFAULT_LIMITS) -> Recor
 def _check_semantics(record: Record) -> None:
     a, b = getattr(record, "a", None), getattr(record, "b", None)
     if a is not None and a == b:
-        raise RecordError(f"'a' and 'b' are the same node ({_show(a)})")
+        raise RecordError(f"{Skip.SAME_NODE} ({_show(a)})")
     if isinstance(record, Odometry) and record.t < record.t0:
-        raise RecordError(f"odometry: 't' is before 't0' (by {record.t0 - record.t:.6g} s)")
+        raise RecordError(f"{Skip.ODOMETRY_BACKWARDS} (by {record.t0 - record.t:.6g} s)")
     z_min, z_max = getattr(record, "z_min", None), getattr(record, "z_max", None)
     if isinstance(record, Region) and z_min is not None and z_max is not None and z_min > z_max:
         raise RecordError(f"region: 'z_min' {z_min:g} is above 'z_max' {z_max:g}")
