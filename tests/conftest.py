@@ -22,6 +22,7 @@ TIERS = ("unit", "integration", "accuracy")
 # files whose tests start processes, ptys, Ray or the viewer
 INTEGRATION = {
     "test_bounded_cost.py",
+    "test_cli.py",
     "test_distributed.py",
     "test_extreme_values.py",
     "test_live_e2e.py",
