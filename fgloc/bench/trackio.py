@@ -21,14 +21,13 @@ import numpy as np
 
 from fgloc.bench.baselines.oracle import oracle_static_fits
 from fgloc.bench.baselines.trackio import BaselineTracker
+from fgloc.bench.harness import Col, grid, table
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import ConfigError
 from fgloc.core.records import Estimate, Fix, Record, Truth
-from fgloc.estimator.batch import BatchSmoother
-from fgloc.estimator.decoupled import DecoupledTracker
-from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
+from fgloc.estimator.rounds import drive
 from fgloc.eval.metrics import CHI2_95, evaluate, truth_tracks
+from fgloc.pipeline.loop import make_smoother, make_tracker
 from fgloc.sim.trackio import UAV_ID, SimOutput, TrackioScenario, simulate_trackio
 from fgloc.world.radio import radio_names, radio_profile
 
@@ -76,31 +75,29 @@ def run_method(method: str, records: Sequence[Record], config: EstimatorConfig) 
     period = config.online.round_period_s
     if method == "fgloc-batch":
         start = time.perf_counter()
-        res = BatchSmoother(config).smooth(records)
+        res = make_smoother(config).smooth(records)
         wall = time.perf_counter() - start
         return MethodRun(res.estimates, [wall / max(res.rounds, 1)], wall, res.rounds)
     step: Callable[[list[Record]], list[Estimate]]
     if method.startswith("fgloc-online"):
         # -nocov: the same tracker, estimates without covariances; -decoupled: the UAV in a
         # graph of its own and the nodes in shards, in this process
-        update: dict[str, object] = {"covariance": False} if method.endswith("nocov") else {}
+        update: dict[str, object] = {"engine": "joint"}
+        if method.endswith("nocov"):
+            update["covariance"] = False
         if method.endswith("decoupled"):
             update = {"engine": "decoupled", "workers": 1}
         online = config.online.model_copy(update=update)
-        config = config.model_copy(update={"online": online})
-        tracker = (
-            DecoupledTracker(config) if method.endswith("decoupled") else OnlineTracker(config)
-        )
+        tracker = make_tracker(config.model_copy(update={"online": online}))
         step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
     else:
         baseline = BaselineTracker(method, period_s=period)
         step = baseline.update
     estimates, latency = [], []
     start = time.perf_counter()
-    for rnd in iter_rounds(records, period):
-        t0 = time.perf_counter()
-        estimates += step(rnd)
-        latency.append(time.perf_counter() - t0)
+    for _, out, seconds in drive(step, records, period):
+        estimates += out
+        latency.append(seconds)
     return MethodRun(estimates, latency, time.perf_counter() - start, len(latency))
 
 
@@ -117,21 +114,31 @@ def accuracy_bench(
     list, or `all`), plus the reference rows. Keys are the method names when `radio` is one
     profile, `profile/method` otherwise; `format_accuracy` prints one table per profile."""
     names = radio_names(radio)
-    stats: dict[str, MethodStats] = {}
-    for name in names:
-        rows = [*methods, *(REFERENCES if references else ())]
-        per = {m: MethodStats(method=m, radio=name) for m in rows}
-        for seed in seeds:
-            sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, radio=name))
-            span = (sim.scenario.t0_s, sim.scenario.t0_s + duration_s)
-            for method in methods:
-                run = run_method(method, sim.records, config)
-                _accumulate(per[method], run, sim.truth, span)
-                log(f"  {name} seed {seed} {method:<18} {run.wall_s:7.2f} s")
-            if references:
-                _accumulate_references(per, sim)
-        stats.update({(m if len(names) == 1 else f"{name}/{m}"): s for m, s in per.items()})
-    return stats
+    refs = (*REFERENCES,) if references else ()
+    per = {
+        name: {m: MethodStats(method=m, radio=name) for m in (*methods, *refs)} for name in names
+    }
+
+    def simulate(name: str, seed: int) -> SimOutput:
+        return simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, radio=name))
+
+    def run(method: str, sim: SimOutput) -> MethodRun | None:
+        return None if method == _REFERENCES else run_method(method, sim.records, config)
+
+    runs = [*methods, *([_REFERENCES] if references else [])]
+    for cell in grid(names, seeds, runs, simulate, run):
+        if cell.result is None:
+            _accumulate_references(per[cell.profile], cell.sim)
+            continue
+        span = (cell.sim.scenario.t0_s, cell.sim.scenario.t0_s + duration_s)
+        _accumulate(per[cell.profile][cell.method], cell.result, cell.sim.truth, span)
+        log(f"  {cell.profile} seed {cell.seed} {cell.method:<18} {cell.result.wall_s:7.2f} s")
+    return {
+        (m if len(names) == 1 else f"{name}/{m}"): s for name in names for m, s in per[name].items()
+    }
+
+
+_REFERENCES = "references"  # the reference rows of a seed, in `grid`'s run after the methods
 
 
 def _accumulate(
@@ -185,61 +192,69 @@ def _profile_line(radio: str) -> str:
 
 
 def _error_table(rows: list[MethodStats]) -> str:
-    groups = "".join(f"{' ' + c + ' ':-^18}" + " " for c in CLASSES)
-    head = f"{'method':<20}" + " ".join(f"{'med':>6}{'p90':>6}{'rmse':>6}" for _ in CLASSES)
-    out = ["horizontal error (m) per class, seeds pooled", f"{'':<20}{groups}".rstrip(), head]
-    out.append("-" * len(head))
-    for s in rows:
-        label = REFERENCES.get(s.method, s.method)
-        cells = " ".join(_error_cells(s.errors[c]) for c in CLASSES)
-        out.append(f"{label:<20}{cells}".rstrip())
-    if any(s.method == "oracle" for s in rows):
-        out.append("oracle: each static node fitted to the true positions it ranged (hop2: static)")
-    return "\n".join(out)
+    columns = [Col("method", 20, align="<")]
+    for k, c in enumerate(CLASSES):
+        columns += [
+            Col("med", 6, ".2f", before=" " if k else "", group=c),
+            Col("p90", 6, ".2f", group=c),
+            Col("rmse", 6, ".2f", group=c),
+        ]
+    lines: list[list[object]] = [[REFERENCES.get(s.method, s.method)] for s in rows]
+    for line, s in zip(lines, rows, strict=True):
+        for c in CLASSES:
+            line += _error_cells(s.errors[c])
+    oracle = any(s.method == "oracle" for s in rows)
+    return table(
+        columns,
+        lines,
+        title=["horizontal error (m) per class, seeds pooled"],
+        notes=["oracle: each static node fitted to the true positions it ranged (hop2: static)"]
+        * oracle,
+    )
 
 
-def _error_cells(arrays: list[np.ndarray]) -> str:
+def _error_cells(arrays: list[np.ndarray]) -> list[float | None]:
     e = np.concatenate(arrays) if arrays else np.zeros(0)
     if not len(e):
-        return f"{'-':>6}{'-':>6}{'-':>6}"
+        return [None, None, None]
     med, p90 = np.percentile(e, [50, 90])
-    return f"{med:>6.2f}{p90:>6.2f}{np.sqrt(np.mean(e**2)):>6.2f}"
+    return [med, p90, np.sqrt(np.mean(e**2))]
 
 
 def _consistency_table(rows: list[MethodStats]) -> str:
-    groups = "".join(f"{' ' + c + ' ':-^12}" + " " for c in CLASSES)
-    head = (
-        f"{'method':<19}"
-        + "".join(f"{'in95':>6}{'NEES':>6} " for _ in CLASSES)
-        + f"{'cover':>7}{'lat p50':>8}{'lat p99':>8}{'rnd/s':>6}"
-    )
-    out = [
-        "share inside the 95 % ellipse and mean NEES, horizontal (honest: 95 %, 2); coverage; "
-        "ms per round",
-        f"{'':<19}{groups}".rstrip(),
-        head,
-        "-" * len(head),
+    columns = [Col("method", 19, align="<")]
+    for k, c in enumerate(CLASSES):
+        columns += [Col("in95", 6, before=" " if k else "", group=c), Col("NEES", 6, group=c)]
+    columns += [
+        Col("cover", 7, before=" "),
+        Col("lat p50", 8, ".1f"),
+        Col("lat p99", 8, ".1f"),
+        Col("rnd/s", 6, ".0f"),
     ]
+    lines = []
     for s in (s for s in rows if s.method not in REFERENCES):
-        cells = "".join(_consistency_cells(s.nees_h[c]) for c in CLASSES)
+        cells = [v for c in CLASSES for v in _consistency_cells(s.nees_h[c])]
         cover = [v for c in ("static", "walking", "hop2") for v in s.coverage[c]]
         lat = np.asarray(s.latency_s) * 1e3
         p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
         rate = s.rounds / s.wall_s if s.wall_s else np.nan
-        out.append(
-            f"{s.method:<19}{cells}{_pct(float(np.mean(cover)) if cover else np.nan):>7}"
-            f"{p50:>8.1f}{p99:>8.1f}{rate:>6.0f}"
+        lines.append(
+            [s.method, *cells, _pct(float(np.mean(cover)) if cover else np.nan), p50, p99, rate]
         )
-    return "\n".join(out)
+    title = (
+        "share inside the 95 % ellipse and mean NEES, horizontal (honest: 95 %, 2); coverage; "
+        "ms per round"
+    )
+    return table(columns, lines, title=[title])
 
 
-def _consistency_cells(arrays: list[np.ndarray]) -> str:
+def _consistency_cells(arrays: list[np.ndarray]) -> list[str | None]:
     nees = np.concatenate(arrays) if arrays else np.zeros(0)
     if not len(nees):
-        return f"{'-':>6}{'-':>6} "
+        return [None, None]
     mean = float(np.mean(nees))
     shown = f"{mean:.2f}" if mean < 10 else f"{mean:.1f}" if mean < 100 else f"{mean:.0f}"
-    return f"{_pct(float(np.mean(nees <= CHI2_95[2]))):>6}{shown:>6} "
+    return [_pct(float(np.mean(nees <= CHI2_95[2]))), shown]
 
 
 def _pct(share: float) -> str:

@@ -1,0 +1,129 @@
+"""The benchmark harness: scenarios (profile x seed) x methods -> one result per cell, and the
+one table printer every benchmark prints its rows with.
+
+`grid` runs each method over each (profile, seed) scenario, simulated once, in the order the
+benchmarks report them (profiles, then seeds, then methods). `table` lays rows out in
+fixed-width columns (`Col`: a heading, a width, how a value is written) under an optional
+title, an optional line of column groups and a rule, or as a Markdown table (`markdown=True`);
+`None` in a row prints as `-`. A benchmark's `format_*` says only which columns it has and
+what goes in them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+P = TypeVar("P")  # a profile: a radio profile's name, a (space, radio) pair...
+S = TypeVar("S")  # what a profile and a seed simulate to
+R = TypeVar("R")  # what a method gives on one scenario
+
+
+@dataclass(frozen=True)
+class Cell(Generic[P, S, R]):
+    """One method on one scenario: the profile, the seed, the simulation and the result."""
+
+    profile: P
+    seed: int
+    method: str
+    sim: S
+    result: R
+
+
+def grid(
+    profiles: Sequence[P],
+    seeds: Sequence[int],
+    methods: Sequence[str],
+    simulate: Callable[[P, int], S],
+    run: Callable[[str, S], R],
+) -> Iterator[Cell[P, S, R]]:
+    """Every method on every (profile, seed) scenario; each scenario simulated once, before
+    its methods run. Lazy: a caller can log each cell as it comes."""
+    for profile in profiles:
+        for seed in seeds:
+            sim = simulate(profile, seed)
+            for method in methods:
+                yield Cell(profile, seed, method, sim, run(method, sim))
+
+
+Format = str | Callable[[Any], str]
+
+
+@dataclass(frozen=True)
+class Col:
+    """A column: its heading, its width (0: as wide as its text), how a value is written (a
+    format spec such as `.2f`, or a function to the text), alignment (`>` right, `<` left),
+    the text between it and the column before, and the group it belongs to (a line above the
+    headings spans each run of columns of one group)."""
+
+    head: str
+    width: int = 0
+    fmt: Format = ""
+    align: str = ">"
+    before: str = ""
+    group: str = ""
+
+    def text(self, value: object) -> str:
+        if value is None:
+            shown = "-"
+        elif isinstance(value, str):
+            shown = value
+        elif isinstance(self.fmt, str):
+            shown = format(value, self.fmt)
+        else:
+            shown = self.fmt(value)
+        return f"{self.before}{shown:{self.align}{self.width}}"
+
+
+def table(
+    columns: Sequence[Col],
+    rows: Sequence[Sequence[object]],
+    title: Sequence[str] = (),
+    notes: Sequence[str] = (),
+    rule: bool = True,
+    rule_extra: int = 0,
+    markdown: bool = False,
+) -> str:
+    """The rows (one value per column) under the title lines and the headings, then the
+    notes. Fixed width: a group line where columns have groups, a rule of `-` as long as the
+    headings (plus `rule_extra`) when `rule`. Markdown: `| a | b |` lines under `|---|`."""
+    if markdown:
+        body = [_markdown([c.head for c in columns]), "|---" * len(columns) + "|"]
+        body += [_markdown([_plain(v) for v in row]) for row in rows]
+        return "\n".join([*title, *body, *notes])
+    head = "".join(f"{c.before}{c.head:{c.align}{c.width}}" for c in columns)
+    lines = [*title]
+    if any(c.group for c in columns):
+        lines.append(_group_line(columns))
+    lines.append(head)
+    if rule:
+        lines.append("-" * (len(head) + rule_extra))
+    for row in rows:
+        if len(row) != len(columns):
+            raise ValueError(f"a row of {len(row)} values for {len(columns)} columns")
+        lines.append("".join(c.text(v) for c, v in zip(columns, row, strict=True)))
+    return "\n".join([*lines, *notes])
+
+
+def _group_line(columns: Sequence[Col]) -> str:
+    """Each run of columns of one group under its name, centred in dashes."""
+    out, k = "", 0
+    while k < len(columns):
+        group, first = columns[k].group, columns[k]
+        span = [first]
+        while group and k + len(span) < len(columns) and columns[k + len(span)].group == group:
+            span.append(columns[k + len(span)])
+        width = sum(c.width for c in span) + sum(len(c.before) for c in span[1:])
+        label = f" {group} " if group else ""
+        out += " " * len(first.before) + f"{label:{'-' if group else ' '}^{width}}"
+        k += len(span)
+    return out.rstrip()
+
+
+def _plain(value: object) -> str:
+    return "-" if value is None else str(value)
+
+
+def _markdown(cells: Sequence[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
