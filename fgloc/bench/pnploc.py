@@ -26,14 +26,15 @@ from typing import Any
 import numpy as np
 
 from fgloc.bench.baselines.pnploc_lm import EpochLm, EpochLmConfig
+from fgloc.bench.harness import Col, grid, table
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Anchor, Estimate, Record, Truth
 from fgloc.estimator.graphpool import WorkerPipes
-from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
+from fgloc.estimator.rounds import drive
 from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.pipeline.loop import make_tracker
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
-from fgloc.systems.pnploc.fleet import TagFleet, tag_of
+from fgloc.systems.pnploc.fleet import tag_of
 from fgloc.systems.pnploc.tag import TagFilter
 from fgloc.world.radio import radio_names
 from fgloc.world.spaces import SPACES
@@ -62,27 +63,26 @@ def run_pnploc_method(
     """Estimates, the latency of each round of records, and the wall time of one method."""
     period = config.online.round_period_s
     step: Callable[[list[Record]], list[Estimate]]
-    if method == "fgloc-tagfilter":
-        fleet = TagFleet(config)
-        step = lambda rnd: fleet.round(rnd).estimates  # noqa: E731
-    elif method.startswith("lm"):
+    if method.startswith("lm"):
         selection = SELECTION if method.endswith("selected") else {}
         lm = EpochLm(EpochLmConfig(epoch_s=sim.schedule.round_s, **selection))  # type: ignore[arg-type]
         step = lm.update
     else:
+        # fgloc-tagfilter: one filter per tag, in this process; else the joint graph
+        online: dict[str, object] = {"engine": "joint"}
+        if method == "fgloc-tagfilter":
+            online = {"engine": "tagfilter", "workers": 1}
+        update: dict[str, object] = {"online": config.online.model_copy(update=online)}
         if method.endswith("selected"):
-            config = config.model_copy(
-                update={"tdoa": config.tdoa.model_copy(update=dict(SELECTION))}
-            )
-        tracker = OnlineTracker(config)
+            update["tdoa"] = config.tdoa.model_copy(update=dict(SELECTION))
+        tracker = make_tracker(config.model_copy(update=update))
         step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
     estimates: list[Estimate] = []
     latency = []
     start = time.perf_counter()
-    for rnd in iter_rounds(sim.overheard, period):
-        t0 = time.perf_counter()
-        estimates += step(rnd)
-        latency.append(time.perf_counter() - t0)
+    for _, out, seconds in drive(step, sim.overheard, period):
+        estimates += out
+        latency.append(seconds)
     if method.startswith("lm"):
         estimates += lm.finish()
     return estimates, latency, time.perf_counter() - start
@@ -98,19 +98,24 @@ def pnploc_bench(
     log: Callable[[str], None] = print,
 ) -> dict[tuple[str, str], list[PnplocStats]]:
     """Every method over every seed, per (space, profile)."""
-    out: dict[tuple[str, str], list[PnplocStats]] = {}
-    for space in spaces:
-        for name in radio_names(radio):
-            per = {m: PnplocStats(m) for m in methods}
-            for seed in seeds:
-                sc = PnplocScenario(seed=seed, space=space, radio=name, duration_s=duration_s)
-                sim = simulate_pnploc(sc)
-                for method in methods:
-                    estimates, latency, wall = run_pnploc_method(method, sim, config)
-                    _accumulate(per[method], estimates, latency, wall, sim)
-                    log(f"  {space} {name} seed {seed} {method:<22} {wall:6.1f} s")
-            out[(space, name)] = list(per.values())
-    return out
+    profiles = [(space, name) for space in spaces for name in radio_names(radio)]
+    per = {p: {m: PnplocStats(m) for m in methods} for p in profiles}
+
+    def simulate(profile: tuple[str, str], seed: int) -> PnplocOutput:
+        space, name = profile
+        return simulate_pnploc(
+            PnplocScenario(seed=seed, space=space, radio=name, duration_s=duration_s)
+        )
+
+    def run(method: str, sim: PnplocOutput) -> tuple[list[Estimate], list[float], float]:
+        return run_pnploc_method(method, sim, config)
+
+    for cell in grid(profiles, seeds, methods, simulate, run):
+        _accumulate(per[cell.profile][cell.method], *cell.result, cell.sim)
+        space, name = cell.profile
+        wall = cell.result[2]
+        log(f"  {space} {name} seed {cell.seed} {cell.method:<22} {wall:6.1f} s")
+    return {p: list(stats.values()) for p, stats in per.items()}
 
 
 def _accumulate(
@@ -134,41 +139,47 @@ def _accumulate(
 
 
 def format_pnploc(results: dict[tuple[str, str], list[PnplocStats]]) -> str:
+    columns = [Col("method", 23, align="<")]
+    for c in CLASSES:
+        columns += [
+            Col(c[:6] + " p50", 11, ".2f"),
+            Col("p75", 6, ".2f"),
+            Col("p90", 6, ".2f"),
+            Col("in95", 7),
+        ]
+    columns += [
+        Col("upd/s", 7, ".1f"),
+        Col("lat p50", 8, ".1f"),
+        Col("lat p99", 8, ".1f"),
+        Col("tag upd/s", 10, ".0f"),
+    ]
     blocks = []
     for (space, radio), rows in results.items():
         area = SPACES[space]().area_m2
-        head = (
-            f"{'method':<23}"
-            + "".join(f"{c[:6] + ' p50':>11}{'p75':>6}{'p90':>6}{'in95':>7}" for c in CLASSES)
-            + f"{'upd/s':>7}{'lat p50':>8}{'lat p99':>8}{'tag upd/s':>10}"
-        )
-        lines = [
+        title = (
             f"{space} ({area:.0f} m²), radio profile '{radio}': horizontal error (m), share "
-            "inside the 95 % ellipse; updates per tag per second; ms per round of records",
-            head,
-            "-" * len(head),
-        ]
-        lines += [_row(s) for s in rows]
-        blocks.append("\n".join(lines))
+            "inside the 95 % ellipse; updates per tag per second; ms per round of records"
+        )
+        blocks.append(table(columns, [_row(s) for s in rows], title=[title]))
     return "\n\n".join(blocks)
 
 
-def _row(s: PnplocStats) -> str:
-    cells = ""
+def _row(s: PnplocStats) -> list[object]:
+    cells: list[object] = [s.method]
     for c in CLASSES:
         e = np.concatenate(s.errors_h[c]) if s.errors_h[c] else np.zeros(0)
         nees = np.concatenate(s.nees_h[c]) if s.nees_h[c] else np.zeros(0)
         if len(e):
             p50, p75, p90 = np.percentile(e, [50, 75, 90])
             in95 = f"{100 * float(np.mean(nees <= CHI2_95[2])):.0f}%" if len(nees) else "-"
-            cells += f"{p50:>11.2f}{p75:>6.2f}{p90:>6.2f}{in95:>7}"
+            cells += [p50, p75, p90, in95]
         else:
-            cells += f"{'-':>11}{'-':>6}{'-':>6}{'-':>7}"
+            cells += [None, None, None, None]
     lat = np.asarray(s.latency_s) * 1e3
     p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
     rate = s.measured / s.tag_seconds if s.tag_seconds else np.nan
     throughput = s.measured / s.wall_s if s.wall_s else np.nan
-    return f"{s.method:<23}{cells}{rate:>7.1f}{p50:>8.1f}{p99:>8.1f}{throughput:>10.0f}"
+    return [*cells, rate, p50, p99, throughput]
 
 
 WARMUP_S = 3.0
@@ -234,12 +245,8 @@ def tag_scale_bench(
     sim = simulate_pnploc(sc)
     period = sim.schedule.round_s
     anchors: list[Record] = [r for r in sim.overheard if isinstance(r, Anchor)]
-    rounds: list[dict[str, list[Record]]] = []
-    for rnd in iter_rounds([r for r in sim.overheard if not isinstance(r, Anchor)], period):
-        per_tag: dict[str, list[Record]] = defaultdict(list)
-        for rec in rnd:
-            per_tag[tag_of(rec)].append(rec)
-        rounds.append(per_tag)
+    measured = [r for r in sim.overheard if not isinstance(r, Anchor)]
+    rounds = [per_tag for _, per_tag, _ in drive(_by_tag, measured, period)]
     tags = [t.id for t in sim.tags]
     rows = []
     for w in workers:
@@ -249,6 +256,13 @@ def tag_scale_bench(
         ]
         rows.append(_replay(w, shares, anchors, rounds, config, period))
     return rows
+
+
+def _by_tag(rnd: list[Record]) -> dict[str, list[Record]]:
+    per_tag: dict[str, list[Record]] = defaultdict(list)
+    for rec in rnd:
+        per_tag[tag_of(rec)].append(rec)
+    return per_tag
 
 
 def _share(n_tags: int, n_templates: int, k: int, workers: int, i: int) -> int:
@@ -308,25 +322,36 @@ def _replay(
 
 
 def format_tag_scale(rows: list[TagScaleRow]) -> str:
-    head = (
-        f"{'workers':>7}{'tags':>7}{'upd/s':>9}{'needed':>9}{'upd p50':>9}{'upd p99':>9}"
-        f"{'round p99':>11}{'period':>8}{'real-time':>11}{'entry p99':>11}"
-    )
-    out = [
+    columns = [
+        Col("workers", 7),
+        Col("tags", 7),
+        Col("upd/s", 9, ".0f"),
+        Col("needed", 9, ".0f"),
+        Col("upd p50", 9, ".2f"),
+        Col("upd p99", 9, ".2f"),
+        Col("round p99", 11, ".1f"),
+        Col("period", 8, ".0f"),
+        Col("real-time", 11, lambda v: f"{v:.2f}x"),
+        Col("entry p99", 11, ".1f"),
+    ]
+    lines = [
+        [
+            r.workers,
+            r.tags,
+            r.updates / r.wall_s,
+            r.tags / r.period_s,
+            np.percentile(r.update_ms, 50),
+            np.percentile(r.update_ms, 99),
+            np.percentile(r.round_ms, 99),
+            1e3 * r.period_s,
+            len(r.round_ms) * r.period_s / r.wall_s,
+            np.percentile(r.entry_ms, 99) if len(r.entry_ms) else np.nan,
+        ]
+        for r in rows
+    ]
+    title = (
         "tag updates: one TagFilter update per tag per round of the atrium's schedule; "
         f"ms per update and per round after the first {WARMUP_S:g} s (when every tag "
-        "enters at once: its updates' p99 last)",
-        head,
-        "-" * len(head),
-    ]
-    for r in rows:
-        needed = r.tags / r.period_s
-        rate = r.updates / r.wall_s
-        realtime = len(r.round_ms) * r.period_s / r.wall_s
-        out.append(
-            f"{r.workers:>7}{r.tags:>7}{rate:>9.0f}{needed:>9.0f}"
-            f"{np.percentile(r.update_ms, 50):>9.2f}{np.percentile(r.update_ms, 99):>9.2f}"
-            f"{np.percentile(r.round_ms, 99):>11.1f}{1e3 * r.period_s:>8.0f}{realtime:>10.2f}x"
-            f"{np.percentile(r.entry_ms, 99) if len(r.entry_ms) else np.nan:>11.1f}"
-        )
-    return "\n".join(out)
+        "enters at once: its updates' p99 last)"
+    )
+    return table(columns, lines, title=[title])
