@@ -8,12 +8,10 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import numpy as np
-
+from fgloc.bench.harness import Col, class_scores, median_in95, table
 from fgloc.core.config import EstimatorConfig
-from fgloc.estimator.batch import BatchSmoother
-from fgloc.estimator.chunked import ChunkedSmoother
-from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.eval.metrics import evaluate
+from fgloc.pipeline.loop import make_smoother
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
 GROUPS = ("hop1-static", "hop1-walking", "hop2-static", "hop2-walking", "uav")
@@ -54,36 +52,33 @@ def chunk_bench(
     rows = []
     for label, chunked in runs:
         start = time.perf_counter()
-        smoother = BatchSmoother(config) if chunked is None else ChunkedSmoother(chunked)
+        smoother = make_smoother(config) if chunked is None else make_smoother(chunked, True)
         estimates = smoother.smooth(sim.records).estimates
         wall = time.perf_counter() - start
         result = evaluate(estimates, sim.truth, span)
-        rows.append(
-            ChunkRow(
-                label,
-                wall,
-                duration_s,
-                {g: float(np.median(e)) for g, e in result.errors_h.items()},
-                {g: float(np.mean(result.nees_h[g] < CHI2_95[2])) for g in result.nees_h},
-            )
-        )
+        median, in95 = class_scores(result, {g: (g,) for g in result.errors_h})
+        rows.append(ChunkRow(label, wall, duration_s, median, in95))
         log(f"  {label:<20} {wall:7.1f} s")
     return rows
 
 
 def format_chunks(rows: list[ChunkRow], chunk_s: float, overlap_s: float) -> str:
-    head = f"{'run':<20}{'wall s':>8}{'h log/min':>10}" + "".join(f"{g[:12]:>14}" for g in GROUPS)
-    out = [
+    columns = [Col("run", 20, align="<"), Col("wall s", 8, ".1f"), Col("h log/min", 10, ".3f")]
+    columns += [Col(g[:12], 14) for g in GROUPS]
+    lines = [
+        [
+            r.label,
+            r.wall_s,
+            (r.log_s / 3600.0) / (r.wall_s / 60.0),
+            *(
+                median_in95(r.median_m[g], r.in95[g], 3) if g in r.median_m else None
+                for g in GROUPS
+            ),
+        ]
+        for r in rows
+    ]
+    title = [
         f"batch smoothing, whole log vs chunks of {chunk_s:g} s (+{overlap_s:g} s either side)",
         "per class: horizontal median error m / share inside the 95 % ellipse",
-        head,
-        "-" * len(head),
     ]
-    for r in rows:
-        cells = "".join(
-            f"{r.median_m[g]:>8.3f}/{100 * r.in95[g]:>4.0f}%" if g in r.median_m else f"{'-':>14}"
-            for g in GROUPS
-        )
-        rate = (r.log_s / 3600.0) / (r.wall_s / 60.0)
-        out.append(f"{r.label:<20}{r.wall_s:>8.1f}{rate:>10.3f}{cells}")
-    return "\n".join(out)
+    return table(columns, lines, title=title)

@@ -21,10 +21,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fgloc.bench.harness import Col, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Estimate, Record
-from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import truth_tracks
 from fgloc.sim.sweep import CARRY_M, SweepOutput, SweepScenario, simulate_sweep
 from fgloc.systems.trackio.floors import (
@@ -108,7 +107,7 @@ def _seed(
     tracks = truth_tracks(sim.truth)
     found = {n for n, v in report.nodes.items() if v.floor is not None}
     for method, records in inputs.items():
-        ests = _track(records, config)
+        ests, _ = track_joint(records, config)
         if method == METHODS[0]:
             _score_multihop(row, sim, multihop_floors(report, sim.records, ests, config))
         ests = [e for e in ests if e.id in sim.floor_of and e.t >= sweep_end + SETTLE_S]
@@ -152,14 +151,6 @@ def _true_heights(sim: SweepOutput, t_from: float) -> list[Altitude]:
         for node_id, k in sim.floor_of.items()
         for t in np.arange(t_from, t_end, 1.0)
     ]
-
-
-def _track(records: Iterable[Record], config: EstimatorConfig) -> list[Estimate]:
-    tracker = OnlineTracker(config)
-    out: list[Estimate] = []
-    for rnd in iter_rounds(records, config.online.round_period_s):
-        out += tracker.update(rnd).estimates
-    return out
 
 
 def _errors(ests: list[Estimate], tracks) -> tuple[list[float], list[float]]:  # type: ignore[no-untyped-def]
@@ -227,47 +218,77 @@ def _med_p90(x: Sequence[float]) -> str:
 
 
 def format_floors(rows: list[FloorRow], seeds: Sequence[int], track_s: float) -> str:
-    out = [
+    title = (
         f"Floor finding after one sweep, seeds {seeds[0]}-{seeds[-1]} pooled (tuned on "
         f"{TUNED_ON}); tracking errors (m) online from {SETTLE_S:.0f} s after the sweep "
-        f"for {track_s:.0f} s",
-        "| profile | nodes | correct | wrong | undetermined | correct of reached "
-        f"| height err med / p90 m | in 95 % | + multi-hop ({HOP_SETTLE_S + HOP_WINDOW_S:.0f} s "
-        "later): correct / wrong |",
-        "|---|---|---|---|---|---|---|---|---|",
+        f"for {track_s:.0f} s"
+    )
+    heads = (
+        "profile",
+        "nodes",
+        "correct",
+        "wrong",
+        "undetermined",
+        "correct of reached",
+        "height err med / p90 m",
+        "in 95 %",
+        f"+ multi-hop ({HOP_SETTLE_S + HOP_WINDOW_S:.0f} s later): correct / wrong",
+    )
+    found = [
+        [
+            r.radio,
+            r.nodes,
+            _pct(r.correct, r.nodes),
+            _pct(r.wrong, r.nodes),
+            _pct(r.undetermined, r.nodes),
+            f"{_pct(r.correct_reached, r.reached)} ({r.reached} reached)",
+            _med_p90(r.z_err_m),
+            _pct(sum(r.z_inside), len(r.z_inside)),
+            f"{_pct(r.hop_correct, r.nodes)} / {_pct(r.hop_wrong, r.nodes)}",
+        ]
+        for r in rows
     ]
-    for r in rows:
-        out.append(
-            f"| {r.radio} | {r.nodes} | {_pct(r.correct, r.nodes)} | {_pct(r.wrong, r.nodes)} "
-            f"| {_pct(r.undetermined, r.nodes)} | {_pct(r.correct_reached, r.reached)} "
-            f"({r.reached} reached) | {_med_p90(r.z_err_m)} "
-            f"| {_pct(sum(r.z_inside), len(r.z_inside))} "
-            f"| {_pct(r.hop_correct, r.nodes)} / {_pct(r.hop_wrong, r.nodes)} |"
-        )
-    out += [
-        "",
-        "| profile | tracking with | nodes | horizontal med / p90 m | vertical med / p90 m |",
-        "|---|---|---|---|---|",
+    # a tracking run's key is "heights | subset of nodes": one column each
+    tracking = [
+        [
+            r.radio,
+            *method.split(" | "),
+            _med_p90(r.horizontal_m[method]),
+            _med_p90(r.vertical_m[method]),
+        ]
+        for r in rows
+        for method in r.horizontal_m
     ]
-    for r in rows:
-        for method in r.horizontal_m:
-            out.append(
-                f"| {r.radio} | {method} | {_med_p90(r.horizontal_m[method])} "
-                f"| {_med_p90(r.vertical_m[method])} |"
-            )
-    return "\n".join(out)
+    heads_2 = (
+        "profile",
+        "tracking with",
+        "nodes",
+        "horizontal med / p90 m",
+        "vertical med / p90 m",
+    )
+    return "\n\n".join(
+        [
+            table([Col(h) for h in heads], found, title=[title], markdown=True),
+            table([Col(h) for h in heads_2], tracking, markdown=True),
+        ]
+    )
 
 
 def format_missed(rows: list[MissedRow], radio: str) -> str:
-    out = [
-        f"A sweep short of the top floor ({radio}): its nodes and the others",
-        "| seed | top floor: undetermined / wrong of | other floors: correct / wrong of "
-        "| why undetermined |",
-        "|---|---|---|---|",
+    heads = (
+        "seed",
+        "top floor: undetermined / wrong of",
+        "other floors: correct / wrong of",
+        "why undetermined",
+    )
+    lines = [
+        [
+            r.seed,
+            f"{r.missed_undetermined} / {r.missed_wrong} of {r.missed_nodes}",
+            f"{r.other_correct} / {r.other_wrong} of {r.other_nodes}",
+            "; ".join(r.reasons),
+        ]
+        for r in rows
     ]
-    for r in rows:
-        out.append(
-            f"| {r.seed} | {r.missed_undetermined} / {r.missed_wrong} of {r.missed_nodes} "
-            f"| {r.other_correct} / {r.other_wrong} of {r.other_nodes} | {'; '.join(r.reasons)} |"
-        )
-    return "\n".join(out)
+    title = [f"A sweep short of the top floor ({radio}): its nodes and the others"]
+    return table([Col(h) for h in heads], lines, title=title, markdown=True)

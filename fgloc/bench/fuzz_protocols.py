@@ -17,6 +17,7 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from fgloc.bench.harness import Col, table
 from fgloc.io.live.protocols import FrameError, SourceContext, decoder_for, frame_parser
 from fgloc.io.live.protocols.dwm_tlv import encode_response
 
@@ -98,18 +99,21 @@ class ProtocolFuzzReport:
         return sum(len(r.untyped) for r in self.rows)
 
     def table(self) -> str:
-        lines = [
-            f"{'protocol':<15}{'inputs':>9}{'parsed':>9}{'FrameError':>12}{'streamed':>10}"
-            f"{'untyped':>9}{'s':>7}"
+        columns = [
+            Col("protocol", 15, align="<"),
+            Col("inputs", 9),
+            Col("parsed", 9),
+            Col("FrameError", 12),
+            Col("streamed", 10),
+            Col("untyped", 9),
+            Col("s", 7, ".1f"),
         ]
-        for r in self.rows:
-            lines.append(
-                f"{r.protocol:<15}{r.inputs:>9}{r.parsed:>9}{r.typed:>12}{r.stream_inputs:>10}"
-                f"{len(r.untyped):>9}{r.seconds:>7.1f}"
-            )
-        for r in self.rows:
-            lines += [f"{r.protocol}: {u}" for u in r.untyped[:KEEP]]
-        return "\n".join(lines)
+        lines = [
+            [r.protocol, r.inputs, r.parsed, r.typed, r.stream_inputs, len(r.untyped), r.seconds]
+            for r in self.rows
+        ]
+        failures = [f"{r.protocol}: {u}" for r in self.rows for u in r.untyped[:KEEP]]
+        return table(columns, lines, notes=failures, rule=False)
 
 
 def _stream_once(protocol: str, data: bytes, rng: random.Random) -> None:

@@ -6,14 +6,24 @@ benchmarks report them (profiles, then seeds, then methods). `table` lays rows o
 fixed-width columns (`Col`: a heading, a width, how a value is written) under an optional
 title, an optional line of column groups and a rule, or as a Markdown table (`markdown=True`);
 `None` in a row prints as `-`. A benchmark's `format_*` says only which columns it has and
-what goes in them.
+what goes in them. `track_joint` is the online run several benchmarks score, `class_scores`
+what their tables show per class of node.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
+
+import numpy as np
+
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Estimate, Record
+from fgloc.estimator.online import OnlineTracker
+from fgloc.estimator.rounds import drive
+from fgloc.eval.metrics import CHI2_95, EvalResult
+from fgloc.pipeline.loop import make_tracker
 
 P = TypeVar("P")  # a profile: a radio profile's name, a (space, radio) pair...
 S = TypeVar("S")  # what a profile and a seed simulate to
@@ -45,6 +55,20 @@ def grid(
             sim = simulate(profile, seed)
             for method in methods:
                 yield Cell(profile, seed, method, sim, run(method, sim))
+
+
+def track_joint(
+    records: Iterable[Record], config: EstimatorConfig
+) -> tuple[list[Estimate], OnlineTracker]:
+    """The joint graph's online tracker over the log, round by round (whatever engine
+    `config` names): every estimate, and the tracker (its status, its events)."""
+    online = config.online.model_copy(update={"engine": "joint"})
+    tracker = make_tracker(config.model_copy(update={"online": online}))
+    assert isinstance(tracker, OnlineTracker)
+    estimates: list[Estimate] = []
+    for _, result, _ in drive(tracker.update, records, config.online.round_period_s):
+        estimates += result.estimates
+    return estimates, tracker
 
 
 Format = str | Callable[[Any], str]
@@ -127,3 +151,27 @@ def _plain(value: object) -> str:
 
 def _markdown(cells: Sequence[str]) -> str:
     return "| " + " | ".join(cells) + " |"
+
+
+# ---------------------------------------------------------------------------------------------
+# what several tables show per class of node
+
+
+def class_scores(
+    result: EvalResult, classes: Mapping[str, Sequence[str]]
+) -> tuple[dict[str, float], dict[str, float]]:
+    """Per class (its groups pooled; classes with no estimate left out): the horizontal
+    median error (m) and the share of estimates inside their 95 % ellipse."""
+    median, in95 = {}, {}
+    for name, groups in classes.items():
+        errs = [result.errors_h[g] for g in groups if g in result.errors_h]
+        nees = [result.nees_h[g] for g in groups if g in result.nees_h]
+        if errs:
+            median[name] = float(np.median(np.concatenate(errs)))
+            in95[name] = float(np.mean(np.concatenate(nees) < CHI2_95[2]))
+    return median, in95
+
+
+def median_in95(median: float, in95: float, digits: int) -> str:
+    """A class's cell: `median / in95 %`, the median in `digits + 5` characters."""
+    return f"{median:>{digits + 5}.{digits}f}/{100 * in95:>4.0f}%"

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from fgloc.bench.harness import Col, table
 from fgloc.io.live.capture import EVENT, RX, read_capture
 
 
@@ -103,17 +104,33 @@ def _unplug_run(tmp: Path, protocol: str, duration: float) -> tuple[float, int]:
 
 
 def format_live(rows: list[LiveBenchRow], duration: float) -> str:
-    head = (
-        f"{'protocol':<15}{'rounds':>7}{'p50 ms':>8}{'p99 ms':>8}{'max ms':>8}"
-        f"{'replay':>8}{'resume s':>10}{'lost B':>8}"
+    columns = [
+        Col("protocol", 15, align="<"),
+        Col("rounds", 7),
+        Col("p50 ms", 8, ".1f"),
+        Col("p99 ms", 8, ".1f"),
+        Col("max ms", 8, ".1f"),
+        Col("replay", 8),
+        Col("resume s", 10, ".2f"),
+        Col("lost B", 8),
+    ]
+    lines = [
+        [
+            r.protocol,
+            r.rounds,
+            r.p50_ms,
+            r.p99_ms,
+            r.max_ms,
+            "same" if r.replay_identical else "DIFF",
+            r.resume_s,
+            r.lost_before_unplug,
+        ]
+        for r in rows
+    ]
+    return table(
+        columns,
+        lines,
+        title=[f"emulator -> pty -> fgloc track, TrackIO testbed at 6 Hz, {duration:g} s"],
+        notes=["latency: last byte of a round's measurements -> its estimates written and shown"],
+        rule=False,
     )
-    lines = [f"emulator -> pty -> fgloc track, TrackIO testbed at 6 Hz, {duration:g} s", head]
-    for r in rows:
-        resume = "-" if r.resume_s is None else f"{r.resume_s:.2f}"
-        lost = "-" if r.lost_before_unplug is None else str(r.lost_before_unplug)
-        lines.append(
-            f"{r.protocol:<15}{r.rounds:>7}{r.p50_ms:>8.1f}{r.p99_ms:>8.1f}{r.max_ms:>8.1f}"
-            f"{'same' if r.replay_identical else 'DIFF':>8}{resume:>10}{lost:>8}"
-        )
-    lines.append("latency: last byte of a round's measurements -> its estimates written and shown")
-    return "\n".join(lines)

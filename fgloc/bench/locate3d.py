@@ -31,6 +31,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
+from fgloc.bench.harness import Col, table
 from fgloc.core.records import Candidate, Estimate, Peer, Record
 from fgloc.io.logformat import read_log, write_log
 from fgloc.sim.locate3d import NetworkScenario, network_scenario, small_scenario
@@ -292,37 +293,48 @@ def _random_trees(candidates: int) -> int:
     return RANDOM_TREES if candidates <= 100_000 else RANDOM_TREES // 5
 
 
+_COLUMNS = (
+    Col("scenario", 8, align="<"),
+    Col("profile", 9, align="<"),
+    Col("method", 10, align="<"),
+    Col("seeds", 6),
+    Col("pos med", 9, ".3f"),
+    Col("pos p90", 9, ".3f"),
+    Col("head med", 9, ".2f"),
+    Col("rot med", 8, ".2f"),
+    Col("links", 8, ".0f"),
+    Col("/node", 7, ".2f"),
+    Col("angles", 8, ".0f"),
+    Col("determ", 8, ".1%"),
+    Col("NEES", 7, ".2f"),
+    Col("NEESmd", 7, ".2f"),
+    Col("read s", 8, ".2f"),
+    Col("plan s", 8, ".2f"),
+    Col("init s", 8, ".2f"),
+    Col("solve s", 8, ".2f"),
+)
+
+
 def format_locate3d(rows: list[Locate3dRow]) -> str:
-    head = (
-        f"{'scenario':<8}{'profile':<9}{'method':<10}{'seeds':>6}{'pos med':>9}{'pos p90':>9}"
-        f"{'head med':>9}{'rot med':>8}{'links':>8}{'/node':>7}{'angles':>8}{'determ':>8}"
-        f"{'NEES':>7}{'NEESmd':>7}"
-        f"{'read s':>8}{'plan s':>8}{'init s':>8}{'solve s':>8}"
-    )
-    out = [
+    title = (
         "Locate3D from no prior layout: 3-D position error (m), heading and whole-rotation "
         "error (deg) of nodes that measured angles, links measured (per node), peer records "
         "with angles, "
         "share of nodes determined, NEES mean and median (3 and 2.37 expected), "
         "wall time per stage (mean per seed) "
-        f"[tuned on {TUNED_ON}]",
-        head,
-        "-" * len(head),
-    ]
+        f"[tuned on {TUNED_ON}]"
+    )
     keys = sorted({(r.scenario, r.profile, r.method) for r in rows}, key=_order)
-    for scenario, profile, method in keys:
-        group = [
-            r for r in rows if (r.scenario, r.profile, r.method) == (scenario, profile, method)
-        ]
-        out.append(_line(scenario, profile, method, group))
+    lines = [
+        _line(*key, [r for r in rows if (r.scenario, r.profile, r.method) == key]) for key in keys
+    ]
     ranks = [r.tree_rank for r in rows if r.tree_rank is not None]
-    if ranks:
-        out.append(
-            f"the plan's spanning tree is lighter than {100 * (1 - max(ranks)):.0f} % or more "
-            f"of the random spanning trees ({RANDOM_TREES}, 20 above 100,000 candidates) in "
-            "every seed"
-        )
-    return "\n".join(out)
+    notes = [
+        f"the plan's spanning tree is lighter than {100 * (1 - max(ranks)):.0f} % or more "
+        f"of the random spanning trees ({RANDOM_TREES}, 20 above 100,000 candidates) in "
+        "every seed"
+    ]
+    return table(_COLUMNS, lines, title=[title], notes=notes if ranks else [])
 
 
 def _order(key: tuple[str, str, str]) -> tuple[int, str, int]:
@@ -332,25 +344,31 @@ def _order(key: tuple[str, str, str]) -> tuple[int, str, int]:
     return (s, key[1], methods.index(key[2]) if key[2] in methods else 99)
 
 
-def _line(scenario: str, profile: str, method: str, group: list[Locate3dRow]) -> str:
+def _line(scenario: str, profile: str, method: str, group: list[Locate3dRow]) -> list[object]:
     pos = np.concatenate([r.position_m for r in group])
     head = np.concatenate([r.heading_deg for r in group])
     rot = np.concatenate([r.orientation_deg for r in group])
     nodes = sum(r.nodes for r in group)
-    links = np.mean([r.links for r in group])
-    per_node = np.mean([r.links / max(r.nodes + 1, 1) for r in group])
     nees = [r.nees for r in group if r.nees is not None]
     medians = [r.nees_median for r in group if r.nees_median is not None]
     stage = lambda k: np.mean([r.seconds.get(k, 0.0) for r in group])  # noqa: E731
-    return (
-        f"{scenario:<8}{profile:<9}{method:<10}{len(group):>6}{np.median(pos):>9.3f}"
-        f"{np.percentile(pos, 90):>9.3f}"
-        f"{(np.median(head) if len(head) else float('nan')):>9.2f}"
-        f"{(np.median(rot) if len(rot) else float('nan')):>8.2f}{links:>8.0f}{per_node:>7.2f}"
-        f"{np.mean([r.with_angles for r in group]):>8.0f}"
-        f"{sum(r.determined for r in group) / max(nodes, 1):>8.1%}"
-        f"{(np.mean(nees) if nees else float('nan')):>7.2f}"
-        f"{(np.median(medians) if medians else float('nan')):>7.2f}"
-        f"{stage('read'):>8.2f}{stage('plan'):>8.2f}{stage('initialize'):>8.2f}"
-        f"{stage('solve') + stage('covariances'):>8.2f}"
-    )
+    return [
+        scenario,
+        profile,
+        method,
+        len(group),
+        np.median(pos),
+        np.percentile(pos, 90),
+        np.median(head) if len(head) else float("nan"),
+        np.median(rot) if len(rot) else float("nan"),
+        np.mean([r.links for r in group]),
+        np.mean([r.links / max(r.nodes + 1, 1) for r in group]),
+        np.mean([r.with_angles for r in group]),
+        sum(r.determined for r in group) / max(nodes, 1),
+        np.mean(nees) if nees else float("nan"),
+        np.median(medians) if medians else float("nan"),
+        stage("read"),
+        stage("plan"),
+        stage("initialize"),
+        stage("solve") + stage("covariances"),
+    ]

@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fgloc.bench.harness import Col, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate
-from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import TruthTrack, truth_tracks
 from fgloc.sim.trackio import UAV_ID, TrackioScenario, simulate_trackio
 from fgloc.systems.trackio.mirror import principal_line
@@ -63,10 +62,7 @@ def _seed(row: MirrorRow, seed: int, duration_s: float, config: EstimatorConfig)
         seed=seed, duration_s=duration_s, radio=row.radio, uav_path=row.path, region=row.region
     )
     sim = simulate_trackio(sc)
-    tracker = OnlineTracker(config)
-    estimates: list[Estimate] = []
-    for rnd in iter_rounds(sim.records, config.online.round_period_s):
-        estimates += tracker.update(rnd).estimates
+    estimates, tracker = track_joint(sim.records, config)
     tracks = truth_tracks(sim.truth)
     c0, normal = principal_line(tracks[UAV_ID].xyz)
     status = {s.node_id: s for s in tracker.status()}
@@ -110,27 +106,38 @@ def _wrong_side(
 
 
 def format_mirror(rows: list[MirrorRow], seeds: Sequence[int], duration_s: float) -> str:
-    head = (
-        f"{'radio':<9}{'case':<17}{'entered':>9}{'wrong side':>11}{'hop1 entered':>13}"
-        f"{'hop1 h_med':>11}{'in95':>6}{'entry s p50/p90':>17}  decided by"
-    )
-    out = [
+    columns = [
+        Col("radio", 9, align="<"),
+        Col("case", 17, align="<"),
+        Col("entered", 9),
+        Col("wrong side", 11),
+        Col("hop1 entered", 13),
+        Col("hop1 h_med", 11),
+        Col("in95", 6),
+        Col("entry s p50/p90", 17),
+        Col("decided by", align="<", before="  "),
+    ]
+    lines = []
+    for r in rows:
+        entry = r.hop1_entry_s
+        when = f"{np.median(entry):.1f} / {np.percentile(entry, 90):.1f}" if entry else "-"
+        lines.append(
+            [
+                r.radio,
+                f"{r.path} {'+ region' if r.region else 'no region'}",
+                f"{r.entered}/{r.nodes}",
+                r.wrong_side,
+                f"{r.hop1_entered}/{r.hop1_nodes}",
+                f"{np.median(r.hop1_err_m):.2f}" if r.hop1_err_m else "-",
+                f"{np.mean(r.hop1_in95):.0%}" if r.hop1_in95 else "-",
+                when,
+                ", ".join(f"{k} {v}" for k, v in sorted(r.decided_by.items())) or "-",
+            ]
+        )
+    title = (
         f"Mirror ambiguity, seeds {seeds[0]}-{seeds[-1]}, {duration_s:.0f} s each: indoor nodes "
         "entered, nodes ever estimated on the wrong side of the flight line, hop1 nodes "
         "entered, their horizontal median error (m) and share in the 95 % ellipse, when they "
-        "entered (s), what decided entries with two hypotheses",
-        head,
-        "-" * (len(head) + 30),
-    ]
-    for r in rows:
-        case = f"{r.path} {'+ region' if r.region else 'no region'}"
-        entry = r.hop1_entry_s
-        when = f"{np.median(entry):.1f} / {np.percentile(entry, 90):.1f}" if entry else "-"
-        err = f"{np.median(r.hop1_err_m):.2f}" if r.hop1_err_m else "-"
-        in95 = f"{np.mean(r.hop1_in95):.0%}" if r.hop1_in95 else "-"
-        decided = ", ".join(f"{k} {v}" for k, v in sorted(r.decided_by.items())) or "-"
-        out.append(
-            f"{r.radio:<9}{case:<17}{f'{r.entered}/{r.nodes}':>9}{r.wrong_side:>11}"
-            f"{f'{r.hop1_entered}/{r.hop1_nodes}':>13}{err:>11}{in95:>6}{when:>17}  {decided}"
-        )
-    return "\n".join(out)
+        "entered (s), what decided entries with two hypotheses"
+    )
+    return table(columns, lines, title=[title], rule_extra=30)

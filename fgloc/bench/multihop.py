@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fgloc.bench.harness import Col, table
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate, Range, Record
 from fgloc.eval.metrics import evaluate, truth_tracks
@@ -143,26 +144,24 @@ def _without_downstream(sim: SimOutput) -> list[Record]:
 
 
 def format_multihop(rows: list[Row], seeds: Sequence[int], duration_s: float) -> str:
-    head = (
-        f"{'radio':<9}{'setup':<12}"
-        + "".join(f"{c:>14}" for c in CLASSES)
-        + (f"{'hop right':>11}{'changes/node-min':>18}")
-    )
-    out = [
+    columns = [Col("radio", 9, align="<"), Col("setup", 12, align="<")]
+    columns += [Col(c, 14, ".2f") for c in CLASSES]
+    columns += [Col("hop right", 11, ".1%"), Col("changes/node-min", 18, ".2f")]
+    lines = [
+        [
+            r.radio,
+            r.setup,
+            *(np.median(r.errors[c]) if r.errors.get(c) else None for c in CLASSES),
+            r.hop_right / r.hop_total if r.hop_total else None,
+            r.hop_changes / max(r.node_minutes, 1e-9) if r.hop_total else None,
+        ]
+        for r in rows
+    ]
+    title = (
         f"Multi-hop and several UAVs, protocol rounds, seeds {seeds[0]}-{seeds[-1]}, "
         f"{duration_s:.0f} s each, online: horizontal median (m) per class; the share of "
         "estimates whose hop is the round's true hop; hop changes per node-minute. re-fix: "
         f"walking hop1 nodes in the {AFTER_S:.0f} s after true turns, with (on) and without "
-        "(off) the hop2/hop3 nodes' ranges to them",
-        head,
-        "-" * len(head),
-    ]
-    for r in rows:
-        cells = "".join(
-            f"{np.median(r.errors[c]):>14.2f}" if r.errors.get(c) else f"{'-':>14}" for c in CLASSES
-        )
-        hop = f"{r.hop_right / r.hop_total:>11.1%}" if r.hop_total else f"{'-':>11}"
-        minutes = max(r.node_minutes, 1e-9)
-        flaps = f"{r.hop_changes / minutes:>18.2f}" if r.hop_total else f"{'-':>18}"
-        out.append(f"{r.radio:<9}{r.setup:<12}{cells}{hop}{flaps}")
-    return "\n".join(out)
+        "(off) the hop2/hop3 nodes' ranges to them"
+    )
+    return table(columns, lines, title=[title])

@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass
 
+from fgloc.bench.harness import Col, table
 from fgloc.core.errors import ConfigError
 from fgloc.systems.trackio.protocol import Topology, concurrent_round, sequential_round
 
@@ -68,17 +69,32 @@ def protocol_bench(
 
 
 def format_protocol(rows: list[ProtocolRow]) -> str:
-    lines = [
-        f"{'nodes':>5} {'beacons':>7} {'hop1':>4} {'hop2':>4}"
-        f" {'concurrent ms':>13} {'Hz':>6} {'sequential ms':>13} {'Hz':>6} {'speed-up':>8}"
+    columns = [
+        Col("nodes", 5),
+        Col("beacons", 7, before=" "),
+        Col("hop1", 4, before=" "),
+        Col("hop2", 4, before=" "),
+        Col("concurrent ms", 13, ".1f", before=" "),
+        Col("Hz", 6, ".2f", before=" "),
+        Col("sequential ms", 13, ".1f", before=" "),
+        Col("Hz", 6, ".2f", before=" "),
+        Col("speed-up", 8, lambda v: f"{v:.2f}x", before=" "),
     ]
-    for r in rows:
-        lines.append(
-            f"{r.nodes:>5} {r.beacons:>7} {r.hop1:>4} {r.hop2:>4}"
-            f" {r.concurrent_s * 1e3:>13.1f} {1 / r.concurrent_s:>6.2f}"
-            f" {r.sequential_s * 1e3:>13.1f} {1 / r.sequential_s:>6.2f} {r.speedup:>7.2f}x"
-        )
-    return "\n".join(lines)
+    lines = [
+        [
+            r.nodes,
+            r.beacons,
+            r.hop1,
+            r.hop2,
+            r.concurrent_s * 1e3,
+            1 / r.concurrent_s,
+            r.sequential_s * 1e3,
+            1 / r.sequential_s,
+            r.speedup,
+        ]
+        for r in rows
+    ]
+    return table(columns, lines, rule=False)
 
 
 def simulated_rounds(seeds: Iterable[int], duration_s: float = 60.0) -> str:

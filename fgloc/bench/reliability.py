@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import Field
 
+from fgloc.bench.harness import Col, table
 from fgloc.bench.trackio import CLASSES, MethodStats, _accumulate, _pct, run_method
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import FglocError
@@ -114,15 +115,20 @@ def _run(cmd: list[str], err_path: Path) -> int:
 
 def format_memory(b: MemoryBench) -> str:
     """The table of the memory bench and its verdict against `MEMORY_TARGET`."""
-    head = f"{'log':>8}{'peak RSS MiB':>14}{'track s':>9}{'simulate s':>12}"
-    rows = ["peak RSS of `fgloc track` (its own process)", head, "-" * len(head)]
-    for r in (b.short, b.long):
-        rows.append(
-            f"{r.duration_s / 60:>6.4g} m{r.peak_rss_mib:>14.1f}{r.track_s:>9.1f}{r.sim_s:>12.1f}"
-        )
+    columns = [
+        Col("log", 8, lambda v: f"{v:.4g} m"),
+        Col("peak RSS MiB", 14, ".1f"),
+        Col("track s", 9, ".1f"),
+        Col("simulate s", 12, ".1f"),
+    ]
+    lines = [[r.duration_s / 60, r.peak_rss_mib, r.track_s, r.sim_s] for r in (b.short, b.long)]
     verdict = "ok" if b.ratio <= MEMORY_TARGET else "ABOVE TARGET"
-    rows.append(f"ratio long/short {b.ratio:.3f} (target <= {MEMORY_TARGET:.2f}): {verdict}")
-    return "\n".join(rows)
+    return table(
+        columns,
+        lines,
+        title=["peak RSS of `fgloc track` (its own process)"],
+        notes=[f"ratio long/short {b.ratio:.3f} (target <= {MEMORY_TARGET:.2f}): {verdict}"],
+    )
 
 
 class GrossOutlierScenario(TrackioScenario):
@@ -238,25 +244,36 @@ def _median(arrays: list[np.ndarray]) -> float:
 def format_outliers(b: OutlierBench) -> str:
     """The table of the outlier bench: medians, ratios and in95 per class, with the targets."""
     lo, hi = b.outlier_m
-    head = (
-        f"{'class':<9}{'onl clean':>10}{'onl outl':>10}{'ratio':>7}"
-        f"{'bat clean':>10}{'bat outl':>10}{'ratio':>7}{'in95 onl outl':>15}"
-    )
-    rows = [
+    columns = [
+        Col("class", 9, align="<"),
+        Col("onl clean", 10, ".3f"),
+        Col("onl outl", 10, ".3f"),
+        Col("ratio", 7, ".2f"),
+        Col("bat clean", 10, ".3f"),
+        Col("bat outl", 10, ".3f"),
+        Col("ratio", 7, ".2f"),
+        Col("in95 onl outl", 15),
+    ]
+    lines = [
+        [
+            r.cls,
+            r.online_clean,
+            r.online_outliers,
+            r.online_ratio,
+            r.batch_clean,
+            r.batch_outliers,
+            r.batch_ratio,
+            _pct(r.in95_online_outliers),
+        ]
+        for r in b.rows
+    ]
+    title = [
         f"seeds {b.seeds[0]}-{b.seeds[-1]}, {b.duration_s:g} s, radio '{b.radio}': clean (its own "
         f"outliers) vs {100 * b.share:g} % outliers of +{lo:g}..{hi:g} m",
         "median horizontal error (m) per class; in95: share of truths inside the 95 % ellipse",
-        head,
-        "-" * len(head),
     ]
-    for r in b.rows:
-        rows.append(
-            f"{r.cls:<9}{r.online_clean:>10.3f}{r.online_outliers:>10.3f}{r.online_ratio:>7.2f}"
-            f"{r.batch_clean:>10.3f}{r.batch_outliers:>10.3f}{r.batch_ratio:>7.2f}"
-            f"{_pct(r.in95_online_outliers):>15}"
-        )
-    rows.append(
+    notes = [
         f"targets: online static and hop2 ratio <= {MEDIAN_TARGET:g}; in95 "
         f"{100 * IN95_TARGET[0]:.0f}-{100 * IN95_TARGET[1]:.0f} %"
-    )
-    return "\n".join(rows)
+    ]
+    return table(columns, lines, title=title, notes=notes)

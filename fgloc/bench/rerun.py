@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from fgloc.bench.baselines.rerun_rows import RowsVisualiser
+from fgloc.bench.harness import Col, table
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate, Truth
 from fgloc.core.results import RoundResult
@@ -213,15 +214,29 @@ def open_seconds(path: Path, at_s: float) -> float:
 
 
 def format_rerun(rows: list[RecordingRow]) -> str:
-    head = (
-        f"{'recording':<26} {'recorder':<14} {'write s':>8} {'MB':>7} {'chunks':>7} "
-        f"{'bound':>6} {'excess':>7} {'unoptimized':>12} {'open s':>7}"
-    )
-    lines = [head, "-" * len(head)]
-    for r in rows:
-        lines.append(
-            f"{r.recording:<26} {r.recorder:<14} {r.write_s:>8.1f} {r.size_mb:>7.1f} "
-            f"{r.chunks:>7} {r.lower_bound:>6} {r.chunks / max(r.lower_bound, 1):>6.1f}x "
-            f"{'yes' if r.unoptimized else 'no':>12} {r.open_s:>7.1f}"
-        )
-    return "\n".join(lines)
+    columns = [
+        Col("recording", 26, align="<"),
+        Col("recorder", 14, align="<", before=" "),
+        Col("write s", 8, ".1f", before=" "),
+        Col("MB", 7, ".1f", before=" "),
+        Col("chunks", 7, before=" "),
+        Col("bound", 6, before=" "),
+        Col("excess", 7, lambda v: f"{v:.1f}x", before=" "),
+        Col("unoptimized", 12, before=" "),
+        Col("open s", 7, ".1f", before=" "),
+    ]
+    lines = [
+        [
+            r.recording,
+            r.recorder,
+            r.write_s,
+            r.size_mb,
+            r.chunks,
+            r.lower_bound,
+            r.chunks / max(r.lower_bound, 1),
+            "yes" if r.unoptimized else "no",
+            r.open_s,
+        ]
+        for r in rows
+    ]
+    return table(columns, lines)

@@ -18,14 +18,14 @@ from pathlib import Path
 
 import numpy as np
 
+from fgloc.bench.harness import Col, class_scores, median_in95, table
 from fgloc.bench.trackio import CLASSES
 from fgloc.core.config import EstimatorConfig
-from fgloc.estimator.chunked import ChunkedSmoother
 from fgloc.estimator.decoupled import DecoupledTracker
-from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
-from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.estimator.rounds import drive
+from fgloc.eval.metrics import evaluate
 from fgloc.pipeline.distributed import Engine
+from fgloc.pipeline.loop import Tracker, make_smoother, make_tracker
 from fgloc.sim.trackio import SimOutput, scaled_scenario, simulate_trackio
 
 WARMUP_S = 3.0  # rounds before this are start-up (entry solves), left out of the latencies
@@ -83,12 +83,11 @@ def _online_run(
     online = config.online.model_copy(update={"engine": engine, "workers": workers})
     cfg = config.model_copy(update={"online": online})
     rss_before = _rss_mb([os.getpid()])
-    tracker = DecoupledTracker(cfg) if engine == "decoupled" else OnlineTracker(cfg)
+    tracker = make_tracker(cfg)
     estimates, latency, peak = [], [], 0.0
     period = cfg.online.round_period_s
     try:
-        for k, rnd in enumerate(iter_rounds(sim.records, period)):
-            result = tracker.update(rnd)
+        for k, (_, result, _) in enumerate(drive(tracker.update, sim.records, period)):
             estimates += result.estimates
             latency.append(result.latency_s)
             if k % 60 == 0:
@@ -103,13 +102,7 @@ def _online_run(
     result_ev = evaluate(estimates, sim.truth, span)
     lat_ms = 1e3 * np.asarray(latency[int(WARMUP_S / period) :])
     p50, p99 = np.percentile(lat_ms, [50, 99])
-    median, in95 = {}, {}
-    for name, groups in CLASSES.items():
-        errs = [result_ev.errors_h[g] for g in groups if g in result_ev.errors_h]
-        nees = [result_ev.nees_h[g] for g in groups if g in result_ev.nees_h]
-        if errs:
-            median[name] = float(np.median(np.concatenate(errs)))
-            in95[name] = float(np.mean(np.concatenate(nees) < CHI2_95[2]))
+    median, in95 = class_scores(result_ev, CLASSES)
     return OnlineScaleRow(
         n,
         engine,
@@ -124,7 +117,7 @@ def _online_run(
     )
 
 
-def _pids(tracker: OnlineTracker | DecoupledTracker) -> list[int]:
+def _pids(tracker: Tracker) -> list[int]:
     procs = getattr(getattr(tracker, "pool", None), "_procs", [])
     return [os.getpid(), *(p.pid for p in procs if p.pid is not None)]
 
@@ -158,45 +151,55 @@ def batch_scale_bench(
             update={"chunk_s": config.batch.chunk_s or 60.0, "workers": w}
         )
         start = time.perf_counter()
-        ChunkedSmoother(config.model_copy(update={"batch": batch})).smooth(sim.records)
+        make_smoother(config.model_copy(update={"batch": batch}), chunked=True).smooth(sim.records)
         rows.append(BatchScaleRow(w, duration_s, time.perf_counter() - start))
         log(f"  batch, {w} worker(s): {rows[-1].wall_s:.1f} s")
     return rows
 
 
 def format_online_scale(rows: list[OnlineScaleRow], period_s: float) -> str:
-    head = (
-        f"{'nodes':>6} {'engine':<10}{'workers':>8}{'graphs':>7}{'p50 ms':>8}{'p99 ms':>8}"
-        f"{'x real':>8}{'mem MB':>8}" + "".join(f"{c:>13}" for c in CLASSES)
-    )
-    out = [
+    columns = [
+        Col("nodes", 6),
+        Col("engine", 10, align="<", before=" "),
+        Col("workers", 8),
+        Col("graphs", 7),
+        Col("p50 ms", 8, ".1f"),
+        Col("p99 ms", 8, ".1f"),
+        Col("x real", 8, ".2f"),
+        Col("mem MB", 8, ".0f"),
+        *(Col(c, 13) for c in CLASSES),
+    ]
+    lines = [
+        [
+            r.nodes,
+            r.engine,
+            r.workers,
+            r.graphs,
+            r.p50_ms,
+            r.p99_ms,
+            r.realtime_factor,
+            r.memory_mb,
+            *(
+                median_in95(r.median_m[c], r.in95[c], 2) if c in r.median_m else None
+                for c in CLASSES
+            ),
+        ]
+        for r in rows
+    ]
+    title = [
         f"online tracking against node count (real time: p99 < {1e3 * period_s:.0f} ms; "
         "x real: log seconds per second of computing)",
         "per class: horizontal median error m / share inside the 95 % ellipse",
-        head,
-        "-" * len(head),
     ]
-    for r in rows:
-        cells = "".join(
-            f"{r.median_m[c]:>7.2f}/{100 * r.in95[c]:>4.0f}%" if c in r.median_m else f"{'-':>13}"
-            for c in CLASSES
-        )
-        out.append(
-            f"{r.nodes:>6} {r.engine:<10}{r.workers:>8}{r.graphs:>7}{r.p50_ms:>8.1f}"
-            f"{r.p99_ms:>8.1f}{r.realtime_factor:>8.2f}{r.memory_mb:>8.0f}{cells}"
-        )
-    return "\n".join(out)
+    return table(columns, lines, title=title)
 
 
 def format_batch_scale(rows: list[BatchScaleRow], chunk_s: float) -> str:
-    out = [
-        f"batch smoothing of the nine-node testbed in chunks of {chunk_s:g} s",
-        f"{'workers':>8}{'log s':>8}{'wall s':>8}{'h log/min':>11}",
-    ]
-    out += [
-        f"{r.workers:>8}{r.log_s:>8.0f}{r.wall_s:>8.1f}{r.hours_per_minute:>11.3f}" for r in rows
-    ]
-    return "\n".join(out)
+    columns = [Col("workers", 8), Col("log s", 8, ".0f"), Col("wall s", 8, ".1f")]
+    columns.append(Col("h log/min", 11, ".3f"))
+    lines = [[r.workers, r.log_s, r.wall_s, r.hours_per_minute] for r in rows]
+    title = [f"batch smoothing of the nine-node testbed in chunks of {chunk_s:g} s"]
+    return table(columns, lines, title=title, rule=False)
 
 
 @dataclass
@@ -241,10 +244,9 @@ def many_logs_bench(
 
 
 def format_many_logs(rows: list[ManyLogsRow], duration_s: float) -> str:
-    out = [
-        f"batch smoothing of {rows[0].logs if rows else 0} logs of {duration_s:g} s each",
-        f"{'engine':<8}{'finished':>9}{'wall s':>9}{'speed-up':>10}",
-    ]
+    columns = [Col("engine", 8, align="<"), Col("finished", 9), Col("wall s", 9, ".1f")]
+    columns.append(Col("speed-up", 10, lambda v: f"{v:.2f}x"))
     base = rows[0].wall_s if rows else 1.0
-    out += [f"{r.engine:<8}{r.finished:>9}{r.wall_s:>9.1f}{base / r.wall_s:>9.2f}x" for r in rows]
-    return "\n".join(out)
+    lines = [[r.engine, r.finished, r.wall_s, base / r.wall_s] for r in rows]
+    title = [f"batch smoothing of {rows[0].logs if rows else 0} logs of {duration_s:g} s each"]
+    return table(columns, lines, title=title, rule=False)

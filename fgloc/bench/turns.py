@@ -12,10 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fgloc.bench.harness import Col, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate
-from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import truth_tracks
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 from fgloc.sim.turns import turn_times
@@ -93,10 +92,7 @@ def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: Estima
 
 def _run(records, config: EstimatorConfig):  # type: ignore[no-untyped-def]
     """The online estimates, the turns detected and the innovation jumps flagged."""
-    tracker = OnlineTracker(config)
-    estimates: list[Estimate] = []
-    for rnd in iter_rounds(records, config.online.round_period_s):
-        estimates += tracker.update(rnd).estimates
+    estimates, tracker = track_joint(records, config)
     frontend = tracker.frontend
     return estimates, list(frontend.turn_events), list(getattr(frontend, "maneuver_events", []))
 
@@ -111,27 +107,45 @@ def _horizontal(ests: list[Estimate], track) -> np.ndarray:  # type: ignore[no-u
 
 
 def format_turns(rows: list[TurnRow], seeds: Sequence[int], duration_s: float) -> str:
-    head = (
-        f"{'radio':<9}{'turns':>6}{'recall':>8}{'false/min':>10}{'delay s':>8}"
-        f"{'around on':>10}{'around off':>11}{'walk on':>9}{'walk off':>9}{'jumps/min':>10}"
-    )
-    out = [
+    columns = [
+        Col("radio", 9, align="<"),
+        Col("turns", 6),
+        Col("recall", 8, ".0%"),
+        *(Col(head, width, ".2f") for head, width in _TURN_COLUMNS),
+    ]
+    med = lambda x: float(np.median(x)) if len(x) else float("nan")  # noqa: E731
+    lines = [
+        [
+            r.radio,
+            r.true_turns,
+            r.detected / max(r.true_turns, 1),
+            r.false_alarms / max(r.node_minutes, 1e-9),
+            med(r.delay_s),
+            med(r.around_on_m),
+            med(r.around_off_m),
+            med(r.walking_on_m),
+            med(r.walking_off_m),
+            r.innovation_flags / max(r.node_minutes, 1e-9),
+        ]
+        for r in rows
+    ]
+    title = (
         f"Turn detection, walking hop1 nodes, seeds {seeds[0]}-{seeds[-1]}, {duration_s:.0f} s: "
         f"recall (a flag {EARLY_S:.0f} s before to {LATE_S:.0f} s after), false alarms per "
         f"node-minute, median delay; horizontal median error (m) in the {AFTER_S:.0f} s after "
         "turns and over the whole walk, with turn handling on and off. A flag is the likelihood-"
         "ratio test's or the innovation check's beside it (jumps: how many of the flags per "
-        "node-minute were the check's)",
-        head,
-        "-" * len(head),
-    ]
-    for r in rows:
-        med = lambda x: float(np.median(x)) if len(x) else float("nan")  # noqa: E731
-        out.append(
-            f"{r.radio:<9}{r.true_turns:>6}{r.detected / max(r.true_turns, 1):>8.0%}"
-            f"{r.false_alarms / max(r.node_minutes, 1e-9):>10.2f}{med(r.delay_s):>8.2f}"
-            f"{med(r.around_on_m):>10.2f}{med(r.around_off_m):>11.2f}"
-            f"{med(r.walking_on_m):>9.2f}{med(r.walking_off_m):>9.2f}"
-            f"{r.innovation_flags / max(r.node_minutes, 1e-9):>10.2f}"
-        )
-    return "\n".join(out)
+        "node-minute were the check's)"
+    )
+    return table(columns, lines, title=[title])
+
+
+_TURN_COLUMNS = (
+    ("false/min", 10),
+    ("delay s", 8),
+    ("around on", 10),
+    ("around off", 11),
+    ("walk on", 9),
+    ("walk off", 9),
+    ("jumps/min", 10),
+)

@@ -10,10 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fgloc.bench.harness import Col, table
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Range, Record
-from fgloc.estimator.batch import BatchSmoother
 from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.pipeline.loop import make_smoother
 from fgloc.sim.trackio import UAV_ID, TrackioScenario, simulate_trackio
 
 
@@ -55,7 +56,7 @@ def uav_bench(
         records = uav_only(sim.records)
         for name, tau in models.items():
             fix = config.fix.model_copy(update={"bias_tau_s": tau})
-            result = BatchSmoother(config.model_copy(update={"fix": fix})).smooth(records)
+            result = make_smoother(config.model_copy(update={"fix": fix})).smooth(records)
             ev = evaluate(result.estimates, sim.truth, span)
             nees = ev.nees_h[UAV_ID]
             rows.append(
@@ -72,12 +73,13 @@ def uav_bench(
 
 
 def format_uav(rows: list[UavRow], radio: str) -> str:
-    out = [
-        f"the UAV from its beacons and GPS alone, batch, radio '{radio}'",
-        f"{'seed':<6}{'GPS error model':<22}{'h median m':>11}{'in95':>8}{'NEES':>7}",
+    columns = [
+        Col("seed", 6, align="<"),
+        Col("GPS error model", 22, align="<"),
+        Col("h median m", 11, ".2f"),
+        Col("in95", 8, lambda v: f"{100 * v:.0f}%"),
+        Col("NEES", 7, ".2f"),
     ]
-    out += [
-        f"{r.seed:<6}{r.model:<22}{r.median_m:>11.2f}{100 * r.in95:>7.0f}%{r.nees:>7.2f}"
-        for r in rows
-    ]
-    return "\n".join(out)
+    lines = [[r.seed, r.model, r.median_m, r.in95, r.nees] for r in rows]
+    title = [f"the UAV from its beacons and GPS alone, batch, radio '{radio}'"]
+    return table(columns, lines, title=title, rule=False)

@@ -16,6 +16,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
+from fgloc.bench.harness import Col, table
 from fgloc.core.records import Fix
 from fgloc.sim.camera import CameraScenario, CameraSim, simulate_camera
 from fgloc.systems.locate3d.virtual import (
@@ -171,28 +172,45 @@ def _fix_errors(
 
 
 def format_virtual(rows: Sequence[VirtualRow], window_s: float = 45.0) -> str:
-    head = (
-        f"{'case':<26}{'seed':>5}{'people':>7}{'nodes':>6}{'reg':>5}{'ok':>4}{'FALSE':>6}"
-        f"{f'share/{window_s:.0f}s':>10}{'fixes':>7}{'fix p50':>9}{'fix p95':>9}{'in95':>6}"
-    )
-    lines = [head, "-" * len(head)]
+    columns = [
+        Col("case", 26, align="<"),
+        Col("seed", 5),
+        Col("people", 7),
+        Col("nodes", 6),
+        Col("reg", 5),
+        Col("ok", 4),
+        Col("FALSE", 6),
+        Col(f"share/{window_s:.0f}s", 10, ".0%"),
+        Col("fixes", 7),
+        Col("fix p50", 9, ".3f"),
+        Col("fix p95", 9, ".3f"),
+        Col("in95", 6, ".0%"),
+    ]
+    lines = []
     for case in dict.fromkeys(r.case for r in rows):
         mine = [r for r in rows if r.case == case]
         lines += [_line(case.label(), str(r.seed), [r]) for r in mine]
         lines.append(_line(case.label(), "all", mine))
-    return "\n".join(lines)
+    return table(columns, lines)
 
 
-def _line(label: str, seed: str, rows: Sequence[VirtualRow]) -> str:
+def _line(label: str, seed: str, rows: Sequence[VirtualRow]) -> list[object]:
     errors = np.concatenate([r.fix_error_m for r in rows])
     visible = sum(r.window_visible for r in rows)
     share = sum(r.window_registered for r in rows) / visible if visible else float("nan")
     in95 = [r.fix_in95 * len(r.fix_error_m) for r in rows if len(r.fix_error_m)]
     p50, p95 = np.percentile(errors, [50, 95]) if len(errors) else (np.nan, np.nan)
-    return (
-        f"{label:<26}{seed:>5}{sum(r.people_visible for r in rows):>7}"
-        f"{sum(r.nodes_visible for r in rows):>6}{sum(r.registered for r in rows):>5}"
-        f"{sum(r.correct for r in rows):>4}{sum(r.false for r in rows):>6}{share:>10.0%}"
-        f"{len(errors):>7}{p50:>9.3f}{p95:>9.3f}"
-        f"{(sum(in95) / len(errors) if len(errors) else float('nan')):>6.0%}"
-    )
+    return [
+        label,
+        seed,
+        sum(r.people_visible for r in rows),
+        sum(r.nodes_visible for r in rows),
+        sum(r.registered for r in rows),
+        sum(r.correct for r in rows),
+        sum(r.false for r in rows),
+        share,
+        len(errors),
+        p50,
+        p95,
+        sum(in95) / len(errors) if len(errors) else float("nan"),
+    ]
