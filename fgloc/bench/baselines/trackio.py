@@ -23,7 +23,7 @@ from scipy.optimize import least_squares
 
 from fgloc.core.records import Altitude, Anchor, Estimate, Fix, Range, Record, vec3
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
-from fgloc.estimator.rounds import iter_rounds
+from fgloc.estimator.rounds import drive
 
 APERTURE_S = 4.0
 RESET_KEEP_S = 1.0
@@ -63,8 +63,8 @@ class BaselineTracker:
 
     def run(self, records: Iterable[Record]) -> list[Estimate]:
         out: list[Estimate] = []
-        for rnd in iter_rounds(records, self.period_s):
-            out += self.update(rnd)
+        for _, estimates, _ in drive(self.update, records, self.period_s):
+            out += estimates
         return out
 
     def update(self, records: list[Record]) -> list[Estimate]:
