@@ -19,6 +19,9 @@ from fgloc.bench.reliability import (
 from fgloc.bench.trackio import seed_range
 from fgloc.core.config import load_config
 from fgloc.core.errors import ConfigError
+from fgloc.eval.metrics import evaluate
+from fgloc.io.logformat import ReadReport
+from fgloc.pipeline.loop import run_online
 from fgloc.sim.trackio import simulate_trackio
 
 
@@ -58,12 +61,22 @@ def test_memory_bench_measures_each_child(tmp_path) -> None:  # type: ignore[no-
     assert list(tmp_path.iterdir()) == []  # the logs were temporary
 
 
-def test_outlier_bench_returns_a_row_per_class_present() -> None:
-    result = outlier_bench([1], 10.0, load_config(None), log=lambda _: None)
+def test_outlier_bench_rows_are_the_medians_of_the_runs() -> None:
+    """A row per class present, and its clean online median is the one `fgloc track`'s
+    pipeline gives on the same scenario, computed here apart from the bench's pooling."""
+    config = load_config(None)
+    result = outlier_bench([1], 10.0, config, log=lambda _: None)
     assert {r.cls for r in result.rows} >= {"static", "walking", "uav"}
     for r in result.rows:
         assert np.isfinite([r.online_clean, r.online_outliers, r.batch_clean]).all()
-        assert r.online_ratio == pytest.approx(r.online_outliers / r.online_clean)
+    sc = GrossOutlierScenario(seed=1, duration_s=10.0)
+    sim = simulate_trackio(sc)
+    run = run_online(sim.records, config, ReadReport(), keep_estimates=True)
+    errors = evaluate(run.estimates, sim.truth, (sc.t0_s, sc.t0_s + 10.0)).errors_h
+    row = {r.cls: r for r in result.rows}
+    assert row["static"].online_clean == float(np.median(errors["hop1-static"]))
+    assert row["uav"].online_clean == float(np.median(errors["uav"]))
+    assert row["static"].online_ratio != 1.0  # the outlier run is another run
 
 
 def test_outlier_bench_rejects_an_unknown_radio() -> None:
