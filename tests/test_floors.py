@@ -179,7 +179,7 @@ def test_cli_simulate_sweep_then_floors(tmp_path: Path) -> None:
 
 
 def test_floors_out_of_the_uavs_reach_through_the_found_ones() -> None:
-    from fgloc.bench.floors import _track
+    from fgloc.bench.harness import track_joint
     from fgloc.systems.trackio.multihop import multihop_floors
 
     sim = simulated_sweep(1, "clean", track_s=16.0)
@@ -187,7 +187,7 @@ def test_floors_out_of_the_uavs_reach_through_the_found_ones() -> None:
     report = FloorFinder(Building(tuple(sim.floor_z_m)), cfg).find(sim.records)
     t_end = sim.scenario.t0_s + sim.scenario.duration_s
     heights = heights_from(report, report.sweep_t[1], t_end, cfg)
-    estimates = _track(with_heights(sim.records, heights), cfg)
+    estimates, _ = track_joint(with_heights(sim.records, heights), cfg)
     after = multihop_floors(report, sim.records, estimates, cfg)
     hop = [v for n, v in after.nodes.items() if v.via == "multi-hop" and v.floor is not None]
     assert len(hop) >= 3
