@@ -1,10 +1,16 @@
-"""The benchmark harness: the grid's order and the one table printer's layout."""
+"""The benchmark harness: the grid's order, the one table printer's layout, the class scores
+and the joint online run the benchmarks share."""
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
-from fgloc.bench.harness import Col, grid, table
+from fgloc.bench.harness import Col, class_scores, grid, median_in95, table, track_joint
+from fgloc.core.config import EstimatorConfig
+from fgloc.estimator.online import OnlineTracker
+from fgloc.eval.metrics import EvalResult
+from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
 
 def test_grid_simulates_each_scenario_once_and_runs_methods_in_order() -> None:
@@ -47,3 +53,27 @@ def test_table_without_rule_and_as_markdown() -> None:
 def test_table_rejects_a_row_of_the_wrong_length() -> None:
     with pytest.raises(ValueError, match="2 values for 1 columns"):
         table([Col("x", 4)], [[1, 2]])
+
+
+def test_class_scores_pool_a_class_groups_and_leave_out_empty_classes() -> None:
+    result = EvalResult(
+        [],
+        errors_h={"a": np.array([1.0, 2.0, 3.0]), "b": np.array([5.0])},
+        nees_h={"a": np.array([1.0, 9.0]), "b": np.array([0.5, 0.2])},
+    )
+    median, in95 = class_scores(result, {"x": ("a", "b"), "y": ("c",)})
+    assert median == {"x": 2.5}  # the median of 1, 2, 3, 5
+    assert in95 == {"x": 0.75}  # 9 is beyond chi-square's 5.99 at 95 %, 2 dof
+    assert median_in95(0.384, 0.891, 2) == "   0.38/  89%"
+
+
+def test_track_joint_runs_the_joint_graph_whatever_engine_the_config_names() -> None:
+    sim = simulate_trackio(TrackioScenario(seed=1, duration_s=4.0))
+    config = EstimatorConfig()
+    decoupled = config.model_copy(
+        update={"online": config.online.model_copy(update={"engine": "decoupled"})}
+    )
+    estimates, tracker = track_joint(sim.records, decoupled)
+    assert isinstance(tracker, OnlineTracker)
+    again, _ = track_joint(sim.records, config)
+    assert estimates and [e.xyz for e in estimates] == [e.xyz for e in again]

@@ -31,7 +31,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
-from fgloc.bench.harness import Col, table
+from fgloc.bench.harness import Col, grid, table
 from fgloc.core.records import Candidate, Estimate, Peer, Record
 from fgloc.io.logformat import read_log, write_log
 from fgloc.sim.locate3d import NetworkScenario, network_scenario, small_scenario
@@ -70,17 +70,21 @@ def locate3d_bench(
     profiles: Sequence[str] = ("typical",),
     methods: Sequence[str] = METHODS,
 ) -> list[Locate3dRow]:
-    rows: list[Locate3dRow] = []
-    for profile in profiles:
-        for seed in seeds:
-            if scenario == "small":
-                rows += [_small(seed, profile, m) for m in methods if m in SMALL_METHODS]
-            else:
-                sc = network_scenario(scenario, seed, profile)
-                candidates = sc.candidates()
-                for m in methods:
-                    rows += _network(scenario, sc, candidates, m)
-    return rows
+    if scenario == "small":
+        small = [m for m in methods if m in SMALL_METHODS]
+        cells = grid(
+            profiles, seeds, small, lambda p, seed: (seed, p), lambda m, s: [_small(*s, m)]
+        )
+        return [row for cell in cells for row in cell.result]
+
+    def simulate(profile: str, seed: int) -> tuple[NetworkScenario, list[Candidate]]:
+        sc = network_scenario(scenario, seed, profile)
+        return sc, sc.candidates()
+
+    def run(method: str, sim: tuple[NetworkScenario, list[Candidate]]) -> list[Locate3dRow]:
+        return _network(scenario, *sim, method)
+
+    return [row for cell in grid(profiles, seeds, methods, simulate, run) for row in cell.result]
 
 
 def _small(seed: int, profile: str, method: str) -> Locate3dRow:
@@ -329,12 +333,14 @@ def format_locate3d(rows: list[Locate3dRow]) -> str:
         _line(*key, [r for r in rows if (r.scenario, r.profile, r.method) == key]) for key in keys
     ]
     ranks = [r.tree_rank for r in rows if r.tree_rank is not None]
-    notes = [
-        f"the plan's spanning tree is lighter than {100 * (1 - max(ranks)):.0f} % or more "
-        f"of the random spanning trees ({RANDOM_TREES}, 20 above 100,000 candidates) in "
-        "every seed"
-    ]
-    return table(_COLUMNS, lines, title=[title], notes=notes if ranks else [])
+    notes = []
+    if ranks:
+        notes.append(
+            f"the plan's spanning tree is lighter than {100 * (1 - max(ranks)):.0f} % or more "
+            f"of the random spanning trees ({RANDOM_TREES}, 20 above 100,000 candidates) in "
+            "every seed"
+        )
+    return table(_COLUMNS, lines, title=[title], notes=notes)
 
 
 def _order(key: tuple[str, str, str]) -> tuple[int, str, int]:

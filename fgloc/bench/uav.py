@@ -10,12 +10,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fgloc.bench.harness import Col, table
+from fgloc.bench.harness import Col, grid, table
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Range, Record
 from fgloc.eval.metrics import CHI2_95, evaluate
 from fgloc.pipeline.loop import make_smoother
-from fgloc.sim.trackio import UAV_ID, TrackioScenario, simulate_trackio
+from fgloc.sim.trackio import UAV_ID, SimOutput, TrackioScenario, simulate_trackio
 
 
 @dataclass
@@ -49,26 +49,28 @@ def uav_bench(
     log: Callable[[str], None] = print,
 ) -> list[UavRow]:
     models = {"random walk": 0.0, f"Gauss-Markov {tau_s:g} s": tau_s}
-    rows = []
-    for seed in seeds:
-        sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, radio=radio))
+
+    def simulate(radio: str, seed: int) -> SimOutput:
+        return simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, radio=radio))
+
+    def run(name: str, sim: SimOutput) -> UavRow:
         span = (sim.scenario.t0_s, sim.scenario.t0_s + duration_s)
-        records = uav_only(sim.records)
-        for name, tau in models.items():
-            fix = config.fix.model_copy(update={"bias_tau_s": tau})
-            result = make_smoother(config.model_copy(update={"fix": fix})).smooth(records)
-            ev = evaluate(result.estimates, sim.truth, span)
-            nees = ev.nees_h[UAV_ID]
-            rows.append(
-                UavRow(
-                    seed,
-                    name,
-                    float(np.median(ev.errors_h[UAV_ID])),
-                    float(np.mean(nees < CHI2_95[2])),
-                    float(np.mean(nees)),
-                )
-            )
-            log(f"  seed {seed} {name}")
+        fix = config.fix.model_copy(update={"bias_tau_s": models[name]})
+        smoother = make_smoother(config.model_copy(update={"fix": fix}))
+        ev = evaluate(smoother.smooth(uav_only(sim.records)).estimates, sim.truth, span)
+        nees = ev.nees_h[UAV_ID]
+        return UavRow(
+            sim.scenario.seed,
+            name,
+            float(np.median(ev.errors_h[UAV_ID])),
+            float(np.mean(nees < CHI2_95[2])),
+            float(np.mean(nees)),
+        )
+
+    rows = []
+    for cell in grid([radio], seeds, list(models), simulate, run):
+        rows.append(cell.result)
+        log(f"  seed {cell.seed} {cell.method}")
     return rows
 
 
