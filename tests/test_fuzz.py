@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fgloc.bench.fuzz import (
+    SAMPLE_LOG,
     TARGETS,
     Target,
     check_input,
@@ -18,7 +19,7 @@ from fgloc.bench.fuzz import (
     log_corpus,
     mutate,
 )
-from fgloc.io.logformat import ReadReport
+from fgloc.io.logformat import ReadReport, read_log
 
 
 def _problems(data: bytes) -> list[str]:
@@ -65,3 +66,10 @@ def test_the_harness_reports_crashes_and_lost_lines() -> None:
     loses = fuzz_readers({"loses lines": Target(_loses_lines)}, 50, seed=2)
     assert loses.untyped == 0 and loses.invariant > 0
     assert "records + bad + blank" in loses.failures[0].detail
+
+
+def test_the_corpus_holds_the_sample_data_set() -> None:
+    """The sample log is found where the package sits (it was lost once, silently, when the
+    fuzz harness moved a folder down: `log_corpus` skips a missing file)."""
+    assert SAMPLE_LOG.exists()
+    assert len(log_corpus()) > len(read_log(SAMPLE_LOG)[0])

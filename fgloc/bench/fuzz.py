@@ -36,7 +36,7 @@ from fgloc.core.errors import LogFormatError
 from fgloc.io.logformat import ReadReport, iter_records, read_log, record_to_json
 from fgloc.io.sources import MAX_LINE_BYTES, iter_stream_lines
 
-SAMPLE_LOG = Path(__file__).resolve().parents[1] / "datasets" / "trackio-sim" / "log.jsonl.gz"
+SAMPLE_LOG = Path(__file__).resolve().parents[2] / "datasets" / "trackio-sim" / "log.jsonl.gz"
 KEEP_FAILURES = 5
 
 
