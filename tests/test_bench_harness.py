@@ -6,7 +6,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fgloc.bench.harness import Col, class_scores, grid, median_in95, table, track_joint
+from fgloc.bench.harness import (
+    Col,
+    class_scores,
+    grid,
+    median_in95,
+    pooled,
+    table,
+    track_joint,
+)
 from fgloc.core.config import EstimatorConfig
 from fgloc.estimator.online import OnlineTracker
 from fgloc.eval.metrics import EvalResult
@@ -24,6 +32,11 @@ def test_grid_simulates_each_scenario_once_and_runs_methods_in_order() -> None:
     assert simulated == [("a", 1), ("a", 2), ("b", 1), ("b", 2)]
     assert [c.result for c in cells] == ["ma1", "na1", "ma2", "na2", "mb1", "nb1", "mb2", "nb2"]
     assert (cells[5].profile, cells[5].seed, cells[5].method) == ("b", 1, "n")
+
+
+def test_pooled_adds_every_seed_into_one_row_per_profile() -> None:
+    rows = pooled(["a", "b"], [1, 2, 3], lambda p: [p], lambda row, seed: row.append(seed))
+    assert rows == [["a", 1, 2, 3], ["b", 1, 2, 3]]
 
 
 def test_table_lays_out_fixed_width_columns_with_groups_rule_and_dashes() -> None:

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fgloc.bench.harness import Col, table, track_joint
+from fgloc.bench.harness import Col, pooled, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Estimate, Record
 from fgloc.eval.metrics import truth_tracks
@@ -70,13 +70,12 @@ def floors_bench(
 ) -> list[FloorRow]:
     """One row per radio profile, seeds pooled."""
     config = config or EstimatorConfig()
-    rows = []
-    for radio in radios:
-        row = FloorRow(radio)
-        for seed in seeds:
-            _seed(row, seed, radio, floors, track_s, reference, config)
-        rows.append(row)
-    return rows
+    cfg = config
+
+    def add(row: FloorRow, seed: int) -> None:
+        _seed(row, seed, row.radio, floors, track_s, reference, cfg)
+
+    return pooled(radios, seeds, FloorRow, add)
 
 
 def _scenario(seed: int, radio: str, floors: int, track_s: float, **kw: object) -> SweepScenario:

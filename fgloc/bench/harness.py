@@ -2,12 +2,13 @@
 one table printer every benchmark prints its rows with.
 
 `grid` runs each method over each (profile, seed) scenario, simulated once, in the order the
-benchmarks report them (profiles, then seeds, then methods). `table` lays rows out in
-fixed-width columns (`Col`: a heading, a width, how a value is written) under an optional
-title, an optional line of column groups and a rule, or as a Markdown table (`markdown=True`);
-`None` in a row prints as `-`. A benchmark's `format_*` says only which columns it has and
-what goes in them. `track_joint` is the online run several benchmarks score, `class_scores`
-what their tables show per class of node.
+benchmarks report them (profiles, then seeds, then methods); `pooled` adds every seed's run
+into one row per profile. `table` lays rows out in fixed-width columns (`Col`: a heading, a
+width, how a value is written) under an optional title, an optional line of column groups and
+a rule, or as a Markdown table (`markdown=True`); `None` in a row prints as `-`. A
+benchmark's `format_*` says only which columns it has and what goes in them. `track_joint` is
+the online run several benchmarks score, `class_scores` what their tables show per class of
+node.
 """
 
 from __future__ import annotations
@@ -55,6 +56,26 @@ def grid(
             sim = simulate(profile, seed)
             for method in methods:
                 yield Cell(profile, seed, method, sim, run(method, sim))
+
+
+T = TypeVar("T")  # a row that pools seeds
+
+
+def pooled(
+    profiles: Sequence[P],
+    seeds: Sequence[int],
+    row: Callable[[P], T],
+    add: Callable[[T, int], None],
+) -> list[T]:
+    """One row per profile (`row` makes it), every seed's run added into it (`add`), in
+    profile then seed order: the benchmarks that pool seeds into one row per profile."""
+    rows = []
+    for profile in profiles:
+        pooled_row = row(profile)
+        for seed in seeds:
+            add(pooled_row, seed)
+        rows.append(pooled_row)
+    return rows
 
 
 def track_joint(

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fgloc.bench.harness import Col, table, track_joint
+from fgloc.bench.harness import Col, pooled, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate
 from fgloc.eval.metrics import TruthTrack, truth_tracks
@@ -47,14 +47,13 @@ class MirrorRow:
 def mirror_bench(
     seeds: Sequence[int], duration_s: float, radios: Sequence[str], config: EstimatorConfig
 ) -> list[MirrorRow]:
-    rows = []
-    for radio in radios:
-        for path, region in CASES:
-            row = MirrorRow(radio, path, region)
-            for seed in seeds:
-                _seed(row, seed, duration_s, config)
-            rows.append(row)
-    return rows
+    cases = [(radio, path, region) for radio in radios for path, region in CASES]
+    return pooled(
+        cases,
+        seeds,
+        lambda c: MirrorRow(*c),
+        lambda row, seed: _seed(row, seed, duration_s, config),
+    )
 
 
 def _seed(row: MirrorRow, seed: int, duration_s: float, config: EstimatorConfig) -> None:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fgloc.bench.harness import Col, table, track_joint
+from fgloc.bench.harness import Col, pooled, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate
 from fgloc.eval.metrics import truth_tracks
@@ -43,13 +43,9 @@ class TurnRow:
 def turns_bench(
     seeds: Sequence[int], duration_s: float, radios: Sequence[str], config: EstimatorConfig
 ) -> list[TurnRow]:
-    rows = []
-    for radio in radios:
-        row = TurnRow(radio)
-        for seed in seeds:
-            _seed(row, seed, duration_s, radio, config)
-        rows.append(row)
-    return rows
+    return pooled(
+        radios, seeds, TurnRow, lambda row, seed: _seed(row, seed, duration_s, row.radio, config)
+    )
 
 
 def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: EstimatorConfig) -> None:
