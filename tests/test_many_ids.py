@@ -98,14 +98,14 @@ def test_smooth_solves_few_entries_a_round_when_junk_ids_crowd_in() -> None:
 def test_a_runs_summary_names_a_few_waiting_nodes_not_ten_thousand(
     capsys: pytest.CaptureFixture[str], tmp_path: Path
 ) -> None:
-    from fgloc.cli.main import REPORT_NODES, _report_run
+    from fgloc.cli.common import REPORT_NODES, report_run
     from fgloc.core.results import NodeStatus
 
     summary = RunSummary(ReadReport(source="x"))
     summary.status = [
         NodeStatus(f"junk{i}", "pending", "no measurement yet") for i in range(10_000)
     ]
-    _report_run(summary, tmp_path)
+    report_run(summary, tmp_path)
     lines = capsys.readouterr().out.splitlines()
     assert sum("junk" in line for line in lines) == REPORT_NODES
     assert any("and 9,980 more not tracking" in line for line in lines)

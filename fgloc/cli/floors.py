@@ -1,7 +1,6 @@
 """`fgloc simulate sweep`, `fgloc floors` and `fgloc bench floors`: floor finding (TrackIO
 §3.5), a thin typer layer over `fgloc.sim.sweep`, `fgloc.systems.trackio.floors` and
-`fgloc.bench.floors`. `fgloc.cli.main` calls `register(app)` once, after it has mounted its
-`bench` and `simulate` groups."""
+`fgloc.bench.floors`; `fgloc.cli.main` puts them on the app."""
 
 from __future__ import annotations
 
@@ -12,17 +11,10 @@ from typing import Annotated
 import typer
 
 from fgloc.cli.types import IntList, duration_option, scenario_from, seeds_of, seeds_option
-from fgloc.cli.virtual import command_group
 from fgloc.core.errors import ConfigError, OutputError
 
 FLOORS_NAME = "floors.json"
 HEIGHTS_NAME = "heights.jsonl"
-
-
-def register(app: typer.Typer) -> None:
-    command_group(app, "simulate").command("sweep")(simulate_sweep_cmd)
-    command_group(app, "bench").command("floors")(bench_floors_cmd)
-    app.command("floors")(floors_cmd)
 
 
 def simulate_sweep_cmd(

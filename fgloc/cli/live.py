@@ -11,6 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
+from fgloc.cli.common import report_run
 from fgloc.cli.types import duration_option, positive_option
 from fgloc.core.errors import ConfigError
 
@@ -29,8 +30,10 @@ def pin_hash_seed() -> None:
     argv = sys.argv[1:]
     if os.environ.get("PYTHONHASHSEED") == HASH_SEED or not argv:
         return
-    main_file = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "")
-    if main_file.name not in ("cli.py", "fgloc"):  # called as a library (tests): never exec
+    main_file = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "").resolve()
+    package = Path(__file__).resolve().parents[1]
+    entry_points = (package / "__main__.py", package / "cli" / "main.py")
+    if main_file not in entry_points and main_file.name != "fgloc":  # a library call (tests)
         return
     if argv[0] not in ("track", "replay"):
         return
@@ -77,12 +80,11 @@ def track_sources(
             "with `fgloc replay` to combine it with a log"
         )
     if files:
-        from fgloc.cli.main import _report_run
         from fgloc.pipeline.loop import run_online
         from fgloc.pipeline.merge import merge_logs
 
         records, report = merge_logs(files, cfg.limits)
-        _report_run(run_online(records, cfg, report, out, viz, truth), out)
+        report_run(run_online(records, cfg, report, out, viz, truth), out)
         return
 
     opts = LiveOptions(protocol, duration, until_idle, baud=baud)
@@ -91,9 +93,7 @@ def track_sources(
 
 
 def _report_live(result: Any, out: Path) -> None:
-    from fgloc.cli.main import _report_run
-
-    _report_run(result.summary, out)
+    report_run(result.summary, out)
     live = result.live
     for src in live["sources"]:
         p = src["parser"]
@@ -117,13 +117,6 @@ def _report_live(result: Any, out: Path) -> None:
             + ", ".join(f"{s:.2f} s" for s in live["resume_s"])
             + " after the link came back"
         )
-
-
-def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    app.command("replay")(replay_cmd)
-    app.command("emulate")(emulate_cmd)
-    bench_app.command("serial-fuzz")(serial_fuzz_cmd)
-    bench_app.command("live")(bench_live_cmd)
 
 
 def bench_live_cmd(

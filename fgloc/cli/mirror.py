@@ -1,6 +1,6 @@
 """`fgloc bench mirror`: the flight line's mirror ambiguity, resolved by a region record or by
 the sequential test as the UAV's path bends; a thin typer layer over `fgloc.bench.mirror`.
-`fgloc.cli.main` calls `register(app)` once, after it has mounted its `bench` group."""
+`fgloc.cli.main` puts it on the app."""
 
 from __future__ import annotations
 
@@ -10,11 +10,6 @@ from typing import Annotated
 import typer
 
 from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
-from fgloc.cli.virtual import command_group
-
-
-def register(app: typer.Typer) -> None:
-    command_group(app, "bench").command("mirror")(bench_mirror_cmd)
 
 
 def bench_mirror_cmd(

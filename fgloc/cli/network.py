@@ -1,7 +1,6 @@
 """`fgloc network`, `fgloc simulate locate3d` and `fgloc bench locate3d`: peer networks
 (Locate3D), a thin typer layer over `fgloc.systems.locate3d`, `fgloc.sim.locate3d` and
-`fgloc.bench.locate3d`. `fgloc.cli.main` calls `register(app)` once, after it has mounted its
-`bench` and `simulate` groups."""
+`fgloc.bench.locate3d`; `fgloc.cli.main` puts them on the app."""
 
 from __future__ import annotations
 
@@ -11,17 +10,10 @@ from typing import Annotated
 import typer
 
 from fgloc.cli.types import IntList, seeds_of, seeds_option
-from fgloc.cli.virtual import command_group
 from fgloc.core.errors import ConfigError
 from fgloc.viz.base import RerunMode
 
 OutOpt = Annotated[Path, typer.Option("--out", help="output directory")]
-
-
-def register(app: typer.Typer) -> None:
-    app.command("network")(network_cmd)
-    command_group(app, "simulate").command("locate3d")(simulate_locate3d_cmd)
-    command_group(app, "bench").command("locate3d")(bench_locate3d_cmd)
 
 
 def network_cmd(

@@ -1,7 +1,6 @@
 """`fgloc bench protocol` (TrackIO's concurrent ranging against pairwise two-way ranging) and
 `fgloc bench multihop` (hops, hop3 and several UAVs), thin typer layers over
-`fgloc.bench.protocol` and `fgloc.bench.multihop`. `fgloc.cli.main` calls `register(app)` once,
-after it has mounted its `bench` group."""
+`fgloc.bench.protocol` and `fgloc.bench.multihop`; `fgloc.cli.main` puts them on the app."""
 
 from __future__ import annotations
 
@@ -17,13 +16,6 @@ from fgloc.cli.types import (
     seeds_of,
     seeds_option,
 )
-from fgloc.cli.virtual import command_group
-
-
-def register(app: typer.Typer) -> None:
-    bench = command_group(app, "bench")
-    bench.command("protocol")(bench_protocol_cmd)
-    bench.command("multihop")(bench_multihop_cmd)
 
 
 def bench_multihop_cmd(

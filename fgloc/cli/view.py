@@ -9,13 +9,7 @@ from typing import Annotated
 
 import typer
 
-from fgloc.cli.virtual import command_group
 from fgloc.core.errors import ConfigError
-
-
-def register(app: typer.Typer) -> None:
-    app.command("snapshot")(snapshot_cmd)
-    command_group(app, "bench").command("rerun")(bench_rerun_cmd)
 
 
 def snapshot_cmd(

@@ -1,6 +1,6 @@
 """`fgloc bench virtual` and `fgloc simulate camera`: virtual anchors (Locate3D §3.2), a thin
-typer layer over `fgloc.bench.virtual` and `fgloc.sim.camera`. `fgloc.cli.main` calls
-`register(app)` once, after it has mounted its `bench` and `simulate` groups."""
+typer layer over `fgloc.bench.virtual` and `fgloc.sim.camera`. `fgloc.cli.main` puts
+them on the app."""
 
 from __future__ import annotations
 
@@ -29,20 +29,6 @@ PairsOpt = Annotated[
     int, typer.Option(help="node carriers with a node-less companion", min=0, max=MAX_PEOPLE)
 ]
 DurationOpt = Annotated[float, duration_option("seconds per seed")]
-
-
-def register(app: typer.Typer) -> None:
-    """Add `bench virtual` and `simulate camera` to `app`'s `bench` and `simulate` groups."""
-    command_group(app, "bench").command("virtual")(bench_virtual)
-    command_group(app, "simulate").command("camera")(simulate_camera_cmd)
-
-
-def command_group(app: typer.Typer, name: str) -> typer.Typer:
-    """The sub-command group `name` (`bench`, `simulate`) that `fgloc.cli.main` mounted on `app`."""
-    for group in app.registered_groups:
-        if group.name == name and group.typer_instance is not None:
-            return group.typer_instance
-    raise ConfigError(f"the CLI has no '{name}' group to add commands to")
 
 
 def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:

@@ -1,0 +1,272 @@
+"""The benchmarks of the estimator (`fgloc bench trackio`, `turns`, `pnploc`, `scale`, `logs`,
+`fuzz`, `memory`, `outliers`, `chunks`, `uav`): option parsing, then one call into
+`fgloc.bench`, whose table is printed."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import typer
+
+from fgloc.cli.common import ConfigOpt
+from fgloc.cli.types import (
+    IntList,
+    counts_of,
+    counts_option,
+    duration_option,
+    seeds_of,
+    seeds_option,
+)
+from fgloc.core.errors import ConfigError
+
+
+def bench_trackio(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 120.0,
+    batch_hours: Annotated[float, typer.Option(help="long batch run (0 skips)")] = 2.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "typical",
+    config: ConfigOpt = None,
+) -> None:
+    """Naive multilateration, TrackIO's solver, fgloc online and batch, side by side."""
+    from fgloc.bench.trackio import (
+        accuracy_bench,
+        format_accuracy,
+        long_batch_bench,
+    )
+    from fgloc.core.config import load_config
+
+    cfg = load_config(config)
+    seed_list = list(seeds)
+    typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
+    stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo, radio=radio)
+    typer.echo(format_accuracy(stats))
+    if batch_hours > 0:
+        sim_s, batch_s, n = long_batch_bench(batch_hours, cfg)
+        typer.echo(
+            f"batch smoothing of {batch_hours:g} h of the nine-node testbed ({n} records): "
+            f"{batch_s:.1f} s (simulating it took {sim_s:.1f} s)"
+        )
+
+
+def bench_turns(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "all",
+    config: ConfigOpt = None,
+) -> None:
+    """Turn detection on the walking hop1 nodes: recall, false alarms per node-minute, delay,
+    and the error after turns with turn handling on and off."""
+    from fgloc.bench.turns import format_turns, turns_bench
+    from fgloc.core.config import load_config
+    from fgloc.world.radio import radio_names
+
+    seed_list = list(seeds)
+    rows = turns_bench(seed_list, duration, radio_names(radio), load_config(config))
+    typer.echo(format_turns(rows, seed_list, duration))
+
+
+def bench_pnploc(
+    space: Annotated[
+        str, typer.Option(help="atrium, building-l, building-k, a comma list or all")
+    ] = "all",
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
+    radio: Annotated[
+        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
+    ] = "all",
+    tags: Annotated[
+        int, typer.Option(help="instead: this many tags' filters updated at the schedule's rate")
+    ] = 0,
+    workers: Annotated[
+        IntList, counts_option("with --tags: worker counts, a comma list")
+    ] = counts_of("1,2"),
+    methods: Annotated[str, typer.Option(help="a comma list of the rows, or all")] = "all",
+    config: ConfigOpt = None,
+) -> None:
+    """The paper's per-epoch LM and fgloc online, each without and with anchor selection,
+    and fgloc's tag filter; with --tags, how many tags the tag filter keeps up with."""
+    from fgloc.bench.pnploc import METHODS, format_pnploc, pnploc_bench
+    from fgloc.core.config import load_config
+    from fgloc.world.radio import radio_names
+    from fgloc.world.spaces import space_names
+
+    spaces = space_names(space)
+    radio_names(radio)
+    cfg = load_config(config)
+    if tags:
+        from fgloc.bench.pnploc import format_tag_scale, tag_scale_bench
+
+        worker_counts = list(workers)
+        typer.echo(f"{tags} tags in the atrium, {duration:.0f} s, workers {workers}")
+        typer.echo(format_tag_scale(tag_scale_bench(tags, worker_counts, duration, cfg)))
+        return
+    typer.echo(f"PnPLoc deployments, seeds {seeds}, {duration:.0f} s each")
+    rows = list(METHODS) if methods == "all" else [m.strip() for m in methods.split(",")]
+    for row in rows:
+        if row not in METHODS:
+            raise ConfigError(f"unknown method '{row}': use {', '.join(METHODS)} or all")
+    results = pnploc_bench(spaces, radio, list(seeds), duration, cfg, methods=rows, log=typer.echo)
+    typer.echo(format_pnploc(results))
+
+
+def bench_scale(
+    nodes: Annotated[IntList, counts_option("node counts, comma separated")] = counts_of(
+        "9,50,200,500,1000"
+    ),
+    duration: Annotated[float, duration_option("seconds of log per node count")] = 30.0,
+    workers: Annotated[IntList, counts_option("decoupled: worker counts")] = counts_of("1,2"),
+    joint_max: Annotated[
+        int, typer.Option(help="the joint graph up to this many nodes", min=0)
+    ] = 50,
+    batch_duration: Annotated[float, typer.Option(help="batch log, seconds (0 skips)")] = 300.0,
+    seed: int = 1,
+    config: ConfigOpt = None,
+) -> None:
+    """Online latency, real-time factor, memory and accuracy against node count (joint graph
+    and decoupled engine side by side), and batch throughput at 1..N workers."""
+    from fgloc.bench.scale import (
+        batch_scale_bench,
+        format_batch_scale,
+        format_online_scale,
+        online_scale_bench,
+    )
+    from fgloc.core.config import load_config
+
+    cfg = load_config(config)
+    counts, worker_counts = list(nodes), list(workers)
+    rows = online_scale_bench(counts, duration, cfg, worker_counts, joint_max, seed, typer.echo)
+    typer.echo(format_online_scale(rows, cfg.online.round_period_s))
+    if batch_duration > 0:
+        batch = batch_scale_bench(batch_duration, cfg, worker_counts, seed, typer.echo)
+        typer.echo(format_batch_scale(batch, cfg.batch.chunk_s or 60.0))
+
+
+def bench_logs(
+    count: Annotated[int, typer.Option(help="simulated logs (seeds 1..count)", min=1)] = 10,
+    duration: Annotated[float, duration_option("seconds per log")] = 600.0,
+    address: Annotated[str | None, typer.Option(help="ray: an existing cluster")] = None,
+    work_dir: Annotated[
+        Path | None, typer.Option("--work-dir", help="where the logs and outputs go")
+    ] = None,
+    config: ConfigOpt = None,
+) -> None:
+    """Many logs smoothed one after the other and as Ray tasks, side by side (needs
+    fgloc[distributed])."""
+    import tempfile
+
+    from fgloc.bench.scale import format_many_logs, many_logs_bench
+    from fgloc.core.config import load_config
+
+    with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
+        rows = many_logs_bench(
+            count, duration, load_config(config), Path(tmp), address=address, log=typer.echo
+        )
+    typer.echo(format_many_logs(rows, duration))
+
+
+def bench_fuzz(
+    inputs: Annotated[
+        int | None,
+        typer.Option(
+            min=1,
+            help="mutated inputs, one mutated line each (readers: default 100000; extreme: "
+            "a seeded sample, default 400 of the about 1070 there are, all if more)",
+        ),
+    ] = None,
+    seed: int = 0,
+    mode: Annotated[
+        Literal["readers", "extreme"],
+        typer.Option(
+            help="readers: every log reader on mutated lines; extreme: extreme finite values "
+            "in every numeric field through the whole track path (reader, online, batch)",
+        ),
+    ] = "readers",
+) -> None:
+    """Fuzz the log readers (or, `--mode extreme`, the track path); exit 1 on any untyped
+    exception (extreme: also invalid JSON out, or a peak memory over 2x the clean run's)."""
+    if mode == "extreme":
+        from fgloc.bench.fuzz_extreme import DEFAULT_INPUTS, fuzz_extreme
+
+        extreme = fuzz_extreme(inputs or DEFAULT_INPUTS, seed=seed, log=typer.echo)
+        typer.echo(extreme.summary())
+        if not extreme.passed:
+            raise typer.Exit(1)
+        return
+    from fgloc.bench.fuzz import fuzz_log_reader
+
+    report = fuzz_log_reader(inputs or 100_000, seed=seed)
+    typer.echo(report.summary())
+    if report.untyped or report.invariant:
+        raise typer.Exit(1)
+
+
+def bench_memory(
+    short_min: Annotated[float, typer.Option(help="short log, minutes")] = 10.0,
+    long_min: Annotated[float, typer.Option(help="long log, minutes")] = 120.0,
+    seed: int = 7,
+    work_dir: Annotated[
+        Path | None, typer.Option("--work-dir", help="where the temporary logs go")
+    ] = None,
+) -> None:
+    """Peak RSS of `fgloc track` over a short and a long simulated log (goal: within 10 %)."""
+    from fgloc.bench.reliability import format_memory, memory_bench
+
+    result = memory_bench((60.0 * short_min, 60.0 * long_min), seed, work_dir, log=typer.echo)
+    typer.echo(format_memory(result))
+
+
+def bench_outliers(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-3"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    share: Annotated[float, typer.Option(help="share of ranges that are gross outliers")] = 0.05,
+    config: ConfigOpt = None,
+) -> None:
+    """Online and batch error with the profile's outliers and with a share of +3..20 m ones."""
+    from fgloc.bench.reliability import format_outliers, outlier_bench
+    from fgloc.core.config import load_config
+
+    cfg = load_config(config)
+    result = outlier_bench(list(seeds), duration, cfg, radio, share, log=typer.echo)
+    typer.echo(format_outliers(result))
+
+
+def bench_chunks(
+    duration: Annotated[float, duration_option("seconds of log")] = 300.0,
+    seed: Annotated[int, typer.Option()] = 4,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    chunk_s: Annotated[float, typer.Option("--chunk-s", help="chunk length, s")] = 60.0,
+    overlap_s: Annotated[float, typer.Option("--overlap-s", help="data either side, s")] = 20.0,
+    workers: Annotated[IntList, counts_option("worker counts, comma separated")] = counts_of("1,2"),
+    whole: Annotated[bool, typer.Option(help="also smooth the whole log at once")] = True,
+    config: ConfigOpt = None,
+) -> None:
+    """The batch smoother whole and in chunks, side by side: time and accuracy per class."""
+    from fgloc.bench.chunks import chunk_bench, format_chunks
+    from fgloc.core.config import load_config
+
+    counts = list(workers)
+    rows = chunk_bench(
+        duration, seed, radio, chunk_s, overlap_s, counts, load_config(config), whole, typer.echo
+    )
+    typer.echo(format_chunks(rows, chunk_s, overlap_s))
+
+
+def bench_uav(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
+    duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
+    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "harsh",
+    tau_s: Annotated[float, typer.Option("--tau-s", help="Gauss-Markov time, s")] = 30.0,
+    config: ConfigOpt = None,
+) -> None:
+    """The UAV alone (beacons and GPS): GPS error as a random walk vs Gauss-Markov."""
+    from fgloc.bench.uav import format_uav, uav_bench
+    from fgloc.core.config import load_config
+
+    rows = uav_bench(list(seeds), duration, radio, tau_s, load_config(config), typer.echo)
+    typer.echo(format_uav(rows, radio))

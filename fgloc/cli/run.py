@@ -1,0 +1,263 @@
+"""`fgloc track`, `fgloc smooth`, `fgloc eval` and `fgloc demo`: the main job (a log in,
+estimates out, scored against truth), a thin typer layer over `fgloc.pipeline`."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated
+
+import typer
+
+from fgloc.cli.common import (
+    RERUN_URL,
+    ConfigOpt,
+    RerunFileOpt,
+    RerunOpt,
+    RerunPortOpt,
+    RerunUrlOpt,
+    StrictOpt,
+    TruthOpt,
+    declare_inputs,
+    report_run,
+    stoppable,
+    truth_of,
+    visualiser,
+)
+from fgloc.cli.live import ProtocolOpt, is_live, track_sources
+from fgloc.cli.types import duration_option, live_duration_option
+from fgloc.core.errors import ConfigError
+from fgloc.eval.align import ALIGN_HELP, AlignMode
+from fgloc.viz.base import RerunMode
+
+if TYPE_CHECKING:
+    from fgloc.core.config import EstimatorConfig
+    from fgloc.estimator.chunked import ChunkMap
+    from fgloc.pipeline.distributed import Engine
+
+
+def track(
+    ctx: typer.Context,
+    sources: Annotated[
+        list[str],
+        typer.Argument(
+            help="log file (.jsonl, .jsonl.gz), device (/dev/ttyACM0), serial://DEV?baud=N "
+            "or a pyserial URL (socket://HOST:PORT, rfc2217://, loop://); several are merged"
+        ),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    config: ConfigOpt = None,
+    strict: StrictOpt = False,
+    rerun: RerunOpt = RerunMode.none,
+    rerun_file: RerunFileOpt = None,
+    rerun_url: RerunUrlOpt = RERUN_URL,
+    rerun_port: RerunPortOpt = 9876,
+    truth: TruthOpt = None,
+    protocol: ProtocolOpt = "jsonl",
+    mapping: Annotated[
+        Path | None, typer.Option("--mapping", help="device IDs -> nodes (YAML or JSON)")
+    ] = None,
+    baud: Annotated[int, typer.Option(help="devices without ?baud=N")] = 115200,
+    duration: Annotated[
+        float | None, live_duration_option("live: stop after this long, s", "--duration")
+    ] = None,
+    until_idle: Annotated[
+        float | None,
+        live_duration_option("live: stop after this long without bytes", "--until-idle"),
+    ] = None,
+) -> None:
+    """Online, causal tracking: DIR/estimates.jsonl and DIR/tum/<id>.tum appended as produced,
+    DIR/status.json rewritten every few seconds. fgloc's own earlier outputs in DIR are
+    removed first. Ctrl-C stops with exit code 130 after flushing everything. Devices and
+    URLs are read live (`docs/live-devices.md`): every byte to DIR/capture.<n>.fgcap before
+    it is parsed, the records to DIR/log.jsonl."""
+    from fgloc.core.config import load_config
+    from fgloc.pipeline.loop import read_records, run_online
+
+    declare_inputs(ctx, *sources, config, truth, mapping)
+    cfg = load_config(config)
+    viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
+    if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
+        with stoppable():
+            track_sources(
+                sources,
+                out,
+                protocol,
+                mapping,
+                baud,
+                duration,
+                until_idle,
+                cfg,
+                viz,
+                truth_of(truth),
+            )
+        return
+    records, report = read_records(sources[0], strict=strict, limits=cfg.limits)
+    with stoppable():
+        summary = run_online(records, cfg, report, out, viz, truth_of(truth))
+    report_run(summary, out)
+
+
+def smooth(
+    ctx: typer.Context,
+    logs: Annotated[list[Path], typer.Argument(help="log file(s) (.jsonl or .jsonl.gz)")],
+    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    config: ConfigOpt = None,
+    strict: StrictOpt = False,
+    rerun: RerunOpt = RerunMode.none,
+    rerun_file: RerunFileOpt = None,
+    rerun_url: RerunUrlOpt = RERUN_URL,
+    rerun_port: RerunPortOpt = 9876,
+    truth: TruthOpt = None,
+    progress: Annotated[bool, typer.Option(help="progress bar")] = True,
+    chunk_s: Annotated[
+        float | None, typer.Option("--chunk-s", help="smooth in chunks this long, s")
+    ] = None,
+    workers: Annotated[int | None, typer.Option(help="processes for the chunks")] = None,
+    engine: Annotated[
+        str, typer.Option(help="several logs: local (one after the other) or ray")
+    ] = "local",
+    address: Annotated[
+        str | None, typer.Option(help="ray: an existing cluster (default: a local Ray)")
+    ] = None,
+    connect_timeout: Annotated[
+        float, typer.Option("--connect-timeout", min=0.1, help="ray: give up connecting after, s")
+    ] = 30.0,
+) -> None:
+    """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
+    DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
+    estimates of the data smoothed so far (no covariances) and exits with code 130.
+    `--chunk-s` smooths the log in chunks (each with `batch.overlap_s` of data on either
+    side), in time linear in its length, `--workers` of them side by side (with `--engine
+    ray`, as Ray tasks). Several logs (or one with `--engine ray` and no chunks): each into
+    DIR/<log name>/, a status per log in DIR/runs.json; a bad log is reported and the others
+    finish (exit code 1 if any failed, 2 if one broke the format under --strict)."""
+    from fgloc.core.config import load_config
+    from fgloc.pipeline.loop import read_records, run_batch
+
+    declare_inputs(ctx, *logs, config, truth)
+    chunking = {"chunk_s": chunk_s, "workers": workers}
+    cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
+    if engine not in ("local", "ray"):
+        raise ConfigError(f"unknown engine '{engine}': local or ray")
+    chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
+    if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
+        _smooth_many(
+            logs,
+            out,
+            cfg,
+            "ray" if engine == "ray" else "local",
+            (address, connect_timeout),
+            strict,
+            progress,
+        )
+        return
+    records, report = read_records(str(logs[0]), strict=strict, limits=cfg.limits)
+    viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
+    with stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
+        summary = run_batch(
+            records, cfg, report, out, viz, truth_of(truth), progress=progress, chunk_map=chunk_map
+        )
+    report_run(summary, out)
+
+
+@contextmanager
+def _chunk_map(
+    on_ray: bool, address: str | None, connect_timeout_s: float
+) -> Iterator[ChunkMap | None]:
+    """Where a chunked log's chunks run: as Ray tasks, or (None) in local processes."""
+    if not on_ray:
+        yield None
+        return
+    from fgloc.pipeline.distributed import ray_chunk_map
+
+    with ray_chunk_map(address, connect_timeout_s) as chunk_map:
+        yield chunk_map
+
+
+def _smooth_many(
+    logs: list[Path],
+    out: Path,
+    cfg: EstimatorConfig,
+    engine: Engine,
+    cluster: tuple[str | None, float],  # ray: its address (None: a local Ray), connect timeout
+    strict: bool,
+    progress: bool,
+) -> None:
+    from fgloc.pipeline.distributed import smooth_logs
+
+    address, timeout_s = cluster
+    with stoppable():
+        statuses = smooth_logs(
+            logs, out, cfg, engine, address, strict, progress, connect_timeout_s=timeout_s
+        )
+    for st in statuses:
+        typer.echo(
+            f"{st.log}: {st.state}, {st.estimates} estimates, {st.bad_records} bad records, "
+            f"{st.wall_s:.1f} s -> {st.out_dir}"
+        )
+    failed = [st for st in statuses if st.state != "finished"]
+    typer.echo(
+        f"{len(statuses) - len(failed)} of {len(statuses)} logs smoothed -> {out / 'runs.json'}"
+    )
+    if failed:
+        # strict mode: a log that broke the format is exit code 2, as for one log
+        bad_format = strict and any("LogFormatError" in st.state for st in failed)
+        raise typer.Exit(2 if bad_format else 1)
+
+
+def eval_cmd(
+    estimates: Annotated[Path, typer.Argument(help="estimates.jsonl")],
+    truth: Annotated[Path, typer.Argument(help="truth.jsonl")],
+    align: Annotated[AlignMode, typer.Option(help=ALIGN_HELP)] = AlignMode.none,
+) -> None:
+    """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node.
+
+    With --align, each frame's fitted transform (or why it could not be fitted) comes first."""
+    from fgloc.core.records import Estimate, Truth
+    from fgloc.eval.align import align_estimates, format_fits
+    from fgloc.eval.metrics import evaluate, format_table
+    from fgloc.io.logformat import read_log
+
+    est_records, est_report = read_log(estimates)
+    truth_records, _ = read_log(truth)
+    ests = [r for r in est_records if isinstance(r, Estimate)]
+    truths = [r for r in truth_records if isinstance(r, Truth)]
+    span = (min(r.t for r in truths), max(r.t for r in truths)) if truths else None
+    if est_report.bad:
+        typer.echo(est_report.summary())
+    if align != AlignMode.none:
+        ests, fits = align_estimates(ests, truths, align)
+        typer.echo(format_fits(fits, align))
+    typer.echo(format_table(evaluate(ests, truths, span)))
+
+
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("fgloc-demo"),
+    seed: int = 1,
+    duration: Annotated[float, duration_option("seconds")] = 120.0,
+    rerun: RerunOpt = RerunMode.save,
+) -> None:
+    """The main job on the built-in default: simulate the TrackIO testbed, track it online,
+    print the accuracy table and write a Rerun recording (DIR/recording.rrd)."""
+    from fgloc.core.config import load_config
+    from fgloc.eval.metrics import evaluate, format_table
+    from fgloc.io.logformat import ReadReport
+    from fgloc.pipeline.loop import run_online
+    from fgloc.sim.trackio import TrackioScenario, simulate_trackio, write_simulation
+
+    sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration))
+    log_path, _ = write_simulation(sim, out)
+    viz = visualiser(rerun, out / "recording.rrd", RERUN_URL, out)
+    report = ReadReport(str(log_path), lines=len(sim.records), records=len(sim.records))
+    summary = run_online(
+        sim.records, load_config(), report, out, viz, sim.truth, keep_estimates=True
+    )
+    report_run(summary, out)
+    span = (sim.scenario.t0_s, sim.scenario.t0_s + duration)
+    typer.echo(format_table(evaluate(summary.estimates, sim.truth, span)))
+    if rerun == RerunMode.save:
+        rrd = out / "recording.rrd"
+        typer.echo(f"Rerun recording -> {rrd} (open with: rerun {rrd})")
+        typer.echo(f"a picture of it: fgloc snapshot {rrd} --at 60 --out view.png")
