@@ -193,3 +193,15 @@ def test_bench_scale_prints_joint_and_decoupled_rows() -> None:
     result = runner.invoke(app, [*args, "--joint-max", "9", "--batch-duration", "0"])
     assert result.exit_code == 0, result.output
     assert "joint" in result.output and "decoupled" in result.output
+
+
+def test_help_lists_the_commands_by_what_users_do() -> None:
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0, result.output
+    out = result.output
+    order = ["track", "smooth", "eval", "simulate", "plan", "network", "bench", "replay"]
+    rows = [line.strip("│ ").split(" ")[0] for line in out.splitlines()]
+    places = [rows.index(name) for name in order]
+    assert places == sorted(places), out
+    headings = ["Track, smooth and score", "Simulate, plan", "Benchmarks", "Live devices"]
+    assert all(h in out for h in headings), out

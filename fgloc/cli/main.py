@@ -10,59 +10,111 @@ from __future__ import annotations
 
 import signal
 import sys
+from collections.abc import Callable
+from typing import Any
 
+import click
 import typer
+from rich.markup import escape
+from typer.core import TyperGroup
 
 from fgloc.cli import bench, floors, live, mirror, network, protocol, run, simulate, view, virtual
 from fgloc.cli.live import pin_hash_seed
 from fgloc.cli.plan import plan_app
 from fgloc.core.errors import FglocError, Interrupted
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0])
+TRACK = "Track, smooth and score a log"
+ANALYSE = "Simulate, plan and analyse"
+BENCH = "Benchmarks"
+DEVICES = "Live devices and recordings"
+
+
+class OrderedGroup(TyperGroup):
+    """`fgloc --help` lists the commands by what users do (typer lists a group's commands
+    before its sub-groups, whatever the order they were added in)."""
+
+    ORDER = (
+        *("track", "smooth", "eval", "demo"),
+        *("simulate", "import", "plan", "network", "floors"),
+        "bench",
+        *("replay", "emulate", "snapshot"),
+    )
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        names = super().list_commands(ctx)
+        rank = {name: i for i, name in enumerate(self.ORDER)}
+        return sorted(names, key=lambda name: rank.get(name, len(rank)))
+
+
+app = typer.Typer(
+    add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0], cls=OrderedGroup
+)
 simulate_app = typer.Typer(no_args_is_help=True, help="Write a simulated log and its truth.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables.")
 import_app = typer.Typer(no_args_is_help=True, help="Convert public datasets to the log format.")
 
-app.command("track")(run.track)
-app.command("smooth")(run.smooth)
-app.command("eval")(run.eval_cmd)
-app.command("demo")(run.demo)
-app.add_typer(simulate_app, name="simulate")
-app.add_typer(bench_app, name="bench")
-app.add_typer(import_app, name="import")
-app.add_typer(plan_app, name="plan")
-app.command("network")(network.network_cmd)
-app.command("floors")(floors.floors_cmd)
-app.command("replay")(live.replay_cmd)
-app.command("emulate")(live.emulate_cmd)
-app.command("snapshot")(view.snapshot_cmd)
 
-simulate_app.command("trackio")(simulate.simulate_trackio_cmd)
-simulate_app.command("pnploc")(simulate.simulate_pnploc_cmd)
-simulate_app.command("locate3d")(network.simulate_locate3d_cmd)
-simulate_app.command("sweep")(floors.simulate_sweep_cmd)
-simulate_app.command("camera")(virtual.simulate_camera_cmd)
-import_app.command("plaza")(simulate.import_plaza_cmd)
+def short_help(command: Callable[..., Any]) -> str:
+    """The first clause of a command's docstring (up to a colon, semicolon or full stop
+    outside brackets), for its row in its group's list; the whole docstring is its --help."""
+    text = " ".join((command.__doc__ or "").split())
+    depth = 0
+    for i, char in enumerate(text):
+        depth += {"(": 1, ")": -1}.get(char, 0)
+        if depth == 0 and char in ":;." and text[i + 1 : i + 2] in (" ", ""):
+            text = text[:i]
+            break
+    return escape(text)
 
-bench_app.command("trackio")(bench.bench_trackio)
-bench_app.command("turns")(bench.bench_turns)
-bench_app.command("pnploc")(bench.bench_pnploc)
-bench_app.command("scale")(bench.bench_scale)
-bench_app.command("logs")(bench.bench_logs)
-bench_app.command("fuzz")(bench.bench_fuzz)
-bench_app.command("memory")(bench.bench_memory)
-bench_app.command("outliers")(bench.bench_outliers)
-bench_app.command("chunks")(bench.bench_chunks)
-bench_app.command("uav")(bench.bench_uav)
-bench_app.command("virtual")(virtual.bench_virtual)
-bench_app.command("locate3d")(network.bench_locate3d_cmd)
-bench_app.command("protocol")(protocol.bench_protocol_cmd)
-bench_app.command("multihop")(protocol.bench_multihop_cmd)
-bench_app.command("serial-fuzz")(live.serial_fuzz_cmd)
-bench_app.command("live")(live.bench_live_cmd)
-bench_app.command("mirror")(mirror.bench_mirror_cmd)
-bench_app.command("floors")(floors.bench_floors_cmd)
-bench_app.command("rerun")(view.bench_rerun_cmd)
+
+def add(
+    group: typer.Typer, name: str, command: Callable[..., Any], panel: str | None = None
+) -> None:
+    """`command` as `name` in `group`, listed under `panel` (a heading of the group's help)."""
+    group.command(name, short_help=short_help(command), rich_help_panel=panel)(command)
+
+
+add(app, "track", run.track, TRACK)
+add(app, "smooth", run.smooth, TRACK)
+add(app, "eval", run.eval_cmd, TRACK)
+add(app, "demo", run.demo, TRACK)
+app.add_typer(simulate_app, name="simulate", rich_help_panel=ANALYSE)
+app.add_typer(import_app, name="import", rich_help_panel=ANALYSE)
+app.add_typer(plan_app, name="plan", rich_help_panel=ANALYSE)
+add(app, "network", network.network_cmd, ANALYSE)
+add(app, "floors", floors.floors_cmd, ANALYSE)
+app.add_typer(bench_app, name="bench", rich_help_panel=BENCH)
+add(app, "replay", live.replay_cmd, DEVICES)
+add(app, "emulate", live.emulate_cmd, DEVICES)
+add(app, "snapshot", view.snapshot_cmd, DEVICES)
+
+add(simulate_app, "trackio", simulate.simulate_trackio_cmd)
+add(simulate_app, "pnploc", simulate.simulate_pnploc_cmd)
+add(simulate_app, "locate3d", network.simulate_locate3d_cmd)
+add(simulate_app, "sweep", floors.simulate_sweep_cmd)
+add(simulate_app, "camera", virtual.simulate_camera_cmd)
+add(import_app, "plaza", simulate.import_plaza_cmd)
+
+ACCURACY, SPEED, ROBUST = "Accuracy", "Speed and scale", "Robustness"
+add(bench_app, "trackio", bench.bench_trackio, ACCURACY)
+add(bench_app, "pnploc", bench.bench_pnploc, ACCURACY)
+add(bench_app, "locate3d", network.bench_locate3d_cmd, ACCURACY)
+add(bench_app, "turns", bench.bench_turns, ACCURACY)
+add(bench_app, "mirror", mirror.bench_mirror_cmd, ACCURACY)
+add(bench_app, "multihop", protocol.bench_multihop_cmd, ACCURACY)
+add(bench_app, "floors", floors.bench_floors_cmd, ACCURACY)
+add(bench_app, "virtual", virtual.bench_virtual, ACCURACY)
+add(bench_app, "uav", bench.bench_uav, ACCURACY)
+add(bench_app, "outliers", bench.bench_outliers, ACCURACY)
+add(bench_app, "scale", bench.bench_scale, SPEED)
+add(bench_app, "chunks", bench.bench_chunks, SPEED)
+add(bench_app, "logs", bench.bench_logs, SPEED)
+add(bench_app, "protocol", protocol.bench_protocol_cmd, SPEED)
+add(bench_app, "memory", bench.bench_memory, SPEED)
+add(bench_app, "rerun", view.bench_rerun_cmd, SPEED)
+add(bench_app, "live", live.bench_live_cmd, SPEED)
+add(bench_app, "fuzz", bench.bench_fuzz, ROBUST)
+add(bench_app, "serial-fuzz", live.serial_fuzz_cmd, ROBUST)
 
 
 def main() -> None:

@@ -20,7 +20,8 @@ def bench_mirror_cmd(
     ] = "all",
     config: Annotated[Path | None, typer.Option("--config", help="YAML overrides")] = None,
 ) -> None:
-    """STRAIGHT flight with the building's region, STRAIGHT and WAVY without: nodes on the
+    """The flight line's mirror ambiguity, resolved or not. STRAIGHT flight with the
+    building's region, STRAIGHT and WAVY without: nodes on the
     wrong side of the flight line, the hop1 nodes' error and consistency, when they entered,
     and what decided between the mirror hypotheses."""
     from fgloc.bench.mirror import format_mirror, mirror_bench

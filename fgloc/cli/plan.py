@@ -31,7 +31,9 @@ COLOUR_KEY = (
 )
 
 
-@plan_app.command("anchors")
+@plan_app.command(
+    "anchors", short_help="Is this a good place for the next anchor, and the floor's error map"
+)
 def anchors_cmd(
     space: Annotated[
         str | None, typer.Option(help="built-in floor plan: atrium, building-l or building-k")
@@ -284,7 +286,7 @@ def _xyz(p: Point3) -> str:
     return f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})"
 
 
-@plan_app.command("edges")
+@plan_app.command("edges", short_help="Locate3D's edge selection: which links to measure")
 def edges_cmd(
     candidates: Annotated[Path, typer.Argument(help="log of candidate records (and anchors)")],
     out: Annotated[Path, typer.Option("--out", help="where the measure records go (.jsonl)")],

@@ -239,8 +239,8 @@ def demo(
     duration: Annotated[float, duration_option("seconds")] = 120.0,
     rerun: RerunOpt = RerunMode.save,
 ) -> None:
-    """The main job on the built-in default: simulate the TrackIO testbed, track it online,
-    print the accuracy table and write a Rerun recording (DIR/recording.rrd)."""
+    """Simulate the TrackIO testbed, track it online and score it, in one go: the main job on
+    the built-in default, with the accuracy table and a Rerun recording (DIR/recording.rrd)."""
     from fgloc.core.config import load_config
     from fgloc.eval.metrics import evaluate, format_table
     from fgloc.io.logformat import ReadReport
