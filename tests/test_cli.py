@@ -205,3 +205,10 @@ def test_help_lists_the_commands_by_what_users_do() -> None:
     assert places == sorted(places), out
     headings = ["Track, smooth and score", "Simulate, plan", "Benchmarks", "Live devices"]
     assert all(h in out for h in headings), out
+
+
+@pytest.mark.parametrize("argv", [["track", "--help"], ["plan", "edges", "--help"]])
+def test_usage_lines_read_fgloc_however_the_app_is_started(argv: list[str]) -> None:
+    result = runner.invoke(app, argv)
+    assert result.exit_code == 0, result.output
+    assert f"Usage: fgloc {' '.join(argv[:-1])} [OPTIONS]" in result.output

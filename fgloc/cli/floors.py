@@ -59,7 +59,9 @@ def simulate_sweep_cmd(
 
 def floors_cmd(
     ctx: typer.Context,
-    log: Annotated[Path, typer.Argument(help="log file (.jsonl, .jsonl.gz) with a sweep")],
+    log: Annotated[
+        Path, typer.Argument(metavar="LOG", help="log file (.jsonl, .jsonl.gz) with a sweep")
+    ],
     building: Annotated[Path, typer.Option(help="JSON with the floors' slab heights")],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     track: Annotated[bool, typer.Option(help="then track the log online with the heights")] = True,

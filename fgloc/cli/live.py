@@ -138,7 +138,9 @@ def bench_live_cmd(
 
 
 def replay_cmd(
-    captures: Annotated[list[Path], typer.Argument(help="capture files, or a run's folder")],
+    captures: Annotated[
+        list[Path], typer.Argument(metavar="CAPTURE", help="capture files, or a run's folder")
+    ],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
 ) -> None:
     """Re-parse the captures of a live run and track again: the same estimates, bit for bit
@@ -152,7 +154,9 @@ def replay_cmd(
 
 
 def emulate_cmd(
-    scenario: Annotated[str, typer.Argument(help="trackio (simulated) or a log file")],
+    scenario: Annotated[
+        str, typer.Argument(metavar="SCENARIO", help="trackio (simulated) or a log file")
+    ],
     protocol: ProtocolOpt = "jsonl",
     pty: Annotated[bool, typer.Option("--pty", help="serve on pseudo-terminals")] = False,
     tcp: Annotated[

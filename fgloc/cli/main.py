@@ -40,6 +40,11 @@ class OrderedGroup(TyperGroup):
         *("replay", "emulate", "snapshot"),
     )
 
+    def main(self, *args: Any, prog_name: str | None = None, **kwargs: Any) -> Any:
+        """The usage lines read `fgloc track ...` however the app is started (`python -m
+        fgloc.cli.main`, a test), not `python -m ...`."""
+        return super().main(*args, prog_name=prog_name or "fgloc", **kwargs)
+
     def list_commands(self, ctx: click.Context) -> list[str]:
         names = super().list_commands(ctx)
         rank = {name: i for i, name in enumerate(self.ORDER)}
@@ -47,7 +52,11 @@ class OrderedGroup(TyperGroup):
 
 
 app = typer.Typer(
-    add_completion=False, no_args_is_help=True, help=__doc__.splitlines()[0], cls=OrderedGroup
+    name="fgloc",
+    add_completion=False,
+    no_args_is_help=True,
+    help=__doc__.splitlines()[0],
+    cls=OrderedGroup,
 )
 simulate_app = typer.Typer(no_args_is_help=True, help="Write a simulated log and its truth.")
 bench_app = typer.Typer(no_args_is_help=True, help="Benchmarks that print tables.")

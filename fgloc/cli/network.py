@@ -17,7 +17,9 @@ OutOpt = Annotated[Path, typer.Option("--out", help="output directory")]
 
 
 def network_cmd(
-    log: Annotated[Path, typer.Argument(help="log of peer, attitude and anchor records")],
+    log: Annotated[
+        Path, typer.Argument(metavar="LOG", help="log of peer, attitude and anchor records")
+    ],
     out: OutOpt,
     epoch_s: Annotated[
         float, typer.Option("--epoch-s", help="a moving network: solve in epochs this long, s")

@@ -288,7 +288,9 @@ def _xyz(p: Point3) -> str:
 
 @plan_app.command("edges", short_help="Locate3D's edge selection: which links to measure")
 def edges_cmd(
-    candidates: Annotated[Path, typer.Argument(help="log of candidate records (and anchors)")],
+    candidates: Annotated[
+        Path, typer.Argument(metavar="CANDIDATES", help="log of candidate records (and anchors)")
+    ],
     out: Annotated[Path, typer.Option("--out", help="where the measure records go (.jsonl)")],
     anchors: Annotated[
         Path | None, typer.Option("--anchors", help="log whose anchor records are deployed")

@@ -42,8 +42,9 @@ def track(
     sources: Annotated[
         list[str],
         typer.Argument(
+            metavar="SOURCE",
             help="log file (.jsonl, .jsonl.gz), device (/dev/ttyACM0), serial://DEV?baud=N "
-            "or a pyserial URL (socket://HOST:PORT, rfc2217://, loop://); several are merged"
+            "or a pyserial URL (socket://HOST:PORT, rfc2217://, loop://); several are merged",
         ),
     ],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
@@ -101,7 +102,9 @@ def track(
 
 def smooth(
     ctx: typer.Context,
-    logs: Annotated[list[Path], typer.Argument(help="log file(s) (.jsonl or .jsonl.gz)")],
+    logs: Annotated[
+        list[Path], typer.Argument(metavar="LOG", help="log file(s) (.jsonl or .jsonl.gz)")
+    ],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     config: ConfigOpt = None,
     strict: StrictOpt = False,
@@ -208,8 +211,8 @@ def _smooth_many(
 
 
 def eval_cmd(
-    estimates: Annotated[Path, typer.Argument(help="estimates.jsonl")],
-    truth: Annotated[Path, typer.Argument(help="truth.jsonl")],
+    estimates: Annotated[Path, typer.Argument(metavar="ESTIMATES", help="estimates.jsonl")],
+    truth: Annotated[Path, typer.Argument(metavar="TRUTH", help="truth.jsonl")],
     align: Annotated[AlignMode, typer.Option(help=ALIGN_HELP)] = AlignMode.none,
 ) -> None:
     """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node.

@@ -137,7 +137,7 @@ def simulate_pnploc_cmd(
 
 
 def import_plaza_cmd(
-    name: Annotated[str, typer.Argument(help="plaza1 or plaza2")],
+    name: Annotated[str, typer.Argument(metavar="NAME", help="plaza1 or plaza2")],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     data_dir: Annotated[
         Path | None, typer.Option("--data-dir", help="folder of Plaza*_DR/_TD/.mat (gtsam's)")

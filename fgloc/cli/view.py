@@ -13,7 +13,9 @@ from fgloc.core.errors import ConfigError
 
 
 def snapshot_cmd(
-    recording: Annotated[Path, typer.Argument(help="a Rerun recording (.rrd) fgloc wrote")],
+    recording: Annotated[
+        Path, typer.Argument(metavar="RECORDING", help="a Rerun recording (.rrd) fgloc wrote")
+    ],
     at: Annotated[float, typer.Option("--at", help="log time to show, s")],
     out: Annotated[Path, typer.Option("--out", help="the PNG to write")],
     view: Annotated[
