@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from fgloc.cli.main import app
 from fgloc.io.writers import read_tum_trajectory_file
+from tests.helpers import one_line_error
 from tests.helpers import run_main as _run_main
 
 runner = CliRunner()
@@ -212,3 +213,22 @@ def test_usage_lines_read_fgloc_however_the_app_is_started(argv: list[str]) -> N
     result = runner.invoke(app, argv)
     assert result.exit_code == 0, result.output
     assert f"Usage: fgloc {' '.join(argv[:-1])} [OPTIONS]" in result.output
+
+
+@pytest.mark.parametrize("command", ["track", "smooth"])
+def test_a_peer_network_log_names_the_command_that_can_use_it(
+    command: str,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from fgloc.io.logformat import write_log
+    from fgloc.sim.locate3d import small_scenario
+
+    log = tmp_path / "peers.jsonl"
+    write_log(log, small_scenario(1).records)
+    out = tmp_path / "out"
+    assert _run_main([command, str(log), "--out", str(out)], monkeypatch) == 2
+    err = one_line_error(capsys, "peer network", f"fgloc network {log}")
+    assert f"`fgloc {command}` cannot use" in err
+    assert not out.exists()  # refused before any output

@@ -3,6 +3,7 @@ estimates out, scored against truth), a thin typer layer over `fgloc.pipeline`."
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -27,12 +28,13 @@ from fgloc.cli.common import (
 )
 from fgloc.cli.live import ProtocolOpt, is_live, track_sources
 from fgloc.cli.types import duration_option, live_duration_option
-from fgloc.core.errors import ConfigError
+from fgloc.core.errors import ConfigError, LogFormatError
 from fgloc.eval.align import ALIGN_HELP, AlignMode
 from fgloc.viz.base import RerunMode
 
 if TYPE_CHECKING:
     from fgloc.core.config import EstimatorConfig
+    from fgloc.core.records import Record
     from fgloc.estimator.chunked import ChunkMap
     from fgloc.pipeline.distributed import Engine
 
@@ -78,8 +80,8 @@ def track(
 
     declare_inputs(ctx, *sources, config, truth, mapping)
     cfg = load_config(config)
-    viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
+        viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
         with stoppable():
             track_sources(
                 sources,
@@ -95,6 +97,8 @@ def track(
             )
         return
     records, report = read_records(sources[0], strict=strict, limits=cfg.limits)
+    records = trackable(records, sources[0], "track")
+    viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with stoppable():
         summary = run_online(records, cfg, report, out, viz, truth_of(truth))
     report_run(summary, out)
@@ -157,12 +161,43 @@ def smooth(
         )
         return
     records, report = read_records(str(logs[0]), strict=strict, limits=cfg.limits)
+    records = trackable(records, str(logs[0]), "smooth")
     viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
         summary = run_batch(
             records, cfg, report, out, viz, truth_of(truth), progress=progress, chunk_map=chunk_map
         )
     report_run(summary, out)
+
+
+PEEK_RECORDS = 100_000  # read ahead for a measurement the tracker uses, at most
+
+
+def trackable(records: Iterator[Record], source: str, command: str) -> Iterator[Record]:
+    """`records` as they are, unless the log is a Locate3D peer network (peer records and
+    none of the measurements `track` and `smooth` use): then a LogFormatError that names the
+    command that can (`fgloc network`), before any output is written (not "0 estimates")."""
+    from fgloc.core.records import CameraTrack, Fix, Odometry, Peer, Range, Tdoa, TwrOverheard
+
+    head: list[Record] = []
+    peers = False
+    for record in records:
+        head.append(record)
+        if isinstance(record, Range | Tdoa | TwrOverheard | Odometry | Fix | CameraTrack):
+            break
+        peers = peers or isinstance(record, Peer)
+        if len(head) >= PEEK_RECORDS:
+            break
+    else:
+        if peers:
+            raise LogFormatError(
+                source,
+                0,
+                f"a peer network (Locate3D: peer records, no ranges, TDoAs or odometry), "
+                f"which `fgloc {command}` cannot use: locate it with `fgloc network {source} "
+                f"--out DIR`",
+            )
+    return itertools.chain(head, records)
 
 
 @contextmanager
