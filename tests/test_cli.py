@@ -232,3 +232,17 @@ def test_a_peer_network_log_names_the_command_that_can_use_it(
     err = one_line_error(capsys, "peer network", f"fgloc network {log}")
     assert f"`fgloc {command}` cannot use" in err
     assert not out.exists()  # refused before any output
+
+
+def test_several_logs_one_breaking_the_format_under_strict_exit_with_its_code(
+    sim_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    lines = (sim_dir / "log.jsonl").read_text().splitlines()[:400]
+    good, bad = tmp_path / "good.jsonl", tmp_path / "bad.jsonl"
+    good.write_text("\n".join(lines) + "\n")
+    bad.write_text("\n".join([*lines[:100], "garbage", *lines[100:]]) + "\n")
+    argv = ["smooth", str(good), str(bad), "--out", str(tmp_path / "o"), "--no-progress"]
+    assert _run_main([*argv, "--strict"], monkeypatch) == 2  # the LogFormatError's code
+    runs = json.loads((tmp_path / "o" / "runs.json").read_text())["logs"]
+    assert [run["exit_code"] for run in runs] == [0, 2]
+    assert _run_main(argv, monkeypatch) == 0  # lenient: the bad line is skipped

@@ -12,22 +12,24 @@ import typer
 from fgloc.cli.common import ConfigOpt
 from fgloc.cli.types import (
     IntList,
+    RadioOpt,
+    RadiosOpt,
     counts_of,
     counts_option,
     duration_option,
+    names_option,
+    pnploc_methods,
     seeds_of,
     seeds_option,
+    space_choices,
 )
-from fgloc.core.errors import ConfigError
 
 
 def bench_trackio(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 120.0,
     batch_hours: Annotated[float, typer.Option(help="long batch run (0 skips)")] = 2.0,
-    radio: Annotated[
-        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
-    ] = "typical",
+    radio: RadiosOpt = "typical",
     config: ConfigOpt = None,
 ) -> None:
     """Naive multilateration, TrackIO's solver, fgloc online and batch, side by side."""
@@ -54,9 +56,7 @@ def bench_trackio(
 def bench_turns(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
-    radio: Annotated[
-        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
-    ] = "all",
+    radio: RadiosOpt = "all",
     config: ConfigOpt = None,
 ) -> None:
     """Turn detection on the walking hop1 nodes: recall, false alarms per node-minute, delay,
@@ -72,20 +72,20 @@ def bench_turns(
 
 def bench_pnploc(
     space: Annotated[
-        str, typer.Option(help="atrium, building-l, building-k, a comma list or all")
+        str, names_option(space_choices, "atrium, building-l, building-k, a comma list or all")
     ] = "all",
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
-    radio: Annotated[
-        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
-    ] = "all",
+    radio: RadiosOpt = "all",
     tags: Annotated[
         int, typer.Option(help="instead: this many tags' filters updated at the schedule's rate")
     ] = 0,
     workers: Annotated[
         IntList, counts_option("with --tags: worker counts, a comma list")
     ] = counts_of("1,2"),
-    methods: Annotated[str, typer.Option(help="a comma list of the rows, or all")] = "all",
+    methods: Annotated[
+        str, names_option(pnploc_methods, "a comma list of the rows, or all")
+    ] = "all",
     config: ConfigOpt = None,
 ) -> None:
     """The paper's per-epoch LM and fgloc online, each without and with anchor selection,
@@ -106,10 +106,7 @@ def bench_pnploc(
         typer.echo(format_tag_scale(tag_scale_bench(tags, worker_counts, duration, cfg)))
         return
     typer.echo(f"PnPLoc deployments, seeds {seeds}, {duration:.0f} s each")
-    rows = list(METHODS) if methods == "all" else [m.strip() for m in methods.split(",")]
-    for row in rows:
-        if row not in METHODS:
-            raise ConfigError(f"unknown method '{row}': use {', '.join(METHODS)} or all")
+    rows = list(METHODS) if methods == "all" else methods.split(",")
     results = pnploc_bench(spaces, radio, list(seeds), duration, cfg, methods=rows, log=typer.echo)
     typer.echo(format_pnploc(results))
 
@@ -223,7 +220,7 @@ def bench_memory(
 def bench_outliers(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-3"),
     duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    radio: RadioOpt = "typical",
     share: Annotated[float, typer.Option(help="share of ranges that are gross outliers")] = 0.05,
     config: ConfigOpt = None,
 ) -> None:
@@ -239,7 +236,7 @@ def bench_outliers(
 def bench_chunks(
     duration: Annotated[float, duration_option("seconds of log")] = 300.0,
     seed: Annotated[int, typer.Option()] = 4,
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    radio: RadioOpt = "typical",
     chunk_s: Annotated[float, typer.Option("--chunk-s", help="chunk length, s")] = 60.0,
     overlap_s: Annotated[float, typer.Option("--overlap-s", help="data either side, s")] = 20.0,
     workers: Annotated[IntList, counts_option("worker counts, comma separated")] = counts_of("1,2"),
@@ -260,7 +257,7 @@ def bench_chunks(
 def bench_uav(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "harsh",
+    radio: RadioOpt = "harsh",
     tau_s: Annotated[float, typer.Option("--tau-s", help="Gauss-Markov time, s")] = 30.0,
     config: ConfigOpt = None,
 ) -> None:

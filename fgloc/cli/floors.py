@@ -10,7 +10,15 @@ from typing import Annotated
 
 import typer
 
-from fgloc.cli.types import IntList, duration_option, scenario_from, seeds_of, seeds_option
+from fgloc.cli.types import (
+    IntList,
+    RadioOpt,
+    RadiosOpt,
+    duration_option,
+    scenario_from,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.core.errors import ConfigError, OutputError
 
 FLOORS_NAME = "floors.json"
@@ -26,7 +34,7 @@ def simulate_sweep_cmd(
     ] = None,
     duration: Annotated[float, duration_option("seconds")] = 60.0,
     climb: Annotated[float, typer.Option(help="the UAV's climb in the sweep, m/s")] = 0.5,
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    radio: RadioOpt = "typical",
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
 ) -> None:
     """A multi-floor building and the UAV's vertical sweep, then tracking: DIR/log.jsonl (no
@@ -166,7 +174,7 @@ def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_pro
 
 def bench_floors_cmd(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
-    radio: Annotated[str, typer.Option(help="clean, typical, harsh, a list or all")] = "all",
+    radio: RadiosOpt = "all",
     track_s: Annotated[float, typer.Option("--track-s", help="tracking after the sweep, s")] = 30.0,
     floors: Annotated[int, typer.Option(help="floors with nodes", min=2)] = 3,
     reference: Annotated[bool, typer.Option(help="also track with the true heights")] = False,

@@ -12,11 +12,14 @@ from typing import Annotated, Any
 import typer
 
 from fgloc.cli.common import report_run
-from fgloc.cli.types import duration_option, positive_option
+from fgloc.cli.types import (
+    ProtocolOpt,
+    duration_option,
+    names_option,
+    positive_option,
+    protocol_choices,
+)
 from fgloc.core.errors import ConfigError
-
-ProtocolOpt = Annotated[str, typer.Option("--protocol", help="jsonl, dwm1001-shell or dwm1001-tlv")]
-
 
 HASH_SEED = "0"
 MAX_SPEED = 1_000.0  # emulated real time x this at most
@@ -120,19 +123,17 @@ def _report_live(result: Any, out: Path) -> None:
 
 
 def bench_live_cmd(
-    protocols: Annotated[str, typer.Option(help="comma list of protocols")] = "jsonl",
+    protocols: Annotated[
+        str, names_option(protocol_choices, "a comma list of protocols, or all")
+    ] = "jsonl",
     duration: Annotated[float, duration_option("seconds of scenario per run")] = 30.0,
     unplug: Annotated[bool, typer.Option(help="also a run with a 1 s unplug")] = True,
 ) -> None:
     """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
     tracking takes to resume after the device is unplugged and plugged back."""
     from fgloc.bench.live import format_live, live_bench
-    from fgloc.io.live.protocols import protocol_names
 
-    names = [p.strip() for p in protocols.split(",") if p.strip()]
-    for name in names or [""]:
-        if name not in protocol_names():
-            raise ConfigError(f"unknown protocol '{name}': use {', '.join(protocol_names())}")
+    names = list(protocol_choices()) if protocols == "all" else protocols.split(",")
     rows = [live_bench(p, duration, unplug, typer.echo) for p in names]
     typer.echo(format_live(rows, duration))
 
@@ -188,10 +189,7 @@ def emulate_cmd(
     """Play a scenario in real time as devices on ptys or TCP ports (loopback); the sources
     to give `fgloc track`, the mapping file and the truth are written beside --info."""
     from fgloc.io.live.emulator import Emulator, EmulatorOptions
-    from fgloc.io.live.protocols import protocol_names
 
-    if protocol not in protocol_names():
-        raise ConfigError(f"unknown protocol '{protocol}': use {', '.join(protocol_names())}")
     if pty == (tcp is not None):
         raise ConfigError("give exactly one of --pty and --tcp HOST:PORT")
     records, truth = _scenario(scenario, duration, seed)

@@ -10,10 +10,9 @@ from __future__ import annotations
 
 import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
-import click
 import typer
 from rich.markup import escape
 from typer.core import TyperGroup
@@ -40,12 +39,21 @@ class OrderedGroup(TyperGroup):
         *("replay", "emulate", "snapshot"),
     )
 
-    def main(self, *args: Any, prog_name: str | None = None, **kwargs: Any) -> Any:
+    def main(
+        self,
+        args: Sequence[str] | None = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        windows_expand_args: bool = True,
+        **extra: Any,
+    ) -> Any:
         """The usage lines read `fgloc track ...` however the app is started (`python -m
         fgloc.cli.main`, a test), not `python -m ...`."""
-        return super().main(*args, prog_name=prog_name or "fgloc", **kwargs)
+        name = prog_name or "fgloc"
+        return super().main(args, name, complete_var, standalone_mode, windows_expand_args, **extra)
 
-    def list_commands(self, ctx: click.Context) -> list[str]:
+    def list_commands(self, ctx: Any) -> list[str]:
         names = super().list_commands(ctx)
         rank = {name: i for i, name in enumerate(self.ORDER)}
         return sorted(names, key=lambda name: rank.get(name, len(rank)))

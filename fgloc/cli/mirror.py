@@ -9,15 +9,13 @@ from typing import Annotated
 
 import typer
 
-from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
+from fgloc.cli.types import IntList, RadiosOpt, duration_option, seeds_of, seeds_option
 
 
 def bench_mirror_cmd(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 40.0,
-    radio: Annotated[
-        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
-    ] = "all",
+    radio: RadiosOpt = "all",
     config: Annotated[Path | None, typer.Option("--config", help="YAML overrides")] = None,
 ) -> None:
     """The flight line's mirror ambiguity, resolved or not. STRAIGHT flight with the

@@ -5,11 +5,19 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
-from fgloc.cli.types import IntList, seeds_of, seeds_option
+from fgloc.cli.types import (
+    IntList,
+    locate3d_methods,
+    locate3d_scenarios,
+    names_option,
+    peer_profiles,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.core.errors import ConfigError
 from fgloc.viz.base import RerunMode
 
@@ -108,11 +116,16 @@ def _show(results, records, measures, mode: RerunMode, path: Path) -> None:  # t
 
 def simulate_locate3d_cmd(
     out: OutOpt,
-    scenario: Annotated[str, typer.Option(help="small, medium or city")] = "small",
+    scenario: Annotated[
+        str, names_option(locate3d_scenarios, "small, medium or city", many=False)
+    ] = "small",
     seed: int = 1,
-    profile: Annotated[str, typer.Option(help="noise: clean, typical or harsh")] = "typical",
+    profile: Annotated[
+        str, names_option(peer_profiles, "noise: clean, typical or harsh", many=False)
+    ] = "typical",
     links: Annotated[
-        str, typer.Option(help="medium/city: what is measured, plan (the edge plan) or all")
+        Literal["plan", "all"],
+        typer.Option(help="medium/city: what is measured, plan (the edge plan) or all"),
     ] = "plan",
     epochs: Annotated[
         int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
@@ -124,13 +137,9 @@ def simulate_locate3d_cmd(
     from fgloc.io.logformat import write_log
     from fgloc.io.names import LOCATE3D_SIMULATION
     from fgloc.io.outputs import output_folder
-    from fgloc.sim.locate3d import SCENARIOS, network_scenario, small_scenario
+    from fgloc.sim.locate3d import network_scenario, small_scenario
     from fgloc.systems.locate3d.plan import plan_edges
 
-    if scenario not in SCENARIOS:
-        raise ConfigError(f"unknown scenario '{scenario}': use {', '.join(SCENARIOS)}")
-    if links not in ("plan", "all"):
-        raise ConfigError(f"--links must be plan or all, not '{links}'")
     with output_folder(out, [LOCATE3D_SIMULATION]) as folder:
         group = LOCATE3D_SIMULATION.group
         if scenario == "small":
@@ -161,27 +170,25 @@ def simulate_locate3d_cmd(
 
 
 def bench_locate3d_cmd(
-    scenario: Annotated[str, typer.Option(help="small, medium, city or all")] = "small",
+    scenario: Annotated[
+        str, names_option(locate3d_scenarios, "small, medium, city, a comma list or all")
+    ] = "small",
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
-    profiles: Annotated[str, typer.Option(help="clean, typical, harsh or all")] = "typical",
+    profiles: Annotated[
+        str, names_option(peer_profiles, "clean, typical, harsh, a comma list or all")
+    ] = "typical",
     methods: Annotated[
-        str, typer.Option(help="plan, tree, random, range-2n, range-3n, all (comma-separated)")
+        str, names_option(locate3d_methods, "plan, tree, random, range-2n, range-3n, all")
     ] = "plan,tree,random,range-2n,range-3n,all",
 ) -> None:
     """Locate3D from no prior layout, per scenario, noise profile and method side by side:
     position and heading error, links measured, nodes determined, NEES, wall time per stage."""
-    from fgloc.bench.locate3d import METHODS, SMALL_METHODS, format_locate3d, locate3d_bench
+    from fgloc.bench.locate3d import format_locate3d, locate3d_bench
     from fgloc.sim.locate3d import PEER_PROFILES, SCENARIOS
 
-    names = list(SCENARIOS) if scenario == "all" else [scenario]
-    for name in names:
-        if name not in SCENARIOS:
-            raise ConfigError(f"unknown scenario '{name}': use {', '.join(SCENARIOS)} or all")
-    chosen = [m.strip() for m in methods.split(",") if m.strip()]
-    for m in chosen:
-        if m not in METHODS + SMALL_METHODS:
-            raise ConfigError(f"unknown method '{m}': use {', '.join(METHODS + SMALL_METHODS)}")
-    noise = list(PEER_PROFILES) if profiles == "all" else [p.strip() for p in profiles.split(",")]
+    names = list(SCENARIOS) if scenario == "all" else scenario.split(",")
+    chosen = methods.split(",")
+    noise = list(PEER_PROFILES) if profiles == "all" else profiles.split(",")
     rows = []
     for name in names:
         wanted = ["all", "range-only"] if name == "small" else chosen

@@ -10,6 +10,7 @@ import typer
 
 from fgloc.cli.types import (
     IntList,
+    RadiosOpt,
     counts_of,
     counts_option,
     duration_option,
@@ -21,9 +22,7 @@ from fgloc.cli.types import (
 def bench_multihop_cmd(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
-    radio: Annotated[
-        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
-    ] = "all",
+    radio: RadiosOpt = "all",
     config: Annotated[str | None, typer.Option(help="estimator configuration (YAML)")] = None,
 ) -> None:
     """Multi-hop tracking with hop3 nodes, hop estimates against the simulator's, two UAVs,

@@ -7,7 +7,7 @@ import itertools
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import typer
 
@@ -26,9 +26,9 @@ from fgloc.cli.common import (
     truth_of,
     visualiser,
 )
-from fgloc.cli.live import ProtocolOpt, is_live, track_sources
-from fgloc.cli.types import duration_option, live_duration_option
-from fgloc.core.errors import ConfigError, LogFormatError
+from fgloc.cli.live import is_live, track_sources
+from fgloc.cli.types import ProtocolOpt, duration_option, live_duration_option
+from fgloc.core.errors import LogFormatError
 from fgloc.eval.align import ALIGN_HELP, AlignMode
 from fgloc.viz.base import RerunMode
 
@@ -123,7 +123,8 @@ def smooth(
     ] = None,
     workers: Annotated[int | None, typer.Option(help="processes for the chunks")] = None,
     engine: Annotated[
-        str, typer.Option(help="several logs: local (one after the other) or ray")
+        Literal["local", "ray"],
+        typer.Option(help="several logs: local (one after the other) or ray"),
     ] = "local",
     address: Annotated[
         str | None, typer.Option(help="ray: an existing cluster (default: a local Ray)")
@@ -146,15 +147,13 @@ def smooth(
     declare_inputs(ctx, *logs, config, truth)
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
-    if engine not in ("local", "ray"):
-        raise ConfigError(f"unknown engine '{engine}': local or ray")
     chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
     if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
         _smooth_many(
             logs,
             out,
             cfg,
-            "ray" if engine == "ray" else "local",
+            engine,
             (address, connect_timeout),
             strict,
             progress,
@@ -241,7 +240,7 @@ def _smooth_many(
     )
     if failed:
         # strict mode: a log that broke the format is exit code 2, as for one log
-        bad_format = strict and any("LogFormatError" in st.state for st in failed)
+        bad_format = strict and any(st.exit_code == LogFormatError.exit_code for st in failed)
         raise typer.Exit(2 if bad_format else 1)
 
 

@@ -5,12 +5,12 @@ write a log (and its truth) for the others to read, thin typer layers over `fglo
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from pydantic import ValidationError
 
-from fgloc.cli.types import duration_option, scenario_from
+from fgloc.cli.types import RadioOpt, duration_option, names_option, scenario_from, space_choices
 from fgloc.core.errors import ConfigError
 
 
@@ -18,7 +18,7 @@ def simulate_trackio_cmd(
     out: Annotated[Path, typer.Option("--out", help="output directory")],
     seed: int = 1,
     duration: Annotated[float, duration_option("seconds")] = 120.0,
-    uav_path: Annotated[str, typer.Option(help="wavy or straight")] = "wavy",
+    uav_path: Annotated[Literal["wavy", "straight"], typer.Option(help="the UAV's path")] = "wavy",
     uav_speed: Annotated[float, typer.Option(help="m/s")] = 5.0,
     walk_speed: Annotated[float, typer.Option(help="m/s")] = 1.3,
     hop1_static: int = 3,
@@ -29,9 +29,10 @@ def simulate_trackio_cmd(
     hop3_walking: int = 0,
     uavs: Annotated[int, typer.Option(help="UAVs, one per face: south, east, north, west")] = 1,
     ranging: Annotated[
-        str, typer.Option(help="protocol (TrackIO's concurrent rounds) or fixed (6 Hz)")
+        Literal["protocol", "fixed"],
+        typer.Option(help="protocol (TrackIO's concurrent rounds) or fixed (6 Hz)"),
     ] = "protocol",
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    radio: RadioOpt = "typical",
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
     nodes: Annotated[
         int | None,
@@ -94,12 +95,14 @@ def simulate_trackio_cmd(
 
 def simulate_pnploc_cmd(
     out: Annotated[Path, typer.Option("--out", help="output directory")],
-    space: Annotated[str, typer.Option(help="atrium, building-l or building-k")] = "building-k",
+    space: Annotated[
+        str, names_option(space_choices, "atrium, building-l or building-k", many=False)
+    ] = "building-k",
     seed: int = 1,
     duration: Annotated[float, duration_option("seconds")] = 60.0,
     walking: Annotated[int, typer.Option(help="walking tags", min=0)] = 1,
     static: Annotated[int, typer.Option(help="static tags", min=0)] = 2,
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
+    radio: RadioOpt = "typical",
     clock_ppm: Annotated[float, typer.Option(help="largest clock drift of a device")] = 20.0,
     slot_ms: Annotated[float, typer.Option(help="TDMA slot of the anchors' schedule")] = 2.0,
     t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,

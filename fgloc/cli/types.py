@@ -9,7 +9,7 @@ One parser per kind of value, shared by every command that takes one (`--seeds 1
 from __future__ import annotations
 
 import math
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 from pydantic import BaseModel, ValidationError
@@ -128,3 +128,85 @@ def duration_option(help: str = "seconds") -> Any:
 
 def live_duration_option(help: str, *names: str) -> Any:
     return typer.Option(*names, parser=parse_live_duration, metavar="SECONDS", help=help)
+
+
+def parse_names(text: Any, choices: tuple[str, ...], many: bool) -> str:
+    """`text` if it is one of `choices` (many: a comma list of them, or `all`), as given, for
+    the library functions that take such a spec; a bad one is a usage error that names the
+    option and the choices."""
+    names = [n.strip() for n in str(text).split(",") if n.strip()]
+    if many and names == ["all"]:
+        return str(text)
+    wrong = [n for n in names if n not in choices]
+    if wrong or not names or (not many and len(names) != 1):
+        given = wrong[0] if wrong else text
+        rule = "a comma list of " if many else "one of "
+        tail = ", or all" if many and "all" not in choices else ""
+        raise typer.BadParameter(f"'{given}' is not {rule}{', '.join(choices)}{tail}")
+    return ",".join(names)
+
+
+def names_option(choices: Any, help: str, *names: str, many: bool = True) -> Any:
+    """An option whose value is one of the names `choices()` gives (many: a comma list of
+    them, or `all`); `choices` is called on parsing, so that --help imports nothing heavy."""
+    return typer.Option(
+        *names,
+        parser=lambda text: parse_names(text, tuple(choices()), many),
+        metavar="NAME,..." if many else "NAME",
+        help=help,
+    )
+
+
+def radio_choices() -> tuple[str, ...]:
+    from fgloc.world.radio import RADIO_NAMES
+
+    return RADIO_NAMES
+
+
+def radio_option(many: bool = False) -> Any:
+    if many:
+        return names_option(radio_choices, "noise profile(s): clean, typical, harsh, or all")
+    return names_option(radio_choices, "noise profile: clean, typical or harsh", many=False)
+
+
+def space_choices() -> tuple[str, ...]:
+    from fgloc.world.spaces import SPACES
+
+    return tuple(SPACES)
+
+
+def protocol_choices() -> tuple[str, ...]:
+    from fgloc.io.live.protocols import protocol_names
+
+    return tuple(protocol_names())
+
+
+def pnploc_methods() -> tuple[str, ...]:
+    from fgloc.bench.pnploc import METHODS
+
+    return tuple(METHODS)
+
+
+def locate3d_methods() -> tuple[str, ...]:
+    from fgloc.bench.locate3d import METHODS, SMALL_METHODS
+
+    return tuple(dict.fromkeys(METHODS + SMALL_METHODS))
+
+
+def locate3d_scenarios() -> tuple[str, ...]:
+    from fgloc.sim.locate3d import SCENARIOS
+
+    return tuple(SCENARIOS)
+
+
+def peer_profiles() -> tuple[str, ...]:
+    from fgloc.sim.locate3d import PEER_PROFILES
+
+    return tuple(PEER_PROFILES)
+
+
+RadioOpt = Annotated[str, radio_option()]
+RadiosOpt = Annotated[str, radio_option(many=True)]
+ProtocolOpt = Annotated[
+    str, names_option(protocol_choices, "jsonl, dwm1001-shell or dwm1001-tlv", many=False)
+]

@@ -25,7 +25,7 @@ from typing import Any, Literal
 
 from fgloc.core import stops
 from fgloc.core.config import EstimatorConfig
-from fgloc.core.errors import ConfigError, Interrupted, WorkerError
+from fgloc.core.errors import ConfigError, FglocError, Interrupted, WorkerError
 from fgloc.core.progress import progress_bar as tqdm  # a bar on a terminal only
 from fgloc.core.records import Record
 from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
@@ -52,6 +52,7 @@ class LogStatus:
     estimates: int = 0
     bad_records: int = 0
     wall_s: float = 0.0
+    exit_code: int = 0  # a failed log: its error's exit code (fgloc.core.errors), 1 if untyped
 
 
 def out_dirs(logs: Sequence[Path], out: Path) -> list[Path]:
@@ -89,7 +90,9 @@ def smooth_log(log: str, out_dir: str, config: dict[str, Any], strict: bool) -> 
     except Exception as err:  # one log's failure, whatever it is, must not stop the others
         reason = f"failed: {type(err).__name__}: {err}"
         bad = report.bad if report is not None else 0
-        return LogStatus(log, out_dir, reason, bad_records=bad, wall_s=time.perf_counter() - start)
+        code = err.exit_code if isinstance(err, FglocError) else 1
+        wall_s = time.perf_counter() - start
+        return LogStatus(log, out_dir, reason, bad_records=bad, wall_s=wall_s, exit_code=code)
     return LogStatus(
         log,
         out_dir,
@@ -357,7 +360,7 @@ def _collect(ray: Any, ref: Any, job: tuple[str, str, dict[str, Any], bool]) -> 
         return status
     except ray.exceptions.RayError as err:
         reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        return LogStatus(job[0], job[1], f"failed: {type(err).__name__}: {reason}")
+        return LogStatus(job[0], job[1], f"failed: {type(err).__name__}: {reason}", exit_code=1)
 
 
 def _import_ray() -> Any:
