@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
 from typer.testing import CliRunner
@@ -246,3 +247,73 @@ def test_several_logs_one_breaking_the_format_under_strict_exit_with_its_code(
     runs = json.loads((tmp_path / "o" / "runs.json").read_text())["logs"]
     assert [run["exit_code"] for run in runs] == [0, 2]
     assert _run_main(argv, monkeypatch) == 0  # lenient: the bad line is skipped
+
+
+def _leaf_commands() -> list[tuple[str, Any]]:
+    import typer.main
+
+    def walk(group: Any, path: str) -> list[tuple[str, Any]]:
+        found = []
+        for name, command in group.commands.items():
+            if hasattr(command, "commands"):
+                found += walk(command, f"{path}{name} ")
+            else:
+                found.append((f"{path}{name}", command))
+        return found
+
+    return walk(typer.main.get_command(app), "")
+
+
+def test_every_command_takes_config_and_one_spelling_per_concept() -> None:
+    leaves = _leaf_commands()
+    assert len(leaves) == 36
+    for name, command in leaves:
+        opts = {o for p in command.params for o in getattr(p, "opts", [])}
+        assert "--config" in opts, name
+        if name.startswith("bench "):  # a benchmark takes --seeds LIST (bench live: no seed)
+            assert "--seed" not in opts and ("--seeds" in opts or name == "bench live"), name
+        assert "--duration" not in opts and "--until-idle" not in opts, name
+
+
+def test_a_shared_config_is_checked_by_a_command_with_nothing_to_configure(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("online:\n  lag_sec: 5\n")
+    argv = ["simulate", "locate3d", "--out", str(tmp_path / "o"), "--config", str(cfg)]
+    assert _run_main(argv, monkeypatch) == 2
+    one_line_error(capsys, "lag_sec")
+    assert not (tmp_path / "o").exists()
+
+
+def test_old_spellings_are_still_taken() -> None:
+    from fgloc.cli.spellings import modern
+
+    assert modern(["simulate", "trackio", "--duration", "30", "--seed", "1"]) == [
+        *("simulate", "trackio", "--duration-s", "30", "--seed", "1")
+    ]
+    assert modern(["bench", "trackio", "--seed=4", "--batch-hours", "0.5"]) == [
+        *("bench", "trackio", "--seeds", "4", "--batch-s", "1800.0")
+    ]
+    assert modern(["bench", "logs", "--count", "3"]) == ["bench", "logs", "--seeds", "1-3"]
+    assert modern(["bench", "protocol", "--simulated", "0"]) == [
+        "bench",
+        "protocol",
+        "--no-simulated",
+    ]
+    assert modern(["snapshot", "r.rrd", "--at", "60"]) == ["snapshot", "r.rrd", "--at-s", "60"]
+    assert modern(["plan", "anchors", "--at", "1,2"]) == ["plan", "anchors", "--at", "1,2"]
+
+
+def test_plan_edges_writes_into_the_out_folder(tmp_path: Path) -> None:
+    sim = tmp_path / "sim"
+    assert (
+        runner.invoke(
+            app, ["simulate", "locate3d", "--scenario", "medium", "--out", str(sim)]
+        ).exit_code
+        == 0
+    )
+    out = tmp_path / "plan"
+    result = runner.invoke(app, ["plan", "edges", str(sim / "candidates.jsonl"), "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert (out / "plan.jsonl").read_bytes() == (sim / "plan.jsonl").read_bytes()

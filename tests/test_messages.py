@@ -219,7 +219,8 @@ def test_the_configs_fgloc_ships_and_writes_still_validate(tmp_path: Path) -> No
         (["smooth", "log.jsonl", "--out", "o", "--engine", "spark"], "--engine"),
         (["track", "log.jsonl", "--out", "o", "--protocol", "nope"], "--protocol"),
         (["bench", "scale", "--joint-max", "-1"], "--joint-max"),
-        (["bench", "logs", "--count", "0"], "--count"),
+        (["bench", "logs", "--seeds", "2-3"], "--seeds"),
+        (["bench", "logs", "--count", "0"], "--seeds"),  # the old spelling, still taken
         (["simulate", "trackio", "--out", "o", "--hop1-static", "100000000"], "n_hop1_static"),
         (["simulate", "trackio", "--out", "o", "--nodes", "100000000"], "--nodes"),
         (["simulate", "camera", "--out", "o", "--people", "100000000"], "--people"),

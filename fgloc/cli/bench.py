@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 import typer
 
-from fgloc.cli.common import ConfigOpt
+from fgloc.cli.common import CheckedConfigOpt, ConfigOpt, check_config
 from fgloc.cli.types import (
     IntList,
     RadioOpt,
@@ -23,12 +23,15 @@ from fgloc.cli.types import (
     seeds_option,
     space_choices,
 )
+from fgloc.core.errors import ConfigError
 
 
 def bench_trackio(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 120.0,
-    batch_hours: Annotated[float, typer.Option(help="long batch run (0 skips)")] = 2.0,
+    batch_s: Annotated[
+        float, typer.Option("--batch-s", help="a long batch run, s (0 skips)", min=0)
+    ] = 7200.0,
     radio: RadiosOpt = "typical",
     config: ConfigOpt = None,
 ) -> None:
@@ -45,11 +48,12 @@ def bench_trackio(
     typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
     stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo, radio=radio)
     typer.echo(format_accuracy(stats))
-    if batch_hours > 0:
-        sim_s, batch_s, n = long_batch_bench(batch_hours, cfg)
+    if batch_s > 0:
+        hours = batch_s / 3600.0
+        sim_s, smooth_s, n = long_batch_bench(hours, cfg)
         typer.echo(
-            f"batch smoothing of {batch_hours:g} h of the nine-node testbed ({n} records): "
-            f"{batch_s:.1f} s (simulating it took {sim_s:.1f} s)"
+            f"batch smoothing of {hours:g} h of the nine-node testbed ({n} records): "
+            f"{smooth_s:.1f} s (simulating it took {sim_s:.1f} s)"
         )
 
 
@@ -120,8 +124,10 @@ def bench_scale(
     joint_max: Annotated[
         int, typer.Option(help="the joint graph up to this many nodes", min=0)
     ] = 50,
-    batch_duration: Annotated[float, typer.Option(help="batch log, seconds (0 skips)")] = 300.0,
-    seed: int = 1,
+    batch_s: Annotated[
+        float, typer.Option("--batch-s", help="batch log, s (0 skips)", min=0)
+    ] = 300.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1"),
     config: ConfigOpt = None,
 ) -> None:
     """Online latency, real-time factor, memory and accuracy against node count (joint graph
@@ -136,15 +142,16 @@ def bench_scale(
 
     cfg = load_config(config)
     counts, worker_counts = list(nodes), list(workers)
-    rows = online_scale_bench(counts, duration, cfg, worker_counts, joint_max, seed, typer.echo)
-    typer.echo(format_online_scale(rows, cfg.online.round_period_s))
-    if batch_duration > 0:
-        batch = batch_scale_bench(batch_duration, cfg, worker_counts, seed, typer.echo)
-        typer.echo(format_batch_scale(batch, cfg.batch.chunk_s or 60.0))
+    for seed in seeds:
+        rows = online_scale_bench(counts, duration, cfg, worker_counts, joint_max, seed, typer.echo)
+        typer.echo(format_online_scale(rows, cfg.online.round_period_s))
+        if batch_s > 0:
+            batch = batch_scale_bench(batch_s, cfg, worker_counts, seed, typer.echo)
+            typer.echo(format_batch_scale(batch, cfg.batch.chunk_s or 60.0))
 
 
 def bench_logs(
-    count: Annotated[int, typer.Option(help="simulated logs (seeds 1..count)", min=1)] = 10,
+    seeds: Annotated[IntList, seeds_option("the simulated logs' seeds, 1-N")] = seeds_of("1-10"),
     duration: Annotated[float, duration_option("seconds per log")] = 600.0,
     address: Annotated[str | None, typer.Option(help="ray: an existing cluster")] = None,
     work_dir: Annotated[
@@ -159,6 +166,9 @@ def bench_logs(
     from fgloc.bench.scale import format_many_logs, many_logs_bench
     from fgloc.core.config import load_config
 
+    count = len(seeds)
+    if list(seeds) != list(range(1, count + 1)):
+        raise ConfigError(f"--seeds: bench logs smooths seeds 1-N, not '{seeds}'")
     with tempfile.TemporaryDirectory(dir=work_dir) as tmp:
         rows = many_logs_bench(
             count, duration, load_config(config), Path(tmp), address=address, log=typer.echo
@@ -175,7 +185,7 @@ def bench_fuzz(
             "a seeded sample, default 400 of the about 1070 there are, all if more)",
         ),
     ] = None,
-    seed: int = 0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("0"),
     mode: Annotated[
         Literal["readers", "extreme"],
         typer.Option(
@@ -183,38 +193,49 @@ def bench_fuzz(
             "in every numeric field through the whole track path (reader, online, batch)",
         ),
     ] = "readers",
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Fuzz the log readers (or, `--mode extreme`, the track path); exit 1 on any untyped
     exception (extreme: also invalid JSON out, or a peak memory over 2x the clean run's)."""
+    check_config(config)
     if mode == "extreme":
         from fgloc.bench.fuzz_extreme import DEFAULT_INPUTS, fuzz_extreme
 
-        extreme = fuzz_extreme(inputs or DEFAULT_INPUTS, seed=seed, log=typer.echo)
-        typer.echo(extreme.summary())
-        if not extreme.passed:
+        passed = True
+        for seed in seeds:
+            extreme = fuzz_extreme(inputs or DEFAULT_INPUTS, seed=seed, log=typer.echo)
+            typer.echo(extreme.summary())
+            passed = passed and extreme.passed
+        if not passed:
             raise typer.Exit(1)
         return
     from fgloc.bench.fuzz import fuzz_log_reader
 
-    report = fuzz_log_reader(inputs or 100_000, seed=seed)
-    typer.echo(report.summary())
-    if report.untyped or report.invariant:
+    failed = False
+    for seed in seeds:
+        report = fuzz_log_reader(inputs or 100_000, seed=seed)
+        typer.echo(report.summary())
+        failed = failed or bool(report.untyped or report.invariant)
+    if failed:
         raise typer.Exit(1)
 
 
 def bench_memory(
-    short_min: Annotated[float, typer.Option(help="short log, minutes")] = 10.0,
-    long_min: Annotated[float, typer.Option(help="long log, minutes")] = 120.0,
-    seed: int = 7,
+    short_s: Annotated[float, duration_option("the short log, s", "--short-s")] = 600.0,
+    long_s: Annotated[float, duration_option("the long log, s", "--long-s")] = 7200.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("7"),
     work_dir: Annotated[
         Path | None, typer.Option("--work-dir", help="where the temporary logs go")
     ] = None,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Peak RSS of `fgloc track` over a short and a long simulated log (goal: within 10 %)."""
+    check_config(config)
     from fgloc.bench.reliability import format_memory, memory_bench
 
-    result = memory_bench((60.0 * short_min, 60.0 * long_min), seed, work_dir, log=typer.echo)
-    typer.echo(format_memory(result))
+    for seed in seeds:
+        result = memory_bench((short_s, long_s), seed, work_dir, log=typer.echo)
+        typer.echo(format_memory(result))
 
 
 def bench_outliers(
@@ -235,7 +256,7 @@ def bench_outliers(
 
 def bench_chunks(
     duration: Annotated[float, duration_option("seconds of log")] = 300.0,
-    seed: Annotated[int, typer.Option()] = 4,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("4"),
     radio: RadioOpt = "typical",
     chunk_s: Annotated[float, typer.Option("--chunk-s", help="chunk length, s")] = 60.0,
     overlap_s: Annotated[float, typer.Option("--overlap-s", help="data either side, s")] = 20.0,
@@ -248,10 +269,12 @@ def bench_chunks(
     from fgloc.core.config import load_config
 
     counts = list(workers)
-    rows = chunk_bench(
-        duration, seed, radio, chunk_s, overlap_s, counts, load_config(config), whole, typer.echo
-    )
-    typer.echo(format_chunks(rows, chunk_s, overlap_s))
+    cfg = load_config(config)
+    for seed in seeds:
+        rows = chunk_bench(
+            duration, seed, radio, chunk_s, overlap_s, counts, cfg, whole, typer.echo
+        )
+        typer.echo(format_chunks(rows, chunk_s, overlap_s))
 
 
 def bench_uav(

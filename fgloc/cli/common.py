@@ -7,7 +7,7 @@ modules and puts their commands on one app)."""
 from __future__ import annotations
 
 import signal
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -23,6 +23,14 @@ if TYPE_CHECKING:
 ConfigOpt = Annotated[
     Path | None,
     typer.Option("--config", help="YAML overrides of the estimator configuration"),
+]
+CheckedConfigOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--config",
+        help="YAML configuration, checked: this command has nothing in it to configure, "
+        "but takes the file the others do",
+    ),
 ]
 StrictOpt = Annotated[bool, typer.Option("--strict", help="the first bad line is an error")]
 OutOpt = Annotated[Path, typer.Option("--out", help="output folder")]
@@ -47,6 +55,15 @@ RerunPortOpt = Annotated[
 TruthOpt = Annotated[Path | None, typer.Option("--truth", help="truth file to show in the viewer")]
 RERUN_URL = "rerun+http://127.0.0.1:9876/proxy"
 REPORT_NODES = 20  # nodes not tracking named in a run's summary; status.json has them all
+
+
+def check_config(path: Path | None) -> None:
+    """A `--config` file validated (a typo is a ConfigError, exit 2), for a command that
+    takes the shared configuration but has nothing in it to configure."""
+    if path is not None:
+        from fgloc.core.config import load_config
+
+        load_config(path)
 
 
 def visualiser(mode: RerunMode, path: Path | None, url: str, out: Path, port: int = 9876) -> Any:
@@ -115,6 +132,25 @@ def report_run(summary: Any, out: Path) -> None:
     for warning in summary.warnings:
         typer.echo(f"  warning: {warning}")
     typer.echo(f"{summary.n_estimates} estimates -> {out / 'estimates.jsonl'}, {out / 'tum'}")
+
+
+@contextmanager
+def out_file(out: Path, name: str, inputs: Sequence[Path | str] = ()) -> Iterator[Path]:
+    """The one file a command writes, `name` in the folder `--out DIR` (made if missing, held
+    and listed in its manifest: fgloc's earlier one replaced, a user's file there refused)
+    while the block writes it. The spelling before `--out` was always a folder, `--out FILE`
+    with `name`'s suffix (and not a folder), still names the file itself."""
+    from fgloc.io.names import Product
+    from fgloc.io.outputs import output_folder, owned_file
+
+    if out.suffix == Path(name).suffix and not out.is_dir():
+        with owned_file(out, inputs) as path:
+            yield path
+        return
+    product = Product(f"file {name}", (name,))
+    with output_folder(out, [product], inputs) as folder:
+        folder.add(name, product.group)
+        yield out / name
 
 
 @contextmanager

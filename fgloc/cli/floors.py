@@ -10,6 +10,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.cli.types import (
     IntList,
     RadioOpt,
@@ -35,11 +36,13 @@ def simulate_sweep_cmd(
     duration: Annotated[float, duration_option("seconds")] = 60.0,
     climb: Annotated[float, typer.Option(help="the UAV's climb in the sweep, m/s")] = 0.5,
     radio: RadioOpt = "typical",
-    t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
+    t0: Annotated[float, typer.Option("--t0-s", help="the log clock's start, s (any epoch)")] = 0.0,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """A multi-floor building and the UAV's vertical sweep, then tracking: DIR/log.jsonl (no
     altitude records), DIR/truth.jsonl, DIR/scenario.json, DIR/building.json (the floors'
     slab heights that `fgloc floors` reads, and each node's true floor)."""
+    check_config(config)
     from fgloc.sim.sweep import SweepScenario, simulate_sweep, write_sweep
     from fgloc.world.radio import radio_profile
 
@@ -178,10 +181,12 @@ def bench_floors_cmd(
     track_s: Annotated[float, typer.Option("--track-s", help="tracking after the sweep, s")] = 30.0,
     floors: Annotated[int, typer.Option(help="floors with nodes", min=2)] = 3,
     reference: Annotated[bool, typer.Option(help="also track with the true heights")] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Floor finding per radio profile: floors correct, wrong, undetermined after one sweep,
     height error, then the online tracking error with the found heights and without; and a
     sweep short of the top floor."""
+    check_config(config)
     from fgloc.bench.floors import floors_bench, format_floors, format_missed, missed_floor_bench
     from fgloc.world.radio import radio_names
 

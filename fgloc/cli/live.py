@@ -11,13 +11,16 @@ from typing import Annotated, Any
 
 import typer
 
-from fgloc.cli.common import report_run
+from fgloc.cli.common import CheckedConfigOpt, check_config, report_run
 from fgloc.cli.types import (
+    IntList,
     ProtocolOpt,
     duration_option,
     names_option,
     positive_option,
     protocol_choices,
+    seeds_of,
+    seeds_option,
 )
 from fgloc.core.errors import ConfigError
 
@@ -128,9 +131,11 @@ def bench_live_cmd(
     ] = "jsonl",
     duration: Annotated[float, duration_option("seconds of scenario per run")] = 30.0,
     unplug: Annotated[bool, typer.Option(help="also a run with a 1 s unplug")] = True,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
     tracking takes to resume after the device is unplugged and plugged back."""
+    check_config(config)
     from fgloc.bench.live import format_live, live_bench
 
     names = list(protocol_choices()) if protocols == "all" else protocols.split(",")
@@ -143,9 +148,11 @@ def replay_cmd(
         list[Path], typer.Argument(metavar="CAPTURE", help="capture files, or a run's folder")
     ],
     out: Annotated[Path, typer.Option("--out", help="output directory")],
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Re-parse the captures of a live run and track again: the same estimates, bit for bit
     (the configuration, protocol and mapping come from the captures)."""
+    check_config(config)
     from fgloc.pipeline.live import replay
 
     result = replay(captures, out)
@@ -173,9 +180,9 @@ def emulate_cmd(
     seed: int = 1,
     speed: Annotated[float, positive_option("real time x this", MAX_SPEED)] = 1.0,
     unplug_at: Annotated[
-        float | None, typer.Option("--unplug-at", help="take the devices away at this second")
+        float | None, typer.Option("--unplug-at-s", help="take the devices away at this second")
     ] = None,
-    unplug_for: Annotated[float, typer.Option("--unplug-for", help="for this long, s")] = 1.0,
+    unplug_for: Annotated[float, typer.Option("--unplug-for-s", help="for this long, s")] = 1.0,
     unplug_devices: Annotated[
         str | None, typer.Option("--unplug-devices", help="only these devices (default all)")
     ] = None,
@@ -185,9 +192,11 @@ def emulate_cmd(
     noise: Annotated[
         float, typer.Option(help="share of frames with garbage before them / cut short")
     ] = 0.0,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Play a scenario in real time as devices on ptys or TCP ports (loopback); the sources
     to give `fgloc track`, the mapping file and the truth are written beside --info."""
+    check_config(config)
     from fgloc.io.live.emulator import Emulator, EmulatorOptions
 
     if pty == (tcp is not None):
@@ -278,13 +287,18 @@ def _scenario(name: str, duration: float, seed: int) -> tuple[list[Any], list[An
 
 def serial_fuzz_cmd(
     inputs: Annotated[int, typer.Option(help="fuzzed inputs per protocol")] = 100_000,
-    seed: int = 0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("0"),
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Fuzz every device protocol's frame parser and stream decoder with mutated real frames
     and random bytes; exit 1 on any exception but the protocol's typed FrameError."""
+    check_config(config)
     from fgloc.bench.fuzz_protocols import fuzz_protocols
 
-    report = fuzz_protocols(inputs, seed)
-    typer.echo(report.table())
-    if report.untyped:
+    failed = False
+    for seed in seeds:
+        report = fuzz_protocols(inputs, seed)
+        typer.echo(report.table())
+        failed = failed or bool(report.untyped)
+    if failed:
         raise typer.Exit(1)

@@ -20,6 +20,7 @@ from typer.core import TyperGroup
 from fgloc.cli import bench, floors, live, mirror, network, protocol, run, simulate, view, virtual
 from fgloc.cli.live import pin_hash_seed
 from fgloc.cli.plan import plan_app
+from fgloc.cli.spellings import modern
 from fgloc.core.errors import FglocError, Interrupted
 
 TRACK = "Track, smooth and score a log"
@@ -52,6 +53,10 @@ class OrderedGroup(TyperGroup):
         fgloc.cli.main`, a test), not `python -m ...`."""
         name = prog_name or "fgloc"
         return super().main(args, name, complete_var, standalone_mode, windows_expand_args, **extra)
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        """The old spellings of options still taken (`fgloc.cli.spellings`)."""
+        return super().parse_args(ctx, modern(list(args)))
 
     def list_commands(self, ctx: Any) -> list[str]:
         names = super().list_commands(ctx)

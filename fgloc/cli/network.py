@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.cli.types import (
     IntList,
     locate3d_methods,
@@ -38,12 +39,14 @@ def network_cmd(
     strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
     rerun: Annotated[RerunMode, typer.Option(help="show the network in Rerun")] = RerunMode.none,
     rerun_file: Annotated[Path | None, typer.Option(help="--rerun save: the .rrd")] = None,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Locate and orient a peer network (Locate3D) from no prior layout: DIR/estimates.jsonl
     (each node's position, covariance, orientation where its own angles fix it, and whether
     it is determined, its rigid group and its frame: world, or local:<k> for a component
     without anchors) and DIR/status.json (counts, skipped lines, wall time per stage). Peers
     timed in several epochs are solved epoch by epoch, each from the last."""
+    check_config(config)
     import time
 
     from fgloc.core.records import Measure, Peer
@@ -130,10 +133,12 @@ def simulate_locate3d_cmd(
     epochs: Annotated[
         int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
     ] = 10,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
     DIR/truth.jsonl; medium and city also DIR/candidates.jsonl (the feasible links) and
     DIR/plan.jsonl (the measure records the log measured)."""
+    check_config(config)
     from fgloc.io.logformat import write_log
     from fgloc.io.names import LOCATE3D_SIMULATION
     from fgloc.io.outputs import output_folder
@@ -180,9 +185,11 @@ def bench_locate3d_cmd(
     methods: Annotated[
         str, names_option(locate3d_methods, "plan, tree, random, range-2n, range-3n, all")
     ] = "plan,tree,random,range-2n,range-3n,all",
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D from no prior layout, per scenario, noise profile and method side by side:
     position and heading error, links measured, nodes determined, NEES, wall time per stage."""
+    check_config(config)
     from fgloc.bench.locate3d import format_locate3d, locate3d_bench
     from fgloc.sim.locate3d import PEER_PROFILES, SCENARIOS
 

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.core.errors import ConfigError
 from fgloc.systems.pnploc.thresholds import CANDIDATE_Z_M, Thresholds
 from fgloc.viz.base import RerunMode
@@ -24,6 +25,7 @@ plan_app = typer.Typer(
     no_args_is_help=True, help="Planning: where to put the next anchor (PnPLoc §II-D)."
 )
 DEFAULT = Thresholds()
+EDGES_NAME = "plan.jsonl"  # `plan edges`: the measure records, as `simulate locate3d` names them
 NEXT_ANCHOR = "next"  # the name of the anchor --what-if adds at the spot
 COLOUR_KEY = (
     "expected error from 0.01 m dark blue to 1 m yellow on a log scale; green: feasible for "
@@ -83,10 +85,12 @@ def anchors_cmd(
     what_if: Annotated[
         bool, typer.Option("--what-if", help="also the expected error with an anchor at the spot")
     ] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Is this a good place for the next anchor (T1 off a bisector, T2 spacing, T3 power from
     three anchors), and how far to move; with the floor's feasible region and expected tag
     error (a GDOP heat map) as text, a PNG (--png) and a Rerun view (--rerun)."""
+    check_config(config)
     from fgloc.systems.pnploc.floorplan import load_floor_plan
     from fgloc.systems.pnploc.plan_map import plan_map
 
@@ -291,7 +295,7 @@ def edges_cmd(
     candidates: Annotated[
         Path, typer.Argument(metavar="CANDIDATES", help="log of candidate records (and anchors)")
     ],
-    out: Annotated[Path, typer.Option("--out", help="where the measure records go (.jsonl)")],
+    out: Annotated[Path, typer.Option("--out", help=f"output folder: DIR/{EDGES_NAME}")],
     anchors: Annotated[
         Path | None, typer.Option("--anchors", help="log whose anchor records are deployed")
     ] = None,
@@ -300,14 +304,17 @@ def edges_cmd(
         typer.Option("--estimates", help="current estimates: ranges for candidates without one"),
     ] = None,
     strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D's edge selection (Algorithm 1): the minimum spanning tree of the candidate
-    links by their circle of uncertainty, anchors as one vertex; writes `measure` records."""
+    links by their circle of uncertainty, anchors as one vertex; writes `measure` records to
+    DIR/plan.jsonl (`--out FILE.jsonl` names the file instead)."""
+    check_config(config)
     import numpy as np
 
+    from fgloc.cli.common import out_file
     from fgloc.core.records import Anchor, Candidate, Estimate
     from fgloc.io.logformat import read_log, write_log
-    from fgloc.io.outputs import owned_file
     from fgloc.systems.locate3d.plan import plan_edges
 
     records, report = read_log(candidates, strict=strict)
@@ -325,10 +332,10 @@ def edges_cmd(
         raise ConfigError(f"{candidates}: no candidate records to plan from")
     plan = plan_edges(links, [r.id for r in records if isinstance(r, Anchor)], world_p)
     inputs = [p for p in (candidates, anchors, estimates) if p is not None]
-    with owned_file(out, inputs):  # fgloc's earlier one replaced; a user's file refused
-        write_log(out, plan.measures)
+    with out_file(out, EDGES_NAME, inputs) as path:
+        write_log(path, plan.measures)
     typer.echo(
-        f"{len(plan.measures)} links to measure of {len(links)} candidates -> {out}; "
+        f"{len(plan.measures)} links to measure of {len(links)} candidates -> {path}; "
         f"{plan.components} connected group(s)"
         + (" (the candidates do not connect every node)" if plan.components > 1 else "")
         + (f"; {report.bad} bad lines skipped" if report.bad else "")

@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.cli.types import (
     IntList,
     RadiosOpt,
@@ -43,12 +44,13 @@ def bench_protocol_cmd(
     beacons: Annotated[int, typer.Option(help="ground beacons the UAV ranges")] = 4,
     hop2_share: Annotated[float, typer.Option(help="share of the nodes in hop2")] = 1 / 3,
     hop2_hears: Annotated[int, typer.Option(help="hop1 nodes each hop2 node hears")] = 3,
-    simulated: Annotated[
-        int, typer.Option(help="also the simulated testbed's rounds, seeds 1..N (0: none)")
-    ] = 3,
+    simulated: Annotated[bool, typer.Option(help="also the simulated testbed's rounds")] = True,
+    seeds: Annotated[IntList, seeds_option("the simulated testbed's seeds")] = seeds_of("1-3"),
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Round latency and update rate of TrackIO's concurrent ranging (§3.3) and of plain
     pairwise TWR, and the speed-up, for topologies of growing size."""
+    check_config(config)
     from fgloc.bench.protocol import format_protocol, protocol_bench
 
     counts = list(sizes)
@@ -56,4 +58,4 @@ def bench_protocol_cmd(
     if simulated:
         from fgloc.bench.protocol import simulated_rounds
 
-        typer.echo(simulated_rounds(range(1, simulated + 1)))
+        typer.echo(simulated_rounds(list(seeds)))

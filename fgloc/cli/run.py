@@ -13,6 +13,7 @@ import typer
 
 from fgloc.cli.common import (
     RERUN_URL,
+    CheckedConfigOpt,
     ConfigOpt,
     RerunFileOpt,
     RerunOpt,
@@ -20,6 +21,7 @@ from fgloc.cli.common import (
     RerunUrlOpt,
     StrictOpt,
     TruthOpt,
+    check_config,
     declare_inputs,
     report_run,
     stoppable,
@@ -63,11 +65,11 @@ def track(
     ] = None,
     baud: Annotated[int, typer.Option(help="devices without ?baud=N")] = 115200,
     duration: Annotated[
-        float | None, live_duration_option("live: stop after this long, s", "--duration")
+        float | None, live_duration_option("live: stop after this long, s", "--duration-s")
     ] = None,
     until_idle: Annotated[
         float | None,
-        live_duration_option("live: stop after this long without bytes", "--until-idle"),
+        live_duration_option("live: stop after this long without bytes", "--until-idle-s"),
     ] = None,
 ) -> None:
     """Online, causal tracking: DIR/estimates.jsonl and DIR/tum/<id>.tum appended as produced,
@@ -130,7 +132,7 @@ def smooth(
         str | None, typer.Option(help="ray: an existing cluster (default: a local Ray)")
     ] = None,
     connect_timeout: Annotated[
-        float, typer.Option("--connect-timeout", min=0.1, help="ray: give up connecting after, s")
+        float, typer.Option("--connect-timeout-s", min=0.1, help="ray: give up connecting after, s")
     ] = 30.0,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
@@ -248,10 +250,12 @@ def eval_cmd(
     estimates: Annotated[Path, typer.Argument(metavar="ESTIMATES", help="estimates.jsonl")],
     truth: Annotated[Path, typer.Argument(metavar="TRUTH", help="truth.jsonl")],
     align: Annotated[AlignMode, typer.Option(help=ALIGN_HELP)] = AlignMode.none,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node.
 
     With --align, each frame's fitted transform (or why it could not be fitted) comes first."""
+    check_config(config)
     from fgloc.core.records import Estimate, Truth
     from fgloc.eval.align import align_estimates, format_fits
     from fgloc.eval.metrics import evaluate, format_table
@@ -275,6 +279,7 @@ def demo(
     seed: int = 1,
     duration: Annotated[float, duration_option("seconds")] = 120.0,
     rerun: RerunOpt = RerunMode.save,
+    config: ConfigOpt = None,
 ) -> None:
     """Simulate the TrackIO testbed, track it online and score it, in one go: the main job on
     the built-in default, with the accuracy table and a Rerun recording (DIR/recording.rrd)."""
@@ -289,7 +294,7 @@ def demo(
     viz = visualiser(rerun, out / "recording.rrd", RERUN_URL, out)
     report = ReadReport(str(log_path), lines=len(sim.records), records=len(sim.records))
     summary = run_online(
-        sim.records, load_config(), report, out, viz, sim.truth, keep_estimates=True
+        sim.records, load_config(config), report, out, viz, sim.truth, keep_estimates=True
     )
     report_run(summary, out)
     span = (sim.scenario.t0_s, sim.scenario.t0_s + duration)

@@ -10,6 +10,7 @@ from typing import Annotated, Literal
 import typer
 from pydantic import ValidationError
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.cli.types import RadioOpt, duration_option, names_option, scenario_from, space_choices
 from fgloc.core.errors import ConfigError
 
@@ -33,7 +34,7 @@ def simulate_trackio_cmd(
         typer.Option(help="protocol (TrackIO's concurrent rounds) or fixed (6 Hz)"),
     ] = "protocol",
     radio: RadioOpt = "typical",
-    t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
+    t0: Annotated[float, typer.Option("--t0-s", help="the log clock's start, s (any epoch)")] = 0.0,
     nodes: Annotated[
         int | None,
         typer.Option(
@@ -46,9 +47,11 @@ def simulate_trackio_cmd(
     region: Annotated[
         bool, typer.Option("--region", help="write the building's footprint as a region record")
     ] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """The TrackIO testbed: DIR/log.jsonl, DIR/truth.jsonl, DIR/scenario.json and
     DIR/labels.jsonl (which ranges were NLOS or outliers; never in the log)."""
+    check_config(config)
     from fgloc.sim.trackio import (
         TrackioScenario,
         scaled_scenario,
@@ -104,11 +107,15 @@ def simulate_pnploc_cmd(
     static: Annotated[int, typer.Option(help="static tags", min=0)] = 2,
     radio: RadioOpt = "typical",
     clock_ppm: Annotated[float, typer.Option(help="largest clock drift of a device")] = 20.0,
-    slot_ms: Annotated[float, typer.Option(help="TDMA slot of the anchors' schedule")] = 2.0,
-    t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
+    slot_s: Annotated[
+        float, typer.Option("--slot-s", help="TDMA slot of the anchors' schedule, s")
+    ] = 2e-3,
+    t0: Annotated[float, typer.Option("--t0-s", help="the log clock's start, s (any epoch)")] = 0.0,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """A PnPLoc deployment: DIR/log.jsonl (overheard TWR intervals), DIR/tdoa.jsonl (the
     TDoAs a tag computes from them), DIR/truth.jsonl, DIR/scenario.json, DIR/schedule.json."""
+    check_config(config)
     from fgloc.sim.pnploc import PnplocScenario, simulate_pnploc, write_pnploc
     from fgloc.world.radio import radio_profile
     from fgloc.world.spaces import space_named
@@ -125,7 +132,7 @@ def simulate_pnploc_cmd(
             n_static=static,
             radio=radio,
             clock_ppm=clock_ppm,
-            slot_s=slot_ms * 1e-3,
+            slot_s=slot_s,
             t0_s=t0,
         ),
         "simulate pnploc",
@@ -145,9 +152,11 @@ def import_plaza_cmd(
     data_dir: Annotated[
         Path | None, typer.Option("--data-dir", help="folder of Plaza*_DR/_TD/.mat (gtsam's)")
     ] = None,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """The Plaza range-only datasets shipped in gtsam's Data folder: DIR/log.jsonl.gz (anchors,
     ranges, odometry) and DIR/truth.jsonl.gz (for scoring only)."""
+    check_config(config)
     from fgloc.io.plaza import import_plaza
 
     typer.echo(import_plaza(name, out, data_dir).summary())

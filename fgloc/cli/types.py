@@ -3,7 +3,7 @@ and checked where typer reads them, so that a bad value is a usage error (exit c
 line naming the option) before any work starts, never a traceback or an empty table.
 
 One parser per kind of value, shared by every command that takes one (`--seeds 1-5`,
-`--workers 1,2`, `--nodes 9,50`, `--duration 60`).
+`--workers 1,2`, `--nodes 9,50`, `--duration-s 60`).
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ def parse_duration(text: Any) -> float:
 
 
 def parse_live_duration(text: Any) -> float:
-    """A live run's seconds (`track --duration`, `--until-idle`): finite, above 0 and at most
+    """A live run's seconds (`track --duration-s`, `--until-idle-s`): finite, above 0 and at most
     MAX_LIVE_S (nan never compares, so it never stopped; 0 meant no limit)."""
     return _seconds(text, MAX_LIVE_S, "a year")
 
@@ -122,8 +122,8 @@ def positive_option(help: str, most: float) -> Any:
     return typer.Option(parser=lambda text: parse_positive(text, most), help=help)
 
 
-def duration_option(help: str = "seconds") -> Any:
-    return typer.Option(parser=parse_duration, help=help)
+def duration_option(help: str = "seconds", name: str = "--duration-s") -> Any:
+    return typer.Option(name, parser=parse_duration, metavar="SECONDS", help=help)
 
 
 def live_duration_option(help: str, *names: str) -> Any:

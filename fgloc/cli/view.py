@@ -9,43 +9,51 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config, out_file
+from fgloc.cli.types import IntList, seeds_of, seeds_option
 from fgloc.core.errors import ConfigError
+
+SNAPSHOT_NAME = "snapshot.png"
 
 
 def snapshot_cmd(
     recording: Annotated[
         Path, typer.Argument(metavar="RECORDING", help="a Rerun recording (.rrd) fgloc wrote")
     ],
-    at: Annotated[float, typer.Option("--at", help="log time to show, s")],
-    out: Annotated[Path, typer.Option("--out", help="the PNG to write")],
+    at: Annotated[float, typer.Option("--at-s", help="log time to show, s")],
+    out: Annotated[Path, typer.Option("--out", help=f"output folder: DIR/{SNAPSHOT_NAME}")],
     view: Annotated[
         str | None, typer.Option(help="only the view whose name starts with this (e.g. world)")
     ] = None,
     size: Annotated[str, typer.Option(help="viewer size WIDTHxHEIGHT, logical points")] = (
         "1920x1080"
     ),
+    config: CheckedConfigOpt = None,
 ) -> None:
-    """The default view of a recording at time T, as a PNG for a report: Rerun's viewer,
+    """The default view of a recording at time T, as a PNG for a report (DIR/snapshot.png;
+    `--out FILE.png` names the file instead): Rerun's viewer,
     headless (software Vulkan is enough: Debian's mesa-vulkan-drivers), on 127.0.0.1 only."""
-    from fgloc.io.outputs import owned_file
+    check_config(config)
     from fgloc.viz.snapshot import snapshot
 
     try:
         width, height = (int(v) for v in size.lower().split("x"))
     except ValueError as err:
         raise ConfigError(f"--size is WIDTHxHEIGHT, not {size!r}") from err
-    with owned_file(out, [recording]):  # fgloc's earlier PNG replaced; a user's file refused
-        timeline = snapshot(recording, at, out, view, (width, height))
-    typer.echo(f"{out}: {recording} at {timeline.name} = {at:g} s")
+    with out_file(out, SNAPSHOT_NAME, [recording]) as png:
+        timeline = snapshot(recording, at, png, view, (width, height))
+    typer.echo(f"{png}: {recording} at {timeline.name} = {at:g} s")
 
 
 def bench_rerun_cmd(
     demo_s: Annotated[float, typer.Option("--demo-s", help="online demo, s (0 skips)")] = 120.0,
-    batch_minutes: Annotated[
-        float, typer.Option("--batch-minutes", help="smoothed log, minutes (0 skips)")
-    ] = 10.0,
-    hours: Annotated[float, typer.Option(help="a long batch recording, hours (0 skips)")] = 2.0,
-    seed: int = 1,
+    batch_s: Annotated[
+        float, typer.Option("--batch-s", help="smoothed log, s (0 skips)", min=0)
+    ] = 600.0,
+    long_s: Annotated[
+        float, typer.Option("--long-s", help="a long batch recording, s (0 skips)", min=0)
+    ] = 7200.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1"),
     config: Annotated[Path | None, typer.Option("--config", help="YAML overrides")] = None,
 ) -> None:
     """Recording size, chunks against `rerun rrd stats`' lower bound, and the headless
@@ -53,5 +61,7 @@ def bench_rerun_cmd(
     from fgloc.bench.rerun import format_rerun, rerun_bench
     from fgloc.core.config import load_config
 
-    rows = rerun_bench(load_config(config), demo_s, batch_minutes, hours, seed, typer.echo)
-    typer.echo(format_rerun(rows))
+    cfg = load_config(config)
+    for seed in seeds:
+        rows = rerun_bench(cfg, demo_s, batch_s / 60.0, long_s / 3600.0, seed, typer.echo)
+        typer.echo(format_rerun(rows))

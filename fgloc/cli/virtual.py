@@ -9,6 +9,7 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.core.errors import ConfigError
 
@@ -40,14 +41,18 @@ def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:
 def bench_virtual(
     seeds: SeedsOpt = seeds_of("4-8"),
     duration: DurationOpt = 180.0,
-    window: Annotated[float, typer.Option(help="registration window, s (the paper's 45)")] = 45.0,
+    window: Annotated[
+        float, typer.Option("--window-s", help="registration window, s (the paper's 45)")
+    ] = 45.0,
     cameras: CamerasOpt = 1,
     people: PeopleOpt = 12,
     nodes: NodesOpt = 6,
     pairs: PairsOpt = 1,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Virtual-anchor registration per noise case and seed: registered, correct and FALSE
     registrations, the share registered per window, and the error of the fixes."""
+    check_config(config)
     from fgloc.bench.virtual import TUNED_ON, format_virtual, virtual_bench
     from fgloc.sim.camera import CameraScenario
 
@@ -77,9 +82,11 @@ def simulate_camera_cmd(
     node_sigma: Annotated[float, typer.Option(help="node trajectory error, m")] = 0.3,
     camera_sigma: Annotated[float, typer.Option(help="camera error, m")] = 0.08,
     local_frame: Annotated[bool, typer.Option(help="nodes in a random local frame")] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Write people walking past cameras: log.jsonl (camera_track records), nodes.jsonl (the
     node trajectories as estimate records) and truth.jsonl."""
+    check_config(config)
     from fgloc.sim.camera import CameraScenario, simulate_camera, write_camera_sim
 
     sc = CameraScenario(
