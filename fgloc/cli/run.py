@@ -302,4 +302,4 @@ def demo(
     if rerun == RerunMode.save:
         rrd = out / "recording.rrd"
         typer.echo(f"Rerun recording -> {rrd} (open with: rerun {rrd})")
-        typer.echo(f"a picture of it: fgloc snapshot {rrd} --at 60 --out view.png")
+        typer.echo(f"a picture of it: fgloc snapshot {rrd} --at-s 60 --out {out}")

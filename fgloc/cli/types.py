@@ -19,7 +19,7 @@ from fgloc.core.lists import counts_from, seeds_from
 from fgloc.sim import MAX_DURATION_S
 
 M = TypeVar("M", bound=BaseModel)
-MAX_LIVE_S = 366 * 86_400.0  # a live run's --duration / --until-idle: a year (inf, nan: typos)
+MAX_LIVE_S = 366 * 86_400.0  # a live run's --duration-s, --until-idle-s: a year (inf, nan: typos)
 
 
 class IntList(tuple[int, ...]):

@@ -36,7 +36,7 @@ from fgloc.io.outputs import STATUS_NAME, json_document, write_text_atomic
 
 Engine = Literal["local", "ray"]
 RETRIES = 2  # runs of a task again after its worker process died
-CONNECT_GRACE_S = 2.0  # beyond --connect-timeout, for ray.init to report a failure itself
+CONNECT_GRACE_S = 2.0  # beyond --connect-timeout-s, for ray.init to report a failure itself
 CONNECT_TIMEOUT_S = 30.0  # a Ray cluster that does not answer within this is an error
 LOOPBACK = "127.0.0.1"
 
@@ -269,7 +269,7 @@ class _ConnectWatchdog:
     def _expire(self) -> None:
         line = (
             f"fgloc: error: cannot connect to the Ray cluster at {self.address}: no Ray head "
-            f"answered within {self.timeout_s:g} s (--connect-timeout); is it the head's "
+            f"answered within {self.timeout_s:g} s (--connect-timeout-s); is it the head's "
             "GCS port (6379 by default)?\n"
         )
         os.write(2, line.encode())
