@@ -53,7 +53,7 @@ def _tree(folder: Path) -> dict[str, bytes]:
     }
 
 
-@pytest.mark.parametrize("option", ["--duration", "--until-idle"])
+@pytest.mark.parametrize("option", ["--duration-s", "--until-idle-s"])
 @pytest.mark.parametrize("value", ["inf", "nan", "-inf", "0", "-1", "1e300", "abc"])
 def test_live_durations_are_finite_seconds_above_zero(
     option: str,

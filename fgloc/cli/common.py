@@ -139,11 +139,12 @@ def out_file(out: Path, name: str, inputs: Sequence[Path | str] = ()) -> Iterato
     """The one file a command writes, `name` in the folder `--out DIR` (made if missing, held
     and listed in its manifest: fgloc's earlier one replaced, a user's file there refused)
     while the block writes it. The spelling before `--out` was always a folder, `--out FILE`
-    with `name`'s suffix (and not a folder), still names the file itself."""
+    with `name`'s suffix, still names the file itself, and so does a FILE that is there and
+    is not a folder (refused unless fgloc wrote it: an input, a user's file)."""
     from fgloc.io.names import Product
     from fgloc.io.outputs import output_folder, owned_file
 
-    if out.suffix == Path(name).suffix and not out.is_dir():
+    if (out.suffix == Path(name).suffix or out.exists()) and not out.is_dir():
         with owned_file(out, inputs) as path:
             yield path
         return
