@@ -336,7 +336,7 @@ def test_the_cli_prints_advice_and_writes_a_png(tmp_path: Path) -> None:
     png = tmp_path / "k.png"
     args = ["plan", "anchors", "--space", "building-k", "--at", "26,4", "--cell-m", "1"]
     rrd = tmp_path / "plan.rrd"
-    more = ["--png", str(png), "--rerun", "save", "--rerun-file", str(rrd)]
+    more = ["--out", str(png), "--rerun", "save", "--rerun-file", str(rrd)]
     result = CliRunner().invoke(_cli(), [*args, *more])
     assert result.exit_code == 0, result.output
     assert rrd.stat().st_size > 10_000

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from fgloc.cli.common import CheckedConfigOpt, check_config
+from fgloc.cli.common import CheckedConfigOpt, check_config, out_file
 from fgloc.core.errors import ConfigError
 from fgloc.systems.pnploc.thresholds import CANDIDATE_Z_M, Thresholds
 from fgloc.viz.base import RerunMode
@@ -25,6 +25,7 @@ plan_app = typer.Typer(
     no_args_is_help=True, help="Planning: where to put the next anchor (PnPLoc §II-D)."
 )
 DEFAULT = Thresholds()
+HEATMAP_NAME = "heatmap.png"  # `plan anchors --out DIR`
 EDGES_NAME = "plan.jsonl"  # `plan edges`: the measure records, as `simulate locate3d` names them
 NEXT_ANCHOR = "next"  # the name of the anchor --what-if adds at the spot
 COLOUR_KEY = (
@@ -71,7 +72,9 @@ def anchors_cmd(
     z: Annotated[
         float, typer.Option("--z", help="the next anchor's height (where --at has none), m")
     ] = CANDIDATE_Z_M,
-    png: Annotated[Path | None, typer.Option("--png", help="write the heat map PNG here")] = None,
+    png: Annotated[
+        Path | None, typer.Option("--out", help=f"output folder: the heat map, DIR/{HEATMAP_NAME}")
+    ] = None,
     rerun: Annotated[
         RerunMode, typer.Option("--rerun", help="show the maps in Rerun")
     ] = RerunMode.none,
@@ -89,7 +92,7 @@ def anchors_cmd(
 ) -> None:
     """Is this a good place for the next anchor (T1 off a bisector, T2 spacing, T3 power from
     three anchors), and how far to move; with the floor's feasible region and expected tag
-    error (a GDOP heat map) as text, a PNG (--png) and a Rerun view (--rerun)."""
+    error (a GDOP heat map) as text, a PNG (--out DIR) and a Rerun view (--rerun)."""
     check_config(config)
     from fgloc.systems.pnploc.floorplan import load_floor_plan
     from fgloc.systems.pnploc.plan_map import plan_map
@@ -258,7 +261,7 @@ def _outputs(
     rerun_url: str,
     rerun_port: int,
 ) -> None:
-    from fgloc.io.outputs import claim_file, owned_file
+    from fgloc.io.outputs import claim_file
     from fgloc.viz.plan_image import plan_heatmap_rgb
     from fgloc.viz.png import write_png
 
@@ -266,9 +269,9 @@ def _outputs(
     move_to = advice.move.world_p_to if advice is not None and advice.move else None
     rgb = plan_heatmap_rgb(floor, the_map, deployed, spot, move_to)
     if png is not None:
-        with owned_file(png):  # fgloc's earlier one replaced; a user's file refused
-            write_png(png, rgb)
-        typer.echo(f"heat map -> {png} ({COLOUR_KEY})")
+        with out_file(png, HEATMAP_NAME) as heatmap:  # `--out FILE.png` names the file
+            write_png(heatmap, rgb)
+        typer.echo(f"heat map -> {heatmap} ({COLOUR_KEY})")
     if rerun != RerunMode.none:
         from fgloc.viz.rerun_plan import show_plan
         from fgloc.viz.rerun_viz import RerunTarget
@@ -312,7 +315,6 @@ def edges_cmd(
     check_config(config)
     import numpy as np
 
-    from fgloc.cli.common import out_file
     from fgloc.core.records import Anchor, Candidate, Estimate
     from fgloc.io.logformat import read_log, write_log
     from fgloc.systems.locate3d.plan import plan_edges

@@ -26,6 +26,7 @@ BY_COMMAND: dict[tuple[str, ...], dict[str, tuple[str, float]]] = {
     ("bench", "virtual"): {"--window": ("--window-s", 0.0)},
     ("simulate", "pnploc"): {"--slot-ms": ("--slot-s", 1e-3)},
     ("snapshot",): {"--at": ("--at-s", 0.0)},
+    ("plan", "anchors"): {"--png": ("--out", 0.0)},
 }
 
 
