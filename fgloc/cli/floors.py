@@ -10,7 +10,7 @@ from typing import Annotated
 
 import typer
 
-from fgloc.cli.common import CheckedConfigOpt, check_config
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
 from fgloc.cli.types import (
     IntList,
     RadioOpt,
@@ -27,7 +27,7 @@ HEIGHTS_NAME = "heights.jsonl"
 
 
 def simulate_sweep_cmd(
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     seed: int = 1,
     floors: Annotated[int, typer.Option(help="floors with nodes (nine each)", min=1)] = 3,
     sweep_floors: Annotated[
@@ -74,7 +74,7 @@ def floors_cmd(
         Path, typer.Argument(metavar="LOG", help="log file (.jsonl, .jsonl.gz) with a sweep")
     ],
     building: Annotated[Path, typer.Option(help="JSON with the floors' slab heights")],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     track: Annotated[bool, typer.Option(help="then track the log online with the heights")] = True,
     sweep: Annotated[
         str | None, typer.Option(help="the sweep's START,END times (default: the UAV's hover)")

@@ -11,7 +11,7 @@ from typing import Annotated, Any
 
 import typer
 
-from fgloc.cli.common import CheckedConfigOpt, check_config, report_run
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config, report_run
 from fgloc.cli.types import (
     IntList,
     ProtocolOpt,
@@ -147,7 +147,7 @@ def replay_cmd(
     captures: Annotated[
         list[Path], typer.Argument(metavar="CAPTURE", help="capture files, or a run's folder")
     ],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     config: CheckedConfigOpt = None,
 ) -> None:
     """Re-parse the captures of a live run and track again: the same estimates, bit for bit

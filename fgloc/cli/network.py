@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 import typer
 
-from fgloc.cli.common import CheckedConfigOpt, check_config
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
 from fgloc.cli.types import (
     IntList,
     locate3d_methods,
@@ -21,8 +21,6 @@ from fgloc.cli.types import (
 )
 from fgloc.core.errors import ConfigError
 from fgloc.viz.base import RerunMode
-
-OutOpt = Annotated[Path, typer.Option("--out", help="output directory")]
 
 
 def network_cmd(

@@ -15,6 +15,7 @@ from fgloc.cli.common import (
     RERUN_URL,
     CheckedConfigOpt,
     ConfigOpt,
+    OutOpt,
     RerunFileOpt,
     RerunOpt,
     RerunPortOpt,
@@ -51,7 +52,7 @@ def track(
             "or a pyserial URL (socket://HOST:PORT, rfc2217://, loop://); several are merged",
         ),
     ],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     config: ConfigOpt = None,
     strict: StrictOpt = False,
     rerun: RerunOpt = RerunMode.none,
@@ -111,7 +112,7 @@ def smooth(
     logs: Annotated[
         list[Path], typer.Argument(metavar="LOG", help="log file(s) (.jsonl or .jsonl.gz)")
     ],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     config: ConfigOpt = None,
     strict: StrictOpt = False,
     rerun: RerunOpt = RerunMode.none,
@@ -275,7 +276,7 @@ def eval_cmd(
 
 
 def demo(
-    out: Annotated[Path, typer.Option("--out", help="output directory")] = Path("fgloc-demo"),
+    out: OutOpt = Path("fgloc-demo"),
     seed: int = 1,
     duration: Annotated[float, duration_option("seconds")] = 120.0,
     rerun: RerunOpt = RerunMode.save,

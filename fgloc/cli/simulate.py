@@ -10,13 +10,13 @@ from typing import Annotated, Literal
 import typer
 from pydantic import ValidationError
 
-from fgloc.cli.common import CheckedConfigOpt, check_config
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
 from fgloc.cli.types import RadioOpt, duration_option, names_option, scenario_from, space_choices
 from fgloc.core.errors import ConfigError
 
 
 def simulate_trackio_cmd(
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     seed: int = 1,
     duration: Annotated[float, duration_option("seconds")] = 120.0,
     uav_path: Annotated[Literal["wavy", "straight"], typer.Option(help="the UAV's path")] = "wavy",
@@ -97,7 +97,7 @@ def simulate_trackio_cmd(
 
 
 def simulate_pnploc_cmd(
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     space: Annotated[
         str, names_option(space_choices, "atrium, building-l or building-k", many=False)
     ] = "building-k",
@@ -148,7 +148,7 @@ def simulate_pnploc_cmd(
 
 def import_plaza_cmd(
     name: Annotated[str, typer.Argument(metavar="NAME", help="plaza1 or plaza2")],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     data_dir: Annotated[
         Path | None, typer.Option("--data-dir", help="folder of Plaza*_DR/_TD/.mat (gtsam's)")
     ] = None,

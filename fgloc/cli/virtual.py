@@ -4,12 +4,11 @@ them on the app."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from fgloc.cli.common import CheckedConfigOpt, check_config
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
 from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.core.errors import ConfigError
 
@@ -72,7 +71,7 @@ def bench_virtual(
 
 
 def simulate_camera_cmd(
-    out: Annotated[Path, typer.Option("--out", help="output folder")],
+    out: OutOpt,
     seed: int = 1,
     duration: DurationOpt = 120.0,
     cameras: CamerasOpt = 1,
