@@ -82,4 +82,5 @@ def test_cli_bench_outliers_names_a_bad_radio() -> None:
     from fgloc.cli.main import app
 
     result = CliRunner().invoke(app, ["bench", "outliers", "--radio", "loud", "--seeds", "1"])
-    assert isinstance(result.exception, ConfigError)
+    assert result.exit_code == 2  # a usage error, before any work
+    assert "Invalid value for '--radio'" in result.output and "'loud'" in result.output
