@@ -1,7 +1,6 @@
 """`fgloc simulate sweep`, `fgloc floors` and `fgloc bench floors`: floor finding (TrackIO
 §3.5), a thin typer layer over `fgloc.sim.sweep`, `fgloc.systems.trackio.floors` and
-`fgloc.bench.floors`. `fgloc.cli.main` calls `register(app)` once, after it has mounted its
-`bench` and `simulate` groups."""
+`fgloc.bench.floors`; `fgloc.cli.main` puts them on the app."""
 
 from __future__ import annotations
 
@@ -11,22 +10,24 @@ from typing import Annotated
 
 import typer
 
-from fgloc.cli.types import IntList, duration_option, scenario_from, seeds_of, seeds_option
-from fgloc.cli.virtual import command_group
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
+from fgloc.cli.types import (
+    IntList,
+    RadioOpt,
+    RadiosOpt,
+    duration_option,
+    scenario_from,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.core.errors import ConfigError, OutputError
 
 FLOORS_NAME = "floors.json"
 HEIGHTS_NAME = "heights.jsonl"
 
 
-def register(app: typer.Typer) -> None:
-    command_group(app, "simulate").command("sweep")(simulate_sweep_cmd)
-    command_group(app, "bench").command("floors")(bench_floors_cmd)
-    app.command("floors")(floors_cmd)
-
-
 def simulate_sweep_cmd(
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     seed: int = 1,
     floors: Annotated[int, typer.Option(help="floors with nodes (nine each)", min=1)] = 3,
     sweep_floors: Annotated[
@@ -34,12 +35,14 @@ def simulate_sweep_cmd(
     ] = None,
     duration: Annotated[float, duration_option("seconds")] = 60.0,
     climb: Annotated[float, typer.Option(help="the UAV's climb in the sweep, m/s")] = 0.5,
-    radio: Annotated[str, typer.Option(help="noise profile: clean, typical or harsh")] = "typical",
-    t0: Annotated[float, typer.Option("--t0", help="the log clock's start, s (any epoch)")] = 0.0,
+    radio: RadioOpt = "typical",
+    t0: Annotated[float, typer.Option("--t0-s", help="the log clock's start, s (any epoch)")] = 0.0,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """A multi-floor building and the UAV's vertical sweep, then tracking: DIR/log.jsonl (no
     altitude records), DIR/truth.jsonl, DIR/scenario.json, DIR/building.json (the floors'
     slab heights that `fgloc floors` reads, and each node's true floor)."""
+    check_config(config)
     from fgloc.sim.sweep import SweepScenario, simulate_sweep, write_sweep
     from fgloc.world.radio import radio_profile
 
@@ -67,9 +70,11 @@ def simulate_sweep_cmd(
 
 def floors_cmd(
     ctx: typer.Context,
-    log: Annotated[Path, typer.Argument(help="log file (.jsonl, .jsonl.gz) with a sweep")],
+    log: Annotated[
+        Path, typer.Argument(metavar="LOG", help="log file (.jsonl, .jsonl.gz) with a sweep")
+    ],
     building: Annotated[Path, typer.Option(help="JSON with the floors' slab heights")],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    out: OutOpt,
     track: Annotated[bool, typer.Option(help="then track the log online with the heights")] = True,
     sweep: Annotated[
         str | None, typer.Option(help="the sweep's START,END times (default: the UAV's hover)")
@@ -172,14 +177,16 @@ def _track_with_floors(records, report, heights, floors, cfg, out: Path, min_pro
 
 def bench_floors_cmd(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
-    radio: Annotated[str, typer.Option(help="clean, typical, harsh, a list or all")] = "all",
+    radio: RadiosOpt = "all",
     track_s: Annotated[float, typer.Option("--track-s", help="tracking after the sweep, s")] = 30.0,
     floors: Annotated[int, typer.Option(help="floors with nodes", min=2)] = 3,
     reference: Annotated[bool, typer.Option(help="also track with the true heights")] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Floor finding per radio profile: floors correct, wrong, undetermined after one sweep,
     height error, then the online tracking error with the found heights and without; and a
     sweep short of the top floor."""
+    check_config(config)
     from fgloc.bench.floors import floors_bench, format_floors, format_missed, missed_floor_bench
     from fgloc.world.radio import radio_names
 

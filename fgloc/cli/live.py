@@ -11,11 +11,18 @@ from typing import Annotated, Any
 
 import typer
 
-from fgloc.cli.types import duration_option, positive_option
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config, report_run
+from fgloc.cli.types import (
+    IntList,
+    ProtocolOpt,
+    duration_option,
+    names_option,
+    positive_option,
+    protocol_choices,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.core.errors import ConfigError
-
-ProtocolOpt = Annotated[str, typer.Option("--protocol", help="jsonl, dwm1001-shell or dwm1001-tlv")]
-
 
 HASH_SEED = "0"
 MAX_SPEED = 1_000.0  # emulated real time x this at most
@@ -29,8 +36,10 @@ def pin_hash_seed() -> None:
     argv = sys.argv[1:]
     if os.environ.get("PYTHONHASHSEED") == HASH_SEED or not argv:
         return
-    main_file = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "")
-    if main_file.name not in ("cli.py", "fgloc"):  # called as a library (tests): never exec
+    main_file = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "").resolve()
+    package = Path(__file__).resolve().parents[1]
+    entry_points = (package / "__main__.py", package / "cli" / "main.py")
+    if main_file not in entry_points and main_file.name != "fgloc":  # a library call (tests)
         return
     if argv[0] not in ("track", "replay"):
         return
@@ -77,12 +86,11 @@ def track_sources(
             "with `fgloc replay` to combine it with a log"
         )
     if files:
-        from fgloc.cli.main import _report_run
         from fgloc.pipeline.loop import run_online
         from fgloc.pipeline.merge import merge_logs
 
         records, report = merge_logs(files, cfg.limits)
-        _report_run(run_online(records, cfg, report, out, viz, truth), out)
+        report_run(run_online(records, cfg, report, out, viz, truth), out)
         return
 
     opts = LiveOptions(protocol, duration, until_idle, baud=baud)
@@ -91,9 +99,7 @@ def track_sources(
 
 
 def _report_live(result: Any, out: Path) -> None:
-    from fgloc.cli.main import _report_run
-
-    _report_run(result.summary, out)
+    report_run(result.summary, out)
     live = result.live
     for src in live["sources"]:
         p = src["parser"]
@@ -119,37 +125,34 @@ def _report_live(result: Any, out: Path) -> None:
         )
 
 
-def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    app.command("replay")(replay_cmd)
-    app.command("emulate")(emulate_cmd)
-    bench_app.command("serial-fuzz")(serial_fuzz_cmd)
-    bench_app.command("live")(bench_live_cmd)
-
-
 def bench_live_cmd(
-    protocols: Annotated[str, typer.Option(help="comma list of protocols")] = "jsonl",
+    protocols: Annotated[
+        str, names_option(protocol_choices, "a comma list of protocols, or all")
+    ] = "jsonl",
     duration: Annotated[float, duration_option("seconds of scenario per run")] = 30.0,
     unplug: Annotated[bool, typer.Option(help="also a run with a 1 s unplug")] = True,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Byte-to-estimate latency through a real pty at 6 Hz, replay identity, and the time
     tracking takes to resume after the device is unplugged and plugged back."""
+    check_config(config)
     from fgloc.bench.live import format_live, live_bench
-    from fgloc.io.live.protocols import protocol_names
 
-    names = [p.strip() for p in protocols.split(",") if p.strip()]
-    for name in names or [""]:
-        if name not in protocol_names():
-            raise ConfigError(f"unknown protocol '{name}': use {', '.join(protocol_names())}")
+    names = list(protocol_choices()) if protocols == "all" else protocols.split(",")
     rows = [live_bench(p, duration, unplug, typer.echo) for p in names]
     typer.echo(format_live(rows, duration))
 
 
 def replay_cmd(
-    captures: Annotated[list[Path], typer.Argument(help="capture files, or a run's folder")],
-    out: Annotated[Path, typer.Option("--out", help="output directory")],
+    captures: Annotated[
+        list[Path], typer.Argument(metavar="CAPTURE", help="capture files, or a run's folder")
+    ],
+    out: OutOpt,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Re-parse the captures of a live run and track again: the same estimates, bit for bit
     (the configuration, protocol and mapping come from the captures)."""
+    check_config(config)
     from fgloc.pipeline.live import replay
 
     result = replay(captures, out)
@@ -159,7 +162,9 @@ def replay_cmd(
 
 
 def emulate_cmd(
-    scenario: Annotated[str, typer.Argument(help="trackio (simulated) or a log file")],
+    scenario: Annotated[
+        str, typer.Argument(metavar="SCENARIO", help="trackio (simulated) or a log file")
+    ],
     protocol: ProtocolOpt = "jsonl",
     pty: Annotated[bool, typer.Option("--pty", help="serve on pseudo-terminals")] = False,
     tcp: Annotated[
@@ -175,9 +180,9 @@ def emulate_cmd(
     seed: int = 1,
     speed: Annotated[float, positive_option("real time x this", MAX_SPEED)] = 1.0,
     unplug_at: Annotated[
-        float | None, typer.Option("--unplug-at", help="take the devices away at this second")
+        float | None, typer.Option("--unplug-at-s", help="take the devices away at this second")
     ] = None,
-    unplug_for: Annotated[float, typer.Option("--unplug-for", help="for this long, s")] = 1.0,
+    unplug_for: Annotated[float, typer.Option("--unplug-for-s", help="for this long, s")] = 1.0,
     unplug_devices: Annotated[
         str | None, typer.Option("--unplug-devices", help="only these devices (default all)")
     ] = None,
@@ -187,14 +192,13 @@ def emulate_cmd(
     noise: Annotated[
         float, typer.Option(help="share of frames with garbage before them / cut short")
     ] = 0.0,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Play a scenario in real time as devices on ptys or TCP ports (loopback); the sources
     to give `fgloc track`, the mapping file and the truth are written beside --info."""
+    check_config(config)
     from fgloc.io.live.emulator import Emulator, EmulatorOptions
-    from fgloc.io.live.protocols import protocol_names
 
-    if protocol not in protocol_names():
-        raise ConfigError(f"unknown protocol '{protocol}': use {', '.join(protocol_names())}")
     if pty == (tcp is not None):
         raise ConfigError("give exactly one of --pty and --tcp HOST:PORT")
     records, truth = _scenario(scenario, duration, seed)
@@ -283,13 +287,18 @@ def _scenario(name: str, duration: float, seed: int) -> tuple[list[Any], list[An
 
 def serial_fuzz_cmd(
     inputs: Annotated[int, typer.Option(help="fuzzed inputs per protocol")] = 100_000,
-    seed: int = 0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("0"),
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Fuzz every device protocol's frame parser and stream decoder with mutated real frames
     and random bytes; exit 1 on any exception but the protocol's typed FrameError."""
+    check_config(config)
     from fgloc.bench.fuzz_protocols import fuzz_protocols
 
-    report = fuzz_protocols(inputs, seed)
-    typer.echo(report.table())
-    if report.untyped:
+    failed = False
+    for seed in seeds:
+        report = fuzz_protocols(inputs, seed)
+        typer.echo(report.table())
+        failed = failed or bool(report.untyped)
+    if failed:
         raise typer.Exit(1)

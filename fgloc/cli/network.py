@@ -1,31 +1,32 @@
 """`fgloc network`, `fgloc simulate locate3d` and `fgloc bench locate3d`: peer networks
 (Locate3D), a thin typer layer over `fgloc.systems.locate3d`, `fgloc.sim.locate3d` and
-`fgloc.bench.locate3d`. `fgloc.cli.main` calls `register(app)` once, after it has mounted its
-`bench` and `simulate` groups."""
+`fgloc.bench.locate3d`; `fgloc.cli.main` puts them on the app."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 
-from fgloc.cli.types import IntList, seeds_of, seeds_option
-from fgloc.cli.virtual import command_group
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
+from fgloc.cli.types import (
+    IntList,
+    locate3d_methods,
+    locate3d_scenarios,
+    names_option,
+    peer_profiles,
+    seeds_of,
+    seeds_option,
+)
 from fgloc.core.errors import ConfigError
 from fgloc.viz.base import RerunMode
 
-OutOpt = Annotated[Path, typer.Option("--out", help="output directory")]
-
-
-def register(app: typer.Typer) -> None:
-    app.command("network")(network_cmd)
-    command_group(app, "simulate").command("locate3d")(simulate_locate3d_cmd)
-    command_group(app, "bench").command("locate3d")(bench_locate3d_cmd)
-
 
 def network_cmd(
-    log: Annotated[Path, typer.Argument(help="log of peer, attitude and anchor records")],
+    log: Annotated[
+        Path, typer.Argument(metavar="LOG", help="log of peer, attitude and anchor records")
+    ],
     out: OutOpt,
     epoch_s: Annotated[
         float, typer.Option("--epoch-s", help="a moving network: solve in epochs this long, s")
@@ -36,12 +37,14 @@ def network_cmd(
     strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
     rerun: Annotated[RerunMode, typer.Option(help="show the network in Rerun")] = RerunMode.none,
     rerun_file: Annotated[Path | None, typer.Option(help="--rerun save: the .rrd")] = None,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Locate and orient a peer network (Locate3D) from no prior layout: DIR/estimates.jsonl
     (each node's position, covariance, orientation where its own angles fix it, and whether
     it is determined, its rigid group and its frame: world, or local:<k> for a component
     without anchors) and DIR/status.json (counts, skipped lines, wall time per stage). Peers
     timed in several epochs are solved epoch by epoch, each from the last."""
+    check_config(config)
     import time
 
     from fgloc.core.records import Measure, Peer
@@ -114,29 +117,32 @@ def _show(results, records, measures, mode: RerunMode, path: Path) -> None:  # t
 
 def simulate_locate3d_cmd(
     out: OutOpt,
-    scenario: Annotated[str, typer.Option(help="small, medium or city")] = "small",
+    scenario: Annotated[
+        str, names_option(locate3d_scenarios, "small, medium or city", many=False)
+    ] = "small",
     seed: int = 1,
-    profile: Annotated[str, typer.Option(help="noise: clean, typical or harsh")] = "typical",
+    profile: Annotated[
+        str, names_option(peer_profiles, "noise: clean, typical or harsh", many=False)
+    ] = "typical",
     links: Annotated[
-        str, typer.Option(help="medium/city: what is measured, plan (the edge plan) or all")
+        Literal["plan", "all"],
+        typer.Option(help="medium/city: what is measured, plan (the edge plan) or all"),
     ] = "plan",
     epochs: Annotated[
         int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
     ] = 10,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
     DIR/truth.jsonl; medium and city also DIR/candidates.jsonl (the feasible links) and
     DIR/plan.jsonl (the measure records the log measured)."""
+    check_config(config)
     from fgloc.io.logformat import write_log
     from fgloc.io.names import LOCATE3D_SIMULATION
     from fgloc.io.outputs import output_folder
-    from fgloc.sim.locate3d import SCENARIOS, network_scenario, small_scenario
+    from fgloc.sim.locate3d import network_scenario, small_scenario
     from fgloc.systems.locate3d.plan import plan_edges
 
-    if scenario not in SCENARIOS:
-        raise ConfigError(f"unknown scenario '{scenario}': use {', '.join(SCENARIOS)}")
-    if links not in ("plan", "all"):
-        raise ConfigError(f"--links must be plan or all, not '{links}'")
     with output_folder(out, [LOCATE3D_SIMULATION]) as folder:
         group = LOCATE3D_SIMULATION.group
         if scenario == "small":
@@ -167,27 +173,27 @@ def simulate_locate3d_cmd(
 
 
 def bench_locate3d_cmd(
-    scenario: Annotated[str, typer.Option(help="small, medium, city or all")] = "small",
+    scenario: Annotated[
+        str, names_option(locate3d_scenarios, "small, medium, city, a comma list or all")
+    ] = "small",
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
-    profiles: Annotated[str, typer.Option(help="clean, typical, harsh or all")] = "typical",
+    profiles: Annotated[
+        str, names_option(peer_profiles, "clean, typical, harsh, a comma list or all")
+    ] = "typical",
     methods: Annotated[
-        str, typer.Option(help="plan, tree, random, range-2n, range-3n, all (comma-separated)")
+        str, names_option(locate3d_methods, "plan, tree, random, range-2n, range-3n, all")
     ] = "plan,tree,random,range-2n,range-3n,all",
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D from no prior layout, per scenario, noise profile and method side by side:
     position and heading error, links measured, nodes determined, NEES, wall time per stage."""
-    from fgloc.bench.locate3d import METHODS, SMALL_METHODS, format_locate3d, locate3d_bench
+    check_config(config)
+    from fgloc.bench.locate3d import format_locate3d, locate3d_bench
     from fgloc.sim.locate3d import PEER_PROFILES, SCENARIOS
 
-    names = list(SCENARIOS) if scenario == "all" else [scenario]
-    for name in names:
-        if name not in SCENARIOS:
-            raise ConfigError(f"unknown scenario '{name}': use {', '.join(SCENARIOS)} or all")
-    chosen = [m.strip() for m in methods.split(",") if m.strip()]
-    for m in chosen:
-        if m not in METHODS + SMALL_METHODS:
-            raise ConfigError(f"unknown method '{m}': use {', '.join(METHODS + SMALL_METHODS)}")
-    noise = list(PEER_PROFILES) if profiles == "all" else [p.strip() for p in profiles.split(",")]
+    names = list(SCENARIOS) if scenario == "all" else scenario.split(",")
+    chosen = methods.split(",")
+    noise = list(PEER_PROFILES) if profiles == "all" else profiles.split(",")
     rows = []
     for name in names:
         wanted = ["all", "range-only"] if name == "small" else chosen

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config, out_file
 from fgloc.core.errors import ConfigError
 from fgloc.systems.pnploc.thresholds import CANDIDATE_Z_M, Thresholds
 from fgloc.viz.base import RerunMode
@@ -24,6 +25,8 @@ plan_app = typer.Typer(
     no_args_is_help=True, help="Planning: where to put the next anchor (PnPLoc §II-D)."
 )
 DEFAULT = Thresholds()
+HEATMAP_NAME = "heatmap.png"  # `plan anchors --out DIR`
+EDGES_NAME = "plan.jsonl"  # `plan edges`: the measure records, as `simulate locate3d` names them
 NEXT_ANCHOR = "next"  # the name of the anchor --what-if adds at the spot
 COLOUR_KEY = (
     "expected error from 0.01 m dark blue to 1 m yellow on a log scale; green: feasible for "
@@ -31,7 +34,9 @@ COLOUR_KEY = (
 )
 
 
-@plan_app.command("anchors")
+@plan_app.command(
+    "anchors", short_help="Is this a good place for the next anchor, and the floor's error map"
+)
 def anchors_cmd(
     space: Annotated[
         str | None, typer.Option(help="built-in floor plan: atrium, building-l or building-k")
@@ -67,7 +72,9 @@ def anchors_cmd(
     z: Annotated[
         float, typer.Option("--z", help="the next anchor's height (where --at has none), m")
     ] = CANDIDATE_Z_M,
-    png: Annotated[Path | None, typer.Option("--png", help="write the heat map PNG here")] = None,
+    png: Annotated[
+        Path | None, typer.Option("--out", help=f"output folder: the heat map, DIR/{HEATMAP_NAME}")
+    ] = None,
     rerun: Annotated[
         RerunMode, typer.Option("--rerun", help="show the maps in Rerun")
     ] = RerunMode.none,
@@ -81,10 +88,12 @@ def anchors_cmd(
     what_if: Annotated[
         bool, typer.Option("--what-if", help="also the expected error with an anchor at the spot")
     ] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Is this a good place for the next anchor (T1 off a bisector, T2 spacing, T3 power from
     three anchors), and how far to move; with the floor's feasible region and expected tag
-    error (a GDOP heat map) as text, a PNG (--png) and a Rerun view (--rerun)."""
+    error (a GDOP heat map) as text, a PNG (--out DIR) and a Rerun view (--rerun)."""
+    check_config(config)
     from fgloc.systems.pnploc.floorplan import load_floor_plan
     from fgloc.systems.pnploc.plan_map import plan_map
 
@@ -252,7 +261,7 @@ def _outputs(
     rerun_url: str,
     rerun_port: int,
 ) -> None:
-    from fgloc.io.outputs import claim_file, owned_file
+    from fgloc.io.outputs import claim_file
     from fgloc.viz.plan_image import plan_heatmap_rgb
     from fgloc.viz.png import write_png
 
@@ -260,9 +269,9 @@ def _outputs(
     move_to = advice.move.world_p_to if advice is not None and advice.move else None
     rgb = plan_heatmap_rgb(floor, the_map, deployed, spot, move_to)
     if png is not None:
-        with owned_file(png):  # fgloc's earlier one replaced; a user's file refused
-            write_png(png, rgb)
-        typer.echo(f"heat map -> {png} ({COLOUR_KEY})")
+        with out_file(png, HEATMAP_NAME) as heatmap:  # `--out FILE.png` names the file
+            write_png(heatmap, rgb)
+        typer.echo(f"heat map -> {heatmap} ({COLOUR_KEY})")
     if rerun != RerunMode.none:
         from fgloc.viz.rerun_plan import show_plan
         from fgloc.viz.rerun_viz import RerunTarget
@@ -284,10 +293,12 @@ def _xyz(p: Point3) -> str:
     return f"({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f})"
 
 
-@plan_app.command("edges")
+@plan_app.command("edges", short_help="Locate3D's edge selection: which links to measure")
 def edges_cmd(
-    candidates: Annotated[Path, typer.Argument(help="log of candidate records (and anchors)")],
-    out: Annotated[Path, typer.Option("--out", help="where the measure records go (.jsonl)")],
+    candidates: Annotated[
+        Path, typer.Argument(metavar="CANDIDATES", help="log of candidate records (and anchors)")
+    ],
+    out: Annotated[Path, typer.Option("--out", help=f"output folder: DIR/{EDGES_NAME}")],
     anchors: Annotated[
         Path | None, typer.Option("--anchors", help="log whose anchor records are deployed")
     ] = None,
@@ -296,14 +307,16 @@ def edges_cmd(
         typer.Option("--estimates", help="current estimates: ranges for candidates without one"),
     ] = None,
     strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D's edge selection (Algorithm 1): the minimum spanning tree of the candidate
-    links by their circle of uncertainty, anchors as one vertex; writes `measure` records."""
+    links by their circle of uncertainty, anchors as one vertex; writes `measure` records to
+    DIR/plan.jsonl (`--out FILE.jsonl` names the file instead)."""
+    check_config(config)
     import numpy as np
 
     from fgloc.core.records import Anchor, Candidate, Estimate
     from fgloc.io.logformat import read_log, write_log
-    from fgloc.io.outputs import owned_file
     from fgloc.systems.locate3d.plan import plan_edges
 
     records, report = read_log(candidates, strict=strict)
@@ -321,10 +334,10 @@ def edges_cmd(
         raise ConfigError(f"{candidates}: no candidate records to plan from")
     plan = plan_edges(links, [r.id for r in records if isinstance(r, Anchor)], world_p)
     inputs = [p for p in (candidates, anchors, estimates) if p is not None]
-    with owned_file(out, inputs):  # fgloc's earlier one replaced; a user's file refused
-        write_log(out, plan.measures)
+    with out_file(out, EDGES_NAME, inputs) as path:
+        write_log(path, plan.measures)
     typer.echo(
-        f"{len(plan.measures)} links to measure of {len(links)} candidates -> {out}; "
+        f"{len(plan.measures)} links to measure of {len(links)} candidates -> {path}; "
         f"{plan.components} connected group(s)"
         + (" (the candidates do not connect every node)" if plan.components > 1 else "")
         + (f"; {report.bad} bad lines skipped" if report.bad else "")

@@ -1,7 +1,6 @@
 """`fgloc bench protocol` (TrackIO's concurrent ranging against pairwise two-way ranging) and
 `fgloc bench multihop` (hops, hop3 and several UAVs), thin typer layers over
-`fgloc.bench.protocol` and `fgloc.bench.multihop`. `fgloc.cli.main` calls `register(app)` once,
-after it has mounted its `bench` group."""
+`fgloc.bench.protocol` and `fgloc.bench.multihop`; `fgloc.cli.main` puts them on the app."""
 
 from __future__ import annotations
 
@@ -9,29 +8,22 @@ from typing import Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, check_config
 from fgloc.cli.types import (
     IntList,
+    RadiosOpt,
     counts_of,
     counts_option,
     duration_option,
     seeds_of,
     seeds_option,
 )
-from fgloc.cli.virtual import command_group
-
-
-def register(app: typer.Typer) -> None:
-    bench = command_group(app, "bench")
-    bench.command("protocol")(bench_protocol_cmd)
-    bench.command("multihop")(bench_multihop_cmd)
 
 
 def bench_multihop_cmd(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     duration: Annotated[float, duration_option("seconds per seed")] = 60.0,
-    radio: Annotated[
-        str, typer.Option(help="noise profile(s): clean, typical, harsh, a comma list or all")
-    ] = "all",
+    radio: RadiosOpt = "all",
     config: Annotated[str | None, typer.Option(help="estimator configuration (YAML)")] = None,
 ) -> None:
     """Multi-hop tracking with hop3 nodes, hop estimates against the simulator's, two UAVs,
@@ -52,12 +44,13 @@ def bench_protocol_cmd(
     beacons: Annotated[int, typer.Option(help="ground beacons the UAV ranges")] = 4,
     hop2_share: Annotated[float, typer.Option(help="share of the nodes in hop2")] = 1 / 3,
     hop2_hears: Annotated[int, typer.Option(help="hop1 nodes each hop2 node hears")] = 3,
-    simulated: Annotated[
-        int, typer.Option(help="also the simulated testbed's rounds, seeds 1..N (0: none)")
-    ] = 3,
+    simulated: Annotated[bool, typer.Option(help="also the simulated testbed's rounds")] = True,
+    seeds: Annotated[IntList, seeds_option("the simulated testbed's seeds")] = seeds_of("1-3"),
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Round latency and update rate of TrackIO's concurrent ranging (§3.3) and of plain
     pairwise TWR, and the speed-up, for topologies of growing size."""
+    check_config(config)
     from fgloc.bench.protocol import format_protocol, protocol_bench
 
     counts = list(sizes)
@@ -65,4 +58,4 @@ def bench_protocol_cmd(
     if simulated:
         from fgloc.bench.protocol import simulated_rounds
 
-        typer.echo(simulated_rounds(range(1, simulated + 1)))
+        typer.echo(simulated_rounds(list(seeds)))

@@ -3,13 +3,13 @@ and checked where typer reads them, so that a bad value is a usage error (exit c
 line naming the option) before any work starts, never a traceback or an empty table.
 
 One parser per kind of value, shared by every command that takes one (`--seeds 1-5`,
-`--workers 1,2`, `--nodes 9,50`, `--duration 60`).
+`--workers 1,2`, `--nodes 9,50`, `--duration-s 60`).
 """
 
 from __future__ import annotations
 
 import math
-from typing import Any, TypeVar
+from typing import Annotated, Any, TypeVar
 
 import typer
 from pydantic import BaseModel, ValidationError
@@ -19,7 +19,7 @@ from fgloc.core.lists import counts_from, seeds_from
 from fgloc.sim import MAX_DURATION_S
 
 M = TypeVar("M", bound=BaseModel)
-MAX_LIVE_S = 366 * 86_400.0  # a live run's --duration / --until-idle: a year (inf, nan: typos)
+MAX_LIVE_S = 366 * 86_400.0  # a live run's --duration-s, --until-idle-s: a year (inf, nan: typos)
 
 
 class IntList(tuple[int, ...]):
@@ -94,7 +94,7 @@ def parse_duration(text: Any) -> float:
 
 
 def parse_live_duration(text: Any) -> float:
-    """A live run's seconds (`track --duration`, `--until-idle`): finite, above 0 and at most
+    """A live run's seconds (`track --duration-s`, `--until-idle-s`): finite, above 0 and at most
     MAX_LIVE_S (nan never compares, so it never stopped; 0 meant no limit)."""
     return _seconds(text, MAX_LIVE_S, "a year")
 
@@ -122,9 +122,91 @@ def positive_option(help: str, most: float) -> Any:
     return typer.Option(parser=lambda text: parse_positive(text, most), help=help)
 
 
-def duration_option(help: str = "seconds") -> Any:
-    return typer.Option(parser=parse_duration, help=help)
+def duration_option(help: str = "seconds", name: str = "--duration-s") -> Any:
+    return typer.Option(name, parser=parse_duration, metavar="SECONDS", help=help)
 
 
 def live_duration_option(help: str, *names: str) -> Any:
     return typer.Option(*names, parser=parse_live_duration, metavar="SECONDS", help=help)
+
+
+def parse_names(text: Any, choices: tuple[str, ...], many: bool) -> str:
+    """`text` if it is one of `choices` (many: a comma list of them, or `all`), as given, for
+    the library functions that take such a spec; a bad one is a usage error that names the
+    option and the choices."""
+    names = [n.strip() for n in str(text).split(",") if n.strip()]
+    if many and names == ["all"]:
+        return str(text)
+    wrong = [n for n in names if n not in choices]
+    if wrong or not names or (not many and len(names) != 1):
+        given = wrong[0] if wrong else text
+        rule = "a comma list of " if many else "one of "
+        tail = ", or all" if many and "all" not in choices else ""
+        raise typer.BadParameter(f"'{given}' is not {rule}{', '.join(choices)}{tail}")
+    return ",".join(names)
+
+
+def names_option(choices: Any, help: str, *names: str, many: bool = True) -> Any:
+    """An option whose value is one of the names `choices()` gives (many: a comma list of
+    them, or `all`); `choices` is called on parsing, so that --help imports nothing heavy."""
+    return typer.Option(
+        *names,
+        parser=lambda text: parse_names(text, tuple(choices()), many),
+        metavar="NAME,..." if many else "NAME",
+        help=help,
+    )
+
+
+def radio_choices() -> tuple[str, ...]:
+    from fgloc.world.radio import RADIO_NAMES
+
+    return RADIO_NAMES
+
+
+def radio_option(many: bool = False) -> Any:
+    if many:
+        return names_option(radio_choices, "noise profile(s): clean, typical, harsh, or all")
+    return names_option(radio_choices, "noise profile: clean, typical or harsh", many=False)
+
+
+def space_choices() -> tuple[str, ...]:
+    from fgloc.world.spaces import SPACES
+
+    return tuple(SPACES)
+
+
+def protocol_choices() -> tuple[str, ...]:
+    from fgloc.io.live.protocols import protocol_names
+
+    return tuple(protocol_names())
+
+
+def pnploc_methods() -> tuple[str, ...]:
+    from fgloc.bench.pnploc import METHODS
+
+    return tuple(METHODS)
+
+
+def locate3d_methods() -> tuple[str, ...]:
+    from fgloc.bench.locate3d import METHODS, SMALL_METHODS
+
+    return tuple(dict.fromkeys(METHODS + SMALL_METHODS))
+
+
+def locate3d_scenarios() -> tuple[str, ...]:
+    from fgloc.sim.locate3d import SCENARIOS
+
+    return tuple(SCENARIOS)
+
+
+def peer_profiles() -> tuple[str, ...]:
+    from fgloc.sim.locate3d import PEER_PROFILES
+
+    return tuple(PEER_PROFILES)
+
+
+RadioOpt = Annotated[str, radio_option()]
+RadiosOpt = Annotated[str, radio_option(many=True)]
+ProtocolOpt = Annotated[
+    str, names_option(protocol_choices, "jsonl, dwm1001-shell or dwm1001-tlv", many=False)
+]

@@ -1,14 +1,14 @@
 """`fgloc bench virtual` and `fgloc simulate camera`: virtual anchors (Locate3D §3.2), a thin
-typer layer over `fgloc.bench.virtual` and `fgloc.sim.camera`. `fgloc.cli.main` calls
-`register(app)` once, after it has mounted its `bench` and `simulate` groups."""
+typer layer over `fgloc.bench.virtual` and `fgloc.sim.camera`. `fgloc.cli.main` puts
+them on the app."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
 from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.core.errors import ConfigError
 
@@ -31,20 +31,6 @@ PairsOpt = Annotated[
 DurationOpt = Annotated[float, duration_option("seconds per seed")]
 
 
-def register(app: typer.Typer) -> None:
-    """Add `bench virtual` and `simulate camera` to `app`'s `bench` and `simulate` groups."""
-    command_group(app, "bench").command("virtual")(bench_virtual)
-    command_group(app, "simulate").command("camera")(simulate_camera_cmd)
-
-
-def command_group(app: typer.Typer, name: str) -> typer.Typer:
-    """The sub-command group `name` (`bench`, `simulate`) that `fgloc.cli.main` mounted on `app`."""
-    for group in app.registered_groups:
-        if group.name == name and group.typer_instance is not None:
-            return group.typer_instance
-    raise ConfigError(f"the CLI has no '{name}' group to add commands to")
-
-
 def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:
     if cameras not in VIEWS:
         raise ConfigError(f"--cameras must be 1 or 2, not {cameras}")
@@ -54,14 +40,18 @@ def _views(cameras: int) -> tuple[tuple[float, float, float, float], ...]:
 def bench_virtual(
     seeds: SeedsOpt = seeds_of("4-8"),
     duration: DurationOpt = 180.0,
-    window: Annotated[float, typer.Option(help="registration window, s (the paper's 45)")] = 45.0,
+    window: Annotated[
+        float, typer.Option("--window-s", help="registration window, s (the paper's 45)")
+    ] = 45.0,
     cameras: CamerasOpt = 1,
     people: PeopleOpt = 12,
     nodes: NodesOpt = 6,
     pairs: PairsOpt = 1,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Virtual-anchor registration per noise case and seed: registered, correct and FALSE
     registrations, the share registered per window, and the error of the fixes."""
+    check_config(config)
     from fgloc.bench.virtual import TUNED_ON, format_virtual, virtual_bench
     from fgloc.sim.camera import CameraScenario
 
@@ -81,7 +71,7 @@ def bench_virtual(
 
 
 def simulate_camera_cmd(
-    out: Annotated[Path, typer.Option("--out", help="output folder")],
+    out: OutOpt,
     seed: int = 1,
     duration: DurationOpt = 120.0,
     cameras: CamerasOpt = 1,
@@ -91,9 +81,11 @@ def simulate_camera_cmd(
     node_sigma: Annotated[float, typer.Option(help="node trajectory error, m")] = 0.3,
     camera_sigma: Annotated[float, typer.Option(help="camera error, m")] = 0.08,
     local_frame: Annotated[bool, typer.Option(help="nodes in a random local frame")] = False,
+    config: CheckedConfigOpt = None,
 ) -> None:
     """Write people walking past cameras: log.jsonl (camera_track records), nodes.jsonl (the
     node trajectories as estimate records) and truth.jsonl."""
+    check_config(config)
     from fgloc.sim.camera import CameraScenario, simulate_camera, write_camera_sim
 
     sc = CameraScenario(
