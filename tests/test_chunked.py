@@ -9,6 +9,7 @@ import pytest
 from fgloc.core.config import EstimatorConfig
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother, chunk_spans
+from fgloc.pipeline.loop import SYSTEMS
 from tests.test_refine import TRUE_P, _log_with_nlos_bursts
 
 
@@ -33,11 +34,11 @@ def _chunked(workers: int) -> object:
     config = EstimatorConfig.model_validate(
         {"batch": {"chunk_s": 12.0, "overlap_s": 8.0, "workers": workers}}
     )
-    return ChunkedSmoother(config).smooth(_log_with_nlos_bursts())
+    return ChunkedSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
 
 
 def test_chunks_keep_each_estimate_once_and_match_the_whole_log() -> None:
-    whole = BatchSmoother(EstimatorConfig()).smooth(_log_with_nlos_bursts())
+    whole = BatchSmoother(EstimatorConfig(), plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
     chunked = _chunked(workers=1)
     times = [e.t for e in chunked.estimates if e.id == "tag"]  # type: ignore[attr-defined]
     assert len(times) == len(set(times)) and times == sorted(times)

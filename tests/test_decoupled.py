@@ -16,6 +16,7 @@ from fgloc.estimator.graphpool import ProcessPool
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import evaluate
+from fgloc.pipeline.loop import SYSTEMS
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
 DURATION_S = 40.0
@@ -29,8 +30,8 @@ def _run(tracker: OnlineTracker | DecoupledTracker, seed: int = 3) -> dict:  # t
 
 @pytest.fixture(scope="module")
 def runs():  # type: ignore[no-untyped-def]
-    decoupled = DecoupledTracker(load_config())
-    return _run(OnlineTracker(load_config())), _run(decoupled), decoupled
+    decoupled = DecoupledTracker(load_config(), plugins=SYSTEMS)
+    return _run(OnlineTracker(load_config(), plugins=SYSTEMS)), _run(decoupled), decoupled
 
 
 def test_a_range_to_another_graph_s_node_is_a_prior_point_with_its_covariance() -> None:
@@ -95,7 +96,7 @@ def test_the_uav_has_its_own_graph_and_the_nodes_a_shard(runs) -> None:  # type:
 def test_shards_of_one_node_each_still_track_every_node_through_considered_peers() -> None:
     cfg = load_config()
     cfg.online.shard_nodes = 1
-    tracker = DecoupledTracker(cfg)
+    tracker = DecoupledTracker(cfg, plugins=SYSTEMS)
     res = _run(tracker)
     assert tracker.counts()["graphs: node shards"] == 9
     # measured when written: 1.00 / 1.10 / 2.60 m (a hop2 node then sees every hop1 node as
@@ -106,7 +107,7 @@ def test_shards_of_one_node_each_still_track_every_node_through_considered_peers
 
 
 def test_a_range_between_two_nodes_not_placed_yet_is_counted_not_used() -> None:
-    tracker = DecoupledTracker(EstimatorConfig())
+    tracker = DecoupledTracker(EstimatorConfig(), plugins=SYSTEMS)
     tracker.update([Anchor("a0", (0.0, 0.0, 0.0)), Range(1.0, "x", "y", 3.0, 0.1)])
     assert tracker.counts()["unused: range between two nodes not yet localised"] == 1
     assert tracker.graphs == []
@@ -122,7 +123,7 @@ def test_graphs_in_two_worker_processes_give_the_same_estimates_as_in_one() -> N
         cfg = load_config()
         cfg.online.workers = workers
         cfg.online.shard_nodes = 4  # three shards and the UAV's graph over the workers
-        with DecoupledTracker(cfg) as tracker:
+        with DecoupledTracker(cfg, plugins=SYSTEMS) as tracker:
             estimates = [
                 e for r in iter_rounds(sim.records, 1 / 6) for e in tracker.update(r).estimates
             ]
@@ -138,7 +139,7 @@ def test_graphs_in_two_worker_processes_give_the_same_estimates_as_in_one() -> N
 
 
 def _sigmas(records: list, ids: tuple[str, ...]) -> tuple[dict[str, np.ndarray], DecoupledTracker]:  # type: ignore[type-arg]
-    tracker = DecoupledTracker(load_config())
+    tracker = DecoupledTracker(load_config(), plugins=SYSTEMS)
     rows: dict[str, list[tuple[float, float]]] = {n: [] for n in ids}
     for rnd in iter_rounds(records, 1 / 6):
         for e in tracker.update(rnd).estimates:
@@ -189,7 +190,7 @@ def test_a_node_ranging_nodes_of_other_shards_every_round_stays_tracked() -> Non
     (a node hopping between clusters), each range used once, by the less certain end."""
     cfg = load_config()
     cfg.online.shard_nodes = 2
-    tracker = DecoupledTracker(cfg)
+    tracker = DecoupledTracker(cfg, plugins=SYSTEMS)
     res = _run(tracker)
     assert tracker.counts()["graphs: node shards"] == 5
     # 1.45 m when written; 2.36 m at 2bddf4c (see the test above), still tracked
@@ -200,7 +201,7 @@ def test_a_node_ranging_nodes_of_other_shards_every_round_stays_tracked() -> Non
 def test_a_node_ranging_only_anchors_is_tracked() -> None:
     anchors = anchors_square()
     records = [*anchors, *static_ranges("tag", (7.0, 11.0, 1.5), anchors, np.arange(0, 20, 0.2))]
-    tracker = DecoupledTracker(EstimatorConfig())
+    tracker = DecoupledTracker(EstimatorConfig(), plugins=SYSTEMS)
     estimates = [e for r in iter_rounds(records, 1 / 6) for e in tracker.update(r).estimates]
     last = [e for e in estimates if e.id == "tag"][-1]
     assert np.linalg.norm(np.subtract(last.xyz[:2], (7.0, 11.0))) < 0.1
@@ -211,7 +212,7 @@ def test_a_fix_of_an_anchor_is_counted_and_ranges_to_it_still_count() -> None:
     anchors = anchors_square()
     records = [*anchors, *static_ranges("tag", (7.0, 11.0, 1.5), anchors, np.arange(0, 20, 0.2))]
     records.insert(60, Fix(3.0, "a0", (0.0, 0.0, 0.0), 1.0))
-    tracker = DecoupledTracker(EstimatorConfig())
+    tracker = DecoupledTracker(EstimatorConfig(), plugins=SYSTEMS)
     for r in iter_rounds(records, 1 / 6):
         tracker.update(r)
     counts = tracker.counts()
@@ -221,7 +222,7 @@ def test_a_fix_of_an_anchor_is_counted_and_ranges_to_it_still_count() -> None:
 
 
 def test_records_before_any_node_are_counted() -> None:
-    tracker = DecoupledTracker(EstimatorConfig())
+    tracker = DecoupledTracker(EstimatorConfig(), plugins=SYSTEMS)
     tracker.update([Peer(0.5, "x", "y", 3.0, None, None, 0.1)])
     assert tracker.counts()["unused: peer records before any node"] == 1
 
@@ -233,7 +234,7 @@ def test_a_node_that_left_frees_its_slot_and_is_reported_once() -> None:
         return "s1" in (getattr(r, "a", None), getattr(r, "b", None), getattr(r, "id", None))
 
     records = [r for r in sim.records if not (names_s1(r) and getattr(r, "t", 0.0) > 12.0)]
-    tracker = DecoupledTracker(load_config())
+    tracker = DecoupledTracker(load_config(), plugins=SYSTEMS)
     for r in iter_rounds(records, 1 / 6):
         tracker.update(r)
     assert "s1" not in tracker.graph_of
@@ -254,7 +255,7 @@ def test_a_graph_failing_in_a_worker_is_a_typed_error_and_the_pool_still_closes(
     cfg = load_config()
     cfg.online.workers = 2
     cfg.online.shard_nodes = 4
-    tracker = DecoupledTracker(cfg, policy=ExplodingFrontend)
+    tracker = DecoupledTracker(cfg, policy=ExplodingFrontend, plugins=SYSTEMS)
     rounds = list(iter_rounds(sim.records, 1 / 6))
     for r in rounds[:20]:
         tracker.update(r)

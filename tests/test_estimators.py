@@ -15,7 +15,7 @@ from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import evaluate
 from fgloc.io.logformat import ReadReport
-from fgloc.pipeline.loop import require_reference, run_online
+from fgloc.pipeline.loop import SYSTEMS, require_reference, run_online
 from tests.helpers import anchors_square, simulated_testbed, static_ranges
 
 DURATION_S = 40.0
@@ -24,7 +24,7 @@ DURATION_S = 40.0
 @pytest.fixture(scope="module")
 def online_run():  # type: ignore[no-untyped-def]
     sim = simulated_testbed(seed=3, duration_s=DURATION_S)
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     rounds = [tracker.update(r) for r in iter_rounds(sim.records, 1 / 6)]
     return sim, tracker, rounds
 
@@ -63,7 +63,7 @@ def test_online_memory_is_bounded(online_run) -> None:  # type: ignore[no-untype
 def test_batch_is_better_than_online_on_the_same_log(online_run) -> None:  # type: ignore[no-untyped-def]
     sim, _, rounds = online_run
     online = evaluate([e for r in rounds for e in r.estimates], sim.truth, (0.0, DURATION_S))
-    batch = BatchSmoother(load_config()).smooth(sim.records)
+    batch = BatchSmoother(load_config(), plugins=SYSTEMS).smooth(sim.records)
     smoothed = evaluate(batch.estimates, sim.truth, (0.0, DURATION_S))
     pooled = lambda res: np.median(np.concatenate(list(res.errors_h.values())))  # noqa: E731
     assert pooled(smoothed) < pooled(online)
@@ -74,7 +74,7 @@ def test_a_range_to_a_node_never_seen_makes_a_new_node_and_reports_why() -> None
     anchors = anchors_square()
     records = [*anchors, *static_ranges("n1", (8.0, 9.0, 1.5), anchors, np.arange(0, 6, 0.2))]
     records.append(Range(6.0, "n1", "stranger", 5.0, 0.1))
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     for rnd in iter_rounds(records, 1 / 6):
         tracker.update(rnd)
     status = {s.node_id: s for s in tracker.status()}
@@ -88,7 +88,7 @@ def test_a_node_with_too_few_measurements_is_reported_and_the_rest_go_on() -> No
     records = [*anchors, *static_ranges("good", (8.0, 9.0, 1.5), anchors, np.arange(0, 6, 0.2))]
     records += static_ranges("sparse", (12.0, 4.0, 1.5), anchors[:2], np.array([1.0, 3.0]))
     records.sort(key=lambda r: getattr(r, "t", -1.0))
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     estimates = [e for rnd in iter_rounds(records, 1 / 6) for e in tracker.update(rnd).estimates]
     status = {s.node_id: s for s in tracker.status()}
     assert status["sparse"].state == "pending" and "ranges" in status["sparse"].reason
@@ -108,7 +108,7 @@ def test_records_out_of_order_within_the_window_are_used() -> None:
             len(shuffled),
         )
         shuffled.insert(i, rec)
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     for rnd in iter_rounds(shuffled, 1 / 6):
         tracker.update(rnd)
     counts = tracker.frontend.counts
@@ -128,7 +128,7 @@ def test_a_solver_failure_rebuilds_the_window_and_tracking_goes_on() -> None:
     """GTSAM raising (an indeterminate system) costs one rebuild with QR, not the run; two
     lags later the window is back on Cholesky (QR is slower and its heap churn stays)."""
     sim = simulated_testbed(seed=3, duration_s=DURATION_S)
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     rounds = list(iter_rounds(sim.records, 1 / 6))
     for rnd in rounds[:60]:
         tracker.update(rnd)
@@ -205,7 +205,7 @@ def test_joint_marginals_equal_the_solver_s_own(online_run) -> None:  # type: ig
 
 def test_a_round_that_reorders_the_tree_leaves_its_marginals_to_the_next() -> None:
     sim = simulated_testbed(seed=3, duration_s=20.0)
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     calls: list[int] = []
     single = tracker.backend.covariances
     tracker.backend.covariances = lambda keys: calls.append(len(keys)) or single(keys)  # type: ignore[method-assign]
@@ -236,10 +236,49 @@ def test_a_policy_plugs_into_both_solvers() -> None:
             super().ingest(record)
 
     sim = simulated_testbed(seed=3, duration_s=10.0)
-    tracker = OnlineTracker(load_config(), policy=Counting)
+    tracker = OnlineTracker(load_config(), policy=Counting, plugins=SYSTEMS)
     for r in iter_rounds(sim.records, 1 / 6):
         tracker.update(r)
     online_seen = len(seen)
-    BatchSmoother(load_config(), policy=Counting).smooth(sim.records)
+    BatchSmoother(load_config(), policy=Counting, plugins=SYSTEMS).smooth(sim.records)
     # every record at least once each (a node's buffered ranges go in again when it enters)
     assert online_seen >= len(sim.records) and len(seen) - online_seen >= len(sim.records)
+
+
+def test_the_systems_plug_into_the_estimator_which_knows_none() -> None:
+    """Without plug-ins the frontend uses no system's own records (a TrackIO region is
+    counted unused); with them the region is TrackIO's, and a plug-in's hooks are called at
+    their points (ranges to anchors, every timed record)."""
+    from fgloc.core.records import Region
+    from fgloc.estimator.policy import Plugin
+
+    calls: list[str] = []
+
+    class Spy(Plugin):
+        def __init__(self, config, host) -> None:  # type: ignore[no-untyped-def]
+            self.host = host
+
+        def observe_time(self, t: float) -> None:
+            calls.append("time")
+
+        def heard_anchor(self, node_id: str, t: float) -> None:
+            calls.append("anchor")
+
+    anchors = anchors_square()
+    region = Region(((0.0, 0.0), (20.0, 0.0), (20.0, 20.0)), inside=True, id="hall")
+    records = [
+        *anchors,
+        region,
+        *static_ranges("n1", (8.0, 9.0, 1.5), anchors, np.arange(0, 3, 0.2)),
+    ]
+    bare = OnlineTracker(load_config(), plugins=(Spy,))
+    with_systems = OnlineTracker(load_config(), plugins=SYSTEMS)
+    for rnd in iter_rounds(records, 1 / 6):
+        bare.update(rnd)
+        with_systems.update(rnd)
+    assert bare.counts()["unused: region records"] == 1
+    assert with_systems.counts()["used: region"] == 1
+    timed = sum(1 for r in records if getattr(r, "t", None) is not None)
+    # a node's buffered ranges go in again when it enters
+    assert calls.count("time") >= timed and calls.count("anchor") >= timed
+    assert {s.node_id: s.state for s in bare.status()}["n1"] == "tracking"

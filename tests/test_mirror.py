@@ -22,6 +22,7 @@ from fgloc.estimator.initialize import Aperture, solve_lv
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.io.logformat import ReadReport, iter_records, parse_record, record_to_json, write_records
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import TrackioScenario, building_region, simulate_trackio
 from fgloc.systems.trackio.mirror import (
     GEOMETRY_CHI2,
@@ -242,7 +243,7 @@ def _track(**options: object):  # type: ignore[no-untyped-def]
 
 
 def _online(records: list[Record]) -> OnlineTracker:
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     for batch in iter_rounds(records, 1 / 6):
         tracker.update(batch)
     return tracker

@@ -14,6 +14,7 @@ from fgloc.core.errors import ConfigError, LogFormatError
 from fgloc.core.records import Anchor, Odometry, Range, Record, Truth
 from fgloc.io.logformat import read_log
 from fgloc.io.plaza import gtsam_data_dir, import_plaza
+from fgloc.pipeline.loop import SYSTEMS
 
 DATASETS = Path(__file__).resolve().parents[1] / "datasets" / "plaza"
 GT = [[10.0, 0.0, 0.0, 0.1], [10.5, 0.0, 0.0, 0.1], [11.0, 1.0, 0.0, 0.1], [11.5, 3.0, 0.5, 0.6]]
@@ -178,7 +179,7 @@ def test_plaza2_smooths_to_its_truth_with_the_range_scale_estimated() -> None:
 
     log, _ = read_log(DATASETS / "plaza2" / "log.jsonl.gz", strict=True)
     truth, _ = read_log(DATASETS / "plaza2" / "truth.jsonl.gz", strict=True)
-    smoother = BatchSmoother(load_config())
+    smoother = BatchSmoother(load_config(), plugins=SYSTEMS)
     result = smoother.smooth(log)
     stats = evaluate(result.estimates, truth, None).by_group()["vehicle"]  # type: ignore[arg-type]
     # measured 0.24 m RMSE at full coverage (plain LM with odometry, scale not estimated: 3.0)
@@ -253,7 +254,7 @@ def test_an_interrupted_smooth_keeps_its_pose_graphs_and_an_anchor_keeps_its_ran
     odometry, ranges, beacons, _ = _drive(n=300)
     anchors = [Anchor(name, tuple(p)) for name, p in beacons.items()]  # type: ignore[arg-type]
     anchor_odometry = [Odometry(o.t0, o.t, "b0", (0.0, 0.0, 0.0), 0.0) for o in odometry[:5]]
-    smoother = BatchSmoother(load_config())
+    smoother = BatchSmoother(load_config(), plugins=SYSTEMS)
     result = smoother.smooth([*anchors, *anchor_odometry, *odometry, *ranges])
     assert result.counts["used: range (pose graph)"] == len(ranges)  # b0's odometry: unused
     partial = smoother.partial_estimates()

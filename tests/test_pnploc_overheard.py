@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fgloc.core.records import Altitude, Anchor, Tdoa, TwrOverheard
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.systems.pnploc.overheard import (
     C_MPS,
     Rejected,
@@ -158,7 +159,10 @@ def test_a_tag_hearing_only_overheard_exchanges_enters_and_is_tracked() -> None:
     world_tag = np.array([9.0, 13.0, 1.2])
     records = _overheard_log(world_tag, 12.0)
     records.insert(30, replace(records[30], rt1=-1.0))  # type: ignore[arg-type]
-    for tracker in (OnlineTracker(EstimatorConfig()), DecoupledTracker(EstimatorConfig())):
+    for tracker in (
+        OnlineTracker(EstimatorConfig(), plugins=SYSTEMS),
+        DecoupledTracker(EstimatorConfig(), plugins=SYSTEMS),
+    ):
         estimates = [e for r in iter_rounds(records, 1 / 6) for e in tracker.update(r).estimates]
         late = [e for e in estimates if e.id == "tag" and e.t > 4.0]
         measured = [e for e in late if not e.extra.get("coasted")]

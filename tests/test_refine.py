@@ -10,6 +10,7 @@ from factors import asymmetric_huber_weight, huber_weight
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Range, Record
 from fgloc.estimator.batch import BatchSmoother
+from fgloc.pipeline.loop import SYSTEMS
 from tests.helpers import anchors_square, static_ranges
 
 TRUE_P = (8.0, 6.0, 1.0)
@@ -45,7 +46,7 @@ def _error_m(
     config = EstimatorConfig.model_validate(
         {"batch": {"refine_passes": refine_passes}, "range": {"long_kernel_k": long_kernel_k}}
     )
-    result = BatchSmoother(config).smooth(records)
+    result = BatchSmoother(config, plugins=SYSTEMS).smooth(records)
     late = [e for e in result.estimates if e.id == "tag" and e.t > 10.0]
     errors = [np.linalg.norm(np.subtract(e.xyz, TRUE_P)[:2]) for e in late]
     return float(np.median(errors)), result.counts
@@ -96,7 +97,7 @@ def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
 
     monkeypatch.setattr("fgloc.estimator.batch.gtsam.Marginals", Failing)
     config = EstimatorConfig()
-    result = BatchSmoother(config).smooth(_log_with_nlos_bursts())
+    result = BatchSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
     tag = [e for e in result.estimates if e.id == "tag"]
     assert tag and all(e.cov is not None for e in tag)
     assert result.counts["marginals of the final solve unavailable (keys)"] > 0

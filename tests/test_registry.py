@@ -12,6 +12,7 @@ from factors.tdoa import tdoa_factor, tdoa_residual
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Range, Record, Tdoa
 from fgloc.estimator.batch import BatchSmoother
+from fgloc.pipeline.loop import SYSTEMS
 from tests.helpers import anchors_square
 
 RNG = np.random.default_rng(11)
@@ -72,7 +73,7 @@ def _log(tdoa_sigma_m: float | None, seed: int = 0) -> list[Record]:
 
 
 def _error_m(records: list[Record]) -> tuple[float, dict[str, int]]:
-    result = BatchSmoother(EstimatorConfig()).smooth(records)
+    result = BatchSmoother(EstimatorConfig(), plugins=SYSTEMS).smooth(records)
     late = [e for e in result.estimates if e.id == "tag" and e.t > 10.0]
     errors = [np.linalg.norm((np.asarray(e.xyz) - TRUE_P)[:2]) for e in late]
     return float(np.median(errors)), result.counts
@@ -96,7 +97,7 @@ def _ranges_then_tdoas(switch_s: float, end_s: float) -> list[Record]:
 
 def test_a_tag_hearing_only_tdoas_stays_tracked() -> None:
     records = _ranges_then_tdoas(switch_s=6.0, end_s=30.0)
-    result = BatchSmoother(EstimatorConfig()).smooth(records)
+    result = BatchSmoother(EstimatorConfig(), plugins=SYSTEMS).smooth(records)
     last = max(e.t for e in result.estimates if e.id == "tag")
     assert last > 29.0  # not retired as lost at 6 s + lost_s
     assert not any("before its nodes" in k for k in result.counts if result.counts[k] > 10)
@@ -109,6 +110,6 @@ def test_a_tdoa_naming_a_node_twice_or_only_anchors_is_counted_not_used() -> Non
         Tdoa(5.02, "tag", "tag", "a1", 3.0, 0.05),
         Tdoa(5.03, "a0", "a1", "a2", 3.0, 0.05),
     ]
-    result = BatchSmoother(EstimatorConfig()).smooth(records + bad)
+    result = BatchSmoother(EstimatorConfig(), plugins=SYSTEMS).smooth(records + bad)
     assert result.counts["unused: tdoa naming a node twice or only anchors"] == 3
     assert any(e.id == "tag" for e in result.estimates)

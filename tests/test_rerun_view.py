@@ -19,6 +19,7 @@ from fgloc.core.records import Estimate, Range
 from fgloc.core.results import RANGE_FLAGS, NodeDiagnostics, RangeResidual, RoundResult
 from fgloc.estimator.online import OnlineTracker
 from fgloc.io.logformat import record_to_json
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.viz import style
 from fgloc.viz.columns import ColumnBuffer
 from fgloc.viz.rerun_viz import RerunTarget, RerunVisualiser
@@ -116,7 +117,7 @@ def test_the_tracker_reports_its_gated_ranges_and_weights() -> None:
     with weight 0, beside the ranges in the graph."""
     anchors = anchors_square()
     records: list = [*anchors, *static_ranges("n", (6.0, 7.0, 1.0), anchors, np.arange(0, 8, 0.2))]
-    tracker = OnlineTracker(load_config())
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
     for k in range(0, len(records), 4):
         tracker.update(records[k : k + 4])
     far = np.linalg.norm(np.subtract((6.0, 7.0, 1.0), anchors[0].xyz))

@@ -44,7 +44,7 @@ from fgloc.estimator.graph import (
     interval_prior,
     intervals_to_loosen,
 )
-from fgloc.estimator.policy import PolicyFactory, advance
+from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import end_at, refine
 from fgloc.estimator.rounds import iter_rounds
@@ -67,10 +67,17 @@ class BatchResult:
 class BatchSmoother:
     """Smooths a whole log; one main method, `smooth`."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory = Frontend,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
+        """`plugins`: the systems' parts in the frontend's decisions (`policy.Plugin`; the
+        batch factory, `fgloc.pipeline.loop.make_smoother`, gives every system's)."""
         self.config = config
         self.builder = GraphBuilder(config)
-        self.frontend = policy(config, self.builder, self._sigma_of)
+        self.frontend = policy(config, self.builder, self._sigma_of, plugins)
         if config.batch.refine_passes:  # the final solve judges them again
             self.frontend.gated = []
         self.backend = FullBackend(

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
 from dataclasses import dataclass
+from functools import partial
 from itertools import repeat
 
 import numpy as np
@@ -29,6 +30,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Anchor, Estimate, Record, record_time
 from fgloc.core.results import NodeStatus
 from fgloc.estimator.batch import BatchResult, BatchSmoother, ProgressFn
+from fgloc.estimator.policy import PluginFactory
 
 
 @dataclass(frozen=True)
@@ -87,8 +89,10 @@ ChunkOutput = tuple[BatchResult, list[str]]
 ChunkMap = Callable[..., Iterator[ChunkOutput]]
 
 
-def smooth_chunk(records: list[Record], config: EstimatorConfig) -> ChunkOutput:
-    smoother = BatchSmoother(config)
+def smooth_chunk(
+    records: list[Record], config: EstimatorConfig, plugins: Sequence[PluginFactory] = ()
+) -> ChunkOutput:
+    smoother = BatchSmoother(config, plugins=plugins)
     result = smoother.smooth(records)
     return result, smoother.warnings()
 
@@ -96,10 +100,17 @@ def smooth_chunk(records: list[Record], config: EstimatorConfig) -> ChunkOutput:
 class ChunkedSmoother:
     """Smooths a log chunk by chunk; one main method, `smooth` (as `BatchSmoother`)."""
 
-    def __init__(self, config: EstimatorConfig, chunk_map: ChunkMap | None = None) -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        chunk_map: ChunkMap | None = None,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
         """`chunk_map` runs the chunks elsewhere (a Ray cluster: `fgloc.pipeline.distributed`), in
-        order; by default they run in `batch.workers` local processes."""
+        order; by default they run in `batch.workers` local processes. `plugins`: as
+        `BatchSmoother`'s, for every chunk."""
         self.config = config
+        self.plugins = tuple(plugins)
         self.chunk_map = chunk_map
         self._status: dict[str, NodeStatus] = {}
         self._counts: Counter[str] = Counter()
@@ -129,7 +140,7 @@ class ChunkedSmoother:
         with ProcessPoolExecutor(workers) if local else nullcontext() as pool:
             run = self.chunk_map or (pool.map if pool is not None else map)
             for span, out in zip(
-                spans, run(smooth_chunk, chunks, repeat(self.config)), strict=True
+                spans, run(self._chunk_fn(), chunks, repeat(self.config)), strict=True
             ):
                 rounds += self._merge_one(out, span)
                 if progress is not None:
@@ -143,6 +154,10 @@ class ChunkedSmoother:
             solve_s=time.perf_counter() - start,
             rounds=rounds,
         )
+
+    def _chunk_fn(self) -> Callable[[list[Record], EstimatorConfig], ChunkOutput]:
+        """`smooth_chunk` with this smoother's plug-ins (picklable, for a worker process)."""
+        return partial(smooth_chunk, plugins=self.plugins)
 
     def _merge_one(self, out: tuple[BatchResult, list[str]], span: ChunkSpan) -> int:
         """Keep a chunk's estimates over its own span, its counts, statuses and warnings;

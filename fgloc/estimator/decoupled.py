@@ -50,7 +50,7 @@ from fgloc.core.results import NodeStatus, RoundResult
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import ExternalState
 from fgloc.estimator.graphpool import GraphJob, GraphOutput, LocalPool, ProcessPool
-from fgloc.estimator.policy import PolicyFactory
+from fgloc.estimator.policy import PluginFactory, PolicyFactory
 
 
 @dataclass
@@ -64,11 +64,19 @@ class DecoupledTracker:
     """Causal tracking over one graph per UAV and node shards; one main method, `update`.
     `close()` ends the worker processes (a context manager does it too)."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory = Frontend,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
         self.config = config
         workers = config.online.workers
+        plugins = tuple(plugins)
         self.pool = (
-            ProcessPool(config, policy, workers) if workers > 1 else LocalPool(config, policy)
+            ProcessPool(config, policy, workers, plugins)
+            if workers > 1
+            else LocalPool(config, policy, plugins)
         )
         self.graphs: list[_Graph] = []
         self.graph_of: dict[str, int] = {}  # node -> the graph that estimates it

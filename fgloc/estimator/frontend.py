@@ -3,22 +3,22 @@
 A node enters the graph when it can be localised: from its first absolute fix, or from a
 synthetic aperture of ranges to nodes already known (the location-velocity solver). Until
 then its ranges are buffered and its status says why it is waiting. Ranges between known
-nodes go straight into the graph; their innovation against the prediction drives TrackIO's
-turn detection (§3.1.2), which here raises the node's motion noise for a while instead of
-cutting the aperture.
+nodes go straight into the graph, weighed and gated on their innovation against the
+prediction. What a localisation system adds (TrackIO's turn detectors and mirror
+hypotheses, PnPLoc's overheard exchanges, anchor selection and TDoA-only entry) comes in
+through the plug-ins it is given (`policy.Plugin`); the frontend names no system.
 """
 
 from __future__ import annotations
 
-from collections import Counter, deque
-from collections.abc import Callable
-from dataclasses import dataclass, field, replace
-from typing import TypeVar
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import replace
 
 import numpy as np
 
 from factors import huber_weight
-from factors.registry import MODELS, MeasurementModel, model_of
+from factors.registry import MeasurementModel, model_of
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import (
     TYPE_NAMES,
@@ -27,25 +27,24 @@ from fgloc.core.records import (
     Fix,
     Range,
     Record,
-    Region,
     Tdoa,
-    TwrOverheard,
     record_time,
 )
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
-from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
 from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
-from fgloc.systems.pnploc.entry import solve_tdoa_position
-from fgloc.systems.pnploc.gdop import gdop
-from fgloc.systems.pnploc.overheard import Rejected, tdoa_from_overheard
-from fgloc.systems.pnploc.selection import AnchorSelection
-from fgloc.systems.pnploc.sharing import ArrivalSharing
-from fgloc.systems.trackio.mirror import MirrorResolver
-from fgloc.systems.trackio.silence import Silence
-from fgloc.systems.trackio.turns import Turn, TurnDetector, TurnTestConfig
+from fgloc.estimator.pending import (
+    PendingNode,
+    end_sigmas,
+    entry_prior,
+    entry_priority,
+    fixed_height,
+    node_other_ends,
+    with_inherited_error,
+)
+from fgloc.estimator.policy import EntryChoice, Plugin, PluginFactory
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -54,25 +53,9 @@ PUT_OFF = "entry attempts put off (init.solves_per_round)"
 # a smoother (no budget) solves at most this many entries a round once more nodes wait than
 # one a round would reach: thousands of junk IDs worth a solve each cost bounded time
 OVERLOADED_SOLVES = 1
-Row = TypeVar("Row")
-ENTRY_WINDOW_S = 2.0  # a TDoA-only entry fits its newest this long (a velocity needs 1 s)
-ENTRY_MAX_TDOAS = 240  # of them, evenly thinned to at most this many
 VERTICAL_COS = 0.9  # a weakest direction within 26 degrees of vertical is a height
 PREDICTION_SIGMA_M = 0.3  # least uncertainty of a predicted position, for robust weights
 GATE_CHI2_1DOF = 23.9  # chi-square, 1 dof, p = 1e-6: a range this unlikely is not the node's
-
-
-@dataclass
-class PendingNode:
-    node_id: str
-    first_t: float
-    # (t, other node, other end position when heard, sigma for the aperture, the other
-    # end's own position sigma, the record)
-    ranges: deque[tuple[float, str, np.ndarray, float, float, Range]] = field(default_factory=deque)
-    altitudes: deque[tuple[float, float, float | None]] = field(default_factory=deque)
-    tdoas: deque[tuple[float, Tdoa]] = field(default_factory=deque)  # between anchors
-    last_attempt_t: float = -np.inf
-    solved: bool = False  # the last attempt ran the solver (it costs time)
 
 
 class Frontend:
@@ -83,9 +66,11 @@ class Frontend:
         config: EstimatorConfig,
         builder: GraphBuilder,
         uncertainty: Callable[[str], float] | None = None,
+        plugins: Sequence[PluginFactory] = (),
     ) -> None:
         """`uncertainty(node)` gives a tracked node's current position sigma (m), so that an
-        aperture weighs ranges to well-known nodes more than ranges to uncertain ones."""
+        aperture weighs ranges to well-known nodes more than ranges to uncertain ones;
+        `plugins` build the systems' parts in the decisions (`policy.Plugin`)."""
         self.config = config
         self.builder = builder
         self.uncertainty = uncertainty or (lambda node_id: 0.0)
@@ -93,16 +78,8 @@ class Frontend:
         self.pending: dict[str, PendingNode] = {}
         self.fixed_nodes: set[str] = set()
         self.counts: Counter[str] = Counter()
-        self.turn_events: list[tuple[str, float]] = []  # (node, t) where a detected turn began
-        self.maneuver_events: list[tuple[str, float]] = []  # innovation jumps beside the test
         # (node, from, to): the span of a detected turn's break, not yet acted on
         self.turn_breaks: list[tuple[str, float, float]] = []
-        self.innovation: dict[str, tuple[float, float]] = {}  # (mean, mean square change)
-        motion = config.motion
-        self.innovation_correlation = ResidualCorrelation(config.range.kernel_k)
-        self.turns = TurnDetector(
-            TurnTestConfig(window_s=motion.turn_window_s, p_false=motion.turn_p_false)
-        )
         self.last_measured: dict[str, float] = {}
         self.tracking_since: dict[str, float] = {}
         self.anchor_warning: str | None = None
@@ -112,24 +89,26 @@ class Frontend:
         # tracker each round)
         self.round_outliers: list[RangeResidual] = []
         self._warnings: list[str] = []
-        self.sharing = ArrivalSharing(config.tdoa.coherence_s)
-        tdoa = config.tdoa
-        self.selection = (
-            AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
-        )
         self.altitude_nodes: set[str] = set()  # nodes with a height of their own
-        # a UAV whose fixes stop, an anchor nobody ranges any more: reported, not fatal
-        self.fix_silence = Silence("fix", config.online.silence_s)
-        self.anchor_silence = Silence("range to anchor", config.online.silence_s)
-        self.mirror = MirrorResolver()  # regions, and the mirror hypotheses at entry
+        self.plugins: list[Plugin] = [make(config, self) for make in plugins]
+
+    @property
+    def turn_events(self) -> list[tuple[str, float]]:
+        """(node, t) where a plug-in's detected turn began (read by `fgloc.bench.turns`)."""
+        return [e for p in self.plugins for e in p.history("turn")]
+
+    @property
+    def maneuver_events(self) -> list[tuple[str, float]]:
+        """(node, t) of a plug-in's innovation jumps beside its turn test."""
+        return [e for p in self.plugins for e in p.history("maneuver")]
 
     # -- records -----------------------------------------------------------------------------
 
     def ingest(self, record: Record) -> None:
         t = record_time(record)
         if t is not None:
-            self.fix_silence.seen(t)
-            self.anchor_silence.seen(t)
+            for plugin in self.plugins:
+                plugin.observe_time(t)
         if isinstance(record, Range):
             self._range(record)
         elif isinstance(record, Fix):
@@ -138,26 +117,12 @@ class Frontend:
             self._altitude(record)
         elif isinstance(record, Anchor):
             self._anchor(record)
-        elif isinstance(record, TwrOverheard):
-            self._overheard(record)
-        elif isinstance(record, Region):
-            self.mirror.add_region(record)
-            self.counts["used: region"] += 1
+        elif any(plugin.take(record) for plugin in self.plugins):
+            pass
         elif (model := model_of(TYPE_NAMES.get(type(record), ""))) is not None:
             self._measurement(record, model)
         else:
             self.counts[f"unused: {type(record).__name__.lower()} records"] += 1
-
-    def _overheard(self, rec: TwrOverheard) -> None:
-        """An exchange between anchors a tag overheard: its TDoA (PnPLoc eq. 3, rho_AB from
-        the anchors' positions where known) goes on as a `tdoa` record; an impossible one is
-        counted by its fault."""
-        out = tdoa_from_overheard(rec, self.builder.anchor_positions())
-        if isinstance(out, Rejected):
-            self.counts[f"unused: twr_overheard with {out.kind}"] += 1
-            return
-        self.counts["converted: twr_overheard to tdoa"] += 1
-        self.ingest(out)
 
     def _measurement(self, record: Record, model: MeasurementModel) -> None:
         """A record of a registered type with no policy of its own: into the graph once every
@@ -182,15 +147,15 @@ class Frontend:
                 return
             self.counts[f"unused: {model.kind} before its nodes are localised"] += 1
             return
-        sigma, weight = self._sigma(model, record), 1.0
+        sigma, weight = self.record_sigma(model, record), 1.0
         if isinstance(record, Tdoa):
-            if not self._selected(record, t):
+            if not all(plugin.admits_tdoa(record, t) for plugin in self.plugins):
                 return
             gated = self._tdoa_weight(record, sigma)
             if gated is None:
                 return
-            # its errors are shared with the tag's other TDoAs
-            sigma *= float(np.sqrt(self.sharing.variance_factor(record.tag, record.a, record.b, t)))
+            for plugin in self.plugins:
+                sigma = plugin.tdoa_sigma(record, t, sigma)
             weight = gated
         added = self.builder.add_measurement(model, t, nodes, model.measured(record), sigma, weight)
         self._count(added, model.kind)
@@ -241,7 +206,7 @@ class Frontend:
     def warnings(self) -> list[str]:
         """Warnings about the anchors and the log, oldest first."""
         head = [self.anchor_warning] if self.anchor_warning else []
-        quiet = self.fix_silence.messages() + self.anchor_silence.messages()
+        quiet = [w for plugin in self.plugins for w in plugin.warnings()]
         return head + self._warnings + quiet + self._many_pending()
 
     def _many_pending(self) -> list[str]:
@@ -278,7 +243,8 @@ class Frontend:
             return
         self._touch(rec.id, rec.t)
         self.fixed_nodes.add(rec.id)
-        self.fix_silence.heard(rec.id, rec.t)
+        for plugin in self.plugins:
+            plugin.heard_fix(rec)
         sigma = np.broadcast_to(np.asarray(rec.sigma, float), (3,))
         z = np.asarray(rec.xyz, float)
         if rec.id in self.builder.chains:
@@ -288,9 +254,9 @@ class Frontend:
         cov = np.diag(sigma**2)
         vel_sigma = self.config.init.vel_sigma_mps
         self.builder.start_chain(
-            rec.id, rec.t, z, np.zeros(3), cov, vel_sigma, self._motion(rec.id)
+            rec.id, rec.t, z, np.zeros(3), cov, vel_sigma, self.motion_of(rec.id)
         )
-        self._now_tracking(rec.id, rec.t, "entered from its absolute fix")
+        self.now_tracking(rec.id, rec.t, "entered from its absolute fix")
         self.counts["used: fix"] += 1
 
     def _altitude(self, rec: Altitude) -> None:
@@ -310,7 +276,8 @@ class Frontend:
             if self._own(node_id):
                 self._touch(node_id, rec.t)
             elif node_id in self.builder.anchors:
-                self.anchor_silence.heard(node_id, rec.t)
+                for plugin in self.plugins:
+                    plugin.heard_anchor(node_id, rec.t)
         cfg = self.config.range
         sigma = float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
         known_a, known_b = self.builder.has(rec.a), self.builder.has(rec.b)
@@ -330,15 +297,14 @@ class Frontend:
 
     def _range_in_graph(self, rec: Range, sigma: float) -> None:
         world_p = {n: self.builder.predict(n, rec.t) for n in (rec.a, rec.b)}
-        var_h = {n: self._prediction_var(n, rec.t) for n in (rec.a, rec.b)}
+        var_h = {n: self.prediction_var(n, rec.t) for n in (rec.a, rec.b)}
         innovation = rec.range - float(np.linalg.norm(world_p[rec.a] - world_p[rec.b]))
         sigma_innovation = float(np.sqrt(sigma**2 + var_h[rec.a] + var_h[rec.b]))
         weight = self._innovation_weight(
             "range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b)
         )
-        if self.config.motion.turn_detector == "glr":
-            self.innovation_correlation.observe(rec.a, rec.b, innovation, sigma_innovation)
-            self._turn_samples(rec, sigma, world_p, var_h)
+        for plugin in self.plugins:
+            plugin.range_innovation(rec, sigma, world_p, var_h, innovation, sigma_innovation)
         if weight is None:
             if self.gated is not None:
                 self.gated.append((rec, sigma))
@@ -365,47 +331,11 @@ class Frontend:
             if self._own(node_id):
                 self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
 
-    def _selected(self, rec: Tdoa, t: float) -> bool:
-        """Anchor selection (`TdoaConfig`): heard strongly enough, and among the tag's
-        best-GDOP anchors; what is dropped is counted."""
-        cfg = self.config.tdoa
-        if cfg.min_rx_dbm is not None and rec.rx_dbm is not None and rec.rx_dbm < cfg.min_rx_dbm:
-            self.counts["dropped: tdoa heard below tdoa.min_rx_dbm"] += 1
-            return False
-        if self.selection is None or rec.tag not in self.builder.chains:
-            return True
-        anchors = self.builder.anchor_positions()
-        if rec.a not in anchors or rec.b not in anchors:
-            return True
-        here = self.builder.predict(rec.tag, t)
-        height_known = rec.tag in self.altitude_nodes
-        if not self.selection.admits(rec.tag, rec.a, rec.b, t, here, anchors, height_known):
-            self.counts["dropped: tdoa outside the tag's best-GDOP anchors"] += 1
-            return False
-        return True
-
-    def geometry(self, tag: str, world_p_tag: np.ndarray) -> dict[str, object]:
-        """The anchors of a tag's TDoAs in its last `tdoa.coherence_s` and their GDOP at
-        `world_p_tag` (flagged beyond `tdoa.max_gdop`), for its estimate; {} for a node
-        without TDoAs."""
-        anchors = self.builder.anchor_positions()
-        pairs = [(a, b) for a, b in self.sharing.pairs(tag) if a in anchors and b in anchors]
-        if not pairs:
-            return {}
-        value = gdop(
-            world_p_tag,
-            np.array([anchors[a] for a, _ in pairs]),
-            np.array([anchors[b] for _, b in pairs]),
-            tag in self.altitude_nodes,
-        )
-        out: dict[str, object] = {
-            "anchors": sorted({n for pair in pairs for n in pair}),
-            "gdop": round(value, 2) if np.isfinite(value) else None,
-        }
-        max_gdop = self.config.tdoa.max_gdop
-        if max_gdop is not None and not value <= max_gdop:
-            out["poor_geometry"] = True
-            self.counts["estimates flagged: poor geometry (GDOP over tdoa.max_gdop)"] += 1
+    def geometry(self, node_id: str, world_p: np.ndarray) -> dict[str, object]:
+        """What the plug-ins add to a node's estimate at `world_p` (PnPLoc: its GDOP)."""
+        out: dict[str, object] = {}
+        for plugin in self.plugins:
+            out |= plugin.estimate_extra(node_id, world_p)
         return out
 
     def _tdoa_weight(self, rec: Tdoa, sigma: float) -> float | None:
@@ -423,9 +353,9 @@ class Frontend:
         sigma_innovation = float(
             np.sqrt(
                 sigma**2
-                + float(grad_tag[:2] @ grad_tag[:2]) * self._prediction_var(rec.tag, rec.t)
-                + float(grad_a[:2] @ grad_a[:2]) * self._prediction_var(rec.a, rec.t)
-                + float(grad_b[:2] @ grad_b[:2]) * self._prediction_var(rec.b, rec.t)
+                + float(grad_tag[:2] @ grad_tag[:2]) * self.prediction_var(rec.tag, rec.t)
+                + float(grad_a[:2] @ grad_a[:2]) * self.prediction_var(rec.a, rec.t)
+                + float(grad_b[:2] @ grad_b[:2]) * self.prediction_var(rec.b, rec.t)
             )
         )
         return self._innovation_weight(
@@ -450,19 +380,15 @@ class Frontend:
         # what the prediction's own uncertainty explains is not evidence of a turn
         steady = float(np.hypot(sigma, PREDICTION_SIGMA_M))
         turn_evidence = innovation * min(1.0, steady / sigma_innovation)
-        # with the likelihood-ratio test of turns, this one stays: it catches what a test
-        # of one velocity change does not (a state gone stale over a gap, re-entry, TDoA)
-        if self.config.motion.turn_detector != "off":
-            for node_id in movers:
-                if node_id in self.builder.chains:
-                    self._maneuver(node_id, t, turn_evidence)
+        for plugin in self.plugins:
+            plugin.innovation(t, movers, turn_evidence)
         return huber_weight(innovation, sigma_innovation, self.config.range.kernel_k)
 
     def _own(self, node_id: str) -> bool:
         """A node this graph estimates: not an anchor, nor another graph's node."""
         return node_id not in self.builder.anchors and node_id not in self.builder.externals
 
-    def _prediction_var(self, node_id: str, t: float) -> float:
+    def prediction_var(self, node_id: str, t: float) -> float:
         """Variance (m^2, per horizontal axis) of a node's predicted position at `t`: its last
         marginal plus the motion noise since it was last measured (white-noise acceleration:
         q dt^3 / 3 on position, and the velocity's own growth q dt carried over dt)."""
@@ -491,73 +417,12 @@ class Frontend:
         else:
             self.counts[f"used: {kind}"] += 1
 
-    # -- turn detection ----------------------------------------------------------------------
-
-    def _turn_samples(
-        self,
-        rec: Range,
-        sigma: float,
-        predicted: dict[str, np.ndarray],
-        var_h: dict[str, float],
-    ) -> None:
-        """Each moving end's range to the other end's prediction (`predicted`, its variance
-        `var_h`: the innovation's), for the turn test; a node whose test is due is tested
-        (`fgloc.systems.trackio.turns`)."""
-        for node_id, other in ((rec.a, rec.b), (rec.b, rec.a)):
-            if node_id not in self.builder.chains or node_id in self.fixed_nodes:
-                continue
-            sigma_pair = float(np.hypot(sigma, np.sqrt(var_h[other])))
-            self.turns.add(node_id, rec.t, predicted[other], rec.range, sigma_pair)
-            # a node that just entered is still converging: its first window is no test
-            since = self.tracking_since.get(node_id, rec.t)
-            settled = elapsed_reaches(since, rec.t, self.turns.config.window_s)
-            if settled and self.turns.due(node_id, rec.t):
-                world_p, world_v = self.builder.chains[node_id].predict(rec.t)
-                factor = self.innovation_correlation.variance_factor(node_id)
-                turn = self.turns.test(node_id, rec.t, world_p, world_v, factor)
-                if turn is not None and not _walkable(turn):
-                    # a leg faster than anyone walks: the ranges disagree for another reason
-                    # (a stale state after a gap, another node's error), not a turn
-                    self.counts["turn tests set aside: a leg faster than walking"] += 1
-                elif turn is not None:
-                    self._turned(node_id, turn.t_s)
-                    half = self.turns.config.break_step_s
-                    self.turn_breaks.append((node_id, turn.break_t_s - half, turn.break_t_s + half))
-
-    def _turned(self, node_id: str, t: float, by_innovation: bool = False) -> None:
-        """A detected turn (or, beside the likelihood-ratio test, a jump of the range
-        innovations: a stale state, kept apart in `maneuver_events`): the node's motion noise
-        is raised for `turn_hold_s`."""
-        chain = self.builder.chains[node_id]
-        if t > chain.turn_until:
-            if by_innovation and self.config.motion.turn_detector == "glr":
-                self.counts["innovation jumps (motion noise raised)"] += 1
-                self.maneuver_events.append((node_id, t))
-            else:
-                self.counts["turns detected"] += 1
-                self.turn_events.append((node_id, t))
-        chain.turn_until = t + self.config.motion.turn_hold_s
-
-    def _maneuver(self, node_id: str, t: float, innovation_m: float) -> None:
-        """Turn detection: the innovation's departure from its slowly varying mean (the link's
-        NLOS bias), smoothed; above the threshold the node's motion noise is raised."""
-        if node_id in self.fixed_nodes:
-            return
-        cfg = self.config.motion
-        mean, change = self.innovation.get(node_id, (innovation_m, 0.0))
-        d = min(abs(innovation_m - mean), 5.0)
-        change = cfg.turn_alpha * d * d + (1 - cfg.turn_alpha) * change
-        mean = cfg.bias_alpha * innovation_m + (1 - cfg.bias_alpha) * mean
-        self.innovation[node_id] = (mean, change)
-        if change > cfg.turn_threshold_m**2:
-            self._turned(node_id, t, by_innovation=True)
-
     # -- node lifecycle ----------------------------------------------------------------------
 
-    def _motion(self, node_id: str) -> MotionModel:
+    def motion_of(self, node_id: str) -> MotionModel:
         return MotionModel.of_node(self.config.motion, node_id, node_id in self.fixed_nodes)
 
-    def _now_tracking(self, node_id: str, t: float, reason: str) -> None:
+    def now_tracking(self, node_id: str, t: float, reason: str) -> None:
         self.pending.pop(node_id, None)
         st = self.status[node_id]
         st.state, st.reason, st.ambiguous = "tracking", reason, False
@@ -576,7 +441,7 @@ class Frontend:
         entered = []
         queue = sorted(self.pending.values(), key=lambda n: n.last_attempt_t)
         if self._contenders(queue, now) > self._capacity(budget or 1):
-            queue.sort(key=_entry_priority)
+            queue.sort(key=entry_priority)
             self.counts["entry rounds with more nodes waiting than the budget reaches"] += 1
             budget = OVERLOADED_SOLVES if budget is None else budget
         attempts = 0
@@ -622,7 +487,9 @@ class Frontend:
         st = self.status[node.node_id]
         ap = self._aperture(node)
         if len(ap) < MIN_APERTURE_RANGES and node.tdoas:
-            return self._enter_from_tdoas(node, now)
+            for plugin in self.plugins:
+                if (entered := plugin.enter(node, now)) is not None:
+                    return entered
         if len(ap) < MIN_APERTURE_RANGES:
             st.reason = f"not localisable yet: {len(ap)} ranges to localised nodes"
             return False
@@ -631,22 +498,9 @@ class Frontend:
         if sol is None:
             st.reason = "not localisable yet: no solution fits the ranges"
             return False
-        sol = _with_inherited_error(sol, node)
-        decision = self.mirror.resolve(
-            node.node_id,
-            sol,
-            ap,
-            _end_sigmas(node),
-            lambda p, v: self._refit(node, ap, sol, p, v),
-            now,
-        )
+        sol = with_inherited_error(sol, node)
+        decision = self._choose(node, sol, ap, now)
         st.mirror = decision.report
-        if decision.contradiction is not None:
-            self.counts["entry attempts whose ranges contradict a region"] += 1
-            self.warn(
-                f"region {decision.contradiction} contradicts the ranges of '{node.node_id}': "
-                "no solution in it passes the chi-square test; the ranges decide alone"
-            )
         if decision.chosen is None:
             # the fit's own tests say first what else is open (an undetermined direction)
             st.ambiguous = False
@@ -655,6 +509,22 @@ class Frontend:
                 st.reason = decision.reason
             return False
         return self._accept(node, decision.chosen, ap, now)
+
+    def _choose(self, node: PendingNode, sol: LvSolution, ap: Aperture, now: float) -> EntryChoice:
+        """The first plug-in's choice among the fits the node could enter with (TrackIO's
+        mirror hypotheses), else the fit itself."""
+        for plugin in self.plugins:
+            choice = plugin.choose_entry(
+                node.node_id,
+                sol,
+                ap,
+                end_sigmas(node),
+                lambda p, v: self._refit(node, ap, sol, p, v),
+                now,
+            )
+            if choice is not None:
+                return choice
+        return EntryChoice(sol)
 
     def _refit(
         self,
@@ -666,7 +536,7 @@ class Frontend:
     ) -> LvSolution | None:
         """The fit of the same model as `like` (static or moving) started at one guess only:
         a mirror hypothesis of the aperture."""
-        z_fixed = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        z_fixed = fixed_height(node)
         static = not np.any(like.cov[3:, 3:])
         sol = solve_lv(
             ap,
@@ -679,12 +549,12 @@ class Frontend:
             vel_sigma_mps=None if static else self.config.init.vel_sigma_mps / 2,
             max_speed_mps=None if static else MAX_INDOOR_SPEED_MPS,
         )
-        return _with_inherited_error(sol, node) if sol is not None else None
+        return with_inherited_error(sol, node) if sol is not None else None
 
     def _solve(self, node: PendingNode, ap: Aperture) -> LvSolution | None:
         """Model selection at entry: the node is taken as moving only if a constant-velocity
         fit explains the aperture clearly better than a static one."""
-        z_fixed = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
+        z_fixed = fixed_height(node)
         t_mid = float(0.5 * (ap.t_s.min() + ap.t_s.max()))
         still = solve_lv(ap, t_mid, z_fixed=z_fixed, static=True)
         if node.node_id in self.fixed_nodes:
@@ -749,64 +619,12 @@ class Frontend:
         reason = "entered from a synthetic aperture"
         if st.undetermined is not None:
             reason += f" (height undetermined: sigma {sigma_m:.1f} m)"
-        self._now_tracking(node.node_id, now, reason)
+        self.now_tracking(node.node_id, now, reason)
         st.undetermined, st.undetermined_sigma_m = undetermined
         self.counts["nodes entered from an aperture"] += 1
         return True
 
-    def _enter_from_tdoas(self, node: PendingNode, now: float) -> bool:
-        """A tag that hears only TDoAs between anchors enters from the robust constant-
-        velocity fit of its newest `ENTRY_WINDOW_S` of TDoAs, thinned to `ENTRY_MAX_TDOAS`
-        (most of them fit, chi-square), with the
-        fit's covariance inflated as an aperture's is and its velocity of
-        `init.vel_sigma_mps`; then those TDoAs and its heights go into the graph."""
-        cfg = self.config.init
-        anchors = self.builder.anchor_positions()
-        newest = node.tdoas[-1][0]
-        used = entry_rows([row for row in node.tdoas if row[0] >= newest - ENTRY_WINDOW_S])
-        z = float(np.median([z for _, z, _ in node.altitudes])) if node.altitudes else None
-        tdoa_model = MODELS["tdoa"]
-        fix = solve_tdoa_position(
-            np.array([anchors[r.a] for _, r in used]),
-            np.array([anchors[r.b] for _, r in used]),
-            np.array([r.tdoa for _, r in used]),
-            np.array([self._sigma(tdoa_model, r) for _, r in used]),
-            z,
-            np.array([t for t, _ in used]),
-        )
-        st = self.status[node.node_id]
-        node.solved = True
-        if fix is None:
-            st.reason = f"not localisable yet: {len(used)} TDoAs do not fit one track"
-            return False
-        if fix.ambiguous:
-            assert fix.runner_up_p is not None
-            st.reason = (
-                "not localisable yet: ambiguous, its TDoAs fit at "
-                f"{fmt_vec(fix.world_p, 1)} and at {fmt_vec(fix.runner_up_p, 1)}"
-            )
-            return False
-        z_floor_m = self.config.altitude.sigma_m if z is not None else 1.0
-        cov = entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor_m)
-        t0 = used[0][0]
-        world_v = fix.world_v if fix.world_v is not None else np.zeros(3)
-        t_mid = 0.5 * (used[0][0] + used[-1][0])
-        self.builder.start_chain(
-            node.node_id,
-            t0,
-            fix.world_p + (t0 - t_mid) * world_v,
-            world_v,
-            cov,
-            cfg.vel_sigma_mps,
-            self._motion(node.node_id),
-        )
-        # the few ranges it had go in too
-        self._replay(node, t0, [r for _, r in used] + [rec for *_, rec in node.ranges])
-        self._now_tracking(node.node_id, now, "entered from its TDoAs")
-        self.counts["nodes entered from TDoAs"] += 1
-        return True
-
-    def _sigma(self, model: MeasurementModel, record: Record) -> float:
+    def record_sigma(self, model: MeasurementModel, record: Record) -> float:
         """A record's sigma (or its model's default); a TDoA is of UWB arrivals as a range
         is, so it gets the range's floor and, in quadrature, its NLOS and multipath term."""
         sigma = float(getattr(record, "sigma", None) or model.default_sigma)
@@ -828,11 +646,17 @@ class Frontend:
         nearest_m = float(np.linalg.norm(node_other_ends(node) - sol.world_p, axis=1).min())
         cov_p[2, 2] = min(cov_p[2, 2], nearest_m**2)
         self.builder.start_chain(
-            node.node_id, t0, p0, sol.world_v, cov_p, cfg.vel_sigma_mps, self._motion(node.node_id)
+            node.node_id,
+            t0,
+            p0,
+            sol.world_v,
+            cov_p,
+            cfg.vel_sigma_mps,
+            self.motion_of(node.node_id),
         )
-        self._replay(node, t0, [rec for *_, rec in node.ranges])
+        self.replay(node, t0, [rec for *_, rec in node.ranges])
 
-    def _replay(self, node: PendingNode, t0: float, measured: list[Range | Tdoa]) -> None:
+    def replay(self, node: PendingNode, t0: float, measured: list[Range | Tdoa]) -> None:
         """A node that just entered at `t0`: its buffered measurements and its heights since
         go into the graph as ordinary factors, in time order."""
         self.pending.pop(node.node_id, None)
@@ -861,7 +685,8 @@ class Frontend:
 
     def _retire(self, node_id: str, reason: str) -> str:
         self.builder.drop_chain(node_id)
-        self.turns.forget(node_id)
+        for plugin in self.plugins:
+            plugin.retire(node_id)
         st = self.status[node_id]
         st.state, st.reason = "lost", reason
         return node_id
@@ -881,63 +706,6 @@ class Frontend:
 
     def report(self) -> list[NodeStatus]:
         return sorted(self.status.values(), key=lambda s: (s.state != "tracking", s.node_id))
-
-
-def _entry_priority(node: PendingNode) -> tuple[int, int, float, float]:
-    """Best-determined first: the most ranges in its aperture (a real node soon has tens, an
-    ID heard once a few), then the most distinct other ends, then the longest waiting."""
-    ends = {other for _, other, *_ in node.ranges}
-    return (-len(node.ranges), -len(ends), node.last_attempt_t, node.first_t)
-
-
-def entry_rows(rows: list[Row]) -> list[Row]:
-    """At most `ENTRY_MAX_TDOAS` of `rows`, evenly spaced, the newest kept."""
-    step = int(np.ceil(len(rows) / ENTRY_MAX_TDOAS))
-    return rows[::-1][::step][::-1] if step > 1 else rows
-
-
-def entry_prior(
-    fit_cov: np.ndarray, inflation: float, floor_xy_m: float, floor_z_m: float
-) -> np.ndarray:
-    """Position prior of a node entering: the fit's own position covariance inflated, never
-    tighter than `floor_xy_m` horizontally nor `floor_z_m` in height (the altitude it was
-    fixed to)."""
-    cov = inflation**2 * fit_cov[:3, :3]
-    cov[0, 0] = max(cov[0, 0], floor_xy_m**2)
-    cov[1, 1] = max(cov[1, 1], floor_xy_m**2)
-    cov[2, 2] = max(cov[2, 2], floor_z_m**2)
-    return cov
-
-
-def _with_inherited_error(sol: LvSolution, node: PendingNode) -> LvSolution:
-    """The fit's covariance plus the error the node inherits from its other ends: an other
-    end's own position error is common to all its ranges, so more ranges do not average it
-    away (a UAV's GPS bias moves every node fitted from it). Independent other ends combine
-    as information, each counted once."""
-    sigma_by_end = {other: s for _, other, _, _, s, _ in node.ranges}
-    if not sigma_by_end or min(sigma_by_end.values()) <= 0.0:
-        return sol  # an exact end (an anchor) carries no common error
-    inherited_var = 1.0 / sum(1.0 / s**2 for s in sigma_by_end.values())
-    cov = sol.cov.copy()
-    axes = 2 if sol.cov[2, 2] == 0.0 else 3  # a height fixed from altitude stays fixed
-    cov[:axes, :axes] += inherited_var * np.eye(axes)
-    return replace(sol, cov=cov)
-
-
-def _walkable(turn: Turn) -> bool:
-    """Both legs of a detected turn at an indoor node's speeds."""
-    legs = (turn.world_v_before[:2], turn.world_v_after[:2])
-    return all(float(np.linalg.norm(v)) <= MAX_INDOOR_SPEED_MPS for v in legs)
-
-
-def _end_sigmas(node: PendingNode) -> np.ndarray:
-    """Per buffered range (the aperture's rows): its other end's own position sigma (m)."""
-    return np.array([s for _, _, _, _, s, _ in node.ranges], float)
-
-
-def node_other_ends(node: PendingNode) -> np.ndarray:
-    """Where the other ends of a pending node's ranges were when heard (n x 3)."""
-    return np.array([c for _, _, c, *_ in node.ranges]).reshape(-1, 3)
 
 
 def _horizontal_plane(ap: Aperture) -> bool:

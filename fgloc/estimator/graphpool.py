@@ -8,7 +8,7 @@ from __future__ import annotations
 import contextlib
 import multiprocessing as mp
 import signal
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
@@ -21,7 +21,7 @@ from fgloc.core.records import Record
 from fgloc.core.results import NodeStatus, RoundResult
 from fgloc.estimator.graph import ExternalState
 from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.policy import PolicyFactory
+from fgloc.estimator.policy import PluginFactory, PolicyFactory
 
 
 @dataclass
@@ -64,9 +64,12 @@ def run_job(graph: OnlineTracker, job: GraphJob, now: float) -> GraphOutput:
 
 
 def new_graph(
-    config: EstimatorConfig, policy: PolicyFactory, grid_offset_s: float
+    config: EstimatorConfig,
+    policy: PolicyFactory,
+    grid_offset_s: float,
+    plugins: Sequence[PluginFactory] = (),
 ) -> OnlineTracker:
-    graph = OnlineTracker(config, policy)
+    graph = OnlineTracker(config, policy, plugins)
     graph.backend.grid_offset_s = grid_offset_s
     return graph
 
@@ -78,12 +81,17 @@ def report_of(graph: OnlineTracker) -> GraphReport:
 class LocalPool:
     """Every graph in this process."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory) -> None:
-        self.config, self.policy = config, policy
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
+        self.config, self.policy, self.plugins = config, policy, plugins
         self.graphs: dict[int, OnlineTracker] = {}
 
     def create(self, index: int, grid_offset_s: float) -> None:
-        self.graphs[index] = new_graph(self.config, self.policy, grid_offset_s)
+        self.graphs[index] = new_graph(self.config, self.policy, grid_offset_s, self.plugins)
 
     def run(self, jobs: list[GraphJob], now: float) -> list[GraphOutput]:
         return [run_job(self.graphs[job.index], job, now) for job in jobs]
@@ -173,8 +181,14 @@ class ProcessPool:
     """Graphs spread over `workers` processes (graph i on worker i mod workers); a round's
     jobs go out to every worker before any answer is read, so the workers run together."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory, workers: int) -> None:
-        self._workers = WorkerPipes(LocalPool, [(config, policy)] * workers)
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory,
+        workers: int,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
+        self._workers = WorkerPipes(LocalPool, [(config, policy, tuple(plugins))] * workers)
 
     def _ask(self, requests: dict[int, tuple[str, Any]]) -> dict[int, Any]:
         return self._workers.ask(requests)

@@ -29,16 +29,23 @@ from fgloc.estimator.graph import (
     Keyframe,
     Reweighable,
 )
-from fgloc.estimator.policy import PolicyFactory, advance
+from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 
 
 class OnlineTracker:
     """Causal tracking of every node; one main method, `update`."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory = Frontend,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
+        """`plugins`: the systems' parts in the frontend's decisions (`policy.Plugin`; the
+        engine factory, `fgloc.pipeline.loop.make_tracker`, gives every system's)."""
         self.config = config
         self.builder = GraphBuilder(config)
-        self.frontend = policy(config, self.builder, self._sigma_of)
+        self.frontend = policy(config, self.builder, self._sigma_of, plugins)
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
         self._deferred_marginals = 0  # rounds in a row that left their marginals to the next

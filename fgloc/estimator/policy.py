@@ -1,7 +1,16 @@
-"""The seam between a localisation system's rules and the estimator: a `Policy` decides how
-records become graph content (which are usable now, when a node enters the graph, how a
-measurement is weighed and gated, when a silent node leaves), and keeps every node's status.
-`frontend.Frontend` is TrackIO's; PnPLoc's and Locate3D's plug in the same way.
+"""The seam between a localisation system and the estimator.
+
+A `Policy` decides how records become graph content (which are usable now, when a node
+enters the graph, how a measurement is weighed and gated, when a silent node leaves), and
+keeps every node's status: `frontend.Frontend` is the estimator's one policy, and it knows
+no system. A system (TrackIO, PnPLoc: `fgloc.systems.*.plugin`) plugs into it as a
+`Plugin`: the records of its own types (PnPLoc's overheard exchanges become TDoAs, TrackIO's
+regions), its per-round decisions (TrackIO's turn detectors, mirror hypotheses at entry,
+silence monitors; PnPLoc's anchor selection, its errors shared among a tag's TDoAs, its
+TDoA-only entry) and its reports (PnPLoc's per-estimate GDOP). The estimator takes the
+plug-ins' factories as an argument; `fgloc.pipeline.loop.make_tracker` composes them.
+Locate3D does not plug in: it is an offline network solver of its own
+(`fgloc.systems.locate3d`, `fgloc network`).
 
 `advance` is the one round loop both solvers run: the online tracker then updates its
 fixed-lag window, the offline smoother its whole-history graph.
@@ -11,14 +20,114 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from typing import Protocol
+from dataclasses import dataclass
+from typing import Any, Protocol
 
 import numpy as np
 
 from fgloc.core.config import EstimatorConfig
-from fgloc.core.records import Range, Record, record_time
+from fgloc.core.records import Fix, Range, Record, Tdoa, record_time
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.estimator.graph import GraphBuilder
+from fgloc.estimator.initialize import Aperture, LvSolution
+from fgloc.estimator.pending import PendingNode
+
+
+@dataclass(frozen=True)
+class EntryChoice:
+    """A plug-in's choice among the fits a node could enter with: `chosen` is the fit to
+    enter with (None: wait, `reason` says why); `report` goes into the node's status."""
+
+    chosen: LvSolution | None
+    reason: str = ""
+    report: dict[str, object] | None = None
+    contradiction: str | None = None  # what the plug-in's own evidence found against it
+
+
+Refit = Callable[[np.ndarray, np.ndarray], LvSolution | None]  # (guess p, guess v) -> fit
+
+
+class Plugin:
+    """A system's part in the frontend's decisions. Every hook does nothing by default; the
+    frontend calls each plug-in's hook, in the order the plug-ins were given, at one fixed
+    point of its work (named in the hook's docstring). A plug-in is built by its factory
+    with the configuration and the frontend (its host: the graph builder, the counts, the
+    nodes' status)."""
+
+    def take(self, record: Record) -> bool:
+        """A record of a type no measurement model knows: True if the plug-in used it."""
+        return False
+
+    def observe_time(self, t: float) -> None:
+        """Any timed record arrived: the log's clock is at `t`."""
+
+    def heard_fix(self, rec: Fix) -> None:
+        """A fix of a node (not an anchor) arrived."""
+
+    def heard_anchor(self, node_id: str, t: float) -> None:
+        """A range to an anchor arrived."""
+
+    def innovation(self, t: float, movers: tuple[str, ...], evidence_m: float) -> None:
+        """A measurement passed the innovation gate: `evidence_m` is what its innovation
+        says of a change of motion of the `movers` (the prediction's own doubt taken out)."""
+
+    def range_innovation(
+        self,
+        rec: Range,
+        sigma: float,
+        predicted: dict[str, np.ndarray],
+        var_h: dict[str, float],
+        innovation: float,
+        sigma_innovation: float,
+    ) -> None:
+        """A range between two tracked nodes, before it goes in or is gated: each end's
+        prediction at its time and that prediction's horizontal variance."""
+
+    def admits_tdoa(self, rec: Tdoa, t: float) -> bool:
+        """A TDoA between tracked ends: False drops it (the plug-in counts why)."""
+        return True
+
+    def tdoa_sigma(self, rec: Tdoa, t: float, sigma: float) -> float:
+        """The sigma a TDoA that passed its gate goes in with."""
+        return sigma
+
+    def enter(self, node: PendingNode, now: float) -> bool | None:
+        """A pending node with too few ranges for an aperture but with TDoAs: True if it
+        entered, False if it was tried and waits (its status says why), None if not tried."""
+        return None
+
+    def choose_entry(
+        self,
+        node_id: str,
+        sol: LvSolution,
+        ap: Aperture,
+        end_sigma_m: np.ndarray,
+        refit: Refit,
+        now: float,
+    ) -> EntryChoice | None:
+        """The fit an aperture's node enters with, among `sol` and others the plug-in finds
+        (`refit` fits the same model from another start); None leaves `sol`."""
+        return None
+
+    def retire(self, node_id: str) -> None:
+        """A node's chain was dropped (silent too long)."""
+
+    def warnings(self) -> list[str]:
+        """What the plug-in has to tell the user, after the frontend's own warnings."""
+        return []
+
+    def estimate_extra(self, node_id: str, world_p: np.ndarray) -> dict[str, object]:
+        """Fields the plug-in adds to a node's estimate at `world_p`."""
+        return {}
+
+    def history(self, kind: str) -> list[tuple[str, float]]:
+        """(node, t) of every event of `kind` so far (TrackIO's: "turn", "maneuver")."""
+        return []
+
+
+# (configuration, the frontend hosting it) -> plug-in; a class or a picklable callable, so
+# that the decoupled tracker's worker processes can build their own
+PluginFactory = Callable[[EstimatorConfig, Any], Plugin]
 
 
 class Policy(Protocol):
@@ -26,10 +135,11 @@ class Policy(Protocol):
     last_measured: dict[str, float]  # node -> newest measurement in the graph (s)
     tracking_since: dict[str, float]  # node -> when it last entered the graph (s)
     gated: list[tuple[Range, float]] | None  # dropped ranges, kept for a smoother if a list
-    turn_events: list[tuple[str, float]]  # (node, t) where a detected turn began
     turn_breaks: list[tuple[str, float, float]]  # (node, from, to) of turns to act on
     round_outliers: list[RangeResidual]  # this round's ranges that failed the gate
 
+    @property
+    def turn_events(self) -> list[tuple[str, float]]: ...  # (node, t): a plug-in's turns
     def ingest(self, record: Record) -> None: ...
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]: ...
     def retire_lost(self, now: float) -> list[str]: ...
@@ -39,8 +149,11 @@ class Policy(Protocol):
     def geometry(self, node_id: str, world_p: np.ndarray) -> dict[str, object]: ...
 
 
-# (configuration, graph builder, a tracked node's position sigma in m) -> policy
-PolicyFactory = Callable[[EstimatorConfig, GraphBuilder, Callable[[str], float]], Policy]
+# (configuration, graph builder, a tracked node's position sigma in m, the plug-ins'
+# factories) -> policy
+PolicyFactory = Callable[
+    [EstimatorConfig, GraphBuilder, Callable[[str], float], Sequence[PluginFactory]], Policy
+]
 
 
 def advance(

@@ -28,7 +28,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import ConfigError, Interrupted, WorkerError
 from fgloc.core.progress import progress_bar as tqdm  # a bar on a terminal only
 from fgloc.core.records import Record
-from fgloc.estimator.chunked import ChunkMap, ChunkOutput, smooth_chunk
+from fgloc.estimator.chunked import ChunkMap, ChunkOutput
 from fgloc.io.folder import OutputFolder
 from fgloc.io.logformat import ReadReport
 from fgloc.io.names import RUNS_NAME, Product, folder_name
@@ -368,6 +368,15 @@ def _import_ray() -> Any:
     return ray
 
 
+def _smooth_with(
+    fn: Callable[[list[Record], EstimatorConfig], ChunkOutput],
+    records: list[Record],
+    config: EstimatorConfig,
+) -> ChunkOutput:
+    """A Ray task: one chunk smoothed by `fn` (a Ray task is a plain function)."""
+    return fn(records, config)
+
+
 @contextmanager
 def ray_chunk_map(
     address: str | None, connect_timeout_s: float = CONNECT_TIMEOUT_S
@@ -376,12 +385,15 @@ def ray_chunk_map(
     whose worker dies is run again, up to `RETRIES` times; one that still fails fails the
     log, as a typed `WorkerError`)."""
     with _ray_session(address, connect_timeout_s) as ray:
-        remote = ray.remote(max_retries=RETRIES)(smooth_chunk)
+        remote = ray.remote(max_retries=RETRIES)(_smooth_with)
 
         def run(
-            fn: object, chunks: Iterable[list[Record]], configs: Iterable[EstimatorConfig]
+            fn: Callable[[list[Record], EstimatorConfig], ChunkOutput],
+            chunks: Iterable[list[Record]],
+            configs: Iterable[EstimatorConfig],
         ) -> Iterator[ChunkOutput]:
-            refs = [remote.remote(c, cfg) for c, cfg in zip(chunks, configs, strict=False)]
+            # the chunk function as given (`smooth_chunk` with the smoother's plug-ins)
+            refs = [remote.remote(fn, c, cfg) for c, cfg in zip(chunks, configs, strict=False)]
             for ref in refs:
                 try:
                     out: ChunkOutput = ray.get(ref)

@@ -25,6 +25,7 @@ from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother, ChunkMap
 from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
+from fgloc.estimator.policy import PluginFactory
 from fgloc.estimator.rounds import drive, iter_rounds
 from fgloc.io.logformat import (
     DEFAULT_LIMITS,
@@ -37,7 +38,9 @@ from fgloc.io.outputs import RunOutputs
 from fgloc.io.sources import open_source
 from fgloc.io.writers import status_document
 from fgloc.systems.pnploc.fleet import TagFleet
+from fgloc.systems.pnploc.plugin import PnplocPlugin
 from fgloc.systems.trackio.hops import HopEstimator, RoundHops, hops_offline
+from fgloc.systems.trackio.plugin import TrackioPlugin
 from fgloc.viz.base import NullVisualiser, Visualiser
 
 
@@ -230,17 +233,22 @@ def _close_online(
 
 
 Tracker = OnlineTracker | DecoupledTracker | TagFleet
-__all__ = ["drive", "make_smoother", "make_tracker"]
+__all__ = ["SYSTEMS", "drive", "make_smoother", "make_tracker"]
+
+# the systems that plug into the estimator (`fgloc.estimator.policy.Plugin`), in the order
+# their hooks are called; a log's records reach each system's through the frontend
+SYSTEMS: tuple[PluginFactory, ...] = (TrackioPlugin, PnplocPlugin)
 
 
 def make_tracker(config: EstimatorConfig) -> Tracker:
     """The one engine factory: the online tracker `config.online.engine` names (the joint
-    graph, the decoupled shards, or one filter per PnPLoc tag)."""
+    graph, the decoupled shards, or one filter per PnPLoc tag), with every system plugged
+    in."""
     if config.online.engine == "decoupled":
-        return DecoupledTracker(config)
+        return DecoupledTracker(config, plugins=SYSTEMS)
     if config.online.engine == "tagfilter":
         return TagFleet(config, config.online.workers)
-    return OnlineTracker(config)
+    return OnlineTracker(config, plugins=SYSTEMS)
 
 
 def make_smoother(
@@ -248,7 +256,9 @@ def make_smoother(
 ) -> BatchSmoother | ChunkedSmoother:
     """The one batch factory: the whole-log smoother, or the log in chunks (run by
     `chunk_map`, a Ray cluster, where it is given; else in `batch.workers` processes)."""
-    return ChunkedSmoother(config, chunk_map) if chunked else BatchSmoother(config)
+    if chunked:
+        return ChunkedSmoother(config, chunk_map, plugins=SYSTEMS)
+    return BatchSmoother(config, plugins=SYSTEMS)
 
 
 def _snapshot(

@@ -11,6 +11,7 @@ covariance is the inliers' fit's."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -22,6 +23,9 @@ INLIER_SIGMAS = 3.0  # a TDoA farther than this from the robust fit is not used
 MIN_INLIER_SHARE = 0.6  # the fit must explain most of the TDoAs, not a chosen few
 MIN_MOVING_APERTURE_S = 1.0  # a velocity is fitted over at least this long a window
 MAX_SPEED_MPS = 3.5  # a fit walking faster than this is not a person's: refused
+ENTRY_WINDOW_S = 2.0  # a TDoA-only entry fits its newest this long (a velocity needs 1 s)
+ENTRY_MAX_TDOAS = 240  # of them, evenly thinned to at most this many
+Row = TypeVar("Row")
 
 
 @dataclass(frozen=True)
@@ -190,3 +194,9 @@ def _independent(world_a: np.ndarray, world_b: np.ndarray) -> int:
     for a, b in zip(map(tuple, world_a), map(tuple, world_b), strict=True):
         parent[root(a)] = root(b)
     return len(anchors) - len({root(a) for a in anchors})
+
+
+def entry_rows(rows: list[Row]) -> list[Row]:
+    """At most `ENTRY_MAX_TDOAS` of `rows`, evenly spaced, the newest kept."""
+    step = int(np.ceil(len(rows) / ENTRY_MAX_TDOAS))
+    return rows[::-1][::step][::-1] if step > 1 else rows

@@ -42,9 +42,10 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, mat3, vec3
 from fgloc.core.results import NodeStatus
 from fgloc.estimator.correlation import ALPHA, MAX_RHO, MIN_PAIRS
-from fgloc.estimator.frontend import ENTRY_WINDOW_S, GATE_CHI2_1DOF, entry_prior, entry_rows
+from fgloc.estimator.frontend import GATE_CHI2_1DOF
 from fgloc.estimator.graph import MotionModel
-from fgloc.systems.pnploc.entry import solve_tdoa_position
+from fgloc.estimator.pending import entry_prior
+from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position
 from fgloc.systems.pnploc.gdop import gdop_of_gradients, tdoa_gradients
 from fgloc.systems.pnploc.overheard import C_MPS, tdoas_from_intervals
 

@@ -41,6 +41,7 @@ from fgloc.core.errors import ConfigError
 from fgloc.core.records import Altitude, Anchor, Estimate, Fix, Range, Record, record_time
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
+from fgloc.systems.trackio.plugin import TrackioPlugin
 from fgloc.systems.trackio.sweepfit import HeightFit, SweepRanges, fit_height
 
 HOVER_M = 2.0
@@ -201,7 +202,7 @@ def track_reference(records: Sequence[Record], config: EstimatorConfig) -> list[
         if isinstance(r, Anchor | Fix)
         or (isinstance(r, Range) and {r.a, r.b} <= anchors | fixed and {r.a, r.b} & fixed)
     ]
-    tracker = OnlineTracker(config)
+    tracker = OnlineTracker(config, plugins=(TrackioPlugin,))  # anchors, fixes, ranges only
     rows: dict[str, list[Estimate]] = defaultdict(list)
     for rnd in iter_rounds(keep, config.online.round_period_s):
         for est in tracker.update(rnd).estimates:

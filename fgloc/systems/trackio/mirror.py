@@ -29,7 +29,6 @@ What won, how and when is reported per node (`MirrorDecision.report`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -37,6 +36,7 @@ from scipy.stats import chi2
 
 from fgloc.core.records import Region
 from fgloc.estimator.initialize import DISTINCT_M, OUTLIER_SIGMAS, Aperture, LvSolution
+from fgloc.estimator.policy import EntryChoice, Refit
 from fgloc.systems.trackio.region import REGION_ALPHA, RegionPrism, p_allowed
 
 SPRT_ALPHA = 0.01  # P(decide for the mirror | the node is on the other side)
@@ -44,8 +44,6 @@ SPRT_BETA = 0.01
 WALD_BOUND = float(np.log((1.0 - SPRT_BETA) / SPRT_ALPHA))  # 4.6 nats
 GEOMETRY_CHI2 = float(chi2.ppf(0.95, 1))  # other ends off their line beyond their own 95 %
 MIN_END_SIGMA_M = 1e-3  # an exact end (an anchor) is still known only this well
-
-Refit = Callable[[np.ndarray, np.ndarray], LvSolution | None]  # (guess p, guess v) -> fit
 
 
 @dataclass
@@ -62,16 +60,8 @@ class _Track:
     blocks: int = 0
 
 
-@dataclass(frozen=True)
-class MirrorDecision:
-    """`chosen` is the fit to enter with (None: wait, `reason` says why); `report` says which
-    hypotheses there were, what decided and when; `contradiction` names a region the ranges
-    reject for this node."""
-
-    chosen: LvSolution | None
-    reason: str = ""
-    report: dict[str, object] | None = None
-    contradiction: str | None = None
+# which fit a node enters with, what hypotheses there were, what decided and when
+MirrorDecision = EntryChoice
 
 
 @dataclass

@@ -1,0 +1,143 @@
+"""PnPLoc in the estimator (`fgloc.estimator.policy.Plugin`): a tag's overheard exchanges
+between anchors become TDoAs (eq. 3), its TDoAs are kept to its best-GDOP anchors and weighed
+by the errors they share, a tag that hears only TDoAs enters from them, and every estimate
+of a tag says the GDOP of its anchors."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from factors.registry import MODELS
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Record, Tdoa, TwrOverheard
+from fgloc.estimator.frontend import Frontend
+from fgloc.estimator.geometry import fmt_vec
+from fgloc.estimator.pending import PendingNode, entry_prior, fixed_height
+from fgloc.estimator.policy import Plugin
+from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position
+from fgloc.systems.pnploc.gdop import gdop
+from fgloc.systems.pnploc.overheard import Rejected, tdoa_from_overheard
+from fgloc.systems.pnploc.selection import AnchorSelection
+from fgloc.systems.pnploc.sharing import ArrivalSharing
+
+
+class PnplocPlugin(Plugin):
+    def __init__(self, config: EstimatorConfig, host: Frontend) -> None:
+        self.config, self.host = config, host
+        self.sharing = ArrivalSharing(config.tdoa.coherence_s)
+        tdoa = config.tdoa
+        self.selection = (
+            AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
+        )
+
+    def take(self, record: Record) -> bool:
+        """An exchange between anchors a tag overheard: its TDoA (PnPLoc eq. 3, rho_AB from
+        the anchors' positions where known) goes on as a `tdoa` record; an impossible one is
+        counted by its fault."""
+        if not isinstance(record, TwrOverheard):
+            return False
+        out = tdoa_from_overheard(record, self.host.builder.anchor_positions())
+        if isinstance(out, Rejected):
+            self.host.counts[f"unused: twr_overheard with {out.kind}"] += 1
+            return True
+        self.host.counts["converted: twr_overheard to tdoa"] += 1
+        self.host.ingest(out)
+        return True
+
+    def admits_tdoa(self, rec: Tdoa, t: float) -> bool:
+        """Anchor selection (`TdoaConfig`): heard strongly enough, and among the tag's
+        best-GDOP anchors; what is dropped is counted."""
+        cfg, builder = self.config.tdoa, self.host.builder
+        if cfg.min_rx_dbm is not None and rec.rx_dbm is not None and rec.rx_dbm < cfg.min_rx_dbm:
+            self.host.counts["dropped: tdoa heard below tdoa.min_rx_dbm"] += 1
+            return False
+        if self.selection is None or rec.tag not in builder.chains:
+            return True
+        anchors = builder.anchor_positions()
+        if rec.a not in anchors or rec.b not in anchors:
+            return True
+        here = builder.predict(rec.tag, t)
+        height_known = rec.tag in self.host.altitude_nodes
+        if not self.selection.admits(rec.tag, rec.a, rec.b, t, here, anchors, height_known):
+            self.host.counts["dropped: tdoa outside the tag's best-GDOP anchors"] += 1
+            return False
+        return True
+
+    def tdoa_sigma(self, rec: Tdoa, t: float, sigma: float) -> float:
+        """Its errors are shared with the tag's other TDoAs (`sharing.py`)."""
+        return sigma * float(np.sqrt(self.sharing.variance_factor(rec.tag, rec.a, rec.b, t)))
+
+    def estimate_extra(self, node_id: str, world_p: np.ndarray) -> dict[str, object]:
+        """The anchors of a tag's TDoAs in its last `tdoa.coherence_s` and their GDOP at
+        `world_p` (flagged beyond `tdoa.max_gdop`); {} for a node without TDoAs."""
+        anchors = self.host.builder.anchor_positions()
+        pairs = [(a, b) for a, b in self.sharing.pairs(node_id) if a in anchors and b in anchors]
+        if not pairs:
+            return {}
+        value = gdop(
+            world_p,
+            np.array([anchors[a] for a, _ in pairs]),
+            np.array([anchors[b] for _, b in pairs]),
+            node_id in self.host.altitude_nodes,
+        )
+        out: dict[str, object] = {
+            "anchors": sorted({n for pair in pairs for n in pair}),
+            "gdop": round(value, 2) if np.isfinite(value) else None,
+        }
+        max_gdop = self.config.tdoa.max_gdop
+        if max_gdop is not None and not value <= max_gdop:
+            out["poor_geometry"] = True
+            self.host.counts["estimates flagged: poor geometry (GDOP over tdoa.max_gdop)"] += 1
+        return out
+
+    def enter(self, node: PendingNode, now: float) -> bool | None:
+        """A tag that hears only TDoAs between anchors enters from the robust constant-
+        velocity fit of its newest `ENTRY_WINDOW_S` of TDoAs, thinned to `ENTRY_MAX_TDOAS`
+        (most of them fit, chi-square), with the fit's covariance inflated as an aperture's
+        is and its velocity of `init.vel_sigma_mps`; then those TDoAs and its heights go
+        into the graph."""
+        host, cfg = self.host, self.config.init
+        anchors = host.builder.anchor_positions()
+        newest = node.tdoas[-1][0]
+        used = entry_rows([row for row in node.tdoas if row[0] >= newest - ENTRY_WINDOW_S])
+        z = fixed_height(node)
+        tdoa_model = MODELS["tdoa"]
+        fix = solve_tdoa_position(
+            np.array([anchors[r.a] for _, r in used]),
+            np.array([anchors[r.b] for _, r in used]),
+            np.array([r.tdoa for _, r in used]),
+            np.array([host.record_sigma(tdoa_model, r) for _, r in used]),
+            z,
+            np.array([t for t, _ in used]),
+        )
+        st = host.status[node.node_id]
+        node.solved = True
+        if fix is None:
+            st.reason = f"not localisable yet: {len(used)} TDoAs do not fit one track"
+            return False
+        if fix.ambiguous:
+            assert fix.runner_up_p is not None
+            st.reason = (
+                "not localisable yet: ambiguous, its TDoAs fit at "
+                f"{fmt_vec(fix.world_p, 1)} and at {fmt_vec(fix.runner_up_p, 1)}"
+            )
+            return False
+        z_floor_m = self.config.altitude.sigma_m if z is not None else 1.0
+        cov = entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor_m)
+        t0 = used[0][0]
+        world_v = fix.world_v if fix.world_v is not None else np.zeros(3)
+        t_mid = 0.5 * (used[0][0] + used[-1][0])
+        host.builder.start_chain(
+            node.node_id,
+            t0,
+            fix.world_p + (t0 - t_mid) * world_v,
+            world_v,
+            cov,
+            cfg.vel_sigma_mps,
+            host.motion_of(node.node_id),
+        )
+        # the few ranges it had go in too
+        host.replay(node, t0, [r for _, r in used] + [rec for *_, rec in node.ranges])
+        host.now_tracking(node.node_id, now, "entered from its TDoAs")
+        host.counts["nodes entered from TDoAs"] += 1
+        return True
