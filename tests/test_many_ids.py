@@ -12,7 +12,7 @@ import pytest
 
 from fgloc.core.config import load_config
 from fgloc.core.records import Range, Record, record_time
-from fgloc.estimator.frontend import PUT_OFF
+from fgloc.estimator.lifecycle import PUT_OFF
 from fgloc.eval.metrics import evaluate
 from fgloc.io.logformat import ReadReport
 from fgloc.pipeline.loop import RunSummary, run_batch, run_online

@@ -73,7 +73,7 @@ def test_ranges_the_causal_gate_dropped_are_judged_again_at_the_smoothed_solutio
     """With the causal gate made absurdly tight, most good ranges are dropped as they come;
     the smoother takes back those that fit its solution, solve after solve."""
     records = _log_with_nlos_bursts()
-    monkeypatch.setattr("fgloc.estimator.frontend.GATE_CHI2_1DOF", 0.05)
+    monkeypatch.setattr("fgloc.estimator.gate.GATE_CHI2_1DOF", 0.05)
     causal_only, _ = _error_m(records, refine_passes=0)
     judged_again, counts = _error_m(records, refine_passes=5)
     dropped = counts["dropped: range failing the innovation chi-square test"]

@@ -14,6 +14,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother
 from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
 GROUPS = ("hop1-static", "hop1-walking", "hop2-static", "hop2-walking", "uav")
@@ -54,7 +55,11 @@ def chunk_bench(
     rows = []
     for label, chunked in runs:
         start = time.perf_counter()
-        smoother = BatchSmoother(config) if chunked is None else ChunkedSmoother(chunked)
+        smoother = (
+            BatchSmoother(config, plugins=SYSTEMS)
+            if chunked is None
+            else ChunkedSmoother(chunked, plugins=SYSTEMS)
+        )
         estimates = smoother.smooth(sim.records).estimates
         wall = time.perf_counter() - start
         result = evaluate(estimates, sim.truth, span)

@@ -26,6 +26,7 @@ from fgloc.core.records import Altitude, Estimate, Record
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import truth_tracks
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.sweep import CARRY_M, SweepOutput, SweepScenario, simulate_sweep
 from fgloc.systems.trackio.floors import (
     Building,
@@ -155,7 +156,7 @@ def _true_heights(sim: SweepOutput, t_from: float) -> list[Altitude]:
 
 
 def _track(records: Iterable[Record], config: EstimatorConfig) -> list[Estimate]:
-    tracker = OnlineTracker(config)
+    tracker = OnlineTracker(config, plugins=SYSTEMS)
     out: list[Estimate] = []
     for rnd in iter_rounds(records, config.online.round_period_s):
         out += tracker.update(rnd).estimates

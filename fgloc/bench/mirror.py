@@ -22,6 +22,7 @@ from fgloc.core.records import Estimate
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import TruthTrack, truth_tracks
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import UAV_ID, TrackioScenario, simulate_trackio
 from fgloc.systems.trackio.mirror import principal_line
 
@@ -63,7 +64,7 @@ def _seed(row: MirrorRow, seed: int, duration_s: float, config: EstimatorConfig)
         seed=seed, duration_s=duration_s, radio=row.radio, uav_path=row.path, region=row.region
     )
     sim = simulate_trackio(sc)
-    tracker = OnlineTracker(config)
+    tracker = OnlineTracker(config, plugins=SYSTEMS)
     estimates: list[Estimate] = []
     for rnd in iter_rounds(sim.records, config.online.round_period_s):
         estimates += tracker.update(rnd).estimates

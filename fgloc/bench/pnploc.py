@@ -32,6 +32,7 @@ from fgloc.estimator.graphpool import WorkerPipes
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
 from fgloc.systems.pnploc.fleet import TagFleet, tag_of
 from fgloc.systems.pnploc.tag import TagFilter
@@ -74,7 +75,7 @@ def run_pnploc_method(
             config = config.model_copy(
                 update={"tdoa": config.tdoa.model_copy(update=dict(SELECTION))}
             )
-        tracker = OnlineTracker(config)
+        tracker = OnlineTracker(config, plugins=SYSTEMS)
         step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
     estimates: list[Estimate] = []
     latency = []

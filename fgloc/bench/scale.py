@@ -26,6 +26,7 @@ from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import CHI2_95, evaluate
 from fgloc.pipeline.distributed import Engine
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import SimOutput, scaled_scenario, simulate_trackio
 
 WARMUP_S = 3.0  # rounds before this are start-up (entry solves), left out of the latencies
@@ -83,7 +84,11 @@ def _online_run(
     online = config.online.model_copy(update={"engine": engine, "workers": workers})
     cfg = config.model_copy(update={"online": online})
     rss_before = _rss_mb([os.getpid()])
-    tracker = DecoupledTracker(cfg) if engine == "decoupled" else OnlineTracker(cfg)
+    tracker = (
+        DecoupledTracker(cfg, plugins=SYSTEMS)
+        if engine == "decoupled"
+        else OnlineTracker(cfg, plugins=SYSTEMS)
+    )
     estimates, latency, peak = [], [], 0.0
     period = cfg.online.round_period_s
     try:
@@ -158,7 +163,9 @@ def batch_scale_bench(
             update={"chunk_s": config.batch.chunk_s or 60.0, "workers": w}
         )
         start = time.perf_counter()
-        ChunkedSmoother(config.model_copy(update={"batch": batch})).smooth(sim.records)
+        ChunkedSmoother(config.model_copy(update={"batch": batch}), plugins=SYSTEMS).smooth(
+            sim.records
+        )
         rows.append(BatchScaleRow(w, duration_s, time.perf_counter() - start))
         log(f"  batch, {w} worker(s): {rows[-1].wall_s:.1f} s")
     return rows

@@ -29,6 +29,7 @@ from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import CHI2_95, evaluate, truth_tracks
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import UAV_ID, SimOutput, TrackioScenario, simulate_trackio
 from fgloc.world.radio import radio_names, radio_profile
 
@@ -76,7 +77,7 @@ def run_method(method: str, records: Sequence[Record], config: EstimatorConfig) 
     period = config.online.round_period_s
     if method == "fgloc-batch":
         start = time.perf_counter()
-        res = BatchSmoother(config).smooth(records)
+        res = BatchSmoother(config, plugins=SYSTEMS).smooth(records)
         wall = time.perf_counter() - start
         return MethodRun(res.estimates, [wall / max(res.rounds, 1)], wall, res.rounds)
     step: Callable[[list[Record]], list[Estimate]]
@@ -89,7 +90,9 @@ def run_method(method: str, records: Sequence[Record], config: EstimatorConfig) 
         online = config.online.model_copy(update=update)
         config = config.model_copy(update={"online": online})
         tracker = (
-            DecoupledTracker(config) if method.endswith("decoupled") else OnlineTracker(config)
+            DecoupledTracker(config, plugins=SYSTEMS)
+            if method.endswith("decoupled")
+            else OnlineTracker(config, plugins=SYSTEMS)
         )
         step = lambda rnd: tracker.update(rnd).estimates  # noqa: E731
     else:

@@ -17,6 +17,7 @@ from fgloc.core.records import Estimate
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds
 from fgloc.eval.metrics import truth_tracks
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 from fgloc.sim.turns import turn_times
 
@@ -93,7 +94,7 @@ def _seed(row: TurnRow, seed: int, duration_s: float, radio: str, config: Estima
 
 def _run(records, config: EstimatorConfig):  # type: ignore[no-untyped-def]
     """The online estimates, the turns detected and the innovation jumps flagged."""
-    tracker = OnlineTracker(config)
+    tracker = OnlineTracker(config, plugins=SYSTEMS)
     estimates: list[Estimate] = []
     for rnd in iter_rounds(records, config.online.round_period_s):
         estimates += tracker.update(rnd).estimates

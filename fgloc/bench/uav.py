@@ -14,6 +14,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Range, Record
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import UAV_ID, TrackioScenario, simulate_trackio
 
 
@@ -55,7 +56,9 @@ def uav_bench(
         records = uav_only(sim.records)
         for name, tau in models.items():
             fix = config.fix.model_copy(update={"bias_tau_s": tau})
-            result = BatchSmoother(config.model_copy(update={"fix": fix})).smooth(records)
+            result = BatchSmoother(config.model_copy(update={"fix": fix}), plugins=SYSTEMS).smooth(
+                records
+            )
             ev = evaluate(result.estimates, sim.truth, span)
             nees = ev.nees_h[UAV_ID]
             rows.append(

@@ -33,7 +33,8 @@ from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, merged_values
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.frontend import GATE_CHI2_1DOF, Frontend
+from fgloc.estimator.frontend import Frontend
+from fgloc.estimator.gate import GATE_CHI2_1DOF
 from fgloc.estimator.graph import (
     AddedRange,
     AddResult,
@@ -78,8 +79,8 @@ class BatchSmoother:
         self.config = config
         self.builder = GraphBuilder(config)
         self.frontend = policy(config, self.builder, self._sigma_of, plugins)
-        if config.batch.refine_passes:  # the final solve judges them again
-            self.frontend.gated = []
+        # ranges the gate dropped, for the final solve to judge again (None: not kept)
+        self._gated: list[tuple[Range, float]] | None = [] if config.batch.refine_passes else None
         self.backend = FullBackend(
             config.batch.relinearize_threshold, config.batch.relinearize_skip
         )
@@ -109,11 +110,11 @@ class BatchSmoother:
         for round_records in iter_rounds(ordered, period):
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
-            entered, _ = advance(self.frontend, self.builder, round_records, now, None, None)
-            self._turn_breaks += self.frontend.turn_breaks
-            self.frontend.turn_breaks = []
-            self.frontend.round_outliers = []  # the final solve judges the gated ranges
-            if entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
+            events = advance(self.frontend, self.builder, round_records, now, None, None)
+            self._turn_breaks += events.breaks
+            if self._gated is not None:  # the final solve judges the gated ranges
+                self._gated += events.gated
+            if events.entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now
             n_rounds += 1
@@ -146,7 +147,7 @@ class BatchSmoother:
             out.append(
                 RangeResidual(r.t, r.a, r.b, r.range_m, residual, r.sigma_m, weight, flag=flag)
             )
-        for rec, sigma in self.frontend.gated or []:
+        for rec, sigma in self._gated or []:
             if self._spans(rec.a, rec.t) and self._spans(rec.b, rec.t):
                 ends = [self.builder.predict(n, rec.t) for n in (rec.a, rec.b)]
                 residual = rec.range - float(np.linalg.norm(ends[0] - ends[1]))
@@ -263,7 +264,7 @@ class BatchSmoother:
         chi-square bound, on the range's own sigma) go into the graph with their robust
         weight at that solution; returns how many (their new keyframes, if any, are added to
         `self._final`)."""
-        gated, self.frontend.gated = self.frontend.gated or [], []
+        gated, self._gated = self._gated or [], []
         still_out: list[tuple[Range, float]] = []
         if not gated:
             return 0
@@ -293,7 +294,7 @@ class BatchSmoother:
                 rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma
             )
             admitted += int(result == AddResult.ADDED)
-        self.frontend.gated = still_out
+        self._gated = still_out
         self.builder.flush_deferred(now, force_all=True)
         self.frontend.counts["re-admitted: gated range fitting the smoothed solution"] += admitted
         delta = self._append(self.builder.take(now))

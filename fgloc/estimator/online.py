@@ -71,7 +71,7 @@ class OnlineTracker:
         if times:
             self.now = max(self.now, max(times))
         # a gap longer than the window marginalises every keyframe: none is attached to
-        entered, lost = advance(
+        events = advance(
             self.frontend,
             self.builder,
             records,
@@ -79,15 +79,14 @@ class OnlineTracker:
             self.config.init.solves_per_round,
             self.backend.cutoff(self.now),
         )
-        turned = self._loosen_at_turns()
+        turned = self._loosen_at(events.breaks)
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
             self._update(delta)
         else:
             self.backend.idle()
         estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
-        residuals += self.frontend.round_outliers
-        self.frontend.round_outliers = []
+        residuals += events.outliers
         diagnostics = self._diagnostics([e.id for e in estimates], turned)
         self.builder.prune(self.backend.cutoff(self.now))
         self._reweigh()
@@ -96,16 +95,15 @@ class OnlineTracker:
             estimates,
             residuals,
             time.perf_counter() - start,
-            entered,
-            lost,
+            events.entered,
+            events.lost,
             diagnostics,
         )
 
-    def _loosen_at_turns(self) -> set[str]:
-        """Turns the frontend detected this round: the motion priors at each break are
+    def _loosen_at(self, breaks: list[tuple[str, float, float]]) -> set[str]:
+        """Turns the plug-ins detected this round: the motion priors at each break are
         loosened (see `GraphBuilder.loosen_motion`), clear of the window's edge. Returns
         the nodes that turned."""
-        breaks, self.frontend.turn_breaks = self.frontend.turn_breaks, []
         edge = self.backend.cutoff(self.now) + self.config.online.marginalize_every_s
         for node_id, t0, t1 in breaks:
             if self.builder.loosen_motion(node_id, t0, t1, edge, self.backend.holds_on):

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -42,6 +42,21 @@ class EntryChoice:
     reason: str = ""
     report: dict[str, object] | None = None
     contradiction: str | None = None  # what the plug-in's own evidence found against it
+
+
+@dataclass(frozen=True)
+class RoundEvents:
+    """What a round's records did besides the graph additions (`advance` returns them): the
+    nodes that entered and left, the spans where a plug-in found a node's motion changed
+    (node, from, to: the solver loosens its motion priors there), the ranges that failed the
+    innovation gate (for the viewer) and the same ranges with their sigma (for a smoother to
+    judge again at its solution)."""
+
+    entered: list[str] = field(default_factory=list)
+    lost: list[str] = field(default_factory=list)
+    breaks: list[tuple[str, float, float]] = field(default_factory=list)
+    outliers: list[RangeResidual] = field(default_factory=list)
+    gated: list[tuple[Range, float]] = field(default_factory=list)
 
 
 Refit = Callable[[np.ndarray, np.ndarray], LvSolution | None]  # (guess p, guess v) -> fit
@@ -134,15 +149,13 @@ class Policy(Protocol):
     counts: Counter[str]
     last_measured: dict[str, float]  # node -> newest measurement in the graph (s)
     tracking_since: dict[str, float]  # node -> when it last entered the graph (s)
-    gated: list[tuple[Range, float]] | None  # dropped ranges, kept for a smoother if a list
-    turn_breaks: list[tuple[str, float, float]]  # (node, from, to) of turns to act on
-    round_outliers: list[RangeResidual]  # this round's ranges that failed the gate
 
     @property
     def turn_events(self) -> list[tuple[str, float]]: ...  # (node, t): a plug-in's turns
     def ingest(self, record: Record) -> None: ...
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]: ...
     def retire_lost(self, now: float) -> list[str]: ...
+    def take_events(self) -> RoundEvents: ...
     def report(self) -> list[NodeStatus]: ...
     def warnings(self) -> list[str]: ...
     def warn(self, message: str) -> None: ...
@@ -163,13 +176,13 @@ def advance(
     now: float,
     entry_budget: int | None,
     window_start_s: float | None,
-) -> tuple[list[str], list[str]]:
+) -> RoundEvents:
     """One round: nodes silent too long leave (and re-enter when heard again); keyframes
     older than `window_start_s` are forgotten (a windowed solver is marginalising them, so
     nothing new attaches to them); the round's records go in, untimed ones (anchors) first;
     waiting nodes may enter (`entry_budget` aperture solves, None: all); measurements that
-    waited for a keyframe attach. Returns the nodes that entered and those that left; what
-    was added is in `builder.delta` for the solver to take."""
+    waited for a keyframe attach. Returns the round's events (`RoundEvents`); what was
+    added is in `builder.delta` for the solver to take."""
     lost = policy.retire_lost(now)
     if window_start_s is not None:
         builder.prune(window_start_s)
@@ -177,7 +190,7 @@ def advance(
         policy.ingest(record)
     entered = policy.initialize_pending(now, budget=entry_budget)
     builder.flush_deferred(now)
-    return entered, lost
+    return replace(policy.take_events(), entered=entered, lost=lost)
 
 
 def _untimed_first(record: Record) -> float:

@@ -106,7 +106,7 @@ class PnplocPlugin(Plugin):
             np.array([anchors[r.a] for _, r in used]),
             np.array([anchors[r.b] for _, r in used]),
             np.array([r.tdoa for _, r in used]),
-            np.array([host.record_sigma(tdoa_model, r) for _, r in used]),
+            np.array([host.gate.record_sigma(tdoa_model, r) for _, r in used]),
             z,
             np.array([t for t, _ in used]),
         )

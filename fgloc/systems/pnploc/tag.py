@@ -42,7 +42,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, mat3, vec3
 from fgloc.core.results import NodeStatus
 from fgloc.estimator.correlation import ALPHA, MAX_RHO, MIN_PAIRS
-from fgloc.estimator.frontend import GATE_CHI2_1DOF
+from fgloc.estimator.gate import GATE_CHI2_1DOF
 from fgloc.estimator.graph import MotionModel
 from fgloc.estimator.pending import entry_prior
 from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position

@@ -15,8 +15,9 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Fix, Range, Record, Region
 from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.frontend import MAX_INDOOR_SPEED_MPS, Frontend
+from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.initialize import Aperture, LvSolution
+from fgloc.estimator.lifecycle import MAX_INDOOR_SPEED_MPS
 from fgloc.estimator.policy import EntryChoice, Plugin, Refit
 from fgloc.systems.trackio.mirror import MirrorResolver
 from fgloc.systems.trackio.silence import Silence
@@ -142,7 +143,7 @@ class TrackioPlugin(Plugin):
                 elif turn is not None:
                     self._turned(node_id, turn.t_s)
                     half = self.turns.config.break_step_s
-                    host.turn_breaks.append((node_id, turn.break_t_s - half, turn.break_t_s + half))
+                    host.motion_break(node_id, turn.break_t_s - half, turn.break_t_s + half)
 
     def _turned(self, node_id: str, t: float, by_innovation: bool = False) -> None:
         """A detected turn (or, beside the likelihood-ratio test, a jump of the range

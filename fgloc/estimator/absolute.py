@@ -1,0 +1,119 @@
+"""What ties the nodes to the world: surveyed anchors (the first definition of an ID wins),
+absolute fixes (a node enters from its first), and heights (buffered until the node
+enters). A fix or height of an anchor is counted and not used."""
+
+from __future__ import annotations
+
+from collections import Counter
+from typing import Protocol
+
+import numpy as np
+
+from fgloc.core.config import EstimatorConfig
+from fgloc.core.records import Altitude, Anchor, Fix
+from fgloc.core.results import NodeStatus
+from fgloc.estimator.geometry import anchor_geometry
+from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
+from fgloc.estimator.pending import PendingNode
+from fgloc.estimator.policy import Plugin
+
+
+class Host(Protocol):
+    """What the absolute records use of the frontend they work for."""
+
+    config: EstimatorConfig
+    builder: GraphBuilder
+    status: dict[str, NodeStatus]
+    pending: dict[str, PendingNode]
+    counts: Counter[str]
+    fixed_nodes: set[str]
+    altitude_nodes: set[str]
+    last_measured: dict[str, float]
+    plugins: list[Plugin]
+
+    def warn(self, message: str) -> None: ...
+    def touch(self, node_id: str, t: float) -> NodeStatus: ...
+    def count_added(self, result: AddResult, kind: str) -> None: ...
+    def motion_of(self, node_id: str) -> MotionModel: ...
+    def now_tracking(self, node_id: str, t: float, reason: str) -> None: ...
+
+
+class Absolute:
+    """Anchor, fix and altitude records, into the graph builder."""
+
+    def __init__(self, host: Host) -> None:
+        self.host = host
+        self.anchor_warning: str | None = None  # of the anchors' geometry
+
+    def anchor(self, rec: Anchor) -> None:
+        """A surveyed anchor. The first definition of an ID wins: a later one elsewhere is
+        counted and warned about; a node tracked until its anchor record arrives becomes it."""
+        world_p = np.asarray(rec.xyz, float)
+        if rec.id in self.host.builder.anchors:
+            self._anchor_again(rec.id, world_p, rec.sigma)
+            return
+        if rec.id in self.host.builder.chains or rec.id in self.host.pending:
+            self.host.builder.drop_chain(rec.id)
+            self.host.pending.pop(rec.id, None)
+            self.host.counts["nodes that became anchors mid-log"] += 1
+            self.host.warn(f"'{rec.id}' was tracked as a node until its anchor record arrived")
+        self.host.builder.add_anchor(rec.id, world_p, rec.sigma)
+        self.host.status[rec.id] = NodeStatus(rec.id, "anchor")
+        geometry = anchor_geometry(
+            self.host.builder.anchor_positions(), self.host.config.range.sigma_m
+        )
+        self.anchor_warning = geometry.warning()
+
+    def _anchor_again(self, node_id: str, world_p: np.ndarray, sigma: float | None) -> None:
+        moved = float(np.linalg.norm(world_p - self.host.builder.anchors[node_id][1]))
+        tolerance = 3.0 * max(sigma or 0.0, self.host.config.anchor.exact_sigma_m)
+        if moved <= tolerance:
+            self.host.counts["anchor records repeated"] += 1
+            return
+        self.host.counts["anchor records conflicting (first definition kept)"] += 1
+        self.host.warn(
+            f"anchor '{node_id}' redefined {moved:.2f} m from its first position; "
+            "the first definition is kept"
+        )
+
+    def _not_for_anchor(self, node_id: str, kind: str) -> bool:
+        """Anchors are surveyed: a fix or height of one is counted and not used."""
+        if node_id not in self.host.builder.anchors:
+            return False
+        self.host.counts[f"unused: {kind} of an anchor"] += 1
+        return True
+
+    def fix(self, rec: Fix) -> None:
+        if self._not_for_anchor(rec.id, "fix"):
+            return
+        self.host.touch(rec.id, rec.t)
+        self.host.fixed_nodes.add(rec.id)
+        for plugin in self.host.plugins:
+            plugin.heard_fix(rec)
+        sigma = np.broadcast_to(np.asarray(rec.sigma, float), (3,))
+        z = np.asarray(rec.xyz, float)
+        if rec.id in self.host.builder.chains:
+            self.host.count_added(self.host.builder.add_fix(rec.t, rec.id, z, sigma), "fix")
+            self.host.last_measured[rec.id] = rec.t
+            return
+        cov = np.diag(sigma**2)
+        vel_sigma = self.host.config.init.vel_sigma_mps
+        self.host.builder.start_chain(
+            rec.id, rec.t, z, np.zeros(3), cov, vel_sigma, self.host.motion_of(rec.id)
+        )
+        self.host.now_tracking(rec.id, rec.t, "entered from its absolute fix")
+        self.host.counts["used: fix"] += 1
+
+    def altitude(self, rec: Altitude) -> None:
+        if self._not_for_anchor(rec.id, "altitude"):
+            return
+        self.host.touch(rec.id, rec.t)
+        self.host.altitude_nodes.add(rec.id)
+        sigma = rec.sigma or self.host.config.altitude.sigma_m
+        if rec.id in self.host.builder.chains:
+            self.host.count_added(
+                self.host.builder.add_altitude(rec.t, rec.id, rec.z, sigma), "altitude"
+            )
+            return
+        self.host.pending[rec.id].altitudes.append((rec.t, rec.z, rec.sigma))
+        self.host.counts["buffered: altitude"] += 1
