@@ -15,7 +15,9 @@ from factors.motion_prior import (
 from factors.noise import (
     RobustKernel,
     asymmetric_huber_weight,
+    huber_cost,
     huber_weight,
+    huber_weights,
     kernel_weight,
     robust_noise,
 )
@@ -31,7 +33,9 @@ __all__ = [
     "end_position",
     "fix_factor",
     "fix_residual",
+    "huber_cost",
     "huber_weight",
+    "huber_weights",
     "kernel_weight",
     "motion_prior_covariance",
     "motion_prior_factor",

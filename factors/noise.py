@@ -52,6 +52,20 @@ def huber_weight(residual_m: float, sigma_m: float, k: float) -> float:
     return 1.0 if abs(residual_m) <= bound else bound / abs(residual_m)
 
 
+def huber_weights(z: np.ndarray, k: float | np.ndarray) -> np.ndarray:
+    """`huber_weight` of many residuals at once, each already divided by its sigma (`k`:
+    one width, or one per residual)."""
+    a = np.abs(z)
+    return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
+
+
+def huber_cost(z: np.ndarray, k: float) -> np.ndarray:
+    """The Huber loss of residuals divided by their sigmas: z^2 / 2 within `k`, linear
+    beyond (what a robust least-squares fit at width `k` minimises)."""
+    a = np.abs(z)
+    return np.where(a <= k, 0.5 * a**2, k * (a - 0.5 * k))
+
+
 def asymmetric_huber_weight(residual_m: float, sigma_m: float, k: float, k_long: float) -> float:
     """A Huber weight whose kernel is narrower for ranges measured longer than predicted
     (`residual_m` > 0): NLOS excess and outliers only ever lengthen a range, so a long range

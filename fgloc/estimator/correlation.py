@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 ALPHA = 0.02  # weight of the newest residual pair: a memory of about 50 ranges a link
 MAX_RHO = 0.9  # a factor of 19 at most
 MIN_PAIRS = 20  # residual pairs of a link before its rho is believed
@@ -63,3 +65,65 @@ class ResidualCorrelation:
         if weight == 0:
             return 1.0
         return sum(link.pairs * (1 + link.rho) / (1 - link.rho) for link in links) / weight
+
+
+REFRESH = 5  # updates between recomputations of the variance factor
+
+
+class PairCorrelation:
+    """Lag-one correlation of each pair's normalised residuals, vectorised over the pairs of
+    one update (the arithmetic of `ResidualCorrelation`; PnPLoc's tag filter, per anchor
+    pair)."""
+
+    def __init__(self, kernel_k: float) -> None:
+        self.kernel_k = kernel_k
+        self.slot: dict[int, int] = {}
+        self.last = np.zeros(0)
+        self.zz = np.zeros(0)
+        self.z2 = np.zeros(0)
+        self.pairs = np.zeros(0, dtype=int)
+        self._calls = 0
+        self._factor: float | None = None
+
+    def observe(self, pair_keys: np.ndarray, z: np.ndarray) -> None:
+        # a pair twice in one update (it spanned two rounds) counts once: its last residual
+        keys, z = pair_keys, np.clip(z, -self.kernel_k, self.kernel_k)
+        slot = self.slot
+        new = [k for k in dict.fromkeys(keys.tolist()) if k not in slot]
+        for k in new:
+            slot[k] = len(slot)
+        if new:
+            grow = len(new)
+            self.last = np.concatenate([self.last, np.full(grow, np.nan)])
+            self.zz = np.concatenate([self.zz, np.zeros(grow)])
+            self.z2 = np.concatenate([self.z2, np.ones(grow)])
+            self.pairs = np.concatenate([self.pairs, np.zeros(grow, dtype=int)])
+        idx = np.array([slot[k] for k in keys.tolist()])
+        seen = ~np.isnan(self.last[idx])
+        i, zi = idx[seen], z[seen]
+        self.zz[i] += ALPHA * (zi * self.last[i] - self.zz[i])
+        self.z2[i] += ALPHA * (zi * zi - self.z2[i])
+        self.pairs[i] += 1
+        first_time = idx[~seen]
+        self.z2[first_time] = z[~seen] ** 2
+        self.last[idx] = z
+
+    def variance_factor(self) -> float:
+        """(1 + rho) / (1 - rho) over the pairs, weighted by their residuals; recomputed
+        every `REFRESH` updates (it moves by `ALPHA` an update)."""
+        self._calls += 1
+        if self._calls % REFRESH == 1 or self._factor is None:
+            self._factor = self._compute()
+        return self._factor
+
+    def _compute(self) -> float:
+        weight = self.pairs.sum()
+        if weight == 0:
+            return 1.0
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rho = np.where(
+                (self.pairs >= MIN_PAIRS) & (self.z2 > 0),
+                np.clip(self.zz / self.z2, 0, MAX_RHO),
+                0.0,
+            )
+        return float(np.sum(self.pairs * (1 + rho) / (1 - rho)) / weight)

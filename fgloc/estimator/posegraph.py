@@ -34,6 +34,7 @@ import gtsam
 import numpy as np
 from scipy.optimize import least_squares
 
+from factors import huber_weights
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate, Odometry, Range, mat3, vec3
 from fgloc.core.results import NodeStatus
@@ -317,7 +318,7 @@ def _robust_line(
         wd = design * w[:, None]
         coef = np.linalg.solve(design.T @ wd, wd.T @ y)
         z = (y - design @ coef) / sigma
-        w = np.where(np.abs(z) <= k, 1.0, k / np.maximum(np.abs(z), 1e-12)) / sigma**2
+        w = huber_weights(z, k) / sigma**2
     z = (y - design @ coef) / sigma
     dof = max(len(y) - 2, 1)
     scale2 = max(float(np.sum(w * sigma**2 * z**2)) / dof, 1.0)  # the residuals' own spread

@@ -89,14 +89,20 @@ class FrameFit:
         return np.linalg.eigh((R + R.T) / 2)[1][:, -1]  # the eigenvector of eigenvalue 1
 
 
-def fit_rigid(est_p: np.ndarray, truth_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def fit_rigid(
+    est_p: np.ndarray, truth_p: np.ndarray, proper: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """The proper rotation R and translation t minimising sum |R est_p + t - truth_p|^2
-    (Kabsch; the sign guard turns a best reflection into the best rotation)."""
+    (Kabsch; the sign guard turns a best reflection into the best rotation). Not `proper`:
+    the best rotation or reflection (a point set known up to its mirror image)."""
     mu_e, mu_t = est_p.mean(axis=0), truth_p.mean(axis=0)
     H = (est_p - mu_e).T @ (truth_p - mu_t)
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    if proper:
+        d = np.sign(np.linalg.det(Vt.T @ U.T))
+        R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    else:
+        R = (U @ Vt).T
     return R, mu_t - R @ mu_e
 
 

@@ -31,6 +31,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 
 from factors.peer import body_unit
 from fgloc.core.records import Peer
+from fgloc.eval.align import fit_rigid
 from fgloc.systems.locate3d.relax import relax_group
 from fgloc.systems.locate3d.rigidity import WORLD, Determinacy, Step
 
@@ -249,7 +250,7 @@ def _scale_component(
     if len(known) >= 4:
         src = xyz[known]
         dst = np.array([world_p[members[k]] for k in known])
-        turn, shift = _kabsch(src, dst)
+        turn, shift = fit_rigid(src, dst, proper=False)
         xyz = xyz @ turn.T + shift
     for k, n in enumerate(members):
         if n in alone:
@@ -267,14 +268,6 @@ def _landmark_mds(far: np.ndarray, marks: list[int]) -> np.ndarray:
     scale = np.sqrt(np.maximum(values[top], 1e-12))
     pseudo = vectors[:, top] / scale  # (landmarks, 3)
     return -0.5 * (sq - lm.mean(axis=1, keepdims=True)).T @ pseudo
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rotation or reflection and shift taking src onto dst (least squares)."""
-    s0, d0 = src.mean(axis=0), dst.mean(axis=0)
-    u, _, vt = np.linalg.svd((src - s0).T @ (dst - d0))
-    turn = (u @ vt).T
-    return turn, d0 - turn @ s0
 
 
 def _trilaterate(centres: np.ndarray, ranges: np.ndarray) -> np.ndarray:

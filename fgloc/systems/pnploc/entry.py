@@ -17,6 +17,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import chi2
 
+from factors import huber_cost
+
 CHI2_P = 0.999  # a fit this unlikely is not the tag's (an NLOS excess, a moved anchor)
 HUBER_K = 1.5  # sigmas: where the robust fit stops trusting a residual quadratically
 INLIER_SIGMAS = 3.0  # a TDoA farther than this from the robust fit is not used
@@ -134,7 +136,7 @@ def _starts(prob: _Problem) -> list[np.ndarray]:
     dist_b = np.linalg.norm(prob.world_b[None, :, :] - grid[:, None, :], axis=2)
     dist_a = np.linalg.norm(prob.world_a[None, :, :] - grid[:, None, :], axis=2)
     z = np.abs((dist_b - dist_a - prob.tdoa_m[None, :]) / prob.sigma_m[None, :])
-    cost = np.where(z <= HUBER_K, 0.5 * z**2, HUBER_K * (z - 0.5 * HUBER_K)).sum(axis=1)
+    cost = huber_cost(z, HUBER_K).sum(axis=1)
     cell = max(float(hi[0] - lo[0]), float(hi[1] - lo[1]), 1.0) / GRID_CELLS
     chosen: list[np.ndarray] = []
     for k in np.argsort(cost):

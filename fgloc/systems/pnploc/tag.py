@@ -38,10 +38,11 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import chi2
 
+from factors import huber_weights
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, mat3, vec3
 from fgloc.core.results import NodeStatus
-from fgloc.estimator.correlation import ALPHA, MAX_RHO, MIN_PAIRS
+from fgloc.estimator.correlation import PairCorrelation
 from fgloc.estimator.gate import GATE_CHI2_1DOF
 from fgloc.estimator.graph import MotionModel
 from fgloc.estimator.pending import entry_prior
@@ -88,67 +89,6 @@ class _Batch:
         )
 
 
-REFRESH = 5
-
-
-class _Persistence:
-    """Lag-one correlation of each anchor pair's normalised residuals, vectorised (the
-    arithmetic of `fgloc.estimator.correlation.ResidualCorrelation`)."""
-
-    def __init__(self, kernel_k: float) -> None:
-        self.kernel_k = kernel_k
-        self.slot: dict[int, int] = {}
-        self.last = np.zeros(0)
-        self.zz = np.zeros(0)
-        self.z2 = np.zeros(0)
-        self.pairs = np.zeros(0, dtype=int)
-        self._calls = 0
-        self._factor: float | None = None
-
-    def observe(self, pair_keys: np.ndarray, z: np.ndarray) -> None:
-        # a pair twice in one update (it spanned two rounds) counts once: its last residual
-        keys, z = pair_keys, np.clip(z, -self.kernel_k, self.kernel_k)
-        slot = self.slot
-        new = [k for k in dict.fromkeys(keys.tolist()) if k not in slot]
-        for k in new:
-            slot[k] = len(slot)
-        if new:
-            grow = len(new)
-            self.last = np.concatenate([self.last, np.full(grow, np.nan)])
-            self.zz = np.concatenate([self.zz, np.zeros(grow)])
-            self.z2 = np.concatenate([self.z2, np.ones(grow)])
-            self.pairs = np.concatenate([self.pairs, np.zeros(grow, dtype=int)])
-        idx = np.array([slot[k] for k in keys.tolist()])
-        seen = ~np.isnan(self.last[idx])
-        i, zi = idx[seen], z[seen]
-        self.zz[i] += ALPHA * (zi * self.last[i] - self.zz[i])
-        self.z2[i] += ALPHA * (zi * zi - self.z2[i])
-        self.pairs[i] += 1
-        first_time = idx[~seen]
-        self.z2[first_time] = z[~seen] ** 2
-        self.last[idx] = z
-
-    def variance_factor(self) -> float:
-        """(1 + rho) / (1 - rho) over the pairs, weighted by their residuals; recomputed
-        every `REFRESH` updates (it moves by `ALPHA` an update)."""
-        self._calls += 1
-        if self._calls % REFRESH == 1 or self._factor is None:
-            self._factor = self._compute()
-        return self._factor
-
-    def _compute(self) -> float:
-        weight = self.pairs.sum()
-        if weight == 0:
-            return 1.0
-        with np.errstate(invalid="ignore", divide="ignore"):
-            rho = np.where(
-                (self.pairs >= MIN_PAIRS) & (self.z2 > 0),
-                np.clip(self.zz / self.z2, 0, MAX_RHO),
-                0.0,
-            )
-        return float(np.sum(self.pairs * (1 + rho) / (1 - rho)) / weight)
-
-
 class TagFilter:
     def __init__(
         self,
@@ -173,7 +113,7 @@ class TagFilter:
         self.turn_until = -np.inf
         self.pending: _Batch | None = None
         self.recent: deque[tuple[float, int, frozenset[int]]] = deque()  # sharing window
-        self.persistence = _Persistence(self.config.range.kernel_k)
+        self.persistence = PairCorrelation(self.config.range.kernel_k)
         self.first_t, self.last_t, self.measured = np.inf, -np.inf, 0
         self.misfits = 0  # updates in a row that kept under `MIN_KEPT_SHARE` of their TDoAs
         self.z_new = False  # a height arrived since the last update
@@ -448,7 +388,7 @@ class TagFilter:
             h, H = at_prior if i == 0 else self._model(x, b)
             r = b.tdoa_m - h
             z = np.abs(r) / sd
-            w = np.where(z <= k, 1.0, k / np.maximum(z, 1e-12))  # as `factors.huber_weight`
+            w = huber_weights(z, k)
             wd = w / (b.var_m2 * shared)
             info = info_prior + H.T @ (wd[:, None] * H)
             step = np.linalg.solve(info, info_prior @ (x_prior - x) + H.T @ (wd * r))

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from factors import huber_weights
+
 KNOT_S = 0.5
 # a walker's distance track has at most this many knots (a sweep of ten minutes): its dense
 # Jacobian grows with their square, and a longer "sweep" is a clock jump, not a hover
@@ -139,7 +141,7 @@ class _Model:
     def reweigh(self, theta: np.ndarray) -> None:
         e = self.range_error(theta) / self.data.sigma_m
         k = np.where(e > 0, KERNEL_LONG, KERNEL_SHORT)
-        self.weights = np.where(np.abs(e) <= k, 1.0, k / np.maximum(np.abs(e), 1e-12))
+        self.weights = huber_weights(e, k)
         if self.moving and len(theta) > 4:
             self.set_prior_sigma(theta)
             p = np.abs(self._prior(theta))

@@ -27,6 +27,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2
 
+from factors import huber_weights
 from fgloc.core.timebase import TIME_EPS_S, elapsed_exceeds, elapsed_reaches
 
 HUBER_K = 2.0  # robust kernel on normalised residuals: NLOS and outliers do not make turns
@@ -203,7 +204,7 @@ def _fit(
     for _ in range(ITERATIONS):
         u, r = _unit_and_residual(rows, legs, theta, z)
         x = r / rows.sigma_m
-        w = _huber_weights(x)
+        w = huber_weights(x, HUBER_K)
         jac = (legs[..., :, None] * u[..., None, :2]).reshape(m, n, 2 * n_legs)
         jac /= rows.sigma_m[:, None]
         jw_t = np.swapaxes(jac * w[..., None], 1, 2)
@@ -224,11 +225,6 @@ def _unit_and_residual(
     diff = np.concatenate([xy, np.full(xy.shape[:2] + (1,), z)], axis=2) - rows.other
     dist = np.maximum(np.linalg.norm(diff, axis=2), 1e-6)
     return diff / dist[..., None], dist - rows.range_m
-
-
-def _huber_weights(x: np.ndarray) -> np.ndarray:
-    a = np.abs(x)
-    return np.where(a <= HUBER_K, 1.0, HUBER_K / np.maximum(a, 1e-12))
 
 
 def _huber_cost(x: np.ndarray) -> np.ndarray:
