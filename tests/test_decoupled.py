@@ -9,9 +9,11 @@ import pytest
 from fgloc.core.config import EstimatorConfig, load_config
 from fgloc.core.errors import WorkerError
 from fgloc.core.records import Anchor, Fix, Peer, Range
+from fgloc.estimator.chains import ExternalState, MotionModel
 from fgloc.estimator.decoupled import DecoupledTracker
+from fgloc.estimator.delta import AddResult
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import AddResult, ExternalState, GraphBuilder, MotionModel
+from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.graphpool import ProcessPool
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import iter_rounds

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from fgloc.core.config import load_config
-from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
+from fgloc.estimator.chains import MotionModel
+from fgloc.estimator.delta import AddResult
+from fgloc.estimator.graph import GraphBuilder
 
 STILL = MotionModel.constant(1e-4, 1e-4)
 

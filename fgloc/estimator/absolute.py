@@ -12,8 +12,10 @@ import numpy as np
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Anchor, Fix
 from fgloc.core.results import NodeStatus
+from fgloc.estimator.chains import MotionModel
+from fgloc.estimator.delta import AddResult
 from fgloc.estimator.geometry import anchor_geometry
-from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
+from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.pending import PendingNode
 from fgloc.estimator.policy import Plugin
 

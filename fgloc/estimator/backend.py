@@ -9,7 +9,7 @@ import gtsam
 import numpy as np
 
 from fgloc.core.keys import ANCHOR_CHAR, BIAS_CHAR, EXTERNAL_CHAR, POSITION_CHAR, VELOCITY_CHAR
-from fgloc.estimator.graph import GraphDelta
+from fgloc.estimator.delta import GraphDelta
 
 NEVER = 1e9
 WILDFIRE_M = 0.01

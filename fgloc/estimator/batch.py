@@ -32,19 +32,12 @@ from fgloc.core.records import (
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, merged_values
+from fgloc.estimator.chains import Chain, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
+from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.gate import GATE_CHI2_1DOF
-from fgloc.estimator.graph import (
-    AddedRange,
-    AddResult,
-    Chain,
-    GraphBuilder,
-    GraphDelta,
-    Reweighable,
-    interval_prior,
-    intervals_to_loosen,
-)
+from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import end_at, refine

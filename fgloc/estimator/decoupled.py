@@ -47,8 +47,8 @@ from fgloc.core.records import (
     record_time,
 )
 from fgloc.core.results import NodeStatus, RoundResult
+from fgloc.estimator.chains import ExternalState
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import ExternalState
 from fgloc.estimator.graphpool import GraphJob, GraphOutput, LocalPool, ProcessPool
 from fgloc.estimator.policy import PluginFactory, PolicyFactory
 

@@ -22,8 +22,10 @@ from fgloc.core.records import TYPE_NAMES, Altitude, Anchor, Fix, Range, Record,
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.absolute import Absolute
+from fgloc.estimator.chains import MotionModel
+from fgloc.estimator.delta import AddResult
 from fgloc.estimator.gate import InnovationGate
-from fgloc.estimator.graph import AddResult, GraphBuilder, MotionModel
+from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.lifecycle import Lifecycle
 from fgloc.estimator.pending import PendingNode
 from fgloc.estimator.policy import Plugin, PluginFactory, RoundEvents

@@ -12,252 +12,31 @@ interpolation is exactly TrackIO's eq. (3).
 
 from __future__ import annotations
 
-import bisect
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
-from enum import Enum
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
 
-from factors import RangeEnd, motion_prior_factor
 from factors.registry import MODELS, MeasurementModel
-from fgloc.core.config import EstimatorConfig, MotionConfig
+from fgloc.core.config import EstimatorConfig
 from fgloc.core.keys import KeyAllocator
 from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.estimator.attach import Located, Where, interpolated, psd, range_end
+from fgloc.estimator.biases import FixBiases
+from fgloc.estimator.chains import (
+    SAME_TIME_S,
+    Chain,
+    ExternalState,
+    ExternalStates,
+    Keyframe,
+    MotionModel,
+    interval_prior,
+    intervals_to_loosen,
+)
+from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
 
-SAME_TIME_S = 1e-6
 MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time
-
-
-@dataclass(frozen=True)
-class ExternalState:
-    """A node estimated by another graph (upstream), as that graph gives it: a position at
-    `t`, its velocity and the position's covariance (m^2)."""
-
-    node_id: str
-    t: float
-    world_p: np.ndarray
-    world_v: np.ndarray
-    cov_p: np.ndarray
-    q_m2_s3: np.ndarray | None = None  # its motion noise, to grow the covariance with time
-
-    def at(self, t: float) -> np.ndarray:
-        return self.world_p + (t - self.t) * self.world_v
-
-    def cov_at(self, t: float) -> np.ndarray:
-        """The position covariance at `t`, grown by the motion noise (white-noise
-        acceleration: q |dt|^3 / 3) for the time it is moved on."""
-        if self.q_m2_s3 is None:
-            return self.cov_p
-        return self.cov_p + np.diag(self.q_m2_s3) * abs(t - self.t) ** 3 / 3.0
-
-
-class ExternalStates:
-    """The states of other graphs' nodes that this graph's measurements name, by node and time
-    (a range to the UAV in a node's graph: the UAV as its own graph solved it then). The
-    nearest state in time is used, moved on by its velocity; those older than `keep_s` go."""
-
-    def __init__(self, keep_s: float = 30.0) -> None:
-        self.keep_s = keep_s
-        self._by_node: dict[str, list[ExternalState]] = {}
-
-    def __contains__(self, node_id: object) -> bool:
-        return node_id in self._by_node
-
-    def put(self, node_id: str, state: ExternalState) -> None:
-        states = self._by_node.setdefault(node_id, [])
-        i = bisect.bisect_left([s.t for s in states], state.t)
-        if i < len(states) and abs(states[i].t - state.t) <= SAME_TIME_S:
-            states[i] = state
-        else:
-            states.insert(i, state)
-
-    def nearest(self, node_id: str, t: float) -> ExternalState:
-        states = self._by_node[node_id]
-        times = [s.t for s in states]
-        i = bisect.bisect_left(times, t)
-        near = [j for j in (i - 1, i) if 0 <= j < len(states)]
-        return states[min(near, key=lambda j: abs(times[j] - t))]
-
-    def prune(self, now: float) -> None:
-        for node_id in list(self._by_node):
-            kept = [s for s in self._by_node[node_id] if s.t >= now - self.keep_s]
-            self._by_node[node_id] = kept or self._by_node[node_id][-1:]
-
-    def var_h(self, node_id: str, t: float) -> float:
-        """Variance (m^2, per horizontal axis) of the node's position near `t`."""
-        cov = self.nearest(node_id, t).cov_at(t)
-        return 0.5 * float(cov[0, 0] + cov[1, 1])
-
-
-@dataclass
-class Keyframe:
-    t: float
-    key_p: int
-    key_v: int
-    p: np.ndarray
-    v: np.ndarray
-    q_in: np.ndarray | None = None  # motion noise of the interval ending here
-    # the motion prior of that interval: its place in its delta's factors, and in the
-    # solver's graph once solved (-1: not known), so that a turn can loosen it
-    motion_slot: int = -1
-    motion_index: int = -1
-    stamp: float = 0.0  # the solver's timestamp of its keys (a chain's newest: refreshed)
-    # points of other graphs' nodes measured from this keyframe: stamped with it, so a
-    # windowed solver marginalises them together (a point left alone with its keyframe
-    # gone is a variable without factors, which iSAM2's marginalisation cannot remove)
-    externals: list[int] = field(default_factory=list)
-
-
-@dataclass(frozen=True)
-class MotionModel:
-    """How a node's motion noise is chosen per interval (see MotionConfig)."""
-
-    q_static_xy: float
-    q_move_xy: float
-    speed_ref_mps: float
-    q_turn_xy: float
-    q_z: float
-
-    @classmethod
-    def constant(cls, q_xy: float, q_z: float) -> MotionModel:
-        return cls(q_xy, q_xy, 1.0, q_xy, q_z)
-
-    @classmethod
-    def of_node(cls, m: MotionConfig, node_id: str, has_fixes: bool = False) -> MotionModel:
-        """A node's model: its override, the fast one of nodes with absolute fixes, or the
-        indoor one whose noise grows with speed."""
-        if node_id in m.overrides:
-            return cls.constant(*m.overrides[node_id])
-        if has_fixes:
-            return cls.constant(m.q_fixed_xy, m.q_fixed_z)
-        return cls(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
-
-    def q(self, speed_mps: float, turning: bool) -> np.ndarray:
-        if turning:
-            q_xy = self.q_turn_xy
-        else:
-            w = min(1.0, speed_mps / self.speed_ref_mps)
-            q_xy = self.q_static_xy + w * (self.q_move_xy - self.q_static_xy)
-        return np.array([q_xy, q_xy, self.q_z])
-
-
-@dataclass
-class Chain:
-    """The live keyframes of one node, oldest first, and its motion model."""
-
-    node_id: str
-    motion: MotionModel
-    keyframes: list[Keyframe] = field(default_factory=list)
-    times: list[float] = field(default_factory=list)  # the keyframes' times, for bisection
-    turn_until: float = -np.inf
-
-    @property
-    def newest(self) -> Keyframe:
-        return self.keyframes[-1]
-
-    def append(self, kf: Keyframe) -> None:
-        self.keyframes.append(kf)
-        self.times.append(kf.t)
-
-    def keep(self, keyframes: list[Keyframe]) -> None:
-        self.keyframes = keyframes
-        self.times = [kf.t for kf in keyframes]
-
-    def index_at_or_before(self, t: float) -> int:
-        return bisect.bisect_right(self.times, t + SAME_TIME_S) - 1
-
-    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """Position and velocity at `t`, extrapolated from the nearest keyframe before it."""
-        kf = self.keyframes[max(self.index_at_or_before(t), 0)]
-        return kf.p + (t - kf.t) * kf.v, kf.v
-
-
-class Where(Enum):
-    POINT = "point"  # a keyframe at the measurement's time
-    BETWEEN = "between"  # between two live keyframes: interpolate
-    LATER = "later"  # just after the newest keyframe: wait for the next
-    TOO_OLD = "too old"  # before every live keyframe
-    EXTERNAL = "external"  # a node of another graph: a point with its prior, at that time
-
-
-@dataclass(frozen=True)
-class Located:
-    """Where one end of a measurement attaches to the graph."""
-
-    where: Where
-    key_p: int | None = None  # the keyframe (POINT) or the one before (BETWEEN)
-    key_v: int | None = None
-    before: Keyframe | None = None
-    after: Keyframe | None = None
-    t: float = 0.0
-    external: ExternalState | None = None
-
-
-class AddResult(Enum):
-    ADDED = "added"
-    DEFERRED = "deferred"
-    TOO_OLD = "too old"
-
-
-@dataclass
-class AddedRange:
-    """A range that went into the graph, kept to compute its residual after the solve."""
-
-    t: float
-    a: str
-    b: str
-    range_m: float
-    sigma_m: float
-    end_a: RangeEnd
-    end_b: RangeEnd
-    weight: float = 1.0  # the robust weight it was given from its innovation
-    innovation_m: float | None = None
-    innovation_sigma_m: float | None = None
-    interpolated: bool = False  # its factor holds `weight` (no kernel; `Reweighable`)
-
-
-@dataclass
-class Reweighable:
-    """An interpolated range, whose factor cannot carry a robust kernel: its weight is kept
-    here and re-decided at the current estimate (`build(weight)` makes its factor anew).
-    `slot` is its place in the delta's factors; the solver fills in `index`, its place in the
-    solver's graph."""
-
-    t: float
-    range_m: float
-    sigma_m: float  # the range's own sigma
-    kernel_sigma_m: float  # the width the Huber kernel is taken at (the innovation's sigma)
-    weight: float
-    end_a: RangeEnd
-    end_b: RangeEnd
-    build: Callable[[float], gtsam.NonlinearFactor]
-    slot: int
-    index: int = -1
-
-
-@dataclass
-class BiasChain:
-    """The wandering error of one node's fixes: one state per step, linked by a
-    random walk or a Gauss-Markov step (`GraphBuilder._bias_step`)."""
-
-    node_id: str
-    steps: list[tuple[float, int]] = field(default_factory=list)  # (start time, key)
-
-
-@dataclass
-class GraphDelta:
-    """What the builder added since the last `take()`: for one solver update."""
-
-    factors: gtsam.NonlinearFactorGraph = field(default_factory=gtsam.NonlinearFactorGraph)
-    values: gtsam.Values = field(default_factory=gtsam.Values)
-    stamps: dict[int, float] = field(default_factory=dict)
-    ranges: list[AddedRange] = field(default_factory=list)
-    new_keyframes: dict[str, list[Keyframe]] = field(default_factory=dict)
-    reweighable: list[Reweighable] = field(default_factory=list)
-    removals: list[int] = field(default_factory=list)  # solver indices of replaced factors
-    motion: list[Keyframe] = field(default_factory=list)  # motion priors added (slots set)
 
 
 @dataclass
@@ -279,7 +58,8 @@ class GraphBuilder:
         self.externals = ExternalStates()
         self.chains: dict[str, Chain] = {}
         self.retired: list[Chain] = []
-        self.biases: dict[str, BiasChain] = {}
+        self.fix_biases = FixBiases(config.fix, self.keys)
+        self.biases = self.fix_biases.chains  # node -> its fixes' bias states
         self.deferred: list[Deferred] = []
         self._by_key: dict[int, Keyframe] = {}
         self.delta = GraphDelta()
@@ -381,7 +161,7 @@ class GraphBuilder:
                 )
             )
         elif result == AddResult.ADDED:
-            ra, rb = _range_end(end_a, self._attached[0]), _range_end(end_b, self._attached[1])
+            ra, rb = range_end(end_a, self._attached[0]), range_end(end_b, self._attached[1])
             self.delta.ranges.append(
                 AddedRange(t, a, b, range_m, sigma_m, ra, rb, weight, innovation_m, kernel_sigma_m)
             )
@@ -444,7 +224,7 @@ class GraphBuilder:
         end = self._locate(node_id, t)
         sigma = np.broadcast_to(sigma, (3,)).astype(float)
         cfg = self.config.fix
-        key_b = self._bias_key(node_id, t, sigma) if cfg.bias else None
+        key_b = self.fix_biases.key(node_id, t, sigma, self.delta) if cfg.bias else None
 
         def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
             if key_b is not None:
@@ -622,7 +402,7 @@ class GraphBuilder:
         ) -> gtsam.NonlinearFactor:
             factor = make(keys, bool(wraps))
             for end, key_i, key_j in wraps:
-                factor = _interpolated(factor, end, key_i, key_j)
+                factor = interpolated(factor, end, key_i, key_j)
             return factor
 
         self.delta.factors.add(compose(inner))
@@ -660,7 +440,7 @@ class GraphBuilder:
         it to what it reports instead). Stamped with the keyframe that holds it."""
         key = self.keys.external()
         world_p = state.at(t)
-        noise = gtsam.noiseModel.Gaussian.Covariance(_psd(np.asarray(state.cov_at(t), dtype=float)))
+        noise = gtsam.noiseModel.Gaussian.Covariance(psd(np.asarray(state.cov_at(t), dtype=float)))
         self.delta.factors.add(gtsam.PriorFactorPoint3(key, world_p, noise))
         self.delta.values.insert(key, world_p)
         self.delta.stamps[key] = t if holder is None else holder.stamp
@@ -707,107 +487,3 @@ class GraphBuilder:
         self.delta.factors.add(interval_prior(prev, kf))
         kf.motion_slot, kf.motion_index = self.delta.factors.size() - 1, -1
         self.delta.motion.append(kf)
-
-    def _bias_key(self, node_id: str, t: float, sigma: np.ndarray) -> int:
-        chain = self.biases.setdefault(node_id, BiasChain(node_id))
-        if chain.steps and not elapsed_reaches(chain.steps[-1][0], t, self.config.fix.bias_step_s):
-            return chain.steps[-1][1]
-        key = self.keys.bias(node_id)
-        zero = np.zeros(3)
-        if chain.steps:
-            t_prev, key_prev = chain.steps[-1]
-            self.delta.factors.add(self._bias_step(key_prev, key, max(t - t_prev, 1e-3), sigma))
-        else:
-            noise = gtsam.noiseModel.Diagonal.Sigmas(sigma)
-            self.delta.factors.add(gtsam.PriorFactorPoint3(key, zero, noise))
-        chain.steps.append((t, key))
-        self.delta.values.insert(key, zero)
-        self.delta.stamps[key] = t
-        return key
-
-    def _bias_step(
-        self, key_prev: int, key: int, dt_s: float, sigma: np.ndarray
-    ) -> gtsam.NonlinearFactor:
-        """How a fix bias moves over `dt_s`: a first-order Gauss-Markov process of the fix's
-        own sigma and correlation time `fix.bias_tau_s` (b' = phi b + w, phi = exp(-dt/tau),
-        w of variance sigma^2 (1 - phi^2): it wanders, but stays near its sigma), a linear
-        factor; with tau 0, a random walk of `fix.bias_walk_m_sqrt_s`."""
-        cfg = self.config.fix
-        if cfg.bias_tau_s <= 0.0:
-            step = cfg.bias_walk_m_sqrt_s * np.sqrt(dt_s)
-            noise = gtsam.noiseModel.Isotropic.Sigma(3, step)
-            return gtsam.BetweenFactorPoint3(key_prev, key, np.zeros(3), noise)
-        phi = float(np.exp(-dt_s / cfg.bias_tau_s))
-        walk = gtsam.noiseModel.Diagonal.Sigmas(sigma * np.sqrt(1.0 - phi**2))
-        linear = gtsam.JacobianFactor(key_prev, phi * np.eye(3), key, -np.eye(3), np.zeros(3), walk)
-        at_zero = gtsam.Values()
-        at_zero.insert(key_prev, np.zeros(3))
-        at_zero.insert(key, np.zeros(3))
-        return gtsam.LinearContainerFactor(linear, at_zero)
-
-
-PSD_FLOOR_M2 = 1e-6
-
-
-def interval_prior(prev: Keyframe, kf: Keyframe) -> gtsam.NonlinearFactor:
-    """The motion prior of the interval from `prev` to `kf`, with `kf`'s motion noise."""
-    assert kf.q_in is not None
-    return motion_prior_factor(prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, kf.q_in)
-
-
-def intervals_to_loosen(
-    chain: Chain, t0: float, t1: float, edge_t: float = -np.inf
-) -> list[tuple[Keyframe, Keyframe, np.ndarray]]:
-    """The intervals (keyframe before, keyframe after, the turn's motion noise) of a chain
-    that overlap `t0`..`t1`, start after `edge_t`, are in a solver's graph (their motion
-    prior's index is known) and do not have the turn's noise already."""
-    out = []
-    for prev, kf in zip(chain.keyframes, chain.keyframes[1:], strict=False):
-        if kf.t < t0 or prev.t > t1 or prev.t < edge_t or kf.motion_index < 0:
-            continue
-        q = chain.motion.q(float(np.linalg.norm(prev.v[:2])), True)
-        if kf.q_in is None or not np.all(kf.q_in >= q):
-            out.append((prev, kf, q))
-    return out
-
-
-def _psd(cov: np.ndarray) -> np.ndarray:
-    """`cov` made symmetric with eigenvalues of at least PSD_FLOOR_M2 (as it is if they are)."""
-    sym = 0.5 * (cov + cov.T)
-    try:
-        np.linalg.cholesky(sym - PSD_FLOOR_M2 * np.eye(len(sym)))
-        return sym
-    except np.linalg.LinAlgError:
-        w, u = np.linalg.eigh(sym)
-        return (u * np.maximum(w, PSD_FLOOR_M2)) @ u.T
-
-
-def _interpolated(
-    inner: gtsam.NonlinearFactor, end: Located, key_i: int, key_j: int
-) -> gtsam.NonlinearFactor:
-    """Wrap `inner` so that its state `key_i` is the GP interpolation at `end.t` between the
-    keyframes around it."""
-    before, after = end.before, end.after
-    assert before is not None and after is not None and after.q_in is not None
-    assert isinstance(inner, gtsam.NoiseModelFactor)
-    return gtsam.WnoaInterpFactorPoint3(
-        inner,
-        {
-            gtsam.StateData(before.key_p, before.key_v, before.t),
-            gtsam.StateData(after.key_p, after.key_v, after.t),
-        },
-        {gtsam.StateData(key_i, key_j, end.t)},
-        after.q_in,
-        True,
-    )
-
-
-def _range_end(end: Located, key: int | None = None) -> RangeEnd:
-    """The end of a range as seen after the solve: a keyframe and a time offset from it
-    (an external point: the key it was given)."""
-    if end.where == Where.EXTERNAL:
-        return RangeEnd(key)
-    if end.where == Where.BETWEEN:
-        assert end.before is not None
-        return RangeEnd(end.before.key_p, end.before.key_v, end.t - end.before.t)
-    return RangeEnd(end.key_p, end.key_v, 0.0)

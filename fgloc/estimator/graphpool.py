@@ -19,7 +19,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import WorkerError
 from fgloc.core.records import Record
 from fgloc.core.results import NodeStatus, RoundResult
-from fgloc.estimator.graph import ExternalState
+from fgloc.estimator.chains import ExternalState
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.policy import PluginFactory, PolicyFactory
 

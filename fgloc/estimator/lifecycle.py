@@ -21,8 +21,9 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Range, Tdoa
 from fgloc.core.results import NodeStatus
 from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
+from fgloc.estimator.chains import MotionModel
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
-from fgloc.estimator.graph import GraphBuilder, MotionModel
+from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
 from fgloc.estimator.pending import (
     PendingNode,

@@ -18,17 +18,11 @@ from fgloc.core.records import Estimate, Record, mat3, record_time, vec3
 from fgloc.core.results import NodeDiagnostics, NodeStatus, RangeResidual, RoundResult
 from fgloc.core.timebase import elapsed_exceeds
 from fgloc.estimator.backend import FixedLagBackend
+from fgloc.estimator.chains import Chain, ExternalState, Keyframe
 from fgloc.estimator.correlation import ResidualCorrelation
+from fgloc.estimator.delta import AddedRange, GraphDelta, Reweighable
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import (
-    AddedRange,
-    Chain,
-    ExternalState,
-    GraphBuilder,
-    GraphDelta,
-    Keyframe,
-    Reweighable,
-)
+from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 
 

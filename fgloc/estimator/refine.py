@@ -22,7 +22,7 @@ import gtsam
 import numpy as np
 
 from factors import RangeEnd, end_position
-from fgloc.estimator.graph import Reweighable
+from fgloc.estimator.delta import Reweighable
 
 WeightFn = Callable[[float, float], float]  # (residual m, sigma m) -> weight in (0, 1]
 SETTLED_RATIO = 1.25  # a weight within this factor of its factor's is left as it is

@@ -42,9 +42,9 @@ from factors import huber_weights
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Anchor, Estimate, Record, Tdoa, TwrOverheard, mat3, vec3
 from fgloc.core.results import NodeStatus
+from fgloc.estimator.chains import MotionModel
 from fgloc.estimator.correlation import PairCorrelation
 from fgloc.estimator.gate import GATE_CHI2_1DOF
-from fgloc.estimator.graph import MotionModel
 from fgloc.estimator.pending import entry_prior
 from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position
 from fgloc.systems.pnploc.gdop import gdop_of_gradients, tdoa_gradients
