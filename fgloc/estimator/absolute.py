@@ -4,40 +4,12 @@ enters). A fix or height of an anchor is counted and not used."""
 
 from __future__ import annotations
 
-from collections import Counter
-from typing import Protocol
-
 import numpy as np
 
-from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Altitude, Anchor, Fix
 from fgloc.core.results import NodeStatus
-from fgloc.estimator.chains import MotionModel
-from fgloc.estimator.delta import AddResult
 from fgloc.estimator.geometry import anchor_geometry
-from fgloc.estimator.graph import GraphBuilder
-from fgloc.estimator.pending import PendingNode
-from fgloc.estimator.policy import Plugin
-
-
-class Host(Protocol):
-    """What the absolute records use of the frontend they work for."""
-
-    config: EstimatorConfig
-    builder: GraphBuilder
-    status: dict[str, NodeStatus]
-    pending: dict[str, PendingNode]
-    counts: Counter[str]
-    fixed_nodes: set[str]
-    altitude_nodes: set[str]
-    last_measured: dict[str, float]
-    plugins: list[Plugin]
-
-    def warn(self, message: str) -> None: ...
-    def touch(self, node_id: str, t: float) -> NodeStatus: ...
-    def count_added(self, result: AddResult, kind: str) -> None: ...
-    def motion_of(self, node_id: str) -> MotionModel: ...
-    def now_tracking(self, node_id: str, t: float, reason: str) -> None: ...
+from fgloc.estimator.policy import Host
 
 
 class Absolute:

@@ -15,7 +15,7 @@ from factors.registry import MeasurementModel
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Range, Record, Tdoa
 from fgloc.estimator.graph import GraphBuilder
-from fgloc.estimator.policy import Plugin
+from fgloc.estimator.policy import Plugin, RangeInnovation
 
 PREDICTION_SIGMA_M = 0.3  # least uncertainty of a predicted position, for robust weights
 GATE_CHI2_1DOF = 23.9  # chi-square, 1 dof, p = 1e-6: a range this unlikely is not the node's
@@ -44,8 +44,9 @@ class InnovationGate:
         innovation = rec.range - float(np.linalg.norm(world_p[rec.a] - world_p[rec.b]))
         sigma_innovation = float(np.sqrt(sigma**2 + var_h[rec.a] + var_h[rec.b]))
         weight = self.weight("range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b))
+        seen = RangeInnovation(rec, sigma, world_p, var_h, innovation, sigma_innovation)
         for plugin in self.plugins:
-            plugin.range_innovation(rec, sigma, world_p, var_h, innovation, sigma_innovation)
+            plugin.range_innovation(seen)
         return weight, innovation, sigma_innovation
 
     def tdoa_weight(self, rec: Tdoa, sigma: float) -> float | None:

@@ -11,19 +11,12 @@ solve, so a round tries a bounded number of nodes, the best-determined first whe
 
 from __future__ import annotations
 
-from collections import Counter
 from dataclasses import replace
-from typing import Protocol
 
 import numpy as np
 
-from fgloc.core.config import EstimatorConfig
-from fgloc.core.records import Range, Tdoa
-from fgloc.core.results import NodeStatus
 from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
-from fgloc.estimator.chains import MotionModel
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
-from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
 from fgloc.estimator.pending import (
     PendingNode,
@@ -34,7 +27,7 @@ from fgloc.estimator.pending import (
     node_other_ends,
     with_inherited_error,
 )
-from fgloc.estimator.policy import EntryChoice, Plugin
+from fgloc.estimator.policy import EntryChoice, Host
 
 MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
@@ -44,23 +37,6 @@ PUT_OFF = "entry attempts put off (init.solves_per_round)"
 # one a round would reach: thousands of junk IDs worth a solve each cost bounded time
 OVERLOADED_SOLVES = 1
 VERTICAL_COS = 0.9  # a weakest direction within 26 degrees of vertical is a height
-
-
-class Host(Protocol):
-    """What the node lifecycle uses of the frontend it works for."""
-
-    config: EstimatorConfig
-    builder: GraphBuilder
-    status: dict[str, NodeStatus]
-    pending: dict[str, PendingNode]
-    counts: Counter[str]
-    fixed_nodes: set[str]
-    last_measured: dict[str, float]
-    plugins: list[Plugin]
-
-    def motion_of(self, node_id: str) -> MotionModel: ...
-    def now_tracking(self, node_id: str, t: float, reason: str) -> None: ...
-    def replay(self, node: PendingNode, t0: float, measured: list[Range | Tdoa]) -> None: ...
 
 
 class Lifecycle:

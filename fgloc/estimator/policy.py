@@ -28,6 +28,8 @@ import numpy as np
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Fix, Range, Record, Tdoa, record_time
 from fgloc.core.results import NodeStatus, RangeResidual
+from fgloc.estimator.chains import MotionModel
+from fgloc.estimator.delta import AddResult
 from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.initialize import Aperture, LvSolution
 from fgloc.estimator.pending import PendingNode
@@ -59,6 +61,20 @@ class RoundEvents:
     gated: list[tuple[Range, float]] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class RangeInnovation:
+    """A range between two tracked nodes, before it goes in or is gated: each end's
+    prediction at its time, that prediction's horizontal variance, the range's innovation
+    and the innovation's sigma."""
+
+    rec: Range
+    sigma: float
+    predicted: dict[str, np.ndarray]
+    var_h: dict[str, float]
+    innovation: float
+    sigma_innovation: float
+
+
 Refit = Callable[[np.ndarray, np.ndarray], LvSolution | None]  # (guess p, guess v) -> fit
 
 
@@ -86,17 +102,8 @@ class Plugin:
         """A measurement passed the innovation gate: `evidence_m` is what its innovation
         says of a change of motion of the `movers` (the prediction's own doubt taken out)."""
 
-    def range_innovation(
-        self,
-        rec: Range,
-        sigma: float,
-        predicted: dict[str, np.ndarray],
-        var_h: dict[str, float],
-        innovation: float,
-        sigma_innovation: float,
-    ) -> None:
-        """A range between two tracked nodes, before it goes in or is gated: each end's
-        prediction at its time and that prediction's horizontal variance."""
+    def range_innovation(self, seen: RangeInnovation) -> None:
+        """A range between two tracked nodes, before it goes in or is gated."""
 
     def admits_tdoa(self, rec: Tdoa, t: float) -> bool:
         """A TDoA between tracked ends: False drops it (the plug-in counts why)."""
@@ -138,6 +145,27 @@ class Plugin:
     def history(self, kind: str) -> list[tuple[str, float]]:
         """(node, t) of every event of `kind` so far (TrackIO's: "turn", "maneuver")."""
         return []
+
+
+class Host(Protocol):
+    """What the frontend's parts (`lifecycle.Lifecycle`, `absolute.Absolute`) use of it."""
+
+    config: EstimatorConfig
+    builder: GraphBuilder
+    status: dict[str, NodeStatus]
+    pending: dict[str, PendingNode]
+    counts: Counter[str]
+    fixed_nodes: set[str]
+    altitude_nodes: set[str]
+    last_measured: dict[str, float]
+    plugins: list[Plugin]
+
+    def warn(self, message: str) -> None: ...
+    def touch(self, node_id: str, t: float) -> NodeStatus: ...
+    def count_added(self, result: AddResult, kind: str) -> None: ...
+    def motion_of(self, node_id: str) -> MotionModel: ...
+    def now_tracking(self, node_id: str, t: float, reason: str) -> None: ...
+    def replay(self, node: PendingNode, t0: float, measured: list[Range | Tdoa]) -> None: ...
 
 
 # (configuration, the frontend hosting it) -> plug-in; a class or a picklable callable, so

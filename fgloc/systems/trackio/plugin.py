@@ -12,13 +12,13 @@ from __future__ import annotations
 import numpy as np
 
 from fgloc.core.config import EstimatorConfig
-from fgloc.core.records import Fix, Range, Record, Region
+from fgloc.core.records import Fix, Record, Region
 from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.initialize import Aperture, LvSolution
 from fgloc.estimator.lifecycle import MAX_INDOOR_SPEED_MPS
-from fgloc.estimator.policy import EntryChoice, Plugin, Refit
+from fgloc.estimator.policy import EntryChoice, Plugin, RangeInnovation, Refit
 from fgloc.systems.trackio.mirror import MirrorResolver
 from fgloc.systems.trackio.silence import Silence
 from fgloc.systems.trackio.turns import Turn, TurnDetector, TurnTestConfig
@@ -100,30 +100,20 @@ class TrackioPlugin(Plugin):
                 if node_id in self.host.builder.chains:
                     self._maneuver(node_id, t, evidence_m)
 
-    def range_innovation(
-        self,
-        rec: Range,
-        sigma: float,
-        predicted: dict[str, np.ndarray],
-        var_h: dict[str, float],
-        innovation: float,
-        sigma_innovation: float,
-    ) -> None:
+    def range_innovation(self, seen: RangeInnovation) -> None:
         if self.config.motion.turn_detector == "glr":
-            self.innovation_correlation.observe(rec.a, rec.b, innovation, sigma_innovation)
-            self._turn_samples(rec, sigma, predicted, var_h)
+            rec = seen.rec
+            self.innovation_correlation.observe(
+                rec.a, rec.b, seen.innovation, seen.sigma_innovation
+            )
+            self._turn_samples(seen)
 
-    def _turn_samples(
-        self,
-        rec: Range,
-        sigma: float,
-        predicted: dict[str, np.ndarray],
-        var_h: dict[str, float],
-    ) -> None:
-        """Each moving end's range to the other end's prediction (`predicted`, its variance
-        `var_h`: the innovation's), for the turn test; a node whose test is due is tested
+    def _turn_samples(self, seen: RangeInnovation) -> None:
+        """Each moving end's range to the other end's prediction (its variance: the
+        innovation's), for the turn test; a node whose test is due is tested
         (`fgloc.systems.trackio.turns`)."""
-        host = self.host
+        host, rec, sigma = self.host, seen.rec, seen.sigma
+        predicted, var_h = seen.predicted, seen.var_h
         for node_id, other in ((rec.a, rec.b), (rec.b, rec.a)):
             if node_id not in host.builder.chains or node_id in host.fixed_nodes:
                 continue

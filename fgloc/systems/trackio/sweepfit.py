@@ -29,6 +29,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from factors import huber_weights
+from fgloc.estimator.initialize import Aperture
 
 KNOT_S = 0.5
 # a walker's distance track has at most this many knots (a sweep of ten minutes): its dense
@@ -40,17 +41,8 @@ IRLS_PASSES = 4
 MAX_RHO = 0.9
 
 
-@dataclass(frozen=True)
-class SweepRanges:
-    """The ranges of one node in the sweep, as arrays: time, other end, range, sigma."""
-
-    t_s: np.ndarray
-    world_c: np.ndarray
-    range_m: np.ndarray
-    sigma_m: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.t_s)
+# the ranges of one node in the sweep, as arrays: time, other end, range, sigma (an aperture's)
+SweepRanges = Aperture
 
 
 @dataclass(frozen=True)
