@@ -282,3 +282,18 @@ def test_the_systems_plug_into_the_estimator_which_knows_none() -> None:
     # a node's buffered ranges go in again when it enters
     assert calls.count("time") >= timed and calls.count("anchor") >= timed
     assert {s.node_id: s.state for s in bare.status()}["n1"] == "tracking"
+
+
+def test_a_gated_range_comes_back_with_its_round_not_in_a_list_of_the_frontend() -> None:
+    """A range the innovation gate drops is an event of its round (`RoundEvents.outliers`,
+    in the round's residuals flagged "outlier"); the frontend keeps no list for callers."""
+    anchors = anchors_square()
+    records = [*anchors, *static_ranges("n1", (8.0, 9.0, 1.5), anchors, np.arange(0, 8, 0.2))]
+    tracker = OnlineTracker(load_config(), plugins=SYSTEMS)
+    for rnd in iter_rounds(records, 1 / 6):
+        tracker.update(rnd)
+    far = Range(8.1, "n1", anchors[0].id, 80.0, 0.1)
+    result = tracker.update([far])
+    assert [r.flag for r in result.residuals if r.range_m == 80.0] == ["outlier"]
+    assert tracker.update([]).residuals == []  # the next round starts afresh
+    assert not hasattr(tracker.frontend, "round_outliers")

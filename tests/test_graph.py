@@ -79,7 +79,7 @@ def test_a_gauss_markov_fix_bias_stays_near_its_sigma_where_a_random_walk_grows(
         builder = _builder(**{"fix": {"bias_tau_s": tau_s, "bias_walk_m_sqrt_s": 0.3}})
         sigma = np.full(3, 2.0)
         for t in np.arange(0.0, 600.0, 1.0):
-            builder._bias_key("n", float(t), sigma)
+            builder.fix_biases.key("n", float(t), sigma, builder.delta)
         graph, values = builder.delta.factors, builder.delta.values
         key = builder.biases["n"].steps[-1][1]
         marginals = gtsam.Marginals(graph, values)

@@ -295,13 +295,14 @@ def test_the_planned_medium_network_is_located_from_no_prior_layout() -> None:
 
 
 def test_landmark_mds_recovers_a_point_set_up_to_a_rigid_motion() -> None:
-    from fgloc.systems.locate3d.initialize import _kabsch, _landmark_mds
+    from fgloc.eval.align import fit_rigid
+    from fgloc.systems.locate3d.initialize import _landmark_mds
 
     rng = np.random.default_rng(3)
     points = rng.uniform(0, 50, (40, 3))
     far = np.linalg.norm(points[:12, None] - points[None], axis=2)  # 12 landmarks
     xyz = _landmark_mds(far, list(range(12)))
-    turn, shift = _kabsch(xyz, points)
+    turn, shift = fit_rigid(xyz, points, proper=False)  # MDS leaves the mirror image open
     assert np.allclose(xyz @ turn.T + shift, points, atol=1e-6)
 
 
