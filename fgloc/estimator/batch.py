@@ -32,19 +32,13 @@ from fgloc.core.records import (
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, merged_values
+from fgloc.estimator.chains import Chain, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.frontend import GATE_CHI2_1DOF, Frontend
-from fgloc.estimator.graph import (
-    AddedRange,
-    AddResult,
-    Chain,
-    GraphBuilder,
-    GraphDelta,
-    Reweighable,
-    interval_prior,
-    intervals_to_loosen,
-)
-from fgloc.estimator.policy import PolicyFactory, advance
+from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
+from fgloc.estimator.frontend import Frontend
+from fgloc.estimator.gate import GATE_CHI2_1DOF
+from fgloc.estimator.graph import GraphBuilder
+from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import end_at, refine
 from fgloc.estimator.rounds import iter_rounds
@@ -67,12 +61,19 @@ class BatchResult:
 class BatchSmoother:
     """Smooths a whole log; one main method, `smooth`."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory = Frontend,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
+        """`plugins`: the systems' parts in the frontend's decisions (`policy.Plugin`; the
+        batch factory, `fgloc.pipeline.loop.make_smoother`, gives every system's)."""
         self.config = config
         self.builder = GraphBuilder(config)
-        self.frontend = policy(config, self.builder, self._sigma_of)
-        if config.batch.refine_passes:  # the final solve judges them again
-            self.frontend.gated = []
+        self.frontend = policy(config, self.builder, self._sigma_of, plugins)
+        # ranges the gate dropped, for the final solve to judge again (None: not kept)
+        self._gated: list[tuple[Range, float]] | None = [] if config.batch.refine_passes else None
         self.backend = FullBackend(
             config.batch.relinearize_threshold, config.batch.relinearize_skip
         )
@@ -102,11 +103,11 @@ class BatchSmoother:
         for round_records in iter_rounds(ordered, period):
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
-            entered, _ = advance(self.frontend, self.builder, round_records, now, None, None)
-            self._turn_breaks += self.frontend.turn_breaks
-            self.frontend.turn_breaks = []
-            self.frontend.round_outliers = []  # the final solve judges the gated ranges
-            if entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
+            events = advance(self.frontend, self.builder, round_records, now, None, None)
+            self._turn_breaks += events.breaks
+            if self._gated is not None:  # the final solve judges the gated ranges
+                self._gated += events.gated
+            if events.entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now
             n_rounds += 1
@@ -139,7 +140,7 @@ class BatchSmoother:
             out.append(
                 RangeResidual(r.t, r.a, r.b, r.range_m, residual, r.sigma_m, weight, flag=flag)
             )
-        for rec, sigma in self.frontend.gated or []:
+        for rec, sigma in self._gated or []:
             if self._spans(rec.a, rec.t) and self._spans(rec.b, rec.t):
                 ends = [self.builder.predict(n, rec.t) for n in (rec.a, rec.b)]
                 residual = rec.range - float(np.linalg.norm(ends[0] - ends[1]))
@@ -256,7 +257,7 @@ class BatchSmoother:
         chi-square bound, on the range's own sigma) go into the graph with their robust
         weight at that solution; returns how many (their new keyframes, if any, are added to
         `self._final`)."""
-        gated, self.frontend.gated = self.frontend.gated or [], []
+        gated, self._gated = self._gated or [], []
         still_out: list[tuple[Range, float]] = []
         if not gated:
             return 0
@@ -286,7 +287,7 @@ class BatchSmoother:
                 rec.t, rec.a, rec.b, rec.range, sigma, weight, kernel_sigma_m=sigma
             )
             admitted += int(result == AddResult.ADDED)
-        self.frontend.gated = still_out
+        self._gated = still_out
         self.builder.flush_deferred(now, force_all=True)
         self.frontend.counts["re-admitted: gated range fitting the smoothed solution"] += admitted
         delta = self._append(self.builder.take(now))

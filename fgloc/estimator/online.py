@@ -18,27 +18,28 @@ from fgloc.core.records import Estimate, Record, mat3, record_time, vec3
 from fgloc.core.results import NodeDiagnostics, NodeStatus, RangeResidual, RoundResult
 from fgloc.core.timebase import elapsed_exceeds
 from fgloc.estimator.backend import FixedLagBackend
+from fgloc.estimator.chains import Chain, ExternalState, Keyframe
 from fgloc.estimator.correlation import ResidualCorrelation
+from fgloc.estimator.delta import AddedRange, GraphDelta, Reweighable
 from fgloc.estimator.frontend import Frontend
-from fgloc.estimator.graph import (
-    AddedRange,
-    Chain,
-    ExternalState,
-    GraphBuilder,
-    GraphDelta,
-    Keyframe,
-    Reweighable,
-)
-from fgloc.estimator.policy import PolicyFactory, advance
+from fgloc.estimator.graph import GraphBuilder
+from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 
 
 class OnlineTracker:
     """Causal tracking of every node; one main method, `update`."""
 
-    def __init__(self, config: EstimatorConfig, policy: PolicyFactory = Frontend) -> None:
+    def __init__(
+        self,
+        config: EstimatorConfig,
+        policy: PolicyFactory = Frontend,
+        plugins: Sequence[PluginFactory] = (),
+    ) -> None:
+        """`plugins`: the systems' parts in the frontend's decisions (`policy.Plugin`; the
+        engine factory, `fgloc.pipeline.loop.make_tracker`, gives every system's)."""
         self.config = config
         self.builder = GraphBuilder(config)
-        self.frontend = policy(config, self.builder, self._sigma_of)
+        self.frontend = policy(config, self.builder, self._sigma_of, plugins)
         self.sigma_m: dict[str, float] = {}
         self._cov: dict[str, tuple[float, np.ndarray]] = {}  # node -> (time, 3x3)
         self._deferred_marginals = 0  # rounds in a row that left their marginals to the next
@@ -64,7 +65,7 @@ class OnlineTracker:
         if times:
             self.now = max(self.now, max(times))
         # a gap longer than the window marginalises every keyframe: none is attached to
-        entered, lost = advance(
+        events = advance(
             self.frontend,
             self.builder,
             records,
@@ -72,15 +73,14 @@ class OnlineTracker:
             self.config.init.solves_per_round,
             self.backend.cutoff(self.now),
         )
-        turned = self._loosen_at_turns()
+        turned = self._loosen_at(events.breaks)
         delta = self.builder.take(self.now)
         if delta.factors.size() or delta.values.size():
             self._update(delta)
         else:
             self.backend.idle()
         estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
-        residuals += self.frontend.round_outliers
-        self.frontend.round_outliers = []
+        residuals += events.outliers
         diagnostics = self._diagnostics([e.id for e in estimates], turned)
         self.builder.prune(self.backend.cutoff(self.now))
         self._reweigh()
@@ -89,16 +89,15 @@ class OnlineTracker:
             estimates,
             residuals,
             time.perf_counter() - start,
-            entered,
-            lost,
+            events.entered,
+            events.lost,
             diagnostics,
         )
 
-    def _loosen_at_turns(self) -> set[str]:
-        """Turns the frontend detected this round: the motion priors at each break are
+    def _loosen_at(self, breaks: list[tuple[str, float, float]]) -> set[str]:
+        """Turns the plug-ins detected this round: the motion priors at each break are
         loosened (see `GraphBuilder.loosen_motion`), clear of the window's edge. Returns
         the nodes that turned."""
-        breaks, self.frontend.turn_breaks = self.frontend.turn_breaks, []
         edge = self.backend.cutoff(self.now) + self.config.online.marginalize_every_s
         for node_id, t0, t1 in breaks:
             if self.builder.loosen_motion(node_id, t0, t1, edge, self.backend.holds_on):

@@ -11,10 +11,13 @@ covariance is the inliers' fit's."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import chi2
+
+from factors import huber_cost
 
 CHI2_P = 0.999  # a fit this unlikely is not the tag's (an NLOS excess, a moved anchor)
 HUBER_K = 1.5  # sigmas: where the robust fit stops trusting a residual quadratically
@@ -22,6 +25,9 @@ INLIER_SIGMAS = 3.0  # a TDoA farther than this from the robust fit is not used
 MIN_INLIER_SHARE = 0.6  # the fit must explain most of the TDoAs, not a chosen few
 MIN_MOVING_APERTURE_S = 1.0  # a velocity is fitted over at least this long a window
 MAX_SPEED_MPS = 3.5  # a fit walking faster than this is not a person's: refused
+ENTRY_WINDOW_S = 2.0  # a TDoA-only entry fits its newest this long (a velocity needs 1 s)
+ENTRY_MAX_TDOAS = 240  # of them, evenly thinned to at most this many
+Row = TypeVar("Row")
 
 
 @dataclass(frozen=True)
@@ -130,7 +136,7 @@ def _starts(prob: _Problem) -> list[np.ndarray]:
     dist_b = np.linalg.norm(prob.world_b[None, :, :] - grid[:, None, :], axis=2)
     dist_a = np.linalg.norm(prob.world_a[None, :, :] - grid[:, None, :], axis=2)
     z = np.abs((dist_b - dist_a - prob.tdoa_m[None, :]) / prob.sigma_m[None, :])
-    cost = np.where(z <= HUBER_K, 0.5 * z**2, HUBER_K * (z - 0.5 * HUBER_K)).sum(axis=1)
+    cost = huber_cost(z, HUBER_K).sum(axis=1)
     cell = max(float(hi[0] - lo[0]), float(hi[1] - lo[1]), 1.0) / GRID_CELLS
     chosen: list[np.ndarray] = []
     for k in np.argsort(cost):
@@ -190,3 +196,9 @@ def _independent(world_a: np.ndarray, world_b: np.ndarray) -> int:
     for a, b in zip(map(tuple, world_a), map(tuple, world_b), strict=True):
         parent[root(a)] = root(b)
     return len(anchors) - len({root(a) for a in anchors})
+
+
+def entry_rows(rows: list[Row]) -> list[Row]:
+    """At most `ENTRY_MAX_TDOAS` of `rows`, evenly spaced, the newest kept."""
+    step = int(np.ceil(len(rows) / ENTRY_MAX_TDOAS))
+    return rows[::-1][::step][::-1] if step > 1 else rows

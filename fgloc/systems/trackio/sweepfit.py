@@ -28,6 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import least_squares
 
+from factors import huber_weights
+from fgloc.estimator.initialize import Aperture
+
 KNOT_S = 0.5
 # a walker's distance track has at most this many knots (a sweep of ten minutes): its dense
 # Jacobian grows with their square, and a longer "sweep" is a clock jump, not a hover
@@ -38,17 +41,8 @@ IRLS_PASSES = 4
 MAX_RHO = 0.9
 
 
-@dataclass(frozen=True)
-class SweepRanges:
-    """The ranges of one node in the sweep, as arrays: time, other end, range, sigma."""
-
-    t_s: np.ndarray
-    world_c: np.ndarray
-    range_m: np.ndarray
-    sigma_m: np.ndarray
-
-    def __len__(self) -> int:
-        return len(self.t_s)
+# the ranges of one node in the sweep, as arrays: time, other end, range, sigma (an aperture's)
+SweepRanges = Aperture
 
 
 @dataclass(frozen=True)
@@ -139,7 +133,7 @@ class _Model:
     def reweigh(self, theta: np.ndarray) -> None:
         e = self.range_error(theta) / self.data.sigma_m
         k = np.where(e > 0, KERNEL_LONG, KERNEL_SHORT)
-        self.weights = np.where(np.abs(e) <= k, 1.0, k / np.maximum(np.abs(e), 1e-12))
+        self.weights = huber_weights(e, k)
         if self.moving and len(theta) > 4:
             self.set_prior_sigma(theta)
             p = np.abs(self._prior(theta))
