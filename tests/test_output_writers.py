@@ -280,7 +280,7 @@ def test_the_emulator_on_a_held_folder_says_so(
 
 def test_the_emulator_s_pty_link_replaces_and_removes_only_its_own_link(tmp_path: Path) -> None:
     from fgloc.core.errors import OutputError
-    from fgloc.io.live.emulator import _remove_own_link, _Transport
+    from fgloc.sim.emulator import _remove_own_link, _Transport
 
     other = tmp_path / "elsewhere"
     other.write_text("mine\n")

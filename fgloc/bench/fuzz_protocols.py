@@ -27,7 +27,7 @@ KEEP = 5
 
 def corpus(protocol: str) -> list[bytes]:
     """Real frames of the protocol (without the line ending for the text protocols)."""
-    from fgloc.io.live.emulator import dwm_reports, jsonl_script, lec_line
+    from fgloc.sim.emulator import dwm_reports, jsonl_script, lec_line
     from fgloc.sim.trackio import TrackioScenario, simulate_trackio
 
     records = list(simulate_trackio(TrackioScenario(seed=3, duration_s=4.0)).records)

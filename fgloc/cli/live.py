@@ -197,7 +197,7 @@ def emulate_cmd(
     """Play a scenario in real time as devices on ptys or TCP ports (loopback); the sources
     to give `fgloc track`, the mapping file and the truth are written beside --info."""
     check_config(config)
-    from fgloc.io.live.emulator import Emulator, EmulatorOptions
+    from fgloc.sim.emulator import Emulator, EmulatorOptions
 
     if pty == (tcp is not None):
         raise ConfigError("give exactly one of --pty and --tcp HOST:PORT")
