@@ -2,7 +2,8 @@
 
 - unit: in this process, fast, every commit: Jacobians against numerical derivatives, formats
   round-tripping, bad input raising its typed error, solutions against truth within a
-  tolerance. A unit test starts no process: `subprocess.Popen` raises inside one.
+  tolerance. A unit test starts no process: `subprocess.Popen` and a multiprocessing
+  worker's `start` raise inside one.
 - integration: other processes, pseudo-terminals, a Ray head, the headless viewer.
 - accuracy: benchmark gates against stored baselines (`tests/baselines/`).
 
@@ -11,6 +12,7 @@ A file's tier is set here (or by `pytestmark` in the file); a test may carry its
 
 from __future__ import annotations
 
+import multiprocessing.process
 import subprocess
 from collections.abc import Iterator
 from typing import Any
@@ -56,10 +58,18 @@ class _NoProcess(subprocess.Popen):  # type: ignore[type-arg]
         )
 
 
+def _no_worker(self: object) -> None:
+    raise AssertionError(
+        "a unit test started a worker process: mark it (or its file) integration in "
+        "tests/conftest.py"
+    )
+
+
 @pytest.fixture(autouse=True)
 def _unit_tests_start_no_process(
     request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch
 ) -> Iterator[None]:
     if request.node.get_closest_marker("unit") is not None:
         monkeypatch.setattr(subprocess, "Popen", _NoProcess)
+        monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", _no_worker)
     yield

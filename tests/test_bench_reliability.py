@@ -52,6 +52,7 @@ def test_gross_outlier_scenario_overrides_the_range_and_the_simulator_uses_it() 
     assert len(hit) > len(excess) / 2 and hit.min() >= 3.0 and hit.max() <= 4.0
 
 
+@pytest.mark.integration  # child processes
 def test_memory_bench_measures_each_child(tmp_path) -> None:  # type: ignore[no-untyped-def]
     result = memory_bench((3.0, 6.0), seed=2, work_dir=tmp_path, log=lambda _: None)
     assert [r.duration_s for r in (result.short, result.long)] == [3.0, 6.0]

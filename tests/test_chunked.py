@@ -47,6 +47,7 @@ def test_chunks_keep_each_estimate_once_and_match_the_whole_log() -> None:
     assert ratio < 1.1  # measured 0.74 (0.069 vs 0.093 m)
 
 
+@pytest.mark.integration  # worker processes
 def test_two_worker_processes_give_the_one_process_results() -> None:
     one, two = _chunked(workers=1), _chunked(workers=2)
     assert [(e.t, e.xyz) for e in one.estimates] == [(e.t, e.xyz) for e in two.estimates]  # type: ignore[attr-defined]

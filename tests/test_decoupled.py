@@ -115,6 +115,7 @@ def test_a_range_between_two_nodes_not_placed_yet_is_counted_not_used() -> None:
     assert tracker.graphs == []
 
 
+@pytest.mark.integration  # worker processes
 def test_graphs_in_two_worker_processes_give_the_same_estimates_as_in_one() -> None:
     """The same to far below a millimetre. Not to the bit: two runs of the same workers
     differ by 1e-10 m already (Eigen's vectorised loops take another path for another
@@ -252,6 +253,7 @@ class ExplodingFrontend(Frontend):
         super().ingest(record)  # type: ignore[arg-type]
 
 
+@pytest.mark.integration  # worker processes
 def test_a_graph_failing_in_a_worker_is_a_typed_error_and_the_pool_still_closes() -> None:
     sim = simulated_testbed(seed=3, duration_s=6.0)
     cfg = load_config()
