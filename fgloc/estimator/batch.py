@@ -41,7 +41,7 @@ from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 from fgloc.estimator.refine import end_at, refine
-from fgloc.estimator.rounds import iter_rounds
+from fgloc.estimator.rounds import drive
 
 ProgressFn = Callable[[int], object]
 READMIT_ROUNDS = 3  # solves that may take back gated ranges
@@ -99,8 +99,9 @@ class BatchSmoother:
         ordered = sorted(records, key=lambda r: (record_time(r) is not None, record_time(r) or 0))
         period = self.config.online.round_period_s
         now, last_solve = -np.inf, -np.inf
-        n_rounds = 0
-        for round_records in iter_rounds(ordered, period):
+
+        def step(round_records: list[Record]) -> None:
+            nonlocal now, last_solve
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
             events = advance(self.frontend, self.builder, round_records, now, None, None)
@@ -110,6 +111,9 @@ class BatchSmoother:
             if events.entered or elapsed_reaches(last_solve, now, self.config.batch.update_every_s):
                 self._solve(now)
                 last_solve = now
+
+        n_rounds = 0
+        for round_records, _, _ in drive(step, ordered, period):
             n_rounds += 1
             if progress is not None:
                 progress(len(round_records))

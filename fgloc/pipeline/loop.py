@@ -115,18 +115,16 @@ RoundCutter = Callable[[Iterable[Record], float], Iterator[list[Record]]]
 
 
 class _ReferenceCheck:
-    """Passes records through; fails once the first round shows no anchor or fix at all."""
+    """A round cutter that passes the rounds through and fails once the first rounds show no
+    anchor or fix at all."""
 
-    def __init__(
-        self, records: Iterable[Record], rounds_to_wait: int = 30, cut: RoundCutter = iter_rounds
-    ) -> None:
-        self.records = records
+    def __init__(self, rounds_to_wait: int = 30, cut: RoundCutter = iter_rounds) -> None:
         self.rounds_to_wait = rounds_to_wait
         self.cut = cut
 
-    def rounds(self, period_s: float) -> Iterator[list[Record]]:
+    def rounds(self, records: Iterable[Record], period_s: float) -> Iterator[list[Record]]:
         seen = False
-        for n, rnd in enumerate(self.cut(self.records, period_s), start=1):
+        for n, rnd in enumerate(self.cut(records, period_s), start=1):
             seen = seen or any(isinstance(r, Anchor | Fix) for r in rnd)
             if not seen and n >= self.rounds_to_wait:
                 require_reference(rnd)
@@ -176,8 +174,10 @@ def run_online(
     start = time.perf_counter()
     error: BaseException | None = None
     try:
-        for rnd in _ReferenceCheck(records, cut=cut).rounds(config.online.round_period_s):
-            result = tracker.update(rnd)
+        checked = _ReferenceCheck(cut=cut)
+        for rnd, result, _ in drive(
+            tracker.update, records, config.online.round_period_s, cut=checked.rounds
+        ):
             hops.update(rnd, result.t)
             result.estimates = hops.annotate(summary.finite(result.estimates))
             if summary.rounds == 0:

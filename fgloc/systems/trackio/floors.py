@@ -40,7 +40,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import ConfigError
 from fgloc.core.records import Altitude, Anchor, Estimate, Fix, Range, Record, record_time
 from fgloc.estimator.online import OnlineTracker
-from fgloc.estimator.rounds import iter_rounds
+from fgloc.estimator.rounds import drive
 from fgloc.systems.trackio.plugin import TrackioPlugin
 from fgloc.systems.trackio.sweepfit import HeightFit, SweepRanges, fit_height
 
@@ -204,8 +204,8 @@ def track_reference(records: Sequence[Record], config: EstimatorConfig) -> list[
     ]
     tracker = OnlineTracker(config, plugins=(TrackioPlugin,))  # anchors, fixes, ranges only
     rows: dict[str, list[Estimate]] = defaultdict(list)
-    for rnd in iter_rounds(keep, config.online.round_period_s):
-        for est in tracker.update(rnd).estimates:
+    for _, result, _ in drive(tracker.update, keep, config.online.round_period_s):
+        for est in result.estimates:
             if est.id in fixed:
                 rows[est.id].append(est)
     return [_track(node_id, ests) for node_id, ests in sorted(rows.items()) if len(ests) > 1]
