@@ -39,23 +39,33 @@ def modern(args: list[str]) -> list[str]:
             renames |= table
     bench = words[:1] == ["bench"]
     out: list[str] = []
-    it = iter(args)
-    for arg in it:
+    i = 0
+
+    def value_of(eq: str, value: str) -> str:
+        nonlocal i
+        if eq:
+            return value
+        i += 1
+        return args[i] if i < len(args) else ""
+
+    while i < len(args):
+        arg = args[i]
         name, eq, value = arg.partition("=")
-        if name == "--" or not name.startswith("--"):
+        if name == "--":
+            out += args[i:]
+            break
+        if not name.startswith("--") or (
+            name == "--simulated" and not eq and not _number(args[i + 1 : i + 2])
+        ):  # a word, or today's `--simulated/--no-simulated` flag (not the old count)
             out.append(arg)
-            if name == "--":
-                out.extend(it)
-            continue
-        if bench and name in ("--seed", "--count", "--simulated"):
-            text = value if eq else next(it, "")
-            out += _seeds(name, text)
+        elif bench and name in ("--seed", "--count", "--simulated"):
+            out += _seeds(name, value_of(eq, value))
         elif name in renames:
             new, unit = renames[name]
-            text = value if eq else next(it, "")
-            out += [new, _scaled(text, unit)]
+            out += [new, _scaled(value_of(eq, value), unit)]
         else:
             out.append(arg)
+        i += 1
     return out
 
 
@@ -76,3 +86,8 @@ def _scaled(text: str, unit_s: float) -> str:
         return repr(float(text) * unit_s)
     except ValueError:
         return text  # the new option says what is wrong with it
+
+
+def _number(rest: list[str]) -> bool:
+    """Whether the next word is a whole number (the old `--simulated N` took one)."""
+    return bool(rest) and rest[0].strip().isdigit()

@@ -42,8 +42,6 @@ from fgloc.core.records import (
     Fix,
     Range,
     Record,
-    Region,
-    TwrOverheard,
     record_time,
 )
 from fgloc.core.results import NodeStatus, RoundResult
@@ -73,6 +71,7 @@ class DecoupledTracker:
         self.config = config
         workers = config.online.workers
         plugins = tuple(plugins)
+        self.plugins = plugins
         self.pool = (
             ProcessPool(config, policy, workers, plugins)
             if workers > 1
@@ -81,7 +80,7 @@ class DecoupledTracker:
         self.graphs: list[_Graph] = []
         self.graph_of: dict[str, int] = {}  # node -> the graph that estimates it
         self.anchor_ids: set[str] = set()
-        self._anchor_records: list[Anchor | Region] = []  # every graph gets them, and regions
+        self._anchor_records: list[Record] = []  # every graph gets them (anchors, regions...)
         self._waiting: dict[str, list[Record]] = {}  # records of nodes not placed yet
         self.states: dict[str, ExternalState] = {}  # every node's newest state, last round
         self._counts: Counter[str] = Counter()
@@ -158,7 +157,8 @@ class DecoupledTracker:
         if isinstance(record, Anchor):
             self._anchor(record)
             return [(i, record) for i in range(len(self.graphs))]
-        if isinstance(record, Region):  # every graph's entries choose between mirrors by it
+        route = self._route(record)
+        if route == ():  # a plug-in's part of the world (a region): every graph gets it
             self._anchor_records.append(record)
             return [(i, record) for i in range(len(self.graphs))]
         if isinstance(record, Fix) and record.id not in self.anchor_ids:
@@ -166,7 +166,7 @@ class DecoupledTracker:
             return [*waited, (self.graph_of[record.id], record)]
         if isinstance(record, Fix | Altitude):
             return self._of_one_node(record.id, record)
-        nodes = self._nodes_named(record)
+        nodes = route if route is not None else self._nodes_named(record)
         if nodes is None:  # not a measurement: the first graph counts it
             return self._to_first(record)
         own = [n for n in nodes if n not in self.anchor_ids]
@@ -177,11 +177,18 @@ class DecoupledTracker:
             return []
         return self._of_many(own, nodes, record)
 
+    def _route(self, record: Record) -> tuple[str, ...] | None:
+        """Where a plug-in sends a record of its system (`Plugin.routes`), None if none does."""
+        for factory in self.plugins:
+            routes = getattr(factory, "routes", None)
+            found = routes(record) if routes is not None else None
+            if found is not None:
+                return tuple(found)
+        return None
+
     def _nodes_named(self, record: Record) -> tuple[str, ...] | None:
         if isinstance(record, Range):
             return (record.a, record.b)
-        if isinstance(record, TwrOverheard):  # the tag's graph turns it into a TDoA
-            return (record.tag, record.a, record.b)
         model = model_of(TYPE_NAMES.get(type(record), ""))
         return None if model is None else model.nodes(record)
 

@@ -85,6 +85,13 @@ class Plugin:
     with the configuration and the frontend (its host: the graph builder, the counts, the
     nodes' status)."""
 
+    @staticmethod
+    def routes(record: Record) -> tuple[str, ...] | None:
+        """For an engine that shares the nodes out among graphs (the decoupled tracker): the
+        nodes `record` concerns, whose graph it goes to; () for every graph (a part of the
+        world, as an anchor is); None if the record is not this system's."""
+        return None
+
     def take(self, record: Record) -> bool:
         """A record of a type no measurement model knows: True if the plug-in used it."""
         return False

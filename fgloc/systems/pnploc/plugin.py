@@ -30,6 +30,11 @@ class PnplocPlugin(Plugin):
             AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
         )
 
+    @staticmethod
+    def routes(record: Record) -> tuple[str, ...] | None:
+        """An overheard exchange goes to its tag's graph, which turns it into a TDoA."""
+        return (record.tag, record.a, record.b) if isinstance(record, TwrOverheard) else None
+
     def take(self, record: Record) -> bool:
         """An exchange between anchors a tag overheard: its TDoA (PnPLoc eq. 3, rho_AB from
         the anchors' positions where known) goes on as a `tdoa` record; an impossible one is

@@ -42,6 +42,11 @@ class TrackioPlugin(Plugin):
 
     # -- records and silences ------------------------------------------------------------------
 
+    @staticmethod
+    def routes(record: Record) -> tuple[str, ...] | None:
+        """A region is part of the world: every graph's entries choose between mirrors by it."""
+        return () if isinstance(record, Region) else None
+
     def take(self, record: Record) -> bool:
         if not isinstance(record, Region):
             return False
