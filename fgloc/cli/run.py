@@ -182,23 +182,23 @@ def trackable(records: Iterator[Record], source: str, command: str) -> Iterator[
     from fgloc.core.records import CameraTrack, Fix, Odometry, Peer, Range, Tdoa, TwrOverheard
 
     head: list[Record] = []
-    peers = False
+    peers = usable = False
     for record in records:
         head.append(record)
         if isinstance(record, Range | Tdoa | TwrOverheard | Odometry | Fix | CameraTrack):
+            usable = True
             break
         peers = peers or isinstance(record, Peer)
-        if len(head) >= PEEK_RECORDS:
+        if len(head) >= PEEK_RECORDS:  # that many records and not one measurement it uses
             break
-    else:
-        if peers:
-            raise LogFormatError(
-                source,
-                0,
-                f"a peer network (Locate3D: peer records, no ranges, TDoAs or odometry), "
-                f"which `fgloc {command}` cannot use: locate it with `fgloc network {source} "
-                f"--out DIR`",
-            )
+    if peers and not usable:
+        raise LogFormatError(
+            source,
+            0,
+            f"a peer network (Locate3D: peer records, no ranges, TDoAs or odometry), "
+            f"which `fgloc {command}` cannot use: locate it with `fgloc network {source} "
+            f"--out DIR`",
+        )
     return itertools.chain(head, records)
 
 
