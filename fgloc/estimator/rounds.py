@@ -58,7 +58,7 @@ def drive(
 ) -> Iterator[tuple[list[Record], R, float]]:
     """The round loop: the records cut into rounds of `period_s`, each handed to `step`;
     yields the round, what `step` returned and the wall time it took, s. Every command and
-    benchmark that runs rounds runs them here (`fgloc.pipeline.loop` re-exports it)."""
+    benchmark that runs rounds runs them here."""
     for rnd in cut(records, period_s):
         t0 = time.perf_counter()
         out = step(rnd)

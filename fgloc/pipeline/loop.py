@@ -233,7 +233,7 @@ def _close_online(
 
 
 Tracker = OnlineTracker | DecoupledTracker | TagFleet
-__all__ = ["SYSTEMS", "drive", "make_smoother", "make_tracker"]
+__all__ = ["SYSTEMS", "make_smoother", "make_tracker"]
 
 # the systems that plug into the estimator (`fgloc.estimator.policy.Plugin`), in the order
 # their hooks are called; a log's records reach each system's through the frontend
