@@ -182,6 +182,11 @@ def format_accuracy(stats: dict[str, MethodStats]) -> str:
 
 def _profile_line(radio: str) -> str:
     p = radio_profile(radio)
+    if "+" in radio:
+        return (
+            f"radio profile '{radio}': noise family (fgloc.world.noise) on range sigma "
+            f"{p.sigma_m:.2f} m (declared {p.declared_sigma_m:.2f} m), GPS bias {p.gps_bias_m:g} m"
+        )
     return (
         f"radio profile '{radio}': range sigma {p.sigma_m:.2f} m, {100 * p.outlier_prob:.1f} % "
         f"outliers up to +{p.outlier_max_m:g} m, GPS bias {p.gps_bias_m:g} m over "

@@ -157,16 +157,30 @@ def names_option(choices: Any, help: str, *names: str, many: bool = True) -> Any
     )
 
 
-def radio_choices() -> tuple[str, ...]:
-    from fgloc.world.radio import RADIO_NAMES
+def parse_radio(text: Any, many: bool) -> str:
+    """Radio profile name(s): a profile, `PROFILE+FAMILY[@STRENGTH]` (a noise family of
+    `fgloc.world.noise`), and with `many` a comma list of them, `all` or `families`."""
+    from fgloc.core.errors import ConfigError
+    from fgloc.world.radio import radio_names
 
-    return RADIO_NAMES
+    try:
+        names = radio_names(str(text))
+    except ConfigError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    if not names or (not many and len(names) != 1):
+        raise typer.BadParameter(f"'{text}' is not one radio profile")
+    return str(text).strip() if many else names[0]
 
 
 def radio_option(many: bool = False) -> Any:
-    if many:
-        return names_option(radio_choices, "noise profile(s): clean, typical, harsh, or all")
-    return names_option(radio_choices, "noise profile: clean, typical or harsh", many=False)
+    shape = "clean, typical, harsh, PROFILE+FAMILY[@STRENGTH] (docs/noise.md)"
+    return typer.Option(
+        parser=lambda text: parse_radio(text, many),
+        metavar="NAME,..." if many else "NAME",
+        help=f"noise profile(s): {shape}, a comma list, all, or families"
+        if many
+        else f"noise profile: {shape}",
+    )
 
 
 def space_choices() -> tuple[str, ...]:

@@ -152,7 +152,7 @@ class _Radio:
         measured, label = self.channel.measure(t_s, a, b, d, walls, outlier_scale)
         rx = self.link.rx_dbm(d, walls, self.rng)
         t = float(self.sc.t0_s + t_s)
-        sigma = self.channel.profile.sigma_m
+        sigma = self.channel.profile.declared_sigma_m
         self.clock.emit(arrival_s, Range(t, a, b, round(measured, 4), sigma, round(rx, 1)))
         self.labels.append(dataclasses.replace(label, t=t))
 

@@ -13,14 +13,27 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
-from typing import Literal, get_args
+from typing import Annotated, Literal
 
 import numpy as np
+from pydantic import AfterValidator
 
 from fgloc.core.errors import ConfigError
+from fgloc.world.noise import FAMILIES, apply_family, split_name
 
-RadioName = Literal["clean", "typical", "harsh"]
-RADIO_NAMES: tuple[str, ...] = get_args(RadioName)
+RADIO_NAMES: tuple[str, ...] = ("clean", "typical", "harsh")
+
+
+def _check_radio_name(name: str) -> str:
+    try:
+        radio_profile(name)
+    except ConfigError as exc:
+        raise ValueError(str(exc)) from None  # pydantic reports it as a ValidationError
+    return name
+
+
+# a profile's name, or PROFILE+FAMILY[@STRENGTH] (fgloc.world.noise), checked on validation
+RadioName = Annotated[str, AfterValidator(_check_radio_name)]
 
 
 @dataclass(frozen=True)
@@ -46,12 +59,18 @@ class RadioProfile:
     - NLOS: each wall a link crosses is, for an episode, either clear or NLOS (with
       probability `nlos_share`); an NLOS wall adds a fixed excess for the whole episode, drawn
       from an exponential of mean `nlos_scale · wall.bias_m` truncated at `nlos_max_m`.
-      Episodes of a (link, wall) last an exponential time of mean `nlos_coherence_s`.
+      Episodes of a (link, wall) last an exponential time of mean `nlos_coherence_s`; with
+      `nlos_coherence_s` 0 every range draws its own (a mixture, independent per range).
+      `nlos_mode` uniform draws the excess uniformly in `nlos_min_m`..`nlos_max_m` instead.
+    - multipath: with probability `multipath_prob` a range is shortened by an exponential of
+      mean `multipath_mean_m`, at most `multipath_max_m` (an early path).
     - outliers: with probability `outlier_prob` (the simulator halves it on the UAV's links to
       the ground beacons) a range is `outlier_min_m`..`outlier_max_m` too long (uniform).
     GPS fixes: true position + a first-order Gauss-Markov bias (time constant `gps_tau_s`,
     standard deviation 0.75, 0.75, 1.0 × `gps_bias_m` in x, y, z) + white noise of
-    `gps_white_m` per axis; a fix's `sigma` is `gps_bias_m`.
+    `gps_white_m` per axis; a fix's `sigma` is `gps_bias_m`. With `gps_walk_m_sqrt_s` > 0 the
+    bias is a random walk instead; `gps_bias_scale` scales the actual bias, not the declared.
+    The families of `fgloc.world.noise` set the fields after `outlier_min_m`.
     """
 
     name: str
@@ -68,6 +87,20 @@ class RadioProfile:
     gps_white_m: float
     nlos_max_m: float = 1.5
     outlier_min_m: float = 1.0
+    # the shapes of `fgloc.world.noise`'s families; the defaults are the profiles' own
+    nlos_mode: Literal["exponential", "uniform"] = "exponential"  # uniform: nlos_min..max_m
+    nlos_min_m: float = 0.0
+    multipath_prob: float = 0.0  # a range shortened by an exponential of multipath_mean_m
+    multipath_mean_m: float = 0.0
+    multipath_max_m: float = 0.6
+    gps_walk_m_sqrt_s: float = 0.0  # > 0: the GPS bias a random walk instead
+    gps_bias_scale: float = 1.0  # the actual GPS bias over the declared `gps_bias_m`
+    declared_sigma_scale: float = 1.0  # a range record's sigma over the nominal `sigma_m`
+
+    @property
+    def declared_sigma_m(self) -> float:
+        """The σ a range record declares (what a device reports)."""
+        return self.sigma_m * self.declared_sigma_scale
 
     def sigma_at(self, dist_m: float) -> float:
         """The actual standard deviation of the white range noise at `dist_m`."""
@@ -137,15 +170,28 @@ PROFILES: dict[str, RadioProfile] = {
 
 
 def radio_profile(name: str) -> RadioProfile:
-    """The named profile; a `ConfigError` naming the choices for an unknown name."""
-    if name not in PROFILES:
-        raise ConfigError(f"unknown radio profile '{name}': use one of {', '.join(PROFILES)}")
-    return PROFILES[name]
+    """The named profile, or `PROFILE+FAMILY[@STRENGTH]` (`fgloc.world.noise`); a
+    `ConfigError` naming the choices for an unknown name."""
+    base, family, strength = split_name(name)
+    if base not in PROFILES:
+        raise ConfigError(f"unknown radio profile '{base}': use one of {', '.join(PROFILES)}")
+    if family is None:
+        return PROFILES[base]
+    return apply_family(PROFILES[base], family, strength)
 
 
 def radio_names(spec: str) -> list[str]:
-    """Profile names from `all`, one name, or a comma-separated list."""
-    names = list(PROFILES) if spec == "all" else [s.strip() for s in spec.split(",") if s.strip()]
+    """Profile names from `all`, one name, or a comma-separated list; `families` (or
+    `PROFILE+families[@S]`) is every noise family on `typical` (on PROFILE, at S)."""
+    names: list[str] = []
+    for item in [*PROFILES] if spec == "all" else [s.strip() for s in spec.split(",")]:
+        base, _, rest = item.partition("+")
+        fam, at, strength = rest.partition("@")
+        if item == "families" or fam == "families":
+            suffix = f"@{strength}" if at else ""
+            names += [f"{base if fam else 'typical'}+{f}{suffix}" for f in FAMILIES]
+        elif item:
+            names.append(item)
     for name in names:
         radio_profile(name)
     return names
@@ -214,6 +260,8 @@ class RangeChannel:
         p, rng = self.profile, self.rng
         noise = float(rng.normal(0.0, p.sigma_at(dist_m)))
         excess = [self._excess(t_s, a, b, w) for w in walls]
+        if p.multipath_prob > 0.0 and rng.random() < p.multipath_prob:
+            noise -= _truncated_exponential(p.multipath_mean_m, p.multipath_max_m, rng)
         rate = p.outlier_prob * outlier_scale
         outlier = (
             float(rng.uniform(p.outlier_min_m, p.outlier_max_m)) if rng.random() < rate else 0.0
@@ -225,15 +273,24 @@ class RangeChannel:
         return max(0.0, dist_m + noise + nlos + outlier), label
 
     def _excess(self, t_s: float, a: str, b: str, wall: Wall) -> float:
+        if self.profile.nlos_coherence_s <= 0.0:
+            return self._draw_excess(wall)
         key = (min(a, b), max(a, b), wall)
         until, excess = self._episodes.get(key, (-np.inf, 0.0))
         if t_s >= until:
-            p, rng = self.profile, self.rng
-            excess = 0.0
-            if rng.random() < p.nlos_share:
-                excess = _truncated_exponential(p.nlos_scale * wall.bias_m, p.nlos_max_m, rng)
-            self._episodes[key] = (t_s + float(rng.exponential(p.nlos_coherence_s)), excess)
+            excess = self._draw_excess(wall)
+            coherence = self.profile.nlos_coherence_s
+            self._episodes[key] = (t_s + float(self.rng.exponential(coherence)), excess)
         return excess
+
+    def _draw_excess(self, wall: Wall) -> float:
+        """A crossing's excess: 0 (clear) or, with `nlos_share`, the profile's NLOS draw."""
+        p, rng = self.profile, self.rng
+        if rng.random() >= p.nlos_share:
+            return 0.0
+        if p.nlos_mode == "uniform":
+            return float(rng.uniform(p.nlos_min_m, p.nlos_max_m))
+        return _truncated_exponential(p.nlos_scale * wall.bias_m, p.nlos_max_m, rng)
 
 
 def _truncated_exponential(mean_m: float, max_m: float, rng: np.random.Generator) -> float:
@@ -246,12 +303,16 @@ def _truncated_exponential(mean_m: float, max_m: float, rng: np.random.Generator
 
 def gps_errors(profile: RadioProfile, n: int, dt_s: float, rng: np.random.Generator) -> np.ndarray:
     """The errors (n x 3, m) of `n` GPS fixes `dt_s` apart: Gauss-Markov bias + white noise."""
-    axis_sigma = np.array([0.75, 0.75, 1.0]) * profile.gps_bias_m
+    axis_sigma = np.array([0.75, 0.75, 1.0]) * profile.gps_bias_m * profile.gps_bias_scale
     phi = np.exp(-dt_s / profile.gps_tau_s)
+    walk = profile.gps_walk_m_sqrt_s * np.sqrt(dt_s)
     bias = rng.normal(0.0, axis_sigma)
     out = np.empty((n, 3))
     for k in range(n):
-        bias = phi * bias + np.sqrt(1 - phi**2) * rng.normal(0.0, axis_sigma)
+        if walk > 0.0:
+            bias = bias + rng.normal(0.0, walk, 3)
+        else:
+            bias = phi * bias + np.sqrt(1 - phi**2) * rng.normal(0.0, axis_sigma)
         out[k] = bias + rng.normal(0.0, profile.gps_white_m, 3)
     return out
 
