@@ -74,15 +74,18 @@ def apply_family(profile: RadioProfile, family: str, s: float) -> RadioProfile:
     quiet = dataclasses.replace(
         profile, name=f"{profile.name}+{family}@{s:g}", nlos_share=0.0, outlier_prob=0.0
     )
-    nlos_iid = dict(
-        nlos_share=min(0.4 * s, 0.95), nlos_mode="uniform", nlos_min_m=0.2 * s, nlos_max_m=1.5 * s
-    )
     if family == "gaussian":
         return quiet.scaled(profile.sigma_m * s)
-    if family == "nlos-iid":
-        return dataclasses.replace(quiet, nlos_coherence_s=0.0, outlier_prob=0.01, **nlos_iid)
-    if family == "nlos-episodes":
-        return dataclasses.replace(quiet, nlos_coherence_s=20.0 * s, **nlos_iid)
+    if family in ("nlos-iid", "nlos-episodes"):
+        return dataclasses.replace(
+            quiet,
+            nlos_share=min(0.4 * s, 0.95),
+            nlos_mode="uniform",
+            nlos_min_m=0.2 * s,
+            nlos_max_m=1.5 * s,
+            nlos_coherence_s=0.0 if family == "nlos-iid" else 20.0 * s,
+            outlier_prob=0.01 if family == "nlos-iid" else 0.0,
+        )
     if family == "multipath":
         return dataclasses.replace(
             quiet, multipath_prob=min(0.2 * s, 0.9), multipath_mean_m=0.15 * s
