@@ -180,6 +180,55 @@ def format_accuracy(stats: dict[str, MethodStats]) -> str:
     return "\n\n".join(blocks)
 
 
+# issue 24's online targets per class (m), and the honest share inside the 95 % ellipse
+TARGETS_M = {"static": 0.5, "walking": 0.8, "hop2": 1.2}
+IN95_OK = (0.90, 0.98)
+
+
+def format_targets(stats: dict[str, MethodStats]) -> str:
+    """One line per profile and fgloc method: the class medians, the share of truths inside
+    the 95 % ellipse (nodes pooled), batch static against the oracle, and whether each meets
+    its target (`*` marks a miss)."""
+    columns = [Col("profile", 26, align="<"), Col("method", 13, align="<")]
+    columns += [Col(f"{c} med", 11, before=" ") for c in TARGETS_M]
+    columns += [Col("in95", 8, before=" "), Col("NEES", 6), Col("static/oracle", 14)]
+    by_radio: dict[str, dict[str, MethodStats]] = defaultdict(dict)
+    for st in stats.values():
+        by_radio[st.radio][st.method] = st
+    lines: list[list[object]] = []
+    for radio, methods in by_radio.items():
+        oracle = _median(methods["oracle"].errors["static"]) if "oracle" in methods else None
+        for m in ("fgloc-online", "fgloc-online-decoupled", "fgloc-batch"):
+            if m not in methods:
+                continue
+            st, cells = methods[m], []
+            for c, goal in TARGETS_M.items():
+                med = _median(st.errors[c])
+                miss = med is not None and m != "fgloc-batch" and med > goal
+                cells.append("-" if med is None else f"{med:.2f}{'*' if miss else ' '}")
+            nees = [a for c in TARGETS_M for a in st.nees_h[c]]
+            pooled = np.concatenate(nees) if nees else np.zeros(0)
+            share = float(np.mean(pooled <= CHI2_95[2])) if len(pooled) else np.nan
+            ok = IN95_OK[0] <= share <= IN95_OK[1]
+            in95 = "-" if np.isnan(share) else f"{100 * share:.1f}%{' ' if ok else '*'}"
+            nees_mean = f"{np.mean(pooled):.2f}" if len(pooled) else "-"
+            static = _median(st.errors["static"])
+            ratio = "-"
+            if m == "fgloc-batch" and oracle and static is not None:
+                ratio = f"{static / oracle:.1f}x"
+            lines.append([radio, m, *cells, in95, nees_mean, ratio])
+    title = (
+        "targets (issue 24): online medians static <= 0.5, walking <= 0.8, hop2 <= 1.2 m; "
+        "90-98 % inside the 95 % ellipse; * marks a miss"
+    )
+    return table(columns, lines, title=[title])
+
+
+def _median(arrays: list[np.ndarray]) -> float | None:
+    e = np.concatenate(arrays) if arrays else np.zeros(0)
+    return float(np.median(e)) if len(e) else None
+
+
 def _profile_line(radio: str) -> str:
     p = radio_profile(radio)
     if "+" in radio:

@@ -34,20 +34,29 @@ def bench_trackio(
     ] = 7200.0,
     radio: RadiosOpt = "typical",
     config: ConfigOpt = None,
+    methods: Annotated[
+        str, typer.Option(help="a comma list of naive, trackio, fgloc-online, ... or all")
+    ] = "all",
 ) -> None:
     """Naive multilateration, TrackIO's solver, fgloc online and batch, side by side."""
     from fgloc.bench.trackio import (
+        METHODS,
         accuracy_bench,
         format_accuracy,
+        format_targets,
         long_batch_bench,
     )
     from fgloc.core.config import load_config
 
+    chosen = METHODS if methods == "all" else tuple(m.strip() for m in methods.split(","))
+    if unknown := [m for m in chosen if m not in METHODS]:
+        raise ConfigError(f"unknown method '{unknown[0]}': use {', '.join(METHODS)} or all")
     cfg = load_config(config)
     seed_list = list(seeds)
     typer.echo(f"TrackIO testbed, seeds {seeds}, {duration:.0f} s each")
-    stats = accuracy_bench(seed_list, duration, cfg, log=typer.echo, radio=radio)
+    stats = accuracy_bench(seed_list, duration, cfg, chosen, log=typer.echo, radio=radio)
     typer.echo(format_accuracy(stats))
+    typer.echo("\n" + format_targets(stats))
     if batch_s > 0:
         hours = batch_s / 3600.0
         sim_s, smooth_s, n = long_batch_bench(hours, cfg)
