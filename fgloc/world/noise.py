@@ -27,12 +27,12 @@ double what the family is about.
 from __future__ import annotations
 
 import dataclasses
-from typing import TYPE_CHECKING
+from typing import Any, TypeVar
 
 from fgloc.core.errors import ConfigError
 
-if TYPE_CHECKING:
-    from fgloc.world.radio import RadioProfile
+# a `fgloc.world.radio.RadioProfile` (radio imports this module, so it is not named here)
+Profile = TypeVar("Profile", bound=Any)
 
 FAMILIES: tuple[str, ...] = (
     "gaussian",
@@ -69,7 +69,7 @@ def split_name(name: str) -> tuple[str, str | None, float]:
     return base, family, strength
 
 
-def apply_family(profile: RadioProfile, family: str, s: float) -> RadioProfile:
+def apply_family(profile: Profile, family: str, s: float) -> Profile:
     """The profile with its error process replaced by the family's at strength `s`."""
     quiet = dataclasses.replace(
         profile, name=f"{profile.name}+{family}@{s:g}", nlos_share=0.0, outlier_prob=0.0
