@@ -9,6 +9,8 @@ treats differences within `TIME_EPS_S` as equal.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 TIME_EPS_S = 1e-6  # well above the rounding of a 1.7e9 s clock, far below any period
@@ -22,6 +24,15 @@ def elapsed_reaches(t_from: float, t_to: float, duration_s: float) -> bool:
 def elapsed_exceeds(t_from: float, t_to: float, duration_s: float) -> bool:
     """`t_to - t_from > duration_s`, up to clock rounding."""
     return t_to - t_from > duration_s + TIME_EPS_S
+
+
+def grid_index(t: float, origin: float, period_s: float) -> float:
+    """The cell of a grid of `period_s` from `origin` that `t` falls in (a time on a cell's
+    edge, up to clock rounding, starts that cell): a whole number as a float, so that the
+    same times shifted by any constant fall in the same cells; +-inf when `t - origin` is too
+    large for floats (a caller decides what that means)."""
+    q = (t - origin + TIME_EPS_S) / period_s
+    return float(math.floor(q)) if math.isfinite(q) else q
 
 
 def nearest_index(sample_t: np.ndarray, t: np.ndarray) -> np.ndarray:

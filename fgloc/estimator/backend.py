@@ -9,6 +9,7 @@ import gtsam
 import numpy as np
 
 from fgloc.core.keys import ANCHOR_CHAR, BIAS_CHAR, EXTERNAL_CHAR, POSITION_CHAR, VELOCITY_CHAR
+from fgloc.core.timebase import TIME_EPS_S, grid_index
 from fgloc.estimator.delta import GraphDelta
 
 NEVER = 1e9
@@ -88,8 +89,10 @@ class FixedLagBackend:
 
     Marginalising makes iSAM2 re-eliminate the whole window, so it is done in batches:
     stamps are rounded down to `every_s`, and old keys leave together once per `every_s`.
-    The grid of that rounding starts at the first stamp, not at t = 0, so a log shifted by a
-    constant time is marginalised at the same points of its data.
+    The grid of that rounding starts at the first stamp, not at t = 0, and iSAM2 is given
+    each stamp as its cell's number times `every_s` (a time since that origin, which no
+    shift of the log's clock rounds differently), so a log shifted by a constant time is
+    marginalised at the same points of its data.
     """
 
     def __init__(
@@ -111,10 +114,11 @@ class FixedLagBackend:
         self.near_root: set[int] = set()
 
     def _grid_floor(self, t: float) -> float:
-        """`t` rounded down to the marginalisation grid."""
+        """`t` rounded down to the marginalisation grid, as a time since the grid's origin
+        (the stamp iSAM2 is given)."""
         if self.origin_s is None:
             self.origin_s = t + self.grid_offset_s
-        return self.origin_s + float(np.floor((t - self.origin_s) / self.every_s)) * self.every_s
+        return grid_index(t, self.origin_s, self.every_s) * self.every_s
 
     def _new_smoother(self, factorization: str) -> gtsam.IncrementalFixedLagSmoother:
         return gtsam.IncrementalFixedLagSmoother(
@@ -218,9 +222,13 @@ class FixedLagBackend:
     def cutoff(self, now: float) -> float:
         """Keyframes older than this may have been marginalised: the smoother drops keys whose
         rounded stamp is older than its newest stamp minus the lag."""
-        oldest_kept = self._grid_floor(now) - self.lag_s
-        origin = self.origin_s if self.origin_s is not None else 0.0
-        return origin + float(np.ceil((oldest_kept - origin) / self.every_s)) * self.every_s
+        oldest_kept = self._grid_floor(now) - self.lag_s  # since the origin, as iSAM2 does
+        k = float(np.ceil(oldest_kept / self.every_s))
+        k -= 1.0 if (k - 1.0) * self.every_s >= oldest_kept else 0.0  # iSAM2's own test
+        k += 1.0 if k * self.every_s < oldest_kept else 0.0
+        assert self.origin_s is not None
+        # a keyframe on the cell's edge (up to clock rounding) is in the cell: it is kept
+        return self.origin_s + k * self.every_s - TIME_EPS_S
 
     def points(self, keys: list[int]) -> dict[int, np.ndarray]:
         if not keys:

@@ -8,7 +8,7 @@ from collections.abc import Callable, Iterable, Iterator
 from typing import TypeVar
 
 from fgloc.core.records import Record, record_time
-from fgloc.core.timebase import TIME_EPS_S
+from fgloc.core.timebase import grid_index
 
 R = TypeVar("R")
 RoundCutter = Callable[[Iterable[Record], float], Iterator[list[Record]]]
@@ -33,13 +33,9 @@ def iter_rounds(records: Iterable[Record], period_s: float) -> Iterator[list[Rec
         if t is not None and math.isfinite(t):
             if origin is None:
                 origin = t
-            q = (t - origin + TIME_EPS_S) / period_s
-            if math.isfinite(q):
-                k = float(math.floor(q))
-            elif q > 0.0:  # a forward jump floats cannot step over: a new grid from here
+            k = grid_index(t, origin, period_s)  # -inf far in the past: late, joins this round
+            if k == math.inf:  # a forward jump floats cannot step over: a new grid from here
                 origin, k, index = t, 0.0, -1.0
-            else:  # far in the past: late, it joins this round
-                k = -math.inf
             if k > index:
                 if current:
                     yield current
