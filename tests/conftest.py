@@ -25,6 +25,7 @@ TIERS = ("unit", "integration", "accuracy")
 INTEGRATION = {
     "test_bounded_cost.py",
     "test_cli.py",
+    "test_determinism_cli.py",
     "test_distributed.py",
     "test_extreme_values.py",
     "test_live_e2e.py",

@@ -4,8 +4,6 @@
 from __future__ import annotations
 
 import contextlib
-import os
-import sys
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -24,27 +22,7 @@ from fgloc.cli.types import (
 )
 from fgloc.core.errors import ConfigError
 
-HASH_SEED = "0"
 MAX_SPEED = 1_000.0  # emulated real time x this at most
-
-
-def pin_hash_seed() -> None:
-    """Run `track` and `replay` with a fixed PYTHONHASHSEED (re-executing once if it is not
-    set): the estimator iterates sets of node IDs, whose order follows the string hash, and
-    a different order of the same factors changes the last bits of the estimates. With the
-    seed pinned a replay reproduces a live run's estimates bit for bit."""
-    argv = sys.argv[1:]
-    if os.environ.get("PYTHONHASHSEED") == HASH_SEED or not argv:
-        return
-    main_file = Path(getattr(sys.modules.get("__main__"), "__file__", None) or "").resolve()
-    package = Path(__file__).resolve().parents[1]
-    entry_points = (package / "__main__.py", package / "cli" / "main.py")
-    if main_file not in entry_points and main_file.name != "fgloc":  # a library call (tests)
-        return
-    if argv[0] not in ("track", "replay"):
-        return
-    env = dict(os.environ, PYTHONHASHSEED=HASH_SEED)
-    os.execve(sys.executable, [sys.executable, "-m", "fgloc", *argv], env)
 
 
 def is_live(spec: str) -> bool:

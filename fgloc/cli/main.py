@@ -18,7 +18,6 @@ from rich.markup import escape
 from typer.core import TyperGroup
 
 from fgloc.cli import bench, floors, live, mirror, network, protocol, run, simulate, view, virtual
-from fgloc.cli.live import pin_hash_seed
 from fgloc.cli.plan import plan_app
 from fgloc.cli.spellings import modern
 from fgloc.core.errors import FglocError, Interrupted
@@ -145,7 +144,6 @@ def main() -> None:
     signal starts the stop, later ones cannot cut the flush short: `fgloc.core.stops`)."""
     from fgloc.core import stops
 
-    pin_hash_seed()  # live runs and replays: the same estimates from the same bytes
     for signum in (signal.SIGINT, signal.SIGTERM):  # SIGINT also when started in background
         signal.signal(signum, stops.on_signal)
     try:

@@ -60,7 +60,8 @@ class ResidualCorrelation:
 
     def variance_factor(self, node_id: str) -> float:
         """(1 + rho) / (1 - rho) over the node's links, weighted by their ranges."""
-        links = [self._links[k] for k in self._node_links.get(node_id, ())]
+        # in sorted order: a set's follows the string hash, and a sum's last bits its order
+        links = [self._links[k] for k in sorted(self._node_links.get(node_id, ()))]
         weight = sum(link.pairs for link in links)
         if weight == 0:
             return 1.0

@@ -194,7 +194,7 @@ def track_reference(records: Sequence[Record], config: EstimatorConfig) -> list[
     anchors = {r.id for r in records if isinstance(r, Anchor)}
     fixed = {r.id for r in records if isinstance(r, Fix)}
     m = config.motion
-    overrides = {n: m.overrides.get(n, (m.q_fixed_xy, SWEEP_Q_Z)) for n in fixed}
+    overrides = {n: m.overrides.get(n, (m.q_fixed_xy, SWEEP_Q_Z)) for n in sorted(fixed)}
     config = config.model_copy(update={"motion": m.model_copy(update={"overrides": overrides})})
     keep = [
         r

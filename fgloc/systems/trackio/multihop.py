@@ -147,7 +147,7 @@ def _node_floor(
     factor = max(1.0, float(np.sum(r[inlier] ** 2)) / float(np.sum(inlier) - sol.dim))
     factor *= correlation_factor(r, t)
     # the other ends' errors persist over the window: each node's once, not once a range
-    inherited = 1.0 / sum(1.0 / _end_var(found.get(e), tracks[e]) for e in ends)
+    inherited = 1.0 / sum(1.0 / _end_var(found.get(e), tracks[e]) for e in sorted(ends))
     z, sigma_z = float(sol.world_p[2]), float(np.sqrt(factor * sol.cov[2, 2] + inherited))
     probs = floor_probabilities(z, sigma_z, report.building)
     if sol.ambiguous and sol.runner_up_p is not None:
