@@ -62,7 +62,7 @@ def run_fgloc(
     argv = [sys.executable, "-c", ENTRY, command, str(log), "--out", str(out)]
     if config is not None:
         argv += ["--config", str(config)]
-    subprocess.run(argv, env=env, check=True, capture_output=True)
+    subprocess.run(argv, env=env, cwd=out.parent, check=True, capture_output=True)
     docs = [json.loads(x) for x in (out / "estimates.jsonl").read_text().splitlines()]
     return Run(
         [d["id"] for d in docs],
@@ -107,6 +107,14 @@ def compare(
     }
 
 
+def _random_seed() -> str:
+    return str(random.Random().randrange(2, 2**32 - 1))
+
+
+def _random_shift() -> float:
+    return random.Random().uniform(0.0, 2e9)
+
+
 @pytest.fixture(scope="module")
 def trackio_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     from fgloc.io.logformat import write_records
@@ -118,28 +126,24 @@ def trackio_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _random_seed() -> str:
-    return str(random.Random().randrange(2, 2**32 - 1))
-
-
-def _random_shift() -> float:
-    return random.Random().uniform(0.0, 2e9)
-
-
 @pytest.mark.parametrize(
-    ("command", "engine"), [("track", "joint"), ("track", "decoupled"), ("smooth", "joint")]
+    ("command", "engine", "cases"),
+    [
+        ("track", "joint", [(0.05, "1"), (_random_shift(), _random_seed())]),
+        ("track", "decoupled", [(1.7e9, _random_seed())]),
+        ("smooth", "joint", [(1.7e9, "1")]),
+    ],
 )
 def test_the_same_estimates_shifted_and_under_any_hash_seed(
-    trackio_log: Path, tmp_path: Path, command: str, engine: str
+    trackio_log: Path, tmp_path: Path, command: str, engine: str, cases: list[tuple[float, str]]
 ) -> None:
+    """Each case against the log unshifted under PYTHONHASHSEED=0 (the in-process tests,
+    `test_determinism.py`, take every shift on every engine)."""
     config = None
     if engine == "decoupled":
         config = tmp_path / "decoupled.yaml"
         config.write_text(DECOUPLED_YAML)
-    cases = [(0.05, "1"), (1.7e9, _random_seed()), (_random_shift(), "0")]
-    diffs = compare(
-        trackio_log, tmp_path, command, cases[: 2 if command == "smooth" else 3], config
-    )
+    diffs = compare(trackio_log, tmp_path, command, cases, config)
     assert max(diffs.values()) < TOL_M, diffs
 
 
