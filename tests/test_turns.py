@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from fgloc.core.records import Truth
@@ -101,3 +102,83 @@ def test_correlated_range_errors_weaken_the_evidence() -> None:
     a = plain.test("w", 11.5, p, v)
     b = factor.test("w", 11.5, p, v, variance_factor=1e3)
     assert a is not None and b is None
+
+
+# -- the test calibrated for the noise it meets ----------------------------------------------
+
+
+def _nlos_iid(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Range errors of the nlos-iid family: sigma 0.1 m, positive excess 0.2..1.5 m on 40 %,
+    1 % gross outliers."""
+    e = rng.normal(0.0, 0.1, n)
+    e += (rng.random(n) < 0.4) * rng.uniform(0.2, 1.5, n)
+    return e + (rng.random(n) < 0.01) * rng.uniform(1.0, 20.0, n)
+
+
+def _one_window(detector, walk, errors: np.ndarray, t_end: float, sigma_m: float = 0.1):  # type: ignore[no-untyped-def]
+    """`t_end` s of 6 Hz ranges from a passing UAV and two beacons with the given errors, then
+    one test at the end with the truth as the prediction."""
+    beacons = [np.array([0.0, -20.0, 2.0]), np.array([30.0, -15.0, 3.0])]
+    times = np.arange(0.0, t_end, 1 / 6)
+    k = 0
+    for t in times:
+        p = walk.positions(np.array([t]))[0]
+        uav = np.array([-10.0 + UAV_SPEED_MPS * t, -10.0, 8.0])
+        for other in (uav, *beacons):
+            detector.add(
+                "w", float(t), other, float(np.linalg.norm(p - other) + errors[k]), sigma_m
+            )
+            k += 1
+    t = float(times[-1])
+    p = walk.positions(np.array([t]))[0]
+    v = (walk.positions(np.array([t + 0.05]))[0] - p) / 0.05
+    return detector.test("w", t, p, v)
+
+
+def _alarms(scale: bool, noise, trials: int, p_false: float) -> int:  # type: ignore[no-untyped-def]
+    from fgloc.systems.trackio.turns import TurnDetector, TurnTestConfig
+
+    walk = Polyline(((0.0, 5.0), (40.0, 5.0)), 1.6, 1.3, closed=False, bob_m=0.0)
+    rng = np.random.default_rng(11)
+    cfg = TurnTestConfig(p_false=p_false, calibrate=scale)
+    return sum(
+        _one_window(TurnDetector(cfg), walk, noise(rng, 3 * 31), 5.1) is not None
+        for _ in range(trials)
+    )
+
+
+def test_heavy_tailed_nlos_keeps_the_tests_false_alarm_rate() -> None:
+    # at a level of 10 % a test, 40 windows of straight walking: about 4 alarms at most
+    # when the test is calibrated; scored at the declared sigma, NLOS makes turns of most
+    assert _alarms(True, _nlos_iid, 40, 0.1) <= 8
+    assert _alarms(False, _nlos_iid, 40, 0.1) > 20
+
+
+def test_a_wrong_sigma_keeps_the_tests_false_alarm_rate() -> None:
+    def wide(rng: np.random.Generator, n: int) -> np.ndarray:
+        return rng.normal(0.0, 0.3, n)  # three times the declared 0.1 m
+
+    assert _alarms(True, wide, 40, 0.1) <= 8
+
+
+def test_a_turn_is_found_through_heavy_tailed_nlos() -> None:
+    from fgloc.systems.trackio.turns import TurnDetector
+
+    walk = Polyline(((0.0, 5.0), (13.0, 5.0), (13.0, 30.0)), 1.6, 1.3, closed=False, bob_m=0.0)
+    rng = np.random.default_rng(12)
+    found = sum(
+        _one_window(TurnDetector(), walk, _nlos_iid(rng, 3 * 72), 12.0) is not None
+        for _ in range(10)
+    )
+    assert found >= 9  # two seconds after the corner, the window's break at it
+
+
+def test_the_robust_scale_and_dispersion_of_gaussian_residuals_are_one() -> None:
+    from fgloc.systems.trackio.turns import huber_dispersion, robust_scale
+
+    x = np.random.default_rng(1).normal(0.0, 1.0, 20_000)
+    assert robust_scale(x) == pytest.approx(1.0, abs=0.03)
+    assert huber_dispersion(x) == 1.0  # 0.92 for k = 2, never bolder than Gaussian
+    assert robust_scale(3.0 * x) == pytest.approx(3.0, rel=0.03)
+    heavy = x + 20.0 * (np.random.default_rng(2).random(len(x)) < 0.3)  # 30 % far out
+    assert huber_dispersion(heavy) > 1.5

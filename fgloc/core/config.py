@@ -50,6 +50,16 @@ class MotionConfig(Section):
     )
     turn_p_false: float = Field(1e-2, gt=0, lt=1, description="glr: false-alarm probability")
     turn_window_s: float = Field(5.0, gt=0, description="glr: ranges a test looks back over")
+    turn_scale: Literal["estimated", "declared"] = Field(
+        "estimated",
+        description="glr: score the test at the residuals' robust scale with the Huber "
+        "drop's dispersion (estimated) or at the ranges' declared sigmas (declared)",
+    )
+    turn_jump_check: bool = Field(
+        True,
+        description="glr: also raise the motion noise on a jump of the range innovations "
+        "(the innovation detector beside the test: a state gone stale over a gap)",
+    )
     turn_threshold_m: float = Field(0.85, gt=0, description="RMS change of range innovation")
     turn_hold_s: float = Field(1.0, ge=0, description="how long q stays raised")
     turn_alpha: float = Field(0.3, gt=0, le=1, description="innovation smoothing weight")

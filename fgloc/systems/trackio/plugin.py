@@ -33,7 +33,11 @@ class TrackioPlugin(Plugin):
         motion = config.motion
         self.innovation_correlation = ResidualCorrelation(config.range.kernel_k)
         self.turns = TurnDetector(
-            TurnTestConfig(window_s=motion.turn_window_s, p_false=motion.turn_p_false)
+            TurnTestConfig(
+                window_s=motion.turn_window_s,
+                p_false=motion.turn_p_false,
+                calibrate=motion.turn_scale == "estimated",
+            )
         )
         # a UAV whose fixes stop, an anchor nobody ranges any more: reported, not fatal
         self.fix_silence = Silence("fix", config.online.silence_s)
@@ -100,7 +104,10 @@ class TrackioPlugin(Plugin):
     def innovation(self, t: float, movers: tuple[str, ...], evidence_m: float) -> None:
         # with the likelihood-ratio test of turns, this one stays: it catches what a test
         # of one velocity change does not (a state gone stale over a gap, re-entry, TDoA)
-        if self.config.motion.turn_detector != "off":
+        motion = self.config.motion
+        if motion.turn_detector == "innovation" or (
+            motion.turn_detector == "glr" and motion.turn_jump_check
+        ):
             for node_id in movers:
                 if node_id in self.host.builder.chains:
                     self._maneuver(node_id, t, evidence_m)

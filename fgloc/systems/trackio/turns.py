@@ -21,7 +21,7 @@ the first asks the same question (is the velocity uniform?) with a known false-a
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -32,6 +32,7 @@ from fgloc.core.timebase import TIME_EPS_S, elapsed_exceeds, elapsed_reaches
 
 HUBER_K = 2.0  # robust kernel on normalised residuals: NLOS and outliers do not make turns
 ITERATIONS = 6
+MAD_TO_SIGMA = 1.4826  # a Gaussian's sigma per median absolute deviation
 
 
 @dataclass(frozen=True)
@@ -42,6 +43,7 @@ class TurnTestConfig:
     break_step_s: float = 0.25  # grid of break times
     min_leg_s: float = 0.75  # data on each side of a break
     min_ranges: int = 12
+    calibrate: bool = True  # the residuals' scale and the Huber drop's dispersion from the data
 
 
 @dataclass(frozen=True)
@@ -123,7 +125,19 @@ class TurnDetector:
         rows = _Rows(dt, np.array(w.other), np.array(w.range_m), np.array(w.sigma_m))
         z = float(world_p_now[2])
         start0 = np.array([world_p_now[0], world_p_now[1], world_v_now[0], world_v_now[1]])
-        theta0, cost0 = _fit(rows, _legs_uniform(rows.dt), start0.reshape(1, 2, 2), z)
+        legs0 = _legs_uniform(rows.dt)
+        theta0, cost0 = _fit(rows, legs0, start0.reshape(1, 2, 2), z)
+        kappa = 1.0
+        if cfg.calibrate:
+            # the residuals' own scale, not the declared one: NLOS, multipath and a wrong
+            # sigma widen it; both models are fitted and scored at it
+            x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
+            scale = robust_scale(x0)
+            if scale > 1.0:
+                rows = replace(rows, sigma_m=rows.sigma_m * scale)
+                theta0, cost0 = _fit(rows, legs0, theta0, z)
+                x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
+            kappa = huber_dispersion(x0)
         # every break at once; each started from the H0 path in its parameters: the
         # position at the break, the same velocity both sides
         p0, v0 = theta0[0, 0], theta0[0, 1]
@@ -133,7 +147,7 @@ class TurnDetector:
         k = int(np.argmin(cost1))
         best = (float(cost1[k]), float(breaks[k]), theta1[k])
         cost0_h0 = float(cost0[0])
-        statistic = (cost0_h0 - best[0]) / max(variance_factor, 1.0)
+        statistic = (cost0_h0 - best[0]) / (kappa * max(variance_factor, 1.0))
         threshold = _threshold(cfg.p_false, len(breaks))
         if statistic <= threshold:
             return None
@@ -168,6 +182,29 @@ class _Rows:
 def _threshold(p_false: float, n_breaks: int) -> float:
     """The chi-square (2 dof) level of one test over `n_breaks` breaks (Bonferroni)."""
     return float(chi2.isf(p_false / n_breaks, df=2))
+
+
+def robust_scale(x: np.ndarray) -> float:
+    """The scale of normalised residuals `x` by their median absolute deviation (1 for
+    Gaussian residuals of the declared sigma), never below 1: a window is never trusted
+    more than its sigmas say."""
+    if len(x) < 2:
+        return 1.0
+    mad = float(np.median(np.abs(x - np.median(x))))
+    return max(MAD_TO_SIGMA * mad, 1.0)
+
+
+def huber_dispersion(x: np.ndarray) -> float:
+    """E[psi^2] / E[psi'] of the Huber kernel on normalised residuals `x`: the drop of the
+    robust cost between two nested fits is this times chi-square (Schrader and
+    Hettmansperger's robust likelihood-ratio test), for any error distribution; about 0.92
+    for Gaussian residuals at k = 2, larger for heavy tails (never below 1 here, so the test
+    is never bolder than the Gaussian one)."""
+    if not len(x):
+        return 1.0
+    psi = np.clip(x, -HUBER_K, HUBER_K)
+    inside = float(np.mean(np.abs(x) <= HUBER_K))
+    return max(float(np.mean(psi * psi)) / max(inside, 1.0 / len(x)), 1.0)
 
 
 def _break_grid(dt: np.ndarray, cfg: TurnTestConfig) -> np.ndarray:
