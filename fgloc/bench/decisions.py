@@ -44,7 +44,7 @@ def score_lifecycle(
     row: LifecycleRow, sim: SimOutput, estimates: Sequence[Estimate], tracker: OnlineTracker
 ) -> None:
     """One seed's entries, re-entries and retirements against its truth."""
-    groups = {t.id: t.group for t in sim.truth if t.group != "uav"}
+    groups = {t.id: t.group or "" for t in sim.truth if t.group != "uav"}
     first_heard: dict[str, float] = {}
     for rec in sim.records:
         if isinstance(rec, Range):

@@ -79,9 +79,9 @@ def turns_bench(
 def score_turns(row: TurnRow, runs: SeedRuns, duration_s: float) -> None:
     """One seed's flags against its true turns, and its errors with the test on and off."""
     frontend = runs.tracker.frontend
-    jumps = list(frontend.maneuver_events)
+    jumps = list(getattr(frontend, "maneuver_events", []))
     events = sorted([*frontend.turn_events, *jumps], key=lambda e: e[1])  # both flag motion
-    groups = {t.id: t.group for t in runs.sim.truth if t.group != "uav"}
+    groups = {t.id: t.group or "" for t in runs.sim.truth if t.group != "uav"}
     tracks = truth_tracks(t for t in runs.sim.truth if t.id in groups)
     turns = turn_times(t for t in runs.sim.truth if groups.get(t.id) == GROUP)
     for node in sorted(groups):

@@ -48,7 +48,13 @@ class MotionConfig(Section):
         description="glr: a likelihood-ratio test of a velocity change on the node's ranges "
         "(fgloc.systems.trackio.turns); innovation: the RMS change of range innovations",
     )
-    turn_p_false: float = Field(1e-2, gt=0, lt=1, description="glr: false-alarm probability")
+    turn_p_false: float = Field(
+        2e-3,
+        gt=0,
+        lt=1,
+        description="glr: false-alarm probability of one test (two a second: at most 0.24 "
+        "false alarms per node-minute)",
+    )
     turn_window_s: float = Field(5.0, gt=0, description="glr: ranges a test looks back over")
     turn_scale: Literal["estimated", "declared"] = Field(
         "estimated",
@@ -56,7 +62,7 @@ class MotionConfig(Section):
         "drop's dispersion (estimated) or at the ranges' declared sigmas (declared)",
     )
     turn_jump_check: bool = Field(
-        True,
+        False,
         description="glr: also raise the motion noise on a jump of the range innovations "
         "(the innovation detector beside the test: a state gone stale over a gap)",
     )

@@ -2,10 +2,10 @@
 mirror hypotheses at entry and the regions that judge them, and the silence monitors.
 
 Turns (§3.1.2): the likelihood-ratio test of one velocity change (`turns.py`, the "glr"
-detector) and, beside it or alone ("innovation"), a jump of a node's range innovations; a
-detected turn raises the node's motion noise for `motion.turn_hold_s` instead of cutting
-the aperture, and the test's break is handed to the solver, which loosens the motion priors
-there. A leg faster than walking is no turn."""
+detector) and, beside it (`motion.turn_jump_check`) or alone ("innovation"), a jump of a
+node's range innovations; a detected turn raises the node's motion noise for
+`motion.turn_hold_s` instead of cutting the aperture, and the test's break is handed to the
+solver, which loosens the motion priors there. A leg faster than walking is no turn."""
 
 from __future__ import annotations
 

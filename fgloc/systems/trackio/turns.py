@@ -1,16 +1,25 @@
-"""Turn detection (TrackIO §3.1.2) by a generalized likelihood-ratio test on a node's ranges.
+"""Turn detection (TrackIO §3.1.2) by a robust likelihood-ratio test on a node's ranges.
 
 A walker's constant-velocity model is wrong across a turn. Over the last `window_s` of a
 node's ranges (to the UAV, beacons, other nodes: each with the other end's predicted
 position and a sigma that includes that end's uncertainty), two models are fitted by robust
-Gauss-Newton: one constant horizontal velocity (H0), and a velocity that changes at a break
-time tau inside the window, the path continuous at tau (H1). Under H0 the drop in the fit's
-chi-square from H0 to H1 at one tau is chi-square with 2 degrees of freedom (the velocity
-change); the largest drop over the grid of breaks is tested at the false-alarm probability
-`p_false` shared among the grid's breaks (Bonferroni), after dividing by the node's
-variance factor for correlated range errors (NLOS excess persists: many ranges are worth
-few). Nothing here is fitted to one simulator: the test's level is a probability, the
-sigmas are the ranges'.
+(Huber) Gauss-Newton: one constant horizontal velocity (H0), and a velocity that changes at
+a break time tau inside the window, the path continuous at tau (H1). The largest drop of the
+robust cost from H0 to H1 over the grid of breaks is tested against chi-square with 2 degrees
+of freedom (the velocity change) at the false-alarm probability `p_false` shared among the
+grid's breaks (Bonferroni), after dividing by the node's variance factor for correlated range
+errors (NLOS excess persists: many ranges are worth few).
+
+The test is calibrated for the noise it meets, not for the declared sigmas (`calibrate`):
+indoor range errors are a mixture (positive NLOS excess on a share of ranges, a multipath
+tail, gross outliers, a sigma that is wrong), and scored at the declared sigma such residuals
+make a velocity change of every few seconds. So the window's residual scale is estimated from
+the H0 fit's normalised residuals by their median absolute deviation (never below the
+declared), both models are fitted at it, and the drop is divided by the Huber kernel's
+dispersion E[psi^2] / E[psi'] of those residuals: the drop of a robust cost between nested
+fits is that times chi-square for any error distribution (Schrader and Hettmansperger's
+robust likelihood-ratio test). Nothing here is fitted to one simulator: the level is a
+probability, the scale and dispersion are the window's own.
 
 A detected break cuts the node's aperture there: ranges before it are dropped from the
 test's window, so the same turn is not found twice and the next test sees only the new leg.
@@ -39,7 +48,7 @@ MAD_TO_SIGMA = 1.4826  # a Gaussian's sigma per median absolute deviation
 class TurnTestConfig:
     window_s: float = 5.0  # ranges a test looks back over
     test_every_s: float = 0.5  # how often a node is tested
-    p_false: float = 1e-2  # false-alarm probability of one test
+    p_false: float = 2e-3  # false-alarm probability of one test
     break_step_s: float = 0.25  # grid of break times
     min_leg_s: float = 0.75  # data on each side of a break
     min_ranges: int = 12
