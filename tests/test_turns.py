@@ -89,11 +89,11 @@ def test_a_straight_walk_raises_no_turn() -> None:
     assert _walk_ranges(TurnDetector(), walk, np.random.default_rng(4), 25.0) == []
 
 
-def test_correlated_range_errors_weaken_the_evidence() -> None:
+def test_a_callers_variance_factor_weakens_the_declared_test() -> None:
     from fgloc.systems.trackio.turns import TurnDetector, TurnTestConfig
 
     walk = Polyline(((0.0, 5.0), (13.0, 5.0), (13.0, 30.0)), 1.6, 1.3, closed=False, bob_m=0.0)
-    cfg = TurnTestConfig(test_every_s=100.0)  # one test, at the end
+    cfg = TurnTestConfig(test_every_s=100.0, calibrate=False)  # one test, at the end
     plain, factor = TurnDetector(cfg), TurnDetector(cfg)
     for det in (plain, factor):
         _walk_ranges(det, walk, np.random.default_rng(5), 11.5)

@@ -130,7 +130,7 @@ class TrackioPlugin(Plugin):
             if node_id not in host.builder.chains or node_id in host.fixed_nodes:
                 continue
             sigma_pair = float(np.hypot(sigma, np.sqrt(var_h[other])))
-            self.turns.add(node_id, rec.t, predicted[other], rec.range, sigma_pair)
+            self.turns.add(node_id, rec.t, predicted[other], rec.range, sigma_pair, other)
             # a node that just entered is still converging: its first window is no test
             since = host.tracking_since.get(node_id, rec.t)
             settled = elapsed_reaches(since, rec.t, self.turns.config.window_s)

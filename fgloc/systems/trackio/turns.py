@@ -19,7 +19,11 @@ declared), both models are fitted at it, and the drop is divided by the Huber ke
 dispersion E[psi^2] / E[psi'] of those residuals: the drop of a robust cost between nested
 fits is that times chi-square for any error distribution (Schrader and Hettmansperger's
 robust likelihood-ratio test). Nothing here is fitted to one simulator: the level is a
-probability, the scale and dispersion are the window's own.
+probability, the scale and dispersion are the window's own. So is the correlation of the
+errors in time (`window_variance_factor`: the lag-one correlation of consecutive residuals
+of each link in the best break's fit; a persisting NLOS excess makes many ranges worth few),
+which replaces the caller's variance factor: one from the innovations counts the state's own
+slowly varying error as correlated range error, and halved the test's power on white noise.
 
 A detected break cuts the node's aperture there: ranges before it are dropped from the
 test's window, so the same turn is not found twice and the next test sees only the new leg.
@@ -42,6 +46,7 @@ from fgloc.core.timebase import TIME_EPS_S, elapsed_exceeds, elapsed_reaches
 HUBER_K = 2.0  # robust kernel on normalised residuals: NLOS and outliers do not make turns
 ITERATIONS = 6
 MAD_TO_SIGMA = 1.4826  # a Gaussian's sigma per median absolute deviation
+MAX_RHO = 0.9  # a window's errors are never taken as more than 19 times as correlated
 
 
 @dataclass(frozen=True)
@@ -52,7 +57,7 @@ class TurnTestConfig:
     break_step_s: float = 0.25  # grid of break times
     min_leg_s: float = 0.75  # data on each side of a break
     min_ranges: int = 12
-    calibrate: bool = True  # the residuals' scale and the Huber drop's dispersion from the data
+    calibrate: bool = True  # scale, dispersion and correlation of the residuals from the window
 
 
 @dataclass(frozen=True)
@@ -75,6 +80,7 @@ class _Window:
     other: deque[np.ndarray] = field(default_factory=deque)
     range_m: deque[float] = field(default_factory=deque)
     sigma_m: deque[float] = field(default_factory=deque)
+    link: deque[str] = field(default_factory=deque)
     last_test_t: float = -np.inf
 
 
@@ -86,16 +92,24 @@ class TurnDetector:
         self._windows: dict[str, _Window] = {}
 
     def add(
-        self, node_id: str, t_s: float, world_p_other: np.ndarray, range_m: float, sigma_m: float
+        self,
+        node_id: str,
+        t_s: float,
+        world_p_other: np.ndarray,
+        range_m: float,
+        sigma_m: float,
+        link: str = "",
     ) -> None:
-        """One range of `node_id` to a point predicted at `world_p_other`, with its sigma."""
+        """One range of `node_id` to a point predicted at `world_p_other`, with its sigma
+        (`link`: the other end's id, whose consecutive ranges' correlation is measured)."""
         w = self._windows.setdefault(node_id, _Window())
         w.t.append(t_s)
         w.other.append(np.asarray(world_p_other, dtype=float))
         w.range_m.append(range_m)
         w.sigma_m.append(sigma_m)
+        w.link.append(link)
         while w.t and elapsed_exceeds(w.t[0], t_s, self.config.window_s):
-            for q in (w.t, w.other, w.range_m, w.sigma_m):
+            for q in (w.t, w.other, w.range_m, w.sigma_m, w.link):
                 q.popleft()
 
     def forget(self, node_id: str) -> None:
@@ -136,7 +150,6 @@ class TurnDetector:
         start0 = np.array([world_p_now[0], world_p_now[1], world_v_now[0], world_v_now[1]])
         legs0 = _legs_uniform(rows.dt)
         theta0, cost0 = _fit(rows, legs0, start0.reshape(1, 2, 2), z)
-        kappa = 1.0
         if cfg.calibrate:
             # the residuals' own scale, not the declared one: NLOS, multipath and a wrong
             # sigma widen it; both models are fitted and scored at it
@@ -145,18 +158,24 @@ class TurnDetector:
             if scale > 1.0:
                 rows = replace(rows, sigma_m=rows.sigma_m * scale)
                 theta0, cost0 = _fit(rows, legs0, theta0, z)
-                x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
-            kappa = huber_dispersion(x0)
         # every break at once; each started from the H0 path in its parameters: the
         # position at the break, the same velocity both sides
         p0, v0 = theta0[0, 0], theta0[0, 1]
         p_tau = p0[None, :] + breaks[:, None] * v0[None, :]
         v = np.broadcast_to(v0, p_tau.shape)
-        theta1, cost1 = _fit(rows, _legs_break(rows.dt, breaks), np.stack([p_tau, v, v], 1), z)
+        legs1 = _legs_break(rows.dt, breaks)
+        theta1, cost1 = _fit(rows, legs1, np.stack([p_tau, v, v], 1), z)
         k = int(np.argmin(cost1))
         best = (float(cost1[k]), float(breaks[k]), theta1[k])
         cost0_h0 = float(cost0[0])
-        statistic = (cost0_h0 - best[0]) / (kappa * max(variance_factor, 1.0))
+        dispersion = max(variance_factor, 1.0)
+        if cfg.calibrate:
+            # what the residuals of the best break's fit (white under either hypothesis when
+            # it holds) say of their tails and of their correlation in time, per link
+            x1 = _unit_and_residual(rows, legs1[k : k + 1], theta1[k : k + 1], z)[1][0]
+            x1 /= rows.sigma_m
+            dispersion = huber_dispersion(x1) * window_variance_factor(x1, np.array(w.link))
+        statistic = (cost0_h0 - best[0]) / dispersion
         threshold = _threshold(cfg.p_false, len(breaks))
         if statistic <= threshold:
             return None
@@ -175,7 +194,7 @@ class TurnDetector:
     @staticmethod
     def _cut(w: _Window, break_t_s: float) -> None:
         while w.t and elapsed_exceeds(w.t[0], break_t_s, 0.0):
-            for q in (w.t, w.other, w.range_m, w.sigma_m):
+            for q in (w.t, w.other, w.range_m, w.sigma_m, w.link):
                 q.popleft()
 
 
@@ -201,6 +220,22 @@ def robust_scale(x: np.ndarray) -> float:
         return 1.0
     mad = float(np.median(np.abs(x - np.median(x))))
     return max(MAD_TO_SIGMA * mad, 1.0)
+
+
+def window_variance_factor(x: np.ndarray, link: np.ndarray) -> float:
+    """(1 + rho) / (1 - rho) for the lag-one correlation rho of the (clipped, per link
+    centred) residuals `x` of consecutive ranges of one link (`link`: each range's), pooled
+    over the window's links: persisting NLOS makes many ranges worth few (1 when white)."""
+    num = den = 0.0
+    for name in np.unique(link):
+        z = np.clip(x[link == name], -HUBER_K, HUBER_K)
+        if len(z) < 3:
+            continue
+        z = z - z.mean()
+        num += float(z[1:] @ z[:-1])
+        den += float(z @ z)
+    rho = min(max(num / den, 0.0), MAX_RHO) if den > 0.0 else 0.0
+    return (1.0 + rho) / (1.0 - rho)
 
 
 def huber_dispersion(x: np.ndarray) -> float:
