@@ -116,18 +116,18 @@ def _nlos_iid(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def _one_window(detector, walk, errors: np.ndarray, t_end: float, sigma_m: float = 0.1):  # type: ignore[no-untyped-def]
-    """`t_end` s of 6 Hz ranges from a passing UAV and two beacons with the given errors, then
-    one test at the end with the truth as the prediction."""
+    """`t_end` s of 6 Hz ranges from a passing UAV and two beacons with the given errors (in
+    time order, the three links' interleaved), then one test at the end with the truth as
+    the prediction."""
     beacons = [np.array([0.0, -20.0, 2.0]), np.array([30.0, -15.0, 3.0])]
     times = np.arange(0.0, t_end, 1 / 6)
     k = 0
     for t in times:
         p = walk.positions(np.array([t]))[0]
         uav = np.array([-10.0 + UAV_SPEED_MPS * t, -10.0, 8.0])
-        for other in (uav, *beacons):
-            detector.add(
-                "w", float(t), other, float(np.linalg.norm(p - other) + errors[k]), sigma_m
-            )
+        for link, other in enumerate((uav, *beacons)):
+            r = float(np.linalg.norm(p - other) + errors[k])
+            detector.add("w", float(t), other, r, sigma_m, str(link))
             k += 1
     t = float(times[-1])
     p = walk.positions(np.array([t]))[0]
@@ -182,3 +182,24 @@ def test_the_robust_scale_and_dispersion_of_gaussian_residuals_are_one() -> None
     assert robust_scale(3.0 * x) == pytest.approx(3.0, rel=0.03)
     heavy = x + 20.0 * (np.random.default_rng(2).random(len(x)) < 0.3)  # 30 % far out
     assert huber_dispersion(heavy) > 1.5
+
+
+def _nlos_episodes(rng: np.random.Generator, n: int) -> np.ndarray:
+    """sigma 0.1 m and, per link, an NLOS excess of 0.2..1.5 m on 40 % of episodes of 1.5 s
+    (9 ranges of each link)."""
+    links, per = 3, 9
+    episodes = -(-n // (links * per))
+    excess = (rng.random((episodes, links)) < 0.4) * rng.uniform(0.2, 1.5, (episodes, links))
+    steps = np.repeat(excess, per, axis=0)[: -(-n // links)].reshape(-1)[:n]
+    return rng.normal(0.0, 0.1, n) + steps
+
+
+def test_persisting_nlos_weakens_the_evidence_by_its_own_correlation() -> None:
+    from fgloc.systems.trackio.turns import window_variance_factor
+
+    rng = np.random.default_rng(3)
+    white = rng.normal(0.0, 1.0, 300)
+    assert window_variance_factor(white, np.arange(300) % 3) == pytest.approx(1.0, abs=0.4)
+    steps = np.repeat(rng.normal(0.0, 1.0, 30), 10) + 0.1 * white  # each link's, in episodes
+    assert window_variance_factor(steps, np.zeros(300)) > 5.0
+    assert _alarms(True, _nlos_episodes, 40, 0.1) <= 8

@@ -49,10 +49,10 @@ class MotionConfig(Section):
         "(fgloc.systems.trackio.turns); innovation: the RMS change of range innovations",
     )
     turn_p_false: float = Field(
-        2e-3,
+        1e-3,
         gt=0,
         lt=1,
-        description="glr: false-alarm probability of one test (two a second: at most 0.24 "
+        description="glr: false-alarm probability of one test (two a second: at most 0.12 "
         "false alarms per node-minute)",
     )
     turn_window_s: float = Field(5.0, gt=0, description="glr: ranges a test looks back over")

@@ -53,7 +53,7 @@ MAX_RHO = 0.9  # a window's errors are never taken as more than 19 times as corr
 class TurnTestConfig:
     window_s: float = 5.0  # ranges a test looks back over
     test_every_s: float = 0.5  # how often a node is tested
-    p_false: float = 2e-3  # false-alarm probability of one test
+    p_false: float = 1e-3  # false-alarm probability of one test
     break_step_s: float = 0.25  # grid of break times
     min_leg_s: float = 0.75  # data on each side of a break
     min_ranges: int = 12
@@ -227,6 +227,7 @@ def window_variance_factor(x: np.ndarray, link: np.ndarray) -> float:
     centred) residuals `x` of consecutive ranges of one link (`link`: each range's), pooled
     over the window's links: persisting NLOS makes many ranges worth few (1 when white)."""
     num = den = 0.0
+    pairs = 0
     for name in np.unique(link):
         z = np.clip(x[link == name], -HUBER_K, HUBER_K)
         if len(z) < 3:
@@ -234,7 +235,13 @@ def window_variance_factor(x: np.ndarray, link: np.ndarray) -> float:
         z = z - z.mean()
         num += float(z[1:] @ z[:-1])
         den += float(z @ z)
-    rho = min(max(num / den, 0.0), MAX_RHO) if den > 0.0 else 0.0
+        pairs += len(z) - 1
+    if den <= 0.0:
+        return 1.0
+    # a few dozen pairs estimate rho low by about (1 + 3 rho) / n (Kendall): corrected
+    rho = num / den
+    rho += (1.0 + 3.0 * rho) / max(pairs, 1)
+    rho = min(max(rho, 0.0), MAX_RHO)
     return (1.0 + rho) / (1.0 - rho)
 
 
