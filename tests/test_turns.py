@@ -167,10 +167,12 @@ def test_a_turn_is_found_through_heavy_tailed_nlos() -> None:
     walk = Polyline(((0.0, 5.0), (13.0, 5.0), (13.0, 30.0)), 1.6, 1.3, closed=False, bob_m=0.0)
     rng = np.random.default_rng(12)
     found = sum(
-        _one_window(TurnDetector(), walk, _nlos_iid(rng, 3 * 72), 12.0) is not None
+        _one_window(TurnDetector(), walk, _nlos_iid(rng, 3 * 78), 13.0) is not None
         for _ in range(10)
     )
-    assert found >= 9  # two seconds after the corner, the window's break at it
+    # three seconds after the corner (three links: the evidence must hold without the
+    # strongest, which takes most of a second more)
+    assert found >= 7
 
 
 def test_the_robust_scale_and_dispersion_of_gaussian_residuals_are_one() -> None:

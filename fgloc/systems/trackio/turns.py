@@ -58,6 +58,7 @@ class TurnTestConfig:
     min_leg_s: float = 0.75  # data on each side of a break
     min_ranges: int = 12
     calibrate: bool = True  # scale, dispersion and correlation of the residuals from the window
+    coherent: bool = True  # the evidence must hold without its strongest link (calibrate only)
 
 
 @dataclass(frozen=True)
@@ -169,14 +170,25 @@ class TurnDetector:
         best = (float(cost1[k]), float(breaks[k]), theta1[k])
         cost0_h0 = float(cost0[0])
         dispersion = max(variance_factor, 1.0)
+        drop = cost0_h0 - best[0]
+        threshold = _threshold(cfg.p_false, len(breaks))
         if cfg.calibrate:
             # what the residuals of the best break's fit (white under either hypothesis when
             # it holds) say of their tails and of their correlation in time, per link
             x1 = _unit_and_residual(rows, legs1[k : k + 1], theta1[k : k + 1], z)[1][0]
             x1 /= rows.sigma_m
-            dispersion = huber_dispersion(x1) * window_variance_factor(x1, np.array(w.link))
-        statistic = (cost0_h0 - best[0]) / dispersion
-        threshold = _threshold(cfg.p_false, len(breaks))
+            link = np.array(w.link)
+            dispersion = huber_dispersion(x1) * window_variance_factor(x1, link)
+            if cfg.coherent and drop / dispersion > threshold:
+                # a velocity change moves the ranges of every link; an error of one link (its
+                # NLOS, the other end's own drifting estimate) moves one: the evidence must
+                # hold without the link that gives the most of it, a test at the break found
+                # (one test: the grid's multiplicity was spent finding it)
+                x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
+                rest = drop - most_of_one_link(_huber_cost(x0) - _huber_cost(x1), link)
+                if rest / dispersion <= _threshold(cfg.p_false, 1):
+                    return None
+        statistic = drop / dispersion
         if statistic <= threshold:
             return None
         tau, theta1 = best[1], best[2]
@@ -220,6 +232,15 @@ def robust_scale(x: np.ndarray) -> float:
         return 1.0
     mad = float(np.median(np.abs(x - np.median(x))))
     return max(MAD_TO_SIGMA * mad, 1.0)
+
+
+def most_of_one_link(drop: np.ndarray, link: np.ndarray) -> float:
+    """The largest share of a drop of cost (`drop`: each range's) that one link gives (0
+    when the window has one link: then there is nothing to check it against)."""
+    names = np.unique(link)
+    if len(names) < 2:
+        return 0.0
+    return max(0.0, max(float(drop[link == name].sum()) for name in names))
 
 
 def window_variance_factor(x: np.ndarray, link: np.ndarray) -> float:
