@@ -205,3 +205,18 @@ def test_persisting_nlos_weakens_the_evidence_by_its_own_correlation() -> None:
     steps = np.repeat(rng.normal(0.0, 1.0, 30), 10) + 0.1 * white  # each link's, in episodes
     assert window_variance_factor(steps, np.zeros(300)) > 5.0
     assert _alarms(True, _nlos_episodes, 40, 0.1) <= 8
+
+
+def test_one_link_drifting_alone_is_no_turn() -> None:
+    from fgloc.systems.trackio.turns import TurnDetector, TurnTestConfig
+
+    walk = Polyline(((0.0, 5.0), (40.0, 5.0)), 1.6, 1.3, closed=False, bob_m=0.0)
+    t = np.repeat(np.arange(0.0, 5.1, 1 / 6), 3)
+    found = {True: 0, False: 0}
+    for seed in range(20):
+        errors = np.random.default_rng(seed).normal(0.0, 0.1, 93)
+        errors[1::3] += 0.5 * np.maximum(t[1::3] - 2.5, 0.0)  # one beacon's ranges drift
+        for coherent in found:
+            det = TurnDetector(TurnTestConfig(coherent=coherent))
+            found[coherent] += _one_window(det, walk, errors, 5.1) is not None
+    assert found[True] == 0 and found[False] >= 3  # the check is what sets it aside
