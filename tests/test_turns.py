@@ -167,11 +167,10 @@ def test_a_turn_is_found_through_heavy_tailed_nlos() -> None:
     walk = Polyline(((0.0, 5.0), (13.0, 5.0), (13.0, 30.0)), 1.6, 1.3, closed=False, bob_m=0.0)
     rng = np.random.default_rng(12)
     found = sum(
-        _one_window(TurnDetector(), walk, _nlos_iid(rng, 3 * 78), 13.0) is not None
+        _one_window(TurnDetector(), walk, _nlos_iid(rng, 3 * 72), 12.0) is not None
         for _ in range(10)
     )
-    # three seconds after the corner (three links: the evidence must hold without the
-    # strongest, which takes most of a second more)
+    # two seconds after the corner: the evidence in every link
     assert found >= 7
 
 
@@ -219,4 +218,4 @@ def test_one_link_drifting_alone_is_no_turn() -> None:
         for coherent in found:
             det = TurnDetector(TurnTestConfig(coherent=coherent))
             found[coherent] += _one_window(det, walk, errors, 5.1) is not None
-    assert found[True] == 0 and found[False] >= 3  # the check is what sets it aside
+    assert found[True] == 0 and found[False] >= 4  # the check is what sets it aside

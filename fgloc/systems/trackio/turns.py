@@ -59,6 +59,7 @@ class TurnTestConfig:
     min_ranges: int = 12
     calibrate: bool = True  # scale, dispersion and correlation of the residuals from the window
     coherent: bool = True  # the evidence must hold without its strongest link (calibrate only)
+    p_coherent: float = 1e-3  # the level the rest is tested at (5 %: more recall, more alarms)
 
 
 @dataclass(frozen=True)
@@ -182,11 +183,12 @@ class TurnDetector:
             if cfg.coherent and drop / dispersion > threshold:
                 # a velocity change moves the ranges of every link; an error of one link (its
                 # NLOS, the other end's own drifting estimate) moves one: the evidence must
-                # hold without the link that gives the most of it, a test at the break found
-                # (one test: the grid's multiplicity was spent finding it)
+                # hold without the link that gives the most of it: the rest is significant at
+                # the break found (`p_coherent`, one test: the grid's multiplicity was spent
+                # finding the break)
                 x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
                 rest = drop - most_of_one_link(_huber_cost(x0) - _huber_cost(x1), link)
-                if rest / dispersion <= _threshold(cfg.p_false, 1):
+                if rest / dispersion <= _threshold(cfg.p_coherent, 1):
                     return None
         statistic = drop / dispersion
         if statistic <= threshold:
