@@ -2,10 +2,10 @@
 mirror hypotheses at entry and the regions that judge them, and the silence monitors.
 
 Turns (§3.1.2): the likelihood-ratio test of one velocity change (`turns.py`, the "glr"
-detector) and, beside it or alone ("innovation"), a jump of a node's range innovations; a
-detected turn raises the node's motion noise for `motion.turn_hold_s` instead of cutting
-the aperture, and the test's break is handed to the solver, which loosens the motion priors
-there. A leg faster than walking is no turn."""
+detector) and, beside it (`motion.turn_jump_check`) or alone ("innovation"), a jump of a
+node's range innovations; a detected turn raises the node's motion noise for
+`motion.turn_hold_s` instead of cutting the aperture, and the test's break is handed to the
+solver, which loosens the motion priors there. A leg faster than walking is no turn."""
 
 from __future__ import annotations
 
@@ -33,7 +33,11 @@ class TrackioPlugin(Plugin):
         motion = config.motion
         self.innovation_correlation = ResidualCorrelation(config.range.kernel_k)
         self.turns = TurnDetector(
-            TurnTestConfig(window_s=motion.turn_window_s, p_false=motion.turn_p_false)
+            TurnTestConfig(
+                window_s=motion.turn_window_s,
+                p_false=motion.turn_p_false,
+                calibrate=motion.turn_scale == "estimated",
+            )
         )
         # a UAV whose fixes stop, an anchor nobody ranges any more: reported, not fatal
         self.fix_silence = Silence("fix", config.online.silence_s)
@@ -100,7 +104,10 @@ class TrackioPlugin(Plugin):
     def innovation(self, t: float, movers: tuple[str, ...], evidence_m: float) -> None:
         # with the likelihood-ratio test of turns, this one stays: it catches what a test
         # of one velocity change does not (a state gone stale over a gap, re-entry, TDoA)
-        if self.config.motion.turn_detector != "off":
+        motion = self.config.motion
+        if motion.turn_detector == "innovation" or (
+            motion.turn_detector == "glr" and motion.turn_jump_check
+        ):
             for node_id in movers:
                 if node_id in self.host.builder.chains:
                     self._maneuver(node_id, t, evidence_m)
@@ -123,7 +130,7 @@ class TrackioPlugin(Plugin):
             if node_id not in host.builder.chains or node_id in host.fixed_nodes:
                 continue
             sigma_pair = float(np.hypot(sigma, np.sqrt(var_h[other])))
-            self.turns.add(node_id, rec.t, predicted[other], rec.range, sigma_pair)
+            self.turns.add(node_id, rec.t, predicted[other], rec.range, sigma_pair, other)
             # a node that just entered is still converging: its first window is no test
             since = host.tracking_since.get(node_id, rec.t)
             settled = elapsed_reaches(since, rec.t, self.turns.config.window_s)

@@ -1,16 +1,29 @@
-"""Turn detection (TrackIO §3.1.2) by a generalized likelihood-ratio test on a node's ranges.
+"""Turn detection (TrackIO §3.1.2) by a robust likelihood-ratio test on a node's ranges.
 
 A walker's constant-velocity model is wrong across a turn. Over the last `window_s` of a
 node's ranges (to the UAV, beacons, other nodes: each with the other end's predicted
 position and a sigma that includes that end's uncertainty), two models are fitted by robust
-Gauss-Newton: one constant horizontal velocity (H0), and a velocity that changes at a break
-time tau inside the window, the path continuous at tau (H1). Under H0 the drop in the fit's
-chi-square from H0 to H1 at one tau is chi-square with 2 degrees of freedom (the velocity
-change); the largest drop over the grid of breaks is tested at the false-alarm probability
-`p_false` shared among the grid's breaks (Bonferroni), after dividing by the node's
-variance factor for correlated range errors (NLOS excess persists: many ranges are worth
-few). Nothing here is fitted to one simulator: the test's level is a probability, the
-sigmas are the ranges'.
+(Huber) Gauss-Newton: one constant horizontal velocity (H0), and a velocity that changes at
+a break time tau inside the window, the path continuous at tau (H1). The largest drop of the
+robust cost from H0 to H1 over the grid of breaks is tested against chi-square with 2 degrees
+of freedom (the velocity change) at the false-alarm probability `p_false` shared among the
+grid's breaks (Bonferroni), after dividing by the node's variance factor for correlated range
+errors (NLOS excess persists: many ranges are worth few).
+
+The test is calibrated for the noise it meets, not for the declared sigmas (`calibrate`):
+indoor range errors are a mixture (positive NLOS excess on a share of ranges, a multipath
+tail, gross outliers, a sigma that is wrong), and scored at the declared sigma such residuals
+make a velocity change of every few seconds. So the window's residual scale is estimated from
+the H0 fit's normalised residuals by their median absolute deviation (never below the
+declared), both models are fitted at it, and the drop is divided by the Huber kernel's
+dispersion E[psi^2] / E[psi'] of those residuals: the drop of a robust cost between nested
+fits is that times chi-square for any error distribution (Schrader and Hettmansperger's
+robust likelihood-ratio test). Nothing here is fitted to one simulator: the level is a
+probability, the scale and dispersion are the window's own. So is the correlation of the
+errors in time (`window_variance_factor`: the lag-one correlation of consecutive residuals
+of each link in the best break's fit; a persisting NLOS excess makes many ranges worth few),
+which replaces the caller's variance factor: one from the innovations counts the state's own
+slowly varying error as correlated range error, and halved the test's power on white noise.
 
 A detected break cuts the node's aperture there: ranges before it are dropped from the
 test's window, so the same turn is not found twice and the next test sees only the new leg.
@@ -21,7 +34,7 @@ the first asks the same question (is the velocity uniform?) with a known false-a
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -32,16 +45,21 @@ from fgloc.core.timebase import TIME_EPS_S, elapsed_exceeds, elapsed_reaches
 
 HUBER_K = 2.0  # robust kernel on normalised residuals: NLOS and outliers do not make turns
 ITERATIONS = 6
+MAD_TO_SIGMA = 1.4826  # a Gaussian's sigma per median absolute deviation
+MAX_RHO = 0.9  # a window's errors are never taken as more than 19 times as correlated
 
 
 @dataclass(frozen=True)
 class TurnTestConfig:
     window_s: float = 5.0  # ranges a test looks back over
     test_every_s: float = 0.5  # how often a node is tested
-    p_false: float = 1e-2  # false-alarm probability of one test
+    p_false: float = 1e-3  # false-alarm probability of one test
     break_step_s: float = 0.25  # grid of break times
     min_leg_s: float = 0.75  # data on each side of a break
     min_ranges: int = 12
+    calibrate: bool = True  # scale, dispersion and correlation of the residuals from the window
+    coherent: bool = True  # the evidence must hold without its strongest link (calibrate only)
+    p_coherent: float = 1e-3  # the level the rest is tested at (5 %: more recall, more alarms)
 
 
 @dataclass(frozen=True)
@@ -64,6 +82,7 @@ class _Window:
     other: deque[np.ndarray] = field(default_factory=deque)
     range_m: deque[float] = field(default_factory=deque)
     sigma_m: deque[float] = field(default_factory=deque)
+    link: deque[str] = field(default_factory=deque)
     last_test_t: float = -np.inf
 
 
@@ -75,16 +94,24 @@ class TurnDetector:
         self._windows: dict[str, _Window] = {}
 
     def add(
-        self, node_id: str, t_s: float, world_p_other: np.ndarray, range_m: float, sigma_m: float
+        self,
+        node_id: str,
+        t_s: float,
+        world_p_other: np.ndarray,
+        range_m: float,
+        sigma_m: float,
+        link: str = "",
     ) -> None:
-        """One range of `node_id` to a point predicted at `world_p_other`, with its sigma."""
+        """One range of `node_id` to a point predicted at `world_p_other`, with its sigma
+        (`link`: the other end's id, whose consecutive ranges' correlation is measured)."""
         w = self._windows.setdefault(node_id, _Window())
         w.t.append(t_s)
         w.other.append(np.asarray(world_p_other, dtype=float))
         w.range_m.append(range_m)
         w.sigma_m.append(sigma_m)
+        w.link.append(link)
         while w.t and elapsed_exceeds(w.t[0], t_s, self.config.window_s):
-            for q in (w.t, w.other, w.range_m, w.sigma_m):
+            for q in (w.t, w.other, w.range_m, w.sigma_m, w.link):
                 q.popleft()
 
     def forget(self, node_id: str) -> None:
@@ -123,18 +150,47 @@ class TurnDetector:
         rows = _Rows(dt, np.array(w.other), np.array(w.range_m), np.array(w.sigma_m))
         z = float(world_p_now[2])
         start0 = np.array([world_p_now[0], world_p_now[1], world_v_now[0], world_v_now[1]])
-        theta0, cost0 = _fit(rows, _legs_uniform(rows.dt), start0.reshape(1, 2, 2), z)
+        legs0 = _legs_uniform(rows.dt)
+        theta0, cost0 = _fit(rows, legs0, start0.reshape(1, 2, 2), z)
+        if cfg.calibrate:
+            # the residuals' own scale, not the declared one: NLOS, multipath and a wrong
+            # sigma widen it; both models are fitted and scored at it
+            x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
+            scale = robust_scale(x0)
+            if scale > 1.0:
+                rows = replace(rows, sigma_m=rows.sigma_m * scale)
+                theta0, cost0 = _fit(rows, legs0, theta0, z)
         # every break at once; each started from the H0 path in its parameters: the
         # position at the break, the same velocity both sides
         p0, v0 = theta0[0, 0], theta0[0, 1]
         p_tau = p0[None, :] + breaks[:, None] * v0[None, :]
         v = np.broadcast_to(v0, p_tau.shape)
-        theta1, cost1 = _fit(rows, _legs_break(rows.dt, breaks), np.stack([p_tau, v, v], 1), z)
+        legs1 = _legs_break(rows.dt, breaks)
+        theta1, cost1 = _fit(rows, legs1, np.stack([p_tau, v, v], 1), z)
         k = int(np.argmin(cost1))
         best = (float(cost1[k]), float(breaks[k]), theta1[k])
         cost0_h0 = float(cost0[0])
-        statistic = (cost0_h0 - best[0]) / max(variance_factor, 1.0)
+        dispersion = max(variance_factor, 1.0)
+        drop = cost0_h0 - best[0]
         threshold = _threshold(cfg.p_false, len(breaks))
+        if cfg.calibrate:
+            # what the residuals of the best break's fit (white under either hypothesis when
+            # it holds) say of their tails and of their correlation in time, per link
+            x1 = _unit_and_residual(rows, legs1[k : k + 1], theta1[k : k + 1], z)[1][0]
+            x1 /= rows.sigma_m
+            link = np.array(w.link)
+            dispersion = huber_dispersion(x1) * window_variance_factor(x1, link)
+            if cfg.coherent and drop / dispersion > threshold:
+                # a velocity change moves the ranges of every link; an error of one link (its
+                # NLOS, the other end's own drifting estimate) moves one: the evidence must
+                # hold without the link that gives the most of it: the rest is significant at
+                # the break found (`p_coherent`, one test: the grid's multiplicity was spent
+                # finding the break)
+                x0 = _unit_and_residual(rows, legs0, theta0, z)[1][0] / rows.sigma_m
+                rest = drop - most_of_one_link(_huber_cost(x0) - _huber_cost(x1), link)
+                if rest / dispersion <= _threshold(cfg.p_coherent, 1):
+                    return None
+        statistic = drop / dispersion
         if statistic <= threshold:
             return None
         tau, theta1 = best[1], best[2]
@@ -152,7 +208,7 @@ class TurnDetector:
     @staticmethod
     def _cut(w: _Window, break_t_s: float) -> None:
         while w.t and elapsed_exceeds(w.t[0], break_t_s, 0.0):
-            for q in (w.t, w.other, w.range_m, w.sigma_m):
+            for q in (w.t, w.other, w.range_m, w.sigma_m, w.link):
                 q.popleft()
 
 
@@ -168,6 +224,61 @@ class _Rows:
 def _threshold(p_false: float, n_breaks: int) -> float:
     """The chi-square (2 dof) level of one test over `n_breaks` breaks (Bonferroni)."""
     return float(chi2.isf(p_false / n_breaks, df=2))
+
+
+def robust_scale(x: np.ndarray) -> float:
+    """The scale of normalised residuals `x` by their median absolute deviation (1 for
+    Gaussian residuals of the declared sigma), never below 1: a window is never trusted
+    more than its sigmas say."""
+    if len(x) < 2:
+        return 1.0
+    mad = float(np.median(np.abs(x - np.median(x))))
+    return max(MAD_TO_SIGMA * mad, 1.0)
+
+
+def most_of_one_link(drop: np.ndarray, link: np.ndarray) -> float:
+    """The largest share of a drop of cost (`drop`: each range's) that one link gives (0
+    when the window has one link: then there is nothing to check it against)."""
+    names = np.unique(link)
+    if len(names) < 2:
+        return 0.0
+    return max(0.0, max(float(drop[link == name].sum()) for name in names))
+
+
+def window_variance_factor(x: np.ndarray, link: np.ndarray) -> float:
+    """(1 + rho) / (1 - rho) for the lag-one correlation rho of the (clipped, per link
+    centred) residuals `x` of consecutive ranges of one link (`link`: each range's), pooled
+    over the window's links: persisting NLOS makes many ranges worth few (1 when white)."""
+    num = den = 0.0
+    pairs = 0
+    for name in np.unique(link):
+        z = np.clip(x[link == name], -HUBER_K, HUBER_K)
+        if len(z) < 3:
+            continue
+        z = z - z.mean()
+        num += float(z[1:] @ z[:-1])
+        den += float(z @ z)
+        pairs += len(z) - 1
+    if den <= 0.0:
+        return 1.0
+    # a few dozen pairs estimate rho low by about (1 + 3 rho) / n (Kendall): corrected
+    rho = num / den
+    rho += (1.0 + 3.0 * rho) / max(pairs, 1)
+    rho = min(max(rho, 0.0), MAX_RHO)
+    return (1.0 + rho) / (1.0 - rho)
+
+
+def huber_dispersion(x: np.ndarray) -> float:
+    """E[psi^2] / E[psi'] of the Huber kernel on normalised residuals `x`: the drop of the
+    robust cost between two nested fits is this times chi-square (Schrader and
+    Hettmansperger's robust likelihood-ratio test), for any error distribution; about 0.92
+    for Gaussian residuals at k = 2, larger for heavy tails (never below 1 here, so the test
+    is never bolder than the Gaussian one)."""
+    if not len(x):
+        return 1.0
+    psi = np.clip(x, -HUBER_K, HUBER_K)
+    inside = float(np.mean(np.abs(x) <= HUBER_K))
+    return max(float(np.mean(psi * psi)) / max(inside, 1.0 / len(x)), 1.0)
 
 
 def _break_grid(dt: np.ndarray, cfg: TurnTestConfig) -> np.ndarray:
