@@ -26,7 +26,14 @@ from tests.helpers import simulated_testbed
 
 TOL_M = 1e-6
 GRID_S = 2.0e9  # every shift below lands on this clock's float grid exactly
-SHIFTS_S = (0.05, 1000.0, 1.7e9, random.Random().uniform(0.0, GRID_S))
+# the random shift is drawn once per session in the test, not at import: pytest-xdist's
+# workers must collect the same test names
+RANDOM_SHIFT_S = random.Random().uniform(0.0, GRID_S)
+SHIFTS_S: tuple[float | str, ...] = (0.05, 1000.0, 1.7e9, "random")
+
+
+def _shift(spec: float | str) -> float:
+    return RANDOM_SHIFT_S if spec == "random" else float(spec)
 
 
 def shifted(records: list[Record], shift_s: float) -> list[Record]:
@@ -72,8 +79,9 @@ def _assert_same(
 
 @pytest.mark.parametrize("shift_s", SHIFTS_S)
 @pytest.mark.parametrize("engine", ["joint", "decoupled"])
-def test_online_estimates_are_the_same_shifted(engine: str, shift_s: float) -> None:
-    _assert_same(_online(engine, 0.0), list(_online(engine, shift_s)), shift_s)
+def test_online_estimates_are_the_same_shifted(engine: str, shift_s: float | str) -> None:
+    shift = _shift(shift_s)
+    _assert_same(_online(engine, 0.0), list(_online(engine, shift)), shift)
 
 
 @cache
@@ -82,7 +90,8 @@ def _batch(shift_s: float) -> list[Estimate]:
 
 
 @pytest.mark.parametrize("shift_s", SHIFTS_S[:3])
-def test_batch_estimates_are_the_same_shifted(shift_s: float) -> None:
+def test_batch_estimates_are_the_same_shifted(shift_s: float | str) -> None:
+    shift_s = _shift(shift_s)
     _assert_same(_batch(0.0), _batch(shift_s), shift_s)
 
 

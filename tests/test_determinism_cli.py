@@ -129,21 +129,33 @@ def trackio_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.mark.parametrize(
     ("command", "engine", "cases"),
     [
-        ("track", "joint", [(0.05, "1"), (_random_shift(), _random_seed())]),
-        ("track", "decoupled", [(1.7e9, _random_seed())]),
+        ("track", "joint", [(0.05, "1"), ("random", "random")]),
+        ("track", "decoupled", [(1.7e9, "random")]),
         ("smooth", "joint", [(1.7e9, "1")]),
     ],
 )
 def test_the_same_estimates_shifted_and_under_any_hash_seed(
-    trackio_log: Path, tmp_path: Path, command: str, engine: str, cases: list[tuple[float, str]]
+    trackio_log: Path,
+    tmp_path: Path,
+    command: str,
+    engine: str,
+    cases: list[tuple[float | str, str]],
 ) -> None:
     """Each case against the log unshifted under PYTHONHASHSEED=0 (the in-process tests,
-    `test_determinism.py`, take every shift on every engine)."""
+    `test_determinism.py`, take every shift on every engine). A `random` shift or seed is
+    drawn here, not at collection: pytest-xdist's workers must collect the same names."""
+    cases_run = [
+        (
+            _random_shift() if shift == "random" else float(shift),
+            _random_seed() if seed == "random" else seed,
+        )
+        for shift, seed in cases
+    ]
     config = None
     if engine == "decoupled":
         config = tmp_path / "decoupled.yaml"
         config.write_text(DECOUPLED_YAML)
-    diffs = compare(trackio_log, tmp_path, command, cases, config)
+    diffs = compare(trackio_log, tmp_path, command, cases_run, config)
     assert max(diffs.values()) < TOL_M, diffs
 
 
@@ -159,7 +171,7 @@ def main() -> None:
     parser.add_argument("--tree", type=Path, default=TREE, help="the fgloc tree to run")
     args = parser.parse_args()
     globals()["TREE"] = args.tree.resolve()
-    shifts = (0.0, *SHIFTS_S, random.Random(7).uniform(0.0, 2e9))
+    shifts = (0.0, *(s for s in SHIFTS_S if isinstance(s, float)), random.Random(7).uniform(0, 2e9))
     seeds = args.seeds.split(",")
     cases = [(shift, seed) for shift in shifts for seed in seeds if (shift, seed) != (0.0, "0")]
     with tempfile.TemporaryDirectory(dir="/tmp") as tmp:
