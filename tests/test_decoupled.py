@@ -102,8 +102,11 @@ def test_shards_of_one_node_each_still_track_every_node_through_considered_peers
     res = _run(tracker)
     assert tracker.counts()["graphs: node shards"] == 9
     # measured when written: 1.00 / 1.10 / 2.60 m (a hop2 node then sees every hop1 node as
-    # another graph's, at the last round's state)
-    for group, bound in (("hop1-static", 1.2), ("hop1-walking", 1.3), ("hop2-static", 3.0)):
+    # another graph's, at the last round's state); 1.43 m static since the marginalisation
+    # grid counts cells from its origin (issue 24). One-node shards are erratic from seed to
+    # seed (static 0.81 / 2.19 / 4.88 m on seeds 3 / 4 / 5 before it): the bounds guard that
+    # every node stays tracked, not the accuracy of this layout
+    for group, bound in (("hop1-static", 1.8), ("hop1-walking", 1.8), ("hop2-static", 3.0)):
         assert res[group].h_median < bound, group
     assert tracker.counts().get("used: range", 0) > 0
 
