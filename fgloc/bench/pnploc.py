@@ -13,6 +13,11 @@ Anchor selection, in both: TDoAs heard below `SELECTION["min_rx_dbm"]` dropped, 
 `SELECTION["max_gdop"]` rejected (LM) or flagged (fgloc). The values are a DW1000's
 reliable-timestamp level, the six anchors the paper's figures show around a tag, and the
 GDOP of 5 where GNSS calls geometry fair; none was fitted to this simulator.
+
+With `noises` (TDoA noise families of `fgloc.sim.pnploc_noise`), every cell is run under each
+family, and `format_selection` says per family what anchor selection does to the error: a
+decision that does not pay off on every family stays off by default (`tdoa.max_anchors`,
+`tdoa.min_rx_dbm` are unset in the default configuration).
 """
 
 from __future__ import annotations
@@ -31,9 +36,10 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Anchor, Estimate, Record, Truth
 from fgloc.estimator.graphpool import WorkerPipes
 from fgloc.estimator.rounds import drive
-from fgloc.eval.metrics import CHI2_95, evaluate
+from fgloc.eval.metrics import CHI2_95, COVERAGE_TOLERANCE_S, evaluate
 from fgloc.pipeline.loop import make_tracker
 from fgloc.sim.pnploc import PnplocOutput, PnplocScenario, simulate_pnploc
+from fgloc.sim.pnploc_noise import NoiseSpec
 from fgloc.systems.pnploc.fleet import tag_of
 from fgloc.systems.pnploc.tag import TagFilter
 from fgloc.world.radio import radio_names
@@ -42,6 +48,8 @@ from fgloc.world.spaces import SPACES
 METHODS = ("lm", "lm-selected", "fgloc-online", "fgloc-online-selected", "fgloc-tagfilter")
 SELECTION: dict[str, float] = {"min_rx_dbm": -85.0, "max_anchors": 6, "max_gdop": 5.0}
 CLASSES = ("mobile", "static")
+COVERAGE_ANCHORS = 4  # coverage counts from when a tag has heard this many anchors
+BenchKey = tuple[str, str, str]  # space, radio profile, noise family ("profile": the profile's)
 
 
 @dataclass
@@ -55,6 +63,8 @@ class PnplocStats:
     wall_s: float = 0.0
     measured: int = 0  # estimates from new measurements (not coasted)
     tag_seconds: float = 0.0
+    covered: int = 0  # truth times with an estimate, once the tag heard `COVERAGE_ANCHORS`
+    coverable: int = 0
 
 
 def run_pnploc_method(
@@ -96,15 +106,27 @@ def pnploc_bench(
     config: EstimatorConfig,
     methods: Sequence[str] = METHODS,
     log: Callable[[str], None] = print,
-) -> dict[tuple[str, str], list[PnplocStats]]:
-    """Every method over every seed, per (space, profile)."""
-    profiles = [(space, name) for space in spaces for name in radio_names(radio)]
+    noises: Sequence[NoiseSpec | None] = (None,),
+) -> dict[BenchKey, list[PnplocStats]]:
+    """Every method over every seed, per (space, profile, noise family)."""
+    profiles = [
+        (space, name, str(noise) if noise else "profile")
+        for space in spaces
+        for name in radio_names(radio)
+        for noise in noises
+    ]
     per = {p: {m: PnplocStats(m) for m in methods} for p in profiles}
 
-    def simulate(profile: tuple[str, str], seed: int) -> PnplocOutput:
-        space, name = profile
+    def simulate(profile: BenchKey, seed: int) -> PnplocOutput:
+        space, name, noise = profile
         return simulate_pnploc(
-            PnplocScenario(seed=seed, space=space, radio=name, duration_s=duration_s)
+            PnplocScenario(
+                seed=seed,
+                space=space,
+                radio=name,
+                duration_s=duration_s,
+                noise=None if noise == "profile" else noise,
+            )
         )
 
     def run(method: str, sim: PnplocOutput) -> tuple[list[Estimate], list[float], float]:
@@ -112,9 +134,9 @@ def pnploc_bench(
 
     for cell in grid(profiles, seeds, methods, simulate, run):
         _accumulate(per[cell.profile][cell.method], *cell.result, cell.sim)
-        space, name = cell.profile
+        space, name, noise = cell.profile
         wall = cell.result[2]
-        log(f"  {space} {name} seed {cell.seed} {cell.method:<22} {wall:6.1f} s")
+        log(f"  {space} {name} {noise} seed {cell.seed} {cell.method:<22} {wall:6.1f} s")
     return {p: list(stats.values()) for p, stats in per.items()}
 
 
@@ -136,9 +158,32 @@ def _accumulate(
     stats.wall_s += wall_s
     stats.measured += sum(1 for e in estimates if not e.extra.get("coasted"))
     stats.tag_seconds += len(sim.tags) * sim.scenario.duration_s
+    heard = _heard_enough(sim)
+    times: dict[str, list[float]] = defaultdict(list)
+    for e in estimates:
+        times[e.id].append(e.t)
+    for tr in truth:
+        if tr.id in heard and tr.t >= heard[tr.id] and tr.t <= span[1]:
+            stats.coverable += 1
+            near = np.asarray(times.get(tr.id, []))
+            stats.covered += bool(len(near) and np.min(np.abs(near - tr.t)) <= COVERAGE_TOLERANCE_S)
 
 
-def format_pnploc(results: dict[tuple[str, str], list[PnplocStats]]) -> str:
+def _heard_enough(sim: PnplocOutput) -> dict[str, float]:
+    """When each tag had heard exchanges with `COVERAGE_ANCHORS` distinct anchors."""
+    anchors: dict[str, set[str]] = defaultdict(set)
+    out: dict[str, float] = {}
+    for rec in sim.overheard:
+        tag = getattr(rec, "tag", None)
+        if tag is None or tag in out or not hasattr(rec, "b"):
+            continue
+        anchors[tag].update((rec.a, rec.b))  # type: ignore[attr-defined]
+        if len(anchors[tag]) >= COVERAGE_ANCHORS:
+            out[tag] = float(rec.t)  # type: ignore[attr-defined]
+    return out
+
+
+def format_pnploc(results: dict[BenchKey, list[PnplocStats]]) -> str:
     columns = [Col("method", 23, align="<")]
     for c in CLASSES:
         columns += [
@@ -148,17 +193,19 @@ def format_pnploc(results: dict[tuple[str, str], list[PnplocStats]]) -> str:
             Col("in95", 7),
         ]
     columns += [
+        Col("cover", 6, lambda v: f"{100 * v:.0f}%"),
         Col("upd/s", 7, ".1f"),
         Col("lat p50", 8, ".1f"),
         Col("lat p99", 8, ".1f"),
         Col("tag upd/s", 10, ".0f"),
     ]
     blocks = []
-    for (space, radio), rows in results.items():
+    for (space, radio, noise), rows in results.items():
         area = SPACES[space]().area_m2
         title = (
-            f"{space} ({area:.0f} m²), radio profile '{radio}': horizontal error (m), share "
-            "inside the 95 % ellipse; updates per tag per second; ms per round of records"
+            f"{space} ({area:.0f} m²), radio profile '{radio}', noise '{noise}': horizontal "
+            "error (m), share inside the 95 % ellipse; coverage once a tag heard "
+            f"{COVERAGE_ANCHORS} anchors; updates per tag per second; ms per round of records"
         )
         blocks.append(table(columns, [_row(s) for s in rows], title=[title]))
     return "\n\n".join(blocks)
@@ -179,7 +226,54 @@ def _row(s: PnplocStats) -> list[object]:
     p50, p99 = np.percentile(lat, [50, 99]) if len(lat) else (np.nan, np.nan)
     rate = s.measured / s.tag_seconds if s.tag_seconds else np.nan
     throughput = s.measured / s.wall_s if s.wall_s else np.nan
-    return [*cells, rate, p50, p99, throughput]
+    cover = s.covered / s.coverable if s.coverable else None
+    return [*cells, cover, rate, p50, p99, throughput]
+
+
+SELECTION_PAIRS = (("lm", "lm-selected"), ("fgloc-online", "fgloc-online-selected"))
+
+
+def _pooled(s: PnplocStats) -> np.ndarray:
+    parts = [e for c in CLASSES for e in s.errors_h[c]]
+    return np.concatenate(parts) if parts else np.zeros(0)
+
+
+def selection_rows(results: dict[BenchKey, list[PnplocStats]]) -> list[list[object]]:
+    """Per cell and per estimator that has both rows: p75 and p90 (every tag pooled) without
+    and with anchor selection, and whether selection paid off (neither got worse)."""
+    rows: list[list[object]] = []
+    for (space, radio, noise), stats in results.items():
+        by = {s.method: _pooled(s) for s in stats}
+        for plain, selected in SELECTION_PAIRS:
+            if plain in by and selected in by and len(by[plain]) and len(by[selected]):
+                off = np.percentile(by[plain], [75, 90])
+                on = np.percentile(by[selected], [75, 90])
+                pays = bool(np.all(on <= off))
+                rows.append([f"{space}/{radio}/{noise}", plain, *off, *on, pays])
+    return rows
+
+
+def format_selection(results: dict[BenchKey, list[PnplocStats]]) -> str:
+    """Anchor selection as a decision: what it does per noise family."""
+    rows = selection_rows(results)
+    if not rows:
+        return ""
+    columns = [
+        Col("space/radio/noise", 34, align="<"),
+        Col("estimator", 14, align="<"),
+        Col("off p75", 8, ".2f"),
+        Col("p90", 6, ".2f"),
+        Col("on p75", 8, ".2f"),
+        Col("p90", 6, ".2f"),
+        Col("pays", 5, lambda v: "yes" if v else "no"),
+    ]
+    always = all(bool(r[-1]) for r in rows)
+    title = (
+        "anchor selection (SELECTION) per noise family, horizontal error of every tag (m): "
+        + ("it paid off on every family" if always else "it does not pay off on every family")
+        + "; off by default"
+    )
+    return table(columns, rows, title=[title])
 
 
 WARMUP_S = 3.0

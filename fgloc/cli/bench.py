@@ -90,17 +90,26 @@ def bench_pnploc(
     methods: Annotated[
         str, names_option(pnploc_methods, "a comma list of the rows, or all")
     ] = "all",
+    noise: Annotated[
+        str,
+        typer.Option(
+            help="TDoA noise families FAMILY[@STRENGTH], a comma list, all, tuning (all but "
+            "heldout), or profile (the radio profile's own)"
+        ),
+    ] = "profile",
     config: ConfigOpt = None,
 ) -> None:
     """The paper's per-epoch LM and fgloc online, each without and with anchor selection,
     and fgloc's tag filter; with --tags, how many tags the tag filter keeps up with."""
-    from fgloc.bench.pnploc import METHODS, format_pnploc, pnploc_bench
+    from fgloc.bench.pnploc import METHODS, format_pnploc, format_selection, pnploc_bench
     from fgloc.core.config import load_config
+    from fgloc.sim.pnploc_noise import noise_specs
     from fgloc.world.radio import radio_names
     from fgloc.world.spaces import space_names
 
     spaces = space_names(space)
     radio_names(radio)
+    noises = noise_specs(noise)
     cfg = load_config(config)
     if tags:
         from fgloc.bench.pnploc import format_tag_scale, tag_scale_bench
@@ -111,8 +120,12 @@ def bench_pnploc(
         return
     typer.echo(f"PnPLoc deployments, seeds {seeds}, {duration:.0f} s each")
     rows = list(METHODS) if methods == "all" else methods.split(",")
-    results = pnploc_bench(spaces, radio, list(seeds), duration, cfg, methods=rows, log=typer.echo)
+    results = pnploc_bench(
+        spaces, radio, list(seeds), duration, cfg, methods=rows, log=typer.echo, noises=noises
+    )
     typer.echo(format_pnploc(results))
+    if selection := format_selection(results):
+        typer.echo("\n" + selection)
 
 
 def bench_scale(

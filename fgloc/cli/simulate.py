@@ -99,7 +99,7 @@ def simulate_trackio_cmd(
 def simulate_pnploc_cmd(
     out: OutOpt,
     space: Annotated[
-        str, names_option(space_choices, "atrium, building-l or building-k", many=False)
+        str, names_option(space_choices, "atrium, building-l, building-k or office", many=False)
     ] = "building-k",
     seed: int = 1,
     duration: Annotated[float, duration_option("seconds")] = 60.0,
@@ -108,8 +108,13 @@ def simulate_pnploc_cmd(
     radio: RadioOpt = "typical",
     clock_ppm: Annotated[float, typer.Option(help="largest clock drift of a device")] = 20.0,
     slot_s: Annotated[
-        float, typer.Option("--slot-s", help="TDMA slot of the anchors' schedule, s")
-    ] = 2e-3,
+        float | None,
+        typer.Option("--slot-s", help="TDMA slot of the anchors' schedule, s [the space's, 2 ms]"),
+    ] = None,
+    noise: Annotated[
+        str | None,
+        typer.Option(help="a TDoA noise family FAMILY[@STRENGTH] instead of the profile's"),
+    ] = None,
     t0: Annotated[float, typer.Option("--t0-s", help="the log clock's start, s (any epoch)")] = 0.0,
     config: CheckedConfigOpt = None,
 ) -> None:
@@ -117,26 +122,27 @@ def simulate_pnploc_cmd(
     TDoAs a tag computes from them), DIR/truth.jsonl, DIR/scenario.json, DIR/schedule.json."""
     check_config(config)
     from fgloc.sim.pnploc import PnplocScenario, simulate_pnploc, write_pnploc
+    from fgloc.sim.pnploc_noise import parse_noise
     from fgloc.world.radio import radio_profile
     from fgloc.world.spaces import space_named
 
     radio_profile(radio)
     space_named(space)
-    sc = scenario_from(
-        PnplocScenario,
-        dict(
-            seed=seed,
-            space=space,
-            duration_s=duration,
-            n_walking=walking,
-            n_static=static,
-            radio=radio,
-            clock_ppm=clock_ppm,
-            slot_s=slot_s,
-            t0_s=t0,
-        ),
-        "simulate pnploc",
+    parse_noise(noise)  # an unknown family is a ConfigError naming them
+    values: dict[str, object] = dict(
+        seed=seed,
+        space=space,
+        duration_s=duration,
+        n_walking=walking,
+        n_static=static,
+        radio=radio,
+        clock_ppm=clock_ppm,
+        t0_s=t0,
+        noise=noise,
     )
+    if slot_s is not None:
+        values["slot_s"] = slot_s
+    sc = scenario_from(PnplocScenario, values, "simulate pnploc")
     sim = simulate_pnploc(sc)
     log_path, tdoa_path, truth_path = write_pnploc(sim, out)
     typer.echo(

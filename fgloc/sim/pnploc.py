@@ -16,6 +16,10 @@ It writes the same run twice: `log.jsonl` with the raw `twr_overheard` intervals
 `tdoa.jsonl` with the TDoA the tag computes from them (eq. 3, the log format's `tdoa`
 record), both with anchors, the tag's known holding height as `altitude` records, and one
 truth file.
+
+With `noise` (a family of `fgloc.sim.pnploc_noise`), each arrival's error is the family's
+instead of the profile's; everything else about the run (which messages are heard, clocks,
+power) is the same seed's.
 """
 
 from __future__ import annotations
@@ -28,22 +32,26 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from fgloc.core.records import Altitude, Anchor, Record, Tdoa, Truth, TwrOverheard
 from fgloc.io.logformat import write_log
 from fgloc.sim import MAX_DURATION_S, MAX_RATE_HZ
+from fgloc.sim.pnploc_noise import ArrivalNoise, parse_noise
 from fgloc.sim.trajectories import Polyline, Static, Trajectory
 from fgloc.systems.pnploc.overheard import C_MPS, tdoa_from_overheard
 from fgloc.systems.pnploc.schedule import Cycle, Schedule, ranging_schedule
 from fgloc.world.radio import RadioModel, RadioName, RadioProfile, RangeChannel, Wall, radio_profile
 from fgloc.world.spaces import SPACES, TAG_Z_M, Space
 
-SpaceName = Literal["atrium", "building-l", "building-k"]
+SpaceName = Literal["atrium", "building-l", "building-k", "office"]
 BODY = Wall(0.0, 0.0, 0.0, 0.0, 0.08, 3.0)  # people in the way: on every link, in episodes
 ANCHOR_LINK = RadioModel(loss50_m=45.0, max_range_m=50.0)  # anchors on tripods, clear of crowds
 TAG_LINK = RadioModel(loss50_m=38.0, max_range_m=42.0)  # a handheld tag
 TIMESTAMP_NOISE_S = 0.1e-9  # a DW1000's receive timestamp, beside the channel's noise
+# a space's own schedule where it has one (slot_s, max_responders): the office's anchors
+# initiate at 4 Hz with up to 5 responders, 10 cycles of 8 slots in 0.25 s
+SPACE_SCHEDULES: dict[str, tuple[float, int]] = {"office": (0.25 / 80, 5)}
 
 
 class PnplocScenario(BaseModel):
@@ -67,6 +75,25 @@ class PnplocScenario(BaseModel):
     altitude_sigma_m: float = Field(0.2, gt=0)
     truth_hz: float = Field(10.0, gt=0, le=MAX_RATE_HZ)
     write_tdoa_sigma: bool = Field(True, description="tdoa.jsonl records carry their sigma")
+    noise: str | None = Field(
+        None, description="a TDoA noise family FAMILY[@STRENGTH] instead of the profile's"
+    )
+
+    @field_validator("noise")
+    @classmethod
+    def _known_noise(cls, value: str | None) -> str | None:
+        spec = parse_noise(value)  # a ConfigError for an unknown family
+        return None if spec is None else str(spec)
+
+    @model_validator(mode="after")
+    def _space_schedule(self) -> PnplocScenario:
+        """A space with a schedule of its own gets it unless one was given."""
+        slot_s, responders = SPACE_SCHEDULES.get(self.space, (self.slot_s, self.max_responders))
+        if "slot_s" not in self.model_fields_set:
+            self.slot_s = slot_s
+        if "max_responders" not in self.model_fields_set:
+            self.max_responders = responders
+        return self
 
     def radio_profile(self) -> RadioProfile:
         return radio_profile(self.radio)
@@ -146,6 +173,7 @@ class _Air:
     walls: tuple[Wall, ...]
     channel: RangeChannel
     rng: np.random.Generator
+    noise: ArrivalNoise | None = None
 
     def link(self, p_tx: np.ndarray, p_rx: np.ndarray) -> _Link:
         crossed = TAG_LINK.crossings(p_tx, p_rx, self.walls)
@@ -159,7 +187,11 @@ class _Air:
         range noise over √2, the NLOS excess of the link's walls, a misdetected first path,
         and the receiver's timestamp noise."""
         _, label = self.channel.measure(t_s, tx, rx, link.dist_m, link.walls)
-        excess = label.noise_m / np.sqrt(2.0) + label.nlos_m + label.outlier_m
+        if self.noise is None:
+            excess = label.noise_m / np.sqrt(2.0) + label.nlos_m + label.outlier_m
+        else:  # the family's error; the profile's was drawn all the same (the same losses)
+            walls = [w for w in link.walls if w is not BODY]
+            excess = self.noise.error_m(t_s, tx, rx, link.dist_m, walls)
         return (link.dist_m + excess) / C_MPS + float(self.rng.normal(0.0, TIMESTAMP_NOISE_S))
 
     def rx_dbm(self, link: _Link) -> float:
@@ -172,7 +204,11 @@ def simulate_pnploc(sc: PnplocScenario) -> PnplocOutput:
     space = sc.floor()
     schedule = ranging_schedule(anchor_reach(space), space.anchors, sc.slot_s, sc.max_responders)
     tags = tag_trajectories(sc, space, rng)
-    air = _Air(space.walls, RangeChannel(sc.radio_profile(), rng), rng)
+    spec = parse_noise(sc.noise)
+    noise = None
+    if spec is not None:  # its own generator: the run's other draws stay the seed's
+        noise = ArrivalNoise(spec, sc.radio_profile(), np.random.default_rng([sc.seed, 24]))
+    air = _Air(space.walls, RangeChannel(sc.radio_profile(), rng), rng, noise)
     devices = [*sorted(space.anchors), *(t.id for t in tags)]
     drift = {d: float(rng.uniform(-1.0, 1.0)) * sc.clock_ppm * 1e-6 for d in devices}
     run = _Run(sc, space, air, drift)

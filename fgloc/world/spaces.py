@@ -6,6 +6,10 @@ anchors deployed in them, a walking route and static tag spots.
   either side of a corridor.
 - `building-k`: Building K, 2241 m² (60 m x 37.35 m): 30 rooms around an open area, with
   corridors between; the tag's route goes into rooms, so most links cross a wall.
+- `office`: not one of the paper's: a 60 m x 40 m office floor of 16 rooms off a corridor
+  grid (two corridors along x, one along y), 10 anchors on the ceiling (all at one height),
+  written from a description of someone else's simulation (fgloc issue 24) to test PnPLoc
+  off its home spaces; tags walk the corridors and into rooms.
 
 Anchors stand in corridors and open spaces (as in the paper's deployment) at heights from
 1.6 m to 2.8 m, so that the tag's height is weakly observable; tags are held at about 1.2 m.
@@ -206,7 +210,74 @@ def building_k() -> Space:
     return Space("building-k", ((0.0, 0.0, w, h),), tuple(walls), anchors, route, spots)
 
 
-SPACES = {"atrium": atrium, "building-l": building_l, "building-k": building_k}
+OFFICE_CEILING_M = 2.9
+OFFICE_ROOM_X = (0.0, 14.375, 28.75, 31.25, 45.625, 60.0)  # rooms' x edges, a corridor between
+OFFICE_DOORS_X = (6.69, 21.06, 37.94, 52.31)  # each room's door (1 m) onto its corridor
+
+
+def office() -> Space:
+    """Corridors 2.5 m wide along x (y 9-11.5 and 28.5-31) and along y (x 28.75-31.25);
+    rooms 14.4 m x 9 m south (y 0-9) and north (y 31-40) of them, and two deep between
+    (y 11.5-20 and 20-28.5), four across each band: 16 rooms, each with a door onto the
+    nearest corridor. Ten anchors on the 2.9 m ceiling: six in the corridors, four in rooms."""
+    w, h = 60.0, 40.0
+    west, east = (0.0, 28.75), (31.25, 60.0)
+    walls = _box(0.0, 0.0, w, h)
+    for y, doors in ((9.0, True), (11.5, True), (28.5, True), (31.0, True), (20.0, False)):
+        for x0, x1 in (west, east):
+            at = [d for d in OFFICE_DOORS_X if x0 < d < x1] if doors else []
+            walls += _partition_x(y, x0, x1, at)
+    for x in (28.75, 31.25):  # the corridor along y, between the bands
+        for y0, y1 in ((0.0, 9.0), (11.5, 28.5), (31.0, h)):
+            walls += _partition_y(x, y0, y1, [])
+    for x in (14.375, 45.625):  # between the two rooms of each band's half
+        for y0, y1 in ((0.0, 9.0), (11.5, 28.5), (31.0, h)):
+            walls += _partition_y(x, y0, y1, [])
+    z = OFFICE_CEILING_M
+    anchors = _anchors(
+        [
+            (4.0, 10.25, z),
+            (30.0, 10.25, z),
+            (56.0, 10.25, z),
+            (4.0, 29.75, z),
+            (30.0, 29.75, z),
+            (56.0, 29.75, z),
+            (15.0, 16.0, z),  # in rooms
+            (45.0, 24.0, z),
+            (15.0, 4.5, z),
+            (45.0, 35.5, z),
+        ]
+    )
+    d1, d2, d3, d4 = (d + 0.5 for d in OFFICE_DOORS_X)
+    route = (
+        (2.0, 10.25),
+        (d1, 10.25),
+        (d1, 4.0),  # into a south room
+        (d1, 10.25),
+        (d2, 10.25),
+        (d2, 16.0),  # into a middle room
+        (d2, 10.25),
+        (30.0, 10.25),
+        (30.0, 29.75),
+        (d3, 29.75),
+        (d3, 24.0),  # into a middle room, from the north corridor
+        (d3, 29.75),
+        (d4, 29.75),
+        (d4, 36.0),  # into a north room
+        (d4, 29.75),
+        (30.0, 29.75),
+        (30.0, 10.25),
+    )
+    spots = ((10.0, 5.0), (30.0, 20.0), (50.0, 15.0), (20.0, 35.0), (45.0, 10.25), (5.0, 24.0))
+    return Space("office", ((0.0, 0.0, w, h),), tuple(walls), anchors, route, spots)
+
+
+SPACES = {
+    "atrium": atrium,
+    "building-l": building_l,
+    "building-k": building_k,
+    "office": office,
+}
 
 
 def space_named(name: str) -> Space:
