@@ -33,7 +33,7 @@ import numpy as np
 from fgloc.bench.baselines.pnploc_lm import EpochLm, EpochLmConfig
 from fgloc.bench.harness import Col, grid, table
 from fgloc.core.config import EstimatorConfig
-from fgloc.core.records import Anchor, Estimate, Record, Truth
+from fgloc.core.records import Anchor, Estimate, Record, Truth, TwrOverheard
 from fgloc.estimator.graphpool import WorkerPipes
 from fgloc.estimator.rounds import drive
 from fgloc.eval.metrics import CHI2_95, COVERAGE_TOLERANCE_S, evaluate
@@ -174,12 +174,11 @@ def _heard_enough(sim: PnplocOutput) -> dict[str, float]:
     anchors: dict[str, set[str]] = defaultdict(set)
     out: dict[str, float] = {}
     for rec in sim.overheard:
-        tag = getattr(rec, "tag", None)
-        if tag is None or tag in out or not hasattr(rec, "b"):
+        if not isinstance(rec, TwrOverheard) or rec.tag in out:
             continue
-        anchors[tag].update((rec.a, rec.b))  # type: ignore[attr-defined]
-        if len(anchors[tag]) >= COVERAGE_ANCHORS:
-            out[tag] = float(rec.t)  # type: ignore[attr-defined]
+        anchors[rec.tag].update((rec.a, rec.b))
+        if len(anchors[rec.tag]) >= COVERAGE_ANCHORS:
+            out[rec.tag] = rec.t
     return out
 
 

@@ -98,6 +98,15 @@ class TdoaConfig(Section):
     max_gdop: float | None = Field(
         5.0, gt=0, description="an estimate whose anchors' GDOP is worse than this is flagged"
     )
+    arrival_weights: bool = Field(
+        False, description="weigh TDoAs by a robust fit of their ends' arrivals (arrivals.py)"
+    )
+    anchor_check: bool = Field(
+        True, description="set aside an anchor whose TDoAs are far worse than the others'"
+    )
+    noise_scale_tau_s: float | None = Field(
+        None, gt=0, description="estimate each tag's TDoA noise scale over this time (s)"
+    )
 
 
 class FixConfig(Section):

@@ -78,6 +78,10 @@ class PnplocScenario(BaseModel):
     noise: str | None = Field(
         None, description="a TDoA noise family FAMILY[@STRENGTH] instead of the profile's"
     )
+    survey_error: dict[str, tuple[float, float, float]] = Field(
+        default_factory=dict,
+        description="anchor -> how far (x, y, z m) its logged position is from its true one",
+    )
 
     @field_validator("noise")
     @classmethod
@@ -219,13 +223,18 @@ def simulate_pnploc(sc: PnplocScenario) -> PnplocOutput:
             run.cycle(cycle, t_poll, at)
     overheard = sorted(run.exchanges, key=lambda rec: rec.t)
     profile = sc.radio_profile()
+    surveyed = {
+        a: tuple(float(v) for v in np.add(p, sc.survey_error.get(a, (0.0, 0.0, 0.0))))
+        for a, p in space.anchors.items()
+    }
+    at = {a: np.asarray(p) for a, p in surveyed.items()}
     tdoa: list[Record] = []
     for rec in overheard:
-        converted = tdoa_from_overheard(rec, {a: np.asarray(p) for a, p in space.anchors.items()})
+        converted = tdoa_from_overheard(rec, at)
         if isinstance(converted, Tdoa):
             sigma = profile.sigma_m if sc.write_tdoa_sigma else None
             tdoa.append(dataclasses.replace(converted, tdoa=round(converted.tdoa, 4), sigma=sigma))
-    head: list[Record] = [Anchor(a, p, None) for a, p in sorted(space.anchors.items())]
+    head: list[Record] = [Anchor(a, p, None) for a, p in sorted(surveyed.items())]  # type: ignore[arg-type]
     heights = _altitudes(sc, tags)
     return PnplocOutput(
         head + _merged(overheard, heights),

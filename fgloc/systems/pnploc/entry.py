@@ -6,7 +6,13 @@ A window of a walking tag's TDoAs always holds some NLOS excess and a misdetecte
 path, so the fit is robust (Huber, at the range kernel's width) and the TDoAs it leaves
 beyond `INLIER_SIGMAS` are set aside; it is accepted when the rest are most of them, more of
 them are independent than there are unknowns, and they pass a chi-square test. Its
-covariance is the inliers' fit's."""
+covariance is the inliers' fit's.
+
+With `max_scale` above 1, the TDoAs' noise scale is estimated from the robust fit's residuals
+(their MAD, as a variance factor between 1 and `max_scale`: declared sigmas are a floor)
+and the inlier band, the chi-square test and the covariance use the scaled sigmas: a
+tag whose TDoAs are all noisier than declared (NLOS everywhere, a wrong sigma) still
+enters, with a covariance that says so, and the fix carries the scale to the tracker."""
 
 from __future__ import annotations
 
@@ -41,6 +47,7 @@ class TdoaFix:
     runner_up_p: np.ndarray | None = None
     world_v: np.ndarray | None = None  # with times: the velocity over the window (m/s)
     outliers: int = 0
+    scale: float = 1.0  # the variance factor of the TDoAs' sigmas the fit found
 
     @property
     def ambiguous(self) -> bool:
@@ -87,6 +94,7 @@ def solve_tdoa_position(
     sigma_m: np.ndarray,
     z_fixed_m: float | None = None,
     t_s: np.ndarray | None = None,
+    max_scale: float = 1.0,
 ) -> TdoaFix | None:
     """The point (n x 3 anchor ends, n TDoAs in metres with their sigmas) that fits best,
     from starts spread over the anchors' box; with the TDoAs' times `t_s`, the point at the
@@ -99,7 +107,7 @@ def solve_tdoa_position(
     prob = _Problem(world_a, world_b, tdoa_m, sigma_m, dt, z_fixed_m, moving)
     if _independent(world_a, world_b) <= prob.n_pos:
         return None  # no more independent TDoAs than unknowns: nothing tests the fit
-    fits = [f for f in (_fit(prob, start) for start in _starts(prob)) if f is not None]
+    fits = [f for f in (_fit(prob, start, max_scale) for start in _starts(prob)) if f is not None]
     if not fits:
         return None
     fits.sort(key=lambda f: f.chi2)
@@ -115,6 +123,7 @@ def solve_tdoa_position(
         others[0].world_p if others else None,
         best.world_v,
         best.outliers,
+        best.scale,
     )
 
 
@@ -148,11 +157,16 @@ def _starts(prob: _Problem) -> list[np.ndarray]:
     return [np.concatenate([c[: prob.n_pos], v]) for c in chosen]
 
 
-def _fit(prob: _Problem, start: np.ndarray) -> TdoaFix | None:
+def _fit(prob: _Problem, start: np.ndarray, max_scale: float = 1.0) -> TdoaFix | None:
     """A robust fit from `start`, then plain least squares on the TDoAs it explains; None
-    unless those are most of them, determine the point and pass the chi-square test."""
+    unless those are most of them, determine the point and pass the chi-square test (on
+    sigmas scaled by what the robust fit's residuals say, up to `max_scale`)."""
     robust = least_squares(prob.weighted, start, loss="huber", f_scale=HUBER_K)
-    keep = np.abs(prob.weighted(robust.x)) <= INLIER_SIGMAS
+    z = np.abs(prob.weighted(robust.x))
+    scale = 1.0
+    if max_scale > 1.0:
+        scale = min(max((1.4826 * float(np.median(z))) ** 2, 1.0), max_scale)
+    keep = z <= INLIER_SIGMAS * np.sqrt(scale)
     n_in = int(keep.sum())
     if n_in < MIN_INLIER_SHARE * len(keep) or n_in <= prob.free:
         return None
@@ -160,11 +174,11 @@ def _fit(prob: _Problem, start: np.ndarray) -> TdoaFix | None:
         return None
     fit = least_squares(lambda x: prob.weighted(x, keep), robust.x, method="lm")
     dof = n_in - prob.free
-    cost = 2.0 * float(fit.cost)
+    cost = 2.0 * float(fit.cost) / scale
     if cost > chi2.ppf(CHI2_P, dof):
         return None
     try:
-        cov_x = np.linalg.inv(fit.jac.T @ fit.jac)
+        cov_x = scale * np.linalg.inv(fit.jac.T @ fit.jac)
         np.linalg.cholesky(cov_x)  # a covariance, not a numerical accident
     except np.linalg.LinAlgError:
         return None
@@ -179,7 +193,8 @@ def _fit(prob: _Problem, start: np.ndarray) -> TdoaFix | None:
         world_v[:n] = fit.x[n:]
         if np.linalg.norm(world_v[:2]) > MAX_SPEED_MPS:
             return None
-    return TdoaFix(prob.position(fit.x)[0], cov, cost, dof, None, world_v, len(keep) - n_in)
+    outliers = len(keep) - n_in
+    return TdoaFix(prob.position(fit.x)[0], cov, cost, dof, None, world_v, outliers, scale)
 
 
 def _independent(world_a: np.ndarray, world_b: np.ndarray) -> int:

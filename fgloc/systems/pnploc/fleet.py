@@ -46,7 +46,8 @@ class TagWorker:
         if kind == "status":
             return [tag.status(payload) for tag in self.tags.values()]
         if kind == "warnings":
-            return list(self.warnings_seen)
+            tags = [w for tag in self.tags.values() for w in tag.warnings]
+            return list(dict.fromkeys([*self.warnings_seen, *tags]))
         return self.round(payload)
 
     def round(self, records: Iterable[Record]) -> FleetRound:

@@ -46,8 +46,11 @@ from fgloc.estimator.chains import MotionModel
 from fgloc.estimator.correlation import PairCorrelation
 from fgloc.estimator.gate import GATE_CHI2_1DOF
 from fgloc.estimator.pending import entry_prior
+from fgloc.systems.pnploc.anchor_check import AnchorCheck
+from fgloc.systems.pnploc.arrivals import anchor_residuals, anchor_weights
 from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position
 from fgloc.systems.pnploc.gdop import gdop_of_gradients, tdoa_gradients
+from fgloc.systems.pnploc.noise_scale import ENTRY_MAX_SCALE, NoiseScale
 from fgloc.systems.pnploc.overheard import C_MPS, tdoas_from_intervals
 
 ITERATIONS = 3  # Gauss-Newton steps of the iterated update at most
@@ -114,6 +117,9 @@ class TagFilter:
         self.pending: _Batch | None = None
         self.recent: deque[tuple[float, int, frozenset[int]]] = deque()  # sharing window
         self.persistence = PairCorrelation(self.config.range.kernel_k)
+        self.check = AnchorCheck() if self.config.tdoa.anchor_check else None
+        tau = self.config.tdoa.noise_scale_tau_s
+        self.noise = NoiseScale(tau) if tau is not None else None
         self.first_t, self.last_t, self.measured = np.inf, -np.inf, 0
         self.misfits = 0  # updates in a row that kept under `MIN_KEPT_SHARE` of their TDoAs
         self.z_new = False  # a height arrived since the last update
@@ -256,6 +262,7 @@ class TagFilter:
             np.sqrt(rows.var_m2),
             self.z_m[0] if self.z_m is not None else None,
             rows.t_s,
+            ENTRY_MAX_SCALE if self.noise is not None else 1.0,
         )
         if fix is None or fix.ambiguous:
             pairs = len(set(zip(rows.ia.tolist(), rows.ib.tolist(), strict=True)))
@@ -277,6 +284,8 @@ class TagFilter:
         self.P[:3, :3] = entry_prior(fix.cov_p, cfg.prior_inflation, cfg.min_prior_sigma_m, z_floor)
         self.P[3:, 3:] = np.eye(3) * cfg.vel_sigma_mps**2
         self.pending = None
+        if self.noise is not None:  # the entry's estimate of how noisy its TDoAs are
+            self.noise.at_least(fix.scale)
         self._count("entered from TDoAs", 1)
         return self._estimate(rows)
 
@@ -290,14 +299,35 @@ class TagFilter:
         self._predict(t_ref)
         shared = self._sharing(batch)
         batch.t_s = batch.t_s - t_ref
+        if self.noise is not None:  # as noisy as its recent innovations say
+            batch.var_m2 = batch.var_m2 * self.noise.scale
         kept, h, H = self._gate(batch)
         self.misfits = self.misfits + 1 if kept.mean() < MIN_KEPT_SHARE else 0
         used = batch.take(kept)
-        grad = self._iterated_update(used, (h[kept], H[kept]), shared) if len(used) else None
+        ends = self._arrival_weights(used, h[kept]) if len(used) else None
+        grad = self._iterated_update(used, (h[kept], H[kept]), shared, ends) if len(used) else None
         if self.z_m is not None and self.z_new:
             self._height_update()
             self.z_new = False
         return self._estimate(used, grad)
+
+    def _arrival_weights(self, b: _Batch, h: np.ndarray) -> np.ndarray | None:
+        """Each TDoA's weight from its ends' arrivals (`arrivals.py`), where
+        `tdoa.arrival_weights` is on."""
+        if not self.config.tdoa.arrival_weights:
+            return None
+        return anchor_weights(b.ia, b.ib, b.tdoa_m - h, self._toward_anchors(), self._sigma(b))
+
+    def _toward_anchors(self) -> np.ndarray:
+        """Each anchor's range gradient w.r.t. the tag's horizontal position (n x 2)."""
+        assert self.x is not None
+        to = self.world_anchors[:, :2] - self.x[:2]
+        return np.asarray(-to / (np.linalg.norm(to, axis=1, keepdims=True) + 1e-9))
+
+    @staticmethod
+    def _sigma(b: _Batch) -> float:
+        """An arrival's sigma: a TDoA's (the batch's median) over sqrt 2."""
+        return float(np.sqrt(np.median(b.var_m2)) / np.sqrt(2.0))
 
     def _sharing(self, batch: _Batch) -> float:
         """n / (m - 1) over the tag's last `tdoa.coherence_s`, n TDoAs among m anchors."""
@@ -343,13 +373,35 @@ class TagFilter:
         h, H = self._model(self.x, b)
         s = np.einsum("ij,jk,ik->i", H, self.P, H) + b.var_m2
         innovation = b.tdoa_m - h
+        if self.noise is not None:
+            self.noise.observe(self.t, innovation, s)
         kept = np.asarray(innovation**2 <= GATE_CHI2_1DOF * s)
         self._count("dropped: tdoa failing the innovation chi-square test", int((~kept).sum()))
+        if self.check is not None:
+            kept &= ~self._suspects(b, innovation)
         if kept.any() and self._turning(H[kept], innovation[kept], b.var_m2[kept]):
             if self.t >= self.turn_until:
                 self._count("turns detected (innovation)", 1)
             self.turn_until = self.t + self.config.motion.turn_hold_s
         return kept, h, H
+
+    def _suspects(self, b: _Batch, innovation: np.ndarray) -> np.ndarray:
+        """The TDoAs with an anchor that seems off its survey (`anchor_check.py`), which
+        watches every TDoA's innovation; each suspect warned of once."""
+        assert self.check is not None
+        fit = anchor_residuals(b.ia, b.ib, innovation, self._toward_anchors(), self._sigma(b))
+        if fit is not None:
+            self.check.observe(fit[0].tolist(), fit[1])
+        if not self.check.suspects:
+            return np.zeros(len(b), dtype=bool)
+        bad = np.array(sorted(int(i) for i in self.check.suspects))  # type: ignore[call-overload]
+        out = np.isin(b.ia, bad) | np.isin(b.ib, bad)
+        self._count("dropped: tdoa with an anchor that seems off its survey", int(out.sum()))
+        for i in bad.tolist():
+            name = self.names[i]
+            if not any(w.startswith(f"anchor '{name}': its arrivals") for w in self.warnings):
+                self.warnings.append(self.check.describe(i, name) + f" (tag '{self.tag_id}')")
+        return np.asarray(out)
 
     def _turning(self, H: np.ndarray, innovation: np.ndarray, var: np.ndarray) -> bool:
         """Whether the horizontal shift the batch's TDoAs alone ask for fails a chi-square
@@ -368,7 +420,11 @@ class TagFilter:
         return (s22 * sx * sx - 2.0 * s12 * sx * sy + s11 * sy * sy) / det_s > TURN_CHI2
 
     def _iterated_update(
-        self, b: _Batch, at_prior: tuple[np.ndarray, np.ndarray], shared: float = 1.0
+        self,
+        b: _Batch,
+        at_prior: tuple[np.ndarray, np.ndarray],
+        shared: float = 1.0,
+        ends: np.ndarray | None = None,
     ) -> np.ndarray:
         """Gauss-Newton on prior + Huber-weighted TDoAs (the iterated EKF), information form;
         the weights from each TDoA's own variance, its information divided by `shared` (the
@@ -388,7 +444,7 @@ class TagFilter:
             h, H = at_prior if i == 0 else self._model(x, b)
             r = b.tdoa_m - h
             z = np.abs(r) / sd
-            w = huber_weights(z, k)
+            w = huber_weights(z, k) if ends is None else huber_weights(z, k) * ends
             wd = w / (b.var_m2 * shared)
             info = info_prior + H.T @ (wd[:, None] * H)
             step = np.linalg.solve(info, info_prior @ (x_prior - x) + H.T @ (wd * r))
