@@ -82,7 +82,9 @@ def test_clock_drift_cancels_in_the_simulated_tdoas() -> None:
 
 def test_every_space_has_its_area_and_anchors_that_reach_each_other() -> None:
     areas = {name: make().area_m2 for name, make in SPACES.items()}
-    assert areas == pytest.approx({"atrium": 693.35, "building-l": 1208.2, "building-k": 2241.0})
+    assert areas == pytest.approx(
+        {"atrium": 693.35, "building-l": 1208.2, "building-k": 2241.0, "office": 2400.0}
+    )
     for make in SPACES.values():
         space = make()
         reach = anchor_reach(space)

@@ -11,6 +11,8 @@ anchors heard: an anchor is suspect when its scale is `RATIO` times the referenc
 least `MIN_EXCESS_M` more (a scale estimated from the data, not a fixed threshold: on a
 noisy floor every anchor's scale grows alike). A suspect anchor is cleared when its scale
 falls under half way (hysteresis). A suspect's TDoAs are not used; they are still watched.
+One tag alone cannot tell an anchor off its survey from a link NLOS for tens of seconds (both
+are a persistent error of one anchor's arrivals), so the warning names both.
 Anchors become suspect one at a time, the worst first, and the others are judged afresh after
 it (while a wrong anchor pulls the tag, its partners look wrong too).
 """
@@ -77,6 +79,6 @@ class AnchorCheck:
         """A warning for a suspect anchor, `label` its name."""
         return (
             f"anchor '{label}': its arrivals are off by {self.suspects[name]:.2f} m (median) "
-            f"where the anchors' median is {self.reference_m:.2f} m: it may be off its "
-            "surveyed position; its TDoAs are set aside"
+            f"where the anchors' median is {self.reference_m:.2f} m: off its surveyed "
+            "position, or NLOS for a long time; its TDoAs are set aside while it lasts"
         )

@@ -14,6 +14,8 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.geometry import fmt_vec
 from fgloc.estimator.pending import PendingNode, entry_prior, fixed_height
 from fgloc.estimator.policy import Plugin
+from fgloc.systems.pnploc.anchor_check import AnchorCheck
+from fgloc.systems.pnploc.arrivals import anchor_residuals
 from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position
 from fgloc.systems.pnploc.gdop import gdop
 from fgloc.systems.pnploc.overheard import Rejected, tdoa_from_overheard
@@ -29,6 +31,10 @@ class PnplocPlugin(Plugin):
         self.selection = (
             AnchorSelection(tdoa.max_anchors, tdoa.coherence_s) if tdoa.max_anchors else None
         )
+        # the anchor check over every tag's TDoAs: an anchor off its survey is off for all
+        self.check = AnchorCheck() if tdoa.anchor_check else None
+        self._batches: dict[str, list[tuple[float, str, str, float]]] = {}
+        self._warned: list[str] = []
 
     @staticmethod
     def routes(record: Record) -> tuple[str, ...] | None:
@@ -50,23 +56,60 @@ class PnplocPlugin(Plugin):
         return True
 
     def admits_tdoa(self, rec: Tdoa, t: float) -> bool:
-        """Anchor selection (`TdoaConfig`): heard strongly enough, and among the tag's
-        best-GDOP anchors; what is dropped is counted."""
+        """Anchor selection (`TdoaConfig`): heard strongly enough, neither end set aside by
+        the anchor check, and among the tag's best-GDOP anchors; what is dropped is
+        counted."""
         cfg, builder = self.config.tdoa, self.host.builder
         if cfg.min_rx_dbm is not None and rec.rx_dbm is not None and rec.rx_dbm < cfg.min_rx_dbm:
             self.host.counts["dropped: tdoa heard below tdoa.min_rx_dbm"] += 1
             return False
-        if self.selection is None or rec.tag not in builder.chains:
+        if rec.tag not in builder.chains or (self.selection is None and self.check is None):
             return True
         anchors = builder.anchor_positions()
         if rec.a not in anchors or rec.b not in anchors:
             return True
         here = builder.predict(rec.tag, t)
+        if self.check is not None and not self._checked(rec, t, here, anchors):
+            self.host.counts["dropped: tdoa with an anchor that seems off its survey"] += 1
+            return False
+        if self.selection is None:
+            return True
         height_known = rec.tag in self.host.altitude_nodes
         if not self.selection.admits(rec.tag, rec.a, rec.b, t, here, anchors, height_known):
             self.host.counts["dropped: tdoa outside the tag's best-GDOP anchors"] += 1
             return False
         return True
+
+    def _checked(
+        self, rec: Tdoa, t: float, world_p_tag: np.ndarray, anchors: dict[str, np.ndarray]
+    ) -> bool:
+        """Whether neither end of the TDoA is a suspect of the anchor check: its innovation
+        joins its tag's batch, and a batch a round long goes to the check as each anchor's
+        residual (`arrivals.anchor_residuals`)."""
+        assert self.check is not None
+        to_a, to_b = anchors[rec.a] - world_p_tag, anchors[rec.b] - world_p_tag
+        innovation = rec.tdoa - float(np.linalg.norm(to_b) - np.linalg.norm(to_a))
+        batch = self._batches.setdefault(rec.tag, [])
+        batch.append((t, rec.a, rec.b, innovation))
+        if t - batch[0][0] >= self.config.online.round_period_s:
+            names = sorted(anchors)
+            index = {n: i for i, n in enumerate(names)}
+            world = np.array([anchors[n] for n in names])
+            to = world[:, :2] - world_p_tag[:2]
+            q = -to / (np.linalg.norm(to, axis=1, keepdims=True) + 1e-9)
+            ia = np.array([index[a] for _, a, _, _ in batch])
+            ib = np.array([index[b] for _, _, b, _ in batch])
+            r = np.array([x for *_, x in batch])
+            sigma = self.config.range.sigma_m / np.sqrt(2.0)
+            fit = anchor_residuals(ia, ib, r, q, sigma)
+            if fit is not None:
+                self.check.observe([names[i] for i in fit[0].tolist()], fit[1])
+            batch.clear()
+            for name in sorted(self.check.suspects, key=str):
+                if str(name) not in self._warned:
+                    self._warned.append(str(name))
+                    self.host.warn(self.check.describe(name, str(name)))
+        return not (self.check.suspect(rec.a) or self.check.suspect(rec.b))
 
     def tdoa_sigma(self, rec: Tdoa, t: float, sigma: float) -> float:
         """Its errors are shared with the tag's other TDoAs (`sharing.py`)."""
