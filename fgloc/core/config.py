@@ -235,6 +235,25 @@ class LimitsConfig(Section):
         return self
 
 
+class SelfCheckConfig(Section):
+    """The online tracker's self-check (`fgloc.estimator.selfcheck`): each node's range
+    innovations over a window, whitened by their own sigma, on their NLOS-free side (NLOS
+    only lengthens a range, so a range shorter than predicted is what a wrong state shows);
+    a node whose statistic passes `level` is re-entered from its recent ranges."""
+
+    enabled: bool = Field(True, description="watch every node's innovations")
+    window_s: float = Field(10.0, gt=0, description="the innovations a test looks back over")
+    level: float = Field(
+        6.0, gt=0, description="chi-square per degree of freedom (1 when consistent) that fails"
+    )
+    clip: float = Field(5.0, gt=0, description="a whitened innovation counts at most this much")
+    min_ranges: int = Field(20, ge=1, description="fewer in the window: no test")
+    settle_s: float = Field(10.0, ge=0, description="no test this long after a node (re-)enters")
+    q_scale: float = Field(
+        4.0, ge=1, description="a re-entered node's motion noise is multiplied by this"
+    )
+
+
 class EstimatorConfig(Section):
     graph: GraphConfig = GraphConfig()
     motion: MotionConfig = MotionConfig()
@@ -247,6 +266,7 @@ class EstimatorConfig(Section):
     online: OnlineConfig = OnlineConfig()
     batch: BatchConfig = BatchConfig()
     limits: LimitsConfig = LimitsConfig()
+    selfcheck: SelfCheckConfig = SelfCheckConfig()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -25,6 +25,8 @@ class NodeStatus:
     hop: int | None = None  # TrackIO's hop this round (0: a UAV), where known
     hop_changes: int = 0  # how often the hop changed
     mirror: dict[str, object] | None = None  # mirror hypotheses at entry: which won, how, when
+    self_checks: int = 0  # how often the self-check found the node inconsistent (re-entered)
+    self_check: dict[str, object] | None = None  # the last time it did: when and why
 
 
 @dataclass

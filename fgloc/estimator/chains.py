@@ -6,7 +6,7 @@ its noise chosen per interval), and the nodes of other graphs are states given t
 from __future__ import annotations
 
 import bisect
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -120,6 +120,17 @@ class MotionModel:
         if has_fixes:
             return cls.constant(m.q_fixed_xy, m.q_fixed_z)
         return cls(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
+
+    def scaled(self, factor: float) -> MotionModel:
+        """The same model with its horizontal noise multiplied by `factor`."""
+        if factor == 1.0:
+            return self
+        return replace(
+            self,
+            q_static_xy=factor * self.q_static_xy,
+            q_move_xy=factor * self.q_move_xy,
+            q_turn_xy=max(self.q_turn_xy, factor * self.q_move_xy),
+        )
 
     def q(self, speed_mps: float, turning: bool) -> np.ndarray:
         if turning:

@@ -29,6 +29,7 @@ from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.lifecycle import Lifecycle
 from fgloc.estimator.pending import PendingNode
 from fgloc.estimator.policy import Plugin, PluginFactory, RoundEvents
+from fgloc.estimator.selfcheck import Inconsistency, reenter
 
 MANY_PENDING = 100  # this many nodes waiting to enter is warned about (junk IDs?)
 
@@ -58,6 +59,7 @@ class Frontend:
         self._events = RoundEvents()  # this round's, taken by `advance`
         self._warnings: list[str] = []
         self.altitude_nodes: set[str] = set()  # nodes with a height of their own
+        self.motion_scale: dict[str, float] = {}  # node -> its motion noise's multiplier
         self.plugins: list[Plugin] = [make(config, self) for make in plugins]
         self.gate = InnovationGate(
             config, builder, self.uncertainty, self.last_measured, self.counts, self.plugins
@@ -189,8 +191,7 @@ class Frontend:
             elif node_id in self.builder.anchors:
                 for plugin in self.plugins:
                     plugin.heard_anchor(node_id, rec.t)
-        cfg = self.config.range
-        sigma = float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
+        sigma = self.range_sigma(rec)
         known_a, known_b = self.builder.has(rec.a), self.builder.has(rec.b)
         if known_a and known_b:
             self._range_in_graph(rec, sigma)
@@ -205,6 +206,11 @@ class Frontend:
             self.counts["unused: range to a node that only just entered"] += 1
         else:
             self.counts["unused: range between two nodes not yet localised"] += 1
+
+    def range_sigma(self, rec: Range) -> float:
+        """A range's sigma as it goes in: its own (or the default), floored, plus the extra."""
+        cfg = self.config.range
+        return float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
 
     def _range_in_graph(self, rec: Range, sigma: float) -> None:
         weight, innovation, sigma_innovation = self.gate.range(rec, sigma)
@@ -261,7 +267,15 @@ class Frontend:
     # -- node lifecycle ----------------------------------------------------------------------
 
     def motion_of(self, node_id: str) -> MotionModel:
-        return MotionModel.of_node(self.config.motion, node_id, node_id in self.fixed_nodes)
+        model = MotionModel.of_node(self.config.motion, node_id, node_id in self.fixed_nodes)
+        return model.scaled(self.motion_scale.get(node_id, 1.0))
+
+    def reenter(self, found: Inconsistency, recent: list[Range]) -> None:
+        """The self-check found a node inconsistent: it re-enters from its recent ranges
+        (`selfcheck.reenter`), with its motion noise raised."""
+        scale = self.motion_scale.get(found.node_id, 1.0) * self.config.selfcheck.q_scale
+        self.motion_scale[found.node_id] = scale
+        reenter(self, found, recent, self.uncertainty, self.range_sigma)
 
     def now_tracking(self, node_id: str, t: float, reason: str) -> None:
         self.pending.pop(node_id, None)

@@ -24,6 +24,7 @@ from fgloc.estimator.delta import AddedRange, GraphDelta, Reweighable
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
+from fgloc.estimator.selfcheck import SelfCheck
 
 
 class OnlineTracker:
@@ -50,6 +51,7 @@ class OnlineTracker:
         self.backend = FixedLagBackend(
             cfg.lag_s, cfg.marginalize_every_s, cfg.relinearize_threshold, cfg.relinearize_skip
         )
+        self.selfcheck = SelfCheck(config.selfcheck, config.init.aperture_s)
         self.now = -np.inf
         # an error common to this graph's nodes that it does not model (another graph's, as
         # the UAV's in a node shard: `decoupled.py`), added to every covariance reported
@@ -64,6 +66,7 @@ class OnlineTracker:
         times += [now] if now is not None else []
         if times:
             self.now = max(self.now, max(times))
+        self._self_check()
         # a gap longer than the window marginalises every keyframe: none is attached to
         events = advance(
             self.frontend,
@@ -81,6 +84,9 @@ class OnlineTracker:
             self.backend.idle()
         estimates, residuals = self._read_out(delta.new_keyframes, delta.ranges)
         residuals += events.outliers
+        if self.config.selfcheck.enabled:
+            self.selfcheck.keep(records, self._own)
+            self.selfcheck.observe(residuals, lambda n: n in self.builder.chains)
         diagnostics = self._diagnostics([e.id for e in estimates], turned)
         self.builder.prune(self.backend.cutoff(self.now))
         self._reweigh()
@@ -93,6 +99,23 @@ class OnlineTracker:
             events.lost,
             diagnostics,
         )
+
+    def _self_check(self) -> None:
+        """The node most inconsistent with its ranges, if any fails the self-check, re-enters
+        from its recent ranges (`fgloc.estimator.selfcheck`), before this round's records."""
+        if not self.config.selfcheck.enabled:
+            return
+        chains = self.builder.chains
+        found = self.selfcheck.inconsistent(self.now, self.frontend.tracking_since, list(chains))
+        if found is None:
+            return
+        self.frontend.reenter(found, self.selfcheck.recent(found.node_id))
+        self.selfcheck.forget(found.node_id)
+        self.selfcheck.events.append((found.node_id, found.t))
+
+    def _own(self, node_id: str) -> bool:
+        """A node this graph estimates: not an anchor, nor another graph's node."""
+        return node_id not in self.builder.anchors and node_id not in self.builder.externals
 
     def _loosen_at(self, breaks: list[tuple[str, float, float]]) -> set[str]:
         """Turns the plug-ins detected this round: the motion priors at each break are

@@ -62,4 +62,6 @@ def _node_document(s: NodeStatus) -> dict[str, Any]:
         doc["undetermined"] = {"world_direction": s.undetermined, "sigma_m": s.undetermined_sigma_m}
     if s.mirror is not None:
         doc["mirror"] = s.mirror
+    if s.self_checks:
+        doc["self_checks"], doc["self_check"] = s.self_checks, s.self_check
     return doc
