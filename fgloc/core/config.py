@@ -254,6 +254,19 @@ class SelfCheckConfig(Section):
     )
 
 
+class StillnessConfig(Section):
+    """Whether each indoor node is standing still, decided on its ranges
+    (`fgloc.estimator.stillness`): over `window_s` a static and a constant-velocity fit
+    (`init.moving_delta_cost` apart, as at entry); a still node's keyframes carry a
+    zero-velocity prior of `sigma_v_mps` and its motion noise is the still one."""
+
+    enabled: bool = Field(False, description="decide still/moving per node from its ranges")
+    window_s: float = Field(8.0, gt=0, description="the ranges a decision looks back over")
+    every_s: float = Field(2.0, gt=0, description="how often a node's decision is taken again")
+    min_ranges: int = Field(12, ge=4, description="fewer in the window: taken as moving")
+    sigma_v_mps: float = Field(0.02, gt=0, description="velocity prior of a still keyframe")
+
+
 class EstimatorConfig(Section):
     graph: GraphConfig = GraphConfig()
     motion: MotionConfig = MotionConfig()
@@ -267,6 +280,7 @@ class EstimatorConfig(Section):
     batch: BatchConfig = BatchConfig()
     limits: LimitsConfig = LimitsConfig()
     selfcheck: SelfCheckConfig = SelfCheckConfig()
+    stillness: StillnessConfig = StillnessConfig()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -150,6 +150,7 @@ class Chain:
     keyframes: list[Keyframe] = field(default_factory=list)
     times: list[float] = field(default_factory=list)  # the keyframes' times, for bisection
     turn_until: float = -np.inf
+    still: bool = False  # standing still by its ranges (`stillness`): zero-velocity priors
 
     @property
     def newest(self) -> Keyframe:

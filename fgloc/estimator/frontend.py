@@ -30,6 +30,7 @@ from fgloc.estimator.lifecycle import Lifecycle
 from fgloc.estimator.pending import PendingNode
 from fgloc.estimator.policy import Plugin, PluginFactory, RoundEvents
 from fgloc.estimator.selfcheck import Inconsistency, reenter
+from fgloc.estimator.stillness import Stillness
 
 MANY_PENDING = 100  # this many nodes waiting to enter is warned about (junk IDs?)
 
@@ -65,11 +66,17 @@ class Frontend:
             config, builder, self.uncertainty, self.last_measured, self.counts, self.plugins
         )
         self.lifecycle = Lifecycle(self)
+        self.stillness = Stillness(config, builder)
         self.absolute = Absolute(self)
 
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]:
         """Pending nodes that can enter do (`Lifecycle.initialize_pending`)."""
-        return self.lifecycle.initialize_pending(now, budget)
+        entered = self.lifecycle.initialize_pending(now, budget)
+        self.stillness.decide(now, self._indoor, self.counts)
+        return entered
+
+    def _indoor(self, node_id: str) -> bool:
+        return self._own(node_id) and node_id not in self.fixed_nodes
 
     def retire_lost(self, now: float) -> list[str]:
         """Nodes silent too long leave (`Lifecycle.retire_lost`)."""
@@ -235,6 +242,7 @@ class Frontend:
             rec.t, rec.a, rec.b, rec.range, sigma, weight, sigma_innovation, innovation
         )
         self.count_added(added, "range")
+        self.stillness.keep(rec.t, rec.a, rec.b, rec.range, sigma, self.uncertainty)
         for node_id in (rec.a, rec.b):
             if self._own(node_id):
                 self.last_measured[node_id] = max(self.last_measured.get(node_id, rec.t), rec.t)
@@ -275,6 +283,7 @@ class Frontend:
         (`selfcheck.reenter`), with its motion noise raised."""
         scale = self.motion_scale.get(found.node_id, 1.0) * self.config.selfcheck.q_scale
         self.motion_scale[found.node_id] = scale
+        self.stillness.forget(found.node_id)
         reenter(self, found, recent, self.uncertainty, self.range_sigma)
 
     def now_tracking(self, node_id: str, t: float, reason: str) -> None:

@@ -473,8 +473,13 @@ class GraphBuilder:
         kf = Keyframe(t, key_p, key_v, np.asarray(world_p, float), np.asarray(world_v, float))
         if chain.keyframes:
             prev = chain.newest
-            kf.q_in = chain.motion.q(float(np.linalg.norm(prev.v[:2])), t <= chain.turn_until)
+            speed = 0.0 if chain.still else float(np.linalg.norm(prev.v[:2]))
+            kf.q_in = chain.motion.q(speed, t <= chain.turn_until)
             self._add_motion_prior(prev, kf)
+            if chain.still:
+                sigma_v = self.config.stillness.sigma_v_mps
+                noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma_v)
+                self.delta.factors.add(gtsam.PriorFactorPoint3(key_v, np.zeros(3), noise))
         chain.append(kf)
         self._by_key[key_p] = self._by_key[key_v] = kf
         self.delta.values.insert(key_p, kf.p)

@@ -20,6 +20,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.stats import chi2
 
+from fgloc.core.config import InitConfig
+
 AMBIGUITY_DELTA_COST = 8.0  # half a chi-square difference of 16: four sigmas
 DISTINCT_M = 3.0
 OUTLIER_SIGMAS = 4.0  # a range this far off the fit is an outlier (p = 6e-5 if Gaussian)
@@ -288,3 +290,27 @@ def _covariance(jac: np.ndarray, model: _Model) -> np.ndarray:
     cov = np.zeros((6, 6))
     cov[np.ix_(idx, idx)] = small
     return cov
+
+
+MAX_INDOOR_SPEED_MPS = 3.5  # a fit faster than this is not an indoor node's
+
+
+def static_or_moving(
+    ap: Aperture, t_ref: float, z_fixed: float | None, cfg: InitConfig
+) -> tuple[LvSolution | None, LvSolution | None, bool]:
+    """Model selection on an aperture: the static and the constant-velocity fit (None where
+    one has no solution), and whether the moving one wins: it explains the aperture better
+    by more than `cfg.moving_delta_cost`, or it alone has a solution."""
+    still = solve_lv(ap, t_ref, z_fixed=z_fixed, static=True)
+    moving = solve_lv(
+        ap,
+        t_ref,
+        z_fixed=z_fixed,
+        guess_p=still.world_p if still is not None else None,
+        vel_sigma_mps=cfg.vel_sigma_mps / 2,
+        max_speed_mps=MAX_INDOOR_SPEED_MPS,
+        multi_start=still is None,
+    )
+    if moving is None:
+        return still, None, False
+    return still, moving, still is None or still.cost - moving.cost > cfg.moving_delta_cost

@@ -17,7 +17,13 @@ import numpy as np
 
 from fgloc.core.timebase import elapsed_exceeds, elapsed_reaches
 from fgloc.estimator.geometry import anchor_geometry, canonical, fmt_vec
-from fgloc.estimator.initialize import Aperture, LvSolution, solve_lv
+from fgloc.estimator.initialize import (
+    MAX_INDOOR_SPEED_MPS,
+    Aperture,
+    LvSolution,
+    solve_lv,
+    static_or_moving,
+)
 from fgloc.estimator.pending import (
     PendingNode,
     end_sigmas,
@@ -29,7 +35,6 @@ from fgloc.estimator.pending import (
 )
 from fgloc.estimator.policy import EntryChoice, Host
 
-MAX_INDOOR_SPEED_MPS = 3.5
 MIN_APERTURE_RANGES = 4  # the fewest with a residual degree of freedom for a 3-D point
 MANY_PENDING = 100  # this many nodes waiting to enter is warned about (junk IDs?)
 PUT_OFF = "entry attempts put off (init.solves_per_round)"
@@ -175,23 +180,10 @@ class Lifecycle:
         fit explains the aperture clearly better than a static one."""
         z_fixed = fixed_height(node)
         t_mid = float(0.5 * (ap.t_s.min() + ap.t_s.max()))
-        still = solve_lv(ap, t_mid, z_fixed=z_fixed, static=True)
         if node.node_id in self.fixed_nodes:
-            return still
-        moving = solve_lv(
-            ap,
-            t_mid,
-            z_fixed=z_fixed,
-            guess_p=still.world_p if still is not None else None,
-            vel_sigma_mps=self.config.init.vel_sigma_mps / 2,
-            max_speed_mps=MAX_INDOOR_SPEED_MPS,
-            multi_start=still is None,
-        )
-        if still is None or (
-            moving is not None and still.cost - moving.cost > self.config.init.moving_delta_cost
-        ):
-            return moving
-        return still
+            return solve_lv(ap, t_mid, z_fixed=z_fixed, static=True)
+        still, moving, moves = static_or_moving(ap, t_mid, z_fixed, self.config.init)
+        return moving if moves else still
 
     def _accept(self, node: PendingNode, sol: LvSolution, ap: Aperture, now: float) -> bool:
         """Entry is decided by the fit's information alone: its ranges agree (chi-square),
