@@ -54,6 +54,8 @@ class Stillness:
     ) -> None:
         """A range between two tracked ends that went into the graph, with each end where
         the graph predicts it now (older keyframes leave the window: no later look-up)."""
+        if not self.config.stillness.enabled:
+            return
         for node_id, other in ((a, b), (b, a)):
             c = self.builder.predict(other, t)
             self._ranges[node_id].append((t, c, range_m, float(np.hypot(sigma_m, sigma_of(other)))))
