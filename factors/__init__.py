@@ -21,6 +21,7 @@ from factors.noise import (
     kernel_weight,
     robust_noise,
 )
+from factors.ou_motion import ou_motion_covariance, ou_motion_factor, ou_motion_residual
 
 __all__ = [
     "RangeEnd",
@@ -40,5 +41,8 @@ __all__ = [
     "motion_prior_covariance",
     "motion_prior_factor",
     "motion_prior_residual",
+    "ou_motion_covariance",
+    "ou_motion_factor",
+    "ou_motion_residual",
     "robust_noise",
 ]

@@ -54,6 +54,19 @@ class MotionConfig(Section):
     turn_hold_s: float = Field(1.0, ge=0, description="how long q stays raised")
     turn_alpha: float = Field(0.3, gt=0, le=1, description="innovation smoothing weight")
     bias_alpha: float = Field(0.05, gt=0, le=1, description="smoothing of the link bias")
+    velocity_tau_s: float = Field(
+        0.0,
+        ge=0,
+        description="indoor nodes: a velocity forgotten over this time constant (a "
+        "Gauss-Markov velocity, `velocity_sigma_mps` stationary), 0: off",
+    )
+    velocity_sigma_mps: float = Field(1.0, gt=0, description="stationary speed of that velocity")
+    velocity_decay: Literal["prior", "exact"] = Field(
+        "prior",
+        description="prior: a zero-velocity prior per keyframe (its pull per second "
+        "1 / (sigma_v^2 tau)) on the white-noise-acceleration model; exact: an integrated "
+        "Ornstein-Uhlenbeck motion prior (q = 2 sigma_v^2 / tau, not grown with speed)",
+    )
 
 
 class GraphConfig(Section):

@@ -240,7 +240,7 @@ class BatchSmoother:
                 continue
             for prev, kf, q in intervals_to_loosen(chain, t0, t1):
                 kf.q_in = q
-                self._graph.replace(kf.motion_index, interval_prior(prev, kf))
+                self._graph.replace(kf.motion_index, interval_prior(prev, kf, chain.motion))
                 self.frontend.counts["turns: motion priors loosened (final solve)"] += 1
 
     def _weight(self, residual_m: float, sigma_m: float) -> float:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field, replace
 import gtsam
 import numpy as np
 
-from factors import motion_prior_factor
+from factors import motion_prior_factor, ou_motion_factor
 from fgloc.core.config import MotionConfig
 
 SAME_TIME_S = 1e-6
@@ -106,6 +106,10 @@ class MotionModel:
     speed_ref_mps: float
     q_turn_xy: float
     q_z: float
+    # information per second (s/m^2) pulling the velocity to zero: a Gauss-Markov velocity
+    # of stationary sigma_v and time constant tau gives 1 / (sigma_v^2 tau); 0: none
+    v_decay: float = 0.0
+    tau_s: float = 0.0  # > 0: the velocity is Gauss-Markov with this time constant (exact)
 
     @classmethod
     def constant(cls, q_xy: float, q_z: float) -> MotionModel:
@@ -119,7 +123,20 @@ class MotionModel:
             return cls.constant(*m.overrides[node_id])
         if has_fixes:
             return cls.constant(m.q_fixed_xy, m.q_fixed_z)
-        return cls(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z)
+        tau, sigma_v = m.velocity_tau_s, m.velocity_sigma_mps
+        if tau and m.velocity_decay == "exact":  # its driving noise, the same moving or not
+            q_ou = 2.0 * sigma_v**2 / tau
+            return cls(q_ou, q_ou, m.speed_ref_mps, max(m.q_turn_xy, q_ou), m.q_z, tau_s=tau)
+        v_decay = 1.0 / (sigma_v**2 * tau) if tau else 0.0
+        return cls(m.q_static_xy, m.q_move_xy, m.speed_ref_mps, m.q_turn_xy, m.q_z, v_decay)
+
+    def velocity_prior_sigma(self, dt_s: float) -> float | None:
+        """The sigma (m/s) of a zero-velocity prior on a keyframe `dt_s` after the one
+        before it, so that the pull per second is `v_decay` whatever the keyframe rate;
+        None without a decay."""
+        if self.v_decay <= 0.0:
+            return None
+        return float(np.sqrt(1.0 / (self.v_decay * max(dt_s, 1e-3))))
 
     def scaled(self, factor: float) -> MotionModel:
         """The same model with its horizontal noise multiplied by `factor`."""
@@ -173,10 +190,13 @@ class Chain:
         return kf.p + (t - kf.t) * kf.v, kf.v
 
 
-def interval_prior(prev: Keyframe, kf: Keyframe) -> gtsam.NonlinearFactor:
+def interval_prior(prev: Keyframe, kf: Keyframe, motion: MotionModel) -> gtsam.NonlinearFactor:
     """The motion prior of the interval from `prev` to `kf`, with `kf`'s motion noise."""
     assert kf.q_in is not None
-    return motion_prior_factor(prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, kf.q_in)
+    keys = (prev.key_p, prev.key_v, prev.t, kf.key_p, kf.key_v, kf.t, kf.q_in)
+    if motion.tau_s > 0.0:
+        return ou_motion_factor(*keys, motion.tau_s)
+    return motion_prior_factor(*keys)
 
 
 def intervals_to_loosen(

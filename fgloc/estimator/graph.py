@@ -207,7 +207,7 @@ class GraphBuilder:
         for prev, kf, q in loosened:
             self.delta.removals.append(kf.motion_index)
             kf.q_in = q
-            self._add_motion_prior(prev, kf)
+            self._add_motion_prior(prev, kf, chain)
         return len(loosened)
 
     def reweigh(self, item: Reweighable, weight: float) -> None:
@@ -475,9 +475,11 @@ class GraphBuilder:
             prev = chain.newest
             speed = 0.0 if chain.still else float(np.linalg.norm(prev.v[:2]))
             kf.q_in = chain.motion.q(speed, t <= chain.turn_until)
-            self._add_motion_prior(prev, kf)
+            self._add_motion_prior(prev, kf, chain)
+            sigma_v = chain.motion.velocity_prior_sigma(t - prev.t)
             if chain.still:
                 sigma_v = self.config.stillness.sigma_v_mps
+            if sigma_v is not None:
                 noise = gtsam.noiseModel.Isotropic.Sigma(3, sigma_v)
                 self.delta.factors.add(gtsam.PriorFactorPoint3(key_v, np.zeros(3), noise))
         chain.append(kf)
@@ -488,7 +490,7 @@ class GraphBuilder:
         self.delta.new_keyframes.setdefault(chain.node_id, []).append(kf)
         return kf
 
-    def _add_motion_prior(self, prev: Keyframe, kf: Keyframe) -> None:
-        self.delta.factors.add(interval_prior(prev, kf))
+    def _add_motion_prior(self, prev: Keyframe, kf: Keyframe, chain: Chain) -> None:
+        self.delta.factors.add(interval_prior(prev, kf, chain.motion))
         kf.motion_slot, kf.motion_index = self.delta.factors.size() - 1, -1
         self.delta.motion.append(kf)
