@@ -2,6 +2,8 @@
 (1 / (sigma_v^2 tau) per second whatever the keyframe rate, indoor nodes only) or as the exact
 integrated Ornstein-Uhlenbeck motion prior (factors.ou_motion)."""
 
+from collections.abc import Callable
+
 import gtsam
 import numpy as np
 import pytest
@@ -36,7 +38,7 @@ def test_nodes_with_fixes_keep_their_velocity() -> None:
     assert m.velocity_prior_sigma(0.2) is None
 
 
-def _jac(func, x: np.ndarray) -> np.ndarray:
+def _jac(func: Callable[[np.ndarray], np.ndarray], x: np.ndarray) -> np.ndarray:
     return numericalDerivative11(func, x, 1e-6)
 
 
@@ -68,7 +70,7 @@ def test_ou_factor_cost_is_the_gaussian_one() -> None:
     values = gtsam.Values()
     for key, xi in zip((P(1), V(1), P(2), V(2)), x, strict=True):
         values.insert(key, xi)
-    e, *_ = ou_motion_residual(*x, t2 - t1, tau)
+    e, *_ = ou_motion_residual(x[0], x[1], x[2], x[3], t2 - t1, tau)
     cov = ou_motion_covariance(q, t2 - t1, tau)
     assert factor.error(values) == pytest.approx(0.5 * e @ np.linalg.solve(cov, e), rel=1e-9)
     with pytest.raises(ValueError):
