@@ -20,8 +20,9 @@ from fgloc.core.config import MotionConfig
 from fgloc.estimator.chains import MotionModel
 
 
-def test_off_by_default() -> None:
-    assert MotionModel.of_node(MotionConfig(), "n1").velocity_prior_sigma(0.2) is None
+def test_off_when_asked() -> None:
+    m = MotionModel.of_node(MotionConfig(velocity_tau_s=0.0), "n1")
+    assert m.velocity_prior_sigma(0.2) is None
 
 
 def test_the_pull_per_second_does_not_depend_on_the_keyframe_rate() -> None:
