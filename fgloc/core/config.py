@@ -70,6 +70,19 @@ class MotionConfig(Section):
     turn_hold_s: float = Field(1.0, ge=0, description="how long q stays raised")
     turn_alpha: float = Field(0.3, gt=0, le=1, description="innovation smoothing weight")
     bias_alpha: float = Field(0.05, gt=0, le=1, description="smoothing of the link bias")
+    velocity_tau_s: float = Field(
+        0.0,
+        ge=0,
+        description="indoor nodes: a velocity forgotten over this time constant (a "
+        "Gauss-Markov velocity, `velocity_sigma_mps` stationary), 0: off",
+    )
+    velocity_sigma_mps: float = Field(1.0, gt=0, description="stationary speed of that velocity")
+    velocity_decay: Literal["prior", "exact"] = Field(
+        "prior",
+        description="prior: a zero-velocity prior per keyframe (its pull per second "
+        "1 / (sigma_v^2 tau)) on the white-noise-acceleration model; exact: an integrated "
+        "Ornstein-Uhlenbeck motion prior (q = 2 sigma_v^2 / tau, not grown with speed)",
+    )
 
 
 class GraphConfig(Section):
@@ -260,6 +273,38 @@ class LimitsConfig(Section):
         return self
 
 
+class SelfCheckConfig(Section):
+    """The online tracker's self-check (`fgloc.estimator.selfcheck`): each node's range
+    innovations over a window, whitened by their own sigma, on their NLOS-free side (NLOS
+    only lengthens a range, so a range shorter than predicted is what a wrong state shows);
+    a node whose statistic passes `level` is re-entered from its recent ranges."""
+
+    enabled: bool = Field(True, description="watch every node's innovations")
+    window_s: float = Field(10.0, gt=0, description="the innovations a test looks back over")
+    level: float = Field(
+        6.0, gt=0, description="chi-square per degree of freedom (1 when consistent) that fails"
+    )
+    clip: float = Field(5.0, gt=0, description="a whitened innovation counts at most this much")
+    min_ranges: int = Field(20, ge=1, description="fewer in the window: no test")
+    settle_s: float = Field(10.0, ge=0, description="no test this long after a node (re-)enters")
+    q_scale: float = Field(
+        4.0, ge=1, description="a re-entered node's motion noise is multiplied by this"
+    )
+
+
+class StillnessConfig(Section):
+    """Whether each indoor node is standing still, decided on its ranges
+    (`fgloc.estimator.stillness`): over `window_s` a static and a constant-velocity fit
+    (`init.moving_delta_cost` apart, as at entry); a still node's keyframes carry a
+    zero-velocity prior of `sigma_v_mps` and its motion noise is the still one."""
+
+    enabled: bool = Field(False, description="decide still/moving per node from its ranges")
+    window_s: float = Field(8.0, gt=0, description="the ranges a decision looks back over")
+    every_s: float = Field(2.0, gt=0, description="how often a node's decision is taken again")
+    min_ranges: int = Field(12, ge=4, description="fewer in the window: taken as moving")
+    sigma_v_mps: float = Field(0.02, gt=0, description="velocity prior of a still keyframe")
+
+
 class EstimatorConfig(Section):
     graph: GraphConfig = GraphConfig()
     motion: MotionConfig = MotionConfig()
@@ -272,6 +317,8 @@ class EstimatorConfig(Section):
     online: OnlineConfig = OnlineConfig()
     batch: BatchConfig = BatchConfig()
     limits: LimitsConfig = LimitsConfig()
+    selfcheck: SelfCheckConfig = SelfCheckConfig()
+    stillness: StillnessConfig = StillnessConfig()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
