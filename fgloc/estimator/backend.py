@@ -103,6 +103,7 @@ class FixedLagBackend:
         self._settings = (relinearize_threshold, relinearize_skip)
         self.smoother = self._new_smoother("CHOLESKY")
         self.recoveries = 0
+        self.failed_marginals = 0  # marginals of an indeterminate system, not reported
         self.origin_s: float | None = None  # the first stamp: the rounding grid's zero
         self.grid_offset_s = 0.0  # the grid's zero this far after the first stamp
         self._qr_until: float | None = None  # on QR after a failure, until this stamp
@@ -240,7 +241,13 @@ class FixedLagBackend:
         """Marginal covariances of several keys, one at a time from iSAM2's Bayes tree (a
         joint marginal over keys far apart in the tree costs far more than the single ones)."""
         isam = self.smoother.getISAM2()
-        return {k: np.asarray(isam.marginalCovariance(k)) for k in keys}
+        out = {}
+        for k in keys:
+            try:
+                out[k] = np.asarray(isam.marginalCovariance(k))
+            except RuntimeError:  # an indeterminate system (e.g. a motion model far too tight)
+                self.failed_marginals += 1  # the node keeps its last marginal, grown
+        return out
 
     def joint_covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
         """The same marginals (of Point3 keys), all at once, by eliminating all else from the window

@@ -214,7 +214,10 @@ class OnlineTracker:
         return self.builder.anchor_positions()
 
     def counts(self) -> dict[str, int]:
-        return dict(self.frontend.counts)
+        counts = dict(self.frontend.counts)
+        if failed := getattr(self.backend, "failed_marginals", 0):
+            counts["unreported: marginal of an indeterminate system (last one kept)"] = failed
+        return counts
 
     def status(self) -> list[NodeStatus]:
         return self.frontend.report()
@@ -289,6 +292,8 @@ class OnlineTracker:
     def _keep_covariances(self, nodes: list[str], covs: dict[int, np.ndarray]) -> None:
         for n in nodes:
             kf = self.builder.chains[n].newest
+            if kf.key_p not in covs:  # its marginal was indeterminate (counted by the backend)
+                continue
             self._cov[n] = (kf.t, covs[kf.key_p])
             self._cov_chain[n] = self.builder.chains[n]
             self.sigma_m[n] = float(np.sqrt(covs[kf.key_p][0, 0] + covs[kf.key_p][1, 1]))
