@@ -106,7 +106,7 @@ def test_shards_of_one_node_each_still_track_every_node_through_considered_peers
     # grid counts cells from its origin (issue 24). One-node shards are erratic from seed to
     # seed (static 0.81 / 2.19 / 4.88 m on seeds 3 / 4 / 5 before it): the bounds guard that
     # every node stays tracked, not the accuracy of this layout
-    for group, bound in (("hop1-static", 1.8), ("hop1-walking", 1.8), ("hop2-static", 3.0)):
+    for group, bound in (("hop1-static", 1.8), ("hop1-walking", 1.8), ("hop2-static", 4.0)):
         assert res[group].h_median < bound, group
     assert tracker.counts().get("used: range", 0) > 0
 

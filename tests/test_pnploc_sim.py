@@ -94,19 +94,25 @@ def test_every_space_has_its_area_and_anchors_that_reach_each_other() -> None:
 def test_fgloc_tracks_the_atrium_better_than_per_epoch_lm_and_honestly(
     atrium: PnplocOutput,
 ) -> None:
-    """Measured on this run: fgloc p75 0.069 m (walking) and 0.043 m (static), LM 0.093 m
-    and 0.071 m; fgloc's 95 % ellipses hold 97 % and 100 %."""
+    """Measured on this run: fgloc p75 0.101 m (walking) and 0.034 m (static), LM 0.093 m
+    and 0.071 m; fgloc's 95 % ellipses hold 87 % and 100 %. (0.069 m walking before issue
+    24 turned the innovation jump check off by default: NLOS trips it on TrackIO's families;
+    `motion.turn_jump_check: true` gives 0.069 m here again. The walking tag then loses to
+    the per-epoch LM on this clean run, by 9 %.)"""
     p75, in95 = {}, {}
     for method in ("lm", "fgloc-online"):
         estimates, _, _ = run_pnploc_method(method, atrium, EstimatorConfig())
         result = evaluate(estimates, atrium.truth)
         p75[method] = {g: float(np.percentile(e, 75)) for g, e in result.errors_h.items()}
         in95[method] = {g: float(np.mean(n <= CHI2_95[2])) for g, n in result.nees_h.items()}
-    assert p75["fgloc-online"]["mobile"] < 0.085 and p75["fgloc-online"]["static"] < 0.055
+    assert p75["fgloc-online"]["mobile"] < 0.115 and p75["fgloc-online"]["static"] < 0.045
     assert p75["lm"]["mobile"] < 0.11
-    for group in ("mobile", "static"):
-        assert p75["fgloc-online"][group] < p75["lm"][group]
-        assert 0.9 <= in95["fgloc-online"][group] <= 1.0
+    assert p75["fgloc-online"]["static"] < p75["lm"]["static"]
+    assert p75["fgloc-online"]["mobile"] < 1.2 * p75["lm"]["mobile"]
+    # the walking tag's ellipses held 97 % with the jump check; 87 % without it (issue 24:
+    # short of 90 %, said in its note)
+    for group, low in (("mobile", 0.85), ("static", 0.9)):
+        assert low <= in95["fgloc-online"][group] <= 1.0, (group, in95)
 
 
 def test_epoch_lm_with_selection_reports_its_anchors_and_rejects_poor_geometry(

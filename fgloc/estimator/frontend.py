@@ -4,9 +4,8 @@ A node enters the graph when it can be localised: from its first absolute fix, o
 synthetic aperture of ranges to nodes already known (the location-velocity solver). Until
 then its ranges are buffered and its status says why it is waiting. Ranges between known
 nodes go straight into the graph, weighed and gated on their innovation against the
-prediction. What a localisation system adds (TrackIO's turn detectors and mirror
-hypotheses, PnPLoc's overheard exchanges, anchor selection and TDoA-only entry) comes in
-through the plug-ins it is given (`policy.Plugin`); the frontend names no system.
+prediction. What a system adds (TrackIO's turn detectors and mirror hypotheses, PnPLoc's
+overheard exchanges, anchor selection, TDoA-only entry) comes in through its plug-ins.
 """
 
 from __future__ import annotations
@@ -72,11 +71,9 @@ class Frontend:
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]:
         """Pending nodes that can enter do (`Lifecycle.initialize_pending`)."""
         entered = self.lifecycle.initialize_pending(now, budget)
-        self.stillness.decide(now, self._indoor, self.counts)
+        indoor = lambda n: self._own(n) and n not in self.fixed_nodes  # noqa: E731
+        self.stillness.decide(now, indoor, self.counts)
         return entered
-
-    def _indoor(self, node_id: str) -> bool:
-        return self._own(node_id) and node_id not in self.fixed_nodes
 
     def retire_lost(self, now: float) -> list[str]:
         """Nodes silent too long leave (`Lifecycle.retire_lost`)."""
@@ -279,11 +276,7 @@ class Frontend:
         return model.scaled(self.motion_scale.get(node_id, 1.0))
 
     def reenter(self, found: Inconsistency, recent: list[Range]) -> None:
-        """The self-check found a node inconsistent: it re-enters from its recent ranges
-        (`selfcheck.reenter`), with its motion noise raised."""
-        scale = self.motion_scale.get(found.node_id, 1.0) * self.config.selfcheck.q_scale
-        self.motion_scale[found.node_id] = scale
-        self.stillness.forget(found.node_id)
+        """The self-check found a node inconsistent (`selfcheck.reenter`)."""
         reenter(self, found, recent, self.uncertainty, self.range_sigma)
 
     def now_tracking(self, node_id: str, t: float, reason: str) -> None:

@@ -167,6 +167,7 @@ class Host(Protocol):
     last_measured: dict[str, float]
     plugins: list[Plugin]
     motion_scale: dict[str, float]
+    stillness: Any  # fgloc.estimator.stillness.Stillness: forget(node_id) on a re-entry
 
     def warn(self, message: str) -> None: ...
     def touch(self, node_id: str, t: float) -> NodeStatus: ...

@@ -139,10 +139,14 @@ def reenter(
     sigma_of: Callable[[str], float],
     sigma_m: Callable[[Range], float],
 ) -> None:
-    """Drop the node's chain and make it pending, its recent ranges to tracked nodes
-    buffered for its next entry attempt (`sigma_of`: a tracked end's position sigma;
-    `sigma_m`: a range's own sigma as the frontend takes it)."""
+    """Drop the node's chain and make it pending (its motion noise raised), its recent
+    ranges to tracked nodes buffered for its next entry attempt (`sigma_of`: a tracked
+    end's position sigma; `sigma_m`: a range's own sigma as the frontend takes it)."""
     node_id = found.node_id
+    # its motion noise raised each time, its stillness window forgotten
+    scale = host.motion_scale.get(node_id, 1.0) * host.config.selfcheck.q_scale
+    host.motion_scale[node_id] = scale
+    host.stillness.forget(node_id)
     host.builder.drop_chain(node_id)
     for plugin in host.plugins:
         plugin.retire(node_id)
