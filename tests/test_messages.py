@@ -211,7 +211,7 @@ def test_the_configs_fgloc_ships_and_writes_still_validate(tmp_path: Path) -> No
         (["simulate", "trackio", "--out", "o", "--uav-speed", "inf"], "uav_speed_mps"),
         (["smooth", "log.jsonl", "--out", "o", "--chunk-s", "nan"], "batch.chunk_s"),
         (["bench", "live", "--protocols", "bogus"], "--protocols': 'bogus' is not"),
-        (["bench", "trackio", "--radio", "clean,loud"], "--radio': 'loud' is not"),
+        (["bench", "trackio", "--radio", "clean,loud"], "--radio': unknown radio profile 'loud'"),
         (["bench", "pnploc", "--methods", "lm,xx"], "--methods': 'xx' is not"),
         (["bench", "locate3d", "--profiles", "loud"], "--profiles"),
         (["simulate", "trackio", "--out", "o", "--radio", "clean,harsh"], "--radio"),
