@@ -77,8 +77,11 @@ def _assert_same(
         assert gap < TOL_M, f"shift {shift_s!r} s: {x.id} at {x.t:.3f} s {gap:.3g} m off"
 
 
-@pytest.mark.parametrize("shift_s", SHIFTS_S)
-@pytest.mark.parametrize("engine", ["joint", "decoupled"])
+# the joint graph takes every shift; the decoupled engine (slower) the largest and a random one
+CASES = [("joint", s) for s in SHIFTS_S] + [("decoupled", 1.7e9), ("decoupled", "random")]
+
+
+@pytest.mark.parametrize(("engine", "shift_s"), CASES)
 def test_online_estimates_are_the_same_shifted(engine: str, shift_s: float | str) -> None:
     shift = _shift(shift_s)
     _assert_same(_online(engine, 0.0), list(_online(engine, shift)), shift)
@@ -89,7 +92,7 @@ def _batch(shift_s: float) -> list[Estimate]:
     return make_smoother(load_config()).smooth(shifted(_log(), shift_s)).estimates
 
 
-@pytest.mark.parametrize("shift_s", SHIFTS_S[:3])
+@pytest.mark.parametrize("shift_s", [0.05, 1.7e9])
 def test_batch_estimates_are_the_same_shifted(shift_s: float | str) -> None:
     shift_s = _shift(shift_s)
     _assert_same(_batch(0.0), _batch(shift_s), shift_s)

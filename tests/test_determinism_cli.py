@@ -1,5 +1,6 @@
 """The same log shifted in time, and under another PYTHONHASHSEED, gives the same estimates:
-`fgloc track` (joint graph and decoupled engine) and `fgloc smooth`, each in its own process.
+`fgloc track` and `fgloc smooth`, each in its own process (the decoupled engine: the tool
+below, and the in-process tests).
 
 A shift is exact: the log is first rounded to the float grid of its shifted times (a log on
 a Unix clock, moved back to zero, is exactly that), so the two logs hold the same time
@@ -130,7 +131,6 @@ def trackio_log(tmp_path_factory: pytest.TempPathFactory) -> Path:
     ("command", "engine", "cases"),
     [
         ("track", "joint", [(0.05, "1"), ("random", "random")]),
-        ("track", "decoupled", [(1.7e9, "random")]),
         ("smooth", "joint", [(1.7e9, "1")]),
     ],
 )

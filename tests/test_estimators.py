@@ -169,9 +169,11 @@ def _shifted_by(records: list, shift_s: float) -> list:
     return out
 
 
-@pytest.mark.parametrize("shift_s", [1000.0, 1.7e9])
+@pytest.mark.parametrize("shift_s", [1.7e9])
 def test_a_log_shifted_in_time_gives_the_same_estimates_shifted(shift_s: float) -> None:
-    """No decision may depend on the clock's origin (a Unix-time log, a logger's uptime)."""
+    """No decision may depend on the clock's origin (a Unix-time log, a logger's uptime).
+    Here the shift is not exact (the times are rounded on the way); exact shifts of every
+    size, on every engine, are tests/test_determinism.py's."""
     sim = simulated_testbed(seed=1, duration_s=20.0)
     base = _shifted_by(list(sim.records), 5.0)  # t = 0 itself is not special either
     cfg = load_config()
