@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fgloc.core.errors import ConfigError
+from fgloc.world.noise import parse_family
 from fgloc.world.radio import RadioProfile, Wall
 
 NOISE_FAMILIES = (
@@ -63,19 +63,7 @@ def parse_noise(spec: str | None) -> NoiseSpec | None:
     profile's own model; a `ConfigError` naming the families otherwise."""
     if spec is None or spec.strip() in ("", "profile"):
         return None
-    name, _, strength = spec.strip().partition("@")
-    if name not in NOISE_FAMILIES:
-        raise ConfigError(
-            f"unknown noise family '{name}': use one of {', '.join(NOISE_FAMILIES)} "
-            "(optionally @STRENGTH)"
-        )
-    try:
-        value = float(strength) if strength else 1.0
-    except ValueError:
-        raise ConfigError(f"noise '{spec}': the strength after @ is not a number") from None
-    if not np.isfinite(value) or value <= 0:
-        raise ConfigError(f"noise '{spec}': the strength must be a positive number")
-    return NoiseSpec(name, value)
+    return NoiseSpec(*parse_family(spec, NOISE_FAMILIES))
 
 
 def noise_specs(spec: str) -> list[NoiseSpec | None]:

@@ -27,6 +27,7 @@ double what the family is about.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any, TypeVar
 
 from fgloc.core.errors import ConfigError
@@ -55,18 +56,32 @@ def split_name(name: str) -> tuple[str, str | None, float]:
     base, plus, rest = name.partition("+")
     if not plus:
         return base, None, 1.0
-    family, at, strength_text = rest.partition("@")
-    if family not in FAMILIES:
-        raise ConfigError(f"unknown noise family '{family}': use one of {', '.join(FAMILIES)}")
-    strength = 1.0
-    if at:
-        try:
-            strength = float(strength_text)
-        except ValueError:
-            raise ConfigError(f"noise strength '{strength_text}' is not a number") from None
-        if not 0.0 < strength <= MAX_STRENGTH:
-            raise ConfigError(f"noise strength {strength_text} is not in (0, {MAX_STRENGTH}]")
+    family, strength = parse_family(rest, FAMILIES, MAX_STRENGTH)
     return base, family, strength
+
+
+def parse_family(
+    text: str, families: tuple[str, ...], max_strength: float = math.inf
+) -> tuple[str, float]:
+    """`FAMILY` or `FAMILY@STRENGTH` as (family, strength), strength in (0, `max_strength`]
+    (1 if not given); a `ConfigError` naming the families, or saying what is wrong with the
+    strength. The radio's families and PnPLoc's arrival families (`fgloc.sim.pnploc_noise`)
+    are both named so."""
+    family, at, strength_text = text.strip().partition("@")
+    if family not in families:
+        raise ConfigError(
+            f"unknown noise family '{family}': use one of {', '.join(families)} "
+            "(optionally @STRENGTH)"
+        )
+    if not at:
+        return family, 1.0
+    try:
+        strength = float(strength_text)
+    except ValueError:
+        raise ConfigError(f"noise strength '{strength_text}' is not a number") from None
+    if not 0.0 < strength <= max_strength:  # also refuses nan
+        raise ConfigError(f"noise strength {strength_text} is not in (0, {max_strength:g}]")
+    return family, strength
 
 
 def apply_family(profile: Profile, family: str, s: float) -> Profile:
