@@ -197,22 +197,24 @@ def format_targets(stats: dict[str, MethodStats]) -> str:
         by_radio[st.radio][st.method] = st
     lines: list[list[object]] = []
     for radio, methods in by_radio.items():
-        oracle = _median(methods["oracle"].errors["static"]) if "oracle" in methods else None
+        oracle = (
+            _error_cells(methods["oracle"].errors["static"])[0] if "oracle" in methods else None
+        )
         for m in ("fgloc-online", "fgloc-online-decoupled", "fgloc-batch"):
             if m not in methods:
                 continue
             st, cells = methods[m], []
             for c, goal in TARGETS_M.items():
-                med = _median(st.errors[c])
+                med = _error_cells(st.errors[c])[0]
                 miss = med is not None and m != "fgloc-batch" and med > goal
                 cells.append("-" if med is None else f"{med:.2f}{'*' if miss else ' '}")
             nees = [a for c in TARGETS_M for a in st.nees_h[c]]
             pooled = np.concatenate(nees) if nees else np.zeros(0)
-            share = float(np.mean(pooled <= CHI2_95[2])) if len(pooled) else np.nan
+            share = _share_in95(pooled) if len(pooled) else np.nan
             ok = IN95_OK[0] <= share <= IN95_OK[1]
             in95 = "-" if np.isnan(share) else f"{100 * share:.1f}%{' ' if ok else '*'}"
             nees_mean = f"{np.mean(pooled):.2f}" if len(pooled) else "-"
-            static = _median(st.errors["static"])
+            static = _error_cells(st.errors["static"])[0]
             ratio = "-"
             if m == "fgloc-batch" and oracle and static is not None:
                 ratio = f"{static / oracle:.1f}x"
@@ -222,11 +224,6 @@ def format_targets(stats: dict[str, MethodStats]) -> str:
         "90-98 % inside the 95 % ellipse; * marks a miss"
     )
     return table(columns, lines, title=[title])
-
-
-def _median(arrays: list[np.ndarray]) -> float | None:
-    e = np.concatenate(arrays) if arrays else np.zeros(0)
-    return float(np.median(e)) if len(e) else None
 
 
 def _profile_line(radio: str) -> str:
@@ -308,7 +305,12 @@ def _consistency_cells(arrays: list[np.ndarray]) -> list[str | None]:
         return [None, None]
     mean = float(np.mean(nees))
     shown = f"{mean:.2f}" if mean < 10 else f"{mean:.1f}" if mean < 100 else f"{mean:.0f}"
-    return [_pct(float(np.mean(nees <= CHI2_95[2]))), shown]
+    return [_pct(_share_in95(nees)), shown]
+
+
+def _share_in95(nees_h: np.ndarray) -> float:
+    """The share of horizontal NEES values inside the 95 % ellipse (2 degrees of freedom)."""
+    return float(np.mean(nees_h <= CHI2_95[2]))
 
 
 def _pct(share: float) -> str:

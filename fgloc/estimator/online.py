@@ -215,7 +215,7 @@ class OnlineTracker:
 
     def counts(self) -> dict[str, int]:
         counts = dict(self.frontend.counts)
-        if failed := getattr(self.backend, "failed_marginals", 0):
+        if failed := self.backend.failed_marginals:
             counts["unreported: marginal of an indeterminate system (last one kept)"] = failed
         return counts
 
