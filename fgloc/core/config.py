@@ -305,6 +305,26 @@ class StillnessConfig(Section):
     sigma_v_mps: float = Field(0.02, gt=0, description="velocity prior of a still keyframe")
 
 
+class NlosConfig(Section):
+    """NLOS as a mixture likelihood (`fgloc.estimator.nlos`): a range's weight is its
+    posterior of line of sight against a positive excess (exponential, its share and mean
+    estimated from the data, per link on top of a global share) and a uniform gross error."""
+
+    enabled: bool = Field(False, description="weigh ranges by the mixture, not the Huber kernel")
+    prior_share: float = Field(0.2, gt=0, lt=1, description="NLOS share before any data")
+    prior_mean_m: float = Field(0.5, gt=0, description="mean NLOS excess before any data")
+    min_mean_m: float = Field(0.1, gt=0, description="the estimated mean excess at least")
+    prior_weight: float = Field(50.0, gt=0, description="ranges the priors are worth")
+    forget_s: float = Field(30.0, gt=0, description="the global estimates forget over this")
+    link_tau_s: float = Field(10.0, gt=0, description="a link's own share forgets over this")
+    link_prior_weight: float = Field(
+        5.0, gt=0, description="ranges the global share is worth in a link's"
+    )
+    outlier_share: float = Field(0.01, gt=0, lt=0.5, description="gross errors")
+    outlier_width_m: float = Field(20.0, gt=0, description="over which a gross error falls")
+    min_weight: float = Field(0.02, gt=0, le=1, description="no range weighs less")
+
+
 class EstimatorConfig(Section):
     graph: GraphConfig = GraphConfig()
     motion: MotionConfig = MotionConfig()
@@ -319,6 +339,7 @@ class EstimatorConfig(Section):
     limits: LimitsConfig = LimitsConfig()
     selfcheck: SelfCheckConfig = SelfCheckConfig()
     stillness: StillnessConfig = StillnessConfig()
+    nlos: NlosConfig = NlosConfig()
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -51,6 +51,7 @@ class Reweighable:
     weight: float
     end_a: RangeEnd
     end_b: RangeEnd
+    link: tuple[str, str]  # the nodes it is between
     build: Callable[[float], gtsam.NonlinearFactor]
     slot: int
     index: int = -1

@@ -44,6 +44,8 @@ class InnovationGate:
         innovation = rec.range - float(np.linalg.norm(world_p[rec.a] - world_p[rec.b]))
         sigma_innovation = float(np.sqrt(sigma**2 + var_h[rec.a] + var_h[rec.b]))
         weight = self.weight("range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b))
+        if weight is not None and self.builder.nlos is not None:
+            weight = self.builder.nlos.observe(rec.a, rec.b, rec.t, innovation, sigma_innovation)
         seen = RangeInnovation(rec, sigma, world_p, var_h, innovation, sigma_innovation)
         for plugin in self.plugins:
             plugin.range_innovation(seen)

@@ -35,6 +35,7 @@ from fgloc.estimator.chains import (
     intervals_to_loosen,
 )
 from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
+from fgloc.estimator.nlos import NlosMixture
 
 MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time
 
@@ -59,6 +60,7 @@ class GraphBuilder:
         self.chains: dict[str, Chain] = {}
         self.retired: list[Chain] = []
         self.fix_biases = FixBiases(config.fix, self.keys)
+        self.nlos = NlosMixture(config.nlos) if config.nlos.enabled else None  # range weights
         self.biases = self.fix_biases.chains  # node -> its fixes' bias states
         self.deferred: list[Deferred] = []
         self._by_key: dict[int, Keyframe] = {}
@@ -165,7 +167,7 @@ class GraphBuilder:
             self.delta.ranges.append(
                 AddedRange(t, a, b, range_m, sigma_m, ra, rb, weight, innovation_m, kernel_sigma_m)
             )
-            if Where.BETWEEN in (end_a.where, end_b.where):
+            if Where.BETWEEN in (end_a.where, end_b.where) or self.nlos is not None:
                 compose = self._compose_last
                 self.delta.reweighable.append(
                     Reweighable(
@@ -176,6 +178,7 @@ class GraphBuilder:
                         weight,
                         ra,
                         rb,
+                        (a, b),
                         lambda w: compose(self._inner(model, z, sigma_m, w)),
                         self.delta.factors.size() - 1,
                     )
@@ -271,8 +274,9 @@ class GraphBuilder:
         cfg = self.config.range
 
         def inner(keys: list[int], interpolated: bool) -> gtsam.NonlinearFactor:
-            if interpolated:
-                return model.build(keys, measured, sigma_m / np.sqrt(weight), None)
+            if interpolated or self.nlos is not None:  # the weight in the sigma
+                kernel = None if interpolated else (cfg.kernel, cfg.kernel_k)
+                return model.build(keys, measured, sigma_m / np.sqrt(weight), kernel)
             return model.build(keys, measured, sigma_m, (cfg.kernel, cfg.kernel_k))
 
         return inner

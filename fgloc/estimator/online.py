@@ -153,7 +153,8 @@ class OnlineTracker:
 
     def _reweigh(self) -> None:
         """Iteratively reweighted least squares over the window, for the interpolated ranges
-        (their factors cannot carry a kernel): each one's Huber weight is taken again from its
+        (their factors cannot carry a kernel; with `nlos.enabled` every range, weighed by the
+        NLOS mixture, `fgloc.estimator.nlos`): each one's Huber weight is taken again from its
         residual at the current estimate, on the kernel width it arrived with (the sigma of
         its innovation: a width on the bare range sigma shunned good ranges and cost 20 %
         of accuracy on a seed), and its factor replaced when the weight has moved
@@ -175,9 +176,26 @@ class OnlineTracker:
         )
         distances = _distances_at([(r.end_a, r.end_b) for r in live], values)
         kept = []
-        for item, distance in zip(live, distances, strict=True):
-            residual = item.range_m - distance
-            weight = huber_weight(residual, item.kernel_sigma_m, self.config.range.kernel_k)
+        residuals = np.array([r.range_m for r in live]) - np.array(distances)
+        nlos = self.builder.nlos
+        if nlos is not None:
+            # at the estimate a line-of-sight range's residual is of its own sigma (the
+            # innovation's, wider, let NLOS excess pass as noise: 0.75 -> 0.36 m static
+            # on nlos-iid, typical seed 11)
+            weights = nlos.weights(
+                [r.link for r in live],
+                np.array([r.t for r in live]),
+                residuals,
+                np.array([r.sigma_m for r in live]),
+            )
+        else:
+            weights = np.array(
+                [
+                    huber_weight(res, r.kernel_sigma_m, self.config.range.kernel_k)
+                    for res, r in zip(residuals, live, strict=True)
+                ]
+            )
+        for item, weight in zip(live, weights.tolist(), strict=True):
             if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
                 self.builder.reweigh(item, weight)
                 self.frontend.counts["re-weighed: interpolated range"] += 1

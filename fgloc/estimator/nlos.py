@@ -1,0 +1,170 @@
+"""NLOS in the range likelihood: a mixture whose share and excess are estimated from the data.
+
+A range's residual r (measured minus predicted distance, of sigma s) is drawn from one of
+three components:
+
+- line of sight, r ~ N(0, s^2);
+- NLOS, r = e + n with a positive excess e ~ Exp(mean mu) and n ~ N(0, s^2): the
+  exponentially modified Gaussian
+  f(r) = exp(s^2 / (2 mu^2) - r / mu) Phi(r / s - s / mu) / mu;
+- a gross error (or a multipath path far off), uniform over `outlier_width_m`.
+
+A range's weight in the graph is its posterior probability of line of sight (the NLOS
+component is near-uninformative about the position, so an NLOS range carries little). None
+of the three shares is a threshold: the NLOS share and its mean excess are estimated from
+every range's posterior by a streaming EM with exponential forgetting (`forget_s`), from
+priors worth `prior_weight` ranges, and each link has its own share on top of the global
+one: the posterior mean of its own recent ranges (forgotten over `link_tau_s`), shrunk
+towards the global share by `link_prior_weight` ranges. NLOS that persists on a link
+(a wall between the two for tens of seconds) so raises that link's prior, and a link's
+ranges are suspected as soon as the first of an episode is, not only once each one is far
+off; NLOS drawn independently per range leaves every link at the global share.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import log_ndtr
+
+from fgloc.core.config import NlosConfig
+
+LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+def log_los(r: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """log N(r; 0, s^2)."""
+    return -0.5 * (r / s) ** 2 - np.log(s) - LOG_SQRT_2PI
+
+
+def log_nlos(r: np.ndarray, s: np.ndarray, mu: float) -> np.ndarray:
+    """log of the exponentially modified Gaussian: a positive excess of mean `mu` plus
+    N(0, s^2) noise."""
+    return -math.log(mu) + s**2 / (2.0 * mu**2) - r / mu + log_ndtr(r / s - s / mu)
+
+
+def posteriors(
+    r: np.ndarray, s: np.ndarray, share: np.ndarray, mu: float, outlier: float, width: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each residual's posterior probabilities of line of sight and of NLOS, under NLOS
+    prior `share` (per residual), mean excess `mu` and a gross-error share `outlier` over
+    `width` metres."""
+    r, s = np.asarray(r, dtype=float), np.maximum(np.asarray(s, dtype=float), 1e-9)
+    share = np.clip(np.asarray(share, dtype=float), 0.0, 1.0 - outlier)
+    with np.errstate(divide="ignore"):
+        terms = np.stack(
+            [
+                np.log(np.maximum(1.0 - share - outlier, 1e-300)) + log_los(r, s),
+                np.log(np.maximum(share, 1e-300)) + log_nlos(r, s, mu),
+                np.full_like(r, math.log(max(outlier, 1e-300)) - math.log(width)),
+            ]
+        )
+    top = terms.max(axis=0)
+    p = np.exp(terms - top)
+    p /= p.sum(axis=0)
+    return p[0], p[1]
+
+
+def nlos_excess_mean(r: np.ndarray, s: np.ndarray, mu: float) -> np.ndarray:
+    """E[e | r, NLOS]: the excess given the residual, a normal of mean r - s^2 / mu and
+    sigma s truncated to e > 0."""
+    m = r - s**2 / mu
+    z = m / s
+    return m + s * np.exp(-0.5 * z**2 - LOG_SQRT_2PI - log_ndtr(z))
+
+
+@dataclass
+class _Link:
+    t: float = -math.inf
+    mass: float = 0.0  # forgotten count of ranges
+    nlos: float = 0.0  # forgotten sum of their NLOS posteriors
+
+
+class NlosMixture:
+    """The mixture's state: the global NLOS share and mean excess, and each link's share."""
+
+    def __init__(self, config: NlosConfig) -> None:
+        self.config = config
+        self._t = -math.inf
+        self._mass = config.prior_weight
+        self._nlos = config.prior_weight * config.prior_share
+        self._excess = config.prior_weight * config.prior_share * config.prior_mean_m
+        self._links: dict[tuple[str, str], _Link] = {}
+
+    @property
+    def share(self) -> float:
+        return self._nlos / self._mass
+
+    @property
+    def mean_excess_m(self) -> float:
+        return max(self._excess / max(self._nlos, 1e-9), self.config.min_mean_m)
+
+    def link_share(self, a: str, b: str, t: float) -> float:
+        """A link's NLOS prior at `t`: its recent ranges' posterior mean, shrunk to the global
+        share."""
+        link = self._links.get(_key(a, b))
+        cfg, g = self.config, self.share
+        if link is None:
+            return g
+        decay = math.exp(-max(t - link.t, 0.0) / cfg.link_tau_s)
+        mass, nlos = link.mass * decay, link.nlos * decay
+        return (nlos + cfg.link_prior_weight * g) / (mass + cfg.link_prior_weight)
+
+    def weights(
+        self, links: list[tuple[str, str]], t: np.ndarray, r: np.ndarray, s: np.ndarray
+    ) -> np.ndarray:
+        """Each range's weight (its posterior of line of sight, floored) at the current
+        shares."""
+        share = np.array(
+            [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
+        )
+        los, _ = posteriors(
+            r, s, share, self.mean_excess_m, self.config.outlier_share, self.config.outlier_width_m
+        )
+        return np.maximum(los, self.config.min_weight)
+
+    def weight(self, a: str, b: str, t: float, r: float, s: float) -> float:
+        return float(self.weights([(a, b)], np.array([t]), np.array([r]), np.array([s]))[0])
+
+    def observe(self, a: str, b: str, t: float, r: float, s: float) -> float:
+        """Take one range's residual into the estimates (a streaming EM step); returns its
+        weight before it was taken."""
+        cfg = self.config
+        share = self.link_share(a, b, t)
+        mu = self.mean_excess_m
+        los, nlos = posteriors(
+            np.array([r]),
+            np.array([s]),
+            np.array([share]),
+            mu,
+            cfg.outlier_share,
+            cfg.outlier_width_m,
+        )
+        p_n = float(nlos[0])
+        if t > self._t:
+            decay = math.exp(-(t - self._t) / cfg.forget_s) if math.isfinite(self._t) else 1.0
+            self._t = t
+        else:
+            decay = 1.0
+        prior = cfg.prior_weight
+        # forget towards the prior, not towards nothing
+        self._mass = prior + (self._mass - prior) * decay + 1.0
+        self._nlos = prior * cfg.prior_share + (self._nlos - prior * cfg.prior_share) * decay
+        self._nlos += p_n
+        e0 = prior * cfg.prior_share * cfg.prior_mean_m
+        self._excess = e0 + (self._excess - e0) * decay
+        self._excess += p_n * float(nlos_excess_mean(np.array([r]), np.array([s]), mu)[0])
+        link = self._links.setdefault(_key(a, b), _Link())
+        keep = math.exp(-max(t - link.t, 0.0) / cfg.link_tau_s) if math.isfinite(link.t) else 0.0
+        link.mass, link.nlos, link.t = (
+            link.mass * keep + 1.0,
+            link.nlos * keep + p_n,
+            max(t, link.t),
+        )
+        return max(float(los[0]), cfg.min_weight)
+
+
+def _key(a: str, b: str) -> tuple[str, str]:
+    return (a, b) if a <= b else (b, a)

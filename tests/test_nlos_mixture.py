@@ -1,0 +1,90 @@
+"""The NLOS mixture likelihood (fgloc.estimator.nlos): its densities, its posteriors, and that
+its streaming EM recovers the share and the mean excess it is fed, per link too."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import integrate
+
+from fgloc.core.config import NlosConfig
+from fgloc.estimator.nlos import NlosMixture, log_nlos, nlos_excess_mean, posteriors
+
+pytestmark = pytest.mark.unit
+
+
+@pytest.mark.parametrize(("s", "mu"), [(0.1, 0.5), (0.3, 0.2), (0.05, 1.5)])
+def test_nlos_density_is_the_convolution_of_an_exponential_and_a_normal(s: float, mu: float):
+    total, _ = integrate.quad(
+        lambda r: np.exp(log_nlos(np.array(r), np.array(s), mu)), -2, 40, limit=200
+    )
+    assert total == pytest.approx(1.0, abs=1e-6)
+    for r in (-0.2, 0.0, 0.3, 1.0):
+        conv, _ = integrate.quad(
+            lambda e, r=r: (
+                np.exp(-e / mu) / mu * np.exp(-0.5 * ((r - e) / s) ** 2) / (s * np.sqrt(2 * np.pi))
+            ),
+            0,
+            np.inf,
+        )
+        assert float(np.exp(log_nlos(np.array(r), np.array(s), mu))) == pytest.approx(
+            conv, rel=1e-6
+        )
+
+
+@pytest.mark.parametrize("r", [-0.1, 0.2, 0.8])
+def test_excess_given_the_residual_is_the_posterior_mean(r: float):
+    s, mu = 0.15, 0.5
+
+    def joint(e: float) -> float:
+        return np.exp(-e / mu - 0.5 * ((r - e) / s) ** 2)
+
+    num, _ = integrate.quad(lambda e: e * joint(e), 0, np.inf)
+    den, _ = integrate.quad(joint, 0, np.inf)
+    assert float(nlos_excess_mean(np.array(r), np.array(s), mu)) == pytest.approx(
+        num / den, rel=1e-6
+    )
+
+
+def test_posteriors_favour_line_of_sight_near_zero_and_nlos_far_long():
+    r = np.array([-0.3, 0.0, 0.05, 1.0, 3.0])
+    los, nlos = posteriors(r, np.full(5, 0.1), np.full(5, 0.3), 0.5, 0.01, 20.0)
+    assert np.all(los + nlos <= 1.0 + 1e-12)
+    assert los[1] > 0.9 and los[2] > 0.8
+    assert los[3] < 0.01 and nlos[3] > 0.95
+    assert nlos[0] < 0.05 < los[0]  # NLOS never shortens a range
+    assert los[4] < 1e-6
+
+
+def test_streaming_em_recovers_share_and_mean_excess():
+    rng = np.random.default_rng(4)
+    mix = NlosMixture(NlosConfig(enabled=True, prior_weight=20.0, forget_s=1e9))
+    n, sigma = 6000, 0.1
+    nlos = rng.random(n) < 0.4
+    r = rng.normal(0.0, sigma, n) + np.where(nlos, rng.exponential(0.6, n), 0.0)
+    links = [(f"n{i % 30}", "uav") for i in range(n)]
+    for i in range(n):
+        mix.observe(*links[i], t=i * 0.01, r=float(r[i]), s=sigma)
+    assert mix.share == pytest.approx(0.4, abs=0.03)
+    assert mix.mean_excess_m == pytest.approx(0.6, rel=0.1)
+
+
+def test_a_link_in_an_nlos_episode_is_suspected_and_an_iid_link_is_not():
+    rng = np.random.default_rng(5)
+    mix = NlosMixture(NlosConfig(enabled=True))
+    sigma = 0.1
+    for i in range(600):
+        t = i * 0.05
+        mix.observe("a", "uav", t, float(rng.normal(0.0, sigma)), sigma)  # clear
+        mix.observe("b", "uav", t, float(rng.normal(0.8, sigma)), sigma)  # behind a wall
+        excess = rng.exponential(0.5) if rng.random() < 0.2 else 0.0
+        mix.observe("c", "uav", t, float(rng.normal(excess, sigma)), sigma)  # iid 20 %
+    t_end = 600 * 0.05
+    g = mix.share
+    assert mix.link_share("b", "uav", t_end) > 0.8
+    assert mix.link_share("a", "uav", t_end) < 0.5 * g
+    assert abs(mix.link_share("c", "uav", t_end) - 0.2) < 0.15
+    # a residual of 0.15 m (1.5 sigma long) is trusted on the clear link, not the walled one
+    w_a = mix.weight("a", "uav", t_end, 0.15, sigma)
+    w_b = mix.weight("b", "uav", t_end, 0.15, sigma)
+    assert w_a > 0.7 and w_b < 0.3
