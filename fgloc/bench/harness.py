@@ -21,6 +21,7 @@ import numpy as np
 
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate, Record
+from fgloc.core.results import RoundResult
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.rounds import drive
 from fgloc.eval.metrics import CHI2_95, EvalResult
@@ -79,16 +80,21 @@ def pooled(
 
 
 def track_joint(
-    records: Iterable[Record], config: EstimatorConfig
+    records: Iterable[Record],
+    config: EstimatorConfig,
+    each_round: Callable[[OnlineTracker, RoundResult], None] | None = None,
 ) -> tuple[list[Estimate], OnlineTracker]:
     """The joint graph's online tracker over the log, round by round (whatever engine
-    `config` names): every estimate, and the tracker (its status, its events)."""
+    `config` names): every estimate, and the tracker (its status, its events).
+    `each_round`, if given, sees the tracker after every round (what it reports as it goes)."""
     online = config.online.model_copy(update={"engine": "joint"})
     tracker = make_tracker(config.model_copy(update={"online": online}))
     assert isinstance(tracker, OnlineTracker)
     estimates: list[Estimate] = []
     for _, result, _ in drive(tracker.update, records, config.online.round_period_s):
         estimates += result.estimates
+        if each_round is not None:
+            each_round(tracker, result)
     return estimates, tracker
 
 

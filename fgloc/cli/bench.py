@@ -312,3 +312,20 @@ def bench_uav(
 
     rows = uav_bench(list(seeds), duration, radio, tau_s, load_config(config), typer.echo)
     typer.echo(format_uav(rows, radio))
+
+
+def bench_badinput(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1-3"),
+    duration: Annotated[float, duration_option("seconds per seed (at least 90)")] = 120.0,
+    config: ConfigOpt = None,
+) -> None:
+    """Bad input (issue 24): a motion model too tight or too loose, an anchor off its survey,
+    a GPS jump, a link NLOS for a minute, a node back elsewhere after a silence: is each
+    reported for its node, and are the others unaffected?"""
+    from fgloc.bench.badinput import badinput_bench, format_badinput
+    from fgloc.core.config import load_config
+
+    if duration < 90.0:
+        raise ConfigError(f"--duration-s {duration:g}: the cases need at least 90 s")
+    rows = badinput_bench(list(seeds), duration, load_config(config), typer.echo)
+    typer.echo(format_badinput(rows, list(seeds), duration))

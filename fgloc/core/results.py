@@ -27,6 +27,9 @@ class NodeStatus:
     mirror: dict[str, object] | None = None  # mirror hypotheses at entry: which won, how, when
     self_checks: int = 0  # how often the self-check found the node inconsistent (re-entered)
     self_check: dict[str, object] | None = None  # the last time it did: when and why
+    # other checks of its input that found something (a GPS jump, an anchor off its survey,
+    # a return elsewhere): per check, its last finding (when, what, how often)
+    checks: dict[str, dict[str, object]] = field(default_factory=dict)
 
 
 @dataclass

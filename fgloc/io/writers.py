@@ -64,4 +64,6 @@ def _node_document(s: NodeStatus) -> dict[str, Any]:
         doc["mirror"] = s.mirror
     if s.self_checks:
         doc["self_checks"], doc["self_check"] = s.self_checks, s.self_check
+    if s.checks:
+        doc["checks"] = s.checks
     return doc
