@@ -27,7 +27,7 @@ from fgloc.bench import injections as inj
 from fgloc.bench.harness import Col, table, track_joint
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate, Record, Truth
-from fgloc.core.results import RoundResult
+from fgloc.core.results import NodeStatus, RoundResult
 from fgloc.estimator.online import OnlineTracker
 from fgloc.eval.metrics import truth_tracks
 from fgloc.sim.trackio import UAV_ID, TrackioScenario, simulate_trackio
@@ -140,16 +140,18 @@ class Watch:
     _base_warnings: set[str] = field(default_factory=set)
 
     def round(self, tracker: OnlineTracker, result: RoundResult) -> None:
-        if not self.faulty or result.t < self.from_t:
+        """Before the fault, what is reported already (the base); from it on, what is new."""
+        if not self.faulty:
             return
-        status = {s.node_id: s for s in tracker.status()}
-        warnings = set(tracker.warnings())
-        st = status.get(self.faulty)
+        st = next((s for s in tracker.status() if s.node_id == self.faulty), None)
         counts = _report_counts(st) if st is not None else {}
-        if self._base is None:
+        warnings = set(tracker.warnings())
+        if result.t < self.from_t:
             self._base, self._base_warnings = counts, warnings
+            return
+        base = self._base or {}
         for name, n in counts.items():
-            if n > self._base.get(name, 0):
+            if n > base.get(name, 0):
                 self.first.setdefault(name, result.t)
         if any(f"'{self.faulty}'" in w for w in warnings - self._base_warnings):
             self.first.setdefault("warning", result.t)
@@ -170,6 +172,7 @@ class Run:
     flagged: dict[str, int]  # node -> self-check events and checks on it
     watch: Watch
     t0: float  # the log's clock at its start
+    status: dict[str, NodeStatus]  # at the end
 
 
 def run_case(
@@ -192,8 +195,9 @@ def run_case(
     detect_from = case.start_s if case.detect_from_s is None else case.detect_from_s
     watch = Watch(case.faulty, t0 + detect_from)
     estimates, tracker = track_joint(log, case.configure(config), watch.round)
-    flagged = {s.node_id: sum(_report_counts(s).values()) for s in tracker.status()}
-    return Run(estimates, truth, flagged, watch, t0)
+    status = {s.node_id: s for s in tracker.status()}
+    flagged = {n: sum(_report_counts(s).values()) for n, s in status.items()}
+    return Run(estimates, truth, flagged, watch, t0, status)
 
 
 def node_errors(
@@ -233,19 +237,22 @@ def badinput_bench(
     duration_s: float,
     config: EstimatorConfig,
     log: Callable[[str], None] = print,
+    only: Sequence[str] = (),
 ) -> list[Row]:
-    """Every case on every seed (typical radio); rows in case order, seeds pooled."""
+    """Every case on every seed (typical radio); rows in case order, seeds pooled. `only`:
+    the cases whose names contain one of these (and the clean run), for a quick look."""
     per_case: dict[str, list[tuple[Case, Run, Run]]] = {}
     for seed in seeds:
         sim = simulate_trackio(TrackioScenario(seed=seed, duration_s=duration_s, n_hop1_static=4))
         t0 = sim.scenario.t0_s
         clean = run_case(cases(duration_s)[0], sim.records, sim.truth, t0, config)
         for case in cases(duration_s):
-            run = (
-                clean
-                if case.name == "clean"
-                else run_case(case, sim.records, sim.truth, t0, config)
-            )
+            if case.name == "clean":
+                run = clean
+            elif not only or any(o in case.name for o in only):
+                run = run_case(case, sim.records, sim.truth, t0, config)
+            else:
+                continue
             per_case.setdefault(case.name, []).append((case, run, clean))
             log(f"  seed {seed} {case.name}")
     return [_row(runs) for runs in per_case.values()]

@@ -317,6 +317,9 @@ def bench_uav(
 def bench_badinput(
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-3"),
     duration: Annotated[float, duration_option("seconds per seed (at least 90)")] = 120.0,
+    cases: Annotated[
+        str, typer.Option(help="only the cases whose names contain one of these (comma list)")
+    ] = "",
     config: ConfigOpt = None,
 ) -> None:
     """Bad input (issue 24): a motion model too tight or too loose, an anchor off its survey,
@@ -327,5 +330,6 @@ def bench_badinput(
 
     if duration < 90.0:
         raise ConfigError(f"--duration-s {duration:g}: the cases need at least 90 s")
-    rows = badinput_bench(list(seeds), duration, load_config(config), typer.echo)
+    only = [c.strip() for c in cases.split(",") if c.strip()]
+    rows = badinput_bench(list(seeds), duration, load_config(config), typer.echo, only)
     typer.echo(format_badinput(rows, list(seeds), duration))

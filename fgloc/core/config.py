@@ -151,6 +151,18 @@ class FixConfig(Section):
     )
     bias_walk_m_sqrt_s: float = Field(0.3, gt=0, description="the random walk, if bias_tau_s 0")
     bias_step_s: float = Field(1.0, gt=0, description="one bias state per this many seconds")
+    jump_check: bool = Field(
+        True, description="set aside fixes far off the node's estimate (fgloc.estimator.fixcheck)"
+    )
+    jump_level: float = Field(
+        8.0,
+        gt=0,
+        description="a jump: this many times the recent innovations' spread off their level",
+    )
+    jump_window_s: float = Field(10.0, gt=0, description="the innovations a level is taken over")
+    jump_hold_s: float = Field(
+        15.0, gt=0, description="a jump lasting this long is the receiver's new level"
+    )
 
 
 class AltitudeConfig(Section):

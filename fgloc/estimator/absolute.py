@@ -8,6 +8,7 @@ import numpy as np
 
 from fgloc.core.records import Altitude, Anchor, Fix
 from fgloc.core.results import NodeStatus
+from fgloc.estimator.fixcheck import FixCheck, Jump
 from fgloc.estimator.geometry import anchor_geometry
 from fgloc.estimator.policy import Host
 
@@ -17,6 +18,7 @@ class Absolute:
 
     def __init__(self, host: Host) -> None:
         self.host = host
+        self.fix_check = FixCheck(host.config.fix)
         self.anchor_warning: str | None = None  # of the anchors' geometry
 
     def anchor(self, rec: Anchor) -> None:
@@ -67,6 +69,8 @@ class Absolute:
         sigma = np.broadcast_to(np.asarray(rec.sigma, float), (3,))
         z = np.asarray(rec.xyz, float)
         if rec.id in self.host.builder.chains:
+            if self._jumped(rec, z):
+                return
             self.host.count_added(self.host.builder.add_fix(rec.t, rec.id, z, sigma), "fix")
             self.host.last_measured[rec.id] = rec.t
             return
@@ -77,6 +81,20 @@ class Absolute:
         )
         self.host.now_tracking(rec.id, rec.t, "entered from its absolute fix")
         self.host.counts["used: fix"] += 1
+
+    def _jumped(self, rec: Fix, z: np.ndarray) -> bool:
+        """A fix far off its node's estimate (`fixcheck`): set aside, counted, reported."""
+        if not self.host.config.fix.jump_check:
+            return False
+        innovation = z - self.host.builder.predict(rec.id, rec.t)
+        jump = self.fix_check.judge(rec.id, rec.t, innovation)
+        if jump is None:
+            return False
+        self.host.counts["fixes set aside: a jump off the node's estimate"] += 1
+        self.host.status[rec.id].checks["fix_jump"] = _jump_report(
+            jump, self.fix_check.jumps(rec.id)
+        )
+        return True
 
     def altitude(self, rec: Altitude) -> None:
         if self._not_for_anchor(rec.id, "altitude"):
@@ -91,3 +109,16 @@ class Absolute:
             return
         self.host.pending[rec.id].altitudes.append((rec.t, rec.z, rec.sigma))
         self.host.counts["buffered: altitude"] += 1
+
+
+def _jump_report(jump: Jump, count: int) -> dict[str, object]:
+    return {
+        "t": round(jump.t, 3),
+        "since_t": round(jump.since_t, 3),
+        "count": count,
+        "offset_m": round(jump.offset_m, 2),
+        "reason": (
+            f"fix {jump.offset_m:.1f} m ({jump.scales:.0f}x its recent spread) off the node's "
+            f"estimate since t={jump.since_t:.1f}: a GPS jump; its fixes are set aside"
+        ),
+    }

@@ -41,7 +41,13 @@ PUT_OFF = "entry attempts put off (init.solves_per_round)"
 # a smoother (no budget) solves at most this many entries a round once more nodes wait than
 # one a round would reach: thousands of junk IDs worth a solve each cost bounded time
 OVERLOADED_SOLVES = 1
-VERTICAL_COS = 0.9  # a weakest direction within 26 degrees of vertical is a height
+VERTICAL_COS = 0.9
+# a node back after a silence is elsewhere beyond this many sigmas of its entry fit, with a
+# floor (m) in quadrature for what a node standing still still moves (a step, a turn)
+RETURN_SIGMAS, RETURN_FLOOR_M = (
+    4.0,
+    1.0,
+)  # a weakest direction within 26 degrees of vertical is a height
 
 
 class Lifecycle:
@@ -53,6 +59,9 @@ class Lifecycle:
         self.config, self.builder, self.status = host.config, host.builder, host.status
         self.pending, self.counts, self.fixed_nodes = host.pending, host.counts, host.fixed_nodes
         self.last_measured = host.last_measured
+        # node -> (when, where) its chain was when it was dropped silent: its return is
+        # compared with it (`_back_elsewhere`)
+        self.left_at: dict[str, tuple[float, np.ndarray]] = {}
 
     def initialize_pending(self, now: float, budget: int | None = None) -> list[str]:
         """Try to bring pending nodes into the graph, at most `budget` solves per call
@@ -226,6 +235,7 @@ class Lifecycle:
             )
             return False
         undetermined = (st.undetermined, st.undetermined_sigma_m)
+        self._back_elsewhere(node.node_id, sol, now)
         self._enter(node, sol)
         reason = "entered from a synthetic aperture"
         if st.undetermined is not None:
@@ -289,7 +299,35 @@ class Lifecycle:
         q_xy = float(chain.motion.q(float(np.linalg.norm(chain.newest.v[:2])), False)[0])
         return q_xy * dt**3 / 3.0 > self.config.online.bridge_sigma_m**2
 
+    def _back_elsewhere(self, node_id: str, sol: LvSolution, now: float) -> None:
+        """A node dropped when it went silent that enters again: where it comes back is
+        compared with where it left. Beyond what the fit and a still node's doubt explain
+        (`RETURN_SIGMAS` of the fit's sigma and `RETURN_FLOOR_M` in quadrature), it moved
+        while silent: reported (`checks.reentry`: how far, after how long), counted."""
+        left = self.left_at.pop(node_id, None)
+        if left is None:
+            return
+        t_left, world_p = left
+        moved_m = float(np.linalg.norm(sol.world_p[:2] - world_p[:2]))
+        if moved_m <= RETURN_SIGMAS * float(np.hypot(sol.sigma_p_m, RETURN_FLOOR_M)):
+            return
+        st = self.status[node_id]
+        count = int(st.checks.get("reentry", {}).get("count", 0)) + 1  # type: ignore[call-overload]
+        st.checks["reentry"] = {
+            "t": round(now, 3),
+            "count": count,
+            "moved_m": round(moved_m, 2),
+            "silent_s": round(now - t_left, 1),
+            "reason": (
+                f"back {moved_m:.1f} m from where it was last tracked, after {now - t_left:.0f} s "
+                f"unheard: it moved while silent (re-entered from its new ranges)"
+            ),
+        }
+        self.counts["nodes back elsewhere after a silence"] += 1
+
     def _retire(self, node_id: str, reason: str) -> str:
+        chain = self.builder.chains[node_id]
+        self.left_at[node_id] = (self.last_measured.get(node_id, chain.newest.t), chain.newest.p)
         self.builder.drop_chain(node_id)
         for plugin in self.host.plugins:
             plugin.retire(node_id)

@@ -19,6 +19,7 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.initialize import Aperture, LvSolution
 from fgloc.estimator.lifecycle import MAX_INDOOR_SPEED_MPS
 from fgloc.estimator.policy import EntryChoice, Plugin, RangeInnovation, Refit
+from fgloc.systems.trackio.anchor_offset import AnchorOffsets, describe, report
 from fgloc.systems.trackio.mirror import MirrorResolver
 from fgloc.systems.trackio.silence import Silence
 from fgloc.systems.trackio.turns import Turn, TurnDetector, TurnTestConfig
@@ -43,6 +44,8 @@ class TrackioPlugin(Plugin):
         self.fix_silence = Silence("fix", config.online.silence_s)
         self.anchor_silence = Silence("range to anchor", config.online.silence_s)
         self.mirror = MirrorResolver()  # regions, and the mirror hypotheses at entry
+        self.anchor_offsets = AnchorOffsets()  # beacons off their survey
+        self._offset_reports: dict[str, int] = {}
 
     # -- records and silences ------------------------------------------------------------------
 
@@ -113,12 +116,35 @@ class TrackioPlugin(Plugin):
                     self._maneuver(node_id, t, evidence_m)
 
     def range_innovation(self, seen: RangeInnovation) -> None:
+        self._anchor_range(seen)
         if self.config.motion.turn_detector == "glr":
             rec = seen.rec
             self.innovation_correlation.observe(
                 rec.a, rec.b, seen.innovation, seen.sigma_innovation
             )
             self._turn_samples(seen)
+
+    def _anchor_range(self, seen: RangeInnovation) -> None:
+        """A range to a beacon: to its offset fit (`anchor_offset`); the beacons judged every
+        few seconds, a suspect reported in its status and warned about."""
+        rec, anchors = seen.rec, self.host.builder.anchors
+        ends = [(a, n) for a, n in ((rec.a, rec.b), (rec.b, rec.a)) if a in anchors]
+        if len(ends) != 1 or ends[0][1] in anchors:
+            return
+        anchor, node = ends[0]
+        d = seen.predicted[node] - seen.predicted[anchor]
+        norm = float(np.linalg.norm(d))
+        if norm < 1e-6:
+            return
+        offsets = self.anchor_offsets
+        offsets.observe(anchor, rec.t, d / norm, seen.innovation, seen.sigma_innovation)
+        if not offsets.due(rec.t):
+            return
+        for name, found in offsets.judge().items():
+            count = self._offset_reports[name] = self._offset_reports.get(name, 0) + 1
+            self.host.counts["anchors off their survey (offset fitted to their ranges)"] += 1
+            self.host.status[name].checks["anchor_offset"] = report(name, found, rec.t, count)
+            self.host.warn(describe(name, found))
 
     def _turn_samples(self, seen: RangeInnovation) -> None:
         """Each moving end's range to the other end's prediction (its variance: the
