@@ -20,7 +20,7 @@ A node that fails is re-entered (`reenter`): its chain is dropped, and it waits 
 node with its ranges of the last aperture (`init.aperture_s`) already buffered, so the next
 entry attempt solves from its recent data and not from its stale state. The event is
 counted, its reason kept in the node's status (`status.json`: `self_checks`, `self_check`),
-and the node's motion noise is raised for its new chain by the statistic itself (at least
+and the node's motion noise is raised for its new chain by the statistic squared (at least
 `q_scale`): a model that lost it once is taken as too tight for it, by as much as its
 innovations say (the evidence, not its drifting estimate, decides).
 """
@@ -144,11 +144,13 @@ def reenter(
     ranges to tracked nodes buffered for its next entry attempt (`sigma_of`: a tracked
     end's position sigma; `sigma_m`: a range's own sigma as the frontend takes it)."""
     node_id = found.node_id
-    # its motion noise raised each time by what the statistic measured (its innovations'
-    # variance over their expected: a moment estimate of how much too tight the prediction
-    # was, low where the range's own sigma shares the denominator), `q_scale` at least; its
-    # stillness window forgotten
-    raise_by = max(host.config.selfcheck.q_scale, found.statistic)
+    # its motion noise raised each time by what the statistic measured, squared: T is the
+    # short side's variance over its expected, an estimate of how much too tight the
+    # prediction was that runs low (the range's own sigma shares its denominator, the solve
+    # has taken part of the error into the state, the clip caps it; by T alone a model
+    # 1000x too tight stayed 10x too tight after two events, seed 1); `q_scale` at least.
+    # Its stillness window forgotten.
+    raise_by = max(host.config.selfcheck.q_scale, found.statistic) ** 2
     scale = host.motion_scale.get(node_id, 1.0) * raise_by
     host.motion_scale[node_id] = scale
     host.stillness.forget(node_id)
