@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fgloc.systems.trackio.anchor_offset import AnchorOffsets
+from fgloc.systems.trackio.anchor_offset import AnchorOffsets, Offset
 
 BEACONS = {"b1": (22.5, -24.5), "b2": (27.5, -24.5), "b3": (27.5, -19.5), "b4": (22.5, -19.5)}
 
@@ -16,11 +16,11 @@ def _fly(
     rng: np.random.Generator,
     survey_error: dict[str, tuple[float, float]],
     excess: dict[str, float],
-) -> dict[str, object]:
+) -> dict[str, Offset]:
     """A UAV flying 30 m along y = -10 at 5 m/s, ranging each beacon at 6 Hz for 30 s: each
     range's innovation against the surveyed beacon, with 0.1 m of noise; the anchors judged
     as the plug-in does."""
-    found = {}
+    found: dict[str, Offset] = {}
     for k in range(180):
         t = k / 6.0
         uav = np.array([10.0 + (5.0 * t) % 30.0, -10.0])

@@ -27,6 +27,10 @@ LOG: list[Record] = [
 ]
 
 
+def _names(r: Record) -> tuple[str, ...]:
+    return (r.a, r.b) if isinstance(r, Range) else (str(getattr(r, "id", "")),)
+
+
 def test_an_anchor_moved_and_only_it() -> None:
     out = shift_anchor(LOG, "beacon1", (3.0, 0.0, -1.0))
     assert out[0] == Anchor("beacon1", (4.0, 2.0, 2.0), 0.03)
@@ -50,11 +54,8 @@ def test_a_link_is_longer_both_ways_round_within_the_span() -> None:
 
 def test_a_node_relocated_is_silent_then_has_the_stand_ins_records() -> None:
     out = relocate(LOG, "s1", "s4", 11.0, 25.0)
-    names = [
-        (r.t, r.a, r.b) if isinstance(r, Range) else (getattr(r, "t", None), r.id) for r in out
-    ]
-    assert "s4" not in {n for row in names for n in row[1:]}
-    s1 = [r for r in out if "s1" in ((r.a, r.b) if isinstance(r, Range) else (r.id,))]
+    assert "s4" not in {n for r in out for n in _names(r)}
+    s1 = [r for r in out if "s1" in _names(r)]
     # before the silence its own (one with the stand-in went: the stand-in is not in the
     # log), none during it, the stand-in's from its end (one between the two, dropped)
     assert s1 == [
