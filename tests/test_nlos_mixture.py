@@ -88,3 +88,23 @@ def test_a_link_in_an_nlos_episode_is_suspected_and_an_iid_link_is_not():
     w_a = mix.weight("a", "uav", t_end, 0.15, sigma)
     w_b = mix.weight("b", "uav", t_end, 0.15, sigma)
     assert w_a > 0.7 and w_b < 0.3
+
+
+@pytest.mark.accuracy  # one 40 s run: 25-30 s
+def test_online_with_the_mixture_tracks_through_iid_nlos() -> None:
+    """typical+nlos-iid seed 4, 10-40 s: with the Huber kernel hop1 static/walking medians
+    0.59 / 0.80 m, with the mixture 0.37 / 0.63 m (measured at 49f5cbe); every range in the
+    window is weighed again at the estimate."""
+    from fgloc.core.config import load_config
+    from fgloc.eval.metrics import evaluate
+    from fgloc.io.logformat import ReadReport
+    from fgloc.pipeline.loop import run_online
+    from tests.helpers import simulated_testbed
+
+    sim = simulated_testbed(seed=4, duration_s=40.0, radio="typical+nlos-iid")
+    config = load_config(nlos={"enabled": True})
+    summary = run_online(sim.records, config, ReadReport(), keep_estimates=True)
+    res = evaluate(summary.estimates, sim.truth, (10.0, 40.0)).by_group()
+    assert res["hop1-static"].h_median < 0.5
+    assert res["hop1-walking"].h_median < 0.8
+    assert summary.counts["re-weighed: range (NLOS mixture)"] > 1000

@@ -198,7 +198,9 @@ class OnlineTracker:
         for item, weight in zip(live, weights.tolist(), strict=True):
             if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
                 self.builder.reweigh(item, weight)
-                self.frontend.counts["re-weighed: interpolated range"] += 1
+                self.frontend.counts[
+                    "re-weighed: range (NLOS mixture)" if nlos else "re-weighed: interpolated range"
+                ] += 1
             else:
                 kept.append(item)
         self._weighted = kept
