@@ -322,7 +322,7 @@ class NlosConfig(Section):
     posterior of line of sight against a positive excess (exponential, its share and mean
     estimated from the data, per link on top of a global share) and a uniform gross error."""
 
-    enabled: bool = Field(False, description="weigh ranges by the mixture, not the Huber kernel")
+    enabled: bool = Field(True, description="online: weigh ranges by the mixture, not Huber")
     prior_share: float = Field(0.2, gt=0, lt=1, description="NLOS share before any data")
     prior_mean_m: float = Field(0.5, gt=0, description="mean NLOS excess before any data")
     min_mean_m: float = Field(0.1, gt=0, description="the estimated mean excess at least")
@@ -335,6 +335,10 @@ class NlosConfig(Section):
     outlier_share: float = Field(0.01, gt=0, lt=0.5, description="gross errors")
     outlier_width_m: float = Field(20.0, gt=0, description="over which a gross error falls")
     min_weight: float = Field(0.02, gt=0, le=1, description="no range weighs less")
+    node_scale: bool = Field(False, description="fit each node's residual scale at the estimate")
+    scale_prior_weight: float = Field(
+        20.0, gt=0, description="ranges a node's prior scale of one is worth"
+    )
 
 
 class EstimatorConfig(Section):

@@ -125,6 +125,34 @@ class NlosMixture:
         )
         return np.maximum(los, self.config.min_weight)
 
+    def weights_scaled(
+        self, links: list[tuple[str, str]], t: np.ndarray, r: np.ndarray, s: np.ndarray
+    ) -> np.ndarray:
+        """`weights` with each node's line-of-sight residual scale fitted first (EM: the
+        posterior-weighted mean square of r / s over the node's ranges, from a prior of one
+        worth `scale_prior_weight` ranges); a range takes the larger of its ends' scales, so
+        a walking node's wider residuals are not taken for NLOS and a still one's narrow
+        ones keep their power."""
+        cfg = self.config
+        share = np.array(
+            [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
+        )
+        names = sorted({n for link in links for n in link})
+        index = {n: i for i, n in enumerate(names)}
+        ia = np.array([index[a] for a, _ in links])
+        ib = np.array([index[b] for _, b in links])
+        mu, z2 = self.mean_excess_m, (r / s) ** 2
+        scale = np.ones(len(r))
+        for _ in range(3):
+            los, _ = posteriors(r, scale * s, share, mu, cfg.outlier_share, cfg.outlier_width_m)
+            num = np.bincount(ia, los * z2, len(names)) + np.bincount(ib, los * z2, len(names))
+            den = np.bincount(ia, los, len(names)) + np.bincount(ib, los, len(names))
+            k = cfg.scale_prior_weight
+            node = np.sqrt((num + k) / (den + k))
+            scale = np.maximum(node[ia], node[ib])
+        los, _ = posteriors(r, scale * s, share, mu, cfg.outlier_share, cfg.outlier_width_m)
+        return np.maximum(los, cfg.min_weight)
+
     def weight(self, a: str, b: str, t: float, r: float, s: float) -> float:
         return float(self.weights([(a, b)], np.array([t]), np.array([r]), np.array([s]))[0])
 
