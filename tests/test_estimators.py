@@ -190,10 +190,14 @@ def test_a_log_shifted_in_time_gives_the_same_estimates_shifted(shift_s: float) 
 def test_interpolated_ranges_are_weighed_again_at_the_current_estimate(online_run) -> None:  # type: ignore[no-untyped-def]
     _, tracker, _ = online_run
     counts = tracker.frontend.counts
-    assert counts["re-weighed: interpolated range"] > 0
+    # by the NLOS mixture, on by default (every range), or the Huber kernel (interpolated)
+    reweighed = (
+        counts["re-weighed: range (NLOS mixture)"] + counts["re-weighed: interpolated range"]
+    )
+    assert reweighed > 0
     # only a minority moves by more than a factor of two: the rest keep their factor
     ranges = counts["used: range"] + counts["deferred: range (waits for the next keyframe)"]
-    assert counts["re-weighed: interpolated range"] < 0.2 * ranges  # measured 2.8 %
+    assert reweighed < 0.2 * ranges  # measured 2.8 % (Huber), 6.6 % (the mixture)
 
 
 def test_joint_marginals_equal_the_solver_s_own(online_run) -> None:  # type: ignore[no-untyped-def]

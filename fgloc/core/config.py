@@ -357,6 +357,12 @@ class EstimatorConfig(Section):
     stillness: StillnessConfig = StillnessConfig()
     nlos: NlosConfig = NlosConfig()
 
+    def without_nlos_mixture(self) -> EstimatorConfig:
+        """This configuration with ranges weighed by the Huber kernel (`nlos` off): the batch's
+        final solve has its own kernel on all the data, and the decoupled engine's ranges to
+        another graph's node are not yet modelled for the mixture."""
+        return self.model_copy(update={"nlos": self.nlos.model_copy(update={"enabled": False})})
+
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
     out = dict(base)

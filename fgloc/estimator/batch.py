@@ -69,11 +69,7 @@ class BatchSmoother:
     ) -> None:
         """`plugins`: the systems' parts in the frontend's decisions (`policy.Plugin`; the
         batch factory, `fgloc.pipeline.loop.make_smoother`, gives every system's)."""
-        # the NLOS mixture (`nlos`) weighs the online window's ranges; the final solve here
-        # re-weighs every range on all the data by its own asymmetric kernel
-        config = config.model_copy(
-            update={"nlos": config.nlos.model_copy(update={"enabled": False})}
-        )
+        config = config.without_nlos_mixture()  # the final solve re-weighs every range
         self.config = config
         self.builder = GraphBuilder(config)
         self.frontend = policy(config, self.builder, self._sigma_of, plugins)

@@ -68,6 +68,8 @@ class DecoupledTracker:
         policy: PolicyFactory = Frontend,
         plugins: Sequence[PluginFactory] = (),
     ) -> None:
+        # one-node shards with the NLOS mixture: 1.40 -> 3.03 m static (tests/test_decoupled)
+        config = config.without_nlos_mixture()
         self.config = config
         workers = config.online.workers
         plugins = tuple(plugins)
