@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing.process
 import subprocess
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -27,6 +28,7 @@ INTEGRATION = {
     "test_cli.py",
     "test_determinism_cli.py",
     "test_distributed.py",
+    "test_distributed_ray.py",
     "test_extreme_values.py",
     "test_live_e2e.py",
     "test_locate3d.py",
@@ -36,6 +38,7 @@ INTEGRATION = {
     "test_pnploc_tag.py",
     "test_reliability.py",
     "test_render.py",
+    "test_render_live.py",
     "test_rerun_network.py",
     "test_rerun_view.py",
     "test_signals.py",
@@ -74,3 +77,22 @@ def _unit_tests_start_no_process(
         monkeypatch.setattr(subprocess, "Popen", _NoProcess)
         monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", _no_worker)
     yield
+
+
+@pytest.fixture(scope="module")
+def smoothing_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """Three logs to smooth as one run (`fgloc smooth A B C`): two short simulated ones
+    (seeds 1 and 2, 8 s) and a corrupt one (two bad lines, no anchor)."""
+    from fgloc.io.logformat import write_log
+    from tests.helpers import simulated_testbed
+
+    root = tmp_path_factory.mktemp("logs")
+    paths = []
+    for seed in (1, 2):
+        path = root / f"seed{seed}.jsonl"
+        write_log(path, simulated_testbed(seed=seed, duration_s=8.0).records)
+        paths.append(path)
+    corrupt = root / "corrupt.jsonl"
+    corrupt.write_text('{"type": "range", "t": "soon"}\nnot json at all\n')
+    paths.append(corrupt)
+    return paths

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -110,3 +111,8 @@ def hover_sweep_ranges(
     d = np.sqrt(np.sum(node_xy**2, axis=1) + (uav_z - z_m) ** 2)
     r = d + rng.normal(0.0, sigma_m, len(t))
     return SweepRanges(t, world_c, r, np.full(len(t), sigma_m))
+
+
+def estimate_lines(out_dir: str | Path) -> list[str]:
+    """The lines of a run's `estimates.jsonl` in `out_dir`."""
+    return (Path(out_dir) / "estimates.jsonl").read_text().splitlines()
