@@ -1,7 +1,8 @@
 """The demo recording rendered by Rerun's own viewer, headless (software Vulkan), and its
 pictures checked pixel by pixel: at 6 s and 60 s, in the default view, one label box and
 one ellipsoid per estimated node (each node's entities shown alone in the same view, the
-grid off), truth drawn for every node with truth, and no view of the open tab empty.
+grid off), truth drawn for every node with truth, and no view of the open tab empty. A run
+streaming to a viewer: `test_render_live` (apart, the two files run on two workers).
 
 No renderer (no Vulkan driver: `.ci/system-packages` installs one) fails the test with
 the viewer's reason; it is never skipped.
@@ -21,11 +22,10 @@ import pytest
 from fgloc.viz.snapshot import HeadlessViewer
 from fgloc.viz.trackio_view import STALE_S
 from tests import pixels
+from tests.pixels import VIEWER_SIZE, WORLD
 
 TIMES_S = (6.0, 60.0)
-VIEWER_SIZE = (1280, 800)  # logical points: smaller paints faster on a software renderer
 MIN_COLOURED = 0.001  # a view that shows data has at least this share of coloured pixels
-WORLD = "world now"
 LABEL_HEIGHT_MAX_PX = 40  # one line of label text in its box, and the marker above it
 LABEL_CHAR_PX = 12  # the width of a label box: about this per character, and a margin
 LABEL_MARGIN_PX = 30
@@ -33,10 +33,11 @@ LABEL_MARGIN_PX = 30
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`fgloc demo` as a user runs it: its recording, estimates and truth."""
+    """`fgloc demo` as a user runs it: its recording, estimates and truth; the first 65 s of
+    its 120 (the pictures are at TIMES_S)."""
     out = tmp_path_factory.mktemp("demo")
     subprocess.run(
-        [sys.executable, "-m", "fgloc", "demo", "--out", str(out)],
+        [sys.executable, "-m", "fgloc", "demo", "--out", str(out), "--duration-s", "65"],
         check=True,
         capture_output=True,
         timeout=300,
@@ -144,53 +145,6 @@ def test_the_recording_is_compact(demo: Path) -> None:
     printed = stats.stdout + stats.stderr
     assert "effective" in printed
     assert "unoptimized" not in printed, printed[-600:]
-
-
-def _first_seconds(demo: Path, tmp_path: Path, seconds: float) -> Path:
-    log = tmp_path / "log.jsonl"
-    with (demo / "log.jsonl").open() as src, log.open("w") as dst:
-        dst.writelines(ln for ln in src if json.loads(ln).get("t", 0.0) <= seconds)
-    return log
-
-
-def test_a_run_streams_to_a_viewer_it_connects_to(demo: Path, tmp_path: Path) -> None:
-    """`fgloc track --rerun connect`: the rounds arrive as they are solved, and the view
-    shows the nodes (the first 30 s of the demo's log)."""
-    log = _first_seconds(demo, tmp_path, 30.0)
-    with HeadlessViewer(size=VIEWER_SIZE) as live:
-        run = subprocess.run(
-            [sys.executable, "-m", "fgloc", "track", str(log), "--out", str(tmp_path / "o"),
-             "--rerun", "connect", "--rerun-url", live.url],
-            capture_output=True, text=True, timeout=300,
-        )  # fmt: skip
-        assert run.returncode == 0 and "rerun" not in run.stderr, run.stderr
-        timeline = live.wait_for_recording()
-        assert timeline.end_s > 25.0
-        live.narrow(WORLD, ["/world/nodes/**"], grid=False)
-        live.seek(timeline.name, 25.0)
-        assert len(pixels.blobs(pixels.rgb(live.screenshot(WORLD)))) >= 5
-
-
-def test_a_viewer_that_goes_away_mid_run_is_one_line_and_the_run_goes_on(
-    demo: Path, tmp_path: Path
-) -> None:
-    log = _first_seconds(demo, tmp_path, 60.0)
-    out = tmp_path / "o"
-    with HeadlessViewer(size=VIEWER_SIZE) as live:
-        run = subprocess.Popen(
-            [sys.executable, "-m", "fgloc", "track", str(log), "--out", str(out),
-             "--rerun", "connect", "--rerun-url", live.url],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        live.wait_for_recording()
-    _, stderr = run.communicate(timeout=300)  # the viewer stopped with the `with`
-    assert run.returncode == 0, stderr
-    assert [ln for ln in stderr.splitlines() if ln.startswith("fgloc")] == [
-        ln for ln in stderr.splitlines() if "the view is gone" in ln
-    ]
-    assert sum("the view is gone" in ln for ln in stderr.splitlines()) <= 1
-    estimates = (out / "estimates.jsonl").read_text().splitlines()
-    assert json.loads(estimates[-1])["t"] > 55.0  # it tracked to the end of the log
 
 
 def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
