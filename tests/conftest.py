@@ -30,6 +30,7 @@ INTEGRATION = {
     "test_distributed.py",
     "test_distributed_ray.py",
     "test_extreme_values.py",
+    "test_live_devices.py",
     "test_live_e2e.py",
     "test_locate3d.py",
     "test_messages.py",
