@@ -135,7 +135,10 @@ def test_import_plaza_writes_a_log_the_reader_takes_strictly(tmp_path: Path) -> 
 def test_smooth_in_chunks_writes_every_node(sim_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "chunked"
     log = str(sim_dir / "log.jsonl")
+    cfg = tmp_path / "overlap.yaml"  # 5 s beyond each chunk (the 20 s default: the whole log)
+    cfg.write_text("batch:\n  overlap_s: 5\n")
     args = ["smooth", log, "--out", str(out), "--chunk-s", "10", "--no-progress"]
+    args += ["--config", str(cfg)]
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     ids = {json.loads(line)["id"] for line in (out / "estimates.jsonl").read_text().splitlines()}
