@@ -24,6 +24,7 @@ import numpy as np
 import pytest
 
 from fgloc.core.config import load_config
+from fgloc.pipeline import distributed
 from fgloc.pipeline.distributed import LogStatus, _init_ray, smooth_log, smooth_logs
 from tests.helpers import estimate_lines
 
@@ -101,8 +102,11 @@ def _always_dies(log: str, out_dir: str, config: dict[str, Any], strict: bool) -
 
 
 def test_a_killed_ray_worker_is_retried_and_one_that_keeps_dying_is_reported(
-    smoothing_logs: list[Path], tmp_path: Path, ray_head: str
+    smoothing_logs: list[Path], tmp_path: Path, ray_head: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """One retry (fgloc's are RETRIES): each death costs a new worker process, which imports
+    GTSAM again."""
+    monkeypatch.setattr(distributed, "RETRIES", 1)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     retried = smooth_logs(
         smoothing_logs[:1],
