@@ -190,7 +190,7 @@ def test_a_log_shifted_in_time_gives_the_same_estimates_shifted(shift_s: float) 
 def test_interpolated_ranges_are_weighed_again_at_the_current_estimate(online_run) -> None:  # type: ignore[no-untyped-def]
     _, tracker, _ = online_run
     counts = tracker.frontend.counts
-    # by the NLOS mixture, on by default (every range), or the Huber kernel (interpolated)
+    # by the Huber kernel (interpolated ranges) or, when on, the NLOS mixture (every range)
     reweighed = (
         counts["re-weighed: range (NLOS mixture)"] + counts["re-weighed: interpolated range"]
     )
