@@ -108,3 +108,22 @@ def test_online_with_the_mixture_tracks_through_iid_nlos() -> None:
     assert res["hop1-static"].h_median < 0.5
     assert res["hop1-walking"].h_median < 0.8
     assert summary.counts["re-weighed: range (NLOS mixture)"] > 1000
+
+
+def test_a_node_s_wider_residuals_are_fitted_as_its_scale_not_taken_for_nlos():
+    rng = np.random.default_rng(7)
+    cfg = NlosConfig(enabled=True, node_scale=True)
+    n, sigma = 600, 0.1
+    # each node ranges anchors of its own: an end's scale is fitted over all its ranges, an
+    # anchor's too, so a shared anchor would carry the walker's scale to the still node
+    links = [("walker", f"b{i % 4}") if i % 2 else ("still", f"a{i % 4}") for i in range(n)]
+    wide = np.array([a == "walker" for a, _ in links])
+    r = rng.normal(0.0, np.where(wide, 3.0 * sigma, sigma))
+    fitted = NlosMixture(cfg).weights(links, np.zeros(n), r, np.full(n, sigma))
+    bare = NlosMixture(NlosConfig(enabled=True)).weights(links, np.zeros(n), r, np.full(n, sigma))
+    # the walker's long line-of-sight ranges (2-6 sigma) are taken for NLOS at the declared
+    # sigma, not at its fitted scale...
+    long = wide & (r > 2.0 * sigma) & (r < 6.0 * sigma)
+    assert np.median(bare[long]) < 0.3 < 0.7 < np.median(fitted[long])
+    # ...and the still node's narrow residuals are weighed as before
+    assert np.median(np.abs(fitted[~wide] - bare[~wide])) < 0.02

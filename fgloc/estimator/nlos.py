@@ -116,32 +116,36 @@ class NlosMixture:
         self, links: list[tuple[str, str]], t: np.ndarray, r: np.ndarray, s: np.ndarray
     ) -> np.ndarray:
         """Each range's weight (its posterior of line of sight, floored) at the current
-        shares."""
-        share = np.array(
-            [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
-        )
-        los, _ = posteriors(
-            r, s, share, self.mean_excess_m, self.config.outlier_share, self.config.outlier_width_m
-        )
-        return np.maximum(los, self.config.min_weight)
-
-    def weights_scaled(
-        self, links: list[tuple[str, str]], t: np.ndarray, r: np.ndarray, s: np.ndarray
-    ) -> np.ndarray:
-        """`weights` with each node's line-of-sight residual scale fitted first (EM: the
-        posterior-weighted mean square of r / s over the node's ranges, from a prior of one
-        worth `scale_prior_weight` ranges); a range takes the larger of its ends' scales, so
-        a walking node's wider residuals are not taken for NLOS and a still one's narrow
-        ones keep their power."""
+        shares; with `node_scale`, each node's line-of-sight residual scale fitted first (EM:
+        the posterior-weighted mean square of r / s over the node's ranges, from a prior of
+        one worth `scale_prior_weight` ranges), a range taking the larger of its ends' scales,
+        so that a walking node's wider residuals are not taken for NLOS and a still one's
+        narrow ones keep their power."""
         cfg = self.config
         share = np.array(
             [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
         )
+        mu = self.mean_excess_m
+        if cfg.node_scale:
+            s = s * self._node_scales(links, r, s, share, mu)
+        los, _ = posteriors(r, s, share, mu, cfg.outlier_share, cfg.outlier_width_m)
+        return np.maximum(los, cfg.min_weight)
+
+    def _node_scales(
+        self,
+        links: list[tuple[str, str]],
+        r: np.ndarray,
+        s: np.ndarray,
+        share: np.ndarray,
+        mu: float,
+    ) -> np.ndarray:
+        """Each range's line-of-sight scale: the larger of its ends' fitted scales."""
+        cfg = self.config
         names = sorted({n for link in links for n in link})
         index = {n: i for i, n in enumerate(names)}
         ia = np.array([index[a] for a, _ in links])
         ib = np.array([index[b] for _, b in links])
-        mu, z2 = self.mean_excess_m, (r / s) ** 2
+        z2 = (r / s) ** 2
         scale = np.ones(len(r))
         for _ in range(3):
             los, _ = posteriors(r, scale * s, share, mu, cfg.outlier_share, cfg.outlier_width_m)
@@ -150,8 +154,7 @@ class NlosMixture:
             k = cfg.scale_prior_weight
             node = np.sqrt((num + k) / (den + k))
             scale = np.maximum(node[ia], node[ib])
-        los, _ = posteriors(r, scale * s, share, mu, cfg.outlier_share, cfg.outlier_width_m)
-        return np.maximum(los, cfg.min_weight)
+        return scale
 
     def weight(self, a: str, b: str, t: float, r: float, s: float) -> float:
         return float(self.weights([(a, b)], np.array([t]), np.array([r]), np.array([s]))[0])

@@ -182,8 +182,7 @@ class OnlineTracker:
             # at the estimate a line-of-sight range's residual is of its own sigma (the
             # innovation's, wider, let NLOS excess pass as noise: 0.75 -> 0.36 m static
             # on nlos-iid, typical seed 11)
-            weigh = nlos.weights_scaled if nlos.config.node_scale else nlos.weights
-            weights = weigh(
+            weights = nlos.weights(
                 [r.link for r in live],
                 np.array([r.t for r in live]),
                 residuals,
