@@ -14,7 +14,7 @@ from scipy import ndimage
 BACKGROUND_TOLERANCE = 4  # a channel this close to the background's is background
 WHITE_MIN = 200  # truth is white: every channel at least this
 COLOUR_SPREAD = 40  # a pixel whose channels spread this far is in colour, not grey
-VIEWER_SIZE = (1280, 800)  # logical points: smaller paints faster on a software renderer
+VIEWER_SIZE = (960, 600)  # logical points: smaller paints faster on a software renderer
 WORLD = "world now"  # the 3D view of the nodes now
 
 

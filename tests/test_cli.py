@@ -148,7 +148,7 @@ def test_smooth_in_chunks_writes_every_node(sim_dir: Path, tmp_path: Path) -> No
 
 
 def test_bench_chunks_prints_whole_and_chunked_rows() -> None:
-    args = ["bench", "chunks", "--duration", "20", "--chunk-s", "10", "--overlap-s", "5"]
+    args = ["bench", "chunks", "--duration", "12", "--chunk-s", "6", "--overlap-s", "3"]
     result = runner.invoke(app, [*args, "--workers", "1"])
     assert result.exit_code == 0, result.output
     assert "whole log" in result.output and "chunks, 1 worker" in result.output

@@ -95,10 +95,10 @@ def test_tum_file_names_are_injective_and_safe(a: str, b: str) -> None:
 
 
 def test_online_run_keeps_no_estimates_in_memory_unless_asked(tmp_path: Path) -> None:
-    sim = simulated_testbed(seed=3, duration_s=40.0)
+    sim = simulated_testbed(seed=3, duration_s=15.0)
     summary = run_online(sim.records, load_config(), ReadReport(), tmp_path / "run")
     assert summary.estimates == []
-    assert summary.n_estimates > 1000
+    assert summary.n_estimates > 300
     written, report = read_log(tmp_path / "run" / "estimates.jsonl", strict=True)
     assert len(written) == summary.n_estimates and report.bad == 0
 

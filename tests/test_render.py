@@ -1,7 +1,7 @@
 """The demo recording rendered by Rerun's own viewer, headless (software Vulkan), and its
 pictures checked pixel by pixel: at 6 s and 60 s, in the default view, one label box and
 one ellipsoid per estimated node (each node's entities shown alone in the same view, the
-grid off), truth drawn for every node with truth, and no view of the open tab empty. A run
+grid off), truth drawn for every node with truth (at 60 s), and no view of the open tab empty. A run
 streaming to a viewer: `test_render_live` (apart, the two files run on two workers).
 
 No renderer (no Vulkan driver: `.ci/system-packages` installs one) fails the test with
@@ -85,7 +85,7 @@ def test_one_label_and_one_ellipsoid_per_estimated_node(
     viewer.restore()
 
 
-@pytest.mark.parametrize("t_s", TIMES_S)
+@pytest.mark.parametrize("t_s", TIMES_S[-1:])  # truth is drawn from its own file: one time
 def test_truth_is_drawn_for_every_node_with_truth(
     viewer: HeadlessViewer, demo: Path, t_s: float
 ) -> None:
