@@ -69,6 +69,35 @@ def test_streaming_em_recovers_share_and_mean_excess():
     assert mix.mean_excess_m == pytest.approx(0.6, rel=0.1)
 
 
+def _fed_in_rounds(mix: NlosMixture, r: np.ndarray, sigma: float, per_round: int) -> None:
+    """`r` observed `per_round` at a time at 6 Hz, each round refitted, as online."""
+    for k in range(0, len(r), per_round):
+        for i in range(k, min(k + per_round, len(r))):
+            mix.observe(f"n{i % 30}", "uav", (k // per_round) / 6.0, float(r[i]), sigma)
+        mix.refit()
+
+
+def test_the_refit_finds_no_nlos_in_gaussian_residuals():
+    """60 s of 100 line-of-sight ranges a second, from the prior share 0.2."""
+    rng = np.random.default_rng(7)
+    mix = NlosMixture(NlosConfig(enabled=True))
+    _fed_in_rounds(mix, rng.normal(0.0, 0.1, 6000), 0.1, 17)
+    assert mix.share < 0.03
+
+
+def test_the_refit_follows_nlos_that_starts_mid_run():
+    """30 s clear, then 30 s with 40 % NLOS of mean 0.6 m: the refitted share and mean excess
+    are the new data's within a forgetting time."""
+    rng = np.random.default_rng(8)
+    n = 3000
+    nlos = rng.random(n) < 0.4
+    late = rng.normal(0.0, 0.1, n) + np.where(nlos, rng.exponential(0.6, n), 0.0)
+    mix = NlosMixture(NlosConfig(enabled=True, forget_s=10.0))
+    _fed_in_rounds(mix, np.concatenate([rng.normal(0.0, 0.1, n), late]), 0.1, 17)
+    assert mix.share == pytest.approx(0.4, abs=0.06)
+    assert mix.mean_excess_m == pytest.approx(0.6, rel=0.2)
+
+
 def test_a_link_in_an_nlos_episode_is_suspected_and_an_iid_link_is_not():
     rng = np.random.default_rng(5)
     mix = NlosMixture(NlosConfig(enabled=True))

@@ -328,6 +328,9 @@ class NlosConfig(Section):
     min_mean_m: float = Field(0.1, gt=0, description="the estimated mean excess at least")
     prior_weight: float = Field(50.0, gt=0, description="ranges the priors are worth")
     forget_s: float = Field(30.0, gt=0, description="the global estimates forget over this")
+    em_iterations: int = Field(
+        3, ge=0, description="EM iterations a round over the recent ranges (0: streaming only)"
+    )
     link_tau_s: float = Field(10.0, gt=0, description="a link's own share forgets over this")
     link_prior_weight: float = Field(
         5.0, gt=0, description="ranges the global share is worth in a link's"

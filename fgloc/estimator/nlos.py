@@ -19,6 +19,14 @@ towards the global share by `link_prior_weight` ranges. NLOS that persists on a 
 (a wall between the two for tens of seconds) so raises that link's prior, and a link's
 ranges are suspected as soon as the first of an episode is, not only once each one is far
 off; NLOS drawn independently per range leaves every link at the global share.
+
+The streaming step takes each range's posterior once, on arrival, at its link's share. On
+typical+gaussian seed 12 that left the global share at 0.08 after 110 s (from its prior
+0.25), and the weights pulled towards short ranges meanwhile. So `refit` also iterates
+the EM over the recent ranges themselves at the global share (`em_iterations` a round,
+each range weighed by its forgetting): 0.03 by 60 s on the same run, and 0.19/0.28/0.29 m
+static/walking/hop2 against 0.20/0.29/0.31 (nlos-iid seed 11: 0.37/0.65/0.69 against
+0.38/0.67/0.73). On synthetic residuals of one scale the two agree (tests).
 """
 
 from __future__ import annotations
@@ -32,6 +40,8 @@ from scipy.special import log_ndtr
 from fgloc.core.config import NlosConfig
 
 LOG_SQRT_2PI = 0.5 * math.log(2.0 * math.pi)
+WINDOW_CAP = 16384  # the most recent ranges `refit` iterates over (a bounded cost a round)
+WINDOW_FORGETS = 4.0  # ... and none older than this many forgetting times (weight < 2 %)
 
 
 def log_los(r: np.ndarray, s: np.ndarray) -> np.ndarray:
@@ -92,6 +102,10 @@ class NlosMixture:
         self._nlos = config.prior_weight * config.prior_share
         self._excess = config.prior_weight * config.prior_share * config.prior_mean_m
         self._links: dict[tuple[str, str], _Link] = {}
+        # the recent ranges (time, residual, sigma), a ring of `WINDOW_CAP`, for `refit`
+        self._ring = np.zeros((WINDOW_CAP, 3))
+        self._n = 0  # ranges ever observed (the ring's next slot: _n % WINDOW_CAP)
+        self._fitted_n = 0  # ... when last refitted
 
     @property
     def share(self) -> float:
@@ -112,6 +126,36 @@ class NlosMixture:
         mass, nlos = link.mass * decay, link.nlos * decay
         return (nlos + cfg.link_prior_weight * g) / (mass + cfg.link_prior_weight)
 
+    def refit(self) -> None:
+        """`em_iterations` EM iterations for the global share and mean excess over the
+        ranges of the last `WINDOW_FORGETS` forgetting times (each weighed by its forgetting
+        at the latest range's time, the priors as in the streaming step), from where they
+        are; the streaming step goes on from the result. Nothing new since the last: no-op."""
+        cfg = self.config
+        if self._n == self._fitted_n or cfg.em_iterations == 0:
+            return
+        self._fitted_n = self._n
+        rows = self._ring[: min(self._n, WINDOW_CAP)]
+        t_now = float(rows[:, 0].max())
+        age = t_now - rows[:, 0]
+        rows, age = (
+            rows[age <= WINDOW_FORGETS * cfg.forget_s],
+            age[age <= WINDOW_FORGETS * cfg.forget_s],
+        )
+        w = np.exp(-age / cfg.forget_s)
+        r, s = rows[:, 1], rows[:, 2]
+        prior = cfg.prior_weight
+        mass = prior + float(w.sum())
+        share, mu = self.share, self.mean_excess_m
+        for _ in range(cfg.em_iterations):
+            share_r = np.full(len(r), share)
+            _, p_n = posteriors(r, s, share_r, mu, cfg.outlier_share, cfg.outlier_width_m)
+            nlos = prior * cfg.prior_share + float(w @ p_n)
+            excess = prior * cfg.prior_share * cfg.prior_mean_m
+            excess += float(w @ (p_n * nlos_excess_mean(r, s, mu)))
+            share, mu = nlos / mass, max(excess / max(nlos, 1e-9), cfg.min_mean_m)
+        self._mass, self._nlos, self._excess = mass, nlos, excess
+
     def weights(
         self, links: list[tuple[str, str]], t: np.ndarray, r: np.ndarray, s: np.ndarray
     ) -> np.ndarray:
@@ -122,6 +166,7 @@ class NlosMixture:
         so that a walking node's wider residuals are not taken for NLOS and a still one's
         narrow ones keep their power."""
         cfg = self.config
+        self.refit()
         share = np.array(
             [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
         )
@@ -174,6 +219,8 @@ class NlosMixture:
             cfg.outlier_width_m,
         )
         p_n = float(nlos[0])
+        self._ring[self._n % WINDOW_CAP] = (t, r, s)
+        self._n += 1
         if t > self._t:
             decay = math.exp(-(t - self._t) / cfg.forget_s) if math.isfinite(self._t) else 1.0
             self._t = t
