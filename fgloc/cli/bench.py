@@ -1,6 +1,6 @@
 """The benchmarks of the estimator (`fgloc bench trackio`, `turns`, `pnploc`, `scale`, `logs`,
-`fuzz`, `memory`, `outliers`, `chunks`, `uav`): option parsing, then one call into
-`fgloc.bench`, whose table is printed."""
+`fuzz`, `memory`, `outliers`, `chunks`, `uav`, `badinput`, `kept`): option parsing, then one
+call into `fgloc.bench`, whose table is printed."""
 
 from __future__ import annotations
 
@@ -333,3 +333,20 @@ def bench_badinput(
     only = [c.strip() for c in cases.split(",") if c.strip()]
     rows = badinput_bench(list(seeds), duration, load_config(config), typer.echo, only)
     typer.echo(format_badinput(rows, list(seeds), duration))
+
+
+def bench_kept(
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("103"),
+    duration: Annotated[float, duration_option("seconds per seed (at least 120)")] = 600.0,
+    radio: RadiosOpt = "families",
+    config: ConfigOpt = None,
+) -> None:
+    """Information kept (issue 24): a static node's online error in the last minute of a long
+    log against at 40-60 s, and the common-mode part of each, per profile."""
+    from fgloc.bench.kept import format_kept, kept_bench
+    from fgloc.core.config import load_config
+
+    if duration < 120.0:
+        raise ConfigError(f"--duration-s {duration:g}: the last minute must follow 60 s")
+    rows = kept_bench(list(seeds), duration, load_config(config), radio, typer.echo)
+    typer.echo(format_kept(rows, duration))
