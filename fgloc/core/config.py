@@ -322,7 +322,7 @@ class NlosConfig(Section):
     posterior of line of sight against a positive excess (exponential, its share and mean
     estimated from the data, per link on top of a global share) and a uniform gross error."""
 
-    enabled: bool = Field(False, description="online: weigh ranges by the mixture, not Huber")
+    enabled: bool = Field(True, description="online: weigh ranges by the mixture, not Huber")
     prior_share: float = Field(0.2, gt=0, lt=1, description="NLOS share before any data")
     prior_mean_m: float = Field(0.5, gt=0, description="mean NLOS excess before any data")
     min_mean_m: float = Field(0.1, gt=0, description="the estimated mean excess at least")
