@@ -104,8 +104,8 @@ def _always_dies(log: str, out_dir: str, config: dict[str, Any], strict: bool) -
 def test_a_killed_ray_worker_is_retried_and_one_that_keeps_dying_is_reported(
     smoothing_logs: list[Path], tmp_path: Path, ray_head: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """One retry (fgloc's are RETRIES): each death costs a new worker process, which imports
-    GTSAM again."""
+    """One retry (fgloc's are RETRIES) and one log that keeps dying: each death costs a new
+    worker process, which imports GTSAM again (two such logs took 60 s of the tier)."""
     monkeypatch.setattr(distributed, "RETRIES", 1)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     retried = smooth_logs(
@@ -119,7 +119,7 @@ def test_a_killed_ray_worker_is_retried_and_one_that_keeps_dying_is_reported(
     )
     assert retried[0].state == "finished"
     lost = smooth_logs(
-        smoothing_logs[:2],
+        smoothing_logs[1:2],
         tmp_path / "b",
         load_config(),
         "ray",
@@ -127,8 +127,7 @@ def test_a_killed_ray_worker_is_retried_and_one_that_keeps_dying_is_reported(
         progress=False,
         task=_always_dies,
     )
-    assert all(s.state.startswith("failed: ") for s in lost)
-    assert len(lost) == 2
+    assert len(lost) == 1 and lost[0].state.startswith("failed: ")
 
 
 def test_smooth_many_logs_on_the_command_line_reports_each(
