@@ -98,9 +98,7 @@ class NlosMixture:
     def __init__(self, config: NlosConfig) -> None:
         self.config = config
         self._t = -math.inf
-        self._mass = config.prior_weight
-        self._nlos = config.prior_weight * config.prior_share
-        self._excess = config.prior_weight * config.prior_share * config.prior_mean_m
+        self._mass, self._nlos, self._excess = self._priors()
         self._links: dict[tuple[str, str], _Link] = {}
         # the recent ranges (time, residual, sigma), a ring of `WINDOW_CAP`, for `refit`
         self._ring = np.zeros((WINDOW_CAP, 3))
@@ -126,6 +124,12 @@ class NlosMixture:
         mass, nlos = link.mass * decay, link.nlos * decay
         return (nlos + cfg.link_prior_weight * g) / (mass + cfg.link_prior_weight)
 
+    def _priors(self) -> tuple[float, float, float]:
+        """What the priors are worth in the EM's sums: ranges, NLOS ranges, their excess."""
+        cfg = self.config
+        nlos = cfg.prior_weight * cfg.prior_share
+        return cfg.prior_weight, nlos, nlos * cfg.prior_mean_m
+
     def refit(self) -> None:
         """`em_iterations` EM iterations for the global share and mean excess over the
         ranges of the last `WINDOW_FORGETS` forgetting times (each weighed by its forgetting
@@ -136,23 +140,18 @@ class NlosMixture:
             return
         self._fitted_n = self._n
         rows = self._ring[: min(self._n, WINDOW_CAP)]
-        t_now = float(rows[:, 0].max())
-        age = t_now - rows[:, 0]
-        rows, age = (
-            rows[age <= WINDOW_FORGETS * cfg.forget_s],
-            age[age <= WINDOW_FORGETS * cfg.forget_s],
-        )
-        w = np.exp(-age / cfg.forget_s)
+        age = float(rows[:, 0].max()) - rows[:, 0]
+        recent = age <= WINDOW_FORGETS * cfg.forget_s
+        rows, w = rows[recent], np.exp(-age[recent] / cfg.forget_s)
         r, s = rows[:, 1], rows[:, 2]
-        prior = cfg.prior_weight
-        mass = prior + float(w.sum())
+        mass0, nlos0, excess0 = self._priors()
+        mass = mass0 + float(w.sum())
         share, mu = self.share, self.mean_excess_m
         for _ in range(cfg.em_iterations):
             share_r = np.full(len(r), share)
             _, p_n = posteriors(r, s, share_r, mu, cfg.outlier_share, cfg.outlier_width_m)
-            nlos = prior * cfg.prior_share + float(w @ p_n)
-            excess = prior * cfg.prior_share * cfg.prior_mean_m
-            excess += float(w @ (p_n * nlos_excess_mean(r, s, mu)))
+            nlos = nlos0 + float(w @ p_n)
+            excess = excess0 + float(w @ (p_n * nlos_excess_mean(r, s, mu)))
             share, mu = nlos / mass, max(excess / max(nlos, 1e-9), cfg.min_mean_m)
         self._mass, self._nlos, self._excess = mass, nlos, excess
 
@@ -226,12 +225,11 @@ class NlosMixture:
             self._t = t
         else:
             decay = 1.0
-        prior = cfg.prior_weight
         # forget towards the prior, not towards nothing
-        self._mass = prior + (self._mass - prior) * decay + 1.0
-        self._nlos = prior * cfg.prior_share + (self._nlos - prior * cfg.prior_share) * decay
+        m0, n0, e0 = self._priors()
+        self._mass = m0 + (self._mass - m0) * decay + 1.0
+        self._nlos = n0 + (self._nlos - n0) * decay
         self._nlos += p_n
-        e0 = prior * cfg.prior_share * cfg.prior_mean_m
         self._excess = e0 + (self._excess - e0) * decay
         self._excess += p_n * float(nlos_excess_mean(np.array([r]), np.array([s]), mu)[0])
         link = self._links.setdefault(_key(a, b), _Link())
