@@ -70,6 +70,31 @@ def test_batch_is_better_than_online_on_the_same_log(online_run) -> None:  # typ
     assert all(e.cov is not None for e in batch.estimates)
 
 
+def test_the_batch_windowed_causal_pass_solves_the_same_graph_as_the_whole_history() -> None:
+    """The causal pass on a 3 s window (states leave it all along; 10 s by default) hands the
+    final solve every state with the value it left with, and the final solve lands where the
+    whole-history pass's does (the same data, weighed again at the solution)."""
+    sim = simulated_testbed(seed=3, duration_s=30.0)
+    config = load_config()
+
+    def smoothed(lag_s: float) -> tuple[dict[tuple[float, str], np.ndarray], dict[str, int]]:
+        batch = config.batch.model_copy(update={"causal_lag_s": lag_s})
+        smoother = BatchSmoother(config.model_copy(update={"batch": batch}), plugins=SYSTEMS)
+        result = smoother.smooth(sim.records)
+        graph, start = smoother.final_graph()
+        assert all(start.exists(k) for k in graph.keyVector())  # every state has a start
+        return {(e.t, e.id): np.array(e.xyz) for e in result.estimates}, result.counts
+
+    window, counts = smoothed(3.0)
+    whole, _ = smoothed(0.0)
+    assert "final solve: a state started at its guess" not in counts
+    shared = sorted(set(window) & set(whole))
+    assert len(shared) > 0.95 * len(whole)
+    moved = np.array([np.linalg.norm(window[k][:2] - whole[k][:2]) for k in shared])
+    # measured: median 0.014 m, p90 0.028 m, max 0.065 m
+    assert np.median(moved) < 0.03 and np.percentile(moved, 90) < 0.06
+
+
 def test_a_range_to_a_node_never_seen_makes_a_new_node_and_reports_why() -> None:
     anchors = anchors_square()
     records = [*anchors, *static_ranges("n1", (8.0, 9.0, 1.5), anchors, np.arange(0, 6, 0.2))]

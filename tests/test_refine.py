@@ -86,13 +86,16 @@ def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """gtsam.Marginals eliminates lazily: a key near an indeterminate part raises only when
-    asked for (met on a chunk of a 300 s log). The estimate keeps iSAM2's marginal."""
+    asked for (met on a chunk of a 300 s log). The estimate keeps the causal pass's marginal."""
 
     class Failing:
         def __init__(self, *args: object) -> None:
             pass
 
         def marginalCovariance(self, key: int) -> np.ndarray:
+            raise RuntimeError("Indeterminate linear system detected")
+
+        def jointMarginalCovariance(self, keys: object) -> np.ndarray:
             raise RuntimeError("Indeterminate linear system detected")
 
     monkeypatch.setattr("fgloc.estimator.batch.gtsam.Marginals", Failing)

@@ -235,7 +235,15 @@ class BatchConfig(Section):
     update_every_s: float = Field(
         0.0, ge=0, description="solver updates this far apart (0: every round, most accurate)"
     )
-    final_iterations: int = Field(3, ge=0, description="relinearising passes after the last data")
+    causal_lag_s: float = Field(
+        10.0,
+        ge=0,
+        description="the causal pass's window (s): iSAM2 over this much, old states leave "
+        "(time per record constant from start to end); 0: iSAM2 over the whole history",
+    )
+    final_iterations: int = Field(
+        3, ge=0, description="relinearising passes after the last data (whole-history pass)"
+    )
     refine_passes: int = Field(
         5, ge=0, description="final LM solves, ranges re-weighed between them (0: iSAM2's as is)"
     )

@@ -319,3 +319,59 @@ class FullBackend:
 
     def has(self, key: int) -> bool:
         return bool(self.isam.getLinearizationPoint().exists(key))
+
+
+class WindowedHistory:
+    """The offline smoother's causal pass in bounded time per record: a fixed-lag iSAM2
+    (`FixedLagBackend`) over the last `lag_s`, and every state's value as the window last
+    held it before it left (the start of the final whole-graph solve, `refine.py`). It
+    answers as `FullBackend` does; a marginal is the window's (of a key still in it)."""
+
+    def __init__(
+        self, lag_s: float, every_s: float, relinearize_threshold: float, relinearize_skip: int
+    ) -> None:
+        self.window = FixedLagBackend(lag_s, every_s, relinearize_threshold, relinearize_skip)
+        self.history = gtsam.Values()  # states that left the window (and older guesses)
+        self._kept_until = -np.inf  # the cutoff the history was last taken at
+
+    @property
+    def recoveries(self) -> int:
+        return self.window.recoveries
+
+    def cutoff(self, now: float) -> float:
+        """Keyframes older than this may have left the window."""
+        return self.window.cutoff(now) if self.window.origin_s is not None else -np.inf
+
+    def update(self, delta: GraphDelta) -> None:
+        """Add one round; the window's estimate is kept first whenever this update may
+        marginalise (its cutoff moved), so no state leaves without its value."""
+        newest = max(delta.stamps.values(), default=None)
+        if newest is not None and self.window.origin_s is not None:
+            cutoff = self.window.cutoff(newest)
+            if cutoff > self._kept_until:
+                self.history.insert_or_assign(self.window.estimate())
+                self._kept_until = cutoff
+        self.window.update(delta)
+
+    def settle(self, iterations: int) -> None:
+        """Nothing to do: the final solve relinearises the whole graph."""
+
+    def points(self, keys: list[int]) -> dict[int, np.ndarray]:
+        return self.window.points(keys)
+
+    def all_values(self) -> gtsam.Values:
+        """Every state: the window's estimate where it has one, else the value it left with."""
+        out = gtsam.Values(self.history)
+        out.insert_or_assign(self.window.estimate())
+        return out
+
+    def covariance(self, key: int) -> np.ndarray:
+        """The window's marginal of `key` (RuntimeError if it has none)."""
+        found = self.window.covariances([key])
+        if key not in found:
+            raise RuntimeError(f"no marginal of key {key} in the window")
+        return found[key]
+
+    def has(self, key: int) -> bool:
+        isam = self.window.smoother.getISAM2()
+        return bool(isam.getLinearizationPoint().exists(key))

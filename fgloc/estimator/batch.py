@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import gtsam
 import numpy as np
@@ -30,9 +30,9 @@ from fgloc.core.records import (
     vec3,
 )
 from fgloc.core.results import NodeStatus, RangeResidual
-from fgloc.core.timebase import elapsed_reaches, nearest_index
-from fgloc.estimator.backend import FullBackend, merged_values
-from fgloc.estimator.chains import Chain, interval_prior, intervals_to_loosen
+from fgloc.core.timebase import elapsed_reaches, grid_index, nearest_index
+from fgloc.estimator.backend import FullBackend, WindowedHistory, merged_values
+from fgloc.estimator.chains import Chain, Keyframe, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
 from fgloc.estimator.frontend import Frontend
@@ -75,9 +75,20 @@ class BatchSmoother:
         self.frontend = policy(config, self.builder, self._sigma_of, plugins)
         # ranges the gate dropped, for the final solve to judge again (None: not kept)
         self._gated: list[tuple[Range, float]] | None = [] if config.batch.refine_passes else None
-        self.backend = FullBackend(
-            config.batch.relinearize_threshold, config.batch.relinearize_skip
+        batch = config.batch
+        self.backend: FullBackend | WindowedHistory = (
+            WindowedHistory(
+                batch.causal_lag_s,
+                config.online.marginalize_every_s,
+                batch.relinearize_threshold,
+                batch.relinearize_skip,
+            )
+            if batch.causal_lag_s > 0
+            else FullBackend(batch.relinearize_threshold, batch.relinearize_skip)
         )
+        self._causal_cov: dict[str, list[tuple[float, np.ndarray]]] = {}  # node -> (t, 3x3)
+        self._solved_t: dict[str, float] = {}  # node -> time of its newest solved keyframe
+        self._motion_index: dict[int, int] = {}  # keyframe's position key -> its prior's place
         self._sigma_at: dict[str, tuple[float, float]] = {}  # node -> (log time, sigma)
         self._now = -np.inf
         self._solved: dict[str, int] = {}
@@ -88,6 +99,8 @@ class BatchSmoother:
         self._reweighable: list[Reweighable] = []  # index: place in self._graph
         self._turn_breaks: list[tuple[str, float, float]] = []  # detected turns' breaks
         self._final: gtsam.Values | None = None
+        self._start = gtsam.Values()  # the final solve's start
+        self._marginal_cache: dict[int, np.ndarray] = {}  # key -> its final marginal
         self._marginals: gtsam.Marginals | None = None
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
@@ -105,6 +118,8 @@ class BatchSmoother:
             nonlocal now, last_solve
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
+            if isinstance(self.backend, WindowedHistory):  # nothing attaches to what left
+                self.builder.close_before(self.backend.cutoff(now))
             events = advance(self.frontend, self.builder, round_records, now, None, None)
             self._turn_breaks += events.breaks
             if self._gated is not None:  # the final solve judges the gated ranges
@@ -220,8 +235,10 @@ class BatchSmoother:
         graph is solved again; covariances are the marginals of the last solution."""
         if not self.config.batch.refine_passes or not self._graph.size():
             return
+        self.builder.reopen()  # the window has done its work: the whole graph is solved
         self._loosen_at_turns()
-        self._final = self._solve_whole(self.backend.all_values())
+        self._start = self._start_values()
+        self._final = self._solve_whole(self._start)
         for _ in range(READMIT_ROUNDS):  # each solution may explain more of the rest
             if not self._readmit_gated(now):
                 break
@@ -239,10 +256,29 @@ class BatchSmoother:
             chain = self.builder.chains.get(node_id)
             if chain is None:
                 continue
+            for kf in chain.keyframes:  # their places in the whole graph
+                kf.motion_index = self._motion_index.get(kf.key_p, -1)
             for prev, kf, q in intervals_to_loosen(chain, t0, t1):
                 kf.q_in = q
                 self._graph.replace(kf.motion_index, interval_prior(prev, kf, chain.motion))
                 self.frontend.counts["turns: motion priors loosened (final solve)"] += 1
+
+    def final_graph(self) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+        """The whole graph of the final solve (its factors with their final weights) and the
+        start it was solved from (for a plain-GTSAM floor: `fgloc.bench.speed`)."""
+        return self._graph, gtsam.Values(self._start)
+
+    def _start_values(self) -> gtsam.Values:
+        """The final solve's start: the causal pass's solution of every state; a state it
+        never solved (left the window between two takes) starts at its keyframe's guess."""
+        values = self.backend.all_values()
+        for chain in [*self.builder.retired, *self.builder.chains.values()]:
+            for kf in chain.keyframes:
+                for key, guess in ((kf.key_p, kf.p), (kf.key_v, kf.v)):
+                    if not values.exists(key):
+                        values.insert(key, np.asarray(guess, float))
+                        self.frontend.counts["final solve: a state started at its guess"] += 1
+        return values
 
     def _weight(self, residual_m: float, sigma_m: float) -> float:
         """A range's robust weight at the smoothed solution (NLOS-aware: long ranges count less)."""
@@ -310,11 +346,9 @@ class BatchSmoother:
         """Keep a delta's factors in the whole graph (for the final solve)."""
         self._ranges += delta.ranges
         base = self._graph.size()
-        for item in delta.reweighable:
-            item.index = base + item.slot
-        for kf in delta.motion:
-            kf.motion_index = base + kf.motion_slot
-        self._reweighable += delta.reweighable
+        self._reweighable += [replace(item, index=base + item.slot) for item in delta.reweighable]
+        for kf in delta.motion:  # (a windowed solver numbers its own graph's factors)
+            self._motion_index[kf.key_p] = base + kf.motion_slot
         self._graph.push_back(delta.factors)
         return delta
 
@@ -325,6 +359,7 @@ class BatchSmoother:
         keys = [k for c in self.builder.chains.values() for k in (c.newest.key_p, c.newest.key_v)]
         self.builder.apply_estimates(self.backend.points(keys))
         self._solved = {n: c.newest.key_p for n, c in self.builder.chains.items()}
+        self._solved_t = {n: c.newest.t for n, c in self.builder.chains.items()}
         self._now = now
 
     def _sigma_of(self, node_id: str) -> float:
@@ -332,27 +367,62 @@ class BatchSmoother:
         marginal costs milliseconds on the whole history, so one per node is reused for
         `covariance_every_s` of log time (as the reported covariances are)."""
         cached = self._sigma_at.get(node_id)
-        if cached is None or elapsed_reaches(
+        stale = cached is None or elapsed_reaches(
             cached[0], self._now, self.config.batch.covariance_every_s
-        ):
+        )
+        if stale and isinstance(self.backend, WindowedHistory):
+            self._window_sigmas()
+            cached = self._sigma_at.get(node_id, (self._now, 0.0))
+        elif stale:
             key = self._solved.get(node_id)
             sigma = 0.0
             if key is not None:
                 cov = self.backend.covariance(key)
                 sigma = float(np.sqrt(cov[0, 0] + cov[1, 1]))
             self._sigma_at[node_id] = cached = (self._now, sigma)
+        assert cached is not None
         return cached[1]
+
+    def _window_sigmas(self) -> None:
+        """Every solved node's sigma whose marginal is `covariance_every_s` old, from one
+        joint marginal of the window (one node's alone costs about as much as all of
+        them); a node the window cannot give one keeps its last."""
+        step = self.config.batch.covariance_every_s
+        stale = {
+            node: key
+            for node, key in self._solved.items()
+            if (c := self._sigma_at.get(node)) is None or elapsed_reaches(c[0], self._now, step)
+        }
+        assert isinstance(self.backend, WindowedHistory)
+        found = self.backend.window.joint_covariances(sorted(stale.values()))
+        for node, key in sorted(stale.items()):
+            cov = found.get(key)
+            last = self._sigma_at.get(node, (self._now, 0.0))[1]
+            sigma = float(np.sqrt(cov[0, 0] + cov[1, 1])) if cov is not None else last
+            self._sigma_at[node] = (self._now, sigma)
+            if cov is not None:  # the fallback of a final marginal that fails
+                self._causal_cov.setdefault(node, []).append((self._solved_t[node], cov))
 
     def _values(self) -> gtsam.Values:
         return self._final if self._final is not None else self.backend.all_values()
 
-    def _covariance(self, key: int) -> np.ndarray | None:
-        """The final solution's marginal; iSAM2's when those failed (None for a key it lacks)."""
+    def _covariance(self, key: int, node_id: str, t: float) -> np.ndarray | None:
+        """The final solution's marginal of `node_id`'s keyframe `key` at `t`; when those
+        failed, iSAM2's (the whole history's), or the causal window's nearest in time of the
+        node (a filter's: larger than the smoothed one); None when there is none."""
+        if key in self._marginal_cache:
+            return self._marginal_cache[key]
         if self._marginals is not None:
             try:
                 return np.asarray(self._marginals.marginalCovariance(key))
             except RuntimeError:  # indeterminate near this key (Marginals eliminates lazily)
                 self.frontend.counts["marginals of the final solve unavailable (keys)"] += 1
+        if isinstance(self.backend, WindowedHistory):
+            causal = self._causal_cov.get(node_id)
+            if not causal:
+                return None
+            times = np.array([c[0] for c in causal])
+            return causal[int(nearest_index(times, np.array([t]))[0])][1]
         if not self.backend.has(key):
             return None
         try:
@@ -364,6 +434,8 @@ class BatchSmoother:
         values = self._values()
         chains: list[Chain] = [*self.builder.retired, *self.builder.chains.values()]
         correlation = self._residual_correlation(values) if covariance else None
+        if covariance:
+            self._prefetch_marginals(chains)
         out = []
         for chain in chains:
             covs = self._chain_covariances(chain) if covariance else []
@@ -399,13 +471,44 @@ class BatchSmoother:
         nearest one (marginals cost milliseconds each; a two-hour log has 10^6 keyframes)."""
         if not self.config.batch.covariance or not chain.keyframes:
             return []
-        step = self.config.batch.covariance_every_s
-        picked: list[tuple[float, np.ndarray | None]] = []
-        for kf in chain.keyframes:
-            if not picked or elapsed_reaches(picked[-1][0], kf.t, step):
-                picked.append((kf.t, self._covariance(kf.key_p)))
+        picked = [
+            (kf.t, self._covariance(kf.key_p, chain.node_id, kf.t)) for kf in self._picks(chain)
+        ]
         times = np.array([t for t, _ in picked])
         return [picked[j][1] for j in nearest_index(times, np.array(chain.times))]
+
+    def _picks(self, chain: Chain) -> list[Keyframe]:
+        """The keyframes of `chain` whose marginals are taken: `covariance_every_s` apart."""
+        step = self.config.batch.covariance_every_s
+        picked: list[Keyframe] = []
+        for kf in chain.keyframes:
+            if not picked or elapsed_reaches(picked[-1].t, kf.t, step):
+                picked.append(kf)
+        return picked
+
+    def _prefetch_marginals(self, chains: Sequence[Chain]) -> None:
+        """The final solution's marginals of every chain's picked keyframes, one joint
+        marginal per `covariance_every_s` of log time over the nodes' keyframes in it (they
+        sit near each other in the Bayes tree: half the cost of one marginal each). A joint
+        marginal that fails leaves its keys to be asked one by one."""
+        if self._marginals is None or not self.config.batch.covariance:
+            return
+        step = self.config.batch.covariance_every_s
+        picks = [kf for chain in chains for kf in self._picks(chain)]
+        if not picks:
+            return
+        origin = min(kf.t for kf in picks)
+        cells: dict[float, list[int]] = {}
+        for kf in picks:
+            cells.setdefault(grid_index(kf.t, origin, step), []).append(kf.key_p)
+        for _, keys in sorted(cells.items()):
+            keys = sorted(set(keys))
+            try:
+                joint = self._marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
+            except RuntimeError:  # indeterminate near one of them: each asked alone
+                continue
+            for k in keys:
+                self._marginal_cache[k] = np.asarray(joint.at(k, k))
 
 
 def _involves(record: Record, nodes: set[str]) -> bool:
