@@ -1,6 +1,6 @@
 """The benchmarks of the estimator (`fgloc bench trackio`, `turns`, `pnploc`, `scale`, `logs`,
-`fuzz`, `memory`, `outliers`, `chunks`, `uav`, `badinput`, `kept`): option parsing, then one
-call into `fgloc.bench`, whose table is printed."""
+`fuzz`, `memory`, `outliers`, `chunks`, `uav`, `badinput`, `kept`, `speed`): option parsing,
+then one call into `fgloc.bench`, whose table is printed."""
 
 from __future__ import annotations
 
@@ -297,6 +297,30 @@ def bench_chunks(
             duration, seed, radio, chunk_s, overlap_s, counts, cfg, whole, typer.echo
         )
         typer.echo(format_chunks(rows, chunk_s, overlap_s))
+
+
+def bench_speed(
+    durations: Annotated[
+        IntList, counts_option("log lengths of the nine-node testbed, s, comma separated")
+    ] = counts_of("120,600,1800"),
+    whole_max_s: Annotated[
+        float,
+        typer.Option(
+            "--whole-max-s", help="also with iSAM2 over the whole history up to this long, s"
+        ),
+    ] = 600.0,
+    seeds: Annotated[IntList, seeds_option()] = seeds_of("1"),
+    config: ConfigOpt = None,
+) -> None:
+    """Speed targets beside their plain-GTSAM floor: the whole-log batch smoother's time,
+    records/s at the start and end of the log, and accuracy per class."""
+    from fgloc.bench.speed import batch_speed_bench, format_batch_speed
+    from fgloc.core.config import load_config
+
+    cfg = load_config(config)
+    for seed in seeds:
+        rows = batch_speed_bench([float(d) for d in durations], cfg, whole_max_s, seed, typer.echo)
+        typer.echo(format_batch_speed(rows))
 
 
 def bench_uav(
