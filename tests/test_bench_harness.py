@@ -90,3 +90,20 @@ def test_track_joint_runs_the_joint_graph_whatever_engine_the_config_names() -> 
     assert isinstance(tracker, OnlineTracker)
     again, _ = track_joint(sim.records, config)
     assert estimates and [e.xyz for e in estimates] == [e.xyz for e in again]
+
+
+def test_the_speed_bench_clock_gives_the_rate_over_the_first_and_last_tenth(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """100 records a round; the first half of the rounds at 1 ms each, the second at 4 ms:
+    the start rate is 4x the end rate."""
+    from fgloc.bench import speed
+
+    now = [0.0]
+    monkeypatch.setattr(speed.time, "perf_counter", lambda: now[0])
+    clock = speed._Clock()
+    for k in range(100):
+        now[0] += 0.001 if k < 50 else 0.004
+        clock(100)
+    start, end = clock.rates()
+    assert start == pytest.approx(1e5) and end == pytest.approx(2.5e4)
