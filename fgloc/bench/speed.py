@@ -40,6 +40,7 @@ class BatchSpeedRow:
     start_rate: float  # records/s over the first tenth of the records
     end_rate: float  # and over the last tenth
     floor_s: float  # one plain-GTSAM LM solve of the final graph
+    stages_s: dict[str, float] = field(default_factory=dict)  # the smoother's own split
     median_m: dict[str, float] = field(default_factory=dict)
     in95: dict[str, float] = field(default_factory=dict)
 
@@ -123,6 +124,7 @@ def batch_speed_bench(
                     start_rate,
                     end_rate,
                     floor,
+                    dict(result.timing),
                     median,
                     in95,
                 )
@@ -144,6 +146,9 @@ def format_batch_speed(rows: list[BatchSpeedRow]) -> str:
         Col("end/start", 10, ".2f"),
         Col("floor s", 8, ".1f"),
         Col("x floor", 8, ".1f"),
+        Col("causal s", 9, ".1f"),
+        Col("solve s", 8, ".1f"),
+        Col("marg s", 8, ".1f"),
         *(Col(c, 12) for c in classes),
     ]
     lines = [
@@ -158,6 +163,9 @@ def format_batch_speed(rows: list[BatchSpeedRow]) -> str:
             r.end_rate / r.start_rate,
             r.floor_s,
             r.wall_s / r.floor_s,
+            r.stages_s.get("causal pass"),
+            r.stages_s.get("final solve"),
+            r.stages_s.get("marginals"),
             *(
                 median_in95(r.median_m[c], r.in95[c], 2) if c in r.median_m else None
                 for c in classes
@@ -169,6 +177,7 @@ def format_batch_speed(rows: list[BatchSpeedRow]) -> str:
         "batch smoothing of the nine-node testbed, whole log (targets: 2 h in <= 60 s, "
         "30 min in <= 15 s, rec/s end within 20 % of start, <= 3x the floor)",
         "floor: one plain-GTSAM LM solve of the same final graph from the same start; "
+        "the smoother's time split: causal pass, final solve (LM, re-weighing), marginals",
         "per class: horizontal median m / share inside the 95 % ellipse",
     ]
     return table(columns, lines, title=title)

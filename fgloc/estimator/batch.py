@@ -102,6 +102,7 @@ class BatchSmoother:
         self._start = gtsam.Values()  # the final solve's start
         self._marginal_cache: dict[int, np.ndarray] = {}  # key -> its final marginal
         self._marginals: gtsam.Marginals | None = None
+        self._marginals_s = 0.0  # building them (the final solve's share of the time)
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
         """All records, in any order: nodes that log odometry are smoothed as pose graphs
@@ -136,15 +137,24 @@ class BatchSmoother:
         self.builder.flush_deferred(now, force_all=True)
         self._solve(now)
         self.backend.settle(self.config.batch.final_iterations)
+        causal = time.perf_counter()
         self._refine(now)
+        refined = time.perf_counter()
         estimates = self._estimates() + self._posed_estimates
         estimates.sort(key=lambda e: (e.t, e.id))
+        done = time.perf_counter()
+        timing = {
+            "causal pass": causal - start,
+            "final solve": refined - causal - self._marginals_s,
+            "marginals": self._marginals_s + done - refined,
+        }
         return BatchResult(
             estimates,
             self.status(),
             dict(self.frontend.counts),
-            solve_s=time.perf_counter() - start,
+            solve_s=done - start,
             rounds=n_rounds,
+            timing=timing,
             residuals=self._final_residuals(),
         )
 
@@ -244,10 +254,12 @@ class BatchSmoother:
                 break
             self._final = self._solve_whole(self._final)
         if self.config.batch.covariance:
+            started = time.perf_counter()
             try:
                 self._marginals = gtsam.Marginals(self._graph, self._final)
             except (RuntimeError, MemoryError):  # indeterminate, or too big: iSAM2's remain
                 self.frontend.counts["marginals of the final solve unavailable"] += 1
+            self._marginals_s = time.perf_counter() - started
 
     def _loosen_at_turns(self) -> None:
         """The motion priors at each detected turn's break get the turn's motion noise in
