@@ -85,7 +85,7 @@ def test_ranges_the_causal_gate_dropped_are_judged_again_at_the_smoothed_solutio
 def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """gtsam.Marginals eliminates lazily: a key near an indeterminate part raises only when
+    """A Bayes tree's marginal of a key near an indeterminate part raises only when
     asked for (met on a chunk of a 300 s log). The estimate keeps the causal pass's marginal."""
 
     class Failing:
@@ -95,10 +95,7 @@ def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
         def marginalCovariance(self, key: int) -> np.ndarray:
             raise RuntimeError("Indeterminate linear system detected")
 
-        def jointMarginalCovariance(self, keys: object) -> np.ndarray:
-            raise RuntimeError("Indeterminate linear system detected")
-
-    monkeypatch.setattr("fgloc.estimator.batch.gtsam.Marginals", Failing)
+    monkeypatch.setattr("fgloc.estimator.batch.final_tree", Failing)
     config = EstimatorConfig()
     result = BatchSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
     tag = [e for e in result.estimates if e.id == "tag"]

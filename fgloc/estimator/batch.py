@@ -30,7 +30,7 @@ from fgloc.core.records import (
     vec3,
 )
 from fgloc.core.results import NodeStatus, RangeResidual
-from fgloc.core.timebase import elapsed_reaches, grid_index, nearest_index
+from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, WindowedHistory, merged_values
 from fgloc.estimator.chains import Chain, Keyframe, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
@@ -101,7 +101,7 @@ class BatchSmoother:
         self._final: gtsam.Values | None = None
         self._start = gtsam.Values()  # the final solve's start
         self._marginal_cache: dict[int, np.ndarray] = {}  # key -> its final marginal
-        self._marginals: gtsam.Marginals | None = None
+        self._marginals: gtsam.GaussianBayesTree | None = None  # of the final solution
         self._marginals_s = 0.0  # building them (the final solve's share of the time)
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
@@ -256,8 +256,11 @@ class BatchSmoother:
         if self.config.batch.covariance:
             started = time.perf_counter()
             try:
-                self._marginals = gtsam.Marginals(self._graph, self._final)
-            except (RuntimeError, MemoryError):  # indeterminate, or too big: iSAM2's remain
+                self._marginals = final_tree(self._graph, self._final, self._time_ordering())
+            except (
+                RuntimeError,
+                MemoryError,
+            ):  # indeterminate, or too big: the causal pass's remain
                 self.frontend.counts["marginals of the final solve unavailable"] += 1
             self._marginals_s = time.perf_counter() - started
 
@@ -499,28 +502,53 @@ class BatchSmoother:
         return picked
 
     def _prefetch_marginals(self, chains: Sequence[Chain]) -> None:
-        """The final solution's marginals of every chain's picked keyframes, one joint
-        marginal per `covariance_every_s` of log time over the nodes' keyframes in it (they
-        sit near each other in the Bayes tree: half the cost of one marginal each). A joint
-        marginal that fails leaves its keys to be asked one by one."""
+        """The final solution's marginals of every chain's picked keyframes, asked from the
+        end of the log backwards: the tree is eliminated in time order (`_time_ordering`),
+        its root at the end, so each one finds its parent's separator marginal already
+        cached (no recursion down a long path, and each costs the same at any log length).
+        A key whose marginal fails is asked again, and counted, by `_covariance`."""
         if self._marginals is None or not self.config.batch.covariance:
             return
-        step = self.config.batch.covariance_every_s
-        picks = [kf for chain in chains for kf in self._picks(chain)]
-        if not picks:
-            return
-        origin = min(kf.t for kf in picks)
-        cells: dict[float, list[int]] = {}
-        for kf in picks:
-            cells.setdefault(grid_index(kf.t, origin, step), []).append(kf.key_p)
-        for _, keys in sorted(cells.items()):
-            keys = sorted(set(keys))
+        picks = sorted((kf.t, kf.key_p) for chain in chains for kf in self._picks(chain))
+        for _, key in reversed(picks):
             try:
-                joint = self._marginals.jointMarginalCovariance(gtsam.KeyVector(keys))
-            except RuntimeError:  # indeterminate near one of them: each asked alone
+                self._marginal_cache[key] = np.asarray(self._marginals.marginalCovariance(key))
+            except RuntimeError:  # indeterminate near this key
                 continue
-            for k in keys:
-                self._marginal_cache[k] = np.asarray(joint.at(k, k))
+
+    def _time_ordering(self) -> gtsam.Ordering:
+        """Every variable of the final graph in the order of its time (keyframes, fix biases),
+        those without one (anchors) last: eliminated so, the Bayes tree is a path along the
+        log whose cliques span a few keyframes of every node (COLAMD's, on these graphs,
+        grows cliques with the log: a marginal cost 4x as much per key, and more the longer
+        the log)."""
+        times: dict[int, float] = {}
+        for chain in [*self.builder.retired, *self.builder.chains.values()]:
+            for kf in chain.keyframes:
+                for key in (kf.key_p, kf.key_v, *kf.externals):
+                    times.setdefault(key, kf.t)
+        for bias in self.builder.biases.values():
+            for t, key in bias.steps:
+                times.setdefault(key, t)
+        keys = sorted(self._graph.keyVector(), key=lambda k: (k not in times, times.get(k, 0.0), k))
+        ordering = gtsam.Ordering()
+        for key in keys:
+            ordering.push_back(key)
+        return ordering
+
+
+def final_tree(
+    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering
+) -> gtsam.GaussianBayesTree:
+    """The Bayes tree of `graph` linearised at `values`, eliminated in `ordering` (its
+    marginals are `gtsam.Marginals`'s): by Cholesky, or, where that meets a nearly
+    indeterminate pivot (met on a 300 s log in time order, where COLAMD's order passed), by
+    QR on the square-root information (ten times slower); RuntimeError if both fail."""
+    linear = graph.linearize(values)
+    try:
+        return linear.eliminateMultifrontal(ordering)
+    except RuntimeError:
+        return linear.eliminateMultifrontal(ordering, gtsam.EliminateQR)
 
 
 def _involves(record: Record, nodes: set[str]) -> bool:
