@@ -346,6 +346,15 @@ def test_every_log_gets_its_own_folder_strictly_inside_out(
         assert not d.name.startswith(".") and not d.name.lower().startswith("capture.")
 
 
+def test_a_log_named_like_a_capture_three_times_gets_no_capture_folder() -> None:
+    """Found by the property above: the third `capture.*.fgcap` was numbered into
+    `capture.%2A.fgcap-2`, a folder that starts as fgloc's captures do."""
+    root = Path("/nonexistent/out")
+    dirs = out_dirs([Path("/data/p/capture.*.fgcap")] * 3, root)
+    assert len({d.name.lower() for d in dirs}) == 3
+    assert not any(d.name.lower().startswith("capture.") for d in dirs)
+
+
 def test_a_live_run_replaces_fgloc_s_captures_and_refuses_a_users(tmp_path: Path) -> None:
     from fgloc.pipeline.live import _clear_outputs
 

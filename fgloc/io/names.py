@@ -43,10 +43,12 @@ def safe_name(text: str) -> str:
 
 
 def folder_name(text: str) -> str:
-    """`safe_name`, and never one of fgloc's own names in DIR (in any letter case: the first
-    character is then percent-encoded too), so a log's folder cannot take their place."""
+    """`safe_name`, and never one of fgloc's own names in DIR, nor one that starts as a
+    pattern of them does (`capture.`: in any letter case; the first character is then
+    percent-encoded too), so a log's folder cannot take their place nor be taken for one."""
     name = safe_name(text)
-    if any(fnmatch.fnmatch(name.lower(), own.lower()) for own in OWN_NAMES):
+    lower = name.lower()
+    if lower.startswith(_OWN_PREFIXES) or any(fnmatch.fnmatch(lower, own) for own in _OWN_LOWER):
         name = f"%{ord(name[0]):02X}{name[1:]}"
     return name
 
@@ -91,3 +93,5 @@ OWN_NAMES = (
     MANIFEST_NAME,
     LOCK_NAME,
 )
+_OWN_LOWER = tuple(own.lower() for own in OWN_NAMES)
+_OWN_PREFIXES = tuple(own.split("*")[0] for own in _OWN_LOWER if "*" in own)  # "capture."
