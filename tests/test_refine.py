@@ -95,7 +95,7 @@ def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
         def marginalCovariance(self, key: int) -> np.ndarray:
             raise RuntimeError("Indeterminate linear system detected")
 
-    monkeypatch.setattr("fgloc.estimator.batch.final_tree", Failing)
+    monkeypatch.setattr("fgloc.estimator.final_marginals.final_tree", Failing)
     config = EstimatorConfig()
     result = BatchSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
     tag = [e for e in result.estimates if e.id == "tag"]

@@ -32,9 +32,10 @@ from fgloc.core.records import (
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, WindowedHistory, merged_values
-from fgloc.estimator.chains import Chain, Keyframe, interval_prior, intervals_to_loosen
+from fgloc.estimator.chains import Chain, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
+from fgloc.estimator.final_marginals import FinalMarginals, picks
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.gate import GATE_CHI2_1DOF
 from fgloc.estimator.graph import GraphBuilder
@@ -100,8 +101,7 @@ class BatchSmoother:
         self._turn_breaks: list[tuple[str, float, float]] = []  # detected turns' breaks
         self._final: gtsam.Values | None = None
         self._start = gtsam.Values()  # the final solve's start
-        self._marginal_cache: dict[int, np.ndarray] = {}  # key -> its final marginal
-        self._marginals: gtsam.GaussianBayesTree | None = None  # of the final solution
+        self._marginals: FinalMarginals | None = None  # of the final solution
         self._marginals_s = 0.0  # building them (the final solve's share of the time)
 
     def smooth(self, records: Sequence[Record], progress: ProgressFn | None = None) -> BatchResult:
@@ -120,7 +120,8 @@ class BatchSmoother:
             times = [t for r in round_records if (t := record_time(r)) is not None]
             now = max([now, *times])
             if isinstance(self.backend, WindowedHistory):  # nothing attaches to what left
-                self.builder.close_before(self.backend.cutoff(now))
+                cutoff = self.backend.cutoff(now)  # (the chains keep it: no prune)
+                self.builder.window_start_t = max(self.builder.window_start_t, cutoff)
             events = advance(self.frontend, self.builder, round_records, now, None, None)
             self._turn_breaks += events.breaks
             if self._gated is not None:  # the final solve judges the gated ranges
@@ -245,7 +246,7 @@ class BatchSmoother:
         graph is solved again; covariances are the marginals of the last solution."""
         if not self.config.batch.refine_passes or not self._graph.size():
             return
-        self.builder.reopen()  # the window has done its work: the whole graph is solved
+        self.builder.window_start_t = -np.inf  # the whole graph is solved now: all attach
         self._loosen_at_turns()
         self._start = self._start_values()
         self._final = self._solve_whole(self._start)
@@ -255,13 +256,15 @@ class BatchSmoother:
             self._final = self._solve_whole(self._final)
         if self.config.batch.covariance:
             started = time.perf_counter()
+            chains = [*self.builder.retired, *self.builder.chains.values()]
+            biases = self.builder.biases.values()
+            step, counts = self.config.batch.covariance_every_s, self.frontend.counts
             try:
-                self._marginals = final_tree(self._graph, self._final, self._time_ordering())
-            except (
-                RuntimeError,
-                MemoryError,
-            ):  # indeterminate, or too big: the causal pass's remain
-                self.frontend.counts["marginals of the final solve unavailable"] += 1
+                self._marginals = FinalMarginals(
+                    self._graph, self._final, chains, biases, step, counts
+                )
+            except (RuntimeError, MemoryError):  # indeterminate, or too big: the causal pass's
+                counts["marginals of the final solve unavailable"] += 1
             self._marginals_s = time.perf_counter() - started
 
     def _loosen_at_turns(self) -> None:
@@ -425,13 +428,8 @@ class BatchSmoother:
         """The final solution's marginal of `node_id`'s keyframe `key` at `t`; when those
         failed, iSAM2's (the whole history's), or the causal window's nearest in time of the
         node (a filter's: larger than the smoothed one); None when there is none."""
-        if key in self._marginal_cache:
-            return self._marginal_cache[key]
-        if self._marginals is not None:
-            try:
-                return np.asarray(self._marginals.marginalCovariance(key))
-            except RuntimeError:  # indeterminate near this key (Marginals eliminates lazily)
-                self.frontend.counts["marginals of the final solve unavailable (keys)"] += 1
+        if self._marginals is not None and (cov := self._marginals.covariance(key)) is not None:
+            return cov
         if isinstance(self.backend, WindowedHistory):
             causal = self._causal_cov.get(node_id)
             if not causal:
@@ -449,8 +447,6 @@ class BatchSmoother:
         values = self._values()
         chains: list[Chain] = [*self.builder.retired, *self.builder.chains.values()]
         correlation = self._residual_correlation(values) if covariance else None
-        if covariance:
-            self._prefetch_marginals(chains)
         out = []
         for chain in chains:
             covs = self._chain_covariances(chain) if covariance else []
@@ -486,69 +482,12 @@ class BatchSmoother:
         nearest one (marginals cost milliseconds each; a two-hour log has 10^6 keyframes)."""
         if not self.config.batch.covariance or not chain.keyframes:
             return []
+        step = self.config.batch.covariance_every_s
         picked = [
-            (kf.t, self._covariance(kf.key_p, chain.node_id, kf.t)) for kf in self._picks(chain)
+            (kf.t, self._covariance(kf.key_p, chain.node_id, kf.t)) for kf in picks(chain, step)
         ]
         times = np.array([t for t, _ in picked])
         return [picked[j][1] for j in nearest_index(times, np.array(chain.times))]
-
-    def _picks(self, chain: Chain) -> list[Keyframe]:
-        """The keyframes of `chain` whose marginals are taken: `covariance_every_s` apart."""
-        step = self.config.batch.covariance_every_s
-        picked: list[Keyframe] = []
-        for kf in chain.keyframes:
-            if not picked or elapsed_reaches(picked[-1].t, kf.t, step):
-                picked.append(kf)
-        return picked
-
-    def _prefetch_marginals(self, chains: Sequence[Chain]) -> None:
-        """The final solution's marginals of every chain's picked keyframes, asked from the
-        end of the log backwards: the tree is eliminated in time order (`_time_ordering`),
-        its root at the end, so each one finds its parent's separator marginal already
-        cached (no recursion down a long path, and each costs the same at any log length).
-        A key whose marginal fails is asked again, and counted, by `_covariance`."""
-        if self._marginals is None or not self.config.batch.covariance:
-            return
-        picks = sorted((kf.t, kf.key_p) for chain in chains for kf in self._picks(chain))
-        for _, key in reversed(picks):
-            try:
-                self._marginal_cache[key] = np.asarray(self._marginals.marginalCovariance(key))
-            except RuntimeError:  # indeterminate near this key
-                continue
-
-    def _time_ordering(self) -> gtsam.Ordering:
-        """Every variable of the final graph in the order of its time (keyframes, fix biases),
-        those without one (anchors) last: eliminated so, the Bayes tree is a path along the
-        log whose cliques span a few keyframes of every node (COLAMD's, on these graphs,
-        grows cliques with the log: a marginal cost 4x as much per key, and more the longer
-        the log)."""
-        times: dict[int, float] = {}
-        for chain in [*self.builder.retired, *self.builder.chains.values()]:
-            for kf in chain.keyframes:
-                for key in (kf.key_p, kf.key_v, *kf.externals):
-                    times.setdefault(key, kf.t)
-        for bias in self.builder.biases.values():
-            for t, key in bias.steps:
-                times.setdefault(key, t)
-        keys = sorted(self._graph.keyVector(), key=lambda k: (k not in times, times.get(k, 0.0), k))
-        ordering = gtsam.Ordering()
-        for key in keys:
-            ordering.push_back(key)
-        return ordering
-
-
-def final_tree(
-    graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, ordering: gtsam.Ordering
-) -> gtsam.GaussianBayesTree:
-    """The Bayes tree of `graph` linearised at `values`, eliminated in `ordering` (its
-    marginals are `gtsam.Marginals`'s): by Cholesky, or, where that meets a nearly
-    indeterminate pivot (met on a 300 s log in time order, where COLAMD's order passed), by
-    QR on the square-root information (ten times slower); RuntimeError if both fail."""
-    linear = graph.linearize(values)
-    try:
-        return linear.eliminateMultifrontal(ordering)
-    except RuntimeError:
-        return linear.eliminateMultifrontal(ordering, gtsam.EliminateQR)
 
 
 def _involves(record: Record, nodes: set[str]) -> bool:

@@ -331,20 +331,10 @@ class GraphBuilder:
             else:
                 kf.v = value
 
-    def close_before(self, cutoff_t: float) -> None:
-        """Nothing new attaches to keyframes older than `cutoff_t` (a windowed solver is
-        marginalising them), but they stay in their chains (a smoother that keeps the whole
-        graph elsewhere reports them)."""
-        self.window_start_t = max(self.window_start_t, cutoff_t)
-
-    def reopen(self) -> None:
-        """Anything may attach again (a solver of the whole graph takes over from the window)."""
-        self.window_start_t = -np.inf
-
     def prune(self, cutoff_t: float) -> list[int]:
         """Drop keyframes older than `cutoff_t` (the solver marginalised them) but each
         chain's newest; returns the keys dropped."""
-        self.close_before(cutoff_t)
+        self.window_start_t = max(self.window_start_t, cutoff_t)
         dropped: list[int] = []
         for chain in self.chains.values():
             gone = [kf for kf in chain.keyframes[:-1] if kf.t < cutoff_t]
