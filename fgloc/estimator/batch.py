@@ -2,9 +2,11 @@
 node at every keyframe from all the data (past and future).
 
 It shares the frontend and graph builder with the online tracker, which decide, causally, what
-enters (whole-history iSAM2 gives them their estimates as they go). Then the whole graph is
-solved again by Levenberg-Marquardt with every interpolated range re-weighed at the solution
-(`refine.py`), and the covariances are the marginals of that final solution.
+enters (iSAM2 over a window of `batch.causal_lag_s` gives them their estimates as they go,
+every state kept with its value as it leaves; 0: iSAM2 over the whole history). Then the
+whole graph is solved again by Levenberg-Marquardt with every interpolated range re-weighed
+at the solution (`refine.py`), and the covariances are the marginals of that final solution
+(`final_marginals.py`).
 """
 
 from __future__ import annotations
