@@ -24,6 +24,7 @@ from fgloc.bench.harness import Col, class_scores, median_in95, table
 from fgloc.bench.trackio import CLASSES
 from fgloc.core.config import EstimatorConfig
 from fgloc.estimator.batch import BatchSmoother
+from fgloc.estimator.refine import lm_solve
 from fgloc.eval.metrics import evaluate
 from fgloc.pipeline.loop import SYSTEMS
 from fgloc.sim.trackio import TrackioScenario, simulate_trackio
@@ -77,13 +78,9 @@ class _Clock:
 
 
 def plain_gtsam_floor(graph: gtsam.NonlinearFactorGraph, start: gtsam.Values) -> float:
-    """Seconds for one LM solve of `graph` from `start` (the final solve's settings)."""
-    params = gtsam.LevenbergMarquardtParams()
-    params.setMaxIterations(30)
-    params.setRelativeErrorTol(1e-6)
-    params.setAbsoluteErrorTol(1e-9)
+    """Seconds for one LM solve of `graph` from `start` (the final solve's, `lm_solve`)."""
     t0 = time.perf_counter()
-    gtsam.LevenbergMarquardtOptimizer(graph, start, params).optimize()
+    lm_solve(graph, start)
     return time.perf_counter() - t0
 
 

@@ -325,7 +325,8 @@ class WindowedHistory:
     """The offline smoother's causal pass in bounded time per record: a fixed-lag iSAM2
     (`FixedLagBackend`) over the last `lag_s`, and every state's value as the window last
     held it before it left (the start of the final whole-graph solve, `refine.py`). It
-    answers as `FullBackend` does; a marginal is the window's (of a key still in it)."""
+    updates and answers for points and values as `FullBackend` does; its marginals are the
+    window's (`covariances`, of keys still in it)."""
 
     def __init__(
         self, lag_s: float, every_s: float, relinearize_threshold: float, relinearize_skip: int
@@ -333,10 +334,6 @@ class WindowedHistory:
         self.window = FixedLagBackend(lag_s, every_s, relinearize_threshold, relinearize_skip)
         self.history = gtsam.Values()  # states that left the window (and older guesses)
         self._kept_until = -np.inf  # the cutoff the history was last taken at
-
-    @property
-    def recoveries(self) -> int:
-        return self.window.recoveries
 
     def cutoff(self, now: float) -> float:
         """Keyframes older than this may have left the window."""
@@ -365,13 +362,7 @@ class WindowedHistory:
         out.insert_or_assign(self.window.estimate())
         return out
 
-    def covariance(self, key: int) -> np.ndarray:
-        """The window's marginal of `key` (RuntimeError if it has none)."""
-        found = self.window.covariances([key])
-        if key not in found:
-            raise RuntimeError(f"no marginal of key {key} in the window")
-        return found[key]
-
-    def has(self, key: int) -> bool:
-        isam = self.window.smoother.getISAM2()
-        return bool(isam.getLinearizationPoint().exists(key))
+    def covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
+        """The window's marginals of `keys` (Point3 keys in it), from one joint marginal (one
+        key's alone costs about as much as all of them); a key it cannot give is left out."""
+        return self.window.joint_covariances(keys)

@@ -34,7 +34,7 @@ from fgloc.core.records import (
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, WindowedHistory, merged_values
-from fgloc.estimator.chains import Chain, interval_prior, intervals_to_loosen
+from fgloc.estimator.chains import Chain, Keyframe, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
 from fgloc.estimator.final_marginals import FinalMarginals, picks
@@ -90,11 +90,10 @@ class BatchSmoother:
             else FullBackend(batch.relinearize_threshold, batch.relinearize_skip)
         )
         self._causal_cov: dict[str, list[tuple[float, np.ndarray]]] = {}  # node -> (t, 3x3)
-        self._solved_t: dict[str, float] = {}  # node -> time of its newest solved keyframe
         self._motion_index: dict[int, int] = {}  # keyframe's position key -> its prior's place
         self._sigma_at: dict[str, tuple[float, float]] = {}  # node -> (log time, sigma)
         self._now = -np.inf
-        self._solved: dict[str, int] = {}
+        self._solved: dict[str, Keyframe] = {}  # node -> its newest solved keyframe
         self._posed: dict[str, NodeStatus] = {}  # nodes smoothed as pose graphs
         self._posed_estimates: list[Estimate] = []
         self._ranges: list[AddedRange] = []  # every range in the graph, for its residual
@@ -378,8 +377,7 @@ class BatchSmoother:
             self.backend.update(delta)
         keys = [k for c in self.builder.chains.values() for k in (c.newest.key_p, c.newest.key_v)]
         self.builder.apply_estimates(self.backend.points(keys))
-        self._solved = {n: c.newest.key_p for n, c in self.builder.chains.items()}
-        self._solved_t = {n: c.newest.t for n, c in self.builder.chains.items()}
+        self._solved = {n: c.newest for n, c in self.builder.chains.items()}
         self._now = now
 
     def _sigma_of(self, node_id: str) -> float:
@@ -391,54 +389,47 @@ class BatchSmoother:
             cached[0], self._now, self.config.batch.covariance_every_s
         )
         if stale and isinstance(self.backend, WindowedHistory):
-            self._window_sigmas()
+            self._window_sigmas(self.backend)
             cached = self._sigma_at.get(node_id, (self._now, 0.0))
-        elif stale:
-            key = self._solved.get(node_id)
+        elif stale and isinstance(self.backend, FullBackend):
+            kf = self._solved.get(node_id)
             sigma = 0.0
-            if key is not None:
-                cov = self.backend.covariance(key)
+            if kf is not None:
+                cov = self.backend.covariance(kf.key_p)
                 sigma = float(np.sqrt(cov[0, 0] + cov[1, 1]))
             self._sigma_at[node_id] = cached = (self._now, sigma)
         assert cached is not None
         return cached[1]
 
-    def _window_sigmas(self) -> None:
+    def _window_sigmas(self, backend: WindowedHistory) -> None:
         """Every solved node's sigma whose marginal is `covariance_every_s` old, from one
         joint marginal of the window (one node's alone costs about as much as all of
         them); a node the window cannot give one keeps its last."""
         step = self.config.batch.covariance_every_s
         stale = {
-            node: key
-            for node, key in self._solved.items()
+            node: kf
+            for node, kf in self._solved.items()
             if (c := self._sigma_at.get(node)) is None or elapsed_reaches(c[0], self._now, step)
         }
-        assert isinstance(self.backend, WindowedHistory)
-        found = self.backend.window.joint_covariances(sorted(stale.values()))
-        for node, key in sorted(stale.items()):
-            cov = found.get(key)
+        found = backend.covariances(sorted(kf.key_p for kf in stale.values()))
+        for node, kf in sorted(stale.items()):
+            cov = found.get(kf.key_p)
             last = self._sigma_at.get(node, (self._now, 0.0))[1]
             sigma = float(np.sqrt(cov[0, 0] + cov[1, 1])) if cov is not None else last
             self._sigma_at[node] = (self._now, sigma)
             if cov is not None:  # the fallback of a final marginal that fails
-                self._causal_cov.setdefault(node, []).append((self._solved_t[node], cov))
+                self._causal_cov.setdefault(node, []).append((kf.t, cov))
 
     def _values(self) -> gtsam.Values:
         return self._final if self._final is not None else self.backend.all_values()
 
-    def _covariance(self, key: int, node_id: str, t: float) -> np.ndarray | None:
-        """The final solution's marginal of `node_id`'s keyframe `key` at `t`; when those
-        failed, iSAM2's (the whole history's), or the causal window's nearest in time of the
-        node (a filter's: larger than the smoothed one); None when there is none."""
+    def _covariance(self, key: int) -> np.ndarray | None:
+        """The final solution's marginal of keyframe `key`; when that failed, whole-history
+        iSAM2's (the causal window's are the caller's: `_chain_covariances`); None when there
+        is none."""
         if self._marginals is not None and (cov := self._marginals.covariance(key)) is not None:
             return cov
-        if isinstance(self.backend, WindowedHistory):
-            causal = self._causal_cov.get(node_id)
-            if not causal:
-                return None
-            times = np.array([c[0] for c in causal])
-            return causal[int(nearest_index(times, np.array([t]))[0])][1]
-        if not self.backend.has(key):
+        if not isinstance(self.backend, FullBackend) or not self.backend.has(key):
             return None
         try:
             return self.backend.covariance(key)
@@ -484,12 +475,17 @@ class BatchSmoother:
         nearest one (marginals cost milliseconds each; a two-hour log has 10^6 keyframes)."""
         if not self.config.batch.covariance or not chain.keyframes:
             return []
-        step = self.config.batch.covariance_every_s
-        picked = [
-            (kf.t, self._covariance(kf.key_p, chain.node_id, kf.t)) for kf in picks(chain, step)
-        ]
-        times = np.array([t for t, _ in picked])
-        return [picked[j][1] for j in nearest_index(times, np.array(chain.times))]
+        picked = picks(chain, self.config.batch.covariance_every_s)
+        covs = [self._covariance(kf.key_p) for kf in picked]
+        missing = [i for i, cov in enumerate(covs) if cov is None]
+        causal = self._causal_cov.get(chain.node_id)
+        if missing and causal:  # the causal window's nearest in time (a filter's: larger)
+            causal_t = np.array([t for t, _ in causal])
+            at = nearest_index(causal_t, np.array([picked[i].t for i in missing]))
+            for i, j in zip(missing, at, strict=True):
+                covs[i] = causal[j][1]
+        times = np.array([kf.t for kf in picked])
+        return [covs[j] for j in nearest_index(times, np.array(chain.times))]
 
 
 def _involves(record: Record, nodes: set[str]) -> bool:

@@ -49,19 +49,20 @@ def refine(
     `index` is its place in `graph`) at the solution and solve again, up to `max_passes`
     solves or until no weight moves by more than `SETTLED_RATIO`. `graph` is modified."""
     items = list(reweighable)
-    values = _solve(graph, initial)
+    values = lm_solve(graph, initial)
     passes, reweighed = 1, 0
     while passes < max_passes:
         changed = _reweigh(graph, values, items, weight_of)
         reweighed += changed
         if not changed:
             break
-        values = _solve(graph, values)
+        values = lm_solve(graph, values)
         passes += 1
     return Refined(values, graph, passes, reweighed, items)
 
 
-def _solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> gtsam.Values:
+def lm_solve(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values) -> gtsam.Values:
+    """One Levenberg-Marquardt solve of `graph` from `initial` (the final solve's settings)."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(30)
     params.setRelativeErrorTol(1e-6)
