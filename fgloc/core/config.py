@@ -149,7 +149,22 @@ class FixConfig(Section):
     bias_tau_s: float = Field(
         0.0, ge=0, description="correlation time of the bias (Gauss-Markov); 0: a random walk"
     )
-    bias_walk_m_sqrt_s: float = Field(0.3, gt=0, description="the random walk, if bias_tau_s 0")
+    bias_walk_m_sqrt_s: float = Field(
+        0.3, gt=0, description="the random walk, if bias_tau_s 0 (the estimate's prior)"
+    )
+    bias_walk_estimate: bool = Field(
+        True, description="fit each node's walk to its fixes (fgloc.estimator.biaswalk)"
+    )
+    bias_walk_window_s: float = Field(60.0, gt=0, description="the fixes the walk is fitted to")
+    bias_walk_lags_s: tuple[float, float] = Field(
+        (1.0, 10.0), description="the lags (s) the walk's variogram is fitted over"
+    )
+    bias_walk_prior_s: float = Field(
+        10.0, gt=0, description="seconds of fixes the configured walk is worth in the fit"
+    )
+    bias_walk_tighten: bool = Field(
+        False, description="let the fitted walk go below the configured one (else its floor)"
+    )
     bias_step_s: float = Field(1.0, gt=0, description="one bias state per this many seconds")
     jump_check: bool = Field(
         True, description="set aside fixes far off the node's estimate (fgloc.estimator.fixcheck)"
@@ -163,6 +178,16 @@ class FixConfig(Section):
     jump_hold_s: float = Field(
         15.0, gt=0, description="a jump lasting this long is the receiver's new level"
     )
+
+    @model_validator(mode="after")
+    def _lags_a_band(self) -> FixConfig:
+        low, high = self.bias_walk_lags_s
+        if not 0.0 <= low < high or high > self.bias_walk_window_s:
+            raise ValueError(
+                f"bias_walk_lags_s ({low:g}, {high:g}) must be a band 0 <= low < high within "
+                f"bias_walk_window_s ({self.bias_walk_window_s:g})"
+            )
+        return self
 
 
 class AltitudeConfig(Section):

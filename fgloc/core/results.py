@@ -30,6 +30,8 @@ class NodeStatus:
     # other checks of its input that found something (a GPS jump, an anchor off its survey,
     # a return elsewhere): per check, its last finding (when, what, how often)
     checks: dict[str, dict[str, object]] = field(default_factory=dict)
+    # what was fitted to the node's own data (e.g. its fix bias's walk), by name
+    calibration: dict[str, object] = field(default_factory=dict)
 
 
 @dataclass

@@ -8,6 +8,7 @@ import numpy as np
 
 from fgloc.core.records import Altitude, Anchor, Fix
 from fgloc.core.results import NodeStatus
+from fgloc.estimator.biaswalk import BiasWalk
 from fgloc.estimator.fixcheck import FixCheck, Jump
 from fgloc.estimator.geometry import anchor_geometry
 from fgloc.estimator.policy import Host
@@ -19,6 +20,7 @@ class Absolute:
     def __init__(self, host: Host) -> None:
         self.host = host
         self.fix_check = FixCheck(host.config.fix)
+        self.bias_walk = BiasWalk(host.config.fix)
         self.anchor_warning: str | None = None  # of the anchors' geometry
 
     def anchor(self, rec: Anchor) -> None:
@@ -69,8 +71,10 @@ class Absolute:
         sigma = np.broadcast_to(np.asarray(rec.sigma, float), (3,))
         z = np.asarray(rec.xyz, float)
         if rec.id in self.host.builder.chains:
-            if self._jumped(rec, z):
+            innovation = z - self.host.builder.predict(rec.id, rec.t)
+            if self._jumped(rec, innovation):
                 return
+            self._fit_walk(rec.id, rec.t, innovation)
             self.host.count_added(self.host.builder.add_fix(rec.t, rec.id, z, sigma), "fix")
             self.host.last_measured[rec.id] = rec.t
             return
@@ -82,11 +86,21 @@ class Absolute:
         self.host.now_tracking(rec.id, rec.t, "entered from its absolute fix")
         self.host.counts["used: fix"] += 1
 
-    def _jumped(self, rec: Fix, z: np.ndarray) -> bool:
+    def _fit_walk(self, node_id: str, t: float, innovation: np.ndarray) -> None:
+        """The node's fix bias walk fitted to its innovations so far (`biaswalk`), for the
+        bias states from here on, and reported."""
+        cfg = self.host.config.fix
+        if not (cfg.bias and cfg.bias_walk_estimate and cfg.bias_tau_s <= 0.0):
+            return
+        self.bias_walk.observe(node_id, t, innovation)
+        rate = self.bias_walk.rate(node_id, t)
+        self.host.builder.fix_biases.walk_m_sqrt_s[node_id] = rate
+        self.host.status[node_id].calibration["fix_bias_walk_m_sqrt_s"] = round(rate, 4)
+
+    def _jumped(self, rec: Fix, innovation: np.ndarray) -> bool:
         """A fix far off its node's estimate (`fixcheck`): set aside, counted, reported."""
         if not self.host.config.fix.jump_check:
             return False
-        innovation = z - self.host.builder.predict(rec.id, rec.t)
         jump = self.fix_check.judge(rec.id, rec.t, innovation)
         if jump is None:
             return False

@@ -29,6 +29,8 @@ class FixBiases:
     def __init__(self, config: FixConfig, keys: KeyAllocator) -> None:
         self.config, self.keys = config, keys
         self.chains: dict[str, BiasChain] = {}
+        # each node's walk (m/√s) where one was fitted to its fixes (fgloc.estimator.biaswalk)
+        self.walk_m_sqrt_s: dict[str, float] = {}
 
     def key(self, node_id: str, t: float, sigma: np.ndarray, delta: GraphDelta) -> int:
         """The key of the node's fix bias at `t` (a new state each `fix.bias_step_s`)."""
@@ -39,7 +41,8 @@ class FixBiases:
         zero = np.zeros(3)
         if chain.steps:
             t_prev, key_prev = chain.steps[-1]
-            delta.factors.add(self._step(key_prev, key, max(t - t_prev, 1e-3), sigma))
+            walk = self.walk_m_sqrt_s.get(node_id, self.config.bias_walk_m_sqrt_s)
+            delta.factors.add(self._step(key_prev, key, max(t - t_prev, 1e-3), sigma, walk))
         else:
             noise = gtsam.noiseModel.Diagonal.Sigmas(sigma)
             delta.factors.add(gtsam.PriorFactorPoint3(key, zero, noise))
@@ -49,15 +52,15 @@ class FixBiases:
         return key
 
     def _step(
-        self, key_prev: int, key: int, dt_s: float, sigma: np.ndarray
+        self, key_prev: int, key: int, dt_s: float, sigma: np.ndarray, walk_m_sqrt_s: float
     ) -> gtsam.NonlinearFactor:
         """How a fix bias moves over `dt_s`: a first-order Gauss-Markov process of the fix's
         own sigma and correlation time `fix.bias_tau_s` (b' = phi b + w, phi = exp(-dt/tau),
         w of variance sigma^2 (1 - phi^2): it wanders, but stays near its sigma), a linear
-        factor; with tau 0, a random walk of `fix.bias_walk_m_sqrt_s`."""
+        factor; with tau 0, a random walk of `walk_m_sqrt_s`."""
         cfg = self.config
         if cfg.bias_tau_s <= 0.0:
-            step = cfg.bias_walk_m_sqrt_s * np.sqrt(dt_s)
+            step = walk_m_sqrt_s * np.sqrt(dt_s)
             noise = gtsam.noiseModel.Isotropic.Sigma(3, step)
             return gtsam.BetweenFactorPoint3(key_prev, key, np.zeros(3), noise)
         phi = float(np.exp(-dt_s / cfg.bias_tau_s))

@@ -66,4 +66,6 @@ def _node_document(s: NodeStatus) -> dict[str, Any]:
         doc["self_checks"], doc["self_check"] = s.self_checks, s.self_check
     if s.checks:
         doc["checks"] = s.checks
+    if s.calibration:
+        doc["calibration"] = s.calibration
     return doc
