@@ -78,6 +78,7 @@ class Absolute:
             self.host.count_added(self.host.builder.add_fix(rec.t, rec.id, z, sigma), "fix")
             self.host.last_measured[rec.id] = rec.t
             return
+        self.bias_walk.forget(rec.id)  # a new chain: innovations of an old one would step
         cov = np.diag(sigma**2)
         vel_sigma = self.host.config.init.vel_sigma_mps
         self.host.builder.start_chain(
