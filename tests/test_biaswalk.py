@@ -48,7 +48,7 @@ FREE = FixConfig(bias_walk_tighten=True)  # the fit free to go below the configu
 @pytest.mark.parametrize("q", [0.03, 0.1, 0.3, 1.0])
 def test_the_fitted_walk_is_the_receivers_within_its_spread(q: float) -> None:
     rates = np.array([_fitted(_walk(seed, 600, q), config=FREE) for seed in range(12)])
-    # two minutes of fixes; the prior (0.3) is worth 10 s of them, in log space
+    # the last 60 s of two minutes of fixes; the prior (0.3) is worth 10 s, in log space
     prior_pull = (0.3 / q) ** (10.0 / 70.0)
     assert np.median(rates) == pytest.approx(q * prior_pull, rel=0.25)
     assert np.all((rates > 0.5 * q) & (rates < 2.0 * q * prior_pull))
@@ -124,3 +124,22 @@ def test_lags_outside_the_window_are_a_config_error() -> None:
         load_config(fix={"bias_walk_lags_s": [5.0, 2.0]})
     with pytest.raises(ConfigError, match="bias_walk_lags_s"):
         load_config(fix={"bias_walk_window_s": 8.0})
+
+
+def test_bad_innovations_are_not_kept_and_a_fit_costs_the_same_at_any_rate() -> None:
+    innovations = _walk(6, 600, 0.8)
+    clean = _fitted(innovations)
+    spoilt = innovations.copy()
+    spoilt[100] = np.nan
+    spoilt[200, 1] = np.inf
+    walk = BiasWalk(FixConfig())
+    for k, v in enumerate(spoilt):
+        walk.observe("uav", k * DT, v)
+    assert np.isfinite(walk.rate("uav", 600 * DT)) and walk.rate("uav", 600 * DT) > 0.3
+    # 1 kHz fixes, and fixes whose time does not advance: the window keeps one per 0.1 s
+    fast = BiasWalk(FixConfig())
+    for k in range(120_000):
+        fast.observe("uav", k * 1e-3, innovations[k // 200])
+        fast.observe("uav", k * 1e-3, innovations[0])  # the same time again: not kept
+    assert len(fast._nodes["uav"].samples) <= 60.0 / 0.1 + 1
+    assert clean > 0.3

@@ -153,7 +153,7 @@ class FixConfig(Section):
         0.3, gt=0, description="the random walk, if bias_tau_s 0 (the estimate's prior)"
     )
     bias_walk_estimate: bool = Field(
-        True, description="fit each node's walk to its fixes (fgloc.estimator.biaswalk)"
+        True, description="fit each node's walk to its fixes (with bias on, bias_tau_s 0)"
     )
     bias_walk_window_s: float = Field(60.0, gt=0, description="the fixes the walk is fitted to")
     bias_walk_lags_s: tuple[float, float] = Field(

@@ -21,6 +21,7 @@ class Absolute:
         self.host = host
         self.fix_check = FixCheck(host.config.fix)
         self.bias_walk = BiasWalk(host.config.fix)
+        self._walk_chain: dict[str, object] = {}  # the chain each node's walk is fitted on
         self.anchor_warning: str | None = None  # of the anchors' geometry
 
     def anchor(self, rec: Anchor) -> None:
@@ -78,7 +79,6 @@ class Absolute:
             self.host.count_added(self.host.builder.add_fix(rec.t, rec.id, z, sigma), "fix")
             self.host.last_measured[rec.id] = rec.t
             return
-        self.bias_walk.forget(rec.id)  # a new chain: innovations of an old one would step
         cov = np.diag(sigma**2)
         vel_sigma = self.host.config.init.vel_sigma_mps
         self.host.builder.start_chain(
@@ -89,10 +89,15 @@ class Absolute:
 
     def _fit_walk(self, node_id: str, t: float, innovation: np.ndarray) -> None:
         """The node's fix bias walk fitted to its innovations so far (`biaswalk`), for the
-        bias states from here on, and reported."""
+        bias states from here on, and reported; afresh when the node's chain is a new one
+        (however it started again: its old chain's innovations would read as a step)."""
         cfg = self.host.config.fix
         if not (cfg.bias and cfg.bias_walk_estimate and cfg.bias_tau_s <= 0.0):
             return
+        chain = self.host.builder.chains[node_id]
+        if self._walk_chain.get(node_id) is not chain:
+            self.bias_walk.forget(node_id)
+            self._walk_chain[node_id] = chain
         self.bias_walk.observe(node_id, t, innovation)
         rate = self.bias_walk.rate(node_id, t)
         self.host.builder.fix_biases.walk_m_sqrt_s[node_id] = rate

@@ -36,6 +36,9 @@ from fgloc.core.config import FixConfig
 from fgloc.core.timebase import TIME_EPS_S, elapsed_exceeds, elapsed_reaches
 
 MIN_RATE, MAX_RATE = 0.02, 5.0  # m/√s: the fitted walk is kept within these
+# fixes closer than this after the last kept one are not kept: a fit costs the same at any
+# fix rate (at most window / SPACING_S samples), and times that do not advance add nothing
+SPACING_S = 0.1
 
 
 @dataclass
@@ -53,9 +56,15 @@ class BiasWalk:
         self._nodes: dict[str, _Node] = {}
 
     def observe(self, node_id: str, t: float, innovation: np.ndarray) -> None:
-        """One accepted fix's innovation (fix minus predicted position, xyz)."""
+        """One accepted fix's innovation (fix minus predicted position, xyz); not kept if it
+        is not finite or comes within `SPACING_S` of the last kept one (or before it)."""
+        v = np.asarray(innovation, float)[:3]
         node = self._nodes.setdefault(node_id, _Node())
-        node.samples.append((t, np.asarray(innovation, float)[:3].copy()))
+        if not np.isfinite(v).all() or not math.isfinite(t):
+            return
+        if node.samples and not elapsed_reaches(node.samples[-1][0], t, SPACING_S):
+            return
+        node.samples.append((t, v.copy()))
         window = self.config.bias_walk_window_s
         while node.samples and elapsed_exceeds(node.samples[0][0], t, window):
             node.samples.popleft()
@@ -78,7 +87,7 @@ class BiasWalk:
         t = np.array([s[0] for s in node.samples])
         v = np.array([s[1] for s in node.samples])
         slope, span = variogram_slope(t, v, *cfg.bias_walk_lags_s)
-        if slope is None:
+        if slope is None or not math.isfinite(slope):
             return q0
         # shrunk in log space: a walk of a tenth of the prior's is as far from it as ten times
         q = math.sqrt(max(slope, MIN_RATE**2))
