@@ -113,6 +113,20 @@ def hover_sweep_ranges(
     return SweepRanges(t, world_c, r, np.full(len(t), sigma_m))
 
 
+def gauss_markov_fixes(
+    rng: np.random.Generator, n: int, dt_s: float, sigma_m: float, tau_s: float, white_m: float
+) -> np.ndarray:
+    """Innovations (n x 3) of `n` fixes `dt_s` apart from a receiver whose bias is
+    Gauss-Markov (sigma `sigma_m` per axis, time constant `tau_s`), with `white_m` of white
+    noise."""
+    phi = np.exp(-dt_s / tau_s)
+    bias = np.zeros((n, 3))
+    bias[0] = rng.normal(0.0, sigma_m, 3)
+    for k in range(1, n):
+        bias[k] = phi * bias[k - 1] + rng.normal(0.0, sigma_m * np.sqrt(1 - phi**2), 3)
+    return bias + rng.normal(0.0, white_m, (n, 3))
+
+
 def estimate_lines(out_dir: str | Path) -> list[str]:
     """The lines of a run's `estimates.jsonl` in `out_dir`."""
     return (Path(out_dir) / "estimates.jsonl").read_text().splitlines()

@@ -15,6 +15,7 @@ from fgloc.core.keys import KeyAllocator
 from fgloc.estimator.biases import FixBiases
 from fgloc.estimator.biaswalk import BiasWalk, variogram_slope
 from fgloc.estimator.delta import GraphDelta
+from tests.helpers import gauss_markov_fixes
 
 DT = 0.2  # 5 Hz fixes
 
@@ -26,13 +27,7 @@ def _walk(seed: int, n: int, q: float, white: float = 0.3) -> np.ndarray:
 
 
 def _gauss_markov(seed: int, n: int, sigma: float, tau: float) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    phi = np.exp(-DT / tau)
-    bias = np.zeros((n, 3))
-    bias[0] = rng.normal(0.0, sigma, 3)
-    for k in range(1, n):
-        bias[k] = phi * bias[k - 1] + rng.normal(0.0, sigma * np.sqrt(1 - phi**2), 3)
-    return bias + rng.normal(0.0, 0.3, (n, 3))
+    return gauss_markov_fixes(np.random.default_rng(seed), n, DT, sigma, tau, 0.3)
 
 
 def _fitted(innovations: np.ndarray, t0: float = 0.0, config: FixConfig | None = None) -> float:

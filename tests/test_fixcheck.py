@@ -7,6 +7,7 @@ import numpy as np
 
 from fgloc.core.config import FixConfig
 from fgloc.estimator.fixcheck import FixCheck
+from tests.helpers import gauss_markov_fixes
 
 RATE_HZ = 5.0
 
@@ -14,13 +15,7 @@ RATE_HZ = 5.0
 def _wander(rng: np.random.Generator, n: int) -> np.ndarray:
     """Innovations of a receiver whose bias wanders (Gauss-Markov, 2.5 m over 60 s) with
     0.3 m of white noise: the typical profile's GPS."""
-    dt, tau, sigma = 1.0 / RATE_HZ, 60.0, 2.5
-    phi = np.exp(-dt / tau)
-    bias = np.zeros((n, 3))
-    bias[0] = rng.normal(0.0, sigma, 3)
-    for k in range(1, n):
-        bias[k] = phi * bias[k - 1] + rng.normal(0.0, sigma * np.sqrt(1 - phi**2), 3)
-    return bias + rng.normal(0.0, 0.3, (n, 3))
+    return gauss_markov_fixes(rng, n, 1.0 / RATE_HZ, 2.5, 60.0, 0.3)
 
 
 def _judge(check: FixCheck, innovations: np.ndarray) -> list[bool]:

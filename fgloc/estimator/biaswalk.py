@@ -100,23 +100,19 @@ class BiasWalk:
         """The node's chain was dropped: its innovations are of an estimate that is gone."""
         self._nodes.pop(node_id, None)
 
-    def report(self) -> dict[str, float]:
-        """Each node's last fitted walk (m/√s), for `status.json`."""
-        return {n: round(s.rate, 4) for n, s in sorted(self._nodes.items()) if s.rate is not None}
-
 
 def variogram_slope(
     t: np.ndarray, v: np.ndarray, min_lag_s: float, max_lag_s: float
 ) -> tuple[float | None, float]:
     """The least-squares slope (m²/s) of the per-axis mean square difference of `v`'s rows
     against their time difference, over pairs `min_lag_s`..`max_lag_s` apart, and the time
-    span (s) the pairs cover; (None, 0) with too few pairs or lags."""
+    span (s) of the samples (`t` in order); (None, 0) with too few pairs or lags."""
     n = len(t)
     lags: list[np.ndarray] = []
     d2: list[np.ndarray] = []
     for k in range(1, n):
         dt = t[k:] - t[:-k]
-        if dt.size == 0 or float(dt.min()) > max_lag_s + TIME_EPS_S:
+        if float(dt.min()) > max_lag_s + TIME_EPS_S:
             break
         # a lag on the band's edge, up to clock rounding, is in it (`fgloc.core.timebase`)
         keep = (dt >= min_lag_s - TIME_EPS_S) & (dt <= max_lag_s + TIME_EPS_S)
