@@ -5,6 +5,7 @@ No I/O and no configuration here: callers pass keys, times, values and noise mod
 """
 
 from factors.altitude import altitude_factor, altitude_residual
+from factors.biased_range import biased_range_factor, biased_range_residual
 from factors.cv_range import RangeEnd, cv_range_factor, cv_range_residual, end_position
 from factors.fix import fix_factor, fix_residual
 from factors.motion_prior import (
@@ -29,6 +30,8 @@ __all__ = [
     "altitude_factor",
     "altitude_residual",
     "asymmetric_huber_weight",
+    "biased_range_factor",
+    "biased_range_residual",
     "cv_range_factor",
     "cv_range_residual",
     "end_position",

@@ -13,6 +13,8 @@ from factors import (
     RangeEnd,
     altitude_factor,
     altitude_residual,
+    biased_range_factor,
+    biased_range_residual,
     cv_range_factor,
     cv_range_residual,
     fix_factor,
@@ -178,3 +180,26 @@ def test_altitude_jacobians_and_native_masked_prior() -> None:
     A_native, _ = native.linearize(_values(pa=p)).jacobian()
     np.testing.assert_allclose(A_native[2], [0.0, 0.0, 1.0 / sigma])
     np.testing.assert_allclose(A_native[:2], 0.0)
+
+
+def test_biased_range_jacobians_match_numerical() -> None:
+    rng = np.random.default_rng(3)
+    p_a, p_b, bias, z = rng.normal(size=3), rng.normal(size=3) + 2.0, 0.3, 4.0
+    _, h_a, h_b, h_bias = biased_range_residual(p_a, p_b, bias, z)
+    num_a = numericalDerivative11(lambda x: biased_range_residual(x, p_b, bias, z)[0], p_a, 1e-6)
+    num_b = numericalDerivative11(lambda x: biased_range_residual(p_a, x, bias, z)[0], p_b, 1e-6)
+    num_bias = numericalDerivative11(
+        lambda x: biased_range_residual(p_a, p_b, float(x[0]), z)[0], np.array([bias]), 1e-6
+    )
+    np.testing.assert_allclose(h_a, num_a, atol=1e-7)
+    np.testing.assert_allclose(h_b, num_b, atol=1e-7)
+    np.testing.assert_allclose(h_bias, num_bias, atol=1e-7)
+
+
+def test_biased_range_factor_error_is_the_residual() -> None:
+    values = gtsam.Values()
+    values.insert(1, np.zeros(3))
+    values.insert(2, np.array([3.0, 4.0, 0.0]))
+    values.insert(3, 0.25)
+    factor = biased_range_factor(1, 2, 3, 5.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.1))
+    np.testing.assert_allclose(factor.unwhitenedError(values), [0.25], atol=1e-12)
