@@ -43,6 +43,7 @@ INTEGRATION = {
     "test_rerun_network.py",
     "test_rerun_view.py",
     "test_signals.py",
+    "test_survey_cli.py",
 }
 ACCURACY = {"test_accuracy_gates.py", "test_plaza.py"}
 

@@ -17,7 +17,19 @@ import typer
 from rich.markup import escape
 from typer.core import TyperGroup
 
-from fgloc.cli import bench, floors, live, mirror, network, protocol, run, simulate, view, virtual
+from fgloc.cli import (
+    bench,
+    floors,
+    live,
+    mirror,
+    network,
+    protocol,
+    run,
+    simulate,
+    survey,
+    view,
+    virtual,
+)
 from fgloc.cli.plan import plan_app
 from fgloc.cli.spellings import modern
 from fgloc.core.errors import FglocError, Interrupted
@@ -34,7 +46,7 @@ class OrderedGroup(TyperGroup):
 
     ORDER = (
         *("track", "smooth", "eval", "demo"),
-        *("simulate", "import", "plan", "network", "floors"),
+        *("simulate", "import", "plan", "network", "floors", "survey"),
         "bench",
         *("replay", "emulate", "snapshot"),
     )
@@ -104,6 +116,7 @@ app.add_typer(import_app, name="import", rich_help_panel=ANALYSE)
 app.add_typer(plan_app, name="plan", rich_help_panel=ANALYSE)
 add(app, "network", network.network_cmd, ANALYSE)
 add(app, "floors", floors.floors_cmd, ANALYSE)
+add(app, "survey", survey.survey_cmd, ANALYSE)
 app.add_typer(bench_app, name="bench", rich_help_panel=BENCH)
 add(app, "replay", live.replay_cmd, DEVICES)
 add(app, "emulate", live.emulate_cmd, DEVICES)
@@ -128,6 +141,7 @@ add(bench_app, "virtual", virtual.bench_virtual, ACCURACY)
 add(bench_app, "uav", bench.bench_uav, ACCURACY)
 add(bench_app, "badinput", bench.bench_badinput, ACCURACY)
 add(bench_app, "kept", bench.bench_kept, ACCURACY)
+add(bench_app, "survey", survey.bench_survey_cmd, ACCURACY)
 add(bench_app, "outliers", bench.bench_outliers, ACCURACY)
 add(bench_app, "scale", bench.bench_scale, SPEED)
 add(bench_app, "speed", bench.bench_speed, SPEED)

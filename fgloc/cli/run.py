@@ -31,7 +31,7 @@ from fgloc.cli.common import (
 )
 from fgloc.cli.live import is_live, track_sources
 from fgloc.cli.types import ProtocolOpt, duration_option, live_duration_option
-from fgloc.core.errors import LogFormatError
+from fgloc.core.errors import ConfigError, LogFormatError
 from fgloc.eval.align import ALIGN_HELP, AlignMode
 from fgloc.viz.base import RerunMode
 
@@ -72,6 +72,7 @@ def track(
         float | None,
         live_duration_option("live: stop after this long without bytes", "--until-idle-s"),
     ] = None,
+    anchors: AnchorsOpt = None,
 ) -> None:
     """Online, causal tracking: DIR/estimates.jsonl and DIR/tum/<id>.tum appended as produced,
     DIR/status.json rewritten every few seconds. fgloc's own earlier outputs in DIR are
@@ -81,8 +82,12 @@ def track(
     from fgloc.core.config import load_config
     from fgloc.pipeline.loop import read_records, run_online
 
-    declare_inputs(ctx, *sources, config, truth, mapping)
+    declare_inputs(ctx, *sources, config, truth, mapping, anchors)
     cfg = load_config(config)
+    if anchors is not None and (
+        len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources)
+    ):
+        raise ConfigError("--anchors: one log file (live devices take their anchors from it)")
     if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
         viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
         with stoppable():
@@ -100,7 +105,7 @@ def track(
             )
         return
     records, report = read_records(sources[0], strict=strict, limits=cfg.limits)
-    records = trackable(records, sources[0], "track")
+    records = surveyed(trackable(records, sources[0], "track"), anchors, strict)
     viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with stoppable():
         summary = run_online(records, cfg, report, out, viz, truth_of(truth))
@@ -135,6 +140,7 @@ def smooth(
     connect_timeout: Annotated[
         float, typer.Option("--connect-timeout-s", min=0.1, help="ray: give up connecting after, s")
     ] = 30.0,
+    anchors: AnchorsOpt = None,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
     DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
@@ -147,10 +153,12 @@ def smooth(
     from fgloc.core.config import load_config
     from fgloc.pipeline.loop import read_records, run_batch
 
-    declare_inputs(ctx, *logs, config, truth)
+    declare_inputs(ctx, *logs, config, truth, anchors)
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
+    if anchors is not None and (len(logs) > 1 or engine == "ray"):
+        raise ConfigError("--anchors: one log, smoothed locally")
     if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
         _smooth_many(
             logs,
@@ -163,7 +171,7 @@ def smooth(
         )
         return
     records, report = read_records(str(logs[0]), strict=strict, limits=cfg.limits)
-    records = trackable(records, str(logs[0]), "smooth")
+    records = surveyed(trackable(records, str(logs[0]), "smooth"), anchors, strict)
     viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
     with stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
         summary = run_batch(
@@ -173,6 +181,30 @@ def smooth(
 
 
 PEEK_RECORDS = 100_000  # read ahead for a measurement the tracker uses, at most
+
+AnchorsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--anchors",
+        help="anchor records (`fgloc survey --out`) in place of the log's of the same ids",
+    ),
+]
+
+
+def surveyed(
+    records: Iterator[Record], anchors: Path | None, strict: bool = False
+) -> Iterator[Record]:
+    """`records` with the anchor records of `anchors` in place of the log's (as they are
+    without a file); the file's bad lines are skipped and said (`strict`: an error)."""
+    if anchors is None:
+        return records
+    from fgloc.pipeline.survey import read_anchors, with_anchors
+
+    found, report = read_anchors(anchors, strict=strict)
+    if report.bad:
+        first = report.first_bad[0].line_no if report.first_bad else "?"
+        typer.echo(f"{anchors}: {report.bad} bad lines skipped (the first at line {first})")
+    return with_anchors(records, found)
 
 
 def trackable(records: Iterator[Record], source: str, command: str) -> Iterator[Record]:
