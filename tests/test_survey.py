@@ -258,7 +258,7 @@ def test_cli_survey_writes_anchors_and_refuses_a_users_file(
 
 
 def test_the_bench_picks_corners_and_prints_both_levels_side_by_side() -> None:
-    from fgloc.bench.survey import corners, format_survey, survey_bench
+    from fgloc.bench.survey import corners, format_survey, format_survey_summary, survey_bench
 
     square = {"a": (0.0, 0.0, 2.0), "b": (10.0, 0.0, 2.0), "c": (10.0, 8.0, 2.0), "m": (5, 4, 2)}
     square |= {"d": (0.0, 8.0, 2.0)}
@@ -273,3 +273,5 @@ def test_the_bench_picks_corners_and_prints_both_levels_side_by_side() -> None:
     assert all(r.d3_max < 0.1 for r in rows if r.mode == "heights")
     text = format_survey(rows, 4.0)
     assert "median" in text and "mixture" in text
+    summary = format_survey_summary(rows)
+    assert len(summary.splitlines()) == 3 + 4  # title, headings, rule, one line per group

@@ -163,3 +163,38 @@ def format_survey(rows: Sequence[SurveyRow], duration_s: float) -> str:
         f"anchors' plane decided (by the ranges or the heights); tuned on seed {TUNED_ON}"
     ]
     return table(cols, data, title)
+
+
+def format_survey_summary(rows: Sequence[SurveyRow]) -> str:
+    """One line per space, profile, mode and pair levels: the seeds' 3-D medians, the worst
+    seed's largest error, the median horizontal median, in95 over the seeds, the biases."""
+    groups: dict[tuple[str, str, str, str], list[SurveyRow]] = {}
+    for r in rows:
+        groups.setdefault((r.space, r.radio, r.mode, r.levels), []).append(r)
+    cols = [
+        Col("space", 11, align="<"),
+        Col("radio", 16, align="<", before=" "),
+        Col("mode", 8, before=" "),
+        Col("levels", 8, before=" "),
+        Col("3D p50 per seed", 22, before=" "),
+        Col("3D max", 7, ".3f"),
+        Col("xy p50", 7, ".3f"),
+        Col("in95", 6, ".0f"),
+        Col("bias m per seed", 24, before=" "),
+    ]
+    data = [
+        [
+            *key,
+            " / ".join(f"{r.d3_p50:.3f}" for r in group),
+            max(r.d3_max for r in group),
+            float(np.median([r.xy_p50 for r in group])),
+            float(np.mean([r.in95 for r in group])),
+            " / ".join(f"{r.bias_m:+.3f}" for r in group),
+        ]
+        for key, group in groups.items()
+    ]
+    title = [
+        "Over the seeds: each seed's 3-D median, the largest error of any seed, the seeds'"
+        " median horizontal median, in95 over the seeds (%), each seed's range bias"
+    ]
+    return table(cols, data, title)

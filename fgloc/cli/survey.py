@@ -103,7 +103,7 @@ def bench_survey_cmd(
     """Anchors surveyed from their own ranges on the PnPLoc simulator, three known: error per
     space, profile and seed, from the ranges alone and with heights given."""
     check_config(config)
-    from fgloc.bench.survey import format_survey, survey_bench
+    from fgloc.bench.survey import format_survey, format_survey_summary, survey_bench
 
     kinds = _ids(levels, "--levels")
     if not kinds or any(k not in ("mixture", "median") for k in kinds):
@@ -118,3 +118,4 @@ def bench_survey_cmd(
         kinds,
     )
     typer.echo(format_survey(rows, duration))
+    typer.echo(format_survey_summary(rows))
