@@ -244,6 +244,9 @@ def test_cli_survey_writes_anchors_and_refuses_a_users_file(
     assert {x["id"] for x in lines} == set(out.space.anchors)
     assert all(x["type"] == "anchor" and len(x["cov"]) == 3 for x in lines)
     assert run_main(argv, monkeypatch) == 0  # its own earlier output is replaced
+    gz = tmp_path / "anchors.jsonl.gz"
+    assert run_main([*argv[:3], str(gz), *argv[4:]], monkeypatch) == 0
+    assert sorted(read_anchors(gz)[0]) == sorted(out.space.anchors)
     capsys.readouterr()
     mine = tmp_path / "mine.jsonl"
     mine.write_text("my notes\n")
@@ -275,3 +278,77 @@ def test_the_bench_picks_corners_and_prints_both_levels_side_by_side() -> None:
     assert "median" in text and "mixture" in text
     summary = format_survey_summary(rows)
     assert len(summary.splitlines()) == 3 + 4  # title, headings, rule, one line per group
+
+
+def test_nearly_collinear_or_coincident_anchors_are_a_config_error_not_a_crash() -> None:
+    near = dict(LAYOUT) | {"A": (0.0, 0.0, 2.0), "B": (10.0, 0.002, 2.0), "C": (20.0, 0.0, 2.0)}
+    with pytest.raises(ConfigError, match="line"):
+        survey_anchors(_pairs(layout=near), _known("A", "B", "C", layout=near))
+    same = dict(LAYOUT) | {"B": LAYOUT["A"]}
+    with pytest.raises(ConfigError):
+        survey_anchors(_pairs(layout=same), {}, frame=("A", "B", "C"))
+
+
+def test_a_declared_frame_takes_no_heights() -> None:
+    with pytest.raises(ConfigError, match="no known points and no heights"):
+        survey_anchors(_pairs(), {}, frame=("A", "B", "D"), heights={"E": 3.0})
+
+
+def test_four_known_points_decide_when_both_reflections_meet() -> None:
+    survey = survey_anchors(_pairs(0.03), _known("A", "B", "C", "D"))
+    assert survey.decided and survey.reflection.startswith("by the ranges")
+    for name, a in survey.anchors.items():
+        np.testing.assert_allclose(a.xyz, LAYOUT[name], atol=5e-3)
+
+
+def test_a_flat_layout_without_heights_is_undetermined() -> None:
+    flat = {m: (p[0], p[1], 2.5 + 0.01 * (i % 2)) for i, (m, p) in enumerate(LAYOUT.items())}
+    rng = np.random.default_rng(7)
+    pairs = [
+        PairRange(p.a, p.b, p.range_m + float(rng.normal(0, 0.02)), 0.02, 100)
+        for p in _pairs(layout=flat)
+    ]
+    survey = survey_anchors(pairs, _known("A", "B", "C", layout=flat))
+    assert not any(survey.anchors[m].determined for m in "DEFG")
+    assert all(survey.anchors[m].determined for m in "ABC")
+
+
+def test_too_many_anchors_is_a_config_error() -> None:
+    from fgloc.estimator.survey import SurveyConfig
+
+    with pytest.raises(ConfigError, match="at most 5"):
+        survey_anchors(_pairs(), _known("A", "B", "C"), config=SurveyConfig(max_anchors=5))
+
+
+def test_gather_keeps_a_bounded_number_of_pairs(monkeypatch: pytest.MonkeyPatch) -> None:
+    import fgloc.pipeline.survey as ps
+
+    monkeypatch.setattr(ps, "MAX_PAIRS", 3)
+    anchors = [Anchor(f"N{i}", (float(i), 0.0, 0.0)) for i in range(6)]
+    ranges = [Range(1.0, f"N{i}", f"N{j}", float(j - i)) for i in range(6) for j in range(i + 1, 6)]
+    gathered = gather([*anchors, *ranges, Range(2.0, "N0", "N1", 1.0)])
+    assert gathered.table.size == 3
+    assert gathered.counts["range records"] == 4  # three pairs, one of them twice
+    assert gathered.counts["ranges of pairs beyond the first 3 (dropped)"] == 12
+
+
+def test_with_anchors_says_when_a_survey_moves_an_anchor_or_names_none() -> None:
+    said: list[str] = []
+    survey = {"A": Anchor("A", (0.0, 0.0, 0.0)), "B": Anchor("B", (5.0, 0.0, 0.0))}
+    log = [Anchor("A", (3.0, 0.0, 0.0)), Anchor("B", (5.2, 0.0, 0.0)), Range(1.0, "A", "t", 2.0)]
+    list(with_anchors(log, survey, said.append))
+    assert said == ["anchor A: the survey puts it 3.00 m from the log's record"]
+    said.clear()
+    list(with_anchors([Range(1.0, "x", "y", 2.0)], survey, said.append))
+    assert said and "none of the surveyed anchors' ids" in said[0]
+
+
+def test_a_file_of_bad_lines_says_so(tmp_path: Path) -> None:
+    from fgloc.pipeline.survey import survey_log
+
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text('{"type": "range", "t": 0, "a": "A", "b": "B", "range": 1e9}\nnot json\n')
+    with pytest.raises(ConfigError, match="no anchor records, 2 bad lines skipped"):
+        read_anchors(bad)
+    with pytest.raises(ConfigError, match="nothing to survey from, 2 bad lines skipped"):
+        survey_log(bad, ["A", "B", "C"])

@@ -204,7 +204,7 @@ def surveyed(
     if report.bad:
         first = report.first_bad[0].line_no if report.first_bad else "?"
         typer.echo(f"{anchors}: {report.bad} bad lines skipped (the first at line {first})")
-    return with_anchors(records, found)
+    return with_anchors(records, found, lambda text: typer.echo(f"{anchors}: {text}"))
 
 
 def trackable(records: Iterator[Record], source: str, command: str) -> Iterator[Record]:

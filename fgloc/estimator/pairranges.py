@@ -85,6 +85,14 @@ class RangeTable:
                 s.values[j] = float(range_m)
         return True
 
+    @property
+    def size(self) -> int:
+        """How many pairs the table holds."""
+        return len(self._pairs)
+
+    def has(self, a: str, b: str) -> bool:
+        return ((a, b) if a < b else (b, a)) in self._pairs
+
     def ids(self) -> set[str]:
         return {n for pair in self._pairs for n in pair}
 
@@ -131,7 +139,7 @@ def los_level(values: np.ndarray, iterations: int = EM_ITERATIONS) -> tuple[floa
     """A pair's line-of-sight range from its samples alone, by EM from the lower half's
     median: (level, mixture, the samples' line-of-sight weight)."""
     v = np.sort(np.asarray(values, dtype=float))
-    if len(v) < 3:
+    if len(v) < 3 or float(v[-1] - v[0]) < MIN_SIGMA_M:  # too few, or all one value
         return float(np.median(v)), Mixture(MIN_SIGMA_M, 1e-3, 0.01), float(len(v))
     low = v[: max(len(v) // 2, 2)]
     d = float(np.median(low))
@@ -139,4 +147,4 @@ def los_level(values: np.ndarray, iterations: int = EM_ITERATIONS) -> tuple[floa
     mix, n_eff = Mixture(s, 0.3, max(3.0 * s, 0.05)), float(len(v))
     for _ in range(iterations):
         d, mix, n_eff = _step(v, d, mix)
-    return d, mix, n_eff
+    return max(d, 0.0), mix, n_eff

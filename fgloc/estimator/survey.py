@@ -2,12 +2,13 @@
 covariance, from the ranges anchors measure between each other, given a few known points or
 a declared local frame.
 
-The ranges of one pair of anchors are summarised by their median, their spread and their
-count (`RangeTable`, a bounded sample per pair: memory does not grow with the log). A start
-comes from classical multidimensional scaling of the pairs' distances (a pair not measured:
-its shortest path through measured ones), placed on the known points by the best rigid
-motion; then Levenberg-Marquardt with GTSAM's native `RangeFactor3` between the anchors'
-points, re-weighed at each solution:
+The ranges of one pair of anchors are summarised by their line-of-sight level, its spread
+and how many ranges it is worth (`fgloc.estimator.pairranges`: a bounded sample per pair,
+memory does not grow with the log). A start comes from classical multidimensional scaling of
+the pairs' levels (a pair not measured: its shortest path through measured ones), placed on
+the known points by the best rigid motion; then Levenberg-Marquardt with one factor per pair,
+`|p_a - p_b| + b` (`factors.biased_range`, `b` the ranges' common bias), re-weighed at each
+solution:
 
 - each pair's sigma is `hypot(s, spread / sqrt(count))`, where `s`, the pairs' common
   systematic error (antenna delays, a wall's excess), is *estimated* from the solution's
@@ -20,8 +21,9 @@ points, re-weighed at each solution:
 
 Three known points fix the frame only up to the reflection through their plane (any three
 points lie in one plane): both reflections are solved, and the ranges decide between them
-when the costs differ by more than `decide_chi2`; otherwise the one whose anchors stand
-closest to the known points' heights is kept and the survey says it was not decided. The
+when their costs at one common scale differ by more than `decide_chi2`, or when both
+converge to one solution; otherwise the one whose anchors stand closest to the known
+points' heights is kept and the survey says it was not decided. The
 declared frame (`frame=(o, x, p)`: `o` at the origin, `x` on the +x axis, `p` in the xy plane
 at +y) has the same mirror, through z = 0: +z is then the side of the anchor farthest from
 that plane, and the survey says so.
@@ -35,6 +37,7 @@ from typing import Literal
 
 import gtsam
 import numpy as np
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 
 from factors.biased_range import biased_range_factor
@@ -59,6 +62,9 @@ class SurveyConfig:
     bias_prior_sigma_m: float = 0.3  # antenna delays are tens of centimetres at most
     height_sigma_m: float = 0.05  # a height given for an anchor (`heights`)
     pair_levels: Literal["mixture", "median"] = "mixture"  # a pair's range: LOS level or median
+    max_anchors: int = 1000  # the most a survey solves (its time grows fast beyond hundreds)
+    same_solution_m: float = 0.01  # two reflections' solutions this close are one
+    flat_is_undetermined: bool = True  # a flat layout's heights, without `heights`, are not
 
 
 @dataclass(frozen=True)
@@ -95,6 +101,7 @@ class Survey:
     other_cost_delta: float  # chi-square of the reflection not kept, minus the one kept
     unreached: list[str]  # anchors in no measured component with the frame
     flat_sigma_m: float  # the out-of-plane sigma ranges alone leave a flat layout (0: none)
+    known_misfit: list[tuple[str, str, float]]  # pairs of known anchors: level - bias - distance
 
 
 def _key(i: int) -> int:
@@ -142,16 +149,21 @@ def survey_anchors(
     index = {n: i for i, n in enumerate(ids)}
     if frame is not None and (len(set(frame)) != 3 or any(n not in index for n in frame)):
         raise ConfigError(f"frame {frame}: three different anchors that range others")
+    if frame is not None and (known or heights):
+        raise ConfigError(
+            "a declared frame takes no known points and no heights (its z = 0 "
+            "is the plane through its three anchors, not the log's)"
+        )
     if frame is None and len(known) < 3:
         raise ConfigError(
             f"{len(known)} known anchors: a survey needs three (not on a line) or a frame"
         )
     gauge = list(frame) if frame is not None else sorted(known)
     n = len(ids)
-    adj = np.zeros((n, n))
-    for p in pairs:
-        adj[index[p.a], index[p.b]] = adj[index[p.b], index[p.a]] = max(p.range_m, 1e-6)
-    _, label = connected_components(adj > 0, directed=False)
+    rows = [index[p.a] for p in pairs] + [index[p.b] for p in pairs]
+    cols = [index[p.b] for p in pairs] + [index[p.a] for p in pairs]
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
+    _, label = connected_components(graph, directed=False)
     home = label[index[gauge[0]]]
     apart = [g for g in gauge if label[index[g]] != home]
     if apart:
@@ -159,34 +171,62 @@ def survey_anchors(
             f"{', '.join(apart)}: no ranges link it to {gauge[0]}, so it cannot hold the frame"
         )
     placed = [m for m in ids if label[index[m]] == home]
+    if len(placed) > cfg.max_anchors:
+        raise ConfigError(
+            f"{len(placed)} anchors in one survey: at most {cfg.max_anchors} "
+            "(survey a part of the site at a time)"
+        )
     unreached = [m for m in ids if label[index[m]] != home]
     sub = {m: i for i, m in enumerate(placed)}
+    used = [p for p in pairs if p.a in sub and p.b in sub]
     problem = _Problem(
-        placed,
-        sub,
-        [p for p in pairs if p.a in sub and p.b in sub],
-        known,
-        frame,
-        {m: h for m, h in heights.items() if m in sub},
-        cfg,
+        placed, sub, used, known, frame, {m: h for m, h in heights.items() if m in sub}, cfg
     )
-    picked = [index[m] for m in placed]
-    start = classical_mds(shortest_path(adj[np.ix_(picked, picked)]))
-    solved = [problem.solve(x0) for x0 in _starts(start, sub, known, frame)]
-    ranked = sorted(solved, key=lambda s: s.cost)
-    best = ranked[0]
-    delta = ranked[1].cost - best.cost if len(ranked) > 1 else float("inf")
-    decided = delta > cfg.decide_chi2
-    if frame is not None:
-        how, decided = "declared frame: +z towards the anchor farthest from its plane", False
-    elif problem.heights:
-        how, decided = "by the anchors' heights", True
-    elif decided:
-        how = "by the ranges"
-    else:
-        best = min(solved, key=lambda s: _height_spread(s.values, placed, known))
-        how = "not by the ranges: nearest the known heights"
-    return problem.result(best, how, decided, delta, unreached)
+    dist = np.zeros((len(placed), len(placed)))
+    for p in used:
+        dist[sub[p.a], sub[p.b]] = dist[sub[p.b], sub[p.a]] = max(p.range_m, 1e-6)
+    start = classical_mds(shortest_path(dist, directed=False))
+    try:
+        solved = [problem.solve(x0) for x0 in _starts(start, sub, known, frame)]
+        best, how, decided, delta = _choose(solved, problem)
+        return problem.result(best, how, decided, delta, unreached)
+    except RuntimeError as err:  # GTSAM: an indeterminate system
+        raise ConfigError(
+            "the anchors' ranges leave the survey's system singular (anchors at one point, "
+            f"or the frame's anchors nearly on a line?): {str(err).splitlines()[0]}"
+        ) from err
+
+
+def _choose(solved: list[_Solved], problem: _Problem) -> tuple[_Solved, str, bool, float]:
+    """The reflection kept, how it was decided, whether the ranges (or heights) did, and the
+    other's cost minus the kept one's at one common scale."""
+    if problem.frame is not None:
+        return (
+            solved[0],
+            "declared frame: +z towards the anchor farthest from its plane",
+            False,
+            0.0,
+        )
+    scale = min(s.scale for s in solved)
+    costs = [problem.cost(s, scale) for s in solved]
+    order = sorted(range(len(solved)), key=lambda k: costs[k])
+    best = solved[order[0]]
+    if len(solved) < 2:
+        return best, "by the ranges", True, float("inf")
+    other = solved[order[1]]
+    delta = costs[order[1]] - costs[order[0]]
+    apart = max(
+        float(np.linalg.norm(best.values.atPoint3(_key(i)) - other.values.atPoint3(_key(i))))
+        for i in range(len(problem.placed))
+    )
+    if problem.heights:
+        return best, "by the anchors' heights", True, delta
+    if apart < problem.cfg.same_solution_m:
+        return best, "by the ranges: both reflections converge to one solution", True, delta
+    if delta > problem.cfg.decide_chi2:
+        return best, "by the ranges", True, delta
+    keep = min(solved, key=lambda s: _height_spread(s.values, problem.placed, problem.known))
+    return keep, "not by the ranges: nearest the known heights", False, delta
 
 
 def _starts(
@@ -200,8 +240,8 @@ def _starts(
         o, x, p = (start[sub[m]] for m in frame)
         ex = (x - o) / max(float(np.linalg.norm(x - o)), 1e-9)
         ey = (p - o) - ex * float(ex @ (p - o))
-        if np.linalg.norm(ey) < 1e-6:
-            raise ConfigError(f"frame {frame}: its three anchors are on a line")
+        if np.linalg.norm(ey) < 1e-2 * max(float(np.linalg.norm(p - o)), 1e-9):
+            raise ConfigError(f"frame {frame}: its three anchors are (nearly) on a line")
         ey /= np.linalg.norm(ey)
         local = (start - o) @ np.stack([ex, ey, np.cross(ex, ey)]).T
         far = int(np.argmax(np.abs(local[:, 2])))
@@ -212,8 +252,9 @@ def _starts(
     if len(names) < 3:
         raise ConfigError("fewer than three known anchors range the others")
     dst = np.array([known[m].xyz for m in names], dtype=float)
-    if np.linalg.svd(dst - dst.mean(0), compute_uv=False)[1] < 1e-3:
-        raise ConfigError(f"the known anchors ({', '.join(names)}) are on a line")
+    sv = np.linalg.svd(dst - dst.mean(0), compute_uv=False)
+    if sv[1] < 1e-2 * max(sv[0], 1e-9):
+        raise ConfigError(f"the known anchors ({', '.join(names)}) are (nearly) on a line")
     src = start[[sub[m] for m in names]]
     out = []
     for proper in (True, False):
@@ -326,10 +367,16 @@ class _Problem:
         spread2 = prob.spread2()
         graph = prob.graph(x0, np.sqrt(scale**2 + spread2) / np.sqrt(weights))
         values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-        z = prob.residuals(values) / np.sqrt(scale**2 + spread2)
-        k = np.where(z > 0, cfg.long_k, cfg.short_k)
-        cost = float(np.sum(np.where(np.abs(z) <= k, z**2, 2 * k * np.abs(z) - k**2)))
-        return _Solved(values, cost, scale, weights, graph, prob.used)
+        solved = _Solved(values, 0.0, scale, weights, graph, prob.used)
+        solved.cost = prob.cost(solved, scale)
+        return solved
+
+    def cost(self, s: _Solved, scale: float) -> float:
+        """The robust chi-square of a solution's ranges at `scale`."""
+        prob = replace(self, used=s.used)
+        z = prob.residuals(s.values) / np.sqrt(scale**2 + prob.spread2())
+        k = np.where(z > 0, self.cfg.long_k, self.cfg.short_k)
+        return float(np.sum(np.where(np.abs(z) <= k, z**2, 2 * k * np.abs(z) - k**2)))
 
     def spread2(self) -> np.ndarray:
         """Each pair's level's variance from its own samples."""
@@ -354,18 +401,18 @@ class _Problem:
         for m, i in self.sub.items():
             cov = np.asarray(marginals.marginalCovariance(_key(i)), dtype=float)
             free = m not in self.heights and not (self.frame is None and m in self.known)
-            if flat > 0 and free and (self.frame is None or m not in self.frame[:1]):
+            flat_here = flat > 0 and free and (self.frame is None or m not in self.frame[:1])
+            if flat_here:
                 along = float(normal @ cov @ normal)
                 cov = cov + max(flat**2 - along, 0.0) * np.outer(normal, normal)
             sigma = float(np.sqrt(max(np.linalg.eigvalsh(cov).max(), 0.0)))
-            anchors[m] = SurveyedAnchor(
-                m,
-                at[i].copy(),
-                cov,
-                m in self.known and self.frame is None,
-                links[m],
-                sigma <= cfg.determined_sigma_m,
+            # a flat layout's heights are not the ranges' to give: the widened sigma is a
+            # lower bound (the errors reached three times it), so they are not determined
+            determined = sigma <= cfg.determined_sigma_m and not (
+                flat_here and cfg.flat_is_undetermined
             )
+            known = m in self.known and self.frame is None
+            anchors[m] = SurveyedAnchor(m, at[i].copy(), cov, known, links[m], determined)
         r = prob.residuals(values)
         low = [
             (p.a, p.b, float(e)) for p, w, e in zip(prob.used, s.weights, r, strict=True) if w < 0.5
@@ -374,6 +421,12 @@ class _Problem:
         if cfg.estimate_bias:
             bias = float(values.atDouble(BIAS_KEY))
             bias_sigma = float(np.sqrt(marginals.marginalCovariance(BIAS_KEY)[0, 0]))
+        given = {m: np.asarray(k.xyz, dtype=float) for m, k in self.known.items()}
+        misfit = [
+            (p.a, p.b, p.range_m - bias - float(np.linalg.norm(given[p.a] - given[p.b])))
+            for p in prob.used
+            if self.frame is None and p.a in given and p.b in given
+        ]
         return Survey(
             anchors,
             s.scale,
@@ -386,6 +439,7 @@ class _Problem:
             delta,
             unreached,
             flat,
+            sorted(misfit, key=lambda x: -abs(x[2])),
         )
 
     def _flatness(self, at: np.ndarray, scale: float) -> tuple[float, np.ndarray]:

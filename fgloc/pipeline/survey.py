@@ -10,22 +10,26 @@ per pair."""
 
 from __future__ import annotations
 
+import gzip
 from collections import deque
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from fgloc.core.errors import ConfigError
+from fgloc.core.limits import DEFAULT_LIMITS, PlausibilityLimits
 from fgloc.core.records import Anchor, Range, Record, TwrOverheard
 from fgloc.estimator.pairranges import RangeTable
 from fgloc.estimator.survey import KnownPoint, Survey, SurveyConfig, survey_anchors
-from fgloc.io.logformat import ReadReport, iter_records, read_log
+from fgloc.io.logformat import ReadReport, iter_records, read_log, record_line
 from fgloc.io.sources import open_source
 from fgloc.systems.pnploc.overheard import C_MPS, check_exchange, rho_from_exchange
 
 RECENT_EXCHANGES = 4096  # an exchange seen again within this many is the same one
+MAX_PAIRS = 100_000  # pairs of anchors kept (each a bounded sample); more are counted, dropped
+MOVED_WARN_M = 1.0  # `with_anchors`: a surveyed anchor this far from the log's is said
 
 
 @dataclass
@@ -51,9 +55,16 @@ def gather(records: Iterable[Record]) -> AnchorRanges:
     seen: set[tuple[str, str, float, float, float, float]] = set()
     for rec in records:
         if isinstance(rec, Anchor):
+            if rec.id in out.anchors:
+                out.count("anchor records repeated (the first kept)")
             out.anchors.setdefault(rec.id, rec)
         elif isinstance(rec, Range):
-            if out.table.add(rec.a, rec.b, rec.range):
+            # a range counts once both its ends are known as anchors (by their records or
+            # exchanges before it): a tag's or a UAV's ranges are not kept
+            ids = out.anchors.keys() | out.exchange_ends
+            if rec.a not in ids or rec.b not in ids:
+                continue
+            if _room(out, rec.a, rec.b) and out.table.add(rec.a, rec.b, rec.range):
                 out.count("range records")
         elif isinstance(rec, TwrOverheard):
             out.exchange_ends.update((rec.a, rec.b))
@@ -68,11 +79,18 @@ def gather(records: Iterable[Record]) -> AnchorRanges:
             recent.append(key)
             if len(recent) > RECENT_EXCHANGES:
                 seen.discard(recent.popleft())
-            if out.table.add(
-                rec.a, rec.b, C_MPS * rho_from_exchange(rec.ra, rec.da, rec.rb, rec.db)
-            ):
+            rho_m = C_MPS * rho_from_exchange(rec.ra, rec.da, rec.rb, rec.db)
+            if _room(out, rec.a, rec.b) and out.table.add(rec.a, rec.b, rho_m):
                 out.count("exchanges")
     return out
+
+
+def _room(out: AnchorRanges, a: str, b: str) -> bool:
+    """Whether the table keeps a range of this pair (one it has, or room for a new one)."""
+    if out.table.has(a, b) or out.table.size < MAX_PAIRS:
+        return True
+    out.count(f"ranges of pairs beyond the first {MAX_PAIRS:,} (dropped)")
+    return False
 
 
 def known_points(gathered: AnchorRanges, ids: Iterable[str]) -> dict[str, KnownPoint]:
@@ -121,13 +139,19 @@ def survey_log(
     strict: bool = False,
     config: SurveyConfig | None = None,
     heights: bool = False,
+    limits: PlausibilityLimits = DEFAULT_LIMITS,
 ) -> tuple[Survey, AnchorRanges, ReadReport]:
-    """`survey_records` of a log file, streamed, with its read report."""
+    """`survey_records` of a log file, streamed, with its read report (`limits`: the
+    reader's plausibility bands, a configuration's `limits`)."""
     source = open_source(str(path))
     report = ReadReport(source=source.name)
-    survey, gathered = survey_records(
-        iter_records(source.lines(), report, strict=strict), known, frame, config, heights
-    )
+    lines = iter_records(source.lines(), report, strict=strict, limits=limits)
+    try:
+        survey, gathered = survey_records(lines, known, frame, config, heights)
+    except ConfigError as err:
+        if report.bad:
+            raise ConfigError(f"{err}{_bad_lines(report)}") from err
+        raise
     return survey, gathered, report
 
 
@@ -148,6 +172,12 @@ def anchor_records(survey: Survey) -> list[Anchor]:
     return out
 
 
+def encode_anchors(survey: Survey, gz: bool = False) -> bytes:
+    """The survey's anchor records as a log file's bytes (gzipped: `gz`)."""
+    text = "".join(record_line(rec) for rec in anchor_records(survey)).encode()
+    return gzip.compress(text, mtime=0) if gz else text
+
+
 def read_anchors(path: str | Path, strict: bool = False) -> tuple[dict[str, Anchor], ReadReport]:
     """The anchor records of a file (a survey's `--out`) and its read report (bad lines
     skipped and counted; `strict`: the first is a `LogFormatError`); a `ConfigError` if it
@@ -155,18 +185,42 @@ def read_anchors(path: str | Path, strict: bool = False) -> tuple[dict[str, Anch
     records, report = read_log(path, strict=strict)
     anchors = {r.id: r for r in records if isinstance(r, Anchor)}
     if not anchors:
-        raise ConfigError(f"{path}: no anchor records")
+        raise ConfigError(f"{path}: no anchor records{_bad_lines(report)}")
     return anchors, report
 
 
-def with_anchors(records: Iterable[Record], anchors: Mapping[str, Anchor]) -> Iterator[Record]:
+def _bad_lines(report: ReadReport) -> str:
+    """`, N bad lines skipped (the first at line L: why)` where a read skipped any."""
+    if not report.bad:
+        return ""
+    first = report.first_bad[0] if report.first_bad else None
+    where = f" (the first at line {first.line_no}: {first.reason})" if first else ""
+    return f", {report.bad} bad lines skipped{where}"
+
+
+def with_anchors(
+    records: Iterable[Record],
+    anchors: Mapping[str, Anchor],
+    warn: Callable[[str], None] = lambda _: None,
+) -> Iterator[Record]:
     """`records` with `anchors` in place of the log's anchor records of the same ids (the
-    others kept), `anchors` first."""
+    others kept), `anchors` first. `warn` hears of a surveyed anchor more than `MOVED_WARN_M`
+    from the log's record of it, and, at the end, of a file none of whose ids the log
+    names (an anchor record, or either end of a range or exchange)."""
     yield from (anchors[name] for name in sorted(anchors))
+    named = False
     for rec in records:
         if isinstance(rec, Anchor) and rec.id in anchors:
+            named = True
+            moved = float(np.linalg.norm(np.subtract(anchors[rec.id].xyz, rec.xyz)))
+            if moved > MOVED_WARN_M:
+                warn(f"anchor {rec.id}: the survey puts it {moved:.2f} m from the log's record")
             continue
+        if not named and isinstance(rec, Range | TwrOverheard):
+            named = rec.a in anchors or rec.b in anchors
         yield rec
+    if not named:
+        warn("none of the surveyed anchors' ids is in the log: its own anchors are used")
 
 
 def anchor_errors(survey: Survey, truth: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
