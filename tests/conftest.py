@@ -44,6 +44,7 @@ INTEGRATION = {
     "test_rerun_view.py",
     "test_signals.py",
     "test_survey_cli.py",
+    "test_geo_cli.py",
 }
 ACCURACY = {"test_accuracy_gates.py", "test_plaza.py"}
 

@@ -197,7 +197,7 @@ def test_gather_counts_an_exchange_once_and_takes_only_anchor_pairs() -> None:
 
 @lru_cache(maxsize=1)
 def _atrium():
-    return simulate_pnploc(PnplocScenario(seed=1, space="atrium", duration_s=6.0))
+    return simulate_pnploc(PnplocScenario(seed=1, space="atrium", duration_s=4.0))
 
 
 def test_a_simulated_atrium_is_surveyed_from_its_own_exchanges() -> None:

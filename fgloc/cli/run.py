@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     from fgloc.core.config import EstimatorConfig
     from fgloc.core.records import Record
     from fgloc.estimator.chunked import ChunkMap
+    from fgloc.io.geo import GeoFrame, GeoTracks
     from fgloc.pipeline.distributed import Engine
 
 
@@ -73,6 +74,8 @@ def track(
         live_duration_option("live: stop after this long without bytes", "--until-idle-s"),
     ] = None,
     anchors: AnchorsOpt = None,
+    origin: OriginOpt = None,
+    wgs84: Wgs84Opt = False,
 ) -> None:
     """Online, causal tracking: DIR/estimates.jsonl and DIR/tum/<id>.tum appended as produced,
     DIR/status.json rewritten every few seconds. fgloc's own earlier outputs in DIR are
@@ -80,14 +83,16 @@ def track(
     URLs are read live (`docs/live-devices.md`): every byte to DIR/capture.<n>.fgcap before
     it is parsed, the records to DIR/log.jsonl."""
     from fgloc.core.config import load_config
+    from fgloc.io.geo import GeoTracks, parse_origin
     from fgloc.pipeline.loop import read_records, run_online
 
     declare_inputs(ctx, *sources, config, truth, mapping, anchors)
     cfg = load_config(config)
-    if anchors is not None and (
+    if (anchors is not None or origin is not None or wgs84) and (
         len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources)
     ):
-        raise ConfigError("--anchors: one log file (live devices take their anchors from it)")
+        raise ConfigError("--anchors, --origin and --wgs84 take one log file, not live devices")
+    lla = parse_origin(origin) if origin is not None else None
     if len(sources) > 1 or protocol != "jsonl" or any(is_live(s) for s in sources):
         viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
         with stoppable():
@@ -104,12 +109,14 @@ def track(
                 truth_of(truth),
             )
         return
-    records, report = read_records(sources[0], strict=strict, limits=cfg.limits)
+    records, report = read_records(sources[0], strict=strict, limits=cfg.limits, origin=lla)
     records = surveyed(trackable(records, sources[0], "track"), anchors, strict)
     viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
+    geo = GeoTracks(report.geo) if wgs84 else None
     with stoppable():
-        summary = run_online(records, cfg, report, out, viz, truth_of(truth))
+        summary = run_online(records, cfg, report, out, viz, truth_of(truth), geo=geo)
     report_run(summary, out)
+    report_frame(report.geo, geo, out)
 
 
 def smooth(
@@ -141,6 +148,8 @@ def smooth(
         float, typer.Option("--connect-timeout-s", min=0.1, help="ray: give up connecting after, s")
     ] = 30.0,
     anchors: AnchorsOpt = None,
+    origin: OriginOpt = None,
+    wgs84: Wgs84Opt = False,
 ) -> None:
     """Offline batch smoothing of a whole log: DIR/estimates.jsonl, DIR/tum/<id>.tum,
     DIR/status.json. fgloc's own earlier outputs in DIR are removed first. Ctrl-C writes the
@@ -151,14 +160,16 @@ def smooth(
     DIR/<log name>/, a status per log in DIR/runs.json; a bad log is reported and the others
     finish (exit code 1 if any failed, 2 if one broke the format under --strict)."""
     from fgloc.core.config import load_config
+    from fgloc.io.geo import GeoTracks, parse_origin
     from fgloc.pipeline.loop import read_records, run_batch
 
     declare_inputs(ctx, *logs, config, truth, anchors)
     chunking = {"chunk_s": chunk_s, "workers": workers}
     cfg = load_config(config, batch={k: v for k, v in chunking.items() if v is not None})
     chunks_on_ray = len(logs) == 1 and engine == "ray" and cfg.batch.chunk_s > 0
-    if anchors is not None and (len(logs) > 1 or engine == "ray"):
-        raise ConfigError("--anchors: one log, smoothed locally")
+    if (anchors is not None or origin is not None or wgs84) and (len(logs) > 1 or engine == "ray"):
+        raise ConfigError("--anchors, --origin and --wgs84 take one log, smoothed locally")
+    lla = parse_origin(origin) if origin is not None else None
     if not chunks_on_ray and (len(logs) > 1 or engine == "ray"):
         _smooth_many(
             logs,
@@ -170,18 +181,38 @@ def smooth(
             progress,
         )
         return
-    records, report = read_records(str(logs[0]), strict=strict, limits=cfg.limits)
+    records, report = read_records(str(logs[0]), strict=strict, limits=cfg.limits, origin=lla)
     records = surveyed(trackable(records, str(logs[0]), "smooth"), anchors, strict)
     viz = visualiser(rerun, rerun_file, rerun_url, out, rerun_port)
+    geo = GeoTracks(report.geo) if wgs84 else None
     with stoppable(), _chunk_map(chunks_on_ray, address, connect_timeout) as chunk_map:
         summary = run_batch(
-            records, cfg, report, out, viz, truth_of(truth), progress=progress, chunk_map=chunk_map
+            records,
+            cfg,
+            report,
+            out,
+            viz,
+            truth_of(truth),
+            progress=progress,
+            chunk_map=chunk_map,
+            geo=geo,
         )
     report_run(summary, out)
+    report_frame(report.geo, geo, out)
 
 
 PEEK_RECORDS = 100_000  # read ahead for a measurement the tracker uses, at most
 
+OriginOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--origin", help="LAT,LON,H (WGS84): the local ENU frame's origin for geo records"
+    ),
+]
+Wgs84Opt = Annotated[
+    bool,
+    typer.Option("--wgs84", help="every estimate in WGS84 too (lla), and DIR/tracks.geojson"),
+]
 AnchorsOpt = Annotated[
     Path | None,
     typer.Option(
@@ -189,6 +220,22 @@ AnchorsOpt = Annotated[
         help="anchor records (`fgloc survey --out`) in place of the log's of the same ids",
     ),
 ]
+
+
+def report_frame(frame: GeoFrame, geo: GeoTracks | None, out: Path) -> None:
+    """Where the log's geo records were placed, and the WGS84 tracks, if any."""
+    if frame.origin is not None:
+        lat, lon, h = frame.origin
+        typer.echo(
+            f"ENU origin {lat:.7f}, {lon:.7f}, {h:.2f} m (from {frame.source}); "
+            f"{frame.converted} geo records placed in it"
+        )
+    if geo is None:
+        return
+    if frame.origin is None:
+        typer.echo("--wgs84: no origin (no --origin, no geo record): no WGS84 written")
+        return
+    typer.echo(f"WGS84 tracks of {len(geo.tracks)} nodes -> {out / 'tracks.geojson'}")
 
 
 def surveyed(

@@ -31,6 +31,7 @@ Check = Literal[
     "boolean",
     "polygon",  # [x, y] vertices of a simple polygon
     "node_ids",  # a list of IDs, or "all"
+    "lla",  # WGS84 latitude and longitude (degrees) and ellipsoidal height (m)
 ]
 # Which plausibility band of `fgloc.core.limits.Limits` a field's value must lie in
 # ("position": x and y within the coordinate band, z within the height band)
@@ -217,6 +218,42 @@ class Region:
 
 
 @dataclass(frozen=True, slots=True)
+class GeoFix:
+    """A `fix` in WGS84: node `id` at latitude, longitude (degrees) and ellipsoidal height
+    (m) at `t`, as a GPS receiver gives it; `sigma` (m) one, or east, north and up.
+
+    An extension of v1: the reader turns it into a `fix` in the log's local ENU frame
+    (`fgloc.io.geo`), whose origin is `--origin`, the log's `geo_origin`, or the first
+    geo record's position."""
+
+    t: float = spec("time", unit="s")
+    id: str = spec("node")
+    lla: Vec3 = spec("lla", unit="deg, deg, m")
+    sigma: float | Vec3 = spec("sigma3", "sigma_m", "m")
+    extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+@dataclass(frozen=True, slots=True)
+class GeoAnchor:
+    """An `anchor` surveyed in WGS84 (an extension of v1, turned into an `anchor` in ENU
+    by the reader); `sigma` 0 or absent: exact."""
+
+    id: str = spec("node")
+    lla: Vec3 = spec("lla", unit="deg, deg, m")
+    sigma: float | None = spec("nonneg", "sigma_m", "m", optional=True)
+    extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+@dataclass(frozen=True, slots=True)
+class GeoOrigin:
+    """The WGS84 point (degrees, degrees, m) that is the log's local ENU origin (an extension
+    of v1, untimed). Before any geo record, it sets the frame geo records are placed in."""
+
+    lla: Vec3 = spec("lla", unit="deg, deg, m")
+    extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+@dataclass(frozen=True, slots=True)
 class Candidate:
     """A link that could be measured (input of edge planning)."""
 
@@ -283,6 +320,9 @@ Record = (
     | TwrOverheard
     | CameraTrack
     | Region
+    | GeoFix
+    | GeoAnchor
+    | GeoOrigin
     | Candidate
     | Measure
     | Truth
@@ -301,6 +341,9 @@ RECORD_TYPES: dict[str, type] = {
     "twr_overheard": TwrOverheard,
     "camera_track": CameraTrack,
     "region": Region,
+    "geo_fix": GeoFix,
+    "geo_anchor": GeoAnchor,
+    "geo_origin": GeoOrigin,
     "candidate": Candidate,
     "measure": Measure,
     "truth": Truth,

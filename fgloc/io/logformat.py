@@ -54,6 +54,7 @@ from fgloc.core.errors import LogFormatError, RecordError
 from fgloc.core.limits import DEFAULT_LIMITS, Limits, PlausibilityLimits, check_limits
 from fgloc.core.reasons import Skip, out_of_order
 from fgloc.core.records import Record, record_time
+from fgloc.io.geo import GeoFrame
 from fgloc.io.schema import (
     MAX_ABS_TIME_S,
     SCHEMA,
@@ -136,6 +137,7 @@ class ReadReport:
     first_bad: list[BadLine] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)  # the first `KEEP_WARNINGS`
     more_warnings: int = 0
+    geo: GeoFrame = field(default_factory=GeoFrame)  # where geo records are placed in ENU
 
     def warn(self, text: str) -> None:
         if len(self.warnings) < KEEP_WARNINGS:
@@ -345,7 +347,7 @@ def _parse_line(
         if not text:
             report.blank += 1
             return None
-        record = parse_record(_decode(text), limits)
+        record = report.geo.localize(parse_record(_decode(text), limits))
     except RecordError as err:
         bad(line_no, str(err), _preview(line))
         return None

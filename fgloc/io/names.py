@@ -53,7 +53,12 @@ def folder_name(text: str) -> str:
     return name
 
 
-ESTIMATES = Product("estimates", ("estimates.jsonl", "status.json", "config.yaml", "tum"), ("tum",))
+ESTIMATES = Product(
+    "estimates",
+    ("estimates.jsonl", "status.json", "config.yaml", "tum", "tracks.geojson"),
+    ("tum",),
+)
+GEOJSON_NAME = "tracks.geojson"  # `--wgs84`: every node's track in WGS84
 RECORDING = Product("recording", ("recording.rrd",))
 LIVE_LOG = Product("live-log", ("log.jsonl",))
 CAPTURES = Product("captures", ("capture.*.fgcap",))

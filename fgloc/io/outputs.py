@@ -27,8 +27,9 @@ from typing import Any
 from fgloc.core.errors import OutputError, UnsafeOutputError
 from fgloc.core.records import Estimate
 from fgloc.io.folder import OutputFolder, write_text_atomic
+from fgloc.io.geo import GeoTracks
 from fgloc.io.logformat import record_line
-from fgloc.io.names import ESTIMATES, RECORDING, Product, safe_name
+from fgloc.io.names import ESTIMATES, GEOJSON_NAME, RECORDING, Product, safe_name
 
 ESTIMATES_NAME = "estimates.jsonl"
 STATUS_NAME = "status.json"
@@ -175,9 +176,11 @@ class RunOutputs:
         config_yaml: str,
         checkpoint_s: float = 2.0,
         inputs: Sequence[Path | str] = (),
+        geo: GeoTracks | None = None,
     ) -> None:
         self.folder = prepare_output_dir(out_dir, inputs)
         self.out_dir = out_dir
+        self.geo = geo  # `--wgs84`: each estimate's `lla`, and DIR/tracks.geojson at the end
         try:
             write_text_atomic(out_dir / CONFIG_NAME, config_yaml)
             self._estimates = AppendFile(out_dir / ESTIMATES_NAME, exclusive=True)
@@ -194,6 +197,8 @@ class RunOutputs:
         rows = list(estimates)
         if not rows:
             return
+        if self.geo is not None:
+            rows = self.geo.annotate(rows)
         self._estimates.write_lines([record_line(e) for e in rows])  # never a NaN
         per_node: dict[str, list[str]] = {}
         for e in rows:
@@ -202,6 +207,17 @@ class RunOutputs:
         for node_id, lines in per_node.items():
             self._tum_file(node_id).write_lines(lines)
         self.count += len(rows)
+
+    def _geojson(self) -> dict[str, Any]:
+        """Write DIR/tracks.geojson; what `status.json` says of it."""
+        assert self.geo is not None
+        self.folder.add(GEOJSON_NAME, ESTIMATES.group)
+        write_text_atomic(self.out_dir / GEOJSON_NAME, self.geo.geojson())
+        return {
+            "tracks": GEOJSON_NAME,
+            "nodes": len(self.geo.tracks),
+            "estimates_before_an_origin": self.geo.without_origin,
+        }
 
     def _tum_file(self, node_id: str) -> AppendFile:
         if node_id not in self._tum:
@@ -222,6 +238,8 @@ class RunOutputs:
     def close(self, status: dict[str, Any]) -> None:
         """The final `status.json`, and every file closed."""
         try:
+            if self.geo is not None:
+                status = status | {"wgs84": self._geojson()}
             self.checkpoint(status)
         finally:
             self._estimates.close()

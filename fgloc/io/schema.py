@@ -184,6 +184,20 @@ def _node_ids(value: Any, name: str) -> tuple[str, ...] | None:
     return tuple(_node_id(v, name) for v in value)
 
 
+LLA_HEIGHT_M = 1e5  # an ellipsoidal height beyond this is not a place fgloc tracks
+
+
+def _lla(value: Any, name: str) -> tuple[float, float, float]:
+    """Latitude in [-90, 90] and longitude in [-180, 180] degrees, height within 100 km."""
+    lat, lon, h = _vec3(value, name)
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and abs(h) <= LLA_HEIGHT_M):
+        raise RecordError(
+            f"'{name}' {_show(value)} is not WGS84 [latitude -90..90, longitude -180..180 "
+            f"degrees, height within {LLA_HEIGHT_M:g} m]"
+        )
+    return lat, lon, h
+
+
 Checker = Callable[[Any, str], Any]
 CHECKERS: dict[Check, Checker] = {
     "time": _time,
@@ -197,6 +211,7 @@ CHECKERS: dict[Check, Checker] = {
     "boolean": _boolean,
     "polygon": _polygon,
     "node_ids": _node_ids,
+    "lla": _lla,
 }
 
 

@@ -35,7 +35,7 @@ def status_document(
             "first_bad": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
             "warnings": report.warnings,
         },
-    }
+    } | ({"frame": report.geo.report()} if report.geo.origin is not None else {})
 
 
 def read_tum_trajectory_file(path: Path) -> list[tuple[float, float, float, float]]:

@@ -19,7 +19,7 @@ from fgloc.core.config import EstimatorConfig, config_yaml
 from fgloc.core.errors import Interrupted, NoAnchorsError, WorkerError
 from fgloc.core.memory import Reservoir, release_free_heap
 from fgloc.core.progress import progress_bar as tqdm  # a bar on a terminal only
-from fgloc.core.records import Anchor, Estimate, Fix, Record, Truth
+from fgloc.core.records import Anchor, Estimate, Fix, Record, Truth, Vec3
 from fgloc.core.results import NodeStatus, RangeResidual, RoundResult
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother, ChunkMap
@@ -27,6 +27,7 @@ from fgloc.estimator.decoupled import DecoupledTracker
 from fgloc.estimator.online import OnlineTracker
 from fgloc.estimator.policy import PluginFactory
 from fgloc.estimator.rounds import drive, iter_rounds
+from fgloc.io.geo import GeoFrame, GeoTracks
 from fgloc.io.logformat import (
     DEFAULT_LIMITS,
     PlausibilityLimits,
@@ -93,12 +94,16 @@ class RunSummary:
 
 
 def read_records(
-    spec: str, strict: bool = False, limits: PlausibilityLimits = DEFAULT_LIMITS
+    spec: str,
+    strict: bool = False,
+    limits: PlausibilityLimits = DEFAULT_LIMITS,
+    origin: Vec3 | None = None,
 ) -> tuple[Iterator[Record], ReadReport]:
     """A lazy stream of the good records of a log (or a serial port) and its read report;
-    a value outside `limits` (the configuration's `limits` section) is a bad line."""
+    a value outside `limits` (the configuration's `limits` section) is a bad line. Geo
+    records are placed in ENU about `origin` (WGS84), or the log's own (`fgloc.io.geo`)."""
     source = open_source(spec)
-    report = ReadReport(source=source.name)
+    report = ReadReport(source=source.name, geo=GeoFrame(origin))
     return iter_records(source.lines(), report, strict=strict, limits=limits), report
 
 
@@ -154,17 +159,19 @@ def run_online(
     cut: RoundCutter = iter_rounds,
     on_round: Callable[[RoundResult, RunSummary], None] | None = None,
     extra_status: Callable[[], dict[str, Any]] | None = None,
+    geo: GeoTracks | None = None,
 ) -> RunSummary:
     """Causal tracking: one update per round, estimates written as they are produced and
     `status.json` refreshed every few seconds, so an interrupted run keeps what it did.
 
     `cut` groups the records into rounds (a live source cuts on idle links too, see
     `fgloc.pipeline.merge`); `on_round` is called after each round has been written and shown;
-    `extra_status` adds a `live` section to `status.json`."""
+    `extra_status` adds a `live` section to `status.json`; `geo` gives every estimate in
+    WGS84 too (`lla`) and writes DIR/tracks.geojson."""
     viz = viz or NullVisualiser()
     tracker = make_tracker(config)
     outputs = (
-        RunOutputs(out_dir, config_yaml(config), inputs=[report.source])
+        RunOutputs(out_dir, config_yaml(config), inputs=[report.source], geo=geo)
         if out_dir is not None
         else None
     )
@@ -286,6 +293,7 @@ def run_batch(
     truth: Sequence[Truth] = (),
     progress: bool = True,
     chunk_map: ChunkMap | None = None,
+    geo: GeoTracks | None = None,
 ) -> RunSummary:
     """Offline smoothing of a whole log, then the smoothed estimates written and shown.
     Interrupted, it writes the estimates of the data smoothed so far (without covariances)
@@ -294,7 +302,7 @@ def run_batch(
     all_records = list(records)
     require_reference(all_records)
     outputs = (
-        RunOutputs(out_dir, config_yaml(config), inputs=[report.source])
+        RunOutputs(out_dir, config_yaml(config), inputs=[report.source], geo=geo)
         if out_dir is not None
         else None
     )
