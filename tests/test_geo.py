@@ -141,3 +141,93 @@ def test_a_log_in_wgs84_is_tracked_as_its_enu_twin(tmp_path: Path) -> None:
     assert runs[0].keys() == runs[1].keys() and len(runs[0]) > 50
     worst = max(float(np.abs(runs[0][k] - runs[1][k]).max()) for k in runs[0])
     assert worst < 1e-4
+
+
+def test_enu_records_beside_geo_ones_without_an_origin_are_warned_about() -> None:
+    enu = json.dumps({"type": "anchor", "id": "a", "xyz": [1.0, 2.0, 0.0]})
+    geo = json.dumps(
+        {"type": "geo_fix", "t": 0.0, "id": "u", "lla": [10.0, 20.0, 5.0], "sigma": 3.0}
+    )
+    _, report = _read([enu, geo])
+    (warning,) = report.geo.warnings
+    assert "anchor records in ENU beside geo records" in warning
+    _, report = _read([enu, geo], origin=(10.0, 20.0, 0.0))
+    assert report.geo.warnings == []  # a declared origin is the ENU records' frame
+
+
+def test_a_late_or_second_geo_origin_is_said_and_not_used() -> None:
+    lines = [
+        json.dumps(
+            {"type": "geo_fix", "t": 0.0, "id": "u", "lla": [10.0, 20.0, 5.0], "sigma": 3.0}
+        ),
+        json.dumps({"type": "geo_origin", "lla": [10.0, 20.1, 0.0]}),
+    ]
+    _, report = _read(lines)
+    assert report.geo.origin == (10.0, 20.0, 5.0)
+    assert "is not used" in report.geo.warnings[0]
+
+
+def test_a_geo_record_far_from_the_origin_breaks_the_enu_bands() -> None:
+    far = json.dumps({"type": "geo_anchor", "id": "b", "lla": [-47.0, -172.0, 0.0]})
+    records, report = _read([far], origin=ORIGIN)
+    assert records == [] and report.bad == 1 and "anchor" in report.first_bad[0].reason
+    exact = json.dumps({"type": "geo_anchor", "id": "c", "lla": list(ORIGIN), "sigma": 0})
+    (anchor,), report = _read([exact])
+    assert isinstance(anchor, Anchor) and anchor.sigma == 0
+
+
+def test_geojson_keeps_every_nth_estimate_as_it_says(monkeypatch: pytest.MonkeyPatch) -> None:
+    import fgloc.io.geo as geo
+
+    monkeypatch.setattr(geo, "MAX_TRACK_POINTS", 10)
+    tracks = GeoTracks(GeoFrame(ORIGIN))
+    for k in range(100):
+        tracks.annotate([Estimate(float(k), "n", (float(k), 0.0, 0.0))])
+    (feature,) = json.loads(tracks.geojson())["features"]
+    stride = feature["properties"]["every_nth_estimate"]
+    kept = [
+        round(GeoFrame(ORIGIN).to_enu((lat, lon, h))[0])
+        for lon, lat, h in feature["geometry"]["coordinates"]
+    ]
+    assert stride == 16 and kept == list(range(0, 100, 16))
+
+
+def test_geojson_points_are_in_time_order() -> None:
+    tracks = GeoTracks(GeoFrame(ORIGIN))
+    for t in (2.0, 0.0, 1.0):
+        tracks.annotate([Estimate(t, "n", (t, 0.0, 0.0))])
+    (feature,) = json.loads(tracks.geojson())["features"]
+    props = feature["properties"]
+    assert (props["t_first"], props["t_last"]) == (0.0, 2.0)
+    east = [
+        GeoFrame(ORIGIN).to_enu((lat, lon, h))[0]
+        for lon, lat, h in feature["geometry"]["coordinates"]
+    ]
+    assert east == pytest.approx([0.0, 1.0, 2.0], abs=1e-4)  # lla rounded to 1e-9 degrees
+
+
+def test_several_logs_share_one_frame(tmp_path: Path) -> None:
+    from fgloc.pipeline.merge import merge_logs
+
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    a.write_text(json.dumps({"type": "geo_anchor", "id": "x", "lla": list(ORIGIN)}) + "\n")
+    b.write_text(
+        json.dumps(
+            {"type": "geo_anchor", "id": "y", "lla": [ORIGIN[0] + 1e-4, ORIGIN[1], ORIGIN[2]]}
+        )
+        + "\n"
+    )
+    stream, report = merge_logs([str(a), str(b)])
+    anchors = {r.id: r for r in stream}
+    np.testing.assert_allclose(anchors["x"].xyz, 0.0, atol=1e-9)
+    assert anchors["y"].xyz[1] == pytest.approx(11.1, abs=0.1)
+    assert report.geo.converted == 2
+
+
+def test_a_live_device_says_it_cannot_place_wgs84() -> None:
+    from fgloc.io.live.protocols.base import FrameError
+    from fgloc.io.live.protocols.jsonl import JsonlDecoder
+
+    line = json.dumps({"type": "geo_fix", "t": 0, "id": "u", "lla": [1, 2, 3], "sigma": 1})
+    with pytest.raises(FrameError, match="WGS84"):
+        JsonlDecoder.parse_frame(line.encode())

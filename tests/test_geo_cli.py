@@ -73,3 +73,18 @@ def test_a_users_tracks_geojson_is_never_replaced(
     assert run_main(["track", str(geo_log), "--out", str(out), "--wgs84"], monkeypatch) == 2
     one_line_error(capsys, "tracks.geojson")
     assert (out / "tracks.geojson").read_text() == "my map\n"
+    assert run_main(["track", str(geo_log), "--out", str(out)], monkeypatch) == 0  # no --wgs84
+    assert (out / "tracks.geojson").read_text() == "my map\n"
+
+
+def test_wgs84_without_an_origin_writes_no_tracks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    log = tmp_path / "enu.jsonl"
+    write_log(log, simulate_trackio(TrackioScenario(seed=1, duration_s=3.0)).records)
+    out = tmp_path / "run"
+    assert run_main(["track", str(log), "--out", str(out), "--wgs84"], monkeypatch) == 0
+    assert "no WGS84 written" in capsys.readouterr().out
+    assert not (out / "tracks.geojson").exists()
+    status = json.loads((out / "status.json").read_text())
+    assert status["wgs84"]["tracks"] is None and status["wgs84"]["estimates_before_an_origin"]

@@ -230,6 +230,8 @@ def report_frame(frame: GeoFrame, geo: GeoTracks | None, out: Path) -> None:
             f"ENU origin {lat:.7f}, {lon:.7f}, {h:.2f} m (from {frame.source}); "
             f"{frame.converted} geo records placed in it"
         )
+    for text in frame.warnings:
+        typer.echo(f"warning: {text}")
     if geo is None:
         return
     if frame.origin is None:

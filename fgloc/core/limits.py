@@ -12,7 +12,7 @@ from typing import Protocol
 
 from fgloc.core.errors import RecordError
 from fgloc.core.reasons import implausible, implausible_sigma
-from fgloc.core.records import RECORD_TYPES, TYPE_NAMES, Anchor, Band, Record
+from fgloc.core.records import RECORD_TYPES, TYPE_NAMES, Anchor, Band, GeoAnchor, Record
 
 
 @dataclass(frozen=True)
@@ -76,7 +76,9 @@ def check_limits(record: Record, limits: PlausibilityLimits = DEFAULT_LIMITS) ->
     decoder) can call it too."""
     for name, band in _TYPE_BANDS[type(record)]:
         value = getattr(record, name)
-        if value is None or (band == "sigma_m" and value == 0 and isinstance(record, Anchor)):
+        if value is None or (
+            band == "sigma_m" and value == 0 and isinstance(record, Anchor | GeoAnchor)
+        ):
             continue  # absent, or an exact anchor
         values = value if isinstance(value, tuple) else (value,)
         for axis, v in enumerate(values):

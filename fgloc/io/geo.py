@@ -24,9 +24,21 @@ import numpy as np
 import pymap3d
 
 from fgloc.core.errors import ConfigError
-from fgloc.core.records import Anchor, Estimate, Fix, GeoAnchor, GeoFix, GeoOrigin, Record, Vec3
+from fgloc.core.records import (
+    TYPE_NAMES,
+    Altitude,
+    Anchor,
+    Estimate,
+    Fix,
+    GeoAnchor,
+    GeoFix,
+    GeoOrigin,
+    Record,
+    Vec3,
+)
 
-MAX_TRACK_POINTS = 100_000  # per node in the GeoJSON; beyond, every other point is dropped
+MAX_TRACK_POINTS = 100_000  # per node in the GeoJSON: beyond, it keeps every other one
+MAX_HEIGHT_M = 1e5  # an origin's height, as a geo record's (`fgloc.io.schema`)
 
 
 def parse_origin(text: str) -> Vec3:
@@ -36,23 +48,35 @@ def parse_origin(text: str) -> Vec3:
         lat, lon, h = (float(p) for p in parts)
     except ValueError:
         raise ConfigError(f"--origin {text!r}: LAT,LON,H in degrees, degrees and metres") from None
-    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and np.isfinite(h)):
-        raise ConfigError(f"--origin {text!r}: latitude -90..90, longitude -180..180")
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and abs(h) <= MAX_HEIGHT_M):
+        raise ConfigError(
+            f"--origin {text!r}: latitude -90..90, longitude -180..180, height within "
+            f"{MAX_HEIGHT_M:g} m"
+        )
     return (lat, lon, h)
 
 
 @dataclass
 class GeoFrame:
     """The log's local ENU frame on the WGS84 ellipsoid: its origin once known, where the
-    origin came from, and how many records were placed in it."""
+    origin came from, how many records were placed in it, and what the reader should say
+    (ENU and geo records mixed with no declared origin; a geo_origin that came too late)."""
 
     origin: Vec3 | None = None
     source: str = ""
     converted: int = 0
+    warnings: list[str] = field(default_factory=list)
+    _enu_seen: str = ""  # the first ENU position record's type, if any
+    _said: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         if self.origin is not None and not self.source:
             self.source = "--origin"
+
+    @property
+    def declared(self) -> bool:
+        """Whether the origin was given (`--origin`, a geo_origin), not taken from the data."""
+        return self.source in ("--origin", "the log's geo_origin record")
 
     def localize(self, record: Record) -> Record:
         """A geo record as its ENU record (the frame's origin set by the first that needs
@@ -60,17 +84,41 @@ class GeoFrame:
         if isinstance(record, GeoOrigin):
             if self.origin is None:
                 self.origin, self.source = record.lla, "the log's geo_origin record"
+            elif tuple(record.lla) != tuple(self.origin):
+                self._say(
+                    "late origin",
+                    f"a geo_origin {list(record.lla)} after the frame was "
+                    f"set (from {self.source}) is not used",
+                )
             return record
         if not isinstance(record, GeoFix | GeoAnchor):
+            if isinstance(record, Fix | Anchor | Altitude) and not self._enu_seen:
+                self._enu_seen = TYPE_NAMES[type(record)]
+                self._check_mixed()
             return record
         if self.origin is None:
             self.origin, self.source = record.lla, f"the first geo record ({record.id})"
+        self._check_mixed()
         xyz = self.to_enu(record.lla)
         self.converted += 1
         extra = record.extra | {"lla": list(record.lla)}
         if isinstance(record, GeoFix):
             return Fix(record.t, record.id, xyz, record.sigma, extra)
         return Anchor(record.id, xyz, record.sigma, extra)
+
+    def _check_mixed(self) -> None:
+        if self._enu_seen and self.origin is not None and not self.declared:
+            self._say(
+                "mixed",
+                f"{self._enu_seen} records in ENU beside geo records, and no "
+                f"geo_origin or --origin: they are taken in the frame of {self.source}, "
+                "which is probably not theirs",
+            )
+
+    def _say(self, key: str, text: str) -> None:
+        if key not in self._said:
+            self._said.add(key)
+            self.warnings.append(text)
 
     def to_enu(self, lla: Vec3) -> Vec3:
         assert self.origin is not None
@@ -90,17 +138,25 @@ class GeoFrame:
             "origin_lla": list(self.origin) if self.origin else None,
             "origin_from": self.source,
             "geo_records": self.converted,
+            "warnings": list(self.warnings),
         }
+
+
+@dataclass
+class _Track:
+    points: list[tuple[float, float, float, float]] = field(default_factory=list)  # t, lon...
+    stride: int = 1  # every `stride`-th estimate of the node is kept
+    seen: int = 0
 
 
 @dataclass
 class GeoTracks:
     """Estimates given back in WGS84: each estimate's `lla`, and every node's track for a
-    GeoJSON file (at most `MAX_TRACK_POINTS` a node: beyond, every other point is dropped)."""
+    GeoJSON file. A node's track keeps every `stride`-th estimate, the stride doubling (and
+    every other point kept) each time it would pass `MAX_TRACK_POINTS`."""
 
     frame: GeoFrame
-    tracks: dict[str, list[tuple[float, float, float]]] = field(default_factory=dict)
-    thinned: dict[str, int] = field(default_factory=dict)
+    tracks: dict[str, _Track] = field(default_factory=dict)
     without_origin: int = 0
 
     def annotate(self, estimates: Sequence[Estimate]) -> list[Estimate]:
@@ -117,27 +173,43 @@ class GeoTracks:
         for est, (lat, lon, h) in zip(rows, lla, strict=True):
             point = (round(float(lat), 9), round(float(lon), 9), round(float(h), 4))
             out.append(_with_extra(est, {"lla": list(point)}))
-            track = self.tracks.setdefault(est.id, [])
-            track.append((point[1], point[0], point[2]))  # GeoJSON: longitude first
-            if len(track) > MAX_TRACK_POINTS:
-                self.tracks[est.id] = track[::2]
-                self.thinned[est.id] = self.thinned.get(est.id, 1) * 2
+            self._keep(est.id, est.t, point)
         return out
 
+    def _keep(self, node: str, t: float, lla: tuple[float, float, float]) -> None:
+        track = self.tracks.setdefault(node, _Track())
+        if track.seen % track.stride == 0:
+            track.points.append((t, lla[1], lla[0], lla[2]))  # GeoJSON: longitude first
+            if len(track.points) > MAX_TRACK_POINTS:
+                track.points = track.points[::2]
+                track.stride *= 2
+        track.seen += 1
+
     def geojson(self) -> str:
-        """A FeatureCollection: one LineString (a Point for one estimate) per node."""
+        """A FeatureCollection: one LineString (a Point for one estimate) per node, its
+        points in time order (an online run writes a node's estimates as they come)."""
         features = []
-        for node, coords in sorted(self.tracks.items()):
+        for node, track in sorted(self.tracks.items()):
+            points = sorted(track.points)
+            coords = [[lon, lat, h] for _, lon, lat, h in points]
             geometry = (
-                {"type": "Point", "coordinates": list(coords[0])}
+                {"type": "Point", "coordinates": coords[0]}
                 if len(coords) == 1
-                else {"type": "LineString", "coordinates": [list(c) for c in coords]}
+                else {"type": "LineString", "coordinates": coords}
             )
-            props: dict[str, object] = {"id": node, "points": len(coords)}
-            if node in self.thinned:
-                props["every_nth_estimate"] = self.thinned[node]
+            props: dict[str, object] = {
+                "id": node,
+                "points": len(coords),
+                "t_first": points[0][0],
+                "t_last": points[-1][0],
+                "every_nth_estimate": track.stride,
+            }
             features.append({"type": "Feature", "properties": props, "geometry": geometry})
-        doc = {"type": "FeatureCollection", "features": features, "properties": self.frame.report()}
+        doc = {
+            "type": "FeatureCollection",
+            "features": features,
+            "properties": self.frame.report(),
+        }
         return json.dumps(doc) + "\n"
 
 

@@ -347,7 +347,10 @@ def _parse_line(
         if not text:
             report.blank += 1
             return None
-        record = report.geo.localize(parse_record(_decode(text), limits))
+        parsed = parse_record(_decode(text), limits)
+        record = report.geo.localize(parsed)
+        if record is not parsed:  # a geo record, now in ENU: the ENU bands hold for it too
+            check_limits(record, limits)
     except RecordError as err:
         bad(line_no, str(err), _preview(line))
         return None

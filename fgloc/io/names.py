@@ -53,12 +53,10 @@ def folder_name(text: str) -> str:
     return name
 
 
-ESTIMATES = Product(
-    "estimates",
-    ("estimates.jsonl", "status.json", "config.yaml", "tum", "tracks.geojson"),
-    ("tum",),
-)
-GEOJSON_NAME = "tracks.geojson"  # `--wgs84`: every node's track in WGS84
+ESTIMATES = Product("estimates", ("estimates.jsonl", "status.json", "config.yaml", "tum"), ("tum",))
+# `--wgs84`: every node's track in WGS84, listed in ESTIMATES' group only when it is written
+# (a user's own file of that name is refused then, never otherwise)
+GEOJSON_NAME = "tracks.geojson"
 RECORDING = Product("recording", ("recording.rrd",))
 LIVE_LOG = Product("live-log", ("log.jsonl",))
 CAPTURES = Product("captures", ("capture.*.fgcap",))

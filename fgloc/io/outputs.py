@@ -181,6 +181,13 @@ class RunOutputs:
         self.folder = prepare_output_dir(out_dir, inputs)
         self.out_dir = out_dir
         self.geo = geo  # `--wgs84`: each estimate's `lla`, and DIR/tracks.geojson at the end
+        if geo is not None and os.path.lexists(out_dir / GEOJSON_NAME):
+            # fgloc's own earlier one went with the folder's estimates group: this is a user's
+            self.folder.close()
+            raise UnsafeOutputError(
+                f"{out_dir / GEOJSON_NAME} was not written by fgloc: --wgs84 would replace it "
+                "(move it, or use another --out)"
+            )
         try:
             write_text_atomic(out_dir / CONFIG_NAME, config_yaml)
             self._estimates = AppendFile(out_dir / ESTIMATES_NAME, exclusive=True)
@@ -209,12 +216,14 @@ class RunOutputs:
         self.count += len(rows)
 
     def _geojson(self) -> dict[str, Any]:
-        """Write DIR/tracks.geojson; what `status.json` says of it."""
+        """Write DIR/tracks.geojson (none without an origin); what `status.json` says."""
         assert self.geo is not None
-        self.folder.add(GEOJSON_NAME, ESTIMATES.group)
-        write_text_atomic(self.out_dir / GEOJSON_NAME, self.geo.geojson())
+        written = self.geo.frame.origin is not None
+        if written:
+            self.folder.add(GEOJSON_NAME, ESTIMATES.group)
+            write_text_atomic(self.out_dir / GEOJSON_NAME, self.geo.geojson())
         return {
-            "tracks": GEOJSON_NAME,
+            "tracks": GEOJSON_NAME if written else None,
             "nodes": len(self.geo.tracks),
             "estimates_before_an_origin": self.geo.without_origin,
         }

@@ -98,12 +98,14 @@ def read_records(
     strict: bool = False,
     limits: PlausibilityLimits = DEFAULT_LIMITS,
     origin: Vec3 | None = None,
+    geo: GeoFrame | None = None,
 ) -> tuple[Iterator[Record], ReadReport]:
     """A lazy stream of the good records of a log (or a serial port) and its read report;
     a value outside `limits` (the configuration's `limits` section) is a bad line. Geo
-    records are placed in ENU about `origin` (WGS84), or the log's own (`fgloc.io.geo`)."""
+    records are placed in ENU about `origin` (WGS84), or the log's own, in `geo` (a frame
+    several logs share) or a frame of this log's (`fgloc.io.geo`)."""
     source = open_source(spec)
-    report = ReadReport(source=source.name, geo=GeoFrame(origin))
+    report = ReadReport(source=source.name, geo=geo if geo is not None else GeoFrame(origin))
     return iter_records(source.lines(), report, strict=strict, limits=limits), report
 
 

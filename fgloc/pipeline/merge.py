@@ -225,12 +225,14 @@ def merge_logs(paths: list[str], limits: Any = None) -> tuple[Iterator[Record], 
     bands (the configuration's `limits` section; None: the reader's defaults)."""
     import heapq
 
+    from fgloc.io.geo import GeoFrame
     from fgloc.io.logformat import DEFAULT_LIMITS, ReadReport
     from fgloc.pipeline.loop import read_records
 
     bands = DEFAULT_LIMITS if limits is None else limits
-    streams, reports = zip(*(read_records(p, limits=bands) for p in paths), strict=True)
-    report = ReadReport(source=", ".join(paths))
+    frame = GeoFrame()  # one ENU frame for every file's geo records
+    streams, reports = zip(*(read_records(p, limits=bands, geo=frame) for p in paths), strict=True)
+    report = ReadReport(source=", ".join(paths), geo=frame)
 
     def keyed(i: int, records: Iterator[Record]) -> Iterator[tuple[float, int, Record]]:
         for r in records:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import json
 
 from fgloc.core.errors import RecordError
-from fgloc.core.records import Record, record_time
+from fgloc.core.records import GeoAnchor, GeoFix, GeoOrigin, Record, record_time
 from fgloc.io.live.protocols.base import FrameError, SourceContext, register
 from fgloc.io.live.protocols.lines import LineDecoder
 from fgloc.io.logformat import MAX_LATE_S, parse_record
@@ -38,11 +38,15 @@ class JsonlDecoder(LineDecoder):
         if not text:
             return None
         try:
-            return parse_record(json.loads(text))
+            record = parse_record(json.loads(text))
         except RecordError as err:
             raise FrameError(str(err)) from err
         except (ValueError, RecursionError) as err:
             raise FrameError(f"not JSON ({type(err).__name__})") from err
+        if isinstance(record, GeoFix | GeoAnchor | GeoOrigin):
+            # a live source has no log-wide frame to place WGS84 in (docs/log-format.md)
+            raise FrameError("WGS84 records are read from log files, not live devices")
+        return record
 
     def _feed(self, data: bytes, t: float) -> list[Record]:
         out = []
