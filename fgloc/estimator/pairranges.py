@@ -5,10 +5,11 @@ uniform over 20 m. NLOS only lengthens a range, so a pair's median is too long b
 share times the excess; the mixture's level is not.
 
 `los_level` fits d with the rest, each pair on its own. (Taking d from the survey's geometry
-in the E step instead, and iterating, was measured and lost: `fgloc bench survey`, seeds 2-4,
-the median run's 3-D median error 0.031 -> 0.040 m with heights given, and the share of
-anchors inside their 95 % ellipsoid fell from 82-100 % to 0-100 %: the geometry's errors
-feed back into the levels and their counts.)
+in the E step instead, and iterating, was measured on an uncommitted variant and lost:
+`fgloc bench survey`, seeds 2-4, clean/typical/harsh, heights given, the median run's 3-D
+median error 0.031 -> 0.040 m, and the share of anchors inside their 95 % ellipsoid 93 ->
+39 % on average over the 36 runs: the geometry's errors feed back into the levels and their
+counts.)
 """
 
 from __future__ import annotations
