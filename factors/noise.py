@@ -59,7 +59,7 @@ def huber_weights(z: np.ndarray, k: float | np.ndarray) -> np.ndarray:
     return np.where(a <= k, 1.0, k / np.maximum(a, 1e-12))
 
 
-def huber_cost(z: np.ndarray, k: float) -> np.ndarray:
+def huber_cost(z: np.ndarray, k: float | np.ndarray) -> np.ndarray:
     """The Huber loss of residuals divided by their sigmas: z^2 / 2 within `k`, linear
     beyond (what a robust least-squares fit at width `k` minimises)."""
     a = np.abs(z)

@@ -54,6 +54,17 @@ def _known(*names: str, layout: dict = LAYOUT) -> dict[str, KnownPoint]:
     return {m: KnownPoint(layout[m]) for m in names}
 
 
+def _flat_pairs(seed: int) -> tuple[dict, list[PairRange]]:
+    """The layout with every height within 1 cm of 2.5 m, and its pairs with 2 cm noise."""
+    flat = {m: (p[0], p[1], 2.5 + 0.01 * (i % 2)) for i, (m, p) in enumerate(LAYOUT.items())}
+    rng = np.random.default_rng(seed)
+    pairs = [
+        PairRange(p.a, p.b, p.range_m + float(rng.normal(0, 0.02)), 0.02, 100)
+        for p in _pairs(layout=flat)
+    ]
+    return flat, pairs
+
+
 def test_exact_ranges_with_a_common_bias_give_the_layout_and_the_bias() -> None:
     survey = survey_anchors(_pairs(bias=0.12), _known("A", "B", "C"), heights=None)
     # three known points leave the mirror through their plane: the heights' rule picks one,
@@ -112,12 +123,7 @@ def test_a_declared_frame_puts_its_anchors_on_its_axes() -> None:
 def test_a_flat_layout_does_not_claim_its_heights() -> None:
     """Anchors in one plane (heights within 1 cm): ranges cannot place them out of it, and
     their covariance says so along the plane's normal (not along it)."""
-    flat = {m: (p[0], p[1], 2.5 + 0.01 * (i % 2)) for i, (m, p) in enumerate(LAYOUT.items())}
-    rng = np.random.default_rng(5)
-    pairs = [
-        PairRange(p.a, p.b, p.range_m + float(rng.normal(0, 0.02)), 0.02, 100)
-        for p in _pairs(layout=flat)
-    ]
+    flat, pairs = _flat_pairs(seed=5)
     survey = survey_anchors(pairs, _known("A", "B", "C", layout=flat))
     assert survey.flat_sigma_m > 0.1
     for name in "DEFG":
@@ -302,12 +308,7 @@ def test_four_known_points_decide_when_both_reflections_meet() -> None:
 
 
 def test_a_flat_layout_without_heights_is_undetermined() -> None:
-    flat = {m: (p[0], p[1], 2.5 + 0.01 * (i % 2)) for i, (m, p) in enumerate(LAYOUT.items())}
-    rng = np.random.default_rng(7)
-    pairs = [
-        PairRange(p.a, p.b, p.range_m + float(rng.normal(0, 0.02)), 0.02, 100)
-        for p in _pairs(layout=flat)
-    ]
+    flat, pairs = _flat_pairs(seed=7)
     survey = survey_anchors(pairs, _known("A", "B", "C", layout=flat))
     assert not any(survey.anchors[m].determined for m in "DEFG")
     assert all(survey.anchors[m].determined for m in "ABC")

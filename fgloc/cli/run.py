@@ -247,12 +247,11 @@ def surveyed(
     without a file); the file's bad lines are skipped and said (`strict`: an error)."""
     if anchors is None:
         return records
-    from fgloc.pipeline.survey import read_anchors, with_anchors
+    from fgloc.pipeline.survey import bad_lines_said, read_anchors, with_anchors
 
     found, report = read_anchors(anchors, strict=strict)
     if report.bad:
-        first = report.first_bad[0].line_no if report.first_bad else "?"
-        typer.echo(f"{anchors}: {report.bad} bad lines skipped (the first at line {first})")
+        typer.echo(f"{anchors}{bad_lines_said(report)}")
     return with_anchors(records, found, lambda text: typer.echo(f"{anchors}: {text}"))
 
 

@@ -85,9 +85,7 @@ SHOW_AT_MOST = 20  # ids or pairs listed on one line
 
 def report_lines(survey: Survey, gathered: AnchorRanges, report: ReadReport) -> list[str]:
     """What `fgloc survey` says of a survey."""
-    first = report.first_bad[0] if report.first_bad else None
-    where = f" (the first at line {first.line_no}: {first.reason})" if first else ""
-    lines = [f"{report.source}: {report.records} records, {report.bad} bad lines skipped{where}"]
+    lines = [report.summary()]
     lines.append(", ".join(f"{n} {what}" for what, n in sorted(gathered.counts.items())))
     lines.append(
         f"{len(survey.anchors)} anchors from {survey.pairs_used} pairs; range bias "

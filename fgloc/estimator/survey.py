@@ -32,7 +32,7 @@ that plane, and the survey says so.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Literal
 
 import gtsam
@@ -41,10 +41,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 
 from factors.biased_range import biased_range_factor
+from factors.noise import huber_cost, huber_weights
 from fgloc.core.errors import ConfigError
-from fgloc.estimator.pairranges import PairRange
-
-MAD_TO_SIGMA = 1.4826
+from fgloc.estimator.pairranges import MAD_TO_SIGMA, PairRange
 
 
 @dataclass(frozen=True)
@@ -279,7 +278,6 @@ class _Solved:
     scale: float
     weights: np.ndarray
     graph: gtsam.NonlinearFactorGraph
-    used: list[PairRange]  # the pairs as the solution left them (their levels)
 
 
 @dataclass
@@ -341,7 +339,7 @@ class _Problem:
 
     def solve(self, x0: np.ndarray) -> _Solved:
         """LM from `x0`, the pairs re-weighed at each solution until the weights settle."""
-        cfg, prob = self.cfg, replace(self, used=list(self.used))
+        cfg = self.cfg
         values = gtsam.Values()
         for i in range(len(self.placed)):
             values.insert(_key(i), x0[i])
@@ -351,52 +349,49 @@ class _Problem:
         unknowns = 3 * len(self.placed) - fixed + int(cfg.estimate_bias) - len(self.heights)
         redundancy = max(len(self.used) - max(unknowns, 0), 1)
         scale, weights = cfg.start_scale_m, np.ones(len(self.used))
+        spread2 = self.spread2()
         for _ in range(cfg.reweighs):
-            spread2 = prob.spread2()
-            graph = prob.graph(x0, np.sqrt(scale**2 + spread2) / np.sqrt(weights))
+            graph = self.graph(x0, np.sqrt(scale**2 + spread2) / np.sqrt(weights))
             values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-            r = prob.residuals(values)
+            r = self.residuals(values)
             mad = MAD_TO_SIGMA * float(np.median(np.abs(r - np.median(r))))
             # a fit's residuals are smaller than the errors by the unknowns it took
             scale = max(mad * float(np.sqrt(len(self.used) / redundancy)), cfg.min_scale_m)
-            new = self._weights(r / np.sqrt(scale**2 + spread2))
+            new = huber_weights(*self._widths(r / np.sqrt(scale**2 + spread2)))
             settled = bool(np.allclose(new, weights, atol=1e-3))
             weights = new
             if settled:
                 break
-        spread2 = prob.spread2()
-        graph = prob.graph(x0, np.sqrt(scale**2 + spread2) / np.sqrt(weights))
+        graph = self.graph(x0, np.sqrt(scale**2 + spread2) / np.sqrt(weights))
         values = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
-        solved = _Solved(values, 0.0, scale, weights, graph, prob.used)
-        solved.cost = prob.cost(solved, scale)
+        solved = _Solved(values, 0.0, scale, weights, graph)
+        solved.cost = self.cost(solved, scale)
         return solved
 
     def cost(self, s: _Solved, scale: float) -> float:
         """The robust chi-square of a solution's ranges at `scale`."""
-        prob = replace(self, used=s.used)
-        z = prob.residuals(s.values) / np.sqrt(scale**2 + prob.spread2())
-        k = np.where(z > 0, self.cfg.long_k, self.cfg.short_k)
-        return float(np.sum(np.where(np.abs(z) <= k, z**2, 2 * k * np.abs(z) - k**2)))
+        z = self.residuals(s.values) / np.sqrt(scale**2 + self.spread2())
+        return float(np.sum(2.0 * huber_cost(*self._widths(z))))
 
     def spread2(self) -> np.ndarray:
         """Each pair's level's variance from its own samples."""
         return np.array([p.spread_m**2 / max(p.count, 1) for p in self.used])
 
-    def _weights(self, z: np.ndarray) -> np.ndarray:
-        k = np.where(z > 0, self.cfg.long_k, self.cfg.short_k)
-        return np.where(np.abs(z) <= k, 1.0, k / np.maximum(np.abs(z), 1e-12))
+    def _widths(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Whitened residuals and each one's kernel width: narrower for a longer pair."""
+        return z, np.where(z > 0, self.cfg.long_k, self.cfg.short_k)
 
     def result(
         self, s: _Solved, how: str, decided: bool, delta: float, unreached: list[str]
     ) -> Survey:
-        cfg, values, prob = self.cfg, s.values, replace(self, used=s.used)
+        cfg, values = self.cfg, s.values
         marginals = gtsam.Marginals(s.graph, values)
         links = dict.fromkeys(self.placed, 0)
-        for p in prob.used:
+        for p in self.used:
             links[p.a] += 1
             links[p.b] += 1
         at = np.array([values.atPoint3(_key(i)) for i in range(len(self.placed))])
-        flat, normal = prob._flatness(at, s.scale)
+        flat, normal = self._flatness(at, s.scale)
         anchors = {}
         for m, i in self.sub.items():
             cov = np.asarray(marginals.marginalCovariance(_key(i)), dtype=float)
@@ -413,9 +408,9 @@ class _Problem:
             )
             known = m in self.known and self.frame is None
             anchors[m] = SurveyedAnchor(m, at[i].copy(), cov, known, links[m], determined)
-        r = prob.residuals(values)
+        r = self.residuals(values)
         low = [
-            (p.a, p.b, float(e)) for p, w, e in zip(prob.used, s.weights, r, strict=True) if w < 0.5
+            (p.a, p.b, float(e)) for p, w, e in zip(self.used, s.weights, r, strict=True) if w < 0.5
         ]
         bias = bias_sigma = 0.0
         if cfg.estimate_bias:
@@ -424,7 +419,7 @@ class _Problem:
         given = {m: np.asarray(k.xyz, dtype=float) for m, k in self.known.items()}
         misfit = [
             (p.a, p.b, p.range_m - bias - float(np.linalg.norm(given[p.a] - given[p.b])))
-            for p in prob.used
+            for p in self.used
             if self.frame is None and p.a in given and p.b in given
         ]
         return Survey(

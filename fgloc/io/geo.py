@@ -17,8 +17,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pymap3d
@@ -36,9 +35,9 @@ from fgloc.core.records import (
     Record,
     Vec3,
 )
+from fgloc.io.schema import LLA_HEIGHT_M  # an origin's height is bounded as a record's
 
 MAX_TRACK_POINTS = 100_000  # per node in the GeoJSON: beyond, it keeps every other one
-MAX_HEIGHT_M = 1e5  # an origin's height, as a geo record's (`fgloc.io.schema`)
 
 
 def parse_origin(text: str) -> Vec3:
@@ -48,10 +47,10 @@ def parse_origin(text: str) -> Vec3:
         lat, lon, h = (float(p) for p in parts)
     except ValueError:
         raise ConfigError(f"--origin {text!r}: LAT,LON,H in degrees, degrees and metres") from None
-    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and abs(h) <= MAX_HEIGHT_M):
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and abs(h) <= LLA_HEIGHT_M):
         raise ConfigError(
             f"--origin {text!r}: latitude -90..90, longitude -180..180, height within "
-            f"{MAX_HEIGHT_M:g} m"
+            f"{LLA_HEIGHT_M:g} m"
         )
     return (lat, lon, h)
 
@@ -172,7 +171,7 @@ class GeoTracks:
         out = []
         for est, (lat, lon, h) in zip(rows, lla, strict=True):
             point = (round(float(lat), 9), round(float(lon), 9), round(float(h), 4))
-            out.append(_with_extra(est, {"lla": list(point)}))
+            out.append(replace(est, extra=est.extra | {"lla": list(point)}))
             self._keep(est.id, est.t, point)
         return out
 
@@ -211,11 +210,3 @@ class GeoTracks:
             "properties": self.frame.report(),
         }
         return json.dumps(doc) + "\n"
-
-
-def _with_extra(est: Estimate, more: dict[str, object]) -> Estimate:
-    return Estimate(est.t, est.id, est.xyz, est.cov, est.vel, est.yaw, est.rpy, est.extra | more)
-
-
-def geojson_path(out_dir: Path) -> Path:
-    return out_dir / "tracks.geojson"

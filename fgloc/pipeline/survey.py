@@ -44,6 +44,9 @@ class AnchorRanges:
     def count(self, what: str) -> None:
         self.counts[what] = self.counts.get(what, 0) + 1
 
+    def is_anchor(self, node: str) -> bool:
+        return node in self.anchors or node in self.exchange_ends
+
     def anchor_ids(self) -> set[str]:
         return set(self.anchors) | self.exchange_ends
 
@@ -61,8 +64,7 @@ def gather(records: Iterable[Record]) -> AnchorRanges:
         elif isinstance(rec, Range):
             # a range counts once both its ends are known as anchors (by their records or
             # exchanges before it): a tag's or a UAV's ranges are not kept
-            ids = out.anchors.keys() | out.exchange_ends
-            if rec.a not in ids or rec.b not in ids:
+            if not (out.is_anchor(rec.a) and out.is_anchor(rec.b)):
                 continue
             if _room(out, rec.a, rec.b) and out.table.add(rec.a, rec.b, rec.range):
                 out.count("range records")
@@ -150,7 +152,7 @@ def survey_log(
         survey, gathered = survey_records(lines, known, frame, config, heights)
     except ConfigError as err:
         if report.bad:
-            raise ConfigError(f"{err}{_bad_lines(report)}") from err
+            raise ConfigError(f"{err}{bad_lines_said(report)}") from err
         raise
     return survey, gathered, report
 
@@ -185,12 +187,13 @@ def read_anchors(path: str | Path, strict: bool = False) -> tuple[dict[str, Anch
     records, report = read_log(path, strict=strict)
     anchors = {r.id: r for r in records if isinstance(r, Anchor)}
     if not anchors:
-        raise ConfigError(f"{path}: no anchor records{_bad_lines(report)}")
+        raise ConfigError(f"{path}: no anchor records{bad_lines_said(report)}")
     return anchors, report
 
 
-def _bad_lines(report: ReadReport) -> str:
-    """`, N bad lines skipped (the first at line L: why)` where a read skipped any."""
+def bad_lines_said(report: ReadReport) -> str:
+    """`, N bad lines skipped (the first at line L: why)` where a read skipped any: for a
+    one-line message (`ReadReport.summary` is the report in full)."""
     if not report.bad:
         return ""
     first = report.first_bad[0] if report.first_bad else None
