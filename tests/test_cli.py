@@ -270,8 +270,8 @@ def _leaf_commands() -> list[tuple[str, Any]]:
 def test_every_command_takes_config_and_one_spelling_per_concept() -> None:
     leaves = _leaf_commands()
     assert (
-        len(leaves) == 41
-    )  # with bench badinput and kept (issue 24), speed (issue 25), survey (26)
+        len(leaves) == 42
+    )  # with bench badinput and kept (issue 24), speed (issue 25), survey, import rosbag (26)
     for name, command in leaves:
         opts = {o for p in command.params for o in getattr(p, "opts", [])}
         assert "--config" in opts, name

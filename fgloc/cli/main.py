@@ -24,6 +24,7 @@ from fgloc.cli import (
     mirror,
     network,
     protocol,
+    rosbag,
     run,
     simulate,
     survey,
@@ -128,6 +129,7 @@ add(simulate_app, "locate3d", network.simulate_locate3d_cmd)
 add(simulate_app, "sweep", floors.simulate_sweep_cmd)
 add(simulate_app, "camera", virtual.simulate_camera_cmd)
 add(import_app, "plaza", simulate.import_plaza_cmd)
+add(import_app, "rosbag", rosbag.import_rosbag_cmd)
 
 ACCURACY, SPEED, ROBUST = "Accuracy", "Speed and scale", "Robustness"
 add(bench_app, "trackio", bench.bench_trackio, ACCURACY)
