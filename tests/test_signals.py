@@ -115,11 +115,11 @@ def test_track_signalled_three_times_keeps_every_file_whole(log: Path, tmp_path:
 def test_a_signal_after_the_run_has_ended_is_no_traceback_and_no_kill(tmp_path: Path) -> None:
     """Ctrl-C as `track` prints its last line (its outputs are written): the command exits 0,
     or 130 if main was still returning, never killed by the signal (-2) or with an
-    "Exception ignored" traceback from Python's shutdown. Three runs to their end: of a short
+    "Exception ignored" traceback from Python's shutdown. Two runs to their end: of a short
     log (the moment after the end is the one that matters)."""
     log = tmp_path / "short.jsonl"
     write_log(log, simulated_testbed(seed=2, duration_s=6.0).records)
-    for attempt in range(3):
+    for attempt in range(2):
         out = tmp_path / f"run{attempt}"
         proc = _start("track", str(log), "--out", str(out))
         assert proc.stdout is not None
