@@ -328,3 +328,21 @@ def test_a_gated_range_comes_back_with_its_round_not_in_a_list_of_the_frontend()
     assert [r.flag for r in result.residuals if r.range_m == 80.0] == ["outlier"]
     assert tracker.update([]).residuals == []  # the next round starts afresh
     assert not hasattr(tracker.frontend, "round_outliers")
+
+
+def test_an_indeterminate_estimate_after_an_update_is_no_crash() -> None:
+    """A UAV ranged once to an anchor and twice to a node that is not one, beside one fix:
+    iSAM2's update goes through, its back-substitution meets an indeterminate system (found
+    by a probe of `import rosbag`: a traceback from `track`). The estimate is then the
+    linearisation point, and the run goes on."""
+    from fgloc.core.records import Anchor, Fix
+
+    records = [
+        Anchor("beacon1", (0.0, 0.0, 0.0)),
+        Range(1000.0, "uav", "beacon2", 6.0, 0.1),
+        Fix(1000.32, "uav", (0.0, 0.0, 0.0), (2.0, 2.0, 3.0)),
+        Range(1000.4, "uav", "beacon1", 5.02, 0.1),
+        Range(1001.8, "uav", "beacon2", 6.09, 0.1),
+    ]
+    summary = run_online(records, load_config(), ReadReport(), keep_estimates=True)
+    assert summary.estimates and all(e.id == "uav" for e in summary.estimates)

@@ -3,7 +3,7 @@ memory) and a whole-history iSAM2 (offline). Both take a GraphDelta per update."
 
 from __future__ import annotations
 
-from typing import SupportsFloat, SupportsIndex, SupportsInt
+from typing import Any, SupportsFloat, SupportsIndex, SupportsInt
 
 import gtsam
 import numpy as np
@@ -52,6 +52,24 @@ def _isam_params(
 
 def _newest(stamps: Stamps) -> float:
     return max((float(v) for v in stamps.values()), default=-np.inf)
+
+
+def _estimate(solver: Any, keys: list[int] | None = None) -> gtsam.Values:
+    """An iSAM2's (or fixed-lag smoother's) estimate; where back-substitution meets an
+    indeterminate system that the update let through (a node ranged once, to a node that is
+    not an anchor, beside a single fix), the linearisation point: the last values that solved,
+    never a crash."""
+    try:
+        return solver.calculateEstimate(keys) if keys is not None else solver.calculateEstimate()
+    except RuntimeError:
+        isam = solver.getISAM2() if hasattr(solver, "getISAM2") else solver
+        theta = isam.getLinearizationPoint()
+        if keys is None:
+            return gtsam.Values(theta)
+        out = gtsam.Values()
+        for k in keys:
+            out.insert(k, theta.atPoint3(k))
+        return out
 
 
 def _recovered(
@@ -171,7 +189,7 @@ class FixedLagBackend:
         old = self.smoother
         stored = old.getFactors()
         factors, theta = _recovered(
-            stored, stored.nrFactors(), old.calculateEstimate(), GraphDelta()
+            stored, stored.nrFactors(), _estimate(old), GraphDelta()
         )
         stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         fresh = self._new_smoother("CHOLESKY")
@@ -191,7 +209,7 @@ class FixedLagBackend:
 
     def estimate(self) -> gtsam.Values:
         """The current estimate of every state in the window."""
-        return self.smoother.calculateEstimate()
+        return _estimate(self.smoother)
 
     def holds(self, index: int) -> bool:
         """The solver's graph still has the factor at `index` (not marginalised out)."""
@@ -210,7 +228,7 @@ class FixedLagBackend:
         and values already; neither is added twice)."""
         old = self.smoother
         factors, theta = _recovered(
-            old.getFactors(), factors_before, old.calculateEstimate(), delta
+            old.getFactors(), factors_before, _estimate(old), delta
         )
         all_stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         all_stamps.update(stamps)
@@ -234,7 +252,7 @@ class FixedLagBackend:
     def points(self, keys: list[int]) -> dict[int, np.ndarray]:
         if not keys:
             return {}
-        values = self.smoother.calculateEstimate(keys)
+        values = _estimate(self.smoother, keys)
         return {k: values.atPoint3(k) for k in keys}
 
     def covariances(self, keys: list[int]) -> dict[int, np.ndarray]:
@@ -292,7 +310,7 @@ class FullBackend:
     def _rebuild(self, delta: GraphDelta, factors_before: int) -> None:
         old = self.isam
         factors, theta = _recovered(
-            old.getFactorsUnsafe(), factors_before, old.calculateEstimate(), delta
+            old.getFactorsUnsafe(), factors_before, _estimate(old), delta
         )
         self.isam = gtsam.ISAM2(_isam_params(*self._settings, "QR"))
         self.isam.update(factors, theta)
@@ -308,7 +326,7 @@ class FullBackend:
     def points(self, keys: list[int]) -> dict[int, np.ndarray]:
         if not keys:
             return {}
-        values = self.isam.calculateEstimate(sorted(set(keys)))
+        values = _estimate(self.isam, sorted(set(keys)))
         return {k: values.atPoint3(k) for k in keys}
 
     def all_values(self) -> gtsam.Values:
