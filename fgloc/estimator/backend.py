@@ -188,9 +188,7 @@ class FixedLagBackend:
         """The window rebuilt with Cholesky; if that fails too, QR stays for two more lags."""
         old = self.smoother
         stored = old.getFactors()
-        factors, theta = _recovered(
-            stored, stored.nrFactors(), _estimate(old), GraphDelta()
-        )
+        factors, theta = _recovered(stored, stored.nrFactors(), _estimate(old), GraphDelta())
         stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         fresh = self._new_smoother("CHOLESKY")
         try:
@@ -227,9 +225,7 @@ class FixedLagBackend:
         """A new smoother over the window (the failed update may have stored its factors
         and values already; neither is added twice)."""
         old = self.smoother
-        factors, theta = _recovered(
-            old.getFactors(), factors_before, _estimate(old), delta
-        )
+        factors, theta = _recovered(old.getFactors(), factors_before, _estimate(old), delta)
         all_stamps: Stamps = {k: float(v) for k, v in old.timestamps().items()}
         all_stamps.update(stamps)
         self.smoother = self._new_smoother("QR")
@@ -309,9 +305,7 @@ class FullBackend:
 
     def _rebuild(self, delta: GraphDelta, factors_before: int) -> None:
         old = self.isam
-        factors, theta = _recovered(
-            old.getFactorsUnsafe(), factors_before, _estimate(old), delta
-        )
+        factors, theta = _recovered(old.getFactorsUnsafe(), factors_before, _estimate(old), delta)
         self.isam = gtsam.ISAM2(_isam_params(*self._settings, "QR"))
         self.isam.update(factors, theta)
         self.recoveries += 1
