@@ -21,8 +21,9 @@ from fgloc.core.errors import LogFormatError, UnsafeOutputError
 from fgloc.core.records import Anchor, Fix, Range
 from fgloc.io.live.mapping import MappingError
 from fgloc.io.logformat import read_log
-from fgloc.io.rosbag import describe_bag, import_rosbag
+from fgloc.io.rosbag import import_rosbag
 from fgloc.io.rosmap import bag_map_from_json, euler_angle
+from fgloc.io.rosread import describe_bag
 
 FORMATS = ("ros1", "sqlite3", "mcap")
 UWB_RANGE = "float64 distance\nstring peer\n"
@@ -509,3 +510,151 @@ def test_message_types_the_bag_lacks_come_from_the_map(tmp_path: Path) -> None:
     path = _bag(tmp_path, "ros1", n=1)
     with pytest.raises(MappingError, match=r"not a \.msg definition"):
         describe_bag(path, {"x/msg/Y": "float64 ][ nonsense"})
+
+
+# -- a helper's hostile probe, kept fixed --------------------------------------------------------
+
+
+def test_a_failed_import_leaves_no_log_that_looks_whole_and_a_map_error_touches_nothing(
+    tmp_path: Path,
+) -> None:
+    bad = Bag(tmp_path / "bad", "mcap")
+    _fill(bad, n=4)
+    items = [bad.msg("fgloc_test/msg/UwbRange", distance=-1.0, peer="beacon1")]
+    msg = bad.msg("fgloc_test/msg/UwbRanges", header=bad.header(1000.5), tag="7", ranges=items)
+    bad.add("/uwb/ranges", "fgloc_test/msg/UwbRanges", 1000.5, msg)
+    path = bad.write()
+    out = tmp_path / "out"
+    with pytest.raises(LogFormatError):
+        import_rosbag(path, bag_map_from_json(MAP), out, strict=True)
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == []
+    good = import_rosbag(path, bag_map_from_json(MAP), out)
+    data = good.log_path.read_bytes()
+    wrong = json.loads(json.dumps(MAP))
+    wrong["topics"]["/mocap"]["fields"]["xyz"][2] = "pose.position.q"
+    with pytest.raises(MappingError, match="no field 'q'"):
+        import_rosbag(path, bag_map_from_json(wrong), out)
+    assert good.log_path.read_bytes() == data  # checked before anything was replaced
+
+
+def test_a_signal_stops_the_import(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C lands wherever it lands: in a record's checks, say; it is never counted as a
+    bad message and the import stops, leaving no partial log."""
+    import fgloc.io.rosbag as rosbag
+    from fgloc.core.errors import Interrupted
+
+    path = _bag(tmp_path, "ros1", n=5)
+    calls = {"n": 0}
+    real = rosbag.parse_record
+
+    def interrupted_once(obj: Any, limits: Any = None) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 30:
+            raise Interrupted("interrupted (Ctrl-C)")
+        return real(obj, limits) if limits is not None else real(obj)
+
+    monkeypatch.setattr(rosbag, "parse_record", interrupted_once)
+    with pytest.raises(Interrupted):
+        import_rosbag(path, bag_map_from_json(MAP), tmp_path / "out")
+    assert not (tmp_path / "out" / "log.jsonl.gz").exists()
+    assert not list((tmp_path / "out").glob("*.part"))
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "mcap"])
+def test_a_damaged_bag_is_one_typed_error_or_counted_messages(tmp_path: Path, fmt: str) -> None:
+    path = _bag(tmp_path, fmt, n=200)
+    rng = np.random.default_rng(5)
+    for seed in range(6):
+        damaged = tmp_path / f"damaged{seed}{path.suffix}"
+        data = bytearray(
+            path.read_bytes() if path.is_file() else next(path.glob("*.mcap")).read_bytes()
+        )
+        at = int(len(data) * rng.uniform(0.2, 0.8))
+        data[at : at + 64] = rng.integers(0, 256, 64, dtype=np.uint8).tobytes()
+        damaged.write_bytes(bytes(data))
+        try:
+            result = import_rosbag(damaged, bag_map_from_json(MAP), tmp_path / f"o{seed}")
+        except (LogFormatError, MappingError):
+            assert not (tmp_path / f"o{seed}" / "log.jsonl.gz").exists()
+        else:
+            assert result.log_path.exists()
+
+
+def test_odd_maps_are_mapping_errors() -> None:
+    fields = {"id": {"value": "uav"}, "xyz": [1.0, 2.0, 3.0], "sigma": 1.0}
+    for doc in (
+        {"topics": {"/gps": {"record": ["fix"], "fields": fields}}},
+        {"topics": {"/gps": {"record": "fix", "fields": fields, 2: 1}}},
+        {"topics": {"/gps": {"record": "fix", "fields": {**fields, 3: "x"}}}},
+        {"topics": {"/gps": {"record": "fix", "fields": fields, "extra": {"": 1}}}},
+        {"topics": {"/gps": {"record": "fix", "fields": fields}}, "anchors": {"a": [1, "x", 2]}},
+    ):
+        with pytest.raises(MappingError):
+            bag_map_from_json(doc)
+    ns = {
+        "topics": {
+            "/gps": {"record": "fix", "fields": fields, "time": {"path": "t", "scale": "1e-9"}}
+        }
+    }
+    assert bag_map_from_json(ns).topics["/gps"].time.scale == 1e-9  # type: ignore[union-attr]
+
+
+def test_ids_by_hex_bytes_and_unused_ones_are_said(tmp_path: Path) -> None:
+    from rosbags.typesys import get_types_from_msg
+
+    bag = Bag(tmp_path / "ids", "sqlite3")
+    text = "std_msgs/Header header\nuint16 peer\nuint8[4] tag\nfloat64 distance\n"
+    bag.store.register(get_types_from_msg(text, "fgloc_test/msg/Coded"))
+    for k in range(5):
+        tag = np.frombuffer(b"uav\0", dtype=np.uint8)
+        msg = bag.msg(
+            "fgloc_test/msg/Coded", header=bag.header(10.0 + k), peer=7000, tag=tag, distance=5.0
+        )
+        bag.add("/coded", "fgloc_test/msg/Coded", 10.0 + k, msg)
+    doc = {
+        "ids": {"0x1B58": "beacon1", "0x99": "nobody"},
+        "anchors": {"beacon1": [0.0, 0.0, 0.0]},
+        "topics": {
+            "/coded": {"record": "range", "fields": {"a": "tag", "b": "peer", "range": "distance"}}
+        },
+    }
+    result = import_rosbag(bag.write(), bag_map_from_json(doc), tmp_path / "out")
+    ranges = [r for r in _lines(result.log_path) if r["type"] == "range"]
+    assert [(r["a"], r["b"]) for r in ranges] == [("uav", "beacon1")] * 5
+    assert result.unused_ids == ["nobody"] and "never matched: nobody" in result.summary()
+
+
+def test_one_stamp_off_its_clock_is_skipped_not_a_reason_to_drop_the_rest(tmp_path: Path) -> None:
+    bag = Bag(tmp_path / "jump", "ros1")
+    for k in range(100):
+        t = 1000.0 + 0.1 * k
+        stamp = t + (100.0 if k == 50 else 0.0)
+        point = bag.msg("geometry_msgs/msg/Point", x=1.0, y=2.0, z=3.0)
+        msg = bag.msg("geometry_msgs/msg/PointStamped", header=bag.header(stamp), point=point)
+        bag.add("/gps", "geometry_msgs/msg/PointStamped", t, msg)
+    result = import_rosbag(bag.write(), bag_map_from_json(_map()), tmp_path / "out")
+    assert result.written["fix"] == 99 and result.report.bad == 1
+    assert "off its topic's clock" in result.report.first_bad[0].reason
+
+
+def test_out_inside_a_ros2_bag_folder_is_refused(tmp_path: Path) -> None:
+    path = _bag(tmp_path, "sqlite3", n=2)
+    for out in (path, path / "inside"):
+        with pytest.raises(UnsafeOutputError):
+            import_rosbag(path, bag_map_from_json(MAP), out)
+    assert sorted(p.name for p in path.iterdir()) == sorted(
+        p.name for p in path.iterdir() if not p.name.startswith((".fgloc", "log."))
+    )
+
+
+def test_a_type_the_bag_does_not_define_points_at_the_maps_types() -> None:
+    """A ROS 2 bag of rosbag2 before Iron holds no definitions: a custom type is then
+    unknown, for every message of its topic; said once, before anything is written."""
+    from types import SimpleNamespace
+
+    from fgloc.io.rosbag import _check_map
+
+    reader = SimpleNamespace(typestore=SimpleNamespace(fielddefs={}))
+    conn = SimpleNamespace(topic="/uwb/ranges", msgtype="fgloc_test/msg/UwbRanges")
+    with pytest.raises(MappingError, match="under the map's 'types'"):
+        _check_map(Path("b"), reader, [conn], bag_map_from_json(MAP))

@@ -32,8 +32,9 @@ def import_rosbag_cmd(
     """ROS 1 and ROS 2 bags (and MCAP) into DIR/log.jsonl.gz (and DIR/truth.jsonl.gz for the
     map's truth topics), by a map from topics and message fields to records; no ROS install."""
     from fgloc.core.config import load_config
-    from fgloc.io.rosbag import describe_bag, import_rosbag
+    from fgloc.io.rosbag import import_rosbag
     from fgloc.io.rosmap import read_bag_map
+    from fgloc.io.rosread import describe_bag
 
     cfg = load_config(config)  # the plausibility bands a record must meet (`limits`)
     bag_map = None if map_file is None else read_bag_map(map_file)

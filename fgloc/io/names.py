@@ -76,7 +76,11 @@ LOCATE3D_SIMULATION = Product(
 )
 NETWORK_RECORDING = Product("network-recording", ("network.rrd",))  # `fgloc network --rerun save`
 EMULATOR_FILES = ("mapping.yaml", "truth.jsonl")  # beside the emulator's --info file
-IMPORT = Product("import", ("log.jsonl.gz", "truth.jsonl.gz"))
+# an import writes `NAME.part` and renames it once whole (a failed one leaves no log that
+# looks complete)
+IMPORT = Product(
+    "import", ("log.jsonl.gz", "truth.jsonl.gz", "log.jsonl.gz.part", "truth.jsonl.gz.part")
+)
 FLOORS = Product("floors", ("heights.jsonl", "floors.json"))  # `fgloc floors`, beside ESTIMATES
 OWN_NAMES = (
     *ESTIMATES.names,

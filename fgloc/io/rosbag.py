@@ -21,16 +21,24 @@ from __future__ import annotations
 import gzip
 import heapq
 import io
+import itertools
 import json
+import os
 import statistics
-from collections import Counter, defaultdict
+from collections import Counter, defaultdict, deque
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from fgloc.core.errors import FglocError, LogFormatError, OutputError
+from fgloc.core.errors import (
+    FglocError,
+    Interrupted,
+    LogFormatError,
+    OutputError,
+    UnsafeOutputError,
+)
 from fgloc.core.limits import DEFAULT_LIMITS, PlausibilityLimits
 from fgloc.io.live.mapping import MappingError
 from fgloc.io.logformat import ReadReport
@@ -40,18 +48,18 @@ from fgloc.io.rosmap import (
     BagMap,
     MapPathError,
     MessageValueError,
-    fields_of,
-    plain,
     read_bag_map,
     record_objects,
 )
+from fgloc.io.rosread import Undecoded, decoded, open_bag, read_messages
 from fgloc.io.schema import parse_record, record_line
 
 LATE_OK_S = 1.0  # the log format's allowance for a late record
 MAX_PENDING = 500_000  # records waiting for their place in time order
 MAX_UNTIMED = 100_000  # distinct anchors (and other untimed records) kept for the head
 CLOCK_WARN_S = 60.0  # topics whose stamps sit this far apart from each other's: warned
-SHOW_FIELDS = 60  # `--list`: field lines shown per topic
+STAMP_JUMP_S = 30.0  # a stamp this far off its topic's recent stamps (against the bag's
+STAMP_HISTORY = 51  # clock, over this many) is a glitch: skipped, and orders nothing
 
 
 @dataclass
@@ -68,6 +76,7 @@ class BagImport:
     absent: list[str] = field(default_factory=list)
     early: int = 0  # written before their time because the buffer was full
     offsets: dict[str, float] = field(default_factory=dict)  # median stamp - bag time, s
+    unused_ids: list[str] = field(default_factory=list)
 
     def summary(self) -> str:
         counts = ", ".join(f"{n} {kind}" for kind, n in sorted(self.written.items())) or "nothing"
@@ -82,87 +91,9 @@ class BagImport:
             rows.append(f"  not in the map: {topic} ({kind}, {n} messages)")
         if self.early:
             rows.append(f"  {self.early} records written before their time (buffer full)")
+        if self.unused_ids:
+            rows.append(f"  warning: the map's ids never matched: {', '.join(self.unused_ids)}")
         return "\n".join(rows)
-
-
-def _bag_error(bag: Path, err: BaseException) -> LogFormatError:
-    return LogFormatError(str(bag), 0, f"not a readable ROS bag ({err})")
-
-
-@contextmanager
-def open_bag(bag: Path, types: dict[str, str] | None = None) -> Iterator[Any]:
-    """An open `rosbags` AnyReader of a ROS 1 `.bag`, a ROS 2 bag folder or a `.mcap` file
-    (typed errors for anything else). Types the bag does not define come from `types` (name
-    -> .msg definition), then from the standard messages (ROS 1 Noetic's, ROS 2 Humble's)."""
-    from rosbags.highlevel import AnyReader, AnyReaderError
-    from rosbags.typesys import Stores, TypesysError, get_types_from_msg, get_typestore
-
-    bag = Path(bag)
-    if not bag.exists():
-        raise LogFormatError(str(bag), 0, "no such bag")
-    store = get_typestore(Stores.ROS1_NOETIC if bag.suffix == ".bag" else Stores.ROS2_HUMBLE)
-    for name, text in (types or {}).items():
-        try:
-            store.register(get_types_from_msg(text, name))
-        except (TypesysError, ValueError) as err:
-            raise MappingError(f"the map's type {name}: not a .msg definition ({err})") from err
-    try:
-        reader = AnyReader([bag], default_typestore=store)
-        reader.open()
-    except (AnyReaderError, OSError, ValueError, KeyError, AssertionError) as err:
-        raise _bag_error(bag, err) from err
-    try:
-        known = set(reader.typestore.fielddefs)
-        missing = {k: v for k, v in store.fielddefs.items() if k not in known}
-        if missing:
-            reader.typestore.register(missing)
-        yield reader
-    finally:
-        reader.close()
-
-
-def describe_bag(bag: Path, types: dict[str, str] | None = None) -> str:
-    """Each topic's type and message count, and its first message's fields and values: what
-    a map is written from."""
-    rows: list[str] = []
-    with open_bag(bag, types) as reader:
-        topics = reader.topics
-        rows.append(f"{bag}: {len(topics)} topics, {reader.message_count} messages")
-        firsts: dict[str, Any] = {}
-        for conn, _, raw in reader.messages():
-            if conn.topic in firsts:
-                if len(firsts) == len(topics):
-                    break
-                continue
-            try:
-                firsts[conn.topic] = reader.deserialize(raw, conn.msgtype)
-            except Exception as err:
-                firsts[conn.topic] = f"<cannot decode: {err}>"
-            if len(firsts) == len(topics):
-                break
-        for topic, info in sorted(topics.items()):
-            rows.append(f"{topic}  {info.msgtype}  {info.msgcount} messages")
-            msg = firsts.get(topic)
-            lines = list(_walk(msg, "")) if msg is not None else []
-            rows += [f"    {line}" for line in lines[:SHOW_FIELDS]]
-            if len(lines) > SHOW_FIELDS:
-                rows.append(f"    ... {len(lines) - SHOW_FIELDS} more")
-    return "\n".join(rows)
-
-
-def _walk(obj: Any, prefix: str, depth: int = 0) -> Iterator[str]:
-    names = fields_of(obj)
-    if (names and not (hasattr(obj, "sec") and hasattr(obj, "nanosec"))) and depth < 8:
-        for name in names:
-            yield from _walk(getattr(obj, name), f"{prefix}.{name}" if prefix else name, depth + 1)
-        return
-    value = plain(obj)
-    if isinstance(value, list | tuple) and value and fields_of(value[0]):
-        yield f"{prefix}: a list of {len(value)}"
-        yield from _walk(value[0], f"{prefix}[0]", depth + 1)
-        return
-    text = repr(value)
-    yield f"{prefix} = {text if len(text) <= 70 else text[:67] + '...'}"
 
 
 class _Order:
@@ -223,76 +154,131 @@ def import_rosbag(
     limits: PlausibilityLimits = DEFAULT_LIMITS,
 ) -> BagImport:
     """Convert `bag` by `bag_map` into `out_dir/log.jsonl.gz` (and `truth.jsonl.gz` where
-    the map has truth topics); see the module's docstring."""
+    the map has truth topics); see the module's docstring. The map is checked against each
+    topic's first message before anything is written; the files are written as `.part` and
+    renamed once whole."""
     bag, out_dir = Path(bag), Path(out_dir)
     bmap = bag_map if isinstance(bag_map, BagMap) else read_bag_map(Path(bag_map))
+    _refuse_out_in_bag(bag, out_dir)
     has_truth = any(t.record == "truth" for t in bmap.topics.values())
+    names = IMPORT.names
     result = BagImport(
         bag,
-        out_dir / IMPORT.names[0],
-        out_dir / IMPORT.names[1] if has_truth else None,
-        ReadReport(source=f"{bag} (numbered by message, in the bag's order)"),
+        out_dir / names[0],
+        out_dir / names[1] if has_truth else None,
+        ReadReport(source=f"{bag} (the mapped topics' messages, numbered as read)"),
     )
     with open_bag(bag, bmap.types) as reader:
-        topics = reader.topics
-        result.absent = sorted(set(bmap.topics) - set(topics))
-        result.unmapped = {
-            name: (str(info.msgtype), int(info.msgcount))
-            for name, info in topics.items()
-            if name not in bmap.topics
-        }
-        if len(result.absent) == len(bmap.topics):
-            raise MappingError(
-                f"none of the map's topics is in {bag}; it has "
-                + ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items()))
-            )
-        for name in result.absent:
-            result.report.warn(f"the map's topic {name} is not in the bag")
-        untimed_conns = [c for c in reader.connections if _untimed(bmap, c.topic)]
-        timed_conns = [
-            c for c in reader.connections if c.topic in bmap.topics and not _untimed(bmap, c.topic)
-        ]
+        conns = _mapped(reader, bmap, result)
+        _check_map(bag, reader, conns, bmap)
+        untimed = [c for c in conns if not bmap.topics[c.topic].timed]
+        timed = [c for c in conns if bmap.topics[c.topic].timed]
+        parts = [out_dir / names[2], out_dir / names[3]]
         with own_files(out_dir, IMPORT, [bag]):
-            head = _untimed_lines(reader, untimed_conns, bmap, result, strict, limits)
-            with _gz_text(result.log_path) as log_stream:
-                truth_ctx = _gz_text(result.truth_path) if result.truth_path else None
-                truth_stream = truth_ctx.__enter__() if truth_ctx else None
-                try:
+            try:
+                head = _untimed_lines(reader, untimed, bmap, result, strict, limits)
+                with _gz_text(parts[0]) as log_stream:
                     for line, kind in head:
                         log_stream.write(line)
                         result.written[kind] += 1
-                    _timed(
-                        reader, timed_conns, bmap, result, log_stream, truth_stream, strict, limits
-                    )
-                finally:
-                    if truth_ctx is not None:
-                        truth_ctx.__exit__(None, None, None)
+                    if has_truth:
+                        with _gz_text(parts[1]) as truth_stream:
+                            _timed(
+                                reader,
+                                timed,
+                                bmap,
+                                result,
+                                log_stream,
+                                truth_stream,
+                                strict,
+                                limits,
+                            )
+                    else:
+                        _timed(reader, timed, bmap, result, log_stream, None, strict, limits)
+                os.replace(parts[0], result.log_path)
+                if result.truth_path is not None:
+                    os.replace(parts[1], result.truth_path)
+            except BaseException:
+                for part in parts:  # no log that looks whole
+                    part.unlink(missing_ok=True)
+                raise
     _clock_warnings(result)
+    result.unused_ids = bmap.unused_ids()
     return result
 
 
-def _untimed(bmap: BagMap, topic: str) -> bool:
-    tmap = bmap.topics.get(topic)
-    return tmap is not None and not tmap.timed
+def _refuse_out_in_bag(bag: Path, out_dir: Path) -> None:
+    """DIR may not be the bag, nor inside a ROS 2 bag's folder."""
+    bag_r, out_r = bag.resolve(), out_dir.resolve()
+    if out_r == bag_r or (bag_r.is_dir() and bag_r in out_r.parents):
+        raise UnsafeOutputError(f"--out {out_dir} is the bag {bag} or inside it: choose another")
+
+
+def _mapped(reader: Any, bmap: BagMap, result: BagImport) -> list[Any]:
+    """The connections of the map's topics; what the map names and the bag lacks (and the
+    reverse) is said. None of the map's topics in the bag is a MappingError."""
+    topics = reader.topics
+    result.absent = sorted(set(bmap.topics) - set(topics))
+    result.unmapped = {
+        name: (str(info.msgtype), int(info.msgcount))
+        for name, info in topics.items()
+        if name not in bmap.topics
+    }
+    if len(result.absent) == len(bmap.topics):
+        raise MappingError(
+            f"none of the map's topics is in {result.bag}; it has "
+            + ", ".join(f"{n} ({i.msgtype})" for n, i in sorted(topics.items()))
+        )
+    for name in result.absent:
+        result.report.warn(f"the map's topic {name} is not in the bag")
+    for name in bmap.topics:
+        if name in topics:
+            result.per_topic[name] += 0  # listed, with 0 messages if it has none
+    return [c for c in reader.connections if c.topic in bmap.topics]
+
+
+def _check_map(bag: Path, reader: Any, conns: list[Any], bmap: BagMap) -> None:
+    """Each mapped topic's type is known and its first message has every path the map
+    names: a MappingError before anything is written, not a log of nothing."""
+    known = reader.typestore.fielddefs
+    for conn in conns:
+        if conn.msgtype not in known:
+            raise MappingError(
+                f"topic {conn.topic}: the bag does not define {conn.msgtype}; give its .msg "
+                "definition under the map's 'types'"
+            )
+        for _, stamp_ns, raw in itertools.islice(read_messages(bag, reader, [conn]), 1):
+            message = decoded(reader, raw, conn.msgtype)
+            if isinstance(message, Undecoded):
+                continue  # counted when it is read
+            try:
+                for _ in itertools.islice(
+                    record_objects(bmap.topics[conn.topic], bmap, message, stamp_ns / 1e9), 3
+                ):
+                    pass
+            except MapPathError as err:
+                raise MappingError(f"topic {conn.topic} ({conn.msgtype}): {err}") from None
+            except MessageValueError:
+                pass
+    bmap.used_ids.clear()  # the check's matches are not the import's
 
 
 def _messages(
-    reader: Any, conns: list[Any], result: BagImport, strict: bool
+    bag: Path, reader: Any, conns: list[Any], result: BagImport, strict: bool
 ) -> Iterator[tuple[int, Any, float, Any]]:
-    """(number in the bag's order, connection, bag time s, message) of each message that
-    decodes; one that does not is skipped and counted."""
+    """(number as read, connection, bag time s, message) of each message that decodes; one
+    that does not is skipped and counted."""
     if not conns:
         return
-    for conn, stamp_ns, raw in reader.messages(connections=conns):
+    for conn, stamp_ns, raw in read_messages(bag, reader, conns):
         result.report.lines += 1
         number = result.report.lines
         result.per_topic[conn.topic] += 1
-        try:
-            message = reader.deserialize(raw, conn.msgtype)
-        except Exception as err:
-            _bad(result, number, conn.topic, f"cannot decode {conn.msgtype} ({err})", "", strict)
+        message = decoded(reader, raw, conn.msgtype)
+        if isinstance(message, Undecoded):
+            _bad(result, number, conn.topic, f"{message.reason} ({conn.msgtype})", "", strict)
             continue
-        yield number, conn, stamp_ns * 1e-9, message
+        yield number, conn, round(stamp_ns / 1e9, 9), message
 
 
 def _objects(
@@ -303,14 +289,13 @@ def _objects(
     number: int,
     result: BagImport,
     strict: bool,
-) -> list[dict[str, Any]]:
+) -> Iterator[dict[str, Any]]:
     try:
-        return record_objects(bmap.topics[topic], bmap, message, bag_t)
+        yield from record_objects(bmap.topics[topic], bmap, message, bag_t)
     except MapPathError as err:
         raise MappingError(f"topic {topic} ({type(message).__name__}): {err}") from None
     except MessageValueError as err:
         _bad(result, number, topic, str(err), "", strict)
-        return []
 
 
 def _bad(result: BagImport, number: int, topic: str, reason: str, text: str, strict: bool) -> None:
@@ -326,6 +311,8 @@ def _checked(
     try:
         record = parse_record(obj, limits)
         return record, record_line(record)
+    except Interrupted:
+        raise
     except FglocError as err:
         _bad(result, number, topic, str(err), _preview(obj), strict)
     except (TypeError, ValueError, OverflowError) as err:
@@ -343,20 +330,27 @@ def _preview(obj: dict[str, Any]) -> str:
 def _untimed_lines(
     reader: Any, conns: list[Any], bmap: BagMap, result: BagImport, strict: bool, limits: Any
 ) -> list[tuple[str, str]]:
-    """The map's anchors, then each distinct untimed record of the bag's untimed topics."""
+    """The map's anchors, then each distinct untimed record of the bag's untimed topics; an
+    anchor again at another position is skipped and counted (the first is kept)."""
     seen: dict[str, str] = {}
+    anchors: dict[str, str] = {}
     for obj in bmap.anchors:
-        try:
-            seen.setdefault(record_line(parse_record(obj, limits)), "anchor")
-        except FglocError as err:
-            raise MappingError(f"the map's anchor {obj['id']!r}: {err}") from err
-    for number, conn, bag_t, message in _messages(reader, conns, result, strict):
+        line = record_line(parse_record(obj, limits))  # checked when the map was read
+        seen.setdefault(line, "anchor")
+        anchors.setdefault(obj["id"], line)
+    for number, conn, bag_t, message in _messages(result.bag, reader, conns, result, strict):
         for obj in _objects(bmap, conn.topic, message, bag_t, number, result, strict):
             checked = _checked(obj, number, conn.topic, result, strict, limits)
-            if checked is None:
+            if checked is None or checked[1] in seen:
                 continue
-            result.report.records += 1
-            if checked[1] not in seen and len(seen) >= MAX_UNTIMED:
+            record, line = checked
+            node = str(getattr(record, "id", ""))
+            is_anchor = obj["type"] in ("anchor", "geo_anchor")
+            if is_anchor and anchors.setdefault(node, line) != line:
+                why = f"anchor {node!r} again at another position (the first is kept)"
+                _bad(result, number, conn.topic, why, line, strict)
+                continue
+            if len(seen) >= MAX_UNTIMED:
                 _bad(
                     result,
                     number,
@@ -366,8 +360,27 @@ def _untimed_lines(
                     strict,
                 )
                 continue
-            seen.setdefault(checked[1], obj["type"])
+            result.report.records += 1
+            seen[line] = obj["type"]
     return list(seen.items())
+
+
+class _Stamps:
+    """Each topic's recent offsets of its stamps from the bag's clock: a stamp far off them
+    is a glitch (a clock jump of one message), not a reason to reorder everything."""
+
+    def __init__(self) -> None:
+        self.recent: dict[str, deque[float]] = defaultdict(lambda: deque(maxlen=STAMP_HISTORY))
+        self.first: dict[str, list[float]] = defaultdict(list)
+
+    def off_by(self, topic: str, offset: float) -> float:
+        """How far `offset` is from the topic's recent median (0 until it has five)."""
+        recent = self.recent[topic]
+        jump = abs(offset - statistics.median(recent)) if len(recent) >= 5 else 0.0
+        recent.append(offset)  # a lasting change of clock is followed, after half the history
+        if len(self.first[topic]) < 1000:
+            self.first[topic].append(offset)
+        return jump
 
 
 def _timed(
@@ -383,31 +396,36 @@ def _timed(
     orders = {"log": _Order(log_stream, bmap.reorder_s)}
     if truth_stream is not None:
         orders["truth"] = _Order(truth_stream, bmap.reorder_s)
-    offsets: dict[str, list[float]] = defaultdict(list)
-    for number, conn, bag_t, message in _messages(reader, conns, result, strict):
+    stamps = _Stamps()
+    for number, conn, bag_t, message in _messages(result.bag, reader, conns, result, strict):
         for obj in _objects(bmap, conn.topic, message, bag_t, number, result, strict):
             checked = _checked(obj, number, conn.topic, result, strict, limits)
             if checked is None:
                 continue
             record, line = checked
+            jump = stamps.off_by(conn.topic, record.t - bag_t)
+            if jump > STAMP_JUMP_S:
+                why = f"a stamp off its topic's clock (by {jump:.3g} s against the bag's)"
+                _bad(result, number, conn.topic, why, line, strict)
+                continue
             order = orders["truth" if obj["type"] == "truth" else "log"]
             late = order.late_by(record.t)
             if late > LATE_OK_S:
                 why = (
-                    f"{late:.3g} s earlier than records already written "
-                    f"(raise the map's reorder_s above {bmap.reorder_s:g})"
+                    f"earlier than records already written (by {late:.3g} s: raise the map's "
+                    f"reorder_s above {bmap.reorder_s:g})"
                 )
                 _bad(result, number, conn.topic, why, line, strict)
                 continue
-            if len(offsets[conn.topic]) < 1000:
-                offsets[conn.topic].append(record.t - bag_t)
+            if late > 0:
+                result.report.late_used += 1
             order.push(record.t, line)
             result.report.records += 1
             result.written[obj["type"]] += 1
     for order in orders.values():
         order.flush()
         result.early += order.early
-    result.offsets = {k: statistics.median(v) for k, v in offsets.items() if v}
+    result.offsets = {k: statistics.median(v) for k, v in stamps.first.items() if v}
 
 
 def _clock_warnings(result: BagImport) -> None:

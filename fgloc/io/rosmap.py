@@ -5,6 +5,7 @@ or JSON) says, per topic, which record type each message becomes and where each 
 fields comes from (docs/rosbag.md has the whole format):
 
     ids: {"7": uav, "0x1A2B": anchor3}    # an ID as a message gives it -> fgloc's node ID
+                                          # (an integer field of 6699 matches "0x1A2B")
     anchors:                              # written first (the log's ENU frame, m)
       anchor3: {xyz: [4.0, 0.0, 2.1], sigma: 0.02}
     reorder_s: 2.0                        # how far records may be out of time order
@@ -35,17 +36,21 @@ counted by the importer.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import re
+from collections.abc import Iterator
 from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from fgloc.core.errors import FglocError
 from fgloc.core.records import RECORD_TYPES
 from fgloc.io.live.mapping import MappingError
+from fgloc.io.schema import parse_record
 
 DEFAULT_REORDER_S = 2.0
 MAX_REORDER_S = 600.0
@@ -110,8 +115,9 @@ class TopicMap:
     time: Spec | None  # None: header.stamp where the message has one, else the bag's time
     each: Spec | None = None
     extra: dict[str, Spec] = field(default_factory=dict)
-    node_fields: tuple[str, ...] = ()
+    node_fields: tuple[str, ...] = ()  # one ID each
     time_fields: tuple[str, ...] = ()
+    node_list_fields: tuple[str, ...] = ()  # a list of IDs each
 
     @property
     def timed(self) -> bool:
@@ -125,19 +131,35 @@ class BagMap:
     anchors: list[dict[str, Any]] = field(default_factory=list)
     reorder_s: float = DEFAULT_REORDER_S
     types: dict[str, str] = field(default_factory=dict)  # type name -> .msg definition
+    used_ids: set[str] = field(default_factory=set)  # the node IDs `ids` gave
 
     def node(self, raw: Any) -> Any:
-        """A message's ID as fgloc's node ID: through `ids`, else as written (an integer as
-        its decimal digits)."""
+        """A message's ID as fgloc's node ID: through `ids` (an integer also by its hex
+        spelling there), else as written: an integer as its decimal digits, bytes (or a
+        uint8[] / char[] array) as text up to the first NUL."""
         if isinstance(raw, bool):
             return raw
         if isinstance(raw, int | np.integer):
             raw = str(int(raw))
-        elif isinstance(raw, bytes | bytearray):
-            raw = raw.decode("utf-8", "replace")
+        elif isinstance(raw, np.ndarray) and raw.dtype.kind in "uiS" and raw.ndim == 1:
+            raw = bytes(raw.astype(np.uint8)) if raw.dtype.kind != "S" else raw.tobytes()
+        elif (
+            isinstance(raw, list) and raw and all(isinstance(v, int) and 0 <= v < 256 for v in raw)
+        ):
+            raw = bytes(raw)
+        if isinstance(raw, bytes | bytearray):
+            raw = bytes(raw).split(b"\0", 1)[0].decode("utf-8", "replace")
         if isinstance(raw, str):
-            return self.ids.get(raw, self.ids.get(raw.lower(), raw))
+            node = self.ids.get(raw, self.ids.get(raw.lower()))
+            if node is None:
+                return raw
+            self.used_ids.add(node)
+            return node
         return raw
+
+    def unused_ids(self) -> list[str]:
+        """The map's `ids` entries no message matched (a wrong spelling of an ID)."""
+        return sorted({n for n in self.ids.values() if n not in self.used_ids})
 
 
 def read_bag_map(path: Path) -> BagMap:
@@ -182,6 +204,10 @@ def bag_map_from_json(doc: Any, where: str = "map") -> BagMap:
         raise MappingError(f"{where}: 'ids' must map message IDs to node IDs")
     ids = {str(k): _node_text(v, f"{where}: ids[{k!r}]") for k, v in ids_doc.items()}
     ids |= {k.lower(): v for k, v in ids.items() if k.lower() not in ids}
+    for key, node in list(ids.items()):  # "0x1B58" also matches an integer field of 7000
+        if key.lower().startswith("0x"):
+            with contextlib.suppress(ValueError):
+                ids.setdefault(str(int(key, 16)), node)
     reorder = doc.get("reorder_s", DEFAULT_REORDER_S)
     if (
         isinstance(reorder, bool)
@@ -203,7 +229,7 @@ def bag_map_from_json(doc: Any, where: str = "map") -> BagMap:
 
 
 def _only(doc: dict[str, Any], allowed: set[str], where: str) -> None:
-    unknown = sorted(set(doc) - allowed)
+    unknown = sorted(set(doc) - allowed, key=str)
     if unknown:
         raise MappingError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
 
@@ -227,7 +253,12 @@ def _anchors(doc: Any, where: str) -> list[dict[str, Any]]:
         if not isinstance(spec, dict) or "xyz" not in spec:
             raise MappingError(f"{what} must be [x, y, z] or {{xyz: [x, y, z], sigma: s}}")
         _only(spec, {"xyz", "sigma"}, what)
-        out.append({"type": "anchor", "id": _node_text(name, what)} | spec)
+        obj = {"type": "anchor", "id": _node_text(name, what)} | spec
+        try:
+            parse_record(obj)
+        except FglocError as err:
+            raise MappingError(f"{what}: {err}") from err
+        out.append(obj)
     return out
 
 
@@ -236,7 +267,7 @@ def _topic(topic: str, doc: Any, where: str) -> TopicMap:
         raise MappingError(f"{where}: expected {{record: TYPE, fields: {{...}}}}")
     _only(doc, {"record", "fields", "time", "each", "extra"}, where)
     kind = doc.get("record")
-    if kind not in RECORD_TYPES or kind == "estimate":
+    if not isinstance(kind, str) or kind not in RECORD_TYPES or kind == "estimate":
         choices = sorted(k for k in RECORD_TYPES if k != "estimate")
         raise MappingError(f"{where}: 'record' must be one of {choices}, got {kind!r}")
     cls = RECORD_TYPES[kind]
@@ -244,7 +275,7 @@ def _topic(topic: str, doc: Any, where: str) -> TopicMap:
     given = doc.get("fields") or {}
     if not isinstance(given, dict):
         raise MappingError(f"{where}: 'fields' must map {kind}'s fields to where they come from")
-    unknown = sorted(set(given) - set(logged))
+    unknown = sorted(set(given) - set(logged), key=str)
     if unknown:
         raise MappingError(
             f"{where}: {kind} has no field(s) {unknown} (it has {sorted(logged)}; "
@@ -269,12 +300,15 @@ def _topic(topic: str, doc: Any, where: str) -> TopicMap:
     extra_doc = doc.get("extra") or {}
     if not isinstance(extra_doc, dict):
         raise MappingError(f"{where}: 'extra' must map extension field names to values")
-    clash = sorted(set(extra_doc) & (set(logged) | {"type"}))
-    if clash:
-        raise MappingError(f"{where}: extra field(s) {clash} are {kind}'s own fields")
+    bad = [k for k in extra_doc if not isinstance(k, str) or not k or k in logged or k == "type"]
+    if bad:
+        raise MappingError(
+            f"{where}: extra field names must be non-empty and not {kind}'s own (got {bad})"
+        )
     extra = {str(k): parse_spec(v, f"{where}: extra {k}") for k, v in extra_doc.items()}
-    nodes = tuple(n for n, f in logged.items() if f.metadata["check"] in ("node", "node_ids"))
-    return TopicMap(topic, kind, specs, time, each, extra, nodes, time_fields)
+    nodes = tuple(n for n, f in logged.items() if f.metadata["check"] == "node")
+    lists = tuple(n for n, f in logged.items() if f.metadata["check"] == "node_ids")
+    return TopicMap(topic, kind, specs, time, each, extra, nodes, time_fields, lists)
 
 
 def parse_spec(doc: Any, where: str) -> Spec:
@@ -305,7 +339,7 @@ def parse_spec(doc: Any, where: str) -> Spec:
     if "path" in doc:
         _only(doc, {"path", "scale", "offset", "sqrt"}, where)
         base = _path_spec(doc["path"], where)
-        scale, offset = doc.get("scale", 1.0), doc.get("offset", 0.0)
+        scale, offset = _numeric(doc.get("scale", 1.0)), _numeric(doc.get("offset", 0.0))
         for name, v in (("scale", scale), ("offset", offset)):
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 raise MappingError(f"{where}: '{name}' must be a finite number, got {v!r}")
@@ -322,6 +356,16 @@ def parse_spec(doc: Any, where: str) -> Spec:
     raise MappingError(
         f"{where}: a mapping needs 'value', 'path' or one of {sorted(_EULER)} (got {sorted(keys)})"
     )
+
+
+def _numeric(value: Any) -> Any:
+    """A number, or a string that is one (YAML 1.1 reads `1e-9`, without a point, as text)."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
 
 
 def _path_spec(text: Any, where: str) -> Spec:
@@ -400,7 +444,7 @@ def stamp_of(message: Any) -> float | None:
 
 def record_objects(
     tmap: TopicMap, bag_map: BagMap, message: Any, bag_t: float
-) -> list[dict[str, Any]]:
+) -> Iterator[dict[str, Any]]:
     """The JSON objects of the records one message gives (before the log format's checks):
     one, or one per element of `each`. Raises MapPathError (a map error) or MessageValueError."""
     if tmap.time is None:
@@ -412,29 +456,24 @@ def record_objects(
         t = plain(tmap.time.value(message, message))
     if tmap.timed and (isinstance(t, bool) or not isinstance(t, int | float)):
         raise MessageValueError(f"the time is not a number ({t!r})")
-    elements: list[Any] = [message]
+    elements: Any = [message]
     if tmap.each is not None:
-        listed = resolve(message, tmap.each)
-        if isinstance(listed, str | bytes) or not hasattr(listed, "__len__"):
+        elements = resolve(message, tmap.each)
+        if isinstance(elements, str | bytes) or not hasattr(elements, "__len__"):
             raise MapPathError(f"'{tmap.each.text}' is not a list")
-        elements = list(listed)
-    out = []
     for element in elements:
         obj: dict[str, Any] = {"type": tmap.record}
         if tmap.timed:
             obj["t"] = t
         for name, spec in tmap.fields.items():
             value = spec.value(element, message)
-            if name in tmap.node_fields:
-                value = (
-                    [bag_map.node(v) for v in value]
-                    if isinstance(value, list)
-                    else bag_map.node(value)
-                )
+            if name in tmap.node_fields:  # a uint8[] array is one ID, as text
+                value = bag_map.node(value)
+            elif name in tmap.node_list_fields and isinstance(value, list):
+                value = [bag_map.node(v) for v in value]
             elif name in tmap.time_fields:
                 value = plain(value)
             obj[name] = value
         for name, spec in tmap.extra.items():
             obj[name] = plain(spec.value(element, message))
-        out.append(obj)
-    return out
+        yield obj
