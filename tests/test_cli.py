@@ -270,13 +270,14 @@ def _leaf_commands() -> list[tuple[str, Any]]:
 def test_every_command_takes_config_and_one_spelling_per_concept() -> None:
     leaves = _leaf_commands()
     assert (
-        len(leaves) == 42
-    )  # with bench badinput and kept (issue 24), speed (issue 25), survey, import rosbag (26)
+        len(leaves) == 43
+    )  # with bench badinput and kept (issue 24), speed (25), survey, import rosbag, plaza (26)
     for name, command in leaves:
         opts = {o for p in command.params for o in getattr(p, "opts", [])}
         assert "--config" in opts, name
-        if name.startswith("bench "):  # a benchmark takes --seeds LIST (bench live: no seed)
-            assert "--seed" not in opts and ("--seeds" in opts or name == "bench live"), name
+        if name.startswith("bench "):  # a benchmark takes --seeds LIST (not live, plaza)
+            real = name in ("bench live", "bench plaza")  # a live device, real recordings
+            assert "--seed" not in opts and ("--seeds" in opts or real), name
         assert "--duration" not in opts and "--until-idle" not in opts, name
 
 

@@ -374,3 +374,31 @@ def bench_kept(
         raise ConfigError(f"--duration-s {duration:g}: the last minute must follow 60 s")
     rows = kept_bench(list(seeds), duration, load_config(config), radio, typer.echo)
     typer.echo(format_kept(rows, duration))
+
+
+def bench_plaza(
+    declared: Annotated[
+        str,
+        typer.Option(
+            help="declared sigmas: import, gtsam (its example's), x0.1, x10 (of the import's)"
+        ),
+    ] = "import,gtsam,x0.1,x10",
+    logs: Annotated[str, typer.Option(help="plaza1, plaza2 (comma-separated)")] = "plaza1,plaza2",
+    data_dir: Annotated[
+        Path | None, typer.Option("--data-dir", help="folder of the imported logs (datasets/plaza)")
+    ] = None,
+    config: ConfigOpt = None,
+) -> None:
+    """The real Plaza logs under other declared sigmas: error and in95 with each type's
+    sigma scale fitted (variance components) and as declared, in one run."""
+    from fgloc.bench.plaza import DECLARED, LOGS, plaza_bench
+    from fgloc.core.config import load_config
+
+    names = [d for d in declared.split(",") if d]
+    chosen = [g for g in logs.split(",") if g]
+    if not names or any(d not in DECLARED for d in names):
+        raise ConfigError(f"--declared {declared!r}: choose from {', '.join(DECLARED)}")
+    if not chosen or any(g not in LOGS for g in chosen):
+        raise ConfigError(f"--logs {logs!r}: choose from {', '.join(LOGS)}")
+    folder = data_dir or Path(__file__).resolve().parents[2] / "datasets" / "plaza"
+    plaza_bench(folder, load_config(config), chosen, names, typer.echo)

@@ -241,6 +241,11 @@ class OnlineConfig(Section):
     covariance: bool = Field(
         True, description="report covariances (the gates use a few marginals per round either way)"
     )
+    noise_scales: bool = Field(
+        True,
+        description="pose graphs: each measurement type's sigma scale fitted to its residuals "
+        "(variance components); the declared sigmas are the start",
+    )
     covariances_per_round: int = Field(
         2, ge=1, description="marginals recomputed per round (the stalest first); others propagated"
     )
@@ -274,6 +279,11 @@ class BatchConfig(Section):
     )
     covariance: bool = Field(
         True, description="report covariances (the gates use a few marginals per round either way)"
+    )
+    noise_scales: bool = Field(
+        True,
+        description="pose graphs: each measurement type's sigma scale fitted to its residuals "
+        "(variance components); the declared sigmas are the start",
     )
     covariance_every_s: float = Field(
         1.0, gt=0, description="marginals per node this far apart; estimates take the nearest"

@@ -13,7 +13,10 @@ cannot: here it is a chain of GTSAM `Pose2` states, one per odometry step, joine
    data determine them (odometry fixes the metric scale; the fit's own sigma says whether
    it is determined), the ranges corrected, and the graph solved again, until the scale
    settles: block-coordinate descent on the joint problem, native factors throughout.
-4. Marginals from the final solution, every `covariance_every_s`, the nearest for the rest,
+4. The sigmas' scales, one per measurement type (odometry translation, odometry heading,
+   range), fitted to the residuals by variance components (`variance.py`), and steps 2-3
+   again at the fitted scales, until they settle: the declared sigmas are starting values.
+5. Marginals from the final solution, every `covariance_every_s`, the nearest for the rest,
    scaled by the solution's variance factor (its cost per degree of freedom, when above 1:
    a log's odometry sigmas of 1 mm per step are the encoder's, not the wheels' slip) and
    by the persistence of its range errors in time (`correlation.py`).
@@ -40,6 +43,7 @@ from fgloc.core.records import Estimate, Odometry, Range, mat3, vec3
 from fgloc.core.results import NodeStatus
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.correlation import ResidualCorrelation
+from fgloc.estimator.variance import GroupScale, group_factors, noise_report, updated_scales
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
 ALIGN_RANGES = 300  # ranges of the start of the log that place the dead-reckoned path
@@ -50,6 +54,9 @@ MIN_SCALE_RANGES = 20  # fewer ranges keep scale 1 and bias 0
 MAX_SCALE_SIGMA = 0.01  # a scale this uncertain is not determined: not applied
 GAP_SIGMA_MPS = 1.0  # odometry missing between two records: so much motion per second
 GAP_SIGMA_RADPS = 0.5  # and so much turning
+NOISE_GROUPS = ("odometry_xy", "odometry_yaw", "range")  # sigma scales fitted, in this order
+NOISE_ROUNDS = 25  # variance-component rounds at most
+NOISE_SETTLED = 0.01  # a round that moves no scale by more than this (relative) ends them
 
 
 @dataclass
@@ -108,20 +115,84 @@ def smooth_odometry_node(
     start = _align(dead_reckoned, chain, world_anchors)
     poses = [start.compose(p) for p in dead_reckoned]
     calibration = {a: RangeCalibration() for a in world_anchors}
-    graph, values = _graph(chain, world_anchors, poses, calibration, config)
-    values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
-    for _ in range(SCALE_ROUNDS):
-        moved = _refit_calibration(chain, world_anchors, values, calibration)
-        counts["range calibration refits"] += 1
-        graph, values = _graph(chain, world_anchors, _poses(values, chain), calibration, config)
-        values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
-        if moved < SCALE_SETTLED:
-            break
-    persistence = _persistence(node_id, chain, values, world_anchors, calibration, config)
+    scales = np.ones(len(NOISE_GROUPS))
+    graph, values, _ = _calibrated(chain, world_anchors, poses, calibration, config, scales, counts)
+    if config.batch.noise_scales:
+        graph, values, _, scales, found = _fit_noise_scales(
+            chain, world_anchors, values, calibration, config, counts
+        )
+        status.calibration["noise_scale"] = noise_report(NOISE_GROUPS, scales, found)
+    persistence = _persistence(
+        node_id, chain, values, world_anchors, calibration, config, float(scales[2])
+    )
     estimates = _estimates(node_id, chain, graph, values, world_anchors, config, persistence)
     status.state, status.reason = "tracking", "smoothed as a pose graph (odometry and ranges)"
     status.last_t = float(chain.times[-1])
     return PoseGraphResult(estimates, status, counts, calibration)
+
+
+def _fit_noise_scales(
+    chain: _Chain,
+    world_anchors: dict[str, np.ndarray],
+    values: gtsam.Values,
+    calibration: dict[str, RangeCalibration],
+    config: EstimatorConfig,
+    counts: Counter[str],
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray, np.ndarray, list[GroupScale]]:
+    """Variance-component rounds from the solution at the declared sigmas: the groups'
+    factors at the solution, the scales moved by them, the range calibration refitted once
+    and the graph solved again, until no scale moves by NOISE_SETTLED; then the solve with
+    the range calibration settled at the final scales."""
+    scales = np.ones(len(NOISE_GROUPS))
+    found: list[GroupScale] = []
+    graph, values, labels = _graph(
+        chain, world_anchors, _poses(values, chain), calibration, config, scales
+    )
+    for _ in range(NOISE_ROUNDS):
+        try:
+            found = group_factors(graph, values, labels, NOISE_GROUPS)
+        except RuntimeError:
+            counts["noise scales not fitted (a singular system)"] += 1
+            break
+        new = updated_scales(scales, found)
+        settled = bool(np.all(np.abs(new / scales - 1.0) < NOISE_SETTLED))
+        scales = new
+        counts["noise scale rounds (variance components)"] += 1
+        if settled:
+            break
+        _refit_calibration(chain, world_anchors, values, calibration, float(scales[2]))
+        poses = _poses(values, chain)
+        graph, values, labels = _graph(chain, world_anchors, poses, calibration, config, scales)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
+    poses = _poses(values, chain)
+    graph, values, labels = _calibrated(
+        chain, world_anchors, poses, calibration, config, scales, counts
+    )
+    return graph, values, labels, scales, found
+
+
+def _calibrated(
+    chain: _Chain,
+    world_anchors: dict[str, np.ndarray],
+    poses: list[gtsam.Pose2],
+    calibration: dict[str, RangeCalibration],
+    config: EstimatorConfig,
+    scales: np.ndarray,
+    counts: Counter[str],
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray]:
+    """The graph solved from `poses` at sigma scales `scales`, then the range scale and bias
+    re-fitted and the graph solved again until the scale settles; with its rows' groups."""
+    graph, values, labels = _graph(chain, world_anchors, poses, calibration, config, scales)
+    values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
+    for _ in range(SCALE_ROUNDS):
+        moved = _refit_calibration(chain, world_anchors, values, calibration, float(scales[2]))
+        counts["range calibration refits"] += 1
+        poses = _poses(values, chain)
+        graph, values, labels = _graph(chain, world_anchors, poses, calibration, config, scales)
+        values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
+        if moved < SCALE_SETTLED:
+            break
+    return graph, values, labels
 
 
 # -- building ---------------------------------------------------------------------------------
@@ -228,29 +299,37 @@ def _graph(
     poses: list[gtsam.Pose2],
     calibration: dict[str, RangeCalibration],
     config: EstimatorConfig,
-) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
+    scales: np.ndarray,
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray]:
+    """The pose graph at sigma scales `scales` (NOISE_GROUPS' order), its start, and the
+    group of each of its whitened rows (-1: the anchors' priors)."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
+    labels: list[int] = []
     for i, pose in enumerate(poses):
         values.insert(_pose_key(i), pose)
+    odo_scale = np.array([scales[0], scales[0], scales[1]])
     for i, (delta, sigmas) in enumerate(chain.steps):
-        odo_noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas)
+        odo_noise = gtsam.noiseModel.Diagonal.Sigmas(sigmas * odo_scale)
         graph.add(gtsam.BetweenFactorPose2(_pose_key(i), _pose_key(i + 1), delta, odo_noise))
+        labels += [0, 0, 1]
     anchor_keys = {a: gtsam.symbol("b", n) for n, a in enumerate(sorted(world_anchors))}
     exact = gtsam.noiseModel.Isotropic.Sigma(2, config.anchor.exact_sigma_m)
     for a, key in anchor_keys.items():
         values.insert(key, np.asarray(world_anchors[a][:2], float))
         graph.add(gtsam.PriorFactorPoint2(key, np.asarray(world_anchors[a][:2], float), exact))
+        labels += [-1, -1]
     k = config.range.kernel_k
     for i, a, r, sigma in chain.ranges:
         cal = calibration[a]
         corrected = (r - cal.bias_m) / cal.scale if cal.applied else r
         white: gtsam.noiseModel.Base = gtsam.noiseModel.Isotropic.Sigma(
-            1, sigma / (cal.scale if cal.applied else 1.0)
+            1, sigma * scales[2] / (cal.scale if cal.applied else 1.0)
         )
         noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(k), white)
         graph.add(gtsam.RangeFactor2D(_pose_key(i), anchor_keys[a], corrected, noise))
-    return graph, values
+        labels.append(2)
+    return graph, values, np.array(labels, dtype=int)
 
 
 def _pose_key(i: int) -> int:
@@ -276,6 +355,7 @@ def _refit_calibration(
     world_anchors: dict[str, np.ndarray],
     values: gtsam.Values,
     calibration: dict[str, RangeCalibration],
+    sigma_scale: float = 1.0,
 ) -> float:
     """One scale and bias for all anchors (the tag's clock rate and antenna delay), fitted
     by Huber IRLS to the solved distances; returns the change of scale. Applied when its
@@ -291,7 +371,7 @@ def _refit_calibration(
     anchor_xy = np.array([world_anchors[a][:2] for _, a, _, _ in rows])
     dist = np.linalg.norm(xy - anchor_xy, axis=1)
     measured = np.array([r for _, _, r, _ in rows])
-    sigma = np.array([s for *_, s in rows])
+    sigma = np.array([s for *_, s in rows]) * sigma_scale
     try:
         scale, bias, cov = _robust_line(dist, measured, sigma)
     except np.linalg.LinAlgError:  # one distance only (a parked node): nothing to fit
@@ -368,6 +448,7 @@ def _persistence(
     world_anchors: dict[str, np.ndarray],
     calibration: dict[str, RangeCalibration],
     config: EstimatorConfig,
+    sigma_scale: float = 1.0,
 ) -> float:
     """How much the range errors' persistence in time inflates the node's covariance: the
     AR(1) factor of its residuals at the final solution, per link (`correlation.py`)."""
@@ -377,7 +458,7 @@ def _persistence(
         corrected = (r - cal.bias_m) / cal.scale if cal.applied else r
         pose = values.atPose2(_pose_key(i))
         dist = float(np.hypot(pose.x() - world_anchors[a][0], pose.y() - world_anchors[a][1]))
-        correlation.observe(node_id, a, corrected - dist, sigma)
+        correlation.observe(node_id, a, corrected - dist, sigma * sigma_scale)
     return correlation.variance_factor(node_id)
 
 
