@@ -182,8 +182,10 @@ def test_plaza2_smooths_to_its_truth_with_the_range_scale_estimated() -> None:
     smoother = BatchSmoother(load_config(), plugins=SYSTEMS)
     result = smoother.smooth(log)
     stats = evaluate(result.estimates, truth, None).by_group()["vehicle"]  # type: ignore[arg-type]
-    # measured 0.24 m RMSE at full coverage (plain LM with odometry, scale not estimated: 3.0)
-    assert stats.h_rmse < 0.36
+    # measured 0.21 m RMSE at full coverage with the sigma scales fitted (0.24 m as declared;
+    # plain LM with odometry, scale not estimated: 3.0), in95 91 % (84 % as declared)
+    assert stats.h_rmse < 0.3
+    assert stats.in95_h > 0.85
     assert stats.coverage > 0.99
     assert result.counts["range calibration refits"] >= 1
     assert {s.node_id: s.state for s in result.status}["vehicle"] == "tracking"
