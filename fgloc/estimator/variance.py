@@ -19,9 +19,9 @@ restricted-maximum-likelihood (REML) scales.
 
 The redundancies are Hutchinson's estimates of the diagonal sums of the residual projector
 `R = I - J N^-1 J'`: `r_g = E[z_g' (R z)_g]` over random signs `z`. `R` is a projector, so the
-estimate's variance is at most `2 r_g / PROBES`: 64 probes give a group of redundancy 77
-(Plaza1's odometry heading) to about 2 %. Exact traces cost a solve per row (48 s on
-Plaza1); these cost one sparse LU of `N` (SciPy's SuperLU) and one solve of `PROBES`
+estimate's variance is at most `2 r_g / PROBES`: 64 probes give a group of redundancy 80 to
+about 2 %, and tests/test_variance.py holds them to the exact traces. Exact traces cost a
+solve per row; these cost one sparse LU of `N` (SciPy's SuperLU) and one solve of `PROBES`
 columns. The probes are seeded: the same log gives the same scales.
 """
 
@@ -107,11 +107,11 @@ def updated_scales(scales: np.ndarray, found: Sequence[GroupScale]) -> np.ndarra
     `STEP_LIMIT` either way, within `SCALE_LIMITS`. A group with less redundancy than
     `DETERMINED_REDUNDANCY` is only loosened, never tightened. Its residuals can show it too
     tight, but a tighter sigma takes still more of the redundancy. That is iterated variance
-    components' known failure on such groups: a sigma that collapses towards 0 (measured on
-    Plaza1's odometry heading, redundancy 2 of 9,656 rows). Plain steps converge slowly where
-    a factor hardly depends on its scale: Plaza1's odometry, declared ten times too loose,
-    takes about 20 rounds of 4 %. Secant steps tried on it overshot on the factors' noise
-    and took no fewer."""
+    components' known failure on such groups: a sigma that collapses towards 0 (seen on
+    Plaza1's odometry heading, a redundancy of a few in its 9,656 rows). Plain steps converge
+    slowly where a factor hardly depends on its scale, as on Plaza1's odometry declared ten
+    times too loose: a few per cent a round, hence up to 25 rounds. Secant steps, tried on
+    it, overshot on the factors' noise and took no fewer."""
     out = np.array(scales, dtype=float)
     for g, group in enumerate(found):
         if group.usable:
