@@ -37,13 +37,18 @@ import gtsam
 import numpy as np
 from scipy.optimize import least_squares
 
-from factors import huber_weights
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Estimate, Odometry, Range, mat3, vec3
 from fgloc.core.results import NodeStatus
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.variance import GroupScale, group_factors, noise_report, updated_scales
+from fgloc.estimator.variance import (
+    GroupScale,
+    group_factors,
+    noise_report,
+    robust_line,
+    updated_scales,
+)
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
 ALIGN_RANGES = 300  # ranges of the start of the log that place the dead-reckoned path
@@ -373,7 +378,7 @@ def _refit_calibration(
     measured = np.array([r for _, _, r, _ in rows])
     sigma = np.array([s for *_, s in rows]) * sigma_scale
     try:
-        scale, bias, cov = _robust_line(dist, measured, sigma)
+        scale, bias, cov = robust_line(dist, measured, sigma)
     except np.linalg.LinAlgError:  # one distance only (a parked node): nothing to fit
         return 0.0
     scale_sigma, bias_sigma = float(np.sqrt(cov[0, 0])), float(np.sqrt(cov[1, 1]))
@@ -385,25 +390,6 @@ def _refit_calibration(
         cal.scale, cal.bias_m, cal.applied = scale, bias, True
         cal.scale_sigma, cal.bias_sigma_m = scale_sigma, bias_sigma
     return moved
-
-
-def _robust_line(
-    x: np.ndarray, y: np.ndarray, sigma: np.ndarray, k: float = 1.5, rounds: int = 10
-) -> tuple[float, float, np.ndarray]:
-    """y = a x + b by Huber IRLS; (a, b) and their covariance."""
-    design = np.column_stack([x, np.ones_like(x)])
-    w = 1.0 / sigma**2
-    coef = np.array([1.0, 0.0])
-    for _ in range(rounds):
-        wd = design * w[:, None]
-        coef = np.linalg.solve(design.T @ wd, wd.T @ y)
-        z = (y - design @ coef) / sigma
-        w = huber_weights(z, k) / sigma**2
-    z = (y - design @ coef) / sigma
-    dof = max(len(y) - 2, 1)
-    scale2 = max(float(np.sum(w * sigma**2 * z**2)) / dof, 1.0)  # the residuals' own spread
-    cov = scale2 * np.linalg.inv(design.T @ (design * w[:, None]))
-    return float(coef[0]), float(coef[1]), cov
 
 
 # -- results ----------------------------------------------------------------------------------

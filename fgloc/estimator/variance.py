@@ -35,6 +35,8 @@ import numpy as np
 from scipy.sparse import csc_matrix, csr_matrix
 from scipy.sparse.linalg import splu
 
+from factors import huber_weights
+
 PROBES = 64  # Hutchinson probes of the redundancies
 PROBE_SEED = 20261224
 MIN_REDUNDANCY = 1.0  # a group with less says nothing of its scale: not moved
@@ -136,3 +138,22 @@ def noise_report(
             "determined": f is not None and f.determined,
         }
     return out
+
+
+def robust_line(
+    x: np.ndarray, y: np.ndarray, sigma: np.ndarray, k: float = 1.5, rounds: int = 10
+) -> tuple[float, float, np.ndarray]:
+    """y = a x + b by Huber IRLS; (a, b) and their covariance."""
+    design = np.column_stack([x, np.ones_like(x)])
+    w = 1.0 / sigma**2
+    coef = np.array([1.0, 0.0])
+    for _ in range(rounds):
+        wd = design * w[:, None]
+        coef = np.linalg.solve(design.T @ wd, wd.T @ y)
+        z = (y - design @ coef) / sigma
+        w = huber_weights(z, k) / sigma**2
+    z = (y - design @ coef) / sigma
+    dof = max(len(y) - 2, 1)
+    scale2 = max(float(np.sum(w * sigma**2 * z**2)) / dof, 1.0)  # the residuals' own spread
+    cov = scale2 * np.linalg.inv(design.T @ (design * w[:, None]))
+    return float(coef[0]), float(coef[1]), cov

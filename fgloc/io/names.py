@@ -76,11 +76,10 @@ LOCATE3D_SIMULATION = Product(
 )
 NETWORK_RECORDING = Product("network-recording", ("network.rrd",))  # `fgloc network --rerun save`
 EMULATOR_FILES = ("mapping.yaml", "truth.jsonl")  # beside the emulator's --info file
-# an import writes `NAME.part` and renames it once whole (a failed one leaves no log that
-# looks complete)
-IMPORT = Product(
-    "import", ("log.jsonl.gz", "truth.jsonl.gz", "log.jsonl.gz.part", "truth.jsonl.gz.part")
-)
+IMPORT = Product("import", ("log.jsonl.gz", "truth.jsonl.gz"))
+# `import rosbag` writes `NAME.part` and renames it once whole (a failed import leaves no log
+# that looks complete)
+ROSBAG_IMPORT = Product("import", (*IMPORT.names, "log.jsonl.gz.part", "truth.jsonl.gz.part"))
 FLOORS = Product("floors", ("heights.jsonl", "floors.json"))  # `fgloc floors`, beside ESTIMATES
 OWN_NAMES = (
     *ESTIMATES.names,
@@ -95,7 +94,7 @@ OWN_NAMES = (
     *LOCATE3D_SIMULATION.names,
     *NETWORK_RECORDING.names,
     *EMULATOR_FILES,
-    *IMPORT.names,
+    *ROSBAG_IMPORT.names,
     *FLOORS.names,
     MANIFEST_NAME,
     LOCK_NAME,

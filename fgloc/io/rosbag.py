@@ -42,7 +42,7 @@ from fgloc.core.errors import (
 from fgloc.core.limits import DEFAULT_LIMITS, PlausibilityLimits
 from fgloc.io.live.mapping import MappingError
 from fgloc.io.logformat import ReadReport
-from fgloc.io.names import IMPORT
+from fgloc.io.names import ROSBAG_IMPORT
 from fgloc.io.outputs import own_files
 from fgloc.io.rosmap import (
     BagMap,
@@ -161,7 +161,7 @@ def import_rosbag(
     bmap = bag_map if isinstance(bag_map, BagMap) else read_bag_map(Path(bag_map))
     _refuse_out_in_bag(bag, out_dir)
     has_truth = any(t.record == "truth" for t in bmap.topics.values())
-    names = IMPORT.names
+    names = ROSBAG_IMPORT.names
     result = BagImport(
         bag,
         out_dir / names[0],
@@ -174,7 +174,7 @@ def import_rosbag(
         untimed = [c for c in conns if not bmap.topics[c.topic].timed]
         timed = [c for c in conns if bmap.topics[c.topic].timed]
         parts = [out_dir / names[2], out_dir / names[3]]
-        with own_files(out_dir, IMPORT, [bag]):
+        with own_files(out_dir, ROSBAG_IMPORT, [bag]):
             try:
                 head = _untimed_lines(reader, untimed, bmap, result, strict, limits)
                 with _gz_text(parts[0]) as log_stream:
