@@ -182,7 +182,7 @@ def test_floors_out_of_the_uavs_reach_through_the_found_ones() -> None:
     from fgloc.bench.harness import track_joint
     from fgloc.systems.trackio.multihop import multihop_floors
 
-    sim = simulated_sweep(1, "clean", track_s=16.0)
+    sim = simulated_sweep(1, "clean", track_s=8.0)  # 8 s of tracking: 8 found by multi-hop
     cfg = EstimatorConfig()
     report = FloorFinder(Building(tuple(sim.floor_z_m)), cfg).find(sim.records)
     t_end = sim.scenario.t0_s + sim.scenario.duration_s

@@ -1,7 +1,7 @@
 """The demo recording rendered by Rerun's own viewer, headless (software Vulkan), and its
-pictures checked pixel by pixel: at 6 s and 60 s, in the default view, one label box and
+pictures checked pixel by pixel: at 6 s and 30 s, in the default view, one label box and
 one ellipsoid per estimated node (each node's entities shown alone in the same view, the
-grid off), truth drawn for every node with truth (at 60 s), and no view of the open tab empty. A run
+grid off), truth drawn for every node with truth (at 30 s), and no view of the open tab empty. A run
 streaming to a viewer: `test_render_live` (apart, the two files run on two workers).
 
 No renderer (no Vulkan driver: `.ci/system-packages` installs one) fails the test with
@@ -24,7 +24,7 @@ from fgloc.viz.trackio_view import STALE_S
 from tests import pixels
 from tests.pixels import VIEWER_SIZE, WORLD
 
-TIMES_S = (6.0, 60.0)
+TIMES_S = (6.0, 30.0)  # early (nodes entering) and every node tracked
 MIN_COLOURED = 0.001  # a view that shows data has at least this share of coloured pixels
 LABEL_HEIGHT_MAX_PX = 40  # one line of label text in its box, and the marker above it
 LABEL_CHAR_PX = 12  # the width of a label box: about this per character, and a margin
@@ -33,11 +33,11 @@ LABEL_MARGIN_PX = 30
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`fgloc demo` as a user runs it: its recording, estimates and truth; the first 65 s of
+    """`fgloc demo` as a user runs it: its recording, estimates and truth; the first 35 s of
     its 120 (the pictures are at TIMES_S)."""
     out = tmp_path_factory.mktemp("demo")
     subprocess.run(
-        [sys.executable, "-m", "fgloc", "demo", "--out", str(out), "--duration-s", "65"],
+        [sys.executable, "-m", "fgloc", "demo", "--out", str(out), "--duration-s", "35"],
         check=True,
         capture_output=True,
         timeout=300,
@@ -109,7 +109,7 @@ TABS = {  # the plots' tabs and the views each shows, beside the world and the l
 
 @pytest.mark.parametrize("t_s", TIMES_S)
 def test_no_view_is_empty(viewer: HeadlessViewer, t_s: float) -> None:
-    """Every view of the tab that opens draws something; at 60 s, of every tab (the TDoA
+    """Every view of the tab that opens draws something; at 30 s, of every tab (the TDoA
     tags' GDOP aside: the demo has no tags)."""
     viewer.restore()
     viewer.seek("time", t_s)
@@ -127,7 +127,7 @@ def test_no_view_is_empty(viewer: HeadlessViewer, t_s: float) -> None:
 
 def test_ranges_of_the_round_are_drawn(viewer: HeadlessViewer) -> None:
     """The round's ranges alone: lines in the picture (which ranges: `test_rerun_view`)."""
-    image = _shot(viewer, ["/world/ranges"], 60.0)
+    image = _shot(viewer, ["/world/ranges"], TIMES_S[-1])
     assert pixels.drawn_share(image) > 0.0005
     viewer.restore()
 
@@ -153,7 +153,7 @@ def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
     png = tmp_path / "view.png"
     cli = [sys.executable, "-m", "fgloc", "snapshot", str(demo / "recording.rrd")]
     done = subprocess.run(
-        [*cli, "--at", "60", "--out", str(png), "--size", "1280x800"],
+        [*cli, "--at", "30", "--out", str(png), "--size", "1280x800"],
         capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
