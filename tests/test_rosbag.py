@@ -588,6 +588,11 @@ def test_odd_maps_are_mapping_errors() -> None:
         {"topics": {"/gps": {"record": "fix", "fields": {**fields, 3: "x"}}}},
         {"topics": {"/gps": {"record": "fix", "fields": fields, "extra": {"": 1}}}},
         {"topics": {"/gps": {"record": "fix", "fields": fields}}, "anchors": {"a": [1, "x", 2]}},
+        {
+            "topics": {
+                "/a": {"record": "anchor", "fields": {"id": "i", "xyz": [1, 2, 3]}, "time": "bag"}
+            }
+        },
     ):
         with pytest.raises(MappingError):
             bag_map_from_json(doc)

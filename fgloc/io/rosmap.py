@@ -290,6 +290,8 @@ def _topic(topic: str, doc: Any, where: str) -> TopicMap:
         raise MappingError(f"{where}: {kind} needs field(s) {needed} that the map does not give")
     time_doc = doc.get("time")
     time = None
+    if time_doc is not None and "t" not in time_fields:
+        raise MappingError(f"{where}: a {kind} record has no time; drop 'time'")
     if "t" in time_fields and time_doc is not None and time_doc != BAG_TIME:
         time = parse_spec(time_doc, f"{where}: time")
     elif time_doc == BAG_TIME:
