@@ -294,19 +294,8 @@ def test_bad_values_are_skipped_and_counted_by_message_number(tmp_path: Path) ->
 
 
 def _map(**topic: Any) -> dict[str, Any]:
-    return {
-        "topics": {
-            "/gps": {
-                "record": "fix",
-                "fields": {
-                    "id": {"value": "uav"},
-                    "xyz": ["point.x", "point.y", "point.z"],
-                    "sigma": 1.0,
-                },
-            }
-            | topic
-        }
-    }
+    """MAP's GPS topic alone, its keys replaced by `topic`'s."""
+    return {"topics": {"/gps": MAP["topics"]["/gps"] | topic}}
 
 
 @pytest.mark.parametrize(

@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.errors import ConfigError
@@ -55,21 +56,21 @@ def declared_as(records: Sequence[Record], declared: str, range_sigma_m: float) 
             if isinstance(how, tuple):
                 r = replace(r, sigma=how[0], sigma_yaw=how[1])
             else:
-                sigma = r.sigma
-                scaled = (
-                    None
-                    if sigma is None
-                    else (sigma[0] * how, sigma[1] * how, sigma[2] * how)
-                    if isinstance(sigma, tuple)
-                    else sigma * how
-                )
-                yaw = None if r.sigma_yaw is None else r.sigma_yaw * how
-                r = replace(r, sigma=scaled, sigma_yaw=yaw)
+                r = replace(r, sigma=_times(r.sigma, how), sigma_yaw=_times(r.sigma_yaw, how))
         elif isinstance(r, Range):
             base = r.sigma if r.sigma is not None else range_sigma_m
             r = replace(r, sigma=how[2] if isinstance(how, tuple) else base * how)
         out.append(r)
     return out
+
+
+def _times(sigma: Any, factor: float) -> Any:
+    """A sigma field (absent, one value or three) times `factor`."""
+    if sigma is None:
+        return None
+    if isinstance(sigma, tuple):
+        return tuple(v * factor for v in sigma)
+    return sigma * factor
 
 
 def plaza_bench(

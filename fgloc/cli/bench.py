@@ -376,14 +376,23 @@ def bench_kept(
     typer.echo(format_kept(rows, duration))
 
 
+def _plaza_choices(kind: str) -> tuple[str, ...]:
+    from fgloc.bench import plaza
+
+    return tuple(plaza.DECLARED) if kind == "declared" else plaza.LOGS
+
+
 def bench_plaza(
     declared: Annotated[
         str,
-        typer.Option(
-            help="declared sigmas: import, gtsam (its example's), x0.1, x10 (of the import's)"
+        names_option(
+            lambda: _plaza_choices("declared"),
+            "declared sigmas: import, gtsam (its example's), x0.1, x10 (of the import's), or all",
         ),
     ] = "import,gtsam,x0.1,x10",
-    logs: Annotated[str, typer.Option(help="plaza1, plaza2 (comma-separated)")] = "plaza1,plaza2",
+    logs: Annotated[
+        str, names_option(lambda: _plaza_choices("logs"), "plaza1, plaza2, or all")
+    ] = "plaza1,plaza2",
     data_dir: Annotated[
         Path | None, typer.Option("--data-dir", help="folder of the imported logs (datasets/plaza)")
     ] = None,
@@ -391,14 +400,12 @@ def bench_plaza(
 ) -> None:
     """The real Plaza logs under other declared sigmas: error and in95 with each type's
     sigma scale fitted (variance components) and as declared, in one run."""
-    from fgloc.bench.plaza import DECLARED, LOGS, plaza_bench
+    from fgloc.bench.plaza import plaza_bench
     from fgloc.core.config import load_config
 
-    names = [d for d in declared.split(",") if d]
-    chosen = [g for g in logs.split(",") if g]
-    if not names or any(d not in DECLARED for d in names):
-        raise ConfigError(f"--declared {declared!r}: choose from {', '.join(DECLARED)}")
-    if not chosen or any(g not in LOGS for g in chosen):
-        raise ConfigError(f"--logs {logs!r}: choose from {', '.join(LOGS)}")
+    def chosen(text: str, kind: str) -> list[str]:
+        return list(_plaza_choices(kind)) if text == "all" else text.split(",")
+
     folder = data_dir or Path(__file__).resolve().parents[2] / "datasets" / "plaza"
-    plaza_bench(folder, load_config(config), chosen, names, typer.echo)
+    cfg = load_config(config)
+    plaza_bench(folder, cfg, chosen(logs, "logs"), chosen(declared, "declared"), typer.echo)

@@ -121,9 +121,9 @@ def smooth_odometry_node(
     poses = [start.compose(p) for p in dead_reckoned]
     calibration = {a: RangeCalibration() for a in world_anchors}
     scales = np.ones(len(NOISE_GROUPS))
-    graph, values, _ = _calibrated(chain, world_anchors, poses, calibration, config, scales, counts)
+    graph, values = _calibrated(chain, world_anchors, poses, calibration, config, scales, counts)
     if config.batch.noise_scales:
-        graph, values, _, scales, found = _fit_noise_scales(
+        graph, values, scales, found = _fit_noise_scales(
             chain, world_anchors, values, calibration, config, counts
         )
         status.calibration["noise_scale"] = noise_report(NOISE_GROUPS, scales, found)
@@ -143,7 +143,7 @@ def _fit_noise_scales(
     calibration: dict[str, RangeCalibration],
     config: EstimatorConfig,
     counts: Counter[str],
-) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray, np.ndarray, list[GroupScale]]:
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray, list[GroupScale]]:
     """Variance-component rounds from the solution at the declared sigmas: the groups'
     factors at the solution, the scales moved by them, the range calibration refitted once
     and the graph solved again, until no scale moves by NOISE_SETTLED; then the solve with
@@ -152,7 +152,7 @@ def _fit_noise_scales(
     found: list[GroupScale] = []
     graph, values, labels = _graph(
         chain, world_anchors, _poses(values, chain), calibration, config, scales
-    )
+    )  # the solution's poses, with the anchors where they were surveyed
     for _ in range(NOISE_ROUNDS):
         try:
             found = group_factors(graph, values, labels, NOISE_GROUPS)
@@ -170,10 +170,8 @@ def _fit_noise_scales(
         graph, values, labels = _graph(chain, world_anchors, poses, calibration, config, scales)
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
     poses = _poses(values, chain)
-    graph, values, labels = _calibrated(
-        chain, world_anchors, poses, calibration, config, scales, counts
-    )
-    return graph, values, labels, scales, found
+    graph, values = _calibrated(chain, world_anchors, poses, calibration, config, scales, counts)
+    return graph, values, scales, found
 
 
 def _calibrated(
@@ -184,20 +182,20 @@ def _calibrated(
     config: EstimatorConfig,
     scales: np.ndarray,
     counts: Counter[str],
-) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, np.ndarray]:
+) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values]:
     """The graph solved from `poses` at sigma scales `scales`, then the range scale and bias
-    re-fitted and the graph solved again until the scale settles; with its rows' groups."""
-    graph, values, labels = _graph(chain, world_anchors, poses, calibration, config, scales)
+    re-fitted and the graph solved again until the scale settles."""
+    graph, values, _ = _graph(chain, world_anchors, poses, calibration, config, scales)
     values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
     for _ in range(SCALE_ROUNDS):
         moved = _refit_calibration(chain, world_anchors, values, calibration, float(scales[2]))
         counts["range calibration refits"] += 1
         poses = _poses(values, chain)
-        graph, values, labels = _graph(chain, world_anchors, poses, calibration, config, scales)
+        graph, values, _ = _graph(chain, world_anchors, poses, calibration, config, scales)
         values = gtsam.LevenbergMarquardtOptimizer(graph, values, _lm_params()).optimize()
         if moved < SCALE_SETTLED:
             break
-    return graph, values, labels
+    return graph, values
 
 
 # -- building ---------------------------------------------------------------------------------

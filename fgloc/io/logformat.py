@@ -46,11 +46,12 @@ import math
 import re
 from collections import Counter, deque
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from fgloc.core.errors import LogFormatError, RecordError
+from fgloc.core.errors import LogFormatError, OutputError, RecordError
 from fgloc.core.limits import DEFAULT_LIMITS, Limits, PlausibilityLimits, check_limits
 from fgloc.core.reasons import Skip, out_of_order
 from fgloc.core.records import Record, record_time
@@ -110,6 +111,21 @@ def open_text(path: str | Path, mode: str = "r") -> IO[str]:
         binary = gzip.GzipFile(path, mode + "b")
         return io.TextIOWrapper(binary, encoding="utf-8")
     return open(path, mode, encoding="utf-8")
+
+
+@contextmanager
+def reproducible_gz(path: Path) -> Iterator[IO[str]]:
+    """`path` (a `.jsonl.gz`) open for writing UTF-8 text, its gzip header holding no time of
+    writing (mtime 0): the same records write the same bytes (imports rerun, committed data
+    sets). An OSError is an OutputError naming the file."""
+    try:
+        with (
+            gzip.GzipFile(path, "wb", mtime=0) as binary,
+            io.TextIOWrapper(binary, encoding="utf-8") as stream,
+        ):
+            yield stream
+    except OSError as err:
+        raise OutputError(f"cannot write {path}: {err}") from err
 
 
 @dataclass

@@ -16,8 +16,6 @@ Lines that do not parse are skipped and counted per file, never fatal.
 
 from __future__ import annotations
 
-import gzip
-import io
 import math
 from collections import Counter
 from collections.abc import Sequence
@@ -29,7 +27,7 @@ import numpy as np
 
 from fgloc.core.errors import ConfigError, LogFormatError, OutputError
 from fgloc.core.records import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth
-from fgloc.io.logformat import ReadReport, write_records
+from fgloc.io.logformat import ReadReport, reproducible_gz, write_records
 from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
 
@@ -116,13 +114,10 @@ def _write(report: ImportReport, path: Path, records: Sequence[Record]) -> None:
     import writes the very same bytes, so the committed data sets stay as they are."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with (
-            gzip.GzipFile(path, "wb", mtime=0) as binary,
-            io.TextIOWrapper(binary, encoding="utf-8") as stream,
-        ):
-            write_records(stream, records)
     except OSError as err:
         raise OutputError(f"cannot write {path}: {err}") from err
+    with reproducible_gz(path) as stream:
+        write_records(stream, records)
     report.written.update(TYPE_NAMES[type(r)] for r in records)
 
 

@@ -18,16 +18,14 @@ order) and, where the map has `truth` topics, `DIR/truth.jsonl.gz`.
 
 from __future__ import annotations
 
-import gzip
 import heapq
-import io
 import itertools
 import json
 import os
 import statistics
 from collections import Counter, defaultdict, deque
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -36,12 +34,11 @@ from fgloc.core.errors import (
     FglocError,
     Interrupted,
     LogFormatError,
-    OutputError,
     UnsafeOutputError,
 )
 from fgloc.core.limits import DEFAULT_LIMITS, PlausibilityLimits
 from fgloc.io.live.mapping import MappingError
-from fgloc.io.logformat import ReadReport
+from fgloc.io.logformat import ReadReport, reproducible_gz
 from fgloc.io.names import ROSBAG_IMPORT
 from fgloc.io.outputs import own_files
 from fgloc.io.rosmap import (
@@ -132,20 +129,6 @@ class _Order:
         self.stream.write(item[2])
 
 
-@contextmanager
-def _gz_text(path: Path) -> Iterator[IO[str]]:
-    """A `.jsonl.gz` with no time of writing in its header: the same bag and map write the
-    same bytes."""
-    try:
-        with (
-            gzip.GzipFile(path, "wb", mtime=0) as binary,
-            io.TextIOWrapper(binary, encoding="utf-8") as stream,
-        ):
-            yield stream
-    except OSError as err:
-        raise OutputError(f"cannot write {path}: {err}") from err
-
-
 def import_rosbag(
     bag: Path,
     bag_map: BagMap | Path,
@@ -177,24 +160,15 @@ def import_rosbag(
         with own_files(out_dir, ROSBAG_IMPORT, [bag]):
             try:
                 head = _untimed_lines(reader, untimed, bmap, result, strict, limits)
-                with _gz_text(parts[0]) as log_stream:
+                with reproducible_gz(parts[0]) as log_stream:
                     for line, kind in head:
                         log_stream.write(line)
                         result.written[kind] += 1
-                    if has_truth:
-                        with _gz_text(parts[1]) as truth_stream:
-                            _timed(
-                                reader,
-                                timed,
-                                bmap,
-                                result,
-                                log_stream,
-                                truth_stream,
-                                strict,
-                                limits,
-                            )
-                    else:
-                        _timed(reader, timed, bmap, result, log_stream, None, strict, limits)
+                    truth_file = reproducible_gz(parts[1]) if has_truth else nullcontext(None)
+                    with truth_file as truth_stream:
+                        _timed(
+                            reader, timed, bmap, result, log_stream, truth_stream, strict, limits
+                        )
                 os.replace(parts[0], result.log_path)
                 if result.truth_path is not None:
                     os.replace(parts[1], result.truth_path)
