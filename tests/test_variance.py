@@ -81,3 +81,50 @@ def test_iterated_scales_find_the_true_sigmas(step_off: float, fix_off: float) -
     assert sigmas[1] == pytest.approx(TRUE_FIX, rel=0.15)
     report = noise_report(("step", "fix"), scales, found)
     assert report["fix"]["determined"] and report["step"]["redundancy"] > 10  # type: ignore[operator]
+
+
+def test_marginal_covariances_are_gtsams() -> None:
+    import gtsam
+
+    from fgloc.estimator.variance import marginal_covariances
+
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    rng = np.random.default_rng(4)
+    n = 30
+    for i in range(n):
+        values.insert(gtsam.symbol("x", i), gtsam.Pose2(0.1 * i, 0.0, 0.05 * i))
+    graph.add(
+        gtsam.PriorFactorPose2(
+            gtsam.symbol("x", 0), gtsam.Pose2(), gtsam.noiseModel.Isotropic.Sigma(3, 0.1)
+        )
+    )
+    step = gtsam.noiseModel.Diagonal.Sigmas(np.array([0.05, 0.02, 0.01]))
+    for i in range(n - 1):
+        graph.add(
+            gtsam.BetweenFactorPose2(
+                gtsam.symbol("x", i), gtsam.symbol("x", i + 1), gtsam.Pose2(0.1, 0.0, 0.05), step
+            )
+        )
+    landmark, bias = gtsam.symbol("l", 0), gtsam.symbol("c", 0)
+    values.insert(landmark, np.array([1.0, 2.0]))
+    values.insert(bias, 0.1)
+    graph.add(
+        gtsam.PriorFactorPoint2(
+            landmark, np.array([1.0, 2.0]), gtsam.noiseModel.Isotropic.Sigma(2, 0.01)
+        )
+    )
+    graph.add(gtsam.PriorFactorDouble(bias, 0.0, gtsam.noiseModel.Isotropic.Sigma(1, 0.3)))
+    noise = gtsam.noiseModel.Isotropic.Sigma(1, 0.05)
+    for i in range(n):
+        r = float(rng.uniform(1.5, 3.0))
+        graph.add(
+            gtsam.RangeFactorWithTransformBias2D(
+                gtsam.symbol("x", i), landmark, bias, r, noise, gtsam.Pose2(0.1, 0.2, 0.0)
+            )
+        )
+    keys = [gtsam.symbol("x", 7), bias, landmark, gtsam.symbol("x", 29)]
+    theirs = gtsam.Marginals(graph, values)
+    for chain in (False, True):  # SuperLU's own ordering, and the chain's
+        ours = marginal_covariances(graph, values, keys, chain=chain)
+        for key, cov in zip(keys, ours, strict=True):
+            np.testing.assert_allclose(cov, theirs.marginalCovariance(key), rtol=1e-6, atol=1e-12)

@@ -62,15 +62,15 @@ def group_factors(
     values: gtsam.Values,
     labels: np.ndarray,
     names: Sequence[str],
+    chain: bool = False,
 ) -> list[GroupScale]:
     """Each group's sigma factor at `values`. `labels[i]` is the group (an index into
     `names`) of the graph's whitened row `i`, in factor order; -1 marks rows of no group
-    (priors that fix the gauge). A singular system raises RuntimeError."""
+    (priors that fix the gauge). `chain`: see `InformationLU`. A singular system raises
+    RuntimeError."""
     jac, b = whitened_system(graph, values, len(labels))
-    normal = csc_matrix(jac.T @ jac)
     try:
-        lu = splu(normal, permc_spec="MMD_AT_PLUS_A")  # N is symmetric: 50x less fill
-
+        lu = InformationLU(jac, chain)
     except RuntimeError as err:
         raise RuntimeError(f"variance components: a singular system ({err})") from err
     probes = np.random.default_rng(PROBE_SEED).choice([-1.0, 1.0], size=(len(labels), PROBES))
@@ -85,6 +85,37 @@ def group_factors(
         determined = redundancy >= DETERMINED_REDUNDANCY
         out.append(GroupScale(name, len(rows), redundancy, factor, usable, determined))
     return out
+
+
+class InformationLU:
+    """A sparse LU of the information matrix N = J'J, for solves with N.
+
+    By default SuperLU orders N itself (MMD on N + N': N is symmetric, 50x less fill than its
+    default on Plaza1). With `chain`, the graph is a chain of states in key order plus a few
+    unknowns that many states share (anchors, biases): those columns (each coupled to more
+    than `DENSE_SHARE` of the unknowns) are moved last and the rest kept in order, which leaves no
+    fill but the shared columns' (LIAS mid, 310,000 ranges: 0.3 s against 6 s)."""
+
+    DENSE_SHARE = 0.05
+
+    def __init__(self, jac: csr_matrix, chain: bool = False) -> None:
+        normal = csc_matrix(jac.T @ jac)
+        self.order: np.ndarray | None = None
+        if chain:
+            dense = np.diff(normal.indptr) > self.DENSE_SHARE * normal.shape[0]
+            self.order = np.concatenate([np.flatnonzero(~dense), np.flatnonzero(dense)])
+            normal = csc_matrix(normal[self.order][:, self.order])
+        if chain:  # N is positive definite: its diagonal pivots keep the order's sparsity
+            self._lu = splu(normal, permc_spec="NATURAL", diag_pivot_thresh=0.0)
+        else:
+            self._lu = splu(normal, permc_spec="MMD_AT_PLUS_A")
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        if self.order is None:
+            return np.asarray(self._lu.solve(rhs))
+        out = np.empty_like(rhs, dtype=float)
+        out[self.order] = self._lu.solve(rhs[self.order])
+        return out
 
 
 def whitened_system(
@@ -157,3 +188,46 @@ def robust_line(
     scale2 = max(float(np.sum(w * sigma**2 * z**2)) / dof, 1.0)  # the residuals' own spread
     cov = scale2 * np.linalg.inv(design.T @ (design * w[:, None]))
     return float(coef[0]), float(coef[1]), cov
+
+
+def marginal_covariances(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    keys: Sequence[int],
+    chain: bool = False,
+) -> list[np.ndarray]:
+    """Each of `keys`' marginal covariance at `values`, in its tangent space (what
+    `gtsam.Marginals` gives), from one sparse LU of the information matrix J'J and one solve
+    for the keys' columns. `gtsam.Marginals` orders the whole graph by COLAMD first: 13 of its
+    19 s on a body graph of 310,000 ranges (LIAS mid). `chain`: see `InformationLU`. The
+    Jacobian's columns follow the graph's keys in ascending order, each its dimension wide
+    (GTSAM's default ordering). A singular system raises RuntimeError."""
+    n_rows = sum(graph.at(i).dim() for i in range(graph.size()) if graph.exists(i))
+    jac, _ = whitened_system(graph, values, n_rows)
+    zero = values.zeroVectors()
+    offset: dict[int, tuple[int, int]] = {}
+    col = 0
+    for key in sorted(graph.keys()):
+        dim = int(zero.at(key).shape[0])
+        offset[key] = (col, dim)
+        col += dim
+    if col != jac.shape[1]:
+        raise RuntimeError("marginals: the Jacobian's columns are not the graph's keys")
+    try:
+        lu = InformationLU(jac, chain)
+    except RuntimeError as err:
+        raise RuntimeError(f"marginals: a singular system ({err})") from err
+    picked = [offset[k] for k in keys]
+    width = sum(d for _, d in picked)
+    unit = np.zeros((col, width))
+    at = 0
+    for start, dim in picked:
+        unit[start : start + dim, at : at + dim] = np.eye(dim)
+        at += dim
+    solved = lu.solve(unit)
+    out, at = [], 0
+    for start, dim in picked:
+        block = solved[start : start + dim, at : at + dim]
+        out.append(0.5 * (block + block.T))
+        at += dim
+    return out
