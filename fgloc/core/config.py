@@ -10,18 +10,14 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from factors.noise import RobustKernel
+from fgloc.core.config_sections import BodyConfig, Section, SelfCheckConfig, StillnessConfig
 from fgloc.core.errors import ConfigError
 from fgloc.core.limits import DEFAULT_LIMITS as _LIM
 
-
-class Section(BaseModel):
-    """A part of the configuration: an unknown key (a typo, `lag_sec` for `lag_s`) is an
-    error, never silently ignored; so is an infinite or NaN number."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+__all__ = ["BodyConfig", "Section", "SelfCheckConfig", "StillnessConfig"]
 
 
 class MotionConfig(Section):
@@ -328,38 +324,6 @@ class LimitsConfig(Section):
         return self
 
 
-class SelfCheckConfig(Section):
-    """The online tracker's self-check (`fgloc.estimator.selfcheck`): each node's range
-    innovations over a window, whitened by their own sigma, on their NLOS-free side (NLOS
-    only lengthens a range, so a range shorter than predicted is what a wrong state shows);
-    a node whose statistic passes `level` is re-entered from its recent ranges."""
-
-    enabled: bool = Field(True, description="watch every node's innovations")
-    window_s: float = Field(10.0, gt=0, description="the innovations a test looks back over")
-    level: float = Field(
-        6.0, gt=0, description="chi-square per degree of freedom (1 when consistent) that fails"
-    )
-    clip: float = Field(5.0, gt=0, description="a whitened innovation counts at most this much")
-    min_ranges: int = Field(20, ge=1, description="fewer in the window: no test")
-    settle_s: float = Field(10.0, ge=0, description="no test this long after a node (re-)enters")
-    q_scale: float = Field(
-        4.0, ge=1, description="a re-entered node's motion noise is multiplied by this"
-    )
-
-
-class StillnessConfig(Section):
-    """Whether each indoor node is standing still, decided on its ranges
-    (`fgloc.estimator.stillness`): over `window_s` a static and a constant-velocity fit
-    (`init.moving_delta_cost` apart, as at entry); a still node's keyframes carry a
-    zero-velocity prior of `sigma_v_mps` and its motion noise is the still one."""
-
-    enabled: bool = Field(False, description="decide still/moving per node from its ranges")
-    window_s: float = Field(8.0, gt=0, description="the ranges a decision looks back over")
-    every_s: float = Field(2.0, gt=0, description="how often a node's decision is taken again")
-    min_ranges: int = Field(12, ge=4, description="fewer in the window: taken as moving")
-    sigma_v_mps: float = Field(0.02, gt=0, description="velocity prior of a still keyframe")
-
-
 class NlosConfig(Section):
     """NLOS as a mixture likelihood (`fgloc.estimator.nlos`): a range's weight is its
     posterior of line of sight against a positive excess (exponential, its share and mean
@@ -402,6 +366,7 @@ class EstimatorConfig(Section):
     selfcheck: SelfCheckConfig = SelfCheckConfig()
     stillness: StillnessConfig = StillnessConfig()
     nlos: NlosConfig = NlosConfig()
+    body: BodyConfig = BodyConfig()
 
     def without_nlos_mixture(self) -> EstimatorConfig:
         """This configuration with ranges weighed by the Huber kernel (`nlos` off): the batch's
