@@ -270,13 +270,14 @@ def _leaf_commands() -> list[tuple[str, Any]]:
 def test_every_command_takes_config_and_one_spelling_per_concept() -> None:
     leaves = _leaf_commands()
     assert (
-        len(leaves) == 43
-    )  # with bench badinput and kept (issue 24), speed (25), survey, import rosbag, plaza (26)
+        len(leaves) == 45
+    )  # with bench badinput and kept (issue 24), speed (25), survey, import rosbag and lias,
+    # bench plaza and lias (26)
     for name, command in leaves:
         opts = {o for p in command.params for o in getattr(p, "opts", [])}
         assert "--config" in opts, name
-        if name.startswith("bench "):  # a benchmark takes --seeds LIST (not live, plaza)
-            real = name in ("bench live", "bench plaza")  # a live device, real recordings
+        if name.startswith("bench "):  # a benchmark takes --seeds LIST (not live, real data)
+            real = name in ("bench live", "bench plaza", "bench lias")  # a device, recordings
             assert "--seed" not in opts and ("--seeds" in opts or real), name
         assert "--duration" not in opts and "--until-idle" not in opts, name
 

@@ -409,3 +409,38 @@ def bench_plaza(
     folder = data_dir or Path(__file__).resolve().parents[2] / "datasets" / "plaza"
     cfg = load_config(config)
     plaza_bench(folder, cfg, chosen(logs, "logs"), chosen(declared, "declared"), typer.echo)
+
+
+def _lias_choices(kind: str) -> tuple[str, ...]:
+    from fgloc.bench import lias
+
+    return lias.RUNS if kind == "runs" else lias.VARIANTS
+
+
+def bench_lias(
+    runs: Annotated[
+        str, names_option(lambda: _lias_choices("runs"), "mid, fast, or all")
+    ] = "mid,fast",
+    variants: Annotated[
+        str,
+        names_option(
+            lambda: _lias_choices("variants"), "calibrated, declared, uncalibrated, or all"
+        ),
+    ] = "calibrated,declared,uncalibrated",
+    data_dir: Annotated[
+        Path | None, typer.Option("--data-dir", help="folder of the imported logs (datasets/lias)")
+    ] = None,
+    config: ConfigOpt = None,
+) -> None:
+    """The real LIAS trolley (three tags on one body): error, heading and in95 with the range
+    biases in the graph, with the declared sigmas, and without calibration, in one run."""
+    from fgloc.bench.lias import lias_bench
+    from fgloc.core.config import load_config
+
+    def chosen(text: str, kind: str) -> list[str]:
+        return list(_lias_choices(kind)) if text == "all" else text.split(",")
+
+    folder = data_dir or Path(__file__).resolve().parents[2] / "datasets" / "lias"
+    lias_bench(
+        folder, load_config(config), chosen(runs, "runs"), chosen(variants, "variants"), typer.echo
+    )

@@ -166,3 +166,20 @@ def import_plaza_cmd(
     from fgloc.io.plaza import import_plaza
 
     typer.echo(import_plaza(name, out, data_dir).summary())
+
+
+def import_lias_cmd(
+    run: Annotated[str, typer.Argument(metavar="RUN", help="fast, mid or slow")],
+    data_dir: Annotated[
+        Path, typer.Option("--data-dir", help="folder of the LIAS UWB_/motion_capture_ CSVs")
+    ],
+    out: OutOpt,
+    config: CheckedConfigOpt = None,
+) -> None:
+    """The LIAS planar rigid-body recordings (three tags on a trolley, eight anchors):
+    DIR/log.jsonl.gz (anchors, the body's tags, ranges) and DIR/truth.jsonl.gz (for scoring
+    only)."""
+    check_config(config)
+    from fgloc.io.lias import import_lias
+
+    typer.echo(import_lias(run, data_dir, out).summary())

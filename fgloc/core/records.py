@@ -63,6 +63,24 @@ class Anchor:
 
 
 @dataclass(frozen=True, slots=True)
+class Body:
+    """Tag `tag` rides on rigid body `id` at `offset` (m) in the body's frame (x forward, y
+    left, z up). One record per tag; a body has its tags' records.
+
+    An extension of v1, untimed like an `anchor`. The smoother (`fgloc smooth`) solves a body
+    as one planar pose (x, y, heading) from all its tags' ranges; the body moves at height
+    `z` (m, world) where given, else at the anchors' mean height. Online, each tag is
+    tracked as a node of its own.
+    """
+
+    id: str = spec("node")
+    tag: str = spec("node")
+    offset: Vec3 = spec("vec3", "coord", "m")
+    z: float | None = spec("number", "height", "m", optional=True)
+    extra: dict[str, Any] = field(default_factory=_extra, compare=False)
+
+
+@dataclass(frozen=True, slots=True)
 class Fix:
     """An absolute position observation of node `id` at time `t` (GPS, RTK, a camera)."""
 
@@ -310,6 +328,7 @@ class Estimate:
 MeasurementRecord = Fix | Altitude | Range | Peer | Attitude | Odometry | Tdoa | TwrOverheard
 Record = (
     Anchor
+    | Body
     | Fix
     | Altitude
     | Range
@@ -331,6 +350,7 @@ Record = (
 
 RECORD_TYPES: dict[str, type] = {
     "anchor": Anchor,
+    "body": Body,
     "fix": Fix,
     "altitude": Altitude,
     "range": Range,

@@ -21,12 +21,9 @@ import numpy as np
 from factors import asymmetric_huber_weight
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import (
-    Anchor,
     Estimate,
-    Odometry,
     Range,
     Record,
-    Truth,
     mat3,
     record_time,
     vec3,
@@ -34,6 +31,7 @@ from fgloc.core.records import (
 from fgloc.core.results import NodeStatus, RangeResidual
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.backend import FullBackend, WindowedHistory, merged_values
+from fgloc.estimator.bodies import BodyResult
 from fgloc.estimator.chains import Chain, Keyframe, interval_prior, intervals_to_loosen
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
@@ -42,9 +40,10 @@ from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.gate import GATE_CHI2_1DOF
 from fgloc.estimator.graph import GraphBuilder
 from fgloc.estimator.policy import PluginFactory, PolicyFactory, advance
-from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
+from fgloc.estimator.posegraph import PoseGraphResult
 from fgloc.estimator.refine import end_at, refine
 from fgloc.estimator.rounds import drive
+from fgloc.estimator.wholegraphs import whole_graphs
 
 ProgressFn = Callable[[int], object]
 READMIT_ROUNDS = 3  # solves that may take back gated ranges
@@ -192,36 +191,17 @@ class BatchSmoother:
             if ends[0] is not None and ends[1] is not None:
                 yield r, r.range_m - float(np.linalg.norm(ends[0] - ends[1]))
 
-    def _pose_graphs(self, records: Sequence[Record]) -> tuple[list[Record], list[PoseGraphResult]]:
-        """Smooth every node with odometry (that is not an anchor) against the anchors; the
-        other records remain. What a pose graph does not use of its node is counted."""
-        odometry_nodes = {r.id for r in records if isinstance(r, Odometry)}
-        if not odometry_nodes:
-            return list(records), []
-        anchors: dict[str, np.ndarray] = {}
-        for r in records:
-            if isinstance(r, Anchor):
-                anchors.setdefault(r.id, np.asarray(r.xyz, float))
-        posed = odometry_nodes - set(anchors)
-        results = []
-        for node_id in sorted(posed):
-            odometry = [r for r in records if isinstance(r, Odometry) and r.id == node_id]
-            ranges = [r for r in records if isinstance(r, Range) and node_id in (r.a, r.b)]
-            self._posed[node_id] = NodeStatus(node_id, "pending", "being smoothed (pose graph)")
-            result = smooth_odometry_node(node_id, odometry, ranges, anchors, self.config)
-            results.append(result)
-            self._posed[node_id] = result.status
-            self._posed_estimates += result.estimates
-            self.frontend.counts.update(result.counts)
-            self.frontend.warn(result.calibration_note())
-        rest = []
-        for r in records:
-            if not _involves(r, posed):
-                rest.append(r)
-            elif not isinstance(r, Odometry | Range | Truth | Estimate):
-                kind = type(r).__name__.lower()
-                self.frontend.counts[f"unused: {kind} of an odometry node (pose graph)"] += 1
-        return rest, results
+    def _pose_graphs(
+        self, records: Sequence[Record]
+    ) -> tuple[list[Record], list[PoseGraphResult | BodyResult]]:
+        """Rigid bodies and nodes with odometry, each smoothed whole (`wholegraphs.py`); the
+        other records remain."""
+
+        def status(node: NodeStatus, estimates: Sequence[Estimate]) -> None:
+            self._posed[node.node_id] = node
+            self._posed_estimates += estimates
+
+        return whole_graphs(records, self.config, self.frontend.counts, self.frontend.warn, status)
 
     def status(self) -> list[NodeStatus]:
         return self.frontend.report() + list(self._posed.values())
@@ -486,11 +466,3 @@ class BatchSmoother:
                 covs[i] = causal[j][1]
         times = np.array([kf.t for kf in picked])
         return [covs[j] for j in nearest_index(times, np.array(chain.times))]
-
-
-def _involves(record: Record, nodes: set[str]) -> bool:
-    """The record is a measurement of (or to) one of `nodes`."""
-    if isinstance(record, Range):
-        return record.a in nodes or record.b in nodes
-    node_id = getattr(record, "id", None)
-    return node_id in nodes and not isinstance(record, Anchor)
