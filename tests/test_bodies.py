@@ -225,3 +225,48 @@ def test_committed_lias_ranges_agree_with_their_truth_in_the_upright_frame(run: 
         )
     spread = np.median([np.median(np.abs(np.array(v) - np.median(v))) for v in by_link.values()])
     assert spread < 0.055, spread  # measured 0.031 (mid), 0.045 (fast); y flipped 0.064, 0.128
+
+
+def _track(records: list[Record], config: object = None) -> tuple[list, object]:
+    from fgloc.core.records import record_time
+    from fgloc.estimator.online import OnlineTracker
+
+    tracker = OnlineTracker(config or load_config())  # type: ignore[arg-type]
+    untimed = [r for r in records if record_time(r) is None]
+    rounds: dict[int, list[Record]] = {}
+    for r in records:
+        if (t := record_time(r)) is not None:
+            rounds.setdefault(int(t * 6.0), []).append(r)
+    estimates = []
+    for i, k in enumerate(sorted(rounds)):
+        result = tracker.update((untimed if i == 0 else []) + rounds[k])
+        estimates += [e for e in result.estimates if e.id == "trolley"]
+    return estimates, tracker
+
+
+def test_online_a_body_is_tracked_with_its_biases_round_by_round() -> None:
+    records, truth = trolley(seed=3)
+    estimates, tracker = _track(records)
+    assert len(estimates) == 120  # one a round, from the first
+    pos, yaw = _errors(estimates, truth)
+    # measured 0.017 m (p90 0.057) and 1.4 deg at the median: causal, declared sigmas
+    assert np.median(pos) < 0.03 and np.percentile(pos, 90) < 0.1
+    assert np.median(yaw) < 3.0
+    (status,) = [s for s in tracker.status() if s.node_id == "trolley"]  # type: ignore[attr-defined]
+    assert status.state == "tracking"
+    for name, bias in status.calibration["range_bias"]["links"].items():
+        tag, anchor = name.split("-")
+        assert bias == pytest.approx(ANCHOR_BIAS[anchor] + TAG_BIAS[tag], abs=0.05)
+    counts = tracker.counts()  # type: ignore[attr-defined]
+    assert counts["used: range (rigid body, online)"] == 20 * 20 * 18
+    assert "unused: body records" not in counts
+
+
+def test_online_a_body_silent_longer_than_the_window_starts_afresh_where_it_was() -> None:
+    records, truth = trolley(seed=4)
+    silent = [r for r in records if not (isinstance(r, Range) and 8.0 <= r.t < 14.0)]
+    estimates, tracker = _track(silent)
+    assert tracker.counts()["body graph started afresh after a silence"] == 1  # type: ignore[attr-defined]
+    after = [e for e in estimates if e.t >= 14.0]
+    pos, _ = _errors(after, truth)
+    assert after and np.median(pos) < 0.03  # measured 0.010 (biases carried; 0.061 without)

@@ -33,11 +33,24 @@ def _thresholds(position_m: float) -> gtsam.ISAM2ThresholdMap:
     return thresholds
 
 
+# a key character's relinearisation thresholds, one per dimension of its variables
+Thresholds = dict[str, np.ndarray]
+
+
 def _isam_params(
-    relinearize_threshold: float, relinearize_skip: int, factorization: str = "CHOLESKY"
+    relinearize_threshold: float,
+    relinearize_skip: int,
+    factorization: str = "CHOLESKY",
+    thresholds: Thresholds | None = None,
 ) -> gtsam.ISAM2Params:
     params = gtsam.ISAM2Params()
-    params.setRelinearizeThreshold(_thresholds(relinearize_threshold))
+    if thresholds is None:
+        params.setRelinearizeThreshold(_thresholds(relinearize_threshold))
+    else:
+        given = gtsam.ISAM2ThresholdMap()
+        for char, values in thresholds.items():
+            given.insert((char, np.asarray(values, dtype=float)))
+        params.setRelinearizeThreshold(given)
     params.relinearizeSkip = relinearize_skip
     params.findUnusedFactorSlots = True
     # check relinearisation only down the part of the tree the new data touched
@@ -114,11 +127,19 @@ class FixedLagBackend:
     """
 
     def __init__(
-        self, lag_s: float, every_s: float, relinearize_threshold: float, relinearize_skip: int
+        self,
+        lag_s: float,
+        every_s: float,
+        relinearize_threshold: float,
+        relinearize_skip: int,
+        thresholds: Thresholds | None = None,
     ) -> None:
+        """`thresholds`: per key character, for a graph of other keys than fgloc's points
+        (`fgloc.core.keys`), such as a rigid body's poses and biases."""
         self.lag_s = lag_s
         self.every_s = every_s
         self._settings = (relinearize_threshold, relinearize_skip)
+        self._thresholds = thresholds
         self.smoother = self._new_smoother("CHOLESKY")
         self.recoveries = 0
         self.failed_marginals = 0  # marginals of an indeterminate system, not reported
@@ -141,7 +162,7 @@ class FixedLagBackend:
 
     def _new_smoother(self, factorization: str) -> gtsam.IncrementalFixedLagSmoother:
         return gtsam.IncrementalFixedLagSmoother(
-            self.lag_s, _isam_params(*self._settings, factorization)
+            self.lag_s, _isam_params(*self._settings, factorization, self._thresholds)
         )
 
     def update(self, delta: GraphDelta) -> None:

@@ -121,7 +121,7 @@ def smooth_body(
     """The body's poses from its tags' ranges to anchors, solved whole."""
     counts: Counter[str] = Counter()
     status = NodeStatus(body.body_id, "pending")
-    rows, z_m = _rows(body, ranges, world_anchors, config, counts)
+    rows, z_m = rows_of(body, ranges, world_anchors, config, counts)
     status.measurements = 0 if rows is None else len(rows.h)
     if rows is None or len(rows.h) < 4 or len(set(rows.anchor.tolist())) < 2:
         status.reason = "not localisable: fewer than 4 ranges to 2 anchors from its tags"
@@ -148,13 +148,15 @@ def smooth_body(
 # -- the ranges --------------------------------------------------------------------------------
 
 
-def _rows(
+def rows_of(
     body: BodyTags,
     ranges: Sequence[Range],
     world_anchors: dict[str, np.ndarray],
     config: EstimatorConfig,
     counts: Counter[str],
 ) -> tuple[BodyRows | None, float]:
+    """The body's ranges to anchors as arrays (None if there are none), and the height the
+    body moves at; ranges from its tags to other nodes are counted."""
     tags = sorted(body.offsets)
     anchors = sorted(world_anchors)
     z_m = (
@@ -195,6 +197,7 @@ def _rows(
     anchor_xy = np.array([world_anchors[a][:2] for a in anchors], dtype=float)
     rows = BodyRows(
         times,
+        t,
         pose,
         arr[:, 1].astype(int),
         anchor_of,

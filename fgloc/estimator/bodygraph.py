@@ -23,10 +23,11 @@ MIN_STEP_S = 1e-3  # the random walk's shortest interval
 
 @dataclass
 class BodyRows:
-    """The body's ranges as arrays: pose index, tag index, anchor index, horizontal range,
-    its sigma."""
+    """The body's ranges as arrays, in time order: time, pose index, tag index, anchor index,
+    horizontal range, its sigma."""
 
     times: np.ndarray  # pose times
+    t: np.ndarray  # each range's
     pose: np.ndarray
     tag: np.ndarray
     anchor: np.ndarray

@@ -69,7 +69,7 @@ def new_graph(
     grid_offset_s: float,
     plugins: Sequence[PluginFactory] = (),
 ) -> OnlineTracker:
-    graph = OnlineTracker(config, policy, plugins)
+    graph = OnlineTracker(config, policy, plugins, bodies=False)  # tags are nodes in shards
     graph.backend.grid_offset_s = grid_offset_s
     return graph
 

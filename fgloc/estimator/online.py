@@ -18,6 +18,7 @@ from fgloc.core.records import Estimate, Record, mat3, record_time, vec3
 from fgloc.core.results import NodeDiagnostics, NodeStatus, RangeResidual, RoundResult
 from fgloc.core.timebase import elapsed_exceeds
 from fgloc.estimator.backend import FixedLagBackend
+from fgloc.estimator.bodytrack import BodyTracker
 from fgloc.estimator.chains import Chain, ExternalState, Keyframe
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.delta import AddedRange, GraphDelta, Reweighable
@@ -35,9 +36,12 @@ class OnlineTracker:
         config: EstimatorConfig,
         policy: PolicyFactory = Frontend,
         plugins: Sequence[PluginFactory] = (),
+        bodies: bool = True,
     ) -> None:
         """`plugins`: the systems' parts in the frontend's decisions (`policy.Plugin`; the
-        engine factory, `fgloc.pipeline.loop.make_tracker`, gives every system's)."""
+        engine factory, `fgloc.pipeline.loop.make_tracker`, gives every system's). `bodies`:
+        rigid bodies tracked as such (`bodytrack.py`); a shard of the decoupled engine does
+        not (its tags are nodes)."""
         self.config = config
         self.builder = GraphBuilder(config)
         self.frontend = policy(config, self.builder, self._sigma_of, plugins)
@@ -56,6 +60,7 @@ class OnlineTracker:
         # an error common to this graph's nodes that it does not model (another graph's, as
         # the UAV's in a node shard: `decoupled.py`), added to every covariance reported
         self.persistent_cov = np.zeros((3, 3))
+        self.bodies = BodyTracker(config) if bodies else None
 
     def update(self, records: Sequence[Record], now: float | None = None) -> RoundResult:
         """Add one round of records (in arrival order) and return the round's estimates.
@@ -66,6 +71,8 @@ class OnlineTracker:
         times += [now] if now is not None else []
         if times:
             self.now = max(self.now, max(times))
+        if self.bodies is not None:
+            records = self.bodies.take(records)
         self._self_check()
         # a gap longer than the window marginalises every keyframe: none is attached to
         events = advance(
@@ -88,6 +95,8 @@ class OnlineTracker:
             self.selfcheck.keep(records, self._own)
             self.selfcheck.observe(residuals, lambda n: n in self.builder.chains)
         diagnostics = self._diagnostics([e.id for e in estimates], turned)
+        if self.bodies is not None:
+            estimates += self.bodies.update()
         self.builder.prune(self.backend.cutoff(self.now))
         self._reweigh()
         return RoundResult(
@@ -235,12 +244,14 @@ class OnlineTracker:
 
     def counts(self) -> dict[str, int]:
         counts = dict(self.frontend.counts)
+        if self.bodies is not None:
+            counts.update(self.bodies.counts)
         if failed := self.backend.failed_marginals:
             counts["unreported: marginal of an indeterminate system (last one kept)"] = failed
         return counts
 
     def status(self) -> list[NodeStatus]:
-        return self.frontend.report()
+        return self.frontend.report() + (self.bodies.status() if self.bodies is not None else [])
 
     def warnings(self) -> list[str]:
         return self.frontend.warnings()
