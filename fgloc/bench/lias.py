@@ -8,7 +8,9 @@ the 95 % ellipse, and the time the smoother took. The variants:
 
 - `calibrated`: bias per anchor, per tag and per link in the graph, sigmas' scales fitted;
 - `declared`: the same with the declared sigmas as they are (`batch.noise_scales: false`);
-- `uncalibrated`: no range bias (`body.calibrate: false`), sigmas' scales fitted.
+- `uncalibrated`: no range bias (`body.calibrate: false`), sigmas' scales fitted;
+- `online`: `fgloc track`'s joint engine, round by round (biases in its window, declared
+  sigmas): one estimate a round.
 
 The heading of the motion-capture body frame and the frame of the tags' published offsets
 differ by a constant (the bench prints the mean signed heading error beside the median so it
@@ -31,7 +33,7 @@ from fgloc.core.errors import ConfigError
 from fgloc.core.records import Estimate, Truth
 
 RUNS = ("mid", "fast")
-VARIANTS = ("calibrated", "declared", "uncalibrated")
+VARIANTS = ("calibrated", "declared", "uncalibrated", "online")
 
 
 @dataclass(frozen=True)
@@ -49,7 +51,7 @@ class LiasRow:
 def variant_config(config: EstimatorConfig, variant: str) -> EstimatorConfig:
     if variant not in VARIANTS:
         raise ConfigError(f"unknown variant {variant!r}: choose from {', '.join(VARIANTS)}")
-    batch = config.batch.model_copy(update={"noise_scales": variant != "declared"})
+    batch = config.batch.model_copy(update={"noise_scales": variant not in ("declared", "online")})
     body = config.body.model_copy(update={"calibrate": variant != "uncalibrated"})
     return config.model_copy(update={"batch": batch, "body": body})
 
@@ -61,6 +63,7 @@ def lias_bench(
     variants: Sequence[str] = VARIANTS,
     say: Callable[[str], None] | None = None,
 ) -> list[LiasRow]:
+    from fgloc.bench.harness import track_joint
     from fgloc.estimator.bodies import smooth_bodies
     from fgloc.eval.metrics import evaluate
     from fgloc.io.logformat import read_log
@@ -73,9 +76,12 @@ def lias_bench(
         for variant in variants:
             cfg = variant_config(config, variant)
             started = time.perf_counter()
-            _, results = smooth_bodies(records, cfg, Counter())
+            if variant == "online":
+                estimates, _ = track_joint(records, cfg)
+            else:
+                _, results = smooth_bodies(records, cfg, Counter())
+                estimates = [e for r in results for e in r.estimates]
             seconds = time.perf_counter() - started
-            estimates = [e for r in results for e in r.estimates]
             stats = evaluate(estimates, truth, None).by_group()["body"]  # type: ignore[arg-type]
             row = LiasRow(
                 run,

@@ -424,16 +424,17 @@ def bench_lias(
     variants: Annotated[
         str,
         names_option(
-            lambda: _lias_choices("variants"), "calibrated, declared, uncalibrated, or all"
+            lambda: _lias_choices("variants"), "calibrated, declared, uncalibrated, online, or all"
         ),
-    ] = "calibrated,declared,uncalibrated",
+    ] = "calibrated,declared,uncalibrated,online",
     data_dir: Annotated[
         Path | None, typer.Option("--data-dir", help="folder of the imported logs (datasets/lias)")
     ] = None,
     config: ConfigOpt = None,
 ) -> None:
     """The real LIAS trolley (three tags on one body): error, heading and in95 with the range
-    biases in the graph, with the declared sigmas, and without calibration, in one run."""
+    biases in the graph, with the declared sigmas, without calibration, and online, in one
+    run."""
     from fgloc.bench.lias import lias_bench
     from fgloc.core.config import load_config
 
