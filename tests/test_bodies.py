@@ -61,10 +61,16 @@ def _errors(estimates: list, truth: dict) -> tuple[np.ndarray, np.ndarray]:
     return np.array(pos), np.degrees(np.array(yaw))
 
 
-def test_a_body_is_solved_with_its_range_biases_from_the_ranges_alone() -> None:
+@pytest.fixture(scope="module")
+def calibrated() -> tuple[list[Record], dict, list[Record], list]:
+    """The seeded trolley, and what the smoother makes of it with calibration (the default)."""
     records, truth = trolley(seed=3)
-    counts: Counter[str] = Counter()
-    rest, results = smooth_bodies(records, load_config(), counts)
+    rest, results = smooth_bodies(records, load_config(), Counter())
+    return records, truth, rest, results
+
+
+def test_a_body_is_solved_with_its_range_biases_from_the_ranges_alone(calibrated: tuple) -> None:
+    _, truth, rest, results = calibrated
     assert [r for r in rest if isinstance(r, Range)] == []  # every range went to the body
     (result,) = results
     assert result.status.state == "tracking"
@@ -83,10 +89,9 @@ def test_a_body_is_solved_with_its_range_biases_from_the_ranges_alone() -> None:
     assert all(e.cov is not None and e.cov[2][2] < 1e-3 for e in result.estimates)  # z declared
 
 
-def test_without_calibration_the_biases_move_the_body() -> None:
-    records, truth = trolley(seed=3)
+def test_without_calibration_the_biases_move_the_body(calibrated: tuple) -> None:
+    records, truth, _, (with_bias,) = calibrated
     off = load_config(body={"calibrate": False})
-    (with_bias,) = smooth_bodies(records, load_config(), Counter())[1]
     (without,) = smooth_bodies(records, off, Counter())[1]
     assert "range_bias" not in without.status.calibration
     on_err, off_err = (
@@ -182,7 +187,8 @@ def test_lias_import_refuses_what_it_cannot_read(tmp_path: Path) -> None:
         import_lias("fast", tmp_path, tmp_path / "out")
 
 
-def _first_ranges(path: Path, n: int) -> list[dict]:
+def _first(path: Path, kind: str, until_s: float) -> list[dict]:
+    """The file's records of type `kind` up to time `until_s` (they are in time order)."""
     import gzip
     import json
 
@@ -190,10 +196,10 @@ def _first_ranges(path: Path, n: int) -> list[dict]:
     with gzip.open(path, "rt") as stream:
         for line in stream:
             rec = json.loads(line)
-            if rec["type"] == "range":
-                out.append(rec)
-                if len(out) == n:
+            if rec["type"] == kind:
+                if rec["t"] > until_s:
                     break
+                out.append(rec)
     return out
 
 
@@ -205,12 +211,11 @@ def test_committed_lias_ranges_agree_with_their_truth_in_the_upright_frame(run: 
     from fgloc.io.lias import ANCHORS, TAG_OFFSETS
 
     folder = Path(__file__).resolve().parents[1] / "datasets" / "lias" / run
-    ranges = _first_ranges(folder / "log.jsonl.gz", 24 * 1500)  # the first 15 s
-    truth, _ = read_log(folder / "truth.jsonl.gz")
-    track = [t for t in truth if isinstance(t, Truth) and t.t <= ranges[-1]["t"] + 1.0]
-    tt = np.array([t.t for t in track])
-    xy = np.array([t.xyz[:2] for t in track])
-    yaw = np.unwrap([t.yaw for t in track])
+    ranges = _first(folder / "log.jsonl.gz", "range", 15.0)
+    track = _first(folder / "truth.jsonl.gz", "truth", 16.0)
+    tt = np.array([t["t"] for t in track])
+    xy = np.array([t["xyz"][:2] for t in track])
+    yaw = np.unwrap([t["yaw"] for t in track])
     anchors = {f"A{j}": np.array(p[:2]) for j, p in enumerate(ANCHORS)}
     by_link: dict[tuple[str, str], list[float]] = {}
     for r in ranges:
