@@ -159,12 +159,9 @@ def test_lias_lines_become_these_records_and_bad_cells_are_counted(tmp_path: Pat
     assert ranges[0] == Range(0.0, "A0", "T0", 3.0, 0.1)
     assert ranges[-1].t == pytest.approx(0.01) and (ranges[-1].a, ranges[-1].b) == ("A7", "T0")
     uwb = report.sources[0]
-    assert uwb.by_reason["range cell empty"] == uwb.by_reason["range not a positive number"] == 1
-    assert [b.reason for b in uwb.first_bad[:2]] == [
-        "range cell empty (column 24)",
-        "range not a positive number (column 25)",
-    ]
-    assert uwb.bad == 4  # two cells, a time, a short line
+    assert uwb.by_reason["range cells empty or not a positive number"] == 1  # one line
+    assert uwb.first_bad[0].reason == "range cells empty or not a positive number (columns 24, 25)"
+    assert uwb.bad == 3  # a line's two cells, a time, a short line
     truth, _ = read_log(report.truth_path)
     # the body frame points down: a half turn about x is the upright frame at heading 0
     assert [t for t in truth if isinstance(t, Truth)] == [
@@ -275,3 +272,57 @@ def test_online_a_body_silent_longer_than_the_window_starts_afresh_where_it_was(
     after = [e for e in estimates if e.t >= 14.0]
     pos, _ = _errors(after, truth)
     assert after and np.median(pos) < 0.03  # measured 0.010 (biases carried; 0.061 without)
+
+
+def test_lias_lines_too_long_or_out_of_order_or_out_of_bounds_are_handled(tmp_path: Path) -> None:
+    from fgloc.io.sources import MAX_LINE_BYTES
+
+    folder = write_lias(tmp_path / "data")
+    uwb = folder / "UWB_dynamic_exp_mid.csv"
+    later = "2022-08-15 9:42:25.766," + ",".join(["3.0"] * 24)
+    uwb.write_text(later + "\n" + "x" * (MAX_LINE_BYTES + 10) + "\n" + uwb.read_text())
+    mocap = folder / "motion_capture_dynamic_exp_mid.csv"
+    mocap.write_text(mocap.read_text() + "2022-08-15 9:42:24.900,1e300,1e300,0,1e300,0,0,0\n")
+    report = import_lias("mid", folder, tmp_path / "out")
+    assert report.sources[0].by_reason[f"line longer than {MAX_LINE_BYTES} bytes"] == 1
+    assert report.sources[1].by_reason["motion capture position out of bounds"] == 1
+    log, _ = read_log(report.log_path)
+    times = [r.t for r in log if isinstance(r, Range)]
+    assert min(times) == 0.0 and max(times) == pytest.approx(1.0)  # from the earliest line
+
+
+def test_bad_body_input_is_counted_not_a_crash_nor_a_node_of_its_own() -> None:
+    records, _ = trolley(seed=3, duration_s=2.0)
+    ranges = [r for r in records if isinstance(r, Range)]
+    extra: list[Record] = [
+        Range(0.5, "A0", "T0", 0.0),  # no horizontal distance (the body is at the anchors' height)
+        ranges[0],  # the same range twice
+        Range(0.5, "A1", "trolley", 2.0),  # a range to the body itself
+        Body("A2", "T9", (0.0, 0.0, 0.0)),  # an anchor's ID as a body
+    ]
+    from fgloc.core.records import Fix
+
+    extra.append(Fix(0.5, "trolley", (50.0, 50.0, 1.0), 1.0))  # a fix of the body's ID
+    counts: Counter[str] = Counter()
+    rest, (result,) = smooth_bodies(records + extra, load_config(), counts)
+    assert result.status.state == "tracking"
+    assert counts["unused: range not longer than its anchor's height above the body"] == 1
+    assert counts["unused: range repeated (same time, link and value)"] == 1
+    assert counts["unused: range naming a body (its tags range, not the body)"] == 1
+    assert counts["unused: body record naming an anchor as a body or a tag"] == 1
+    assert counts["unused: fix of a body (it takes its tags' ranges)"] == 1
+    assert not any(isinstance(r, Range | Fix) for r in rest)  # no node 'trolley' elsewhere
+
+
+def test_tags_at_one_point_give_no_heading_and_a_covariance_that_holds_the_offset() -> None:
+    records, _ = trolley(seed=3, duration_s=5.0)
+    one: list[Record] = [
+        r
+        for r in records
+        if not isinstance(r, Body | Range) or (isinstance(r, Range) and r.b == "T0")
+    ]
+    one.append(Body("trolley", "T0", (0.1, 0.0, 0.0), z=1.0))
+    _, (result,) = smooth_bodies(one, load_config(), Counter())
+    assert "heading" in result.status.checks
+    assert all(e.yaw is None for e in result.estimates)
+    assert all(e.cov is not None and e.cov[0][0] >= 0.01 for e in result.estimates)  # |o|^2

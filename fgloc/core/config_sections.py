@@ -68,6 +68,13 @@ class BodyConfig(Section):
         description="prior sigma of an anchor's and of a tag's range bias (antenna "
         "delay: tens of cm at most)",
     )
+    chunk_s: float = Field(
+        300.0,
+        ge=0,
+        description="the smoother solves a body in spans this long (0: whole): "
+        "its memory and time grow faster than the log's length",
+    )
+    overlap_s: float = Field(10.0, ge=0, description="data a span reads beyond its ends (s)")
     link_sigma_m: float = Field(
         0.05,
         gt=0,

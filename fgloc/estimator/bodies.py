@@ -38,51 +38,45 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
+from itertools import pairwise
 
-import gtsam
 import numpy as np
 
 from fgloc.core.config import EstimatorConfig
-from fgloc.core.records import Anchor, Body, Estimate, Range, Record, Truth, mat3, vec3
+from fgloc.core.records import Anchor, Body, Estimate, Range, Record, Truth
 from fgloc.core.results import NodeStatus
-from fgloc.core.timebase import elapsed_reaches, nearest_index
+from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.bodygraph import (
     NOISE_GROUPS,
     BodyRows,
-    a_key,
+    BodyTags,
     body_graph,
-    c_key,
     fit_noise_scales,
     solve,
     start_poses,
-    t_key,
-    x_key,
 )
-from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.variance import marginal_covariances, noise_report
+from fgloc.estimator.bodyresults import bias_report, estimates_of, marginals, persistence
+from fgloc.estimator.variance import noise_report
 
-UNKNOWN_VAR_M2 = 1e6  # a height that is not known
-DECLARED_VAR_M2 = 1e-6  # a height the records give
-
-
-@dataclass
-class BodyTags:
-    """A body's tags and their offsets (m, body frame), and its height where declared."""
-
-    body_id: str
-    offsets: dict[str, np.ndarray] = field(default_factory=dict)
-    z: float | None = None
+HEADING_NOTE = "not determined: the body's tags are at one point (no yaw reported)"
+MIN_HORIZONTAL_M = 1e-3  # a range this little longer than its height difference: unused
 
 
-def bodies_of(records: Sequence[object], counts: Counter[str]) -> dict[str, BodyTags]:
+def bodies_of(
+    records: Sequence[object], counts: Counter[str], anchors: frozenset[str] = frozenset()
+) -> dict[str, BodyTags]:
     """The bodies the `body` records declare. A tag declared twice keeps its first record (the
-    others counted); so does a body given two heights."""
+    others counted); so does a body given two heights. A body or a tag with an anchor's ID
+    is counted and not declared."""
     out: dict[str, BodyTags] = {}
     owner: dict[str, str] = {}
     for r in records:
         if not isinstance(r, Body):
+            continue
+        if r.id in anchors or r.tag in anchors:
+            counts["unused: body record naming an anchor as a body or a tag"] += 1
             continue
         if r.tag == r.id or r.tag in out:
             counts["unused: body record naming a body as its tag"] += 1
@@ -118,7 +112,10 @@ def smooth_body(
     world_anchors: dict[str, np.ndarray],
     config: EstimatorConfig,
 ) -> BodyResult:
-    """The body's poses from its tags' ranges to anchors, solved whole."""
+    """The body's poses from its tags' ranges to anchors, solved whole, or in spans of
+    `body.chunk_s` (each with `body.overlap_s` of data either side, its estimates those of its
+    own span) where the log is longer: the cost of a solve and of its marginals grows faster
+    than the log."""
     counts: Counter[str] = Counter()
     status = NodeStatus(body.body_id, "pending")
     rows, z_m = rows_of(body, ranges, world_anchors, config, counts)
@@ -127,6 +124,48 @@ def smooth_body(
         status.reason = "not localisable: fewer than 4 ranges to 2 anchors from its tags"
         return BodyResult([], status, counts)
     status.first_t = float(rows.times[0])
+    estimates: list[Estimate] = []
+    spans = _spans(float(rows.t[0]), float(rows.t[-1]), config.body.chunk_s)
+    for start_t, end_t in spans:
+        lo, hi = start_t - config.body.overlap_s, end_t + config.body.overlap_s
+        part = rows.between(lo, hi)
+        if len(part.h) < 4:
+            continue
+        solved = _solve(body, part, z_m, config, counts, status)
+        estimates += [e for e in solved if start_t <= e.t < end_t]
+    if len(spans) > 1:
+        status.calibration["spans"] = {
+            "count": len(spans),
+            "span_s": config.body.chunk_s,
+            "reported": "the last span's calibration",
+        }
+    if not body.heading_determined:
+        status.checks["heading"] = {"found": HEADING_NOTE}
+    status.state, status.reason = "tracking", "smoothed as a rigid body (its tags' ranges)"
+    status.last_t = float(rows.times[-1])
+    counts["used: range (rigid body)"] += len(rows.h)
+    return BodyResult(estimates, status, counts)
+
+
+def _spans(t0: float, t1: float, span_s: float) -> list[tuple[float, float]]:
+    """[t0, t1] cut into spans of `span_s` (one span if 0 or if it is shorter), the last one
+    open at its end."""
+    if span_s <= 0.0 or t1 - t0 <= span_s:
+        return [(t0, math.inf)]
+    edges = [t0 + k * span_s for k in range(math.ceil((t1 - t0) / span_s))] + [math.inf]
+    return list(pairwise(edges))
+
+
+def _solve(
+    body: BodyTags,
+    rows: BodyRows,
+    z_m: float,
+    config: EstimatorConfig,
+    counts: Counter[str],
+    status: NodeStatus,
+) -> list[Estimate]:
+    """One span's graph: start, solve, sigma scales, marginals; its calibration into
+    `status`."""
     poses = start_poses(rows, counts)
     scales = np.ones(len(NOISE_GROUPS))
     graph, values, _ = body_graph(rows, poses, config, scales)
@@ -134,15 +173,11 @@ def smooth_body(
     if config.batch.noise_scales:
         graph, values, scales, found = fit_noise_scales(rows, values, config, counts)
         status.calibration["noise_scale"] = noise_report(NOISE_GROUPS, scales, found)
-    covs = _marginals(rows, graph, values, config)
+    covs = marginals(rows, graph, values, config)
     if config.body.calibrate:
-        status.calibration["range_bias"] = _bias_report(rows, values, covs, config)
-    persistence = _persistence(body.body_id, rows, values, config, float(scales[2]))
-    estimates = _estimates(body, rows, values, covs, z_m, persistence)
-    status.state, status.reason = "tracking", "smoothed as a rigid body (its tags' ranges)"
-    status.last_t = float(rows.times[-1])
-    counts["used: range (rigid body)"] += len(rows.h)
-    return BodyResult(estimates, status, counts)
+        status.calibration["range_bias"] = bias_report(rows, values, covs, config)
+    inflation = persistence(body.body_id, rows, values, config, float(scales[2]))
+    return estimates_of(body, rows, values, covs, z_m, inflation)
 
 
 # -- the ranges --------------------------------------------------------------------------------
@@ -185,14 +220,28 @@ def rows_of(
     if not picked or not anchors:
         return None, z_m
     arr = np.array(sorted(picked, key=lambda p: p[0]))
+    unique = np.unique(arr[:, :4], axis=0, return_index=True)[1]
+    if len(unique) < len(arr):  # the same range twice (a log that repeats itself)
+        counts["unused: range repeated (same time, link and value)"] += len(arr) - len(unique)
+        arr = arr[np.sort(unique)]
+    anchor_z = np.array([world_anchors[a][2] for a in anchors])[arr[:, 2].astype(int)]
+    dz = anchor_z - z_m
+    flat = arr[:, 3] > np.abs(dz) + MIN_HORIZONTAL_M
+    if not flat.all():  # no horizontal distance left: the body's height or the range is off
+        counts["unused: range not longer than its anchor's height above the body"] += int(
+            (~flat).sum()
+        )
+        arr, dz = arr[flat], dz[flat]
+        if not len(arr):
+            return None, z_m
     t = arr[:, 0]
     pose, times = _pose_of(t, config.body.step_s)
     anchor_of = arr[:, 2].astype(int)
-    anchor_z = np.array([world_anchors[a][2] for a in anchors])[anchor_of]
     slant = arr[:, 3]
-    h = np.sqrt(np.maximum(slant**2 - (anchor_z - z_m) ** 2, 0.0))
-    # the horizontal range's sigma, to 0.1 % (ranges of one declared sigma share a model)
-    sigma_h = arr[:, 4] * np.round(np.minimum(slant / np.maximum(h, 1e-9), 10.0), 3)
+    h = np.sqrt(slant**2 - dz**2)
+    # the horizontal range's sigma (its slant's times r / h, at most 10), to 0.1 %: ranges of
+    # one declared sigma share a noise model
+    sigma_h = arr[:, 4] * np.round(np.clip(slant / h, 1.0, 10.0), 3)
     offsets = np.array([body.offsets[k][:2] for k in tags])
     anchor_xy = np.array([world_anchors[a][:2] for a in anchors], dtype=float)
     rows = BodyRows(
@@ -224,162 +273,22 @@ def _pose_of(t: np.ndarray, step_s: float) -> tuple[np.ndarray, np.ndarray]:
     return pose, sums / np.bincount(pose)
 
 
-# -- results -----------------------------------------------------------------------------------
-
-
-@dataclass
-class _Covariances:
-    poses: list[np.ndarray] | None  # 3x3 (x, y, heading), world frame, every pose
-    biases: dict[int, float]  # key -> marginal variance
-
-
-def _marginals(
-    rows: BodyRows, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, config: EstimatorConfig
-) -> _Covariances:
-    """The biases' marginal variances (with `body.calibrate`), and the poses' covariances every
-    `batch.covariance_every_s` (with `batch.covariance`), the nearest for the others."""
-    bias_keys = []
-    if config.body.calibrate:
-        bias_keys = [a_key(j) for j in range(len(rows.anchors))]
-        bias_keys += [t_key(k) for k in range(len(rows.tags))]
-        bias_keys += [c_key(link) for link in sorted(set(rows.links.tolist()))]
-    picked: list[int] = []
-    if config.batch.covariance:
-        for i, t in enumerate(rows.times):
-            if not picked or elapsed_reaches(
-                float(rows.times[picked[-1]]), float(t), config.batch.covariance_every_s
-            ):
-                picked.append(i)
-    if not bias_keys and not picked:
-        return _Covariances(None, {})
-    try:
-        blocks = marginal_covariances(
-            graph, values, bias_keys + [x_key(i) for i in picked], chain=True
-        )
-    except RuntimeError:  # an indeterminate system: estimates without covariances
-        return _Covariances(None, {})
-    biases = {key: float(b[0, 0]) for key, b in zip(bias_keys, blocks, strict=False)}
-    if not picked:
-        return _Covariances(None, biases)
-    factor = _variance_factor(graph, values)
-    covs = []
-    for i, local in zip(picked, blocks[len(bias_keys) :], strict=True):
-        theta = values.atPose2(x_key(i)).theta()
-        rot = np.eye(3)
-        c, s = math.cos(theta), math.sin(theta)
-        rot[:2, :2] = [[c, -s], [s, c]]  # Pose2 marginals are in the body frame
-        covs.append(factor * (rot @ local @ rot.T))
-    at = nearest_index(rows.times[picked], rows.times)
-    return _Covariances([covs[j] for j in at], biases)
-
-
-def _variance_factor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
-    """The a-posteriori variance factor: twice the cost per degree of freedom, at least 1."""
-    n_rows = sum(graph.at(i).dim() for i in range(graph.size()) if graph.exists(i))
-    dof = max(n_rows - values.dim(), 1)
-    return max(2.0 * graph.error(values) / dof, 1.0)
-
-
-def _bias_report(
-    rows: BodyRows, values: gtsam.Values, covs: _Covariances, config: EstimatorConfig
-) -> dict[str, object]:
-    """status.json's `calibration.range_bias`: each anchor's and tag's bias and each link's,
-    with sigmas, and whether the data told more of it than its prior."""
-    prior_var = config.body.bias_sigma_m**2
-
-    def entry(key: int, prior: float) -> dict[str, float | bool | None]:
-        var = covs.biases.get(key)
-        return {
-            "bias_m": round(values.atDouble(key), 4),
-            "sigma_m": None if var is None else round(math.sqrt(var), 4),
-            "determined": var is not None and var < 0.5 * prior,
-        }
-
-    n_anchors = len(rows.anchors)
-    link_prior = prior_var * 2 + config.body.link_sigma_m**2
-    return {
-        "anchors": {a: entry(a_key(j), prior_var) for j, a in enumerate(rows.anchors)},
-        "tags": {t: entry(t_key(k), prior_var) for k, t in enumerate(rows.tags)},
-        "links": {
-            f"{rows.tags[link // n_anchors]}-{rows.anchors[link % n_anchors]}": entry(
-                c_key(link), link_prior
-            )
-            for link in sorted(set(rows.links.tolist()))
-        },
-    }
-
-
-def _persistence(
-    body_id: str, rows: BodyRows, values: gtsam.Values, config: EstimatorConfig, sigma_scale: float
-) -> float:
-    """How much the range errors' persistence in time inflates the body's covariance: the
-    AR(1) factor of its residuals at the solution, per link (`correlation.py`)."""
-    residual = _residuals(rows, values, config.body.calibrate)
-    correlation = ResidualCorrelation(config.range.kernel_k)
-    for k, j, r, s in zip(
-        rows.tag.tolist(),
-        rows.anchor.tolist(),
-        residual.tolist(),
-        (rows.sigma * sigma_scale).tolist(),
-        strict=True,
-    ):
-        correlation.observe(body_id, f"{rows.tags[k]}|{rows.anchors[j]}", r, s)
-    return correlation.variance_factor(body_id)
-
-
-def _residuals(rows: BodyRows, values: gtsam.Values, calibrated: bool) -> np.ndarray:
-    """Each range's residual at the solution (m, measured minus predicted)."""
-    n = len(rows.times)
-    p = np.array(
-        [
-            [
-                values.atPose2(x_key(i)).x(),
-                values.atPose2(x_key(i)).y(),
-                values.atPose2(x_key(i)).theta(),
-            ]
-            for i in range(n)
-        ]
-    )
-    th = p[rows.pose, 2]
-    o = rows.offsets[rows.tag]
-    tag_xy = p[rows.pose, :2] + np.column_stack(
-        [np.cos(th) * o[:, 0] - np.sin(th) * o[:, 1], np.sin(th) * o[:, 0] + np.cos(th) * o[:, 1]]
-    )
-    dist = np.linalg.norm(tag_xy - rows.anchor_xy[rows.anchor], axis=1)
-    if calibrated:
-        bias = {link: values.atDouble(c_key(link)) for link in set(rows.links.tolist())}
-        dist = dist + np.array([bias[link] for link in rows.links.tolist()])
-    return rows.h - dist
-
-
-def _estimates(
-    body: BodyTags,
-    rows: BodyRows,
-    values: gtsam.Values,
-    covs: _Covariances,
-    z_m: float,
-    persistence: float,
-) -> list[Estimate]:
-    out = []
-    z_var = DECLARED_VAR_M2 if body.z is not None else UNKNOWN_VAR_M2
-    for i, t in enumerate(rows.times):
-        pose = values.atPose2(x_key(i))
-        cov = None
-        if covs.poses is not None:
-            c = np.zeros((3, 3))
-            c[:2, :2] = persistence * covs.poses[i][:2, :2]
-            c[2, 2] = z_var
-            cov = mat3(c)
-        out.append(
-            Estimate(
-                t=float(t),
-                id=body.body_id,
-                xyz=vec3(np.array([pose.x(), pose.y(), z_m])),
-                cov=cov,
-                yaw=float(pose.theta()),
-            )
-        )
-    return out
+def body_claim(record: Record, tag_body: dict[str, str], bodies: Collection[str]) -> str | None:
+    """What a record is to the bodies: the body whose tag's range it is, a reason (`unused:
+    ...`) when it names a body or a tag otherwise (a body's own ID is not a node's), or None
+    when it is none of theirs."""
+    if isinstance(record, Range):
+        if record.a in bodies or record.b in bodies:
+            return "unused: range naming a body (its tags range, not the body)"
+        return tag_body.get(record.a) or tag_body.get(record.b)
+    if isinstance(record, Anchor | Truth | Estimate | Body):
+        return None
+    node = getattr(record, "id", None)
+    if node in tag_body:
+        return f"unused: {type(record).__name__.lower()} of a body's tag"
+    if node in bodies:
+        return f"unused: {type(record).__name__.lower()} of a body (it takes its tags' ranges)"
+    return None
 
 
 def smooth_bodies(
@@ -388,25 +297,25 @@ def smooth_bodies(
     """Every body the records declare, smoothed from its tags' ranges to anchors; returns the
     records left for the other estimators and the bodies' results. A tag's other records are
     counted unused; `body` records are taken."""
-    bodies = bodies_of(records, counts)
-    if not bodies:
-        return [r for r in records if not isinstance(r, Body)], []
+    if not any(isinstance(r, Body) for r in records):
+        return list(records), []
     anchors: dict[str, np.ndarray] = {}
     for r in records:
         if isinstance(r, Anchor):
             anchors.setdefault(r.id, np.asarray(r.xyz, float))
+    bodies = bodies_of(records, counts, frozenset(anchors))
     tag_body = {tag: b.body_id for b in bodies.values() for tag in b.offsets}
     ranges: dict[str, list[Range]] = {b: [] for b in bodies}
     rest: list[Record] = []
     for r in records:
         if isinstance(r, Body):
             counts["used: body record"] += 1
-        elif isinstance(r, Range) and (r.a in tag_body or r.b in tag_body):
-            ranges[tag_body.get(r.a) or tag_body[r.b]].append(r)
-        elif getattr(r, "id", None) in tag_body and not isinstance(r, Anchor | Truth | Estimate):
-            counts[f"unused: {type(r).__name__.lower()} of a body's tag"] += 1
-        else:
+        elif (claim := body_claim(r, tag_body, bodies)) is None:
             rest.append(r)
+        elif claim.startswith("unused:"):
+            counts[claim] += 1
+        else:
+            ranges[claim].append(r)  # type: ignore[arg-type]
     results = []
     for body_id in sorted(bodies):
         result = smooth_body(bodies[body_id], ranges[body_id], anchors, config)

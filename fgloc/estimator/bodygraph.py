@@ -4,7 +4,7 @@ sigmas' scales. See `bodies.py` for the model."""
 from __future__ import annotations
 
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -18,7 +18,29 @@ NOISE_GROUPS = ("motion_xy", "motion_yaw", "range", "link_bias")
 NOISE_ROUNDS = 25
 NOISE_SETTLED = 0.01
 MEDIAN_POSES = 11  # the start's running median
+HEADING_SPREAD_M = 1e-3  # tags closer than this to their mean: no heading from them
 MIN_STEP_S = 1e-3  # the random walk's shortest interval
+
+
+@dataclass
+class BodyTags:
+    """A body's tags and their offsets (m, body frame), and its height where declared."""
+
+    body_id: str
+    offsets: dict[str, np.ndarray] = field(default_factory=dict)
+    z: float | None = None
+
+    def mean_offset(self) -> np.ndarray:
+        return np.mean([o[:2] for o in self.offsets.values()], axis=0)
+
+    @property
+    def heading_determined(self) -> bool:
+        """Whether its tags are apart (more than `HEADING_SPREAD_M` from their mean): tags at
+        one point carry no heading."""
+        mean = self.mean_offset()
+        return any(
+            float(np.linalg.norm(o[:2] - mean)) > HEADING_SPREAD_M for o in self.offsets.values()
+        )
 
 
 @dataclass
@@ -37,6 +59,26 @@ class BodyRows:
     anchors: list[str]
     offsets: np.ndarray  # (tags, 2)
     anchor_xy: np.ndarray  # (anchors, 2)
+
+    def between(self, t0: float, t1: float) -> BodyRows:
+        """The ranges from `t0` to `t1` (inclusive), their poses numbered from 0."""
+        keep = (self.t >= t0) & (self.t <= t1)
+        pose = self.pose[keep]
+        first = int(pose[0]) if len(pose) else 0
+        last = int(pose[-1]) + 1 if len(pose) else 0
+        return BodyRows(
+            self.times[first:last],
+            self.t[keep],
+            pose - first,
+            self.tag[keep],
+            self.anchor[keep],
+            self.h[keep],
+            self.sigma[keep],
+            self.tags,
+            self.anchors,
+            self.offsets,
+            self.anchor_xy,
+        )
 
     @property
     def links(self) -> np.ndarray:

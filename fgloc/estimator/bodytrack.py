@@ -26,18 +26,13 @@ import gtsam
 import numpy as np
 
 from fgloc.core.config import EstimatorConfig
-from fgloc.core.records import Anchor, Body, Estimate, Range, Record, mat3, vec3
+from fgloc.core.records import Anchor, Body, Estimate, Range, Record, vec3
 from fgloc.core.results import NodeStatus
 from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.backend import FixedLagBackend
-from fgloc.estimator.bodies import (
-    DECLARED_VAR_M2,
-    UNKNOWN_VAR_M2,
-    BodyTags,
-    bodies_of,
-    rows_of,
-)
+from fgloc.estimator.bodies import HEADING_NOTE, BodyTags, bodies_of, body_claim, rows_of
 from fgloc.estimator.bodygraph import a_key, c_key, l_key, start_poses, t_key, x_key
+from fgloc.estimator.bodyresults import reported_cov
 from fgloc.estimator.delta import GraphDelta
 
 NEVER = 1e9  # linear unknowns (anchors, biases) are never relinearised
@@ -112,21 +107,17 @@ class BodyTracker:
             self._declare()
         rest: list[Record] = []
         for r in out:
-            body = self._body_of(r)
-            if body is None:
+            claim = body_claim(r, self._tag_body, self._live)
+            if claim is None:
                 rest.append(r)
+            elif claim.startswith("unused:"):
+                self.counts[claim] += 1
             else:
-                self._round.setdefault(body, []).append(r)  # type: ignore[arg-type]
+                self._round.setdefault(claim, []).append(r)  # type: ignore[arg-type]
         return rest
 
-    def _body_of(self, record: Record) -> str | None:
-        """The body a range is of (one end its tag), else None."""
-        if not isinstance(record, Range):
-            return None
-        return self._tag_body.get(record.a) or self._tag_body.get(record.b)
-
     def _declare(self) -> None:
-        for body_id, tags in bodies_of(self._declared, Counter()).items():
+        for body_id, tags in bodies_of(self._declared, Counter(), frozenset(self.anchors)).items():
             live = self._live.get(body_id)
             if live is None:
                 self._live[body_id] = _Live(tags, _backend(self.config))
@@ -319,12 +310,10 @@ class BodyTracker:
             rot = np.eye(3)
             c, s = math.cos(pose.theta()), math.sin(pose.theta())
             rot[:2, :2] = [[c, -s], [s, c]]  # Pose2 marginals are in the body frame
-            full = np.zeros((3, 3))
-            full[:2, :2] = (rot @ live.last_cov @ rot.T)[:2, :2]
-            full[2, 2] = DECLARED_VAR_M2 if live.tags.z is not None else UNKNOWN_VAR_M2
-            cov = mat3(full)
+            cov = reported_cov(live.tags, rot @ live.last_cov @ rot.T)
         xyz = vec3(np.array([pose.x(), pose.y(), z_m]))
-        return Estimate(live.pose_t, live.tags.body_id, xyz, cov, yaw=float(pose.theta()))
+        yaw = float(pose.theta()) if live.tags.heading_determined else None
+        return Estimate(live.pose_t, live.tags.body_id, xyz, cov, yaw=yaw)
 
     def status(self) -> list[NodeStatus]:
         out = []
@@ -335,6 +324,8 @@ class BodyTracker:
                 continue
             st = NodeStatus(body_id, "tracking", "tracked as a rigid body (its tags' ranges)")
             st.last_t = live.pose_t
+            if not live.tags.heading_determined:
+                st.checks["heading"] = {"found": HEADING_NOTE}
             if self.config.body.calibrate:
                 order = live.tag_order
                 st.calibration["range_bias"] = {

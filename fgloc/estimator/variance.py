@@ -38,6 +38,7 @@ from scipy.sparse.linalg import splu
 from factors import huber_weights
 
 PROBES = 64  # Hutchinson probes of the redundancies
+SOLVE_COLUMNS = 32  # keys whose marginals one solve takes (its right-hand side's width)
 PROBE_SEED = 20261224
 MIN_REDUNDANCY = 1.0  # a group with less says nothing of its scale: not moved
 DETERMINED_REDUNDANCY = 10.0  # a group with this much has its scale to about 20 % (reported)
@@ -218,16 +219,19 @@ def marginal_covariances(
     except RuntimeError as err:
         raise RuntimeError(f"marginals: a singular system ({err})") from err
     picked = [offset[k] for k in keys]
-    width = sum(d for _, d in picked)
-    unit = np.zeros((col, width))
-    at = 0
-    for start, dim in picked:
-        unit[start : start + dim, at : at + dim] = np.eye(dim)
-        at += dim
-    solved = lu.solve(unit)
-    out, at = [], 0
-    for start, dim in picked:
-        block = solved[start : start + dim, at : at + dim]
-        out.append(0.5 * (block + block.T))
-        at += dim
+    out: list[np.ndarray] = []
+    for first in range(0, len(picked), SOLVE_COLUMNS):  # bounded memory: a few columns a solve
+        batch = picked[first : first + SOLVE_COLUMNS]
+        width = sum(d for _, d in batch)
+        unit = np.zeros((col, width))
+        at = 0
+        for start, dim in batch:
+            unit[start : start + dim, at : at + dim] = np.eye(dim)
+            at += dim
+        solved = lu.solve(unit)
+        at = 0
+        for start, dim in batch:
+            block = solved[start : start + dim, at : at + dim]
+            out.append(0.5 * (block + block.T))
+            at += dim
     return out

@@ -13,7 +13,7 @@ motion-capture system gives the body's pose. Each run is two CSV files:
   README says).
 
 Times are naive wall-clock strings (`2022-08-15 9:42:24.766`) of one clock; the log's time is
-seconds since the run's first UWB line, the truth on the same origin. The motion-capture
+seconds since the run's earliest UWB line, the truth on the same origin. The motion-capture
 body frame points down (its z axis is the world's -z), with the tags' published offsets in
 the frame turned upright by half a turn about its x axis: the body's pose here is that
 upright frame's (found by fitting the offsets to the ranges, which gives the published ones
@@ -29,14 +29,17 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
 from fgloc.core.errors import ConfigError, LogFormatError, OutputError
+from fgloc.core.limits import DEFAULT_LIMITS
 from fgloc.core.records import TYPE_NAMES, Anchor, Body, Range, Record, Truth
 from fgloc.io.logformat import ReadReport, reproducible_gz, write_records
 from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
+from fgloc.io.sources import MAX_LINE_BYTES
 
 BODY = "trolley"
 RUNS = ("fast", "mid", "slow")
@@ -101,7 +104,7 @@ def import_lias(run: str, data_dir: Path, out_dir: Path) -> LiasReport:
     report.sources += [uwb_source, mocap_source]
     if not uwb:
         raise LogFormatError(str(uwb_source.source), 0, "no UWB line with a time")
-    t0 = uwb[0][1]
+    t0 = min(t for _, t, _ in uwb)  # the earliest, wherever it is in the file
     untimed: list[Record] = [Anchor(anchor_id(j), xyz) for j, xyz in enumerate(ANCHORS)]
     untimed += [Body(BODY, tag_id(k), off) for k, off in enumerate(TAG_OFFSETS)]
     ranges = list(range_records(uwb, t0, uwb_source))
@@ -135,8 +138,11 @@ def read_table(path: Path, columns: int) -> tuple[list[Row], ReadReport]:
     source = ReadReport(source=str(path))
     rows: list[Row] = []
     with open(path, encoding="utf-8", errors="replace") as stream:
-        for line_no, line in enumerate(stream, start=1):
+        for line_no, line in enumerate(_lines(stream), start=1):
             source.lines = line_no
+            if line is None:
+                source.add_bad(line_no, f"line longer than {MAX_LINE_BYTES} bytes", "")
+                continue
             text = line.strip()
             if not text or (line_no == 1 and text.lower().startswith("time")):
                 continue
@@ -151,6 +157,21 @@ def read_table(path: Path, columns: int) -> tuple[list[Row], ReadReport]:
             rows.append((line_no, t, cells[1:]))
             source.records += 1
     return rows, source
+
+
+def _lines(stream: TextIO) -> Iterator[str | None]:
+    """The stream's lines, each at most `MAX_LINE_BYTES` characters read (None for a longer
+    one, the rest of it skipped): a line without an end costs no more memory than that."""
+    while True:
+        line = stream.readline(MAX_LINE_BYTES + 1)
+        if not line:
+            return
+        if len(line) > MAX_LINE_BYTES and not line.endswith("\n"):
+            while (more := stream.readline(MAX_LINE_BYTES)) and not more.endswith("\n"):
+                pass
+            yield None
+        else:
+            yield line
 
 
 def _microseconds(text: str) -> int | None:
@@ -174,16 +195,21 @@ def _number(cell: str) -> float | None:
 
 
 def range_records(rows: Sequence[Row], t0: int, source: ReadReport) -> Iterator[Range]:
-    """One `range` per cell that is a positive number: anchor A<j> to tag T<k>."""
+    """One `range` per cell that is a positive number, at most `max_range_m`: anchor A<j> to
+    tag T<k>. A line with cells that are not is counted once, the columns named."""
     for line_no, t, cells in rows:
+        skipped = []
         for col, cell in enumerate(cells):
             value = _number(cell)
-            if value is None or value <= 0.0:
-                why = "range cell empty" if not cell.strip() else "range not a positive number"
-                source.add_bad(line_no, f"{why} (column {col + 2})", cell)
+            if value is None or not 0.0 < value <= DEFAULT_LIMITS.max_range_m:
+                skipped.append(col + 2)
                 continue
             j, k = divmod(col, N_TAGS)
             yield Range((t - t0) / 1e6, anchor_id(j), tag_id(k), value, RANGE_SIGMA_M)
+        if skipped:
+            columns = ", ".join(str(c) for c in skipped[:5]) + (", ..." if len(skipped) > 5 else "")
+            reason = f"range cells empty or not a positive number (columns {columns})"
+            source.add_bad(line_no, reason, ",".join(cells)[:200])
 
 
 def truth_records(rows: Sequence[Row], t0: int, source: ReadReport) -> Iterator[Truth]:
@@ -195,8 +221,11 @@ def truth_records(rows: Sequence[Row], t0: int, source: ReadReport) -> Iterator[
             source.add_bad(line_no, "motion capture cell not a number", ",".join(cells))
             continue
         x, y, z, qw, qx, qy, qz = (float(v) for v in values if v is not None)
+        if max(abs(x), abs(y)) > DEFAULT_LIMITS.max_coord_m or abs(z) > DEFAULT_LIMITS.max_height_m:
+            source.add_bad(line_no, "motion capture position out of bounds", ",".join(cells))
+            continue
         norm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-        if norm < 0.5:
+        if not 0.5 <= norm <= 2.0:
             source.add_bad(line_no, "quaternion not a rotation (tracking lost)", ",".join(cells))
             continue
         yield Truth((t - t0) / 1e6, BODY, (x, y, z), upright_yaw(qw, qx, qy, qz), group="body")
