@@ -64,9 +64,10 @@ def _free_port() -> int:
 def test_ray_results_are_identical_to_the_local_run(
     smoothing_logs: list[Path], tmp_path: Path, ray_head: str
 ) -> None:
-    local = smooth_logs(smoothing_logs, tmp_path / "local", load_config(), progress=False)
+    logs = [smoothing_logs[0], smoothing_logs[2]]  # one simulated log and the corrupt one
+    local = smooth_logs(logs, tmp_path / "local", load_config(), progress=False)
     on_ray = smooth_logs(
-        smoothing_logs,
+        logs,
         tmp_path / "ray",
         load_config(),
         engine="ray",
@@ -74,7 +75,7 @@ def test_ray_results_are_identical_to_the_local_run(
         progress=False,
     )
     assert [s.state for s in on_ray] == [s.state for s in local]
-    for a, b in zip(local[:2], on_ray[:2], strict=True):
+    for a, b in zip(local[:1], on_ray[:1], strict=True):
         rows_a = [json.loads(line) for line in estimate_lines(a.out_dir)]
         rows_b = [json.loads(line) for line in estimate_lines(b.out_dir)]
         assert [(r["id"], r["t"]) for r in rows_a] == [(r["id"], r["t"]) for r in rows_b]

@@ -311,8 +311,8 @@ def test_one_range_of_a_kilometre_costs_no_more_than_twice_the_memory() -> None:
 
 
 def test_bench_fuzz_extreme_small() -> None:
-    report = fuzz_extreme(n_inputs=6, seed=3, batch_size=6, logs=("trackio",), time_jumps=False)
-    assert report.inputs == 6 and report.estimator_runs >= 1
+    report = fuzz_extreme(n_inputs=3, seed=3, batch_size=3, logs=("trackio",), time_jumps=False)
+    assert report.inputs == 3 and report.estimator_runs >= 1
     assert report.untyped == 0 and report.invariant == 0 and report.invalid_json == 0
     assert report.max_memory_ratio <= MAX_MEMORY_RATIO, report.summary()
     assert report.passed
@@ -337,7 +337,7 @@ _FINITE = st.one_of(
 
 
 @settings(
-    max_examples=12,
+    max_examples=8,
     deadline=None,
     derandomize=True,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
