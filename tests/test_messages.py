@@ -110,9 +110,16 @@ def test_a_missing_log_is_no_such_file(
     assert code == 2 and "no such file" in _one_line(err)
 
 
-def test_track_reads_a_named_pipe_and_stdin_as_a_log(log: Path, tmp_path: Path) -> None:
-    done = _child(["track", str(log), "--out", str(tmp_path / "file")])
-    assert done.returncode == 0, done.stderr
+def test_track_reads_a_named_pipe_and_stdin_as_a_log(
+    log: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    # the file itself in this process (the same estimates under any hash seed), the pipe and
+    # stdin in children, as a shell gives them
+    code, err = _run_main(["track", str(log), "--out", str(tmp_path / "file")], monkeypatch, capsys)
+    assert code == 0, err
     expected = (tmp_path / "file" / "estimates.jsonl").read_bytes()
     assert expected
 
