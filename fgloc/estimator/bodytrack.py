@@ -47,7 +47,8 @@ class _Live:
 
     tags: BodyTags
     backend: FixedLagBackend
-    anchors: list[str] = field(default_factory=list)  # each one's index in the keys
+    anchors: list[str] = field(default_factory=list)  # each one's index in the keys, for good
+    placed: set[int] = field(default_factory=set)  # anchors in this graph
     n_poses: int = 0
     pose_t: float = -math.inf  # the newest pose's first range's time
     last: gtsam.Pose2 | None = None
@@ -166,8 +167,10 @@ class BodyTracker:
         newest_t = float(rows.t[-1])
         for a in rows.anchors:
             if a not in live.anchors and len(live.anchors) < MAX_ANCHORS:
-                live.anchors.append(a)
-                j = len(live.anchors) - 1
+                live.anchors.append(a)  # its index stays its own: the links' keys use it
+            j = live.anchors.index(a) if a in live.anchors else -1
+            if j >= 0 and j not in live.placed:
+                live.placed.add(j)
                 xy = np.asarray(self.anchors[a][:2], float)
                 delta.values.insert(l_key(j), xy)
                 exact = gtsam.noiseModel.Isotropic.Sigma(2, cfg.anchor.exact_sigma_m)
@@ -207,7 +210,7 @@ class BodyTracker:
                 factor = gtsam.RangeFactorWithTransform2D(x, l_key(j), h, noise, offset)
             delta.factors.add(factor)
             self.counts["used: range (rigid body, online)"] += 1
-        for j in range(len(live.anchors)):  # the anchors and biases stay in the window
+        for j in sorted(live.placed):  # the anchors and biases stay in the window
             delta.stamps[l_key(j)] = newest_t
         for key in self._bias_keys(live):
             delta.stamps[key] = newest_t
@@ -227,7 +230,7 @@ class BodyTracker:
         covs = live.backend.covariances(keys)
         live.carried = {k: float(np.sqrt(c[0, 0])) for k, c in covs.items() if c[0, 0] > 0}
         live.backend = _backend(self.config)
-        live.anchors, live.links, live.fresh, live.last = [], set(), True, None
+        live.placed, live.links, live.fresh, live.last = set(), set(), True, None
 
     def _new_pose(self, live: _Live, t: float, delta: GraphDelta) -> None:
         body = self.config.body
