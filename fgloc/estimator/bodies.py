@@ -1,4 +1,5 @@
-"""The offline smoother of a rigid body with several tags: one planar pose per step, solved whole.
+"""The offline smoother of a rigid body with several tags: one planar pose per step, solved whole
+(in spans of `body.chunk_s` where the log is longer; the online tracker is `bodytrack.py`).
 
 A `body` record puts a tag on a rigid body at an offset in the body's frame. A body's tags
 range the anchors; a tag alone is a point, but three tags at known offsets carry the body's
@@ -15,8 +16,9 @@ Range calibration, in the graph (`body.calibrate`): a tag's range to an anchor r
 the anchor's and the tag's antenna delays (priors of `body.bias_sigma_m`, the hardware's
 tens of centimetres) and what the link has beyond them (prior `body.link_sigma_m`, its scale
 fitted). None is switched on or off: each is an unknown with its prior, and the data decide
-how far it moves; the report says, per unknown, whether the data told more than its prior
-(`determined`: the posterior variance less than half the prior's).
+how far it moves; the report says, per link, whether the data told more than its prior
+(`determined`: the posterior variance less than half the prior's). The ranges give each
+link's sum only: an anchor's and a tag's shares are reported as not determined.
 
 1. Start: each tag's position per pose by linear least squares on its squared ranges, the
    pose from the tags by a 2-D Procrustes fit, a running median over 11 poses, and poses
