@@ -326,3 +326,14 @@ def test_tags_at_one_point_give_no_heading_and_a_covariance_that_holds_the_offse
     assert "heading" in result.status.checks
     assert all(e.yaw is None for e in result.estimates)
     assert all(e.cov is not None and e.cov[0][0] >= 0.01 for e in result.estimates)  # |o|^2
+
+
+def test_a_long_gap_in_a_body_log_is_two_spans_not_a_run_of_empty_ones() -> None:
+    from dataclasses import replace
+
+    records, _ = trolley(seed=3, duration_s=4.0)
+    later = [replace(r, t=r.t + 1e6) for r in records if isinstance(r, Range)]
+    config = load_config(body={"chunk_s": 2.0})
+    _, (result,) = smooth_bodies(records + later, config, Counter())
+    assert result.status.calibration["spans"]["count"] == 4  # two of each 4 s, none between
+    assert {round(e.t // 1e6) for e in result.estimates} == {0, 1}

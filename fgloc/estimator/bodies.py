@@ -42,7 +42,6 @@ import math
 from collections import Counter
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
-from itertools import pairwise
 
 import numpy as np
 
@@ -60,6 +59,7 @@ from fgloc.estimator.bodygraph import (
     start_poses,
 )
 from fgloc.estimator.bodyresults import bias_report, estimates_of, marginals, persistence
+from fgloc.estimator.spans import ChunkSpan, chunk_spans
 from fgloc.estimator.variance import noise_report
 
 HEADING_NOTE = "not determined: the body's tags are at one point (no yaw reported)"
@@ -127,14 +127,13 @@ def smooth_body(
         return BodyResult([], status, counts)
     status.first_t = float(rows.times[0])
     estimates: list[Estimate] = []
-    spans = _spans(float(rows.t[0]), float(rows.t[-1]), config.body.chunk_s)
-    for start_t, end_t in spans:
-        lo, hi = start_t - config.body.overlap_s, end_t + config.body.overlap_s
-        part = rows.between(lo, hi)
+    spans = _spans(rows, config.body.chunk_s, config.body.overlap_s)
+    for span in spans:
+        part = rows.between(span.start_s, span.end_s)
         if len(part.h) < 4:
             continue
         solved = _solve(body, part, z_m, config, counts, status)
-        estimates += [e for e in solved if start_t <= e.t < end_t]
+        estimates += [e for e in solved if span.keep_from_s <= e.t < span.keep_to_s]
     if len(spans) > 1:
         status.calibration["spans"] = {
             "count": len(spans),
@@ -149,13 +148,13 @@ def smooth_body(
     return BodyResult(estimates, status, counts)
 
 
-def _spans(t0: float, t1: float, span_s: float) -> list[tuple[float, float]]:
-    """[t0, t1] cut into spans of `span_s` (one span if 0 or if it is shorter), the last one
-    open at its end."""
-    if span_s <= 0.0 or t1 - t0 <= span_s:
-        return [(t0, math.inf)]
-    edges = [t0 + k * span_s for k in range(math.ceil((t1 - t0) / span_s))] + [math.inf]
-    return list(pairwise(edges))
+def _spans(rows: BodyRows, span_s: float, overlap_s: float) -> list[ChunkSpan]:
+    """The chunked smoother's spans over the body's poses (`chunk_spans`: only those that
+    keep a pose, so a gap in the log is no run of empty spans); one span if `span_s` is 0."""
+    first, last = float(rows.times[0]), float(rows.times[-1])
+    if span_s <= 0.0:
+        return [ChunkSpan(-math.inf, math.inf, first, math.inf)]
+    return chunk_spans(first, last, span_s, overlap_s, rows.times.tolist())
 
 
 def _solve(

@@ -235,16 +235,22 @@ def _calibration_factors(
     for link in sorted(set(rows.links.tolist())):
         k, j = divmod(link, n_anchors)
         values.insert(c_key(link), start(c_key(link)))
-        one = np.ones((1, 1))
-        linear = gtsam.JacobianFactor(
-            c_key(link), one, a_key(j), -one, t_key(k), -one, np.zeros(1), tie
-        )
-        at_zero = gtsam.Values()
-        for key in (c_key(link), a_key(j), t_key(k)):
-            at_zero.insert(key, 0.0)
-        graph.add(gtsam.LinearContainerFactor(linear, at_zero))
+        graph.add(tie_factor(c_key(link), a_key(j), t_key(k), tie))
         labels.append(3)
     return labels
+
+
+def tie_factor(
+    link: int, anchor: int, tag: int, noise: gtsam.noiseModel.Diagonal
+) -> gtsam.NonlinearFactor:
+    """A link's bias tied to its anchor's and its tag's, c - beta - gamma ~ noise: a linear
+    factor (exact at any linearisation point), on the three keys given."""
+    one = np.ones((1, 1))
+    linear = gtsam.JacobianFactor(link, one, anchor, -one, tag, -one, np.zeros(1), noise)
+    at_zero = gtsam.Values()
+    for key in (link, anchor, tag):
+        at_zero.insert(key, 0.0)
+    return gtsam.LinearContainerFactor(linear, at_zero)
 
 
 def x_key(i: int) -> int:

@@ -14,7 +14,7 @@ from fgloc.core.records import Estimate, Mat3, mat3, vec3
 from fgloc.core.timebase import elapsed_reaches, nearest_index
 from fgloc.estimator.bodygraph import BodyRows, BodyTags, a_key, c_key, t_key, x_key
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.variance import marginal_covariances
+from fgloc.estimator.variance import marginal_covariances, variance_factor
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not known
 DECLARED_VAR_M2 = 1e-6  # a height the records give
@@ -54,7 +54,7 @@ def marginals(
     biases = {key: float(b[0, 0]) for key, b in zip(bias_keys, blocks, strict=False)}
     if not picked:
         return Covariances(None, biases)
-    factor = _variance_factor(graph, values)
+    factor = variance_factor(graph, values)
     covs = []
     for i, local in zip(picked, blocks[len(bias_keys) :], strict=True):
         theta = values.atPose2(x_key(i)).theta()
@@ -64,13 +64,6 @@ def marginals(
         covs.append(factor * (rot @ local @ rot.T))
     at = nearest_index(rows.times[picked], rows.times)
     return Covariances([covs[j] for j in at], biases)
-
-
-def _variance_factor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
-    """The a-posteriori variance factor: twice the cost per degree of freedom, at least 1."""
-    n_rows = sum(graph.at(i).dim() for i in range(graph.size()) if graph.exists(i))
-    dof = max(n_rows - values.dim(), 1)
-    return max(2.0 * graph.error(values) / dof, 1.0)
 
 
 def bias_report(

@@ -31,7 +31,15 @@ from fgloc.core.results import NodeStatus
 from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.backend import FixedLagBackend
 from fgloc.estimator.bodies import HEADING_NOTE, BodyTags, bodies_of, body_claim, rows_of
-from fgloc.estimator.bodygraph import a_key, c_key, l_key, start_poses, t_key, x_key
+from fgloc.estimator.bodygraph import (
+    a_key,
+    c_key,
+    l_key,
+    start_poses,
+    t_key,
+    tie_factor,
+    x_key,
+)
 from fgloc.estimator.bodyresults import reported_cov
 from fgloc.estimator.delta import GraphDelta
 
@@ -272,15 +280,8 @@ class BodyTracker:
             if new:
                 self._bias_prior(live, key, delta, prior)
         self._bias_prior(live, c_key(link), delta, None)
-        one = np.ones((1, 1))
         tie = gtsam.noiseModel.Isotropic.Sigma(1, body.link_sigma_m)
-        linear = gtsam.JacobianFactor(
-            c_key(link), one, a_key(j), -one, t_key(k), -one, np.zeros(1), tie
-        )
-        at_zero = gtsam.Values()
-        for key in (c_key(link), a_key(j), t_key(k)):
-            at_zero.insert(key, 0.0)
-        delta.factors.add(gtsam.LinearContainerFactor(linear, at_zero))
+        delta.factors.add(tie_factor(c_key(link), a_key(j), t_key(k), tie))
         live.links.add(link)
 
     @staticmethod

@@ -48,6 +48,7 @@ from fgloc.estimator.variance import (
     noise_report,
     robust_line,
     updated_scales,
+    variance_factor,
 )
 
 UNKNOWN_VAR_M2 = 1e6  # a height that is not estimated
@@ -470,7 +471,7 @@ def _picked_marginals(
     graph: gtsam.NonlinearFactorGraph,
     config: EstimatorConfig,
 ) -> list[np.ndarray]:
-    factor = _variance_factor(graph, values)
+    factor = variance_factor(graph, values)
     step = config.batch.covariance_every_s
     picked_t: list[float] = []
     picked: list[np.ndarray] = []
@@ -484,11 +485,3 @@ def _picked_marginals(
             picked_t.append(float(t))
             picked.append(factor * (rot @ local @ rot.T))
     return [picked[j] for j in nearest_index(np.asarray(picked_t), chain.times)]
-
-
-def _variance_factor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
-    """The a-posteriori variance factor: twice the cost per degree of freedom, at least 1."""
-    rows = sum(graph.at(i).dim() for i in range(graph.size()) if graph.exists(i))
-    unknowns = values.dim()
-    dof = max(rows - unknowns, 1)
-    return max(2.0 * graph.error(values) / dof, 1.0)

@@ -235,3 +235,10 @@ def marginal_covariances(
             out.append(0.5 * (block + block.T))
             at += dim
     return out
+
+
+def variance_factor(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values) -> float:
+    """The a-posteriori variance factor: twice the cost per degree of freedom, at least 1."""
+    rows = sum(graph.at(i).dim() for i in range(graph.size()) if graph.exists(i))
+    dof = max(rows - values.dim(), 1)
+    return max(2.0 * graph.error(values) / dof, 1.0)
