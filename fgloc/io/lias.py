@@ -24,19 +24,18 @@ skipped and counted with their line, never fatal.
 from __future__ import annotations
 
 import math
-from collections import Counter
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 
-from fgloc.core.errors import ConfigError, LogFormatError, OutputError
+from fgloc.core.errors import ConfigError, LogFormatError
 from fgloc.core.limits import DEFAULT_LIMITS
-from fgloc.core.records import TYPE_NAMES, Anchor, Body, Range, Record, Truth
-from fgloc.io.logformat import ReadReport, reproducible_gz, write_records
+from fgloc.core.records import Anchor, Body, Range, Record, Truth
+from fgloc.io.imports import ImportReport
+from fgloc.io.logformat import ReadReport
 from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
 from fgloc.io.sources import MAX_LINE_BYTES
@@ -73,24 +72,7 @@ def tag_id(k: int) -> str:
     return f"T{k}"
 
 
-@dataclass
-class LiasReport:
-    """What an import wrote, and what it skipped in each source file."""
-
-    run: str
-    log_path: Path
-    truth_path: Path
-    written: Counter[str] = field(default_factory=Counter)
-    sources: list[ReadReport] = field(default_factory=list)
-
-    def summary(self) -> str:
-        counts = ", ".join(f"{n} {kind}" for kind, n in sorted(self.written.items()))
-        rows = [f"lias {self.run}: {counts} -> {self.log_path}, {self.truth_path}"]
-        rows += [s.summary(show=3) for s in self.sources if s.bad]
-        return "\n".join(rows)
-
-
-def import_lias(run: str, data_dir: Path, out_dir: Path) -> LiasReport:
+def import_lias(run: str, data_dir: Path, out_dir: Path) -> ImportReport:
     """Convert run `run` (fast, mid or slow) of the LIAS folder `data_dir` into
     `out_dir/log.jsonl.gz` (anchors, the body's tags, then the ranges in time order) and
     `out_dir/truth.jsonl.gz`."""
@@ -98,7 +80,7 @@ def import_lias(run: str, data_dir: Path, out_dir: Path) -> LiasReport:
         raise ConfigError(f"unknown LIAS run '{run}': choose one of {', '.join(RUNS)}")
     folder = Path(data_dir)
     out = Path(out_dir)
-    report = LiasReport(run, out / "log.jsonl.gz", out / "truth.jsonl.gz")
+    report = ImportReport(f"lias {run}", out / "log.jsonl.gz", out / "truth.jsonl.gz")
     uwb, uwb_source = read_table(folder / f"UWB_dynamic_exp_{run}.csv", 1 + N_ANCHORS * N_TAGS)
     mocap, mocap_source = read_table(folder / f"motion_capture_dynamic_exp_{run}.csv", 8)
     report.sources += [uwb_source, mocap_source]
@@ -112,19 +94,9 @@ def import_lias(run: str, data_dir: Path, out_dir: Path) -> LiasReport:
     truth = list(truth_records(mocap, t0, mocap_source))
     truth.sort(key=lambda r: r.t)
     with own_files(out, IMPORT):  # fgloc's earlier ones replaced, no others
-        _write(report, report.log_path, [*untimed, *ranges])
-        _write(report, report.truth_path, truth)
+        report.write(report.log_path, [*untimed, *ranges])
+        report.write(report.truth_path, truth)
     return report
-
-
-def _write(report: LiasReport, path: Path, records: Sequence[Record]) -> None:
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"cannot write {path}: {err}") from err
-    with reproducible_gz(path) as stream:
-        write_records(stream, records)
-    report.written.update(TYPE_NAMES[type(r)] for r in records)
 
 
 Row = tuple[int, int, list[str]]  # line number, time (microseconds), the other cells

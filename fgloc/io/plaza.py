@@ -17,17 +17,16 @@ Lines that do not parse are skipped and counted per file, never fatal.
 from __future__ import annotations
 
 import math
-from collections import Counter
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
 
-from fgloc.core.errors import ConfigError, LogFormatError, OutputError
-from fgloc.core.records import TYPE_NAMES, Anchor, Odometry, Range, Record, Truth
-from fgloc.io.logformat import ReadReport, reproducible_gz, write_records
+from fgloc.core.errors import ConfigError, LogFormatError
+from fgloc.core.records import Anchor, Odometry, Range, Truth
+from fgloc.io.imports import ImportReport as BaseReport
+from fgloc.io.logformat import ReadReport
 from fgloc.io.names import IMPORT
 from fgloc.io.outputs import own_files
 
@@ -52,27 +51,13 @@ def beacon_id(number: int) -> str:
 
 
 @dataclass
-class ImportReport:
-    """What an import wrote, and what it skipped in each source file."""
+class ImportReport(BaseReport):
+    """A Plaza import's report: also the odometry's yaw-rate sigma it measured."""
 
-    name: str
-    log_path: Path
-    truth_path: Path
-    written: Counter[str] = field(default_factory=Counter)
-    sources: list[ReadReport] = field(default_factory=list)
     yaw_rate_sigma: float = DEFAULT_YAW_RATE_SIGMA
 
-    @property
-    def skipped(self) -> int:
-        return sum(s.bad for s in self.sources)
-
-    def summary(self) -> str:
-        """A few lines for a person: the records written and the lines skipped per file."""
-        counts = ", ".join(f"{n} {kind}" for kind, n in sorted(self.written.items()))
-        rows = [f"{self.name}: {counts} -> {self.log_path}, {self.truth_path}"]
-        rows.append(f"  odometry yaw-rate sigma {self.yaw_rate_sigma:.3g} rad/s (at standstill)")
-        rows += [s.summary(show=3) for s in self.sources if s.bad]
-        return "\n".join(rows)
+    def notes(self) -> list[str]:
+        return [f"  odometry yaw-rate sigma {self.yaw_rate_sigma:.3g} rad/s (at standstill)"]
 
 
 def gtsam_data_dir() -> Path:
@@ -104,21 +89,9 @@ def import_plaza(name: str, out_dir: Path, data_dir: Path | None = None) -> Impo
     ]
     timed.sort(key=lambda r: r.t)  # stable; Plaza1's TD file has two blocks out of order
     with own_files(Path(out_dir), IMPORT):  # fgloc's earlier ones replaced, no others
-        _write(report, report.log_path, [*anchors, *timed])
-        _write(report, report.truth_path, truth_records(ground_truth, yaw_offset))
+        report.write(report.log_path, [*anchors, *timed])
+        report.write(report.truth_path, truth_records(ground_truth, yaw_offset))
     return report
-
-
-def _write(report: ImportReport, path: Path, records: Sequence[Record]) -> None:
-    """A `.jsonl.gz` whose gzip header holds no time of writing (mtime 0): a rerun of an
-    import writes the very same bytes, so the committed data sets stay as they are."""
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise OutputError(f"cannot write {path}: {err}") from err
-    with reproducible_gz(path) as stream:
-        write_records(stream, records)
-    report.written.update(TYPE_NAMES[type(r)] for r in records)
 
 
 def read_plaza_mat_file(path: Path) -> tuple[np.ndarray, dict[int, tuple[float, float]]]:
