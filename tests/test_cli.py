@@ -270,9 +270,9 @@ def _leaf_commands() -> list[tuple[str, Any]]:
 def test_every_command_takes_config_and_one_spelling_per_concept() -> None:
     leaves = _leaf_commands()
     assert (
-        len(leaves) == 45
+        len(leaves) == 47
     )  # with bench badinput and kept (issue 24), speed (25), survey, import rosbag and lias,
-    # bench plaza and lias (26)
+    # bench plaza and lias, simulate and bench drone (26)
     for name, command in leaves:
         opts = {o for p in command.params for o in getattr(p, "opts", [])}
         assert "--config" in opts, name

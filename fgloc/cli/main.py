@@ -19,6 +19,7 @@ from typer.core import TyperGroup
 
 from fgloc.cli import (
     bench,
+    drone,
     floors,
     live,
     mirror,
@@ -128,6 +129,7 @@ add(simulate_app, "pnploc", simulate.simulate_pnploc_cmd)
 add(simulate_app, "locate3d", network.simulate_locate3d_cmd)
 add(simulate_app, "sweep", floors.simulate_sweep_cmd)
 add(simulate_app, "camera", virtual.simulate_camera_cmd)
+add(simulate_app, "drone", drone.simulate_drone_cmd)
 add(import_app, "plaza", simulate.import_plaza_cmd)
 add(import_app, "lias", simulate.import_lias_cmd)
 add(import_app, "rosbag", rosbag.import_rosbag_cmd)
@@ -147,6 +149,7 @@ add(bench_app, "kept", bench.bench_kept, ACCURACY)
 add(bench_app, "survey", survey.bench_survey_cmd, ACCURACY)
 add(bench_app, "plaza", bench.bench_plaza, ACCURACY)
 add(bench_app, "lias", bench.bench_lias, ACCURACY)
+add(bench_app, "drone", drone.bench_drone_cmd, ACCURACY)
 add(bench_app, "outliers", bench.bench_outliers, ACCURACY)
 add(bench_app, "scale", bench.bench_scale, SPEED)
 add(bench_app, "speed", bench.bench_speed, SPEED)

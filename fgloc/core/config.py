@@ -13,11 +13,17 @@ import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
 from factors.noise import RobustKernel
-from fgloc.core.config_sections import BodyConfig, Section, SelfCheckConfig, StillnessConfig
+from fgloc.core.config_sections import (
+    AnchoredConfig,
+    BodyConfig,
+    Section,
+    SelfCheckConfig,
+    StillnessConfig,
+)
 from fgloc.core.errors import ConfigError
 from fgloc.core.limits import DEFAULT_LIMITS as _LIM
 
-__all__ = ["BodyConfig", "Section", "SelfCheckConfig", "StillnessConfig"]
+__all__ = ["AnchoredConfig", "BodyConfig", "Section", "SelfCheckConfig", "StillnessConfig"]
 
 
 class MotionConfig(Section):
@@ -367,6 +373,7 @@ class EstimatorConfig(Section):
     stillness: StillnessConfig = StillnessConfig()
     nlos: NlosConfig = NlosConfig()
     body: BodyConfig = BodyConfig()
+    anchored: AnchoredConfig = AnchoredConfig()
 
     def without_nlos_mixture(self) -> EstimatorConfig:
         """This configuration with ranges weighed by the Huber kernel (`nlos` off): the batch's

@@ -81,3 +81,52 @@ class BodyConfig(Section):
         description="prior sigma of a link's bias beyond its anchor's and its "
         "tag's (a starting value: its scale is fitted)",
     )
+
+
+class AnchoredConfig(Section):
+    """Nodes that range fixed anchors only (no UAV, no peers, no odometry), smoothed whole
+    as a chain of positions with their ranges' biases and the mirror through the anchors'
+    plane as unknowns (`fgloc.estimator.anchored`)."""
+
+    enabled: bool = Field(
+        True, description="smooth such nodes so (false: as the other nodes, round by round)"
+    )
+    step_s: float = Field(
+        0.1, gt=0, description="one position per this much time at most; a range takes its own"
+    )
+    q_acc: float = Field(
+        1.0,
+        gt=0,
+        description="white acceleration between positions, m/s^1.5 (a starting value: its "
+        "scale is fitted to the residuals)",
+    )
+    q_walk_m: float = Field(
+        3.0, gt=0, description="a weak random walk of the position besides, m/sqrt(s) (fixed)"
+    )
+    calibrate: bool = Field(
+        True, description="a range bias per anchor, per node and per link, in the graph"
+    )
+    bias_sigma_m: float = Field(
+        0.3,
+        gt=0,
+        description="prior sigma of an anchor's and of a node's range bias (antenna delay: "
+        "tens of cm at most)",
+    )
+    link_sigma_m: float = Field(
+        0.05,
+        gt=0,
+        description="prior sigma of a link's bias beyond its anchor's and its node's (a "
+        "starting value: its scale is fitted)",
+    )
+    nlos: bool = Field(
+        True,
+        description="ranges weighed by the NLOS mixture (`nlos`'s priors), fitted to the "
+        "residuals; false: a Huber kernel",
+    )
+    bound_sigma_m: float = Field(
+        0.01, gt=0, description="how hard a region's height bound holds a position at it"
+    )
+    chunk_s: float = Field(
+        300.0, ge=0, description="solved in spans this long (0: whole), as bodies are"
+    )
+    overlap_s: float = Field(10.0, ge=0, description="data a span reads beyond its ends (s)")

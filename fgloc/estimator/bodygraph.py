@@ -273,13 +273,18 @@ def c_key(link: int) -> int:
     return int(gtsam.symbol("c", link))
 
 
-def solve(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, n_poses: int) -> gtsam.Values:
+def solve(
+    graph: gtsam.NonlinearFactorGraph,
+    values: gtsam.Values,
+    n_poses: int,
+    relative_tol: float = 1e-6,
+) -> gtsam.Values:
     """Levenberg-Marquardt, eliminating the poses in time order and then the few unknowns
     every range shares (anchors, biases): GTSAM's default COLAMD ordering took 13 s on a
     graph of 310,000 ranges (LIAS mid), this one 0.2 s, and the solve 7 s either way."""
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(100)
-    params.setRelativeErrorTol(1e-6)
+    params.setRelativeErrorTol(relative_tol)
     ordering = gtsam.Ordering()
     poses = [x_key(i) for i in range(n_poses)]
     for key in poses:

@@ -1,5 +1,6 @@
 """Nodes the smoother solves whole, apart from the round-by-round chains: rigid bodies with
-several tags (`bodies.py`) and nodes that log odometry (`posegraph.py`)."""
+several tags (`bodies.py`), nodes that range anchors only (`anchored.py`) and nodes that log
+odometry (`posegraph.py`)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Anchor, Estimate, Odometry, Range, Record, Truth
 from fgloc.core.results import NodeStatus
+from fgloc.estimator.anchored import smooth_anchored
 from fgloc.estimator.bodies import BodyResult, smooth_bodies
 from fgloc.estimator.posegraph import PoseGraphResult, smooth_odometry_node
 
@@ -24,11 +26,14 @@ def whole_graphs(
     warn: Callable[[str], None],
     status: StatusFn,
 ) -> tuple[list[Record], list[PoseGraphResult | BodyResult]]:
-    """Smooth every rigid body and every node with odometry (that is not an anchor) against
-    the anchors; returns the other records and the results. `status` hears of each node when
-    its solve starts (pending, no estimates: an interrupted run says so) and when it ends.
-    What a pose graph does not use of its node is counted."""
+    """Smooth every rigid body, every node that ranges anchors only and every node with
+    odometry (that is not an anchor) against the anchors; returns the other records and the
+    results. `status` hears of each node when its solve starts (pending, no estimates: an
+    interrupted run says so) and when it ends. What a pose graph does not use of its node
+    is counted."""
     records, bodies = smooth_bodies(records, config, counts)
+    records, points = smooth_anchored(records, config, counts)
+    bodies += points
     for body in bodies:
         status(body.status, body.estimates)
     odometry_nodes = {r.id for r in records if isinstance(r, Odometry)}

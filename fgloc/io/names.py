@@ -67,6 +67,7 @@ TRACKIO_SIMULATION = Product(
 PNPLOC_SIMULATION = Product(
     "simulation", ("log.jsonl", "tdoa.jsonl", "truth.jsonl", "scenario.json", "schedule.json")
 )
+DRONE_SIMULATION = Product("simulation", ("log.jsonl", "truth.jsonl", "scenario.json"))
 CAMERA_SIMULATION = Product("simulation", ("log.jsonl", "nodes.jsonl", "truth.jsonl"))
 SWEEP_SIMULATION = Product(
     "simulation", ("log.jsonl", "truth.jsonl", "scenario.json", "building.json")
