@@ -156,3 +156,16 @@ def test_anchors_on_a_line_give_no_confident_estimate() -> None:
         sigma = float(np.sqrt(np.max(np.linalg.eigvalsh(np.asarray(e.cov).reshape(3, 3)))))
         confident_and_wrong.append(d > 3 * sigma)
     assert len(confident_and_wrong) == len(err) and np.mean(confident_and_wrong) < 0.1
+
+
+def test_a_node_standing_still_goes_back_to_the_round_by_round_smoother() -> None:
+    """Standing still, each link's ranges give one distance, and a bias per link trades off
+    against the position freely: no bias is determined, and the node is smoothed round by
+    round as before (its ranges returned, the reason counted)."""
+    from tests.test_refine import _log_with_nlos_bursts
+
+    records = _log_with_nlos_bursts()
+    counts: Counter[str] = Counter()
+    rest, results = smooth_anchored(records, EstimatorConfig(), counts)
+    assert results == [] and len(rest) == len(records)
+    assert counts["anchors only, no bias determined (still?): smoothed round by round"] == 1

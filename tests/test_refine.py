@@ -14,6 +14,10 @@ from fgloc.pipeline.loop import SYSTEMS
 from tests.helpers import anchors_square, static_ranges
 
 TRUE_P = (8.0, 6.0, 1.0)
+# the round-by-round smoother's final solve is what these test: the tag ranges anchors only,
+# which `fgloc.estimator.anchored` would otherwise take (it gives a still node back to this
+# smoother once solved: tests/test_anchored.py)
+ROUND_BY_ROUND = {"enabled": False}
 
 
 def test_the_long_kernel_applies_to_long_ranges_only() -> None:
@@ -44,7 +48,11 @@ def _error_m(
     records: list[Record], refine_passes: int, long_kernel_k: float = 0.75
 ) -> tuple[float, dict[str, int]]:
     config = EstimatorConfig.model_validate(
-        {"batch": {"refine_passes": refine_passes}, "range": {"long_kernel_k": long_kernel_k}}
+        {
+            "batch": {"refine_passes": refine_passes},
+            "range": {"long_kernel_k": long_kernel_k},
+            "anchored": ROUND_BY_ROUND,
+        }
     )
     result = BatchSmoother(config, plugins=SYSTEMS).smooth(records)
     late = [e for e in result.estimates if e.id == "tag" and e.t > 10.0]
@@ -96,7 +104,7 @@ def test_a_marginal_that_fails_at_the_solution_falls_back_and_is_counted(
             raise RuntimeError("Indeterminate linear system detected")
 
     monkeypatch.setattr("fgloc.estimator.final_marginals.final_tree", Failing)
-    config = EstimatorConfig()
+    config = EstimatorConfig.model_validate({"anchored": ROUND_BY_ROUND})
     result = BatchSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
     tag = [e for e in result.estimates if e.id == "tag"]
     assert tag and all(e.cov is not None for e in tag)

@@ -223,7 +223,8 @@ class Region:
     An extension of v1, untimed (it holds for the whole log, like an `anchor`). It applies
     to the nodes listed in `applies_to`, or to every node that is not an anchor where that is
     absent. The tracker uses it to choose between mirror solutions at entry
-    (`fgloc.systems.trackio.region`); it is never a factor in the graph.
+    (`fgloc.systems.trackio.region`); the smoother of a node that ranges anchors only holds
+    the node's heights within it (`fgloc.estimator.anchored`).
     """
 
     polygon: tuple[tuple[float, float], ...] = spec("polygon", unit="m")

@@ -69,6 +69,7 @@ from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.spans import ChunkSpan, chunk_spans
 from fgloc.estimator.variance import marginal_covariances, noise_report, variance_factor
 
+MIN_RANGES_PER_LINK = 10  # fewer, and a bias per link is not worth solving for
 PASSIVE = (Anchor, Range, Truth, Estimate, Region, Body)  # records naming no node's measurement
 
 
@@ -95,7 +96,13 @@ def smooth_anchored(
     records: Sequence[Record], config: EstimatorConfig, counts: Counter[str]
 ) -> tuple[list[Record], list[BodyResult]]:
     """Every node that ranges anchors only, smoothed whole; returns the records left for the
-    other estimators and the nodes' results."""
+    other estimators and the nodes' results.
+
+    A node stays with the round-by-round smoother (its ranges in the records returned, the
+    reason counted) when its data cannot determine its links' biases: fewer than
+    MIN_RANGES_PER_LINK ranges a link it ranges (a node heard a few times: an unknown or
+    corrupt ID), or, solved, no link's bias determined (a node standing still: a bias per
+    link and its position trade off freely, and only their priors hold them)."""
     anchors: dict[str, np.ndarray] = {}
     for r in records:
         if isinstance(r, Anchor):
@@ -104,19 +111,35 @@ def smooth_anchored(
     if not nodes:
         return list(records), []
     ranges: dict[str, list[Range]] = {n: [] for n in nodes}
-    regions = [r for r in records if isinstance(r, Region)]
-    rest: list[Record] = []
     for r in records:
         if isinstance(r, Range) and (r.a in nodes or r.b in nodes):
             ranges[r.a if r.a in nodes else r.b].append(r)
-        else:
-            rest.append(r)
-    results = []
+    regions = [r for r in records if isinstance(r, Region)]
+    results, kept = [], set()
     for node in sorted(nodes):
+        links = {r.a if r.b == node else r.b for r in ranges[node]}
+        if len(ranges[node]) < MIN_RANGES_PER_LINK * max(len(links), 3):
+            counts["anchors only, too few ranges for its biases: smoothed round by round"] += 1
+            continue
         result = smooth_point(node, ranges[node], anchors, height_bounds(regions, node), config)
+        if result.estimates and not _determined(result):
+            counts["anchors only, no bias determined (still?): smoothed round by round"] += 1
+            continue
         counts.update(result.counts)
         results.append(result)
+        kept.add(node)
+    rest = [r for r in records if not (isinstance(r, Range) and (r.a in kept or r.b in kept))]
     return rest, results
+
+
+def _determined(result: BodyResult) -> bool:
+    """Whether the data told more than its prior of any link's bias (or calibration is
+    off: nothing to tell)."""
+    report = result.status.calibration.get("range_bias")
+    if not isinstance(report, dict):
+        return True
+    links = report.get("links", {})
+    return any(isinstance(v, dict) and v.get("determined") for v in links.values())
 
 
 def height_bounds(regions: Sequence[Region], node: str) -> tuple[float | None, float | None]:
