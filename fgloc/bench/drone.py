@@ -123,8 +123,9 @@ def _scores(
     estimates: Sequence[Estimate], truth: Sequence[Truth]
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per estimate of the drone within its truth's time: the 3-D error, the height error,
-    whether it is below the floor, whether the truth is inside its 95 % ellipsoid (False
-    without a covariance)."""
+    whether it is below the floor (by more than FLOOR_SLACK_M: a state held at the floor by
+    its prior sits within a centimetre or two of it), whether the truth is inside its 95 %
+    ellipsoid (False without a covariance)."""
     tt = np.array([t.t for t in truth])
     tp = np.array([t.xyz for t in truth], dtype=float)
     mine = [e for e in estimates if e.id == "drone" and tt[0] <= e.t <= tt[-1]]
@@ -143,10 +144,11 @@ def _scores(
                 inside[k] = float(diff[k] @ np.linalg.solve(cov, diff[k])) <= CHI2_95_3D
             except np.linalg.LinAlgError:
                 inside[k] = False
-    return np.linalg.norm(diff, axis=1), diff[:, 2], ep[:, 2] < 0.0, inside
+    return np.linalg.norm(diff, axis=1), diff[:, 2], ep[:, 2] < -FLOOR_SLACK_M, inside
 
 
 CHI2_95_3D = 7.814728
+FLOOR_SLACK_M = 0.03  # below the floor: further than 3 sigmas of the bound's prior (1 cm)
 
 
 def _pct(parts: list[np.ndarray], q: float) -> float:

@@ -70,6 +70,7 @@ from fgloc.estimator.spans import ChunkSpan, chunk_spans
 from fgloc.estimator.variance import marginal_covariances, noise_report, variance_factor
 
 MIN_RANGES_PER_LINK = 10  # fewer, and a bias per link is not worth solving for
+LINE_SIGMAS = 3.0  # anchors closer than this many range sigmas to one line stand on it
 PASSIVE = (Anchor, Range, Truth, Estimate, Region, Body)  # records naming no node's measurement
 
 
@@ -293,7 +294,31 @@ def _solve(
         status.calibration["range_bias"] = _bias_report(node, rows, best.values, biases, config)
     inflation = _persistence(node, rows, best.values, config, float(scales[1]))
     spread = None if one or not status.ambiguous else p_other - p_best
-    return _estimates(node, rows, p_best, covs, inflation, spread)
+    circle = _circle(rows, p_best, float(np.median(rows.sigma) * scales[1]))
+    if circle is not None:  # anchors on a line: where about it, the ranges cannot say
+        status.ambiguous = True
+        status.undetermined = [round(float(v), 4) for v in circle[0]]
+        status.undetermined_sigma_m = round(float(np.median(np.sqrt(circle[1]))), 3)
+        mirror["line"] = "the anchors stand on a line: a circle about it is left open"
+    return _estimates(node, rows, p_best, covs, inflation, spread, circle)
+
+
+def _circle(
+    rows: PointRows, points: np.ndarray, sigma_m: float
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where the anchors stand on a line (their rms distance from their best-fitting line
+    under LINE_SIGMAS range sigmas: the ranges cannot tell where on a circle about it the
+    node is), the line's direction and each state's squared distance from it; else None."""
+    xyz = rows.anchor_xyz[rows.used_anchors]
+    centre = xyz.mean(axis=0)
+    _, _, vt = np.linalg.svd(xyz - centre)
+    u = vt[0]
+    off = (xyz - centre) - np.outer((xyz - centre) @ u, u)
+    if float(np.sqrt(np.mean(np.sum(off**2, axis=1)))) >= LINE_SIGMAS * sigma_m:
+        return None
+    rel = points - centre
+    perp = rel - np.outer(rel @ u, u)
+    return u, np.sum(perp**2, axis=1)
 
 
 def _marginals(
@@ -379,14 +404,18 @@ def _estimates(
     covs: list[np.ndarray] | None,
     inflation: float,
     spread: np.ndarray | None,
+    circle: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[Estimate]:
     out = []
+    across = None if circle is None else np.eye(3) - np.outer(circle[0], circle[0])
     for i, t in enumerate(rows.times.tolist()):
         cov = None
         if covs is not None:
             c = inflation * covs[i]
             if spread is not None:  # the mirror not ruled out: the covariance holds it too
                 c = c + np.outer(spread[i], spread[i])
+            if circle is not None and across is not None:  # ... the circle about the line
+                c = c + circle[1][i] * across
             cov = mat3(c)
         out.append(Estimate(t=t, id=node, xyz=vec3(points[i]), cov=cov))
     return out
