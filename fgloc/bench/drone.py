@@ -124,7 +124,7 @@ def _scores(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per estimate of the drone within its truth's time: the 3-D error, the height error,
     whether it is below the floor (by more than FLOOR_SLACK_M: a state held at the floor by
-    its prior sits within a centimetre or two of it), whether the truth is inside its 95 %
+    its prior sits within a millimetre or two of it), whether the truth is inside its 95 %
     ellipsoid (False without a covariance)."""
     tt = np.array([t.t for t in truth])
     tp = np.array([t.xyz for t in truth], dtype=float)
@@ -148,7 +148,7 @@ def _scores(
 
 
 CHI2_95_3D = 7.814728
-FLOOR_SLACK_M = 0.03  # below the floor: further than 3 sigmas of the bound's prior (1 cm)
+FLOOR_SLACK_M = 0.01  # below the floor: further than this (the bound's prior is 1 mm)
 
 
 def _pct(parts: list[np.ndarray], q: float) -> float:

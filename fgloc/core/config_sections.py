@@ -124,7 +124,7 @@ class AnchoredConfig(Section):
         "residuals; false: a Huber kernel",
     )
     bound_sigma_m: float = Field(
-        0.01, gt=0, description="how hard a region's height bound holds a position at it"
+        0.001, gt=0, description="how hard a region's height bound holds a position at it"
     )
     chunk_s: float = Field(
         300.0, ge=0, description="solved in spans this long (0: whole), as bodies are"

@@ -344,6 +344,8 @@ def _marginals(
         )
     except RuntimeError:
         return None, {}
+    if not all(np.all(np.isfinite(b)) and np.all(np.diag(b) > 0.0) for b in blocks):
+        return None, {}  # a system too ill-conditioned for its marginals (a node 10 km off)
     biases = {k: float(b[0, 0]) for k, b in zip(bias_keys, blocks, strict=False)}
     if not picked:
         return None, biases
