@@ -300,6 +300,10 @@ def _solve(
         status.undetermined = [round(float(v), 4) for v in circle[0]]
         status.undetermined_sigma_m = round(float(np.median(np.sqrt(circle[1]))), 3)
         mirror["line"] = "the anchors stand on a line: a circle about it is left open"
+    lo, hi = z_bounds  # states the active set did not reach in its rounds: onto the bound
+    p_best[:, 2] = np.clip(
+        p_best[:, 2], -np.inf if lo is None else lo, np.inf if hi is None else hi
+    )
     return _estimates(node, rows, p_best, covs, inflation, spread, circle)
 
 

@@ -26,7 +26,7 @@ MEDIAN_WINDOWS = 5  # the start's running median
 MIN_STEP_S = 1e-3  # the random walk's shortest interval
 ROT_SIGMA = 1e-2  # the Pose3 states' rotations: unused by ranges, held at identity
 FREE_SIGMA = 1e4  # what a prior leaves open (m, rad)
-BOUND_ROUNDS = 6  # active-set rounds of the height bounds
+BOUND_ROUNDS = 12  # active-set rounds of the height bounds
 BOUND_SLACK_M = 1e-3  # a position this far past a bound takes a prior
 
 
