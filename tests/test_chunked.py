@@ -10,7 +10,7 @@ from fgloc.core.config import EstimatorConfig
 from fgloc.estimator.batch import BatchSmoother
 from fgloc.estimator.chunked import ChunkedSmoother, chunk_spans
 from fgloc.pipeline.loop import SYSTEMS
-from tests.test_refine import TRUE_P, _log_with_nlos_bursts
+from tests.test_refine import ROUND_BY_ROUND, TRUE_P, _log_with_nlos_bursts
 
 
 def test_spans_tile_the_log_and_overlap_on_both_sides() -> None:
@@ -32,13 +32,19 @@ def _median_error(estimates: list) -> float:  # type: ignore[type-arg]
 
 def _chunked(workers: int) -> object:
     config = EstimatorConfig.model_validate(
-        {"batch": {"chunk_s": 12.0, "overlap_s": 8.0, "workers": workers}}
+        {
+            "batch": {"chunk_s": 12.0, "overlap_s": 8.0, "workers": workers},
+            # the tag stands still: the smoother of nodes among anchors would give it back to
+            # the round-by-round smoother in every chunk after a solve of its own
+            "anchored": ROUND_BY_ROUND,
+        }
     )
     return ChunkedSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
 
 
 def test_chunks_keep_each_estimate_once_and_match_the_whole_log() -> None:
-    whole = BatchSmoother(EstimatorConfig(), plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
+    config = EstimatorConfig.model_validate({"anchored": ROUND_BY_ROUND})
+    whole = BatchSmoother(config, plugins=SYSTEMS).smooth(_log_with_nlos_bursts())
     chunked = _chunked(workers=1)
     times = [e.t for e in chunked.estimates if e.id == "tag"]  # type: ignore[attr-defined]
     assert len(times) == len(set(times)) and times == sorted(times)
