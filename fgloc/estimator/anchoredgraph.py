@@ -96,15 +96,13 @@ def plane_of(anchor_xyz: np.ndarray) -> Plane:
 # -- the start ---------------------------------------------------------------------------------
 
 
-def start_points(
-    rows: PointRows, plane: Plane, sign: float, counts: Counter[str], bias_m: float = 0.0
-) -> np.ndarray:
+def start_points(rows: PointRows, plane: Plane, sign: float, counts: Counter[str]) -> np.ndarray:
     """Each state's start (n x 3) on the `sign` side of the anchors' plane: the ranges of
     each START_WINDOW_S multilaterated in the plane's frame, linearly (r^2 = w - 2 a.p +
     |a|^2 in the plane's coordinates u, v, with w = |p|^2 + h^2 and h the height off the
     plane, the anchors taken in it), h = sign * sqrt(w - |p|^2) and at least MIN_START_DZ_M
     (on the plane both sides are one, and LM would not leave it), a running median over
-    windows, each state the nearest window's. The ranges are taken `bias_m` shorter."""
+    windows, each state the nearest window's."""
     e1 = np.cross(plane.normal, [1.0, 0.0, 0.0])
     if np.linalg.norm(e1) < 1e-6:
         e1 = np.cross(plane.normal, [0.0, 1.0, 0.0])
@@ -117,7 +115,7 @@ def start_points(
     n_win = len(ids)
     au = a_uv[rows.anchor]
     design = np.column_stack([-2.0 * au, np.ones(len(rows.r))])
-    rhs = np.maximum(rows.r - bias_m, 0.0) ** 2 - np.sum(au**2, axis=1)
+    rhs = rows.r**2 - np.sum(au**2, axis=1)
     normal = np.zeros((n_win, 3, 3))
     grad = np.zeros((n_win, 3))
     np.add.at(normal, window, design[:, :, None] * design[:, None, :])
@@ -170,13 +168,9 @@ def point_graph(
     labels += [-1] * 6
     dt = np.maximum(np.diff(rows.times), MIN_STEP_S)
     zero = gtsam.Pose3()
-    for step in np.sqrt(dt).tolist():  # a weak random walk: no state is left alone
+    for i, step in enumerate(np.sqrt(dt).tolist()):  # a weak random walk: no state alone
         noise = _diag(np.r_[[ROT_SIGMA] * 3, [cfg.q_walk_m * step] * 3])
-        graph.add(
-            gtsam.BetweenFactorPose3(
-                x_key(len(labels) // 6 - 1), x_key(len(labels) // 6), zero, noise
-            )
-        )
+        graph.add(gtsam.BetweenFactorPose3(x_key(i), x_key(i + 1), zero, noise))
         labels += [-1] * 6
     q = cfg.q_acc * scales[0]
     for i in range(1, len(dt)):

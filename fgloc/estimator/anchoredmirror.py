@@ -19,7 +19,6 @@ from fgloc.estimator.anchoredgraph import (
     solve_bounded,
 )
 from fgloc.estimator.batchnlos import MixtureFit, fit_mixture
-from fgloc.estimator.bodygraph import a_key, c_key, t_key
 
 AMBIGUOUS_P = 0.01  # a mirror more likely than this: the node is ambiguous
 MIXTURE_ROUNDS = 12  # solves with the NLOS mixture refitted between them, at most
@@ -94,16 +93,6 @@ def bounded(
     )
     cost = _score(rows, graph, values, config, scales, h.weights)
     return Hypothesis(graph, values, bounds, labels, h.weights, h.mixture, cost, h.free_cost)
-
-
-def bias_start(rows: PointRows, bias_m: float) -> gtsam.Values:
-    """Biases to start from: `bias_m` on every link (the node's share), anchors' at 0."""
-    values = gtsam.Values()
-    values.insert(t_key(0), bias_m)
-    for j in rows.used_anchors:
-        values.insert(a_key(j), 0.0)
-        values.insert(c_key(j), bias_m)
-    return values
 
 
 def _mixture(
