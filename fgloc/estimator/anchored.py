@@ -63,10 +63,10 @@ from fgloc.estimator.anchoredmirror import (
     free_solution,
     mirror_report,
 )
-from fgloc.estimator.bodies import BodyResult, _pose_of
+from fgloc.estimator.bodies import BodyResult
 from fgloc.estimator.bodygraph import a_key, c_key, t_key, x_key
 from fgloc.estimator.correlation import ResidualCorrelation
-from fgloc.estimator.spans import ChunkSpan, chunk_spans
+from fgloc.estimator.spans import state_spans, states_of
 from fgloc.estimator.variance import marginal_covariances, noise_report, variance_factor
 
 MIN_RANGES_PER_LINK = 10  # fewer, and a bias per link is not worth solving for
@@ -175,7 +175,7 @@ def smooth_point(
         return BodyResult([], status, counts)
     status.first_t, status.last_t = float(rows.times[0]), float(rows.times[-1])
     estimates: list[Estimate] = []
-    spans = _spans(rows, config)
+    spans = state_spans(rows.times, config.anchored.chunk_s, config.anchored.overlap_s)
     for span in spans:
         part = rows.between(span.start_s, span.end_s)
         if len(part.r) < 4 or len(part.used_anchors) < 3:
@@ -192,14 +192,6 @@ def smooth_point(
     status.reason = "smoothed from its ranges to anchors (biases and the mirror estimated)"
     counts["used: range (anchors only)"] += len(rows.r)
     return BodyResult(estimates, status, counts)
-
-
-def _spans(rows: PointRows, config: EstimatorConfig) -> list[ChunkSpan]:
-    first, last = float(rows.times[0]), float(rows.times[-1])
-    cfg = config.anchored
-    if cfg.chunk_s <= 0.0:
-        return [ChunkSpan(-math.inf, math.inf, first, math.inf)]
-    return chunk_spans(first, last, cfg.chunk_s, cfg.overlap_s, rows.times.tolist())
 
 
 def rows_of(
@@ -228,7 +220,7 @@ def rows_of(
     if len(unique) < len(arr):
         counts["unused: range repeated (same time, link and value)"] += len(arr) - len(unique)
         arr = arr[np.sort(unique)]
-    pose, times = _pose_of(arr[:, 0], config.anchored.step_s)
+    pose, times = states_of(arr[:, 0], config.anchored.step_s)
     xyz = np.array([world_anchors[a] for a in anchors], dtype=float)
     return PointRows(
         times, arr[:, 0], pose, arr[:, 1].astype(int), arr[:, 2], arr[:, 3], anchors, xyz

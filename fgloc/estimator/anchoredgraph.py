@@ -15,6 +15,7 @@ from scipy.ndimage import median_filter
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.timebase import nearest_index
 from fgloc.estimator.bodygraph import a_key, c_key, l_key, solve, t_key, tie_factor, x_key
+from fgloc.estimator.spans import span_window
 from fgloc.estimator.variance import GroupScale, group_factors, updated_scales
 
 NOISE_GROUPS = ("motion", "range", "link_bias")
@@ -46,14 +47,11 @@ class PointRows:
 
     def between(self, t0: float, t1: float) -> PointRows:
         """The ranges from `t0` to `t1` (inclusive), their states numbered from 0."""
-        keep = (self.t >= t0) & (self.t <= t1)
-        pose = self.pose[keep]
-        first = int(pose[0]) if len(pose) else 0
-        last = int(pose[-1]) + 1 if len(pose) else 0
+        keep, first, last = span_window(self.t, self.pose, t0, t1)
         return PointRows(
             self.times[first:last],
             self.t[keep],
-            pose - first,
+            self.pose[keep] - first,
             self.anchor[keep],
             self.r[keep],
             self.sigma[keep],

@@ -38,7 +38,6 @@ r / sqrt(r^2 - dz^2) (0.3 % at dz = 0.08 m, r = 1 m).
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from collections.abc import Collection, Sequence
 from dataclasses import dataclass, field
@@ -48,7 +47,6 @@ import numpy as np
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Anchor, Body, Estimate, Range, Record, Truth
 from fgloc.core.results import NodeStatus
-from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.bodygraph import (
     NOISE_GROUPS,
     BodyRows,
@@ -59,7 +57,7 @@ from fgloc.estimator.bodygraph import (
     start_poses,
 )
 from fgloc.estimator.bodyresults import bias_report, estimates_of, marginals, persistence
-from fgloc.estimator.spans import ChunkSpan, chunk_spans
+from fgloc.estimator.spans import state_spans, states_of
 from fgloc.estimator.variance import noise_report
 
 HEADING_NOTE = "not determined: the body's tags are at one point (no yaw reported)"
@@ -127,7 +125,7 @@ def smooth_body(
         return BodyResult([], status, counts)
     status.first_t = float(rows.times[0])
     estimates: list[Estimate] = []
-    spans = _spans(rows, config.body.chunk_s, config.body.overlap_s)
+    spans = state_spans(rows.times, config.body.chunk_s, config.body.overlap_s)
     for span in spans:
         part = rows.between(span.start_s, span.end_s)
         if len(part.h) < 4:
@@ -146,15 +144,6 @@ def smooth_body(
     status.last_t = float(rows.times[-1])
     counts["used: range (rigid body)"] += len(rows.h)
     return BodyResult(estimates, status, counts)
-
-
-def _spans(rows: BodyRows, span_s: float, overlap_s: float) -> list[ChunkSpan]:
-    """The chunked smoother's spans over the body's poses (`chunk_spans`: only those that
-    keep a pose, so a gap in the log is no run of empty spans); one span if `span_s` is 0."""
-    first, last = float(rows.times[0]), float(rows.times[-1])
-    if span_s <= 0.0:
-        return [ChunkSpan(-math.inf, math.inf, first, math.inf)]
-    return chunk_spans(first, last, span_s, overlap_s, rows.times.tolist())
 
 
 def _solve(
@@ -236,7 +225,7 @@ def rows_of(
         if not len(arr):
             return None, z_m
     t = arr[:, 0]
-    pose, times = _pose_of(t, config.body.step_s)
+    pose, times = states_of(t, config.body.step_s)
     anchor_of = arr[:, 2].astype(int)
     slant = arr[:, 3]
     h = np.sqrt(slant**2 - dz**2)
@@ -259,19 +248,6 @@ def rows_of(
         anchor_xy,
     )
     return rows, z_m
-
-
-def _pose_of(t: np.ndarray, step_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Each sorted time's pose index (a new pose once `step_s` has passed since the current
-    one's first range), and the poses' times (their ranges' mean)."""
-    pose = np.zeros(len(t), dtype=int)
-    start, k = t[0], 0
-    for i in range(1, len(t)):  # sequential by nature; one comparison a range
-        if elapsed_reaches(start, float(t[i]), step_s):
-            start, k = t[i], k + 1
-        pose[i] = k
-    sums = np.bincount(pose, t)
-    return pose, sums / np.bincount(pose)
 
 
 def body_claim(record: Record, tag_body: dict[str, str], bodies: Collection[str]) -> str | None:

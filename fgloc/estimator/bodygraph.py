@@ -12,6 +12,7 @@ from scipy.ndimage import median_filter
 
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.timebase import nearest_index
+from fgloc.estimator.spans import span_window
 from fgloc.estimator.variance import GroupScale, group_factors, updated_scales
 
 NOISE_GROUPS = ("motion_xy", "motion_yaw", "range", "link_bias")
@@ -62,14 +63,11 @@ class BodyRows:
 
     def between(self, t0: float, t1: float) -> BodyRows:
         """The ranges from `t0` to `t1` (inclusive), their poses numbered from 0."""
-        keep = (self.t >= t0) & (self.t <= t1)
-        pose = self.pose[keep]
-        first = int(pose[0]) if len(pose) else 0
-        last = int(pose[-1]) + 1 if len(pose) else 0
+        keep, first, last = span_window(self.t, self.pose, t0, t1)
         return BodyRows(
             self.times[first:last],
             self.t[keep],
-            pose - first,
+            self.pose[keep] - first,
             self.tag[keep],
             self.anchor[keep],
             self.h[keep],

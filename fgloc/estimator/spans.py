@@ -1,12 +1,16 @@
 """Spans of a log in time, each smoothed with some data either side of what it keeps: the
-chunked smoother's (`chunked.py`) and a rigid body's (`bodies.py`)."""
+chunked smoother's (`chunked.py`), a rigid body's (`bodies.py`) and a node's among anchors
+(`anchored.py`); and the states such a whole-graph smoother puts its ranges on."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+
+from fgloc.core.timebase import elapsed_reaches
 
 
 @dataclass(frozen=True)
@@ -58,3 +62,38 @@ def _chunks_holding(times: Sequence[float], first_s: float, chunk_s: float, n: i
         if not out or out[-1] != k:
             out.append(k)
     return out
+
+
+def state_spans(times: np.ndarray, span_s: float, overlap_s: float) -> list[ChunkSpan]:
+    """The chunked smoother's spans over a whole-graph smoother's state times (sorted):
+    only those that keep a state (`chunk_spans`: a gap in the log is no run of empty spans);
+    one span if `span_s` is 0."""
+    first, last = float(times[0]), float(times[-1])
+    if span_s <= 0.0:
+        return [ChunkSpan(-math.inf, math.inf, first, math.inf)]
+    return chunk_spans(first, last, span_s, overlap_s, times.tolist())
+
+
+def states_of(t: np.ndarray, step_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Each sorted time's state index (a new state once `step_s` has passed since the
+    current one's first range), and the states' times (their ranges' mean)."""
+    pose = np.zeros(len(t), dtype=int)
+    start, k = t[0], 0
+    for i in range(1, len(t)):  # sequential by nature; one comparison a range
+        if elapsed_reaches(start, float(t[i]), step_s):
+            start, k = t[i], k + 1
+        pose[i] = k
+    sums = np.bincount(pose, t)
+    return pose, sums / np.bincount(pose)
+
+
+def span_window(
+    t: np.ndarray, pose: np.ndarray, t0: float, t1: float
+) -> tuple[np.ndarray, int, int]:
+    """The ranges at times `t` from `t0` to `t1` (inclusive), as a mask, and the slice
+    [first, last) of the states (`pose`: each range's) they fall on."""
+    keep = (t >= t0) & (t <= t1)
+    kept = pose[keep]
+    first = int(kept[0]) if len(kept) else 0
+    last = int(kept[-1]) + 1 if len(kept) else 0
+    return keep, first, last
