@@ -9,6 +9,7 @@ import difflib
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
 import yaml
 from pydantic import BaseModel, Field, ValidationError, model_validator
 
@@ -107,6 +108,11 @@ class RangeConfig(Section):
     long_kernel_k: float = Field(
         0.75, gt=0, description="batch: kernel width for ranges longer than the solution's (NLOS)"
     )
+
+    def sigma_of(self, declared_m: float | None) -> float:
+        """A range's sigma as it goes in: its own (or `sigma_m`), floored, plus the extra."""
+        floored = max(declared_m or self.sigma_m, self.sigma_floor_m)
+        return float(np.hypot(floored, self.extra_sigma_m))
 
 
 class TdoaConfig(Section):

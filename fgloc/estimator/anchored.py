@@ -208,10 +208,7 @@ def rows_of(
         j = index.get(r.a, index.get(r.b))
         if j is None:  # not a range to an anchor (smooth_anchored takes only those)
             continue
-        sigma = math.hypot(
-            max(r.sigma or config.range.sigma_m, config.range.sigma_floor_m),
-            config.range.extra_sigma_m,
-        )
+        sigma = config.range.sigma_of(r.sigma)
         picked.append((r.t, float(j), r.range, sigma))
     if not picked:
         return None

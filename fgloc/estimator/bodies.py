@@ -200,12 +200,7 @@ def rows_of(
         else:
             counts["unused: range from a body's tag to a node that is not an anchor"] += 1
             continue
-        sigma = float(
-            np.hypot(
-                max(r.sigma or config.range.sigma_m, config.range.sigma_floor_m),
-                config.range.extra_sigma_m,
-            )
-        )
+        sigma = config.range.sigma_of(r.sigma)
         picked.append((r.t, tag_index[tag], anchor_index[anchor], r.range, sigma))
     if not picked or not anchors:
         return None, z_m

@@ -213,8 +213,7 @@ class Frontend:
 
     def range_sigma(self, rec: Range) -> float:
         """A range's sigma as it goes in: its own (or the default), floored, plus the extra."""
-        cfg = self.config.range
-        return float(np.hypot(max(rec.sigma or cfg.sigma_m, cfg.sigma_floor_m), cfg.extra_sigma_m))
+        return self.config.range.sigma_of(rec.sigma)
 
     def _range_in_graph(self, rec: Range, sigma: float) -> None:
         weight, innovation, sigma_innovation = self.gate.range(rec, sigma)

@@ -115,6 +115,5 @@ class InnovationGate:
         is, so it gets the range's floor and, in quadrature, its NLOS and multipath term."""
         sigma = float(getattr(record, "sigma", None) or model.default_sigma)
         if isinstance(record, Tdoa):
-            cfg = self.config.range
-            return float(np.hypot(max(sigma, cfg.sigma_floor_m), cfg.extra_sigma_m))
+            return self.config.range.sigma_of(sigma)
         return sigma

@@ -234,12 +234,7 @@ def _build_chain(
             continue
         i = int(np.clip(j, 1, len(t_arr) - 1))
         i = i if abs(t_arr[i] - r.t) < abs(t_arr[i - 1] - r.t) else i - 1
-        sigma = float(
-            np.hypot(
-                max(r.sigma or config.range.sigma_m, config.range.sigma_floor_m),
-                config.range.extra_sigma_m,
-            )
-        )
+        sigma = config.range.sigma_of(r.sigma)
         attached.append((i, other, r.range, sigma))
         counts["used: range (pose graph)"] += 1
     counts["used: odometry (pose graph)"] += len(odo)
