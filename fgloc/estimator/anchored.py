@@ -36,7 +36,6 @@ long logs in spans of `anchored.chunk_s`.
 
 from __future__ import annotations
 
-import math
 from collections import Counter
 from collections.abc import Sequence
 
@@ -65,6 +64,7 @@ from fgloc.estimator.anchoredmirror import (
 )
 from fgloc.estimator.bodies import BodyResult
 from fgloc.estimator.bodygraph import a_key, c_key, t_key, x_key
+from fgloc.estimator.bodyresults import bias_entry
 from fgloc.estimator.correlation import ResidualCorrelation
 from fgloc.estimator.spans import state_spans, states_of
 from fgloc.estimator.variance import marginal_covariances, noise_report, variance_factor
@@ -361,12 +361,7 @@ def _bias_report(
     cfg = config.anchored
 
     def entry(key: int, prior_var: float | None) -> dict[str, float | bool | None]:
-        var = variances.get(key)
-        return {
-            "bias_m": round(values.atDouble(key), 4),
-            "sigma_m": None if var is None else round(math.sqrt(var), 4),
-            "determined": prior_var is not None and var is not None and var < 0.5 * prior_var,
-        }
+        return bias_entry(values, key, variances.get(key), prior_var)
 
     link_prior = 2 * cfg.bias_sigma_m**2 + cfg.link_sigma_m**2
     return {

@@ -76,12 +76,7 @@ def bias_report(
     prior_var = config.body.bias_sigma_m**2
 
     def entry(key: int, prior: float | None) -> dict[str, float | bool | None]:
-        var = covs.biases.get(key)
-        return {
-            "bias_m": round(values.atDouble(key), 4),
-            "sigma_m": None if var is None else round(math.sqrt(var), 4),
-            "determined": prior is not None and var is not None and var < 0.5 * prior,
-        }
+        return bias_entry(values, key, covs.biases.get(key), prior)
 
     n_anchors = len(rows.anchors)
     link_prior = prior_var * 2 + config.body.link_sigma_m**2
@@ -95,6 +90,18 @@ def bias_report(
             )
             for link in sorted(set(rows.links.tolist()))
         },
+    }
+
+
+def bias_entry(
+    values: gtsam.Values, key: int, var: float | None, prior_var: float | None
+) -> dict[str, float | bool | None]:
+    """One bias in status.json: its value, its sigma, and whether the data told more of it
+    than its prior (the posterior variance under half the prior's; never without a prior)."""
+    return {
+        "bias_m": round(values.atDouble(key), 4),
+        "sigma_m": None if var is None else round(math.sqrt(var), 4),
+        "determined": prior_var is not None and var is not None and var < 0.5 * prior_var,
     }
 
 
