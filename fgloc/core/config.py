@@ -361,6 +361,19 @@ class NlosConfig(Section):
     scale_prior_weight: float = Field(
         20.0, gt=0, description="ranges a node's prior scale of one is worth"
     )
+    link_excess: bool = Field(
+        True, description="online: each link's persistent excess estimated and taken off"
+    )
+    excess_tau_s: float = Field(10.0, gt=0, description="a link's excess persists over this")
+    excess_prior_sigma_m: float = Field(
+        0.5, gt=0, description="a link's excess's sigma before any data (then fitted)"
+    )
+    excess_prior_share: float = Field(
+        0.1, gt=0, lt=0.5, description="the share of ranges with their link's excess, a priori"
+    )
+    excess_prior_weight: float = Field(
+        50.0, gt=0, description="ranges the excess's priors are worth"
+    )
 
 
 class EstimatorConfig(Section):

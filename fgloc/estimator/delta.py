@@ -52,9 +52,10 @@ class Reweighable:
     end_a: RangeEnd
     end_b: RangeEnd
     link: tuple[str, str]  # the nodes it is between
-    build: Callable[[float], gtsam.NonlinearFactor]
+    build: Callable[[float, float, float], gtsam.NonlinearFactor]  # weight, offset, sigma
     slot: int
     index: int = -1
+    offset_m: float = 0.0  # taken off `range_m` in its factor (the link's excess)
 
 
 @dataclass
@@ -69,3 +70,12 @@ class GraphDelta:
     reweighable: list[Reweighable] = field(default_factory=list)
     removals: list[int] = field(default_factory=list)  # solver indices of replaced factors
     motion: list[Keyframe] = field(default_factory=list)  # motion priors added (slots set)
+
+
+@dataclass
+class Deferred:
+    """A measurement waiting for its node's next keyframe; `add(t)` retries it at time t."""
+
+    t: float
+    nodes: tuple[str, ...]
+    add: Callable[[float], AddResult]

@@ -216,7 +216,7 @@ class Frontend:
         return self.config.range.sigma_of(rec.sigma)
 
     def _range_in_graph(self, rec: Range, sigma: float) -> None:
-        weight, innovation, sigma_innovation = self.gate.range(rec, sigma)
+        weight, innovation, sigma_innovation, offset = self.gate.range(rec, sigma)
         if weight is None:
             self._events.gated.append((rec, sigma))
             self._events.outliers.append(
@@ -235,7 +235,7 @@ class Frontend:
             )
             return
         added = self.builder.add_range(
-            rec.t, rec.a, rec.b, rec.range, sigma, weight, sigma_innovation, innovation
+            rec.t, rec.a, rec.b, rec.range, sigma, weight, sigma_innovation, innovation, offset
         )
         self.count_added(added, "range")
         self.stillness.keep(rec.t, rec.a, rec.b, rec.range, sigma, self.uncertainty)

@@ -36,20 +36,26 @@ class InnovationGate:
         self.config, self.builder, self.uncertainty = config, builder, uncertainty
         self.last_measured, self.counts, self.plugins = last_measured, counts, plugins
 
-    def range(self, rec: Range, sigma: float) -> tuple[float | None, float, float]:
-        """A range between tracked nodes: its weight (None: gated), innovation and the
-        innovation's sigma; the plug-ins see each end's prediction (`Plugin.range_innovation`)."""
+    def range(self, rec: Range, sigma: float) -> tuple[float | None, float, float, float]:
+        """A range between tracked nodes: its weight (None: gated), innovation, the
+        innovation's sigma and its link's predicted persistent excess (0 unless estimated,
+        `fgloc.estimator.linkexcess`), which the innovation is taken net of; the plug-ins see
+        each end's prediction (`Plugin.range_innovation`)."""
         world_p = {n: self.builder.predict(n, rec.t) for n in (rec.a, rec.b)}
         var_h = {n: self.prediction_var(n, rec.t) for n in (rec.a, rec.b)}
-        innovation = rec.range - float(np.linalg.norm(world_p[rec.a] - world_p[rec.b]))
-        sigma_innovation = float(np.sqrt(sigma**2 + var_h[rec.a] + var_h[rec.b]))
+        offset, offset_var = (0.0, 0.0)
+        if self.builder.excess is not None:
+            offset, offset_var = self.builder.excess.predict(rec.a, rec.b, rec.t)
+        distance = float(np.linalg.norm(world_p[rec.a] - world_p[rec.b]))
+        innovation = rec.range - offset - distance
+        sigma_innovation = float(np.sqrt(sigma**2 + offset_var + var_h[rec.a] + var_h[rec.b]))
         weight = self.weight("range", innovation, sigma, sigma_innovation, rec.t, (rec.a, rec.b))
         if weight is not None and self.builder.nlos is not None:
             weight = self.builder.nlos.observe(rec.a, rec.b, rec.t, innovation, sigma_innovation)
         seen = RangeInnovation(rec, sigma, world_p, var_h, innovation, sigma_innovation)
         for plugin in self.plugins:
             plugin.range_innovation(seen)
-        return weight, innovation, sigma_innovation
+        return weight, innovation, sigma_innovation, offset
 
     def tdoa_weight(self, rec: Tdoa, sigma: float) -> float | None:
         """A TDoA's Huber weight from its innovation against its ends' predicted positions

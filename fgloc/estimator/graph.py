@@ -13,7 +13,7 @@ interpolation is exactly TrackIO's eq. (3).
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import gtsam
 import numpy as np
@@ -34,19 +34,11 @@ from fgloc.estimator.chains import (
     interval_prior,
     intervals_to_loosen,
 )
-from fgloc.estimator.delta import AddedRange, AddResult, GraphDelta, Reweighable
+from fgloc.estimator.delta import AddedRange, AddResult, Deferred, GraphDelta, Reweighable
+from fgloc.estimator.linkexcess import LinkExcess
 from fgloc.estimator.nlos import NlosMixture
 
 MIN_FORCED_DT_S = 0.02  # a forced keyframe closer than this shares its neighbour's time
-
-
-@dataclass
-class Deferred:
-    """A measurement waiting for its node's next keyframe; `add(t)` retries it at time t."""
-
-    t: float
-    nodes: tuple[str, ...]
-    add: Callable[[float], AddResult]
 
 
 class GraphBuilder:
@@ -61,6 +53,7 @@ class GraphBuilder:
         self.retired: list[Chain] = []
         self.fix_biases = FixBiases(config.fix, self.keys)
         self.nlos = NlosMixture(config.nlos) if config.nlos.enabled else None  # range weights
+        self.excess = LinkExcess(config.nlos) if self.nlos and config.nlos.link_excess else None
         self.biases = self.fix_biases.chains  # node -> its fixes' bias states
         self.deferred: list[Deferred] = []
         self._by_key: dict[int, Keyframe] = {}
@@ -144,13 +137,15 @@ class GraphBuilder:
         weight: float = 1.0,
         kernel_sigma_m: float | None = None,
         innovation_m: float | None = None,
+        offset_m: float = 0.0,
     ) -> AddResult:
         """Add one range between two known nodes. `weight` (0..1] is the robust weight the
         caller gave it from its innovation (`innovation_m`, of sigma `kernel_sigma_m`), used
         where the factor cannot carry a kernel; such a factor is listed in the delta's
-        `reweighable`, to be weighed again later."""
+        `reweighable`, to be weighed again later. `offset_m` (its link's excess) is taken
+        off the range in its factor."""
         end_a, end_b = self._locate(a, t), self._locate(b, t)
-        model, z = MODELS["range"], np.array([range_m])
+        model, z = MODELS["range"], np.array([range_m - offset_m])
         result = self._attach((a, b), (end_a, end_b), self._inner(model, z, sigma_m, weight), t)
         if result == AddResult.DEFERRED:
             self.deferred.append(
@@ -158,7 +153,7 @@ class GraphBuilder:
                     t,
                     (a, b),
                     lambda t_: self.add_range(
-                        t_, a, b, range_m, sigma_m, weight, kernel_sigma_m, innovation_m
+                        t_, a, b, range_m, sigma_m, weight, kernel_sigma_m, innovation_m, offset_m
                     ),
                 )
             )
@@ -169,20 +164,16 @@ class GraphBuilder:
             )
             if Where.BETWEEN in (end_a.where, end_b.where) or self.nlos is not None:
                 compose = self._compose_last
+                kernel = kernel_sigma_m if kernel_sigma_m is not None else sigma_m
+
+                def build(w: float, off: float, sig: float) -> gtsam.NonlinearFactor:
+                    return compose(self._inner(model, np.array([range_m - off]), sig, w))
+
+                slot, ends = self.delta.factors.size() - 1, (ra, rb)
                 self.delta.reweighable.append(
-                    Reweighable(
-                        t,
-                        range_m,
-                        sigma_m,
-                        kernel_sigma_m if kernel_sigma_m is not None else sigma_m,
-                        weight,
-                        ra,
-                        rb,
-                        (a, b),
-                        lambda w: compose(self._inner(model, z, sigma_m, w)),
-                        self.delta.factors.size() - 1,
-                    )
+                    Reweighable(t, range_m, sigma_m, kernel, weight, *ends, (a, b), build, slot)
                 )
+                self.delta.reweighable[-1].offset_m = offset_m
         return result
 
     def loosen_motion(
@@ -213,12 +204,17 @@ class GraphBuilder:
             self._add_motion_prior(prev, kf, chain)
         return len(loosened)
 
-    def reweigh(self, item: Reweighable, weight: float) -> None:
-        """Replace an interpolated range's factor by one with a new robust weight."""
+    def reweigh(
+        self, item: Reweighable, weight: float, offset_m: float = 0.0, sigma_m: float = 0.0
+    ) -> None:
+        """Replace a range's factor by one with a new robust weight, `offset_m` taken off it
+        and sigma `sigma_m` (0: its own)."""
         self.delta.removals.append(item.index)
-        self.delta.factors.add(item.build(weight))
+        self.delta.factors.add(item.build(weight, offset_m, sigma_m or item.sigma_m))
         self.delta.reweighable.append(
-            replace(item, weight=weight, slot=self.delta.factors.size() - 1, index=-1)
+            replace(
+                item, weight=weight, slot=self.delta.factors.size() - 1, index=-1, offset_m=offset_m
+            )
         )
 
     def add_fix(self, t: float, node_id: str, world_z: np.ndarray, sigma: np.ndarray) -> AddResult:

@@ -200,6 +200,13 @@ class NlosMixture:
             scale = np.maximum(node[ia], node[ib])
         return scale
 
+    def link_shares(self, links: list[tuple[str, str]], t: np.ndarray) -> np.ndarray:
+        """Each range's link's independent NLOS share, after a refit."""
+        self.refit()
+        return np.array(
+            [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
+        )
+
     def weight(self, a: str, b: str, t: float, r: float, s: float) -> float:
         return float(self.weights([(a, b)], np.array([t]), np.array([r]), np.array([s]))[0])
 

@@ -187,16 +187,31 @@ class OnlineTracker:
         kept = []
         residuals = np.array([r.range_m for r in live]) - np.array(distances)
         nlos = self.builder.nlos
+        offsets, sigmas = np.zeros(len(live)), np.array([r.sigma_m for r in live])
         if nlos is not None:
+            links, times = [r.link for r in live], np.array([r.t for r in live])
             # at the estimate a line-of-sight range's residual is of its own sigma (the
             # innovation's, wider, let NLOS excess pass as noise: 0.75 -> 0.36 m static
             # on nlos-iid, typical seed 11)
-            weights = nlos.weights(
-                [r.link for r in live],
-                np.array([r.t for r in live]),
-                residuals,
-                np.array([r.sigma_m for r in live]),
-            )
+            excess, cfg = self.builder.excess, nlos.config
+            if excess is not None:  # each link's persistent excess beside the mixture
+                # what the ends' own uncertainty puts on the predicted distance, common to a
+                # link's ranges in the window: that much of its mean residual is theirs
+                spread = [0.5 * (self._sigma_of(a) ** 2 + self._sigma_of(b) ** 2) for a, b in links]
+                weights, offsets, sigmas = excess.weigh(
+                    links,
+                    times,
+                    residuals,
+                    sigmas,
+                    np.array(spread),
+                    nlos.link_shares(links, times),
+                    nlos.mean_excess_m,
+                    cfg.outlier_share,
+                    cfg.outlier_width_m,
+                )
+                weights = np.maximum(weights, cfg.min_weight)
+            else:
+                weights = nlos.weights(links, times, residuals, sigmas)
         else:
             weights = np.array(
                 [
@@ -204,9 +219,13 @@ class OnlineTracker:
                     for res, r in zip(residuals, live, strict=True)
                 ]
             )
-        for item, weight in zip(live, weights.tolist(), strict=True):
-            if REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight:
-                self.builder.reweigh(item, weight)
+        for item, weight, offset, sigma in zip(
+            live, weights.tolist(), offsets.tolist(), sigmas.tolist(), strict=True
+        ):
+            moved = abs(offset - item.offset_m) > OFFSET_MOVES * item.sigma_m
+            ratio = max(weight / item.weight, item.weight / weight)
+            if moved or ratio > REWEIGH_RATIO:
+                self.builder.reweigh(item, weight, offset, sigma)
                 self.frontend.counts[
                     "re-weighed: range (NLOS mixture)" if nlos else "re-weighed: interpolated range"
                 ] += 1
@@ -391,6 +410,7 @@ def _flag(weight: float, residual_m: float) -> str:
 
 MAX_DEFERRED_ROUNDS = 2  # relinearisation and marginalisation can re-order the tree in a row
 REWEIGH_RATIO = 2.0  # a weight this many times off its factor's is worth a new factor
+OFFSET_MOVES = 0.25  # ... and an offset moved by this many of its sigmas
 
 
 def _distances_at(

@@ -86,7 +86,7 @@ def _reweigh(
         weight = max(weight_of(residual, item.sigma_m), MIN_WEIGHT)
         if max(weight / item.weight, item.weight / weight) <= SETTLED_RATIO:
             continue
-        graph.replace(item.index, item.build(weight))
+        graph.replace(item.index, item.build(weight, item.offset_m, item.sigma_m))
         items[n] = replace(item, weight=weight)
         changed += 1
     return changed
