@@ -362,7 +362,10 @@ class NlosConfig(Section):
         20.0, gt=0, description="ranges a node's prior scale of one is worth"
     )
     link_excess: bool = Field(
-        True, description="online: each link's persistent excess estimated and taken off"
+        False, description="online: each link's persistent excess estimated and taken off"
+    )
+    excess_ends: bool = Field(
+        True, description="... less what its ends' own uncertainty explains (false: unsafe)"
     )
     excess_tau_s: float = Field(10.0, gt=0, description="a link's excess persists over this")
     excess_prior_sigma_m: float = Field(

@@ -1,22 +1,28 @@
 """NLOS that persists on a link, as a quantity estimated per link: a positive excess that
 wanders in time (Gauss-Markov), taken off the link's ranges before they go into the graph.
 
-A range's residual at the estimate is r = b(t) + n: `b` the link's persistent excess (a wall
-between the two for as long as neither moves past it), `n` the range's own error, which the
-NLOS mixture (`fgloc.estimator.nlos`) still weighs for independent excess and gross errors.
-`b` is a Gauss-Markov process (an Ornstein-Uhlenbeck Gaussian process, time constant
-`tau_s`) of stationary sigma `sigma_m`; given a link's ranges in the window, each of
-variance s^2 / w (its own sigma over its mixture weight), its posterior at each range is the
-GP's (an n x n solve per link, n its ranges in the window), taken at its mode under b >= 0.
+A range's residual at the estimate is r = b(t) + c + n: `b` the link's persistent excess (a
+wall between the two for as long as neither moves past it), `c` what its ends' own position
+errors put on the predicted distance (common to the link's ranges in the window, of the
+variance `spread` their marginals give), `n` the range's own error. `b` is a Gauss-Markov
+process (an Ornstein-Uhlenbeck Gaussian process, time constant `tau_s`) of stationary sigma
+`sigma_m`; given a link's ranges in the window, each of variance s^2 / w (its own sigma over
+its weight), its posterior at each range is the GP's, taken at its mode under b >= 0. The
+common term is what keeps a node that entered badly from calling its own error an excess:
+without it, in `tests/test_nlos_mixture.py`'s nlos-iid run (seed 4, fixed rounds, 40 s) the
+hop1 static median went from 0.37 to 1.88 m, some nodes tens of metres off.
 
-`sigma_m` is not a threshold: it is fitted to the data (empirical Bayes, an EM step a round):
-the mean over the window's ranges of the posterior's second moment, from a prior worth
-`prior_weight` ranges. On noise without persistent excess it falls towards zero and the
-offsets with it; where a link's excess persists it grows to the excess's size.
+A range's posterior splits four ways: line of sight, line of sight plus its link's excess,
+independent NLOS (the mixture's component and share, `fgloc.estimator.nlos`), a gross error.
+Its weight is its posterior of either kind of line of sight; its offset the excess that
+posterior expects; its sigma sqrt(s^2 + var b) for that share.
 
-A range then goes in as range - b and sigma sqrt(s^2 + var b). The offsets of one link's
-ranges share the error of `b`; that correlation is not in the graph (each range is its own
-factor), so its covariance is too small by what `var b` leaves out.
+Neither `sigma_m` nor the share of ranges with an excess is a threshold: both are fitted to
+the data (empirical Bayes, an EM step a round, from priors worth `prior_weight` ranges). On
+noise without persistent excess the share falls and the offsets with it.
+
+The offsets of one link's ranges share the error of `b`; that correlation is not in the graph
+(each range is its own factor), so its covariance is too small by what `var b` leaves out.
 """
 
 from __future__ import annotations

@@ -197,7 +197,11 @@ class OnlineTracker:
             if excess is not None:  # each link's persistent excess beside the mixture
                 # what the ends' own uncertainty puts on the predicted distance, common to a
                 # link's ranges in the window: that much of its mean residual is theirs
-                spread = [0.5 * (self._sigma_of(a) ** 2 + self._sigma_of(b) ** 2) for a, b in links]
+                ends = cfg.excess_ends
+                spread = [
+                    0.5 * (self._sigma_of(a) ** 2 + self._sigma_of(b) ** 2) if ends else 0.0
+                    for a, b in links
+                ]
                 weights, offsets, sigmas = excess.weigh(
                     links,
                     times,
