@@ -79,6 +79,19 @@ def test_independent_nlos_is_not_taken_for_a_persisting_excess() -> None:
     assert np.median(w[nlos & (excess > 0.8)]) < 0.2
 
 
+def test_a_mean_its_ends_uncertainty_explains_is_mostly_not_an_excess() -> None:
+    """One link 0.3 m long throughout: an excess if its ends are known to a centimetre; if
+    they are known to 0.5 m, most of it is theirs (without this, a node that entered badly
+    kept its error as an excess: tests/test_nlos_mixture.py's run with it on)."""
+    rng = np.random.default_rng(9)
+    excess = np.concatenate([np.full(200, 0.3), np.zeros(600)])
+    links, times, r = _window(rng, excess)
+    _, sure, _ = _weigh(LinkExcess(NlosConfig()), links, times, r, spread=0.01**2)
+    _, unsure, _ = _weigh(LinkExcess(NlosConfig()), links, times, r, spread=0.5**2)
+    assert np.median(sure[:200]) == pytest.approx(0.3, abs=0.05)
+    assert np.median(unsure[:200]) < 0.5 * np.median(sure[:200])
+
+
 def test_the_prediction_decays_to_none_and_an_unknown_link_has_none() -> None:
     rng = np.random.default_rng(8)
     excess = np.concatenate([np.full(200, 0.8), np.zeros(600)])

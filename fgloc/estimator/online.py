@@ -227,8 +227,8 @@ class OnlineTracker:
             live, weights.tolist(), offsets.tolist(), sigmas.tolist(), strict=True
         ):
             moved = abs(offset - item.offset_m) > OFFSET_MOVES * item.sigma_m
-            ratio = max(weight / item.weight, item.weight / weight)
-            if moved or ratio > REWEIGH_RATIO:
+            ratio = REWEIGH_RATIO * weight < item.weight or weight > REWEIGH_RATIO * item.weight
+            if moved or ratio:
                 self.builder.reweigh(item, weight, offset, sigma)
                 self.frontend.counts[
                     "re-weighed: range (NLOS mixture)" if nlos else "re-weighed: interpolated range"
