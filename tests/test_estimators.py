@@ -220,11 +220,9 @@ def test_interpolated_ranges_are_weighed_again_at_the_current_estimate(online_ru
         counts["re-weighed: range (NLOS mixture)"] + counts["re-weighed: interpolated range"]
     )
     assert reweighed > 0
-    # only a minority moves by more than a factor of two (or, with its link's excess, its
-    # offset by a quarter of its sigma): the rest keep their factor
+    # only a minority moves by more than a factor of two: the rest keep their factor
     ranges = counts["used: range"] + counts["deferred: range (waits for the next keyframe)"]
-    # measured 2.8 % (Huber), 6.6 % (the mixture), 22.7 % (the mixture and links' excess)
-    assert reweighed < 0.35 * ranges
+    assert reweighed < 0.2 * ranges  # measured 2.8 % (Huber), 6.6 % (the mixture)
 
 
 def test_joint_marginals_equal_the_solver_s_own(online_run) -> None:  # type: ignore[no-untyped-def]

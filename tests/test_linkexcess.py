@@ -105,6 +105,18 @@ def test_the_prediction_decays_to_none_and_an_unknown_link_has_none() -> None:
     assert model.predict("uav", "elsewhere", 1.0) == (0.0, model.var)
 
 
+def test_a_residual_that_is_not_a_number_informs_nothing_and_breaks_nothing() -> None:
+    rng = np.random.default_rng(10)
+    links, times, r = _window(rng, np.zeros(len(LINKS) * 200))
+    r[[3, 250]] = [np.nan, np.inf]
+    model = LinkExcess(NlosConfig())
+    w, off, sig = _weigh(model, links, times, r)
+    assert np.isfinite(model.var) and np.isfinite(model.share)
+    assert np.all(np.isfinite(off)) and np.all(np.isfinite(sig)) and np.all(np.isfinite(w))
+    assert off[3] == 0.0 and w[3] < 1e-6
+    assert np.all(np.isfinite(model.predict("uav", "n0", 41.0)))
+
+
 def test_no_ranges_is_no_answer() -> None:
     model = LinkExcess(NlosConfig())
     none = np.zeros(0)

@@ -7,7 +7,7 @@ errors put on the predicted distance (common to the link's ranges in the window,
 variance `spread` their marginals give), `n` the range's own error. `b` is a Gauss-Markov
 process (an Ornstein-Uhlenbeck Gaussian process, time constant `tau_s`) of stationary sigma
 `sigma_m`; given a link's ranges in the window, each of variance s^2 / w (its own sigma over
-its weight), its posterior at each range is the GP's, taken at its mode under b >= 0. The
+its weight), its posterior at each range is the GP's, its mean clipped at zero. The
 common term is what keeps a node that entered badly from calling its own error an excess:
 without it, in `tests/test_nlos_mixture.py`'s nlos-iid run (seed 4, fixed rounds, 40 s) the
 hop1 static median went from 0.37 to 1.88 m, some nodes tens of metres off.
@@ -19,7 +19,9 @@ posterior expects; its sigma sqrt(s^2 + var b) for that share.
 
 Neither `sigma_m` nor the share of ranges with an excess is a threshold: both are fitted to
 the data (empirical Bayes, an EM step a round, from priors worth `prior_weight` ranges). On
-noise without persistent excess the share falls and the offsets with it.
+noise without persistent excess, with the ends' term, the share falls and the offsets with
+it; without that term it can rise on pure noise, since a range's posterior of its link's
+excess includes the range itself (a leave-one-out predictive would not: not done).
 
 The offsets of one link's ranges share the error of `b`; that correlation is not in the graph
 (each range is its own factor), so its covariance is too small by what `var b` leaves out.
@@ -32,10 +34,12 @@ import math
 import numpy as np
 
 from fgloc.core.config import NlosConfig
-from fgloc.estimator.nlos import log_los, log_nlos
+from fgloc.estimator.nlos import link_key, log_los, log_nlos
 
 VARIANCE_FLOOR_M2 = 1e-8
 MAX_LINK_RANGES = 256  # a link's GP is fitted on at most this many of its ranges a round
+MAX_STACK = 16  # ... and at most this many links of one size solved at once (bounded memory)
+FORGET_TAUS = 20.0  # a link unheard for this many time constants is forgotten
 GROSS_SIGMAS = 10.0  # a residual this many sigmas off does not inform its link's excess
 
 
@@ -49,17 +53,18 @@ class LinkExcess:
         self.var = self.prior_var  # the fitted stationary variance of `b`
         self.prior_share = config.excess_prior_share
         self.share = self.prior_share  # the fitted share of ranges with their link's excess
-        # each link's posterior (mean, variance) at the time of its newest range in the window
+        # each link's (time, offset, variance) at its newest range in the window
         self._last: dict[tuple[str, str], tuple[float, float, float]] = {}
 
     @property
     def sigma_m(self) -> float:
+        """The fitted stationary sigma of a link's excess (m)."""
         return math.sqrt(self.var)
 
     def predict(self, a: str, b: str, t: float) -> tuple[float, float]:
         """A link's excess at `t` (mean, variance) from its last posterior, decayed towards
         the prior (none yet: 0 and the prior's variance)."""
-        last = self._last.get(_key(a, b))
+        last = self._last.get(link_key(a, b))
         if last is None:
             return 0.0, self.var
         t0, mean, var = last
@@ -87,33 +92,41 @@ class LinkExcess:
         n = len(r)
         if n == 0:
             return np.zeros(0), np.zeros(0), np.zeros(0)
-        keys = [_key(a, b) for a, b in links]
+        keys = [link_key(a, b) for a, b in links]
         groups: dict[tuple[str, str], list[int]] = {}
         for i, key in enumerate(keys):
             groups.setdefault(key, []).append(i)
         ordered = [np.array(groups[key]) for key in sorted(groups)]
-        gross = np.abs(r) > GROSS_SIGMAS * np.maximum(s, 1e-9)
+        finite = np.isfinite(r)  # a residual that is not a number informs nothing
+        r = np.where(finite, r, 0.0)
+        gross = ~finite | (np.abs(r) > GROSS_SIGMAS * np.maximum(s, 1e-9))
         given = np.where(gross, 0.0, 1.0)
         for _ in range(2):
             mean, var = self._posterior(ordered, t, r, s, given, spread)
             post = self._components(r, s, mean, var, share, mu, outlier, width)
             given = post[1]
-        p_los, p_pers = post[0], post[1]
+        p_los, p_pers = post[0] * finite, post[1] * finite
         informative = np.maximum(p_los + p_pers, 1e-12)
         offset = p_pers * mean / informative
         sigma = np.sqrt(s**2 + p_pers * var / informative)
         # EM for the share and the excess's sigma, from their priors, a step a round
         k0 = self.prior_weight
         mass = float(p_pers.sum())
-        self.share = (k0 * self.prior_share + mass) / (k0 + n)
         second = float(p_pers @ (mean**2 + var))
-        self.var = max(
-            (k0 * self.prior_share * self.prior_var + second) / (k0 * self.prior_share + mass),
-            VARIANCE_FLOOR_M2,
-        )
+        if math.isfinite(mass) and math.isfinite(second):
+            self.share = (k0 * self.prior_share + mass) / (k0 + n)
+            self.var = max(
+                (k0 * self.prior_share * self.prior_var + second) / (k0 * self.prior_share + mass),
+                VARIANCE_FLOOR_M2,
+            )
         for idx in ordered:
             newest = idx[int(np.argmax(t[idx]))]
             self._last[keys[newest]] = (float(t[newest]), float(offset[newest]), float(var[newest]))
+        # a link not heard for FORGET_TAUS time constants has nothing left to predict
+        now = max(v[0] for v in self._last.values())
+        gone = [k for k, v in self._last.items() if now - v[0] > FORGET_TAUS * self.tau_s]
+        for key in gone:
+            del self._last[key]
         return informative, offset, sigma
 
     def _posterior(
@@ -125,7 +138,7 @@ class LinkExcess:
         w: np.ndarray,
         spread: np.ndarray,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Each link's excess at each of its ranges (the GP posterior's mode under b >= 0,
+        """Each link's excess at each of its ranges (the GP posterior's mean clipped at zero,
         and its variance), each range of variance s^2 / w. Links of like size are solved
         together (stacked, padded with uncoupled unit rows); a link with more than
         `MAX_LINK_RANGES` in the window is fitted on every k-th of them and interpolated."""
@@ -135,8 +148,12 @@ class LinkExcess:
         buckets: dict[int, list[int]] = {}
         for j, idx in enumerate(fits):
             buckets.setdefault(1 << max(len(idx) - 1, 0).bit_length(), []).append(j)
-        for size in sorted(buckets):
-            links = buckets[size]
+        stacks = [
+            (size, buckets[size][i : i + MAX_STACK])
+            for size in sorted(buckets)
+            for i in range(0, len(buckets[size]), MAX_STACK)
+        ]
+        for size, links in stacks:
             tk = np.zeros((len(links), size))
             rk, nk = np.zeros_like(tk), np.ones_like(tk)
             live = np.zeros_like(tk, dtype=bool)
@@ -189,7 +206,3 @@ class LinkExcess:
         top = terms.max(axis=0)
         p = np.exp(terms - top)
         return p / p.sum(axis=0)
-
-
-def _key(a: str, b: str) -> tuple[str, str]:
-    return (a, b) if a <= b else (b, a)

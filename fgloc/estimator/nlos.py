@@ -116,7 +116,7 @@ class NlosMixture:
     def link_share(self, a: str, b: str, t: float) -> float:
         """A link's NLOS prior at `t`: its recent ranges' posterior mean, shrunk to the global
         share."""
-        link = self._links.get(_key(a, b))
+        link = self._links.get(link_key(a, b))
         cfg, g = self.config, self.share
         if link is None:
             return g
@@ -239,7 +239,7 @@ class NlosMixture:
         self._nlos += p_n
         self._excess = e0 + (self._excess - e0) * decay
         self._excess += p_n * float(nlos_excess_mean(np.array([r]), np.array([s]), mu)[0])
-        link = self._links.setdefault(_key(a, b), _Link())
+        link = self._links.setdefault(link_key(a, b), _Link())
         keep = math.exp(-max(t - link.t, 0.0) / cfg.link_tau_s) if math.isfinite(link.t) else 0.0
         link.mass, link.nlos, link.t = (
             link.mass * keep + 1.0,
@@ -249,5 +249,6 @@ class NlosMixture:
         return max(float(los[0]), cfg.min_weight)
 
 
-def _key(a: str, b: str) -> tuple[str, str]:
+def link_key(a: str, b: str) -> tuple[str, str]:
+    """A link's key, the same either way round."""
     return (a, b) if a <= b else (b, a)

@@ -82,7 +82,7 @@ def _reweigh(
         ends = [end_at(e, values) for e in (item.end_a, item.end_b)]
         if ends[0] is None or ends[1] is None:
             continue
-        residual = item.range_m - float(np.linalg.norm(ends[0] - ends[1]))
+        residual = item.range_m - item.offset_m - float(np.linalg.norm(ends[0] - ends[1]))
         weight = max(weight_of(residual, item.sigma_m), MIN_WEIGHT)
         if max(weight / item.weight, item.weight / weight) <= SETTLED_RATIO:
             continue
