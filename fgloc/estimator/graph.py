@@ -169,11 +169,9 @@ class GraphBuilder:
                 def build(w: float, off: float, sig: float) -> gtsam.NonlinearFactor:
                     return compose(self._inner(model, np.array([range_m - off]), sig, w))
 
-                slot, ends = self.delta.factors.size() - 1, (ra, rb)
-                self.delta.reweighable.append(
-                    Reweighable(t, range_m, sigma_m, kernel, weight, *ends, (a, b), build, slot)
-                )
-                self.delta.reweighable[-1].offset_m = offset_m
+                slot = self.delta.factors.size() - 1
+                fields = (t, range_m, sigma_m, kernel, weight, ra, rb, (a, b), build, slot)
+                self.delta.reweighable.append(Reweighable(*fields, offset_m=offset_m))
         return result
 
     def loosen_motion(

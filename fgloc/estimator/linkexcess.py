@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from fgloc.core.config import NlosConfig
-from fgloc.estimator.nlos import link_key, log_los, log_nlos
+from fgloc.estimator.nlos import link_key, log_los, log_nlos, normalised
 
 VARIANCE_FLOOR_M2 = 1e-8
 MAX_LINK_RANGES = 256  # a link's GP is fitted on at most this many of its ranges a round
@@ -84,7 +84,8 @@ class LinkExcess:
         width: float,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Each range's weight, offset and sigma in the graph, from its residual `r`
-        (measured minus predicted, no offset), sigma `s`, its link's independent NLOS share
+        (measured minus predicted, no offset), sigma `s`, the variance `spread` its ends' own
+        uncertainty puts on its predicted distance, its link's independent NLOS share
         `share`, the mixture's mean excess `mu` and its gross errors (`outlier` over
         `width` m): the four-way posterior of line of sight, the link's persistent excess,
         independent NLOS and a gross error, with each link's excess fitted to its ranges
@@ -203,6 +204,4 @@ class LinkExcess:
                 np.full_like(r, math.log(outlier) - math.log(width)),
             ]
         )
-        top = terms.max(axis=0)
-        p = np.exp(terms - top)
-        return p / p.sum(axis=0)
+        return normalised(terms)

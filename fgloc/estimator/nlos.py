@@ -71,10 +71,15 @@ def posteriors(
                 np.full_like(r, math.log(max(outlier, 1e-300)) - math.log(width)),
             ]
         )
-    top = terms.max(axis=0)
-    p = np.exp(terms - top)
-    p /= p.sum(axis=0)
+    p = normalised(terms)
     return p[0], p[1]
+
+
+def normalised(log_terms: np.ndarray) -> np.ndarray:
+    """Posteriors (k x n) from k components' log prior-times-likelihoods of n residuals."""
+    p = np.exp(log_terms - log_terms.max(axis=0))
+    p /= p.sum(axis=0)
+    return p
 
 
 def nlos_excess_mean(r: np.ndarray, s: np.ndarray, mu: float) -> np.ndarray:
@@ -165,10 +170,7 @@ class NlosMixture:
         so that a walking node's wider residuals are not taken for NLOS and a still one's
         narrow ones keep their power."""
         cfg = self.config
-        self.refit()
-        share = np.array(
-            [self.link_share(a, b, float(ti)) for (a, b), ti in zip(links, t, strict=True)]
-        )
+        share = self.link_shares(links, t)
         mu = self.mean_excess_m
         if cfg.node_scale:
             s = s * self._node_scales(links, r, s, share, mu)
