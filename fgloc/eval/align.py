@@ -90,13 +90,17 @@ class FrameFit:
 
 
 def fit_rigid(
-    est_p: np.ndarray, truth_p: np.ndarray, proper: bool = True
+    est_p: np.ndarray,
+    truth_p: np.ndarray,
+    proper: bool = True,
+    weights: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The proper rotation R and translation t minimising sum |R est_p + t - truth_p|^2
-    (Kabsch; the sign guard turns a best reflection into the best rotation). Not `proper`:
-    the best rotation or reflection (a point set known up to its mirror image)."""
-    mu_e, mu_t = est_p.mean(axis=0), truth_p.mean(axis=0)
-    H = (est_p - mu_e).T @ (truth_p - mu_t)
+    """The proper rotation R and translation t minimising sum w |R est_p + t - truth_p|^2
+    (Kabsch; the sign guard turns a best reflection into the best rotation; every w 1 unless
+    `weights`). Not `proper`: the best rotation or reflection (a point set known up to its
+    mirror image)."""
+    mu_e, mu_t, w = _centres(est_p, truth_p, weights)
+    H = (est_p - mu_e).T @ (w * (truth_p - mu_t))
     U, _, Vt = np.linalg.svd(H)
     if proper:
         d = np.sign(np.linalg.det(Vt.T @ U.T))
@@ -106,14 +110,26 @@ def fit_rigid(
     return R, mu_t - R @ mu_e
 
 
-def fit_yaw(est_p: np.ndarray, truth_p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The rotation about z and the translation minimising sum |R est_p + t - truth_p|^2."""
-    mu_e, mu_t = est_p.mean(axis=0), truth_p.mean(axis=0)
-    H = (est_p - mu_e)[:, :2].T @ (truth_p - mu_t)[:, :2]
+def fit_yaw(
+    est_p: np.ndarray, truth_p: np.ndarray, weights: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation about z and the translation minimising sum w |R est_p + t - truth_p|^2."""
+    mu_e, mu_t, w = _centres(est_p, truth_p, weights)
+    H = (est_p - mu_e)[:, :2].T @ (w * (truth_p - mu_t)[:, :2])
     yaw = np.arctan2(H[0, 1] - H[1, 0], H[0, 0] + H[1, 1])
     c, s = np.cos(yaw), np.sin(yaw)
     R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     return R, mu_t - R @ mu_e
+
+
+def _centres(
+    est_p: np.ndarray, truth_p: np.ndarray, weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | float]:
+    """Both sets' (weighted) centres and each point's weight, as a column (1 unweighted)."""
+    if weights is None:
+        return est_p.mean(axis=0), truth_p.mean(axis=0), 1.0
+    w = np.asarray(weights, float) / np.sum(weights)
+    return w @ est_p, w @ truth_p, w[:, None]
 
 
 def can_fit(est_p: np.ndarray, truth_p: np.ndarray, yaw_only: bool) -> bool:
