@@ -29,6 +29,7 @@ from factors.peer import body_unit, peer_factor
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.keys import pose_key
 from fgloc.core.records import Anchor, Attitude, Estimate, Peer, Record, mat3, record_time, vec3
+from fgloc.systems.locate3d.frames import FrameHold
 from fgloc.systems.locate3d.incremental import Factor, grow_and_solve, polish, values_of
 from fgloc.systems.locate3d.initialize import decomposition_start, tilt_of
 from fgloc.systems.locate3d.rigidity import WORLD, Determinacy, Link, determinacy
@@ -162,10 +163,15 @@ def _factors(
 
 
 def solve_epochs(
-    records: list[Record], config: EstimatorConfig | None = None, epoch_s: float = 1.0
+    records: list[Record],
+    config: EstimatorConfig | None = None,
+    epoch_s: float = 1.0,
+    hold_frames: bool = True,
 ) -> list[NetworkResult]:
     """A network that moves: its timed records in epochs of `epoch_s` (peers, attitudes),
-    each solved with the untimed ones (anchors) as an update from the epoch before."""
+    each solved with the untimed ones (anchors) as an update from the epoch before; a
+    network without anchors kept in the frame of its first epoch (`FrameHold`; not
+    `hold_frames`: each epoch in the frame its gauge gives, as before issue 27)."""
     static = [r for r in records if record_time(r) is None]
     epochs: dict[int, list[Record]] = {}
     for r in records:
@@ -174,10 +180,16 @@ def solve_epochs(
             epochs.setdefault(int(np.floor(t / epoch_s)), []).append(r)
     out: list[NetworkResult] = []
     previous: dict[str, gtsam.Pose3] | None = None
+    hold = FrameHold()
     for k in sorted(epochs):
         if not any(isinstance(r, Peer) for r in epochs[k]):
             continue
         result = solve_network(static + epochs[k], config, previous=previous)
+        if hold_frames:
+            levelled = {r.id for r in static + epochs[k] if isinstance(r, Attitude)}
+            result.estimates, result.poses = hold.hold(
+                result.estimates, result.poses, levelled, result.counts
+            )
         out.append(result)
         previous = result.poses
     return out
