@@ -3,7 +3,9 @@ weighted fits it uses, and `solve_epochs` with it."""
 
 from __future__ import annotations
 
+import json
 from collections import Counter
+from pathlib import Path
 
 import gtsam
 import numpy as np
@@ -105,3 +107,35 @@ def test_an_anchored_room_is_not_moved() -> None:
     free = solve_epochs(sim.records, hold_frames=False)
     assert [r.estimates for r in held] == [r.estimates for r in free]
 
+
+def test_bench_prints_the_held_and_the_unheld_frame() -> None:
+    from fgloc.bench.frames import format_frames, frames_bench
+
+    rows = frames_bench([1], ["typical"], walkers=(3,), epochs=10)
+    text = format_frames(rows)
+    held = next(line for line in text.splitlines() if line.startswith("typical  held"))
+    unheld = next(line for line in text.splitlines() if line.startswith("typical  unheld"))
+    ratio = lambda line: float(line.split()[-2])  # noqa: E731
+    assert ratio(held) < 1.5 < ratio(unheld)
+
+
+def test_cli_simulates_a_room_without_anchors_and_holds_its_frame(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from fgloc.cli.main import app
+
+    runner = CliRunner()
+    sim, net = tmp_path / "sim", tmp_path / "net"
+    result = runner.invoke(
+        app, ["simulate", "locate3d", "--out", str(sim), "--anchors", "0", "--epochs", "15"]
+    )
+    assert result.exit_code == 0 and "0 anchor(s)" in result.output
+    assert all(json.loads(line)["type"] != "anchor" for line in (sim / "log.jsonl").open())
+    assert runner.invoke(app, ["network", str(sim / "log.jsonl"), "--out", str(net)]).exit_code == 0
+    status = json.loads((net / "status.json").read_text())
+    assert status["counts"]["local frames held over epochs"] == 14
+    result = runner.invoke(
+        app, ["eval", str(net / "estimates.jsonl"), str(sim / "truth.jsonl"), "--align", "rigid"]
+    )
+    rms = float(result.output.split("rms ")[1].split(" m")[0])  # one fit over every epoch
+    assert result.exit_code == 0 and rms < 0.15

@@ -12,6 +12,7 @@ import typer
 from fgloc.cli.common import CheckedConfigOpt, OutOpt, check_config
 from fgloc.cli.types import (
     IntList,
+    locate3d_bench_scenarios,
     locate3d_methods,
     locate3d_scenarios,
     names_option,
@@ -131,6 +132,12 @@ def simulate_locate3d_cmd(
     epochs: Annotated[
         int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
     ] = 10,
+    anchors: Annotated[
+        int, typer.Option(help="small: how many of its 10 nodes are anchors", min=0, max=10)
+    ] = 3,
+    walkers: Annotated[
+        int, typer.Option(help="small: how many of the others walk", min=0, max=10)
+    ] = 3,
     config: CheckedConfigOpt = None,
 ) -> None:
     """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
@@ -146,11 +153,14 @@ def simulate_locate3d_cmd(
     with output_folder(out, [LOCATE3D_SIMULATION]) as folder:
         group = LOCATE3D_SIMULATION.group
         if scenario == "small":
-            sim = small_scenario(seed, profile=profile, epochs=epochs)
+            sim = small_scenario(seed, 10, anchors, profile, epochs, walkers)
             for name, rows in (("log.jsonl", sim.records), ("truth.jsonl", sim.truth)):
                 folder.add(name, group)
                 write_log(out / name, rows)
-            typer.echo(f"small room, {epochs} epoch(s): {len(sim.records)} records -> {out}")
+            typer.echo(
+                f"small room, {epochs} epoch(s), {anchors} anchor(s): {len(sim.records)} "
+                f"records -> {out}"
+            )
             return
         sc = network_scenario(scenario, seed, profile)
         candidates = sc.candidates()
@@ -174,7 +184,11 @@ def simulate_locate3d_cmd(
 
 def bench_locate3d_cmd(
     scenario: Annotated[
-        str, names_option(locate3d_scenarios, "small, medium, city, a comma list or all")
+        str,
+        names_option(
+            locate3d_bench_scenarios,
+            "small, medium, city, free (the room without anchors, over time), a comma list or all",
+        ),
     ] = "small",
     seeds: Annotated[IntList, seeds_option()] = seeds_of("1-5"),
     profiles: Annotated[
@@ -186,16 +200,22 @@ def bench_locate3d_cmd(
     config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D from no prior layout, per scenario, noise profile and method side by side:
-    position and heading error, links measured, nodes determined, NEES, wall time per stage."""
+    position and heading error, links measured, nodes determined, NEES, wall time per stage;
+    free: a network without anchors over time, its frame held and not."""
     check_config(config)
     from fgloc.bench.locate3d import format_locate3d, locate3d_bench
     from fgloc.sim.locate3d import PEER_PROFILES, SCENARIOS
 
-    names = list(SCENARIOS) if scenario == "all" else scenario.split(",")
+    names = [*SCENARIOS, "free"] if scenario == "all" else scenario.split(",")
     chosen = methods.split(",")
     noise = list(PEER_PROFILES) if profiles == "all" else profiles.split(",")
     rows = []
-    for name in names:
+    for name in (n for n in names if n != "free"):
         wanted = ["all", "range-only"] if name == "small" else chosen
         rows += locate3d_bench(name, list(seeds), noise, wanted)
-    typer.echo(format_locate3d(rows))
+    if rows:
+        typer.echo(format_locate3d(rows))
+    if "free" in names:
+        from fgloc.bench.frames import format_frames, frames_bench
+
+        typer.echo(format_frames(frames_bench(list(seeds), noise)))

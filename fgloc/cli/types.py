@@ -213,6 +213,11 @@ def locate3d_scenarios() -> tuple[str, ...]:
     return tuple(SCENARIOS)
 
 
+def locate3d_bench_scenarios() -> tuple[str, ...]:
+    """The simulator's scenarios and `free` (the room without anchors, over time)."""
+    return (*locate3d_scenarios(), "free")
+
+
 def peer_profiles() -> tuple[str, ...]:
     from fgloc.sim.locate3d import PEER_PROFILES
 
