@@ -36,7 +36,6 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import chi2
 
 from factors import huber_weights
 from fgloc.core.config import EstimatorConfig
@@ -52,10 +51,9 @@ from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_po
 from fgloc.systems.pnploc.gdop import gdop_of_gradients, tdoa_gradients
 from fgloc.systems.pnploc.noise_scale import ENTRY_MAX_SCALE, NoiseScale
 from fgloc.systems.pnploc.overheard import C_MPS, tdoas_from_intervals
+from fgloc.systems.pnploc.turns import shift_fails
 
 ITERATIONS = 3  # Gauss-Newton steps of the iterated update at most
-TURN_P = 0.01  # a batch this unlikely under the prediction: the tag is turning
-TURN_CHI2 = float(chi2.ppf(1.0 - TURN_P, 2))
 MIN_KEPT_SHARE = 0.2  # an update keeping fewer of its TDoAs than this does not fit ...
 MISFIT_UPDATES = 5  # ... and after this many in a row the tag enters afresh
 DEFAULT_TDOA_SIGMA_M = 0.15
@@ -406,18 +404,7 @@ class TagFilter:
     def _turning(self, H: np.ndarray, innovation: np.ndarray, var: np.ndarray) -> bool:
         """Whether the horizontal shift the batch's TDoAs alone ask for fails a chi-square
         test (2 dof, p = `TURN_P`) against the prediction's and the shift's covariance."""
-        w = 1.0 / var
-        gx, gy = H[:, 0], H[:, 1]
-        a, b, c = float(w @ (gx * gx)), float(w @ (gx * gy)), float(w @ (gy * gy))
-        det = a * c - b * b
-        if det <= 1e-12 * max(a + c, 1e-300) ** 2:
-            return False  # the batch does not fix the horizontal position
-        ux, uy = float(w @ (gx * innovation)), float(w @ (gy * innovation))
-        sx, sy = (c * ux - b * uy) / det, (a * uy - b * ux) / det  # the shift, (info)^-1 u
-        # s = P_xy + info^-1, 2 x 2, and the shift's Mahalanobis distance under it
-        s11, s12, s22 = self.P[0, 0] + c / det, self.P[0, 1] - b / det, self.P[1, 1] + a / det
-        det_s = s11 * s22 - s12 * s12
-        return (s22 * sx * sx - 2.0 * s12 * sx * sy + s11 * sy * sy) / det_s > TURN_CHI2
+        return shift_fails(H[:, 0], H[:, 1], innovation, var, self.P[:2, :2])
 
     def _iterated_update(
         self,
