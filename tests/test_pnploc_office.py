@@ -140,3 +140,23 @@ def test_a_tag_reports_an_anchor_3_m_off_its_survey_and_still_localises() -> Non
     assert warned and all(w.startswith("anchor 'A2'") for w in warned)
     truth = np.array(sim.truth[-1].xyz)
     assert np.linalg.norm(np.array(last[-1].xyz)[:2] - truth[:2]) < 0.5
+
+
+def test_a_static_tag_under_nlos_enters_the_graph_at_a_fitted_noise_scale() -> None:
+    """In a room of the office, with NLOS on 40 % of the wall crossings (drawn per arrival),
+    a static tag's TDoAs never fitted one track at their declared sigmas, and it stayed
+    pending; the entry that fits their noise scale (up to 25 in variance) lets it in."""
+    from fgloc.estimator.online import OnlineTracker
+    from fgloc.estimator.rounds import iter_rounds
+    from fgloc.pipeline.loop import SYSTEMS
+
+    sc = PnplocScenario(space="office", duration_s=15.0, n_walking=0, noise="nlos-iid", seed=1)
+    sim = simulate_pnploc(sc)
+    entered = {}
+    for scale in (1.0, 25.0):
+        config = EstimatorConfig.model_validate({"tdoa": {"entry_max_scale": scale}})
+        tracker = OnlineTracker(config, plugins=SYSTEMS)
+        for rnd in iter_rounds(sim.overheard, 0.25):
+            tracker.update(rnd)
+        entered[scale] = sorted(s.node_id for s in tracker.status() if s.state == "tracking")
+    assert entered[1.0] == [] and entered[25.0] == ["static1", "static2"]

@@ -77,7 +77,10 @@ class InnovationGate:
                 + float(grad_b[:2] @ grad_b[:2]) * self.prediction_var(rec.b, rec.t)
             )
         )
-        return self.weight("tdoa", innovation, sigma, sigma_innovation, rec.t, (rec.tag,))
+        weight = self.weight("tdoa", innovation, sigma, sigma_innovation, rec.t, (rec.tag,))
+        for plugin in self.plugins:
+            plugin.tdoa_innovation(rec, innovation, sigma, weight is not None)
+        return weight
 
     def weight(
         self,

@@ -112,6 +112,10 @@ class Plugin:
     def range_innovation(self, seen: RangeInnovation) -> None:
         """A range between two tracked nodes, before it goes in or is gated."""
 
+    def tdoa_innovation(self, rec: Tdoa, innovation: float, sigma: float, kept: bool) -> None:
+        """A TDoA between tracked ends was gated: its innovation against the ends'
+        predictions, its own sigma (the prediction's doubt not in it) and whether it passed."""
+
     def admits_tdoa(self, rec: Tdoa, t: float) -> bool:
         """A TDoA between tracked ends: False drops it (the plug-in counts why)."""
         return True

@@ -55,6 +55,40 @@ def anchor_residuals(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """The anchors heard, each one's residual `e_X` (m) and weight after the robust fit,
     and each TDoA's ends as positions in the first; None with too few anchors."""
+    fit = _robust_fit(ia, ib, innovation_m, q_xy, sigma_m)
+    if fit is None:
+        return None
+    heard, e, w, la, lb, _, _ = fit
+    return heard, e, w, la, lb
+
+
+def robust_shift(
+    ia: np.ndarray,
+    ib: np.ndarray,
+    innovation_m: np.ndarray,
+    q_xy: np.ndarray,
+    sigma_m: float,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The tag's horizontal shift `dp` the robust fit finds and its covariance (at the
+    residuals' scale, through the anchors' weights); None with too few anchors."""
+    fit = _robust_fit(ia, ib, innovation_m, q_xy, sigma_m)
+    if fit is None:
+        return None
+    *_, theta, cov = fit
+    return theta[:2], cov[:2, :2]
+
+
+def _robust_fit(
+    ia: np.ndarray,
+    ib: np.ndarray,
+    innovation_m: np.ndarray,
+    q_xy: np.ndarray,
+    sigma_m: float,
+) -> (
+    tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None
+):
+    """Steps 1 and 2: the anchors heard, their residuals and weights, the TDoAs' ends as
+    positions among them, the fit (dp, c) and its covariance."""
     n = len(innovation_m)
     if n == 0:
         return None
@@ -77,4 +111,5 @@ def anchor_residuals(
         # the scale from the residuals (MAD about zero), never below the declared sigma
         scale = max(sigma_m, 1.4826 * float(np.median(np.abs(e))))
         w = 1.0 / (1.0 + (e / (CAUCHY_C * scale)) ** 2)
-    return heard, e, w, la, lb
+    cov = scale**2 * np.linalg.pinv((A * w[:, None]).T @ A)
+    return heard, e, w, la, lb, theta, cov

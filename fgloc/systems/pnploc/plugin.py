@@ -5,22 +5,30 @@ of a tag says the GDOP of its anchors."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 
 from factors.registry import MODELS
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.records import Record, Tdoa, TwrOverheard
+from fgloc.core.timebase import elapsed_reaches
 from fgloc.estimator.frontend import Frontend
 from fgloc.estimator.geometry import fmt_vec
+from fgloc.estimator.lifecycle import MAX_INDOOR_SPEED_MPS
 from fgloc.estimator.pending import PendingNode, entry_prior, fixed_height
 from fgloc.estimator.policy import Plugin
 from fgloc.systems.pnploc.anchor_check import AnchorCheck
 from fgloc.systems.pnploc.arrivals import anchor_residuals
 from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S, entry_rows, solve_tdoa_position
 from fgloc.systems.pnploc.gdop import gdop
+from fgloc.systems.pnploc.misfit import Misfits
 from fgloc.systems.pnploc.overheard import Rejected, tdoa_from_overheard
 from fgloc.systems.pnploc.selection import AnchorSelection
 from fgloc.systems.pnploc.sharing import ArrivalSharing
+from fgloc.systems.pnploc.turns import TdoaTurns, turn_q
+
+TURN_MIN_SPEED_SHARE = 0.5  # of motion.speed_ref_mps: slower tags are not tested for turns
 
 
 class PnplocPlugin(Plugin):
@@ -35,6 +43,10 @@ class PnplocPlugin(Plugin):
         self.check = AnchorCheck() if tdoa.anchor_check else None
         self._batches: dict[str, list[tuple[float, str, str, float]]] = {}
         self._warned: list[str] = []
+        self.turns = TdoaTurns(config.online.round_period_s) if tdoa.turn_test else None
+        self.misfits = Misfits()
+        self._misfit: set[str] = set()  # tags to re-enter at their next TDoA
+        self.turn_events: list[tuple[str, float]] = []
 
     @staticmethod
     def routes(record: Record) -> tuple[str, ...] | None:
@@ -60,6 +72,10 @@ class PnplocPlugin(Plugin):
         the anchor check, and among the tag's best-GDOP anchors; what is dropped is
         counted."""
         cfg, builder = self.config.tdoa, self.host.builder
+        if rec.tag in self._misfit:
+            self._misfit.discard(rec.tag)
+            self.misfits.reenter(self.host, rec.tag, t)
+            return False
         if cfg.min_rx_dbm is not None and rec.rx_dbm is not None and rec.rx_dbm < cfg.min_rx_dbm:
             self.host.counts["dropped: tdoa heard below tdoa.min_rx_dbm"] += 1
             return False
@@ -111,6 +127,70 @@ class PnplocPlugin(Plugin):
                     self.host.warn(self.check.describe(name, str(name)))
         return not (self.check.suspect(rec.a) or self.check.suspect(rec.b))
 
+    def tdoa_innovation(self, rec: Tdoa, innovation: float, sigma: float, kept: bool) -> None:
+        if self.config.tdoa.misfit_reentry and self.misfits.observe(
+            rec, kept, self.config.online.round_period_s
+        ):
+            self._misfit.add(rec.tag)
+        if kept:
+            self._turn(rec, innovation, sigma)
+
+    def _turn(self, rec: Tdoa, innovation: float, sigma: float) -> None:
+        """A round of a walking tag's TDoAs that asks for a shift its prediction does not
+        allow (a robust fit of its anchors' arrivals): the tag turned (`turns.py`); its
+        motion noise is raised for `motion.turn_hold_s` and its motion
+        priors over the round loosened. A tag slower than `TURN_MIN_SPEED_SHARE` of
+        `motion.speed_ref_mps` is not tested: a still tag's shift is more often its NLOS
+        changing than a start (which its motion noise, growing with its speed, follows); nor
+        one that entered less than `motion.turn_window_s` ago, whose velocity is still
+        converging."""
+        host = self.host
+        if self.turns is None or rec.tag not in host.builder.chains:
+            return
+        chain, motion = host.builder.chains[rec.tag], self.config.motion
+        # a tag that just entered is still converging (its velocity too): no test for a window
+        since = host.tracking_since.get(rec.tag, rec.t)
+        walking = float(np.linalg.norm(chain.newest.v[:2])) >= (
+            TURN_MIN_SPEED_SHARE * motion.speed_ref_mps
+        )
+        if not walking or not elapsed_reaches(since, rec.t, motion.turn_window_s):
+            self.turns.forget(rec.tag)  # a still tag's shift is its NLOS changing, not a turn
+            return
+        span = self.turns.add(rec.tag, rec.t, rec.a, rec.b, innovation, sigma)
+        if span is None:
+            return
+        shift = self.turns.test(
+            rec.tag,
+            host.builder.anchor_positions(),
+            host.builder.predict(rec.tag, rec.t),
+            host.gate.prediction_var(rec.tag, rec.t),
+        )
+        if shift is None:
+            return
+        if float(np.linalg.norm(shift)) > 2.0 * MAX_INDOOR_SPEED_MPS * (span[1] - span[0]):
+            # more than reversing at a run: the TDoAs disagree for another reason (an entry
+            # gone wrong, a state gone stale), not a turn to follow
+            host.counts["turn tests set aside: a shift faster than walking"] += 1
+            return
+        base = host.motion_of(rec.tag)
+        if rec.t > chain.turn_until:
+            host.counts["turns detected (a round of TDoAs shifted)"] += 1
+            self.turn_events.append((rec.tag, span[0]))
+            chain.motion = base
+        q = max(base.q_turn_xy, chain.motion.q_turn_xy, turn_q(shift, span[1] - span[0]))
+        chain.motion = replace(chain.motion, q_turn_xy=q)
+        chain.turn_until = rec.t + self.config.motion.turn_hold_s
+        host.motion_break(rec.tag, *span)
+
+    def history(self, kind: str) -> list[tuple[str, float]]:
+        return list(self.turn_events) if kind == "turn" else []
+
+    def retire(self, node_id: str) -> None:
+        if self.turns is not None:
+            self.turns.forget(node_id)
+        self.misfits.forget(node_id)
+        self._misfit.discard(node_id)
+
     def tdoa_sigma(self, rec: Tdoa, t: float, sigma: float) -> float:
         """Its errors are shared with the tag's other TDoAs (`sharing.py`)."""
         return sigma * float(np.sqrt(self.sharing.variance_factor(rec.tag, rec.a, rec.b, t)))
@@ -141,9 +221,10 @@ class PnplocPlugin(Plugin):
     def enter(self, node: PendingNode, now: float) -> bool | None:
         """A tag that hears only TDoAs between anchors enters from the robust constant-
         velocity fit of its newest `ENTRY_WINDOW_S` of TDoAs, thinned to `ENTRY_MAX_TDOAS`
-        (most of them fit, chi-square), with the fit's covariance inflated as an aperture's
-        is and its velocity of `init.vel_sigma_mps`; then those TDoAs and its heights go
-        into the graph."""
+        (most of them fit, chi-square, at a noise scale the fit estimates up to
+        `tdoa.entry_max_scale`: TDoAs all noisier than declared would otherwise never fit),
+        with the fit's covariance inflated as an aperture's is and its velocity of
+        `init.vel_sigma_mps`; then those TDoAs and its heights go into the graph."""
         host, cfg = self.host, self.config.init
         anchors = host.builder.anchor_positions()
         newest = node.tdoas[-1][0]
@@ -157,6 +238,7 @@ class PnplocPlugin(Plugin):
             np.array([host.gate.record_sigma(tdoa_model, r) for _, r in used]),
             z,
             np.array([t for t, _ in used]),
+            self.config.tdoa.entry_max_scale,
         )
         st = host.status[node.node_id]
         node.solved = True
