@@ -67,6 +67,15 @@ def test_the_frame_of_the_first_epoch_is_kept_while_a_node_walks() -> None:
     assert counts["local frames held over epochs"] == 19
 
 
+def test_a_frame_with_too_few_nodes_seen_to_turn_it_is_shifted() -> None:
+    hold, counts = FrameHold(), Counter[str]()
+    xyz = np.array([[0.0, 0.0, 1.0], [4.0, 0.0, 1.0]])
+    hold.hold(_epoch(0.0, xyz), {}, set(), counts)
+    held, _ = hold.hold(_epoch(1.0, xyz + [2.0, -1.0, 0.0]), {}, set(), counts)  # on a line
+    assert np.allclose([e.xyz for e in held], xyz)
+    assert counts["local frames held by a shift only (too few nodes to turn)"] == 1
+
+
 def test_a_world_frame_is_left_alone() -> None:
     hold = FrameHold()
     ests = [Estimate(0.0, "a", (1.0, 2.0, 3.0), None, extra={"frame": "world"})]

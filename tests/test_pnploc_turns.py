@@ -128,6 +128,7 @@ def test_a_tag_made_to_reenter_waits_and_enters_again_from_its_tdoas() -> None:
             plugin.misfits.reenter(tracker.frontend, "tag1", tracker.now)
             status = {s.node_id: s for s in tracker.status()}["tag1"]
             assert status.state == "pending" and status.reason.startswith("re-entering")
+            assert len(tracker.frontend.pending["tag1"].tdoas) > 20  # its last 2 s, kept
             done = True
         states.append(status.state)
     assert states[-1] == "tracking" and status.self_checks == 1

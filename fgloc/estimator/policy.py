@@ -169,6 +169,7 @@ class Host(Protocol):
     fixed_nodes: set[str]
     altitude_nodes: set[str]
     last_measured: dict[str, float]
+    tracking_since: dict[str, float]
     plugins: list[Plugin]
     motion_scale: dict[str, float]
     stillness: Any  # fgloc.estimator.stillness.Stillness: forget(node_id) on a re-entry

@@ -16,11 +16,12 @@ by each node's predicted uncertainty and made robust (Tukey's biweight, at a sca
 residuals may widen) to a node that has just begun to walk. The frame is then held by the
 nodes that stand still, to the precision of their averages; a frame held by references of
 short memory would random-walk with each epoch's noise. The estimates' own variance is
-fitted from the still nodes' innovations, not taken from their covariances, which in a
-local frame are relative to the node the gauge holds. A local frame where no node has a
-reference yet (the first epoch, or a component new since) is its own, and its nodes'
-references start there. A network whose nodes all move has nothing to hold its frame by;
-it is then held by whichever move least.
+fitted from the lower quartile of the nodes' epoch-to-epoch moves, not taken from their
+covariances, which in a local frame are relative to the node the gauge holds. A local frame
+where no node has a reference yet (the first epoch, or a component new since) is its own,
+and its nodes' references start there; one with too few to turn it by (two, or on a line)
+is shifted only. A network whose nodes all move has nothing to hold its frame by: the
+consensus then follows whichever nodes agree, and the frame drifts.
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ CHI2_3_QUARTILE_PER_AXIS = 0.404  # the lower quartile of a chi-square with 3 de
 TUKEY_C = 4.0  # normalised residual (a 3-D distance over its sigma) given no weight
 CHI3_MEDIAN = 1.54  # the median of a 3-D distance over its sigma (chi, 3 degrees)
 FIT_ITERATIONS = 5
+FORGET_EPOCHS = 30  # a node not estimated for this many epochs loses its reference
 CONSENSUS_TRIPLES = 200  # at most, to start the robust fit from
 
 
@@ -80,6 +82,8 @@ class FrameHold:
     def __init__(self) -> None:
         self._refs: dict[str, _Reference] = {}
         self._own = DEFAULT_SIGMA_M**2  # an estimate's position variance per axis (fitted)
+        self._epoch = 0
+        self._seen: dict[str, int] = {}  # node -> the epoch it was last estimated in
 
     def hold(
         self,
@@ -97,6 +101,12 @@ class FrameHold:
                 frames.setdefault(frame, []).append(i)
             else:
                 self._refs.pop(e.id, None)
+        self._epoch += 1
+        for e in estimates:
+            self._seen[e.id] = self._epoch
+        for node in [n for n, k in self._seen.items() if self._epoch - k > FORGET_EPOCHS]:
+            self._refs.pop(node, None)  # gone for long: where it was holds nothing now
+            del self._seen[node]
         out, moved = list(estimates), dict(poses)
         for frame in sorted(frames):
             rows = frames[frame]
@@ -105,8 +115,8 @@ class FrameHold:
             if fit is None:
                 counts["local frames begun (no node of theirs seen before)"] += 1
             else:
-                R, t = fit
-                counts["local frames held over epochs"] += 1
+                R, t, how = fit
+                counts[how] += 1
                 move = gtsam.Pose3(gtsam.Rot3(R), t)
                 for i in rows:
                     out[i] = _widened(transform_estimate(estimates[i], R, t), self._own)
@@ -115,7 +125,9 @@ class FrameHold:
             self._update([out[i] for i in rows])
         return out, moved
 
-    def _fit(self, ests: list[Estimate], yaw_only: bool) -> Fit | None:
+    def _fit(
+        self, ests: list[Estimate], yaw_only: bool
+    ) -> tuple[np.ndarray, np.ndarray, str] | None:
         """The weighted, robust rigid move of a frame's estimates onto their references."""
         seen = [e for e in ests if e.id in self._refs]
         if not seen:
@@ -124,7 +136,9 @@ class FrameHold:
         ref_p = np.array([self._refs[e.id].xyz for e in seen])
         var = np.array([self._refs[e.id].predicted(self._own) for e in seen])
         if not can_fit(est_p, ref_p, yaw_only):
-            return None
+            # too few seen before to turn the frame by (two nodes, or on a line): a shift
+            shift = (ref_p - est_p).T @ (1.0 / var) / float(np.sum(1.0 / var))
+            return np.eye(3), shift, "local frames held by a shift only (too few nodes to turn)"
         fit = fit_yaw if yaw_only else fit_rigid
         weights = 1.0 / var
         still = np.array([1.0 - _prior_moving(self._refs[e.id].moving) for e in seen])
@@ -134,7 +148,7 @@ class FrameHold:
             if np.count_nonzero(tukey) < 3:  # too few left to fit on: keep the last fit
                 break
             R, t = fit(est_p, ref_p, weights=weights * tukey)
-        return R, t
+        return R, t, "local frames held over epochs"
 
     def _update(self, ests: list[Estimate]) -> None:
         """Every node's reference filtered with its estimate in the held frame, then the

@@ -56,13 +56,17 @@ class Misfits:
         self.rounds[rec.tag] = _Round(rec.t, misfits=misfits)
         return misfits >= MISFIT_ROUNDS
 
-    def reenter(self, host: Host, tag: str, t: float) -> None:
-        """The tag's chain dropped; it is pending, its recent TDoAs buffered for its entry."""
+    def reenter(self, host: Host, tag: str, t: float) -> PendingNode:
+        """The tag's chain dropped; it is pending, its recent TDoAs buffered for its entry
+        (taken before the plug-ins retire it, which forgets them)."""
+        recent = self.recent.pop(tag, deque())
         host.builder.drop_chain(tag)
+        host.stillness.forget(tag)
+        host.tracking_since.pop(tag, None)
         for plugin in host.plugins:
             plugin.retire(tag)
         node = PendingNode(tag, t)
-        node.tdoas.extend(self.recent.pop(tag, ()))
+        node.tdoas.extend(recent)
         host.pending[tag] = node
         st = host.status[tag]
         st.state = "pending"
@@ -72,6 +76,7 @@ class Misfits:
         )
         st.self_checks += 1
         host.counts[COUNT] += 1
+        return node
 
     def forget(self, tag: str) -> None:
         self.rounds.pop(tag, None)

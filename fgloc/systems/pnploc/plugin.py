@@ -46,6 +46,7 @@ class PnplocPlugin(Plugin):
         self.turns = TdoaTurns(config.online.round_period_s) if tdoa.turn_test else None
         self.misfits = Misfits()
         self._misfit: set[str] = set()  # tags to re-enter at their next TDoA
+        self._replaying: str | None = None  # the tag whose entry's TDoAs are going in
         self.turn_events: list[tuple[str, float]] = []
 
     @staticmethod
@@ -74,7 +75,8 @@ class PnplocPlugin(Plugin):
         cfg, builder = self.config.tdoa, self.host.builder
         if rec.tag in self._misfit:
             self._misfit.discard(rec.tag)
-            self.misfits.reenter(self.host, rec.tag, t)
+            node = self.misfits.reenter(self.host, rec.tag, t)
+            node.tdoas.append((t, rec))  # this one waits with the others
             return False
         if cfg.min_rx_dbm is not None and rec.rx_dbm is not None and rec.rx_dbm < cfg.min_rx_dbm:
             self.host.counts["dropped: tdoa heard below tdoa.min_rx_dbm"] += 1
@@ -128,6 +130,8 @@ class PnplocPlugin(Plugin):
         return not (self.check.suspect(rec.a) or self.check.suspect(rec.b))
 
     def tdoa_innovation(self, rec: Tdoa, innovation: float, sigma: float, kept: bool) -> None:
+        if rec.tag == self._replaying:
+            return  # its entry's own TDoAs, going in after it: neither a misfit nor a turn
         if self.config.tdoa.misfit_reentry and self.misfits.observe(
             rec, kept, self.config.online.round_period_s
         ):
@@ -267,7 +271,11 @@ class PnplocPlugin(Plugin):
             host.motion_of(node.node_id),
         )
         # the few ranges it had go in too
-        host.replay(node, t0, [r for _, r in used] + [rec for *_, rec in node.ranges])
+        self._replaying = node.node_id
+        try:
+            host.replay(node, t0, [r for _, r in used] + [rec for *_, rec in node.ranges])
+        finally:
+            self._replaying = None
         host.now_tracking(node.node_id, now, "entered from its TDoAs")
         host.counts["nodes entered from TDoAs"] += 1
         return True

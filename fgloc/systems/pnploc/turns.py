@@ -11,10 +11,10 @@ robust fit of its anchors' arrivals (`arrivals.robust_shift`: an NLOS excess beg
 behind a wall is one anchor's, weighed down, not a shift of the tag), chi-square with 2
 degrees (p = `GRAPH_TURN_P`) against the prediction's and the fit's covariance; a turn
 raises the tag's motion noise for `motion.turn_hold_s` to what the shift says of how hard it
-turned (`turn_q`: the acceleration under which the shift is a one-sigma event, never below
-`motion.q_turn_xy`) and loosens its motion priors over the round and the one before (a turn
-early in a round is found in the next). A still tag is not tested: its shift is more often
-its NLOS changing than a start.
+turned (`turn_q`: the acceleration under which the shift is a one-sigma event over the round
+and the one before, where the turn began: one that began early in a round is found in the
+next; never below `motion.q_turn_xy`) and loosens its motion priors over those two rounds.
+A still tag is not tested: its shift is more often its NLOS changing than a start.
 """
 
 from __future__ import annotations
