@@ -144,23 +144,12 @@ class TdoaConfig(Section):
     noise_scale_tau_s: float | None = Field(
         None, gt=0, description="estimate each tag's TDoA noise scale over this time (s)"
     )
+    # the graph engine's decision units (fgloc.systems.pnploc; the tag filter's are its own)
     entry_max_scale: float = Field(
-        25.0,
-        ge=1.0,
-        description="the graph: a tag's TDoA-only entry fits its TDoAs' noise scale up to "
-        "this variance factor (1: the declared sigmas must fit; the tag filter's entry "
-        "scales only with noise_scale_tau_s)",
+        25.0, ge=1.0, description="a TDoA-only entry fits its noise scale up to this (1: off)"
     )
-    misfit_reentry: bool = Field(
-        True,
-        description="the graph: a tag whose rounds keep under 20 % of their TDoAs five times "
-        "in a row enters afresh (fgloc.systems.pnploc.misfit; the tag filter always does)",
-    )
-    turn_test: bool = Field(
-        True,
-        description="the graph: a tag whose round of TDoAs asks for a shift its prediction "
-        "does not allow is turning (fgloc.systems.pnploc.turns; the tag filter always tests)",
-    )
+    misfit_reentry: bool = Field(True, description="re-enter a tag its TDoAs stopped fitting")
+    turn_test: bool = Field(True, description="find a walking tag's turns from its TDoAs")
 
 
 class FixConfig(Section):
