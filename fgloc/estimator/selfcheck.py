@@ -153,11 +153,7 @@ def reenter(
     raise_by = max(host.config.selfcheck.q_scale, found.statistic) ** 2
     scale = host.motion_scale.get(node_id, 1.0) * raise_by
     host.motion_scale[node_id] = scale
-    host.stillness.forget(node_id)
-    host.builder.drop_chain(node_id)
-    for plugin in host.plugins:
-        plugin.retire(node_id)
-    node = PendingNode(node_id, found.t)
+    node = reopen(host, node_id, found.t, found.reason())
     for rec in recent:
         other = rec.b if rec.a == node_id else rec.a
         if other == node_id or not host.builder.has(other):
@@ -165,14 +161,26 @@ def reenter(
         sigma, sigma_other = sigma_m(rec), sigma_of(other)
         c = host.builder.predict(other, rec.t)
         node.ranges.append((rec.t, other, c, float(np.hypot(sigma, sigma_other)), sigma_other, rec))
-    host.pending[node_id] = node
-    st = host.status[node_id]
-    st.state, st.reason = "pending", found.reason()
-    st.self_checks += 1
-    st.self_check = {
+    host.status[node_id].self_check = {
         "t": round(found.t, 3),
         "statistic": round(found.statistic, 2),
         "ranges": found.ranges,
         "reason": found.reason(),
     }
     host.counts[COUNT] += 1
+
+
+def reopen(host: Host, node_id: str, t: float, reason: str) -> PendingNode:
+    """A tracked node found wrong enters afresh: its chain dropped (every plug-in told), its
+    stillness window forgotten, pending from `t` with `reason` in its status, counted as one
+    of its self-checks. The caller fills the returned node with what it may enter from."""
+    host.stillness.forget(node_id)
+    host.builder.drop_chain(node_id)
+    for plugin in host.plugins:
+        plugin.retire(node_id)
+    node = PendingNode(node_id, t)
+    host.pending[node_id] = node
+    st = host.status[node_id]
+    st.state, st.reason = "pending", reason
+    st.self_checks += 1
+    return node

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from fgloc.core.records import Tdoa
 from fgloc.estimator.pending import PendingNode
 from fgloc.estimator.policy import Host
+from fgloc.estimator.selfcheck import reopen
 from fgloc.systems.pnploc.entry import ENTRY_WINDOW_S
 
 MIN_KEPT_SHARE = 0.2  # a round keeping fewer of its TDoAs than this does not fit ...
@@ -60,21 +61,13 @@ class Misfits:
         """The tag's chain dropped; it is pending, its recent TDoAs buffered for its entry
         (taken before the plug-ins retire it, which forgets them)."""
         recent = self.recent.pop(tag, deque())
-        host.builder.drop_chain(tag)
-        host.stillness.forget(tag)
         host.tracking_since.pop(tag, None)
-        for plugin in host.plugins:
-            plugin.retire(tag)
-        node = PendingNode(tag, t)
-        node.tdoas.extend(recent)
-        host.pending[tag] = node
-        st = host.status[tag]
-        st.state = "pending"
-        st.reason = (
+        reason = (
             f"re-entering: {MISFIT_ROUNDS} rounds in a row kept under "
             f"{MIN_KEPT_SHARE:.0%} of its TDoAs (its state no longer fitted them)"
         )
-        st.self_checks += 1
+        node = reopen(host, tag, t, reason)
+        node.tdoas.extend(recent)
         host.counts[COUNT] += 1
         return node
 
