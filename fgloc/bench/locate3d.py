@@ -8,7 +8,12 @@ profile, each measured by several methods side by side:
 - range-2n, range-3n: range-only baselines with 2n - 3 and 3n - 4 links (the shortest);
 - all: every feasible link, with angles;
 - update (with plan): the nodes moved up to 1 m, the planned links measured again and
-  solved from the plan's solution.
+  solved from the plan's solution;
+- blind: the candidates without `angle_ok` (before measuring, nobody knows whom a node's
+  antenna faces), planned in one go as before issue 27;
+- rounds: the same candidates planned in two rounds (`rounds.py`): the first round's tree
+  measured, the second planned on the headings it gave, both measured and solved
+  ("round 1" is the first alone).
 
 For each: 3-D position error, heading error of the nodes that measured angles, the links
 measured, how many nodes the links determine, NEES of the plan's covariances, and the wall
@@ -32,14 +37,20 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import minimum_spanning_tree
 
 from fgloc.bench.harness import Col, grid, table
+from fgloc.bench.plan_rounds import rounds_records
 from fgloc.core.records import Candidate, Estimate, Peer, Record
 from fgloc.io.logformat import read_log, write_log
-from fgloc.sim.locate3d import NetworkScenario, network_scenario, small_scenario
+from fgloc.sim.locate3d import (
+    ROUGH_RANGE_SPREAD,
+    NetworkScenario,
+    network_scenario,
+    small_scenario,
+)
 from fgloc.systems.locate3d.network import NetworkResult, range_only, solve_epochs, solve_network
 from fgloc.systems.locate3d.plan import ANCHORS_VERTEX, EdgePlan, link_weight, plan_edges
 
-METHODS = ("plan", "tree", "random", "range-2n", "range-3n", "all")
-ROWS = (*METHODS[:1], "update", *METHODS[1:])  # "plan" is followed by its update
+METHODS = ("plan", "tree", "random", "range-2n", "range-3n", "all", "blind", "rounds")
+ROWS = (*METHODS[:1], "update", *METHODS[1:-1], "round 1", "rounds")  # plan, then its update
 SMALL_METHODS = ("all", "range-only")
 TUNED_ON = "seeds 1-3, profile typical"
 RANDOM_TREES = 100
@@ -69,6 +80,8 @@ def locate3d_bench(
     seeds: Sequence[int],
     profiles: Sequence[str] = ("typical",),
     methods: Sequence[str] = METHODS,
+    anchors: int | None = None,
+    rough_spread: float = ROUGH_RANGE_SPREAD,
 ) -> list[Locate3dRow]:
     if scenario == "small":
         small = [m for m in methods if m in SMALL_METHODS]
@@ -78,7 +91,7 @@ def locate3d_bench(
         return [row for cell in cells for row in cell.result]
 
     def simulate(profile: str, seed: int) -> tuple[NetworkScenario, list[Candidate]]:
-        sc = network_scenario(scenario, seed, profile)
+        sc = network_scenario(scenario, seed, profile, anchors, rough_spread)
         return sc, sc.candidates()
 
     def run(method: str, sim: tuple[NetworkScenario, list[Candidate]]) -> list[Locate3dRow]:
@@ -90,7 +103,7 @@ def locate3d_bench(
 def _small(seed: int, profile: str, method: str) -> Locate3dRow:
     sim = small_scenario(seed, profile=profile, epochs=10)
     records = sim.records if method == "all" else [_range_only(r) for r in sim.records]
-    seconds: dict[str, float] = {"read": _read_seconds(records), "plan": 0.0}
+    seconds: dict[str, float] = {"read": read_seconds(records), "plan": 0.0}
     results = solve_epochs(records)
     poses = {s.t: s.poses for s in sim.epochs}
     scores = _Scores()
@@ -118,20 +131,34 @@ def _small(seed: int, profile: str, method: str) -> Locate3dRow:
 def _network(
     scenario: str, sc: NetworkScenario, candidates: list[Candidate], method: str
 ) -> list[Locate3dRow]:
+    if method in ("blind", "rounds"):
+        return [
+            _solved(scenario, sc, name, records, plan_s)
+            for name, records, plan_s in rounds_records(sc, candidates, method)
+        ]
     start = time.perf_counter()
     plan, links = _links(sc, candidates, method)
     plan_s = time.perf_counter() - start
     records = sc.records(links)
     if method.startswith("range"):
         records = [_range_only(r) for r in records]
-    read_s = _read_seconds(records)
+    read_s = read_seconds(records)
     result = solve_network(records, covariances=None if method == "plan" else False)
-    row = _row(scenario, sc, method, records, result)
+    row = score_row(scenario, sc, method, records, result)
     row.seconds = {"read": read_s, "plan": plan_s, **result.seconds}
     if method != "plan" or plan is None:
         return [row]
     row.tree_rank = _tree_rank(plan, candidates, sc.anchors, sc.seed)
     return [row, _update(scenario, sc, links, result)]
+
+
+def _solved(
+    scenario: str, sc: NetworkScenario, method: str, records: list[Record], plan_s: float
+) -> Locate3dRow:
+    result = solve_network(records, covariances=None if method == "rounds" else False)
+    row = score_row(scenario, sc, method, records, result)
+    row.seconds = {"read": read_seconds(records), "plan": plan_s, **result.seconds}
+    return row
 
 
 UPDATE_STEP_M = 1.0  # how far nodes move between the plan's solve and its update
@@ -145,8 +172,8 @@ def _update(
     moved = sc.moved(UPDATE_STEP_M)
     records = moved.records(links)
     result = solve_network(records, previous=last.poses)
-    row = _row(scenario, moved, "update", records, result)
-    row.seconds = {"read": _read_seconds(records), "plan": 0.0, **result.seconds}
+    row = score_row(scenario, moved, "update", records, result)
+    row.seconds = {"read": read_seconds(records), "plan": 0.0, **result.seconds}
     return row
 
 
@@ -184,7 +211,7 @@ def _shortest_spread(candidates: list[Candidate], count: int, n: int) -> list[tu
     return out
 
 
-def _row(
+def score_row(
     scenario: str,
     sc: NetworkScenario,
     method: str,
@@ -253,7 +280,7 @@ def _range_only(r: Record) -> Record:
     return range_only(r) if isinstance(r, Peer) else r
 
 
-def _read_seconds(records: list[Record]) -> float:
+def read_seconds(records: list[Record]) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "log.jsonl"
         write_log(path, records)

@@ -25,8 +25,11 @@ from fgloc.viz.base import RerunMode
 
 
 def network_cmd(
-    log: Annotated[
-        Path, typer.Argument(metavar="LOG", help="log of peer, attitude and anchor records")
+    logs: Annotated[
+        list[Path],
+        typer.Argument(
+            metavar="LOG...", help="log(s) of peer, attitude and anchor records (every round's)"
+        ),
     ],
     out: OutOpt,
     epoch_s: Annotated[
@@ -48,20 +51,25 @@ def network_cmd(
     check_config(config)
     import time
 
-    from fgloc.core.records import Measure, Peer
+    from fgloc.core.records import Measure, Peer, Record
     from fgloc.io.logformat import read_log, write_log
     from fgloc.io.names import ESTIMATES, NETWORK_RECORDING
     from fgloc.io.outputs import claim_file, json_document, output_folder, write_text_atomic
     from fgloc.systems.locate3d.network import solve_epochs
 
     start = time.perf_counter()
-    records, report = read_log(log, strict=strict)
+    records: list[Record] = []
+    reports = []
+    for log in logs:
+        more, part = read_log(log, strict=strict)
+        records += more
+        reports.append(part)
     read_s = time.perf_counter() - start
     if not any(isinstance(r, Peer) for r in records):
-        raise ConfigError(f"{log}: no peer records to locate a network from")
+        raise ConfigError(f"{', '.join(map(str, logs))}: no peer records to locate a network from")
     own_rrd = rerun == RerunMode.save and rerun_file is None  # a name fgloc chose, in DIR
     products = [ESTIMATES, NETWORK_RECORDING] if own_rrd else [ESTIMATES]
-    with output_folder(out, products, [log, *([plan] if plan else [])]) as folder:
+    with output_folder(out, products, [*logs, *([plan] if plan else [])]) as folder:
         for name in ("estimates.jsonl", "status.json"):
             folder.add(name, ESTIMATES.group)
         if own_rrd:
@@ -83,19 +91,38 @@ def network_cmd(
             "determined": sum(1 for e in estimates if e.extra.get("determined")),
             "counts": counts,
             "seconds": {k: round(v, 3) for k, v in seconds.items()},
-            "read": {"lines": report.lines, "records": report.records, "bad": report.bad},
-            "bad_lines": [{"line": b.line_no, "reason": b.reason} for b in report.first_bad],
+            "read": {
+                "lines": sum(r.lines for r in reports),
+                "records": sum(r.records for r in reports),
+                "bad": sum(r.bad for r in reports),
+            },
+            "bad_lines": [
+                {
+                    "line": b.line_no,
+                    "reason": b.reason,
+                    **({"file": str(p)} if len(logs) > 1 else {}),
+                }
+                for p, r in zip(logs, reports, strict=True)
+                for b in r.first_bad
+            ],
         }
         write_text_atomic(out / "status.json", json_document(status))
-        if report.bad:
-            typer.echo(report.summary())
+        for part in reports:
+            if part.bad:
+                typer.echo(part.summary())
         typer.echo(
             f"{len(estimates)} estimates in {len(results)} epoch(s), "
             f"{status['determined']} determined -> {out}/estimates.jsonl "
             f"({seconds['total']:.1f} s)"
         )
+        left = len(estimates) - sum(1 for e in estimates if e.extra.get("determined"))
+        if left and len(results) == 1:
+            typer.echo(
+                f"{left} node(s) undetermined: `fgloc plan edges CANDIDATES --measured "
+                f"{' --measured '.join(map(str, logs))}` plans the links that would fix them"
+            )
         if rerun == RerunMode.save and rerun_file is not None:
-            claim_file(rerun_file, [log, *([plan] if plan else [])])  # a user's file refused
+            claim_file(rerun_file, [*logs, *([plan] if plan else [])])  # a user's file refused
         if rerun != RerunMode.none:
             measures = [m for m in read_log(plan)[0] if isinstance(m, Measure)] if plan else []
             _show(results, records, measures, rerun, rerun_file or out / "network.rrd")
@@ -133,8 +160,19 @@ def simulate_locate3d_cmd(
         int, typer.Option(help="small: epochs of a second, three nodes walk", min=1, max=3600)
     ] = 10,
     anchors: Annotated[
-        int, typer.Option(help="small: how many of its 10 nodes are anchors", min=0, max=10)
-    ] = 3,
+        int | None,
+        typer.Option(
+            help="how many nodes are anchors (small: 3 of its 10; medium 4, city 15)", min=0
+        ),
+    ] = None,
+    angles: Annotated[
+        Literal["known", "unknown"],
+        typer.Option(help="medium/city: candidates say angle_ok (known) or leave it out"),
+    ] = "known",
+    measure: Annotated[
+        Path | None,
+        typer.Option(help="medium/city: measure this plan's links (a later round) instead"),
+    ] = None,
     walkers: Annotated[
         int, typer.Option(help="small: how many of the others walk", min=0, max=10)
     ] = 3,
@@ -142,17 +180,26 @@ def simulate_locate3d_cmd(
 ) -> None:
     """A Locate3D scenario: DIR/log.jsonl (anchors, IMU tilts, peer measurements),
     DIR/truth.jsonl; medium and city also DIR/candidates.jsonl (the feasible links) and
-    DIR/plan.jsonl (the measure records the log measured)."""
+    DIR/plan.jsonl (the measure records the log measured). With `--angles unknown` the plan
+    is a first round (`fgloc plan edges`); `--measure PLAN` measures a later round's links,
+    half a second on, into DIR/log.jsonl (peers only)."""
     check_config(config)
-    from fgloc.io.logformat import write_log
+    from dataclasses import replace
+
+    from fgloc.core.records import Measure
+    from fgloc.io.logformat import read_log, write_log
     from fgloc.io.names import LOCATE3D_SIMULATION
     from fgloc.io.outputs import output_folder
     from fgloc.sim.locate3d import network_scenario, small_scenario
     from fgloc.systems.locate3d.plan import plan_edges
+    from fgloc.systems.locate3d.rounds import first_round
 
-    with output_folder(out, [LOCATE3D_SIMULATION]) as folder:
+    if scenario == "small" and (anchors or 0) > 10:
+        raise ConfigError(f"--anchors {anchors}: the small room has 10 nodes")
+    with output_folder(out, [LOCATE3D_SIMULATION], [measure] if measure else []) as folder:
         group = LOCATE3D_SIMULATION.group
         if scenario == "small":
+            anchors = 3 if anchors is None else anchors
             sim = small_scenario(seed, 10, anchors, profile, epochs, walkers)
             for name, rows in (("log.jsonl", sim.records), ("truth.jsonl", sim.truth)):
                 folder.add(name, group)
@@ -162,13 +209,26 @@ def simulate_locate3d_cmd(
                 f"records -> {out}"
             )
             return
-        sc = network_scenario(scenario, seed, profile)
+        sc = network_scenario(scenario, seed, profile, anchors)
         candidates = sc.candidates()
+        if angles == "unknown":
+            candidates = [replace(c, angle_ok=None) for c in candidates]
+        if measure is not None:
+            later = [(m.a, m.b) for m in read_log(measure)[0] if isinstance(m, Measure)]
+            folder.add("log.jsonl", group)
+            write_log(out / "log.jsonl", replace(sc, t=sc.t + 0.5).measure(later))
+            typer.echo(f"{scenario}: {len(later)} links of {measure} measured -> {out}/log.jsonl")
+            return
         folder.add("candidates.jsonl", group)
         write_log(out / "candidates.jsonl", [*sc.records([])[: len(sc.anchors)], *candidates])
         chosen = None
         if links == "plan":
-            plan = plan_edges(candidates, sc.anchors)
+            unknown = angles == "unknown"
+            plan = (
+                first_round(candidates, sc.anchors)
+                if unknown
+                else plan_edges(candidates, sc.anchors)
+            )
             folder.add("plan.jsonl", group)
             write_log(out / "plan.jsonl", plan.measures)
             chosen = [(m.a, m.b) for m in plan.measures]
@@ -195,8 +255,20 @@ def bench_locate3d_cmd(
         str, names_option(peer_profiles, "clean, typical, harsh, a comma list or all")
     ] = "typical",
     methods: Annotated[
-        str, names_option(locate3d_methods, "plan, tree, random, range-2n, range-3n, all")
+        str,
+        names_option(
+            locate3d_methods,
+            "plan, tree, random, range-2n, range-3n, all; blind, rounds (angles unknown)",
+        ),
     ] = "plan,tree,random,range-2n,range-3n,all",
+    anchors: Annotated[
+        int | None,
+        typer.Option(help="medium/city: how many nodes are anchors (the scenario's by default)"),
+    ] = None,
+    rough_spread: Annotated[
+        float,
+        typer.Option(help="medium/city: log-normal σ of the candidates' rough ranges", min=0.0),
+    ] = 0.2,
     config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D from no prior layout, per scenario, noise profile and method side by side:
@@ -212,7 +284,7 @@ def bench_locate3d_cmd(
     rows = []
     for name in (n for n in names if n != "free"):
         wanted = ["all", "range-only"] if name == "small" else chosen
-        rows += locate3d_bench(name, list(seeds), noise, wanted)
+        rows += locate3d_bench(name, list(seeds), noise, wanted, anchors, rough_spread)
     if rows:
         typer.echo(format_locate3d(rows))
     if "free" in names:

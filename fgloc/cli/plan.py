@@ -306,22 +306,33 @@ def edges_cmd(
         Path | None,
         typer.Option("--estimates", help="current estimates: ranges for candidates without one"),
     ] = None,
+    measured: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--measured",
+            help="logs of what earlier rounds measured (peer, attitude records): plan the next",
+        ),
+    ] = None,
     strict: Annotated[bool, typer.Option(help="the first bad line is an error")] = False,
     config: CheckedConfigOpt = None,
 ) -> None:
     """Locate3D's edge selection (Algorithm 1): the minimum spanning tree of the candidate
     links by their circle of uncertainty, anchors as one vertex; writes `measure` records to
-    DIR/plan.jsonl (`--out FILE.jsonl` names the file instead)."""
+    DIR/plan.jsonl (`--out FILE.jsonl` names the file instead). Candidates that leave
+    `angle_ok` out are planned in rounds: first the tree of the longest links; with
+    `--measured` (what it gave), the links to add, on the headings the bearings tell."""
     check_config(config)
     import numpy as np
 
     from fgloc.core.records import Anchor, Candidate, Estimate
     from fgloc.io.logformat import read_log, write_log
     from fgloc.systems.locate3d.plan import plan_edges
+    from fgloc.systems.locate3d.rounds import angles_unknown, first_round, next_round
 
     records, report = read_log(candidates, strict=strict)
     if anchors is not None:
         records += read_log(anchors, strict=strict)[0]
+    earlier = [r for path in measured or [] for r in read_log(path, strict=strict)[0]]
     world_p = None
     if estimates is not None:
         world_p = {
@@ -332,13 +343,30 @@ def edges_cmd(
     links = [r for r in records if isinstance(r, Candidate)]
     if not links:
         raise ConfigError(f"{candidates}: no candidate records to plan from")
-    plan = plan_edges(links, [r.id for r in records if isinstance(r, Anchor)], world_p)
-    inputs = [p for p in (candidates, anchors, estimates) if p is not None]
+    deployed = {
+        r.id: np.asarray(r.xyz, float) for r in [*records, *earlier] if isinstance(r, Anchor)
+    }
+    unknown = sum(1 for c in links if c.angle_ok is None)
+    advice = ""
+    if earlier:
+        plan = next_round(links, deployed, earlier).plan
+        advice = "; measure these too, then `fgloc network` on every round's log"
+    elif angles_unknown(links) and world_p is None:
+        plan = first_round(links, sorted(deployed))
+        advice = (
+            f"; {unknown} candidates say nothing of angles, so this is a first round (the "
+            f"longest links' tree): measure it, then `fgloc plan edges {candidates} "
+            "--measured LOG` plans the links to add"
+        )
+    else:
+        plan = plan_edges(links, sorted(deployed), world_p)
+    inputs = [p for p in (candidates, anchors, estimates, *(measured or [])) if p is not None]
     with out_file(out, EDGES_NAME, inputs) as path:
         write_log(path, plan.measures)
     typer.echo(
         f"{len(plan.measures)} links to measure of {len(links)} candidates -> {path}; "
         f"{plan.components} connected group(s)"
         + (" (the candidates do not connect every node)" if plan.components > 1 else "")
+        + advice
         + (f"; {report.bad} bad lines skipped" if report.bad else "")
     )

@@ -111,6 +111,7 @@ class NetworkScenario:
     seed: int
     t: float = 0.0
     index: dict[str, int] = field(default_factory=dict)
+    rough_spread: float = ROUGH_RANGE_SPREAD  # log-normal σ of the candidates' rough ranges
 
     def __post_init__(self) -> None:
         self.index = {n: i for i, n in enumerate(self.names)}
@@ -128,7 +129,7 @@ class NetworkScenario:
         rng = np.random.default_rng([self.seed, 1])
         i, j = self.pairs[:, 0], self.pairs[:, 1]
         dist = np.linalg.norm(self.where[j] - self.where[i], axis=1)
-        rough = dist * np.exp(rng.normal(0.0, ROUGH_RANGE_SPREAD, len(dist)))
+        rough = dist * np.exp(rng.normal(0.0, self.rough_spread, len(dist)))
         mutual = self._in_view(i, j) & self._in_view(j, i)
         return [
             Candidate(self.names[a], self.names[b], round(float(r), 2), bool(e == 0.0), bool(m))
@@ -242,10 +243,15 @@ def _peers(
 
 
 def network_scenario(
-    layout: str | Layout, seed: int = 1, profile: str = "typical", anchors: int | None = None
+    layout: str | Layout,
+    seed: int = 1,
+    profile: str = "typical",
+    anchors: int | None = None,
+    rough_spread: float = ROUGH_RANGE_SPREAD,
 ) -> NetworkScenario:
     """The medium or city layout: nodes uniform in the box at random yaws and a few degrees
-    of tilt, the first ones anchors, every pair within reach a feasible link."""
+    of tilt, the first ones anchors, every pair within reach a feasible link (its rough
+    range log-normal with σ `rough_spread`)."""
     lay = LAYOUTS[layout] if isinstance(layout, str) else layout
     peer = peer_profile(profile)
     rng = np.random.default_rng(seed)
@@ -263,7 +269,9 @@ def network_scenario(
     excess = np.where(nlos, rng.exponential(peer.nlos_mean_m, len(pairs)), 0.0)
     names = [f"n{k + 1}" for k in range(lay.nodes)]
     n_anchors = lay.anchors if anchors is None else anchors
-    return NetworkScenario(names, where, turn, names[:n_anchors], pairs, excess, peer, seed)
+    return NetworkScenario(
+        names, where, turn, names[:n_anchors], pairs, excess, peer, seed, rough_spread=rough_spread
+    )
 
 
 @dataclass

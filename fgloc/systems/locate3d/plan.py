@@ -18,7 +18,7 @@ links do not connect gives a tree per component, and the plan says how many. Wit
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,8 +44,13 @@ class EdgePlan:
     loops: int = 0  # links added beyond those to close the tree's longest loops
 
 
-def link_weight(range_m: float, angle_ok: bool | None, los: bool | None) -> float:
-    f_theta = ANGLE_FACTOR if angle_ok else 1.0
+ONE_WAY_FACTOR = 2.0  # a bearing one way only: a sector too, but no heading for the seer
+
+
+def link_weight(
+    range_m: float, angle_ok: bool | None, los: bool | None, one_way: bool = False
+) -> float:
+    f_theta = ANGLE_FACTOR if angle_ok else ONE_WAY_FACTOR * ANGLE_FACTOR if one_way else 1.0
     sigma = SIGMA_LOS_M * (NLOS_FACTOR if los is False else 1.0)
     return float(np.pi * range_m**2 * f_theta * sigma)
 
@@ -57,11 +62,19 @@ def plan_edges(
     rigid: bool = True,
     links_per_node: float | None = LINKS_PER_NODE,
     tree_rng: np.random.Generator | None = None,
+    views: Mapping[tuple[str, str], bool] | None = None,
+    measured: Collection[tuple[str, str]] = (),
 ) -> EdgePlan:
     """The spanning tree of the candidates by `link_weight`. A candidate without a range
     estimate takes the distance between `world_p` of its ends, and is skipped when neither
     is known; links between two anchors are not needed. With `tree_rng` the tree is a
-    random spanning tree instead (a baseline), completed the same way."""
+    random spanning tree instead (a baseline), completed the same way.
+
+    `views` says, per direction (a, b), whether a will see b (`rounds.py` predicts it where
+    `angle_ok` is absent); without, a candidate's `angle_ok` says it both ways. `measured`
+    links (sorted pairs) are in hand: they count towards the budget and the rigidity, and
+    are not planned again."""
+    sees = _sees_of(views)
     anchor_set = set(anchors)
     vertex = lambda n: ANCHORS_VERTEX if n in anchor_set else n  # noqa: E731
     best: dict[tuple[str, str], tuple[float, Candidate]] = {}
@@ -69,7 +82,7 @@ def plan_edges(
     for c in candidates:
         u, v = sorted((vertex(c.a), vertex(c.b)))
         if u == v:
-            if c.a != c.b and c.angle_ok:
+            if c.a != c.b and sees(c, c.a, c.b) and sees(c, c.b, c.a):
                 between_anchors.append(c)  # they orient the anchors (rigidity)
             continue
         r = c.range_est
@@ -77,7 +90,8 @@ def plan_edges(
             r = float(np.linalg.norm(np.subtract(world_p[c.a], world_p[c.b])))
         if r is None:
             continue
-        w = link_weight(r, c.angle_ok, c.los)
+        ab, ba = sees(c, c.a, c.b), sees(c, c.b, c.a)
+        w = link_weight(r, ab and ba, c.los, ab or ba)
         if (u, v) not in best or w < best[(u, v)][0]:
             best[(u, v)] = (w, c)
     names = sorted({n for pair in best for n in pair})
@@ -95,28 +109,49 @@ def plan_edges(
     for i, j in zip(tree.row, tree.col, strict=True):
         u, v = sorted((names[i], names[j]))
         chosen.add((u, v))
+    done = {_pair(Candidate(a, b)) for a, b in measured}
+    in_hand = _in_hand(candidates, done)
     measures = [
         Measure(c.a, c.b, {"weight": round(w, 6)})
         for (u, v), (w, c) in best.items()
-        if (u, v) in chosen
+        if (u, v) in chosen and _pair(c) not in done
     ]
     components, _ = connected_components(graph, directed=False)
     n_nodes = len({n for _, c in best.values() for n in (c.a, c.b)})
     budget = None if links_per_node is None else int(links_per_node * n_nodes)
-    critical = _critical_links(best, chosen, anchor_set, between_anchors, budget) if rigid else []
+    tree_links = [best[pair][1] for pair in chosen if _pair(best[pair][1]) not in done]
+    between_anchors = [c for c in between_anchors if _pair(c) not in done]
+    planned_links = tree_links + in_hand
+    critical = (
+        _critical_links(best, planned_links, anchor_set, between_anchors, budget, sees)
+        if rigid
+        else []
+    )
     planned = chosen | {_pair(Candidate(vertex(m.a), vertex(m.b))) for m in critical}
-    left = 0 if budget is None else budget - len(measures) - len(critical)
+    planned |= {_pair(Candidate(vertex(c.a), vertex(c.b))) for c in in_hand}
+    left = 0 if budget is None else budget - len(measures) - len(in_hand) - len(critical)
     loops = _loop_links(best, planned, tree, names, left) if rigid and left > 0 else []
     weight = float(sum(best[pair][0] for pair in chosen))
     return EdgePlan(measures + critical + loops, int(components), weight, len(critical), len(loops))
 
 
+def _in_hand(candidates: Iterable[Candidate], done: set[tuple[str, str]]) -> list[Candidate]:
+    """The measured links, once each, as candidates (a measured link that is none of the
+    candidates stands in with no range estimate)."""
+    found: dict[tuple[str, str], Candidate] = {}
+    for c in candidates:
+        if _pair(c) in done:
+            found.setdefault(_pair(c), c)
+    return [found.get(pair, Candidate(*pair)) for pair in sorted(done)]
+
+
 def _critical_links(
     best: dict[tuple[str, str], tuple[float, Candidate]],
-    chosen: set[tuple[str, str]],
+    planned_links: list[Candidate],
     anchors: set[str],
     between_anchors: list[Candidate],
     budget: int | None,
+    sees: Sees,
 ) -> list[Measure]:
     """Links beyond the tree that tie in the rigid groups it leaves floating (`rigidity.py`):
     in rounds, each floating group takes the lightest link with angles both ways to a node
@@ -125,14 +160,14 @@ def _critical_links(
     group, so that a later round can tie the two in together; until a round adds none or
     the budget of links is spent. Links between anchors with angles both ways come first:
     they orient the anchors, whose positions alone do not fix their bearings."""
-    planned = [best[pair][1] for pair in chosen] + between_anchors
+    planned = planned_links + between_anchors
     nodes = {n for c in [*(c for _, c in best.values()), *between_anchors] for n in (c.a, c.b)}
     added = [Measure(c.a, c.b, {"critical": True}) for c in between_anchors]
     by_weight = sorted(best.values(), key=lambda wc: wc[0])
     have = {_pair(c) for c in planned}
     while budget is None or len(planned) < budget:
-        state = determinacy(nodes, [_link(c) for c in planned], anchors)
-        round_links = _round(state, by_weight, have)
+        state = determinacy(nodes, [_link(c, sees) for c in planned], anchors)
+        round_links = _round(state, by_weight, have, sees)
         if budget is not None:
             round_links = round_links[: budget - len(planned)]
         if not round_links:
@@ -148,21 +183,28 @@ def _round(
     state: Determinacy,
     by_weight: list[tuple[float, Candidate]],
     have: set[tuple[str, str]],
+    sees: Sees,
 ) -> list[tuple[float, Candidate]]:
     """Links for each floating group: one with angles to the reference if it can, else one
     with angles to another group (the lightest of each kind); a group with no angles to
-    use gets ranges instead, enough to trilaterate one of its nodes."""
+    use gets ranges instead, enough to trilaterate one of its nodes. A group of one node
+    is also tied in by a placed, oriented node that sees it (a bearing one way)."""
     floating = {g.id for g in state.groups if not g.reference}
+    size = {g.id: len(g.members) for g in state.groups if not g.reference}
     to_reference: dict[int, tuple[float, Candidate]] = {}
     to_other: dict[int, tuple[float, Candidate]] = {}
     ranges: dict[str, list[tuple[float, Candidate]]] = {}
     for w, c in by_weight:
         if _pair(c) in have:
             continue
-        if not c.angle_ok:
+        if not (sees(c, c.a, c.b) and sees(c, c.b, c.a)):
             for near, far in ((c.a, c.b), (c.b, c.a)):
                 if near not in state.placed and far in state.placed:
                     ranges.setdefault(near, []).append((w, c))
+                    g = state.group_of.get(near)
+                    alone = g in size and size[g] == 1
+                    if alone and far in state.oriented and sees(c, far, near):
+                        to_reference.setdefault(g, (w, c))  # type: ignore[arg-type]
             continue
         for near, far in ((c.a, c.b), (c.b, c.a)):
             g = state.group_of.get(near)
@@ -281,5 +323,15 @@ def _pair(c: Candidate) -> tuple[str, str]:
     return u, v
 
 
-def _link(c: Candidate) -> Link:
-    return Link(c.a, c.b, bool(c.angle_ok), bool(c.angle_ok))
+Sees = Callable[[Candidate, str, str], bool]
+
+
+def _sees_of(views: Mapping[tuple[str, str], bool] | None) -> Sees:
+    """Whether a will see b on candidate c: `views` where it says, else `angle_ok`."""
+    if views is None:
+        return lambda c, a, b: bool(c.angle_ok)
+    return lambda c, a, b: views.get((a, b), bool(c.angle_ok))
+
+
+def _link(c: Candidate, sees: Sees) -> Link:
+    return Link(c.a, c.b, sees(c, c.a, c.b), sees(c, c.b, c.a))
