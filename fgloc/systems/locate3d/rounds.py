@@ -49,6 +49,7 @@ MEASURED_SIGMA_M = 0.3  # a measured range in the coarse layout (its NLOS tail i
 VIEW_MARGIN_SIGMAS = 2.0  # a link is planned as seen only this far inside the view
 ROUNDS_LINKS_PER_NODE = 2.5  # both rounds together
 COARSE_ITERATIONS = 50
+LAYOUT_STARTS = 3  # landmark draws: the layout with the least robust error is kept
 
 
 def angles_unknown(candidates: Iterable[Candidate]) -> bool:
@@ -143,7 +144,9 @@ def coarse_layout(
     measured ranges σ `MEASURED_SIGMA_M`) in a frame of its own; then, with four anchors
     or more, that shape turned onto them (a mirror allowed: distances cannot tell) and
     solved again with the anchors held. The shape is solved before the anchors pull on
-    it: held from the start, a few anchors fold the layout into a wrong minimum."""
+    it: held from the start, a few anchors fold the layout into a wrong minimum. A landmark
+    MDS of shortest paths can itself start in a fold the solve does not leave: it is drawn
+    `LAYOUT_STARTS` times (other landmarks) and the shape that fits the ranges best kept."""
     ranges: dict[tuple[str, str], float] = {}
     for c in candidates:
         if c.range_est is not None and c.range_est > 0 and c.a != c.b:
@@ -155,14 +158,17 @@ def coarse_layout(
     rows = np.array([index[a] for a, _ in ranges], dtype=int)
     cols = np.array([index[b] for _, b in ranges], dtype=int)
     rough = np.array(list(ranges.values()))
-    start = _mds_start(names, rows, cols, rough)
-    free = _solve_layout(names, rows, cols, rough, peers, index, start, {})
+    fits = [
+        _solve_layout(names, rows, cols, rough, peers, index, start, {})
+        for start in (_mds_start(names, rows, cols, rough, k) for k in range(LAYOUT_STARTS))
+    ]
+    free = min(fits, key=lambda fit: fit[1])[0]
     known = [index[a] for a in sorted(anchors) if a in index]
     if len(known) < 4:
         return {n: free[k] for k, n in enumerate(names)}
     dst = np.array([anchors[names[k]] for k in known], dtype=float)
     turn, shift = fit_rigid(free[known], dst, proper=False)
-    held = _solve_layout(names, rows, cols, rough, peers, index, free @ turn.T + shift, anchors)
+    held = _solve_layout(names, rows, cols, rough, peers, index, free @ turn.T + shift, anchors)[0]
     return {n: held[k] for k, n in enumerate(names)}
 
 
@@ -175,7 +181,8 @@ def _solve_layout(
     index: dict[str, int],
     start: np.ndarray,
     anchors: Mapping[str, np.ndarray],
-) -> np.ndarray:
+) -> tuple[np.ndarray, float]:
+    """The layout from `start` and its robust error."""
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
     loose = gtsam.noiseModel.Isotropic.Sigma(3, 1e4)  # keeps a frame without anchors regular
@@ -201,17 +208,18 @@ def _solve_layout(
     params = gtsam.LevenbergMarquardtParams()
     params.setMaxIterations(COARSE_ITERATIONS)
     solved = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
-    return np.array([solved.atPoint3(k) for k in range(len(names))], dtype=float)
+    xyz = np.array([solved.atPoint3(k) for k in range(len(names))], dtype=float)
+    return xyz, float(graph.error(solved))
 
 
 def _mds_start(
-    names: list[str], rows: np.ndarray, cols: np.ndarray, rough: np.ndarray
+    names: list[str], rows: np.ndarray, cols: np.ndarray, rough: np.ndarray, draw: int
 ) -> np.ndarray:
     n = len(names)
     graph = coo_matrix(
         (np.r_[rough, rough], (np.r_[rows, cols], np.r_[cols, rows])), shape=(n, n)
     ).tocsr()
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(draw)
     marks = np.sort(rng.choice(n, size=min(LANDMARKS, n), replace=False))
     far = dijkstra(graph, indices=marks)
     finite = np.isfinite(far)
