@@ -95,11 +95,11 @@ def test_predicted_views_on_true_headings_claim_no_link_outside_the_field_of_vie
 
 
 def test_the_coarse_layout_puts_nodes_within_metres_from_rough_ranges() -> None:
-    sc = network_scenario(QUARTER, seed=5)
+    sc = network_scenario(QUARTER, seed=5, anchors=8)
     anchors = {a: sc.where[sc.index[a]] for a in sc.anchors}
     layout = coarse_layout(_blind(sc), anchors)
     err = np.linalg.norm(np.array([layout[n] for n in sc.names]) - sc.where, axis=1)
-    assert np.median(err) < 10.0  # rough ranges ±20 %, up to 30 m (8.1 m measured)
+    assert np.median(err) < 8.0  # rough ranges ±20 %, up to 30 m (5.9 m measured)
     for a in sc.anchors:
         assert np.linalg.norm(layout[a] - anchors[a]) < 0.1
 
