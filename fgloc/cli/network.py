@@ -50,6 +50,7 @@ def network_cmd(
     timed in several epochs are solved epoch by epoch, each from the last."""
     check_config(config)
     import time
+    from collections import Counter
 
     from fgloc.core.records import Measure, Peer, Record
     from fgloc.io.logformat import read_log, write_log
@@ -74,11 +75,12 @@ def network_cmd(
             folder.add(name, ESTIMATES.group)
         if own_rrd:
             folder.add(NETWORK_RECORDING.names[0], NETWORK_RECORDING.group)
-        results = solve_epochs(records, epoch_s=epoch_s)
+        registration: Counter[str] = Counter()
+        results = solve_epochs(records, epoch_s=epoch_s, counts=registration)
         estimates = [e for r in results for e in r.estimates]
         write_log(out / "estimates.jsonl", estimates)
         seconds: dict[str, float] = {"read": read_s}
-        counts: dict[str, int] = {}
+        counts: dict[str, int] = dict(registration)
         for r in results:
             for k, v in r.seconds.items():
                 seconds[k] = seconds.get(k, 0.0) + v

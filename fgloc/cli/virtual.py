@@ -13,6 +13,8 @@ from fgloc.cli.types import IntList, duration_option, seeds_of, seeds_option
 from fgloc.core.errors import ConfigError
 
 MAX_PEOPLE = 1_000  # in one camera simulation
+MAX_CURVE = 20  # points of the virtual-anchor curve
+MAX_VIRTUAL = 996  # the medium network's nodes that are not anchors
 VIEWS = {
     1: ((0.0, 0.0, 20.0, 15.0),),
     2: ((0.0, 0.0, 12.0, 15.0), (8.0, 0.0, 20.0, 15.0)),  # overlapping by 4 m
@@ -47,10 +49,18 @@ def bench_virtual(
     people: PeopleOpt = 12,
     nodes: NodesOpt = 6,
     pairs: PairsOpt = 1,
+    curve: Annotated[
+        str,
+        typer.Option(
+            help="virtual anchors over the medium network (Fig. 18b): counts, or '' for none"
+        ),
+    ] = "0,10,25,50,100",
+    curve_seeds: Annotated[IntList, seeds_option("the medium network's seeds")] = seeds_of("1-2"),
     config: CheckedConfigOpt = None,
 ) -> None:
     """Virtual-anchor registration per noise case and seed: registered, correct and FALSE
-    registrations, the share registered per window, and the error of the fixes."""
+    registrations, the share registered per window, and the error of the fixes; then the
+    medium network's error against the number of virtual anchors in the solve."""
     check_config(config)
     from fgloc.bench.virtual import TUNED_ON, format_virtual, virtual_bench
     from fgloc.sim.camera import CameraScenario
@@ -68,6 +78,18 @@ def bench_virtual(
         f"{duration:.0f} s, {window:.0f} s windows"
     )
     typer.echo(format_virtual(virtual_bench(list(seeds), scenario=sc, window_s=window), window))
+    if curve.strip():
+        from fgloc.bench.virtual_curve import format_curve, virtual_curve
+
+        try:
+            counts = [int(k) for k in curve.split(",")]
+        except ValueError as err:
+            raise ConfigError(f"--curve {curve!r}: counts separated by commas") from err
+        if len(counts) > MAX_CURVE or not all(0 <= k <= MAX_VIRTUAL for k in counts):
+            raise ConfigError(
+                f"--curve {curve!r}: at most {MAX_CURVE} counts, each 0 to {MAX_VIRTUAL}"
+            )
+        typer.echo(format_curve(virtual_curve(list(curve_seeds), counts)))
 
 
 def simulate_camera_cmd(

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import gtsam
@@ -28,7 +28,18 @@ from factors.attitude import attitude_factor
 from factors.peer import body_unit, peer_factor
 from fgloc.core.config import EstimatorConfig
 from fgloc.core.keys import pose_key
-from fgloc.core.records import Anchor, Attitude, Estimate, Peer, Record, mat3, record_time, vec3
+from fgloc.core.records import (
+    Anchor,
+    Attitude,
+    CameraTrack,
+    Estimate,
+    Fix,
+    Peer,
+    Record,
+    mat3,
+    record_time,
+    vec3,
+)
 from fgloc.systems.locate3d.frames import FrameHold
 from fgloc.systems.locate3d.incremental import Factor, grow_and_solve, polish, values_of
 from fgloc.systems.locate3d.initialize import decomposition_start, tilt_of
@@ -68,12 +79,15 @@ def solve_network(
     config = config or EstimatorConfig()
     counts: Counter[str] = Counter()
     clock = _Stages()
-    anchors = {r.id: np.asarray(r.xyz, dtype=float) for r in records if isinstance(r, Anchor)}
+    surveyed = {r.id: np.asarray(r.xyz, dtype=float) for r in records if isinstance(r, Anchor)}
     attitudes = {r.id: r for r in records if isinstance(r, Attitude)}
     tilt = {n: tilt_of(a.roll, a.pitch) for n, a in attitudes.items()}
     peers = _unique_links([r for r in records if isinstance(r, Peer)], counts)
     peers = _reciprocal_agreement([_in_view(p, fov_rad, counts) for p in peers], tilt, counts)
-    nodes = sorted({n for p in peers for n in (p.a, p.b)} | set(anchors))
+    ranged = {n for p in peers for n in (p.a, p.b)}
+    virtual = virtual_anchors(records, ranged - set(surveyed), counts)
+    anchors = {**{n: xyz for n, (xyz, _) in virtual.items()}, **surveyed}  # rigidity's view
+    nodes = sorted(ranged | set(surveyed))
     index = {n: i for i, n in enumerate(nodes)}
     key_of = {n: pose_key(index[n]) for n in nodes}
     state = determinacy(nodes, _links(peers), anchors.keys())
@@ -85,7 +99,7 @@ def solve_network(
     clock.lap("initialize")
     factors = _factors(peers, attitudes, index, config, counts)
     factors += _gauge(index, start, state)
-    priors = _anchor_priors(index, anchors, config)
+    priors = _anchor_priors(index, surveyed, config) + _virtual_priors(index, virtual)
     if previous is not None:
         solved, iterations = polish(factors + priors, values_of(start, key_of))
     else:
@@ -112,8 +126,8 @@ def solve_network(
     covs = _covariances(factors + priors, solved, nodes, key_of) if covariances else {}
     clock.lap("covariances")
     t = max((p.t for p in peers), default=0.0)
-    estimates = [_estimate(t, n, poses[n], covs.get(n), state) for n in nodes if n not in anchors]
-    _count_groups(state, anchors, estimates, counts)
+    estimates = [_estimate(t, n, poses[n], covs.get(n), state) for n in nodes if n not in surveyed]
+    _count_groups(state, surveyed, estimates, counts)
     return NetworkResult(estimates, counts, poses, state, clock.seconds)
 
 
@@ -167,11 +181,41 @@ def solve_epochs(
     config: EstimatorConfig | None = None,
     epoch_s: float = 1.0,
     hold_frames: bool = True,
+    counts: Counter[str] | None = None,
 ) -> list[NetworkResult]:
-    """A network that moves: its timed records in epochs of `epoch_s` (peers, attitudes),
-    each solved with the untimed ones (anchors) as an update from the epoch before; a
-    network without anchors kept in the frame of its first epoch (`FrameHold`; not
-    `hold_frames`: each epoch in the frame its gauge gives, as before issue 27)."""
+    """A network that moves: its timed records in epochs of `epoch_s` (peers, attitudes,
+    fixes), each solved with the untimed ones (anchors) as an update from the epoch before;
+    a network without anchors kept in the frame of its first epoch (`FrameHold`; not
+    `hold_frames`: each epoch in the frame its gauge gives, as before issue 27). Camera
+    tracks (`camera_track`) are registered to the nodes' solved trajectories
+    (`virtual.register_tracks`: the one error it must not make is a wrong node) and the
+    registered ones become `fix` records, virtual anchors: then every epoch is solved
+    again with them. What the registration did goes into `counts`."""
+    tracks = [r for r in records if isinstance(r, CameraTrack)]
+    rest: list[Record] = [r for r in records if not isinstance(r, CameraTrack)]
+    out = _solve_epochs(rest if tracks else records, config, epoch_s, hold_frames)
+    if not tracks:
+        return out
+    from fgloc.systems.locate3d.virtual import (
+        node_trajectories,
+        register_tracks,
+        virtual_anchor_fixes,
+    )
+
+    trajectories = node_trajectories(e for r in out for e in r.estimates)
+    registered = register_tracks(tracks, trajectories)
+    fixes = virtual_anchor_fixes(tracks, registered)
+    tally = counts if counts is not None else Counter()
+    tally["camera_track records"] += len(tracks)
+    tally["camera tracks registered to nodes (virtual anchors)"] += len(registered)
+    if not fixes:
+        return out
+    return _solve_epochs([*rest, *fixes], config, epoch_s, hold_frames)
+
+
+def _solve_epochs(
+    records: list[Record], config: EstimatorConfig | None, epoch_s: float, hold_frames: bool
+) -> list[NetworkResult]:
     static = [r for r in records if record_time(r) is None]
     epochs: dict[int, list[Record]] = {}
     for r in records:
@@ -350,6 +394,52 @@ def _anchor_priors(
             (a,),
         )
         for a, xyz in anchors.items()
+    ]
+
+
+def virtual_anchors(
+    records: Sequence[Record], nodes: set[str], counts: Counter[str]
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each node's `fix` records (a camera's registered track, a GPS: Locate3D's virtual
+    anchors) as one position and σ per axis: the σ-weighted mean of its fixes, its σ the
+    fixes' typical σ (not shrunk by their number: a camera's errors along one track are
+    not independent). Fixes of nodes no peer record ranges, and `camera_track` records (to
+    be registered first: `fgloc.systems.locate3d.virtual`), are counted and not used."""
+    by_node: dict[str, list[Fix]] = {}
+    for r in records:
+        if isinstance(r, Fix):
+            if r.id in nodes:
+                by_node.setdefault(r.id, []).append(r)
+            else:
+                counts["unused: fix of a node no peer record ranges (or of an anchor)"] += 1
+        elif isinstance(r, CameraTrack):
+            counts["unused: camera_track (register it to a node first: fgloc bench virtual)"] += 1
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for n, fixes in sorted(by_node.items()):
+        xyz = np.array([f.xyz for f in fixes], dtype=float)
+        sigma = np.array([np.broadcast_to(np.asarray(f.sigma, float), 3) for f in fixes])
+        w = 1.0 / np.maximum(sigma, 1e-6) ** 2
+        out[n] = (np.sum(w * xyz, axis=0) / np.sum(w, axis=0), np.sqrt(np.mean(sigma**2, axis=0)))
+    if out:
+        counts["nodes held by fix records (virtual anchors)"] += len(out)
+        counts["fix records used"] += sum(len(f) for f in by_node.values())
+    return out
+
+
+def _virtual_priors(
+    index: dict[str, int], virtual: Mapping[str, tuple[np.ndarray, np.ndarray]]
+) -> list[Factor]:
+    """Virtual anchors' positions as priors on their poses' translations, with their σ."""
+    return [
+        (
+            gtsam.PoseTranslationPrior3D(
+                pose_key(index[n]),
+                gtsam.Pose3(gtsam.Rot3(), xyz),
+                gtsam.noiseModel.Diagonal.Sigmas(np.maximum(sigma, 1e-3)),
+            ),
+            (n,),
+        )
+        for n, (xyz, sigma) in virtual.items()
     ]
 
 
