@@ -30,19 +30,36 @@ def test_a_node_heard_directly_is_hop1_even_when_also_heard_through_others() -> 
     assert est.update(1.0, {"uav"}, set()) == {"a": 1, "b": 1}
 
 
-def test_old_links_are_forgotten_and_a_flapping_node_is_counted() -> None:
+def test_a_link_heard_one_round_in_two_is_kept_and_a_silent_one_dropped() -> None:
     # one round at a time, the window shorter than two rounds
     est = HopEstimator(window_s=0.1)
     seen = []
-    for k in range(10):
+    for k in range(30):
         t = k / 6
         est.heard(t, "uav", "a")
         est.heard(t, "a", "b")
-        if k % 2 == 0:
+        if k % 2 == 0 and k < 20:
+            est.heard(t, "uav", "b")  # at the edge of reach, then out of it
+        seen.append(est.update(t, {"uav"}, set())["b"])
+    assert seen[:20] == [1] * 20  # before: 1, 2, 1, 2, ... (19 changes)
+    # b's link was heard half the time: gone once silence that long is below 1 %
+    # ((1 - p)^s < 0.01 with p about 0.5: seven rounds after its last range at round 18)
+    assert seen[-1] == 2 and 1 not in seen[27:]
+    assert est.changes["b"] == 1 and est.changes["a"] == 0
+
+
+def test_a_link_heard_every_round_is_dropped_after_a_round_or_two_of_silence() -> None:
+    est = HopEstimator(window_s=0.1)
+    seen = []
+    for k in range(40):
+        t = k / 6
+        est.heard(t, "uav", "a")
+        est.heard(t, "a", "b")
+        if k < 30:
             est.heard(t, "uav", "b")
         seen.append(est.update(t, {"uav"}, set())["b"])
-    assert seen == [1, 2] * 5
-    assert est.changes["b"] == 9 and est.changes["a"] == 0
+    assert seen[:30] == [1] * 30
+    assert seen[33:] == [2] * 7  # rate near 0.95: gone within three silent rounds
 
 
 def test_offline_hops_annotate_each_estimate_at_its_round(tmp_path: Path) -> None:

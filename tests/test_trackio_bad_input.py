@@ -44,10 +44,10 @@ def test_a_beacon_that_goes_silent_is_reported_and_the_others_carry_on() -> None
     assert evaluate(late, sim.truth).by_group()["uav"].h_median < 0.6  # 0.54 m at a2d5962
 
 
-def test_a_node_that_changes_hop_all_the_time_is_tracked_and_its_flapping_counted() -> None:
-    """s1 unheard by the UAV every other second (hop2 then, through the other nodes); hops
-    come from the links of the last `online.hop_window_s`, so a flap shorter than that window
-    is not a change of hop."""
+def test_a_node_whose_uav_link_drops_out_every_other_second_keeps_its_hop() -> None:
+    """s1 unheard by the UAV every other second (hop2 then, through the other nodes, by the
+    window alone); its link's delivery rate says a second of silence is one a link in reach
+    keeps, so s1 stays hop1 (before: over 20 changes)."""
     sim = simulated_testbed(seed=2, duration_s=40.0)
     t0 = sim.scenario.t0_s
 
@@ -57,7 +57,7 @@ def test_a_node_that_changes_hop_all_the_time_is_tracked_and_its_flapping_counte
 
     summary = _run([r for r in sim.records if not flap(r)])
     s1 = next(s for s in summary.status if s.node_id == "s1")
-    assert s1.state == "tracking" and s1.hop_changes > 20
+    assert s1.state == "tracking" and s1.hop_changes <= 2
     mine = [e for e in summary.estimates if e.id == "s1" and e.t >= t0 + 10]
     assert {e.extra.get("hop") for e in mine} >= {1}
     assert evaluate(mine, sim.truth).by_group()["hop1-static"].h_median < 1.0

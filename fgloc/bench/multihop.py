@@ -49,6 +49,8 @@ class Row:
     hop_right: int = 0
     hop_total: int = 0
     hop_changes: int = 0
+    false_changes: int = 0  # of the estimates' hop, where the simulator's did not change
+    true_changes: int = 0  # of the simulator's hop, between a node's estimates
     node_minutes: float = 0.0
 
 
@@ -85,8 +87,50 @@ def _score(row: Row, sim: SimOutput, records: list[Record], config: EstimatorCon
     row.hop_right += right
     row.hop_total += total
     row.hop_changes += changes
+    false, true = _false_changes(estimates, sim.hops)
+    row.false_changes += false
+    row.true_changes += true
     indoor = sum(1 for n in sim.nodes if n.group != "uav")
     row.node_minutes += indoor * sim.scenario.duration_s / 60.0
+
+
+def _true_hop(
+    t: float,
+    node: str,
+    starts: dict[str, list[float]],
+    true_hops: dict[str, list[tuple[float, dict[str, int]]]],
+) -> int | None:
+    """The node's true hop at `t`: the smallest over the UAVs of its hop in their round."""
+    hops = []
+    for uav, rounds in true_hops.items():
+        k = bisect.bisect_right(starts[uav], t) - 1
+        if k >= 0 and node in rounds[k][1]:
+            hops.append(rounds[k][1][node])
+    return min(hops) if hops else None
+
+
+def _false_changes(
+    estimates: Sequence[Estimate], true_hops: dict[str, list[tuple[float, dict[str, int]]]]
+) -> tuple[int, int]:
+    """Between each node's consecutive estimates: how often the written hop changed while
+    the true hop did not (false), and how often the true hop changed (true)."""
+    starts = {uav: [t for t, _ in rounds] for uav, rounds in true_hops.items()}
+    by_node: dict[str, list[Estimate]] = defaultdict(list)
+    for e in estimates:
+        if e.extra.get("hop", 0) != 0:
+            by_node[e.id].append(e)
+    false = true = 0
+    for node, rows in by_node.items():
+        rows.sort(key=lambda e: e.t)
+        truth = [_true_hop(e.t, node, starts, true_hops) for e in rows]
+        for k in range(1, len(rows)):
+            if truth[k] is None or truth[k - 1] is None:
+                continue
+            if truth[k] != truth[k - 1]:
+                true += 1
+            elif rows[k].extra["hop"] != rows[k - 1].extra["hop"]:
+                false += 1
+    return false, true
 
 
 def _hop_agreement(
@@ -147,6 +191,7 @@ def format_multihop(rows: list[Row], seeds: Sequence[int], duration_s: float) ->
     columns = [Col("radio", 9, align="<"), Col("setup", 12, align="<")]
     columns += [Col(c, 14, ".2f") for c in CLASSES]
     columns += [Col("hop right", 11, ".1%"), Col("changes/node-min", 18, ".2f")]
+    columns += [Col("false/node-min", 16, ".2f"), Col("true/node-min", 15, ".2f")]
     lines = [
         [
             r.radio,
@@ -154,13 +199,17 @@ def format_multihop(rows: list[Row], seeds: Sequence[int], duration_s: float) ->
             *(np.median(r.errors[c]) if r.errors.get(c) else None for c in CLASSES),
             r.hop_right / r.hop_total if r.hop_total else None,
             r.hop_changes / max(r.node_minutes, 1e-9) if r.hop_total else None,
+            r.false_changes / max(r.node_minutes, 1e-9) if r.hop_total else None,
+            r.true_changes / max(r.node_minutes, 1e-9) if r.hop_total else None,
         ]
         for r in rows
     ]
     title = (
         f"Multi-hop and several UAVs, protocol rounds, seeds {seeds[0]}-{seeds[-1]}, "
         f"{duration_s:.0f} s each, online: horizontal median (m) per class; the share of "
-        "estimates whose hop is the round's true hop; hop changes per node-minute. re-fix: "
+        "estimates whose hop is the round's true hop; hop changes per node-minute, and of "
+        "those where the simulator's hop did not change (false); the simulator's own "
+        "changes (true). re-fix: "
         f"walking hop1 nodes in the {AFTER_S:.0f} s after true turns, with (on) and without "
         "(off) the hop2/hop3 nodes' ranges to them"
     )
