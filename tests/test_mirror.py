@@ -171,6 +171,18 @@ def test_straight_line_keeps_both_mirrors_without_a_region() -> None:
     assert ys == pytest.approx([-28.0, 8.0], abs=0.3)  # the node and its mirror through y = -10
 
 
+def test_a_waiting_node_says_what_resolves_the_mirror() -> None:
+    _, decision = _resolve(MirrorResolver(), _aperture("straight"), 3.0)
+    assert "the flight path is a straight line here" in decision.reason
+    assert "a `region` record in the log that allows one side only" in decision.reason
+    assert "a flight path that turns off the line" in decision.reason
+    everywhere = Region(((-100.0, -100.0), (100.0, -100.0), (100.0, 100.0), (-100.0, 100.0)), True)
+    resolver = MirrorResolver()
+    resolver.add_region(everywhere)
+    _, decision = _resolve(resolver, _aperture("straight"), 3.0)
+    assert decision.chosen is None and "the region 'region 1' allows both" in decision.reason
+
+
 def test_a_region_picks_the_side_of_the_building() -> None:
     resolver = MirrorResolver()
     resolver.add_region(Region(BUILDING, True, "building"))

@@ -170,7 +170,7 @@ class MirrorResolver:
             reason = (
                 "not localisable yet: ambiguous, two mirror hypotheses kept "
                 f"({_fmt(plus.world_p)} and {_fmt(minus.world_p)}; ln LR {llr:+.1f}, "
-                f"decides at +-{WALD_BOUND:.1f})"
+                f"decides at +-{WALD_BOUND:.1f}): {self._remedy(node_id, contradiction, spread)}"
             )
             return MirrorDecision(None, reason, report, contradiction)
         winner, loser = (plus, minus) if llr > 0 else (minus, plus)
@@ -182,6 +182,28 @@ class MirrorResolver:
             "t_decided": round(now, 3),
         }
         return MirrorDecision(_decided(winner), report=report | how, contradiction=contradiction)
+
+    def _remedy(self, node_id: str, contradiction: str | None, spread: float) -> str:
+        """What would let a waiting node enter: a region that allows one side only, or a
+        flight path that leaves its line (evidence counts from `GEOMETRY_CHI2` up)."""
+        if spread > GEOMETRY_CHI2:
+            return (
+                f"the flight path bends here (off_line_chi2 {spread:.2f} > {GEOMETRY_CHI2:.2f}): "
+                "each aperture of it adds evidence, more flight decides"
+            )
+        names = ", ".join(f"'{r.name}'" for r in self.regions if r.applies(node_id))
+        if contradiction is not None:
+            region = f"the region {names} contradicts the ranges (check its polygon); a "
+        elif names:
+            region = f"the region {names} allows both: a "
+        else:
+            region = "a "
+        return (
+            f"the flight path is a straight line here (off_line_chi2 {spread:.2f}, evidence "
+            f"counts above {GEOMETRY_CHI2:.2f}); to resolve it, {region}`region` record in the "
+            "log that allows one side only (the building's footprint, docs/mirror.md) or a "
+            "flight path that turns off the line"
+        )
 
     @staticmethod
     def _side(track: _Track, sol: LvSolution) -> float:
