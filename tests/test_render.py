@@ -32,17 +32,23 @@ LABEL_MARGIN_PX = 30
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """`fgloc demo` as a user runs it: its recording, estimates and truth; the first 35 s of
-    its 120 (the pictures are at TIMES_S)."""
+def demo_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    """`fgloc demo` as a user runs it: its folder (recording, estimates and truth) and what
+    it printed; the first 35 s of its 120 (the pictures are at TIMES_S)."""
     out = tmp_path_factory.mktemp("demo")
-    subprocess.run(
+    done = subprocess.run(
         [sys.executable, "-m", "fgloc", "demo", "--out", str(out), "--duration-s", "35"],
         check=True,
         capture_output=True,
+        text=True,
         timeout=300,
     )
-    return out
+    return out, done.stdout
+
+
+@pytest.fixture(scope="module")
+def demo(demo_run: tuple[Path, str]) -> Path:
+    return demo_run[0]
 
 
 @pytest.fixture(scope="module")
@@ -162,6 +168,18 @@ def test_snapshot_writes_the_view_at_a_time_and_refuses_one_outside(
         [*cli, "--at", "1000", "--out", str(png)], capture_output=True, text=True, timeout=120
     )
     assert outside.returncode == 2 and "outside the recording" in outside.stderr
+
+
+def test_the_snapshot_the_demo_suggests_works_as_printed(demo_run: tuple[Path, str]) -> None:
+    """Its --at-s lies inside the recording (it said 60 s of a 35 s run)."""
+    demo, said = demo_run
+    (line,) = [s for s in said.splitlines() if s.startswith("a picture of it: fgloc snapshot ")]
+    args = line.removeprefix("a picture of it: fgloc ").split()
+    done = subprocess.run(
+        [sys.executable, "-m", "fgloc", *args], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert (demo / "snapshot.png").is_file()
 
 
 def test_the_recording_opens_at_its_start_paused(demo: Path) -> None:

@@ -202,6 +202,7 @@ def smooth(
 
 
 PEEK_RECORDS = 100_000  # read ahead for a measurement the tracker uses, at most
+SNAPSHOT_AT_S = 60.0  # the demo's suggested picture (README's), or half a shorter run
 
 OriginOpt = Annotated[
     str | None,
@@ -383,4 +384,5 @@ def demo(
     if rerun == RerunMode.save:
         rrd = out / "recording.rrd"
         typer.echo(f"Rerun recording -> {rrd} (open with: rerun {rrd})")
-        typer.echo(f"a picture of it: fgloc snapshot {rrd} --at-s 60 --out {out}")
+        at_s = span[0] + min(SNAPSHOT_AT_S, duration / 2.0)  # inside the recording's time
+        typer.echo(f"a picture of it: fgloc snapshot {rrd} --at-s {at_s:g} --out {out}")

@@ -327,8 +327,8 @@ def snapshot(
         timeline = viewer.open(recording)
         if not timeline.start_s <= at_s <= timeline.end_s:
             raise ConfigError(
-                f"--at {at_s:g} is outside the recording's {timeline.name} "
-                f"({timeline.start_s:g} to {timeline.end_s:g} s)"
+                f"--at-s {at_s:g} is outside the recording's {timeline.name} "
+                f"({timeline.start_s:g} to {timeline.end_s:g} s): give a time in it"
             )
         viewer.seek(timeline.name, at_s)
         out.write_bytes(viewer.screenshot(view))
