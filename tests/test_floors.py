@@ -4,6 +4,7 @@ simulated sweep, a sweep that misses a floor, bad input, and the CLI."""
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,7 @@ from fgloc.core.records import Altitude, Anchor, Range
 from fgloc.systems.trackio.floors import (
     Building,
     FloorFinder,
+    _missed_by,
     floor_probabilities,
     heights_from,
     with_floor,
@@ -89,8 +91,28 @@ def test_a_sweep_that_misses_the_top_floor_leaves_it_undetermined() -> None:
     assert all(report.nodes[n].floor is None for n in top)
     reached = [report.nodes[n] for n in top if report.nodes[n].fit is not None]
     assert reached and all("did not pass its height" in v.reason for v in reached)
+    for v in reached:  # the margin that decided it, and how much higher to sweep
+        said = re.search(
+            r"ranged it from ([\d.]+) to ([\d.]+) m; it must pass it by 1 sigma \(([\d.]+) m\) "
+            r"either way: sweep up to at least ([\d.]+) m \(([\d.]+) m higher\)$",
+            v.reason,
+        )
+        assert said is not None, v.reason
+        hi, margin, target, more = (float(x) for x in said.groups()[1:])
+        assert margin == pytest.approx(v.sigma_z_m, abs=0.05) and more > 0.0
+        assert target == pytest.approx(hi + more, abs=0.11)
+        assert target >= (v.z_m or 0.0) + margin - 0.1
     others = [n for n, k in sim.floor_of.items() if k < 2 and report.nodes[n].floor is not None]
     assert len(others) >= 4 and all(report.nodes[n].floor == sim.floor_of[n] for n in others)
+
+
+def test_a_missed_height_says_how_much_lower_to_sweep_or_nothing_when_passed() -> None:
+    assert _missed_by(5.0, 1.0, 5.5, 20.0) == (
+        "it must pass it by 1 sigma (1.0 m) either way: sweep down to at most 4.0 m (1.5 m lower)"
+    )
+    assert _missed_by(5.0, 1.0, 4.0, 6.0) == ""  # exactly a sigma each way passes
+    both = _missed_by(5.0, 1.0, 4.5, 5.5)
+    assert "up to at least 6.0 m (0.5 m higher) and down to at most 4.0 m (0.5 m lower)" in both
 
 
 def test_no_uav_in_the_log_is_a_config_error() -> None:

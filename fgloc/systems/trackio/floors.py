@@ -312,10 +312,11 @@ class FloorFinder:
         )
         result.fit = best
         lo, hi = float(data.world_c[:, 2].min()), float(data.world_c[:, 2].max())
-        if not (lo + PASS_SIGMAS * best.sigma_z_m <= best.z_m <= hi - PASS_SIGMAS * best.sigma_z_m):
+        missed = _missed_by(best.z_m, best.sigma_z_m, lo, hi)
+        if missed:
             result.reason = (
                 f"the sweep did not pass its height: fitted {best.z_m:.1f} +- "
-                f"{best.sigma_z_m:.1f} m, the UAV ranged it from {lo:.1f} to {hi:.1f} m"
+                f"{best.sigma_z_m:.1f} m, the UAV ranged it from {lo:.1f} to {hi:.1f} m; " + missed
             )
             return result
         if probs[k] < self.min_prob:
@@ -339,6 +340,30 @@ class FloorFinder:
             if fit is not None and not any(abs(fit.z_m - f.z_m) < DISTINCT_M for f in out):
                 out.append(fit)
         return out
+
+
+def _missed_by(z_m: float, sigma_m: float, lo_m: float, hi_m: float) -> str:
+    """ "" if the UAV's heights `lo_m`..`hi_m` pass the fitted height by `PASS_SIGMAS` sigmas
+    either way, else the margin it needed and how much higher / lower to sweep."""
+    margin = PASS_SIGMAS * sigma_m
+    needs = []
+    if z_m + margin > hi_m:
+        up = _decimetres_up(z_m + margin - hi_m)
+        needs.append(f"up to at least {hi_m + up:.1f} m ({up:.1f} m higher)")
+    if z_m - margin < lo_m:
+        down = _decimetres_up(lo_m - z_m + margin)
+        needs.append(f"down to at most {lo_m - down:.1f} m ({down:.1f} m lower)")
+    if not needs:
+        return ""
+    return (
+        f"it must pass it by {PASS_SIGMAS:g} sigma ({margin:.1f} m) either way: "
+        f"sweep {' and '.join(needs)}"
+    )
+
+
+def _decimetres_up(m: float) -> float:
+    """`m` rounded up to the decimetre the messages print (never 0.0 for a miss)."""
+    return max(float(np.ceil(m * 10.0 - 1e-9)), 1.0) / 10.0
 
 
 def _with_common(fit: HeightFit, var_z: float) -> HeightFit:
