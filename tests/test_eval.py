@@ -37,6 +37,21 @@ def test_coverage_counts_the_time_a_node_is_tracked() -> None:
     assert "walking" in format_table(evaluate(ests, _truth()))
 
 
+def test_anchors_are_left_out_of_coverage_and_counted() -> None:
+    """A Locate3D truth holds its anchors too: not estimated, not uncovered (it said 57 %)."""
+    anchor = [Truth(float(t), "a1", (0.0, 0.0, 2.0), group="static") for t in np.arange(0, 10, 0.1)]
+    truth = [*_truth(), *anchor]
+    ests = [Estimate(float(t), "still", (5.0, 5.0, 1.0)) for t in np.arange(0, 10, 0.1)]
+    assert evaluate(ests, truth, (0.0, 9.9)).by_group()["static"].coverage == pytest.approx(0.5)
+    result = evaluate([*ests, Estimate(1.0, "a1", (0, 0, 2))], truth, (0.0, 9.9), anchors={"a1"})
+    static = result.by_group()["static"]
+    assert static.coverage == pytest.approx(1.0) and static.nodes == 1 and static.estimates == 100
+    assert result.anchors_left_out == 1 and result.no_truth == 0
+    assert "left out, anchors (not estimated, not counted in coverage): 1 nodes" in format_table(
+        result
+    )
+
+
 def test_groups_are_guessed_from_motion_without_labels() -> None:
     truth = [Truth(t.t, t.id, t.xyz) for t in _truth()]
     res = evaluate([], truth).by_group()

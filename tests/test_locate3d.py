@@ -377,6 +377,14 @@ def test_cli_simulates_and_locates_a_network(tmp_path: Path) -> None:
     assert status["bad_lines"][0]["line"] > 0
     res = runner.invoke(app, ["eval", str(out / "estimates.jsonl"), str(sim_dir / "truth.jsonl")])
     assert res.exit_code == 0, res.output
+    assert "anchors (not estimated, not counted in coverage): 3 nodes" in res.output  # the truth's
+    cover = [line.split()[-1] for line in res.output.splitlines()[2:4]]
+    assert cover == ["100.0%", "100.0%"]  # the anchors no longer count as never covered (57 %)
+    bare = tmp_path / "truth-only.jsonl"  # truth without the anchors: the log names them
+    lines = (sim_dir / "truth.jsonl").read_text().splitlines()
+    bare.write_text("".join(f"{line}\n" for line in lines if '"anchor"' not in line))
+    args = ["eval", str(out / "estimates.jsonl"), str(bare), "--log", str(sim_dir / "log.jsonl")]
+    assert "coverage): 3 nodes" in runner.invoke(app, args).output
     strict = runner.invoke(
         app, ["network", str(sim_dir / "log.jsonl"), "--out", str(out), "--strict"]
     )

@@ -4,8 +4,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import typer
 
@@ -22,6 +23,9 @@ from fgloc.cli.types import (
 )
 from fgloc.core.errors import ConfigError
 from fgloc.viz.base import RerunMode
+
+if TYPE_CHECKING:
+    from fgloc.core.records import Anchor, Record
 
 
 def network_cmd(
@@ -52,7 +56,7 @@ def network_cmd(
     import time
     from collections import Counter
 
-    from fgloc.core.records import Measure, Peer, Record
+    from fgloc.core.records import Measure, Peer
     from fgloc.io.logformat import read_log, write_log
     from fgloc.io.names import ESTIMATES, NETWORK_RECORDING
     from fgloc.io.outputs import claim_file, json_document, output_folder, write_text_atomic
@@ -203,7 +207,8 @@ def simulate_locate3d_cmd(
         if scenario == "small":
             anchors = 3 if anchors is None else anchors
             sim = small_scenario(seed, 10, anchors, profile, epochs, walkers)
-            for name, rows in (("log.jsonl", sim.records), ("truth.jsonl", sim.truth)):
+            truth: list[Record] = [*_anchors(sim.records), *sim.truth]
+            for name, rows in (("log.jsonl", sim.records), ("truth.jsonl", truth)):
                 folder.add(name, group)
                 write_log(out / name, rows)
             typer.echo(
@@ -235,13 +240,22 @@ def simulate_locate3d_cmd(
             write_log(out / "plan.jsonl", plan.measures)
             chosen = [(m.a, m.b) for m in plan.measures]
         records = sc.records(chosen)
-        for name, rows in (("log.jsonl", records), ("truth.jsonl", sc.truth())):
+        truth = [*_anchors(records), *sc.truth()]
+        for name, rows in (("log.jsonl", records), ("truth.jsonl", truth)):
             folder.add(name, group)
             write_log(out / name, rows)
     typer.echo(
         f"{scenario}: {len(sc.names)} nodes, {len(candidates)} feasible links, "
         f"{len(chosen) if chosen is not None else len(candidates)} measured -> {out}"
     )
+
+
+def _anchors(records: Iterable[Record]) -> list[Anchor]:
+    """The anchor records of a simulated log, for its truth file too: `fgloc eval` leaves
+    those nodes out (they are not estimated) rather than counting them as never covered."""
+    from fgloc.core.records import Anchor
+
+    return [r for r in records if isinstance(r, Anchor)]
 
 
 def bench_locate3d_cmd(

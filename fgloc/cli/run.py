@@ -332,13 +332,19 @@ def eval_cmd(
     estimates: Annotated[Path, typer.Argument(metavar="ESTIMATES", help="estimates.jsonl")],
     truth: Annotated[Path, typer.Argument(metavar="TRUTH", help="truth.jsonl")],
     align: Annotated[AlignMode, typer.Option(help=ALIGN_HELP)] = AlignMode.none,
+    log: Annotated[
+        Path | None,
+        typer.Option(help="the log the estimates came from: its anchors are left out too"),
+    ] = None,
     config: CheckedConfigOpt = None,
 ) -> None:
     """Median, p75 and p90 error (horizontal and 3-D) and coverage per class of node.
 
-    With --align, each frame's fitted transform (or why it could not be fitted) comes first."""
+    Anchors (the anchor records in TRUTH, and in --log) are not estimated: they are left out
+    of the table and of coverage, and counted. With --align, each frame's fitted transform
+    (or why it could not be fitted) comes first."""
     check_config(config)
-    from fgloc.core.records import Estimate, Truth
+    from fgloc.core.records import Anchor, Estimate, Truth
     from fgloc.eval.align import align_estimates, format_fits
     from fgloc.eval.metrics import evaluate, format_table
     from fgloc.io.logformat import read_log
@@ -347,13 +353,16 @@ def eval_cmd(
     truth_records, _ = read_log(truth)
     ests = [r for r in est_records if isinstance(r, Estimate)]
     truths = [r for r in truth_records if isinstance(r, Truth)]
+    anchors = {r.id for r in truth_records if isinstance(r, Anchor)}
+    if log is not None:
+        anchors |= {r.id for r in read_log(log)[0] if isinstance(r, Anchor)}
     span = (min(r.t for r in truths), max(r.t for r in truths)) if truths else None
     if est_report.bad:
         typer.echo(est_report.summary())
     if align != AlignMode.none:
         ests, fits = align_estimates(ests, truths, align)
         typer.echo(format_fits(fits, align))
-    typer.echo(format_table(evaluate(ests, truths, span)))
+    typer.echo(format_table(evaluate(ests, truths, span, anchors=anchors)))
 
 
 def demo(

@@ -9,7 +9,8 @@ horizontal (x, y block of P; chi-square with 2 degrees of freedom, mean 2) and 3
 mean 3), and the share of truths inside the 95 % ellipse (NEES below 5.991, resp. 7.815).
 An honest estimator gets about 95 % and a mean NEES near 2 (3); an overconfident one less
 and more. Estimates without a usable `cov` (absent, not finite, not positive definite) are
-left out of these numbers and counted.
+left out of these numbers and counted. Anchors (`anchors`: the ids of `anchor` records) are
+not estimated: their truth is left out of every class and of coverage, and counted.
 
 Heading: where an estimate has an orientation (`rpy`, else `yaw`) and its node's truth has a
 `yaw` (interpolated along the shorter arc), the absolute heading error, median and p90 in
@@ -19,7 +20,7 @@ degrees per class. Estimates of nodes that have no truth at all are skipped and 
 from __future__ import annotations
 
 from collections import Counter, defaultdict
-from collections.abc import Iterable
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -70,6 +71,7 @@ class EvalResult:
     nees_3d: dict[str, np.ndarray] = field(default_factory=dict)
     no_truth: int = 0  # estimates skipped: their node has no truth
     no_truth_nodes: int = 0
+    anchors_left_out: int = 0  # nodes with truth left out: anchors, not estimated
 
     def by_group(self) -> dict[str, ClassStats]:
         return {c.group: c for c in self.classes}
@@ -128,13 +130,19 @@ def evaluate(
     truth: Iterable[Truth],
     span: tuple[float, float] | None = None,
     tolerance_s: float = COVERAGE_TOLERANCE_S,
+    anchors: Collection[str] = (),
 ) -> EvalResult:
     """Per-group median, p75, p90 and RMS error (horizontal and 3-D), coverage, and the
-    consistency of the estimates' covariances."""
+    consistency of the estimates' covariances; the `anchors` left out (module docstring)."""
     tracks = truth_tracks(truth)
+    left_out = [n for n in tracks if n in anchors]
+    for node_id in left_out:
+        del tracks[node_id]
     per_node: dict[str, list[Estimate]] = defaultdict(list)
     no_truth: Counter[str] = Counter()
     for est in estimates:
+        if est.id in anchors:
+            continue
         if est.id in tracks:
             per_node[est.id].append(est)
         else:
@@ -143,6 +151,7 @@ def evaluate(
     for node_id, track in tracks.items():
         groups[track.group].append(node_id)
     result = EvalResult([], no_truth=no_truth.total(), no_truth_nodes=len(no_truth))
+    result.anchors_left_out = len(left_out)
     for group, node_ids in sorted(groups.items()):
         pairs = [(tracks[n], per_node.get(n, [])) for n in node_ids]
         diff, covs = _errors(pairs)
@@ -283,6 +292,9 @@ def format_table(result: EvalResult) -> str:
     if result.no_truth:
         n, ids = result.no_truth, result.no_truth_nodes
         rows += ["", f"skipped, no truth for their node: {n} estimates ({ids} node ids)"]
+    if result.anchors_left_out:
+        n = result.anchors_left_out
+        rows += ["", f"left out, anchors (not estimated, not counted in coverage): {n} nodes"]
     return "\n".join(rows)
 
 
