@@ -30,7 +30,9 @@ def sim_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_simulate_writes_log_truth_and_scenario(sim_dir: Path) -> None:
     assert (sim_dir / "log.jsonl").stat().st_size > 0
     assert (sim_dir / "truth.jsonl").stat().st_size > 0
-    assert json.loads((sim_dir / "scenario.json").read_text())["duration_s"] == 25
+    scenario = json.loads((sim_dir / "scenario.json").read_text())
+    assert scenario["duration_s"] == 25 and "round_hz" not in scenario  # 6 Hz, ran at 4.4
+    assert scenario["round_hz_nominal"] == 6.0 and 4.0 < scenario["round_hz_achieved"] < 5.0
 
 
 def test_track_writes_estimates_tum_files_status_and_a_recording(

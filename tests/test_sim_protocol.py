@@ -3,6 +3,8 @@ UAVs, and the hops the pipeline writes against the simulator's own."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from fgloc.bench.multihop import _hop_agreement
@@ -32,6 +34,20 @@ def test_protocol_rounds_last_as_long_as_their_schedule_and_follow_it() -> None:
     assert len({r.t for r in first}) == 1  # one FINAL closes every range of the UAV's block
     hop1 = {r.b for r in first if not r.b.startswith("beacon")}
     assert hop1 == {n for n, h in sim.hops["uav"][0][1].items() if h == 1}
+
+
+def test_scenario_json_says_the_rate_the_rounds_ran_at_and_the_nominal_one() -> None:
+    """It said round_hz 6.0 of rounds that ran at 4.4 a second."""
+    for ranging, uavs in (("protocol", 2), ("fixed", 1)):
+        sim = simulate_trackio(TrackioScenario(seed=2, duration_s=4.0, ranging=ranging, uavs=uavs))
+        said = json.loads(sim.scenario_json())
+        assert "round_hz" not in said and said["round_hz_nominal"] == 6.0
+        per_uav = [len(r) / 4.0 for r in sim.hops.values()] or [sim.stats["rounds"] / 4.0]
+        assert said["round_hz_achieved"] == round(float(np.mean(per_uav)), 3)
+        assert (said["round_hz_achieved"] < 5.0) == (ranging == "protocol")
+        assert set(said) - {"round_hz_nominal", "round_hz_achieved"} == set(
+            sim.scenario.model_dump()
+        ) - {"round_hz"}
 
 
 def test_hop2_ranges_ride_on_the_next_round_and_arrive_in_order() -> None:

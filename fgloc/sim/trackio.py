@@ -86,6 +86,26 @@ class SimOutput:
     hops: dict[str, list[tuple[float, dict[str, int]]]] = field(default_factory=dict)
     round_latencies_s: list[float] = field(default_factory=list)
 
+    def round_hz_achieved(self) -> float:
+        """Rounds a second each UAV ran, the mean over UAVs: under the protocol a round lasts
+        as long as its schedule, so fewer than the scenario's `round_hz`; fixed: that rate."""
+        if not self.hops:  # fixed rounds: the count is every UAV's
+            return self.stats.get("rounds", 0) / self.scenario.duration_s
+        return float(np.mean([len(r) for r in self.hops.values()])) / self.scenario.duration_s
+
+    def scenario_json(self) -> str:
+        """`scenario.json`: the scenario, its `round_hz` written as `round_hz_nominal` (the
+        most rounds a second, as set) next to `round_hz_achieved` (as simulated)."""
+        fields = self.scenario.model_dump(mode="json")
+        out = {k: v for k, v in fields.items() if k != "round_hz"}
+        at = list(fields).index("round_hz")
+        rates = {
+            "round_hz_nominal": fields["round_hz"],
+            "round_hz_achieved": round(self.round_hz_achieved(), 3),
+        }
+        items = list(out.items())
+        return json.dumps(dict(items[:at] + list(rates.items()) + items[at:]), indent=2) + "\n"
+
 
 class _Clock:
     """Arrival-ordered record buffer: records are emitted in the order they reach the station.
@@ -394,7 +414,7 @@ def write_simulation(out: SimOutput, out_dir: Path) -> tuple[Path, Path]:
     with own_files(out_dir, TRACKIO_SIMULATION):  # fgloc's earlier ones replaced, no others
         write_log(log_path, out.records)
         write_log(truth_path, out.truth)
-        (out_dir / "scenario.json").write_text(out.scenario.model_dump_json(indent=2) + "\n")
+        (out_dir / "scenario.json").write_text(out.scenario_json())
         with (out_dir / "labels.jsonl").open("w", encoding="utf-8") as f:
             for label in out.labels:
                 row = {"type": "range_label", **_rounded(dataclasses.asdict(label))}
