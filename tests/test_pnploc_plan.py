@@ -27,6 +27,7 @@ from fgloc.systems.pnploc.floorplan import (
     write_floor_plan_json,
 )
 from fgloc.systems.pnploc.plan import (
+    MIN_MOVE_M,
     Thresholds,
     advise_at,
     advise_measured,
@@ -184,6 +185,48 @@ def test_advice_from_noise_free_ranges_equals_advice_from_the_position(tmp_path:
     assert measured.world_p == pytest.approx(spot, abs=1e-6)
     assert measured.move is not None and from_position.move is not None
     assert measured.move.world_p_to == pytest.approx(from_position.move.world_p_to)
+
+
+def test_a_spot_found_wanting_is_told_a_real_move_or_that_no_better_place_was_found(
+    tmp_path: Path,
+) -> None:
+    """It said "not a good place" and then "move 0.0 m": the technician's power fell short
+    where the plan predicted a pass, and the nearest feasible cell was the spot's own."""
+    plan, log = tmp_path / "open.json", tmp_path / "tech.jsonl"
+    write_floor_plan_json(plan, OPEN)
+    spot = np.array([24.5, 1.5, 2.2])  # a 1 m cell's centre, by the apex below A1-A2
+    dist = {k: float(np.linalg.norm(spot - v)) for k, v in TRIANGLE.items()}
+    write_log(log, [Range(0.0, "T", k, r, None, -80.0) for k, r in dist.items()])
+    args = ["plan", "anchors", "--plan", str(plan), "--measured", str(log), "--tech", "T"]
+    result = CliRunner().invoke(_cli(), [*args, "--t1", "1", "--cell-m", "1"])
+    assert result.exit_code == 0, result.output
+    assert "not a good place" in result.output and "  move " not in result.output
+    said = "no better place found: no spot of the floor plan passes once its power is shifted"
+    assert said in result.output and "against the plan's prediction; relax" in result.output
+    # without a map the move is to the apex of A1-A2: here, so no move either
+    at_apex = np.array(APEX_BELOW)
+    r = {k: float(np.linalg.norm(at_apex - v)) for k, v in TRIANGLE.items()}
+    advice = advise_measured(r, dict.fromkeys(TRIANGLE, -80.0), TRIANGLE, LOOSE, z_m=2.2)
+    assert not advice.feasible and advice.move is None
+    assert advice.no_move.startswith("no better place found: the equilateral apex of A1-A2 is")
+
+
+def test_a_move_from_measured_power_carries_its_shortfall_to_the_map() -> None:
+    space = SPACES["building-k"]()
+    the_map = plan_map(space, space.anchors, Thresholds(), cell_m=1.0)
+    p = np.array([10.0, 10.0, 2.2])
+    ranges = {k: float(np.linalg.norm(p - np.array(v))) for k, v in space.anchors.items()}
+    rx = {
+        k: float(predicted_rx_dbm(p, np.array(v), space.walls)[0]) - 3.0
+        for k, v in space.anchors.items()
+    }
+    args = (ranges, rx, space.anchors, Thresholds(), space.walls, the_map.nearest_feasible, 2.2)
+    advice = advise_measured(*args)
+    assert advice.t3_offset_db == pytest.approx(-3.0) and advice.move is not None
+    to = advice.move.world_p_to
+    ix, iy = int(np.argmin(abs(the_map.xs - to[0]))), int(np.argmin(abs(the_map.ys - to[1])))
+    assert the_map.t3_dbm[iy, ix] - 3.0 >= Thresholds().t3_dbm  # as measured, not as predicted
+    assert advice.move.distance_m >= MIN_MOVE_M
 
 
 def test_measured_input_errors_are_typed() -> None:

@@ -152,8 +152,8 @@ def format_advice(advice: Advice) -> str:
             f"  move {move.distance_m:.1f} m {move.direction} (dx {move.dx_m:+.2f} m, "
             f"dy {move.dy_m:+.2f} m) to {_xyz(move.world_p_to)}: {move.source}"
         )
-    elif not advice.feasible:
-        rows.append("  no feasible spot to move to: relax the thresholds")
+    elif advice.no_move:
+        rows.append(f"  {advice.no_move}")
     return "\n".join(rows)
 
 

@@ -51,8 +51,11 @@ HALF_SQRT3 = math.sqrt(3.0) / 2.0
 MAX_GRID_SIDE = 1024
 GRID_CHUNK = 65_536
 Ranges = np.ndarray | float  # one value or many, elementwise
-FeasibleSpotFinder = Callable[[Point3], Point3 | None]
-"""The nearest feasible spot to a point (`PlanMap.nearest_feasible`); None if there is none."""
+FeasibleSpotFinder = Callable[[Point3, float], Point3 | None]
+"""The nearest feasible spot to a point, with the map's power shifted by the second argument
+(dB: what was measured against what the plan predicts; `PlanMap.nearest_feasible`); None if
+there is none."""
+MIN_MOVE_M = 0.05  # a move shorter than this (it prints as 0.0 m) is no move
 
 
 @dataclass(frozen=True)
@@ -102,7 +105,9 @@ class Advice:
     `apex_m` the distance from that pair's equilateral apex, `t2` the distance to `nearest`
     (m), `t3` the third-strongest power (dBm). `heard` are the anchors at or above T3,
     strongest first. `world_p` is the spot (given, or fitted to the ranges; None if they cannot fix
-    it); `move` is None when the spot is feasible or no target is known."""
+    it); `move` is None when the spot is feasible or no better spot is known, and then
+    `no_move` says why and what to do. `t3_offset_db` is the measured T3 less the plan's
+    prediction at the spot (0 for a spot judged by the plan), as the move's search took it."""
 
     t1: Check
     t2: Check
@@ -114,6 +119,8 @@ class Advice:
     heard: tuple[str, ...]
     world_p: Point3 | None = None
     move: Move | None = None
+    no_move: str = ""
+    t3_offset_db: float = 0.0
 
     @property
     def feasible(self) -> bool:
@@ -246,7 +253,12 @@ def advise_measured(
         known, {k: v for k, v in rx_dbm.items() if k in anchors}, anchors, edges, thresholds
     )
     spot = locate_from_ranges(known, anchors, z_m)
-    return advice if spot is None else _with_move(advice, spot, anchors, feasible_spot)
+    if spot is None:
+        why = "" if advice.feasible else "the ranges do not fix the spot (fewer than three): "
+        return dataclasses.replace(advice, no_move=why and why + "measure with three in range")
+    predicted = advise_at(spot, anchors, thresholds, walls).t3.value
+    offset = advice.t3.value - predicted if math.isfinite(advice.t3.value - predicted) else 0.0
+    return _with_move(advice, spot, anchors, feasible_spot, offset)
 
 
 def _with_move(
@@ -254,19 +266,43 @@ def _with_move(
     world_p: Point3,
     anchors: Mapping[str, Point3],
     feasible_spot: FeasibleSpotFinder | None,
+    t3_offset_db: float = 0.0,
 ) -> Advice:
-    """The advice at `world_p`, with a move when it is not feasible: to the finder's spot, or
-    without a finder to the apex of the pair that counts."""
+    """The advice at `world_p`, with a move when it is not feasible: to the finder's spot (its
+    power shifted by `t3_offset_db`), or without a finder to the apex of the pair that counts;
+    no move, and why, where that spot is none or this one."""
+    advice = dataclasses.replace(advice, world_p=world_p, t3_offset_db=t3_offset_db)
     if advice.feasible:
-        return dataclasses.replace(advice, world_p=world_p)
+        return advice
     if feasible_spot is not None:
-        target = feasible_spot(world_p)
+        target = feasible_spot(world_p, t3_offset_db)
         source = "the nearest feasible cell of the floor plan"
     else:
         target = equilateral_apex(world_p, anchors[advice.pair[0]], anchors[advice.pair[1]])
         source = f"the equilateral apex of {advice.pair[0]}-{advice.pair[1]}"
     move = None if target is None else Move(world_p, target, source)
-    return dataclasses.replace(advice, world_p=world_p, move=move)
+    if move is not None and move.distance_m >= MIN_MOVE_M:
+        return dataclasses.replace(advice, move=move)
+    return dataclasses.replace(advice, no_move=_no_move(move, source, t3_offset_db))
+
+
+def _no_move(move: Move | None, source: str, t3_offset_db: float) -> str:
+    """Why no spot is advised, and what to do."""
+    shifted = (
+        f" once its power is shifted by the {t3_offset_db:+.1f} dB measured here against the "
+        "plan's prediction"
+        if abs(t3_offset_db) >= 0.05
+        else ""
+    )
+    if move is None:
+        return (
+            f"no better place found: no spot of the floor plan passes{shifted}; relax the "
+            "thresholds"
+        )
+    return (
+        f"no better place found: {source} is this spot{shifted}; measure at another spot or "
+        "relax the thresholds"
+    )
 
 
 def equilateral_apex(world_p: Point3, world_p_a: Point3, world_p_b: Point3) -> Point3:

@@ -67,10 +67,16 @@ class PlanMap:
     thresholds: Thresholds
     candidate_z_m: float
 
-    def nearest_feasible(self, world_p: Point3) -> Point3 | None:
+    def nearest_feasible(self, world_p: Point3, t3_offset_db: float = 0.0) -> Point3 | None:
         """The centre of the feasible cell nearest `world_p` in plan view (at the candidate
-        height), or None when no cell is feasible."""
-        iy, ix = np.nonzero(self.feasible)
+        height), or None when no cell is feasible; with `t3_offset_db`, feasible with each
+        cell's T3 shifted by it (what was measured at a spot against the plan's prediction)."""
+        feasible = self.feasible
+        if t3_offset_db:
+            th = self.thresholds
+            passes = (self.t1_m <= th.t1_m) & (self.t2_m >= th.t2_m)
+            feasible = self.inside & passes & (self.t3_dbm + t3_offset_db >= th.t3_dbm)
+        iy, ix = np.nonzero(feasible)
         if len(ix) == 0:
             return None
         d2 = np.square(self.xs[ix] - world_p[0]) + np.square(self.ys[iy] - world_p[1])
