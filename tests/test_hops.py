@@ -62,6 +62,17 @@ def test_a_link_heard_every_round_is_dropped_after_a_round_or_two_of_silence() -
     assert seen[33:] == [2] * 7  # rate near 0.95: gone within three silent rounds
 
 
+def test_offline_hops_demote_a_node_whose_uav_link_stops() -> None:
+    records: list = [Fix(0.0, "uav", (0.0, 0.0, 8.0), 1.0)]  # type: ignore[type-arg]
+    for k in range(40):
+        t = k / 6
+        records += _ranges(t, [("uav", "a"), ("a", "b")] + ([("uav", "b")] if k < 10 else []))
+    ests = [Estimate(k / 6 + 0.01, "b", (0, 0, 0)) for k in range(40)]
+    _, out = hops_offline(records, ests, window_s=0.5, round_s=1 / 6)
+    hops = [e.extra["hop"] for e in out]
+    assert hops[:10] == [1] * 10 and hops[-20:] == [2] * 20
+
+
 def test_offline_hops_annotate_each_estimate_at_its_round(tmp_path: Path) -> None:
     records = [Fix(0.0, "uav", (0.0, 0.0, 8.0), 1.0)]
     records += _ranges(0.05, [("uav", "a"), ("a", "b")])

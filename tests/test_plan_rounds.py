@@ -13,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from fgloc.cli.main import app
+from fgloc.core.errors import ConfigError
 from fgloc.core.records import Attitude, Candidate, Peer
 from fgloc.sim.locate3d import FOV_RAD, Layout, NetworkScenario, network_scenario
 from fgloc.systems.locate3d.initialize import tilt_of
@@ -175,3 +176,36 @@ def test_cli_plans_measures_and_locates_in_two_rounds(tmp_path: Path) -> None:
     assert out.exit_code == 0, out.output
     status = json.loads((tmp_path / "n2" / "status.json").read_text())
     assert status["determined"] >= 0.9 * status["estimates"]
+
+
+def test_a_heading_from_identical_bearings_is_finite() -> None:
+    layout = {"a": np.zeros(3), "b": np.array([10.0, 0.0, 0.0]), "c": np.array([0.0, 10.0, 0.0])}
+    same = [Peer(0.0, "a", "b", 10.0, 0.2, 0.0, 0.1, 0.05)] * 3
+    heads = headings(layout, same + [Peer(0.0, "c", "a", 10.0, 0.1, 0.0, 0.1, 0.05)] * 3, {})
+    assert np.isclose(heads.yaw["a"], -0.2) and np.isclose(heads.yaw["c"], -np.pi / 2 - 0.1)
+    assert np.isfinite(heads.spread_rad)
+
+
+def test_measured_links_count_against_the_budget_and_unknown_ones_do_not() -> None:
+    sc = network_scenario(QUARTER, seed=6)
+    cands = _blind(sc)
+    first = first_round(cands, sc.anchors)
+    done = {tuple(sorted((m.a, m.b))) for m in first.measures}
+    plan = plan_edges(cands, sc.anchors, measured=done, links_per_node=2.0)
+    assert len(plan.measures) + len(done) <= 2.0 * len(sc.names)
+    assert not done & {tuple(sorted((m.a, m.b))) for m in plan.measures}
+    junk = plan_edges(cands, sc.anchors, measured={("a", "a"), ("q", "z")}, links_per_node=2.0)
+    alone = plan_edges(cands, sc.anchors, links_per_node=2.0)
+    assert [(m.a, m.b) for m in junk.measures] == [(m.a, m.b) for m in alone.measures]
+
+
+def test_a_measured_log_without_peers_is_refused(tmp_path: Path) -> None:
+    sim = tmp_path / "sim"
+    args = ["simulate", "locate3d", "--scenario", "medium", "--angles", "unknown"]
+    runner = CliRunner()
+    assert runner.invoke(app, [*args, "--out", str(sim)]).exit_code == 0
+    empty = tmp_path / "empty.jsonl"
+    empty.write_text('{"type": "anchor", "id": "n1", "xyz": [0, 0, 0]}\n')
+    cmd = ["plan", "edges", str(sim / "candidates.jsonl"), "--measured", str(empty)]
+    out = runner.invoke(app, [*cmd, "--out", str(tmp_path / "p")])
+    assert isinstance(out.exception, ConfigError) and "no peer records" in str(out.exception)

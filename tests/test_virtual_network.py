@@ -47,10 +47,7 @@ def test_fixes_and_tracks_it_cannot_use_are_counted() -> None:
     plain = solve_network(sim.records)
     result = solve_network(sim.records + extra)
     assert result.counts["unused: fix of a node no peer record ranges (or of an anchor)"] == 2
-    assert (
-        result.counts["unused: camera_track (register it to a node first: fgloc bench virtual)"]
-        == 1
-    )
+    assert result.counts["unused: camera_track (registered only over epochs: solve_epochs)"] == 1
     assert [e.xyz for e in result.estimates] == [e.xyz for e in plain.estimates]
 
 
@@ -84,4 +81,5 @@ def test_the_medium_networks_error_falls_with_virtual_anchors() -> None:
     none, fifty = points
     assert fifty.used == 50 and none.used == 0
     assert np.median(fifty.error_m) < 0.8 * np.median(none.error_m)
-    assert "virtual" in format_curve(points)
+    text = format_curve(points).splitlines()
+    assert [line.split()[0] for line in text[-2:]] == ["0", "50"]

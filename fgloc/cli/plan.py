@@ -324,7 +324,7 @@ def edges_cmd(
     check_config(config)
     import numpy as np
 
-    from fgloc.core.records import Anchor, Candidate, Estimate
+    from fgloc.core.records import Anchor, Candidate, Estimate, Peer
     from fgloc.io.logformat import read_log, write_log
     from fgloc.systems.locate3d.plan import plan_edges
     from fgloc.systems.locate3d.rounds import angles_unknown, first_round, next_round
@@ -332,7 +332,12 @@ def edges_cmd(
     records, report = read_log(candidates, strict=strict)
     if anchors is not None:
         records += read_log(anchors, strict=strict)[0]
-    earlier = [r for path in measured or [] for r in read_log(path, strict=strict)[0]]
+    earlier = []
+    earlier_bad = 0
+    for path in measured or []:
+        more, part = read_log(path, strict=strict)
+        earlier += more
+        earlier_bad += part.bad
     world_p = None
     if estimates is not None:
         world_p = {
@@ -348,9 +353,26 @@ def edges_cmd(
     }
     unknown = sum(1 for c in links if c.angle_ok is None)
     advice = ""
+    no_range = sum(1 for c in links if c.range_est is None)
     if earlier:
-        plan = next_round(links, deployed, earlier).plan
-        advice = "; measure these too, then `fgloc network` on every round's log"
+        if not any(isinstance(r, Peer) for r in earlier):
+            raise ConfigError(
+                f"{', '.join(map(str, measured or []))}: no peer records, nothing measured to "
+                "plan the next round from"
+            )
+        second = next_round(links, deployed, earlier)
+        plan = second.plan
+        advice = (
+            "; measure these too, then `fgloc network` on every round's log (one epoch: "
+            "`--epoch-s` longer than the rounds took)"
+        )
+        if not second.anchored:
+            advice += (
+                "; fewer than four anchors: the coarse layout is in a frame of its own, "
+                "and a mirrored one predicts the views poorly"
+            )
+        if earlier_bad:
+            advice += f"; {earlier_bad} bad lines skipped in the measured logs"
     elif angles_unknown(links) and world_p is None:
         plan = first_round(links, sorted(deployed))
         advice = (
@@ -368,5 +390,6 @@ def edges_cmd(
         f"{plan.components} connected group(s)"
         + (" (the candidates do not connect every node)" if plan.components > 1 else "")
         + advice
+        + (f"; {no_range} candidates without range_est left out" if no_range else "")
         + (f"; {report.bad} bad lines skipped" if report.bad else "")
     )

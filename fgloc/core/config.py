@@ -240,7 +240,7 @@ class OnlineConfig(Section):
         5.0, gt=0, description="a UAV without fixes or an anchor unranged this long is reported"
     )
     hop_window_s: float = Field(
-        0.5, gt=0, description="a node's hop is from the links heard in this long (piggyback delay)"
+        0.5, gt=0, description="a link heard this recently is alive (piggyback delay)"
     )
     relinearize_threshold: float = Field(0.1, gt=0, description="m (velocities: twice, m/s)")
     relinearize_skip: int = Field(5, ge=1)

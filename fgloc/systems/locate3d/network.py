@@ -413,7 +413,7 @@ def virtual_anchors(
             else:
                 counts["unused: fix of a node no peer record ranges (or of an anchor)"] += 1
         elif isinstance(r, CameraTrack):
-            counts["unused: camera_track (register it to a node first: fgloc bench virtual)"] += 1
+            counts["unused: camera_track (registered only over epochs: solve_epochs)"] += 1
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for n, fixes in sorted(by_node.items()):
         xyz = np.array([f.xyz for f in fixes], dtype=float)

@@ -6,7 +6,8 @@
 r the link's range (its `range_est`, else the distance between the ends' current
 estimates), f_θ 1 for a range-only link and `ANGLE_FACTOR` where both ends see each other
 inside their antennas' fields of view (`angle_ok`: the uncertainty is then a sector of the
-circle, about 2σ_angle wide, not the whole circle), σ_los the range noise of a line-of-sight
+circle, about 2σ_angle wide, not the whole circle; `ONE_WAY_FACTOR` times that where only
+one end will see the other, as `rounds.py` predicts), σ_los the range noise of a line-of-sight
 link or, `NLOS_FACTOR` times larger, of one that is not.
 
 Anchors are known together, so they are one vertex of the tree: a link to any anchor ties a
@@ -74,6 +75,7 @@ def plan_edges(
     `angle_ok` is absent); without, a candidate's `angle_ok` says it both ways. `measured`
     links (sorted pairs) are in hand: they count towards the budget and the rigidity, and
     are not planned again."""
+    candidates = list(candidates)  # read twice: the tree, then the measured links
     sees = _sees_of(views)
     anchor_set = set(anchors)
     vertex = lambda n: ANCHORS_VERTEX if n in anchor_set else n  # noqa: E731
@@ -109,7 +111,8 @@ def plan_edges(
     for i, j in zip(tree.row, tree.col, strict=True):
         u, v = sorted((names[i], names[j]))
         chosen.add((u, v))
-    done = {_pair(Candidate(a, b)) for a, b in measured}
+    known = {n for c in candidates for n in (c.a, c.b)}
+    done = {_pair(Candidate(a, b)) for a, b in measured if a != b and a in known and b in known}
     in_hand = _in_hand(candidates, done)
     measures = [
         Measure(c.a, c.b, {"weight": round(w, 6)})
@@ -131,7 +134,7 @@ def plan_edges(
     planned |= {_pair(Candidate(vertex(c.a), vertex(c.b))) for c in in_hand}
     left = 0 if budget is None else budget - len(measures) - len(in_hand) - len(critical)
     loops = _loop_links(best, planned, tree, names, left) if rigid and left > 0 else []
-    weight = float(sum(best[pair][0] for pair in chosen))
+    weight = float(sum(best[pair][0] for pair in sorted(chosen)))
     return EdgePlan(measures + critical + loops, int(components), weight, len(critical), len(loops))
 
 

@@ -103,6 +103,7 @@ class NextRound:
     headings: Headings
     layout: dict[str, np.ndarray]
     views: dict[tuple[str, str], bool]
+    anchored: bool = True  # the layout turned onto four anchors or more (else its own frame)
 
 
 def next_round(
@@ -121,6 +122,8 @@ def next_round(
     sees: dict[tuple[str, str], bool] = {}
     done: set[tuple[str, str]] = set()
     for p in peers:
+        if p.a == p.b:
+            continue
         done.add(_pair(p.a, p.b))
         sees[(p.a, p.b)] = sees.get((p.a, p.b), False) or p.azimuth is not None
     for (a, b), seen in sees.items():
@@ -131,7 +134,8 @@ def next_round(
     plan = plan_edges(
         candidates, anchors, views=views, measured=done, links_per_node=links_per_node
     )
-    return NextRound(plan, len(done), heads, layout, views)
+    anchored = sum(1 for a in anchors if a in layout) >= 4
+    return NextRound(plan, len(done), heads, layout, views, anchored)
 
 
 def coarse_layout(
@@ -237,7 +241,7 @@ def headings(
     other end less the bearing's azimuth, levelled by the node's tilt; the circular mean
     over its bearings, the one furthest off dropped where three or more disagree. The
     spread is the median absolute deviation of single bearings about their node's mean
-    (nodes with two or more), as a σ."""
+    (nodes with two or more), as a σ; 10° where fewer than five deviations say."""
     samples: dict[str, list[float]] = {}
     for p in peers:
         if p.azimuth is None or p.elevation is None or p.a not in layout or p.b not in layout:
@@ -256,13 +260,14 @@ def headings(
     for n, s in sorted(samples.items()):
         mean = _circular_mean(s)
         off = np.abs(_wrap(np.array(s) - mean))
-        if len(s) >= 3:
-            keep = off < np.max(off)
-            mean = _circular_mean(list(np.array(s)[keep]))
+        if len(s) >= 3 and np.max(off) > np.min(off):
+            drop = int(np.argmax(off))
+            mean = _circular_mean([v for k, v in enumerate(s) if k != drop])
         yaw[n] = mean
         if len(s) >= 2:
             deviations += list(np.abs(_wrap(np.array(s) - mean)))
-    spread = 1.4826 * float(np.median(deviations)) if len(deviations) >= 5 else np.deg2rad(10.0)
+    finite = [d for d in deviations if np.isfinite(d)]
+    spread = 1.4826 * float(np.median(finite)) if len(finite) >= 5 else np.deg2rad(10.0)
     return Headings(yaw, max(spread, np.deg2rad(1.0)), {n: len(s) for n, s in samples.items()})
 
 

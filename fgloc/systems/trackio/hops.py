@@ -66,6 +66,9 @@ class HopEstimator:
 
     def update(self, now_s: float, sources: set[str], anchors: set[str]) -> dict[str, int]:
         """The hops at `now_s` over the links alive then; nodes on none keep no hop."""
+        if not np.isfinite(now_s):  # before the first round (untimed records): no round
+            self._new.clear()
+            return self.hops
         if self._now_s is not None and now_s > self._now_s:
             step = now_s - self._now_s
             self._period_s = step if self._period_s is None else 0.9 * self._period_s + 0.1 * step
