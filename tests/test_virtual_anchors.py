@@ -208,12 +208,23 @@ def test_simulate_camera_writes_a_log_the_reader_takes_and_node_trajectories(
 def test_bench_virtual_prints_its_table() -> None:
     result = CliRunner().invoke(
         app,
-        ["bench", "virtual", "--seeds", "1", "--duration", "45", "--people", "6", "--nodes", "3"],
+        [
+            "bench",
+            "virtual",
+            *("--seeds", "1", "--duration", "45", "--people", "6", "--nodes", "3"),
+            *("--curve", ""),  # the curve over the medium network: tests/test_virtual_network.py
+        ],
     )
     assert result.exit_code == 0, result.output
+    assert "Locate3D medium network" not in result.output
     assert "FALSE" in result.output and "seeds 1 (parameters chosen on seeds 1-3)" in result.output
     rows = [line for line in result.output.splitlines() if line.endswith("%") and " all " in line]
     assert len(rows) == 8 and all(line.split()[-6] == "0" for line in rows)  # no false
+
+
+def test_a_bad_curve_is_one_clear_error() -> None:
+    result = CliRunner().invoke(app, ["bench", "virtual", "--curve", "0,-5", "--seeds", "1"])
+    assert isinstance(result.exception, ConfigError) and "--curve" in str(result.exception)
 
 
 def test_a_bad_camera_count_is_one_clear_error() -> None:

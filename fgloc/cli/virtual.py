@@ -65,6 +65,16 @@ def bench_virtual(
     from fgloc.bench.virtual import TUNED_ON, format_virtual, virtual_bench
     from fgloc.sim.camera import CameraScenario
 
+    counts: list[int] = []
+    if curve.strip():
+        try:
+            counts = [int(k) for k in curve.split(",")]
+        except ValueError as err:
+            raise ConfigError(f"--curve {curve!r}: counts separated by commas") from err
+        if len(counts) > MAX_CURVE or not all(0 <= k <= MAX_VIRTUAL for k in counts):
+            raise ConfigError(
+                f"--curve {curve!r}: at most {MAX_CURVE} counts, each 0 to {MAX_VIRTUAL}"
+            )
     sc = CameraScenario(
         duration_s=duration,
         people=people,
@@ -78,17 +88,9 @@ def bench_virtual(
         f"{duration:.0f} s, {window:.0f} s windows"
     )
     typer.echo(format_virtual(virtual_bench(list(seeds), scenario=sc, window_s=window), window))
-    if curve.strip():
+    if counts:
         from fgloc.bench.virtual_curve import format_curve, virtual_curve
 
-        try:
-            counts = [int(k) for k in curve.split(",")]
-        except ValueError as err:
-            raise ConfigError(f"--curve {curve!r}: counts separated by commas") from err
-        if len(counts) > MAX_CURVE or not all(0 <= k <= MAX_VIRTUAL for k in counts):
-            raise ConfigError(
-                f"--curve {curve!r}: at most {MAX_CURVE} counts, each 0 to {MAX_VIRTUAL}"
-            )
         typer.echo(format_curve(virtual_curve(list(curve_seeds), counts)))
 
 
