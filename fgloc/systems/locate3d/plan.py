@@ -19,11 +19,11 @@ links do not connect gives a tree per component, and the plan says how many. Wit
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection, Iterable, Mapping
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import breadth_first_order, connected_components, minimum_spanning_tree
 
 from fgloc.core.records import Candidate, Measure
@@ -96,21 +96,13 @@ def plan_edges(
         w = link_weight(r, ab and ba, c.los, ab or ba)
         if (u, v) not in best or w < best[(u, v)][0]:
             best[(u, v)] = (w, c)
-    names = sorted({n for pair in best for n in pair})
-    index = {n: i for i, n in enumerate(names)}
     if not best:
-        return EdgePlan([], len(names), 0.0)
-    rows = [index[u] for u, _ in best]
-    cols = [index[v] for _, v in best]
+        return EdgePlan([], 0, 0.0)
     weights = [max(w, 1e-12) for w, _ in best.values()]  # csgraph takes 0 as no edge
     if tree_rng is not None:
         weights = list(tree_rng.uniform(1.0, 2.0, len(weights)))
-    graph = coo_matrix((weights, (rows, cols)), shape=(len(names), len(names))).tocsr()
-    tree = minimum_spanning_tree(graph).tocoo()
-    chosen: set[tuple[str, str]] = set()
-    for i, j in zip(tree.row, tree.col, strict=True):
-        u, v = sorted((names[i], names[j]))
-        chosen.add((u, v))
+    names, graph, tree = spanning_tree(list(best), weights)
+    chosen = tree_pairs(names, tree)
     known = {n for c in candidates for n in (c.a, c.b)}
     done = {_pair(Candidate(a, b)) for a, b in measured if a != b and a in known and b in known}
     in_hand = _in_hand(candidates, done)
@@ -146,6 +138,28 @@ def _in_hand(candidates: Iterable[Candidate], done: set[tuple[str, str]]) -> lis
         if _pair(c) in done:
             found.setdefault(_pair(c), c)
     return [found.get(pair, Candidate(*pair)) for pair in sorted(done)]
+
+
+def spanning_tree(
+    pairs: Sequence[tuple[str, str]], weights: Sequence[float]
+) -> tuple[list[str], csr_matrix, coo_matrix]:
+    """Kruskal's minimum spanning tree (`scipy.sparse.csgraph`) of the weighted vertex
+    pairs (each once, weights above 0): the vertices sorted, the graph, the tree (a forest
+    where the pairs do not connect every vertex)."""
+    names = sorted({n for pair in pairs for n in pair})
+    index = {n: i for i, n in enumerate(names)}
+    rows = [index[u] for u, _ in pairs]
+    cols = [index[v] for _, v in pairs]
+    graph = coo_matrix((list(weights), (rows, cols)), shape=(len(names), len(names))).tocsr()
+    return names, graph, minimum_spanning_tree(graph).tocoo()
+
+
+def tree_pairs(names: list[str], tree: coo_matrix) -> set[tuple[str, str]]:
+    """The tree's edges as sorted vertex pairs."""
+    return {
+        (u, v) if u <= v else (v, u)
+        for u, v in ((names[i], names[j]) for i, j in zip(tree.row, tree.col, strict=True))
+    }
 
 
 def _critical_links(

@@ -35,14 +35,20 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from factors.peer import body_unit
 from fgloc.core.records import Attitude, Candidate, Measure, Peer, Record
 from fgloc.eval.align import fit_rigid
 from fgloc.systems.locate3d.initialize import LANDMARKS, _landmark_mds, tilt_of
 from fgloc.systems.locate3d.network import FOV_RAD
-from fgloc.systems.locate3d.plan import ANCHORS_VERTEX, EdgePlan, plan_edges
+from fgloc.systems.locate3d.plan import (
+    ANCHORS_VERTEX,
+    EdgePlan,
+    plan_edges,
+    spanning_tree,
+    tree_pairs,
+)
 
 ROUGH_SPREAD = 0.2  # of a range from signal strength, relative (a start: the fit is robust)
 MEASURED_SIGMA_M = 0.3  # a measured range in the coarse layout (its NLOS tail included)
@@ -73,17 +79,9 @@ def first_round(candidates: Sequence[Candidate], anchors: Iterable[str]) -> Edge
             best[(u, v)] = (w, c)
     if not best:
         return EdgePlan([], 0, 0.0)
-    names = sorted({n for pair in best for n in pair})
-    index = {n: i for i, n in enumerate(names)}
     pairs = sorted(best)
-    graph = coo_matrix(
-        ([best[p][0] for p in pairs], ([index[u] for u, _ in pairs], [index[v] for _, v in pairs])),
-        shape=(len(names), len(names)),
-    ).tocsr()
-    tree = minimum_spanning_tree(graph).tocoo()
-    chosen = sorted(
-        tuple(sorted((names[i], names[j]))) for i, j in zip(tree.row, tree.col, strict=True)
-    )
+    names, graph, tree = spanning_tree(pairs, [best[p][0] for p in pairs])
+    chosen = sorted(tree_pairs(names, tree))
     measures = [Measure(best[p][1].a, best[p][1].b, {"round": 1}) for p in chosen]
     components = int(connected_components(graph, directed=False)[0])
     return EdgePlan(measures, components, float(sum(best[p][0] for p in chosen)))
