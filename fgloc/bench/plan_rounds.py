@@ -13,8 +13,6 @@ from fgloc.sim.locate3d import NetworkScenario
 from fgloc.systems.locate3d.plan import plan_edges
 from fgloc.systems.locate3d.rounds import first_round, next_round
 
-SECOND_ROUND_T_S = 0.5
-
 
 def rounds_records(
     sc: NetworkScenario, candidates: list[Candidate], method: str
@@ -34,6 +32,6 @@ def rounds_records(
     anchors = {a: sc.where[sc.index[a]] for a in sc.anchors}
     second = next_round(blind, anchors, measured)
     plan_s = first_s + time.perf_counter() - start
-    later = replace(sc, t=sc.t + SECOND_ROUND_T_S)
+    later = sc.later_round()
     peers: list[Record] = list(later.measure([(m.a, m.b) for m in second.plan.measures]))
     return [("round 1", measured, first_s), ("rounds", measured + peers, plan_s)]

@@ -223,7 +223,7 @@ def simulate_locate3d_cmd(
         if measure is not None:
             later = [(m.a, m.b) for m in read_log(measure)[0] if isinstance(m, Measure)]
             folder.add("log.jsonl", group)
-            write_log(out / "log.jsonl", replace(sc, t=sc.t + 0.5).measure(later))
+            write_log(out / "log.jsonl", sc.later_round().measure(later))
             typer.echo(f"{scenario}: {len(later)} links of {measure} measured -> {out}/log.jsonl")
             return
         folder.add("candidates.jsonl", group)

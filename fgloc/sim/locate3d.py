@@ -41,6 +41,7 @@ ROOM = (6.0, 8.0, 0.3, 2.5)  # x, y extents; z from, to
 ROUGH_RANGE_SPREAD = 0.2  # log-normal, of a range estimated from signal strength
 TILT_RAD = np.deg2rad(3.0)
 SIGMA_TILT_RAD = np.deg2rad(1.0)
+ROUND_GAP_S = 0.5  # a plan's next round of measurements, within the same 1 s epoch
 
 
 @dataclass(frozen=True)
@@ -170,6 +171,11 @@ class NetworkScenario:
             Truth(self.t, n, _xyz(p.translation()), float(p.rotation().yaw()))
             for n, p in poses.items()
         ]
+
+    def later_round(self) -> NetworkScenario:
+        """The same network `ROUND_GAP_S` later: a next round of measurements (fresh noise)
+        within the epoch of this one."""
+        return replace(self, t=self.t + ROUND_GAP_S)
 
     def moved(self, step_m: float, dt_s: float = 1.0) -> NetworkScenario:
         """The same network a moment later: every node but the anchors a random step away

@@ -84,14 +84,13 @@ class HopEstimator:
             self._last[link] = max(t, self._last.get(link, t))
         self._new.clear()
         alpha = 1.0 / RATE_ROUNDS
-        for link in sorted(set(self._last)):
+        neighbours: dict[str, set[str]] = {}
+        for link in sorted(self._last):
             rate = self._rate.get(link, NEW_LINK_RATE)
             rate = (1.0 - alpha) * rate + alpha * float(link in this_round)
             self._rate[link] = rate
             if link in this_round:
                 self._rate_heard[link] = rate
-        neighbours: dict[str, set[str]] = {}
-        for link in sorted(self._last):
             if self._alive(link, now_s):
                 a, b = link
                 neighbours.setdefault(a, set()).add(b)
